@@ -1,0 +1,1 @@
+"""Evaluation: metrics against ground truth, the paper's tables and figures, reports."""

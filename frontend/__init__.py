@@ -1,0 +1,3 @@
+"""Events to measurements: noise filter, event frames, propeller detection and tracking,
+per-propeller RPM, and the geometry that turns detections into position and body z-axis
+measurements. Imports only the data model in ``propsense`` (never ``factors``)."""

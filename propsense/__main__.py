@@ -1,0 +1,5 @@
+import sys
+
+from propsense.cli import main
+
+sys.exit(main())

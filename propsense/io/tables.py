@@ -1,0 +1,65 @@
+"""CSV tables of typed records (the one CSV reader and writer of the project).
+
+A table's columns are a dtype's field names; reading checks every column is present and
+numeric and names the file, the column and the row when one is not.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..errors import FormatError
+
+
+def write_table(path: str | Path, records: np.ndarray, float_format: str = "%.9g") -> None:
+    """Write a structured array as CSV with a header row of its field names."""
+    df = pd.DataFrame({name: records[name] for name in records.dtype.names})
+    for name in records.dtype.names:
+        if records.dtype[name] == np.bool_:
+            df[name] = df[name].astype(np.int8)
+    df.to_csv(path, index=False, float_format=float_format)
+
+
+def read_columns(path: str | Path, columns: list[str], optional: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+    """Read the named float columns of a CSV, checking presence and numeric values."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError("file not found", path)
+    try:
+        df = pd.read_csv(path, skipinitialspace=True, comment="#")
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise FormatError(f"not a readable CSV table ({str(exc).splitlines()[0]})", path) from None
+    df.columns = [str(c).strip() for c in df.columns]
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise FormatError(
+            f"missing column(s) {', '.join(missing)}; expected header: {', '.join(columns)}", path
+        )
+    out = {}
+    for c in list(columns) + [c for c in optional if c in df.columns]:
+        col = pd.to_numeric(df[c], errors="coerce")
+        bad = col.isna() & df[c].notna()
+        if bad.any():
+            row = int(np.flatnonzero(bad.to_numpy())[0])
+            raise FormatError(f"column '{c}' row {row + 2} is not a number: {df[c].iloc[row]!r}", path)
+        out[c] = col.to_numpy(dtype=float)
+    return out
+
+
+def read_table(path: str | Path, dtype: np.dtype) -> np.ndarray:
+    """Read a CSV written by :func:`write_table` back into a structured array of ``dtype``."""
+    cols = read_columns(path, list(dtype.names))
+    n = len(next(iter(cols.values()))) if cols else 0
+    rec = np.zeros(n, dtype=dtype)
+    for name in dtype.names:
+        rec[name] = cols[name].astype(dtype[name]) if dtype[name] != np.bool_ else cols[name] != 0
+    return rec
+
+
+def check_monotonic(path: str | Path, t: np.ndarray, column: str = "t_s") -> None:
+    if len(t) > 1 and np.any(np.diff(t) < 0):
+        row = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1
+        raise FormatError(f"column '{column}' decreases at row {row + 2}; rows must be sorted by time", path)

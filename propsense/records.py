@@ -1,0 +1,97 @@
+"""Typed records that pass between stages, as numpy structured dtypes.
+
+Each dtype is one row of a CSV file of the same name the CLI writes (column names are the
+field names, in this order). Times ``t_s`` are seconds on the event clock; each record says
+at what instant it is stamped.
+
+``RPM_DTYPE`` (``rpm.csv``) — one row per tracked propeller per RPM update.
+    ``t_s`` the instant the estimate represents: the centre of its FFT window;
+    ``t_avail_s`` when it became available online (the window's end, plus nothing else:
+    the latency is ``t_avail_s - t_s``); ``prop_id`` 1..4 numbered from the image's top-right
+    quadrant anticlockwise as in the paper; ``u_px, v_px`` the propeller's centre in the
+    image; ``rpm_raw`` the FFT peak converted to RPM (NaN when no valid peak);
+    ``rpm`` the RPM Kalman filter's estimate; ``rpm_sigma`` its 1σ; ``valid``.
+
+``DETECTION_DTYPE`` (``detections.csv``) — one row per tracked propeller per chunk, stamped
+    at the chunk's centre: centre, ellipse (semi-axes in px, angle in degrees as OpenCV),
+    area, event count, bounding box, ``valid`` (False when the track is predicted only).
+
+``MEASUREMENT_DTYPE`` (``measurements.csv``) — one row per chunk, stamped at its centre:
+    world position of the target centre ``px, py, pz`` [m] and its covariance (upper
+    triangle ``cov_p_xx .. cov_p_zz`` [m²]); the body z-axis in world ``bz_x, bz_y, bz_z``
+    and its covariance; ``roll_deg, pitch_deg`` implied by it (yaw-free decomposition);
+    ``depth_m`` the camera-frame depth; the camera-frame ray ``ray_x, ray_y, ray_z`` (world
+    frame) along which depth noise lies; validity flags and a reason code
+    (``MEASUREMENT_REASONS``).
+
+``ESTIMATE_DTYPE`` (``estimates_<backend>.csv``) — one row per state: position, velocity,
+    roll, pitch and their 1σ, ``flag`` (0 ok, 1 predicted through missing measurements).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+RPM_DTYPE = np.dtype(
+    [
+        ("t_s", "f8"), ("t_avail_s", "f8"), ("prop_id", "i1"), ("u_px", "f4"), ("v_px", "f4"),
+        ("rpm_raw", "f8"), ("rpm", "f8"), ("rpm_sigma", "f8"), ("valid", "?"),
+    ]
+)
+
+DETECTION_DTYPE = np.dtype(
+    [
+        ("t_s", "f8"), ("prop_id", "i1"), ("u_px", "f4"), ("v_px", "f4"),
+        ("semi_major_px", "f4"), ("semi_minor_px", "f4"), ("angle_deg", "f4"), ("area_px", "f4"),
+        ("n_events", "i4"), ("bbox_x0", "i2"), ("bbox_y0", "i2"), ("bbox_x1", "i2"), ("bbox_y1", "i2"),
+        ("valid", "?"),
+    ]
+)
+
+_COV = ["xx", "xy", "xz", "yy", "yz", "zz"]
+
+MEASUREMENT_DTYPE = np.dtype(
+    [("t_s", "f8"), ("px", "f8"), ("py", "f8"), ("pz", "f8")]
+    + [(f"cov_p_{c}", "f8") for c in _COV]
+    + [("bz_x", "f8"), ("bz_y", "f8"), ("bz_z", "f8")]
+    + [(f"cov_bz_{c}", "f8") for c in _COV]
+    + [
+        ("roll_deg", "f8"), ("pitch_deg", "f8"), ("depth_m", "f8"),
+        ("ray_x", "f8"), ("ray_y", "f8"), ("ray_z", "f8"),
+        ("pos_valid", "?"), ("bz_valid", "?"), ("reason", "i1"),
+    ]
+)
+
+MEASUREMENT_REASONS = {
+    0: "ok",
+    1: "no detection",
+    2: "too few propellers for the span",
+    3: "degenerate ellipse",
+    4: "propeller at the image border",
+    5: "target behind the camera",
+    6: "no observer pose at this time",
+    7: "non-finite value",
+}
+
+_STATE = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]
+ESTIMATE_COLUMNS = ["t_s"] + _STATE + [f"{s}_sigma" for s in _STATE] + ["flag"]
+ESTIMATE_DTYPE = np.dtype([(c, "i1" if c == "flag" else "f8") for c in ESTIMATE_COLUMNS])
+
+
+def cov_from_upper(rec: np.ndarray, prefix: str) -> np.ndarray:
+    """(N, 3, 3) symmetric covariances from the six upper-triangle fields ``{prefix}xx`` ..."""
+    rec = np.atleast_1d(rec)
+    C = np.empty((len(rec), 3, 3))
+    idx = {"x": 0, "y": 1, "z": 2}
+    for c in _COV:
+        i, j = idx[c[0]], idx[c[1]]
+        C[:, i, j] = C[:, j, i] = rec[f"{prefix}{c}"]
+    return C
+
+
+def set_cov_upper(rec: np.ndarray, prefix: str, C: np.ndarray) -> None:
+    """Write (N, 3, 3) or (3, 3) covariances into the six upper-triangle fields."""
+    C = np.asarray(C, float)
+    idx = {"x": 0, "y": 1, "z": 2}
+    for c in _COV:
+        rec[f"{prefix}{c}"] = C[..., idx[c[0]], idx[c[1]]]
