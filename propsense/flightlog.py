@@ -38,14 +38,14 @@ class PoseTrajectory:
     p: np.ndarray  # (N, 3)
     q_xyzw: np.ndarray  # (N, 4)
 
-    def covers(self, t_s: float, max_gap_s: float = 0.1) -> bool:
+    def covers(self, t_s: float, max_gap_s: float = 0.25) -> bool:
         """True when ``t_s`` lies inside the series with a sample within ``max_gap_s``."""
         if len(self.t_s) == 0 or t_s < self.t_s[0] - 1e-9 or t_s > self.t_s[-1] + 1e-9:
             return False
         i = np.searchsorted(self.t_s, t_s)
         lo = self.t_s[max(i - 1, 0)]
         hi = self.t_s[min(i, len(self.t_s) - 1)]
-        return (hi - lo) <= max_gap_s or min(abs(t_s - lo), abs(hi - t_s)) < 1e-9
+        return (hi - lo) <= max_gap_s + 1e-9 or min(abs(t_s - lo), abs(hi - t_s)) < 1e-9
 
     def position_at(self, t_s) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t_s, float))

@@ -1,37 +1,15 @@
 """meta.toml: the loader accepts the documented schema and names the field it rejects."""
 
-import copy
-
 import numpy as np
 import pytest
 
 from propsense.config import load_meta, meta_to_dict, parse_meta, write_meta
 from propsense.errors import ConfigError
-from propsense.frames import R_FCU_CAMERA_DOWNWARD, rotmat_to_quat
+from propsense.frames import R_FCU_CAMERA_DOWNWARD
 
 
-def minimal_meta_dict():
-    q = [float(v) for v in rotmat_to_quat(R_FCU_CAMERA_DOWNWARD)]
-    motors = [
-        {"id": 1, "position_m": [0.177, -0.177, 0.0], "spin": "ccw"},
-        {"id": 2, "position_m": [-0.177, 0.177, 0.0], "spin": "ccw"},
-        {"id": 3, "position_m": [0.177, 0.177, 0.0], "spin": "cw"},
-        {"id": 4, "position_m": [-0.177, -0.177, 0.0], "spin": "cw"},
-    ]
-    return {
-        "format_version": 1,
-        "events": {"file": "events.raw", "format": "evt3"},
-        "camera": {"width": 1280, "height": 720, "fx": 1000.0, "fy": 1000.0, "cx": 640.0, "cy": 360.0,
-                   "distortion": [0.0, 0.0, 0.0, 0.0, 0.0]},
-        "extrinsics": {"t_fcu_camera": [0.0, 0.0, -0.08], "q_fcu_camera": q},
-        "vehicle": {"mass_kg": 2.0, "thrust_coefficient": 1.1e-5, "torque_coefficient": 1.6e-7,
-                    "k_roll": -1e-3, "k_pitch": 1e-3, "hub_diagonal_m": 0.5, "propeller_radius_m": 0.127,
-                    "blades": 2, "motors": motors},
-    }
-
-
-def test_round_trip_through_toml(tmp_path):
-    meta = parse_meta(minimal_meta_dict(), tmp_path / "meta.toml")
+def test_round_trip_through_toml(tmp_path, minimal_meta):
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
     write_meta(meta, tmp_path / "meta.toml")
     again = load_meta(tmp_path)
     assert again.camera == meta.camera
@@ -40,8 +18,8 @@ def test_round_trip_through_toml(tmp_path):
     assert meta_to_dict(again)["vehicle"]["motors"][0]["spin"] == "ccw"
 
 
-def test_motor_sides_follow_flu_body_frame(tmp_path):
-    v = parse_meta(minimal_meta_dict(), tmp_path / "m.toml").vehicle
+def test_motor_sides_follow_flu_body_frame(tmp_path, minimal_meta):
+    v = parse_meta(minimal_meta, tmp_path / "m.toml").vehicle
     assert sorted(v.right_motor_ids()) == [1, 4]  # y < 0 is the right side in FLU
     assert sorted(v.left_motor_ids()) == [2, 3]
     assert sorted(v.front_motor_ids()) == [1, 3]
@@ -58,8 +36,8 @@ def test_motor_sides_follow_flu_body_frame(tmp_path):
         (lambda d: d.pop("events"), "events"),
     ],
 )
-def test_bad_field_is_named(tmp_path, mutate, field):
-    d = copy.deepcopy(minimal_meta_dict())
+def test_bad_field_is_named(tmp_path, minimal_meta, mutate, field):
+    d = minimal_meta
     mutate(d)
     with pytest.raises(ConfigError) as err:
         parse_meta(d, tmp_path / "meta.toml")

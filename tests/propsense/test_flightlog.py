@@ -1,0 +1,78 @@
+"""Flight-log directories: CSV tables are checked column by column, outputs are never clobbered."""
+
+import numpy as np
+import pytest
+
+from propsense.config import parse_meta, write_meta
+from propsense.errors import FormatError, OutputExistsError, PropsenseError
+from propsense.flightlog import FlightLog, prepare_output_dir
+from propsense.io.tables import read_table, write_table
+from propsense.records import RPM_DTYPE
+
+
+@pytest.fixture
+def log_dir(tmp_path, minimal_meta):
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    write_meta(meta, tmp_path / "meta.toml")
+    (tmp_path / "events.raw").write_bytes(b"")
+    t = np.linspace(0, 1, 11)
+    rows = ["t_s,px,py,pz,qx,qy,qz,qw"] + [f"{x},0,0,10,0,0,0,1" for x in t]
+    (tmp_path / "observer.csv").write_text("\n".join(rows) + "\n")
+    return tmp_path
+
+
+def test_observer_pose_interpolates(log_dir):
+    obs = FlightLog(log_dir).observer()
+    T = obs.transform_at(0.55)
+    np.testing.assert_allclose(T.t, [0, 0, 10])
+    assert obs.covers(0.55) and not obs.covers(1.5)
+
+
+def test_missing_column_is_named(log_dir):
+    (log_dir / "observer.csv").write_text("t_s,px,py,qx,qy,qz,qw\n0,0,0,0,0,0,1\n")
+    with pytest.raises(FormatError, match="missing column.*pz"):
+        FlightLog(log_dir).observer()
+
+
+def test_non_numeric_value_names_row_and_column(log_dir):
+    (log_dir / "observer.csv").write_text("t_s,px,py,pz,qx,qy,qz,qw\n0,0,0,10,0,0,0,1\n0.1,abc,0,10,0,0,0,1\n")
+    with pytest.raises(FormatError, match="column 'px' row 3"):
+        FlightLog(log_dir).observer()
+
+
+def test_decreasing_time_is_refused(log_dir):
+    (log_dir / "observer.csv").write_text("t_s,px,py,pz,qx,qy,qz,qw\n0.2,0,0,10,0,0,0,1\n0.1,0,0,10,0,0,0,1\n")
+    with pytest.raises(FormatError, match="decreases"):
+        FlightLog(log_dir).observer()
+
+
+def test_missing_log_and_missing_events_file(tmp_path, log_dir):
+    with pytest.raises(PropsenseError, match="no such flight-log directory"):
+        FlightLog(tmp_path / "nope")
+    (log_dir / "events.raw").unlink()
+    with pytest.raises(PropsenseError, match="events file 'events.raw'"):
+        FlightLog(log_dir)
+
+
+def test_no_ground_truth_is_reported(log_dir):
+    with pytest.raises(PropsenseError, match="no ground truth"):
+        FlightLog(log_dir).require_ground_truth()
+
+
+def test_output_dir_refused_unless_forced(log_dir):
+    with pytest.raises(OutputExistsError, match="--force"):
+        prepare_output_dir(log_dir, force=False)
+    assert prepare_output_dir(log_dir, force=True) == log_dir
+
+
+def test_record_table_round_trip(tmp_path):
+    rec = np.zeros(3, RPM_DTYPE)
+    rec["t_s"] = [0.1, 0.2, 0.3]
+    rec["prop_id"] = [1, 2, 3]
+    rec["rpm"] = [5000.5, np.nan, 5100.25]
+    rec["valid"] = [True, False, True]
+    write_table(tmp_path / "rpm.csv", rec)
+    back = read_table(tmp_path / "rpm.csv", RPM_DTYPE)
+    np.testing.assert_array_equal(back["prop_id"], rec["prop_id"])
+    np.testing.assert_array_equal(back["valid"], rec["valid"])
+    np.testing.assert_allclose(back["rpm"], rec["rpm"], equal_nan=True)
