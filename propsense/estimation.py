@@ -1,0 +1,159 @@
+"""Frontend outputs -> estimator inputs -> estimates: the glue behind ``propsense run``.
+
+The frontend stamps each RPM at the centre of its FFT window (``t_s``) and says when it was
+available online (``t_avail_s``, the window's end). Online back-ends (``kf``, ``fixed-lag``)
+consume RPM *causally*: at a chunk, the newest estimate already available. The offline
+``batch`` smoother consumes the *centre-stamped* RPM interpolated to each chunk's time, which
+removes the half-window lag.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .config import FlightLogMeta
+from .flightlog import PoseTrajectory
+from .motors import assign_motors, heading_of, image_offsets_to_world_azimuths
+from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
+
+BACKENDS = ("kf", "fixed-lag", "batch")
+CAUSAL_BACKENDS = {"kf": True, "fixed-lag": True, "batch": False}
+
+
+def backend_file_stem(backend: str) -> str:
+    """``fixed-lag`` -> ``fixed_lag`` (file names and summary keys use underscores)."""
+    return backend.replace("-", "_")
+
+
+def motor_of_detections(
+    detections: np.ndarray, meta: FlightLogMeta, observer: PoseTrajectory
+) -> tuple[np.ndarray, np.ndarray]:
+    """For every detection row, the motor id it is assigned to (0 when unassigned).
+
+    Per chunk, the valid detections' offsets from their mean centre are turned into world
+    azimuths and matched jointly to the motor layout, assuming the target faces the
+    observer's heading (see :mod:`propsense.motors`).
+    Returns ``(chunk_times, motor_ids)`` with motor_ids aligned to ``detections``.
+    """
+    motor_ids = np.zeros(len(detections), dtype=np.int16)
+    times = np.unique(detections["t_s"])
+    starts = np.searchsorted(detections["t_s"], times, side="left")
+    ends = np.searchsorted(detections["t_s"], times, side="right")
+    order_ok = np.all(np.diff(detections["t_s"]) >= 0) if len(detections) > 1 else True
+    if not order_ok:
+        raise ValueError("detections must be sorted by t_s")
+    R_fcu_camera = meta.T_fcu_camera.R
+    for t, a, b in zip(times, starts, ends):
+        rows = detections[a:b]
+        good = rows["valid"] & np.isfinite(rows["u_px"]) & np.isfinite(rows["v_px"])
+        if good.sum() < 2 or not observer.covers(t):
+            continue
+        R_world_fcu = observer.transform_at(t).R
+        uv = np.column_stack([rows["u_px"][good], rows["v_px"][good]])
+        az = image_offsets_to_world_azimuths(uv, uv.mean(axis=0), meta.camera, R_world_fcu @ R_fcu_camera)
+        mapping = assign_motors(rows["prop_id"][good], az, meta.vehicle, heading_of(R_world_fcu))
+        idx = np.flatnonzero(good) + a
+        motor_ids[idx] = [mapping[int(p)] for p in rows["prop_id"][good]]
+    return times, motor_ids
+
+
+def omega_per_motor(
+    t_query: np.ndarray,
+    rpm: np.ndarray,
+    detections: np.ndarray,
+    detection_motor: np.ndarray,
+    motor_ids: list[int],
+    causal: bool,
+    max_age_s: float = 0.1,
+) -> np.ndarray:
+    """Motor speeds Ω [rad/s] at ``t_query`` (K, n_motors), NaN where no RPM is known.
+
+    Each RPM row is attributed to the motor its propeller was assigned to in the nearest
+    earlier chunk. ``causal``: the newest row with ``t_avail_s <= t`` (and not older than
+    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows.
+    """
+    K = len(t_query)
+    out = np.full((K, len(motor_ids)), np.nan)
+    ok = rpm["valid"] & np.isfinite(rpm["rpm"])
+    rpm = rpm[ok]
+    if len(rpm) == 0:
+        return out
+    # attribute each rpm row to a motor through the detection of the same prop at the same or earlier chunk
+    motor_of_row = np.zeros(len(rpm), dtype=np.int16)
+    for pid in np.unique(rpm["prop_id"]):
+        det = detections["prop_id"] == pid
+        dt_s, dm = detections["t_s"][det], detection_motor[det]
+        assigned = dm != 0
+        dt_s, dm = dt_s[assigned], dm[assigned]
+        rows = np.flatnonzero(rpm["prop_id"] == pid)
+        if len(dt_s) == 0:
+            continue
+        j = np.clip(np.searchsorted(dt_s, rpm["t_s"][rows], side="right") - 1, 0, len(dt_s) - 1)
+        motor_of_row[rows] = dm[j]
+    rad_per_rpm = 2 * np.pi / 60.0
+    for k, mid in enumerate(motor_ids):
+        rows = rpm[motor_of_row == mid]
+        if len(rows) == 0:
+            continue
+        if causal:
+            order = np.argsort(rows["t_avail_s"], kind="stable")
+            ta, val = rows["t_avail_s"][order], rows["rpm"][order]
+            j = np.searchsorted(ta, t_query + 1e-9, side="right") - 1
+            have = (j >= 0)
+            jj = np.clip(j, 0, len(ta) - 1)
+            fresh = have & (t_query - ta[jj] <= max_age_s)
+            out[fresh, k] = val[jj[fresh]] * rad_per_rpm
+        else:
+            order = np.argsort(rows["t_s"], kind="stable")
+            ts, val = rows["t_s"][order], rows["rpm"][order]
+            inside = (t_query >= ts[0] - max_age_s) & (t_query <= ts[-1] + max_age_s)
+            out[inside, k] = np.interp(t_query[inside], ts, val) * rad_per_rpm
+    return out
+
+
+@dataclass
+class EstimationRun:
+    backend: str
+    estimates: np.ndarray
+    wall_s: float
+    per_step_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    csv_path: Path | None = None
+    tum_path: Path | None = None
+
+
+def run_backend(
+    backend: str,
+    meta: FlightLogMeta,
+    observer: PoseTrajectory,
+    rpm: np.ndarray,
+    detections: np.ndarray,
+    measurements: np.ndarray,
+    lag_s: float = 1.0,
+    noise=None,
+    progress=None,
+) -> EstimationRun:
+    """Run one back-end over a log's frontend outputs (records in memory)."""
+    import factors
+
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
+    assert rpm.dtype == RPM_DTYPE and detections.dtype == DETECTION_DTYPE and measurements.dtype == MEASUREMENT_DTYPE
+    _, det_motor = motor_of_detections(detections, meta, observer)
+    t = measurements["t_s"]
+    omega = omega_per_motor(t, rpm, detections, det_motor, meta.vehicle.motor_ids(), causal=CAUSAL_BACKENDS[backend])
+    noise = noise if noise is not None else factors.NoiseParams()
+    est = factors.make_estimator(backend, meta.vehicle, noise, lag_s=lag_s)
+    steps = np.zeros(len(t))
+    start = time.perf_counter()
+    for k in range(len(t)):
+        s = time.perf_counter()
+        est.push(factors.EstimatorInput(t_s=float(t[k]), omega_rad_s=omega[k], measurement=measurements[k : k + 1][0]))
+        steps[k] = time.perf_counter() - s
+        if progress is not None:
+            progress()
+    estimates = est.finish()
+    return EstimationRun(backend, estimates, time.perf_counter() - start, steps)

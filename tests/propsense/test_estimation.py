@@ -1,0 +1,53 @@
+"""RPM rows reach the estimators per motor, causally for online back-ends, centre-stamped offline."""
+
+import numpy as np
+
+from propsense.config import parse_meta
+from propsense.estimation import motor_of_detections, omega_per_motor
+from propsense.flightlog import PoseTrajectory
+from propsense.records import DETECTION_DTYPE, RPM_DTYPE
+
+
+def _observer_still(yaw=0.0):
+    t = np.linspace(0.0, 1.0, 101)
+    q = np.tile([0, 0, np.sin(yaw / 2), np.cos(yaw / 2)], (len(t), 1))
+    return PoseTrajectory(t, np.tile([0, 0, 10.0], (len(t), 1)), q)
+
+
+def _detections_square(times, meta):
+    # Downward camera, yaw 0: image right = east... here FCU right (-y); image up = forward (+x).
+    # Motor 1 front-right -> image top-right, 3 front-left -> top-left, 2 rear-left -> bottom-left, 4 rear-right.
+    uv = {1: (700, 300), 3: (580, 300), 2: (580, 420), 4: (700, 420)}
+    rows = []
+    for t in times:
+        for pid, (u, v) in zip([11, 13, 12, 14], [uv[1], uv[3], uv[2], uv[4]]):
+            r = np.zeros(1, DETECTION_DTYPE)[0]
+            r["t_s"], r["prop_id"], r["u_px"], r["v_px"], r["valid"] = t, pid, u, v, True
+            rows.append(r)
+    return np.array(rows, dtype=DETECTION_DTYPE)
+
+
+def test_detections_map_to_motors(tmp_path, minimal_meta):
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    det = _detections_square([0.005, 0.015], meta)
+    _, motor = motor_of_detections(det, meta, _observer_still())
+    assert list(motor[:4]) == [1, 3, 2, 4]
+
+
+def test_causal_uses_only_available_rows_and_batch_interpolates(tmp_path, minimal_meta):
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    det = _detections_square([0.0], meta)
+    _, motor = motor_of_detections(det, meta, _observer_still())
+    rpm = np.zeros(2, RPM_DTYPE)
+    rpm["prop_id"] = 11  # -> motor 1
+    rpm["t_s"] = [0.10, 0.20]  # window centres
+    rpm["t_avail_s"] = [0.15, 0.25]  # window ends
+    rpm["rpm"] = [6000.0, 6600.0]
+    rpm["valid"] = True
+    t = np.array([0.14, 0.15, 0.20, 0.24])
+    causal = omega_per_motor(t, rpm, det, motor, [1, 2, 3, 4], causal=True)
+    centre = omega_per_motor(t, rpm, det, motor, [1, 2, 3, 4], causal=False)
+    to_rpm = 60 / (2 * np.pi)
+    np.testing.assert_allclose(causal[:, 0] * to_rpm, [np.nan, 6000, 6000, 6000], equal_nan=True)
+    np.testing.assert_allclose(centre[:, 0] * to_rpm, [6240, 6300, 6600, 6600])
+    assert np.all(np.isnan(causal[:, 1:])) and np.all(np.isnan(centre[:, 1:]))
