@@ -1,0 +1,112 @@
+"""Every parameter of the events -> RPM frontend, with its unit and default.
+
+Parameters were tuned on the simulator's ``validation`` scenario only (as the paper tunes on
+its validation sequence); the test scenarios were never used for tuning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from propsense.errors import ConfigError
+
+DETECTORS = ("cc", "hdbscan")
+FILTER_MODES = ("stc", "baf", "none")
+RPM_METHODS = ("refined", "paper")
+ROI_MODES = ("outer_quadrant", "bbox")
+
+
+@dataclass
+class FrontendConfig:
+    """Frontend parameters (units in the names or in the comments).
+
+    Noise filter (paper Sec. III-B, "spatio-temporal contrast filtering")
+        ``filter_mode``: ``"stc"`` — an event passes when at least ``filter_min_support`` of its
+        8 neighbouring pixels fired an event *of the same polarity* within ``filter_window_us``
+        (a contrast edge moving across the sensor keeps its polarity along the edge);
+        ``"baf"`` — the classic background-activity filter (Delbruck): an event passes when
+        any of its 8 neighbours fired, of either polarity, within the window (what
+        dv-processing's ``BackgroundActivityNoiseFilter`` does); ``"none"`` passes everything.
+        The last-timestamp map of every pixel carries across chunks.
+    Event frames (Sec. III-B)
+        one frame per chunk (the chunk length is the iterator's, 10 ms by default); counts
+        are accumulated on a grid of ``frame_cell_px`` x ``frame_cell_px`` pixel cells.
+    Detection (Sec. III-B.1 and III-B.2) — see :mod:`frontend.detection`.
+    Tracking (Sec. III-C) — Norfair, Euclidean distance on centroids, see :mod:`frontend.tracking`.
+    Frequency (Sec. III-D) — see :mod:`frontend.rpm`.
+    """
+
+    detector: str = "cc"  # "cc" connected components | "hdbscan"
+
+    # --- noise filter
+    filter_mode: str = "stc"
+    filter_window_us: int = 2000  # [µs] neighbourhood support window
+    filter_min_support: int = 1  # [neighbours] needed for "stc"
+
+    # --- event frame
+    frame_cell_px: int = 2  # [px] side of the square cell the frame counts events in
+
+    # --- connected-components detector
+    cc_min_events_per_cell: int = 2  # [events/cell/chunk] for a cell to be "on" in the density map
+    cc_erosion_cells: int = 1  # [cells] radius of the erosion (and of the dilation restoring the blob)
+    cc_min_area_px: float = 150.0  # [px²] smaller blobs are not propellers
+    cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
+
+    # --- HDBSCAN detector
+    hdbscan_max_points: int = 1500  # [events] subsample of the chunk's events fed to HDBSCAN
+    hdbscan_min_cluster_size: int = 40  # [points]
+    hdbscan_min_samples: int = 10  # [points]
+    hdbscan_min_major_px: float = 6.0  # [px] clusters with a smaller PCA semi-major axis are rejected
+    hdbscan_min_events: int = 200  # [events] (subsample count scaled to the chunk) to keep a cluster
+
+    # --- detections handed to the tracker
+    max_detections: int = 8  # keep the largest (by event count)
+
+    # --- tracking
+    track_distance_threshold_px: float = 60.0  # [px] Norfair gate on the centroid distance
+    track_hit_counter_max: int = 10  # [chunks] a missed track survives (predicted) this long
+    track_id_min_hits: int = 2  # [chunks] a track needs this many detections before taking an ID
+
+    # --- frequency estimation
+    rpm_method: str = "refined"  # "paper": plain Hann FFT + parabolic peak; "refined": see rpm.py
+    rpm_roi: str = "outer_quadrant"  # "outer_quadrant" (sub-quadrant away from the centre) | "bbox"
+    rpm_bin_us: int = 250  # [µs] time bin of the event-count signal (4 kHz sampling)
+    rpm_window_ms: float = 100.0  # [ms] sliding FFT window (several blade passages)
+    rpm_zero_pad: int = 8  # "refined": FFT length = zero_pad x window
+    rpm_min: float = 1500.0  # [RPM] search band
+    rpm_max: float = 15000.0  # [RPM]
+    rpm_min_window_events: int = 300  # [events] in the ROI over the window for a valid peak
+    rpm_min_peak_ratio: float = 4.0  # peak magnitude over the band's median magnitude for a valid peak
+    rpm_kf_process_rpm_per_sqrt_s: float = 3000.0  # [RPM/√s] random-walk process noise density
+    rpm_kf_measurement_sigma_rpm: float = 15.0  # [RPM] 1σ of one raw FFT measurement
+    rpm_kf_gate_sigma: float = 5.0  # [σ] innovations beyond this are rejected as outliers
+    rpm_kf_reset_after: int = 5  # consecutive rejections after which the filter re-initialises
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        def bad(name: str, why: str):
+            raise ConfigError(f"frontend parameter '{name}' {why}")
+
+        if self.detector not in DETECTORS:
+            bad("detector", f"must be one of {', '.join(DETECTORS)}; got {self.detector!r}")
+        if self.filter_mode not in FILTER_MODES:
+            bad("filter_mode", f"must be one of {', '.join(FILTER_MODES)}; got {self.filter_mode!r}")
+        if self.rpm_method not in RPM_METHODS:
+            bad("rpm_method", f"must be one of {', '.join(RPM_METHODS)}; got {self.rpm_method!r}")
+        if self.rpm_roi not in ROI_MODES:
+            bad("rpm_roi", f"must be one of {', '.join(ROI_MODES)}; got {self.rpm_roi!r}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
+                bad(f.name, f"must be >= 0, got {v!r}")
+        for name in ("filter_window_us", "frame_cell_px", "rpm_bin_us", "rpm_window_ms", "rpm_zero_pad",
+                     "rpm_min", "rpm_max", "hdbscan_max_points", "hdbscan_min_cluster_size"):
+            if getattr(self, name) <= 0:
+                bad(name, "must be > 0")
+        if self.rpm_max <= self.rpm_min:
+            bad("rpm_max", "must exceed rpm_min")
+
+    def as_dict(self) -> dict:
+        return asdict(self)

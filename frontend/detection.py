@@ -1,0 +1,193 @@
+"""Propeller detectors (paper Sec. III-B.1 and III-B.2), both producing ``DETECTION_DTYPE`` rows.
+
+A detection is a propeller disk seen as a blob of events. Both detectors describe a blob by the
+events that fall in it: centroid μ_j, and the PCA ellipse of the spatial covariance (paper eq. 3)
+
+    Σ_j = 1/(n_j − 1) Σ_i (r_i − μ_j)(r_i − μ_j)ᵀ,
+
+whose eigenvalues λ₁ ≥ λ₂ give the semi-axes. A spinning blade edge fires every pixel it
+crosses the same number of times whatever its radius, so a disk's events are uniform over its
+area, and for a uniform ellipse with semi-axis a the variance along it is a²/4: the semi-axes
+are a = 2√λ₁, b = 2√λ₂. The angle is the major axis' direction from the image x axis towards
++y, in degrees in [0, 180). Rows come out with ``prop_id`` 0 (the tracker numbers them),
+``t_s`` the chunk's centre and ``valid`` True.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numba
+import numpy as np
+
+from propsense.records import DETECTION_DTYPE
+
+
+def ellipse_from_moments(n, sx, sy, sxx, sxy, syy):
+    """Centre, semi-axes (a ≥ b) and angle [deg] from event sums (n, Σx, Σy, Σx², Σxy, Σy²).
+
+    Vectorised over blobs. Uses the unbiased covariance of eq. (3) (n − 1 in the denominator).
+    """
+    n = np.asarray(n, float)
+    mx, my = sx / n, sy / n
+    d = np.maximum(n - 1.0, 1.0)
+    cxx = (sxx - n * mx * mx) / d
+    cyy = (syy - n * my * my) / d
+    cxy = (sxy - n * mx * my) / d
+    half_tr = 0.5 * (cxx + cyy)
+    disc = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy**2, 0.0))
+    lam1 = np.maximum(half_tr + disc, 0.0)
+    lam2 = np.maximum(half_tr - disc, 0.0)
+    angle = np.degrees(0.5 * np.arctan2(2.0 * cxy, cxx - cyy)) % 180.0
+    return mx, my, 2.0 * np.sqrt(lam1), 2.0 * np.sqrt(lam2), angle
+
+
+def _rows(t_s, n, sx, sy, sxx, sxy, syy, area_px, bbox) -> np.ndarray:
+    out = np.zeros(len(n), dtype=DETECTION_DTYPE)
+    if len(n) == 0:
+        return out
+    mx, my, a, b, ang = ellipse_from_moments(n, sx, sy, sxx, sxy, syy)
+    out["t_s"] = t_s
+    out["u_px"], out["v_px"] = mx, my
+    out["semi_major_px"], out["semi_minor_px"], out["angle_deg"] = a, b, ang
+    out["area_px"] = area_px
+    out["n_events"] = n
+    out["bbox_x0"], out["bbox_y0"], out["bbox_x1"], out["bbox_y1"] = bbox.T
+    out["valid"] = True
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _label_moments(x, y, labels, cell_px, n_labels, mom, bbox):
+    """Per-label event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes."""
+    rows, cols = labels.shape
+    for i in range(x.shape[0]):
+        r = np.int64(y[i]) // cell_px
+        c = np.int64(x[i]) // cell_px
+        if r >= rows or c >= cols:
+            continue
+        lab = labels[r, c]
+        if lab == 0 or lab >= n_labels:
+            continue
+        # Pixel (x, y) stands for the image point (x, y), as in the camera model K.
+        xf = np.float64(x[i])
+        yf = np.float64(y[i])
+        mom[lab, 0] += 1.0
+        mom[lab, 1] += xf
+        mom[lab, 2] += yf
+        mom[lab, 3] += xf * xf
+        mom[lab, 4] += xf * yf
+        mom[lab, 5] += yf * yf
+        if x[i] < bbox[lab, 0]:
+            bbox[lab, 0] = x[i]
+        if y[i] < bbox[lab, 1]:
+            bbox[lab, 1] = y[i]
+        if x[i] > bbox[lab, 2]:
+            bbox[lab, 2] = x[i]
+        if y[i] > bbox[lab, 3]:
+            bbox[lab, 3] = y[i]
+
+
+class ConnectedComponentsDetector:
+    """Binary density map → morphological erosion → connected components with stats → area gate.
+
+    The cell frame (see :mod:`frontend.event_frame`) is thresholded at ``min_events_per_cell``;
+    an erosion of radius ``erosion_cells`` separates blobs joined by a thin bridge (two disks
+    seen touching, or a disk and an arm), 8-connected components are labelled, and components
+    whose eroded area (in image px²) lies outside [``min_area_px``, ``max_area_px``] are dropped.
+    The surviving labels are dilated back by the same radius so the events of a disk's rim count
+    towards its moments; the ellipse is then fitted to the events as in the module docstring.
+    """
+
+    def __init__(self, cell_px: int, min_events_per_cell: int = 2, erosion_cells: int = 1,
+                 min_area_px: float = 150.0, max_area_px: float = 60000.0):
+        self.cell_px = int(cell_px)
+        self.min_events_per_cell = int(min_events_per_cell)
+        self.min_area_px, self.max_area_px = float(min_area_px), float(max_area_px)
+        k = 2 * int(erosion_cells) + 1
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if erosion_cells > 0 else None
+
+    def detect(self, frame: np.ndarray, events: np.ndarray, t_s: float) -> np.ndarray:
+        binary = (frame >= self.min_events_per_cell).astype(np.uint8)
+        if self.kernel is not None:
+            binary = cv2.erode(binary, self.kernel)
+        n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_16U)
+        if n_labels <= 1:
+            return np.zeros(0, dtype=DETECTION_DTYPE)
+        cell_area = float(self.cell_px * self.cell_px)
+        area_px = stats[:, cv2.CC_STAT_AREA].astype(float) * cell_area
+        keep = (area_px >= self.min_area_px) & (area_px <= self.max_area_px)
+        keep[0] = False
+        if not keep.any():
+            return np.zeros(0, dtype=DETECTION_DTYPE)
+        # Renumber the kept labels 1..m, everything else 0, then restore the eroded rim.
+        remap = np.zeros(n_labels, dtype=np.uint16)
+        kept = np.flatnonzero(keep)
+        remap[kept] = np.arange(1, len(kept) + 1, dtype=np.uint16)
+        lab = remap[labels]
+        if self.kernel is not None:
+            lab = cv2.dilate(lab, self.kernel)
+        m = len(kept) + 1
+        mom = np.zeros((m, 6))
+        bbox = np.empty((m, 4), dtype=np.int64)
+        bbox[:, :2] = np.iinfo(np.int64).max
+        bbox[:, 2:] = -1
+        _label_moments(events["x"], events["y"], lab, np.int64(self.cell_px), m, mom, bbox)
+        ok = mom[1:, 0] >= 3
+        mom, bbox, area = mom[1:][ok], bbox[1:][ok], area_px[kept][ok]
+        return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)
+
+
+class HdbscanDetector:
+    """HDBSCAN on subsampled event coordinates, PCA ellipse per cluster (paper Sec. III-B.2).
+
+    Every k-th event is kept so that at most ``max_points`` reach HDBSCAN (a deterministic
+    stride, so runs repeat exactly). Clusters with a semi-major axis below ``min_major_px`` or
+    fewer than ``min_events`` events (the subsample count times the stride) are rejected.
+    """
+
+    def __init__(self, max_points: int = 1500, min_cluster_size: int = 40, min_samples: int = 10,
+                 min_major_px: float = 6.0, min_events: int = 200):
+        import hdbscan  # slow to import: only when this detector is chosen
+
+        self._hdbscan = hdbscan
+        self.max_points = int(max_points)
+        self.min_cluster_size, self.min_samples = int(min_cluster_size), int(min_samples)
+        self.min_major_px, self.min_events = float(min_major_px), int(min_events)
+
+    def detect(self, frame: np.ndarray | None, events: np.ndarray, t_s: float) -> np.ndarray:
+        n = len(events)
+        if n < max(self.min_cluster_size, 3):
+            return np.zeros(0, dtype=DETECTION_DTYPE)
+        stride = max(1, math.ceil(n / self.max_points))
+        sub = events[::stride]
+        pts = np.stack([sub["x"].astype(np.float64), sub["y"].astype(np.float64)], axis=1)
+        if len(pts) < self.min_cluster_size:
+            return np.zeros(0, dtype=DETECTION_DTYPE)
+        clusterer = self._hdbscan.HDBSCAN(
+            min_cluster_size=self.min_cluster_size, min_samples=self.min_samples, core_dist_n_jobs=1
+        )
+        labels = clusterer.fit_predict(pts)
+        n_clusters = int(labels.max()) + 1 if len(labels) else 0
+        if n_clusters <= 0:
+            return np.zeros(0, dtype=DETECTION_DTYPE)
+        good = labels >= 0
+        lab = labels[good]
+        x, y = pts[good, 0], pts[good, 1]
+        cnt = np.bincount(lab, minlength=n_clusters).astype(float)
+        sx = np.bincount(lab, x, n_clusters)
+        sy = np.bincount(lab, y, n_clusters)
+        sxx = np.bincount(lab, x * x, n_clusters)
+        sxy = np.bincount(lab, x * y, n_clusters)
+        syy = np.bincount(lab, y * y, n_clusters)
+        bbox = np.empty((n_clusters, 4), dtype=np.int64)
+        for j in range(n_clusters):
+            sel = lab == j
+            bbox[j] = (x[sel].min(), y[sel].min(), x[sel].max(), y[sel].max())
+        _, _, a, b, _ = ellipse_from_moments(cnt, sx, sy, sxx, sxy, syy)
+        keep = (a >= self.min_major_px) & (cnt * stride >= self.min_events)
+        area = np.pi * a * b
+        rows = _rows(t_s, cnt[keep], sx[keep], sy[keep], sxx[keep], sxy[keep], syy[keep], area[keep], bbox[keep])
+        rows["n_events"] = (cnt[keep] * stride).astype(np.int32)
+        return rows

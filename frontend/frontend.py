@@ -1,0 +1,184 @@
+"""The streaming events -> per-propeller RPM frontend (paper Sec. III-B to III-D).
+
+``Frontend.process(chunk)`` runs, on one chunk and with every stage's state carried to the next:
+noise filter → event frame → detector (CC or HDBSCAN) → Norfair tracker with quadrant IDs →
+per-propeller ROI binning, FFT and RPM Kalman filter. It never reads ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from propsense.config import CameraConfig, VehicleConfig
+from propsense.events import EVENT_DTYPE, EventChunk
+from propsense.records import DETECTION_DTYPE, RPM_DTYPE
+
+from .config import FrontendConfig
+from .detection import ConnectedComponentsDetector, HdbscanDetector
+from .event_frame import accumulate_frame, frame_shape
+from .noise_filter import NoiseFilter
+from .rpm import RpmBank, sub_quadrant_roi
+from .tracking import PROP_IDS, PropellerTracker
+
+log = logging.getLogger("propsense.frontend")
+
+STAGES = ("filter", "frames", "detect", "track", "rpm")
+FLOOD_EVENTS_PER_CHUNK = 2_000_000  # a warning, not a limit: above this a chunk is most likely a flicker
+
+
+@dataclass
+class ChunkResult:
+    """What one chunk produced.
+
+    ``t_s`` the chunk's centre [s]; ``events`` its STC-filtered events (EVENT_DTYPE);
+    ``detections`` DETECTION_DTYPE rows of the tracked propellers 1..4 (``valid`` False when
+    only predicted); ``rpm`` the RPM_DTYPE rows emitted (stamped at their window's centre);
+    ``centre_px`` the quadrotor centre (u, v) [px], NaN when unknown.
+    """
+
+    t_s: float
+    events: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=EVENT_DTYPE))
+    detections: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=DETECTION_DTYPE))
+    rpm: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=RPM_DTYPE))
+    centre_px: np.ndarray = field(default_factory=lambda: np.array([np.nan, np.nan]))
+
+
+class Frontend:
+    """Streaming frontend for one camera and one target vehicle (see the module docstring)."""
+
+    def __init__(self, camera: CameraConfig, vehicle: VehicleConfig, config: FrontendConfig | None = None):
+        self.camera, self.vehicle = camera, vehicle
+        self.config = cfg = config or FrontendConfig()
+        cfg.validate()
+        self.filter = NoiseFilter(camera.width, camera.height, cfg.filter_mode, cfg.filter_window_us,
+                                  cfg.filter_min_support)
+        self._frame = np.zeros(frame_shape(camera.width, camera.height, cfg.frame_cell_px), dtype=np.uint16)
+        if cfg.detector == "cc":
+            self.detector = ConnectedComponentsDetector(cfg.frame_cell_px, cfg.cc_min_events_per_cell,
+                                                        cfg.cc_erosion_cells, cfg.cc_min_area_px, cfg.cc_max_area_px)
+        else:
+            self.detector = HdbscanDetector(cfg.hdbscan_max_points, cfg.hdbscan_min_cluster_size,
+                                            cfg.hdbscan_min_samples, cfg.hdbscan_min_major_px, cfg.hdbscan_min_events)
+        self.tracker = PropellerTracker(cfg.track_distance_threshold_px, cfg.track_hit_counter_max,
+                                        cfg.track_id_min_hits)
+        self.rpm_bank = RpmBank(
+            vehicle.blades, cfg.rpm_bin_us, cfg.rpm_window_ms, cfg.rpm_method, cfg.rpm_zero_pad, cfg.rpm_min,
+            cfg.rpm_max, cfg.rpm_min_window_events, cfg.rpm_min_peak_ratio, cfg.rpm_kf_process_rpm_per_sqrt_s,
+            cfg.rpm_kf_measurement_sigma_rpm, cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after,
+        )
+        n_hist = int(np.ceil(self.rpm_bank.window_s / 0.001)) + 4
+        self._track_history: dict[int, deque] = {p: deque(maxlen=n_hist) for p in PROP_IDS}
+        self.timings_s = {s: 0.0 for s in STAGES}
+        self.n_chunks = 0
+        self.n_events_in = 0
+        self.n_events_kept = 0
+        self.n_rpm_rows = 0
+        self.n_rpm_valid = 0
+        self._warned: set[str] = set()
+        self._last_t_end_us: int | None = None
+        self._ever_tracked = set()
+
+    # ------------------------------------------------------------------ helpers
+    def warn_once(self, key: str, message: str) -> None:
+        """Log ``message`` the first time ``key`` occurs (bad input is reported once, not per chunk)."""
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(message)
+
+    @property
+    def warnings(self) -> set[str]:
+        return set(self._warned)
+
+    @property
+    def latency_s(self) -> float:
+        """Delay between an RPM estimate's instant (window centre) and its availability (window end)."""
+        return self.rpm_bank.latency_s
+
+    def _position_at(self, pid: int, t_s: float) -> tuple[float, float]:
+        hist = self._track_history[pid]
+        if not hist:
+            return np.nan, np.nan
+        ts = np.fromiter((h[0] for h in hist), float, len(hist))
+        k = int(np.argmin(np.abs(ts - t_s)))
+        return hist[k][1], hist[k][2]
+
+    # ------------------------------------------------------------------ processing
+    def process(self, chunk: EventChunk) -> ChunkResult:
+        cfg = self.config
+        t_mid = chunk.t_mid_s
+        ev = chunk.events
+        n = len(ev)
+        self.n_chunks += 1
+        self.n_events_in += n
+        if self._last_t_end_us is not None and chunk.t_start_us < self._last_t_end_us:
+            self.warn_once("overlap", f"chunk starting at {chunk.t_start_us} µs overlaps the previous one; "
+                                      "the RPM windows assume back-to-back chunks")
+        self._last_t_end_us = chunk.t_end_us
+        if n == 0:
+            self.warn_once("empty", f"empty chunk at t = {t_mid:.3f} s (no events); tracks are predicted")
+        elif n > FLOOD_EVENTS_PER_CHUNK:
+            self.warn_once("flood", f"chunk at t = {t_mid:.3f} s holds {n} events (flicker or flood?)")
+
+        t0 = time.perf_counter()
+        keep = self.filter.keep_mask(ev)
+        events = ev[keep] if n else ev
+        self.n_events_kept += len(events)
+        if self.filter.n_out_of_sensor:
+            self.warn_once("outside", f"events outside the {self.camera.width}x{self.camera.height} sensor dropped")
+        t1 = time.perf_counter()
+        frame = accumulate_frame(events, self.camera.width, self.camera.height, cfg.frame_cell_px, self._frame) \
+            if cfg.detector == "cc" else None
+        t2 = time.perf_counter()
+        dets = self.detector.detect(frame, events, t_mid)
+        if len(dets) > cfg.max_detections:
+            dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
+        t3 = time.perf_counter()
+        tracked = self.tracker.update(dets, t_mid)
+        t4 = time.perf_counter()
+        rpm_rows = self._rpm_step(chunk, events, tracked.rows, tracked.centre_px)
+        t5 = time.perf_counter()
+        for s, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+            self.timings_s[s] += dt
+        if len(tracked.rows) == 0 and n:
+            self.warn_once("no_props", f"no propeller detected at t = {t_mid:.3f} s (nor in later such chunks)")
+        return ChunkResult(t_s=t_mid, events=events, detections=tracked.rows, rpm=rpm_rows,
+                           centre_px=tracked.centre_px)
+
+    def _rpm_step(self, chunk: EventChunk, events: np.ndarray, rows: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        bank = self.rpm_bank
+        rois = {}
+        w, h = self.camera.width, self.camera.height
+        for r in rows:
+            pid = int(r["prop_id"])
+            self._ever_tracked.add(pid)
+            self._track_history[pid].append((float(r["t_s"]), float(r["u_px"]), float(r["v_px"])))
+            x0, y0, x1, y1 = sub_quadrant_roi(r, centre, pid)
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)
+            if x1 >= x0 and y1 >= y0:
+                rois[pid - 1] = (x0, y0, x1, y1)
+        bank.add_chunk(chunk.t_start_us, chunk.t_end_us, events, rois)
+        out = np.zeros(len(self._ever_tracked), dtype=RPM_DTYPE)
+        for k, pid in enumerate(sorted(self._ever_tracked)):
+            p = pid - 1
+            t_c, t_avail, raw = bank.measure(p, chunk.t_end_us)
+            kf = bank.kf[p]
+            accepted = kf.update(t_c, raw)
+            u, v = self._position_at(pid, t_c)
+            fresh = kf.initialised and (t_c - kf.t_last_accept) <= bank.window_s + 1e-9
+            out[k] = (t_c, t_avail, pid, u, v, raw, kf.x, kf.sigma, bool(fresh and (accepted or not np.isfinite(raw))))
+        self.n_rpm_rows += len(out)
+        self.n_rpm_valid += int(out["valid"].sum())
+        return out
+
+    def finish(self) -> ChunkResult:
+        """Flush at the end of the stream. Estimates are emitted as each chunk completes, so
+        nothing is pending; this closes the run and reports what went wrong once."""
+        t = (self._last_t_end_us or 0) * 1e-6
+        if self.n_chunks and not self._ever_tracked:
+            self.warn_once("never", "no propeller was tracked in the whole log; rpm.csv has no rows")
+        return ChunkResult(t_s=t, centre_px=self.tracker.centre_px.copy())

@@ -1,0 +1,130 @@
+"""Spatio-temporal noise filters with state carried across chunks (paper Sec. III-B).
+
+Background activity (thermal and leak events) fires isolated pixels at random times; a moving
+contrast edge fires neighbouring pixels within a short time of each other. Both filters keep
+a map of the last timestamp of every pixel (padded by one pixel on each side so that the
+8-neighbourhood never leaves the array) and let an event e_i = (x_i, y_i, t_i, p_i) pass when
+
+* ``"baf"`` (background activity, Delbruck 2008; dv-processing's
+  ``BackgroundActivityNoiseFilter``): some 8-neighbour n has ``t_i - T(n) <= Δt``;
+* ``"stc"`` (spatio-temporal contrast): at least ``min_support`` 8-neighbours n have
+  ``t_i - T_{p_i}(n) <= Δt`` with ``T_p`` the last-timestamp map of polarity ``p`` only.
+
+Either way the event then writes its own pixel's entry (``T`` or ``T_{p_i}``), whether it
+passed or not, so a burst of noise at one pixel cannot support itself.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from propsense.events import EVENT_DTYPE
+
+_NEVER = np.int64(-(2**62))
+
+
+@numba.njit(cache=True, nogil=True)
+def _baf_kernel(t, x, y, last, window_us, keep):
+    n = t.shape[0]
+    n_kept = 0
+    for i in range(n):
+        ti = t[i]
+        xi = np.int64(x[i]) + 1
+        yi = np.int64(y[i]) + 1
+        lo = ti - window_us
+        ok = (
+            last[yi - 1, xi - 1] >= lo or last[yi - 1, xi] >= lo or last[yi - 1, xi + 1] >= lo
+            or last[yi, xi - 1] >= lo or last[yi, xi + 1] >= lo
+            or last[yi + 1, xi - 1] >= lo or last[yi + 1, xi] >= lo or last[yi + 1, xi + 1] >= lo
+        )
+        last[yi, xi] = ti
+        keep[i] = ok
+        n_kept += ok
+    return n_kept
+
+
+@numba.njit(cache=True, nogil=True)
+def _stc_kernel(t, x, y, p, last_by_pol, window_us, min_support, keep):
+    n = t.shape[0]
+    n_kept = 0
+    for i in range(n):
+        ti = t[i]
+        xi = np.int64(x[i]) + 1
+        yi = np.int64(y[i]) + 1
+        pol = np.int64(p[i] != 0)
+        last = last_by_pol[pol]
+        lo = ti - window_us
+        s = 0
+        for dy in range(-1, 2):
+            for dx in range(-1, 2):
+                if (dx != 0 or dy != 0) and last[yi + dy, xi + dx] >= lo:
+                    s += 1
+        last[yi, xi] = ti
+        ok = s >= min_support
+        keep[i] = ok
+        n_kept += ok
+    return n_kept
+
+
+class NoiseFilter:
+    """Streaming noise filter over a ``width`` x ``height`` sensor.
+
+    ``mode`` is ``"stc"``, ``"baf"`` or ``"none"``; ``window_us`` is Δt [µs]; ``min_support``
+    the number of same-polarity neighbours the STC needs. Events outside the sensor are dropped
+    (counted in ``n_out_of_sensor``) rather than written out of bounds.
+    """
+
+    def __init__(self, width: int, height: int, mode: str = "stc", window_us: int = 2000, min_support: int = 1):
+        if mode not in ("stc", "baf", "none"):
+            raise ValueError(f"unknown noise filter mode {mode!r}")
+        self.width, self.height, self.mode = int(width), int(height), mode
+        self.window_us = np.int64(window_us)
+        self.min_support = int(min_support)
+        shape = (self.height + 2, self.width + 2)
+        if mode == "stc":
+            self._last = np.full((2,) + shape, _NEVER, dtype=np.int64)
+        elif mode == "baf":
+            self._last = np.full(shape, _NEVER, dtype=np.int64)
+        else:
+            self._last = None
+        self.n_in = 0
+        self.n_kept = 0
+        self.n_out_of_sensor = 0
+
+    def keep_mask(self, events: np.ndarray) -> np.ndarray:
+        """Boolean mask of the events that pass; updates the carried state."""
+        n = len(events)
+        self.n_in += n
+        if n == 0:
+            return np.zeros(0, dtype=bool)
+        x, y = events["x"], events["y"]
+        inside = None
+        if int(x.max()) >= self.width or int(y.max()) >= self.height:
+            inside = (x < self.width) & (y < self.height)
+            self.n_out_of_sensor += int(n - inside.sum())
+        if self.mode == "none":
+            keep = np.ones(n, dtype=bool) if inside is None else inside.copy()
+            self.n_kept += int(keep.sum())
+            return keep
+        sub = events if inside is None else events[inside]
+        keep_sub = np.empty(len(sub), dtype=np.bool_)
+        # Field views are strided; numba reads them in place (no copy).
+        t, xs, ys = sub["t"], sub["x"], sub["y"]
+        if self.mode == "baf":
+            k = _baf_kernel(t, xs, ys, self._last, self.window_us, keep_sub)
+        else:
+            k = _stc_kernel(t, xs, ys, sub["p"], self._last, self.window_us,
+                            self.min_support, keep_sub)
+        self.n_kept += int(k)
+        if inside is None:
+            return keep_sub
+        keep = np.zeros(n, dtype=bool)
+        keep[np.flatnonzero(inside)] = keep_sub
+        return keep
+
+    def __call__(self, events: np.ndarray) -> np.ndarray:
+        """The events that pass (a new array of ``EVENT_DTYPE``)."""
+        if len(events) == 0:
+            return np.zeros(0, dtype=EVENT_DTYPE)
+        return events[self.keep_mask(events)]

@@ -1,0 +1,289 @@
+"""Per-propeller blade-passage frequency and RPM (paper Sec. III-D and its RPM pipeline figure).
+
+For each tracked propeller the events inside its region of interest (ROI) are counted in time
+bins of Δ_b = ``bin_us``; a sliding window of N bins (``window_ms``, several blade passages)
+ending at the current chunk's end is the event-count signal c[n]. Its spectrum
+
+    X[k] = Σ_n w[n] (c[n] − c̄) e^{−2πi k n / M},     w = Hann, M = N (paper) or N·zero_pad
+
+peaks at the blade-passage frequency f_b = B·Ω/(2π) with B blades, so RPM = 60 f_b / B.
+The peak bin k* in the band [RPM_min, RPM_max]·B/60 is refined by fitting a parabola through
+the three bins around it: δ = ½ (y₋ − y₊) / (y₋ − 2y₀ + y₊), f = (k* + δ) / (M Δ_b), with y the
+magnitude (paper) or its logarithm ("refined": exact for a Gaussian peak, and a Hann main lobe
+is nearly Gaussian, so the bias drops well below a bin).
+
+ROI: a region covering a whole disk averages the blade phase away — with B edges sweeping it
+the count of events stays nearly constant, and what modulation survives sits at 2f_b — so, as
+the paper does, the ROI is a sub-quadrant of the propeller's bounding box: here the quadrant
+on the side away from the quadrotor centre (the body and arms stay out of it).
+
+"refined" adds, beyond the paper: zero-padding (M = N·zero_pad, an interpolated spectrum) and a
+harmonic check — the fundamental is the candidate f₀/h (h = 1, 2, 3) whose harmonics carry the
+largest mean magnitude up to 3 f₀, so a strong second harmonic is not taken for the
+fundamental.
+
+Stamping: an estimate describes the window's centre, ``t_s = t_end − N Δ_b / 2``; it is
+available online at the window's end ``t_avail_s = t_end``; the latency is N Δ_b / 2 (50 ms for
+the 100 ms default). Only past events are used.
+
+The scalar RPM Kalman filter (random walk, state Ω in RPM) is initialised from the first valid
+measurement (P₀ = R), predicts P ← P + q² Δt, and rejects a measurement whose innovation ν has
+ν² > g² (P + R) (outlier gate); after ``reset_after`` rejections in a row it re-initialises on
+the measurement (the propeller really changed, or the filter locked on a harmonic).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+# ------------------------------------------------------------------ spectrum and peak
+
+
+def parabolic_offset(y_minus: float, y0: float, y_plus: float) -> float:
+    """Vertex offset δ ∈ [−½, ½] (in bins) of the parabola through three equally spaced samples."""
+    den = y_minus - 2.0 * y0 + y_plus
+    if den >= 0.0 or not np.isfinite(den):
+        return 0.0
+    return float(np.clip(0.5 * (y_minus - y_plus) / den, -0.5, 0.5))
+
+
+@dataclass
+class Peak:
+    f_hz: float  # NaN when there is no usable peak
+    magnitude: float
+    peak_ratio: float  # peak magnitude over the median magnitude in the band
+
+
+def spectrum(counts: np.ndarray, zero_pad: int = 1) -> np.ndarray:
+    """|X[k]| of the mean-removed, Hann-windowed counts, FFT length len(counts) · zero_pad."""
+    c = np.asarray(counts, float)
+    n = len(c)
+    w = np.hanning(n) if n > 1 else np.ones(n)
+    return np.abs(np.fft.rfft((c - c.mean()) * w, n=n * max(int(zero_pad), 1)))
+
+
+def _local_max(mag: np.ndarray, k: int, half_width: int) -> int:
+    lo, hi = max(k - half_width, 1), min(k + half_width + 1, len(mag) - 1)
+    if hi <= lo:
+        return k
+    return lo + int(np.argmax(mag[lo:hi]))
+
+
+def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
+                       log_parabola: bool = False, harmonic_check: bool = False) -> Peak:
+    """Blade-passage frequency [Hz] of an event-count signal (see the module docstring)."""
+    n = len(counts)
+    if n < 8:
+        return Peak(np.nan, 0.0, 0.0)
+    zp = max(int(zero_pad), 1)
+    mag = spectrum(counts, zp)
+    m = n * zp
+    df = 1.0 / (m * bin_s)
+    k_lo = max(int(np.ceil(f_lo / df)), 1)
+    k_hi = min(int(np.floor(f_hi / df)), len(mag) - 2)
+    if k_hi <= k_lo:
+        return Peak(np.nan, 0.0, 0.0)
+    band = mag[k_lo : k_hi + 1]
+    k = k_lo + int(np.argmax(band))
+    peak_mag = float(mag[k])
+    floor = float(np.median(band))
+    ratio = peak_mag / floor if floor > 0 else (np.inf if peak_mag > 0 else 0.0)
+    if peak_mag <= 0:
+        return Peak(np.nan, 0.0, 0.0)
+    if harmonic_check:
+        k = _harmonic_fundamental(mag, k, k_lo, zp)
+        peak_mag = float(mag[k])
+        ratio = peak_mag / floor if floor > 0 else ratio
+    y = np.log(np.maximum(mag[k - 1 : k + 2], 1e-300)) if log_parabola else mag[k - 1 : k + 2]
+    delta = parabolic_offset(float(y[0]), float(y[1]), float(y[2]))
+    return Peak((k + delta) * df, peak_mag, ratio)
+
+
+def _harmonic_fundamental(mag: np.ndarray, k0: int, k_lo: int, zp: int) -> int:
+    """Bin of the fundamental among k0/h (h = 1, 2, 3): the largest mean harmonic magnitude up to 3·k0."""
+    k_top = min(3 * k0, len(mag) - 2)
+    best_k, best_score = k0, -1.0
+    for h in (1, 2, 3):
+        kc = k0 / h
+        if kc < k_lo:
+            break
+        n_harm = max(int(k_top // kc), 1)
+        vals = [mag[_local_max(mag, int(round(j * kc)), zp)] for j in range(1, n_harm + 1)]
+        score = float(np.mean(vals))
+        # A sub-harmonic must beat the candidate above it clearly: noise alone should not win.
+        if score > best_score * (1.0 if h == 1 else 1.15):
+            best_k, best_score = _local_max(mag, int(round(kc)), zp), score
+    return best_k
+
+
+# ------------------------------------------------------------------ Kalman filter
+
+
+class RpmKalman:
+    """Scalar random-walk Kalman filter on RPM with outlier gating (see the module docstring)."""
+
+    def __init__(self, q_rpm_per_sqrt_s: float, r_sigma_rpm: float, gate_sigma: float, reset_after: int):
+        self.q2 = float(q_rpm_per_sqrt_s) ** 2
+        self.r = float(r_sigma_rpm) ** 2
+        self.gate2 = float(gate_sigma) ** 2
+        self.reset_after = int(reset_after)
+        self.x = np.nan
+        self.P = np.inf
+        self.t = np.nan
+        self.n_rejected_in_row = 0
+        self.n_rejected = 0
+        self.t_last_accept = -np.inf
+
+    @property
+    def initialised(self) -> bool:
+        return np.isfinite(self.x)
+
+    def predict(self, t: float) -> None:
+        if self.initialised and np.isfinite(self.t) and t > self.t:
+            self.P += self.q2 * (t - self.t)
+        self.t = t
+
+    def update(self, t: float, z: float) -> bool:
+        """Predict to ``t`` and fuse ``z`` (NaN: predict only). Returns True when accepted."""
+        self.predict(t)
+        if not np.isfinite(z):
+            return False
+        if not self.initialised:
+            self.x, self.P = float(z), self.r
+            self.t_last_accept = t
+            return True
+        nu = z - self.x
+        s = self.P + self.r
+        if nu * nu > self.gate2 * s:
+            self.n_rejected += 1
+            self.n_rejected_in_row += 1
+            if self.n_rejected_in_row >= self.reset_after:
+                self.x, self.P = float(z), self.r
+                self.n_rejected_in_row = 0
+                self.t_last_accept = t
+                return True
+            return False
+        k = self.P / s
+        self.x += k * nu
+        self.P *= 1.0 - k
+        self.n_rejected_in_row = 0
+        self.t_last_accept = t
+        return True
+
+    @property
+    def sigma(self) -> float:
+        return float(np.sqrt(self.P)) if self.initialised else np.nan
+
+
+# ------------------------------------------------------------------ ROI binning
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin_roi_events(t, x, y, rois, n_rois, bin_us, ring):
+    """ring[r, (t // bin_us) % L] += 1 for every event inside ROI r = (x0, y0, x1, y1) inclusive."""
+    L = ring.shape[1]
+    for i in range(t.shape[0]):
+        xi = np.int64(x[i])
+        yi = np.int64(y[i])
+        b = (t[i] // bin_us) % L
+        for r in range(n_rois):
+            if rois[r, 0] <= xi <= rois[r, 2] and rois[r, 1] <= yi <= rois[r, 3]:
+                ring[r, b] += 1.0
+
+
+def sub_quadrant_roi(row, centre_px: np.ndarray, prop_id: int) -> tuple[int, int, int, int]:
+    """Inclusive pixel box (x0, y0, x1, y1): the quadrant of the detection's bounding box on the
+    side away from the quadrotor centre (the ID's canonical quadrant when the centre is unknown)."""
+    u, v = float(row["u_px"]), float(row["v_px"])
+    x0, y0, x1, y1 = int(row["bbox_x0"]), int(row["bbox_y0"]), int(row["bbox_x1"]), int(row["bbox_y1"])
+    if np.all(np.isfinite(centre_px)) and (u != centre_px[0] or v != centre_px[1]):
+        right, down = u >= centre_px[0], v >= centre_px[1]
+    else:
+        right, down = prop_id in (1, 4), prop_id in (3, 4)
+    ui, vi = int(round(u)), int(round(v))
+    xa, xb = (ui, x1) if right else (x0, ui)
+    ya, yb = (vi, y1) if down else (y0, vi)
+    return xa, ya, xb, yb
+
+
+class RpmBank:
+    """Count rings, spectra and Kalman filters of propellers 1..4, carried across chunks."""
+
+    def __init__(self, blades: int, bin_us: int, window_ms: float, method: str = "refined", zero_pad: int = 8,
+                 rpm_min: float = 1500.0, rpm_max: float = 15000.0, min_window_events: int = 300,
+                 min_peak_ratio: float = 4.0, kf_q: float = 3000.0, kf_r: float = 15.0, kf_gate: float = 5.0,
+                 kf_reset_after: int = 5, n_props: int = 4):
+        self.blades = int(blades)
+        self.bin_us = int(bin_us)
+        self.n_window = max(int(round(window_ms * 1000.0 / self.bin_us)), 8)
+        self.window_s = self.n_window * self.bin_us * 1e-6
+        self.method = method
+        self.zero_pad = int(zero_pad) if method == "refined" else 1
+        self.f_lo = rpm_min * self.blades / 60.0
+        self.f_hi = rpm_max * self.blades / 60.0
+        self.min_window_events = int(min_window_events)
+        self.min_peak_ratio = float(min_peak_ratio)
+        self.n_props = int(n_props)
+        self.L = self.n_window + 1024  # room for a chunk of up to 1024 bins beyond the window
+        self.ring = np.zeros((self.n_props, self.L))
+        self.covered = np.zeros((self.n_props, self.L), dtype=bool)
+        self._zeroed_upto: int | None = None  # first absolute bin not yet cleared
+        self.kf = [RpmKalman(kf_q, kf_r, kf_gate, kf_reset_after) for _ in range(self.n_props)]
+
+    @property
+    def latency_s(self) -> float:
+        """t_avail − t_s of every estimate: half the window."""
+        return 0.5 * self.window_s
+
+    def _clear(self, b_from: int, b_to: int) -> None:
+        if b_to - b_from >= self.L:
+            self.ring[:] = 0.0
+            self.covered[:] = False
+            return
+        idx = np.arange(b_from, b_to) % self.L
+        self.ring[:, idx] = 0.0
+        self.covered[:, idx] = False
+
+    def add_chunk(self, t_start_us: int, t_end_us: int, events: np.ndarray, rois: dict[int, tuple]) -> None:
+        """Count this chunk's events in each ROI (``rois``: prop index 0.. -> inclusive box)."""
+        b_first = t_start_us // self.bin_us
+        b_last = max((t_end_us - 1) // self.bin_us, b_first)
+        if b_last - b_first + 1 > self.L - self.n_window:
+            raise ValueError(f"chunk of {t_end_us - t_start_us} µs is too long for the RPM ring")
+        if self._zeroed_upto is None:
+            self._zeroed_upto = b_first
+        if b_last + 1 > self._zeroed_upto:
+            self._clear(max(self._zeroed_upto, b_last + 1 - self.L), b_last + 1)
+            self._zeroed_upto = b_last + 1
+        box = np.full((self.n_props, 4), -1, dtype=np.int64)
+        box[:, 0] = box[:, 1] = 1  # empty boxes: x0 > x1
+        idx = np.arange(b_first, b_last + 1) % self.L
+        for p, b in rois.items():
+            box[p] = b
+            self.covered[p, idx] = True
+        if len(events) and rois:
+            _bin_roi_events(events["t"], events["x"], events["y"], box, self.n_props, np.int64(self.bin_us), self.ring)
+
+    def window(self, p: int, t_end_us: int) -> tuple[np.ndarray, bool]:
+        """Counts of the N complete bins before ``t_end_us`` and whether the ROI covered them all."""
+        e = t_end_us // self.bin_us
+        idx = np.arange(e - self.n_window, e) % self.L
+        return self.ring[p, idx], bool(self.covered[p, idx].all())
+
+    def measure(self, p: int, t_end_us: int) -> tuple[float, float, float]:
+        """(t_s window centre, t_avail_s window end, raw RPM or NaN) of propeller index ``p``."""
+        e = t_end_us // self.bin_us
+        t_avail = e * self.bin_us * 1e-6
+        t_centre = t_avail - 0.5 * self.window_s
+        counts, covered = self.window(p, t_end_us)
+        if not covered or counts.sum() < self.min_window_events:
+            return t_centre, t_avail, np.nan
+        refined = self.method == "refined"
+        pk = dominant_frequency(counts, self.bin_us * 1e-6, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
+                                log_parabola=refined, harmonic_check=refined)
+        if not np.isfinite(pk.f_hz) or pk.peak_ratio < self.min_peak_ratio:
+            return t_centre, t_avail, np.nan
+        return t_centre, t_avail, 60.0 * pk.f_hz / self.blades

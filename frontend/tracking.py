@@ -1,0 +1,175 @@
+"""Propeller tracking with stable IDs 1–4 and the quadrotor-centre track (paper Sec. III-C).
+
+Norfair associates detections across chunks by the Euclidean distance of their centroids
+(c_x, c_y); a track that misses detections is predicted by Norfair's constant-velocity Kalman
+filter for up to ``hit_counter_max`` chunks before it is dropped.
+
+Norfair's own track numbers grow without bound; the paper's propeller IDs are 1–4 by quadrant
+around the quadrotor centre, numbered from the top-right quadrant anticlockwise as seen in
+the image (v grows downwards): 1 top-right, 2 top-left, 3 bottom-left, 4 bottom-right. An ID
+is given once, when a track is established, to the free ID whose expected position (its last
+offset from the centre, or its canonical quadrant when never seen) is nearest in bearing; it
+then stays with the track, so a propeller that crosses a quadrant boundary (the target yaws)
+keeps its ID.
+
+Centre of the quadrotor: the mean of the four propeller positions; with three, the midpoint
+of the diagonal pair (1–3 or 2–4) present; with fewer, each visible propeller minus its last
+known offset from the centre, averaged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import permutations
+
+import numpy as np
+from norfair import Detection, Tracker
+
+from propsense.records import DETECTION_DTYPE
+
+PROP_IDS = (1, 2, 3, 4)
+# Canonical bearing of each ID's quadrant in image coordinates (u right, v down).
+_CANONICAL_DIR = {1: (1.0, -1.0), 2: (-1.0, -1.0), 3: (-1.0, 1.0), 4: (1.0, 1.0)}
+_DIAGONALS = ((1, 3), (2, 4))
+
+
+def quadrant_id(du: float, dv: float) -> int:
+    """Paper's quadrant number of an offset (du, dv) from the centre (image coordinates)."""
+    if dv <= 0:
+        return 1 if du >= 0 else 2
+    return 4 if du >= 0 else 3
+
+
+def _bearing_gap(a: np.ndarray, b: np.ndarray) -> float:
+    d = np.arctan2(a[1], a[0]) - np.arctan2(b[1], b[0])
+    return float(abs((d + np.pi) % (2 * np.pi) - np.pi))
+
+
+@dataclass
+class TrackedProps:
+    """Output of one tracker update: one DETECTION_DTYPE row per tracked ID (valid False when
+    predicted only) and the quadrotor centre [px] (NaN when unknown)."""
+
+    rows: np.ndarray
+    centre_px: np.ndarray
+
+
+class PropellerTracker:
+    def __init__(self, distance_threshold_px: float = 60.0, hit_counter_max: int = 10, id_min_hits: int = 2):
+        self.hit_counter_max = int(hit_counter_max)
+        self.tracker = Tracker(
+            distance_function="euclidean",
+            distance_threshold=float(distance_threshold_px),
+            hit_counter_max=self.hit_counter_max,
+            initialization_delay=min(max(int(id_min_hits) - 1, 0), self.hit_counter_max - 1),
+        )
+        self._id_of_track: dict[int, int] = {}  # Norfair global_id -> prop ID
+        self._offset: dict[int, np.ndarray] = {}  # prop ID -> last offset from the centre [px]
+        self._last_row: dict[int, np.ndarray] = {}  # prop ID -> last detected row (for size, bbox)
+        self._frame = 0
+        self.centre_px = np.array([np.nan, np.nan])
+
+    # ------------------------------------------------------------------ ID assignment
+    def _expected_dir(self, pid: int, radius: float) -> np.ndarray:
+        if pid in self._offset:
+            return self._offset[pid]
+        return np.asarray(_CANONICAL_DIR[pid]) * radius
+
+    def _assign_ids(self, candidates: list, positions: dict[int, np.ndarray]) -> None:
+        free = [p for p in PROP_IDS if p not in self._id_of_track.values()]
+        if not free or not candidates:
+            return
+        known = {pid: positions[pid] for pid in positions}
+        cand_pos = np.array([np.asarray(o.estimate[0], float) for o in candidates])
+        if known:
+            centre = self._centre_from(known)
+            if not np.all(np.isfinite(centre)):
+                centre = np.mean(np.concatenate([np.array(list(known.values())), cand_pos]), axis=0)
+        else:
+            centre = cand_pos.mean(axis=0)
+        radius = np.mean([np.linalg.norm(v) for v in self._offset.values()]) if self._offset else None
+        if radius is None or not np.isfinite(radius) or radius <= 0:
+            spread = np.linalg.norm(cand_pos - centre, axis=1)
+            radius = float(np.mean(spread)) if len(spread) and np.mean(spread) > 0 else 1.0
+        # A track far beyond the propeller ring around a known centre is not a propeller.
+        if known:
+            ok = [np.linalg.norm(p - centre) <= 2.5 * radius for p in cand_pos]
+            candidates = [c for c, k in zip(candidates, ok) if k]
+            cand_pos = cand_pos[np.array(ok, dtype=bool)] if len(ok) else cand_pos
+        if not candidates:
+            return
+        if len(candidates) > len(free):  # prefer the most event-rich candidates
+            order = np.argsort([-o.last_detection.data[2] for o in candidates])[: len(free)]
+            candidates = [candidates[i] for i in order]
+            cand_pos = cand_pos[order]
+        best, best_cost = None, np.inf
+        for perm in permutations(free, len(candidates)):
+            cost = sum(
+                _bearing_gap(cand_pos[i] - centre, self._expected_dir(pid, radius)) for i, pid in enumerate(perm)
+            )
+            if cost < best_cost:
+                best, best_cost = perm, cost
+        for obj, pid in zip(candidates, best):
+            self._id_of_track[obj.global_id] = pid
+
+    # ------------------------------------------------------------------ centre
+    def _centre_from(self, pos: dict[int, np.ndarray]) -> np.ndarray:
+        if len(pos) == 4:
+            return np.mean(np.array(list(pos.values())), axis=0)
+        for a, b in _DIAGONALS:
+            if a in pos and b in pos:
+                return 0.5 * (pos[a] + pos[b])
+        est = [pos[p] - self._offset[p] for p in pos if p in self._offset]
+        if est:
+            return np.mean(np.array(est), axis=0)
+        return np.array([np.nan, np.nan])
+
+    # ------------------------------------------------------------------ update
+    def update(self, detections: np.ndarray, t_s: float) -> TrackedProps:
+        """Feed one chunk's detections (DETECTION_DTYPE, prop_id ignored)."""
+        self._frame += 1
+        frame = self._frame
+        dets = [
+            Detection(points=np.array([[float(d["u_px"]), float(d["v_px"])]]), data=(frame, i, int(d["n_events"])))
+            for i, d in enumerate(detections)
+        ]
+        active = self.tracker.update(detections=dets)
+        alive_ids = {o.global_id for o in self.tracker.tracked_objects}
+        self._id_of_track = {g: p for g, p in self._id_of_track.items() if g in alive_ids}
+
+        by_id = {self._id_of_track[o.global_id]: o for o in active if o.global_id in self._id_of_track}
+        positions = {pid: np.asarray(o.estimate[0], float) for pid, o in by_id.items()}
+        new = [o for o in active if o.global_id not in self._id_of_track and o.last_detection.data[0] == frame]
+        if new:
+            self._assign_ids(new, positions)
+            by_id = {self._id_of_track[o.global_id]: o for o in active if o.global_id in self._id_of_track}
+            positions = {pid: np.asarray(o.estimate[0], float) for pid, o in by_id.items()}
+
+        centre = self._centre_from(positions) if positions else np.array([np.nan, np.nan])
+        if np.all(np.isfinite(centre)) and (len(positions) >= 3 or any(
+                a in positions and b in positions for a, b in _DIAGONALS)):
+            for pid, p in positions.items():
+                self._offset[pid] = p - centre
+        self.centre_px = centre
+
+        rows = np.zeros(len(by_id), dtype=DETECTION_DTYPE)
+        for k, pid in enumerate(sorted(by_id)):
+            o = by_id[pid]
+            detected = o.last_detection.data[0] == frame
+            if detected:
+                row = detections[o.last_detection.data[1]].copy()
+                self._last_row[pid] = row
+            else:
+                row = self._last_row.get(pid, np.zeros((), dtype=DETECTION_DTYPE)).copy()
+                # Predicted: move the last box with the track, no events this chunk.
+                du = float(o.estimate[0][0]) - float(row["u_px"])
+                dv = float(o.estimate[0][1]) - float(row["v_px"])
+                for f, d in (("bbox_x0", du), ("bbox_x1", du), ("bbox_y0", dv), ("bbox_y1", dv)):
+                    row[f] = int(round(float(row[f]) + d))
+                row["n_events"] = 0
+                row["u_px"], row["v_px"] = o.estimate[0]
+            row["t_s"] = t_s
+            row["prop_id"] = pid
+            row["valid"] = detected
+            rows[k] = row
+        return TrackedProps(rows=rows, centre_px=centre)
