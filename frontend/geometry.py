@@ -1,0 +1,569 @@
+"""Projective geometry that turns propeller detections into position and body z-axis measurements.
+
+Pure functions; the camera model lives here and only here (every function that touches
+pixels takes a :class:`propsense.config.CameraConfig`). Frames as in :mod:`propsense.frames`:
+camera = OpenCV optical frame (x right, y down, z forward), body = FLU, world = ENU.
+
+Pixel convention: an event at integer ``(x, y)`` is the pixel whose *centre* is at ``(x, y)``
+(OpenCV's convention), so event coordinates are pixel coordinates without any half-pixel shift.
+"Ideal" pixels are undistorted pixel coordinates with the same intrinsics ``K``; normalised
+coordinates are ``K⁻¹ [u, v, 1]``.
+
+Contents and references
+-----------------------
+* Camera model: undistortion (OpenCV's iterative inverse of the Brown–Conrady model),
+  pinhole back-projection ``P = Z · K⁻¹ ũ`` (paper Sec. III-E-1, "the depth obtained is used
+  to convert the coordinate of the quadrotor centre").
+* Ellipses: conic matrix of an ellipse, the inverse, Fitzgibbon's direct least-squares fit
+  (paper ref. [fitzgibbon1996direct], ``cv2.fitEllipseDirect``), the ellipse of a filled
+  region from its second moments (paper Eq. for Σ_j, the HDBSCAN cluster ellipse), and the
+  Sampson distance of points to a conic as the fit-quality residual.
+* Circle from its image (paper Sec. III-E-2, "reverse projection of the best-fit ellipse",
+  P1E, Gaudillière et al. 2023; Safaee-Rad et al. 1992; Kanatani's eigen-decomposition of the
+  cone): the image conic ``C`` back-projects to the cone ``Q = Kᵀ C K`` through the camera
+  centre. With its eigenvalues ordered ``λ1 ≥ λ2 > 0 > λ3`` (eigenvectors ``e1, e2, e3``),
+  the planes cutting the cone in a circle have the two unit normals
+
+      n± = ± sqrt((λ1 − λ2)/(λ1 − λ3)) e1 + sqrt((λ2 − λ3)/(λ1 − λ3)) e3          (G1)
+
+  and a circle of radius ``r`` lies on the plane ``n·X = d`` with
+
+      d = r · λ2 / sqrt(−λ1 λ3)                                                  (G2)
+
+  Its centre projects to the pole of the plane's vanishing line ``n`` w.r.t. the conic,
+  ``m ∝ Q⁻¹ n``, so the 3-D centre is ``c = d · m / (n·m)``                       (G3).
+  Both (n+, c+) and (n−, c−) reproject to the same ellipse: the two-fold ambiguity.
+* Depth from span (paper Sec. III-E-1): ``Z = f · D / d`` with ``D`` the known hub-to-hub
+  diagonal and ``d`` its image length (G4); ``σ_Z = Z² σ_d / (f D)`` (G5).
+* Planar PnP on the four hubs (``cv2.solvePnPGeneric`` with ``SOLVEPNP_IPPE``, Collins &
+  Bartoli 2014): both solutions of the planar ambiguity, and the pose covariance
+  ``Σ = σ_px² (JᵀJ)⁻¹`` from the reprojection Jacobian (G6).
+* Chain camera → observer FCU → world: ``T_world_camera = T_world_fcu ∘ T_fcu_camera`` and
+  covariances rotate as ``R Σ Rᵀ`` (G7).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from propsense.config import CameraConfig
+from propsense.frames import RigidTransform
+
+# --------------------------------------------------------------------------- camera model
+
+
+def _has_distortion(camera: CameraConfig) -> bool:
+    return bool(np.any(camera.dist_coeffs != 0.0))
+
+
+def undistort_pixels(camera: CameraConfig, uv: np.ndarray) -> np.ndarray:
+    """Ideal (undistorted) pixel coordinates (N, 2) of distorted pixels ``uv`` (N, 2)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    if len(uv) == 0 or not _has_distortion(camera):
+        return uv.copy()
+    K = camera.K
+    out = cv2.undistortPointsIter(
+        uv.reshape(-1, 1, 2), K, camera.dist_coeffs, None, K,
+        (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10),
+    )
+    return out.reshape(-1, 2)
+
+
+def normalized_from_ideal(camera: CameraConfig, uv_ideal: np.ndarray) -> np.ndarray:
+    """Normalised image coordinates ``(x/z, y/z)`` of ideal pixels: ``K⁻¹ [u, v, 1]``."""
+    uv = np.asarray(uv_ideal, float).reshape(-1, 2)
+    return np.column_stack([(uv[:, 0] - camera.cx) / camera.fx, (uv[:, 1] - camera.cy) / camera.fy])
+
+
+def ideal_from_normalized(camera: CameraConfig, xy: np.ndarray) -> np.ndarray:
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    return np.column_stack([xy[:, 0] * camera.fx + camera.cx, xy[:, 1] * camera.fy + camera.cy])
+
+
+def project_points(camera: CameraConfig, P_cam: np.ndarray) -> np.ndarray:
+    """Distorted pixel coordinates (N, 2) of camera-frame points (N, 3) (``cv2.projectPoints``)."""
+    P = np.asarray(P_cam, float).reshape(-1, 3)
+    uv, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), camera.K, camera.dist_coeffs)
+    return uv.reshape(-1, 2)
+
+
+def project_ideal(camera: CameraConfig, P_cam: np.ndarray) -> np.ndarray:
+    """Ideal (undistorted) pixel coordinates of camera-frame points: ``K P / P_z``."""
+    P = np.asarray(P_cam, float).reshape(-1, 3)
+    return ideal_from_normalized(camera, P[:, :2] / P[:, 2:3])
+
+
+def backproject(camera: CameraConfig, uv: np.ndarray, depth: np.ndarray | float) -> np.ndarray:
+    """Pinhole back-projection of distorted pixels at camera-frame depth Z: ``P = Z · K⁻¹ ũ``."""
+    xy = normalized_from_ideal(camera, undistort_pixels(camera, uv))
+    Z = np.broadcast_to(np.asarray(depth, float), (len(xy),))
+    return np.column_stack([xy * Z[:, None], Z])
+
+
+def pixel_rays(camera: CameraConfig, uv: np.ndarray) -> np.ndarray:
+    """Unit camera-frame rays (N, 3) through distorted pixels ``uv``."""
+    xy = normalized_from_ideal(camera, undistort_pixels(camera, uv))
+    r = np.column_stack([xy, np.ones(len(xy))])
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
+def point_in_image(camera: CameraConfig, uv: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    return (
+        (uv[:, 0] >= -0.5 + margin_px) & (uv[:, 0] <= camera.width - 0.5 - margin_px)
+        & (uv[:, 1] >= -0.5 + margin_px) & (uv[:, 1] <= camera.height - 0.5 - margin_px)
+    )
+
+
+# --------------------------------------------------------------------------- frames (G7)
+
+
+def world_from_camera(T_world_fcu: RigidTransform, T_fcu_camera: RigidTransform) -> RigidTransform:
+    """``T_world_camera = T_world_fcu ∘ T_fcu_camera`` (G7)."""
+    return T_world_fcu.compose(T_fcu_camera)
+
+
+def rotate_covariance(R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``R C Rᵀ`` (G7): a covariance written in frame b, expressed in frame a (R = R_a_b)."""
+    return R @ C @ R.T
+
+
+# --------------------------------------------------------------------------- ellipses
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """An image ellipse: centre ``(u, v)`` [px], semi-axes ``a ≥ b`` [px], ``angle_deg`` of the
+    major axis from the image x axis towards +y (OpenCV's rotation sense)."""
+
+    u: float
+    v: float
+    a: float
+    b: float
+    angle_deg: float
+
+    @staticmethod
+    def from_rotated_rect(rect) -> "Ellipse":
+        """From OpenCV's ``((cx, cy), (width, height), angle)`` (full axis lengths)."""
+        (cx, cy), (w, h), ang = rect
+        if w >= h:
+            return Ellipse(float(cx), float(cy), 0.5 * w, 0.5 * h, float(ang) % 180.0)
+        return Ellipse(float(cx), float(cy), 0.5 * h, 0.5 * w, (float(ang) + 90.0) % 180.0)
+
+    def params(self) -> np.ndarray:
+        return np.array([self.u, self.v, self.a, self.b, math.radians(self.angle_deg)])
+
+    @staticmethod
+    def from_params(p: np.ndarray) -> "Ellipse":
+        u, v, a, b, th = (float(x) for x in p)
+        if b > a:
+            a, b, th = b, a, th + 0.5 * math.pi
+        return Ellipse(u, v, a, b, math.degrees(th) % 180.0)
+
+    def boundary(self, n: int = 64) -> np.ndarray:
+        s = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+        th = math.radians(self.angle_deg)
+        c, si = math.cos(th), math.sin(th)
+        x, y = self.a * np.cos(s), self.b * np.sin(s)
+        return np.column_stack([self.u + c * x - si * y, self.v + si * x + c * y])
+
+
+def ellipse_to_conic(e: Ellipse) -> np.ndarray:
+    """Symmetric 3×3 conic ``C`` with ``[u v 1] C [u v 1]ᵀ = 0`` on the ellipse, < 0 inside.
+
+    ``C = Tᵀ diag(1/a², 1/b², −1) T`` with ``T`` the rigid map from the image to the ellipse's
+    axes frame.
+    """
+    th = math.radians(e.angle_deg)
+    c, s = math.cos(th), math.sin(th)
+    R = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+    T = R @ np.array([[1.0, 0.0, -e.u], [0.0, 1.0, -e.v], [0.0, 0.0, 1.0]])
+    return T.T @ np.diag([1.0 / e.a**2, 1.0 / e.b**2, -1.0]) @ T
+
+
+def conic_to_ellipse(C: np.ndarray) -> Ellipse | None:
+    """The ellipse of a real, non-degenerate conic matrix, or None (hyperbola, parabola, empty)."""
+    C = 0.5 * (np.asarray(C, float) + np.asarray(C, float).T)
+    A = C[:2, :2]
+    if np.linalg.det(A) <= 0:
+        return None
+    centre = -np.linalg.solve(A, C[:2, 2])
+    k = C[2, 2] + C[:2, 2] @ centre  # value at the centre: x̃ᵀ A x̃ = −k on the curve
+    w, V = np.linalg.eigh(A)
+    if k * w[0] >= 0:
+        return None
+    axes = np.sqrt(-k / w)  # w ascending -> axes descending
+    major = V[:, 0]
+    return Ellipse(float(centre[0]), float(centre[1]), float(axes[0]), float(axes[1]),
+                   math.degrees(math.atan2(major[1], major[0])) % 180.0)
+
+
+def sampson_distances(e: Ellipse, pts: np.ndarray) -> np.ndarray:
+    """First-order geometric distance of points (N, 2) to the ellipse: ``f / |∇f|`` of the
+    conic form ``f(x) = x̃ᵀ C x̃`` (Sampson), in pixels; signed, negative inside."""
+    C = ellipse_to_conic(e)
+    P = np.column_stack([np.asarray(pts, float).reshape(-1, 2), np.ones(len(pts))])
+    CP = P @ C
+    f = np.sum(CP * P, axis=1)
+    g = 2.0 * np.linalg.norm(CP[:, :2], axis=1)
+    return f / np.maximum(g, 1e-12)
+
+
+def fit_ellipse_direct(pts: np.ndarray) -> Ellipse | None:
+    """Fitzgibbon's direct least-squares ellipse (``cv2.fitEllipseDirect``) of points (N, 2).
+
+    None for fewer than 5 points or a degenerate (collinear, non-finite) fit.
+    """
+    pts = np.asarray(pts, float).reshape(-1, 2)
+    if len(pts) < 5 or not np.all(np.isfinite(pts)):
+        return None
+    centred = pts - pts.mean(axis=0)
+    if np.linalg.matrix_rank(centred, tol=1e-6 * max(1.0, np.abs(centred).max())) < 2:
+        return None
+    try:
+        rect = cv2.fitEllipseDirect(pts.astype(np.float32).reshape(-1, 1, 2))
+    except cv2.error:
+        return None
+    e = Ellipse.from_rotated_rect(rect)
+    if not all(np.isfinite([e.u, e.v, e.a, e.b])) or e.b <= 1e-6:
+        return None
+    return e
+
+
+def ellipse_from_moments(pts: np.ndarray) -> Ellipse | None:
+    """Ellipse of a uniformly filled region from its point samples (N, 2): centre = mean,
+    semi-axes = 2·sqrt(eigenvalues of the covariance Σ) (a filled ellipse has Σ = diag(a², b²)/4).
+    This is the paper's cluster ellipse (Sec. III-B-2, Σ_j), applied to a filled mask."""
+    pts = np.asarray(pts, float).reshape(-1, 2)
+    if len(pts) < 5:
+        return None
+    mu = pts.mean(axis=0)
+    S = np.cov((pts - mu).T, bias=True)
+    w, V = np.linalg.eigh(S)
+    if w[0] <= 0:
+        return None
+    major = V[:, 1]
+    return Ellipse(float(mu[0]), float(mu[1]), float(2 * np.sqrt(w[1])), float(2 * np.sqrt(w[0])),
+                   math.degrees(math.atan2(major[1], major[0])) % 180.0)
+
+
+def ellipse_param_covariance(e: Ellipse, pts: np.ndarray, sigma_px: float) -> np.ndarray:
+    """5×5 covariance of ``(u, v, a, b, θ)`` of an ellipse fitted to boundary points with
+    independent ``sigma_px`` geometric noise: ``σ² (JᵀJ)⁻¹`` with ``J`` the Jacobian of the
+    Sampson distances w.r.t. the parameters (Gauss–Newton at the fit)."""
+    pts = np.asarray(pts, float).reshape(-1, 2)
+    p0 = e.params()
+    steps = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-5])
+    J = np.empty((len(pts), 5))
+    for k in range(5):
+        dp = np.zeros(5)
+        dp[k] = steps[k]
+        ep = Ellipse(p0[0] + dp[0], p0[1] + dp[1], p0[2] + dp[2], p0[3] + dp[3], math.degrees(p0[4] + dp[4]))
+        em = Ellipse(p0[0] - dp[0], p0[1] - dp[1], p0[2] - dp[2], p0[3] - dp[3], math.degrees(p0[4] - dp[4]))
+        J[:, k] = (sampson_distances(ep, pts) - sampson_distances(em, pts)) / (2 * steps[k])
+    H = J.T @ J
+    H += np.eye(5) * 1e-9 * np.trace(H)
+    return sigma_px**2 * np.linalg.inv(H)
+
+
+# --------------------------------------------------------------------------- circle from ellipse (G1-G3)
+
+
+@dataclass(frozen=True)
+class CircleSolution:
+    """One of the two 3-D circles projecting to an ellipse (camera frame).
+
+    ``normal`` is the unit disk normal oriented towards the camera (``normal · centre < 0``);
+    ``centre`` [m] the circle's centre.
+    """
+
+    normal: np.ndarray
+    centre: np.ndarray
+
+
+def cone_of_ellipse(camera: CameraConfig, e_ideal: Ellipse) -> np.ndarray:
+    """The cone ``Q = Kᵀ C K`` (normalised coordinates) through the camera centre and an ideal-pixel
+    ellipse, scaled to unit Frobenius norm."""
+    K = camera.K
+    Q = K.T @ ellipse_to_conic(e_ideal) @ K
+    return Q / np.linalg.norm(Q)
+
+
+def circles_from_cone(Q: np.ndarray, radius: float) -> list[CircleSolution] | None:
+    """The two circles of radius ``radius`` whose image cone is ``Q`` (G1–G3), or None when the
+    cone is degenerate (not one negative and two positive eigenvalues up to sign)."""
+    Q = 0.5 * (Q + Q.T)
+    w, V = np.linalg.eigh(Q)
+    if np.sum(w > 0) == 1:  # one positive, two negative: flip the sign
+        w, V = -w[::-1], V[:, ::-1]
+    if not (w[2] >= w[1] > 0 > w[0]):
+        return None
+    l1, l2, l3 = w[2], w[1], w[0]
+    e1, e3 = V[:, 2], V[:, 0]
+    if -l1 * l3 <= 0:
+        return None
+    s = math.sqrt(max((l1 - l2) / (l1 - l3), 0.0))
+    c = math.sqrt(max((l2 - l3) / (l1 - l3), 0.0))
+    d = radius * l2 / math.sqrt(-l1 * l3)
+    Qinv = np.linalg.inv(Q)
+    out = []
+    for sign in (1.0, -1.0):
+        n = sign * s * e1 + c * e3
+        m = Qinv @ n
+        nm = float(n @ m)
+        if abs(nm) < 1e-15:
+            return None
+        centre = d * m / nm
+        if centre[2] < 0:  # the plane on the other side of the camera: same cone, mirrored
+            centre = -centre
+        normal = n if float(n @ centre) < 0 else -n
+        out.append(CircleSolution(normal=normal / np.linalg.norm(normal), centre=centre))
+    return out
+
+
+def circles_from_ellipse(camera: CameraConfig, e_ideal: Ellipse, radius: float) -> list[CircleSolution] | None:
+    """Both 3-D circles of known radius projecting to an ideal-pixel ellipse (G1–G3)."""
+    if not (e_ideal.b > 0 and np.isfinite(e_ideal.a)):
+        return None
+    return circles_from_cone(cone_of_ellipse(camera, e_ideal), radius)
+
+
+def circle_normal_samples(
+    camera: CameraConfig, e_ideal: Ellipse, cov5: np.ndarray, radius: float, reference: np.ndarray
+) -> np.ndarray:
+    """Normals (2·5+1, 3) of sigma-point ellipses (unscented spread of ``cov5`` along its
+    eigen-directions, ±sqrt(5·λ)), each taking the solution nearest ``reference``. Row 0 is the
+    nominal ellipse. Sigma points whose back-projection fails are skipped."""
+    p0 = e_ideal.params()
+    w, V = np.linalg.eigh(0.5 * (cov5 + cov5.T))
+    w = np.clip(w, 0.0, None)
+    pts = [p0]
+    for k in range(5):
+        step = math.sqrt(5.0 * w[k]) * V[:, k]
+        pts += [p0 + step, p0 - step]
+    normals = []
+    for p in pts:
+        if p[2] <= 0 or p[3] <= 0:
+            continue
+        sols = circles_from_ellipse(camera, Ellipse.from_params(p), radius)
+        if sols is None:
+            continue
+        normals.append(max((s.normal for s in sols), key=lambda n: float(n @ reference)))
+    return np.array(normals)
+
+
+def unit_vector_covariance(samples: np.ndarray, mean: np.ndarray, floor_rad: float) -> np.ndarray:
+    """3×3 covariance, in the tangent plane of ``mean``, of the unscented sigma-point normals
+    ``samples[1:]`` (equal weights; ``samples[0]`` is the nominal point), plus an isotropic
+    tangent floor ``floor_rad²``. Rank 2: no variance along ``mean``."""
+    mean = mean / np.linalg.norm(mean)
+    P = np.eye(3) - np.outer(mean, mean)
+    spread = np.asarray(samples, float)[1:]
+    if len(spread) == 0:
+        return P * floor_rad**2
+    d = (spread - mean) @ P
+    return d.T @ d / len(spread) + P * floor_rad**2
+
+
+# --------------------------------------------------------------------------- depth from span (G4, G5)
+
+
+def span_depth(focal_px: float, diagonal_m: float, span_px: float) -> float:
+    """The paper's monocular depth ``Z = f · D / d`` (G4)."""
+    return focal_px * diagonal_m / span_px if span_px > 0 else math.nan
+
+
+def span_depth_sigma(depth_m: float, focal_px: float, diagonal_m: float, sigma_span_px: float) -> float:
+    """``σ_Z = Z² σ_d / (f D)`` (G5): first-order noise of (G4) for span noise ``σ_d``."""
+    return depth_m**2 * sigma_span_px / (focal_px * diagonal_m)
+
+
+def quad_diagonals(uv: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Index pairs of the two diagonals of 4 image points: the pairing whose segments are
+    longest in sum (for a convex quadrilateral the diagonals beat either pair of opposite
+    sides, by the triangle inequality)."""
+    uv = np.asarray(uv, float)
+    pairings = [((0, 2), (1, 3)), ((0, 1), (2, 3)), ((0, 3), (1, 2))]
+    lengths = [np.linalg.norm(uv[a] - uv[b]) + np.linalg.norm(uv[c] - uv[d]) for (a, b), (c, d) in pairings]
+    return pairings[int(np.argmax(lengths))]
+
+
+def line_intersection(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray | None:
+    """Intersection of the lines p0–p1 and q0–q1 (homogeneous cross products), or None if parallel."""
+    l1 = np.cross([*p0, 1.0], [*p1, 1.0])
+    l2 = np.cross([*q0, 1.0], [*q1, 1.0])
+    x = np.cross(l1, l2)
+    if abs(x[2]) < 1e-12 * max(1.0, np.abs(x).max()):
+        return None
+    return x[:2] / x[2]
+
+
+@dataclass(frozen=True)
+class SpanResult:
+    """The paper's span measurement in ideal pixels: centre ``uv`` of the hub quadrilateral
+    (the diagonals' intersection — the exact image of the layout centre under perspective —
+    or the midpoint of the one diagonal seen), mean diagonal length ``span_px`` and how many
+    diagonals it averages."""
+
+    centre_uv: np.ndarray
+    span_px: float
+    n_diagonals: int
+
+
+def hub_span(hubs_ideal: np.ndarray) -> SpanResult | None:
+    """Span and centre from 3 or 4 ideal-pixel hub centres, or None with fewer.
+
+    With 3 hubs, the longest pair is the one diagonal seen (a square's diagonal is √2 times
+    its side)."""
+    hubs = np.asarray(hubs_ideal, float).reshape(-1, 2)
+    if len(hubs) == 4:
+        (a, b), (c, d) = quad_diagonals(hubs)
+        centre = line_intersection(hubs[a], hubs[b], hubs[c], hubs[d])
+        if centre is None:
+            centre = hubs.mean(axis=0)
+        span = 0.5 * (np.linalg.norm(hubs[a] - hubs[b]) + np.linalg.norm(hubs[c] - hubs[d]))
+        return SpanResult(centre, float(span), 2)
+    if len(hubs) == 3:
+        pairs = [(0, 1), (0, 2), (1, 2)]
+        a, b = max(pairs, key=lambda p: np.linalg.norm(hubs[p[0]] - hubs[p[1]]))
+        return SpanResult(0.5 * (hubs[a] + hubs[b]), float(np.linalg.norm(hubs[a] - hubs[b])), 1)
+    return None
+
+
+def span_position_camera(camera: CameraConfig, hubs_ideal: np.ndarray, diagonal_m: float) -> np.ndarray | None:
+    """Camera-frame target centre from the span: ``Z = f D / d`` (G4) and ``P = Z K⁻¹ ũ``."""
+    sr = hub_span(hubs_ideal)
+    if sr is None or sr.span_px <= 0:
+        return None
+    Z = span_depth(camera.focal_px, diagonal_m, sr.span_px)
+    xy = normalized_from_ideal(camera, sr.centre_uv)[0]
+    return np.array([xy[0] * Z, xy[1] * Z, Z])
+
+
+def numeric_jacobian(f, x: np.ndarray, step: float) -> np.ndarray:
+    """Central-difference Jacobian of a vector function ``f`` at ``x``."""
+    x = np.asarray(x, float)
+    f0 = np.asarray(f(x), float)
+    J = np.empty((f0.size, x.size))
+    for k in range(x.size):
+        dx = np.zeros_like(x)
+        dx.flat[k] = step
+        J[:, k] = (np.asarray(f(x + dx), float) - np.asarray(f(x - dx), float)).ravel() / (2 * step)
+    return J
+
+
+def span_position_covariance(
+    camera: CameraConfig, hubs_ideal: np.ndarray, diagonal_m: float, sigma_px: float
+) -> np.ndarray:
+    """3×3 camera-frame covariance of :func:`span_position_camera` for independent ``sigma_px``
+    noise on every hub coordinate: ``σ² J Jᵀ`` with J the Jacobian w.r.t. the hub pixels. Its
+    lateral part is ``≈ Z σ/f`` and its depth part ``≈ Z² σ/(f D)`` (G5), along the ray."""
+    hubs = np.asarray(hubs_ideal, float).reshape(-1, 2)
+    J = numeric_jacobian(lambda h: span_position_camera(camera, h.reshape(-1, 2), diagonal_m), hubs.ravel(), 1e-3)
+    return sigma_px**2 * (J @ J.T)
+
+
+# --------------------------------------------------------------------------- planar PnP on the hubs (G6)
+
+
+@dataclass(frozen=True)
+class PnPSolution:
+    """``T_camera_body`` of one planar-PnP solution and its RMS reprojection error [px]."""
+
+    R: np.ndarray
+    t: np.ndarray
+    rms_px: float
+
+    @property
+    def bz_camera(self) -> np.ndarray:
+        return self.R[:, 2]
+
+
+def solve_planar_pnp(camera: CameraConfig, hubs_uv: np.ndarray, hubs_body: np.ndarray) -> list[PnPSolution]:
+    """Both IPPE solutions (``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE)``) for ≥ 4 coplanar
+    body points seen at distorted pixels ``hubs_uv``, best reprojection first; [] on failure."""
+    uv = np.asarray(hubs_uv, float).reshape(-1, 1, 2)
+    X = np.asarray(hubs_body, float).reshape(-1, 1, 3)
+    if len(uv) < 4:
+        return []
+    try:
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(X, uv, camera.K, camera.dist_coeffs, flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        return []
+    out = []
+    for k in range(n):
+        R, _ = cv2.Rodrigues(rvecs[k])
+        out.append(PnPSolution(R=R, t=tvecs[k].ravel().astype(float), rms_px=float(np.ravel(errs)[k])))
+    return sorted(out, key=lambda s: s.rms_px)
+
+
+def refine_pnp(camera: CameraConfig, sol: PnPSolution, hubs_uv: np.ndarray, hubs_body: np.ndarray) -> PnPSolution:
+    """Levenberg–Marquardt refinement of a PnP solution on the reprojection error."""
+    rvec, _ = cv2.Rodrigues(sol.R)
+    rvec, tvec = cv2.solvePnPRefineLM(
+        np.asarray(hubs_body, float).reshape(-1, 1, 3), np.asarray(hubs_uv, float).reshape(-1, 1, 2),
+        camera.K, camera.dist_coeffs, rvec.copy(), sol.t.reshape(3, 1).copy(),
+    )
+    R, _ = cv2.Rodrigues(rvec)
+    proj, _ = cv2.projectPoints(np.asarray(hubs_body, float), rvec, tvec, camera.K, camera.dist_coeffs)
+    rms = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - np.asarray(hubs_uv, float).reshape(-1, 2)) ** 2, 1))))
+    return PnPSolution(R=R, t=tvec.ravel().astype(float), rms_px=rms)
+
+
+def pnp_covariance(
+    camera: CameraConfig, sol: PnPSolution, hubs_body: np.ndarray, sigma_px: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Covariances (camera frame) of the body origin ``t`` (3×3) and of ``b_z = R e_z`` (3×3)
+    for independent ``sigma_px`` pixel noise: ``Σ_ξ = σ² (JᵀJ)⁻¹`` (G6) over the pose
+    ``ξ = (δθ, t)`` with the rotation perturbed on the left, ``R ← exp([δθ]×) R``, so that
+    ``δb_z = δθ × b_z``."""
+    X = np.asarray(hubs_body, float).reshape(-1, 3)
+
+    def residual(xi: np.ndarray) -> np.ndarray:
+        dR, _ = cv2.Rodrigues(xi[:3])
+        R = dR @ sol.R
+        P = X @ R.T + (sol.t + xi[3:])
+        return project_points(camera, P).ravel()
+
+    J = numeric_jacobian(residual, np.zeros(6), 1e-6)
+    H = J.T @ J
+    cov = sigma_px**2 * np.linalg.inv(H + np.eye(6) * 1e-12 * np.trace(H))
+    bz = sol.R[:, 2]
+    S = -np.array([[0, -bz[2], bz[1]], [bz[2], 0, -bz[0]], [-bz[1], bz[0], 0]])  # δb = −[b]× δθ
+    return cov[3:, 3:], S @ cov[:3, :3] @ S.T
+
+
+def yaw_in_plane(R_ref_body: np.ndarray) -> float:
+    """Heading [rad] of the body x axis in a reference frame, about that frame's z axis."""
+    return float(math.atan2(R_ref_body[1, 0], R_ref_body[0, 0]))
+
+
+# --------------------------------------------------------------------------- unit-vector fusion
+
+
+def fuse_unit_vectors(a: np.ndarray, Ca: np.ndarray, b: np.ndarray, Cb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Information-weighted fusion of two unit-vector measurements in the tangent plane of ``a``
+    (rank-2 covariances), renormalised. Returns the fused unit vector and its covariance."""
+    a = a / np.linalg.norm(a)
+    b = b / np.linalg.norm(b)
+    P = np.eye(3) - np.outer(a, a)
+    U = np.linalg.svd(P)[0][:, :2]  # tangent basis of a
+    Ia = np.linalg.inv(U.T @ Ca @ U)
+    Ib = np.linalg.inv(U.T @ Cb @ U)
+    db = U.T @ (b - a)
+    C2 = np.linalg.inv(Ia + Ib)
+    x = C2 @ (Ib @ db)
+    fused = a + U @ x
+    fused /= np.linalg.norm(fused)
+    return fused, U @ C2 @ U.T
+
+
+def angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle [rad] between two vectors (robust near 0 and π)."""
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    return float(math.atan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))

@@ -1,0 +1,434 @@
+"""Per-chunk measurements for the estimators: world position of the target and its body z-axis.
+
+:class:`Measurer` turns one chunk's events and tracked propeller detections into one
+``MEASUREMENT_DTYPE`` row (paper Sec. III-E; the math is in :mod:`frontend.geometry`):
+
+1. **Propeller ellipses.** Each valid detection's events (inside its bounding box) are made
+   into a binary mask, closed (fills pixels the blades did not sweep in this chunk), opened
+   (drops isolated noise pixels) and reduced to its largest filled component. The ellipse is
+   taken from the second moments of the filled mask (:func:`~frontend.geometry.ellipse_from_moments`,
+   after undistorting the mask pixels). On rendered event disks this is as accurate in the
+   normal as a direct least-squares fit (Fitzgibbon, ``cv2.fitEllipseDirect``) on the mask's
+   boundary, and unbiased in size where the boundary fit is ~0.5 px small, while a direct
+   fit on *all* events of a filled disk is badly biased (see ``bench/bench_geometry.py``).
+   The fit-quality score is the RMS Sampson distance of the mask boundary to the ellipse.
+2. **Body z-axis.** The ellipse of the propeller with the most events is back-projected
+   through the intrinsics to the two circles of the known propeller radius (G1–G3); the
+   solution agreeing best with the other propellers' solutions and with the previous
+   measurement (or, at the very first chunk, the one nearer the world vertical) is kept.
+   ``bz_method="fused"`` additionally averages, weighted by information, the disambiguated
+   normals of every fully visible propeller (and the PnP z-axis when ``position_method="pnp"``).
+   Its covariance is the unscented spread of the ellipse-parameter covariance through the
+   back-projection, plus a floor.
+3. **Position.** ``"span"`` is the paper's: ``Z = f D / d`` from the mean image diagonal of
+   the hubs, the centre at the diagonals' intersection, pinhole back-projection. ``"pnp"``
+   solves the planar PnP of the four hub centres on the known motor layout (IPPE), which
+   corrects the span's foreshortening under tilt; the layout's symmetric ambiguities are
+   resolved by the camera-facing constraint, the ellipse normal and the previous yaw. With
+   fewer than four hubs ``"pnp"`` falls back to the span.
+4. **Frames.** camera → observer FCU (``T_fcu_camera``) → world (the observer pose at the
+   chunk's time, supplied by the caller); covariances rotated with them.
+
+``measure`` never raises: bad input yields a row with ``pos_valid``/``bz_valid`` False and
+a ``reason`` code from ``MEASUREMENT_REASONS``. The last chunk's intermediate results are
+kept in :attr:`Measurer.last` for diagnostics and benchmarks.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from propsense.config import CameraConfig, VehicleConfig
+from propsense.frames import RigidTransform, roll_pitch_from_bz
+from propsense.records import MEASUREMENT_DTYPE, set_cov_upper
+
+from . import geometry as geo
+
+POSITION_METHODS = ("span", "pnp")
+BZ_METHODS = ("main", "fused")
+
+REASON_OK = 0
+REASON_NO_DETECTION = 1
+REASON_TOO_FEW = 2
+REASON_DEGENERATE = 3
+REASON_BORDER = 4
+REASON_BEHIND = 5
+REASON_NO_POSE = 6
+REASON_NONFINITE = 7
+
+
+@dataclass
+class PropellerFit:
+    """One propeller's ellipse (ideal pixels) with its quality and parameter covariance."""
+
+    prop_id: int
+    n_events: int
+    ellipse: geo.Ellipse | None = None
+    boundary: np.ndarray | None = None  # ideal-pixel boundary points of the mask
+    rms_px: float = math.nan  # fit quality: RMS Sampson distance of the boundary
+    cov5: np.ndarray | None = None
+    circles: list[geo.CircleSolution] | None = None
+    reason: int = REASON_OK
+
+
+@dataclass
+class MeasurementDetail:
+    """Intermediate results of the last :meth:`Measurer.measure` call (camera frame)."""
+
+    fits: list[PropellerFit] = field(default_factory=list)
+    main_prop_id: int = 0
+    bz_camera: np.ndarray | None = None
+    cov_bz_camera: np.ndarray | None = None
+    position_camera: np.ndarray | None = None
+    cov_position_camera: np.ndarray | None = None
+    position_method_used: str = ""
+    pnp: geo.PnPSolution | None = None
+    yaw_camera_rad: float = math.nan
+    error: str = ""
+
+
+def _nan_row(t_s: float) -> np.ndarray:
+    rec = np.zeros(1, dtype=MEASUREMENT_DTYPE)
+    for name in MEASUREMENT_DTYPE.names:
+        if MEASUREMENT_DTYPE[name].kind == "f":
+            rec[name] = np.nan
+    rec["t_s"] = t_s
+    return rec
+
+
+class Measurer:
+    """Position and body z-axis measurement per chunk (see the module docstring).
+
+    Parameters
+    ----------
+    camera, vehicle, T_fcu_camera
+        From the flight log's ``meta.toml``.
+    position_method
+        ``"span"`` (paper) or ``"pnp"``.
+    bz_method
+        ``"main"`` (paper: the propeller with the most events) or ``"fused"``.
+    sigma_px
+        1σ of a hub centre's pixel noise [px], for the position covariance.
+    bz_floor_deg
+        1σ [deg] added isotropically to the body z-axis covariance (model error: a disk's
+        events are not an exact filled ellipse).
+    ellipse_sigma_scale
+        Multiplies the boundary-residual noise when computing the ellipse parameter
+        covariance: boundary quantisation errors are correlated along the contour, so the
+        independent-noise covariance is optimistic (calibrated in the tests).
+    prev_weight
+        Weight (per radian) of the agreement with the previous b_z in the disambiguation.
+    border_margin_px
+        A propeller whose mask comes this close to the image edge is "at the border".
+    """
+
+    def __init__(
+        self,
+        camera: CameraConfig,
+        vehicle: VehicleConfig,
+        T_fcu_camera: RigidTransform,
+        position_method: str = "span",
+        sigma_px: float = 0.5,
+        bz_method: str = "main",
+        bz_floor_deg: float = 1.0,
+        ellipse_sigma_scale: float = 2.0,
+        prev_weight: float = 1.0,
+        border_margin_px: int = 1,
+        min_events: int = 20,
+    ):
+        if position_method not in POSITION_METHODS:
+            raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
+        if bz_method not in BZ_METHODS:
+            raise ValueError(f"bz_method must be one of {BZ_METHODS}, got {bz_method!r}")
+        self.camera = camera
+        self.vehicle = vehicle
+        self.T_fcu_camera = T_fcu_camera
+        self.position_method = position_method
+        self.bz_method = bz_method
+        self.sigma_px = float(sigma_px)
+        self.bz_floor_rad = math.radians(bz_floor_deg)
+        self.ellipse_sigma_scale = float(ellipse_sigma_scale)
+        self.prev_weight = float(prev_weight)
+        self.border_margin_px = int(border_margin_px)
+        self.min_events = int(min_events)
+        motors = vehicle.motors
+        self._motor_body = np.array([m.position_m for m in motors], float)
+        self._motor_angle_order = np.argsort(np.arctan2(self._motor_body[:, 1] - self._motor_body[:, 1].mean(),
+                                                        self._motor_body[:, 0] - self._motor_body[:, 0].mean()))
+        self.prev_bz_world: np.ndarray | None = None
+        self.prev_bz_camera: np.ndarray | None = None
+        self.prev_yaw_camera: float | None = None
+        self.last = MeasurementDetail()
+
+    # ------------------------------------------------------------------ public
+
+    def measure(
+        self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None
+    ) -> np.ndarray:
+        """One ``MEASUREMENT_DTYPE`` row (shape (1,)) for the chunk centred at ``t_s``."""
+        rec = _nan_row(t_s)
+        self.last = MeasurementDetail()
+        try:
+            self._measure(rec, events, detections, T_world_fcu)
+        except Exception as exc:  # the pipeline must go on; the row says why it is invalid
+            rec = _nan_row(t_s)
+            rec["reason"] = REASON_NONFINITE
+            self.last.error = f"{type(exc).__name__}: {exc}"
+        return rec
+
+    # ------------------------------------------------------------------ steps
+
+    def _measure(self, rec, events, detections, T_world_fcu) -> None:
+        dets = np.atleast_1d(detections)
+        if dets.dtype.names is None or len(dets) == 0:
+            rec["reason"] = REASON_NO_DETECTION
+            return
+        dets = dets[dets["valid"].astype(bool)]
+        finite = np.isfinite(dets["u_px"]) & np.isfinite(dets["v_px"])
+        dets = dets[finite]
+        if len(dets) == 0:
+            rec["reason"] = REASON_NO_DETECTION
+            return
+        T_world_camera = None if T_world_fcu is None else geo.world_from_camera(T_world_fcu, self.T_fcu_camera)
+
+        fits = [self._fit_propeller(events, d) for d in dets]
+        self.last.fits = fits
+        bz_reason = self._body_z(fits, T_world_camera)
+        pos_reason = self._position(dets, fits)
+
+        if T_world_camera is None:
+            rec["reason"] = REASON_NO_POSE
+            return
+        R_wc = T_world_camera.R
+        if self.last.bz_camera is not None:
+            bz_w = R_wc @ self.last.bz_camera
+            cov_w = geo.rotate_covariance(R_wc, self.last.cov_bz_camera)
+            if np.all(np.isfinite(bz_w)) and np.all(np.isfinite(cov_w)):
+                rec["bz_x"], rec["bz_y"], rec["bz_z"] = bz_w
+                set_cov_upper(rec, "cov_bz_", cov_w)
+                roll, pitch = roll_pitch_from_bz(bz_w)
+                rec["roll_deg"], rec["pitch_deg"] = math.degrees(roll), math.degrees(pitch)
+                rec["bz_valid"] = True
+                self.prev_bz_world = bz_w
+            else:
+                bz_reason = bz_reason or REASON_NONFINITE
+        if self.last.position_camera is not None:
+            P_c = self.last.position_camera
+            p_w = T_world_camera.apply(P_c)
+            cov_w = geo.rotate_covariance(R_wc, self.last.cov_position_camera)
+            ray_w = R_wc @ (P_c / np.linalg.norm(P_c))
+            if np.all(np.isfinite(p_w)) and np.all(np.isfinite(cov_w)):
+                rec["px"], rec["py"], rec["pz"] = p_w
+                set_cov_upper(rec, "cov_p_", cov_w)
+                rec["depth_m"] = P_c[2]
+                rec["ray_x"], rec["ray_y"], rec["ray_z"] = ray_w
+                rec["pos_valid"] = True
+            else:
+                pos_reason = pos_reason or REASON_NONFINITE
+        rec["reason"] = pos_reason or bz_reason
+
+    def _fit_propeller(self, events: np.ndarray, det) -> PropellerFit:
+        fit = PropellerFit(prop_id=int(det["prop_id"]), n_events=0)
+        cam = self.camera
+        pad = 3
+        x0 = max(int(det["bbox_x0"]) - pad, 0)
+        y0 = max(int(det["bbox_y0"]) - pad, 0)
+        x1 = min(int(det["bbox_x1"]) + pad, cam.width - 1)
+        y1 = min(int(det["bbox_y1"]) + pad, cam.height - 1)
+        if events is None or len(events) == 0 or x1 < x0 or y1 < y0:
+            fit.reason = REASON_DEGENERATE
+            return fit
+        ex = events["x"].astype(np.int64)
+        ey = events["y"].astype(np.int64)
+        inside = (ex >= x0) & (ex <= x1) & (ey >= y0) & (ey <= y1)
+        fit.n_events = int(np.count_nonzero(inside))
+        if fit.n_events < max(self.min_events, 5):
+            fit.reason = REASON_DEGENERATE
+            return fit
+        w, h = x1 - x0 + 1, y1 - y0 + 1
+        counts = np.bincount((ey[inside] - y0) * w + (ex[inside] - x0), minlength=w * h).reshape(h, w)
+        mask = np.zeros((h + 2 * pad, w + 2 * pad), np.uint8)  # zero frame: closing must not stick to the crop edge
+        mask[pad:pad + h, pad:pad + w] = counts > 0
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3)))
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not contours:
+            fit.reason = REASON_DEGENERATE
+            return fit
+        contour = max(contours, key=cv2.contourArea)
+        filled = np.zeros_like(mask)
+        cv2.drawContours(filled, [contour], -1, 1, thickness=-1)
+        yy, xx = np.nonzero(filled)
+        if len(xx) < 5:
+            fit.reason = REASON_DEGENERATE
+            return fit
+        off = np.array([x0 - pad, y0 - pad], float)
+        boundary_px = contour.reshape(-1, 2).astype(float) + off
+        m = self.border_margin_px
+        if (
+            boundary_px[:, 0].min() <= m or boundary_px[:, 1].min() <= m
+            or boundary_px[:, 0].max() >= cam.width - 1 - m or boundary_px[:, 1].max() >= cam.height - 1 - m
+        ):
+            fit.reason = REASON_BORDER
+            return fit
+        pix = np.column_stack([xx, yy]).astype(float) + off
+        e = geo.ellipse_from_moments(geo.undistort_pixels(cam, pix))
+        if e is None or not (e.b >= 1.0 and e.b / e.a >= 0.05) or len(boundary_px) < 5:
+            fit.reason = REASON_DEGENERATE
+            return fit
+        boundary = geo.undistort_pixels(cam, boundary_px)
+        res = geo.sampson_distances(e, boundary)
+        fit.ellipse, fit.boundary = e, boundary
+        # Boundary pixels' centres sit on average half a pixel inside the filled region's edge.
+        fit.rms_px = float(np.sqrt(np.mean((np.abs(res) - 0.5) ** 2)))
+        sigma = self.ellipse_sigma_scale * max(fit.rms_px, 0.3)
+        fit.cov5 = geo.ellipse_param_covariance(e, boundary, sigma)
+        fit.circles = geo.circles_from_ellipse(cam, e, self.vehicle.propeller_radius_m)
+        if fit.circles is None or fit.rms_px > 0.25 * e.b + 1.0:
+            fit.reason = REASON_DEGENERATE
+        return fit
+
+    def _reference_bz_camera(self, T_world_camera: RigidTransform | None) -> np.ndarray | None:
+        if self.prev_bz_world is not None and T_world_camera is not None:
+            return T_world_camera.R.T @ self.prev_bz_world
+        return self.prev_bz_camera
+
+    def _body_z(self, fits: list[PropellerFit], T_world_camera: RigidTransform | None) -> int:
+        usable = [f for f in fits if f.reason == REASON_OK]
+        if not usable:
+            failed = [f for f in fits if f.reason != REASON_OK]
+            main = max(failed, key=lambda f: f.n_events) if failed else None
+            return main.reason if main is not None else REASON_NO_DETECTION
+        main = max(usable, key=lambda f: f.n_events)
+        self.last.main_prop_id = main.prop_id
+        ref = self._reference_bz_camera(T_world_camera)
+        others = [f for f in usable if f is not main]
+
+        def cost(n: np.ndarray) -> float:
+            c = sum(min(geo.angle_between(n, s.normal) for s in o.circles) for o in others)
+            if ref is not None:
+                c += self.prev_weight * geo.angle_between(n, ref)
+            return c
+
+        if others or ref is not None:
+            bz = min((s.normal for s in main.circles), key=cost)
+        elif T_world_camera is not None:  # first sight, alone: the flatter of the two in the world
+            up_c = T_world_camera.R.T @ np.array([0.0, 0.0, 1.0])
+            bz = max((s.normal for s in main.circles), key=lambda n: float(n @ up_c))
+        else:
+            bz = main.circles[0].normal
+        bz = self._oriented_up(bz, T_world_camera)
+        cov = self._normal_covariance(main, bz)
+        if self.bz_method == "fused":
+            for o in others:
+                n = max((s.normal for s in o.circles), key=lambda n: float(n @ bz))
+                n = self._oriented_up(n, T_world_camera, like=bz)
+                bz, cov = geo.fuse_unit_vectors(bz, cov, n, self._normal_covariance(o, n))
+        self.last.bz_camera, self.last.cov_bz_camera = bz, cov
+        self.prev_bz_camera = bz
+        return REASON_OK
+
+    @staticmethod
+    def _oriented_up(n: np.ndarray, T_world_camera, like: np.ndarray | None = None) -> np.ndarray:
+        """The thrust axis points up in the world (a quadrotor is never upside down); without a
+        world pose, towards the camera (the observer looks down on the target)."""
+        if like is not None:
+            return n if float(n @ like) >= 0 else -n
+        if T_world_camera is not None:
+            return n if float((T_world_camera.R @ n)[2]) >= 0 else -n
+        return n
+
+    def _normal_covariance(self, fit: PropellerFit, n: np.ndarray) -> np.ndarray:
+        samples = geo.circle_normal_samples(self.camera, fit.ellipse, fit.cov5, self.vehicle.propeller_radius_m, n)
+        samples = np.array([s if float(s @ n) >= 0 else -s for s in samples]) if len(samples) else samples
+        return geo.unit_vector_covariance(samples, n, self.bz_floor_rad)
+
+    def _position(self, dets: np.ndarray, fits: list[PropellerFit]) -> int:
+        hubs_px = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+        if len(hubs_px) < 3:
+            return REASON_TOO_FEW
+        hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
+        D = self.vehicle.hub_diagonal_m
+        if self.position_method == "pnp" and len(hubs_px) == 4:
+            sol = self._pnp(hubs_px)
+            if sol is not None:
+                if sol.t[2] <= 0:
+                    return REASON_BEHIND
+                cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, self._pnp_body, self.sigma_px)
+                self.last.pnp = sol
+                self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
+                self.last.position_method_used = "pnp"
+                if self.bz_method == "fused" and self.last.bz_camera is not None:
+                    bz_p = sol.bz_camera if float(sol.bz_camera @ self.last.bz_camera) >= 0 else -sol.bz_camera
+                    self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
+                        self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * self.bz_floor_rad**2)
+                return REASON_OK
+        sr = geo.hub_span(hubs_ideal)
+        if sr is None or sr.span_px < 2.0:
+            return REASON_TOO_FEW
+        P = geo.span_position_camera(self.camera, hubs_ideal, D)
+        if P is None or not np.all(np.isfinite(P)):
+            return REASON_NONFINITE
+        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, self.sigma_px)
+        # The span shrinks by the foreshortening of the tilted hub plane: Z is overestimated by
+        # about Z (1 − cos θ)/2 (θ between the disk normal and the line of sight); counted as 1σ.
+        ray = P / np.linalg.norm(P)
+        bz = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+        cos_t = abs(float(bz @ ray)) if bz is not None else math.cos(math.radians(20.0))
+        sigma_fs = P[2] * (1.0 - cos_t) / 2.0
+        cov = cov + sigma_fs**2 * np.outer(ray, ray) / ray[2] ** 2
+        self.last.position_camera, self.last.cov_position_camera = P, cov
+        self.last.position_method_used = "span"
+        return REASON_OK
+
+    # ------------------------------------------------------------------ PnP on the hubs
+
+    @property
+    def _pnp_body(self) -> np.ndarray:
+        return self._pnp_body_points
+
+    def _pnp(self, hubs_px: np.ndarray) -> geo.PnPSolution | None:
+        """Planar PnP over the layout's cyclic correspondences (hubs ordered by image angle,
+        motors by body angle, both directions, every rotation), each with both IPPE solutions.
+        Kept: camera-facing solutions with the least reprojection error; among equals (the
+        layout's symmetries), the z-axis nearest the ellipse's, then the yaw nearest the last."""
+        c = hubs_px.mean(axis=0)
+        order = np.argsort(np.arctan2(hubs_px[:, 1] - c[1], hubs_px[:, 0] - c[0]))
+        mo = self._motor_angle_order
+        if len(mo) != 4:
+            return None
+        bz_ref = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+        cands = []
+        for direction in (1, -1):
+            for shift in range(4):
+                body = np.array([self._motor_body[mo[(direction * k + shift) % 4]] for k in range(4)])
+                uv = hubs_px[order]
+                for sol in geo.solve_planar_pnp(self.camera, uv, body):
+                    if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
+                        continue
+                    cands.append((sol, body, uv))
+        if not cands:
+            return None
+        best_rms = min(s.rms_px for s, _, _ in cands)
+        tol = best_rms + 2.0 * self.sigma_px
+
+        def score(item):
+            sol = item[0]
+            s = (sol.rms_px / max(self.sigma_px, 1e-3)) ** 2 * 4
+            if bz_ref is not None:
+                s += (geo.angle_between(sol.bz_camera, bz_ref) / math.radians(5.0)) ** 2
+            if self.prev_yaw_camera is not None:
+                dy = abs(math.remainder(geo.yaw_in_plane(sol.R) - self.prev_yaw_camera, 2 * math.pi))
+                s += 1e-3 * dy
+            return s
+
+        sol, body, uv = min((c for c in cands if c[0].rms_px <= tol), key=score)
+        sol = geo.refine_pnp(self.camera, sol, uv, body)
+        self._pnp_body_points = body
+        self.prev_yaw_camera = geo.yaw_in_plane(sol.R)
+        self.last.yaw_camera_rad = self.prev_yaw_camera
+        return sol
