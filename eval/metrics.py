@@ -1,0 +1,211 @@
+"""Error metrics of the paper's Section IV, as pure functions on arrays.
+
+Every function takes the estimate and the ground truth already aligned sample by sample
+(ground truth interpolated to the estimate's times, see :mod:`eval.sequence`) and ignores
+samples where either is non-finite. An empty input gives NaN, never an exception: a
+back-end that produced nothing evaluable is reported as missing, not as zero error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+#: Samples before ``t_start + WARMUP_S`` are not evaluated: the RPM Kalman filter is seeded
+#: from its first measurement and the sliding window needs to fill (paper, Section IV-E).
+WARMUP_S = 0.3
+#: Width of the windowed-error bins W_k = [k, k+1) (paper, eq. of Section IV-C), seconds.
+WINDOW_S = 1.0
+
+
+def _finite_pair(estimate, truth) -> tuple[np.ndarray, np.ndarray]:
+    e = np.asarray(estimate, float).ravel()
+    g = np.asarray(truth, float).ravel()
+    if e.shape != g.shape:
+        raise ValueError(f"estimate and truth differ in length ({e.size} vs {g.size})")
+    ok = np.isfinite(e) & np.isfinite(g)
+    return e[ok], g[ok]
+
+
+def mae(estimate, truth) -> float:
+    """Mean absolute error (1/N) Σ |x̂_i − x_i|."""
+    e, g = _finite_pair(estimate, truth)
+    return float(np.mean(np.abs(e - g))) if e.size else float("nan")
+
+
+def rmse(estimate, truth) -> float:
+    """Root mean square error sqrt((1/N) Σ (x̂_i − x_i)²)."""
+    e, g = _finite_pair(estimate, truth)
+    return float(np.sqrt(np.mean((e - g) ** 2))) if e.size else float("nan")
+
+
+def mape(estimate, truth) -> float:
+    """Mean absolute percentage error 100 · (1/N) Σ |x̂_i − x_i| / |x_i|, in percent.
+
+    Samples whose truth is zero carry no defined relative error and are left out.
+    """
+    e, g = _finite_pair(estimate, truth)
+    nz = g != 0
+    if not nz.any():
+        return float("nan")
+    return float(100.0 * np.mean(np.abs(e[nz] - g[nz]) / np.abs(g[nz])))
+
+
+def pearson(estimate, truth) -> float:
+    """Pearson correlation coefficient of estimate and truth; NaN when either is constant."""
+    e, g = _finite_pair(estimate, truth)
+    if e.size < 2:
+        return float("nan")
+    de, dg = e - e.mean(), g - g.mean()
+    den = np.sqrt(np.sum(de * de) * np.sum(dg * dg))
+    if den <= 0 or not np.isfinite(den):
+        return float("nan")
+    return float(np.clip(np.sum(de * dg) / den, -1.0, 1.0))
+
+
+def angle_error_deg(estimate_deg, truth_deg) -> np.ndarray:
+    """Signed angle difference wrapped to [−180, 180) degrees."""
+    d = np.asarray(estimate_deg, float) - np.asarray(truth_deg, float)
+    return (d + 180.0) % 360.0 - 180.0
+
+
+@dataclass
+class WindowedError:
+    """Mean absolute error per time bin: ``value[k]`` over ``[edges[k], edges[k+1])``."""
+
+    edges_s: np.ndarray  # (K+1,) bin edges relative to the sequence start [s]
+    value: np.ndarray  # (K,) mean |error| in each bin, NaN for an empty bin
+    count: np.ndarray  # (K,) samples per bin
+
+    @property
+    def centres_s(self) -> np.ndarray:
+        return 0.5 * (self.edges_s[:-1] + self.edges_s[1:])
+
+
+def windowed_error(t_s, error, t_start_s: float = 0.0, window_s: float = WINDOW_S,
+                   t_end_s: float | None = None) -> WindowedError:
+    """The paper's windowed error ē_p(k) = (1/|W_k|) Σ_{t∈W_k} |Ω_est,p(t) − Ω_gt,p(t)|.
+
+    Bins W_k = [k·w, (k+1)·w) on the time since ``t_start_s``; bins run up to the last
+    sample (or ``t_end_s``). Non-finite errors are dropped; an empty bin is NaN.
+    """
+    t = np.asarray(t_s, float).ravel() - t_start_s
+    a = np.abs(np.asarray(error, float).ravel())
+    ok = np.isfinite(t) & np.isfinite(a) & (t >= 0)
+    t, a = t[ok], a[ok]
+    end = (t_end_s - t_start_s) if t_end_s is not None else (t.max() if t.size else 0.0)
+    n_bins = max(int(np.floor(end / window_s)) + 1, 1)
+    edges = np.arange(n_bins + 1) * window_s
+    k = np.minimum((t // window_s).astype(int), n_bins - 1)
+    count = np.bincount(k, minlength=n_bins)
+    total = np.bincount(k, weights=a, minlength=n_bins)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        value = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    return WindowedError(edges, value, count)
+
+
+def chi2_band(dof: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Two-sided ``confidence`` interval of a χ² variable with ``dof`` degrees of freedom."""
+    alpha = 1.0 - confidence
+    return float(stats.chi2.ppf(alpha / 2, dof)), float(stats.chi2.ppf(1 - alpha / 2, dof))
+
+
+def nees(error: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared with a diagonal covariance.
+
+    ε_i = Σ_j (e_ij / σ_ij)² over the state components j (rows are samples). Rows with a
+    non-finite error or a non-positive or non-finite σ are NaN.
+    """
+    e = np.atleast_2d(np.asarray(error, float))
+    s = np.atleast_2d(np.asarray(sigma, float))
+    if e.shape != s.shape:
+        raise ValueError(f"error and sigma shapes differ ({e.shape} vs {s.shape})")
+    bad = ~(np.isfinite(e).all(axis=1) & np.isfinite(s).all(axis=1) & (s > 0).all(axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.sum((e / np.where(s > 0, s, 1.0)) ** 2, axis=1)
+    out[bad] = np.nan
+    return out
+
+
+def nees_in_band(nees_values, dof: int, confidence: float = 0.95) -> float:
+    """Percentage of NEES samples inside the two-sided ``confidence`` χ²(dof) interval.
+
+    A consistent filter puts about ``100·confidence`` % of its samples inside the band;
+    fewer with most samples above it means over-confident σ, below it under-confident.
+    """
+    v = np.asarray(nees_values, float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan")
+    lo, hi = chi2_band(dof, confidence)
+    return float(100.0 * np.mean((v >= lo) & (v <= hi)))
+
+
+def mean_std(values) -> tuple[float, float]:
+    """Mean and population standard deviation (ddof = 0) of the finite values.
+
+    The paper's "mean ± std over sequences" uses ddof = 0: its Table III rows reproduce
+    e.g. 0.30 ± 0.35 m from the five per-sequence x RMSEs only with ddof = 0.
+    """
+    v = np.asarray(values, float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std())
+
+
+@dataclass
+class RecallCurve:
+    """Detection recall per observer–target distance bin."""
+
+    edges_m: np.ndarray  # (K+1,)
+    visible: np.ndarray  # (K,) motor-chunks whose hub is in the image
+    detected: np.ndarray  # (K,) of those, detected
+
+    @property
+    def recall(self) -> np.ndarray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.visible > 0, self.detected / np.maximum(self.visible, 1), np.nan)
+
+    @property
+    def centres_m(self) -> np.ndarray:
+        return 0.5 * (self.edges_m[:-1] + self.edges_m[1:])
+
+
+def recall_by_distance(distance_m, detected, edges_m) -> RecallCurve:
+    """Bin per-sample detection outcomes (bool) by distance; samples outside the edges drop."""
+    d = np.asarray(distance_m, float).ravel()
+    hit = np.asarray(detected, bool).ravel()
+    edges = np.asarray(edges_m, float)
+    k = np.searchsorted(edges, d, side="right") - 1
+    # The last edge is inclusive so that the maximum distance lands in the last bin.
+    k[d == edges[-1]] = len(edges) - 2
+    ok = np.isfinite(d) & (k >= 0) & (k < len(edges) - 1)
+    visible = np.bincount(k[ok], minlength=len(edges) - 1)
+    found = np.bincount(k[ok], weights=hit[ok].astype(float), minlength=len(edges) - 1).astype(int)
+    return RecallCurve(edges, visible, found)
+
+
+def distance_bin_edges(distances_m, width_m: float | None = None, n_bins: int = 10) -> np.ndarray:
+    """Bin edges covering the finite distances: fixed ``width_m`` or ``n_bins`` equal bins."""
+    d = np.asarray(distances_m, float)
+    d = d[np.isfinite(d)]
+    if d.size == 0:
+        return np.array([0.0, 1.0])
+    lo, hi = float(d.min()), float(d.max())
+    if width_m:
+        lo = np.floor(lo / width_m) * width_m
+        n = max(int(np.ceil((hi - lo) / width_m)), 1)
+        return lo + width_m * np.arange(n + 1)
+    if hi - lo < 1e-6:
+        return np.array([lo - 0.05, hi + 0.05])
+    return np.linspace(lo, hi, n_bins + 1)
+
+
+__all__ = [
+    "WARMUP_S", "WINDOW_S", "mae", "rmse", "mape", "pearson", "angle_error_deg", "WindowedError",
+    "windowed_error", "chi2_band", "nees", "nees_in_band", "mean_std", "RecallCurve",
+    "recall_by_distance", "distance_bin_edges",
+]

@@ -1,0 +1,262 @@
+"""The report's tables, built once from the results and rendered as markdown or rich.
+
+Numbers come from :func:`eval.summary.build_summary` (so the tables and ``summary.json``
+never disagree), except recall per distance bin and per-stage timing which need the series.
+The paper's figures (:mod:`eval.paper`) sit in their own rows beside ours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import paper
+from .metrics import distance_bin_edges, recall_by_distance
+from .sequence import BACKENDS, DETECTORS, SequenceResult
+from .summary import aggregate_names, build_summary
+
+LABEL = {"cc": "CC", "hdbscan": "HDBSCAN", "kf": "KF", "fixed_lag": "fixed-lag", "batch": "batch"}
+DASH = "—"
+
+
+@dataclass
+class Table:
+    title: str
+    headers: list[str]
+    rows: list[list[str]]
+    caption: str = ""
+    section_breaks: list[int] = field(default_factory=list)  # row indices starting a new group
+
+    def to_markdown(self) -> str:
+        out = [f"**{self.title}**", ""]
+        out.append("| " + " | ".join(self.headers) + " |")
+        out.append("|" + "|".join("---" if i == 0 else "---:" for i in range(len(self.headers))) + "|")
+        for r in self.rows:
+            out.append("| " + " | ".join(r) + " |")
+        if self.caption:
+            out += ["", self.caption]
+        return "\n".join(out) + "\n"
+
+    def to_rich(self):
+        from rich.markup import escape
+        from rich.table import Table as RichTable
+
+        # Units in brackets ("[m]") would otherwise be read as rich markup and vanish.
+        t = RichTable(title=escape(self.title), caption=escape(self.caption) if self.caption else None,
+                      caption_justify="left")
+        for i, h in enumerate(self.headers):
+            t.add_column(escape(h), justify="left" if i == 0 else "right")
+        for i, r in enumerate(self.rows):
+            t.add_row(*(escape(c) for c in r), end_section=(i + 1) in self.section_breaks)
+        return t
+
+
+def fmt(x, nd: int = 2) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return DASH
+    return f"{x:.{nd}f}"
+
+
+def fmt_pm(ms: dict | None, nd: int = 2, index: int | None = None, single: bool = False) -> str:
+    """'mean ± std' of an aggregate entry; just the mean when there is one sequence."""
+    if not ms:
+        return DASH
+    m, s = ms.get("mean"), ms.get("std")
+    if index is not None:
+        m = m[index] if m is not None else None
+        s = s[index] if s is not None else None
+    if m is None:
+        return DASH
+    return fmt(m, nd) if single or s is None else f"{fmt(m, nd)} ± {fmt(s, nd)}"
+
+
+def _pm(pair, nd: int = 2) -> str:
+    return f"{pair[0]:.{nd}f} ± {pair[1]:.{nd}f}"
+
+
+def table_rpm(summary: dict) -> Table:
+    agg = summary["aggregate"]
+    names = agg.get("sequences", list(summary["sequences"]))
+    single = len(names) == 1
+    rows, breaks = [], []
+    for det in DETECTORS:
+        a = agg["rpm"].get(det)
+        p = paper.TABLE_I[det]
+        if a is not None:
+            rows.append([f"{LABEL[det]} (ours)", fmt_pm(a["mae_rpm"], 1, single=single),
+                         fmt_pm(a["rmse_rpm"], 1, single=single), fmt_pm(a["mape_pct"], 2, single=single),
+                         fmt_pm(a["corr"], 3, single=single), fmt_pm(a.get("mae_raw_rpm"), 1, single=single),
+                         fmt_pm(a.get("recall"), 3, single=single)])
+        rows.append([f"{LABEL[det]} (paper)", _pm(p["mae_rpm"], 1), _pm(p["rmse_rpm"], 1), f"{p['mape_pct']:.2f}",
+                     f"{p['corr']:.3f}", DASH, DASH])
+        breaks.append(len(rows))
+    return Table(
+        "Table I: propeller frequency estimation (RPM Kalman filter output)",
+        ["Method", "MAE [RPM]", "RMSE [RPM]", "MAPE [%]", "Corr.", "raw-FFT MAE [RPM]", "recall"],
+        rows,
+        caption=(f"Ours: mean ± std (ddof 0) over {len(names)} sequence(s) ({', '.join(names)}); "
+                 "paper: five real test flights."),
+        section_breaks=breaks[:-1],
+    )
+
+
+def table_per_prop(summary: dict) -> Table:
+    agg = summary["aggregate"]
+    single = len(agg.get("sequences", [])) == 1
+    pids = [1, 2, 3, 4]
+    rows, breaks = [], []
+    for key, nd, what in (("mae_rpm", 1, "MAE"), ("corr", 3, "Corr.")):
+        for det in DETECTORS:
+            a = agg["rpm"].get(det)
+            if a is not None:
+                rows.append([f"{LABEL[det]} {what} (ours)"]
+                            + [fmt_pm(a.get(f"prop_{p}_{key}"), nd, single=single) for p in pids])
+            rows.append([f"{LABEL[det]} {what} (paper)"] + [f"{paper.TABLE_II[det][key][p]:.{nd}f}" for p in pids])
+        breaks.append(len(rows))
+    return Table("Table II: per-propeller MAE [RPM] and correlation", ["", "Prop 1", "Prop 2", "Prop 3", "Prop 4"],
+                 rows, caption="Propellers by image-quadrant id (1 top-right, anticlockwise), as the paper.",
+                 section_breaks=breaks[:-1])
+
+
+STATE_HEADERS = ["x [m]", "y [m]", "z [m]", "vx [m/s]", "vy [m/s]", "vz [m/s]", "roll [°]", "pitch [°]"]
+
+
+def _state_cells(e: dict) -> list[str]:
+    return ([fmt(x, 3) for x in e["pos_rmse_m"]] + [fmt(x, 3) for x in e["vel_rmse_mps"]]
+            + [fmt(e["roll_rmse_deg"], 2), fmt(e["pitch_rmse_deg"], 2), fmt(e["nees_in_band_pct"], 1)])
+
+
+def table_state(summary: dict) -> Table:
+    rows, breaks = [], []
+    for name, seq in summary["sequences"].items():
+        for b in BACKENDS:
+            if b in seq["state"]:
+                rows.append([name, LABEL[b]] + _state_cells(seq["state"][b]))
+        breaks.append(len(rows))
+    agg = summary["aggregate"]
+    names = agg.get("sequences", [])
+    single = len(names) == 1
+    for b in BACKENDS:
+        a = agg["state"].get(b)
+        if a is None:
+            continue
+        cells = ([fmt_pm(a["pos_rmse_m"], 2, index=j, single=single) for j in range(3)]
+                 + [fmt_pm(a["vel_rmse_mps"], 2, index=j, single=single) for j in range(3)]
+                 + [fmt_pm(a[k], 2, single=single) for k in ("roll_rmse_deg", "pitch_rmse_deg")]
+                 + [fmt_pm(a["nees_in_band_pct"], 1, single=single)])
+        rows.append(["Mean" if single else "Mean ± std", LABEL[b]] + cells)
+    P = paper.TABLE_III
+    rows.append(["Mean ± std (paper)", "KF"] + [_pm(x) for x in P["pos_rmse_m"]] + [_pm(x) for x in P["vel_rmse_mps"]]
+                + [_pm(P["roll_rmse_deg"]), _pm(P["pitch_rmse_deg"]), DASH])
+    return Table(
+        "Table III: state estimation RMSE per sequence and back-end",
+        ["Sequence", "Back-end"] + STATE_HEADERS + ["NEES in 95% band [%]"],
+        rows,
+        caption=(f"Mean ± std (ddof 0) over {len(names)} sequence(s): {', '.join(names)}. NEES: 6-D position–velocity "
+                 "with the diagonal σ; a consistent estimator has about 95% of samples in the band."),
+        section_breaks=breaks,
+    )
+
+
+def recall_curves(results: list[SequenceResult], width_m: float | None = None):
+    """Pooled recall per distance bin for each detector, with common edges."""
+    pooled = {d: [r.recall[d] for r in results if d in r.recall] for d in DETECTORS}
+    all_d = np.concatenate([s.distance_m for v in pooled.values() for s in v] or [np.zeros(0)])
+    if width_m is None and all_d.size:
+        span = float(all_d.max() - all_d.min())
+        width_m = 0.5 if span > 4 else (0.25 if span > 1 else None)
+    edges = distance_bin_edges(all_d, width_m=width_m, n_bins=6)
+    curves = {}
+    for d, samples in pooled.items():
+        if samples:
+            dist = np.concatenate([s.distance_m for s in samples])
+            hit = np.concatenate([s.detected for s in samples])
+            curves[d] = recall_by_distance(dist, hit, edges)
+    return edges, curves
+
+
+def table_recall(results: list[SequenceResult]) -> Table | None:
+    edges, curves = recall_curves(results)
+    if not curves:
+        return None
+    rows = []
+    first = next(iter(curves.values()))
+    for k in range(len(edges) - 1):
+        if first.visible[k] == 0 and all(c.visible[k] == 0 for c in curves.values()):
+            continue
+        row = [f"{edges[k]:.2f} – {edges[k + 1]:.2f}"]
+        for d in DETECTORS:
+            if d in curves:
+                c = curves[d]
+                row.append(fmt(float(c.recall[k]), 3) + f" ({int(c.detected[k])}/{int(c.visible[k])})")
+        rows.append(row)
+    return Table("Detection recall vs observer–target distance",
+                 ["distance [m]"] + [f"{LABEL[d]} recall (detected/visible)" for d in DETECTORS if d in curves], rows,
+                 caption=("A motor counts in a chunk when its true hub is in the image; it is detected when a valid "
+                          "detection lies within one apparent propeller radius of the hub. All sequences pooled."))
+
+
+def table_timing(results: list[SequenceResult]) -> Table:
+    rows = []
+    for r in results:
+        tm = r.timing
+
+        def cell(s):
+            rtf = tm.real_time_factor(s)
+            return DASH if s is None else f"{s:.2f} ({fmt(rtf, 2)})"
+
+        rows.append([r.name, DASH if tm.events is None else f"{tm.events:,}", fmt(tm.duration_s, 2)]
+                    + [cell(tm.frontend_s.get(d)) for d in DETECTORS] + [cell(tm.backend_s.get(b)) for b in BACKENDS])
+    return Table("Processing time [s] (real-time factor = processing / duration; < 1 is faster than real time)",
+                 ["Sequence", "events", "duration [s]"] + [f"frontend {LABEL[d]}" for d in DETECTORS]
+                 + [LABEL[b] for b in BACKENDS], rows)
+
+
+def table_stages(results: list[SequenceResult]) -> Table | None:
+    rows = []
+    for d in DETECTORS:
+        totals: dict[str, float] = {}
+        duration = 0.0
+        for r in results:
+            st = r.timing.stages_s.get(d)
+            if not st:
+                continue
+            duration += r.timing.duration_s or 0.0
+            for k, v in st.items():
+                totals[k] = totals.get(k, 0.0) + v
+        if not totals:
+            continue
+        total = sum(totals.values())
+        for k, v in totals.items():
+            rows.append([LABEL[d], k, f"{v:.3f}", fmt(100 * v / total if total else None, 1),
+                         fmt(v / duration if duration else None, 3)])
+        rows.append([LABEL[d], "all stages", f"{total:.3f}", "100.0", fmt(total / duration if duration else None, 3)])
+    if not rows:
+        return None
+    return Table("Front-end time per stage (summed over sequences)",
+                 ["Detector", "stage", "time [s]", "share [%]", "real-time factor"], rows)
+
+
+def build_tables(results: list[SequenceResult], validation_name: str | None = "validation",
+                 summary: dict | None = None) -> list[Table]:
+    summary = summary or build_summary(results, validation_name)
+    tables = [table_rpm(summary), table_per_prop(summary), table_state(summary)]
+    agg = set(aggregate_names([r.name for r in results], validation_name))
+    rec = table_recall([r for r in results if r.name in agg])
+    tables += [t for t in (rec, table_timing(results), table_stages(results)) if t is not None]
+    return tables
+
+
+def print_tables(results: list[SequenceResult], console=None, validation_name: str | None = "validation") -> None:
+    """Print every table to a rich console (a new one on stdout when none is given)."""
+    if console is None:
+        from rich.console import Console
+
+        console = Console()
+    for t in build_tables(results, validation_name):
+        console.print(t.to_rich())
+        console.print()
+
+
+__all__ = ["Table", "build_tables", "print_tables", "recall_curves"]

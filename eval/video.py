@@ -1,0 +1,123 @@
+"""Annotated MP4 of event frames: detected propellers, their ids and live RPM (paper, Fig. of
+the event frame with tracking ids).
+
+One video frame per event chunk (10 ms by default): ON events light blue, OFF events red on a
+dark background, each tracked propeller's fitted ellipse with ``P<id>`` and the RPM available
+online at the chunk's end (the last ``rpm.csv`` row with ``t_avail_s`` ≤ chunk end), and the
+true hubs as small crosses. Capped at a few seconds so it stays cheap; written at ``fps``
+frames per second, so a 10 ms chunk plays in slow motion (the factor is printed on the frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from propsense.errors import PropsenseError
+from propsense.events import DEFAULT_CHUNK_US
+from propsense.flightlog import FlightLog
+from propsense.io.tables import read_table
+from propsense.records import DETECTION_DTYPE, RPM_DTYPE
+
+from .metrics import WARMUP_S
+from .sequence import SequenceResult
+from .truth import GroundTruth
+
+ON_BGR = (255, 200, 80)
+OFF_BGR = (70, 70, 255)
+BACKGROUND = 25
+TRACK_BGR = (80, 255, 80)
+PREDICTED_BGR = (160, 160, 160)
+HUB_BGR = (0, 215, 255)
+
+
+def _live_rpm_lookup(rpm: np.ndarray):
+    """prop_id -> (t_avail sorted, rpm) of valid rows, for 'latest available' queries."""
+    out = {}
+    ok = rpm["valid"] & np.isfinite(rpm["rpm"])
+    for pid in np.unique(rpm["prop_id"][ok]):
+        rows = rpm[ok & (rpm["prop_id"] == pid)]
+        order = np.argsort(rows["t_avail_s"], kind="stable")
+        out[int(pid)] = (rows["t_avail_s"][order].astype(float), rows["rpm"][order].astype(float))
+    return out
+
+
+def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", max_seconds: float = 3.0,
+                 fps: float = 30.0, min_width: int = 640) -> Path:
+    """Write the annotated MP4 of ``res``'s first ``max_seconds`` after the warm-up."""
+    import cv2
+
+    path = Path(path)
+    fdir = res.run_dir / f"frontend_{detector}"
+    if not (fdir / "detections.csv").is_file():
+        raise PropsenseError(f"no detections.csv for detector {detector}; cannot annotate the video", fdir)
+    det = read_table(fdir / "detections.csv", DETECTION_DTYPE)
+    rpm = read_table(fdir / "rpm.csv", RPM_DTYPE) if (fdir / "rpm.csv").is_file() else np.zeros(0, RPM_DTYPE)
+    live = _live_rpm_lookup(rpm)
+    log = FlightLog(res.log_dir)
+    gt = GroundTruth(log)
+    cam = log.meta.camera
+    scale = max(1, int(np.ceil(min_width / cam.width)))
+    size = (cam.width * scale, cam.height * scale)
+    # On the frontend's chunk grid (multiples of the chunk length) so detections, stamped at
+    # chunk centres, fall inside the frame they were made from.
+    t0_us = int(round((res.t_start_s + WARMUP_S) * 1e6)) // DEFAULT_CHUNK_US * DEFAULT_CHUNK_US
+    t1_us = t0_us + int(round(max_seconds * 1e6))
+    det_t = det["t_s"].astype(float)
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    if not writer.isOpened():
+        raise PropsenseError("OpenCV could not open an MP4 writer (mp4v) here", path)
+    n_frames = 0
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    try:
+        for chunk in log.iter_chunks(t_start_us=t0_us, t_end_us=t1_us):
+            if chunk.t_start_us >= t1_us:
+                break
+            frame = np.full((cam.height, cam.width, 3), BACKGROUND, np.uint8)
+            ev = chunk.events
+            on = ev["p"] == 1
+            frame[ev["y"][on], ev["x"][on]] = ON_BGR
+            frame[ev["y"][~on], ev["x"][~on]] = OFF_BGR
+            if scale > 1:
+                frame = cv2.resize(frame, size, interpolation=cv2.INTER_NEAREST)
+            t_lo, t_hi = chunk.t_start_us * 1e-6, chunk.t_end_us * 1e-6
+            for hub in gt.hubs_px_at([0.5 * (t_lo + t_hi)])[0]:
+                if np.isfinite(hub).all():
+                    c = (int(hub[0] * scale), int(hub[1] * scale))
+                    cv2.drawMarker(frame, c, HUB_BGR, cv2.MARKER_CROSS, 6 * scale // 2 + 4, 1)
+            for d in det[(det_t >= t_lo) & (det_t < t_hi)]:
+                color = TRACK_BGR if d["valid"] else PREDICTED_BGR
+                centre = (float(d["u_px"]) * scale, float(d["v_px"]) * scale)
+                axes = (max(float(d["semi_major_px"]), 1.0) * scale, max(float(d["semi_minor_px"]), 1.0) * scale)
+                if np.isfinite(centre).all() and np.isfinite(axes).all():
+                    cv2.ellipse(frame, (centre, (2 * axes[0], 2 * axes[1]), float(d["angle_deg"])), color, 2)
+                pid = int(d["prop_id"])
+                label = f"P{pid}"
+                if pid in live:
+                    ta, vals = live[pid]
+                    i = np.searchsorted(ta, t_hi, side="right") - 1
+                    if i >= 0:
+                        label += f" {vals[i]:.0f} RPM"
+                org = (int(centre[0] + axes[0] + 4), int(centre[1]))
+                cv2.putText(frame, label, org, font, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+                cv2.putText(frame, label, org, font, 0.45, color, 1, cv2.LINE_AA)
+            header = (f"{res.name}  t = {t_lo - res.t_start_s:6.3f} s  {detector.upper()}  "
+                      f"{len(ev)} events / {(chunk.t_end_us - chunk.t_start_us) / 1000:.0f} ms  "
+                      f"(x{fps * (chunk.t_end_us - chunk.t_start_us) * 1e-6:.2f} speed)")
+            cv2.putText(frame, header, (8, 18), font, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(frame, "ellipse: tracked propeller (grey: predicted)   +: true hub", (8, size[1] - 8),
+                        font, 0.4, (220, 220, 220), 1, cv2.LINE_AA)
+            writer.write(frame)
+            n_frames += 1
+    finally:
+        writer.release()
+    if n_frames == 0:
+        path.unlink(missing_ok=True)
+        raise PropsenseError("no event chunk after the warm-up to put in the video", log.events_path)
+    return path
+
+
+__all__ = ["render_video"]
