@@ -18,9 +18,10 @@ the paper does, the ROI is a sub-quadrant of the propeller's bounding box: here 
 on the side away from the quadrotor centre (the body and arms stay out of it).
 
 "refined" adds, beyond the paper: zero-padding (M = N·zero_pad, an interpolated spectrum) and a
-harmonic check — the fundamental is the candidate f₀/h (h = 1, 2, 3) whose harmonics carry the
-largest mean magnitude up to 3 f₀, so a strong second harmonic is not taken for the
-fundamental.
+harmonic check — when the strongest line f₀ has a sub-harmonic f₀/2 or f₀/3 inside the band
+holding a spectral peak of at least 0.3 |X(f₀)|, that sub-harmonic is the fundamental (a pulse
+train whose second harmonic outgrew its first is not read at twice its rate). A propeller's
+shaft line (f_b / B, from unequal blades) is normally far weaker than that.
 
 Stamping: an estimate describes the window's centre, ``t_s = t_end − N Δ_b / 2``; it is
 available online at the window's end ``t_avail_s = t_end``; the latency is N Δ_b / 2 (50 ms for
@@ -40,6 +41,8 @@ import numba
 import numpy as np
 
 # ------------------------------------------------------------------ spectrum and peak
+
+SUBHARMONIC_RATIO = 0.3  # a line at f0/2 or f0/3 this strong (relative to f0) is the fundamental
 
 
 def parabolic_offset(y_minus: float, y0: float, y_plus: float) -> float:
@@ -102,21 +105,18 @@ def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: floa
     return Peak((k + delta) * df, peak_mag, ratio)
 
 
-def _harmonic_fundamental(mag: np.ndarray, k0: int, k_lo: int, zp: int) -> int:
-    """Bin of the fundamental among k0/h (h = 1, 2, 3): the largest mean harmonic magnitude up to 3·k0."""
-    k_top = min(3 * k0, len(mag) - 2)
-    best_k, best_score = k0, -1.0
-    for h in (1, 2, 3):
+def _harmonic_fundamental(mag: np.ndarray, k0: int, k_lo: int, zp: int, min_ratio: float = SUBHARMONIC_RATIO) -> int:
+    """Bin of the fundamental: the lowest k0/h (h = 3, 2) in the band holding a spectral peak of at
+    least ``min_ratio`` times the strongest line, else k0 itself."""
+    for h in (3, 2):
         kc = k0 / h
         if kc < k_lo:
-            break
-        n_harm = max(int(k_top // kc), 1)
-        vals = [mag[_local_max(mag, int(round(j * kc)), zp)] for j in range(1, n_harm + 1)]
-        score = float(np.mean(vals))
-        # A sub-harmonic must beat the candidate above it clearly: noise alone should not win.
-        if score > best_score * (1.0 if h == 1 else 1.15):
-            best_k, best_score = _local_max(mag, int(round(kc)), zp), score
-    return best_k
+            continue
+        k = _local_max(mag, int(round(kc)), zp)
+        is_peak = mag[k] >= mag[k - 1] and mag[k] >= mag[k + 1]
+        if is_peak and mag[k] >= min_ratio * mag[k0]:
+            return k
+    return k0
 
 
 # ------------------------------------------------------------------ Kalman filter

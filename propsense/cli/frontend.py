@@ -1,0 +1,90 @@
+"""``propsense frontend``: events of a flight log to per-propeller RPM, detections, measurements."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from dataclasses import fields
+from pathlib import Path
+
+from ..errors import ConfigError, PropsenseError
+from ..flightlog import FlightLog, prepare_output_dir
+
+NAME = "frontend"
+HELP = "per-propeller RPM, detections and measurements from a flight log's events"
+DESCRIPTION = """\
+Stream LOG_DIR's events chunk by chunk through the noise filter, the propeller detector,
+the tracker (IDs 1-4 from the top-right quadrant, anticlockwise) and the per-propeller FFT,
+writing into --out:
+  rpm.csv           t_s, t_avail_s, prop_id, u_px, v_px, rpm_raw, rpm, rpm_sigma, valid
+                    (t_s = centre of the FFT window the estimate describes; t_avail_s = its
+                    end, when the estimate exists online; rpm = Kalman-filtered)
+  detections.csv    t_s, prop_id, centre, ellipse, area, event count, bounding box, valid
+                    (valid 0 when the propeller was only predicted in that chunk)
+  measurements.csv  position and body z-axis per chunk (when the geometry stage is present)
+  timing.json       events, duration and processing time per stage
+Ground truth is never read. Every parameter of frontend.FrontendConfig can be set with
+--param NAME=VALUE (see README, section "frontend").
+"""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log_dir", metavar="LOG_DIR", type=Path, help="flight-log directory (holds meta.toml)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--detector", default="cc", choices=["cc", "hdbscan"],
+                   help="propeller detector: connected components or HDBSCAN (default: cc)")
+    p.add_argument("--chunk-ms", type=float, default=10.0, help="chunk (event-frame) length [ms] (default: 10)")
+    p.add_argument("--rpm-method", default="refined", choices=["refined", "paper"],
+                   help="paper: Hann FFT + parabolic peak; refined: also zero-padding and a harmonic check "
+                        "(default: refined)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set any FrontendConfig parameter, e.g. --param rpm_window_ms=80 (repeatable)")
+    p.add_argument("--no-measurements", action="store_true", help="skip measurements.csv (geometry stage)")
+    p.add_argument("--force", action="store_true", help="overwrite an output directory that already holds rpm.csv")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _config_from_args(args):
+    from frontend import FrontendConfig
+
+    types = {f.name: f.type for f in fields(FrontendConfig)}
+    values = {"detector": args.detector, "rpm_method": args.rpm_method}
+    for item in args.param:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in types:
+            raise ConfigError(f"--param {item!r}: expected NAME=VALUE with NAME one of {', '.join(types)}")
+        kind = types[name] if isinstance(types[name], str) else types[name].__name__
+        try:
+            values[name] = int(text) if kind == "int" else float(text) if kind == "float" else text.strip()
+        except ValueError:
+            raise ConfigError(f"--param {name}: {text!r} is not a valid {kind}") from None
+    return FrontendConfig(**values)
+
+
+def run(args) -> int:
+    import json
+
+    from ..pipeline import run_frontend
+
+    if not args.chunk_ms > 0:
+        raise PropsenseError(f"--chunk-ms must be > 0, got {args.chunk_ms}")
+    chunk_us = int(round(args.chunk_ms * 1000))
+    config = _config_from_args(args)
+    if chunk_us % config.rpm_bin_us:
+        raise ConfigError(f"--chunk-ms {args.chunk_ms} must be a multiple of rpm_bin_us ({config.rpm_bin_us} µs)")
+    log = FlightLog(args.log_dir)
+    out = prepare_output_dir(args.out, args.force, ("rpm.csv",))
+    logging.basicConfig(format="propsense frontend: warning: %(message)s", level=logging.WARNING)
+    result = run_frontend(log, out, config, progress=not args.quiet, chunk_us=chunk_us,
+                          measure=not args.no_measurements)
+    timing = result.timing_dict()
+    (out / "timing.json").write_text(json.dumps(timing, indent=2))
+    print(f"{result.n_events} events in {result.duration_s:.2f} s of log, {result.n_chunks} chunks; "
+          f"frontend {result.frontend_s:.2f} s ({result.mev_per_s:.1f} Mev/s, stages: "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in result.stages_s.items()) + ")")
+    print(f"rpm.csv: {result.n_rpm_rows} rows ({result.n_rpm_valid} valid), stamped at the FFT window centre, "
+          f"latency {result.latency_s * 1000:.0f} ms")
+    print(f"detections.csv: {result.n_detection_rows} rows"
+          + (f"; measurements.csv: {result.n_measurements} rows" if result.measurements_path else ""))
+    return 0

@@ -1,0 +1,71 @@
+"""Both detectors find four propeller disks at known centres and report the same record."""
+
+import numpy as np
+import pytest
+
+from frontend.detection import ConnectedComponentsDetector, HdbscanDetector, ellipse_from_moments
+from frontend.event_frame import accumulate_frame
+from propsense.events import EVENT_DTYPE
+from propsense.records import DETECTION_DTYPE
+
+CENTRES = np.array([(420.0, 150.0), (220.0, 160.0), (230.0, 330.0), (410.0, 340.0)])
+RADIUS = 22.0
+
+
+def _chunk(synth, seed=5):
+    rng = np.random.default_rng(seed)
+    parts = [synth.rotor_events(rng, c, RADIUS, 5000 + 300 * i, 2, 0, 10_000) for i, c in enumerate(CENTRES)]
+    parts.append(synth.noise_events(rng, 20_000, 640, 480, 0, 10_000))
+    return synth.merge(*parts)
+
+
+def _match(dets):
+    d = np.hypot(dets["u_px"][:, None] - CENTRES[None, :, 0], dets["v_px"][:, None] - CENTRES[None, :, 1])
+    return d.min(axis=0)
+
+
+def test_ellipse_of_a_uniform_disk_has_its_radius():
+    rng = np.random.default_rng(0)
+    r = 30 * np.sqrt(rng.random(200_000))
+    a = rng.uniform(0, 2 * np.pi, 200_000)
+    x, y = 5 + 2 * r * np.cos(a), 7 + r * np.sin(a)  # a 60 x 30 ellipse along x
+    mx, my, A, B, ang = ellipse_from_moments(len(x), x.sum(), y.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum())
+    assert (mx, my) == pytest.approx((5, 7), abs=0.2)
+    assert (A, B) == pytest.approx((60, 30), rel=0.01)
+    assert min(ang, 180 - ang) < 1.0
+
+
+def test_connected_components_finds_four_disks(synth):
+    ev = _chunk(synth)
+    frame = accumulate_frame(ev, 640, 480, 2)
+    assert frame.sum() == len(ev)
+    dets = ConnectedComponentsDetector(2, 2, 1, 150.0, 60000.0).detect(frame, ev, 0.005)
+    assert dets.dtype == DETECTION_DTYPE and len(dets) == 4
+    assert np.all(_match(dets) < 1.0)
+    # Semi-axes of a 22 px disk (the dilation restores the eroded rim to within a cell).
+    assert np.all(np.abs(dets["semi_major_px"] - RADIUS) < 2.5)
+    assert np.all(np.abs(dets["semi_minor_px"] - RADIUS) < 2.5)
+    for d in dets:
+        assert d["bbox_x0"] < d["u_px"] < d["bbox_x1"] and d["bbox_y0"] < d["v_px"] < d["bbox_y1"]
+        assert d["bbox_x1"] - d["bbox_x0"] == pytest.approx(2 * RADIUS, abs=3)
+
+
+def test_hdbscan_finds_four_disks(synth):
+    ev = _chunk(synth)
+    dets = HdbscanDetector(max_points=1500, min_cluster_size=40, min_samples=10).detect(None, ev, 0.005)
+    assert dets.dtype == DETECTION_DTYPE and len(dets) == 4
+    assert np.all(_match(dets) < 1.5)
+    # HDBSCAN attaches a few nearby noise events to a cluster, which inflates its variance.
+    assert np.all(np.abs(dets["semi_major_px"] - RADIUS) < 0.2 * RADIUS)
+    # Event counts are the subsample's scaled back to the chunk.
+    assert dets["n_events"].sum() == pytest.approx(len(ev), rel=0.15)
+
+
+def test_detectors_return_nothing_on_empty_and_on_noise(synth):
+    rng = np.random.default_rng(1)
+    empty = np.zeros(0, dtype=EVENT_DTYPE)
+    cc = ConnectedComponentsDetector(2)
+    assert len(cc.detect(accumulate_frame(empty, 640, 480, 2), empty, 0.0)) == 0
+    assert len(HdbscanDetector().detect(None, empty, 0.0)) == 0
+    noise = synth.noise_events(rng, 200_000, 640, 480, 0, 10_000)
+    assert len(cc.detect(accumulate_frame(noise, 640, 480, 2), noise, 0.0)) == 0

@@ -1,0 +1,72 @@
+"""STC and background-activity filters against a slow reference, with state across chunks."""
+
+import numpy as np
+import pytest
+
+from frontend.noise_filter import NoiseFilter
+from propsense.events import EVENT_DTYPE
+
+
+def reference_filter(events, width, height, mode, window_us, min_support=1):
+    """Per-event Python transcription of the module docstring's rule (slow, obviously right)."""
+    last = {}  # (pol or None, x, y) -> t
+    keep = np.zeros(len(events), dtype=bool)
+    for i, e in enumerate(events):
+        t, x, y, p = int(e["t"]), int(e["x"]), int(e["y"]), int(e["p"])
+        key = p if mode == "stc" else None
+        support = 0
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                if (dx or dy) and t - last.get((key, x + dx, y + dy), -(10**18)) <= window_us:
+                    support += 1
+        keep[i] = support >= (min_support if mode == "stc" else 1)
+        last[(key, x, y)] = t
+    return keep
+
+
+def random_events(rng, n, width, height, t_span_us):
+    ev = np.zeros(n, dtype=EVENT_DTYPE)
+    ev["t"] = np.sort(rng.integers(0, t_span_us, n))
+    # A small sensor so that neighbours do fire within the window.
+    ev["x"] = rng.integers(0, width, n)
+    ev["y"] = rng.integers(0, height, n)
+    ev["p"] = rng.integers(0, 2, n)
+    return ev
+
+
+@pytest.mark.parametrize("mode,min_support", [("stc", 1), ("stc", 2), ("baf", 1)])
+def test_filter_matches_slow_reference_across_chunks(mode, min_support):
+    rng = np.random.default_rng(7)
+    w, h = 24, 16
+    ev = random_events(rng, 6000, w, h, 200_000)
+    expected = reference_filter(ev, w, h, mode, 2000, min_support)
+    f = NoiseFilter(w, h, mode, window_us=2000, min_support=min_support)
+    cuts = [0, 1, 999, 1000, 3500, 6000]  # uneven chunks, one empty
+    got = np.concatenate([f.keep_mask(ev[a:b]) for a, b in zip(cuts[:-1], cuts[1:])])
+    assert 0.05 < expected.mean() < 0.95  # the test exercises both outcomes
+    np.testing.assert_array_equal(got, expected)
+    assert f.n_kept == expected.sum() and f.n_in == len(ev)
+
+
+def test_isolated_noise_is_removed_and_edges_kept(synth):
+    rng = np.random.default_rng(3)
+    rotor = synth.rotor_events(rng, (100, 100), 20, 5000, 2, 0, 100_000)
+    noise = synth.noise_events(rng, 5000, 640, 480, 0, 100_000)  # 0.016 ev/s/px: isolated
+    f = NoiseFilter(640, 480, "stc", 2000, 1)
+    ev = synth.merge(rotor, noise)
+    keep = f.keep_mask(ev)
+    in_disk = (ev["x"].astype(int) - 100) ** 2 + (ev["y"].astype(int) - 100) ** 2 <= 21**2
+    # Noise outside the disk: its neighbours fire by chance with probability ~ 8 * 0.016/s * 2 ms / 2.
+    assert keep[~in_disk].mean() < 0.01
+    assert keep[in_disk].mean() > 0.9
+
+
+def test_out_of_sensor_events_are_dropped_not_written():
+    f = NoiseFilter(10, 10, "baf", 2000)
+    ev = np.zeros(3, dtype=EVENT_DTYPE)
+    ev["t"] = [0, 1, 2]
+    ev["x"] = [5, 50, 6]
+    ev["y"] = [5, 5, 5]
+    keep = f.keep_mask(ev)
+    assert keep.tolist() == [False, False, True]
+    assert f.n_out_of_sensor == 1

@@ -1,0 +1,115 @@
+"""Frequency of an event-count signal, the harmonic check, and the RPM Kalman filter."""
+
+import numpy as np
+import pytest
+
+from frontend.rpm import RpmBank, RpmKalman, dominant_frequency, parabolic_offset, sub_quadrant_roi
+from propsense.records import DETECTION_DTYPE
+
+BIN_S = 250e-6
+N = 400  # 100 ms
+
+
+def tone(f_hz, n=N, bin_s=BIN_S, depth=0.5, level=100.0, phase=0.7):
+    t = (np.arange(n) + 0.5) * bin_s
+    return level * (1 + depth * np.cos(2 * np.pi * f_hz * t + phase))
+
+
+@pytest.mark.parametrize("f_hz", [143.0, 166.6, 197.3, 311.1])
+def test_tone_frequency_within_0p1_hz(f_hz):
+    # The FFT bin is 10 Hz wide; zero-padding x8 and a parabola on the log magnitude put a pure
+    # tone's peak within 1e-3 Hz, so 0.1 Hz leaves room for numerical noise only.
+    pk = dominant_frequency(tone(f_hz), BIN_S, 50.0, 1000.0, zero_pad=8, log_parabola=True, harmonic_check=True)
+    assert abs(pk.f_hz - f_hz) < 0.1
+
+
+def test_poisson_tone_frequency_within_0p1_hz():
+    # Counts ~ Poisson(2000 (1 + 0.5 cos)): the Cramér-Rao bound of the frequency is ~0.01 Hz here.
+    rng = np.random.default_rng(0)
+    f = 181.7
+    pk = dominant_frequency(rng.poisson(tone(f, level=2000.0)), BIN_S, 50, 1000, 8, True, True)
+    assert abs(pk.f_hz - f) < 0.1
+
+
+def test_paper_method_is_within_its_bin():
+    # Plain Hann FFT + parabola on the magnitude: biased by up to a few tenths of a 10 Hz bin.
+    for f in (150.0, 173.3, 201.7):
+        pk = dominant_frequency(tone(f), BIN_S, 50, 1000, zero_pad=1, log_parabola=False)
+        assert abs(pk.f_hz - f) < 1.5
+
+
+def test_harmonic_check_prefers_the_fundamental():
+    f = 160.0
+    c = tone(f, depth=0.15) + 0.35 * 100 * np.cos(2 * np.pi * 2 * f * (np.arange(N) + 0.5) * BIN_S)
+    plain = dominant_frequency(c, BIN_S, 50, 1000, 8, True, harmonic_check=False)
+    checked = dominant_frequency(c, BIN_S, 50, 1000, 8, True, harmonic_check=True)
+    assert abs(plain.f_hz - 2 * f) < 1.0  # the second harmonic is the strongest line
+    assert abs(checked.f_hz - f) < 0.1
+
+
+def test_harmonic_check_keeps_a_true_fundamental_with_noise():
+    rng = np.random.default_rng(1)
+    for f in (150.0, 230.0):
+        pk = dominant_frequency(rng.poisson(tone(f, level=50)), BIN_S, 50, 1000, 8, True, True)
+        assert abs(pk.f_hz - f) < 0.5
+
+
+def test_parabolic_offset_vertex():
+    # y = -(x - 0.3)^2 sampled at -1, 0, 1 has its vertex at 0.3.
+    y = [-(x - 0.3) ** 2 for x in (-1, 0, 1)]
+    assert parabolic_offset(*y) == pytest.approx(0.3)
+
+
+def test_kalman_initialises_from_first_measurement_and_rejects_one_outlier():
+    kf = RpmKalman(q_rpm_per_sqrt_s=300.0, r_sigma_rpm=10.0, gate_sigma=5.0, reset_after=5)
+    assert not kf.initialised
+    assert kf.update(0.0, 5000.0) and kf.x == 5000.0
+    for k in range(1, 20):
+        kf.update(0.01 * k, 5000.0 + (k % 2) * 4.0)
+    before = kf.x
+    assert not kf.update(0.20, 5600.0)  # a harmonic slip / outlier: rejected
+    assert kf.x == before and kf.n_rejected == 1
+    assert kf.update(0.21, 5003.0)
+    assert abs(kf.x - 5002.0) < 5.0
+
+
+def test_kalman_reinitialises_after_persistent_rejections():
+    kf = RpmKalman(300.0, 10.0, 5.0, reset_after=3)
+    kf.update(0.0, 5000.0)
+    for k in range(1, 4):
+        kf.update(0.01 * k, 7000.0)
+    assert kf.x == 7000.0
+
+
+def test_bank_stamps_window_centre_and_recovers_rpm():
+    # A 2-blade propeller at 5100 RPM: blade passage 170 Hz, as event counts in bins.
+    bank = RpmBank(blades=2, bin_us=250, window_ms=100.0, method="refined")
+    rng = np.random.default_rng(2)
+    f = 5100 * 2 / 60
+    roi = (0, 0, 9, 9)
+    for k in range(15):  # 15 chunks of 10 ms
+        t0, t1 = k * 10_000, (k + 1) * 10_000
+        n = rng.poisson(4000)
+        t = np.sort(rng.integers(t0, t1, n))
+        keep = rng.random(n) < 0.5 * (1 + np.cos(2 * np.pi * f * t * 1e-6))
+        ev = np.zeros(int(keep.sum()), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+        ev["t"] = t[keep]
+        ev["x"] = rng.integers(0, 10, len(ev))
+        ev["y"] = rng.integers(0, 10, len(ev))
+        bank.add_chunk(t0, t1, ev, {0: roi})
+        t_c, t_avail, raw = bank.measure(0, t1)
+        assert t_avail == pytest.approx(t1 * 1e-6)
+        assert t_avail - t_c == pytest.approx(0.05)
+        if k < 9:
+            assert np.isnan(raw)  # the window is not yet covered
+        else:
+            assert raw == pytest.approx(5100, rel=2e-3)
+
+
+def test_sub_quadrant_roi_points_away_from_centre():
+    d = np.zeros((), dtype=DETECTION_DTYPE)
+    d["u_px"], d["v_px"] = 100, 50
+    d["bbox_x0"], d["bbox_y0"], d["bbox_x1"], d["bbox_y1"] = 80, 30, 120, 70
+    assert sub_quadrant_roi(d, np.array([60.0, 90.0]), 1) == (100, 30, 120, 50)  # up-right
+    assert sub_quadrant_roi(d, np.array([140.0, 10.0]), 1) == (80, 50, 100, 70)  # down-left
+    assert sub_quadrant_roi(d, np.array([np.nan, np.nan]), 2) == (80, 30, 100, 50)  # ID 2: top-left
