@@ -1,0 +1,272 @@
+"""The three back-ends behind one interface (:func:`make_estimator`).
+
+Every back-end takes :class:`~factors.params.EstimatorInput` chunks through ``push`` and
+returns ``ESTIMATE_DTYPE`` rows (position, velocity, roll, pitch and 1σ from marginal
+covariances, ``flag``):
+
+``kf``        the paper's coupled KFs. ``push`` returns the filtered estimate of the step;
+              ``finish`` all filtered estimates.
+``fixed-lag`` iSAM2 through ``gtsam.IncrementalFixedLagSmoother``. ``push`` returns the
+              newest state's estimate (filtered: conditioned on data up to now); states whose
+              age reaches ``lag_s`` are emitted, smoothed, into ``.smoothed`` (every
+              ``emit_period_s``, so each is smoothed over at least ``lag_s``, at most
+              ``lag_s + emit_period_s``). ``finish`` returns the smoothed rows of every state
+              (those still in the window at the end are smoothed over what remains).
+``batch``     whole-log smoothing by Gauss–Newton from Python over hand-linearised GTSAM
+              factors. ``push`` only stores; ``finish`` returns the smoothed trajectory.
+
+``.timing.push_s`` holds the wall time of every ``push`` (the fixed-lag's includes the
+marginal covariances it computes).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import gtsam
+import numpy as np
+
+from propsense.config import VehicleConfig
+from propsense.records import ESTIMATE_DTYPE
+
+from .graph import StepArrays, predict_state, prior_rows, rows_from_states, step_blocks
+from .graph_factors import B, P, V, GraphModel, jacobian_factor
+from .inputs import InputConditioner, StepData
+from .kf import PaperKF, initial_prior
+from .params import FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
+
+BACKENDS = ("kf", "fixed-lag", "batch")
+
+
+def _as_rows(rows: list) -> np.ndarray:
+    out = np.zeros(len(rows), ESTIMATE_DTYPE)
+    for i, r in enumerate(rows):
+        out[i] = r
+    return out
+
+
+class _Estimator:
+    name = ""
+
+    def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
+        self.vehicle, self.noise = vehicle, noise
+        self.condition = InputConditioner(vehicle, noise)
+        self.timing = StepTiming()
+        self._t_last: float | None = None
+        self._position_seen = False
+
+    def push(self, inp: EstimatorInput) -> np.ndarray:
+        start = time.perf_counter()
+        s = self.condition(inp)
+        if self._t_last is not None and s.t_s < self._t_last:
+            raise ValueError(f"inputs must be in time order: t={s.t_s} after t={self._t_last}")
+        self._t_last = s.t_s
+        self._position_seen |= s.pos_ok
+        if not self._position_seen:
+            s.flag |= FLAG_UNOBSERVED
+        out = self._push(s)
+        self.timing.push_s.append(time.perf_counter() - start)
+        return out
+
+    def _push(self, s: StepData) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def finish(self) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class KFEstimator(_Estimator):
+    """The paper's coupled Kalman filters (causal)."""
+
+    name = "kf"
+
+    def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
+        super().__init__(vehicle, noise)
+        self.kf = PaperKF(vehicle, noise)
+        self.rows: list = []
+
+    def _push(self, s: StepData) -> np.ndarray:
+        row = self.kf.step(s)
+        row["flag"] = s.flag
+        self.rows.append(row)
+        return _as_rows([row])
+
+    def finish(self) -> np.ndarray:
+        return _as_rows(self.rows)
+
+
+class FixedLagEstimator(_Estimator):
+    """iSAM2 fixed-lag smoothing over hand-linearised factors (see module docstring)."""
+
+    name = "fixed-lag"
+
+    def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
+                 model: GraphModel | None = None, emit_period_s: float = 0.1):
+        super().__init__(vehicle, noise)
+        if not lag_s > 0:
+            raise ValueError(f"lag_s must be > 0, got {lag_s}")
+        self.model = model or GraphModel()
+        self.lag_s = float(lag_s)
+        self.emit_period_s = float(emit_period_s)
+        # The smoother keeps states a little longer than lag_s so that each can be read out,
+        # smoothed over at least lag_s, before GTSAM marginalises it.
+        self._window_s = self.lag_s + 2.0 * self.emit_period_s
+        params = gtsam.ISAM2Params()
+        # The factors are linear (hand-linearised LinearContainerFactors): relinearising them
+        # changes nothing but costs time.
+        params.relinearizeSkip = 1_000_000_000
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self._window_s, params)
+        self._lin_point_ref = None  # held so pybind11 reuses its wrapper (findings.md)
+        self.k = 0
+        self.x_last: np.ndarray | None = None
+        self._t_prev: float | None = None
+        self._pending: deque = deque()  # (key, t_s, flag) of states in the window, not emitted
+        self._last_emit_t = -np.inf
+        self.filtered: list = []
+        self.smoothed: list = []
+        self._new_smoothed = 0
+
+    def _emit(self, until_t: float) -> None:
+        """Read out, smoothed, every pending state stamped at or before ``until_t``."""
+        while self._pending and self._pending[0][1] <= until_t:
+            key, t_s, flag = self._pending.popleft()
+            x = np.asarray(self.smoother.calculateEstimateVector(key))
+            C = np.asarray(self.smoother.marginalCovariance(key))
+            self.smoothed.append(rows_from_states(np.array([t_s]), x[None], C[None], np.array([flag]))[0])
+
+    def _push(self, s: StepData) -> np.ndarray:
+        D = self.model.dim
+        k = self.k
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        lin = gtsam.Values()
+        if k == 0:
+            x0, P0 = initial_prior(s, self.noise, rate_states=self.model.rotation == "torque")
+            A, b = prior_rows(self.model, self.noise, x0, x0, P0, StepArrays.from_steps([s]))
+            factor = gtsam.JacobianFactor(k, A, b, gtsam.noiseModel.Unit.Create(len(b)))
+            lin.insert(k, x0)
+            values.insert(k, x0)
+        else:
+            st = StepArrays.from_steps([s], self._t_prev)
+            x_prev = self.x_last
+            x_pred = predict_state(self.model, self.noise, x_prev[None], st)[0]
+            blk = step_blocks(self.model, self.noise, x_prev[None], x_pred[None], st)
+            factor = jacobian_factor((k - 1, k), (blk.A_prev[0], blk.A_next[0]), -blk.b[0])
+            lin.insert(k - 1, x_prev)
+            lin.insert(k, x_pred)
+            values.insert(k, x_pred)
+        graph.add(gtsam.LinearContainerFactor(factor, lin))
+        # States this update will marginalise (after a gap in the data) are read out first.
+        self._emit(s.t_s - self._window_s)
+        self.smoother.update(graph, values, {k: s.t_s})
+        if self._lin_point_ref is None:
+            self._lin_point_ref = self.smoother.getLinearizationPoint()
+        x = np.asarray(self.smoother.calculateEstimateVector(k)).reshape(D)
+        C = np.asarray(self.smoother.marginalCovariance(k))
+        self.x_last = x
+        self._t_prev = s.t_s
+        self._pending.append((k, s.t_s, s.flag))
+        self.k += 1
+        if s.t_s - self._last_emit_t >= self.emit_period_s:
+            self._emit(s.t_s - self.lag_s)
+            self._last_emit_t = s.t_s
+        row = rows_from_states(np.array([s.t_s]), x[None], C[None], np.array([s.flag]))[0]
+        self.filtered.append(row)
+        return _as_rows([row])
+
+    def pop_smoothed(self) -> np.ndarray:
+        """Smoothed rows emitted since the last call."""
+        out = _as_rows(self.smoothed[self._new_smoothed:])
+        self._new_smoothed = len(self.smoothed)
+        return out
+
+    def finish(self) -> np.ndarray:
+        if self._pending:
+            self._emit(np.inf)
+        return _as_rows(self.smoothed)
+
+
+class BatchEstimator(_Estimator):
+    """Whole-log smoothing: Gauss–Newton driven from Python over whitened JacobianFactors."""
+
+    name = "batch"
+
+    def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, model: GraphModel | None = None,
+                 max_iterations: int = 8, tol: float = 1e-6):
+        super().__init__(vehicle, noise)
+        self.model = model or GraphModel()
+        self.max_iterations, self.tol = max_iterations, tol
+        self.steps: list[StepData] = []
+        self.iterations = 0
+        self.solve_s = 0.0
+
+    def _push(self, s: StepData) -> np.ndarray:
+        self.steps.append(s)
+        return np.zeros(0, ESTIMATE_DTYPE)
+
+    def initial_guess(self, st: StepArrays, x0: np.ndarray) -> np.ndarray:
+        """Forward prediction through the models, reset to each measurement as it comes."""
+        N, D = len(st), self.model.dim
+        X = np.empty((N, D))
+        X[0] = x0
+        for k in range(1, N):
+            one = StepArrays(*(getattr(st, f)[k:k + 1] for f in st.__dataclass_fields__))
+            X[k] = predict_state(self.model, self.noise, X[k - 1:k], one)[0]
+            if st.pos_ok[k]:
+                X[k, P] = st.z_pos[k]
+            if st.bz_ok[k]:
+                X[k, B] = st.z_bz[k]
+        return X
+
+    def _linear_graph(self, X: np.ndarray, st: StepArrays, st_next: StepArrays, prior) -> gtsam.GaussianFactorGraph:
+        x0_mean, P0 = prior
+        A0, b0 = prior_rows(self.model, self.noise, X[0], x0_mean, P0, st_next_first(st))
+        g = gtsam.GaussianFactorGraph()
+        g.add(gtsam.JacobianFactor(0, A0, b0, gtsam.noiseModel.Unit.Create(len(b0))))
+        if len(st) > 1:
+            blk = step_blocks(self.model, self.noise, X[:-1], X[1:], st_next)
+            unit = gtsam.noiseModel.Unit.Create(blk.b.shape[1])
+            for k in range(1, len(st)):
+                g.add(gtsam.JacobianFactor(k - 1, blk.A_prev[k - 1], k, blk.A_next[k - 1], blk.b[k - 1], unit))
+        return g
+
+    def finish(self) -> np.ndarray:
+        if not self.steps:
+            return np.zeros(0, ESTIMATE_DTYPE)
+        start = time.perf_counter()
+        st = StepArrays.from_steps(self.steps)
+        st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
+        prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque")
+        X = self.initial_guess(st, prior[0])
+        N, D = X.shape
+        for it in range(self.max_iterations):
+            g = self._linear_graph(X, st, st_next, prior)
+            delta = g.optimize()
+            dX = np.stack([delta.at(k) for k in range(N)])
+            X = X + dX
+            self.iterations = it + 1
+            if np.max(np.abs(dX)) < self.tol:
+                break
+        # The last iteration's linearisation is the one at the converged point (its step < tol).
+        marginals = gtsam.Marginals(g, delta)
+        covs = np.stack([marginals.marginalCovariance(k) for k in range(N)])
+        self.solve_s = time.perf_counter() - start
+        return _as_rows(rows_from_states(st.t_s, X, covs, st.flag))
+
+
+def st_next_first(st: StepArrays) -> StepArrays:
+    return StepArrays(*(getattr(st, f)[0:1] for f in st.__dataclass_fields__))
+
+
+def make_estimator(backend: str, vehicle: VehicleConfig, noise: NoiseParams | None = None, lag_s: float = 1.0,
+                   model: GraphModel | None = None):
+    """An estimator for ``backend`` ("kf", "fixed-lag" or "batch"); ``model`` for the graph ones."""
+    noise = noise or NoiseParams()
+    if backend == "kf":
+        return KFEstimator(vehicle, noise)
+    if backend == "fixed-lag":
+        return FixedLagEstimator(vehicle, noise, lag_s=lag_s, model=model)
+    if backend == "batch":
+        return BatchEstimator(vehicle, noise, model=model)
+    raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")

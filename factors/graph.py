@@ -1,0 +1,153 @@
+"""Assembling the factors of :mod:`factors.graph_factors` step by step, vectorised.
+
+One step k (k ≥ 1) contributes one whitened block over (x_{k−1}, x_k): the motion prior, the
+rotational prior, the unit-norm constraint on b_k and the measurements at k (rows of an
+unusable measurement are zero, so the block's shape is fixed and a whole log linearises in
+a handful of numpy calls). Step 0 contributes the prior and its measurements.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from propsense.frames import GRAVITY_WORLD
+
+from . import graph_factors as gf
+from .graph_factors import TB, B, P, V, W, GraphModel
+from .inputs import StepData
+from .kf import estimate_row
+from .models import bz_rate
+from .params import NoiseParams
+
+#: Smallest Δt the graph's process noise uses (equal timestamps would make Q Δt singular).
+MIN_DT_S = 1e-6
+
+
+@dataclass
+class StepArrays:
+    """The per-step inputs of N steps, stacked."""
+
+    t_s: np.ndarray
+    dt: np.ndarray  # (N,) Δt to the previous step (0 for the first)
+    specific_thrust: np.ndarray
+    paper_rates: np.ndarray  # (N, 2)
+    torque_accel: np.ndarray  # (N, 2)
+    yaw: np.ndarray
+    pos_ok: np.ndarray
+    z_pos: np.ndarray  # (N, 3)
+    W_pos: np.ndarray  # (N, 3, 3) square-root information of the position measurement
+    bz_ok: np.ndarray
+    z_bz: np.ndarray  # (N, 3)
+    flag: np.ndarray
+
+    @staticmethod
+    def from_steps(steps: list[StepData], t_prev: float | None = None) -> "StepArrays":
+        t = np.array([s.t_s for s in steps], float)
+        prev = np.r_[t[0] if t_prev is None else t_prev, t[:-1]]
+        pos_ok = np.array([s.pos_ok for s in steps], bool)
+        R = np.stack([s.R_pos if s.pos_ok else np.eye(3) for s in steps])
+        W_pos = gf.sqrt_information(R)
+        W_pos[~pos_ok] = 0.0
+        bz_ok = np.array([s.bz_ok for s in steps], bool)
+        return StepArrays(
+            t_s=t,
+            dt=t - prev,
+            specific_thrust=np.array([s.specific_thrust for s in steps]),
+            paper_rates=np.stack([s.paper_rates for s in steps]),
+            torque_accel=np.stack([s.torque_accel for s in steps]),
+            yaw=np.array([s.yaw for s in steps]),
+            pos_ok=pos_ok,
+            z_pos=np.where(pos_ok[:, None], np.stack([s.z_pos for s in steps]), 0.0),
+            W_pos=W_pos,
+            bz_ok=bz_ok,
+            z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
+            flag=np.array([s.flag for s in steps], np.int8),
+        )
+
+    def __len__(self) -> int:
+        return len(self.t_s)
+
+
+def kf_orientation_increment(b_prev: np.ndarray, rates: np.ndarray, yaw: np.ndarray, dt: np.ndarray) -> np.ndarray:
+    """The paper KF's prediction increment u = normalise(b + ḃ Δt) − b at b (N, 3)."""
+    bn = b_prev + bz_rate(b_prev, rates, yaw) * dt[:, None]
+    return bn / np.linalg.norm(bn, axis=1, keepdims=True) - b_prev
+
+
+def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: StepArrays):
+    """Whitened measurement rows at the steps of ``x`` (N, m) and their Jacobians (N, m, D)."""
+    rp, Jp = gf.position_measurement(x, st.z_pos)
+    rp, (Jp,) = gf.whiten(st.W_pos, rp, Jp)
+    rb, Jb = gf.unit_normal_measurement(x, st.z_bz)
+    wb = np.where(st.bz_ok, 1.0 / noise.sigma_bz, 0.0)[:, None] * np.ones(3)
+    rb, (Jb,) = gf.whiten(wb, rb, Jb)
+    rows_r, rows_J = [rp, rb], [Jp, Jb]
+    if not model.kf_linear:
+        ru, Ju = gf.unit_norm(x)
+        ru, (Ju,) = gf.whiten(np.full(1, 1.0 / noise.sigma_unit_norm), ru, Ju)
+        rows_r.append(ru)
+        rows_J.append(Ju)
+    return np.concatenate(rows_r, axis=1), np.concatenate(rows_J, axis=1)
+
+
+def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray, st: StepArrays) -> gf.Block:
+    """Whitened blocks of N transitions (st describes the *next* steps; st.dt their Δt)."""
+    dt = np.maximum(st.dt, MIN_DT_S)
+    r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear)
+    w_m = 1.0 / np.sqrt(np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)][None, :] * dt[:, None])
+    r_m, (Jp_m, Jn_m) = gf.whiten(w_m, r_m, Jp_m, Jn_m)
+    if model.kf_linear:
+        u = kf_orientation_increment(x_prev[:, B], st.paper_rates, st.yaw, dt)
+        r_r, Jp_r, Jn_r = gf.rotation_prior_kf_linear(x_prev, x_next, u)
+        w_r = 1.0 / np.sqrt(noise.q_bz * dt)[:, None] * np.ones(3)
+    elif model.rotation == "paper":
+        r_r, Jp_r, Jn_r = gf.rotation_prior_paper(x_prev, x_next, dt, st.paper_rates, st.yaw)
+        w_r = 1.0 / np.sqrt(noise.q_bz * dt)[:, None] * np.ones(3)
+    else:
+        r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, st.torque_accel, st.yaw, noise.rate_damping_per_s)
+        q = np.r_[np.full(3, noise.q_bz_torque), np.full(2, noise.q_rate), np.full(2, noise.q_torque_bias)]
+        w_r = 1.0 / np.sqrt(q[None, :] * dt[:, None])
+    r_r, (Jp_r, Jn_r) = gf.whiten(w_r, r_r, Jp_r, Jn_r)
+    r_z, Jn_z = measurement_rows(model, noise, x_next, st)
+    r = np.concatenate([r_m, r_r, r_z], axis=1)
+    A_prev = np.concatenate([Jp_m, Jp_r, np.zeros_like(Jn_z)], axis=1)
+    A_next = np.concatenate([Jn_m, Jn_r, Jn_z], axis=1)
+    return gf.Block(A_prev, A_next, -r)
+
+
+def prior_rows(model: GraphModel, noise: NoiseParams, x0: np.ndarray, prior_mean: np.ndarray,
+               prior_cov: np.ndarray, st0: StepArrays) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened unary rows at the first state: its prior and its measurements. (A (m, D), b (m,))."""
+    W0 = gf.sqrt_information(prior_cov)
+    A = [W0]
+    r = [W0 @ (x0 - prior_mean)]
+    r_z, J_z = measurement_rows(model, noise, x0[None, :], st0)
+    A.append(J_z[0])
+    r.append(r_z[0])
+    return np.concatenate(A, axis=0), -np.concatenate(r)
+
+
+def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st: StepArrays) -> np.ndarray:
+    """The models' mean prediction of the next states (N, D), for initial guesses."""
+    dt = st.dt
+    x = np.empty_like(x_prev)
+    a = st.specific_thrust[:, None] * x_prev[:, B] + GRAVITY_WORLD
+    x[:, P] = x_prev[:, P] + x_prev[:, V] * dt[:, None] + 0.5 * a * (dt * dt)[:, None]
+    x[:, V] = x_prev[:, V] + a * dt[:, None]
+    if model.rotation == "torque":
+        rates = x_prev[:, W]
+        x[:, W] = rates + (st.torque_accel + x_prev[:, TB] - noise.rate_damping_per_s * rates) * dt[:, None]
+        x[:, TB] = x_prev[:, TB]
+    else:
+        rates = st.paper_rates
+    bn = x_prev[:, B] + bz_rate(x_prev[:, B], rates, st.yaw) * dt[:, None]
+    x[:, B] = bn / np.linalg.norm(bn, axis=1, keepdims=True)
+    return x
+
+
+def rows_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flags: np.ndarray) -> list[np.ndarray]:
+    """ESTIMATE_DTYPE rows of states (N, D) with covariances (N, D, D)."""
+    return [estimate_row(t_s[i], X[i, P], X[i, V], X[i, B], covs[i][0:6, 0:6], covs[i][B, B], int(flags[i]))
+            for i in range(len(t_s))]

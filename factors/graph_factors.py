@@ -1,0 +1,218 @@
+"""Factor-graph factors with analytic Jacobians, hand-linearised into whitened GTSAM factors.
+
+Why hand-linearised: a ``gtsam.CustomFactor`` inside GTSAM's optimisers copies the whole
+``Values`` into Python at every callback (one LM iteration at 6000 states took 347 s, see
+findings.md). Each factor here is a pure numpy function returning its residual r, its
+Jacobians ∂r/∂x and a square-root information W (Σ⁻¹ = WᵀW); :func:`jacobian_factor` turns
+that into a ``gtsam.JacobianFactor`` ‖W J δ + W r‖² (GTSAM's A = W J, b = −W r). Every
+function is vectorised over a leading axis of N steps so a whole log linearises in one call.
+
+State per time step, one GTSAM vector key: x = [p (3), v (3), b_z (3)] and, in the torque
+model, the body rates [ω_x, ω_y] and a torque bias [δ_x, δ_y] (angular acceleration the hub
+geometry does not explain: centre-of-mass offset, motor and propeller mismatch). b_z is kept as a 3-vector, not a ``Unit3``: the thrust term (T/m) b_z is then linear,
+the paper's measurement model is H = I exactly, and the graph shares the KF's state so the
+equivalence test compares like with like; a soft ‖b_z‖ = 1 factor keeps it on the sphere.
+
+Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
+  * thrust-driven motion prior   r = [p_k − p_{k−1} − v_{k−1}Δt − ½aΔt², v_k − v_{k−1} − aΔt],
+    a = s_k b_{k−1} + g, s_k = T_k/m; Σ = Q Δt (paper eqs. state/covariance propagation).
+  * rotational prior, paper model   r = b_k − b_{k−1} − Δt ḃ(b_{k−1}, ω(RPM)); Σ = q_bz Δt I.
+  * rotational prior, torque model  r = [b_k − b_{k−1} − Δt ḃ(b_{k−1}, ω_{k−1}),
+                                         ω_k − ω_{k−1} − Δt (α_k + δ_{k−1} − β ω_{k−1}),
+                                         δ_k − δ_{k−1}],  α = τ/J from the RPM differential.
+  * unit-normal (body z-axis) measurement   r = b_k − z_b; Σ = σ_m² I (paper).
+  * depth-anisotropic position measurement  r = p_k − z_p; Σ = R_wc diag(σ_lat², σ_lat², σ_depth²) R_wcᵀ.
+  * unit norm   r = ‖b_k‖ − 1; σ_unit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from propsense.frames import GRAVITY_WORLD
+
+from .models import bz_rate_and_jacobians
+
+P, V, B, W, TB = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 11), slice(11, 13)
+
+
+@dataclass(frozen=True)
+class GraphModel:
+    """Which models the graph uses.
+
+    ``rotation``  "torque" (body rates as states, driven by the thrust-differential torque)
+                  or "paper" (the paper's ω = k ΔΩ² as an input).
+    ``kf_linear`` the paper's KF models exactly, for the equivalence test: thrust direction
+                  an input taken at the linearisation point (no ∂/∂b_z in the motion prior),
+                  the orientation transition the KF's identity with its own increment as
+                  input, no unit-norm factor. Requires ``rotation="paper"``.
+    """
+
+    rotation: str = "torque"
+    kf_linear: bool = False
+
+    def __post_init__(self):
+        if self.rotation not in ("torque", "paper"):
+            raise ValueError(f"rotation must be 'torque' or 'paper', got {self.rotation!r}")
+        if self.kf_linear and self.rotation != "paper":
+            raise ValueError("kf_linear needs rotation='paper'")
+
+    @property
+    def dim(self) -> int:
+        return 13 if self.rotation == "torque" else 9
+
+
+@dataclass
+class Block:
+    """A linearised factor over (k−1, k): whitened rows A_prev δ_{k−1} + A_next δ_k = b."""
+
+    A_prev: np.ndarray  # (N, m, D)
+    A_next: np.ndarray  # (N, m, D)
+    b: np.ndarray  # (N, m)
+
+
+def _sqrt_info_diag(var: np.ndarray) -> np.ndarray:
+    return 1.0 / np.sqrt(var)
+
+
+# --------------------------------------------------------------------------- factor residuals
+
+
+def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True):
+    """Thrust-driven motion prior: residual (N, 6), ∂r/∂x_prev, ∂r/∂x_next (N, 6, D)."""
+    N, D = x_prev.shape
+    dt = np.asarray(dt, float).reshape(N)
+    s = np.asarray(specific_thrust, float).reshape(N)
+    a = s[:, None] * x_prev[:, B] + GRAVITY_WORLD
+    r = np.empty((N, 6))
+    r[:, 0:3] = x_next[:, P] - x_prev[:, P] - x_prev[:, V] * dt[:, None] - 0.5 * a * (dt * dt)[:, None]
+    r[:, 3:6] = x_next[:, V] - x_prev[:, V] - a * dt[:, None]
+    I3 = np.eye(3)
+    Jp = np.zeros((N, 6, D))
+    Jn = np.zeros((N, 6, D))
+    Jp[:, 0:3, P] = -I3
+    Jp[:, 0:3, V] = -I3 * dt[:, None, None]
+    Jp[:, 3:6, V] = -I3
+    if couple_bz:
+        Jp[:, 0:3, B] = -I3 * (0.5 * s * dt * dt)[:, None, None]
+        Jp[:, 3:6, B] = -I3 * (s * dt)[:, None, None]
+    Jn[:, 0:3, P] = I3
+    Jn[:, 3:6, V] = I3
+    return r, Jp, Jn
+
+
+def rotation_prior_paper(x_prev, x_next, dt, body_rates, yaw):
+    """Paper-model rotational prior: residual (N, 3) and Jacobians (N, 3, D)."""
+    N, D = x_prev.shape
+    dt = np.asarray(dt, float).reshape(N)
+    rate, J_b, _ = bz_rate_and_jacobians(x_prev[:, B], body_rates, yaw)
+    r = x_next[:, B] - x_prev[:, B] - rate * dt[:, None]
+    Jp = np.zeros((N, 3, D))
+    Jn = np.zeros((N, 3, D))
+    Jp[:, :, B] = -np.eye(3) - J_b * dt[:, None, None]
+    Jn[:, :, B] = np.eye(3)
+    return r, Jp, Jn
+
+
+def rotation_prior_kf_linear(x_prev, x_next, increment):
+    """The KF's orientation transition as a factor: r = b_k − b_{k−1} − u, u fixed (N, 3)."""
+    N, D = x_prev.shape
+    r = x_next[:, B] - x_prev[:, B] - increment
+    Jp = np.zeros((N, 3, D))
+    Jn = np.zeros((N, 3, D))
+    Jp[:, :, B] = -np.eye(3)
+    Jn[:, :, B] = np.eye(3)
+    return r, Jp, Jn
+
+
+def rotation_prior_torque(x_prev, x_next, dt, angular_accel, yaw, damping: float):
+    """Torque-model rotational prior: residual (N, 7) = [b (3), rates (2), torque bias (2)], Jacobians (N, 7, D)."""
+    N, D = x_prev.shape
+    dt = np.asarray(dt, float).reshape(N)
+    w_prev = x_prev[:, W]
+    rate, J_b, J_w = bz_rate_and_jacobians(x_prev[:, B], w_prev, yaw)
+    r = np.empty((N, 7))
+    r[:, 0:3] = x_next[:, B] - x_prev[:, B] - rate * dt[:, None]
+    r[:, 3:5] = x_next[:, W] - w_prev - (angular_accel + x_prev[:, TB] - damping * w_prev) * dt[:, None]
+    r[:, 5:7] = x_next[:, TB] - x_prev[:, TB]
+    Jp = np.zeros((N, 7, D))
+    Jn = np.zeros((N, 7, D))
+    Jp[:, 0:3, B] = -np.eye(3) - J_b * dt[:, None, None]
+    Jp[:, 0:3, W] = -J_w * dt[:, None, None]
+    Jp[:, 3:5, W] = -np.eye(2) * (1.0 - damping * dt)[:, None, None]
+    Jp[:, 3:5, TB] = -np.eye(2) * dt[:, None, None]
+    Jp[:, 5:7, TB] = -np.eye(2)
+    Jn[:, 0:3, B] = np.eye(3)
+    Jn[:, 3:5, W] = np.eye(2)
+    Jn[:, 5:7, TB] = np.eye(2)
+    return r, Jp, Jn
+
+
+def unit_normal_measurement(x, z_bz):
+    """Body z-axis measurement: residual (N, 3) = b_k − z, Jacobian (N, 3, D) (H = I on b_z)."""
+    N, D = x.shape
+    r = x[:, B] - z_bz
+    J = np.zeros((N, 3, D))
+    J[:, :, B] = np.eye(3)
+    return r, J
+
+
+def position_measurement(x, z_pos):
+    """Position measurement: residual (N, 3) = p_k − z, Jacobian (N, 3, D) (H = [I 0])."""
+    N, D = x.shape
+    r = x[:, P] - z_pos
+    J = np.zeros((N, 3, D))
+    J[:, :, P] = np.eye(3)
+    return r, J
+
+
+def unit_norm(x):
+    """Soft unit-norm constraint: residual (N, 1) = ‖b‖ − 1, Jacobian (N, 1, D)."""
+    N, D = x.shape
+    nb = np.linalg.norm(x[:, B], axis=1)
+    J = np.zeros((N, 1, D))
+    J[:, 0, B] = x[:, B] / np.maximum(nb, 1e-12)[:, None]
+    return (nb - 1.0)[:, None], J
+
+
+def anisotropic_position_cov(ray_world: np.ndarray, sigma_lat: float, sigma_depth: float) -> np.ndarray:
+    """R_wc diag(σ_lat², σ_lat², σ_depth²) R_wcᵀ for a camera whose optical axis is ``ray_world``.
+
+    Any R_wc whose third column is the unit ray gives the same matrix (the lateral block is
+    isotropic), which is σ_lat² I + (σ_depth² − σ_lat²) r rᵀ.
+    """
+    r = np.asarray(ray_world, float)
+    r = r / np.linalg.norm(r)
+    return sigma_lat**2 * np.eye(3) + (sigma_depth**2 - sigma_lat**2) * np.outer(r, r)
+
+
+def sqrt_information(cov: np.ndarray) -> np.ndarray:
+    """W with WᵀW = Σ⁻¹ for (..., n, n) covariances: W = L⁻¹ where Σ = L Lᵀ."""
+    L = np.linalg.cholesky(cov)
+    n = cov.shape[-1]
+    return np.linalg.solve(L, np.broadcast_to(np.eye(n), cov.shape))
+
+
+def whiten(Wsq, r, *jacobians):
+    """Apply a square-root information (N, m, m) or diagonal (N, m)/(m,) to r and Jacobians."""
+    Wsq = np.asarray(Wsq, float)
+    if Wsq.ndim >= 2 and Wsq.shape[-1] == Wsq.shape[-2] and Wsq.ndim == r.ndim + 1:
+        rw = np.einsum("nij,nj->ni", Wsq, r)
+        Js = [np.einsum("nij,njk->nik", Wsq, J) for J in jacobians]
+    else:
+        Wd = np.broadcast_to(Wsq, r.shape)
+        rw = Wd * r
+        Js = [Wd[:, :, None] * J for J in jacobians]
+    return rw, Js
+
+
+def jacobian_factor(keys, jacobians, residual_whitened) -> gtsam.JacobianFactor:
+    """GTSAM factor ‖Σ_i A_i δ_i − b‖² with A_i the whitened Jacobians, b = −W r (one step)."""
+    b = -np.asarray(residual_whitened, float)
+    model = gtsam.noiseModel.Unit.Create(len(b))
+    if len(keys) == 1:
+        return gtsam.JacobianFactor(keys[0], jacobians[0], b, model)
+    return gtsam.JacobianFactor(keys[0], jacobians[0], keys[1], jacobians[1], b, model)

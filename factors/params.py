@@ -1,0 +1,111 @@
+"""The estimators' input record and their one set of noise parameters.
+
+Every back-end (``kf``, ``fixed-lag``, ``batch``) reads the same :class:`NoiseParams`, so a
+comparison between them is a comparison of methods, not of tuning. The defaults were tuned
+on the simulator's *validation* scenario only (see README, section "Estimators").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from propsense.records import MEASUREMENT_DTYPE
+
+#: Estimate flag bits (``ESTIMATE_DTYPE['flag']``); 0 means a fully measured step.
+FLAG_PREDICTED = 1  #: no usable position or b_z measurement at this step: predicted through
+FLAG_RPM_INCOMPLETE = 2  #: some motor speed unknown; thrust/differential substituted (see models)
+FLAG_UNOBSERVED = 4  #: no position measurement has been seen yet; position σ is the prior's
+
+
+@dataclass
+class EstimatorInput:
+    """One chunk's worth of input to an estimator.
+
+    ``t_s``          the chunk's time on the event clock [s] (the measurement's stamp).
+    ``omega_rad_s``  motor speeds Ω [rad/s], one per motor in ``VehicleConfig.motors`` order,
+                     NaN where unknown. Online back-ends should be given the RPM as known
+                     at ``t_s`` (causal); the batch smoother may be given centre-stamped RPM.
+    ``measurement``  one ``MEASUREMENT_DTYPE`` row; it may be invalid or hold NaN.
+    ``yaw_rad``      the heading assumed for the target (body x-axis azimuth in world) when
+                     rotating the body-frame RPM differential into the world; the paper's
+                     yaw-free model is 0. Yaw is unobservable from the ellipses, so this is an
+                     assumption (e.g. the observer's heading, as motor assignment assumes).
+    """
+
+    t_s: float
+    omega_rad_s: np.ndarray
+    measurement: np.void | None = None
+    yaw_rad: float = 0.0
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    """Process and measurement noise shared by every back-end, with the physics behind each.
+
+    Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
+      ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
+      ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
+                          thrust direction error (g·sin of a few degrees), drag and wind.
+    Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
+      ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model.
+    Orientation, the torque model (differential thrust → angular acceleration):
+      ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states.
+      ``q_rate``      [rad²/s³] angular-acceleration density (RPM noise through c_f/J, gusts).
+      ``inertia_xx_kg_m2``, ``inertia_yy_kg_m2``  body inertia about x and y; the torque
+                      τ_x = c_f Σ y_i Ω_i², τ_y = −c_f Σ x_i Ω_i² (hub positions from the
+                      vehicle) gives ω̇ = τ/J − β ω.
+      ``rate_damping_per_s`` β  [1/s], the paper's ω̇ = −β ω (eq. quad_dynamics2).
+      ``q_torque_bias`` [rad²/s⁵] random walk of the torque bias δ (angular acceleration the
+                      hub geometry does not explain: centre-of-mass offset, motor mismatch).
+    Measurements:
+      ``sigma_bz``  σ_m of each b_z component (R_ori = σ_m² I₃, paper): ellipse back-projection.
+      ``pos_cov_scale``  multiplies the frontend's position covariance (1 trusts it as is).
+      ``sigma_lat_m``, ``sigma_depth_per_m2``  fallback when a measurement has no usable
+                      covariance: σ_lat constant, σ_depth = k·Z² (disparity depth error grows
+                      with the square of the range Z).
+    Priors and numerics:
+      ``init_sigma_pos_m`` σ of the position prior before any position measurement,
+      ``init_sigma_vel``, ``init_sigma_bz``, ``init_sigma_rate``, ``init_sigma_torque_bias``
+      first-state priors,
+      ``sigma_unit_norm`` soft ‖b_z‖ = 1 constraint in the graph (the KF renormalises instead).
+    """
+
+    q_pos: float = 1e-4
+    q_vel: float = 0.5
+    q_bz: float = 0.02
+    q_bz_torque: float = 1e-4
+    q_rate: float = 4.0
+    inertia_xx_kg_m2: float = 0.02
+    inertia_yy_kg_m2: float = 0.02
+    rate_damping_per_s: float = 0.0
+    q_torque_bias: float = 0.01
+    sigma_bz: float = 0.1
+    pos_cov_scale: float = 1.0
+    sigma_lat_m: float = 0.05
+    sigma_depth_per_m2: float = 0.03
+    init_sigma_pos_m: float = 100.0
+    init_sigma_vel: float = 1.0
+    init_sigma_bz: float = 0.2
+    init_sigma_rate: float = 0.5
+    init_sigma_torque_bias: float = 5.0
+    sigma_unit_norm: float = 0.01
+
+
+def empty_measurement(t_s: float) -> np.void:
+    """A ``MEASUREMENT_DTYPE`` row with nothing valid in it (NaN values, both flags False)."""
+    m = np.zeros(1, MEASUREMENT_DTYPE)[0]
+    for name in MEASUREMENT_DTYPE.names:
+        if MEASUREMENT_DTYPE[name].kind == "f":
+            m[name] = np.nan
+    m["t_s"] = t_s
+    m["reason"] = 1
+    return m
+
+
+@dataclass
+class StepTiming:
+    """Wall time of each ``push`` [s], for the benchmark."""
+
+    push_s: list = field(default_factory=list)
