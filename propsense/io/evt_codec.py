@@ -344,3 +344,77 @@ def first_invalid_event(t, x, y, p, last_t, width, height):
             return i, 4
         prev = ti
     return -1, 0
+
+
+# libcaer_cmp (event_camera_codecs' compressed encoding of iniVation cameras) state slots.
+C_X = 0
+C_BASE_Y = 1
+C_POL = 2
+C_ERR = 3
+C_OUTSIDE = 4  # events outside width x height, dropped (as event_camera_codecs does)
+CMP_STATE_LEN = 5
+
+
+@numba.njit(cache=True, nogil=True)
+def decode_libcaer_cmp(words, state, time_base_ns, width, height, ev_t, ev_x, ev_y, ev_p):
+    """Decode one ``libcaer_cmp`` packet (16-bit words; codes 0 TIME_HIGH, 1 TIME_LOW,
+    2 ADDR_X, 3 ADDR_Y + polarity (emits), 4 VECT_BASE_Y + polarity, 5 VECT_8 (8 rows from
+    the base, which then advances by 8)).
+
+    Time restarts at each packet: t [µs] = (time_base_ns + (high << 12 | low) * 1000) // 1000.
+    The column and vector base carry over between packets. Returns the number of events;
+    the caller sizes the outputs to at least 8 x len(words).
+    """
+    ex = state[C_X]
+    by = state[C_BASE_Y]
+    pol = state[C_POL]
+    outside = state[C_OUTSIDE]
+    high = np.int64(0)
+    low = np.int64(0)
+    t = time_base_ns // 1000
+    ne = 0
+    for i in range(words.shape[0]):
+        w = np.int64(words[i])
+        code = w >> 12
+        if code == 0:
+            high = (w & 0xFFF) << 12
+            t = (time_base_ns + (high | low) * 1000) // 1000
+        elif code == 1:
+            low = w & 0xFFF
+            t = (time_base_ns + (high | low) * 1000) // 1000
+        elif code == 2:
+            ex = w & 0x7FF
+        elif code == 3:
+            y = w & 0x7FF
+            if ex < width and y < height:
+                ev_t[ne] = t
+                ev_x[ne] = ex
+                ev_y[ne] = y
+                ev_p[ne] = (w >> 11) & 1
+                ne += 1
+            else:
+                outside += 1
+        elif code == 4:
+            by = w & 0x7FF
+            pol = (w >> 11) & 1
+        elif code == 5:
+            for b in range(8):
+                if (w >> b) & 1:
+                    y = by + b
+                    if ex < width and y < height:
+                        ev_t[ne] = t
+                        ev_x[ne] = ex
+                        ev_y[ne] = y
+                        ev_p[ne] = pol
+                        ne += 1
+                    else:
+                        outside += 1
+            by += 8
+        else:
+            state[C_ERR] = code + 1
+            break
+    state[C_X] = ex
+    state[C_BASE_Y] = by
+    state[C_POL] = pol
+    state[C_OUTSIDE] = outside
+    return ne
