@@ -254,7 +254,12 @@ def recall_vs_distance(results: list[SequenceResult], path: Path) -> Path:
             data.append(d)
             names.append(r.name)
     if data:
-        ax_range.boxplot(data, vert=False, whis=(0, 100))
+        import matplotlib
+
+        # 'orientation' replaced 'vert' in matplotlib 3.10 (and 'vert' warns from 3.11).
+        horizontal = ({"orientation": "horizontal"} if tuple(int(x) for x in matplotlib.__version__.split(".")[:2]) >= (3, 10)
+                      else {"vert": False})
+        ax_range.boxplot(data, whis=(0, 100), **horizontal)
         ax_range.set_yticks(range(1, len(names) + 1), names)
     else:
         _empty(ax_range, "no distance samples")

@@ -89,14 +89,18 @@ def windowed_error(t_s, error, t_start_s: float = 0.0, window_s: float = WINDOW_
     """The paper's windowed error ē_p(k) = (1/|W_k|) Σ_{t∈W_k} |Ω_est,p(t) − Ω_gt,p(t)|.
 
     Bins W_k = [k·w, (k+1)·w) on the time since ``t_start_s``; bins run up to the last
-    sample (or ``t_end_s``). Non-finite errors are dropped; an empty bin is NaN.
+    sample (or ``t_end_s``, later samples dropped), the last bin closed. Non-finite errors
+    are dropped; an empty bin is NaN.
     """
     t = np.asarray(t_s, float).ravel() - t_start_s
     a = np.abs(np.asarray(error, float).ravel())
     ok = np.isfinite(t) & np.isfinite(a) & (t >= 0)
     t, a = t[ok], a[ok]
     end = (t_end_s - t_start_s) if t_end_s is not None else (t.max() if t.size else 0.0)
-    n_bins = max(int(np.floor(end / window_s)) + 1, 1)
+    keep = t <= end + 1e-9
+    t, a = t[keep], a[keep]
+    # The last bin is closed so that a sample exactly at the end does not open a bin of its own.
+    n_bins = max(int(np.ceil(end / window_s - 1e-9)), 1)
     edges = np.arange(n_bins + 1) * window_s
     k = np.minimum((t // window_s).astype(int), n_bins - 1)
     count = np.bincount(k, minlength=n_bins)

@@ -88,22 +88,35 @@ def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", ma
                 if np.isfinite(hub).all():
                     c = (int(hub[0] * scale), int(hub[1] * scale))
                     cv2.drawMarker(frame, c, HUB_BGR, cv2.MARKER_CROSS, 6 * scale // 2 + 4, 1)
-            for d in det[(det_t >= t_lo) & (det_t < t_hi)]:
+            here = det[(det_t >= t_lo) & (det_t < t_hi)]
+            centroid = np.array([np.nanmean(here["u_px"]), np.nanmean(here["v_px"])]) * scale if len(here) else None
+            panel = []
+            for d in here:
                 color = TRACK_BGR if d["valid"] else PREDICTED_BGR
-                centre = (float(d["u_px"]) * scale, float(d["v_px"]) * scale)
+                centre = np.array([float(d["u_px"]), float(d["v_px"])]) * scale
                 axes = (max(float(d["semi_major_px"]), 1.0) * scale, max(float(d["semi_minor_px"]), 1.0) * scale)
-                if np.isfinite(centre).all() and np.isfinite(axes).all():
-                    cv2.ellipse(frame, (centre, (2 * axes[0], 2 * axes[1]), float(d["angle_deg"])), color, 2)
+                if not (np.isfinite(centre).all() and np.isfinite(axes).all()):
+                    continue
+                cv2.ellipse(frame, (tuple(centre), (2 * axes[0], 2 * axes[1]), float(d["angle_deg"])), color, 2)
                 pid = int(d["prop_id"])
-                label = f"P{pid}"
+                rpm_text = ""
                 if pid in live:
                     ta, vals = live[pid]
                     i = np.searchsorted(ta, t_hi, side="right") - 1
                     if i >= 0:
-                        label += f" {vals[i]:.0f} RPM"
-                org = (int(centre[0] + axes[0] + 4), int(centre[1]))
-                cv2.putText(frame, label, org, font, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
-                cv2.putText(frame, label, org, font, 0.45, color, 1, cv2.LINE_AA)
+                        rpm_text = f"{vals[i]:.0f} RPM"
+                panel.append((pid, rpm_text, color))
+                # The id goes outward from the target's centre so neighbouring labels do not collide.
+                away = centre - centroid
+                away = away / (np.linalg.norm(away) or 1.0)
+                (tw, th), _ = cv2.getTextSize(f"P{pid}", font, 0.5, 1)
+                anchor = centre + away * (axes[0] + 6 + 0.5 * tw)
+                org = (int(anchor[0] - tw / 2), int(anchor[1] + th / 2))
+                cv2.putText(frame, f"P{pid}", org, font, 0.5, (0, 0, 0), 3, cv2.LINE_AA)
+                cv2.putText(frame, f"P{pid}", org, font, 0.5, color, 1, cv2.LINE_AA)
+            for row, (pid, rpm_text, color) in enumerate(sorted(panel)):
+                cv2.putText(frame, f"P{pid}  {rpm_text or 'RPM pending'}", (8, 40 + 18 * row), font, 0.45, color, 1,
+                            cv2.LINE_AA)
             header = (f"{res.name}  t = {t_lo - res.t_start_s:6.3f} s  {detector.upper()}  "
                       f"{len(ev)} events / {(chunk.t_end_us - chunk.t_start_us) / 1000:.0f} ms  "
                       f"(x{fps * (chunk.t_end_us - chunk.t_start_us) * 1e-6:.2f} speed)")

@@ -186,3 +186,11 @@ def write_run(run_dir: Path, log_dir: Path, detectors=("cc", "hdbscan"), backend
 def fabricated(tmp_path) -> Fabricated:
     log = write_log(tmp_path / "logs" / "validation")
     return write_run(tmp_path / "run" / "validation", log)
+
+
+@pytest.fixture
+def fabric():
+    """This module (its builders and the constants the expected values derive from)."""
+    import sys
+
+    return sys.modules[__name__]

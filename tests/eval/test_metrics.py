@@ -1,0 +1,112 @@
+"""Metric functions against values computed by hand."""
+
+import math
+
+import numpy as np
+import pytest
+
+from eval import metrics as M
+from eval.truth import interp_inside, match_to_motors
+
+
+def test_mae_rmse_by_hand():
+    est, gt = [1.0, 2.0, 3.0], [2.0, 2.0, 5.0]  # errors -1, 0, -2
+    assert M.mae(est, gt) == pytest.approx(1.0)
+    assert M.rmse(est, gt) == pytest.approx(math.sqrt(5.0 / 3.0))
+
+
+def test_metrics_skip_non_finite_pairs_and_empty_is_nan():
+    assert M.mae([1.0, np.nan, 3.0], [0.0, 0.0, np.inf]) == pytest.approx(1.0)
+    assert math.isnan(M.mae([], []))
+    assert math.isnan(M.rmse([np.nan], [1.0]))
+    with pytest.raises(ValueError):
+        M.mae([1.0, 2.0], [1.0])
+
+
+def test_mape_percent_and_zero_truth_left_out():
+    assert M.mape([110.0, 90.0, 5.0], [100.0, 100.0, 0.0]) == pytest.approx(10.0)
+    assert math.isnan(M.mape([1.0], [0.0]))
+
+
+def test_pearson_by_hand():
+    # dx = dy-permuted: Σdxdy = 4, Σdx² = Σdy² = 5  ->  r = 0.8
+    assert M.pearson([1, 2, 3, 4], [1, 3, 2, 4]) == pytest.approx(0.8)
+    assert M.pearson([1, 2, 3], [3, 2, 1]) == pytest.approx(-1.0)
+    assert math.isnan(M.pearson([1, 2, 3], [5, 5, 5]))  # constant truth: undefined, not 0
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=50), rng.normal(size=50)
+    assert M.pearson(x, y) == pytest.approx(np.corrcoef(x, y)[0, 1], abs=1e-12)
+
+
+def test_angle_error_wraps():
+    assert M.angle_error_deg(179.0, -179.0) == pytest.approx(-2.0)
+    assert M.angle_error_deg(-170.0, 170.0) == pytest.approx(20.0)
+
+
+def test_windowed_error_bins_of_one_second():
+    t = [0.1, 0.5, 1.2, 1.9, 3.5]
+    err = [1.0, -3.0, 2.0, 4.0, 10.0]
+    w = M.windowed_error(t, err)
+    np.testing.assert_allclose(w.edges_s, [0, 1, 2, 3, 4])
+    np.testing.assert_array_equal(w.count, [2, 2, 0, 1])
+    np.testing.assert_allclose(w.value[[0, 1, 3]], [2.0, 3.0, 10.0])
+    assert math.isnan(w.value[2])  # an empty bin is missing, not zero error
+    # relative to the sequence start; samples before it dropped
+    w2 = M.windowed_error(np.asarray(t) + 100.0, err, t_start_s=100.0)
+    np.testing.assert_allclose(w2.value[[0, 1, 3]], w.value[[0, 1, 3]])
+    w3 = M.windowed_error([0.5, 1.5], [1.0, 1.0], t_start_s=1.0)
+    np.testing.assert_array_equal(w3.count, [1])
+
+
+def test_chi2_band_and_nees():
+    lo, hi = M.chi2_band(6)
+    assert lo == pytest.approx(1.2373, abs=1e-4) and hi == pytest.approx(14.4494, abs=1e-4)
+    e = np.array([[1.0, 2.0], [2.0, 0.0], [1.0, 1.0]])
+    s = np.array([[1.0, 1.0], [0.0, 1.0], [0.5, 2.0]])
+    v = M.nees(e, s)
+    assert v[0] == pytest.approx(5.0)
+    assert math.isnan(v[1])  # zero sigma: no NEES
+    assert v[2] == pytest.approx(4.0 + 0.25)
+    assert M.nees_in_band([0.5, 5.0, 10.0, 20.0, np.nan], 6) == pytest.approx(50.0)
+    assert math.isnan(M.nees_in_band([np.nan], 6))
+
+
+def test_nees_of_a_consistent_gaussian_is_in_band_95_percent():
+    rng = np.random.default_rng(3)
+    sigma = rng.uniform(0.1, 2.0, size=(20000, 6))
+    err = rng.normal(size=sigma.shape) * sigma
+    # binomial sd of the in-band fraction over 20000 samples is 0.15 %; allow 1 %
+    assert M.nees_in_band(M.nees(err, sigma), 6) == pytest.approx(95.0, abs=1.0)
+
+
+def test_mean_std_reproduces_paper_table_iii_rounding():
+    # Table III x-position RMSEs of the paper's five sequences -> its "0.30 ± 0.35"
+    m, s = M.mean_std([0.363, 0.059, 0.945, 0.044, 0.070])
+    assert round(m, 2) == 0.30 and round(s, 2) == 0.35
+    m, s = M.mean_std([5.12, 5.78, 6.13, 3.16, 8.43])  # roll: 5.72 ± 1.70
+    assert round(m, 2) == 5.72 and round(s, 2) == 1.70
+    assert all(math.isnan(x) for x in M.mean_std([np.nan]))
+
+
+def test_recall_by_distance():
+    c = M.recall_by_distance([1.0, 1.5, 2.0, 2.5, 3.0, 7.0], [True, False, True, True, False, True], [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(c.visible, [2, 3])  # 7 m is outside the edges; 3 m in the last bin
+    np.testing.assert_array_equal(c.detected, [1, 2])
+    np.testing.assert_allclose(c.recall, [0.5, 2 / 3])
+    np.testing.assert_allclose(M.distance_bin_edges([1.1, 2.9], width_m=0.5), [1.0, 1.5, 2.0, 2.5, 3.0])
+
+
+def test_interp_inside_is_nan_outside_and_next_to_nan():
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    v = np.array([0.0, 10.0, np.nan, 30.0])
+    out = interp_inside([-0.1, 0.5, 1.0, 1.5, 3.5], t, v)
+    assert math.isnan(out[0]) and math.isnan(out[4])
+    assert out[1] == pytest.approx(5.0)
+    assert math.isnan(out[3])  # between a sample and a NaN sample
+
+
+def test_match_to_motors_nearest_hub_with_gate():
+    hubs = np.array([[[10.0, 10.0], [50.0, 10.0], [np.nan, np.nan], [10.0, 50.0]]] * 3)
+    uv = np.array([[48.0, 12.0], [200.0, 200.0], [11.0, 49.0]])
+    idx = match_to_motors(uv, hubs, np.full(3, 10.0))
+    np.testing.assert_array_equal(idx, [1, -1, 3])

@@ -1,0 +1,109 @@
+"""write_report end to end on fabricated sequences: every file, readable, consistent."""
+
+import io
+import json
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from eval import evaluate_sequence, print_tables, validate_summary, write_report
+from propsense.events import EVENT_DTYPE, SensorSize
+
+EXPECTED_FIGURES = {
+    "rpm_vs_truth_cc", "rpm_vs_truth_hdbscan", "rpm_error_hist_cc", "rpm_error_hist_hdbscan",
+    "rpm_windowed_error_cc", "rpm_windowed_error_hdbscan", "state_error_bands", "trajectories_3d",
+    "recall_vs_distance", "timing",
+}
+
+
+def write_events(log_dir, fabric, duration_s=1.0, per_chunk=200):
+    """A small EVT3 file: events scattered over each hub's propeller disk, chunk by chunk."""
+    from propsense.io import open_writer
+
+    rng = np.random.default_rng(5)
+    meta = fabric.make_meta()
+    with open_writer(log_dir / "events.raw", "evt3", SensorSize(fabric.CAMERA.width, fabric.CAMERA.height)) as w:
+        for k in range(int(duration_s / fabric.CHUNK_S)):
+            tc = (k + 0.5) * fabric.CHUNK_S
+            p, v, R = fabric.truth_trajectory(np.array([tc]))
+            hubs = fabric.hub_pixels(p, R, meta)[0]
+            ev = np.zeros(per_chunk, EVENT_DTYPE)
+            j = rng.integers(0, 4, per_chunk)
+            xy = hubs[j] + rng.uniform(-5, 5, (per_chunk, 2))
+            ev["x"] = np.clip(xy[:, 0], 0, fabric.CAMERA.width - 1)
+            ev["y"] = np.clip(xy[:, 1], 0, fabric.CAMERA.height - 1)
+            ev["p"] = rng.integers(0, 2, per_chunk)
+            ev["t"] = np.sort(rng.integers(int(k * fabric.CHUNK_S * 1e6), int((k + 1) * fabric.CHUNK_S * 1e6), per_chunk))
+            w.write(ev)
+
+
+@pytest.fixture
+def report_inputs(tmp_path, fabric):
+    results = []
+    for name in ("validation", "test1"):
+        log = fabric.write_log(tmp_path / "logs" / name)
+        if name == "validation":
+            write_events(log, fabric)
+        fab = fabric.write_run(tmp_path / "run" / name, log)
+        results.append(evaluate_sequence(fab.log_dir, fab.run_dir))
+    return results
+
+
+def test_report_writes_every_file(tmp_path, report_inputs):
+    out = tmp_path / "report"
+    paths = write_report(report_inputs, out, video=True, video_seconds=0.5)
+    assert set(paths.figures) == EXPECTED_FIGURES
+    for key, p in paths.figures.items():
+        img = cv2.imread(str(p))
+        assert img is not None and img.shape[0] > 300 and img.shape[1] > 600, key
+        assert img.std() > 10, f"{key} looks blank"
+    md = paths.report.read_text()
+    for p in paths.figures.values():
+        assert f"(figures/{p.name})" in md
+    for title in ("Table I", "Table II", "Table III", "recall", "Processing time", "stage"):
+        assert title in md
+    # the paper's figures quoted beside ours
+    for quoted in ("136.2 ± 63.0", "0.655", "0.30 ± 0.35", "9.18 ± 2.29"):
+        assert quoted in md
+    # every markdown table row has as many cells as its header
+    for block in re.findall(r"((?:^\|.*\|\n)+)", md, flags=re.M):
+        rows = block.strip().splitlines()
+        assert len({r.count("|") for r in rows}) == 1, rows[0]
+    summary = json.loads(paths.summary.read_text())
+    validate_summary(summary)
+    assert set(summary["sequences"]) == {"validation", "test1"}
+    assert summary["aggregate"]["sequences"] == ["test1"]
+
+    assert paths.video == out / "video.mp4"
+    cap = cv2.VideoCapture(str(paths.video))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    cap.release()
+    # 0.5 s of 10 ms chunks after the 0.3 s warm-up; the log's events end at 1.0 s
+    assert n == 50 and ok
+    assert frame.shape[1] >= 640  # upscaled from 320 px so the labels stay legible
+    assert "video.mp4" in md
+
+
+def test_report_without_video_and_with_missing_backends(tmp_path, fabric):
+    log = fabric.write_log(tmp_path / "logs" / "validation")
+    fab = fabric.write_run(tmp_path / "run" / "validation", log, detectors=("cc",), backends=("kf",))
+    res = evaluate_sequence(fab.log_dir, fab.run_dir)
+    paths = write_report([res], tmp_path / "out", video=False)
+    assert paths.video is None and not (tmp_path / "out" / "video.mp4").exists()
+    assert "rpm_vs_truth_hdbscan" not in paths.figures and "rpm_vs_truth_cc" in paths.figures
+    summary = json.loads(paths.summary.read_text())
+    validate_summary(summary)
+    assert set(summary["sequences"]["validation"]["state"]) == {"kf"}
+    assert "estimates_batch.csv" in paths.report.read_text()  # the note says what was missing
+
+
+def test_print_tables_to_console(report_inputs):
+    from rich.console import Console
+
+    buf = io.StringIO()
+    print_tables(report_inputs, Console(file=buf, width=200))
+    text = buf.getvalue()
+    assert "Table I" in text and "136.2 ± 63.0" in text and "x [m]" in text
