@@ -88,6 +88,8 @@ class MeasurementDetail:
     position_method_used: str = ""
     pnp: geo.PnPSolution | None = None
     yaw_camera_rad: float = math.nan
+    bz_p_ambiguous: float = math.nan  # probability left on the rejected circle solution
+    bz_alternative: np.ndarray | None = None  # the rejected circle solution
     error: str = ""
 
 
@@ -120,8 +122,11 @@ class Measurer:
         Multiplies the boundary-residual noise when computing the ellipse parameter
         covariance: boundary quantisation errors are correlated along the contour, so the
         independent-noise covariance is optimistic (calibrated in the tests).
-    prev_weight
-        Weight (per radian) of the agreement with the previous b_z in the disambiguation.
+    tilt_prior_deg
+        1σ of the level-flight prior on the tilt, used only to choose between the two circle
+        solutions.
+    hypothesis_memory
+        Per-chunk forgetting factor of the accumulated evidence for each circle solution.
     border_margin_px
         A propeller whose mask comes this close to the image edge is "at the border".
     """
@@ -136,7 +141,8 @@ class Measurer:
         bz_method: str = "main",
         bz_floor_deg: float = 1.0,
         ellipse_sigma_scale: float = 2.0,
-        prev_weight: float = 1.0,
+        tilt_prior_deg: float = 30.0,
+        hypothesis_memory: float = 0.9,
         border_margin_px: int = 1,
         min_events: int = 20,
     ):
@@ -152,7 +158,10 @@ class Measurer:
         self.sigma_px = float(sigma_px)
         self.bz_floor_rad = math.radians(bz_floor_deg)
         self.ellipse_sigma_scale = float(ellipse_sigma_scale)
-        self.prev_weight = float(prev_weight)
+        self.tilt_prior_rad = math.radians(tilt_prior_deg)
+        self.hypothesis_memory = float(hypothesis_memory)
+        self.hypothesis_gate_rad = math.radians(20.0)
+        self._hyp: list[tuple[np.ndarray, float]] = []
         self.border_margin_px = int(border_margin_px)
         self.min_events = int(min_events)
         motors = vehicle.motors
@@ -165,6 +174,13 @@ class Measurer:
         self.last = MeasurementDetail()
 
     # ------------------------------------------------------------------ public
+
+    def reset(self) -> None:
+        """Forget the carried state (previous b_z, hypotheses, yaw): a new, unrelated sequence."""
+        self.prev_bz_world = None
+        self.prev_bz_camera = None
+        self.prev_yaw_camera = None
+        self._hyp = []
 
     def measure(
         self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None
@@ -197,9 +213,21 @@ class Measurer:
 
         fits = [self._fit_propeller(events, d) for d in dets]
         self.last.fits = fits
-        bz_reason = self._body_z(fits, T_world_camera)
-        pos_reason = self._position(dets, fits)
+        hubs_px = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+        pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 else []
+        bz_reason = self._body_z(fits, T_world_camera, [c[0] for c in pnp_cands])
+        pos_reason = self._position(hubs_px, pnp_cands)
 
+        if self.last.bz_camera is not None:
+            # Added after any fusion: the model error (a disk's events are not an exact filled
+            # ellipse) is common to all propellers, and the other cues share the chosen branch
+            # of the reversal ambiguity.
+            bz = self.last.bz_camera
+            P = np.eye(3) - np.outer(bz, bz)
+            self.last.cov_bz_camera = self.last.cov_bz_camera + self.bz_floor_rad**2 * P
+            if self.last.bz_p_ambiguous > 1e-3:
+                d = self.last.bz_alternative - bz
+                self.last.cov_bz_camera = self.last.cov_bz_camera + 0.25 * np.outer(d, d)
         if T_world_camera is None:
             rec["reason"] = REASON_NO_POSE
             return
@@ -292,41 +320,72 @@ class Measurer:
             fit.reason = REASON_DEGENERATE
         return fit
 
-    def _reference_bz_camera(self, T_world_camera: RigidTransform | None) -> np.ndarray | None:
-        if self.prev_bz_world is not None and T_world_camera is not None:
-            return T_world_camera.R.T @ self.prev_bz_world
-        return self.prev_bz_camera
+    def _body_z(self, fits: list[PropellerFit], T_world_camera: RigidTransform | None,
+                pnp_cands: list[geo.PnPSolution]) -> int:
+        """Disambiguated body z-axis of the main propeller (camera frame) into ``self.last``.
 
-    def _body_z(self, fits: list[PropellerFit], T_world_camera: RigidTransform | None) -> int:
+        The two circle solutions are scored per chunk by (log-likelihoods, Gaussian in angle):
+        agreement with the other propellers' nearest solutions, with the nearest planar-PnP
+        solution's reprojection error, and a level-flight prior on the tilt from the world
+        vertical (σ ``tilt_prior_deg``). Scores accumulate over chunks in a two-hypothesis
+        tracker (each candidate inherits the weight of the previous hypothesis it is nearest
+        to, forgotten by ``hypothesis_memory`` per chunk), which is how the previous estimate
+        enters. When the runner-up keeps a probability above 10⁻³, half the distance between
+        the two is added as 1σ along it to the covariance: the measurement stays honest when
+        the reversal ambiguity (weak perspective) cannot be resolved.
+        """
         usable = [f for f in fits if f.reason == REASON_OK]
         if not usable:
-            failed = [f for f in fits if f.reason != REASON_OK]
-            main = max(failed, key=lambda f: f.n_events) if failed else None
+            main = max(fits, key=lambda f: f.n_events) if fits else None
+            self._hyp = []
             return main.reason if main is not None else REASON_NO_DETECTION
         main = max(usable, key=lambda f: f.n_events)
         self.last.main_prop_id = main.prop_id
-        ref = self._reference_bz_camera(T_world_camera)
         others = [f for f in usable if f is not main]
-
-        def cost(n: np.ndarray) -> float:
-            c = sum(min(geo.angle_between(n, s.normal) for s in o.circles) for o in others)
-            if ref is not None:
-                c += self.prev_weight * geo.angle_between(n, ref)
-            return c
-
-        if others or ref is not None:
-            bz = min((s.normal for s in main.circles), key=cost)
-        elif T_world_camera is not None:  # first sight, alone: the flatter of the two in the world
-            up_c = T_world_camera.R.T @ np.array([0.0, 0.0, 1.0])
-            bz = max((s.normal for s in main.circles), key=lambda n: float(n @ up_c))
-        else:
-            bz = main.circles[0].normal
-        bz = self._oriented_up(bz, T_world_camera)
-        cov = self._normal_covariance(main, bz)
+        cands = [self._oriented_up(s.normal, T_world_camera) for s in main.circles]
+        covs = [self._normal_covariance(main, n) for n in cands]
+        logL = np.zeros(2)
+        for j, n in enumerate(cands):
+            var_main = 0.5 * np.trace(covs[j])
+            for o in others:
+                best = -np.inf
+                for sol in o.circles:
+                    m = self._oriented_up(sol.normal, None, like=n)
+                    var = var_main + 0.5 * np.trace(self._normal_covariance(o, m))
+                    best = max(best, -0.5 * geo.angle_between(n, m) ** 2 / var)
+                logL[j] += best
+            if pnp_cands:
+                near = min(pnp_cands, key=lambda s: geo.angle_between(s.bz_camera, n))
+                if geo.angle_between(near.bz_camera, n) < 3.0 * math.sqrt(var_main) + math.radians(5.0):
+                    logL[j] += -0.5 * 4 * near.rms_px**2 / self.sigma_px**2
+                else:
+                    logL[j] += -0.5 * 4 * (max(s.rms_px for s in pnp_cands) + 2 * self.sigma_px) ** 2 / self.sigma_px**2
+            if T_world_camera is not None:
+                tilt = geo.angle_between(T_world_camera.R @ n, np.array([0.0, 0.0, 1.0]))
+                logL[j] += -0.5 * (tilt / self.tilt_prior_rad) ** 2
+        # Two-hypothesis tracking in the world frame (camera frame without a pose).
+        R = T_world_camera.R if T_world_camera is not None else np.eye(3)
+        cands_ref = [R @ n for n in cands]
+        logw = logL.copy()
+        for j, c in enumerate(cands_ref):
+            if self._hyp:
+                prev_c, prev_w = min(self._hyp, key=lambda h: geo.angle_between(h[0], c))
+                if geo.angle_between(prev_c, c) < self.hypothesis_gate_rad:
+                    logw[j] += self.hypothesis_memory * prev_w
+                else:
+                    logw[j] += self.hypothesis_memory * min(h[1] for h in self._hyp)
+        logw -= logw.max()
+        logw = np.maximum(logw, -50.0)
+        self._hyp = [(cands_ref[j], float(logw[j])) for j in range(2)]
+        j = int(np.argmax(logw))
+        bz, cov = cands[j], covs[j]
+        p_other = 1.0 / (1.0 + math.exp(-float(logw[1 - j])))  # logw[j] == 0
+        self.last.bz_p_ambiguous = p_other
+        self.last.bz_alternative = cands[1 - j]
         if self.bz_method == "fused":
             for o in others:
-                n = max((s.normal for s in o.circles), key=lambda n: float(n @ bz))
-                n = self._oriented_up(n, T_world_camera, like=bz)
+                n = max((s.normal for s in o.circles), key=lambda m: abs(float(m @ bz)))
+                n = self._oriented_up(n, None, like=bz)
                 bz, cov = geo.fuse_unit_vectors(bz, cov, n, self._normal_covariance(o, n))
         self.last.bz_camera, self.last.cov_bz_camera = bz, cov
         self.prev_bz_camera = bz
@@ -345,39 +404,42 @@ class Measurer:
     def _normal_covariance(self, fit: PropellerFit, n: np.ndarray) -> np.ndarray:
         samples = geo.circle_normal_samples(self.camera, fit.ellipse, fit.cov5, self.vehicle.propeller_radius_m, n)
         samples = np.array([s if float(s @ n) >= 0 else -s for s in samples]) if len(samples) else samples
-        return geo.unit_vector_covariance(samples, n, self.bz_floor_rad)
+        return geo.unit_vector_covariance(samples, n, 0.05 * self.bz_floor_rad)
 
-    def _position(self, dets: np.ndarray, fits: list[PropellerFit]) -> int:
-        hubs_px = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+    def _position(self, hubs_px: np.ndarray, pnp_cands) -> int:
         if len(hubs_px) < 3:
             return REASON_TOO_FEW
         hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
         D = self.vehicle.hub_diagonal_m
-        if self.position_method == "pnp" and len(hubs_px) == 4:
-            sol = self._pnp(hubs_px)
-            if sol is not None:
-                if sol.t[2] <= 0:
-                    return REASON_BEHIND
-                cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, self._pnp_body, self.sigma_px)
-                self.last.pnp = sol
-                self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
-                self.last.position_method_used = "pnp"
-                if self.bz_method == "fused" and self.last.bz_camera is not None:
-                    bz_p = sol.bz_camera if float(sol.bz_camera @ self.last.bz_camera) >= 0 else -sol.bz_camera
-                    self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
-                        self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * self.bz_floor_rad**2)
-                return REASON_OK
+        if self.position_method == "pnp" and pnp_cands:
+            sol, body, uv = self._select_pnp(pnp_cands)
+            if sol.t[2] <= 0:
+                return REASON_BEHIND
+            cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, body, self.sigma_px)
+            self.last.pnp = sol
+            self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
+            self.last.position_method_used = "pnp"
+            if self.bz_method == "fused" and self.last.bz_camera is not None:
+                bz_p = sol.bz_camera if float(sol.bz_camera @ self.last.bz_camera) >= 0 else -sol.bz_camera
+                self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
+                    self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * (0.05 * self.bz_floor_rad) ** 2)
+            return REASON_OK
         sr = geo.hub_span(hubs_ideal)
         if sr is None or sr.span_px < 2.0:
             return REASON_TOO_FEW
         P = geo.span_position_camera(self.camera, hubs_ideal, D)
         if P is None or not np.all(np.isfinite(P)):
             return REASON_NONFINITE
+        if P[2] <= 0:
+            return REASON_BEHIND
         cov = geo.span_position_covariance(self.camera, hubs_ideal, D, self.sigma_px)
+        bz = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+        if bz is not None:
+            # The hubs' plane lies mean(z_motor) above the body origin along b_z.
+            P = P - self._motor_body[:, 2].mean() * bz
         # The span shrinks by the foreshortening of the tilted hub plane: Z is overestimated by
         # about Z (1 − cos θ)/2 (θ between the disk normal and the line of sight); counted as 1σ.
         ray = P / np.linalg.norm(P)
-        bz = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
         cos_t = abs(float(bz @ ray)) if bz is not None else math.cos(math.radians(20.0))
         sigma_fs = P[2] * (1.0 - cos_t) / 2.0
         cov = cov + sigma_fs**2 * np.outer(ray, ray) / ray[2] ** 2
@@ -387,48 +449,47 @@ class Measurer:
 
     # ------------------------------------------------------------------ PnP on the hubs
 
-    @property
-    def _pnp_body(self) -> np.ndarray:
-        return self._pnp_body_points
-
-    def _pnp(self, hubs_px: np.ndarray) -> geo.PnPSolution | None:
+    def _pnp_candidates(self, hubs_px: np.ndarray) -> list[tuple[geo.PnPSolution, np.ndarray, np.ndarray]]:
         """Planar PnP over the layout's cyclic correspondences (hubs ordered by image angle,
-        motors by body angle, both directions, every rotation), each with both IPPE solutions.
-        Kept: camera-facing solutions with the least reprojection error; among equals (the
-        layout's symmetries), the z-axis nearest the ellipse's, then the yaw nearest the last."""
+        motors by body angle, both directions, every rotation), each with both IPPE solutions;
+        kept: the camera-facing ones (``b_z · t < 0``) within 2σ of the best reprojection RMS.
+        The layout's symmetries leave several with equal error (differing in yaw only)."""
+        mo = self._motor_angle_order
+        if len(mo) != 4 or len(hubs_px) != 4:
+            return []
         c = hubs_px.mean(axis=0)
         order = np.argsort(np.arctan2(hubs_px[:, 1] - c[1], hubs_px[:, 0] - c[0]))
-        mo = self._motor_angle_order
-        if len(mo) != 4:
-            return None
-        bz_ref = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+        uv = hubs_px[order]
         cands = []
         for direction in (1, -1):
             for shift in range(4):
                 body = np.array([self._motor_body[mo[(direction * k + shift) % 4]] for k in range(4)])
-                uv = hubs_px[order]
                 for sol in geo.solve_planar_pnp(self.camera, uv, body):
                     if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
                         continue
                     cands.append((sol, body, uv))
         if not cands:
-            return None
-        best_rms = min(s.rms_px for s, _, _ in cands)
-        tol = best_rms + 2.0 * self.sigma_px
+            return []
+        tol = min(s.rms_px for s, _, _ in cands) + 2.0 * self.sigma_px
+        return [c for c in cands if c[0].rms_px <= tol]
+
+    def _select_pnp(self, cands):
+        """The PnP solution whose z-axis is nearest the disambiguated ellipse normal (the planar
+        reversal ambiguity), then with the least reprojection error, then the yaw nearest the
+        previous one (the layout's rotational symmetry); refined by Levenberg–Marquardt."""
+        bz_ref = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
 
         def score(item):
             sol = item[0]
-            s = (sol.rms_px / max(self.sigma_px, 1e-3)) ** 2 * 4
+            s = 4 * (sol.rms_px / max(self.sigma_px, 1e-3)) ** 2
             if bz_ref is not None:
                 s += (geo.angle_between(sol.bz_camera, bz_ref) / math.radians(5.0)) ** 2
             if self.prev_yaw_camera is not None:
-                dy = abs(math.remainder(geo.yaw_in_plane(sol.R) - self.prev_yaw_camera, 2 * math.pi))
-                s += 1e-3 * dy
+                s += 1e-3 * abs(math.remainder(geo.yaw_in_plane(sol.R) - self.prev_yaw_camera, 2 * math.pi))
             return s
 
-        sol, body, uv = min((c for c in cands if c[0].rms_px <= tol), key=score)
+        sol, body, uv = min(cands, key=score)
         sol = geo.refine_pnp(self.camera, sol, uv, body)
-        self._pnp_body_points = body
         self.prev_yaw_camera = geo.yaw_in_plane(sol.R)
         self.last.yaw_camera_rad = self.prev_yaw_camera
-        return sol
+        return sol, body, uv
