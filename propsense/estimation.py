@@ -17,6 +17,7 @@ import numpy as np
 
 from .config import FlightLogMeta
 from .flightlog import PoseTrajectory
+from .frames import quat_to_rotmat
 from .motors import assign_motors, heading_of, image_offsets_to_world_azimuths
 from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
 
@@ -115,6 +116,17 @@ def omega_per_motor(
     return out
 
 
+def assumed_target_heading(t_s: np.ndarray, observer: PoseTrajectory) -> np.ndarray:
+    """The target heading the estimators assume [rad]: the observer's own (leader-follower).
+
+    Clamped to the observer series' ends; yaw is unobservable from the propeller ellipses.
+    """
+    if len(observer.t_s) == 0 or len(t_s) == 0:
+        return np.zeros(len(t_s))
+    R = quat_to_rotmat(observer.quat_at(t_s))
+    return np.arctan2(R[:, 1, 0], R[:, 0, 0])
+
+
 @dataclass
 class EstimationRun:
     backend: str
@@ -147,11 +159,12 @@ def run_backend(
     omega = omega_per_motor(t, rpm, detections, det_motor, meta.vehicle.motor_ids(), causal=CAUSAL_BACKENDS[backend])
     noise = noise if noise is not None else factors.NoiseParams()
     est = factors.make_estimator(backend, meta.vehicle, noise, lag_s=lag_s)
+    yaw = assumed_target_heading(t, observer)
     steps = np.zeros(len(t))
     start = time.perf_counter()
     for k in range(len(t)):
         s = time.perf_counter()
-        est.push(factors.EstimatorInput(t_s=float(t[k]), omega_rad_s=omega[k], measurement=measurements[k : k + 1][0]))
+        est.push(factors.EstimatorInput(t_s=float(t[k]), omega_rad_s=omega[k], measurement=measurements[k], yaw_rad=yaw[k]))
         steps[k] = time.perf_counter() - s
         if progress is not None:
             progress()
