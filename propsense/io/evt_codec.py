@@ -253,9 +253,11 @@ E_Y = 2  # last emitted row, -1 when none
 E_LAST_T = 3  # last timestamp encoded (for monotonicity across calls)
 ENC_STATE_LEN = 4
 
-# A TIME_HIGH step of 2048 or more (of 4096) could be mistaken for no wrap or a wrap by a
-# decoder; on long gaps the encoder emits intermediate TIME_HIGH words so every step is small.
-_MAX_TH_STEP = 2048
+# A camera emits every TIME_HIGH value (one word per 4096 µs, even in silence); decoders
+# rely on it to see the 24-bit wrap (ours takes any decrease as a wrap; the evt3 package
+# misses wraps when TIME_HIGH jumps by 16 or more). So across a silent gap the encoder too
+# writes every intermediate TIME_HIGH: 2 bytes per 4.1 ms of silence.
+_MAX_TH_STEP = 1
 
 
 def new_encoder_state() -> np.ndarray:

@@ -11,6 +11,9 @@ else the caller's ``sensor``; else a FormatError. A ``sensor`` that contradicts 
 geometry is an error; one that differs from the plugin's is taken (the user knows better
 than a lookup table).
 
+EVT 2.1 words are little-endian 64-bit (validity mask in the low half), or, when the
+header's format says ``endianness=legacy`` (IMX636), two 32-bit halves with the high one first.
+
 Events before the stream's first TIME_HIGH word have no time base and are dropped, as
 Prophesee's own decoder does.
 """
@@ -128,6 +131,9 @@ class RawSource(EventSource):
         # one block's events within a few batches.
         self.block_words = block_words or (1 << 21)
         self.dropped_before_time_base = 0
+        # EVT 2.1 from an IMX636 sends each 64-bit word as two little-endian 32-bit halves,
+        # the half with type/time/x/y first; Metavision marks such files "endianness=legacy".
+        self.evt21_legacy = version == "evt21" and "endianness=legacy" in header.fields.get("format", "").replace(" ", "")
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         kernel = _KERNELS[self.format]
@@ -140,6 +146,8 @@ class RawSource(EventSource):
                 words = np.fromfile(f, dtype=self.word_dtype, count=min(self.block_words, self.n_words - words_done))
                 if len(words) == 0:
                     raise FormatError(f"truncated: file ended at word {words_done} of {self.n_words}", self.path)
+                if self.evt21_legacy:
+                    words = np.ascontiguousarray(words.view("<u4").reshape(-1, 2)[:, ::-1]).view("<u8").ravel()
                 pos = 0
                 while pos < len(words):
                     ev = np.empty(BATCH_EVENTS, EVENT_DTYPE)
