@@ -188,6 +188,8 @@ def ellipse_to_conic(e: Ellipse) -> np.ndarray:
 def conic_to_ellipse(C: np.ndarray) -> Ellipse | None:
     """The ellipse of a real, non-degenerate conic matrix, or None (hyperbola, parabola, empty)."""
     C = 0.5 * (np.asarray(C, float) + np.asarray(C, float).T)
+    if np.trace(C[:2, :2]) < 0:  # the conic's overall sign is free: make its quadratic part positive
+        C = -C
     A = C[:2, :2]
     if np.linalg.det(A) <= 0:
         return None
@@ -214,24 +216,49 @@ def sampson_distances(e: Ellipse, pts: np.ndarray) -> np.ndarray:
 
 
 def fit_ellipse_direct(pts: np.ndarray) -> Ellipse | None:
-    """Fitzgibbon's direct least-squares ellipse (``cv2.fitEllipseDirect``) of points (N, 2).
+    """Fitzgibbon's direct least-squares ellipse of points (N, 2), in float64.
 
-    None for fewer than 5 points or a degenerate (collinear, non-finite) fit.
+    Minimises the algebraic distance ``Σ (aᵀ d_i)²`` of ``d = [x², xy, y², x, y, 1]`` under the
+    ellipse constraint ``4 a c − b² = 1`` (Fitzgibbon, Pilu & Fisher 1999), in the numerically
+    stable block form of Halíř & Flusser 1998, on points centred and scaled to unit RMS radius.
+    (``cv2.fitEllipseDirect`` is the same estimator, but computes in float32.)
+    None for fewer than 5 points or a degenerate (collinear, non-finite, non-elliptic) set.
     """
     pts = np.asarray(pts, float).reshape(-1, 2)
     if len(pts) < 5 or not np.all(np.isfinite(pts)):
         return None
-    centred = pts - pts.mean(axis=0)
-    if np.linalg.matrix_rank(centred, tol=1e-6 * max(1.0, np.abs(centred).max())) < 2:
+    mu = pts.mean(axis=0)
+    q = pts - mu
+    scale = math.sqrt(float(np.mean(np.sum(q * q, axis=1))))
+    if scale <= 0:
         return None
+    q = q / scale
+    x, y = q[:, 0], q[:, 1]
+    D1 = np.column_stack([x * x, x * y, y * y])
+    D2 = np.column_stack([x, y, np.ones_like(x)])
+    S1, S2, S3 = D1.T @ D1, D1.T @ D2, D2.T @ D2
     try:
-        rect = cv2.fitEllipseDirect(pts.astype(np.float32).reshape(-1, 1, 2))
-    except cv2.error:
+        T = -np.linalg.solve(S3, S2.T)
+        M = S1 + S2 @ T
+        M = np.array([M[2] / 2.0, -M[1], M[0] / 2.0])  # C1⁻¹ M
+        w, V = np.linalg.eig(M)
+    except np.linalg.LinAlgError:
         return None
-    e = Ellipse.from_rotated_rect(rect)
-    if not all(np.isfinite([e.u, e.v, e.a, e.b])) or e.b <= 1e-6:
+    V = np.real(V)
+    cond = 4.0 * V[0] * V[2] - V[1] ** 2
+    ok = np.nonzero(cond > 0)[0]
+    if len(ok) == 0:
         return None
-    return e
+    a1 = V[:, ok[0]]
+    a, b, c = a1
+    d, e, f = T @ a1
+    C = np.array([[a, b / 2, d / 2], [b / 2, c, e / 2], [d / 2, e / 2, f]])
+    # back to pixels: q = (p − mu)/scale, so p̃ᵀ Hᵀ C H p̃ with H mapping p̃ to q̃
+    H = np.array([[1 / scale, 0, -mu[0] / scale], [0, 1 / scale, -mu[1] / scale], [0, 0, 1]])
+    el = conic_to_ellipse(H.T @ C @ H)
+    if el is None or not all(np.isfinite([el.u, el.v, el.a, el.b])) or el.b <= 1e-9 * scale:
+        return None
+    return el
 
 
 def ellipse_from_moments(pts: np.ndarray) -> Ellipse | None:
