@@ -8,9 +8,9 @@ covariances, ``flag``):
               ``finish`` all filtered estimates.
 ``fixed-lag`` iSAM2 through ``gtsam.IncrementalFixedLagSmoother``. ``push`` returns the
               newest state's estimate (filtered: conditioned on data up to now); states whose
-              age reaches ``lag_s`` are emitted, smoothed, into ``.smoothed`` (every
-              ``emit_period_s``, so each is smoothed over at least ``lag_s``, at most
-              ``lag_s + emit_period_s``). ``finish`` returns the smoothed rows of every state
+              age reaches ``lag_s`` are emitted, smoothed, into ``.smoothed`` (checked
+              every ``emit_period_s`` (0.1 s: a first marginal after an update costs most), so each is smoothed over at
+              least ``lag_s``, at most ``lag_s + emit_period_s`` plus one step). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
 ``batch``     whole-log smoothing by Gauss–Newton from Python over hand-linearised GTSAM
               factors. ``push`` only stores; ``finish`` returns the smoothed trajectory.
@@ -111,7 +111,7 @@ class FixedLagEstimator(_Estimator):
         self.emit_period_s = float(emit_period_s)
         # The smoother keeps states a little longer than lag_s so that each can be read out,
         # smoothed over at least lag_s, before GTSAM marginalises it.
-        self._window_s = self.lag_s + 2.0 * self.emit_period_s
+        self._window_s = self.lag_s + 2.0 * self.emit_period_s + 0.05
         params = gtsam.ISAM2Params()
         # The factors are linear (hand-linearised LinearContainerFactors): relinearising them
         # changes nothing but costs time.
@@ -127,11 +127,15 @@ class FixedLagEstimator(_Estimator):
         self.smoothed: list = []
         self._new_smoothed = 0
 
-    def _emit(self, until_t: float) -> None:
+    def _emit(self, until_t: float, estimate=None) -> None:
         """Read out, smoothed, every pending state stamped at or before ``until_t``."""
+        if not (self._pending and self._pending[0][1] <= until_t):
+            return
+        if estimate is None:
+            estimate = self.smoother.calculateEstimate()
         while self._pending and self._pending[0][1] <= until_t:
             key, t_s, flag = self._pending.popleft()
-            x = np.asarray(self.smoother.calculateEstimateVector(key))
+            x = np.asarray(estimate.atVector(key))
             C = np.asarray(self.smoother.marginalCovariance(key))
             self.smoothed.append(rows_from_states(np.array([t_s]), x[None], C[None], np.array([flag]))[0])
 
@@ -162,14 +166,17 @@ class FixedLagEstimator(_Estimator):
         self.smoother.update(graph, values, {k: s.t_s})
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
-        x = np.asarray(self.smoother.calculateEstimateVector(k)).reshape(D)
+        # The whole window's estimate (a copy of ~lag/Δt vectors) is cheaper than
+        # calculateEstimateVector(k) in GTSAM 4.3.
+        estimate = self.smoother.calculateEstimate()
+        x = np.asarray(estimate.atVector(k)).reshape(D)
         C = np.asarray(self.smoother.marginalCovariance(k))
         self.x_last = x
         self._t_prev = s.t_s
         self._pending.append((k, s.t_s, s.flag))
         self.k += 1
         if s.t_s - self._last_emit_t >= self.emit_period_s:
-            self._emit(s.t_s - self.lag_s)
+            self._emit(s.t_s - self.lag_s, estimate)
             self._last_emit_t = s.t_s
         row = rows_from_states(np.array([s.t_s]), x[None], C[None], np.array([s.flag]))[0]
         self.filtered.append(row)

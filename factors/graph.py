@@ -38,6 +38,7 @@ class StepArrays:
     pos_ok: np.ndarray
     z_pos: np.ndarray  # (N, 3)
     W_pos: np.ndarray  # (N, 3, 3) square-root information of the position measurement
+    W_pos_kf: np.ndarray  # (N, 3) the paper KF's diag(1/σ_lat, 1/σ_lat, 1/σ_depth) in world axes
     bz_ok: np.ndarray
     z_bz: np.ndarray  # (N, 3)
     flag: np.ndarray
@@ -51,6 +52,7 @@ class StepArrays:
         W_pos = gf.sqrt_information(R)
         W_pos[~pos_ok] = 0.0
         bz_ok = np.array([s.bz_ok for s in steps], bool)
+        W_kf = np.array([[1 / s.sigma_lat, 1 / s.sigma_lat, 1 / s.sigma_depth] if s.pos_ok else [0.0] * 3 for s in steps])
         return StepArrays(
             t_s=t,
             dt=t - prev,
@@ -61,6 +63,7 @@ class StepArrays:
             pos_ok=pos_ok,
             z_pos=np.where(pos_ok[:, None], np.stack([s.z_pos for s in steps]), 0.0),
             W_pos=W_pos,
+            W_pos_kf=W_kf,
             bz_ok=bz_ok,
             z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
             flag=np.array([s.flag for s in steps], np.int8),
@@ -79,7 +82,7 @@ def kf_orientation_increment(b_prev: np.ndarray, rates: np.ndarray, yaw: np.ndar
 def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: StepArrays):
     """Whitened measurement rows at the steps of ``x`` (N, m) and their Jacobians (N, m, D)."""
     rp, Jp = gf.position_measurement(x, st.z_pos)
-    rp, (Jp,) = gf.whiten(st.W_pos, rp, Jp)
+    rp, (Jp,) = gf.whiten(st.W_pos_kf if model.kf_linear else st.W_pos, rp, Jp)
     rb, Jb = gf.unit_normal_measurement(x, st.z_bz)
     wb = np.where(st.bz_ok, 1.0 / noise.sigma_bz, 0.0)[:, None] * np.ones(3)
     rb, (Jb,) = gf.whiten(wb, rb, Jb)

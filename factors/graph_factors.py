@@ -48,7 +48,8 @@ class GraphModel:
     ``kf_linear`` the paper's KF models exactly, for the equivalence test: thrust direction
                   an input taken at the linearisation point (no ∂/∂b_z in the motion prior),
                   the orientation transition the KF's identity with its own increment as
-                  input, no unit-norm factor. Requires ``rotation="paper"``.
+                  input, the position noise R = diag(σ_lat², σ_lat², σ_depth²) in world axes,
+                  no unit-norm factor. Requires ``rotation="paper"``.
     """
 
     rotation: str = "torque"
@@ -191,9 +192,35 @@ def anisotropic_position_cov(ray_world: np.ndarray, sigma_lat: float, sigma_dept
 
 def sqrt_information(cov: np.ndarray) -> np.ndarray:
     """W with WᵀW = Σ⁻¹ for (..., n, n) covariances: W = L⁻¹ where Σ = L Lᵀ."""
+    cov = np.asarray(cov, float)
+    if cov.shape[-2:] == (3, 3):
+        return sqrt_information_3x3(cov)
     L = np.linalg.cholesky(cov)
     n = cov.shape[-1]
     return np.linalg.solve(L, np.broadcast_to(np.eye(n), cov.shape))
+
+
+def sqrt_information_3x3(cov: np.ndarray) -> np.ndarray:
+    """:func:`sqrt_information` for (..., 3, 3) in closed form (Cholesky and triangular inverse).
+
+    Written out because LAPACK on thousands of 3×3 matrices through a multi-threaded BLAS
+    spends milliseconds in thread hand-off on a busy machine.
+    """
+    c = cov
+    l00 = np.sqrt(c[..., 0, 0])
+    l10 = c[..., 1, 0] / l00
+    l20 = c[..., 2, 0] / l00
+    l11 = np.sqrt(c[..., 1, 1] - l10 * l10)
+    l21 = (c[..., 2, 1] - l20 * l10) / l11
+    l22 = np.sqrt(c[..., 2, 2] - l20 * l20 - l21 * l21)
+    W = np.zeros(cov.shape)
+    W[..., 0, 0] = 1.0 / l00
+    W[..., 1, 1] = 1.0 / l11
+    W[..., 2, 2] = 1.0 / l22
+    W[..., 1, 0] = -l10 / (l00 * l11)
+    W[..., 2, 1] = -l21 / (l11 * l22)
+    W[..., 2, 0] = (l10 * l21 - l20 * l11) / (l00 * l11 * l22)
+    return W
 
 
 def whiten(Wsq, r, *jacobians):

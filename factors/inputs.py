@@ -17,10 +17,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from propsense.config import VehicleConfig
 from propsense.frames import GRAVITY
+from propsense.records import MEASUREMENT_DTYPE
 
 from .models import paper_body_rates, thrust_accel, torque_angular_accel
 from .params import FLAG_PREDICTED, FLAG_RPM_INCOMPLETE, EstimatorInput, NoiseParams
@@ -44,6 +47,24 @@ class StepData:
     flag: int
 
 
+_F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
+_COV_P = [_F[f"cov_p_{c}"] for c in ("xx", "xy", "xz", "yy", "yz", "zz")]
+_NAN3 = np.full(3, np.nan)
+_I3 = np.eye(3)
+_DOWN = np.array([0.0, 0.0, -1.0])
+
+
+def _finite_positive_definite(C: np.ndarray) -> bool:
+    """Sylvester's criterion on a symmetric 3×3 (leading minors > 0), NaN-safe."""
+    if not np.isfinite(C).all():
+        return False
+    m1 = C[0, 0]
+    m2 = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+    m3 = (C[0, 0] * (C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]) - C[0, 1] * (C[1, 0] * C[2, 2] - C[1, 2] * C[2, 0])
+          + C[0, 2] * (C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]))
+    return bool(m1 > 1e-12 and m2 > 1e-24 and m3 > 1e-36)
+
+
 class InputConditioner:
     """Turns a stream of :class:`EstimatorInput` into :class:`StepData` (carries RPM state)."""
 
@@ -52,6 +73,12 @@ class InputConditioner:
         n = len(vehicle.motors)
         self._last_omega_sq = np.full(n, np.nan)
         self._hover_omega_sq = vehicle.mass_kg * GRAVITY / (vehicle.thrust_coefficient * n)
+        # The three linear maps of Ω² (models.thrust_accel, paper_body_rates, torque_angular_accel)
+        # as matrices, evaluated once.
+        eye = np.eye(n)
+        self._thrust_row = thrust_accel(eye, vehicle)
+        self._paper_rates_matrix = paper_body_rates(eye, vehicle).T
+        self._torque_matrix = torque_angular_accel(eye, vehicle, noise.inertia_xx_kg_m2, noise.inertia_yy_kg_m2).T
 
     def condition_rpm(self, omega_rad_s) -> tuple[np.ndarray, bool]:
         n = len(self.vehicle.motors)
@@ -70,55 +97,60 @@ class InputConditioner:
         return sq, incomplete
 
     def position(self, m) -> tuple[bool, np.ndarray, np.ndarray, float, float]:
-        bad = (False, np.full(3, np.nan), np.eye(3), np.nan, np.nan)
-        if m is None or not bool(m["pos_valid"]):
+        """(ok, z, world covariance, σ_lat, σ_depth) of a measurement row (or its ``item()`` tuple)."""
+        bad = (False, _NAN3, _I3, np.nan, np.nan)
+        if m is None:
             return bad
-        z = np.array([m["px"], m["py"], m["pz"]], float)
-        if not np.all(np.isfinite(z)):
+        f = m if isinstance(m, tuple) else m.item()
+        if not f[_F["pos_valid"]]:
             return bad
-        ray = np.array([m["ray_x"], m["ray_y"], m["ray_z"]], float)
-        ray_norm = np.linalg.norm(ray) if np.all(np.isfinite(ray)) else 0.0
-        ray = ray / ray_norm if ray_norm > 1e-9 else np.array([0.0, 0.0, -1.0])
-        C = np.empty((3, 3))
-        idx = {"x": 0, "y": 1, "z": 2}
-        for c in ("xx", "xy", "xz", "yy", "yz", "zz"):
-            C[idx[c[0]], idx[c[1]]] = C[idx[c[1]], idx[c[0]]] = m[f"cov_p_{c}"]
-        C = C * self.noise.pos_cov_scale
-        if not (np.all(np.isfinite(C)) and np.all(np.linalg.eigvalsh(C) > 1e-12)):
-            depth = float(m["depth_m"])
+        z = np.array([f[_F["px"]], f[_F["py"]], f[_F["pz"]]], float)
+        if not np.isfinite(z).all():
+            return bad
+        ray = np.array([f[_F["ray_x"]], f[_F["ray_y"]], f[_F["ray_z"]]], float)
+        ray_norm = math.sqrt(ray @ ray) if np.isfinite(ray).all() else 0.0
+        ray = ray / ray_norm if ray_norm > 1e-9 else _DOWN
+        xx, xy, xz, yy, yz, zz = (f[i] for i in _COV_P)
+        C = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], float) * self.noise.pos_cov_scale
+        if not _finite_positive_definite(C):
+            depth = float(f[_F["depth_m"]])
             if not (np.isfinite(depth) and depth > 0):
                 return bad
             s_lat, s_depth = self.noise.sigma_lat_m, self.noise.sigma_depth_per_m2 * depth**2
             C = s_lat**2 * np.eye(3) + (s_depth**2 - s_lat**2) * np.outer(ray, ray)
         s_depth2 = float(ray @ C @ ray)
-        s_lat2 = max(0.5 * (np.trace(C) - s_depth2), 1e-12)
-        return True, z, C, float(np.sqrt(s_lat2)), float(np.sqrt(max(s_depth2, 1e-12)))
+        s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
+        return True, z, C, math.sqrt(s_lat2), math.sqrt(max(s_depth2, 1e-12))
 
     @staticmethod
     def bz(m) -> tuple[bool, np.ndarray]:
-        if m is None or not bool(m["bz_valid"]):
-            return False, np.full(3, np.nan)
-        z = np.array([m["bz_x"], m["bz_y"], m["bz_z"]], float)
-        nz = np.linalg.norm(z) if np.all(np.isfinite(z)) else 0.0
-        if not nz > 1e-6:
-            return False, np.full(3, np.nan)
-        return True, z / nz
+        if m is None:
+            return False, _NAN3
+        f = m if isinstance(m, tuple) else m.item()
+        if not f[_F["bz_valid"]]:
+            return False, _NAN3
+        x, y, z = float(f[_F["bz_x"]]), float(f[_F["bz_y"]]), float(f[_F["bz_z"]])
+        nz = math.sqrt(x * x + y * y + z * z)
+        if not (math.isfinite(nz) and nz > 1e-6):
+            return False, _NAN3
+        return True, np.array([x / nz, y / nz, z / nz])
 
     def __call__(self, inp: EstimatorInput) -> StepData:
         if not np.isfinite(inp.t_s):
             raise ValueError(f"EstimatorInput.t_s must be finite, got {inp.t_s}")
         sq, incomplete = self.condition_rpm(inp.omega_rad_s)
-        pos_ok, z, R, s_lat, s_depth = self.position(inp.measurement)
-        bz_ok, zb = self.bz(inp.measurement)
+        f = inp.measurement.item() if inp.measurement is not None else None
+        pos_ok, z, R, s_lat, s_depth = self.position(f)
+        bz_ok, zb = self.bz(f)
         yaw = float(inp.yaw_rad) if np.isfinite(inp.yaw_rad) else 0.0
         flag = (0 if (pos_ok and bz_ok) else FLAG_PREDICTED) | (FLAG_RPM_INCOMPLETE if incomplete else 0)
         n = self.noise
         return StepData(
             t_s=float(inp.t_s),
             omega_sq=sq,
-            specific_thrust=float(thrust_accel(sq, self.vehicle)),
-            paper_rates=paper_body_rates(sq, self.vehicle),
-            torque_accel=torque_angular_accel(sq, self.vehicle, n.inertia_xx_kg_m2, n.inertia_yy_kg_m2),
+            specific_thrust=float(self._thrust_row @ sq),
+            paper_rates=self._paper_rates_matrix @ sq,
+            torque_accel=self._torque_matrix @ sq,
             yaw=yaw,
             pos_ok=pos_ok,
             z_pos=z,

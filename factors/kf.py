@@ -25,6 +25,12 @@ from .models import E_Z, gravity, paper_orientation_predict, roll_pitch_and_jaco
 from .params import FLAG_UNOBSERVED, NoiseParams
 
 
+_G = gravity()
+_I3 = np.eye(3)
+_POS = slice(0, 3)
+_ALL3 = slice(0, 3)
+
+
 def position_transition(dt: float, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The paper's F (6×6) and u (6,) for a step Δt with world acceleration a."""
     F = np.eye(6)
@@ -38,13 +44,39 @@ def process_noise_pv(noise: NoiseParams, dt: float) -> np.ndarray:
     return np.diag(np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]) * dt
 
 
+def inv3_sym(S: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite 3×3 by the adjugate.
+
+    Closed form rather than LAPACK: a 3×3 solve through a multi-threaded BLAS on a busy
+    machine costs hundreds of µs in thread hand-off; this costs a few.
+    """
+    a, b, c = S[0, 0], S[0, 1], S[0, 2]
+    d, e, f = S[1, 1], S[1, 2], S[2, 2]
+    A = d * f - e * e
+    B = c * e - b * f
+    C = b * e - c * d
+    det = a * A + b * B + c * C
+    inv = np.array([[A, B, C], [B, a * f - c * c, b * c - a * e], [C, b * c - a * e, a * d - b * b]])
+    return inv / det
+
+
+def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, R: np.ndarray):
+    """Standard update with H selecting the 3 states ``sl`` (H = [I 0] or I):
+    K = P Hᵀ (H P Hᵀ + R)⁻¹, x ← x + K (z − H x), P ← P − K S Kᵀ."""
+    PHt = P[:, sl]
+    S = PHt[sl, :] + R
+    K = PHt @ inv3_sym(S)
+    x = x + K @ (z - x[sl])
+    P = P - K @ S @ K.T
+    return x, 0.5 * (P + P.T)
+
+
 def kalman_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray):
-    """Standard update: K = P Hᵀ (H P Hᵀ + R)⁻¹, x ← x + K (z − H x), P ← (I − K H) P (Joseph form)."""
+    """Standard update for a general H (reference form; the filters use :func:`kalman_update_block`)."""
     S = H @ P @ H.T + R
     K = np.linalg.solve(S, H @ P).T
     x = x + K @ (z - H @ x)
-    IKH = np.eye(len(x)) - K @ H
-    P = IKH @ P @ IKH.T + K @ R @ K.T
+    P = P - K @ S @ K.T
     return x, 0.5 * (P + P.T)
 
 
@@ -65,19 +97,14 @@ def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool) -> tuple[n
 
 def estimate_row(t_s: float, p, v, b, P_pv: np.ndarray, P_b: np.ndarray, flag: int) -> np.ndarray:
     """One ESTIMATE_DTYPE row; roll/pitch σ by first-order propagation of the b_z covariance."""
-    row = np.zeros((), ESTIMATE_DTYPE)
     roll, pitch, J = roll_pitch_and_jacobian(np.asarray(b, float))
-    cov_rp = J @ P_b @ J.T
-    row["t_s"] = t_s
-    for i, c in enumerate("xyz"):
-        row[f"p{c}"], row[f"v{c}"] = p[i], v[i]
-        row[f"p{c}_sigma"] = np.sqrt(max(P_pv[i, i], 0.0))
-        row[f"v{c}_sigma"] = np.sqrt(max(P_pv[3 + i, 3 + i], 0.0))
-    row["roll_deg"], row["pitch_deg"] = np.degrees(roll), np.degrees(pitch)
-    row["roll_deg_sigma"] = np.degrees(np.sqrt(max(cov_rp[0, 0], 0.0)))
-    row["pitch_deg_sigma"] = np.degrees(np.sqrt(max(cov_rp[1, 1], 0.0)))
-    row["flag"] = flag
-    return row
+    var_roll = float(J[0] @ P_b @ J[0])
+    var_pitch = float(J[1] @ P_b @ J[1])
+    sig = np.sqrt(np.maximum(np.diagonal(P_pv)[:6], 0.0))
+    deg = 180.0 / np.pi
+    values = (float(t_s), *map(float, p), *map(float, v), roll * deg, pitch * deg, *map(float, sig),
+              np.sqrt(max(var_roll, 0.0)) * deg, np.sqrt(max(var_pitch, 0.0)) * deg, int(flag))
+    return np.array(values, ESTIMATE_DTYPE)
 
 
 class PaperKF:
@@ -91,6 +118,8 @@ class PaperKF:
         self.b = E_Z.copy()  # hover default before the first orientation
         self.Pb = np.eye(3)
         self.position_seen = False
+        self._q_pv = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
+        self._R_bz = _I3 * noise.sigma_bz**2
 
     def _initialise(self, s: StepData) -> None:
         """The prior shared with the graph back-ends (:func:`initial_prior`)."""
@@ -100,20 +129,19 @@ class PaperKF:
 
     def predict(self, s: StepData, dt: float) -> None:
         n = self.noise
-        accel = s.specific_thrust * self.b + gravity()
+        accel = s.specific_thrust * self.b + _G
         F, u = position_transition(dt, accel)
         self.x = F @ self.x + u
-        self.P = F @ self.P @ F.T + process_noise_pv(n, dt)
+        self.P = F @ self.P @ F.T + np.diag(self._q_pv * dt)
         self.b = paper_orientation_predict(self.b, s.paper_rates, dt, s.yaw)
-        self.Pb = self.Pb + np.eye(3) * n.q_bz * dt
+        self.Pb = self.Pb + _I3 * (n.q_bz * dt)
 
     def update(self, s: StepData) -> None:
         if s.bz_ok:
-            self.b, self.Pb = kalman_update(self.b, self.Pb, s.z_bz, np.eye(3), np.eye(3) * self.noise.sigma_bz**2)
+            self.b, self.Pb = kalman_update_block(self.b, self.Pb, s.z_bz, _ALL3, self._R_bz)
         if s.pos_ok:
-            H = np.hstack([np.eye(3), np.zeros((3, 3))])
             R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
-            self.x, self.P = kalman_update(self.x, self.P, s.z_pos, H, R)
+            self.x, self.P = kalman_update_block(self.x, self.P, s.z_pos, _POS, R)
             self.position_seen = True
 
     def step(self, s: StepData) -> np.ndarray:

@@ -17,6 +17,8 @@ linearise every step of a log in one call.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from propsense.config import VehicleConfig
@@ -87,10 +89,29 @@ def yaw_free_attitude(b: np.ndarray, yaw: float = 0.0) -> np.ndarray:
 
 
 def paper_orientation_predict(b: np.ndarray, w_body: np.ndarray, dt: float, yaw: float = 0.0) -> np.ndarray:
-    """Paper eq. ori_predict: b⁺ = normalise(b + (ω_w × b) Δt), ω_w = R(b) [ω_x, ω_y, 0]."""
-    w_world = yaw_free_attitude(b, yaw) @ np.array([w_body[0], w_body[1], 0.0])
-    bn = b + np.cross(w_world, b) * dt
-    return bn / np.linalg.norm(bn)
+    """Paper eq. ori_predict: b⁺ = normalise(b + (ω_w × b) Δt), ω_w = R(b) [ω_x, ω_y, 0].
+
+    R(b)'s first two columns are written out from b' = R_z(−ψ) b without trigonometry:
+    R e_x = R_z [cos θ, 0, −sin θ], R e_y = R_z [sin θ sin φ, cos φ, cos θ sin φ] with
+    cos θ = b'_z/n, sin θ = b'_x/n, sin φ = −b'_y/r, cos φ = n/r (:func:`yaw_free_attitude`).
+    """
+    c, s = math.cos(yaw), math.sin(yaw)
+    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+    x, y, z = c * b0 + s * b1, -s * b0 + c * b1, b2
+    n = math.sqrt(max(x * x + z * z, 1e-24))
+    r = math.sqrt(n * n + y * y)
+    ct, st, sp, cp = z / n, x / n, -y / r, n / r
+    wx, wy = float(w_body[0]), float(w_body[1])
+    # ω in the yaw-free frame, then rotated by R_z(ψ)
+    o0 = wx * ct + wy * st * sp
+    o1 = wy * cp
+    o2 = -wx * st + wy * ct * sp
+    w0, w1, w2 = c * o0 - s * o1, s * o0 + c * o1, o2
+    n0 = b0 + (w1 * b2 - w2 * b1) * dt
+    n1 = b1 + (w2 * b0 - w0 * b2) * dt
+    n2 = b2 + (w0 * b1 - w1 * b0) * dt
+    inv = 1.0 / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    return np.array([n0 * inv, n1 * inv, n2 * inv])
 
 
 def bz_rate(b: np.ndarray, w: np.ndarray, yaw) -> np.ndarray:
@@ -99,28 +120,37 @@ def bz_rate(b: np.ndarray, w: np.ndarray, yaw) -> np.ndarray:
     In the yaw-free frame (b' = R_z(−ψ) b, n = √(b'_x² + b'_z²), r = ‖b'‖):
     ḃ' = ω_y (r/n) [b'_z, 0, −b'_x] + ω_x [b'_x b'_y / n, −n, b'_z b'_y / n], then ḃ = R_z(ψ) ḃ'.
     """
-    return bz_rate_and_jacobians(b, w, yaw)[0]
+    return bz_rate_and_jacobians(b, w, yaw, jacobians=False)[0]
 
 
-def bz_rate_and_jacobians(b: np.ndarray, w: np.ndarray, yaw):
-    """ḃ_z (N, 3) and its analytic Jacobians ∂ḃ/∂b (N, 3, 3), ∂ḃ/∂ω (N, 3, 2)."""
+def bz_rate_and_jacobians(b: np.ndarray, w: np.ndarray, yaw, jacobians: bool = True):
+    """ḃ_z (N, 3) and its analytic Jacobians ∂ḃ/∂b (N, 3, 3), ∂ḃ/∂ω (N, 3, 2) (None unless ``jacobians``)."""
     b = np.atleast_2d(np.asarray(b, float))
     w = np.atleast_2d(np.asarray(w, float))
     N = len(b)
     yaw = np.broadcast_to(np.asarray(yaw, float), (N,))
-    Rz = rot_z(yaw)
-    bp = np.einsum("nji,nj->ni", Rz, b)
+    rotate = bool(np.any(yaw != 0.0))
+    if rotate:
+        Rz = rot_z(yaw)
+        bp = np.einsum("nji,nj->ni", Rz, b)
+    else:
+        bp = b
     bx, by, bz = bp[:, 0], bp[:, 1], bp[:, 2]
     n2 = np.maximum(bx * bx + bz * bz, 1e-12)
     n = np.sqrt(n2)
     r = np.sqrt(n2 + by * by)
     wx, wy = w[:, 0], w[:, 1]
-    u = np.stack([bz, np.zeros(N), -bx], axis=1)
+    u = np.zeros((N, 3))
+    u[:, 0], u[:, 2] = bz, -bx
     A = (r / n)[:, None] * u  # ∂ḃ'/∂ω_y
-    C = np.stack([bx * by / n, -n, bz * by / n], axis=1)  # ∂ḃ'/∂ω_x
+    C = np.empty((N, 3))  # ∂ḃ'/∂ω_x
+    C[:, 0], C[:, 1], C[:, 2] = bx * by / n, -n, bz * by / n
     rate_p = wy[:, None] * A + wx[:, None] * C
+    if not jacobians:
+        return (np.einsum("nij,nj->ni", Rz, rate_p) if rotate else rate_p), None, None
 
-    dn = np.stack([bx / n, np.zeros(N), bz / n], axis=1)  # ∂n/∂b'
+    dn = np.zeros((N, 3))  # ∂n/∂b'
+    dn[:, 0], dn[:, 2] = bx / n, bz / n
     d_r_over_n = bp / (r * n)[:, None] - (r / n2)[:, None] * dn
     du = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     dA = u[:, :, None] * d_r_over_n[:, None, :] + (r / n)[:, None, None] * du[None]
@@ -135,9 +165,13 @@ def bz_rate_and_jacobians(b: np.ndarray, w: np.ndarray, yaw):
     dC[:, 2, 2] = by / n - bz * bz * by / n3
     J_bp = wy[:, None, None] * dA + wx[:, None, None] * dC
 
+    J_wp = np.empty((N, 3, 2))
+    J_wp[:, :, 0], J_wp[:, :, 1] = C, A
+    if not rotate:
+        return rate_p, J_bp, J_wp
     rate = np.einsum("nij,nj->ni", Rz, rate_p)
     J_b = Rz @ J_bp @ np.transpose(Rz, (0, 2, 1))
-    J_w = Rz @ np.stack([C, A], axis=2)
+    J_w = Rz @ J_wp
     return rate, J_b, J_w
 
 
@@ -146,16 +180,15 @@ def bz_rate_and_jacobians(b: np.ndarray, w: np.ndarray, yaw):
 
 def roll_pitch_and_jacobian(b: np.ndarray) -> tuple[float, float, np.ndarray]:
     """φ = asin(−b_y/‖b‖), θ = atan2(b_x, b_z) [rad] and ∂(φ, θ)/∂b (2, 3) for one b."""
-    bx, by, bz = b
-    n2 = max(bx * bx + bz * bz, 1e-12)
-    n = np.sqrt(n2)
+    bx, by, bz = float(b[0]), float(b[1]), float(b[2])
+    n2 = max(bx * bx + bz * bz, 1e-24)
+    n = math.sqrt(n2)
     r2 = n2 + by * by
-    roll = np.arcsin(np.clip(-by / np.sqrt(r2), -1.0, 1.0))
-    pitch = np.arctan2(bx, bz)
-    J = np.empty((2, 3))
-    J[0] = (np.array([0.0, -1.0, 0.0]) + by * np.asarray(b) / r2) / n
-    J[1] = np.array([bz, 0.0, -bx]) / n2
-    return float(roll), float(pitch), J
+    roll = math.asin(min(max(-by / math.sqrt(r2), -1.0), 1.0))
+    pitch = math.atan2(bx, bz)
+    k = by / r2
+    J = np.array([[k * bx / n, (k * by - 1.0) / n, k * bz / n], [bz / n2, 0.0, -bx / n2]])
+    return roll, pitch, J
 
 
 def gravity() -> np.ndarray:

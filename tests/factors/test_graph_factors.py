@@ -1,0 +1,184 @@
+"""Analytic Jacobians of every factor against central differences, and the factor plumbing."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors import graph_factors as gf
+from factors.models import bz_rate_and_jacobians, paper_orientation_predict, roll_pitch_and_jacobian
+
+# Central differences with h = 1e-6 on O(1) functions are good to about h² f''' + ε/h ≈ 1e-9;
+# 1e-6 leaves room for the larger curvature of the rate terms.
+H = 1e-6
+TOL = 1e-6
+
+
+def numeric_jacobian(f, x):
+    x = np.asarray(x, float)
+    f0 = np.asarray(f(x))
+    J = np.zeros(f0.shape + x.shape)
+    for idx in np.ndindex(x.shape):
+        d = np.zeros_like(x)
+        d[idx] = H
+        J[(...,) + idx] = (np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * H)
+    return J
+
+
+def random_states(rng, n, dim):
+    x = rng.normal(size=(n, dim))
+    b = np.column_stack([rng.normal(0, 0.3, n), rng.normal(0, 0.3, n), np.ones(n)])
+    x[:, 6:9] = b / np.linalg.norm(b, axis=1, keepdims=True) * rng.uniform(0.9, 1.1, (n, 1))
+    return x
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(7)
+
+
+def check_pair(fun, xp, xn):
+    """fun(xp, xn) -> (r, Jp, Jn) for a batch; compare each Jacobian to central differences."""
+    r, Jp, Jn = fun(xp, xn)
+    for i in range(len(xp)):
+        num_p = numeric_jacobian(lambda z: fun(z[None], xn[i:i + 1])[0][0], xp[i])
+        num_n = numeric_jacobian(lambda z: fun(xp[i:i + 1], z[None])[0][0], xn[i])
+        np.testing.assert_allclose(Jp[i], num_p, atol=TOL)
+        np.testing.assert_allclose(Jn[i], num_n, atol=TOL)
+
+
+def test_bz_rate_jacobians_match_numerical(rng):
+    b = random_states(rng, 5, 9)[:, 6:9]
+    w = rng.normal(0, 1.0, (5, 2))
+    yaw = rng.uniform(-3, 3, 5)
+    rate, J_b, J_w = bz_rate_and_jacobians(b, w, yaw)
+    for i in range(5):
+        nb = numeric_jacobian(lambda z: bz_rate_and_jacobians(z[None], w[i:i + 1], yaw[i])[0][0], b[i])
+        nw = numeric_jacobian(lambda z: bz_rate_and_jacobians(b[i:i + 1], z[None], yaw[i])[0][0], w[i])
+        np.testing.assert_allclose(J_b[i], nb, atol=TOL)
+        np.testing.assert_allclose(J_w[i], nw, atol=TOL)
+
+
+def test_bz_rate_is_the_papers_rotated_cross_product(rng):
+    """ḃ = ω_w × b with ω_w = R(b) [ω_x, ω_y, 0] (paper eq. ori_predict), for any heading."""
+    for _ in range(5):
+        b = random_states(rng, 1, 9)[0, 6:9]
+        w = rng.normal(0, 1.0, 2)
+        yaw = rng.uniform(-3, 3)
+        dt = 1e-3
+        predicted = paper_orientation_predict(b, w, dt, yaw)
+        rate = bz_rate_and_jacobians(b[None], w[None], yaw)[0][0]
+        expected = (b + rate * dt) / np.linalg.norm(b + rate * dt)
+        np.testing.assert_allclose(predicted, expected, atol=1e-12)
+        # a pure roll rate about body x tilts b_z towards −y_body at zero roll and pitch
+    rate = bz_rate_and_jacobians(np.array([[0, 0, 1.0]]), np.array([[1.0, 0]]), 0.0)[0][0]
+    np.testing.assert_allclose(rate, [0, -1, 0], atol=1e-12)
+    rate = bz_rate_and_jacobians(np.array([[0, 0, 1.0]]), np.array([[0, 1.0]]), 0.0)[0][0]
+    np.testing.assert_allclose(rate, [1, 0, 0], atol=1e-12)
+
+
+def test_motion_prior_uncoupled_treats_thrust_direction_as_input(rng):
+    """The KF's model: ∂r/∂b_z is zero (b_z an input); every other column is the true one."""
+    xp, xn = random_states(rng, 1, 9), random_states(rng, 1, 9)
+    r, Jp, _ = gf.motion_prior(xp, xn, [0.02], [9.5], couple_bz=False)
+    num = numeric_jacobian(lambda z: gf.motion_prior(z[None], xn, [0.02], [9.5])[0][0], xp[0])
+    np.testing.assert_allclose(Jp[0][:, 6:9], 0.0)
+    np.testing.assert_allclose(Jp[0][:, :6], num[:, :6], atol=TOL)
+
+
+@pytest.mark.parametrize("couple", [True])
+def test_motion_prior_jacobians(rng, couple):
+    xp, xn = random_states(rng, 4, 9), random_states(rng, 4, 9)
+    dt, s = rng.uniform(0.005, 0.05, 4), rng.uniform(8, 12, 4)
+    for i in range(4):
+        check_pair(lambda a, b: gf.motion_prior(a, b, dt[i:i + 1], s[i:i + 1], couple), xp[i:i + 1], xn[i:i + 1])
+    # the vectorised call gives the same rows as one call per step
+    r, Jp, Jn = gf.motion_prior(xp, xn, dt, s, couple)
+    r1, Jp1, _ = gf.motion_prior(xp[2:3], xn[2:3], dt[2:3], s[2:3], couple)
+    np.testing.assert_allclose(r[2], r1[0])
+    np.testing.assert_allclose(Jp[2], Jp1[0])
+
+
+def test_motion_prior_is_zero_on_the_paper_model(rng):
+    """x_k = F x_{k−1} + u with a = (T/m) b + g gives a zero residual."""
+    xp = random_states(rng, 1, 9)
+    dt, s = 0.01, 9.9
+    a = s * xp[0, 6:9] + np.array([0, 0, -9.81])
+    xn = xp.copy()
+    xn[0, 0:3] = xp[0, 0:3] + xp[0, 3:6] * dt + 0.5 * a * dt**2
+    xn[0, 3:6] = xp[0, 3:6] + a * dt
+    r, _, _ = gf.motion_prior(xp, xn, [dt], [s])
+    np.testing.assert_allclose(r, 0, atol=1e-14)
+
+
+def test_rotation_prior_paper_jacobians(rng):
+    xp, xn = random_states(rng, 3, 9), random_states(rng, 3, 9)
+    dt, w, yaw = rng.uniform(0.005, 0.05, 3), rng.normal(0, 1, (3, 2)), rng.uniform(-3, 3, 3)
+    for i in range(3):
+        check_pair(lambda a, b: gf.rotation_prior_paper(a, b, dt[i:i + 1], w[i:i + 1], yaw[i]), xp[i:i + 1], xn[i:i + 1])
+
+
+def test_rotation_prior_torque_jacobians(rng):
+    xp, xn = random_states(rng, 3, 13), random_states(rng, 3, 13)
+    dt, alpha, yaw = rng.uniform(0.005, 0.05, 3), rng.normal(0, 3, (3, 2)), rng.uniform(-3, 3, 3)
+    for i in range(3):
+        check_pair(lambda a, b: gf.rotation_prior_torque(a, b, dt[i:i + 1], alpha[i:i + 1], yaw[i], 0.2),
+                   xp[i:i + 1], xn[i:i + 1])
+
+
+def test_unary_factor_jacobians(rng):
+    x = random_states(rng, 3, 13)
+    z = rng.normal(size=(3, 3))
+    for fun in (lambda y: gf.unit_normal_measurement(y, z[:len(y)]), lambda y: gf.position_measurement(y, z[:len(y)]),
+                gf.unit_norm):
+        r, J = fun(x)
+        for i in range(3):
+            num = numeric_jacobian(lambda y: fun(np.vstack([x[:i], y[None], x[i + 1:]]))[0][i], x[i])
+            np.testing.assert_allclose(J[i], num, atol=TOL)
+
+
+def test_roll_pitch_jacobian(rng):
+    for _ in range(5):
+        b = random_states(rng, 1, 9)[0, 6:9]
+        _, _, J = roll_pitch_and_jacobian(b)
+        num = numeric_jacobian(lambda z: np.array(roll_pitch_and_jacobian(z)[:2]), b)
+        np.testing.assert_allclose(J, num, atol=TOL)
+
+
+def test_anisotropic_position_cov_is_rotated_camera_diagonal(rng):
+    """R_wc diag(σ_lat², σ_lat², σ_depth²) R_wcᵀ with R_wc's third column the ray."""
+    ray = rng.normal(size=3)
+    ray /= np.linalg.norm(ray)
+    C = gf.anisotropic_position_cov(ray, 0.05, 0.8)
+    a = np.cross(ray, [1.0, 0, 0])
+    a /= np.linalg.norm(a)
+    R_wc = np.column_stack([a, np.cross(ray, a), ray])
+    np.testing.assert_allclose(C, R_wc @ np.diag([0.05**2, 0.05**2, 0.8**2]) @ R_wc.T, atol=1e-14)
+    np.testing.assert_allclose(ray @ C @ ray, 0.8**2, rtol=1e-12)
+
+
+def test_sqrt_information_closed_form_matches_cholesky(rng):
+    A = rng.normal(size=(20, 3, 3))
+    C = A @ np.transpose(A, (0, 2, 1)) + 0.1 * np.eye(3)
+    W = gf.sqrt_information_3x3(C)
+    np.testing.assert_allclose(np.transpose(W, (0, 2, 1)) @ W, np.linalg.inv(C), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(W, np.linalg.inv(np.linalg.cholesky(C)), rtol=1e-9, atol=1e-12)
+
+
+def test_jacobian_factor_error_is_half_the_whitened_squared_residual(rng):
+    """GTSAM's JacobianFactor error at δ = 0 is ½‖W r‖² (the linearised factor is the true one there)."""
+    xp, xn = random_states(rng, 1, 9), random_states(rng, 1, 9)
+    r, Jp, Jn = gf.motion_prior(xp, xn, [0.01], [9.8])
+    Wd = np.full(6, 3.0)
+    rw, (Ap, An) = gf.whiten(Wd, r, Jp, Jn)
+    f = gf.jacobian_factor((0, 1), (Ap[0], An[0]), rw[0])
+    zero = gtsam.VectorValues()
+    zero.insert(0, np.zeros(9))
+    zero.insert(1, np.zeros(9))
+    assert f.error(zero) == pytest.approx(0.5 * np.sum((Wd * r[0]) ** 2), rel=1e-12)
+    # and a step δ changes it as the linear model says
+    d = gtsam.VectorValues()
+    dp, dn = rng.normal(size=9) * 1e-3, rng.normal(size=9) * 1e-3
+    d.insert(0, dp)
+    d.insert(1, dn)
+    expected = 0.5 * np.sum((rw[0] + Ap[0] @ dp + An[0] @ dn) ** 2)
+    assert f.error(d) == pytest.approx(expected, rel=1e-12)

@@ -1,0 +1,97 @@
+"""The paper's KF, step by step against its equations, and the factor graph run as a pure
+filter on the same linear models reproducing it to numerical precision."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import synthetic_flight as sf  # noqa: E402
+
+from factors import FixedLagEstimator, GraphModel, KFEstimator, NoiseParams  # noqa: E402
+from factors.inputs import InputConditioner  # noqa: E402
+from factors.kf import PaperKF  # noqa: E402
+from factors.models import yaw_free_attitude  # noqa: E402
+
+G = np.array([0.0, 0.0, -9.81])
+
+
+@pytest.fixture(scope="module")
+def flight():
+    fl = sf.make_flight(duration_s=3.0, seed=2, yaw_amp_rad=0.5)
+    m = fl.measurements.copy()
+    m["pos_valid"][50:80] = False  # a position gap
+    m["bz_valid"][100:130] = False  # an orientation gap
+    m["pos_valid"][200] = m["bz_valid"][200] = False  # a chunk with nothing valid
+    fl.measurements = m
+    return fl
+
+
+def test_kf_prediction_is_the_papers(flight):
+    """One predict: x ← F x + u with a = (T/m) b̂ + g, P ← F P Fᵀ + Q Δt; b̂ ← normalise(b̂ + (R(b̂) ω × b̂) Δt)."""
+    noise = NoiseParams()
+    cond = InputConditioner(flight.vehicle, noise)
+    inp = flight.inputs()
+    kf = PaperKF(flight.vehicle, noise)
+    kf.step(cond(inp[0]))
+    x0, P0, b0, Pb0 = kf.x.copy(), kf.P.copy(), kf.b.copy(), kf.Pb.copy()
+    s1 = cond(inp[1])
+    dt = s1.t_s - inp[0].t_s
+    kf.predict(s1, dt)
+
+    T = flight.vehicle.thrust_coefficient * np.sum(np.asarray(inp[1].omega_rad_s) ** 2)
+    a = T / flight.vehicle.mass_kg * b0 + G
+    F = np.block([[np.eye(3), np.eye(3) * dt], [np.zeros((3, 3)), np.eye(3)]])
+    u = np.r_[0.5 * a * dt**2, a * dt]
+    Q = np.diag([noise.q_pos] * 3 + [noise.q_vel] * 3)
+    np.testing.assert_allclose(kf.x, F @ x0 + u, atol=1e-12)
+    np.testing.assert_allclose(kf.P, F @ P0 @ F.T + Q * dt, atol=1e-12)
+
+    v = flight.vehicle
+    om2 = np.asarray(inp[1].omega_rad_s) ** 2
+    right = [i for i, m in enumerate(v.motors) if m.id in v.right_motor_ids()]
+    left = [i for i, m in enumerate(v.motors) if m.id in v.left_motor_ids()]
+    front = [i for i, m in enumerate(v.motors) if m.id in v.front_motor_ids()]
+    rear = [i for i, m in enumerate(v.motors) if m.id in v.rear_motor_ids()]
+    w_body = np.array([v.k_roll * (om2[right].sum() - om2[left].sum()), v.k_pitch * (om2[front].sum() - om2[rear].sum()), 0])
+    w_world = yaw_free_attitude(b0, inp[1].yaw_rad) @ w_body
+    b = b0 + np.cross(w_world, b0) * dt
+    np.testing.assert_allclose(kf.b, b / np.linalg.norm(b), atol=1e-12)
+    np.testing.assert_allclose(kf.Pb, Pb0 + np.eye(3) * noise.q_bz * dt, atol=1e-15)
+
+
+def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
+    noise = NoiseParams()
+    cond = InputConditioner(flight.vehicle, noise)
+    m = flight.measurements[0].copy()
+    m["bz_valid"] = False
+    s = cond(sf.EstimatorInput(t_s=0.0, omega_rad_s=flight.omega_meas[0], measurement=m))
+    kf = PaperKF(flight.vehicle, noise)
+    kf.step(s)
+    np.testing.assert_allclose(kf.b, [0, 0, 1])  # hover default before the first orientation
+    # the position update used R = diag(σ_lat², σ_lat², σ_depth²): with the wide prior the
+    # posterior covariance is R (to the prior's 1/σ₀² share)
+    R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
+    np.testing.assert_allclose(kf.P[:3, :3], R, rtol=1e-4, atol=1e-9)
+    np.testing.assert_allclose(kf.x[:3], s.z_pos, atol=1e-6)
+
+
+def test_graph_as_a_filter_reproduces_the_kf(flight):
+    """iSAM2 fixed-lag on the KF's linear models: every newest-state estimate and σ equals the KF's."""
+    noise = NoiseParams()
+    inputs = flight.inputs()
+    kf = KFEstimator(flight.vehicle, noise)
+    graph = FixedLagEstimator(flight.vehicle, noise, lag_s=0.2, model=GraphModel(rotation="paper", kf_linear=True))
+    a = np.concatenate([kf.push(i) for i in inputs])
+    b = np.concatenate([graph.push(i) for i in inputs])
+    assert len(a) == len(b) == len(inputs)
+    np.testing.assert_array_equal(a["flag"], b["flag"])
+    for c in a.dtype.names:
+        if c == "flag":
+            continue
+        scale = max(1.0, float(np.max(np.abs(a[c]))))
+        # Double precision through two different factorisations of a problem whose first
+        # prior is 100 m wide: agreement to ~1e-9 relative is numerical precision here.
+        np.testing.assert_allclose(b[c], a[c], rtol=0, atol=1e-8 * scale, err_msg=c)
