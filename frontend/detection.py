@@ -59,34 +59,55 @@ def _rows(t_s, n, sx, sy, sxx, sxy, syy, area_px, bbox) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _label_moments(x, y, labels, cell_px, n_labels, mom, bbox):
-    """Per-label event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes."""
+def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, mom, bbox):
+    """Per-blob event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes.
+
+    An event's blob is the kept label of its cell or, when the cell lost its label to the
+    erosion (or never had one), the first kept label within ``grow`` cells: the dilation that
+    gives the rim back, done for the events only.
+    """
     rows, cols = labels.shape
-    for i in range(x.shape[0]):
-        r = np.int64(y[i]) // cell_px
-        c = np.int64(x[i]) // cell_px
-        if r >= rows or c >= cols:
+    for i in range(ev.shape[0]):
+        r = row_of_y[ev[i].y]
+        c = col_of_x[ev[i].x]
+        if r < 0 or c < 0:
             continue
-        lab = labels[r, c]
-        if lab == 0 or lab >= n_labels:
+        lab = keep_lut[labels[r, c]]
+        if lab == 0 and grow > 0:
+            for dr in range(-grow, grow + 1):
+                rr = r + dr
+                if rr < 0 or rr >= rows:
+                    continue
+                for dc in range(-grow, grow + 1):
+                    cc = c + dc
+                    if cc < 0 or cc >= cols:
+                        continue
+                    lab = keep_lut[labels[rr, cc]]
+                    if lab != 0:
+                        break
+                if lab != 0:
+                    break
+        if lab == 0:
             continue
+        xi = ev[i].x
+        yi = ev[i].y
         # Pixel (x, y) stands for the image point (x, y), as in the camera model K.
-        xf = np.float64(x[i])
-        yf = np.float64(y[i])
+        xf = np.float64(xi)
+        yf = np.float64(yi)
         mom[lab, 0] += 1.0
         mom[lab, 1] += xf
         mom[lab, 2] += yf
         mom[lab, 3] += xf * xf
         mom[lab, 4] += xf * yf
         mom[lab, 5] += yf * yf
-        if x[i] < bbox[lab, 0]:
-            bbox[lab, 0] = x[i]
-        if y[i] < bbox[lab, 1]:
-            bbox[lab, 1] = y[i]
-        if x[i] > bbox[lab, 2]:
-            bbox[lab, 2] = x[i]
-        if y[i] > bbox[lab, 3]:
-            bbox[lab, 3] = y[i]
+        if xi < bbox[lab, 0]:
+            bbox[lab, 0] = xi
+        if yi < bbox[lab, 1]:
+            bbox[lab, 1] = yi
+        if xi > bbox[lab, 2]:
+            bbox[lab, 2] = xi
+        if yi > bbox[lab, 3]:
+            bbox[lab, 3] = yi
 
 
 class ConnectedComponentsDetector:
@@ -96,8 +117,8 @@ class ConnectedComponentsDetector:
     an erosion of radius ``erosion_cells`` separates blobs joined by a thin bridge (two disks
     seen touching, or a disk and an arm), 8-connected components are labelled, and components
     whose eroded area (in image px²) lies outside [``min_area_px``, ``max_area_px``] are dropped.
-    The surviving labels are dilated back by the same radius so the events of a disk's rim count
-    towards its moments; the ellipse is then fitted to the events as in the module docstring.
+    The events of a disk's eroded rim are given back to it (a dilation by the same radius, done
+    per event), and the ellipse is fitted to the blob's events as in the module docstring.
     """
 
     def __init__(self, cell_px: int, min_events_per_cell: int = 2, erosion_cells: int = 1,
@@ -105,14 +126,23 @@ class ConnectedComponentsDetector:
         self.cell_px = int(cell_px)
         self.min_events_per_cell = int(min_events_per_cell)
         self.min_area_px, self.max_area_px = float(min_area_px), float(max_area_px)
-        k = 2 * int(erosion_cells) + 1
+        self.erosion_cells = int(erosion_cells)
+        k = 2 * self.erosion_cells + 1
         self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if erosion_cells > 0 else None
+        self._binary = None
 
     def detect(self, frame: np.ndarray, events: np.ndarray, t_s: float) -> np.ndarray:
-        binary = (frame >= self.min_events_per_cell).astype(np.uint8)
+        from .event_frame import cell_lookup
+
+        if self._binary is None or self._binary.shape != frame.shape:
+            self._binary = np.empty(frame.shape, dtype=np.bool_)
+            rows, cols = frame.shape
+            self._luts = (cell_lookup(cols * self.cell_px, self.cell_px), cell_lookup(rows * self.cell_px, self.cell_px))
+        np.greater_equal(frame, self.min_events_per_cell, out=self._binary)
+        binary = self._binary.view(np.uint8)
         if self.kernel is not None:
             binary = cv2.erode(binary, self.kernel)
-        n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_16U)
+        n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
         if n_labels <= 1:
             return np.zeros(0, dtype=DETECTION_DTYPE)
         cell_area = float(self.cell_px * self.cell_px)
@@ -121,19 +151,16 @@ class ConnectedComponentsDetector:
         keep[0] = False
         if not keep.any():
             return np.zeros(0, dtype=DETECTION_DTYPE)
-        # Renumber the kept labels 1..m, everything else 0, then restore the eroded rim.
-        remap = np.zeros(n_labels, dtype=np.uint16)
         kept = np.flatnonzero(keep)
-        remap[kept] = np.arange(1, len(kept) + 1, dtype=np.uint16)
-        lab = remap[labels]
-        if self.kernel is not None:
-            lab = cv2.dilate(lab, self.kernel)
+        keep_lut = np.zeros(n_labels, dtype=np.int32)
+        keep_lut[kept] = np.arange(1, len(kept) + 1, dtype=np.int32)
         m = len(kept) + 1
         mom = np.zeros((m, 6))
         bbox = np.empty((m, 4), dtype=np.int64)
         bbox[:, :2] = np.iinfo(np.int64).max
         bbox[:, 2:] = -1
-        _label_moments(events["x"], events["y"], lab, np.int64(self.cell_px), m, mom, bbox)
+        if len(events):
+            _label_moments(events, self._luts[0], self._luts[1], labels, keep_lut, self.erosion_cells, mom, bbox)
         ok = mom[1:, 0] >= 3
         mom, bbox, area = mom[1:][ok], bbox[1:][ok], area_px[kept][ok]
         return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)

@@ -17,16 +17,33 @@ def frame_shape(width: int, height: int, cell_px: int) -> tuple[int, int]:
     return (-(-height // cell_px), -(-width // cell_px))
 
 
+def cell_lookup(n_px: int, cell_px: int) -> np.ndarray:
+    """Cell index of every pixel coordinate 0..65535 (a table lookup instead of a division per
+    event); coordinates at or beyond ``n_px`` map to -1."""
+    lut = np.full(65536, -1, dtype=np.int32)
+    lut[:n_px] = np.arange(n_px, dtype=np.int32) // cell_px
+    return lut
+
+
 @numba.njit(cache=True, nogil=True)
-def _accumulate(x, y, cell_px, frame):
-    rows, cols = frame.shape
-    for i in range(x.shape[0]):
-        r = np.int64(y[i]) // cell_px
-        c = np.int64(x[i]) // cell_px
-        if r < rows and c < cols:
+def _accumulate(ev, col_of_x, row_of_y, frame):
+    for i in range(ev.shape[0]):
+        r = row_of_y[ev[i].y]
+        c = col_of_x[ev[i].x]
+        if r >= 0 and c >= 0:
             v = frame[r, c]
             if v < 65535:
                 frame[r, c] = v + 1
+
+
+_LUTS: dict = {}
+
+
+def _luts(width: int, height: int, cell_px: int):
+    key = (width, height, cell_px)
+    if key not in _LUTS:
+        _LUTS[key] = (cell_lookup(width, cell_px), cell_lookup(height, cell_px))
+    return _LUTS[key]
 
 
 def accumulate_frame(events: np.ndarray, width: int, height: int, cell_px: int, out: np.ndarray | None = None) -> np.ndarray:
@@ -41,5 +58,6 @@ def accumulate_frame(events: np.ndarray, width: int, height: int, cell_px: int, 
     else:
         out.fill(0)
     if len(events):
-        _accumulate(events["x"], events["y"], np.int64(cell_px), out)
+        col_of_x, row_of_y = _luts(width, height, cell_px)
+        _accumulate(events, col_of_x, row_of_y, out)
     return out

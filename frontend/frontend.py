@@ -71,7 +71,7 @@ class Frontend:
             cfg.rpm_max, cfg.rpm_min_window_events, cfg.rpm_min_peak_ratio, cfg.rpm_kf_process_rpm_per_sqrt_s,
             cfg.rpm_kf_measurement_sigma_rpm, cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after,
         )
-        n_hist = int(np.ceil(self.rpm_bank.window_s / 0.001)) + 4
+        n_hist = int(np.ceil(self.rpm_bank.window_s / 0.005)) + 4  # chunks of >= 5 ms back to the window centre
         self._track_history: dict[int, deque] = {p: deque(maxlen=n_hist) for p in PROP_IDS}
         self.timings_s = {s: 0.0 for s in STAGES}
         self.n_chunks = 0
@@ -100,12 +100,12 @@ class Frontend:
         return self.rpm_bank.latency_s
 
     def _position_at(self, pid: int, t_s: float) -> tuple[float, float]:
+        """The propeller's tracked centre at the chunk nearest ``t_s`` (the RPM window's centre)."""
         hist = self._track_history[pid]
         if not hist:
             return np.nan, np.nan
-        ts = np.fromiter((h[0] for h in hist), float, len(hist))
-        k = int(np.argmin(np.abs(ts - t_s)))
-        return hist[k][1], hist[k][2]
+        best = min(hist, key=lambda h: abs(h[0] - t_s))
+        return best[1], best[2]
 
     # ------------------------------------------------------------------ processing
     def process(self, chunk: EventChunk) -> ChunkResult:
@@ -125,8 +125,7 @@ class Frontend:
             self.warn_once("flood", f"chunk at t = {t_mid:.3f} s holds {n} events (flicker or flood?)")
 
         t0 = time.perf_counter()
-        keep = self.filter.keep_mask(ev)
-        events = ev[keep] if n else ev
+        events, _ = self.filter.filter(ev)
         self.n_events_kept += len(events)
         if self.filter.n_out_of_sensor:
             self.warn_once("outside", f"events outside the {self.camera.width}x{self.camera.height} sensor dropped")
@@ -144,8 +143,8 @@ class Frontend:
         t5 = time.perf_counter()
         for s, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
             self.timings_s[s] += dt
-        if len(tracked.rows) == 0 and n:
-            self.warn_once("no_props", f"no propeller detected at t = {t_mid:.3f} s (nor in later such chunks)")
+        if len(dets) == 0 and n:
+            self.warn_once("no_props", f"no propeller detected at t = {t_mid:.3f} s (later such chunks are not reported)")
         return ChunkResult(t_s=t_mid, events=events, detections=tracked.rows, rpm=rpm_rows,
                            centre_px=tracked.centre_px)
 
@@ -162,11 +161,11 @@ class Frontend:
             if x1 >= x0 and y1 >= y0:
                 rois[pid - 1] = (x0, y0, x1, y1)
         bank.add_chunk(chunk.t_start_us, chunk.t_end_us, events, rois)
-        out = np.zeros(len(self._ever_tracked), dtype=RPM_DTYPE)
-        for k, pid in enumerate(sorted(self._ever_tracked)):
-            p = pid - 1
-            t_c, t_avail, raw = bank.measure(p, chunk.t_end_us)
-            kf = bank.kf[p]
+        pids = sorted(self._ever_tracked)
+        out = np.zeros(len(pids), dtype=RPM_DTYPE)
+        t_c, t_avail, raws = bank.measure_all([p - 1 for p in pids], chunk.t_end_us)
+        for k, (pid, raw) in enumerate(zip(pids, raws)):
+            kf = bank.kf[pid - 1]
             accepted = kf.update(t_c, raw)
             u, v = self._position_at(pid, t_c)
             fresh = kf.initialised and (t_c - kf.t_last_accept) <= bank.window_s + 1e-9

@@ -21,17 +21,20 @@ import numpy as np
 
 from propsense.events import EVENT_DTYPE
 
-_NEVER = np.int64(-(2**62))
+# Last-timestamp maps hold int32 microseconds relative to ``base`` (half the memory traffic of
+# int64); ``base`` moves forward before the offsets could overflow.
+_NEVER = np.int32(-(2**31))
+_REBASE_AFTER_US = 2**30
 
 
 @numba.njit(cache=True, nogil=True)
-def _baf_kernel(t, x, y, last, window_us, keep):
-    n = t.shape[0]
+def _baf_kernel(ev, base, last, window_us, keep, out):
     n_kept = 0
-    for i in range(n):
-        ti = t[i]
-        xi = np.int64(x[i]) + 1
-        yi = np.int64(y[i]) + 1
+    for i in range(ev.shape[0]):
+        e = ev[i]
+        ti = e.t - base
+        xi = np.int64(e.x) + 1
+        yi = np.int64(e.y) + 1
         lo = ti - window_us
         ok = (
             last[yi - 1, xi - 1] >= lo or last[yi - 1, xi] >= lo or last[yi - 1, xi + 1] >= lo
@@ -40,20 +43,21 @@ def _baf_kernel(t, x, y, last, window_us, keep):
         )
         last[yi, xi] = ti
         keep[i] = ok
-        n_kept += ok
+        if ok:
+            out[n_kept] = e
+            n_kept += 1
     return n_kept
 
 
 @numba.njit(cache=True, nogil=True)
-def _stc_kernel(t, x, y, p, last_by_pol, window_us, min_support, keep):
-    n = t.shape[0]
+def _stc_kernel(ev, base, last_by_pol, window_us, min_support, keep, out):
     n_kept = 0
-    for i in range(n):
-        ti = t[i]
-        xi = np.int64(x[i]) + 1
-        yi = np.int64(y[i]) + 1
-        pol = np.int64(p[i] != 0)
-        last = last_by_pol[pol]
+    for i in range(ev.shape[0]):
+        e = ev[i]
+        ti = e.t - base
+        xi = np.int64(e.x) + 1
+        yi = np.int64(e.y) + 1
+        last = last_by_pol[np.int64(e.p != 0)]
         lo = ti - window_us
         s = 0
         for dy in range(-1, 2):
@@ -63,7 +67,9 @@ def _stc_kernel(t, x, y, p, last_by_pol, window_us, min_support, keep):
         last[yi, xi] = ti
         ok = s >= min_support
         keep[i] = ok
-        n_kept += ok
+        if ok:
+            out[n_kept] = e
+            n_kept += 1
     return n_kept
 
 
@@ -83,21 +89,36 @@ class NoiseFilter:
         self.min_support = int(min_support)
         shape = (self.height + 2, self.width + 2)
         if mode == "stc":
-            self._last = np.full((2,) + shape, _NEVER, dtype=np.int64)
+            self._last = np.full((2,) + shape, _NEVER, dtype=np.int32)
         elif mode == "baf":
-            self._last = np.full(shape, _NEVER, dtype=np.int64)
+            self._last = np.full(shape, _NEVER, dtype=np.int32)
         else:
             self._last = None
+        self._base: int | None = None
         self.n_in = 0
         self.n_kept = 0
         self.n_out_of_sensor = 0
 
-    def keep_mask(self, events: np.ndarray) -> np.ndarray:
-        """Boolean mask of the events that pass; updates the carried state."""
+    def _rebase(self, t_first: int) -> None:
+        if self._base is None:
+            self._base = int(t_first) - int(self.window_us) - 1
+            return
+        if int(t_first) - self._base < 0:
+            raise ValueError("events go back in time across chunks")
+        if int(t_first) - self._base > _REBASE_AFTER_US and self._last is not None:
+            shift = int(t_first) - self._base - 2 * int(self.window_us)
+            moved = self._last.astype(np.int64) - shift
+            self._last[...] = np.maximum(moved, int(_NEVER)).astype(np.int32)
+            self._base += shift
+
+    def filter(self, events: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(kept events, keep mask) of one chunk; updates the carried state."""
+        if events.dtype != EVENT_DTYPE:
+            events = events.astype(EVENT_DTYPE)
         n = len(events)
         self.n_in += n
         if n == 0:
-            return np.zeros(0, dtype=bool)
+            return events[:0], np.zeros(0, dtype=bool)
         x, y = events["x"], events["y"]
         inside = None
         if int(x.max()) >= self.width or int(y.max()) >= self.height:
@@ -106,25 +127,30 @@ class NoiseFilter:
         if self.mode == "none":
             keep = np.ones(n, dtype=bool) if inside is None else inside.copy()
             self.n_kept += int(keep.sum())
-            return keep
+            return (events if inside is None else events[keep]), keep
         sub = events if inside is None else events[inside]
         keep_sub = np.empty(len(sub), dtype=np.bool_)
-        # Field views are strided; numba reads them in place (no copy).
-        t, xs, ys = sub["t"], sub["x"], sub["y"]
-        if self.mode == "baf":
-            k = _baf_kernel(t, xs, ys, self._last, self.window_us, keep_sub)
+        out = np.empty(len(sub), dtype=EVENT_DTYPE)
+        if len(sub):
+            self._rebase(int(sub["t"][0]))
+            base = np.int64(self._base)
+            if self.mode == "baf":
+                k = _baf_kernel(sub, base, self._last, self.window_us, keep_sub, out)
+            else:
+                k = _stc_kernel(sub, base, self._last, self.window_us, self.min_support, keep_sub, out)
         else:
-            k = _stc_kernel(t, xs, ys, sub["p"], self._last, self.window_us,
-                            self.min_support, keep_sub)
+            k = 0
         self.n_kept += int(k)
         if inside is None:
-            return keep_sub
+            return out[:k], keep_sub
         keep = np.zeros(n, dtype=bool)
         keep[np.flatnonzero(inside)] = keep_sub
-        return keep
+        return out[:k], keep
+
+    def keep_mask(self, events: np.ndarray) -> np.ndarray:
+        """Boolean mask of the events that pass; updates the carried state."""
+        return self.filter(events)[1]
 
     def __call__(self, events: np.ndarray) -> np.ndarray:
-        """The events that pass (a new array of ``EVENT_DTYPE``)."""
-        if len(events) == 0:
-            return np.zeros(0, dtype=EVENT_DTYPE)
-        return events[self.keep_mask(events)]
+        """The events that pass (a new array of ``EVENT_DTYPE``); updates the carried state."""
+        return self.filter(events)[0]

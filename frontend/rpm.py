@@ -60,12 +60,21 @@ class Peak:
     peak_ratio: float  # peak magnitude over the median magnitude in the band
 
 
+_HANN: dict[int, np.ndarray] = {}
+
+
+def _hann(n: int) -> np.ndarray:
+    if n not in _HANN:
+        _HANN[n] = np.hanning(n) if n > 1 else np.ones(n)
+    return _HANN[n]
+
+
 def spectrum(counts: np.ndarray, zero_pad: int = 1) -> np.ndarray:
-    """|X[k]| of the mean-removed, Hann-windowed counts, FFT length len(counts) · zero_pad."""
+    """|X[k]| of the mean-removed, Hann-windowed counts (last axis), FFT length N · zero_pad."""
     c = np.asarray(counts, float)
-    n = len(c)
-    w = np.hanning(n) if n > 1 else np.ones(n)
-    return np.abs(np.fft.rfft((c - c.mean()) * w, n=n * max(int(zero_pad), 1)))
+    n = c.shape[-1]
+    x = (c - c.mean(axis=-1, keepdims=True)) * _hann(n)
+    return np.abs(np.fft.rfft(x, n=n * max(int(zero_pad), 1), axis=-1))
 
 
 def _local_max(mag: np.ndarray, k: int, half_width: int) -> int:
@@ -75,34 +84,45 @@ def _local_max(mag: np.ndarray, k: int, half_width: int) -> int:
     return lo + int(np.argmax(mag[lo:hi]))
 
 
+def dominant_frequencies(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
+                         log_parabola: bool = False, harmonic_check: bool = False) -> list[Peak]:
+    """Blade-passage frequency [Hz] of each row of event counts (one FFT call for all rows)."""
+    counts = np.atleast_2d(np.asarray(counts, float))
+    n = counts.shape[1]
+    if n < 8:
+        return [Peak(np.nan, 0.0, 0.0) for _ in counts]
+    zp = max(int(zero_pad), 1)
+    mags = spectrum(counts, zp)
+    df = 1.0 / (n * zp * bin_s)
+    k_lo = max(int(np.ceil(f_lo / df)), 1)
+    k_hi = min(int(np.floor(f_hi / df)), mags.shape[1] - 2)
+    if k_hi <= k_lo:
+        return [Peak(np.nan, 0.0, 0.0) for _ in counts]
+    bands = mags[:, k_lo : k_hi + 1]
+    ks = k_lo + np.argmax(bands, axis=1)
+    floors = np.median(bands, axis=1)
+    out = []
+    for mag, k, floor in zip(mags, ks, floors):
+        k = int(k)
+        peak_mag = float(mag[k])
+        if peak_mag <= 0:
+            out.append(Peak(np.nan, 0.0, 0.0))
+            continue
+        if harmonic_check:
+            k = _harmonic_fundamental(mag, k, k_lo, zp)
+            peak_mag = float(mag[k])
+        ratio = peak_mag / floor if floor > 0 else np.inf
+        y = np.log(np.maximum(mag[k - 1 : k + 2], 1e-300)) if log_parabola else mag[k - 1 : k + 2]
+        delta = parabolic_offset(float(y[0]), float(y[1]), float(y[2]))
+        out.append(Peak((k + delta) * df, peak_mag, ratio))
+    return out
+
+
 def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
                        log_parabola: bool = False, harmonic_check: bool = False) -> Peak:
-    """Blade-passage frequency [Hz] of an event-count signal (see the module docstring)."""
-    n = len(counts)
-    if n < 8:
-        return Peak(np.nan, 0.0, 0.0)
-    zp = max(int(zero_pad), 1)
-    mag = spectrum(counts, zp)
-    m = n * zp
-    df = 1.0 / (m * bin_s)
-    k_lo = max(int(np.ceil(f_lo / df)), 1)
-    k_hi = min(int(np.floor(f_hi / df)), len(mag) - 2)
-    if k_hi <= k_lo:
-        return Peak(np.nan, 0.0, 0.0)
-    band = mag[k_lo : k_hi + 1]
-    k = k_lo + int(np.argmax(band))
-    peak_mag = float(mag[k])
-    floor = float(np.median(band))
-    ratio = peak_mag / floor if floor > 0 else (np.inf if peak_mag > 0 else 0.0)
-    if peak_mag <= 0:
-        return Peak(np.nan, 0.0, 0.0)
-    if harmonic_check:
-        k = _harmonic_fundamental(mag, k, k_lo, zp)
-        peak_mag = float(mag[k])
-        ratio = peak_mag / floor if floor > 0 else ratio
-    y = np.log(np.maximum(mag[k - 1 : k + 2], 1e-300)) if log_parabola else mag[k - 1 : k + 2]
-    delta = parabolic_offset(float(y[0]), float(y[1]), float(y[2]))
-    return Peak((k + delta) * df, peak_mag, ratio)
+    """Blade-passage frequency [Hz] of one event-count signal (see the module docstring)."""
+    return dominant_frequencies(np.asarray(counts, float)[None, :], bin_s, f_lo, f_hi, zero_pad,
+                                log_parabola, harmonic_check)[0]
 
 
 def _harmonic_fundamental(mag: np.ndarray, k0: int, k_lo: int, zp: int, min_ratio: float = SUBHARMONIC_RATIO) -> int:
@@ -182,15 +202,28 @@ class RpmKalman:
 
 
 @numba.njit(cache=True, nogil=True)
-def _bin_roi_events(t, x, y, rois, n_rois, bin_us, ring):
-    """ring[r, (t // bin_us) % L] += 1 for every event inside ROI r = (x0, y0, x1, y1) inclusive."""
+def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
+    """ring[r, (b0 + ⌊(t − t0)/Δ_b⌋) mod L] += 1 for every event inside ROI r = (x0, y0, x1, y1)
+    (inclusive); ``t0_us`` is the start of ring bin ``b0``."""
     L = ring.shape[1]
-    for i in range(t.shape[0]):
-        xi = np.int64(x[i])
-        yi = np.int64(y[i])
-        b = (t[i] // bin_us) % L
+    ux0, uy0, ux1, uy1 = np.int64(1 << 30), np.int64(1 << 30), np.int64(-1), np.int64(-1)
+    for r in range(n_rois):
+        if rois[r, 0] <= rois[r, 2] and rois[r, 1] <= rois[r, 3]:  # empty boxes have x0 > x1
+            ux0, uy0 = min(ux0, rois[r, 0]), min(uy0, rois[r, 1])
+            ux1, uy1 = max(ux1, rois[r, 2]), max(uy1, rois[r, 3])
+    for i in range(ev.shape[0]):
+        xi = np.int64(ev[i].x)
+        yi = np.int64(ev[i].y)
+        if xi < ux0 or xi > ux1 or yi < uy0 or yi > uy1:
+            continue
+        b = -1
         for r in range(n_rois):
             if rois[r, 0] <= xi <= rois[r, 2] and rois[r, 1] <= yi <= rois[r, 3]:
+                if b < 0:
+                    # A multiply instead of an integer division; the 1e-9 keeps exact bin edges in their bin.
+                    b = b0 + np.int64((ev[i].t - t0_us) * inv_bin_us + 1e-9)
+                    while b >= L:
+                        b -= L
                 ring[r, b] += 1.0
 
 
@@ -258,14 +291,17 @@ class RpmBank:
         if b_last + 1 > self._zeroed_upto:
             self._clear(max(self._zeroed_upto, b_last + 1 - self.L), b_last + 1)
             self._zeroed_upto = b_last + 1
+        if not rois:
+            return
         box = np.full((self.n_props, 4), -1, dtype=np.int64)
-        box[:, 0] = box[:, 1] = 1  # empty boxes: x0 > x1
+        box[:, 0] = box[:, 1] = 1  # empty: x0 > x1
         idx = np.arange(b_first, b_last + 1) % self.L
         for p, b in rois.items():
             box[p] = b
             self.covered[p, idx] = True
-        if len(events) and rois:
-            _bin_roi_events(events["t"], events["x"], events["y"], box, self.n_props, np.int64(self.bin_us), self.ring)
+        if len(events):
+            _bin_roi_events(events, box, self.n_props, np.int64(b_first * self.bin_us), np.int64(b_first % self.L),
+                            1.0 / self.bin_us, self.ring)
 
     def window(self, p: int, t_end_us: int) -> tuple[np.ndarray, bool]:
         """Counts of the N complete bins before ``t_end_us`` and whether the ROI covered them all."""
@@ -275,15 +311,25 @@ class RpmBank:
 
     def measure(self, p: int, t_end_us: int) -> tuple[float, float, float]:
         """(t_s window centre, t_avail_s window end, raw RPM or NaN) of propeller index ``p``."""
+        t_c, t_a, raw = self.measure_all([p], t_end_us)
+        return t_c, t_a, float(raw[0])
+
+    def measure_all(self, props: list[int], t_end_us: int) -> tuple[float, float, np.ndarray]:
+        """Window centre, window end [s] and the raw RPM (NaN: no valid peak) of each index in ``props``."""
         e = t_end_us // self.bin_us
         t_avail = e * self.bin_us * 1e-6
         t_centre = t_avail - 0.5 * self.window_s
-        counts, covered = self.window(p, t_end_us)
-        if not covered or counts.sum() < self.min_window_events:
-            return t_centre, t_avail, np.nan
+        raw = np.full(len(props), np.nan)
+        if not props:
+            return t_centre, t_avail, raw
+        idx = np.arange(e - self.n_window, e) % self.L
+        counts = self.ring[np.ix_(props, idx)]
+        usable = self.covered[np.ix_(props, idx)].all(axis=1) & (counts.sum(axis=1) >= self.min_window_events)
+        if not usable.any():
+            return t_centre, t_avail, raw
         refined = self.method == "refined"
-        pk = dominant_frequency(counts, self.bin_us * 1e-6, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
-                                log_parabola=refined, harmonic_check=refined)
-        if not np.isfinite(pk.f_hz) or pk.peak_ratio < self.min_peak_ratio:
-            return t_centre, t_avail, np.nan
-        return t_centre, t_avail, 60.0 * pk.f_hz / self.blades
+        peaks = dominant_frequencies(counts[usable], self.bin_us * 1e-6, self.f_lo, self.f_hi,
+                                     zero_pad=self.zero_pad, log_parabola=refined, harmonic_check=refined)
+        f = np.array([pk.f_hz if pk.peak_ratio >= self.min_peak_ratio else np.nan for pk in peaks])
+        raw[usable] = 60.0 * f / self.blades
+        return t_centre, t_avail, raw

@@ -89,15 +89,22 @@ class FrontendRun:
         return float(sum(self.stages_s.values()))
 
     @property
+    def rpm_frontend_s(self) -> float:
+        """Time of the events -> RPM stages alone (filter, frames, detect, track, rpm)."""
+        return float(sum(v for k, v in self.stages_s.items() if k != "measure"))
+
+    @property
     def mev_per_s(self) -> float:
-        return self.n_events / self.frontend_s / 1e6 if self.frontend_s > 0 else float("nan")
+        """Throughput of the events -> RPM stages [million events / s]."""
+        return self.n_events / self.rpm_frontend_s / 1e6 if self.rpm_frontend_s > 0 else float("nan")
 
     def timing_dict(self) -> dict:
         return {
             "detector": self.detector, "events": self.n_events, "events_kept": self.n_events_kept,
             "chunks": self.n_chunks, "t_start_s": self.t_start_s, "duration_s": self.duration_s,
             "frontend_s": self.frontend_s, "read_s": self.read_s, "wall_s": self.wall_s,
-            "stages_s": dict(self.stages_s), "rpm_latency_s": self.latency_s,
+            "stages_s": dict(self.stages_s), "rpm_frontend_s": self.rpm_frontend_s,
+            "rpm_frontend_mev_per_s": self.mev_per_s, "rpm_latency_s": self.latency_s,
             "rpm_rows": self.n_rpm_rows, "rpm_valid_rows": self.n_rpm_valid,
         }
 

@@ -81,7 +81,7 @@ def run(args) -> int:
     timing = result.timing_dict()
     (out / "timing.json").write_text(json.dumps(timing, indent=2))
     print(f"{result.n_events} events in {result.duration_s:.2f} s of log, {result.n_chunks} chunks; "
-          f"frontend {result.frontend_s:.2f} s ({result.mev_per_s:.1f} Mev/s, stages: "
+          f"frontend {result.frontend_s:.2f} s (events->RPM {result.mev_per_s:.1f} Mev/s; stages: "
           + ", ".join(f"{k} {v:.2f} s" for k, v in result.stages_s.items()) + ")")
     print(f"rpm.csv: {result.n_rpm_rows} rows ({result.n_rpm_valid} valid), stamped at the FFT window centre, "
           f"latency {result.latency_s * 1000:.0f} ms")

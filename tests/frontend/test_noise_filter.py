@@ -70,3 +70,22 @@ def test_out_of_sensor_events_are_dropped_not_written():
     keep = f.keep_mask(ev)
     assert keep.tolist() == [False, False, True]
     assert f.n_out_of_sensor == 1
+
+
+def test_state_survives_hours_of_clock():
+    # The maps store int32 offsets from a moving base; bursts 40 min and 80 min later must
+    # filter exactly as the reference does (no wrap, no stale support across the gaps).
+    rng = np.random.default_rng(5)
+    w, h = 16, 12
+    bursts = []
+    for t0 in (0, 2_400_000_000, 4_800_000_000):
+        ev = random_events(rng, 1500, w, h, 30_000)
+        ev["t"] += t0
+        bursts.append(ev)
+    ev = np.concatenate(bursts)
+    expected = reference_filter(ev, w, h, "stc", 2000)
+    f = NoiseFilter(w, h, "stc", 2000)
+    got = np.concatenate([f.keep_mask(b) for b in bursts])
+    np.testing.assert_array_equal(got, expected)
+    kept = NoiseFilter(w, h, "stc", 2000)(ev)
+    np.testing.assert_array_equal(kept, ev[expected])

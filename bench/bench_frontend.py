@@ -1,0 +1,196 @@
+"""Frontend speed and memory, with baselines measured in the same run.
+
+1. Whole events -> RPM frontend (CC detector) on a simulated flight log: million events per
+   second of processing (reading the file excluded: chunks are decoded first), per stage,
+   and the ratio to real time (the log's own event rate).
+2. The STC filter (and our background-activity variant) side by side with dv-processing's
+   ``BackgroundActivityNoiseFilter`` (C++) on the same events, 10 ms batches, 2 ms window.
+   Events reach dv-processing through its AEDAT4 reader (written by faery); only the
+   filter calls (``accept`` + ``generateEvents``) are timed.
+3. Peak RSS of ``propsense frontend`` on the same scenario simulated at two lengths.
+
+    .venv/bin/python bench/bench_frontend.py [--log LOG_DIR] [--duration 4] [--skip-rss]
+
+Without ``--log`` the script simulates the ``validation`` scenario into a temporary directory
+with ``propsense simulate``. The machine is shared: read ratios, not absolute numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PROPSENSE = [sys.executable, "-m", "propsense"]
+
+
+def simulate(out: Path, duration_s: float, scenario: str = "validation", seed: int = 1) -> Path:
+    cmd = PROPSENSE + ["simulate", str(out), "--scenario", scenario, "--duration", str(duration_s), "--seed", str(seed)]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    return out
+
+
+def load_chunks(log_dir: Path, max_s: float | None = None):
+    from propsense.flightlog import FlightLog
+
+    log = FlightLog(log_dir)
+    chunks = []
+    for c in log.iter_chunks():
+        chunks.append(c)
+        if max_s is not None and (c.t_end_us - chunks[0].t_start_us) * 1e-6 >= max_s:
+            break
+    return log, chunks
+
+
+def bench_frontend(log, chunks, repeats: int = 2) -> dict:
+    from frontend import Frontend, FrontendConfig
+
+    n = sum(len(c) for c in chunks)
+    span_s = (chunks[-1].t_end_us - chunks[0].t_start_us) * 1e-6
+    # Warm-up: load the numba cache and the first-call paths.
+    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc"))
+    for c in chunks[:20]:
+        fe.process(c)
+    best = None
+    for _ in range(repeats):
+        fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc"))
+        t0 = time.perf_counter()
+        for c in chunks:
+            fe.process(c)
+        fe.finish()
+        wall = time.perf_counter() - t0
+        if best is None or wall < best[0]:
+            best = (wall, dict(fe.timings_s))
+    wall, stages = best
+    return {"events": n, "span_s": span_s, "log_mev_per_s": n / span_s / 1e6, "wall_s": wall,
+            "mev_per_s": n / wall / 1e6, "x_realtime": span_s / wall, "stages_s": stages}
+
+
+def bench_filters(log, chunks, max_events: int = 5_000_000, window_us: int = 2000) -> dict:
+    from frontend.noise_filter import NoiseFilter
+
+    ev = np.concatenate([c.events for c in chunks])[:max_events]
+    t_end = int(ev["t"][-1]) + 1
+    edges = np.arange(int(ev["t"][0]) // 10_000 * 10_000, t_end + 10_000, 10_000)
+    cuts = np.searchsorted(ev["t"], edges)
+    batches = [ev[a:b] for a, b in zip(cuts[:-1], cuts[1:])]
+    w, h = log.meta.camera.width, log.meta.camera.height
+    out = {"events": len(ev)}
+    kept = {}
+    for mode in ("stc", "baf"):
+        f = NoiseFilter(w, h, mode, window_us)
+        f.keep_mask(batches[0][:1000])  # compile / load the cache outside the timing
+        best = np.inf
+        for _ in range(3):
+            f = NoiseFilter(w, h, mode, window_us)
+            t0 = time.perf_counter()
+            for b in batches:
+                f.keep_mask(b)
+            best = min(best, time.perf_counter() - t0)
+        out[f"propsense_{mode}_mev_per_s"] = len(ev) / best / 1e6
+        kept[mode] = f.n_kept
+    try:
+        import dv_processing as dv
+        import faery
+    except ImportError as exc:
+        out["dv_error"] = f"dv-processing not installed ({exc}); pip install -e '.[bench]'"
+        return out
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "events.aedat4"
+        fe_ev = np.zeros(len(ev), dtype=faery.EVENTS_DTYPE)
+        fe_ev["t"], fe_ev["x"], fe_ev["y"], fe_ev["on"] = ev["t"] - ev["t"][0], ev["x"], ev["y"], ev["p"] == 1
+        faery.events_stream_from_array(fe_ev, (w, h)).to_file(path)
+        rec = dv.io.MonoCameraRecording(str(path))
+        stores = []
+        while True:
+            s = rec.getNextEventBatch()
+            if s is None:
+                break
+            stores.append(s)
+        n_dv = sum(s.size() for s in stores)
+        store = dv.EventStore()
+        for s in stores:
+            store.add(s)
+        t0_dv = store.getLowestTime()
+        dv_batches = [store.sliceTime(t0_dv + int(a - edges[0]), t0_dv + int(b - edges[0]))
+                      for a, b in zip(edges[:-1], edges[1:])]
+    best = np.inf
+    for _ in range(3):
+        filt = dv.noise.BackgroundActivityNoiseFilter((w, h), backgroundActivityDuration=datetime.timedelta(microseconds=window_us))
+        n_out = 0
+        t0 = time.perf_counter()
+        for b in dv_batches:
+            filt.accept(b)
+            n_out += filt.generateEvents().size()
+        best = min(best, time.perf_counter() - t0)
+    out["dv_baf_mev_per_s"] = n_dv / best / 1e6
+    out["dv_events"] = n_dv
+    out["kept_fraction"] = {"propsense_stc": kept["stc"] / len(ev), "propsense_baf": kept["baf"] / len(ev),
+                            "dv_baf": n_out / max(n_dv, 1)}
+    return out
+
+
+def peak_rss_mb(log_dir: Path) -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = subprocess.Popen(PROPSENSE + ["frontend", str(log_dir), "--out", tmp, "--quiet", "--no-measurements"],
+                                stdout=subprocess.DEVNULL)
+        _, status, ru = os.wait4(proc.pid, 0)
+        if status != 0:
+            raise RuntimeError(f"propsense frontend failed on {log_dir}")
+    return ru.ru_maxrss / 1024.0  # Linux: kB
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--log", type=Path, help="flight log to benchmark on (default: simulate 'validation')")
+    ap.add_argument("--duration", type=float, default=4.0, help="simulated length [s] (default: 4)")
+    ap.add_argument("--skip-rss", action="store_true", help="skip the peak-RSS runs (two more simulations)")
+    args = ap.parse_args(argv)
+    tmp = Path(tempfile.mkdtemp(prefix="propsense-bench-fe-"))
+    try:
+        log_dir = args.log or simulate(tmp / "validation", args.duration)
+        log, chunks = load_chunks(log_dir)
+        r = bench_frontend(log, chunks)
+        print(f"log: {log_dir}  {r['events']} events over {r['span_s']:.2f} s ({r['log_mev_per_s']:.2f} Mev/s of flight)")
+        print(f"whole frontend (CC): {r['mev_per_s']:.1f} Mev/s on one core = {r['x_realtime']:.1f}x real time "
+              f"(target >= 20 Mev/s)")
+        total = sum(r["stages_s"].values())
+        print("  per stage: " + ", ".join(f"{k} {v / total * 100:.0f}% ({r['events'] / v / 1e6:.0f} Mev/s)"
+                                          for k, v in r["stages_s"].items() if v > 0))
+        f = bench_filters(log, chunks)
+        print(f"noise filters on the same {f['events']} events (10 ms batches, 2 ms window):")
+        print(f"  propsense STC {f['propsense_stc_mev_per_s']:.1f} Mev/s, propsense BAF {f['propsense_baf_mev_per_s']:.1f} Mev/s")
+        if "dv_baf_mev_per_s" in f:
+            print(f"  dv-processing BackgroundActivityNoiseFilter {f['dv_baf_mev_per_s']:.1f} Mev/s ({f['dv_events']} events)")
+            print(f"  ratio STC / dv BAF = {f['propsense_stc_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}, "
+                  f"BAF / dv BAF = {f['propsense_baf_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}")
+            kf = f["kept_fraction"]
+            print(f"  kept: STC {kf['propsense_stc']:.3f}, BAF {kf['propsense_baf']:.3f}, dv BAF {kf['dv_baf']:.3f}")
+        else:
+            print("  " + f["dv_error"])
+        if not args.skip_rss:
+            short = log_dir if args.log else simulate(tmp / "short", args.duration)
+            long_ = simulate(tmp / "long", 2 * args.duration) if not args.log else None
+            if long_ is None:
+                print("peak RSS: pass no --log to compare two simulated lengths")
+            else:
+                a, b = peak_rss_mb(short), peak_rss_mb(long_)
+                print(f"peak RSS of `propsense frontend`: {a:.0f} MB at {args.duration:g} s, {b:.0f} MB at "
+                      f"{2 * args.duration:g} s (ratio {b / a:.2f}; bounded memory means ~1)")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
