@@ -315,11 +315,13 @@ def parse_event_array(buf: bytes, ros1: bool) -> np.ndarray:
         rest = np.dtype({"names": ["x", "y", "sec", "nsec", "p"], "formats": ["<u2", "<u2", "<i4", "<u4", "u1"],
                          "offsets": [0, 2, 6, 10, 14], "itemsize": 16})
         arr = np.empty(n, np.dtype([("x", "<u2"), ("y", "<u2"), ("sec", "<i8"), ("nsec", "<u4"), ("p", "u1")]))
-        a0 = np.frombuffer(buf, first, 1, off)
+        a0 = np.frombuffer(buf[off: off + 13] + b"\0", first, 1)
         for k in arr.dtype.names:
             arr[k][0] = a0[k][0]
         if n > 1:
-            ar = np.frombuffer(buf, rest, n - 1, off + 14)
+            # The last element has no trailing pad byte: read from a copy padded by one.
+            tail = buf[off + 14: off + 14 + 16 * (n - 1) - 1] + b"\0"
+            ar = np.frombuffer(tail, rest, n - 1)
             for k in arr.dtype.names:
                 arr[k][1:] = ar[k]
     ev["t"] = arr["sec"].astype(np.int64) * 1_000_000 + arr["nsec"].astype(np.int64) // 1000
