@@ -56,7 +56,7 @@ def write_report(results: list[SequenceResult], out_dir: str | Path, video: bool
     for det in DETECTORS:
         if det in val.rpm and val.rpm[det].n:
             figs[f"rpm_vs_truth_{det}"] = F.rpm_vs_truth(val, det, fig_dir / f"rpm_vs_truth_{det}.png")
-        if any(det in r.rpm for r in agg):
+        if any(det in r.rpm and r.rpm[det].n for r in agg):
             figs[f"rpm_error_hist_{det}"] = F.rpm_error_histograms(agg, det, fig_dir / f"rpm_error_hist_{det}.png")
             figs[f"rpm_windowed_error_{det}"] = F.rpm_windowed_error(agg, det, fig_dir / f"rpm_windowed_error_{det}.png")
     figs["state_error_bands"] = F.state_error_bands(agg, fig_dir / "state_error_bands.png")
@@ -67,7 +67,10 @@ def write_report(results: list[SequenceResult], out_dir: str | Path, video: bool
     if video:
         from .video import render_video
 
-        det = next((d for d in DETECTORS if (val.run_dir / f"frontend_{d}" / "detections.csv").is_file()), None)
+        # The detector that found the most propellers makes the most telling video.
+        candidates = [d for d in DETECTORS if (val.run_dir / f"frontend_{d}" / "detections.csv").is_file()]
+        det = max(candidates, key=lambda d: (int(val.recall[d].detected.sum()) if d in val.recall else 0,
+                                             -candidates.index(d)), default=None)
         if det is None:
             paths.notes.append(f"video skipped: no detections.csv under {val.run_dir}")
         else:

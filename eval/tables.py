@@ -38,6 +38,13 @@ class Table:
             out += ["", self.caption]
         return "\n".join(out) + "\n"
 
+    def transposed(self, label_columns: int) -> "Table":
+        """Rows become columns (headed by their first ``label_columns`` cells): for the
+        terminal, where a table with many metric columns and few rows would not fit."""
+        heads = [" ".join(c for c in r[:label_columns] if c) for r in self.rows]
+        rows = [[self.headers[j]] + [r[j] for r in self.rows] for j in range(label_columns, len(self.headers))]
+        return Table(self.title, [" / ".join(self.headers[:label_columns])] + heads, rows, self.caption)
+
     def to_rich(self):
         from rich.markup import escape
         from rich.table import Table as RichTable
@@ -139,15 +146,15 @@ def table_state(summary: dict) -> Table:
     single = len(names) == 1
     for b in BACKENDS:
         a = agg["state"].get(b)
-        if a is None:
+        if a is None or single:  # one sequence: its own rows above are the aggregate
             continue
         cells = ([fmt_pm(a["pos_rmse_m"], 2, index=j, single=single) for j in range(3)]
                  + [fmt_pm(a["vel_rmse_mps"], 2, index=j, single=single) for j in range(3)]
                  + [fmt_pm(a[k], 2, single=single) for k in ("roll_rmse_deg", "pitch_rmse_deg")]
                  + [fmt_pm(a["nees_in_band_pct"], 1, single=single)])
-        rows.append(["Mean" if single else "Mean ± std", LABEL[b]] + cells)
+        rows.append(["Mean ± std", LABEL[b]] + cells)
     P = paper.TABLE_III
-    rows.append(["Mean ± std (paper)", "KF"] + [_pm(x) for x in P["pos_rmse_m"]] + [_pm(x) for x in P["vel_rmse_mps"]]
+    rows.append(["paper (mean ± std)", "KF"] + [_pm(x) for x in P["pos_rmse_m"]] + [_pm(x) for x in P["vel_rmse_mps"]]
                 + [_pm(P["roll_rmse_deg"]), _pm(P["pitch_rmse_deg"]), DASH])
     return Table(
         "Table III: state estimation RMSE per sequence and back-end",
@@ -198,19 +205,19 @@ def table_recall(results: list[SequenceResult]) -> Table | None:
 
 
 def table_timing(results: list[SequenceResult]) -> Table:
-    rows = []
+    rows, breaks = [], []
     for r in results:
         tm = r.timing
-
-        def cell(s):
-            rtf = tm.real_time_factor(s)
-            return DASH if s is None else f"{s:.2f} ({fmt(rtf, 2)})"
-
-        rows.append([r.name, DASH if tm.events is None else f"{tm.events:,}", fmt(tm.duration_s, 2)]
-                    + [cell(tm.frontend_s.get(d)) for d in DETECTORS] + [cell(tm.backend_s.get(b)) for b in BACKENDS])
-    return Table("Processing time [s] (real-time factor = processing / duration; < 1 is faster than real time)",
-                 ["Sequence", "events", "duration [s]"] + [f"frontend {LABEL[d]}" for d in DETECTORS]
-                 + [LABEL[b] for b in BACKENDS], rows)
+        parts = [(f"frontend {LABEL[d]}", tm.frontend_s[d]) for d in DETECTORS if d in tm.frontend_s]
+        parts += [(LABEL[b], tm.backend_s[b]) for b in BACKENDS if b in tm.backend_s]
+        for i, (what, sec) in enumerate(parts or [(DASH, None)]):
+            head = [r.name, DASH if tm.events is None else f"{tm.events:,}", fmt(tm.duration_s, 2)] if i == 0 else ["", "", ""]
+            rows.append(head + [what, fmt(sec, 3), fmt(tm.real_time_factor(sec), 3)])
+        breaks.append(len(rows))
+    return Table("Processing time per sequence",
+                 ["Sequence", "events", "duration [s]", "component", "time [s]", "real-time factor"], rows,
+                 caption="Real-time factor = processing time / sequence duration (below 1 is faster than real time).",
+                 section_breaks=breaks[:-1])
 
 
 def table_stages(results: list[SequenceResult]) -> Table | None:
@@ -255,6 +262,8 @@ def print_tables(results: list[SequenceResult], console=None, validation_name: s
 
         console = Console()
     for t in build_tables(results, validation_name):
+        if t.title.startswith("Table III") and len(t.rows) <= 8:
+            t = t.transposed(2)  # 11 metric columns do not fit a terminal; a few sequences do
         console.print(t.to_rich())
         console.print()
 

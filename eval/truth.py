@@ -185,12 +185,14 @@ def match_to_motors(uv_px: np.ndarray, hubs_px: np.ndarray, gate_px: np.ndarray)
     ``uv_px`` (N, 2) tracked centres, ``hubs_px`` (N, M, 2) hubs at the same times (NaN = not
     visible), ``gate_px`` (N,) or (N, M) largest accepted distance.
     """
+    if len(uv_px) == 0 or hubs_px.shape[1] == 0:
+        return np.full(len(uv_px), -1, int)
     d = np.linalg.norm(hubs_px - np.asarray(uv_px, float)[:, None, :], axis=2)  # (N, M)
     d = np.where(np.isfinite(d), d, np.inf)
-    best = np.argmin(d, axis=1) if d.shape[1] else np.zeros(len(d), int)
-    dist = d[np.arange(len(d)), best] if d.shape[1] else np.full(len(d), np.inf)
+    best = np.argmin(d, axis=1)
+    dist = d[np.arange(len(d)), best]
     gate = np.broadcast_to(np.asarray(gate_px, float).reshape(len(d), -1), d.shape)
-    gate_best = gate[np.arange(len(d)), best] if d.shape[1] else np.zeros(len(d))
+    gate_best = gate[np.arange(len(d)), best]
     ok = np.isfinite(dist) & ~(dist > np.where(np.isfinite(gate_best), gate_best, np.inf))
     return np.where(ok, best, -1)
 

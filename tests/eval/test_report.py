@@ -107,3 +107,28 @@ def test_print_tables_to_console(report_inputs):
     print_tables(report_inputs, Console(file=buf, width=200))
     text = buf.getvalue()
     assert "Table I" in text and "136.2 ± 63.0" in text and "x [m]" in text
+
+
+def test_empty_outputs_are_reported_not_fatal(tmp_path, fabric):
+    """A frontend that tracked nothing writes header-only tables: metrics are null, files still written."""
+    from propsense.io.tables import write_table
+    from propsense.records import DETECTION_DTYPE, ESTIMATE_DTYPE, RPM_DTYPE
+
+    log = fabric.write_log(tmp_path / "logs" / "validation")
+    write_events(log, fabric, duration_s=0.5)
+    run = tmp_path / "run" / "validation"
+    for det in ("cc", "hdbscan"):
+        (run / f"frontend_{det}").mkdir(parents=True)
+        write_table(run / f"frontend_{det}" / "rpm.csv", np.zeros(0, RPM_DTYPE))
+        write_table(run / f"frontend_{det}" / "detections.csv", np.zeros(0, DETECTION_DTYPE))
+    write_table(run / "estimates_kf.csv", np.zeros(0, ESTIMATE_DTYPE))
+    res = evaluate_sequence(log, run)
+    assert res.rpm["cc"].n == 0 and np.isnan(res.rpm["cc"].mae_rpm)
+    assert res.state["kf"].n == 0
+    assert res.recall["cc"].recall == 0.0  # hubs were visible, nothing detected
+    paths = write_report([res], tmp_path / "out", video=True, video_seconds=0.1)
+    summary = json.loads(paths.summary.read_text())
+    validate_summary(summary)
+    assert summary["sequences"]["validation"]["rpm"]["cc"]["mae_rpm"] is None
+    assert paths.video.is_file() and paths.figures["state_error_bands"].is_file()
+    assert "no valid row" in paths.report.read_text()
