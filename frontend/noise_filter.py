@@ -131,15 +131,23 @@ class NoiseFilter:
         sub = events if inside is None else events[inside]
         keep_sub = np.empty(len(sub), dtype=np.bool_)
         out = np.empty(len(sub), dtype=EVENT_DTYPE)
-        if len(sub):
-            self._rebase(int(sub["t"][0]))
+        k = 0
+        start = 0
+        while start < len(sub):
+            # One kernel call per span the int32 offsets can hold (a 10 ms chunk is always one).
+            t_first = int(sub["t"][start])
+            self._rebase(t_first)
+            stop = len(sub)
+            if int(sub["t"][-1]) - self._base >= 2**31 - 1:
+                stop = int(np.searchsorted(sub["t"], self._base + _REBASE_AFTER_US, side="left"))
+                stop = max(stop, start + 1)
             base = np.int64(self._base)
+            part, keep_part = sub[start:stop], keep_sub[start:stop]
             if self.mode == "baf":
-                k = _baf_kernel(sub, base, self._last, self.window_us, keep_sub, out)
+                k += _baf_kernel(part, base, self._last, self.window_us, keep_part, out[k:])
             else:
-                k = _stc_kernel(sub, base, self._last, self.window_us, self.min_support, keep_sub, out)
-        else:
-            k = 0
+                k += _stc_kernel(part, base, self._last, self.window_us, self.min_support, keep_part, out[k:])
+            start = stop
         self.n_kept += int(k)
         if inside is None:
             return out[:k], keep_sub
