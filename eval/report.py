@@ -74,7 +74,10 @@ def write_report(results: list[SequenceResult], out_dir: str | Path, video: bool
         if det is None:
             paths.notes.append(f"video skipped: no detections.csv under {val.run_dir}")
         else:
-            paths.video = render_video(val, out / "video.mp4", detector=det, max_seconds=video_seconds)
+            try:
+                paths.video = render_video(val, out / "video.mp4", detector=det, max_seconds=video_seconds)
+            except PropsenseError as exc:  # the tables and figures are still worth writing
+                paths.notes.append(f"video skipped: {exc}")
 
     paths.report.write_text(_markdown(results, summary, paths, val, agg_names, validation_name), encoding="utf-8")
     return paths

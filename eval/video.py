@@ -63,7 +63,10 @@ def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", ma
     # On the frontend's chunk grid (multiples of the chunk length) so detections, stamped at
     # chunk centres, fall inside the frame they were made from.
     t0_us = int(round((res.t_start_s + WARMUP_S) * 1e6)) // DEFAULT_CHUNK_US * DEFAULT_CHUNK_US
-    t1_us = t0_us + int(round(max_seconds * 1e6))
+    # iter_chunks yields empty windows up to t_end_us: stop at the sequence's end too.
+    t1_us = min(t0_us + int(round(max_seconds * 1e6)), int(round(res.t_end_s * 1e6)))
+    if t1_us <= t0_us:
+        raise PropsenseError("the sequence ends before the warm-up does; nothing to put in the video", res.run_dir)
     det_t = det["t_s"].astype(float)
 
     path.parent.mkdir(parents=True, exist_ok=True)
