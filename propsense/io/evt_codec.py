@@ -420,3 +420,18 @@ def decode_libcaer_cmp(words, state, time_base_ns, width, height, ev_t, ev_x, ev
     state[C_POL] = pol
     state[C_OUTSIDE] = outside
     return ne
+
+
+@numba.njit(cache=True, nogil=True)
+def first_bad_event(t, x, y, last_t, width, height):
+    """``(index, reason)`` of the first event out of time order (1) or outside the sensor
+    (2) in a decoded batch, ``(-1, 0)`` when all are fine; one pass, no temporaries."""
+    prev = last_t
+    for i in range(t.shape[0]):
+        ti = t[i]
+        if ti < prev:
+            return i, 1
+        if x[i] >= width or y[i] >= height:
+            return i, 2
+        prev = ti
+    return -1, 0

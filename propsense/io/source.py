@@ -19,6 +19,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
+from .evt_codec import first_bad_event
 
 # Upper bound on the events of one batch (16 bytes each: 32 MiB).
 BATCH_EVENTS = 1 << 21
@@ -78,23 +79,18 @@ class EventSource:
         w, h = self.sensor.width, self.sensor.height
         for events, triggers in self._batches():
             if len(events):
-                t = events["t"]
-                if t[0] < last_t:
-                    raise self.order_error(seen, int(last_t), int(t[0]))
-                if len(t) > 1:
-                    d = np.diff(t)
-                    if (d < 0).any():
-                        k = int(np.argmax(d < 0))
-                        raise self.order_error(seen + k + 1, int(t[k]), int(t[k + 1]))
-                last_t = t[-1]
-                if int(events["x"].max()) >= w or int(events["y"].max()) >= h:
-                    bad = np.flatnonzero((events["x"] >= w) | (events["y"] >= h))[0]
-                    e = events[bad]
+                i, why = first_bad_event(events["t"], events["x"], events["y"], last_t, w, h)
+                if why == 1:
+                    before = int(last_t) if i == 0 else int(events["t"][i - 1])
+                    raise self.order_error(seen + i, before, int(events["t"][i]))
+                if why == 2:
+                    e = events[i]
                     raise FormatError(
-                        f"event {seen + bad} at x={e['x']}, y={e['y']} lies outside the sensor {self.sensor}; "
+                        f"event {seen + i} at x={e['x']}, y={e['y']} lies outside the sensor {self.sensor}; "
                         "the file is corrupt or the sensor size is wrong (set it with --sensor WIDTHxHEIGHT)",
                         self.path,
                     )
+                last_t = events["t"][-1]
                 seen += len(events)
             if len(triggers):
                 tt = triggers["t"]

@@ -2,8 +2,8 @@
 
 ``t`` is integer microseconds; ``p`` is 1/0 (also accepted: -1 for OFF, and the column
 name ``on``, as faery writes). Leading ``#`` lines are comments; one of the form
-``# sensor 1280x720`` (as the writer puts first) gives the sensor size, else ``--sensor``
-is required. The file is parsed by pandas' C parser in blocks; a missing column, a
+``# sensor 1280x720`` (as the writer puts first) gives the sensor size, as do faery's
+column names ``x@1280,y@720``; else ``--sensor`` is required. The file is parsed by pandas' C parser in blocks; a missing column, a
 non-numeric or non-integer value names the file, the column and the line.
 """
 
@@ -47,7 +47,12 @@ class CsvSource(EventSource):
 
     def __init__(self, path: str | Path, sensor: SensorSize | None = None):
         path = Path(path)
-        self._comments, geometry, header = _read_preamble(path)
+        self._comments, geometry, raw_header = _read_preamble(path)
+        # faery writes the sensor size into the column names: t,x@1280,y@720,on
+        header = [c.split("@", 1)[0] for c in raw_header]
+        sizes = {c.split("@", 1)[0]: c.split("@", 1)[1] for c in raw_header if "@" in c}
+        if geometry is None and sizes.get("x", "").isdigit() and sizes.get("y", "").isdigit():
+            geometry = SensorSize(int(sizes["x"]), int(sizes["y"]))
         self._columns = {}
         for field, aliases in COLUMN_ALIASES.items():
             found = [c for c in header if c in aliases]
@@ -66,15 +71,16 @@ class CsvSource(EventSource):
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         names = {v: k for k, v in self._columns.items()}
+        base = lambda c: c.strip().lower().split("@", 1)[0]  # noqa: E731
         no_trig = np.zeros(0, TRIGGER_DTYPE)
         first_line = self._comments + 2  # 1-based line number of the first data row
         row = 0
         try:
-            reader = pd.read_csv(self.path, skiprows=self._comments, chunksize=_CSV_BLOCK, dtype=str,
-                                 skipinitialspace=True, usecols=lambda c: c.strip().lower() in names,
-                                 na_filter=False, engine="c")
+            reader = pd.read_csv(self.path, skiprows=self._comments, chunksize=_CSV_BLOCK,
+                                 skipinitialspace=True, usecols=lambda c: base(c) in names,
+                                 na_filter=False, engine="c", low_memory=False)
             for df in reader:
-                df.columns = [names[c.strip().lower()] for c in df.columns]
+                df.columns = [names[base(c)] for c in df.columns]
                 ev = np.empty(len(df), EVENT_DTYPE)
                 for field in ("t", "x", "y", "p"):
                     ev[field] = self._integers(df[field], field, first_line + row)
@@ -84,24 +90,28 @@ class CsvSource(EventSource):
             raise FormatError(f"malformed CSV ({str(exc).splitlines()[0]})", self.path) from None
 
     def _integers(self, col: pd.Series, field: str, line0: int) -> np.ndarray:
-        values = pd.to_numeric(col, errors="coerce").to_numpy(dtype=np.float64)
-        bad = ~np.isfinite(values) | (values != np.round(values))
+        """The column as int64 (pandas' C parser already made integers of clean columns);
+        anything else is located and named."""
+        if col.dtype.kind in "iu":
+            values = col.to_numpy(dtype=np.int64)
+            bad = np.zeros(len(values), bool)
+        else:
+            as_float = pd.to_numeric(col, errors="coerce").to_numpy(dtype=np.float64)
+            bad = ~np.isfinite(as_float) | (as_float != np.round(as_float))
+            values = np.where(bad, 0, as_float).astype(np.int64)
         if field == "p":
-            bad |= ~np.isin(values, (0, 1, -1))
+            bad |= (values != 0) & (values != 1) & (values != -1)
         elif field in ("x", "y"):
             bad |= values < 0
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             what = {"p": "0/1 (or -1 for OFF)", "x": "a non-negative integer", "y": "a non-negative integer",
                     "t": "an integer number of microseconds"}[field]
-            raise FormatError(f"line {line0 + i}: column '{self._columns[field]}' is {col.iloc[i]!r}, expected {what}",
-                              self.path)
+            raise FormatError(f"line {line0 + i}: column '{self._columns[field]}' is {str(col.iloc[i])!r}, "
+                              f"expected {what}", self.path)
         if field == "p":
             return (values > 0).astype(np.uint8)
-        if field == "t" and np.abs(values).max(initial=0) >= 2**53:
-            # float64 parsing would lose microseconds; parse exactly instead.
-            return col.astype(np.int64).to_numpy()
-        return values.astype(np.int64)
+        return values
 
 
 class CsvWriter:
