@@ -22,7 +22,6 @@ from .raw import read_raw_header
 from .source import BATCH_EVENTS, EventSource, no_geometry_error
 
 CD_TYPES = (0x00, 0x0C)  # Event2D and EventCD
-_WRAP = np.int64(1) << 32
 
 
 class DatSource(EventSource):
@@ -66,21 +65,16 @@ class DatSource(EventSource):
         self.n_events = data // 8
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        from .source import to_event_array
+        from . import evt_codec as codec
+        from ..events import EVENT_DTYPE
 
         if self.n_events == 0:
             return
         words = np.memmap(self.path, dtype="<u4", mode="r", offset=self._offset, shape=(self.n_events, 2))
         no_trig = np.zeros(0, TRIGGER_DTYPE)
-        wraps = 0
-        prev = None
+        state = np.array([-1, 0], np.int64)
         for a in range(0, self.n_events, BATCH_EVENTS):
             block = np.asarray(words[a: a + BATCH_EVENTS])
-            t = block[:, 0].astype(np.int64)
-            before = np.concatenate([[t[0] if prev is None else prev], t[:-1]])
-            loops = wraps + np.cumsum(t - before < -(np.int64(1) << 31))
-            prev = int(t[-1])
-            wraps = int(loops[-1])
-            t = t + loops * _WRAP
-            d = block[:, 1]
-            yield to_event_array(t, d & 0x3FFF, (d >> 14) & 0x3FFF, np.minimum(d >> 28, 1)), no_trig
+            ev = np.empty(len(block), EVENT_DTYPE)
+            codec.decode_dat(block, state, ev["t"], ev["x"], ev["y"], ev["p"])
+            yield ev, no_trig

@@ -250,8 +250,10 @@ def decode_evt21(words, state, ev_t, ev_x, ev_y, ev_p, tr_t, tr_id, tr_p):
 E_TH_FULL = 0  # last emitted t >> 12 (with wraps), -1 before the first word
 E_TL = 1  # last emitted TIME_LOW, -1 when none since the last TIME_HIGH
 E_Y = 2  # last emitted row, -1 when none
-E_LAST_T = 3  # last timestamp encoded (for monotonicity across calls)
-ENC_STATE_LEN = 4
+E_LAST_T = 3  # last event timestamp encoded (for monotonicity across calls)
+E_ERR_INDEX = 4  # set when a call refuses an event: its index ...
+E_ERR_REASON = 5  # ... and why (see first_invalid_event)
+ENC_STATE_LEN = 6
 
 # A camera emits every TIME_HIGH value (one word per 4096 µs, even in silence); decoders
 # rely on it to see the 24-bit wrap (ours takes any decrease as a wrap; the evt3 package
@@ -273,24 +275,97 @@ def evt3_words_bound(n_events: int, n_triggers: int, t_first: int, t_last: int, 
 
 
 @numba.njit(cache=True, nogil=True)
-def encode_evt3(ev_t, ev_x, ev_y, ev_p, tr_t, tr_id, tr_p, state, out):
+def _encode_evt3_events_only(ev_t, ev_x, ev_y, ev_p, width, height, state, out):
+    """:func:`encode_evt3` without triggers: the common case, a third faster without the merge."""
+    k = 0
+    last_th = state[E_TH_FULL]
+    last_tl = state[E_TL]
+    last_y = state[E_Y]
+    last_t = state[E_LAST_T]
+    for i in range(ev_t.shape[0]):
+        t = ev_t[i]
+        reason = _refusal(t, last_t, ev_x[i], ev_y[i], ev_p[i], width, height)
+        if reason:
+            state[E_ERR_INDEX] = i
+            state[E_ERR_REASON] = reason
+            return -1
+        last_t = t
+        th_full = t >> 12
+        if th_full != last_th:
+            if last_th >= 0:
+                while th_full - last_th > _MAX_TH_STEP:
+                    last_th += _MAX_TH_STEP
+                    out[k] = 0x8000 | (last_th & 0xFFF)
+                    k += 1
+            out[k] = 0x8000 | (th_full & 0xFFF)
+            k += 1
+            last_th = th_full
+            last_tl = -1
+        tl = t & 0xFFF
+        if tl != last_tl:
+            out[k] = 0x6000 | tl
+            k += 1
+            last_tl = tl
+        y = np.int64(ev_y[i])
+        if y != last_y:
+            out[k] = y & 0x7FF
+            k += 1
+            last_y = y
+        out[k] = 0x2000 | ((np.int64(ev_p[i]) & 1) << 11) | (np.int64(ev_x[i]) & 0x7FF)
+        k += 1
+    state[E_TH_FULL] = last_th
+    state[E_TL] = last_tl
+    state[E_Y] = last_y
+    state[E_LAST_T] = last_t
+    return k
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _refusal(t, last_t, x, y, p, width, height):
+    """Why an event cannot be encoded (0: it can); reasons as in :func:`first_invalid_event`."""
+    if t < 0:
+        return 1
+    if t < last_t:
+        return 2
+    if x >= width or y >= height:
+        return 3
+    if p > 1:
+        return 4
+    return 0
+
+
+@numba.njit(cache=True, nogil=True)
+def encode_evt3(ev_t, ev_x, ev_y, ev_p, tr_t, tr_id, tr_p, width, height, state, out):
     """Encode time-sorted events (and triggers, merged in time order) as EVT 3.0 words.
 
-    Returns the number of words written to ``out`` (size it with :func:`evt3_words_bound`).
+    Returns the number of words written to ``out`` (size it with :func:`evt3_words_bound`),
+    or -1 when an event cannot be encoded (negative or decreasing time, outside
+    ``width`` x ``height``, polarity not 0/1): state[E_ERR_INDEX] / state[E_ERR_REASON] say
+    which and why, and the other state slots must then be restored by the caller.
     A trigger and an event with the same timestamp: the trigger is written first. Events
     are written one per EVT_ADDR_X word; EVT_ADDR_Y and the time words only when they change.
+    Validation is fused into the encoding loop: one pass over the events.
     """
+    if tr_t.shape[0] == 0:
+        return _encode_evt3_events_only(ev_t, ev_x, ev_y, ev_p, width, height, state, out)
     k = 0
     ne = ev_t.shape[0]
     nt = tr_t.shape[0]
     last_th = state[E_TH_FULL]
     last_tl = state[E_TL]
     last_y = state[E_Y]
+    last_t = state[E_LAST_T]
     i = 0
     j = 0
     while i < ne or j < nt:
         is_trigger = j < nt and (i >= ne or tr_t[j] <= ev_t[i])
         t = tr_t[j] if is_trigger else ev_t[i]
+        if not is_trigger:
+            reason = _refusal(t, last_t, ev_x[i], ev_y[i], ev_p[i], width, height)
+            if reason:
+                state[E_ERR_INDEX] = i
+                state[E_ERR_REASON] = reason
+                return -1
         th_full = t >> 12
         if th_full != last_th:
             if last_th >= 0:
@@ -319,10 +394,12 @@ def encode_evt3(ev_t, ev_x, ev_y, ev_p, tr_t, tr_id, tr_p, state, out):
                 last_y = y
             out[k] = 0x2000 | ((np.int64(ev_p[i]) & 1) << 11) | (np.int64(ev_x[i]) & 0x7FF)
             k += 1
+            last_t = t
             i += 1
     state[E_TH_FULL] = last_th
     state[E_TL] = last_tl
     state[E_Y] = last_y
+    state[E_LAST_T] = last_t
     return k
 
 
@@ -435,3 +512,27 @@ def first_bad_event(t, x, y, last_t, width, height):
             return i, 2
         prev = ti
     return -1, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def decode_dat(words, state, ev_t, ev_x, ev_y, ev_p):
+    """Decode DAT CD records (``words`` (n, 2) uint32: t, then x | y << 14 | p << 28).
+
+    ``state`` = [previous raw t (-1 before the first), number of 32-bit wraps]; a decrease of
+    more than 2^31 µs is a wrap of the 32-bit timer.
+    """
+    prev = state[0]
+    wraps = state[1]
+    half = np.int64(1) << 31
+    for i in range(words.shape[0]):
+        t = np.int64(words[i, 0])
+        if prev >= 0 and t - prev < -half:
+            wraps += 1
+        prev = t
+        d = np.int64(words[i, 1])
+        ev_t[i] = t + (wraps << 32)
+        ev_x[i] = d & 0x3FFF
+        ev_y[i] = (d >> 14) & 0x3FFF
+        ev_p[i] = 1 if (d >> 28) else 0
+    state[0] = prev
+    state[1] = wraps

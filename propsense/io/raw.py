@@ -205,19 +205,24 @@ class Evt3Writer:
     def write(self, events: np.ndarray, triggers: np.ndarray | None = None) -> None:
         if triggers is None:
             triggers = np.zeros(0, TRIGGER_DTYPE)
-        check_writable(self.path, events, triggers, self.sensor, int(self._state[codec.E_LAST_T]), self._last_trig_t)
+        # Events are validated inside the encoding loop; triggers (few) here.
+        check_writable(self.path, events[:0], triggers, self.sensor, -1, self._last_trig_t)
         n, m = len(events), len(triggers)
         if n == 0 and m == 0:
             return
         ts = [a["t"] for a in (events, triggers) if len(a)]
         t_first = min(int(a[0]) for a in ts)
         t_last = max(int(a[-1]) for a in ts)
-        out = np.empty(codec.evt3_words_bound(n, m, t_first, t_last, self._state), np.uint16)
+        out = np.empty(codec.evt3_words_bound(n, m, max(t_first, 0), t_last, self._state), np.uint16)
+        saved = self._state.copy()
         k = codec.encode_evt3(events["t"], events["x"], events["y"], events["p"],
-                              triggers["t"], triggers["id"], triggers["p"], self._state, out)
+                              triggers["t"], triggers["id"], triggers["p"],
+                              self.sensor.width, self.sensor.height, self._state, out)
+        if k < 0:
+            i, why = int(self._state[codec.E_ERR_INDEX]), int(self._state[codec.E_ERR_REASON])
+            self._state[:] = saved
+            raise_invalid(self.path, events, i, why, self.sensor)
         out[:k].tofile(self._file)
-        if n:
-            self._state[codec.E_LAST_T] = events["t"][-1]
         if m:
             self._last_trig_t = int(triggers["t"][-1])
         self.events_written += n
@@ -238,6 +243,12 @@ _INVALID_REASONS = {1: "a negative timestamp", 2: "a timestamp before the previo
                     "the last, in time order)", 3: "a pixel outside the sensor", 4: "a polarity other than 0/1"}
 
 
+def raise_invalid(path: Path, events: np.ndarray, i: int, why: int, sensor: SensorSize):
+    raise FormatError(f"cannot write event {i} of this batch: {_INVALID_REASONS[why]} "
+                      f"(t={int(events['t'][i])}, x={int(events['x'][i])}, y={int(events['y'][i])}, "
+                      f"p={int(events['p'][i])}; sensor {sensor})", path)
+
+
 def check_writable(path: Path, events: np.ndarray, triggers: np.ndarray, sensor: SensorSize,
                    last_t: int, last_trig_t: int) -> None:
     """Refuse what a writer would store wrongly: bad dtype, unsorted, negative time, off-sensor."""
@@ -248,9 +259,7 @@ def check_writable(path: Path, events: np.ndarray, triggers: np.ndarray, sensor:
         i, why = codec.first_invalid_event(events["t"], events["x"], events["y"], events["p"],
                                            last_t, sensor.width, sensor.height)
         if i >= 0:
-            raise FormatError(f"cannot write event {i} of this batch: {_INVALID_REASONS[why]} "
-                              f"(t={int(events['t'][i])}, x={int(events['x'][i])}, y={int(events['y'][i])}, "
-                              f"p={int(events['p'][i])}; sensor {sensor})", path)
+            raise_invalid(path, events, i, why, sensor)
     if len(triggers):
         i, why = codec.first_invalid_event(triggers["t"], np.zeros(len(triggers), np.uint16),
                                            np.zeros(len(triggers), np.uint16), triggers["p"], last_trig_t, 1, 1)

@@ -10,7 +10,7 @@ import pytest
 
 from propsense.cli import main
 from propsense.errors import FormatError
-from propsense.events import EVENT_DTYPE, SensorSize
+from propsense.events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
 from propsense.io import iter_chunks, open_events, open_writer
 
 SENSOR = SensorSize(64, 48)
@@ -227,6 +227,13 @@ def test_writer_refuses_bad_events(tmp_path):
         bad["x"][3] = SENSOR.width
         with pytest.raises(FormatError, match="outside the sensor"):
             w.write(bad)
+        tr = np.zeros(1, TRIGGER_DTYPE)
+        tr["t"] = bad["t"][0]
+        with pytest.raises(FormatError, match="event 3 of this batch: a pixel outside the sensor"):
+            w.write(bad, tr)  # the encoder path that merges triggers checks too
+        w.write(ev[50:], tr)  # a refused write leaves the stream intact
+    back = np.concatenate([b[0] for b in open_events(tmp_path / "w.raw").batches()])
+    np.testing.assert_array_equal(back, ev)
     with pytest.raises(FormatError, match="no writer for 'aedat4'"):
         open_writer(tmp_path / "w.aedat4", "aedat4", SENSOR)
     with pytest.raises(FormatError, match="unknown event format 'evt4'"):

@@ -82,7 +82,8 @@ def test_event_packet_evt3_bag_round_trip_with_triggers(tmp_path):
     tr["id"] = 6
     tr["p"] = [1, 0, 1, 0, 1, 0]
     out = np.empty(codec.evt3_words_bound(n, 6, 0, int(ev["t"][-1]), codec.new_encoder_state()), np.uint16)
-    k = codec.encode_evt3(ev["t"], ev["x"], ev["y"], ev["p"], tr["t"], tr["id"], tr["p"], codec.new_encoder_state(), out)
+    k = codec.encode_evt3(ev["t"], ev["x"], ev["y"], ev["p"], tr["t"], tr["id"], tr["p"], 640, 480,
+                          codec.new_encoder_state(), out)
     payload = out[:k].view(np.uint8)
     store = typestore(False)
     Packet = store.types[EVENT_PACKET]
