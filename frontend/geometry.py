@@ -193,7 +193,8 @@ def conic_to_ellipse(C: np.ndarray) -> Ellipse | None:
     A = C[:2, :2]
     if np.linalg.det(A) <= 0:
         return None
-    centre = -np.linalg.solve(A, C[:2, 2])
+    det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    centre = -np.array([A[1, 1] * C[0, 2] - A[0, 1] * C[1, 2], A[0, 0] * C[1, 2] - A[1, 0] * C[0, 2]]) / det
     k = C[2, 2] + C[:2, 2] @ centre  # value at the centre: x̃ᵀ A x̃ = −k on the curve
     w, V = np.linalg.eigh(A)
     if k * w[0] >= 0:
@@ -294,7 +295,7 @@ def ellipse_param_covariance(e: Ellipse, pts: np.ndarray, sigma_px: float) -> np
         J[:, k] = (sampson_distances(ep, pts) - sampson_distances(em, pts)) / (2 * steps[k])
     H = J.T @ J
     H += np.eye(5) * 1e-9 * np.trace(H)
-    return sigma_px**2 * np.linalg.inv(H)
+    return sigma_px**2 * sym_inverse(H)
 
 
 # --------------------------------------------------------------------------- circle from ellipse (G1-G3)
@@ -336,7 +337,7 @@ def circles_from_cone(Q: np.ndarray, radius: float) -> list[CircleSolution] | No
     s = math.sqrt(max((l1 - l2) / (l1 - l3), 0.0))
     c = math.sqrt(max((l2 - l3) / (l1 - l3), 0.0))
     d = radius * l2 / math.sqrt(-l1 * l3)
-    Qinv = np.linalg.inv(Q)
+    Qinv = (V / w) @ V.T  # from the eigen-decomposition (a LAPACK inverse is slow per call)
     out = []
     for sign in (1.0, -1.0):
         n = sign * s * e1 + c * e3
@@ -471,6 +472,15 @@ def span_position_camera(camera: CameraConfig, hubs_ideal: np.ndarray, diagonal_
     return np.array([xy[0] * Z, xy[1] * Z, Z])
 
 
+def sym_inverse(H: np.ndarray) -> np.ndarray:
+    """Inverse of a small symmetric positive-definite matrix by its eigen-decomposition
+    (eigenvalues clipped at 1e-12 of the largest); LAPACK's general inverse is needlessly
+    slow per call on a busy machine."""
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    w = np.maximum(w, 1e-12 * max(float(w.max()), 1e-300))
+    return (V / w) @ V.T
+
+
 def numeric_jacobian(f, x: np.ndarray, step: float) -> np.ndarray:
     """Central-difference Jacobian of a vector function ``f`` at ``x``."""
     x = np.asarray(x, float)
@@ -558,7 +568,7 @@ def pnp_covariance(
 
     J = numeric_jacobian(residual, np.zeros(6), 1e-6)
     H = J.T @ J
-    cov = sigma_px**2 * np.linalg.inv(H + np.eye(6) * 1e-12 * np.trace(H))
+    cov = sigma_px**2 * sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
     bz = sol.R[:, 2]
     S = -np.array([[0, -bz[2], bz[1]], [bz[2], 0, -bz[0]], [-bz[1], bz[0], 0]])  # δb = −[b]× δθ
     return cov[3:, 3:], S @ cov[:3, :3] @ S.T
@@ -579,10 +589,10 @@ def fuse_unit_vectors(a: np.ndarray, Ca: np.ndarray, b: np.ndarray, Cb: np.ndarr
     b = b / np.linalg.norm(b)
     P = np.eye(3) - np.outer(a, a)
     U = np.linalg.svd(P)[0][:, :2]  # tangent basis of a
-    Ia = np.linalg.inv(U.T @ Ca @ U)
-    Ib = np.linalg.inv(U.T @ Cb @ U)
+    Ia = sym_inverse(U.T @ Ca @ U)
+    Ib = sym_inverse(U.T @ Cb @ U)
     db = U.T @ (b - a)
-    C2 = np.linalg.inv(Ia + Ib)
+    C2 = sym_inverse(Ia + Ib)
     x = C2 @ (Ib @ db)
     fused = a + U @ x
     fused /= np.linalg.norm(fused)

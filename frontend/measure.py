@@ -73,6 +73,7 @@ class PropellerFit:
     cov5: np.ndarray | None = None
     circles: list[geo.CircleSolution] | None = None
     reason: int = REASON_OK
+    _normal_covs: dict = field(default_factory=dict)  # per circle solution, cached
 
 
 @dataclass
@@ -225,7 +226,9 @@ class Measurer:
             bz = self.last.bz_camera
             P = np.eye(3) - np.outer(bz, bz)
             self.last.cov_bz_camera = self.last.cov_bz_camera + self.bz_floor_rad**2 * P
-            if self.last.bz_p_ambiguous > 1e-3:
+            d_alt = geo.angle_between(self.last.bz_alternative, bz)
+            if self.last.bz_p_ambiguous > 1e-3 or d_alt < self.hypothesis_gate_rad:
+                # near-coincident solutions swap easily between chunks: keep the other in reach
                 d = self.last.bz_alternative - bz
                 self.last.cov_bz_camera = self.last.cov_bz_camera + 0.25 * np.outer(d, d)
         if T_world_camera is None:
@@ -402,6 +405,15 @@ class Measurer:
         return n
 
     def _normal_covariance(self, fit: PropellerFit, n: np.ndarray) -> np.ndarray:
+        """Unscented covariance of the fit's circle solution nearest ``n`` (cached per solution)."""
+        k = int(np.argmax([abs(float(s.normal @ n)) for s in fit.circles]))
+        if k not in fit._normal_covs:
+            m = fit.circles[k].normal
+            fit._normal_covs[k] = (m, self._normal_covariance_uncached(fit, m))
+        m, C = fit._normal_covs[k]
+        return C  # tangent-plane covariance: the same for ±m
+
+    def _normal_covariance_uncached(self, fit: PropellerFit, n: np.ndarray) -> np.ndarray:
         samples = geo.circle_normal_samples(self.camera, fit.ellipse, fit.cov5, self.vehicle.propeller_radius_m, n)
         samples = np.array([s if float(s @ n) >= 0 else -s for s in samples]) if len(samples) else samples
         return geo.unit_vector_covariance(samples, n, 0.05 * self.bz_floor_rad)

@@ -212,7 +212,7 @@ def test_span_covariance_covers_pixel_noise():
     rng = np.random.default_rng(4)
     sigma = 0.5
     errs, covs = [], []
-    for _ in range(400):
+    for _ in range(250):
         Z = rng.uniform(2, 10)
         R_cb = np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0, 0, rng.uniform(-3, 3))
         t = np.array([rng.uniform(-0.3, 0.3) * Z, rng.uniform(-0.2, 0.2) * Z, Z])

@@ -1,0 +1,277 @@
+"""frontend.measure.Measurer on cv2-projected propeller disks (as events) and hub detections."""
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from frontend import geometry as geo
+from frontend.measure import Measurer
+from propsense.config import CameraConfig, Motor, VehicleConfig
+from propsense.events import EVENT_DTYPE
+from propsense.frames import R_FCU_CAMERA_DOWNWARD, RigidTransform, roll_pitch_from_bz, rotmat_from_rpy
+from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_REASONS, cov_from_upper
+
+CAMERA = CameraConfig(1280, 720, 1030.5, 1029.2, 641.3, 358.4, (-0.085, 0.045, 0.0003, -0.0002, 0.0))
+ARM = 0.5 / (2 * math.sqrt(2))
+VEHICLE = VehicleConfig(
+    2.0, 1.9e-5, 2.7e-7, -0.001, 0.001, 0.5, 0.127, 2,
+    (Motor(1, (ARM, -ARM, 0.0), "ccw"), Motor(2, (-ARM, ARM, 0.0), "ccw"),
+     Motor(3, (ARM, ARM, 0.0), "cw"), Motor(4, (-ARM, -ARM, 0.0), "cw")),
+)
+T_FCU_CAMERA = RigidTransform(R_FCU_CAMERA_DOWNWARD, np.array([0.06, 0.0, -0.09]))
+
+
+def _project(P_cam):
+    uv, _ = cv2.projectPoints(np.asarray(P_cam, float), np.zeros(3), np.zeros(3), CAMERA.K, CAMERA.dist_coeffs)
+    return uv.reshape(-1, 2)
+
+
+def render(T_cam_body, rng, density=0.7, noise_events=0, hub_sigma_px=0.0, motors=None):
+    """Events of the propeller disks (points sampled uniformly on each 3-D disk, projected with
+    the lens, rounded to the pixel whose centre is nearest) and one detection per propeller
+    (centre = projected hub + noise, bbox of its events)."""
+    R = VEHICLE.propeller_radius_m
+    motors = VEHICLE.motors if motors is None else motors
+    xy_all, dets = [], np.zeros(len(motors), DETECTION_DTYPE)
+    for k, m in enumerate(motors):
+        hub_c = T_cam_body.apply(np.array(m.position_m))
+        n = int(density * 3 * math.pi * (R * CAMERA.fx / hub_c[2]) ** 2) + 20
+        r, s = R * np.sqrt(rng.uniform(0, 1, n)), rng.uniform(0, 2 * np.pi, n)
+        P_b = np.array(m.position_m) + np.column_stack([r * np.cos(s), r * np.sin(s), np.zeros(n)])
+        xy = np.round(_project(T_cam_body.apply(P_b))).astype(int)
+        xy = xy[(xy[:, 0] >= 0) & (xy[:, 0] < CAMERA.width) & (xy[:, 1] >= 0) & (xy[:, 1] < CAMERA.height)]
+        d = dets[k]
+        d["t_s"] = 0.0
+        d["prop_id"] = k + 1
+        d["u_px"], d["v_px"] = _project(hub_c[None])[0] + rng.normal(0.0, hub_sigma_px, 2)
+        d["n_events"] = len(xy)
+        if len(xy):
+            d["bbox_x0"], d["bbox_y0"] = xy.min(axis=0)
+            d["bbox_x1"], d["bbox_y1"] = xy.max(axis=0)
+        d["valid"] = len(xy) > 0
+        xy_all.append(xy)
+    xy = np.concatenate(xy_all)
+    if noise_events:
+        noise = np.column_stack([rng.integers(0, CAMERA.width, noise_events), rng.integers(0, CAMERA.height, noise_events)])
+        xy = np.concatenate([xy, noise])
+    ev = np.zeros(len(xy), EVENT_DTYPE)
+    ev["x"], ev["y"] = xy[:, 0], xy[:, 1]
+    ev["t"] = np.sort(rng.integers(0, 10_000, len(xy)))
+    return ev, dets
+
+
+def random_scene(rng, max_tilt_deg=40.0):
+    """Observer somewhere, target below in the camera's view at 2-10 m, tilted up to max_tilt."""
+    T_world_fcu = RigidTransform(rotmat_from_rpy(rng.normal(0, 0.05), rng.normal(0, 0.05), rng.uniform(-3, 3)),
+                                 np.array([rng.uniform(-5, 5), rng.uniform(-5, 5), 12.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    Z = rng.uniform(2.0, 10.0)
+    p_w = T_wc.apply(np.array([rng.uniform(-0.3, 0.3) * Z, rng.uniform(-0.2, 0.2) * Z, Z]))
+    tilt, az = math.radians(rng.uniform(0, max_tilt_deg)), rng.uniform(0, 2 * math.pi)
+    R_tilt, _ = cv2.Rodrigues(np.array([math.cos(az), math.sin(az), 0.0]) * tilt)
+    R_wb = R_tilt @ rotmat_from_rpy(0, 0, rng.uniform(-math.pi, math.pi))
+    T_wb = RigidTransform(R_wb, p_w)
+    return T_world_fcu, T_wb, T_wc.inverse().compose(T_wb)
+
+
+def _vec(rec, names):
+    return np.array([float(rec[n]) for n in names])
+
+
+def test_row_has_the_measurement_dtype_and_roll_pitch_follow_bz():
+    rng = np.random.default_rng(0)
+    T_world_fcu, T_wb, T_cb = random_scene(rng, 25)
+    ev, dets = render(T_cb, rng)
+    rec = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(1.25, ev, dets, T_world_fcu)
+    assert rec.dtype == MEASUREMENT_DTYPE and rec.shape == (1,)
+    r = rec[0]
+    assert r["t_s"] == 1.25 and r["pos_valid"] and r["bz_valid"] and r["reason"] == 0
+    bz = _vec(r, ["bz_x", "bz_y", "bz_z"])
+    roll, pitch = roll_pitch_from_bz(bz)
+    assert r["roll_deg"] == pytest.approx(math.degrees(roll)) and r["pitch_deg"] == pytest.approx(math.degrees(pitch))
+    ray = _vec(r, ["ray_x", "ray_y", "ray_z"])
+    p = _vec(r, ["px", "py", "pz"])
+    cam_origin = T_world_fcu.compose(T_FCU_CAMERA).t
+    assert np.allclose(ray, (p - cam_origin) / np.linalg.norm(p - cam_origin), atol=1e-9)
+
+
+@pytest.mark.parametrize("method", ["span", "pnp"])
+def test_noise_free_world_position(method):
+    """PnP: within 1 cm at any tilt; span: exact only for a hub plane facing the camera (its
+    depth is the paper's Z = f D / d, which foreshortening biases), within 0.5% in depth."""
+    rng = np.random.default_rng(1)
+    for _ in range(15):
+        T_world_fcu, T_wb, T_cb = random_scene(rng, 40 if method == "pnp" else 0.0)
+        if method == "span":  # make the hub plane parallel to the image plane
+            R_cb = np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0, 0, rng.uniform(-3, 3))
+            T_cb = RigidTransform(R_cb, T_cb.t)
+            T_wb = T_world_fcu.compose(T_FCU_CAMERA).compose(T_cb)
+        ev, dets = render(T_cb, rng)
+        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method).measure(0.0, ev, dets, T_world_fcu)[0]
+        assert r["pos_valid"]
+        err = np.linalg.norm(_vec(r, ["px", "py", "pz"]) - T_wb.t)
+        if method == "pnp":
+            assert err < 0.01
+        else:
+            assert abs(r["depth_m"] / T_cb.t[2] - 1) < 0.005
+            assert err < 0.005 * T_cb.t[2] + 0.002
+
+
+def test_noisy_covariances_cover_the_errors():
+    """Hub noise 0.5 px, rendered disks with background noise: every axis of the position
+    (span and PnP) and of b_z inside 3σ in ≥ 99% of 100 independent trials."""
+    rng = np.random.default_rng(2)
+    methods = ("span", "pnp")
+    pos_in = {m: [] for m in methods}
+    bz_in, bz_err = [], []
+    measurers = {m: Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=m, sigma_px=0.5) for m in methods}
+    for _ in range(100):
+        T_world_fcu, T_wb, T_cb = random_scene(rng, 25)
+        ev, dets = render(T_cb, rng, noise_events=3000, hub_sigma_px=0.5)
+        for m, M in measurers.items():
+            M.reset()
+            r = M.measure(0.0, ev, dets, T_world_fcu)
+            assert r["pos_valid"][0] and r["bz_valid"][0]
+            e_p = _vec(r[0], ["px", "py", "pz"]) - T_wb.t
+            pos_in[m].append(np.abs(e_p) <= 3 * np.sqrt(np.diag(cov_from_upper(r, "cov_p_")[0])))
+            if m == "span":
+                bz = _vec(r[0], ["bz_x", "bz_y", "bz_z"])
+                bz_in.append(np.abs(bz - T_wb.R[:, 2]) <= 3 * np.sqrt(np.diag(cov_from_upper(r, "cov_bz_")[0])))
+                bz_err.append(math.degrees(geo.angle_between(bz, T_wb.R[:, 2])))
+    for m in methods:
+        assert np.all(np.mean(pos_in[m], axis=0) >= 0.99), m
+    assert np.all(np.mean(bz_in, axis=0) >= 0.99)
+    assert np.median(bz_err) < 2.5
+
+
+def test_tracking_a_tilting_target_keeps_the_right_circle_solution():
+    """A target rolling ±25° and pitching ±15° below the observer: with the carried
+    hypotheses the measurement keeps the circle solution nearer the truth in ≥ 95% of 80
+    chunks, and its error is inside 3σ (every axis) in ≥ 95%."""
+    rng = np.random.default_rng(3)
+    T_world_fcu = RigidTransform(np.eye(3), np.array([0.0, 0.0, 10.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp")
+    right_branch, inside = [], []
+    for k in range(80):
+        t = 0.05 * k
+        R_wb = rotmat_from_rpy(math.radians(25) * math.sin(1.3 * t), math.radians(15) * math.sin(0.9 * t + 1), 0.3 * t)
+        T_wb = RigidTransform(R_wb, np.array([0.8 * math.sin(0.5 * t), 0.4, 4.0]))
+        ev, dets = render(T_wc.inverse().compose(T_wb), rng, hub_sigma_px=0.3)
+        r = M.measure(t, ev, dets, T_world_fcu)
+        assert r["bz_valid"][0]
+        bz = _vec(r[0], ["bz_x", "bz_y", "bz_z"])
+        main = next(f for f in M.last.fits if f.prop_id == M.last.main_prop_id)
+        truth_c = T_wc.R.T @ R_wb[:, 2]
+        nearer = min((s.normal for s in main.circles), key=lambda n: geo.angle_between(n, truth_c))
+        right_branch.append(geo.angle_between(M.last.bz_camera, nearer) < 1e-9)
+        inside.append(np.all(np.abs(bz - R_wb[:, 2]) <= 3 * np.sqrt(np.diag(cov_from_upper(r, "cov_bz_")[0]))))
+    assert np.mean(right_branch) >= 0.95
+    assert np.mean(inside) >= 0.95
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def _scene(seed=4):
+    rng = np.random.default_rng(seed)
+    T_world_fcu, T_wb, T_cb = random_scene(rng, 20)
+    ev, dets = render(T_cb, rng)
+    return rng, T_world_fcu, T_cb, ev, dets
+
+
+def _reason(rec):
+    return MEASUREMENT_REASONS[int(rec["reason"][0])]
+
+
+def test_no_detection():
+    _, T_world_fcu, _, ev, dets = _scene()
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA)
+    for d in (dets[:0], np.zeros(0, DETECTION_DTYPE), dets.copy()):
+        d["valid"] = False
+        r = M.measure(0.0, ev, d, T_world_fcu)
+        assert not r["pos_valid"][0] and not r["bz_valid"][0] and _reason(r) == "no detection"
+
+
+def test_two_propellers_are_too_few_for_the_span_but_give_bz():
+    _, T_world_fcu, _, ev, dets = _scene()
+    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, ev, dets[:2], T_world_fcu)
+    assert not r["pos_valid"][0] and r["bz_valid"][0]
+    assert _reason(r) == "too few propellers for the span"
+    assert np.isnan(r["px"][0])
+
+
+@pytest.mark.parametrize("kind", ["four_events", "line", "empty"])
+def test_degenerate_ellipse(kind):
+    _, T_world_fcu, _, ev, dets = _scene()
+    d = dets[:1].copy()
+    d["bbox_x0"], d["bbox_y0"], d["bbox_x1"], d["bbox_y1"] = 600, 300, 660, 360
+    if kind == "four_events":
+        xy = np.array([[610, 310], [640, 320], [620, 350], [650, 340]])
+    elif kind == "line":
+        xy = np.column_stack([np.arange(600, 660), np.full(60, 330)])
+    else:
+        xy = np.zeros((0, 2), int)
+    e = np.zeros(len(xy), EVENT_DTYPE)
+    e["x"], e["y"] = xy[:, 0], xy[:, 1]
+    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, e, d, T_world_fcu)
+    assert not r["bz_valid"][0] and not r["pos_valid"][0]
+    assert _reason(r) in ("degenerate ellipse", "too few propellers for the span")
+    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, e, np.concatenate([d] * 3), T_world_fcu)
+    assert not r["bz_valid"][0]
+
+
+def test_propeller_at_the_image_border():
+    rng = np.random.default_rng(5)
+    T_world_fcu = RigidTransform(np.eye(3), np.array([0.0, 0.0, 10.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    # the target's centre near the image's left edge: two propellers are cut by the border
+    p_cam = np.array([-(CAMERA.cx - 5) / CAMERA.fx * 3.0, 0.0, 3.0])
+    T_cb = RigidTransform(np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0, 0, 0.3), p_cam)
+    ev, dets = render(T_cb, rng)
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA)
+    cut = [f for f in (M.measure(0.0, ev, dets, T_world_fcu), M.last)[1].fits if f.reason == 4]
+    assert cut, "expected a propeller flagged at the border"
+    r = M.measure(0.0, ev, dets, T_world_fcu)
+    assert r["bz_valid"][0]  # the fully visible propellers still give b_z
+    only_cut = dets[[next(i for i, d in enumerate(dets) if d["prop_id"] == cut[0].prop_id)]]
+    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, ev, only_cut, T_world_fcu)
+    assert not r["bz_valid"][0] and _reason(r) in ("propeller at the image border", "too few propellers for the span")
+    M.reset()
+    M.measure(0.0, ev, only_cut, T_world_fcu)
+    assert M.last.fits[0].reason == 4
+
+
+def test_missing_observer_pose():
+    _, _, _, ev, dets = _scene()
+    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, ev, dets, None)
+    assert not r["pos_valid"][0] and not r["bz_valid"][0]
+    assert _reason(r) == "no observer pose at this time"
+
+
+@pytest.mark.parametrize("bad", ["nan_centre", "wrong_dtype", "none_events", "huge_bbox"])
+def test_garbage_never_raises(bad):
+    _, T_world_fcu, _, ev, dets = _scene()
+    d = dets.copy()
+    e = ev
+    if bad == "nan_centre":
+        d["u_px"] = np.nan
+    elif bad == "wrong_dtype":
+        d = np.zeros(3)
+    elif bad == "none_events":
+        e = None
+    else:
+        d["bbox_x0"], d["bbox_y0"], d["bbox_x1"], d["bbox_y1"] = -30000, -30000, 30000, 30000
+    for method in ("span", "pnp"):
+        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method).measure(0.0, e, d, T_world_fcu)
+        assert r.shape == (1,) and int(r["reason"][0]) in MEASUREMENT_REASONS
+        for flag, names in (("pos_valid", ["px", "py", "pz"]), ("bz_valid", ["bz_x", "bz_y", "bz_z"])):
+            if r[flag][0]:
+                assert np.all(np.isfinite(_vec(r[0], names)))
+
+
+def test_constructor_rejects_unknown_methods():
+    with pytest.raises(ValueError):
+        Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="stereo")
