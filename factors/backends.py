@@ -116,6 +116,11 @@ class FixedLagEstimator(_Estimator):
         # The factors are linear (hand-linearised LinearContainerFactors): relinearising them
         # changes nothing but costs time.
         params.relinearizeSkip = 1_000_000_000
+        params.enableRelinearization = False
+        # QR rather than Cholesky: the whitened rows span ~1e-2 (first prior) to ~1e4 (tight
+        # process noise at 100 Hz); squaring that condition number in normal equations made
+        # iSAM2 report an indeterminate system.
+        params.setFactorization("QR")
         self.smoother = gtsam.IncrementalFixedLagSmoother(self._window_s, params)
         self._lin_point_ref = None  # held so pybind11 reuses its wrapper (findings.md)
         self.k = 0

@@ -72,20 +72,20 @@ class NoiseParams:
       ``sigma_unit_norm`` soft ‖b_z‖ = 1 constraint in the graph (the KF renormalises instead).
     """
 
-    q_pos: float = 1e-4
-    q_vel: float = 0.5
-    q_bz: float = 0.02
-    q_bz_torque: float = 1e-4
-    q_rate: float = 4.0
-    inertia_xx_kg_m2: float = 0.02
-    inertia_yy_kg_m2: float = 0.02
+    q_pos: float = 1e-6
+    q_vel: float = 0.005
+    q_bz: float = 3.0
+    q_bz_torque: float = 1e-6
+    q_rate: float = 0.1
+    inertia_xx_kg_m2: float = 0.0217
+    inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 0.0
     q_torque_bias: float = 0.01
-    sigma_bz: float = 0.1
+    sigma_bz: float = 0.087
     pos_cov_scale: float = 1.0
     sigma_lat_m: float = 0.05
     sigma_depth_per_m2: float = 0.03
-    init_sigma_pos_m: float = 100.0
+    init_sigma_pos_m: float = 10.0
     init_sigma_vel: float = 1.0
     init_sigma_bz: float = 0.2
     init_sigma_rate: float = 0.5

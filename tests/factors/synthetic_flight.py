@@ -128,16 +128,36 @@ def make_flight(duration_s: float = 20.0, seed: int = 0, chunk_s: float = 0.01, 
 
     t = np.arange(0.0, duration_s, chunk_s)
     idx = np.round(t / fine_dt).astype(int)
+    p = P[idx]
+    obs = p + np.column_stack([0.3 * np.sin(0.5 * t), 0.3 * np.cos(0.4 * t), np.full(len(t), depth_m)])
+    axis = np.tile([0.0, 0.0, -1.0], (len(t), 1))
+    fl = flight_from_truth(tf, P, Vf, b, w, om_true_f, yaw, t, obs, axis, rng, lat_per_m=lat_per_m,
+                           depth_per_m2=depth_per_m2, bz_sigma_deg=bz_sigma_deg, rpm_rel_noise=rpm_rel_noise,
+                           rpm_window_s=0.0)
+    return fl
+
+
+def flight_from_truth(tf, P, Vf, b, w, om_true_f, yaw, t, obs, optical_axis, rng, lat_per_m=0.01, depth_per_m2=0.03,
+                      bz_sigma_deg=5.0, rpm_rel_noise=0.01, rpm_window_s=0.1, centre_stamped=False) -> SyntheticFlight:
+    """Sample a fine-grid truth at chunk times ``t`` and make the measurements.
+
+    ``obs`` (N, 3) camera positions and ``optical_axis`` (N, 3) its unit optical axis in world:
+    depth Z is the target's distance along it. RPM is the mean true Ω over a window of
+    ``rpm_window_s`` ending at t (causal, as an FFT window known online) or centred on t
+    (``centre_stamped``), times (1 + ``rpm_rel_noise`` N(0, 1)).
+    """
+    fine_dt = tf[1] - tf[0]
+    idx = np.clip(np.round((t - tf[0]) / fine_dt).astype(int), 0, len(tf) - 1)
     p, v, bz, wb, om_true, yk = P[idx], Vf[idx], b[idx], w[idx], om_true_f[idx], yaw[idx]
     N = len(t)
     roll, pitch = roll_pitch_from_bz(bz)
 
     meas = np.zeros(N, MEASUREMENT_DTYPE)
     meas["t_s"] = t
-    obs = p + np.column_stack([0.3 * np.sin(0.5 * t), 0.3 * np.cos(0.4 * t), np.full(N, depth_m)])
     ray = p - obs
-    Z = np.linalg.norm(ray, axis=1)
-    ray /= Z[:, None]
+    rng_ = np.linalg.norm(ray, axis=1)
+    ray /= rng_[:, None]
+    Z = np.abs(np.sum((p - obs) * optical_axis, axis=1))
     s_lat, s_dep = lat_per_m * Z, depth_per_m2 * Z**2
     C = s_lat[:, None, None] ** 2 * np.eye(3) + (s_dep**2 - s_lat**2)[:, None, None] * np.einsum("ni,nj->nij", ray, ray)
     noise = np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.standard_normal((N, 3)))
@@ -158,7 +178,15 @@ def make_flight(duration_s: float = 20.0, seed: int = 0, chunk_s: float = 0.01, 
     meas["ray_x"], meas["ray_y"], meas["ray_z"] = ray.T
     meas["pos_valid"] = True
     meas["bz_valid"] = True
-    om_meas = om_true * (1 + rpm_rel_noise * rng.standard_normal(om_true.shape))
+    if rpm_window_s > 0:
+        wn = max(int(round(rpm_window_s / fine_dt)), 1)
+        csum = np.vstack([np.zeros((1, om_true_f.shape[1])), np.cumsum(om_true_f, axis=0)])
+        end = idx + (wn // 2 if centre_stamped else 0) + 1
+        end = np.clip(end, wn, len(tf))
+        om_win = (csum[end] - csum[end - wn]) / wn
+    else:
+        om_win = om_true
+    om_meas = om_win * (1 + rpm_rel_noise * rng.standard_normal(om_true.shape))
 
     # the paper's calibration of k_roll, k_pitch (least squares of ω on the mean-free differential)
     right, front = -np.sign(MOTOR_POS[:, 1]), np.sign(MOTOR_POS[:, 0])
@@ -170,6 +198,40 @@ def make_flight(duration_s: float = 20.0, seed: int = 0, chunk_s: float = 0.01, 
     k_pitch = float(d_pitch @ w[:, 1] / (d_pitch @ d_pitch))
     return SyntheticFlight(x500_vehicle(k_roll, k_pitch), t, p, v, bz, np.degrees(roll), np.degrees(pitch), wb,
                            om_true, om_meas, meas, yk)
+
+
+def sim_flight(scenario: str, duration_s: float = 20.0, seed: int = 0, chunk_s: float = 0.01,
+               **noise) -> tuple[SyntheticFlight, SyntheticFlight]:
+    """The simulator's dynamics for ``scenario`` (no events rendered) with synthetic measurements.
+
+    Returns two flights with identical measurements, one with causal RPM (for ``kf`` and
+    ``fixed-lag``), one with centre-stamped RPM (for ``batch``). Their vehicle is the
+    simulator's meta.toml one (k_roll, k_pitch from its physics). The heading passed to the
+    estimators is the target's true yaw (what motor assignment by world azimuth amounts to).
+    """
+    from propsense.frames import quat_to_rotmat
+    from propsense.sim.camera import T_FCU_CAMERA
+    from propsense.sim.simulator import build_flight, rate_gains_from_physics
+    from propsense.sim.vehicle import vehicle_config
+
+    sim = build_flight(scenario, duration_s=duration_s + 0.2, seed=seed)
+    tr = sim.trajectory
+    R = quat_to_rotmat(tr.q_xyzw)
+    b = R[:, :, 2]
+    yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    t = np.arange(0.0, duration_s, chunk_s)
+    obs_p, R_wf = sim.observer.pose(t)
+    cam = obs_p + np.einsum("nij,j->ni", R_wf, T_FCU_CAMERA.t)
+    axis = np.einsum("nij,j->ni", R_wf, T_FCU_CAMERA.R[:, 2])
+    vehicle = vehicle_config(sim.params, *rate_gains_from_physics(sim.params))
+    out = []
+    for centre in (False, True):
+        rng = np.random.default_rng(1000 + seed)
+        fl = flight_from_truth(tr.t_s, tr.p, tr.v, b, tr.w_body, tr.omega, yaw, t, cam, axis, rng,
+                               centre_stamped=centre, **noise)
+        fl.vehicle = vehicle
+        out.append(fl)
+    return out[0], out[1]
 
 
 def estimate_errors(est: np.ndarray, flight: SyntheticFlight, warmup_s: float = 0.3) -> dict:
