@@ -96,6 +96,7 @@ class StateResult:
     nees_in_band_pct: float
     nees_mean: float
     n: int
+    n_flagged: int  # rows whose flag is not 0 (predicted, RPM incomplete, position never observed, ...)
     t_s: np.ndarray
     estimate: np.ndarray  # (N, 8) in STATE_COMPONENTS order
     sigma: np.ndarray  # (N, 8)
@@ -263,6 +264,7 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
     truth = gt.state_at(t).as_matrix()
     inside = np.isfinite(truth).all(axis=1)
     t, X, S, truth = t[inside], X[inside], S[inside], truth[inside]
+    n_flagged = int(np.count_nonzero(est["flag"][inside]))
     E = X - truth
     E[:, 6:] = M.angle_error_deg(X[:, 6:], truth[:, 6:])
     zeros = np.zeros(len(t))
@@ -279,7 +281,7 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
         roll_rmse_deg=comp_rmse(6), pitch_rmse_deg=comp_rmse(7),
         nees_in_band_pct=M.nees_in_band(nees, NEES_DOF),
         nees_mean=float(finite_nees.mean()) if finite_nees.size else float("nan"),
-        n=int(len(t)), t_s=t, estimate=X, sigma=S, error=E, nees=nees,
+        n=int(len(t)), n_flagged=n_flagged, t_s=t, estimate=X, sigma=S, error=E, nees=nees,
     )
 
 
@@ -364,6 +366,9 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
             state[b] = evaluate_state(b, read_table(path, ESTIMATE_DTYPE), gt, t_start_s)
             if state[b].n == 0:
                 notes.append(f"{b}: {path.name} has no row inside the ground truth after the warm-up")
+            elif state[b].n_flagged:
+                notes.append(f"{b}: {state[b].n_flagged} of {state[b].n} evaluated rows carry a non-zero flag "
+                             "(predicted without measurements or never observed); they are scored as they are")
         else:
             notes.append(f"{b}: no {path.name}, back-end not evaluated")
 

@@ -69,7 +69,7 @@ def sequence_entry(res: "SequenceResult") -> dict:
         state[b] = {
             "pos_rmse_m": [_num(x) for x in s.pos_rmse_m], "vel_rmse_mps": [_num(x) for x in s.vel_rmse_mps],
             "roll_rmse_deg": _num(s.roll_rmse_deg), "pitch_rmse_deg": _num(s.pitch_rmse_deg),
-            "nees_in_band_pct": _num(s.nees_in_band_pct), "nees_mean": _num(s.nees_mean), "n": s.n,
+            "nees_in_band_pct": _num(s.nees_in_band_pct), "nees_mean": _num(s.nees_mean), "n": s.n, "n_flagged": s.n_flagged,
         }
     tm = res.timing
     timing: dict = {}

@@ -188,7 +188,7 @@ def fabricated(tmp_path) -> Fabricated:
     return write_run(tmp_path / "run" / "validation", log)
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def fabric():
     """This module (its builders and the constants the expected values derive from)."""
     import sys

@@ -39,8 +39,9 @@ def write_events(log_dir, fabric, duration_s=1.0, per_chunk=200):
             w.write(ev)
 
 
-@pytest.fixture
-def report_inputs(tmp_path, fabric):
+@pytest.fixture(scope="module")
+def report_inputs(tmp_path_factory, fabric):
+    tmp_path = tmp_path_factory.mktemp("report_inputs")
     results = []
     for name in ("validation", "test1"):
         log = fabric.write_log(tmp_path / "logs" / name)
@@ -87,19 +88,6 @@ def test_report_writes_every_file(tmp_path, report_inputs):
     assert "video.mp4" in md
 
 
-def test_report_without_video_and_with_missing_backends(tmp_path, fabric):
-    log = fabric.write_log(tmp_path / "logs" / "validation")
-    fab = fabric.write_run(tmp_path / "run" / "validation", log, detectors=("cc",), backends=("kf",))
-    res = evaluate_sequence(fab.log_dir, fab.run_dir)
-    paths = write_report([res], tmp_path / "out", video=False)
-    assert paths.video is None and not (tmp_path / "out" / "video.mp4").exists()
-    assert "rpm_vs_truth_hdbscan" not in paths.figures and "rpm_vs_truth_cc" in paths.figures
-    summary = json.loads(paths.summary.read_text())
-    validate_summary(summary)
-    assert set(summary["sequences"]["validation"]["state"]) == {"kf"}
-    assert "estimates_batch.csv" in paths.report.read_text()  # the note says what was missing
-
-
 def test_print_tables_to_console(report_inputs):
     from rich.console import Console
 
@@ -109,26 +97,46 @@ def test_print_tables_to_console(report_inputs):
     assert "Table I" in text and "136.2 ± 63.0" in text and "x [m]" in text
 
 
-def test_empty_outputs_are_reported_not_fatal(tmp_path, fabric):
-    """A frontend that tracked nothing writes header-only tables: metrics are null, files still written."""
+def test_missing_and_empty_outputs_are_reported_not_fatal(tmp_path, fabric):
+    """One sequence ran only CC and the KF; another's frontend tracked nothing (header-only
+    tables) and its KF produced no row. Metrics are null, figures for what is missing are
+    left out, the notes say why, and every file is still written."""
     from propsense.io.tables import write_table
     from propsense.records import DETECTION_DTYPE, ESTIMATE_DTYPE, RPM_DTYPE
 
     log = fabric.write_log(tmp_path / "logs" / "validation")
-    write_events(log, fabric, duration_s=0.5)
-    run = tmp_path / "run" / "validation"
+    partial = fabric.write_run(tmp_path / "run" / "validation", log, detectors=("cc",), backends=("kf",))
+    empty_log = fabric.write_log(tmp_path / "logs" / "empty")
+    write_events(empty_log, fabric, duration_s=0.5)
+    run = tmp_path / "run" / "empty"
     for det in ("cc", "hdbscan"):
         (run / f"frontend_{det}").mkdir(parents=True)
         write_table(run / f"frontend_{det}" / "rpm.csv", np.zeros(0, RPM_DTYPE))
         write_table(run / f"frontend_{det}" / "detections.csv", np.zeros(0, DETECTION_DTYPE))
     write_table(run / "estimates_kf.csv", np.zeros(0, ESTIMATE_DTYPE))
-    res = evaluate_sequence(log, run)
-    assert res.rpm["cc"].n == 0 and np.isnan(res.rpm["cc"].mae_rpm)
-    assert res.state["kf"].n == 0
-    assert res.recall["cc"].recall == 0.0  # hubs were visible, nothing detected
-    paths = write_report([res], tmp_path / "out", video=True, video_seconds=0.1)
+    empty = evaluate_sequence(empty_log, run)
+    assert empty.rpm["cc"].n == 0 and np.isnan(empty.rpm["cc"].mae_rpm)
+    assert empty.state["kf"].n == 0
+    assert empty.recall["cc"].recall == 0.0  # hubs were visible, nothing detected
+
+    results = [evaluate_sequence(partial.log_dir, partial.run_dir), empty]
+    paths = write_report(results, tmp_path / "out", video=False)
+    assert paths.video is None and not (tmp_path / "out" / "video.mp4").exists()
     summary = json.loads(paths.summary.read_text())
     validate_summary(summary)
-    assert summary["sequences"]["validation"]["rpm"]["cc"]["mae_rpm"] is None
-    assert paths.video.is_file() and paths.figures["state_error_bands"].is_file()
-    assert "no valid row" in paths.report.read_text()
+    assert summary["sequences"]["empty"]["rpm"]["cc"]["mae_rpm"] is None
+    assert set(summary["sequences"]["validation"]["state"]) == {"kf"}
+    assert summary["aggregate"]["sequences"] == ["empty"]
+    # the validation sequence ran CC only: no HDBSCAN RPM figure; the empty one scored no row
+    assert "rpm_vs_truth_cc" in paths.figures and "rpm_vs_truth_hdbscan" not in paths.figures
+    assert "rpm_error_hist_cc" not in paths.figures
+    assert paths.figures["state_error_bands"].is_file()
+    md = paths.report.read_text()
+    assert "estimates_batch.csv" in md and "no valid row" in md
+    # a video of a sequence where nothing was detected still shows the events
+    from eval.video import render_video
+
+    video = render_video(empty, tmp_path / "empty.mp4", detector="cc", max_seconds=0.05)
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    cap.release()
