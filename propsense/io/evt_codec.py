@@ -42,8 +42,9 @@ def decode_evt3(words, state, ev_t, ev_x, ev_y, ev_p, tr_t, tr_id, tr_p):
     """Decode EVT 3.0 16-bit ``words`` into the output arrays.
 
     Returns ``(words_consumed, n_events, n_triggers)``. Stops before a word that could
-    overflow the outputs (a VECT_12 word adds up to 12 events) or at an unknown word type
-    (state[S_ERR_CODE] set, state[S_ERR_WORD] its index).
+    overflow the outputs (a VECT_12 word adds up to 12 events, an EXT_TRIGGER one trigger)
+    or at an unknown word type (state[S_ERR_CODE] set, state[S_ERR_WORD] its index).
+    The capacity test runs once per stretch of words that cannot overflow, not per word.
     """
     cap_e = ev_t.shape[0]
     cap_t = tr_t.shape[0]
@@ -61,62 +62,69 @@ def decode_evt3(words, state, ev_t, ev_x, ev_y, ev_p, tr_t, tr_id, tr_p):
     i = 0
     t = (loops << 24) | (th << 12) | tl
     while i < n:
-        if ne + 12 > cap_e or nt + 1 > cap_t:
+        stretch = min(n - i, (cap_e - ne) // 12, cap_t - nt)
+        if stretch <= 0:
             break
-        w = np.int64(words[i])
-        kind = w >> 12
-        if kind == 0x0:  # EVT_ADDR_Y (bit 11: master/slave system type, ignored)
-            y = w & 0x7FF
-        elif kind == 0x2:  # EVT_ADDR_X: one event
-            if have:
-                ev_t[ne] = t
-                ev_x[ne] = w & 0x7FF
-                ev_y[ne] = y
-                ev_p[ne] = (w >> 11) & 1
-                ne += 1
+        end = i + stretch
+        while i < end:
+            w = np.int64(words[i])
+            kind = w >> 12
+            if kind == 0x2:  # EVT_ADDR_X: one event
+                if have:
+                    ev_t[ne] = t
+                    ev_x[ne] = w & 0x7FF
+                    ev_y[ne] = y
+                    ev_p[ne] = (w >> 11) & 1
+                    ne += 1
+                else:
+                    dropped += 1
+            elif kind == 0x0:  # EVT_ADDR_Y (bit 11: master/slave system type, ignored)
+                y = w & 0x7FF
+            elif kind == 0x6:  # EVT_TIME_LOW
+                tl = w & 0xFFF
+                t = (loops << 24) | (th << 12) | tl
+            elif kind == 0x4 or kind == 0x5:  # VECT_12 / VECT_8: a bit mask of columns from base x
+                width = 12 if kind == 0x4 else 8
+                mask = w & ((1 << width) - 1)
+                if have:
+                    b = 0
+                    while mask:
+                        if mask & 1:
+                            ev_t[ne] = t
+                            ev_x[ne] = bx + b
+                            ev_y[ne] = y
+                            ev_p[ne] = pol
+                            ne += 1
+                        mask >>= 1
+                        b += 1
+                else:
+                    for b in range(width):
+                        dropped += (mask >> b) & 1
+                bx += width
+            elif kind == 0x3:  # VECT_BASE_X
+                bx = w & 0x7FF
+                pol = (w >> 11) & 1
+            elif kind == 0x8:  # EVT_TIME_HIGH: a decrease means the 24-bit timer wrapped
+                new_th = w & 0xFFF
+                if have and new_th < th:
+                    loops += 1
+                th = new_th
+                have = 1
+                t = (loops << 24) | (th << 12) | tl
+            elif kind == 0xA:  # EXT_TRIGGER: bit 0 edge, bits 8-11 channel
+                if have:
+                    tr_t[nt] = t
+                    tr_id[nt] = (w >> 8) & 0xF
+                    tr_p[nt] = w & 1
+                    nt += 1
+            elif kind == 0x7 or kind == 0xE or kind == 0xF:  # CONTINUED_4, OTHERS, CONTINUED_12
+                pass
             else:
-                dropped += 1
-        elif kind == 0x3:  # VECT_BASE_X
-            bx = w & 0x7FF
-            pol = (w >> 11) & 1
-        elif kind == 0x4 or kind == 0x5:  # VECT_12 / VECT_8: a bit mask of columns from base x
-            width = 12 if kind == 0x4 else 8
-            mask = w & ((1 << width) - 1)
-            if have:
-                for b in range(width):
-                    if (mask >> b) & 1:
-                        ev_t[ne] = t
-                        ev_x[ne] = bx + b
-                        ev_y[ne] = y
-                        ev_p[ne] = pol
-                        ne += 1
-            else:
-                for b in range(width):
-                    dropped += (mask >> b) & 1
-            bx += width
-        elif kind == 0x6:  # EVT_TIME_LOW
-            tl = w & 0xFFF
-            t = (loops << 24) | (th << 12) | tl
-        elif kind == 0x8:  # EVT_TIME_HIGH: a decrease means the 24-bit timer wrapped
-            new_th = w & 0xFFF
-            if have and new_th < th:
-                loops += 1
-            th = new_th
-            have = 1
-            t = (loops << 24) | (th << 12) | tl
-        elif kind == 0xA:  # EXT_TRIGGER: bit 0 edge, bits 8-11 channel
-            if have:
-                tr_t[nt] = t
-                tr_id[nt] = (w >> 8) & 0xF
-                tr_p[nt] = w & 1
-                nt += 1
-        elif kind == 0x7 or kind == 0xE or kind == 0xF:  # CONTINUED_4, OTHERS, CONTINUED_12
-            pass
-        else:
-            state[S_ERR_CODE] = kind + 1
-            state[S_ERR_WORD] = i
-            break
-        i += 1
+                state[S_ERR_CODE] = kind + 1
+                state[S_ERR_WORD] = i
+                n = i  # stop both loops
+                break
+            i += 1
     state[S_TIME_HIGH] = th
     state[S_LOOPS] = loops
     state[S_TIME_LOW] = tl

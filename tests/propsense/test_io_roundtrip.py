@@ -224,3 +224,28 @@ def test_npy_structured_and_column_arrays(tmp_path):
     for name in ("s.npy", "c.npy"):
         _, ev2, _ = read_all(tmp_path / name, sensor=SENSOR)
         np.testing.assert_array_equal(ev2, ev)
+
+
+@pytest.mark.parametrize("fmt", ["evt3", "hdf5", "npz", "csv", "dat"])
+def test_batches_stay_within_the_batch_bound(tmp_path, monkeypatch, fmt):
+    """Whatever the file size, no batch exceeds BATCH_EVENTS (shrunk here to 1000)."""
+    import importlib
+
+    ev, _ = synthetic(n=20_000, n_trig=0)
+    path = tmp_path / f"b.{EXT.get(fmt, fmt)}"
+    if fmt == "dat":
+        from faery.extension import dat
+
+        packet = np.zeros(len(ev), [("t", "<u8"), ("x", "<u2"), ("y", "<u2"), ("payload", "u1")])
+        packet["t"], packet["x"], packet["y"], packet["payload"] = ev["t"], ev["x"], ev["y"], ev["p"]
+        with dat.Encoder(path, "dat2", "cd", False, (SENSOR.width, SENSOR.height)) as enc:
+            enc.write(packet)
+    else:
+        write_in_chunks(path, fmt, ev, np.zeros(0, TRIGGER_DTYPE))
+    module = {"evt3": "raw", "hdf5": "hdf5", "npz": "numpy_files", "csv": "text", "dat": "dat"}[fmt]
+    mod = importlib.import_module(f"propsense.io.{module}")
+    monkeypatch.setattr(mod, "BATCH_EVENTS", 1000)
+    if fmt == "csv":
+        monkeypatch.setattr(mod, "_CSV_BLOCK", 1000)
+    sizes = [len(e) for e, _ in open_events(path).batches()]
+    assert sum(sizes) == len(ev) and max(sizes) <= 1000 and len(sizes) >= 20
