@@ -182,10 +182,24 @@ def write_run(run_dir: Path, log_dir: Path, detectors=("cc", "hdbscan"), backend
     )
 
 
+@pytest.fixture(scope="session")
+def _fabricated_template(tmp_path_factory) -> Fabricated:
+    root = tmp_path_factory.mktemp("fabricated")
+    log = write_log(root / "logs" / "validation")
+    return write_run(root / "run" / "validation", log)
+
+
 @pytest.fixture
-def fabricated(tmp_path) -> Fabricated:
-    log = write_log(tmp_path / "logs" / "validation")
-    return write_run(tmp_path / "run" / "validation", log)
+def fabricated(tmp_path, _fabricated_template) -> Fabricated:
+    """A private copy of the fabricated log and run (tests may edit its files)."""
+    import dataclasses
+    import shutil
+
+    src = _fabricated_template.log_dir.parents[1]
+    shutil.copytree(src / "logs", tmp_path / "logs")
+    shutil.copytree(src / "run", tmp_path / "run")
+    return dataclasses.replace(_fabricated_template, log_dir=tmp_path / "logs" / "validation",
+                               run_dir=tmp_path / "run" / "validation")
 
 
 @pytest.fixture(scope="session")
