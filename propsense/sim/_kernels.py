@@ -1,0 +1,382 @@
+"""numba kernels of the event renderer (hot loops over pixels).
+
+Pixel model (per pixel ``idx``): ``lprev`` the log intensity at the last processed instant,
+``lref`` the reference level of the contrast detector, ``con``/``coff`` its ON/OFF
+thresholds, ``tlast`` the time of its last event (refractory period). Between two instants
+the log intensity is taken as linear in time (a segment); every threshold crossing inside a
+segment is an event at the interpolated instant. Times are float µs.
+
+Kernels return ``(n_events, next_row)``: they stop before a row when the output buffer has
+less than ``margin`` free entries, and are called again from ``next_row``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, inline="always")
+def _segment(idx, x, y, ta, la, tb, lb, lref, con, coff, tlast, refr, out_t, out_x, out_y, out_p, n):
+    """Events of the linear log-intensity change la→lb over [ta, tb] at pixel idx (ideal DVS + refractory)."""
+    ref = lref[idx]
+    if lb > la:
+        c = con[idx]
+        lev = ref + c
+        while lb >= lev:
+            frac = (lev - la) / (lb - la)
+            if frac < 0.0:
+                frac = 0.0
+            te = ta + (tb - ta) * frac
+            if te - tlast[idx] >= refr:
+                out_t[n] = te
+                out_x[n] = x
+                out_y[n] = y
+                out_p[n] = 1
+                n += 1
+                tlast[idx] = te
+            ref = lev
+            lev = ref + c
+    elif lb < la:
+        c = coff[idx]
+        lev = ref - c
+        while lb <= lev:
+            frac = (la - lev) / (la - lb)
+            if frac < 0.0:
+                frac = 0.0
+            te = ta + (tb - ta) * frac
+            if te - tlast[idx] >= refr:
+                out_t[n] = te
+                out_x[n] = x
+                out_y[n] = y
+                out_p[n] = 0
+                n += 1
+                tlast[idx] = te
+            ref = lev
+            lev = ref - c
+    lref[idx] = ref
+    return n
+
+
+@numba.njit(cache=True, inline="always")
+def _texture(tex, gx, gy, inv_texel):
+    """Bilinear, wrap-around sample of the ground tile at world (gx, gy) [m]."""
+    m = tex.shape[0] - 1
+    u = gx * inv_texel
+    v = gy * inv_texel
+    fu = math.floor(u)
+    fv = math.floor(v)
+    au = u - fu
+    av = v - fv
+    i0 = int(fu) & m
+    j0 = int(fv) & m
+    i1 = (i0 + 1) & m
+    j1 = (j0 + 1) & m
+    return ((1 - au) * (1 - av) * tex[j0, i0] + au * (1 - av) * tex[j0, i1]
+            + (1 - au) * av * tex[j1, i0] + au * av * tex[j1, i1])
+
+
+@numba.njit(cache=True)
+def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lprev, tprev, lref, con, coff,
+                  tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
+    """The ground seen at ``tb`` by every pixel outside the rectangle [mx0, mx1) x [my0, my1).
+
+    The camera pose (R_world_camera, camera origin in world) is that at ``tb``; the intensity
+    is interpolated linearly from the pixel's previous sample (at ``tprev``, or ``ta`` if
+    later). Each row is sampled first in a branch-free loop the compiler vectorises; only
+    pixels past a threshold then do event work. With ``emit`` false no event is produced.
+    """
+    H = rays.shape[0]
+    W = rays.shape[1]
+    cap = out_t.shape[0]
+    n = 0
+    r00, r01, r02 = Rwc[0, 0], Rwc[0, 1], Rwc[0, 2]
+    r10, r11, r12 = Rwc[1, 0], Rwc[1, 1], Rwc[1, 2]
+    r20, r21, r22 = Rwc[2, 0], Rwc[2, 1], Rwc[2, 2]
+    ox, oy, oz = owc[0], owc[1], owc[2]
+    Lrow = np.empty(W, np.float32)
+    for y in range(start_row, H):
+        if n > cap - margin:
+            return n, y
+        for x in range(W):
+            xn = rays[y, x, 0]
+            yn = rays[y, x, 1]
+            dz = min(r20 * xn + r21 * yn + r22, -1e-6)
+            lam = -oz / dz
+            gx = ox + lam * (r00 * xn + r01 * yn + r02)
+            gy = oy + lam * (r10 * xn + r11 * yn + r12)
+            Lrow[x] = _texture(tex, gx, gy, inv_texel)
+        inside_rows = y >= my0 and y < my1
+        base = y * W
+        for x in range(W):
+            if inside_rows and x >= mx0 and x < mx1:
+                continue
+            idx = base + x
+            L = Lrow[x]
+            if emit:
+                ref = lref[idx]
+                if L - ref >= con[idx] or ref - L >= coff[idx]:
+                    t0 = tprev[idx]
+                    if t0 < ta:
+                        t0 = ta
+                    n = _segment(idx, x, y, t0, lprev[idx], tb, L, lref, con, coff, tlast, refr, out_t, out_x,
+                                 out_y, out_p, n)
+            lprev[idx] = L
+            tprev[idx] = tb
+    return n, H
+
+
+@numba.njit(cache=True, inline="always")
+def _phase_at(phase, om, i, t, dt):
+    """Spin phase of rotor i at t [µs]: Ω linear between physics samples (om in rad/µs)."""
+    N = phase.shape[0]
+    j = int(t / dt)
+    if j > N - 2:
+        j = N - 2
+    if j < 0:
+        j = 0
+    tau = t - j * dt
+    a = (om[j + 1, i] - om[j, i]) / dt
+    return phase[j, i] + om[j, i] * tau + 0.5 * a * tau * tau
+
+
+@numba.njit(cache=True, inline="always")
+def _time_at_phase(phase, om, i, U, j, dt):
+    """The instant rotor i reaches phase U, searching forward from physics sample j."""
+    N = phase.shape[0]
+    while j < N - 2 and phase[j + 1, i] < U:
+        j += 1
+    du = U - phase[j, i]
+    o = om[j, i]
+    a = (om[j + 1, i] - om[j, i]) / dt
+    disc = o * o + 2.0 * a * du
+    if disc < 0.0:
+        disc = 0.0
+    den = o + math.sqrt(disc)
+    tau = 2.0 * du / den if den > 0.0 else 0.0
+    return j * dt + tau, j
+
+
+@numba.njit(cache=True, inline="always")
+def _coverage(u, psi, P, ho, hi, cmax):
+    d = u - psi
+    d -= P * math.floor(d / P + 0.5)
+    d = abs(d)
+    if d <= hi:
+        return cmax
+    if d < ho:
+        return cmax * (ho - d) / (ho - hi)
+    return 0.0
+
+
+@numba.njit(cache=True)
+def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
+                  hubs, spins, geo, phase, om, dt_us, blur_px, inv_f, tex, inv_texel,
+                  lprev, lref, con, coff, tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
+    """Pixels of the target's bounding box [bx0, bx1) x [by0, by1), over sub-slices ``t_sub``.
+
+    For each sub-slice end the pixel's ray is traced through the target's layers (top box,
+    rotor plane with motor bells, arms and centre plate at z = 0) down to the ground. A pixel
+    inside a rotor disk sees the blades pass: each blade covers the angular interval
+    w(ρ) = chord(ρ)/ρ around its angle, blurred by the pixel footprint (a trapezoidal
+    coverage in the spin phase u = ∫Ω dt). The blade edges are placed at the phases where the
+    coverage changes and their instants found by inverting u(t), so the events carry the
+    rotor's true rate at every instant. Intensities mix linearly (blade over background).
+
+    ``geo`` = [rotor_z, R_prop, r_motor, blades, chord_root, chord_tip, blade_root, top_hx,
+    top_hy, top_z, plate_half, arm_hw, log_top, log_plate, log_arm, log_motor, log_blade].
+    """
+    W = rays.shape[1]
+    cap = out_t.shape[0]
+    K = t_sub.shape[0] - 1
+    rotor_z, R_prop, r_motor, blades = geo[0], geo[1], geo[2], geo[3]
+    chord_root, chord_tip, blade_root = geo[4], geo[5], geo[6]
+    top_hx, top_hy, top_z, plate_half, arm_hw = geo[7], geo[8], geo[9], geo[10], geo[11]
+    log_top, log_plate, log_arm, log_motor, log_blade = geo[12], geo[13], geo[14], geo[15], geo[16]
+    P = 2.0 * math.pi / blades
+    I_blade = math.exp(log_blade)
+    R2 = R_prop * R_prop
+    rm2 = r_motor * r_motor
+    n = 0
+    for y in range(max(start_row, by0), by1):
+        if n > cap - margin:
+            return n, y
+        for x in range(bx0, bx1):
+            idx = y * W + x
+            xn = rays[y, x, 0]
+            yn = rays[y, x, 1]
+            t_cur = t_sub[0]
+            L_cur = lprev[idx]
+            for k in range(K):
+                tb = t_sub[k + 1]
+                R = Rbc[k]
+                dbx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
+                dby = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
+                dbz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
+                ox, oy, oz = obc[k, 0], obc[k, 1], obc[k, 2]
+                rotor = -1
+                Ls = 0.0
+                body = False
+                rho = 0.0
+                phi = 0.0
+                depth = 1.0
+                if dbz < -1e-9:
+                    lam = (top_z - oz) / dbz
+                    if lam > 0.0:
+                        px = ox + lam * dbx
+                        py = oy + lam * dby
+                        if abs(px) < top_hx and abs(py) < top_hy:
+                            Ls = log_top
+                            body = True
+                    if not body:
+                        lam = (rotor_z - oz) / dbz
+                        if lam > 0.0:
+                            px = ox + lam * dbx
+                            py = oy + lam * dby
+                            for i in range(hubs.shape[0]):
+                                ddx = px - hubs[i, 0]
+                                ddy = py - hubs[i, 1]
+                                r2 = ddx * ddx + ddy * ddy
+                                if r2 < R2:
+                                    if r2 < rm2:
+                                        Ls = log_motor
+                                        body = True
+                                    else:
+                                        rotor = i
+                                        rho = math.sqrt(r2)
+                                        phi = math.atan2(ddy, ddx)
+                                        depth = lam
+                                    break
+                    if not body:
+                        lam = -oz / dbz
+                        if lam > 0.0:
+                            px = ox + lam * dbx
+                            py = oy + lam * dby
+                            if abs(px) < plate_half and abs(py) < plate_half:
+                                Ls = log_plate
+                                body = True
+                            else:
+                                for i in range(hubs.shape[0]):
+                                    hx, hy = hubs[i, 0], hubs[i, 1]
+                                    h2 = hx * hx + hy * hy
+                                    s = (px * hx + py * hy) / h2
+                                    if s > 0.0 and s < 1.0:
+                                        ex = px - s * hx
+                                        ey = py - s * hy
+                                        if ex * ex + ey * ey < arm_hw * arm_hw:
+                                            Ls = log_arm
+                                            body = True
+                                            break
+                if not body:
+                    Rw = Rwc[k]
+                    dz = Rw[2, 0] * xn + Rw[2, 1] * yn + Rw[2, 2]
+                    if dz < -1e-6:
+                        lam = -owc[k, 2] / dz
+                        gx = owc[k, 0] + lam * (Rw[0, 0] * xn + Rw[0, 1] * yn + Rw[0, 2])
+                        gy = owc[k, 1] + lam * (Rw[1, 0] * xn + Rw[1, 1] * yn + Rw[1, 2])
+                        Ls = _texture(tex, gx, gy, inv_texel)
+                if rotor < 0:
+                    if emit:
+                        n = _segment(idx, x, y, t_cur, L_cur, tb, Ls, lref, con, coff, tlast, refr, out_t, out_x,
+                                     out_y, out_p, n)
+                    L_cur = Ls
+                    t_cur = tb
+                    continue
+                # a pixel of rotor `rotor`: blade coverage as a trapezoid in spin phase
+                frac = (rho - blade_root) / (R_prop - blade_root)
+                if frac < 0.0:
+                    frac = 0.0
+                chord = chord_root + (chord_tip - chord_root) * frac
+                w = chord / rho
+                b = blur_px * depth * inv_f / rho
+                ho = 0.5 * (w + b)
+                if ho > 0.45 * P:
+                    ho = 0.45 * P
+                hi = 0.5 * abs(w - b)
+                if hi > ho - 1e-6:
+                    hi = ho - 1e-6
+                cmax = w / b if w < b else 1.0
+                psi = spins[rotor] * phi
+                I_bg = math.exp(Ls)
+                L_peak = math.log((1.0 - cmax) * I_bg + cmax * I_blade)
+                u0 = _phase_at(phase, om, rotor, t_cur, dt_us)
+                u1 = _phase_at(phase, om, rotor, tb, dt_us)
+                if emit and u1 > u0:
+                    j = int(t_cur / dt_us)
+                    if j < 0:
+                        j = 0
+                    nn = math.floor((u0 - psi - ho) / P)
+                    done = False
+                    while not done:
+                        c = psi + nn * P
+                        if c - ho > u1:
+                            break
+                        for q in range(4):
+                            if q == 0:
+                                U = c - ho
+                                cov = 0.0
+                            elif q == 1:
+                                U = c - hi
+                                cov = cmax
+                            elif q == 2:
+                                U = c + hi
+                                cov = cmax
+                            else:
+                                U = c + ho
+                                cov = 0.0
+                            if U <= u0:
+                                continue
+                            if U > u1:
+                                done = True
+                                break
+                            t_b, j = _time_at_phase(phase, om, rotor, U, j, dt_us)
+                            if t_b < t_cur:
+                                t_b = t_cur
+                            if t_b > tb:
+                                t_b = tb
+                            L_b = L_peak if cov > 0.0 else Ls
+                            n = _segment(idx, x, y, t_cur, L_cur, t_b, L_b, lref, con, coff, tlast, refr, out_t,
+                                         out_x, out_y, out_p, n)
+                            t_cur = t_b
+                            L_cur = L_b
+                        nn += 1
+                cov = _coverage(u1, psi, P, ho, hi, cmax)
+                L_end = math.log((1.0 - cov) * I_bg + cov * I_blade)
+                if emit:
+                    n = _segment(idx, x, y, t_cur, L_cur, tb, L_end, lref, con, coff, tlast, refr, out_t, out_x,
+                                 out_y, out_p, n)
+                L_cur = L_end
+                t_cur = tb
+            lprev[idx] = L_cur
+    return n, by1
+
+
+@numba.njit(cache=True)
+def sort_events(t, x, y, p, out_t, out_x, out_y, out_p):
+    """Stable counting sort by integer time t (µs) into the out arrays; returns nothing."""
+    n = t.shape[0]
+    if n == 0:
+        return
+    t0 = t[0]
+    t1 = t[0]
+    for i in range(n):
+        if t[i] < t0:
+            t0 = t[i]
+        if t[i] > t1:
+            t1 = t[i]
+    nb = t1 - t0 + 1
+    counts = np.zeros(nb + 1, np.int64)
+    for i in range(n):
+        counts[t[i] - t0 + 1] += 1
+    for b in range(nb):
+        counts[b + 1] += counts[b]
+    for i in range(n):
+        k = t[i] - t0
+        j = counts[k]
+        counts[k] = j + 1
+        out_t[j] = t[i]
+        out_x[j] = x[i]
+        out_y[j] = y[i]
+        out_p[j] = p[i]

@@ -1,0 +1,37 @@
+"""The ground: a procedural log-intensity texture fixed in the world (z = 0 plane).
+
+A periodic tile of 1/f^β noise (β = 1.8, close to natural ground imagery) with a soft
+large-scale variation (patches of grass and soil). Sampled bilinearly with wrap-around,
+so the ground is unbounded. Log intensity is relative to the mean (0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class GroundTexture:
+    log_intensity: np.ndarray  # (N, N) float32, N a power of two
+    texel_m: float
+
+    @property
+    def size(self) -> int:
+        return self.log_intensity.shape[0]
+
+
+def make_ground(rng: np.random.Generator, size: int = 1024, texel_m: float = 0.03, beta: float = 1.8,
+                std_log: float = 0.25, cutoff_m: float = 0.15) -> GroundTexture:
+    """A periodic ground tile: ``size``² texels of ``texel_m``; features finer than ``cutoff_m`` damped."""
+    white = rng.standard_normal((size, size))
+    f = np.fft.fftfreq(size, d=texel_m)
+    fx, fy = np.meshgrid(f, f)
+    fr = np.sqrt(fx * fx + fy * fy)
+    fr[0, 0] = 1.0
+    amp = fr ** (-beta / 2.0) * np.exp(-((fr * cutoff_m) ** 2))
+    amp[0, 0] = 0.0
+    field = np.fft.ifft2(np.fft.fft2(white) * amp).real
+    field *= std_log / field.std()
+    return GroundTexture(np.ascontiguousarray(field, dtype=np.float32), texel_m)
