@@ -246,3 +246,24 @@ def test_iter_chunks_rejects_bad_chunk_length(tmp_path):
         w.write(events())
     with pytest.raises(Exception, match="positive number of microseconds"):
         next(iter_chunks(p, chunk_us=0))
+
+
+def test_csv_tolerated_layouts(tmp_path):
+    """CRLF line ends, spaces, blank lines, a missing final newline, faery's column names,
+    other column orders and -1 for OFF all read the same events."""
+    p = tmp_path / "ok.csv"
+    p.write_bytes(b"# a comment\r\n# sensor 64x48\r\nx, y, t, p\r\n1, 2, 10, 1\r\n\r\n3,4,20,-1\r\n 5 ,6, 30 ,0")
+    ev = np.concatenate([b[0] for b in open_events(p).batches()])
+    assert ev.tolist() == [(10, 1, 2, 1), (20, 3, 4, 0), (30, 5, 6, 0)]
+    p2 = tmp_path / "faery.csv"
+    p2.write_text("t,x@64,y@48,on\n10,1,2,1\n")
+    src = open_events(p2)
+    assert src.sensor == SENSOR and np.concatenate([b[0] for b in src.batches()]).tolist() == [(10, 1, 2, 1)]
+
+
+def test_csv_errors_name_the_right_line(tmp_path, capsys):
+    p = tmp_path / "l.csv"
+    p.write_text("# sensor 64x48\nt,x,y,p\n10,1,1,1\n\n20,1,1,1,9\n")
+    assert_one_line_error(capsys, p, expect="line 5: 5 fields, expected 4")
+    p.write_text("# sensor 64x48\nt,x,y,p\n10,1,1,1\n\n20,1,1,5\n")
+    assert_one_line_error(capsys, p, expect="line 5: column 'p' is '5'")
