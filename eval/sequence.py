@@ -95,6 +95,10 @@ class StateResult:
     pitch_rmse_deg: float
     nees_in_band_pct: float
     nees_mean: float
+    # the same test on sub-blocks (3, 3 and 2 dof): which part is inconsistent
+    nees_pos_in_band_pct: float
+    nees_vel_in_band_pct: float
+    nees_att_in_band_pct: float  # roll and pitch
     n: int
     n_flagged: int  # rows whose flag is not 0 (predicted, RPM incomplete, position never observed, ...)
     t_s: np.ndarray
@@ -273,6 +277,9 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
         return M.rmse(E[:, j], zeros)
 
     nees = M.nees(E[:, :6], S[:, :6]) if len(t) else np.zeros(0)
+
+    def block(a: int, b: int) -> float:
+        return M.nees_in_band(M.nees(E[:, a:b], S[:, a:b]), b - a) if len(t) else float("nan")
     finite_nees = nees[np.isfinite(nees)]
     return StateResult(
         backend=backend,
@@ -281,6 +288,7 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
         roll_rmse_deg=comp_rmse(6), pitch_rmse_deg=comp_rmse(7),
         nees_in_band_pct=M.nees_in_band(nees, NEES_DOF),
         nees_mean=float(finite_nees.mean()) if finite_nees.size else float("nan"),
+        nees_pos_in_band_pct=block(0, 3), nees_vel_in_band_pct=block(3, 6), nees_att_in_band_pct=block(6, 8),
         n=int(len(t)), n_flagged=n_flagged, t_s=t, estimate=X, sigma=S, error=E, nees=nees,
     )
 

@@ -69,7 +69,9 @@ def sequence_entry(res: "SequenceResult") -> dict:
         state[b] = {
             "pos_rmse_m": [_num(x) for x in s.pos_rmse_m], "vel_rmse_mps": [_num(x) for x in s.vel_rmse_mps],
             "roll_rmse_deg": _num(s.roll_rmse_deg), "pitch_rmse_deg": _num(s.pitch_rmse_deg),
-            "nees_in_band_pct": _num(s.nees_in_band_pct), "nees_mean": _num(s.nees_mean), "n": s.n, "n_flagged": s.n_flagged,
+            "nees_in_band_pct": _num(s.nees_in_band_pct), "nees_mean": _num(s.nees_mean),
+            "nees_pos_in_band_pct": _num(s.nees_pos_in_band_pct), "nees_vel_in_band_pct": _num(s.nees_vel_in_band_pct),
+            "nees_att_in_band_pct": _num(s.nees_att_in_band_pct), "n": s.n, "n_flagged": s.n_flagged,
         }
     tm = res.timing
     timing: dict = {}
@@ -123,7 +125,8 @@ def aggregate_entry(sequences: dict[str, dict]) -> dict:
         entries = [s["state"][b] for s in sequences.values() if b in s.get("state", {})]
         if not entries:
             continue
-        keys = STATE_VECTOR_KEYS + STATE_SCALAR_KEYS + ("nees_mean",)
+        keys = STATE_VECTOR_KEYS + STATE_SCALAR_KEYS + (
+            "nees_mean", "nees_pos_in_band_pct", "nees_vel_in_band_pct", "nees_att_in_band_pct")
         out["state"][b] = {k: _agg([e.get(k) for e in entries]) for k in keys}
     return out
 

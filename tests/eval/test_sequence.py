@@ -86,6 +86,11 @@ def test_state_rmse_and_nees(fabricated, fabric):
     assert res.state["kf"].nees_in_band_pct == 100.0
     assert res.state["fixed_lag"].nees_mean == pytest.approx(54.0, rel=1e-5)
     assert res.state["fixed_lag"].nees_in_band_pct == 0.0
+    # sub-blocks: 3 (in χ²(3) band [0.216, 9.35]), 3, and 2 (in χ²(2) band [0.051, 7.38]) for the KF;
+    # 27, 27 and 18 for the fixed-lag (σ three times too small)
+    kf, fl = res.state["kf"], res.state["fixed_lag"]
+    assert (kf.nees_pos_in_band_pct, kf.nees_vel_in_band_pct, kf.nees_att_in_band_pct) == (100.0, 100.0, 100.0)
+    assert (fl.nees_pos_in_band_pct, fl.nees_vel_in_band_pct, fl.nees_att_in_band_pct) == (0.0, 0.0, 0.0)
     assert "batch" not in res.state
     assert any("estimates_batch.csv" in n for n in res.notes)
 
