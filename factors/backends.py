@@ -254,15 +254,16 @@ class BatchEstimator(_Estimator):
         N, D = X.shape
         for it in range(self.max_iterations):
             g = self._linear_graph(X, st, st_next, prior)
-            delta = g.optimize()
+            # QR, not Cholesky: whitened rows span ~1e-1 .. 1e4, too wide for normal equations.
+            bayes_tree = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+            delta = bayes_tree.optimize()
             dX = np.stack([delta.at(k) for k in range(N)])
             X = X + dX
             self.iterations = it + 1
             if np.max(np.abs(dX)) < self.tol:
                 break
         # The last iteration's linearisation is the one at the converged point (its step < tol).
-        marginals = gtsam.Marginals(g, delta)
-        covs = np.stack([marginals.marginalCovariance(k) for k in range(N)])
+        covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
         self.solve_s = time.perf_counter() - start
         return _as_rows(rows_from_states(st.t_s, X, covs, st.flag))
 

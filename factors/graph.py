@@ -9,6 +9,7 @@ a handful of numpy calls). Step 0 contributes the prior and its measurements.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -95,24 +96,32 @@ def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: S
     return np.concatenate(rows_r, axis=1), np.concatenate(rows_J, axis=1)
 
 
+@lru_cache(maxsize=16)
+def _process_noise_density(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
+    """Per-row noise densities q of the motion prior and of the rotational prior (Σ = q Δt)."""
+    q_m = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
+    if model.rotation == "torque" and not model.kf_linear:
+        q_r = np.r_[np.full(3, noise.q_bz_torque), np.full(2, noise.q_rate), np.full(2, noise.q_torque_bias)]
+    else:
+        q_r = np.full(3, noise.q_bz)
+    return q_m, q_r
+
+
 def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray, st: StepArrays) -> gf.Block:
     """Whitened blocks of N transitions (st describes the *next* steps; st.dt their Δt)."""
     dt = np.maximum(st.dt, MIN_DT_S)
+    q_m, q_r = _process_noise_density(model, noise)
+    inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
     r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear)
-    w_m = 1.0 / np.sqrt(np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)][None, :] * dt[:, None])
-    r_m, (Jp_m, Jn_m) = gf.whiten(w_m, r_m, Jp_m, Jn_m)
+    r_m, (Jp_m, Jn_m) = gf.whiten(inv_sqrt_dt / np.sqrt(q_m), r_m, Jp_m, Jn_m)
     if model.kf_linear:
         u = kf_orientation_increment(x_prev[:, B], st.paper_rates, st.yaw, dt)
         r_r, Jp_r, Jn_r = gf.rotation_prior_kf_linear(x_prev, x_next, u)
-        w_r = 1.0 / np.sqrt(noise.q_bz * dt)[:, None] * np.ones(3)
     elif model.rotation == "paper":
         r_r, Jp_r, Jn_r = gf.rotation_prior_paper(x_prev, x_next, dt, st.paper_rates, st.yaw)
-        w_r = 1.0 / np.sqrt(noise.q_bz * dt)[:, None] * np.ones(3)
     else:
         r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, st.torque_accel, st.yaw, noise.rate_damping_per_s)
-        q = np.r_[np.full(3, noise.q_bz_torque), np.full(2, noise.q_rate), np.full(2, noise.q_torque_bias)]
-        w_r = 1.0 / np.sqrt(q[None, :] * dt[:, None])
-    r_r, (Jp_r, Jn_r) = gf.whiten(w_r, r_r, Jp_r, Jn_r)
+    r_r, (Jp_r, Jn_r) = gf.whiten(inv_sqrt_dt / np.sqrt(q_r), r_r, Jp_r, Jn_r)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
     r = np.concatenate([r_m, r_r, r_z], axis=1)
     A_prev = np.concatenate([Jp_m, Jp_r, np.zeros_like(Jn_z)], axis=1)

@@ -230,7 +230,7 @@ def whiten(Wsq, r, *jacobians):
         rw = np.einsum("nij,nj->ni", Wsq, r)
         Js = [np.einsum("nij,njk->nik", Wsq, J) for J in jacobians]
     else:
-        Wd = np.broadcast_to(Wsq, r.shape)
+        Wd = Wsq if Wsq.ndim == 2 else Wsq[None, :]
         rw = Wd * r
         Js = [Wd[:, :, None] * J for J in jacobians]
     return rw, Js

@@ -71,11 +71,12 @@ def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
     kf = PaperKF(flight.vehicle, noise)
     kf.step(s)
     np.testing.assert_allclose(kf.b, [0, 0, 1])  # hover default before the first orientation
-    # the position update used R = diag(σ_lat², σ_lat², σ_depth²): with the wide prior the
-    # posterior covariance is R (to the prior's 1/σ₀² share)
+    # the position update used R = diag(σ_lat², σ_lat², σ_depth²) on the wide prior P₀:
+    # posterior (R⁻¹ + P₀⁻¹)⁻¹, at the measurement (the prior is centred on it)
     R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
-    np.testing.assert_allclose(kf.P[:3, :3], R, rtol=1e-4, atol=1e-9)
-    np.testing.assert_allclose(kf.x[:3], s.z_pos, atol=1e-6)
+    P0 = np.eye(3) * noise.init_sigma_pos_m**2
+    np.testing.assert_allclose(kf.P[:3, :3], np.linalg.inv(np.linalg.inv(R) + np.linalg.inv(P0)), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(kf.x[:3], s.z_pos, atol=1e-12)
 
 
 def test_graph_as_a_filter_reproduces_the_kf(flight):

@@ -1,0 +1,207 @@
+"""The three back-ends behind one interface: accuracy order, consistency, fixed-lag semantics,
+and bad input (gaps, invalid chunks, observer pose gaps, NaN) predicted through, flagged."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import synthetic_flight as sf  # noqa: E402
+
+import factors  # noqa: E402
+from factors import (  # noqa: E402
+    FLAG_PREDICTED, FLAG_RPM_INCOMPLETE, EstimatorInput, GraphModel, NoiseParams, empty_measurement, make_estimator,
+)
+from propsense.records import ESTIMATE_DTYPE, MEASUREMENT_DTYPE, set_cov_upper  # noqa: E402
+
+COLS = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]
+BACKENDS = ["kf", "fixed-lag", "batch"]
+
+
+def run(backend, vehicle, inputs, lag_s=0.5, model=None, noise=None):
+    est = make_estimator(backend, vehicle, noise or NoiseParams(), lag_s=lag_s, model=model)
+    pushed = [est.push(i) for i in inputs]
+    return est, pushed, est.finish()
+
+
+@pytest.fixture(scope="module")
+def flight():
+    return sf.make_flight(duration_s=6.0, seed=4)
+
+
+@pytest.fixture(scope="module")
+def results(flight):
+    return {b: run(b, flight.vehicle, flight.inputs())[2] for b in BACKENDS}
+
+
+def test_every_backend_returns_one_finite_row_per_state(flight, results):
+    for b, out in results.items():
+        assert out.dtype == ESTIMATE_DTYPE
+        np.testing.assert_array_equal(out["t_s"], flight.t_s, err_msg=b)
+        vals = np.column_stack([out[c] for c in COLS] + [out[f"{c}_sigma"] for c in COLS])
+        assert np.isfinite(vals).all(), b
+        assert (vals[:, 8:] > 0).all(), b
+
+
+def test_smoothers_beat_the_kf_on_every_axis(flight, results):
+    """Same model, same noise: smoothing over a window (and the whole log) must do better."""
+    err = {b: sf.estimate_errors(out, flight) for b, out in results.items()}
+    for b in ("fixed-lag", "batch"):
+        for c in COLS:
+            assert err[b][c] < err["kf"][c], (b, c, err[b][c], err["kf"][c])
+    for c in COLS:  # the whole log: at least 30% below the KF on every axis
+        assert err["batch"][c] < 0.7 * err["kf"][c], (c, err["batch"][c], err["kf"][c])
+
+
+def test_sigma_is_honest_on_a_linear_gaussian_truth():
+    """A truth drawn from the estimators' own model (random-walk velocity with Q, measurements
+    with R): the normalised squared error of every component averages 1 (NEES of 8 dof ≈ 8).
+    With ~10 independent velocity error episodes in 12 s the sample mean of z² has a spread of
+    about ±40%, hence the band."""
+    rng = np.random.default_rng(0)
+    noise = NoiseParams(q_pos=1e-4, q_vel=0.2, q_bz=1e-3, sigma_bz=0.05)
+    veh = sf.x500_vehicle()
+    N, dt = 1200, 0.01
+    om = np.full(4, np.sqrt(veh.mass_kg * 9.81 / (4 * veh.thrust_coefficient)))
+    x, b = np.zeros(6), np.array([0.0, 0.0, 1.0])
+    X, Bz = [], []
+    for k in range(N):
+        if k:
+            x[:3] += x[3:] * dt + rng.normal(0, np.sqrt(noise.q_pos * dt), 3)
+            x[3:] += rng.normal(0, np.sqrt(noise.q_vel * dt), 3)
+            b = b + rng.normal(0, np.sqrt(noise.q_bz * dt), 3)
+        X.append(x.copy())
+        Bz.append(b / np.linalg.norm(b))
+    X, Bz = np.array(X), np.array(Bz)
+    m = np.zeros(N, MEASUREMENT_DTYPE)
+    m["t_s"] = np.arange(N) * dt
+    C = np.diag([0.05**2, 0.05**2, 0.5**2])
+    zp = X[:, :3] + rng.normal(size=(N, 3)) * np.sqrt(np.diag(C))
+    m["px"], m["py"], m["pz"] = zp.T
+    set_cov_upper(m, "cov_p_", np.broadcast_to(C, (N, 3, 3)))
+    zb = Bz + rng.normal(0, noise.sigma_bz, (N, 3))
+    m["bz_x"], m["bz_y"], m["bz_z"] = zb.T
+    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
+    m["pos_valid"] = m["bz_valid"] = True
+    inputs = [EstimatorInput(float(m["t_s"][k]), om, m[k]) for k in range(N)]
+    from propsense.frames import roll_pitch_from_bz
+
+    r, p = roll_pitch_from_bz(Bz)
+    truth = np.column_stack([X, np.degrees(r), np.degrees(p)])
+    for backend in ("batch", "fixed-lag"):
+        out = run(backend, veh, inputs, model=GraphModel(rotation="paper"), noise=noise)[2]
+        E = np.column_stack([out[c] for c in COLS]) - truth
+        S = np.column_stack([out[f"{c}_sigma"] for c in COLS])
+        z2 = np.mean((E[100:] / S[100:]) ** 2, axis=0)
+        assert np.all((z2 > 0.5) & (z2 < 1.6)), (backend, z2)
+        assert 6.0 < z2.sum() < 11.0, (backend, z2.sum())
+
+
+def test_fixed_lag_emits_filtered_now_and_smoothed_after_the_lag(flight):
+    lag = 0.5
+    est = make_estimator("fixed-lag", flight.vehicle, NoiseParams(), lag_s=lag)
+    seen = []
+    for inp in flight.inputs():
+        row = est.push(inp)
+        assert len(row) == 1 and row["t_s"][0] == inp.t_s  # the filtered estimate of this step
+        new = est.pop_smoothed()
+        assert np.all(new["t_s"] <= inp.t_s - lag + 1e-9)  # smoothed only once it has aged ≥ lag
+        seen.append(new)
+    out = est.finish()
+    emitted = np.concatenate(seen)
+    assert len(emitted) > 0.8 * (len(flight.t_s) - lag / 0.01)
+    np.testing.assert_array_equal(out["t_s"], flight.t_s)
+    filtered = np.concatenate([np.atleast_1d(r) for r in est.filtered])
+    # smoothing shrinks the uncertainty of every state that had data after it
+    inside = out["t_s"] < flight.t_s[-1] - lag
+    assert np.all(out["pz_sigma"][inside] < filtered["pz_sigma"][inside])
+
+
+def test_batch_emits_nothing_until_finish(flight):
+    est = make_estimator("batch", flight.vehicle, NoiseParams())
+    assert all(len(est.push(i)) == 0 for i in flight.inputs()[:10])
+    assert len(est.finish()) == 10
+
+
+def test_unknown_backend_is_refused(flight):
+    with pytest.raises(ValueError, match="unknown backend"):
+        make_estimator("ukf", flight.vehicle, NoiseParams())
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def degraded_inputs(flight):
+    """Gaps, an all-invalid chunk, an observer pose gap, NaN in measurements and in RPM."""
+    m = flight.measurements.copy()
+    gap = (flight.t_s >= 2.0) & (flight.t_s < 3.0)
+    m["pos_valid"][gap] = False
+    m["bz_valid"][gap] = False
+    m["px"][gap] = np.nan
+    obs_gap = (flight.t_s >= 4.0) & (flight.t_s < 4.3)  # frontend: no observer pose -> no position
+    m["pos_valid"][obs_gap] = False
+    m["reason"][obs_gap] = 6
+    m["px"][obs_gap] = m["py"][obs_gap] = m["pz"][obs_gap] = np.nan
+    m["px"][100] = np.nan  # NaN behind a valid flag
+    m["bz_y"][120] = np.nan
+    m["cov_p_zz"][140] = np.nan  # unusable covariance: the fallback depth model is used
+    inputs = flight.inputs()
+    for k in range(len(inputs)):
+        inputs[k].measurement = m[k]
+    inputs[150] = EstimatorInput(inputs[150].t_s, inputs[150].omega_rad_s, empty_measurement(inputs[150].t_s))
+    inputs[151] = EstimatorInput(inputs[151].t_s, inputs[151].omega_rad_s, None)
+    om = inputs[160].omega_rad_s.copy()
+    om[2] = np.nan
+    inputs[160] = EstimatorInput(inputs[160].t_s, om, m[160])
+    inputs[161] = EstimatorInput(inputs[161].t_s, np.full(4, np.nan), m[161])
+    return inputs, gap, obs_gap
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bad_input_is_predicted_through_and_flagged(flight, backend):
+    inputs, gap, obs_gap = degraded_inputs(flight)
+    out = run(backend, flight.vehicle, inputs)[2]
+    vals = np.column_stack([out[c] for c in COLS] + [out[f"{c}_sigma"] for c in COLS])
+    assert np.isfinite(vals).all()
+    pred = (out["flag"] & FLAG_PREDICTED) != 0
+    assert pred[gap].all() and pred[obs_gap].all()
+    assert pred[[100, 120, 150, 151]].all()
+    assert not pred[140]  # the fallback covariance keeps the measurement
+    rpm = (out["flag"] & FLAG_RPM_INCOMPLETE) != 0
+    assert rpm[[160, 161]].all() and not rpm[159]
+    # through the 1 s gap the error stays within the (grown) uncertainty ...
+    err = np.abs(out["pz"] - flight.p[:, 2])
+    assert np.all(err[gap] < 5 * out["pz_sigma"][gap])
+    assert np.median(out["pz_sigma"][gap]) > np.median(out["pz_sigma"][~gap])
+    # ... and the estimate reconverges: over the last second (1.7 s after the gap, 0.7 s after
+    # the observer gap) it is as good as without any bad input (the KF's velocity, with the
+    # thrust direction an error it does not model, settles slowest)
+    clean = run(backend, flight.vehicle, flight.inputs())[2]
+    last = flight.t_s >= 5.0
+    slack = 3.0 if backend == "kf" else 1.5
+    for c in ("px", "py", "pz", "roll_deg", "pitch_deg"):
+        truth = flight.truth_matrix()[last, COLS.index(c)]
+        e_bad = np.sqrt(np.mean((out[c][last] - truth) ** 2))
+        e_clean = np.sqrt(np.mean((clean[c][last] - truth) ** 2))
+        assert e_bad < slack * e_clean + 0.01, (c, e_bad, e_clean)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_no_measurement_at_all_still_emits_finite_prior_estimates(flight, backend):
+    inputs = [EstimatorInput(i.t_s, i.omega_rad_s, empty_measurement(i.t_s)) for i in flight.inputs()[:50]]
+    out = run(backend, flight.vehicle, inputs)[2]
+    assert len(out) == 50
+    assert np.isfinite(np.column_stack([out[c] for c in COLS])).all()
+    assert np.all(out["flag"] & factors.FLAG_UNOBSERVED)
+    assert np.all(out["px_sigma"] > 1.0)  # nothing measured: the position is the wide prior
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_time_going_backwards_is_refused(flight, backend):
+    est = make_estimator(backend, flight.vehicle, NoiseParams())
+    inputs = flight.inputs()
+    est.push(inputs[5])
+    with pytest.raises(ValueError, match="time order"):
+        est.push(inputs[4])
