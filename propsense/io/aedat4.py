@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from ..errors import FormatError
@@ -51,34 +52,30 @@ class Aedat4Source(EventSource):
         super().__init__(path, geometry or sensor)
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        pending: list[np.ndarray] = []
-        n_pending = 0
+        ev = np.empty(BATCH_EVENTS, EVENT_DTYPE)
+        n = 0
         triggers: list[np.ndarray] = []
         try:
             with _decoder(self.path) as d:
                 for track, packet in d:
                     if track.id == self.track_id and len(packet):
-                        ev = np.empty(len(packet), EVENT_DTYPE)
-                        ev["t"] = packet["t"]
-                        ev["x"] = packet["x"]
-                        ev["y"] = packet["y"]
-                        ev["p"] = packet["on"]
-                        pending.append(ev)
-                        n_pending += len(ev)
-                        if n_pending >= BATCH_EVENTS // 2:
-                            yield self._flush(pending, triggers, final=False)
-                            pending, n_pending = [], 0
+                        if n + len(packet) > len(ev):
+                            yield self._flush(ev[:n], triggers, final=False)
+                            ev = np.empty(max(BATCH_EVENTS, len(packet)), EVENT_DTYPE)
+                            n = 0
+                        _copy_packet(packet["t"], packet["x"], packet["y"], packet["on"],
+                                     ev["t"], ev["x"], ev["y"], ev["p"], n)
+                        n += len(packet)
                     elif track.id in self.trigger_track_ids and len(packet):
                         triggers.append(_triggers_from(packet))
-                yield self._flush(pending, triggers, final=True)
+                yield self._flush(ev[:n], triggers, final=True)
         except FormatError:
             raise
         except Exception as exc:
             raise FormatError(f"corrupt or truncated AEDAT 4 file ({str(exc).splitlines()[0]})", self.path) from None
 
     @staticmethod
-    def _flush(pending, triggers, final):
-        ev = np.concatenate(pending) if pending else np.zeros(0, EVENT_DTYPE)
+    def _flush(ev, triggers, final):
         tr = np.concatenate(triggers) if triggers else np.zeros(0, TRIGGER_DTYPE)
         triggers.clear()
         if not final and len(ev) and len(tr):
@@ -86,6 +83,16 @@ class Aedat4Source(EventSource):
             triggers.append(tr[k:])
             tr = tr[:k]
         return ev, tr
+
+
+@numba.njit(cache=True, nogil=True)
+def _copy_packet(t, x, y, on, ev_t, ev_x, ev_y, ev_p, offset):
+    """One faery packet into the batch at ``offset`` (one pass, no temporaries)."""
+    for i in range(t.shape[0]):
+        ev_t[offset + i] = t[i]
+        ev_x[offset + i] = x[i]
+        ev_y[offset + i] = y[i]
+        ev_p[offset + i] = 1 if on[i] else 0
 
 
 def _triggers_from(packet: np.ndarray) -> np.ndarray:
