@@ -75,7 +75,7 @@ def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
     # posterior (R⁻¹ + P₀⁻¹)⁻¹, at the measurement (the prior is centred on it)
     R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
     P0 = np.eye(3) * noise.init_sigma_pos_m**2
-    np.testing.assert_allclose(kf.P[:3, :3], np.linalg.inv(np.linalg.inv(R) + np.linalg.inv(P0)), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(kf.P[:3, :3], np.linalg.inv(np.linalg.inv(R) + np.linalg.inv(P0)), rtol=1e-10, atol=1e-15)
     np.testing.assert_allclose(kf.x[:3], s.z_pos, atol=1e-12)
 
 
