@@ -7,7 +7,9 @@ sharing a timestamp) is written, through our writers where we have one, else thr
 
 - ``ours``: ``open_events(path).batches()`` to the end (decoding, order and range checks);
 - ``np.fromfile``: reading the same file's bytes into memory (the I/O + memory floor);
-- ``faery`` / ``evt3``: the same file decoded by those libraries, where they read it.
+- ``faery`` / ``evt3``: the same file decoded by those libraries, where they read it;
+- ``peak MB``: the most memory allocated at once while streaming the whole file (tracemalloc,
+  an untimed pass): bounded by the batch size, not the file size.
 
 Writers: our EVT3 / HDF5 / NPZ writers fed 1 M-event chunks, against ``ndarray.tofile`` of the
 same events (EVENT_DTYPE, 16 bytes each) as baseline. Real files: ours on every recording in
@@ -88,6 +90,19 @@ def read_evt3_package(path) -> int:
     return sum(len(b.timestamp) for b in evt3.decode_file_batches(str(path)))
 
 
+def peak_alloc_mb(path) -> float:
+    """Peak memory [MB] numpy/Python allocate while streaming ``path`` to the end (tracemalloc
+    sees numpy's buffers; a separate, untimed pass)."""
+    import tracemalloc
+
+    tracemalloc.start()
+    try:
+        read_ours(path)
+        return tracemalloc.get_traced_memory()[1] / 2**20
+    finally:
+        tracemalloc.stop()
+
+
 def write_ours(path, fmt, ev, chunk=1_000_000):
     with open_writer(path, fmt, SENSOR) as w:
         for a in range(0, len(ev), chunk):
@@ -149,13 +164,17 @@ def main() -> int:
     files["csv"] = csv_path
 
     print("\n## readers on synthetic files (Mev/s; ratios = ours / baseline throughput)")
-    print(f"{'format':<8} {'events':>9} {'ours':>7} {'fromfile':>9} {'ours/ff':>8} {'faery':>7} {'ours/faery':>11}"
-          f" {'evt3 pkg':>9} {'ours/evt3':>10}")
+    print("(peak MB: most memory allocated at once while streaming the whole file, tracemalloc)")
+    print(f"{'format':<8} {'events':>9} {'file MB':>8} {'peak MB':>8} {'ours':>7} {'fromfile':>9} {'ours/ff':>8}"
+          f" {'faery':>7} {'ours/faery':>11} {'evt3 pkg':>9} {'ours/evt3':>10}")
     for fmt in ("evt3", "evt2", "dat", "aedat4", "hdf5", "npz", "csv"):
         path = files[fmt]
         t_ours, count = best_of(args.repeat, lambda: read_ours(path))
         t_ff, _ = best_of(args.repeat, lambda: read_fromfile(path))
-        row = f"{fmt:<8} {count:>9} {count / t_ours / 1e6:7.1f} {count / t_ff / 1e6:9.1f} {t_ff / t_ours:8.2f}"
+        rss = peak_alloc_mb(path)
+        size_mb = (sum(p.stat().st_size for p in path.iterdir()) if path.is_dir() else path.stat().st_size) / 2**20
+        row = (f"{fmt:<8} {count:>9} {size_mb:8.0f} {rss:8.0f} {count / t_ours / 1e6:7.1f} {count / t_ff / 1e6:9.1f}"
+               f" {t_ff / t_ours:8.2f}")
         if fmt in ("evt3", "evt2", "dat", "aedat4", "csv"):
             t_fa, n_fa = best_of(args.repeat, lambda: read_faery(path, fmt))
             assert n_fa == count, (fmt, n_fa, count)
