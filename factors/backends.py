@@ -30,7 +30,7 @@ import numpy as np
 from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE
 
-from .graph import StepArrays, predict_state, prior_rows, rows_from_states, step_blocks
+from .graph import StepArrays, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks
 from .graph_factors import B, P, V, GraphModel, jacobian_factor
 from .inputs import InputConditioner, StepData
 from .kf import PaperKF, initial_prior
@@ -205,12 +205,13 @@ class BatchEstimator(_Estimator):
     name = "batch"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, model: GraphModel | None = None,
-                 max_iterations: int = 8, tol: float = 1e-6):
+                 max_iterations: int = 8, tol: float = 1e-3):
         super().__init__(vehicle, noise)
         self.model = model or GraphModel()
         self.max_iterations, self.tol = max_iterations, tol
         self.steps: list[StepData] = []
         self.iterations = 0
+        self.step_norms: list[float] = []  # max |δ| of each Gauss–Newton step
         self.solve_s = 0.0
 
     def _push(self, s: StepData) -> np.ndarray:
@@ -218,17 +219,29 @@ class BatchEstimator(_Estimator):
         return np.zeros(0, ESTIMATE_DTYPE)
 
     def initial_guess(self, st: StepArrays, x0: np.ndarray) -> np.ndarray:
-        """Forward prediction through the models, reset to each measurement as it comes."""
+        """A starting point for Gauss–Newton, from the measurements alone (vectorised).
+
+        Position: the measured positions, gaps linearly interpolated, smoothed over 0.5 s;
+        velocity: its time derivative; b_z: the measured normals, interpolated and normalised
+        (hover where there are none); rates and torque bias zero. The problem is linear in
+        p, v for a given b_z, so the guess only has to put b_z on the right side of the sphere.
+        """
         N, D = len(st), self.model.dim
-        X = np.empty((N, D))
-        X[0] = x0
-        for k in range(1, N):
-            one = StepArrays(*(getattr(st, f)[k:k + 1] for f in st.__dataclass_fields__))
-            X[k] = predict_state(self.model, self.noise, X[k - 1:k], one)[0]
-            if st.pos_ok[k]:
-                X[k, P] = st.z_pos[k]
-            if st.bz_ok[k]:
-                X[k, B] = st.z_bz[k]
+        X = np.tile(x0, (N, 1))
+        t = st.t_s
+        if st.pos_ok.any():
+            p = np.column_stack([np.interp(t, t[st.pos_ok], st.z_pos[st.pos_ok, i]) for i in range(3)])
+            win = max(int(round(0.5 / max(np.median(np.diff(t)) if N > 1 else 0.01, 1e-3))), 1)
+            if N > win:
+                kernel = np.ones(win) / win
+                pad = np.pad(p, ((win // 2, win - 1 - win // 2), (0, 0)), mode="edge")
+                p = np.column_stack([np.convolve(pad[:, i], kernel, mode="valid") for i in range(3)])
+            X[:, P] = p
+            if N > 1:
+                X[:, V] = np.gradient(p, t, axis=0) if np.all(np.diff(t) > 0) else 0.0
+        if st.bz_ok.any():
+            b = np.column_stack([np.interp(t, t[st.bz_ok], st.z_bz[st.bz_ok, i]) for i in range(3)])
+            X[:, B] = b / np.linalg.norm(b, axis=1, keepdims=True)
         return X
 
     def _linear_graph(self, X: np.ndarray, st: StepArrays, st_next: StepArrays, prior) -> gtsam.GaussianFactorGraph:
@@ -252,20 +265,34 @@ class BatchEstimator(_Estimator):
         prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque")
         X = self.initial_guess(st, prior[0])
         N, D = X.shape
+        self.step_norms = []
         for it in range(self.max_iterations):
             g = self._linear_graph(X, st, st_next, prior)
-            # QR, not Cholesky: whitened rows span ~1e-1 .. 1e4, too wide for normal equations.
-            bayes_tree = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+            bayes_tree = _eliminate(g)
             delta = bayes_tree.optimize()
             dX = np.stack([delta.at(k) for k in range(N)])
             X = X + dX
             self.iterations = it + 1
+            self.step_norms.append(float(np.max(np.abs(dX))))
             if np.max(np.abs(dX)) < self.tol:
                 break
         # The last iteration's linearisation is the one at the converged point (its step < tol).
-        covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
+        try:
+            covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
+        except RuntimeError:
+            bayes_tree = g.eliminateMultifrontal(function=gtsam.EliminateQR)
+            covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
         self.solve_s = time.perf_counter() - start
-        return _as_rows(rows_from_states(st.t_s, X, covs, st.flag))
+        return estimates_from_states(st.t_s, X, covs, st.flag)
+
+
+def _eliminate(g: gtsam.GaussianFactorGraph) -> gtsam.GaussianBayesTree:
+    """Multifrontal elimination: Cholesky (fast), QR when Cholesky finds the system
+    ill-conditioned (whitened rows span ~1e-1 .. 1e4, squared in the normal equations)."""
+    try:
+        return g.eliminateMultifrontal()
+    except RuntimeError:
+        return g.eliminateMultifrontal(function=gtsam.EliminateQR)
 
 
 def st_next_first(st: StepArrays) -> StepArrays:

@@ -161,5 +161,38 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
 
 def rows_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flags: np.ndarray) -> list[np.ndarray]:
     """ESTIMATE_DTYPE rows of states (N, D) with covariances (N, D, D)."""
-    return [estimate_row(t_s[i], X[i, P], X[i, V], X[i, B], covs[i][0:6, 0:6], covs[i][B, B], int(flags[i]))
-            for i in range(len(t_s))]
+    return list(estimates_from_states(t_s, X, covs, flags))
+
+
+def estimates_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    """ESTIMATE_DTYPE array of states (N, D) with covariances (N, D, D), vectorised.
+
+    Roll and pitch by the yaw-free decomposition, their σ by first-order propagation of the
+    b_z covariance (the same as :func:`factors.kf.estimate_row`)."""
+    from propsense.records import ESTIMATE_DTYPE
+
+    N = len(t_s)
+    out = np.zeros(N, ESTIMATE_DTYPE)
+    b = X[:, B]
+    bx, by, bz = b[:, 0], b[:, 1], b[:, 2]
+    n2 = np.maximum(bx * bx + bz * bz, 1e-24)
+    n = np.sqrt(n2)
+    r2 = n2 + by * by
+    roll = np.arcsin(np.clip(-by / np.sqrt(r2), -1.0, 1.0))
+    pitch = np.arctan2(bx, bz)
+    k = by / r2
+    J = np.zeros((N, 2, 3))
+    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = k * bx / n, (k * by - 1.0) / n, k * bz / n
+    J[:, 1, 0], J[:, 1, 2] = bz / n2, -bx / n2
+    Cb = covs[:, B, B]
+    var_rp = np.einsum("nij,njk,nik->ni", J, Cb, J)
+    var = np.maximum(np.diagonal(covs, axis1=1, axis2=2)[:, 0:6], 0.0)
+    out["t_s"] = t_s
+    for i, c in enumerate(("px", "py", "pz", "vx", "vy", "vz")):
+        out[c] = X[:, i]
+        out[f"{c}_sigma"] = np.sqrt(var[:, i])
+    out["roll_deg"], out["pitch_deg"] = np.degrees(roll), np.degrees(pitch)
+    out["roll_deg_sigma"] = np.degrees(np.sqrt(np.maximum(var_rp[:, 0], 0.0)))
+    out["pitch_deg_sigma"] = np.degrees(np.sqrt(np.maximum(var_rp[:, 1], 0.0)))
+    out["flag"] = flags
+    return out
