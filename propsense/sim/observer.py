@@ -24,7 +24,7 @@ class ObserverMotionSpec:
     yaw_rad: float = 0.0
     drift_xy_m: float = 0.35  # peak horizontal drift per axis
     drift_z_m: float = 0.08
-    oscillation_deg: float = 0.6  # roll/pitch oscillation amplitude
+    oscillation_deg: float = 0.4  # roll/pitch oscillation amplitude
     yaw_wander_deg: float = 2.0
     still: bool = False  # no motion at all (tests)
 

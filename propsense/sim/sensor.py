@@ -25,7 +25,7 @@ class SensorNoise:
     c_on: float = 0.22
     c_off: float = 0.25
     c_sigma: float = 0.03  # pixel-to-pixel threshold mismatch (1σ, log units)
-    refractory_us: float = 60.0
+    refractory_us: float = 100.0
     jitter_us: float = 15.0  # mean of the exponential latency jitter
     background_hz: float = 0.08  # background activity per pixel
     hot_pixel_fraction: float = 3e-5
@@ -44,6 +44,6 @@ def noise_profile(level: str) -> SensorNoise:
     if level == "paper":
         return SensorNoise("paper")
     if level == "high":
-        return SensorNoise("high", c_sigma=0.05, refractory_us=80.0, jitter_us=50.0, background_hz=0.4,
+        return SensorNoise("high", c_sigma=0.05, refractory_us=120.0, jitter_us=50.0, background_hz=0.4,
                            hot_pixel_fraction=1.5e-4, motion_scale=1.8)
     raise ValueError(level)

@@ -53,7 +53,7 @@ class BodyGeometry:
     log_plate: float = -0.55
     log_arm: float = -0.75
     log_motor: float = -0.15  # anodised bells catch light
-    log_blade: float = -0.45  # black plastic blades over grass: dark, but glossy; 0–3 events per edge
+    log_blade: float = -0.6  # black plastic blades over grass: darker, but glossy; 0–3 events per edge
 
 
 @dataclass(frozen=True)
