@@ -3,7 +3,8 @@ the same run (the machine is shared: absolute figures are noisy, ratios much les
 
 For each format a synthetic recording (default 10 M events, 1280x720, 10 s, with bursts
 sharing a timestamp) is written, through our writers where we have one, else through faery
-(EVT 2.0, DAT, AEDAT 4, and CSV, whose faery flavour both libraries read). Then:
+(EVT 2.0, DAT, AEDAT 4, and CSV, whose faery flavour both libraries read); the ROS 2 bag
+carries the EVT 3.0 file's words as EventPacket messages of 64 KiB. Then:
 
 - ``ours``: ``open_events(path).batches()`` to the end (decoding, order and range checks);
 - ``np.fromfile``: reading the same file's bytes into memory (the I/O + memory floor);
@@ -109,6 +110,26 @@ def write_ours(path, fmt, ev, chunk=1_000_000):
             w.write(ev[a: a + chunk])
 
 
+def write_event_packet_bag(path, raw_evt3: Path, message_bytes: int = 1 << 16):
+    """A ROS 2 (sqlite3) bag of event_camera_msgs/EventPacket, encoding evt3, whose payloads
+    are the EVT 3.0 words of ``raw_evt3`` cut into messages, as the metavision driver sends."""
+    from rosbags.rosbag2 import Writer
+
+    from propsense.io.raw import read_raw_header
+    from propsense.io.rosbag import EVENT_PACKET, typestore
+
+    data = np.fromfile(raw_evt3, np.uint8, offset=read_raw_header(raw_evt3).data_offset)
+    store = typestore(False)
+    packet, header, stamp = (store.types[k] for k in (EVENT_PACKET, "std_msgs/msg/Header", "builtin_interfaces/msg/Time"))
+    with Writer(path, version=8) as w:
+        conn = w.add_connection("/event_camera/events", EVENT_PACKET, typestore=store)
+        for i, a in enumerate(range(0, len(data), message_bytes)):
+            msg = packet(header=header(stamp=stamp(sec=i, nanosec=0), frame_id="cam"), height=SENSOR.height,
+                         width=SENSOR.width, seq=i, time_base=0, encoding="evt3", is_bigendian=False,
+                         events=data[a: a + message_bytes])
+            w.write(conn, i, store.serialize_cdr(msg, EVENT_PACKET))
+
+
 def write_faery(path, fmt, ev):
     from faery.extension import aedat, dat, evt
 
@@ -159,6 +180,8 @@ def main() -> int:
         path = tmp / f"syn_{fmt}.{ext}"
         write_faery(path, fmt, ev)
         files[fmt] = path
+    write_event_packet_bag(tmp / "syn_bag", files["evt3"])
+    files["rosbag"] = tmp / "syn_bag"
     csv_path = tmp / "syn.csv"
     write_faery(csv_path, "csv", ev[: args.csv_events])  # faery's CSV (t,x@W,y@H,on), which both read
     files["csv"] = csv_path
@@ -167,7 +190,7 @@ def main() -> int:
     print("(peak MB: most memory allocated at once while streaming the whole file, tracemalloc)")
     print(f"{'format':<8} {'events':>9} {'file MB':>8} {'peak MB':>8} {'ours':>7} {'fromfile':>9} {'ours/ff':>8}"
           f" {'faery':>7} {'ours/faery':>11} {'evt3 pkg':>9} {'ours/evt3':>10}")
-    for fmt in ("evt3", "evt2", "dat", "aedat4", "hdf5", "npz", "csv"):
+    for fmt in ("evt3", "evt2", "dat", "aedat4", "hdf5", "npz", "rosbag", "csv"):
         path = files[fmt]
         t_ours, count = best_of(args.repeat, lambda: read_ours(path))
         t_ff, _ = best_of(args.repeat, lambda: read_fromfile(path))

@@ -168,7 +168,7 @@ class RosbagSource(EventSource):
         if self.msgtype == EVENT_PACKET:
             m = bag.deserialize(raw, self.msgtype)
             return int(m.width), int(m.height), str(m.encoding)
-        _, h, w, _ = _array_layout(bytes(raw[:4096]) if len(raw) > 4096 else bytes(raw), bag.ros1, header_only=True)
+        _, h, w, _ = _array_layout(bytes(raw[:4096]), bag.ros1)  # the header and sizes come first
         return w, h, ""
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
@@ -274,7 +274,7 @@ class RosbagSource(EventSource):
             yield np.concatenate(pending), no_trig
 
 
-def _array_layout(buf: bytes, ros1: bool, header_only: bool = False):
+def _array_layout(buf: bytes, ros1: bool):
     """``(events_offset, height, width, n_events)`` of a serialised EventArray message."""
     if ros1:
         # Header: uint32 seq, time stamp (2 x uint32), string frame_id (uint32 length + bytes).

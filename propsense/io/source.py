@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FormatError
-from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
+from ..events import SensorSize
 from .evt_codec import first_bad_event
 
 # Upper bound on the events of one batch (16 bytes each: 32 MiB).
@@ -112,16 +112,3 @@ class EventSource:
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.format} {self.sensor} {self.path}>"
-
-
-def empty_batch() -> tuple[np.ndarray, np.ndarray]:
-    return np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE)
-
-
-def to_event_array(t, x, y, p) -> np.ndarray:
-    ev = np.empty(len(t), EVENT_DTYPE)
-    ev["t"] = t
-    ev["x"] = x
-    ev["y"] = y
-    ev["p"] = p
-    return ev

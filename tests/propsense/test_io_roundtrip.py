@@ -183,8 +183,6 @@ def test_dat_decoder_matches_faery_encoder(tmp_path):
 
 
 def test_dat_32bit_timer_wrap_is_unwrapped(tmp_path):
-    from propsense.io.raw import raw_header_bytes  # noqa: F401 - header style shared with RAW
-
     t = np.array([10, 4_294_967_000, 200, 300], np.int64)  # wraps after the second event
     words = np.zeros((4, 2), "<u4")
     words[:, 0] = t
