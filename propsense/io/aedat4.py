@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
-from .source import BATCH_EVENTS, EventSource
+from .source import BATCH_EVENTS, EventSource, trimmed
 
 # dv TriggerType -> (channel id, edge p)
 _TRIGGER_TYPES = {1: (0, 1), 2: (0, 0), 3: (0, 1), 4: (1, 1), 5: (1, 0)}
@@ -68,7 +68,7 @@ class Aedat4Source(EventSource):
                         n += len(packet)
                     elif track.id in self.trigger_track_ids and len(packet):
                         triggers.append(_triggers_from(packet))
-                yield self._flush(ev[:n], triggers, final=True)
+                yield self._flush(trimmed(ev, n), triggers, final=True)
         except FormatError:
             raise
         except Exception as exc:

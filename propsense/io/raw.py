@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
 from . import evt_codec as codec
-from .source import BATCH_EVENTS, PLUGIN_SENSORS, EventSource, no_geometry_error
+from .source import BATCH_EVENTS, PLUGIN_SENSORS, EventSource, no_geometry_error, trimmed
 
 MAX_HEADER_BYTES = 1 << 20
 
@@ -162,7 +162,7 @@ class RawSource(EventSource):
                         )
                     pos += used
                     if ne or nt:
-                        yield ev[:ne], tr[:nt]
+                        yield trimmed(ev, ne), tr[:nt].copy()
                 words_done += len(words)
         self.dropped_before_time_base = int(state[codec.S_DROPPED])
 

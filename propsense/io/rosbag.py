@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
 from . import evt_codec as codec
-from .source import BATCH_EVENTS, EventSource, no_geometry_error
+from .source import BATCH_EVENTS, EventSource, no_geometry_error, trimmed
 
 # Public message definitions (ros-event-camera/event_camera_msgs, uzh-rpg/rpg_dvs_ros,
 # prophesee-ai/prophesee_ros_wrapper). ROS 1 "Header"/"time" and ROS 2 spellings differ.
@@ -257,7 +257,7 @@ class RosbagSource(EventSource):
                                   f"0x{state[codec.S_ERR_CODE] - 1:X}", self.path)
             pos += used
             if ne or nt:
-                yield ev[:ne], tr[:nt]
+                yield trimmed(ev, ne), tr[:nt].copy()
 
     def _array_batches(self, bag: _Bag) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         no_trig = np.zeros(0, TRIGGER_DTYPE)

@@ -112,3 +112,9 @@ class EventSource:
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.format} {self.sensor} {self.path}>"
+
+
+def trimmed(buffer: np.ndarray, n: int) -> np.ndarray:
+    """``buffer[:n]``, copied when it would keep a mostly empty decode buffer alive
+    (a consumer that holds on to batches or chunks should not pin 32 MB per batch)."""
+    return buffer[:n].copy() if n < len(buffer) // 2 else buffer[:n]
