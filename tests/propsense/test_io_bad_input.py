@@ -267,3 +267,26 @@ def test_csv_errors_name_the_right_line(tmp_path, capsys):
     assert_one_line_error(capsys, p, expect="line 5: 5 fields, expected 4")
     p.write_text("# sensor 64x48\nt,x,y,p\n10,1,1,1\n\n20,1,1,5\n")
     assert_one_line_error(capsys, p, expect="line 5: column 'p' is '5'")
+
+
+def _evt3_words(*words):
+    return np.array(words, "<u2").tobytes()
+
+
+def test_evt3_time_going_back_is_reported_with_its_position(tmp_path, capsys):
+    # TIME_HIGH 1, TIME_LOW 800, y=3, x=5; TIME_LOW 790 (back 10 µs), x=6.
+    body = _evt3_words(0x8001, 0x6000 | 800, 0x0003, 0x2005, 0x6000 | 790, 0x2006)
+    p = tmp_path / "back.raw"
+    p.write_bytes(b"% evt 3.0\n% geometry 64x48\n% end\n" + body)
+    assert_one_line_error(capsys, p, expect="timestamps decrease at event 1 (4896 us then 4886 us)")
+
+
+def test_headerless_raw_needs_format_and_sensor(tmp_path, capsys):
+    p = tmp_path / "bare.raw"
+    p.write_bytes(_evt3_words(0x8001, 0x6000 | 800, 0x0003, 0x2005))
+    assert_one_line_error(capsys, p, expect="pass --format")
+    assert_one_line_error(capsys, p, "--format", "evt3", expect="--sensor")
+    code, out, _ = run_info(capsys, p, "--format", "evt3", "--sensor", "64x48", "--json")
+    assert code == 0
+    assert json.loads(out) == {"format": "evt3", "width": 64, "height": 48, "events": 1, "on": 0, "off": 1,
+                               "triggers": 0, "t_first_us": 4896, "t_last_us": 4896}
