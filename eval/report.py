@@ -136,7 +136,7 @@ def _markdown(results, summary, paths: ReportPaths, val: SequenceResult, agg_nam
         lines += [f"![{key}]({_rel(p, out)})", "", f"*{_caption(key)}*", ""]
     if paths.video is not None:
         lines += ["## Video", "", f"[{_rel(paths.video, out)}]({_rel(paths.video, out)}): event frames of '{val.name}' "
-                  "with the tracked propellers, their ids and live RPM (slow motion: one frame per chunk).", ""]
+                  "with the tracked propellers, their ids and live RPM (real-time playback; each frame shows one 10 ms chunk).", ""]
     notes = [f"{r.name}: {n}" for r in results for n in r.notes] + paths.notes
     if notes:
         lines += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]

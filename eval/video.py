@@ -1,11 +1,11 @@
 """Annotated MP4 of event frames: detected propellers, their ids and live RPM (paper, Fig. of
 the event frame with tracking ids).
 
-One video frame per event chunk (10 ms by default): ON events light blue, OFF events red on a
+One video frame per drawn event chunk (10 ms of events): ON events light blue, OFF events red on a
 dark background, each tracked propeller's fitted ellipse with ``P<id>`` and the RPM available
 online at the chunk's end (the last ``rpm.csv`` row with ``t_avail_s`` ≤ chunk end), and the
-true hubs as small crosses. Capped at a few seconds so it stays cheap; written at ``fps``
-frames per second, so a 10 ms chunk plays in slow motion (the factor is printed on the frame).
+true hubs as small crosses. Capped at a few seconds so it stays cheap; the playback speed
+is printed on each frame.
 """
 
 from __future__ import annotations
@@ -44,8 +44,17 @@ def _live_rpm_lookup(rpm: np.ndarray):
 
 
 def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", max_seconds: float = 3.0,
-                 fps: float = 30.0, min_width: int = 640) -> Path:
-    """Write the annotated MP4 of ``res``'s first ``max_seconds`` after the warm-up."""
+                 fps: float = 30.0, frame_every_s: float | None = None, min_width: int = 640,
+                 max_width: int = 800) -> Path:
+    """Write the annotated MP4 of ``res``'s first ``max_seconds`` after the warm-up.
+
+    Each video frame shows one chunk's events; one chunk every ``frame_every_s`` seconds of
+    data is drawn (default ``1 / fps``: real-time playback; pass the chunk length for every
+    chunk, in slow motion). Frames are scaled to between ``min_width`` (labels legible) and
+    ``max_width`` pixels wide: event noise is incompressible, and a full-resolution 1280x720
+    clip of every chunk weighs about 16 MB per 60 frames in MPEG-4 Part 2 (the codec
+    OpenCV's bundled FFmpeg writes into MP4).
+    """
     import cv2
 
     path = Path(path)
@@ -58,8 +67,13 @@ def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", ma
     log = FlightLog(res.log_dir)
     gt = GroundTruth(log)
     cam = log.meta.camera
-    scale = max(1, int(np.ceil(min_width / cam.width)))
-    size = (cam.width * scale, cam.height * scale)
+    if cam.width < min_width:
+        scale = float(int(np.ceil(min_width / cam.width)))  # whole pixels: events stay crisp squares
+    else:
+        scale = min(1.0, max_width / cam.width)
+    size = (int(round(cam.width * scale)), int(round(cam.height * scale)))
+    every_us = int(round((frame_every_s if frame_every_s else 1.0 / fps) * 1e6))
+    next_frame_us = None
     # On the frontend's chunk grid (multiples of the chunk length) so detections, stamped at
     # chunk centres, fall inside the frame they were made from.
     t0_us = int(round((res.t_start_s + WARMUP_S) * 1e6)) // DEFAULT_CHUNK_US * DEFAULT_CHUNK_US
@@ -79,18 +93,22 @@ def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", ma
         for chunk in log.iter_chunks(t_start_us=t0_us, t_end_us=t1_us):
             if chunk.t_start_us >= t1_us:
                 break
+            if next_frame_us is not None and chunk.t_start_us < next_frame_us:
+                continue
+            next_frame_us = (next_frame_us if next_frame_us is not None else chunk.t_start_us) + every_us
             frame = np.full((cam.height, cam.width, 3), BACKGROUND, np.uint8)
             ev = chunk.events
             on = ev["p"] == 1
             frame[ev["y"][on], ev["x"][on]] = ON_BGR
             frame[ev["y"][~on], ev["x"][~on]] = OFF_BGR
-            if scale > 1:
-                frame = cv2.resize(frame, size, interpolation=cv2.INTER_NEAREST)
+            if scale != 1.0:
+                interp = cv2.INTER_NEAREST if scale > 1 else cv2.INTER_AREA
+                frame = cv2.resize(frame, size, interpolation=interp)
             t_lo, t_hi = chunk.t_start_us * 1e-6, chunk.t_end_us * 1e-6
             for hub in gt.hubs_px_at([0.5 * (t_lo + t_hi)])[0]:
                 if np.isfinite(hub).all():
                     c = (int(hub[0] * scale), int(hub[1] * scale))
-                    cv2.drawMarker(frame, c, HUB_BGR, cv2.MARKER_CROSS, 6 * scale // 2 + 4, 1)
+                    cv2.drawMarker(frame, c, HUB_BGR, cv2.MARKER_CROSS, int(3 * scale) + 4, 1)
             here = det[(det_t >= t_lo) & (det_t < t_hi)]
             centroid = np.array([np.nanmean(here["u_px"]), np.nanmean(here["v_px"])]) * scale if len(here) else None
             panel = []
@@ -122,7 +140,7 @@ def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", ma
                             cv2.LINE_AA)
             header = (f"{res.name}  t = {t_lo - res.t_start_s:6.3f} s  {detector.upper()}  "
                       f"{len(ev)} events / {(chunk.t_end_us - chunk.t_start_us) / 1000:.0f} ms  "
-                      f"(x{fps * (chunk.t_end_us - chunk.t_start_us) * 1e-6:.2f} speed)")
+                      f"(x{fps * every_us * 1e-6:.2f} speed)")
             cv2.putText(frame, header, (8, 18), font, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
             cv2.putText(frame, "ellipse: tracked propeller (grey: predicted)   +: true hub", (8, size[1] - 8),
                         font, 0.4, (220, 220, 220), 1, cv2.LINE_AA)

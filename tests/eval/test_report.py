@@ -82,8 +82,8 @@ def test_report_writes_every_file(tmp_path, report_inputs):
     n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
     ok, frame = cap.read()
     cap.release()
-    # 0.5 s of 10 ms chunks after the 0.3 s warm-up; the log's events end at 1.0 s
-    assert n == 50 and ok
+    # 0.5 s after the 0.3 s warm-up, played in real time at 30 fps: 15 frames of one 10 ms chunk each
+    assert n == 15 and ok
     assert frame.shape[1] >= 640  # upscaled from 320 px so the labels stay legible
     assert "video.mp4" in md
 
@@ -136,7 +136,7 @@ def test_missing_and_empty_outputs_are_reported_not_fatal(tmp_path, fabric):
     # a video of a sequence where nothing was detected still shows the events
     from eval.video import render_video
 
-    video = render_video(empty, tmp_path / "empty.mp4", detector="cc", max_seconds=0.05)
+    video = render_video(empty, tmp_path / "empty.mp4", detector="cc", max_seconds=0.05, frame_every_s=0.01)
     cap = cv2.VideoCapture(str(video))
-    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 5  # every 10 ms chunk
     cap.release()
