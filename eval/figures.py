@@ -131,8 +131,9 @@ def rpm_windowed_error(results: list[SequenceResult], detector: str, path: Path)
         centres = (np.arange(a.shape[1]) + 0.5) * width
         mean, std = _mean_std_rows(a)
         ax.plot(centres, mean, "o-", color=PROP_COLORS[pid], label=f"prop {pid} mean")
-        ax.fill_between(centres, mean - std, mean + std, color=PROP_COLORS[pid], alpha=0.2,
-                        label=f"prop {pid} ±1σ across sequences")
+        if n_seq > 1:
+            ax.fill_between(centres, mean - std, mean + std, color=PROP_COLORS[pid], alpha=0.2,
+                            label=f"prop {pid} ±1σ across sequences")
         drawn = True
     if not drawn:
         _empty(ax, "no RPM rows evaluated")
@@ -141,7 +142,7 @@ def rpm_windowed_error(results: list[SequenceResult], detector: str, path: Path)
     ax.grid(alpha=0.3)
     if drawn:
         ax.legend(fontsize=8, ncol=2)
-    note = " (one sequence: the band has no spread)" if n_seq == 1 else ""
+    note = " (one sequence: no spread band)" if n_seq == 1 else ", mean ± 1σ across sequences"
     ax.set_title(f"{LABEL[detector]} detector: windowed RPM error over {n_seq} sequence(s){note}")
     return _save(fig, path)
 
