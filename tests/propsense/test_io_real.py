@@ -1,7 +1,8 @@
 """Every real recording in ../shared/data/real decodes, confirmed by an independent decoder.
 
 Second decodings: faery (EVT 2.0), the ``evt3`` package (EVT 3.0; faery clamps EVT3 time
-words that step back, see test_faery_clamps_evt3_time), dv-processing (AEDAT 4), and for
+words that step back, see test_faery_clamps_evt3_time), dv-processing and the ``aedat``
+package (AEDAT 4), and for
 the ROS bags the counts published by event_camera_py's own test suite for these very files
 (ros-event-camera/event_camera_py tests/test_1.py and test_2.py, decoded there by the C++
 event_camera_codecs).
@@ -76,25 +77,40 @@ def test_faery_clamps_evt3_time(real_data):
     assert lag.min() == 0 and 0 < lag.max() < 4096
 
 
-def test_aedat4_matches_dv_processing(real_data):
-    dv = pytest.importorskip("dv_processing", reason="dv-processing (bench extra) is not installed")
+def _aedat4_reference(module, path):
+    if module == "dv_processing":
+        dv = pytest.importorskip("dv_processing", reason="dv-processing (bench extra) is not installed")
+        rec = dv.io.MonoCameraRecording(str(path))
+        assert tuple(rec.getEventResolution()) == (320, 240)
+        parts = []
+        while rec.isRunning():
+            batch = rec.getNextEventBatch()
+            if batch is None:
+                break
+            parts.append(batch.numpy())
+        ref = np.concatenate(parts)
+        return ref["timestamp"], ref["x"], ref["y"], ref["polarity"]
+    aedat = pytest.importorskip("aedat", reason="the aedat package (test extra) is not installed")
+    decoder = aedat.Decoder(str(path))
+    assert decoder.id_to_stream()[0] == {"type": "events", "width": 320, "height": 240}
+    ref = np.concatenate([p["events"] for p in decoder if "events" in p])
+    return ref["t"], ref["x"], ref["y"], ref["on"]
+
+
+@pytest.mark.parametrize("module", ["dv_processing", "aedat"])
+def test_aedat4_matches_an_independent_decoder(real_data, module):
+    """dv-processing is iniVation's own C++ library; the aedat package shares its authors
+    with faery (our AEDAT4 reader) but not its code path, and is the test extra CI has."""
     path = real_data / "aedat4_dvxplorer_320x240.aedat4"
     src, ev, tr = _read_all(path)
     assert src.format == "aedat4" and src.sensor == SensorSize(320, 240)
-    rec = dv.io.MonoCameraRecording(str(path))
-    assert tuple(rec.getEventResolution()) == (320, 240)
-    parts = []
-    while rec.isRunning():
-        batch = rec.getNextEventBatch()
-        if batch is None:
-            break
-        parts.append(batch.numpy())
-    ref = np.concatenate(parts)
-    assert len(ev) == len(ref) == 111_954
-    np.testing.assert_array_equal(ev["t"], ref["timestamp"])
-    np.testing.assert_array_equal(ev["x"], ref["x"])
-    np.testing.assert_array_equal(ev["y"], ref["y"])
-    np.testing.assert_array_equal(ev["p"], ref["polarity"].astype(np.uint8))
+    t, x, y, p = _aedat4_reference(module, path)
+    assert len(ev) == len(t) == 111_954
+    np.testing.assert_array_equal(ev["t"], t.astype(np.int64))
+    np.testing.assert_array_equal(ev["x"], x)
+    np.testing.assert_array_equal(ev["y"], y)
+    np.testing.assert_array_equal(ev["p"], p.astype(np.uint8))
+    assert len(tr) == 0
     _assert_sorted(ev["t"])
 
 
