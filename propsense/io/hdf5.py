@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
-from .source import BATCH_EVENTS, EventSource, no_geometry_error
+from .source import BATCH_EVENTS, EventSource, no_geometry_error, polarity_from
 
 EVENT_FIELDS = ("t", "x", "y", "p")
 TRIGGER_FIELDS = ("t", "id", "p")
@@ -80,8 +80,9 @@ class Hdf5Source(EventSource):
             for a in range(0, self.n_events, BATCH_EVENTS):
                 b = min(a + BATCH_EVENTS, self.n_events)
                 ev = np.empty(b - a, EVENT_DTYPE)
-                for k in EVENT_FIELDS:
+                for k in ("t", "x", "y"):
                     ev[k] = g[k][a:b]
+                ev["p"] = polarity_from(g["p"][a:b], self.path, a)
                 # Triggers up to this batch's last event go with it, so both streams stay in step.
                 tj = len(trig) if b == self.n_events else int(np.searchsorted(trig["t"], ev["t"][-1], side="right"))
                 yield ev, trig[ti:tj]

@@ -21,19 +21,18 @@ import numpy as np
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
-from .source import BATCH_EVENTS, EventSource, no_geometry_error
+from .source import BATCH_EVENTS, EventSource, no_geometry_error, polarity_from
 
 
-def _as_events(path: Path, block: np.ndarray) -> np.ndarray:
+def _as_events(path: Path, block: np.ndarray, first_index: int) -> np.ndarray:
     ev = np.empty(len(block), EVENT_DTYPE)
-    if block.dtype.names:
-        for k in EVENT_DTYPE.names:
-            ev[k] = block[k]
-    else:
-        for j, k in enumerate(EVENT_DTYPE.names):
-            ev[k] = block[:, j]
-    if len(ev) and (block["x"] if block.dtype.names else block[:, 1]).min() < 0:
-        raise FormatError("negative pixel coordinates", path)
+    columns = {k: (block[k] if block.dtype.names else block[:, j]) for j, k in enumerate(EVENT_DTYPE.names)}
+    for k in ("x", "y"):
+        if len(ev) and columns[k].min() < 0:
+            raise FormatError(f"negative pixel coordinate {k} near event {first_index}", path)
+    for k in ("t", "x", "y"):
+        ev[k] = columns[k]
+    ev["p"] = polarity_from(columns["p"], path, first_index)
     return ev
 
 
@@ -67,7 +66,7 @@ class NpySource(EventSource):
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         no_trig = np.zeros(0, TRIGGER_DTYPE)
         for a in range(0, len(self._arr), BATCH_EVENTS):
-            yield _as_events(self.path, np.asarray(self._arr[a: a + BATCH_EVENTS])), no_trig
+            yield _as_events(self.path, np.asarray(self._arr[a: a + BATCH_EVENTS]), a), no_trig
 
 
 def _member_header(zf: zipfile.ZipFile, name: str, path: Path):
@@ -135,7 +134,7 @@ class NpzSource(EventSource):
                 ti = 0
                 done = 0
                 for block in _stream_member(zf, "events.npy", BATCH_EVENTS):
-                    ev = _as_events(self.path, block)
+                    ev = _as_events(self.path, block, done)
                     done += len(ev)
                     tj = len(trig) if done == self.n_events else int(np.searchsorted(trig["t"], ev["t"][-1], side="right"))
                     yield ev, trig[ti:tj]

@@ -118,3 +118,15 @@ def trimmed(buffer: np.ndarray, n: int) -> np.ndarray:
     """``buffer[:n]``, copied when it would keep a mostly empty decode buffer alive
     (a consumer that holds on to batches or chunks should not pin 32 MB per batch)."""
     return buffer[:n].copy() if n < len(buffer) // 2 else buffer[:n]
+
+
+def polarity_from(values: np.ndarray, path, first_index: int = 0) -> np.ndarray:
+    """Polarity as uint8 1/0 from 0/1, -1/+1 or bool values; anything else is an error
+    (a cast would silently turn -1 into 255)."""
+    values = np.asarray(values)
+    if values.dtype == np.bool_:
+        return values.view(np.uint8)
+    if len(values) and (values.min() < -1 or values.max() > 1):
+        bad = int(np.flatnonzero((values < -1) | (values > 1))[0])
+        raise FormatError(f"event {first_index + bad} has polarity {values[bad]}; expected 0/1 or -1/+1", path)
+    return (values > 0).astype(np.uint8)

@@ -290,3 +290,19 @@ def test_headerless_raw_needs_format_and_sensor(tmp_path, capsys):
     assert code == 0
     assert json.loads(out) == {"format": "evt3", "width": 64, "height": 48, "events": 1, "on": 0, "off": 1,
                                "triggers": 0, "t_first_us": 4896, "t_last_us": 4896}
+
+
+def test_signed_polarity_is_mapped_and_bad_polarity_refused(tmp_path, capsys):
+    arr = np.zeros(4, [("t", "<i8"), ("x", "<i4"), ("y", "<i4"), ("p", "i1")])
+    arr["t"] = [1, 2, 3, 4]
+    arr["p"] = [-1, 1, -1, 1]
+    np.save(tmp_path / "s.npy", arr)
+    ev = np.concatenate([b[0] for b in open_events(tmp_path / "s.npy", sensor=SENSOR).batches()])
+    assert ev["p"].tolist() == [0, 1, 0, 1]
+    arr["p"][2] = 2
+    np.save(tmp_path / "s.npy", arr)
+    assert_one_line_error(capsys, tmp_path / "s.npy", "--sensor", "64x48", expect="event 2 has polarity 2")
+    arr["p"][2] = 0
+    arr["x"][1] = -3
+    np.save(tmp_path / "s.npy", arr)
+    assert_one_line_error(capsys, tmp_path / "s.npy", "--sensor", "64x48", expect="negative pixel coordinate x")
