@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from propsense.errors import PropsenseError
+
 from .metrics import mean_std
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -144,7 +146,8 @@ def build_summary(results: list["SequenceResult"], validation_name: str | None =
     sequences = {}
     for r in results:
         if r.name in sequences:
-            raise ValueError(f"two sequences are named {r.name!r}; sequence names must be unique")
+            raise PropsenseError(
+                f"two sequences are named {r.name!r} ({r.run_dir}); give the flight-log directories distinct names")
         sequences[r.name] = sequence_entry(r)
     names = aggregate_names(list(sequences), validation_name)
     agg = aggregate_entry({n: sequences[n] for n in names})

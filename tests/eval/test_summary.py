@@ -108,3 +108,11 @@ def test_undefined_numbers_are_null_not_nan(fabricated, fabric):
     assert s["sequences"]["validation"]["rpm"]["cc"]["corr"] is None
     validate_summary(json.loads(json.dumps(s, allow_nan=False)))
     assert not math.isnan(s["aggregate"]["rpm"]["hdbscan"]["corr"]["mean"])
+
+
+def test_duplicate_sequence_names_are_a_user_error(fabricated):
+    from propsense.errors import PropsenseError
+
+    res = evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
+    with pytest.raises(PropsenseError, match="two sequences are named 'validation'"):
+        build_summary([res, res])
