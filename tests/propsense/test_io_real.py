@@ -152,6 +152,7 @@ def test_mcap_bag_libcaer_cmp_matches_event_camera_py_counts(real_data):
     ("evt2_spinner_640x480.raw", "evt2"), ("evt3_driving_1280x720.raw", "evt3"),
     ("aedat4_dvxplorer_320x240.aedat4", "aedat4"), ("ros1_event_packet_evt3.bag", "rosbag"),
     ("ros2_events_sqlite3", "rosbag"), ("ros2_events_mcap", "rosbag"),
+    ("ros2_events_sqlite3/test_events_1.db3", "rosbag"), ("ros2_events_mcap/test_events_2_0.mcap", "rosbag"),
 ])
 def test_detect_summarize_and_chunk_every_real_file(real_data, name, fmt):
     path = real_data / name
