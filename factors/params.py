@@ -76,7 +76,7 @@ class NoiseParams:
     q_vel: float = 0.005
     q_bz: float = 3.0
     q_bz_torque: float = 1e-6
-    q_rate: float = 0.1
+    q_rate: float = 1.0
     inertia_xx_kg_m2: float = 0.0217
     inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 0.0
