@@ -10,6 +10,11 @@ from ..errors import PropsenseError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, EventChunk
 
 
+# More windows than this between two timestamps (27.8 h at 10 ms) is a wrong t_start_us or a
+# corrupt time stamp, not a recording: refuse instead of yielding empty chunks for hours.
+MAX_WINDOWS_PER_GAP = 10_000_000
+
+
 def rechunk(batches: Iterable[tuple[np.ndarray, np.ndarray]], chunk_us: int, t_offset_us: int = 0,
             t_start_us: int | None = None, t_end_us: int | None = None) -> Iterator[EventChunk]:
     """Fixed windows ``[t0 + k*chunk_us, t0 + (k+1)*chunk_us)`` over time-ordered batches.
@@ -69,6 +74,10 @@ def rechunk(batches: Iterable[tuple[np.ndarray, np.ndarray]], chunk_us: int, t_o
         last = max([int(a["t"][-1]) for a in (events, triggers) if len(a)], default=None)
         if last is not None:
             k_last = (last - t0) // chunk_us  # window of the newest timestamp in this batch
+            if k_last - k > MAX_WINDOWS_PER_GAP:
+                raise PropsenseError(
+                    f"time jumps from window start {t0 + k * chunk_us} us to {last} us: more than "
+                    f"{MAX_WINDOWS_PER_GAP:,} windows of {chunk_us} us; check t_start_us or the file's timestamps")
             if k_last > k:
                 # Windows k .. k_last-1 are complete: cut this batch at their boundaries.
                 bounds = t0 + chunk_us * np.arange(k + 1, k_last + 1, dtype=np.int64)

@@ -80,3 +80,13 @@ def test_offset_start_and_end(tmp_path):
 def test_default_start_rounds_down_to_a_chunk_multiple():
     chunks = list(rechunk([(make([123_456, 130_000]), trig([]))], 10_000))
     assert [(c.t_start_us, len(c)) for c in chunks] == [(120_000, 1), (130_000, 1)]
+
+
+def test_absurd_gap_is_refused_not_iterated():
+    import pytest
+
+    from propsense.errors import PropsenseError
+
+    epoch_us = 1_700_000_000_000_000  # a ROS stamp read with t_start_us=0
+    with pytest.raises(PropsenseError, match="time jumps"):
+        next(rechunk([(make([epoch_us]), trig([]))], 10_000, t_start_us=0))
