@@ -107,6 +107,9 @@ def rechunk(batches: Iterable[tuple[np.ndarray, np.ndarray]], chunk_us: int, t_o
     yield EventChunk(a, b, take(pend_ev, EVENT_DTYPE), take(pend_tr, TRIGGER_DTYPE))
     k += 1
     if t_end_us is not None:
+        if (int(t_end_us) - (t0 + k * chunk_us)) // chunk_us > MAX_WINDOWS_PER_GAP:
+            raise PropsenseError(f"t_end_us {t_end_us} lies more than {MAX_WINDOWS_PER_GAP:,} windows of {chunk_us} us "
+                                 f"after the last event; check t_end_us")
         while t0 + k * chunk_us < t_end_us:
             a, b = window(k)
             yield EventChunk(a, b, np.zeros(0, EVENT_DTYPE), np.zeros(0, TRIGGER_DTYPE))
