@@ -21,42 +21,48 @@ import numpy as np
 @numba.njit(cache=True, inline="always")
 def _segment(idx, x, y, ta, la, tb, lb, lref, con, coff, tlast, refr, out_t, out_x, out_y, out_p, n):
     """Events of the linear log-intensity change la→lb over [ta, tb] at pixel idx (ideal DVS + refractory)."""
-    ref = lref[idx]
     if lb > la:
+        ref = lref[idx]
         c = con[idx]
         lev = ref + c
+        if lb < lev:
+            return n
+        inv = (tb - ta) / (lb - la)
+        tl = tlast[idx]
         while lb >= lev:
-            frac = (lev - la) / (lb - la)
-            if frac < 0.0:
-                frac = 0.0
-            te = ta + (tb - ta) * frac
-            if te - tlast[idx] >= refr:
+            te = ta + max(lev - la, 0.0) * inv
+            if te - tl >= refr:
                 out_t[n] = te
                 out_x[n] = x
                 out_y[n] = y
                 out_p[n] = 1
                 n += 1
-                tlast[idx] = te
+                tl = te
             ref = lev
             lev = ref + c
+        tlast[idx] = tl
+        lref[idx] = ref
     elif lb < la:
+        ref = lref[idx]
         c = coff[idx]
         lev = ref - c
+        if lb > lev:
+            return n
+        inv = (tb - ta) / (la - lb)
+        tl = tlast[idx]
         while lb <= lev:
-            frac = (la - lev) / (la - lb)
-            if frac < 0.0:
-                frac = 0.0
-            te = ta + (tb - ta) * frac
-            if te - tlast[idx] >= refr:
+            te = ta + max(la - lev, 0.0) * inv
+            if te - tl >= refr:
                 out_t[n] = te
                 out_x[n] = x
                 out_y[n] = y
                 out_p[n] = 0
                 n += 1
-                tlast[idx] = te
+                tl = te
             ref = lev
             lev = ref - c
-    lref[idx] = ref
+        tlast[idx] = tl
+        lref[idx] = ref
     return n
 
 
@@ -79,23 +85,28 @@ def _texture(tex, gx, gy, inv_texel):
 
 
 @numba.njit(cache=True)
-def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lprev, tprev, lref, con, coff,
+def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lprev, lref, con, coff,
                   tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
     """The ground seen at ``tb`` by every pixel outside the rectangle [mx0, mx1) x [my0, my1).
 
     The camera pose (R_world_camera, camera origin in world) is that at ``tb``; the intensity
-    is interpolated linearly from the pixel's previous sample (at ``tprev``, or ``ta`` if
-    later). Each row is sampled first in a branch-free loop the compiler vectorises; only
+    is interpolated linearly from the pixel's previous sample, taken at the previous pass
+    ``ta`` (for a pixel the target just uncovered, at the end of the previous block). Each row is sampled first in a branch-free loop the compiler vectorises; only
     pixels past a threshold then do event work. With ``emit`` false no event is produced.
     """
     H = rays.shape[0]
     W = rays.shape[1]
     cap = out_t.shape[0]
     n = 0
-    r00, r01, r02 = Rwc[0, 0], Rwc[0, 1], Rwc[0, 2]
-    r10, r11, r12 = Rwc[1, 0], Rwc[1, 1], Rwc[1, 2]
-    r20, r21, r22 = Rwc[2, 0], Rwc[2, 1], Rwc[2, 2]
-    ox, oy, oz = owc[0], owc[1], owc[2]
+    f32 = np.float32
+    # single precision: 8 lanes per vector; 1e-7 of 30 m is far below a texel
+    r00, r01, r02 = f32(Rwc[0, 0]), f32(Rwc[0, 1]), f32(Rwc[0, 2])
+    r10, r11, r12 = f32(Rwc[1, 0]), f32(Rwc[1, 1]), f32(Rwc[1, 2])
+    r20, r21, r22 = f32(Rwc[2, 0]), f32(Rwc[2, 1]), f32(Rwc[2, 2])
+    ox, oy, oz = f32(owc[0]), f32(owc[1]), f32(owc[2])
+    itx = f32(inv_texel)
+    m = tex.shape[0] - 1
+    lim = f32(-1e-6)
     Lrow = np.empty(W, np.float32)
     for y in range(start_row, H):
         if n > cap - margin:
@@ -103,11 +114,20 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
         for x in range(W):
             xn = rays[y, x, 0]
             yn = rays[y, x, 1]
-            dz = min(r20 * xn + r21 * yn + r22, -1e-6)
+            dz = min(r20 * xn + r21 * yn + r22, lim)
             lam = -oz / dz
-            gx = ox + lam * (r00 * xn + r01 * yn + r02)
-            gy = oy + lam * (r10 * xn + r11 * yn + r12)
-            Lrow[x] = _texture(tex, gx, gy, inv_texel)
+            u = (ox + lam * (r00 * xn + r01 * yn + r02)) * itx
+            v = (oy + lam * (r10 * xn + r11 * yn + r12)) * itx
+            fu = np.floor(u)
+            fv = np.floor(v)
+            au = u - fu
+            av = v - fv
+            i0 = np.int32(fu) & m
+            j0 = np.int32(fv) & m
+            i1 = (i0 + 1) & m
+            j1 = (j0 + 1) & m
+            Lrow[x] = ((f32(1) - au) * ((f32(1) - av) * tex[j0, i0] + av * tex[j1, i0])
+                       + au * ((f32(1) - av) * tex[j0, i1] + av * tex[j1, i1]))
         inside_rows = y >= my0 and y < my1
         base = y * W
         for x in range(W):
@@ -118,13 +138,9 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
             if emit:
                 ref = lref[idx]
                 if L - ref >= con[idx] or ref - L >= coff[idx]:
-                    t0 = tprev[idx]
-                    if t0 < ta:
-                        t0 = ta
-                    n = _segment(idx, x, y, t0, lprev[idx], tb, L, lref, con, coff, tlast, refr, out_t, out_x,
+                    n = _segment(idx, x, y, ta, lprev[idx], tb, L, lref, con, coff, tlast, refr, out_t, out_x,
                                  out_y, out_p, n)
             lprev[idx] = L
-            tprev[idx] = tb
     return n, H
 
 
@@ -143,20 +159,16 @@ def _phase_at(phase, om, i, t, dt):
 
 
 @numba.njit(cache=True, inline="always")
-def _time_at_phase(phase, om, i, U, j, dt):
-    """The instant rotor i reaches phase U, searching forward from physics sample j."""
+def _time_at_phase(phase, inv_du, i, U, j, dt):
+    """The instant rotor i reaches phase U, searching forward from physics sample j.
+
+    Linear in phase between physics samples: u is quadratic in t over a 1 ms step, and the
+    chord's error, α dt²/8 (0.25 mrad at 2000 rad/s²), is well under a microsecond.
+    """
     N = phase.shape[0]
     while j < N - 2 and phase[j + 1, i] < U:
         j += 1
-    du = U - phase[j, i]
-    o = om[j, i]
-    a = (om[j + 1, i] - om[j, i]) / dt
-    disc = o * o + 2.0 * a * du
-    if disc < 0.0:
-        disc = 0.0
-    den = o + math.sqrt(disc)
-    tau = 2.0 * du / den if den > 0.0 else 0.0
-    return j * dt + tau, j
+    return j * dt + (U - phase[j, i]) * inv_du[j, i], j
 
 
 @numba.njit(cache=True, inline="always")
@@ -173,7 +185,7 @@ def _coverage(u, psi, P, ho, hi, cmax):
 
 @numba.njit(cache=True)
 def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
-                  hubs, spins, geo, phase, om, dt_us, blur_px, inv_f, tex, inv_texel,
+                  hubs, spins, geo, phase, om, inv_du, dt_us, blur_px, inv_f, tex, inv_texel,
                   lprev, lref, con, coff, tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
     """Pixels of the target's bounding box [bx0, bx1) x [by0, by1), over sub-slices ``t_sub``.
 
@@ -331,14 +343,15 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
                             if U > u1:
                                 done = True
                                 break
-                            t_b, j = _time_at_phase(phase, om, rotor, U, j, dt_us)
+                            t_b, j = _time_at_phase(phase, inv_du, rotor, U, j, dt_us)
                             if t_b < t_cur:
                                 t_b = t_cur
                             if t_b > tb:
                                 t_b = tb
                             L_b = L_peak if cov > 0.0 else Ls
-                            n = _segment(idx, x, y, t_cur, L_cur, t_b, L_b, lref, con, coff, tlast, refr, out_t,
-                                         out_x, out_y, out_p, n)
+                            if L_b != L_cur:
+                                n = _segment(idx, x, y, t_cur, L_cur, t_b, L_b, lref, con, coff, tlast, refr,
+                                             out_t, out_x, out_y, out_p, n)
                             t_cur = t_b
                             L_cur = L_b
                         nn += 1

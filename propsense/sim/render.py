@@ -34,11 +34,11 @@ from .sensor import SensorNoise
 from .vehicle import QuadrotorParams
 
 BLUR_PX = 1.3  # optical blur plus pixel integration, in pixels
-TARGET_SUBSLICE_PX = 1.0
+TARGET_SUBSLICE_PX = 1.5
 GROUND_STEP_PX = 4.0
 BLOCK_MIN_US = 5_000
 BLOCK_MAX_US = 100_000
-_BUFFER = 1_500_000
+_BUFFER = 131_072  # events; small enough to stay in cache while a kernel writes it
 
 
 @dataclass
@@ -66,7 +66,6 @@ class EventRenderer:
         self.rays = pixel_rays(camera)
         npx = W * H
         self.lprev = np.zeros(npx, np.float32)
-        self.tprev = np.zeros(npx, np.float64)
         self.lref = np.zeros(npx, np.float32)
         self.con = np.clip(rng.normal(noise.c_on, noise.c_sigma, npx), 0.06, None).astype(np.float32)
         self.coff = np.clip(rng.normal(noise.c_off, noise.c_sigma, npx), 0.06, None).astype(np.float32)
@@ -93,6 +92,7 @@ class EventRenderer:
             self.phase = np.ascontiguousarray(trajectory.phase)
             self.om_us = np.ascontiguousarray(trajectory.omega * 1e-6)
             self.dt_us = trajectory.dt_s * 1e6
+            self.inv_du = np.ascontiguousarray(self.dt_us / np.maximum(np.diff(self.phase, axis=0), 1e-12))
         self._initialised = False
 
     # ------------------------------------------------------------------ geometry
@@ -167,7 +167,7 @@ class EventRenderer:
         R_wc, o_wc = self.camera_pose([t_s])
         args = (self.rays, np.ascontiguousarray(R_wc[0]), np.ascontiguousarray(o_wc[0]), self.ground.log_intensity,
                 1.0 / self.ground.texel_m, mask[0], mask[1], mask[2], mask[3], float(ta_us), float(tb_us),
-                self.lprev, self.tprev, self.lref, self.con, self.coff, self.tlast,
+                self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
         parts = []
         row = 0
@@ -190,7 +190,7 @@ class EventRenderer:
         x0, x1, y0, y1 = bbox
         args = (self.rays, x0, x1, y0, y1, np.ascontiguousarray(t_sub_us, dtype=np.float64), R_bc, o_bc,
                 np.ascontiguousarray(R_wc), np.ascontiguousarray(o_wc), self.hubs, self.spins, self.geo, self.phase,
-                self.om_us, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground.log_intensity,
+                self.om_us, self.inv_du, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground.log_intensity,
                 1.0 / self.ground.texel_m, self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
         margin = max(1, x1 - x0) * 300
@@ -264,9 +264,6 @@ class EventRenderer:
                 k = int(np.clip(np.ceil(disp / TARGET_SUBSLICE_PX), 1, 250))
                 t_sub = np.linspace(ta_us, tb_us, k + 1)
                 tp = self._target(t_sub, bbox, True)
-                x0, x1, y0, y1 = bbox
-                # hand these pixels back to the ground pass as soon as the target leaves them
-                self.tprev.reshape(self.cam.height, self.cam.width)[y0:y1, x0:x1] = tb_us
                 self.stats.target_events += sum(len(p[0]) for p in tp)
                 parts += tp
                 mask = bbox
