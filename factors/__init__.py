@@ -12,6 +12,7 @@ from .backends import BACKENDS, BatchEstimator, FixedLagEstimator, KFEstimator, 
 from .graph_factors import GraphModel
 from .params import (
     FLAG_PREDICTED,
+    FLAG_RESET,
     FLAG_RPM_INCOMPLETE,
     FLAG_UNOBSERVED,
     EstimatorInput,
@@ -23,5 +24,5 @@ from .params import (
 __all__ = [
     "BACKENDS", "make_estimator", "KFEstimator", "FixedLagEstimator", "BatchEstimator", "GraphModel",
     "EstimatorInput", "NoiseParams", "StepTiming", "empty_measurement",
-    "FLAG_PREDICTED", "FLAG_RPM_INCOMPLETE", "FLAG_UNOBSERVED",
+    "FLAG_PREDICTED", "FLAG_RPM_INCOMPLETE", "FLAG_UNOBSERVED", "FLAG_RESET",
 ]

@@ -34,7 +34,7 @@ from .graph import StepArrays, estimates_from_states, predict_state, prior_rows,
 from .graph_factors import B, P, V, GraphModel, jacobian_factor
 from .inputs import InputConditioner, StepData
 from .kf import PaperKF, initial_prior
-from .params import FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
+from .params import FLAG_RESET, FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
 
 BACKENDS = ("kf", "fixed-lag", "batch")
 
@@ -112,6 +112,20 @@ class FixedLagEstimator(_Estimator):
         # The smoother keeps states a little longer than lag_s so that each can be read out,
         # smoothed over at least lag_s, before GTSAM marginalises it.
         self._window_s = self.lag_s + 2.0 * self.emit_period_s + 0.05
+        self.smoother = self._new_smoother()
+        self._lin_point_ref = None  # held so pybind11 reuses its wrapper (findings.md)
+        self.k = 0
+        self.x_last: np.ndarray | None = None
+        self.C_last: np.ndarray | None = None
+        self.resets = 0
+        self._t_prev: float | None = None
+        self._pending: deque = deque()  # (key, t_s, flag) of states in the window, not emitted
+        self._last_emit_t = -np.inf
+        self.filtered: list = []
+        self.smoothed: list = []
+        self._new_smoothed = 0
+
+    def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
         # The factors are linear (hand-linearised LinearContainerFactors): relinearising them
         # changes nothing but costs time.
@@ -121,16 +135,32 @@ class FixedLagEstimator(_Estimator):
         # process noise at 100 Hz); squaring that condition number in normal equations made
         # iSAM2 report an indeterminate system.
         params.setFactorization("QR")
-        self.smoother = gtsam.IncrementalFixedLagSmoother(self._window_s, params)
-        self._lin_point_ref = None  # held so pybind11 reuses its wrapper (findings.md)
-        self.k = 0
-        self.x_last: np.ndarray | None = None
-        self._t_prev: float | None = None
-        self._pending: deque = deque()  # (key, t_s, flag) of states in the window, not emitted
-        self._last_emit_t = -np.inf
-        self.filtered: list = []
-        self.smoothed: list = []
-        self._new_smoothed = 0
+        return gtsam.IncrementalFixedLagSmoother(self._window_s, params)
+
+    def _restart(self, s: StepData, x_pred: np.ndarray) -> None:
+        """Recover from a failed iSAM2 update: read the window out as it stands (or, failing
+        that, as filtered), then start a fresh smoother at the prediction with the last
+        filtered covariance, inflated, as its prior. The step is flagged ``FLAG_RESET``."""
+        try:
+            self._emit(np.inf)
+        except RuntimeError:
+            while self._pending:
+                key, _, flag = self._pending.popleft()
+                row = self.filtered[key].copy()
+                row["flag"] = flag | FLAG_RESET
+                self.smoothed.append(row)
+        self.resets += 1
+        self.smoother = self._new_smoother()
+        self._lin_point_ref = None
+        P = 4.0 * self.C_last + np.eye(len(x_pred)) * 1e-6
+        A, b = prior_rows(self.model, self.noise, x_pred, x_pred, P, StepArrays.from_steps([s]))
+        graph = gtsam.NonlinearFactorGraph()
+        values, lin = gtsam.Values(), gtsam.Values()
+        values.insert(self.k, x_pred)
+        lin.insert(self.k, x_pred)
+        graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(self.k, A, b, gtsam.noiseModel.Unit.Create(len(b))), lin))
+        self.smoother.update(graph, values, {self.k: s.t_s})
+        s.flag |= FLAG_RESET
 
     def _emit(self, until_t: float, estimate=None) -> None:
         """Read out, smoothed, every pending state stamped at or before ``until_t``."""
@@ -150,6 +180,7 @@ class FixedLagEstimator(_Estimator):
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         lin = gtsam.Values()
+        x_pred = None
         if k == 0:
             x0, P0 = initial_prior(s, self.noise, rate_states=self.model.rotation == "torque")
             A, b = prior_rows(self.model, self.noise, x0, x0, P0, StepArrays.from_steps([s]))
@@ -168,7 +199,12 @@ class FixedLagEstimator(_Estimator):
         graph.add(gtsam.LinearContainerFactor(factor, lin))
         # States this update will marginalise (after a gap in the data) are read out first.
         self._emit(s.t_s - self._window_s)
-        self.smoother.update(graph, values, {k: s.t_s})
+        try:
+            self.smoother.update(graph, values, {k: s.t_s})
+        except RuntimeError:
+            if x_pred is None:
+                raise
+            self._restart(s, x_pred)
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
         # The whole window's estimate (a copy of ~lag/Δt vectors) is cheaper than
@@ -176,7 +212,7 @@ class FixedLagEstimator(_Estimator):
         estimate = self.smoother.calculateEstimate()
         x = np.asarray(estimate.atVector(k)).reshape(D)
         C = np.asarray(self.smoother.marginalCovariance(k))
-        self.x_last = x
+        self.x_last, self.C_last = x, C
         self._t_prev = s.t_s
         self._pending.append((k, s.t_s, s.flag))
         self.k += 1

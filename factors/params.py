@@ -17,6 +17,7 @@ from propsense.records import MEASUREMENT_DTYPE
 FLAG_PREDICTED = 1  #: no usable position or b_z measurement at this step: predicted through
 FLAG_RPM_INCOMPLETE = 2  #: some motor speed unknown; thrust/differential substituted (see models)
 FLAG_UNOBSERVED = 4  #: no position measurement has been seen yet; position σ is the prior's
+FLAG_RESET = 8  #: the fixed-lag smoother failed to solve and restarted from its last estimate
 
 
 @dataclass

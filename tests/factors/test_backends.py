@@ -160,7 +160,7 @@ def degraded_inputs(flight):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_bad_input_is_predicted_through_and_flagged(flight, backend):
+def test_bad_input_is_predicted_through_and_flagged(flight, results, backend):
     inputs, gap, obs_gap = degraded_inputs(flight)
     out = run(backend, flight.vehicle, inputs)[2]
     vals = np.column_stack([out[c] for c in COLS] + [out[f"{c}_sigma"] for c in COLS])
@@ -178,7 +178,7 @@ def test_bad_input_is_predicted_through_and_flagged(flight, backend):
     # ... and the estimate reconverges: over the last second (1.7 s after the gap, 0.7 s after
     # the observer gap) it is as good as without any bad input (the KF's velocity, with the
     # thrust direction an error it does not model, settles slowest)
-    clean = run(backend, flight.vehicle, flight.inputs())[2]
+    clean = results[backend]
     last = flight.t_s >= 5.0
     slack = 3.0 if backend == "kf" else 1.5
     for c in ("px", "py", "pz", "roll_deg", "pitch_deg"):
@@ -205,3 +205,34 @@ def test_time_going_backwards_is_refused(flight, backend):
     est.push(inputs[5])
     with pytest.raises(ValueError, match="time order"):
         est.push(inputs[4])
+
+
+def test_fixed_lag_restarts_after_a_failed_solve(flight):
+    """A solver failure (GTSAM's indeterminate-system error) does not end the run: the
+    smoother restarts from its last estimate, flags the step, and carries on finite."""
+    est = make_estimator("fixed-lag", flight.vehicle, NoiseParams(), lag_s=0.5)
+    inputs = flight.inputs()[:200]
+    for inp in inputs[:100]:
+        est.push(inp)
+
+    class FailingOnce:
+        def __init__(self, smoother):
+            self.smoother = smoother
+
+        def update(self, *args):
+            raise RuntimeError("Indeterminate linear system detected")
+
+        def __getattr__(self, name):
+            return getattr(self.smoother, name)
+
+    est.smoother = FailingOnce(est.smoother)
+    row = est.push(inputs[100])
+    assert row["flag"][0] & factors.FLAG_RESET
+    assert est.resets == 1 and not isinstance(est.smoother, FailingOnce)
+    for inp in inputs[101:]:
+        est.push(inp)
+    out = est.finish()
+    np.testing.assert_array_equal(out["t_s"], flight.t_s[:200])
+    assert np.isfinite(np.column_stack([out[c] for c in COLS])).all()
+    e = sf.estimate_errors(out[150:], flight)
+    assert e["pz"] < 0.2 and e["roll_deg"] < 3.0
