@@ -275,9 +275,11 @@ def recall_vs_distance(results: list[SequenceResult], path: Path) -> Path:
         ok = c.visible > 0
         ax_rec.bar(x[ok], c.recall[ok], width=width[ok] / n_det * 0.9, color=DETECTOR_COLORS[det], alpha=0.8,
                    label=f"{LABEL[det]} (overall {c.detected.sum() / max(c.visible.sum(), 1):.3f})")
+        # a tick at each bar's top keeps a zero recall visible (a bar of height 0 is not)
+        ax_rec.plot(x[ok], c.recall[ok], ls="none", marker="_", ms=14, mew=2.5, color=DETECTOR_COLORS[det])
     if not curves:
         _empty(ax_rec, "no detections.csv to evaluate")
-    ax_rec.set_ylim(0, 1.05)
+    ax_rec.set_ylim(-0.03, 1.05)  # room for the zero-recall ticks
     ax_rec.set_xlabel("observer–target distance [m]")
     ax_rec.set_ylabel("detection recall (detected / visible motor-chunks)")
     ax_rec.set_title("(b) detection recall vs distance", fontsize=10)
