@@ -97,6 +97,14 @@ def project_ideal(camera: CameraConfig, P_cam: np.ndarray) -> np.ndarray:
     return ideal_from_normalized(camera, P[:, :2] / P[:, 2:3])
 
 
+def distort_ideal(camera: CameraConfig, uv_ideal: np.ndarray) -> np.ndarray:
+    """Distorted pixel coordinates of ideal (undistorted) pixels: the lens model applied."""
+    xy = normalized_from_ideal(camera, uv_ideal)
+    if not _has_distortion(camera):
+        return ideal_from_normalized(camera, xy)
+    return project_points(camera, np.column_stack([xy, np.ones(len(xy))]))
+
+
 def backproject(camera: CameraConfig, uv: np.ndarray, depth: np.ndarray | float) -> np.ndarray:
     """Pinhole back-projection of distorted pixels at camera-frame depth Z: ``P = Z · K⁻¹ ũ``."""
     xy = normalized_from_ideal(camera, undistort_pixels(camera, uv))
@@ -239,7 +247,7 @@ def fit_ellipse_direct(pts: np.ndarray) -> Ellipse | None:
     D2 = np.column_stack([x, y, np.ones_like(x)])
     S1, S2, S3 = D1.T @ D1, D1.T @ D2, D2.T @ D2
     try:
-        T = -np.linalg.solve(S3, S2.T)
+        T = -sym_inverse(S3) @ S2.T
         M = S1 + S2 @ T
         M = np.array([M[2] / 2.0, -M[1], M[0] / 2.0])  # C1⁻¹ M
         w, V = np.linalg.eig(M)
@@ -277,6 +285,57 @@ def ellipse_from_moments(pts: np.ndarray) -> Ellipse | None:
     major = V[:, 1]
     return Ellipse(float(mu[0]), float(mu[1]), float(2 * np.sqrt(w[1])), float(2 * np.sqrt(w[0])),
                    math.degrees(math.atan2(major[1], major[0])) % 180.0)
+
+
+def farthest_per_angle(pts: np.ndarray, centre: np.ndarray, n_bins: int) -> np.ndarray:
+    """For each of ``n_bins`` angular sectors about ``centre``, the point farthest from it:
+    the outline of a region whose interior may have holes."""
+    rel = pts - centre
+    ang = np.arctan2(rel[:, 1], rel[:, 0])
+    r2 = rel[:, 0] ** 2 + rel[:, 1] ** 2
+    b = np.floor((ang + np.pi) / (2 * np.pi) * n_bins).astype(np.int64) % n_bins
+    order = np.lexsort((-r2, b))
+    bs = b[order]
+    first = np.r_[True, bs[1:] != bs[:-1]]
+    return pts[order][first]
+
+
+def fit_ellipse_envelope(
+    pts: np.ndarray, centre0: np.ndarray, radius0: float, n_bins: int = 36, n_iter: int = 4,
+    tol_px: float = 1.0, tol_rel: float = 0.06, min_points: int = 8,
+) -> tuple[Ellipse, np.ndarray] | None:
+    """The outer envelope of a region seen only in patches (a propeller disk whose blades make
+    events only where the background behind them has contrast), as an ellipse.
+
+    The farthest point of every angular sector (:func:`farthest_per_angle`) is a rim point
+    when the rim is seen in that sector and lies inside the rim otherwise. First pass: the
+    sectors whose farthest point is beyond 0.75 ``radius0`` from ``centre0``; then, about the
+    fitted centre, the sectors whose farthest point is within ``tol_px + tol_rel·a`` of the
+    ellipse (Sampson distance), refitted by the direct least-squares fit (Fitzgibbon).
+    Returns the ellipse and the rim points used, or None (too few sectors, degenerate fit).
+    """
+    pts = np.asarray(pts, float).reshape(-1, 2)
+    if len(pts) < min_points:
+        return None
+    c = np.asarray(centre0, float)
+    e = None
+    rim = None
+    for _ in range(n_iter):
+        cand = farthest_per_angle(pts, c, n_bins)
+        if e is None:
+            cand = cand[np.hypot(*(cand - c).T) > 0.75 * radius0]
+        else:
+            res = sampson_distances(e, cand)
+            tau = tol_px + tol_rel * e.a
+            cand = cand[np.abs(res) < tau]
+        if len(cand) < min_points:
+            return None
+        e_new = fit_ellipse_direct(cand)
+        if e_new is None:
+            return None
+        e, rim = e_new, cand
+        c = np.array([e.u, e.v])
+    return e, rim
 
 
 def ellipse_param_covariance(e: Ellipse, pts: np.ndarray, sigma_px: float) -> np.ndarray:

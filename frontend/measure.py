@@ -128,6 +128,14 @@ class Measurer:
         solutions.
     hypothesis_memory
         Per-chunk forgetting factor of the accumulated evidence for each circle solution.
+    hub_source
+        ``"ellipse"`` (centre of each propeller's fitted outline, falling back to the detection
+        centre) or ``"detection"`` (the detector's centres, as the paper).
+    detection_sigma_px
+        1σ [px] of a detection centre used in place of a failed fit.
+    min_axis_ratio, max_rim_gap_deg
+        A propeller outline is rejected as degenerate when flatter than this (cos 65°) or
+        when its rim points leave an angular gap wider than this.
     border_margin_px
         A propeller whose mask comes this close to the image edge is "at the border".
     """
@@ -146,6 +154,10 @@ class Measurer:
         hypothesis_memory: float = 0.9,
         border_margin_px: int = 1,
         min_events: int = 20,
+        hub_source: str = "ellipse",
+        min_axis_ratio: float = 0.42,
+        max_rim_gap_deg: float = 110.0,
+        detection_sigma_px: float = 8.0,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -165,6 +177,13 @@ class Measurer:
         self._hyp: list[tuple[np.ndarray, float]] = []
         self.border_margin_px = int(border_margin_px)
         self.min_events = int(min_events)
+        if hub_source not in ("ellipse", "detection"):
+            raise ValueError(f"hub_source must be 'ellipse' or 'detection', got {hub_source!r}")
+        self.hub_source = hub_source
+        self.min_axis_ratio = float(min_axis_ratio)
+        self.max_rim_gap_deg = float(max_rim_gap_deg)
+        self.detection_sigma_px = float(detection_sigma_px)
+        self._sigma_hub = self.sigma_px
         motors = vehicle.motors
         self._motor_body = np.array([m.position_m for m in motors], float)
         self._motor_angle_order = np.argsort(np.arctan2(self._motor_body[:, 1] - self._motor_body[:, 1].mean(),
@@ -212,11 +231,16 @@ class Measurer:
             return
         T_world_camera = None if T_world_fcu is None else geo.world_from_camera(T_world_fcu, self.T_fcu_camera)
 
-        fits = [self._fit_propeller(events, d) for d in dets]
+        fits = self._fit_propellers(events, dets)
         self.last.fits = fits
-        hubs_px = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+        hubs_px, self._sigma_hub = self._hub_centres(dets, fits)
         pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 else []
         bz_reason = self._body_z(fits, T_world_camera, [c[0] for c in pnp_cands])
+        if self.hub_source == "ellipse" and self.last.bz_camera is not None:
+            # Second pass: an ellipse's centre is not the image of the circle's centre under
+            # perspective; with the branch chosen, use the projected 3-D centre instead.
+            hubs_px, self._sigma_hub = self._hub_centres(dets, fits, self.last.bz_camera)
+            pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 else []
         pos_reason = self._position(hubs_px, pnp_cands)
 
         if self.last.bz_camera is not None:
@@ -262,66 +286,115 @@ class Measurer:
                 pos_reason = pos_reason or REASON_NONFINITE
         rec["reason"] = pos_reason or bz_reason
 
-    def _fit_propeller(self, events: np.ndarray, det) -> PropellerFit:
-        fit = PropellerFit(prop_id=int(det["prop_id"]), n_events=0)
+    def _hub_centres(self, dets: np.ndarray, fits: list[PropellerFit], bz_camera: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, float]:
+        """Hub pixels for span and PnP, and their 1σ [px].
+
+        ``hub_source="ellipse"``: the centre of the propeller's fitted outline where the fit
+        succeeded (with ``bz_camera``: the projection of the 3-D centre of its circle solution
+        nearest that axis) (the detector's blob centroid is pulled towards wherever the blades happen
+        to make events), the detection centre elsewhere; σ combines ``sigma_px`` with the fitted
+        centres' own uncertainty. ``"detection"``: the detection centres, σ = ``sigma_px``."""
+        hubs = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+        if self.hub_source != "ellipse":
+            return hubs, self.sigma_px
+        var = []
+        for k, f in enumerate(fits):
+            if f.reason == REASON_OK and f.ellipse is not None:
+                v = 0.5 * (f.cov5[0, 0] + f.cov5[1, 1])
+                if bz_camera is not None and f.circles:
+                    k_sol = int(np.argmax([abs(float(c.normal @ bz_camera)) for c in f.circles]))
+                    proj = geo.project_points(self.camera, np.array([c.centre for c in f.circles]))
+                    hubs[k] = proj[k_sol]
+                    v += 0.25 * float(np.sum((proj[0] - proj[1]) ** 2))  # the branch could be the other
+                else:
+                    hubs[k] = geo.distort_ideal(self.camera, np.array([[f.ellipse.u, f.ellipse.v]]))[0]
+                var.append(v)
+            else:
+                var.append(self.detection_sigma_px**2)
+        return hubs, math.sqrt(self.sigma_px**2 + float(np.mean(var)))
+
+    def _fit_propellers(self, events: np.ndarray, dets: np.ndarray) -> list[PropellerFit]:
+        """Ellipse of every detected propeller from the chunk's events.
+
+        Each event goes to the nearest detection centre (so a neighbour's blades never enter
+        a fit) when within 1.6 expected radii of it; the expected radius is ``r/D`` times the
+        hubs' image span (or half the bounding box with fewer than three hubs)."""
         cam = self.camera
-        pad = 3
-        x0 = max(int(det["bbox_x0"]) - pad, 0)
-        y0 = max(int(det["bbox_y0"]) - pad, 0)
-        x1 = min(int(det["bbox_x1"]) + pad, cam.width - 1)
-        y1 = min(int(det["bbox_y1"]) + pad, cam.height - 1)
-        if events is None or len(events) == 0 or x1 < x0 or y1 < y0:
+        centres = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+        if len(dets) >= 3:
+            sr = geo.hub_span(geo.undistort_pixels(cam, centres))
+            r0 = np.full(len(dets), self.vehicle.propeller_radius_m / self.vehicle.hub_diagonal_m * sr.span_px)
+        else:
+            r0 = 0.5 * np.maximum(dets["bbox_x1"].astype(float) - dets["bbox_x0"], dets["bbox_y1"].astype(float) - dets["bbox_y0"])
+        fits = [PropellerFit(prop_id=int(d["prop_id"]), n_events=0) for d in dets]
+        if events is None or len(events) == 0:
+            for f in fits:
+                f.reason = REASON_DEGENERATE
+            return fits
+        xy = np.column_stack([events["x"], events["y"]]).astype(float)
+        # coarse gate first: only events near some detection take part in the assignment
+        near = np.zeros(len(xy), bool)
+        for c, r in zip(centres, r0):
+            near |= (np.abs(xy[:, 0] - c[0]) < 1.6 * r + 2) & (np.abs(xy[:, 1] - c[1]) < 1.6 * r + 2)
+        xy = xy[near]
+        if len(xy) == 0:
+            for f in fits:
+                f.reason = REASON_DEGENERATE
+            return fits
+        d2 = ((xy[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
+        owner = np.argmin(d2, axis=1)
+        dist = np.sqrt(d2[np.arange(len(xy)), owner])
+        for k, fit in enumerate(fits):
+            sel = (owner == k) & (dist < 1.6 * r0[k] + 2)
+            self._fit_one(fit, xy[sel], centres[k], float(r0[k]))
+        return fits
+
+    def _fit_one(self, fit: PropellerFit, xy: np.ndarray, centre0: np.ndarray, r0: float) -> None:
+        cam = self.camera
+        fit.n_events = len(xy)
+        if fit.n_events < max(self.min_events, 5) or not np.isfinite(r0) or r0 < 2:
             fit.reason = REASON_DEGENERATE
-            return fit
-        ex = events["x"].astype(np.int64)
-        ey = events["y"].astype(np.int64)
-        inside = (ex >= x0) & (ex <= x1) & (ey >= y0) & (ey <= y1)
-        fit.n_events = int(np.count_nonzero(inside))
-        if fit.n_events < max(self.min_events, 5):
+            return
+        xi = xy.astype(np.int64)
+        lin = np.unique(xi[:, 1] * 65536 + xi[:, 0])  # each pixel once, whatever its event count
+        # an isolated pixel (no 8-neighbour with an event) is sensor noise, not a blade edge
+        support = np.zeros(len(lin), bool)
+        for off in (-65537, -65536, -65535, -1, 1, 65535, 65536, 65537):
+            support |= np.isin(lin + off, lin, assume_unique=True)
+        lin = lin[support]
+        pix = np.column_stack([lin % 65536, lin // 65536])
+        if len(pix) < 5:
             fit.reason = REASON_DEGENERATE
-            return fit
-        w, h = x1 - x0 + 1, y1 - y0 + 1
-        counts = np.bincount((ey[inside] - y0) * w + (ex[inside] - x0), minlength=w * h).reshape(h, w)
-        mask = np.zeros((h + 2 * pad, w + 2 * pad), np.uint8)  # zero frame: closing must not stick to the crop edge
-        mask[pad:pad + h, pad:pad + w] = counts > 0
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (3, 3)))
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        if not contours:
-            fit.reason = REASON_DEGENERATE
-            return fit
-        contour = max(contours, key=cv2.contourArea)
-        filled = np.zeros_like(mask)
-        cv2.drawContours(filled, [contour], -1, 1, thickness=-1)
-        yy, xx = np.nonzero(filled)
-        if len(xx) < 5:
-            fit.reason = REASON_DEGENERATE
-            return fit
-        off = np.array([x0 - pad, y0 - pad], float)
-        boundary_px = contour.reshape(-1, 2).astype(float) + off
+            return
         m = self.border_margin_px
-        if (
-            boundary_px[:, 0].min() <= m or boundary_px[:, 1].min() <= m
-            or boundary_px[:, 0].max() >= cam.width - 1 - m or boundary_px[:, 1].max() >= cam.height - 1 - m
-        ):
+        env = geo.fit_ellipse_envelope(geo.undistort_pixels(cam, pix.astype(float)),
+                                       geo.undistort_pixels(cam, centre0[None])[0], r0)
+        if env is None:
+            fit.reason = REASON_DEGENERATE
+            return
+        e, rim = env
+        # The disk reaches the image edge: its outline there is the border, not the rim.
+        outline = geo.distort_ideal(cam, e.boundary(72))
+        if not np.all(geo.point_in_image(cam, outline, margin_px=m + 0.5)):
             fit.reason = REASON_BORDER
-            return fit
-        pix = np.column_stack([xx, yy]).astype(float) + off
-        e = geo.ellipse_from_moments(geo.undistort_pixels(cam, pix))
-        if e is None or not (e.b >= 1.0 and e.b / e.a >= 0.05) or len(boundary_px) < 5:
+            return
+        # A disk of the known radius: its major axis is r0 (up to the span's own error), its
+        # minor axis no shorter than a 65° tilt makes it, and its rim seen all round.
+        ang = np.sort(np.arctan2(rim[:, 1] - e.v, rim[:, 0] - e.u))
+        max_gap = float(np.max(np.diff(np.r_[ang, ang[0] + 2 * np.pi])))
+        if (not (e.b >= 1.0 and e.b / e.a >= self.min_axis_ratio) or not (0.7 * r0 < e.a < 1.4 * r0)
+                or max_gap > math.radians(self.max_rim_gap_deg)):
             fit.reason = REASON_DEGENERATE
-            return fit
-        boundary = geo.undistort_pixels(cam, boundary_px)
-        res = geo.sampson_distances(e, boundary)
-        fit.ellipse, fit.boundary = e, boundary
-        # Boundary pixels' centres sit on average half a pixel inside the filled region's edge.
-        fit.rms_px = float(np.sqrt(np.mean((np.abs(res) - 0.5) ** 2)))
+            return
+        res = geo.sampson_distances(e, rim)
+        fit.ellipse, fit.boundary = e, rim
+        fit.rms_px = float(np.sqrt(np.mean(res**2)))
         sigma = self.ellipse_sigma_scale * max(fit.rms_px, 0.3)
-        fit.cov5 = geo.ellipse_param_covariance(e, boundary, sigma)
+        fit.cov5 = geo.ellipse_param_covariance(e, rim, sigma)
         fit.circles = geo.circles_from_ellipse(cam, e, self.vehicle.propeller_radius_m)
-        if fit.circles is None or fit.rms_px > 0.25 * e.b + 1.0:
+        if fit.circles is None:
             fit.reason = REASON_DEGENERATE
-        return fit
 
     def _body_z(self, fits: list[PropellerFit], T_world_camera: RigidTransform | None,
                 pnp_cands: list[geo.PnPSolution]) -> int:
@@ -360,9 +433,9 @@ class Measurer:
             if pnp_cands:
                 near = min(pnp_cands, key=lambda s: geo.angle_between(s.bz_camera, n))
                 if geo.angle_between(near.bz_camera, n) < 3.0 * math.sqrt(var_main) + math.radians(5.0):
-                    logL[j] += -0.5 * 4 * near.rms_px**2 / self.sigma_px**2
+                    logL[j] += -0.5 * 4 * near.rms_px**2 / self._sigma_hub**2
                 else:
-                    logL[j] += -0.5 * 4 * (max(s.rms_px for s in pnp_cands) + 2 * self.sigma_px) ** 2 / self.sigma_px**2
+                    logL[j] += -0.5 * 4 * (max(s.rms_px for s in pnp_cands) + 2 * self._sigma_hub) ** 2 / self._sigma_hub**2
             if T_world_camera is not None:
                 tilt = geo.angle_between(T_world_camera.R @ n, np.array([0.0, 0.0, 1.0]))
                 logL[j] += -0.5 * (tilt / self.tilt_prior_rad) ** 2
@@ -427,7 +500,7 @@ class Measurer:
             sol, body, uv = self._select_pnp(pnp_cands)
             if sol.t[2] <= 0:
                 return REASON_BEHIND
-            cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, body, self.sigma_px)
+            cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, body, self._sigma_hub)
             self.last.pnp = sol
             self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             self.last.position_method_used = "pnp"
@@ -444,7 +517,7 @@ class Measurer:
             return REASON_NONFINITE
         if P[2] <= 0:
             return REASON_BEHIND
-        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, self.sigma_px)
+        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, self._sigma_hub)
         bz = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
         if bz is not None:
             # The hubs' plane lies mean(z_motor) above the body origin along b_z.
@@ -482,7 +555,7 @@ class Measurer:
                     cands.append((sol, body, uv))
         if not cands:
             return []
-        tol = min(s.rms_px for s, _, _ in cands) + 2.0 * self.sigma_px
+        tol = min(s.rms_px for s, _, _ in cands) + 2.0 * self._sigma_hub
         return [c for c in cands if c[0].rms_px <= tol]
 
     def _select_pnp(self, cands):
@@ -493,7 +566,7 @@ class Measurer:
 
         def score(item):
             sol = item[0]
-            s = 4 * (sol.rms_px / max(self.sigma_px, 1e-3)) ** 2
+            s = 4 * (sol.rms_px / max(self._sigma_hub, 1e-3)) ** 2
             if bz_ref is not None:
                 s += (geo.angle_between(sol.bz_camera, bz_ref) / math.radians(5.0)) ** 2
             if self.prev_yaw_camera is not None:

@@ -99,8 +99,9 @@ def test_row_has_the_measurement_dtype_and_roll_pitch_follow_bz():
 
 @pytest.mark.parametrize("method", ["span", "pnp"])
 def test_noise_free_world_position(method):
-    """PnP: within 1 cm at any tilt; span: exact only for a hub plane facing the camera (its
-    depth is the paper's Z = f D / d, which foreshortening biases), within 0.5% in depth."""
+    """Exact hub pixels: PnP within 1 cm at any tilt; span exact only for a hub plane facing the camera (its
+    depth is the paper's Z = f D / d, which foreshortening biases), within 0.5% in depth. Hubs
+    from the fitted event disks: PnP within 0.5% of the depth."""
     rng = np.random.default_rng(1)
     for _ in range(15):
         T_world_fcu, T_wb, T_cb = random_scene(rng, 40 if method == "pnp" else 0.0)
@@ -109,11 +110,16 @@ def test_noise_free_world_position(method):
             T_cb = RigidTransform(R_cb, T_cb.t)
             T_wb = T_world_fcu.compose(T_FCU_CAMERA).compose(T_cb)
         ev, dets = render(T_cb, rng)
-        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method).measure(0.0, ev, dets, T_world_fcu)[0]
+        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, hub_source="detection").measure(
+            0.0, ev, dets, T_world_fcu)[0]
         assert r["pos_valid"]
         err = np.linalg.norm(_vec(r, ["px", "py", "pz"]) - T_wb.t)
+        # hubs from the fitted outlines of the quantised event disks instead of exact centres
+        r2 = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method).measure(0.0, ev, dets, T_world_fcu)[0]
+        err2 = np.linalg.norm(_vec(r2, ["px", "py", "pz"]) - T_wb.t)
         if method == "pnp":
             assert err < 0.01
+            assert err2 < 0.005 * T_cb.t[2]
         else:
             assert abs(r["depth_m"] / T_cb.t[2] - 1) < 0.005
             assert err < 0.005 * T_cb.t[2] + 0.002
