@@ -136,9 +136,8 @@ class RawSource(EventSource):
         self.evt21_legacy = version == "evt21" and "endianness=legacy" in header.fields.get("format", "").replace(" ", "")
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        kernel = _KERNELS[self.format]
-        state = codec.new_state()
-        trig_cap = 1 << 16
+        stream = StreamDecoder(_KERNELS[self.format])
+        itemsize = self.word_dtype.itemsize
         with open(self.path, "rb") as f:
             f.seek(self.header.data_offset)
             words_done = 0
@@ -148,23 +147,63 @@ class RawSource(EventSource):
                     raise FormatError(f"truncated: file ended at word {words_done} of {self.n_words}", self.path)
                 if self.evt21_legacy:
                     words = np.ascontiguousarray(words.view("<u4").reshape(-1, 2)[:, ::-1]).view("<u8").ravel()
-                pos = 0
-                while pos < len(words):
-                    ev = np.empty(BATCH_EVENTS, EVENT_DTYPE)
-                    tr = np.empty(trig_cap, TRIGGER_DTYPE)
-                    used, ne, nt = kernel(words[pos:], state, ev["t"], ev["x"], ev["y"], ev["p"],
-                                          tr["t"], tr["id"], tr["p"])
-                    if state[codec.S_ERR_CODE]:
-                        byte = self.header.data_offset + (words_done + pos + used) * self.word_dtype.itemsize
-                        raise FormatError(
-                            f"corrupt {self.format} data: unknown word type 0x{state[codec.S_ERR_CODE] - 1:X} "
-                            f"at byte {byte}", self.path,
-                        )
-                    pos += used
-                    if ne or nt:
-                        yield trimmed(ev, ne), tr[:nt].copy()
+                for batch in stream.feed(words):
+                    yield batch
+                if stream.error is not None:
+                    index, kind = stream.error
+                    raise FormatError(f"corrupt {self.format} data: unknown word type 0x{kind:X} "
+                                      f"at byte {self.header.data_offset + (words_done + index) * itemsize}", self.path)
                 words_done += len(words)
-        self.dropped_before_time_base = int(state[codec.S_DROPPED])
+        yield from stream.finish()
+        self.dropped_before_time_base = int(stream.state[codec.S_DROPPED])
+
+
+class StreamDecoder:
+    """Feeds blocks of words to a resumable EVT kernel and yields full batches.
+
+    The output buffer persists across blocks, so batches come out full (BATCH_EVENTS) and
+    none needs copying out of a mostly empty buffer; only the last one is trimmed. After
+    :meth:`feed`, ``error`` is ``(word index in that block, word type)`` when an unknown
+    word stopped decoding.
+    """
+
+    TRIGGER_CAPACITY = 1 << 16
+
+    def __init__(self, kernel):
+        self.kernel = kernel
+        self.state = codec.new_state()
+        self.error: tuple[int, int] | None = None
+        self._new_buffers()
+
+    def _new_buffers(self) -> None:
+        self.ev = np.empty(BATCH_EVENTS, EVENT_DTYPE)
+        self.tr = np.empty(self.TRIGGER_CAPACITY, TRIGGER_DTYPE)
+        self.ne = 0
+        self.nt = 0
+
+    def _take(self) -> tuple[np.ndarray, np.ndarray]:
+        out = trimmed(self.ev, self.ne), self.tr[: self.nt].copy()
+        self._new_buffers()
+        return out
+
+    def feed(self, words: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        pos = 0
+        while pos < len(words):
+            ev, tr, ne, nt = self.ev, self.tr, self.ne, self.nt
+            used, dn, dt = self.kernel(words[pos:], self.state, ev["t"][ne:], ev["x"][ne:], ev["y"][ne:],
+                                       ev["p"][ne:], tr["t"][nt:], tr["id"][nt:], tr["p"][nt:])
+            self.ne += dn
+            self.nt += dt
+            pos += used
+            if self.state[codec.S_ERR_CODE]:
+                self.error = (pos, int(self.state[codec.S_ERR_CODE]) - 1)
+                return
+            if pos < len(words):  # an output buffer is full
+                yield self._take()
+
+    def finish(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        if self.ne or self.nt:
+            yield self._take()
 
 
 def raw_header_bytes(version: str, sensor: SensorSize, extra: dict[str, str] | None = None) -> bytes:

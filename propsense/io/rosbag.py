@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
 from . import evt_codec as codec
-from .source import BATCH_EVENTS, EventSource, no_geometry_error, trimmed
+from .source import BATCH_EVENTS, EventSource, no_geometry_error
 
 # Public message definitions (ros-event-camera/event_camera_msgs, uzh-rpg/rpg_dvs_ros,
 # prophesee-ai/prophesee_ros_wrapper). ROS 1 "Header"/"time" and ROS 2 spellings differ.
@@ -188,11 +188,20 @@ class RosbagSource(EventSource):
             bag.close()
 
     def _evt3_batches(self, bag: _Bag) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        state = codec.new_state()
+        from .raw import StreamDecoder
+
+        stream = StreamDecoder(codec.decode_evt3)
         pending: list[np.ndarray] = []
         n_pending = 0
         carry = b""
         msg_index = 0
+
+        def decode(payloads):
+            yield from stream.feed(np.concatenate(payloads).view("<u2"))
+            if stream.error is not None:
+                raise FormatError(f"corrupt evt3 payload on {self.topic} (before message {msg_index}): "
+                                  f"unknown word type 0x{stream.error[1]:X}", self.path)
+
         for _, _, raw in bag.messages(self._conns):
             m = bag.deserialize(raw, self.msgtype)
             if m.encoding != "evt3":
@@ -209,13 +218,14 @@ class RosbagSource(EventSource):
             pending.append(payload)
             n_pending += len(payload)
             msg_index += 1
-            if n_pending >= 2 * BATCH_EVENTS // 4:
-                yield from self._decode(np.concatenate(pending).view("<u2"), state)
+            if n_pending >= 1 << 21:
+                yield from decode(pending)
                 pending, n_pending = [], 0
         if carry:
             raise FormatError("truncated evt3 stream: odd number of payload bytes in total", self.path)
         if pending:
-            yield from self._decode(np.concatenate(pending).view("<u2"), state)
+            yield from decode(pending)
+        yield from stream.finish()
 
     def _cmp_batches(self, bag: _Bag) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         state = np.zeros(codec.CMP_STATE_LEN, np.int64)
@@ -244,20 +254,6 @@ class RosbagSource(EventSource):
                 pending, n_pending = [], 0
         if pending:
             yield np.concatenate(pending), no_trig
-
-    def _decode(self, words: np.ndarray, state: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        pos = 0
-        while pos < len(words):
-            ev = np.empty(BATCH_EVENTS, EVENT_DTYPE)
-            tr = np.empty(1 << 16, TRIGGER_DTYPE)
-            used, ne, nt = codec.decode_evt3(words[pos:], state, ev["t"], ev["x"], ev["y"], ev["p"],
-                                             tr["t"], tr["id"], tr["p"])
-            if state[codec.S_ERR_CODE]:
-                raise FormatError(f"corrupt evt3 payload on {self.topic}: unknown word type "
-                                  f"0x{state[codec.S_ERR_CODE] - 1:X}", self.path)
-            pos += used
-            if ne or nt:
-                yield trimmed(ev, ne), tr[:nt].copy()
 
     def _array_batches(self, bag: _Bag) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         no_trig = np.zeros(0, TRIGGER_DTYPE)
