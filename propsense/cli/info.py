@@ -16,7 +16,7 @@ format, width, height, events, on, off, triggers, t_first_us, t_last_us
 (t_first_us / t_last_us are null for a file without CD events).
 
 Formats: evt2, evt21, evt3 (Prophesee RAW), dat, aedat4, csv, npy, npz, hdf5,
-rosbag (ROS 1 .bag, ROS 2 directory, .db3 or .mcap). See README, "Formats".
+rosbag (ROS 1 .bag, ROS 2 directory, .db3 or .mcap). See README, "Event formats".
 """
 
 
