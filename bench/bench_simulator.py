@@ -1,0 +1,108 @@
+"""Speed and event rates of the simulator (``propsense.sim``).
+
+1. Throughput: one scenario (default ``validation``) simulated into a flight log at the full
+   1280x720, through the EVT3 writer: events per second of wall time and of process CPU
+   time, the event rate of the flight (events per simulated second), peak memory growth.
+   Baseline measured in the same run, on the same events: reading them back from the
+   written EVT3 file with the project's reader (a pure decode pass). The ratio
+   simulator / baseline is what to compare across machines.
+2. Event rates: every scenario for a few seconds at 1280x720 (in memory, no file): events
+   per simulated second split into target, ground and noise, and its RPM range.
+
+Usage::
+
+    .venv/bin/python bench/bench_simulator.py                       # 10 s validation + 3 s of each scenario
+    .venv/bin/python bench/bench_simulator.py --duration 60 --rates-duration 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from propsense.sim import SCENARIOS, build_flight, simulate  # noqa: E402
+
+
+def _rss_mb() -> float:
+    import psutil
+
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def throughput(scenario: str, duration: float, resolution, noise: str, seed: int) -> None:
+    from propsense.flightlog import FlightLog
+
+    # compile the kernels outside the measurement
+    with tempfile.TemporaryDirectory() as tmp:
+        simulate(Path(tmp) / "warm", scenario=scenario, duration_s=0.05, resolution=resolution, progress=False)
+    with tempfile.TemporaryDirectory() as tmp:
+        rss0 = _rss_mb()
+        peak = [rss0]
+        c0, w0 = time.process_time(), time.perf_counter()
+        s = simulate(Path(tmp) / "log", scenario=scenario, duration_s=duration, seed=seed, resolution=resolution,
+                     noise=noise, progress=False)
+        cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+        peak.append(_rss_mb())
+        c1, w1 = time.process_time(), time.perf_counter()
+        n_read = sum(len(ch.events) for ch in FlightLog(s.path).iter_chunks())
+        cpu_read, wall_read = time.process_time() - c1, time.perf_counter() - w1
+        size_mb = (s.path / "events.raw").stat().st_size / 2**20
+    print(f"== throughput: {scenario}, {duration:g} s at {resolution[0]}x{resolution[1]}, noise {noise}")
+    print(f"events            {s.events:,}  ({s.event_rate / 1e6:.2f} Mev per simulated second; "
+          f"target {s.target_events / duration / 1e6:.2f}, ground {s.ground_events / duration / 1e6:.2f}, "
+          f"noise {s.noise_events / duration / 1e6:.2f})")
+    print(f"simulator         {s.events / wall / 1e6:.2f} Mev/s wall, {s.events / cpu / 1e6:.2f} Mev/s CPU "
+          f"({wall:.1f} s wall, {cpu:.1f} s CPU, including dynamics, ground truth and the EVT3 writer; "
+          f"{wall / duration:.2f} s of wall per simulated second)")
+    print(f"baseline (read)   {n_read / wall_read / 1e6:.2f} Mev/s wall, {n_read / cpu_read / 1e6:.2f} Mev/s CPU "
+          f"(decoding the {size_mb:.0f} MB EVT3 file it wrote)")
+    print(f"ratio sim/read    {(s.events / cpu) / (n_read / cpu_read):.3f} (CPU)")
+    print(f"memory            RSS {rss0:.0f} MB before, {max(peak):.0f} MB after "
+          f"(the stream is written in blocks of at most 100 ms)")
+
+
+def rates(duration: float, resolution, noise: str, seed: int) -> None:
+    print(f"== event rates: {duration:g} s of each scenario at {resolution[0]}x{resolution[1]}, noise {noise}")
+    print(f"{'scenario':<20}{'Mev/s':>7}{'target':>8}{'ground':>8}{'noise':>7}  {'RPM min-max':>12}  "
+          f"{'blade Hz':>9}  {'cpu s/s':>7}")
+    for name in SCENARIOS:
+        flight = build_flight(name, duration_s=duration, seed=seed, resolution=resolution, noise=noise)
+        c0 = time.process_time()
+        n = sum(len(ev) for ev in flight.renderer.stream(int(duration * 1e6)))
+        cpu = time.process_time() - c0
+        st = flight.renderer.stats
+        rpm = flight.trajectory.rpm[: int(duration * 1000)]
+        bp = rpm / 60 * flight.params.blades
+        print(f"{name:<20}{n / duration / 1e6:>7.2f}{st.target_events / duration / 1e6:>8.2f}"
+              f"{st.ground_events / duration / 1e6:>8.2f}{st.noise_events / duration / 1e6:>7.2f}  "
+              f"{rpm.min():>5.0f}-{rpm.max():<6.0f}  {bp.min():>4.0f}-{bp.max():<4.0f}  {cpu / duration:>7.2f}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="validation", help="scenario of the throughput run (default: validation)")
+    ap.add_argument("--duration", type=float, default=10.0, help="throughput run length [s] (default: 10; 0 skips)")
+    ap.add_argument("--rates-duration", type=float, default=3.0,
+                    help="seconds of each scenario for the rate table (default: 3; 0 skips)")
+    ap.add_argument("--resolution", default="1280x720", help="WxH (default: 1280x720)")
+    ap.add_argument("--noise", default="paper", help="noise level (default: paper)")
+    ap.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    a = ap.parse_args()
+    w, h = (int(v) for v in a.resolution.lower().split("x"))
+    if a.duration > 0:
+        throughput(a.scenario, a.duration, (w, h), a.noise, a.seed)
+    if a.rates_duration > 0:
+        rates(a.rates_duration, (w, h), a.noise, a.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
