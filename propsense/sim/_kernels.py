@@ -315,7 +315,12 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
                 L_peak = math.log((1.0 - cmax) * I_bg + cmax * I_blade)
                 u0 = _phase_at(phase, om, rotor, t_cur, dt_us)
                 u1 = _phase_at(phase, om, rotor, tb, dt_us)
-                if emit and u1 > u0:
+                # exact shortcut: if every level this slice visits stays strictly between the
+                # pixel's two thresholds, no blade edge can fire it (a low-contrast pixel)
+                lo = min(L_cur, min(Ls, L_peak))
+                hi_l = max(L_cur, max(Ls, L_peak))
+                quiet = lo > lref[idx] - coff[idx] and hi_l < lref[idx] + con[idx]
+                if emit and u1 > u0 and not quiet:
                     j = int(t_cur / dt_us)
                     if j < 0:
                         j = 0

@@ -34,7 +34,7 @@ from .sensor import SensorNoise
 from .vehicle import QuadrotorParams
 
 BLUR_PX = 1.3  # optical blur plus pixel integration, in pixels
-TARGET_SUBSLICE_PX = 1.5
+TARGET_SUBSLICE_PX = 2.0
 GROUND_STEP_PX = 4.0
 BLOCK_MIN_US = 5_000
 BLOCK_MAX_US = 100_000
