@@ -13,7 +13,7 @@ from propsense.errors import ConfigError
 DETECTORS = ("cc", "hdbscan")
 FILTER_MODES = ("stc", "baf", "none")
 RPM_METHODS = ("refined", "paper")
-ROI_MODES = ("outer_quadrant", "bbox")
+ROI_MODES = ("quadrants", "outer_quadrant")
 
 
 @dataclass
@@ -47,8 +47,11 @@ class FrontendConfig:
     frame_cell_px: int = 2  # [px] side of the square cell the frame counts events in
 
     # --- connected-components detector
-    cc_min_events_per_cell: int = 2  # [events/cell/chunk] for a cell to be "on" in the density map
-    cc_erosion_cells: int = 1  # [cells] radius of the erosion (and of the dilation restoring the blob)
+    cc_density_radius_cells: int = 0  # [cells] the density map averages counts over (2r+1)² cells (0: none)
+    cc_min_events_per_cell: float = 1.0  # [events/cell/chunk] mean density for a cell to be "on"
+    cc_erosion_cells: int = 1  # [cells] least radius of the erosion (and of the dilation restoring the blob)
+    cc_erosion_fraction: float = 0.2  # erosion radius as a fraction of the tracked disks' radius (0: fixed)
+    cc_closing_fraction: float = 0.15  # closing radius (before the erosion), same convention
     cc_min_area_px: float = 150.0  # [px²] smaller blobs are not propellers
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
 
@@ -69,7 +72,10 @@ class FrontendConfig:
 
     # --- frequency estimation
     rpm_method: str = "refined"  # "paper": plain Hann FFT + parabolic peak; "refined": see rpm.py
-    rpm_roi: str = "outer_quadrant"  # "outer_quadrant" (sub-quadrant away from the centre) | "bbox"
+    # "outer_quadrant": the paper's one sub-quadrant (the one away from the quadrotor centre);
+    # "quadrants": the four sub-quadrants combined coherently (see rpm.py) — 0.29% MAPE with
+    # true hub boxes on `validation`, but it needs well-centred boxes (README, frontend)
+    rpm_roi: str = "outer_quadrant"
     rpm_bin_us: int = 250  # [µs] time bin of the event-count signal (4 kHz sampling)
     rpm_window_ms: float = 100.0  # [ms] sliding FFT window (several blade passages)
     rpm_zero_pad: int = 8  # "refined": FFT length = zero_pad x window
@@ -77,10 +83,11 @@ class FrontendConfig:
     rpm_max: float = 15000.0  # [RPM]
     rpm_min_window_events: int = 300  # [events] in the ROI over the window for a valid peak
     rpm_min_peak_ratio: float = 4.0  # peak magnitude over the band's median magnitude for a valid peak
-    rpm_kf_process_rpm_per_sqrt_s: float = 3000.0  # [RPM/√s] random-walk process noise density
-    rpm_kf_measurement_sigma_rpm: float = 15.0  # [RPM] 1σ of one raw FFT measurement
+    rpm_kf_process_rpm_per_sqrt_s: float = 300.0  # [RPM/√s] random-walk process noise density
+    rpm_kf_measurement_sigma_rpm: float = 30.0  # [RPM] 1σ of one raw FFT measurement
     rpm_kf_gate_sigma: float = 5.0  # [σ] innovations beyond this are rejected as outliers
     rpm_kf_reset_after: int = 5  # consecutive rejections after which the filter re-initialises
+    rpm_max_predict_ms: float = 30.0  # [ms] rows stay valid this long after the last accepted measurement
 
     def __post_init__(self) -> None:
         self.validate()

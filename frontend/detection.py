@@ -59,7 +59,7 @@ def _rows(t_s, n, sx, sy, sxx, sxy, syy, area_px, bbox) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, mom, bbox):
+def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, cell_box, mom, bbox):
     """Per-blob event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes.
 
     An event's blob is the kept label of its cell or, when the cell lost its label to the
@@ -67,10 +67,20 @@ def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, mom, bbox):
     gives the rim back, done for the events only.
     """
     rows, cols = labels.shape
+    n_blobs = cell_box.shape[0]
     for i in range(ev.shape[0]):
         r = row_of_y[ev[i].y]
         c = col_of_x[ev[i].x]
         if r < 0 or c < 0:
+            continue
+        # Most events of a textured scene lie far from every kept blob: reject them on the
+        # blobs' (grown) cell boxes before touching the label image.
+        near = False
+        for j in range(n_blobs):
+            if cell_box[j, 0] <= c <= cell_box[j, 2] and cell_box[j, 1] <= r <= cell_box[j, 3]:
+                near = True
+                break
+        if not near:
             continue
         lab = keep_lut[labels[r, c]]
         if lab == 0 and grow > 0:
@@ -113,23 +123,53 @@ def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, mom, bbox):
 class ConnectedComponentsDetector:
     """Binary density map → morphological erosion → connected components with stats → area gate.
 
-    The cell frame (see :mod:`frontend.event_frame`) is thresholded at ``min_events_per_cell``;
+    The cell frame (see :mod:`frontend.event_frame`), averaged over a (2r+1)² window of cells
+    (r = ``density_radius_cells``, 0 for none), is thresholded at ``min_events_per_cell``;
     an erosion of radius ``erosion_cells`` separates blobs joined by a thin bridge (two disks
     seen touching, or a disk and an arm), 8-connected components are labelled, and components
     whose eroded area (in image px²) lies outside [``min_area_px``, ``max_area_px``] are dropped.
     The events of a disk's eroded rim are given back to it (a dilation by the same radius, done
     per event), and the ellipse is fitted to the blob's events as in the module docstring.
+
+    The arms and body that join the disks are thinner than a disk in proportion (arm width ≈
+    a quarter of the propeller radius), whatever the distance, so with ``erosion_fraction`` > 0
+    the erosion radius follows the disks' apparent size: ``max(erosion_cells,
+    round(erosion_fraction · r / cell_px))`` with r = :attr:`disk_radius_px`, which the caller
+    sets from the tracked disks (None: the fixed radius). Before the erosion, a closing of
+    radius ``round(closing_fraction · r / cell_px)`` fills the holes of a disk whose blades did
+    not contrast with the ground behind everywhere.
     """
 
-    def __init__(self, cell_px: int, min_events_per_cell: int = 2, erosion_cells: int = 1,
-                 min_area_px: float = 150.0, max_area_px: float = 60000.0):
+    def __init__(self, cell_px: int, min_events_per_cell: float = 2.0, erosion_cells: int = 1,
+                 min_area_px: float = 150.0, max_area_px: float = 60000.0, density_radius_cells: int = 0,
+                 erosion_fraction: float = 0.0, closing_fraction: float = 0.0):
         self.cell_px = int(cell_px)
-        self.min_events_per_cell = int(min_events_per_cell)
+        self.min_events_per_cell = float(min_events_per_cell)
+        self.density_k = 2 * int(density_radius_cells) + 1
+        self._frame_f = None
         self.min_area_px, self.max_area_px = float(min_area_px), float(max_area_px)
         self.erosion_cells = int(erosion_cells)
-        k = 2 * self.erosion_cells + 1
-        self.kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)) if erosion_cells > 0 else None
+        self.erosion_fraction = float(erosion_fraction)
+        self.closing_fraction = float(closing_fraction)
+        self.disk_radius_px: float | None = None
+        self._kernels: dict[int, np.ndarray] = {}
         self._binary = None
+
+    def erosion_radius_cells(self) -> int:
+        g = self.erosion_cells
+        if self.erosion_fraction > 0 and self.disk_radius_px is not None and np.isfinite(self.disk_radius_px):
+            g = max(g, int(round(self.erosion_fraction * self.disk_radius_px / self.cell_px)))
+        return g
+
+    def closing_radius_cells(self) -> int:
+        if self.closing_fraction > 0 and self.disk_radius_px is not None and np.isfinite(self.disk_radius_px):
+            return int(round(self.closing_fraction * self.disk_radius_px / self.cell_px))
+        return 0
+
+    def _kernel(self, g: int):
+        if g not in self._kernels:
+            self._kernels[g] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1))
+        return self._kernels[g]
 
     def detect(self, frame: np.ndarray, events: np.ndarray, t_s: float) -> np.ndarray:
         from .event_frame import cell_lookup
@@ -138,10 +178,23 @@ class ConnectedComponentsDetector:
             self._binary = np.empty(frame.shape, dtype=np.bool_)
             rows, cols = frame.shape
             self._luts = (cell_lookup(cols * self.cell_px, self.cell_px), cell_lookup(rows * self.cell_px, self.cell_px))
-        np.greater_equal(frame, self.min_events_per_cell, out=self._binary)
+        if self.density_k > 1:
+            # Density = mean count over a (2r+1)² cell window: a disk whose blades fired only where
+            # they contrast with the ground behind them becomes one solid blob, a thin arm does not.
+            if self._frame_f is None or self._frame_f.shape != frame.shape:
+                self._frame_f = np.empty(frame.shape, dtype=np.float32)
+            np.copyto(self._frame_f, frame)
+            density = cv2.blur(self._frame_f, (self.density_k, self.density_k))
+            np.greater_equal(density, self.min_events_per_cell, out=self._binary)
+        else:
+            np.greater_equal(frame, self.min_events_per_cell, out=self._binary)
         binary = self._binary.view(np.uint8)
-        if self.kernel is not None:
-            binary = cv2.erode(binary, self.kernel)
+        c = self.closing_radius_cells()
+        if c > 0:  # fill the holes a disk has where its blades did not contrast with the ground
+            binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, self._kernel(c))
+        g = self.erosion_radius_cells()
+        if g > 0:
+            binary = cv2.erode(binary, self._kernel(g))
         n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
         if n_labels <= 1:
             return np.zeros(0, dtype=DETECTION_DTYPE)
@@ -159,8 +212,12 @@ class ConnectedComponentsDetector:
         bbox = np.empty((m, 4), dtype=np.int64)
         bbox[:, :2] = np.iinfo(np.int64).max
         bbox[:, 2:] = -1
+        st = stats[kept]
+        cell_box = np.stack([st[:, cv2.CC_STAT_LEFT] - g, st[:, cv2.CC_STAT_TOP] - g,
+                             st[:, cv2.CC_STAT_LEFT] + st[:, cv2.CC_STAT_WIDTH] - 1 + g,
+                             st[:, cv2.CC_STAT_TOP] + st[:, cv2.CC_STAT_HEIGHT] - 1 + g], axis=1).astype(np.int64)
         if len(events):
-            _label_moments(events, self._luts[0], self._luts[1], labels, keep_lut, self.erosion_cells, mom, bbox)
+            _label_moments(events, self._luts[0], self._luts[1], labels, keep_lut, g, cell_box, mom, bbox)
         ok = mom[1:, 0] >= 3
         mom, bbox, area = mom[1:][ok], bbox[1:][ok], area_px[kept][ok]
         return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)

@@ -22,7 +22,7 @@ from .config import FrontendConfig
 from .detection import ConnectedComponentsDetector, HdbscanDetector
 from .event_frame import accumulate_frame, frame_shape
 from .noise_filter import NoiseFilter
-from .rpm import RpmBank, sub_quadrant_roi
+from .rpm import RpmBank, sub_quadrant_rois
 from .tracking import PROP_IDS, PropellerTracker
 
 log = logging.getLogger("propsense.frontend")
@@ -60,7 +60,9 @@ class Frontend:
         self._frame = np.zeros(frame_shape(camera.width, camera.height, cfg.frame_cell_px), dtype=np.uint16)
         if cfg.detector == "cc":
             self.detector = ConnectedComponentsDetector(cfg.frame_cell_px, cfg.cc_min_events_per_cell,
-                                                        cfg.cc_erosion_cells, cfg.cc_min_area_px, cfg.cc_max_area_px)
+                                                        cfg.cc_erosion_cells, cfg.cc_min_area_px, cfg.cc_max_area_px,
+                                                        cfg.cc_density_radius_cells, cfg.cc_erosion_fraction,
+                                                        cfg.cc_closing_fraction)
         else:
             self.detector = HdbscanDetector(cfg.hdbscan_max_points, cfg.hdbscan_min_cluster_size,
                                             cfg.hdbscan_min_samples, cfg.hdbscan_min_major_px, cfg.hdbscan_min_events)
@@ -69,7 +71,7 @@ class Frontend:
         self.rpm_bank = RpmBank(
             vehicle.blades, cfg.rpm_bin_us, cfg.rpm_window_ms, cfg.rpm_method, cfg.rpm_zero_pad, cfg.rpm_min,
             cfg.rpm_max, cfg.rpm_min_window_events, cfg.rpm_min_peak_ratio, cfg.rpm_kf_process_rpm_per_sqrt_s,
-            cfg.rpm_kf_measurement_sigma_rpm, cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after,
+            cfg.rpm_kf_measurement_sigma_rpm, cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after, roi=cfg.rpm_roi,
         )
         n_hist = int(np.ceil(self.rpm_bank.window_s / 0.005)) + 4  # chunks of >= 5 ms back to the window centre
         self._track_history: dict[int, deque] = {p: deque(maxlen=n_hist) for p in PROP_IDS}
@@ -81,6 +83,7 @@ class Frontend:
         self.n_rpm_valid = 0
         self._warned: set[str] = set()
         self._last_t_end_us: int | None = None
+        self._t_first_us: int | None = None
         self._ever_tracked = set()
 
     # ------------------------------------------------------------------ helpers
@@ -138,6 +141,9 @@ class Frontend:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
         t3 = time.perf_counter()
         tracked = self.tracker.update(dets, t_mid)
+        good = tracked.rows[tracked.rows["valid"]]
+        if len(good) and hasattr(self.detector, "disk_radius_px"):
+            self.detector.disk_radius_px = float(np.median(good["semi_major_px"]))
         t4 = time.perf_counter()
         rpm_rows = self._rpm_step(chunk, events, tracked.rows, tracked.centre_px)
         t5 = time.perf_counter()
@@ -156,11 +162,14 @@ class Frontend:
             pid = int(r["prop_id"])
             self._ever_tracked.add(pid)
             self._track_history[pid].append((float(r["t_s"]), float(r["u_px"]), float(r["v_px"])))
-            x0, y0, x1, y1 = sub_quadrant_roi(r, centre, pid)
-            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)
-            if x1 >= x0 and y1 >= y0:
-                rois[pid - 1] = (x0, y0, x1, y1)
+            boxes = sub_quadrant_rois(r, centre, pid)[: bank.rings_per_prop]
+            rois[pid - 1] = [(max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)) for x0, y0, x1, y1 in boxes]
         bank.add_chunk(chunk.t_start_us, chunk.t_end_us, events, rois)
+        # Rows start once the first window lies inside the stream.
+        if self._t_first_us is None:
+            self._t_first_us = chunk.t_start_us
+        if chunk.t_end_us - self._t_first_us < bank.n_window * bank.bin_us:
+            return np.zeros(0, dtype=RPM_DTYPE)
         pids = sorted(self._ever_tracked)
         out = np.zeros(len(pids), dtype=RPM_DTYPE)
         t_c, t_avail, raws = bank.measure_all([p - 1 for p in pids], chunk.t_end_us)
@@ -168,7 +177,7 @@ class Frontend:
             kf = bank.kf[pid - 1]
             accepted = kf.update(t_c, raw)
             u, v = self._position_at(pid, t_c)
-            fresh = kf.initialised and (t_c - kf.t_last_accept) <= bank.window_s + 1e-9
+            fresh = kf.initialised and (t_c - kf.t_last_accept) <= self.config.rpm_max_predict_ms * 1e-3 + 1e-9
             out[k] = (t_c, t_avail, pid, u, v, raw, kf.x, kf.sigma, bool(fresh and (accepted or not np.isfinite(raw))))
         self.n_rpm_rows += len(out)
         self.n_rpm_valid += int(out["valid"].sum())

@@ -84,6 +84,28 @@ def _local_max(mag: np.ndarray, k: int, half_width: int) -> int:
     return lo + int(np.argmax(mag[lo:hi]))
 
 
+def peak_of_magnitude(mag: np.ndarray, bin_s: float, n_fft: int, f_lo: float, f_hi: float, zero_pad: int = 1,
+                      log_parabola: bool = False, harmonic_check: bool = False) -> Peak:
+    """Peak of a magnitude spectrum (rfft of length ``n_fft``) in [f_lo, f_hi], refined by a parabola."""
+    df = 1.0 / (n_fft * bin_s)
+    k_lo = max(int(np.ceil(f_lo / df)), 1)
+    k_hi = min(int(np.floor(f_hi / df)), len(mag) - 2)
+    if k_hi <= k_lo:
+        return Peak(np.nan, 0.0, 0.0)
+    band = mag[k_lo : k_hi + 1]
+    k = k_lo + int(np.argmax(band))
+    floor = float(np.median(band))
+    if mag[k] <= 0:
+        return Peak(np.nan, 0.0, 0.0)
+    if harmonic_check:
+        k = _harmonic_fundamental(mag, k, k_lo, max(int(zero_pad), 1))
+    peak_mag = float(mag[k])
+    ratio = peak_mag / floor if floor > 0 else np.inf
+    y = np.log(np.maximum(mag[k - 1 : k + 2], 1e-300)) if log_parabola else mag[k - 1 : k + 2]
+    delta = parabolic_offset(float(y[0]), float(y[1]), float(y[2]))
+    return Peak((k + delta) * df, peak_mag, ratio)
+
+
 def dominant_frequencies(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
                          log_parabola: bool = False, harmonic_check: bool = False) -> list[Peak]:
     """Blade-passage frequency [Hz] of each row of event counts (one FFT call for all rows)."""
@@ -93,29 +115,7 @@ def dominant_frequencies(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: fl
         return [Peak(np.nan, 0.0, 0.0) for _ in counts]
     zp = max(int(zero_pad), 1)
     mags = spectrum(counts, zp)
-    df = 1.0 / (n * zp * bin_s)
-    k_lo = max(int(np.ceil(f_lo / df)), 1)
-    k_hi = min(int(np.floor(f_hi / df)), mags.shape[1] - 2)
-    if k_hi <= k_lo:
-        return [Peak(np.nan, 0.0, 0.0) for _ in counts]
-    bands = mags[:, k_lo : k_hi + 1]
-    ks = k_lo + np.argmax(bands, axis=1)
-    floors = np.median(bands, axis=1)
-    out = []
-    for mag, k, floor in zip(mags, ks, floors):
-        k = int(k)
-        peak_mag = float(mag[k])
-        if peak_mag <= 0:
-            out.append(Peak(np.nan, 0.0, 0.0))
-            continue
-        if harmonic_check:
-            k = _harmonic_fundamental(mag, k, k_lo, zp)
-            peak_mag = float(mag[k])
-        ratio = peak_mag / floor if floor > 0 else np.inf
-        y = np.log(np.maximum(mag[k - 1 : k + 2], 1e-300)) if log_parabola else mag[k - 1 : k + 2]
-        delta = parabolic_offset(float(y[0]), float(y[1]), float(y[2]))
-        out.append(Peak((k + delta) * df, peak_mag, ratio))
-    return out
+    return [peak_of_magnitude(m, bin_s, n * zp, f_lo, f_hi, zp, log_parabola, harmonic_check) for m in mags]
 
 
 def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
@@ -230,16 +230,51 @@ def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
 def sub_quadrant_roi(row, centre_px: np.ndarray, prop_id: int) -> tuple[int, int, int, int]:
     """Inclusive pixel box (x0, y0, x1, y1): the quadrant of the detection's bounding box on the
     side away from the quadrotor centre (the ID's canonical quadrant when the centre is unknown)."""
-    u, v = float(row["u_px"]), float(row["v_px"])
+    return sub_quadrant_rois(row, centre_px, prop_id)[0]
+
+
+_AROUND = ((1, 1), (0, 1), (0, 0), (1, 0))  # (right, down) of consecutive quadrants around the hub
+
+
+def sub_quadrant_rois(row, centre_px: np.ndarray, prop_id: int) -> list[tuple[int, int, int, int]]:
+    """The four quadrants of the detection's bounding box, split at its middle, as inclusive
+    disjoint pixel boxes in order around the hub, starting with the outer one (away from the
+    quadrotor centre; the ID's canonical quadrant when the centre is unknown)."""
     x0, y0, x1, y1 = int(row["bbox_x0"]), int(row["bbox_y0"]), int(row["bbox_x1"]), int(row["bbox_y1"])
+    # Split at the box's middle, not at the event centroid: a disk whose blades fired only where
+    # they contrast with the ground has its centroid off the hub, its extent is still the disk's.
+    u, v = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
     if np.all(np.isfinite(centre_px)) and (u != centre_px[0] or v != centre_px[1]):
         right, down = u >= centre_px[0], v >= centre_px[1]
     else:
         right, down = prop_id in (1, 4), prop_id in (3, 4)
-    ui, vi = int(round(u)), int(round(v))
-    xa, xb = (ui, x1) if right else (x0, ui)
-    ya, yb = (vi, y1) if down else (y0, vi)
-    return xa, ya, xb, yb
+    ui, vi = int(np.floor(u + 0.5)), int(np.floor(v + 0.5))
+    start = _AROUND.index((int(right), int(down)))
+    boxes = []
+    for q in range(4):
+        r, d = _AROUND[(start + q) % 4]
+        xa, xb = (ui, x1) if r else (x0, ui - 1)
+        ya, yb = (vi, y1) if d else (y0, vi - 1)
+        boxes.append((xa, ya, xb, yb))
+    return boxes
+
+
+def quadrant_combined_spectrum(X: np.ndarray, blades: int) -> np.ndarray:
+    """|X| of four quadrant signals combined coherently at the blade-passage frequency.
+
+    Quadrant q (in order around the hub) sees the blade pattern a quarter turn after quadrant
+    q − 1; at the blade-passage frequency f_b = B / T_rot that is a phase of ±πB/2 (sign: the
+    spin direction), at harmonic h of it ±hπB/2. So Σ_q X_q e^{±iπBq/2} adds the four lines in
+    phase, four times the events of one quadrant, while a whole-disk sum (all weights 1)
+    would cancel them. Both spin signs are tried and the larger magnitude kept per frequency.
+    With B a multiple of 4 the weights are all 1; the four powers are then summed instead.
+    """
+    if blades % 4 == 0:
+        return np.sqrt((np.abs(X) ** 2).sum(axis=0))
+    w = np.exp(1j * np.pi * blades * np.arange(4) / 2.0)
+    plus = np.abs((X * w[:, None]).sum(axis=0))
+    minus = np.abs((X * np.conj(w)[:, None]).sum(axis=0))
+    return np.maximum(plus, minus)
 
 
 class RpmBank:
@@ -248,7 +283,7 @@ class RpmBank:
     def __init__(self, blades: int, bin_us: int, window_ms: float, method: str = "refined", zero_pad: int = 8,
                  rpm_min: float = 1500.0, rpm_max: float = 15000.0, min_window_events: int = 300,
                  min_peak_ratio: float = 4.0, kf_q: float = 3000.0, kf_r: float = 15.0, kf_gate: float = 5.0,
-                 kf_reset_after: int = 5, n_props: int = 4):
+                 kf_reset_after: int = 5, n_props: int = 4, roi: str = "quadrants"):
         self.blades = int(blades)
         self.bin_us = int(bin_us)
         self.n_window = max(int(round(window_ms * 1000.0 / self.bin_us)), 8)
@@ -260,9 +295,12 @@ class RpmBank:
         self.min_window_events = int(min_window_events)
         self.min_peak_ratio = float(min_peak_ratio)
         self.n_props = int(n_props)
+        self.roi = roi
+        self.rings_per_prop = 4 if roi == "quadrants" else 1
+        self.n_rings = self.n_props * self.rings_per_prop
         self.L = self.n_window + 1024  # room for a chunk of up to 1024 bins beyond the window
-        self.ring = np.zeros((self.n_props, self.L))
-        self.covered = np.zeros((self.n_props, self.L), dtype=bool)
+        self.ring = np.zeros((self.n_rings, self.L))
+        self.covered = np.zeros((self.n_rings, self.L), dtype=bool)
         self._zeroed_upto: int | None = None  # first absolute bin not yet cleared
         self.kf = [RpmKalman(kf_q, kf_r, kf_gate, kf_reset_after) for _ in range(self.n_props)]
 
@@ -271,17 +309,25 @@ class RpmBank:
         """t_avail − t_s of every estimate: half the window."""
         return 0.5 * self.window_s
 
+    def _ring_slices(self, b_from: int, b_to: int) -> list[slice]:
+        """Ring positions of absolute bins [b_from, b_to) as at most two slices."""
+        a, n = b_from % self.L, b_to - b_from
+        if a + n <= self.L:
+            return [slice(a, a + n)]
+        return [slice(a, self.L), slice(0, a + n - self.L)]
+
     def _clear(self, b_from: int, b_to: int) -> None:
         if b_to - b_from >= self.L:
             self.ring[:] = 0.0
             self.covered[:] = False
             return
-        idx = np.arange(b_from, b_to) % self.L
-        self.ring[:, idx] = 0.0
-        self.covered[:, idx] = False
+        for sl in self._ring_slices(b_from, b_to):
+            self.ring[:, sl] = 0.0
+            self.covered[:, sl] = False
 
-    def add_chunk(self, t_start_us: int, t_end_us: int, events: np.ndarray, rois: dict[int, tuple]) -> None:
-        """Count this chunk's events in each ROI (``rois``: prop index 0.. -> inclusive box)."""
+    def add_chunk(self, t_start_us: int, t_end_us: int, events: np.ndarray, rois: dict[int, list]) -> None:
+        """Count this chunk's events in each ROI (``rois``: prop index 0.. -> list of
+        ``rings_per_prop`` inclusive boxes, or one box)."""
         b_first = t_start_us // self.bin_us
         b_last = max((t_end_us - 1) // self.bin_us, b_first)
         if b_last - b_first + 1 > self.L - self.n_window:
@@ -293,21 +339,29 @@ class RpmBank:
             self._zeroed_upto = b_last + 1
         if not rois:
             return
-        box = np.full((self.n_props, 4), -1, dtype=np.int64)
+        box = np.full((self.n_rings, 4), -1, dtype=np.int64)
         box[:, 0] = box[:, 1] = 1  # empty: x0 > x1
-        idx = np.arange(b_first, b_last + 1) % self.L
-        for p, b in rois.items():
-            box[p] = b
-            self.covered[p, idx] = True
+        slices = self._ring_slices(b_first, b_last + 1)
+        k = self.rings_per_prop
+        for p, boxes in rois.items():
+            boxes = [boxes] if np.ndim(boxes) == 1 else list(boxes)
+            for q, b in enumerate(boxes[:k]):
+                box[p * k + q] = b
+            for sl in slices:
+                self.covered[p * k : (p + 1) * k, sl] = True
         if len(events):
-            _bin_roi_events(events, box, self.n_props, np.int64(b_first * self.bin_us), np.int64(b_first % self.L),
+            _bin_roi_events(events, box, self.n_rings, np.int64(b_first * self.bin_us), np.int64(b_first % self.L),
                             1.0 / self.bin_us, self.ring)
 
     def window(self, p: int, t_end_us: int) -> tuple[np.ndarray, bool]:
-        """Counts of the N complete bins before ``t_end_us`` and whether the ROI covered them all."""
+        """Counts (rings_per_prop, N) of the N complete bins before ``t_end_us`` of propeller
+        index ``p`` and whether its ROIs covered them all."""
         e = t_end_us // self.bin_us
-        idx = np.arange(e - self.n_window, e) % self.L
-        return self.ring[p, idx], bool(self.covered[p, idx].all())
+        k = self.rings_per_prop
+        slices = self._ring_slices(e - self.n_window, e)
+        counts = np.concatenate([self.ring[p * k : (p + 1) * k, sl] for sl in slices], axis=1)
+        covered = np.concatenate([self.covered[p * k : (p + 1) * k, sl] for sl in slices], axis=1)
+        return counts, bool(covered.all())
 
     def measure(self, p: int, t_end_us: int) -> tuple[float, float, float]:
         """(t_s window centre, t_avail_s window end, raw RPM or NaN) of propeller index ``p``."""
@@ -322,14 +376,20 @@ class RpmBank:
         raw = np.full(len(props), np.nan)
         if not props:
             return t_centre, t_avail, raw
-        idx = np.arange(e - self.n_window, e) % self.L
-        counts = self.ring[np.ix_(props, idx)]
-        usable = self.covered[np.ix_(props, idx)].all(axis=1) & (counts.sum(axis=1) >= self.min_window_events)
-        if not usable.any():
-            return t_centre, t_avail, raw
         refined = self.method == "refined"
-        peaks = dominant_frequencies(counts[usable], self.bin_us * 1e-6, self.f_lo, self.f_hi,
-                                     zero_pad=self.zero_pad, log_parabola=refined, harmonic_check=refined)
-        f = np.array([pk.f_hz if pk.peak_ratio >= self.min_peak_ratio else np.nan for pk in peaks])
-        raw[usable] = 60.0 * f / self.blades
+        bin_s = self.bin_us * 1e-6
+        for i, p in enumerate(props):
+            counts, covered = self.window(p, t_end_us)
+            if not covered or counts.sum() < self.min_window_events:
+                continue
+            if self.rings_per_prop == 1:
+                pk = dominant_frequency(counts[0], bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
+                                        log_parabola=refined, harmonic_check=refined)
+            else:
+                c = counts - counts.mean(axis=1, keepdims=True)
+                X = np.fft.rfft(c * _hann(self.n_window), n=self.n_window * self.zero_pad, axis=1)
+                pk = peak_of_magnitude(quadrant_combined_spectrum(X, self.blades), bin_s, self.n_window * self.zero_pad,
+                                       self.f_lo, self.f_hi, self.zero_pad, refined, refined)
+            if np.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
+                raw[i] = 60.0 * pk.f_hz / self.blades
         return t_centre, t_avail, raw

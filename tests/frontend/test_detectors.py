@@ -69,3 +69,17 @@ def test_detectors_return_nothing_on_empty_and_on_noise(synth):
     assert len(HdbscanDetector().detect(None, empty, 0.0)) == 0
     noise = synth.noise_events(rng, 200_000, 640, 480, 0, 10_000)
     assert len(cc.detect(accumulate_frame(noise, 640, 480, 2), noise, 0.0)) == 0
+
+
+def test_density_map_keeps_a_patchy_disk_whole(synth):
+    # Blades fire only where they contrast with the ground behind them: keep a disk's events on
+    # a coarse checkerboard of 6 px squares only. The raw count map breaks each disk into
+    # fragments; the density map (mean over 5x5 cells) sees one blob per disk.
+    ev = _chunk(synth, seed=8)
+    checker = ((ev["x"] // 6 + ev["y"] // 6) % 2 == 0) | (np.random.default_rng(0).random(len(ev)) < 0.05)
+    ev = ev[checker]
+    frame = accumulate_frame(ev, 640, 480, 2)
+    fragments = ConnectedComponentsDetector(2, 1, 1, 30.0, 60000.0).detect(frame, ev, 0.0)
+    dense = ConnectedComponentsDetector(2, 1.0, 1, 150.0, 60000.0, density_radius_cells=2).detect(frame, ev, 0.0)
+    assert len(fragments) > 4
+    assert len(dense) == 4 and np.all(_match(dense) < 1.5)

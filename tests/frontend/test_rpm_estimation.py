@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from frontend.rpm import RpmBank, RpmKalman, dominant_frequency, parabolic_offset, sub_quadrant_roi
+from frontend.rpm import (RpmBank, RpmKalman, dominant_frequency, parabolic_offset, quadrant_combined_spectrum,
+                          sub_quadrant_roi, sub_quadrant_rois)
 from propsense.records import DETECTION_DTYPE
 
 BIN_S = 250e-6
@@ -83,7 +84,7 @@ def test_kalman_reinitialises_after_persistent_rejections():
 
 def test_bank_stamps_window_centre_and_recovers_rpm():
     # A 2-blade propeller at 5100 RPM: blade passage 170 Hz, as event counts in bins.
-    bank = RpmBank(blades=2, bin_us=250, window_ms=100.0, method="refined")
+    bank = RpmBank(blades=2, bin_us=250, window_ms=100.0, method="refined", roi="outer_quadrant")
     rng = np.random.default_rng(2)
     f = 5100 * 2 / 60
     roi = (0, 0, 9, 9)
@@ -110,6 +111,25 @@ def test_sub_quadrant_roi_points_away_from_centre():
     d = np.zeros((), dtype=DETECTION_DTYPE)
     d["u_px"], d["v_px"] = 100, 50
     d["bbox_x0"], d["bbox_y0"], d["bbox_x1"], d["bbox_y1"] = 80, 30, 120, 70
-    assert sub_quadrant_roi(d, np.array([60.0, 90.0]), 1) == (100, 30, 120, 50)  # up-right
-    assert sub_quadrant_roi(d, np.array([140.0, 10.0]), 1) == (80, 50, 100, 70)  # down-left
-    assert sub_quadrant_roi(d, np.array([np.nan, np.nan]), 2) == (80, 30, 100, 50)  # ID 2: top-left
+    assert sub_quadrant_roi(d, np.array([60.0, 90.0]), 1) == (100, 30, 120, 49)  # up-right
+    assert sub_quadrant_roi(d, np.array([140.0, 10.0]), 1) == (80, 50, 99, 70)  # down-left
+    assert sub_quadrant_roi(d, np.array([np.nan, np.nan]), 2) == (80, 30, 99, 49)  # ID 2: top-left
+    boxes = sub_quadrant_rois(d, np.array([60.0, 90.0]), 1)
+    assert boxes[0] == (100, 30, 120, 49)  # the outer one first
+    # The four boxes tile the bounding box without overlap.
+    area = sum((b[2] - b[0] + 1) * (b[3] - b[1] + 1) for b in boxes)
+    assert area == 41 * 41
+
+
+@pytest.mark.parametrize("blades", [2, 3])
+def test_quadrants_combine_in_phase_where_the_whole_disk_cancels(blades):
+    # Quadrant q sees the blade pattern a quarter turn later: a phase of pi*B/2 per quadrant at f_b.
+    f = 170.0
+    t = (np.arange(N) + 0.5) * BIN_S
+    q = np.arange(4)[:, None]
+    sig = 50 + 20 * np.cos(2 * np.pi * f * t[None, :] - np.pi * blades * q / 2)
+    X = np.fft.rfft((sig - sig.mean(axis=1, keepdims=True)) * np.hanning(N), n=8 * N, axis=1)
+    k = int(round(f * 8 * N * BIN_S))
+    combined = quadrant_combined_spectrum(X, blades)
+    assert combined[k] == pytest.approx(4 * np.abs(X[0, k]), rel=1e-3)
+    assert np.abs(X.sum(axis=0))[k] < 1e-6 * combined[k]  # the whole disk: no line left
