@@ -330,6 +330,28 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
                         c = psi + nn * P
                         if c - ho > u1:
                             break
+                        if c - ho > u0 and c + ho <= u1:
+                            # the whole passage lies in this slice: ramp down to the blade and
+                            # back up (the plateau between changes nothing)
+                            t0, j = _time_at_phase(phase, inv_du, rotor, c - ho, j, dt_us)
+                            t1, j = _time_at_phase(phase, inv_du, rotor, c - hi, j, dt_us)
+                            t2, j = _time_at_phase(phase, inv_du, rotor, c + hi, j, dt_us)
+                            t3, j = _time_at_phase(phase, inv_du, rotor, c + ho, j, dt_us)
+                            t0 = max(t0, t_cur)
+                            t1 = max(t1, t0)
+                            t2 = max(t2, t1)
+                            t3 = min(max(t3, t2), tb)
+                            if L_cur != Ls:
+                                n = _segment(idx, x, y, t_cur, L_cur, t0, Ls, lref, con, coff, tlast, refr,
+                                             out_t, out_x, out_y, out_p, n)
+                            n = _segment(idx, x, y, t0, Ls, t1, L_peak, lref, con, coff, tlast, refr, out_t, out_x,
+                                         out_y, out_p, n)
+                            n = _segment(idx, x, y, t2, L_peak, t3, Ls, lref, con, coff, tlast, refr, out_t, out_x,
+                                         out_y, out_p, n)
+                            t_cur = t3
+                            L_cur = Ls
+                            nn += 1
+                            continue
                         for q in range(4):
                             if q == 0:
                                 U = c - ho

@@ -1,7 +1,8 @@
 """The event renderer: target, ground and sensor noise, streamed in time-sorted blocks.
 
-Time advances in blocks of 5–40 ms (shorter when the ground moves fast in the image, so
-the ground, sampled once per block, moves about a pixel between samples). In each block:
+Time advances in blocks of 5–150 ms (shorter when the ground moves fast in the image, so
+the ground, sampled once per block, moves at most 5 px between samples; its texture has
+no detail finer than about 12 px). In each block:
 
 - the target's bounding box over the block is traced pixel by pixel in sub-slices short
   enough that the target moves under a pixel per sub-slice (``target_kernel``: body,
@@ -35,9 +36,9 @@ from .vehicle import QuadrotorParams
 
 BLUR_PX = 1.3  # optical blur plus pixel integration, in pixels
 TARGET_SUBSLICE_PX = 2.0
-GROUND_STEP_PX = 4.0
+GROUND_STEP_PX = 5.0
 BLOCK_MIN_US = 5_000
-BLOCK_MAX_US = 100_000
+BLOCK_MAX_US = 150_000
 _BUFFER = 131_072  # events; small enough to stay in cache while a kernel writes it
 
 
@@ -162,6 +163,12 @@ class EventRenderer:
 
     # ------------------------------------------------------------------ kernels
 
+    def _grow(self, size: int) -> None:
+        self._out_t = np.empty(size, np.float64)
+        self._out_x = np.empty(size, np.uint16)
+        self._out_y = np.empty(size, np.uint16)
+        self._out_p = np.empty(size, np.uint8)
+
     def _ground(self, ta_us, tb_us, mask, emit):
         t_s = tb_us * 1e-6
         R_wc, o_wc = self.camera_pose([t_s])
@@ -193,7 +200,9 @@ class EventRenderer:
                 self.om_us, self.inv_du, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground.log_intensity,
                 1.0 / self.ground.texel_m, self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
-        margin = max(1, x1 - x0) * 300
+        margin = max(1, x1 - x0) * 300  # a row's worst case (every pixel of a disk, 150 ms of passages)
+        if len(self._out_t) < 2 * margin:
+            self._grow(2 * margin)
         parts = []
         row = y0
         while True:
