@@ -5,7 +5,7 @@ the ground, sampled once per block, moves at most 5 px between samples; its text
 no detail finer than about 12 px). In each block:
 
 - the target's bounding box over the block is traced pixel by pixel in sub-slices short
-  enough that the target moves under a pixel per sub-slice (``target_kernel``: body,
+  enough that the target moves at most 2 px per sub-slice (``target_kernel``: body,
   arms, motor bells, blade edges from each rotor's integrated spin phase, ground behind);
 - every other pixel samples the ground at the block's end (``ground_kernel``): with the
   observer still the ground produces nothing, with ego-motion it produces real
