@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -52,18 +50,18 @@ def load_chunks(log_dir: Path, max_s: float | None = None):
     return log, chunks
 
 
-def bench_frontend(log, chunks, repeats: int = 2) -> dict:
+def bench_frontend(log, chunks, repeats: int = 2, **params) -> dict:
     from frontend import Frontend, FrontendConfig
 
     n = sum(len(c) for c in chunks)
     span_s = (chunks[-1].t_end_us - chunks[0].t_start_us) * 1e-6
     # Warm-up: load the numba cache and the first-call paths.
-    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc"))
+    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc", **params))
     for c in chunks[:20]:
         fe.process(c)
     best = None
     for _ in range(repeats):
-        fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc"))
+        fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc", **params))
         t0 = time.perf_counter()
         for c in chunks:
             fe.process(c)
@@ -141,13 +139,27 @@ def bench_filters(log, chunks, max_events: int = 5_000_000, window_us: int = 200
 
 
 def peak_rss_mb(log_dir: Path) -> float:
+    """Peak resident memory of `propsense frontend` on ``log_dir``, polled every 20 ms.
+
+    (Not ``wait4``'s ru_maxrss: a forked child inherits the parent's high-water mark, and this
+    parent holds a whole log's events in memory.)
+    """
+    import psutil
+
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.Popen(PROPSENSE + ["frontend", str(log_dir), "--out", tmp, "--quiet", "--no-measurements"],
                                 stdout=subprocess.DEVNULL)
-        _, status, ru = os.wait4(proc.pid, 0)
-        if status != 0:
+        ps = psutil.Process(proc.pid)
+        peak = 0
+        while proc.poll() is None:
+            try:
+                peak = max(peak, ps.memory_info().rss)
+            except psutil.NoSuchProcess:
+                break
+            time.sleep(0.02)
+        if proc.returncode != 0:
             raise RuntimeError(f"propsense frontend failed on {log_dir}")
-    return ru.ru_maxrss / 1024.0  # Linux: kB
+    return peak / 2**20
 
 
 def main(argv=None) -> int:
@@ -155,6 +167,8 @@ def main(argv=None) -> int:
     ap.add_argument("--log", type=Path, help="flight log to benchmark on (default: simulate 'validation')")
     ap.add_argument("--duration", type=float, default=4.0, help="simulated length [s] (default: 4)")
     ap.add_argument("--skip-rss", action="store_true", help="skip the peak-RSS runs (two more simulations)")
+    ap.add_argument("--rss-logs", nargs=2, type=Path, metavar=("SHORT", "LONG"),
+                    help="measure peak RSS on these two logs instead of simulating two lengths")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="propsense-bench-fe-"))
     try:
@@ -167,6 +181,9 @@ def main(argv=None) -> int:
         total = sum(r["stages_s"].values())
         print("  per stage: " + ", ".join(f"{k} {v / total * 100:.0f}% ({r['events'] / v / 1e6:.0f} Mev/s)"
                                           for k, v in r["stages_s"].items() if v > 0))
+        r2 = bench_frontend(log, chunks, repeats=1, cc_kernel="rect")
+        print(f"  with square morphology kernels (cc_kernel=rect): {r2['mev_per_s']:.1f} Mev/s "
+              f"({r2['mev_per_s'] / r['mev_per_s']:.2f}x)")
         f = bench_filters(log, chunks)
         print(f"noise filters on the same {f['events']} events (10 ms batches, 2 ms window):")
         print(f"  propsense STC {f['propsense_stc_mev_per_s']:.1f} Mev/s, propsense BAF {f['propsense_baf_mev_per_s']:.1f} Mev/s")
@@ -174,11 +191,24 @@ def main(argv=None) -> int:
             print(f"  dv-processing BackgroundActivityNoiseFilter {f['dv_baf_mev_per_s']:.1f} Mev/s ({f['dv_events']} events)")
             print(f"  ratio STC / dv BAF = {f['propsense_stc_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}, "
                   f"BAF / dv BAF = {f['propsense_baf_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}")
+            print(f"  whole frontend (CC) / dv BAF alone = {r['mev_per_s'] / f['dv_baf_mev_per_s']:.2f} "
+                  "(findings.md measured dv BAF at 29-36 Mev/s on an idle core of this machine type)")
             kf = f["kept_fraction"]
             print(f"  kept: STC {kf['propsense_stc']:.3f}, BAF {kf['propsense_baf']:.3f}, dv BAF {kf['dv_baf']:.3f}")
         else:
             print("  " + f["dv_error"])
-        if not args.skip_rss:
+        if args.rss_logs:
+            from propsense.flightlog import FlightLog
+
+            (a_dir, b_dir) = args.rss_logs
+            spans = []
+            for d in (a_dir, b_dir):
+                obs = FlightLog(d).observer()
+                spans.append(float(obs.t_s[-1] - obs.t_s[0]))
+            a, b = peak_rss_mb(a_dir), peak_rss_mb(b_dir)
+            print(f"peak RSS of `propsense frontend`: {a:.0f} MB on {a_dir.name} ({spans[0]:.0f} s), {b:.0f} MB on "
+                  f"{b_dir.name} ({spans[1]:.0f} s): ratio {b / a:.2f} for {spans[1] / spans[0]:.1f}x the length")
+        elif not args.skip_rss:
             short = log_dir if args.log else simulate(tmp / "short", args.duration)
             long_ = simulate(tmp / "long", 2 * args.duration) if not args.log else None
             if long_ is None:

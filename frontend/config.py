@@ -52,6 +52,7 @@ class FrontendConfig:
     cc_erosion_cells: int = 1  # [cells] least radius of the erosion (and of the dilation restoring the blob)
     cc_erosion_fraction: float = 0.2  # erosion radius as a fraction of the tracked disks' radius (0: fixed)
     cc_closing_fraction: float = 0.15  # closing radius (before the erosion), same convention
+    cc_kernel: str = "ellipse"  # structuring element: "ellipse" (disc) | "rect" (square: 3-4x faster morphology)
     cc_min_area_px: float = 150.0  # [px²] smaller blobs are not propellers
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
 
@@ -102,6 +103,8 @@ class FrontendConfig:
             bad("filter_mode", f"must be one of {', '.join(FILTER_MODES)}; got {self.filter_mode!r}")
         if self.rpm_method not in RPM_METHODS:
             bad("rpm_method", f"must be one of {', '.join(RPM_METHODS)}; got {self.rpm_method!r}")
+        if self.cc_kernel not in ("ellipse", "rect"):
+            bad("cc_kernel", f"must be ellipse or rect; got {self.cc_kernel!r}")
         if self.rpm_roi not in ROI_MODES:
             bad("rpm_roi", f"must be one of {', '.join(ROI_MODES)}; got {self.rpm_roi!r}")
         for f in fields(self):

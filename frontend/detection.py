@@ -142,7 +142,7 @@ class ConnectedComponentsDetector:
 
     def __init__(self, cell_px: int, min_events_per_cell: float = 2.0, erosion_cells: int = 1,
                  min_area_px: float = 150.0, max_area_px: float = 60000.0, density_radius_cells: int = 0,
-                 erosion_fraction: float = 0.0, closing_fraction: float = 0.0):
+                 erosion_fraction: float = 0.0, closing_fraction: float = 0.0, kernel_shape: str = "ellipse"):
         self.cell_px = int(cell_px)
         self.min_events_per_cell = float(min_events_per_cell)
         self.density_k = 2 * int(density_radius_cells) + 1
@@ -151,6 +151,8 @@ class ConnectedComponentsDetector:
         self.erosion_cells = int(erosion_cells)
         self.erosion_fraction = float(erosion_fraction)
         self.closing_fraction = float(closing_fraction)
+        # Square elements are separable (two 1-D passes): 3-4x faster than discs at radius 3-5.
+        self._shape = cv2.MORPH_RECT if kernel_shape == "rect" else cv2.MORPH_ELLIPSE
         self.disk_radius_px: float | None = None
         self._kernels: dict[int, np.ndarray] = {}
         self._binary = None
@@ -168,7 +170,7 @@ class ConnectedComponentsDetector:
 
     def _kernel(self, g: int):
         if g not in self._kernels:
-            self._kernels[g] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1, 2 * g + 1))
+            self._kernels[g] = cv2.getStructuringElement(self._shape, (2 * g + 1, 2 * g + 1))
         return self._kernels[g]
 
     def detect(self, frame: np.ndarray, events: np.ndarray, t_s: float) -> np.ndarray:

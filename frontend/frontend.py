@@ -62,7 +62,7 @@ class Frontend:
             self.detector = ConnectedComponentsDetector(cfg.frame_cell_px, cfg.cc_min_events_per_cell,
                                                         cfg.cc_erosion_cells, cfg.cc_min_area_px, cfg.cc_max_area_px,
                                                         cfg.cc_density_radius_cells, cfg.cc_erosion_fraction,
-                                                        cfg.cc_closing_fraction)
+                                                        cfg.cc_closing_fraction, cfg.cc_kernel)
         else:
             self.detector = HdbscanDetector(cfg.hdbscan_max_points, cfg.hdbscan_min_cluster_size,
                                             cfg.hdbscan_min_samples, cfg.hdbscan_min_major_px, cfg.hdbscan_min_events)

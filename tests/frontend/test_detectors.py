@@ -35,11 +35,12 @@ def test_ellipse_of_a_uniform_disk_has_its_radius():
     assert min(ang, 180 - ang) < 1.0
 
 
-def test_connected_components_finds_four_disks(synth):
+@pytest.mark.parametrize("shape", ["ellipse", "rect"])
+def test_connected_components_finds_four_disks(synth, shape):
     ev = _chunk(synth)
     frame = accumulate_frame(ev, 640, 480, 2)
     assert frame.sum() == len(ev)
-    dets = ConnectedComponentsDetector(2, 2, 1, 150.0, 60000.0).detect(frame, ev, 0.005)
+    dets = ConnectedComponentsDetector(2, 2, 1, 150.0, 60000.0, kernel_shape=shape).detect(frame, ev, 0.005)
     assert dets.dtype == DETECTION_DTYPE and len(dets) == 4
     assert np.all(_match(dets) < 1.0)
     # Semi-axes of a 22 px disk (the dilation restores the eroded rim to within a cell).
@@ -83,3 +84,12 @@ def test_density_map_keeps_a_patchy_disk_whole(synth):
     dense = ConnectedComponentsDetector(2, 1.0, 1, 150.0, 60000.0, density_radius_cells=2).detect(frame, ev, 0.0)
     assert len(fragments) > 4
     assert len(dense) == 4 and np.all(_match(dense) < 1.5)
+
+
+def test_erosion_follows_the_disk_size():
+    det = ConnectedComponentsDetector(2, 1, 1, 150.0, 60000.0, erosion_fraction=0.2, closing_fraction=0.15)
+    assert det.erosion_radius_cells() == 1 and det.closing_radius_cells() == 0  # no disk seen yet
+    det.disk_radius_px = 40.0  # close: arms ~10 px wide need a 4-cell erosion
+    assert det.erosion_radius_cells() == 4 and det.closing_radius_cells() == 3
+    det.disk_radius_px = 10.0  # far: never below the fixed radius
+    assert det.erosion_radius_cells() == 1
