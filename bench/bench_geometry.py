@@ -40,12 +40,14 @@ from propsense.frames import quat_to_rotmat, slerp_quat  # noqa: E402
 from propsense.records import cov_from_upper  # noqa: E402
 
 TEST_SCENARIOS = ["hover_gusts", "lateral_sweep", "aggressive_lateral", "climb_descent", "yaw_turns"]
-CONFIGS = {
+CONFIGS_ALL = {
     "span/main": dict(position_method="span", bz_method="main"),
     "pnp/main": dict(position_method="pnp", bz_method="main"),
     "span/fused": dict(position_method="span", bz_method="fused"),
     "pnp/fused": dict(position_method="pnp", bz_method="fused"),
+    "span/detect": dict(position_method="span", bz_method="main", hub_source="detection"),
 }
+CONFIGS = dict(CONFIGS_ALL)
 
 
 def _stats(rows: np.ndarray, truth_p: np.ndarray, truth_bz: np.ndarray) -> dict:
@@ -82,11 +84,12 @@ def _print(name: str, st: dict) -> None:
     if "p_med" in st:
         line += "pos |e| med x/y/z " + "/".join(f"{v:.3f}" for v in st["p_med"])
         line += " p95 " + "/".join(f"{v:.3f}" for v in st["p_p95"])
-        line += f" m in3σ {st['p_in3s']:.2f}"
+        line += f" m in3σ {st['p_in3s']:.2f} bias " + "/".join(f"{v:+.3f}" for v in st["p_bias"])
+    line += f" | main branch right {f(st.get('branch_ok'))} | {st.get('ms_per_chunk', math.nan):.0f} ms/chunk"
     print(line, flush=True)
 
 
-def run_scenario(name: str, duration: float, work: Path, seed: int) -> dict:
+def run_scenario(name: str, duration: float, work: Path, seed: int, rotor_z_fix: bool = False) -> dict:
     from frontend import Frontend
     from propsense.flightlog import FlightLog
     from propsense.sim.simulator import simulate
@@ -101,18 +104,39 @@ def run_scenario(name: str, duration: float, work: Path, seed: int) -> dict:
     observer = log.observer()
     truth = log.target_truth()
     hubs_t = np.loadtxt(log_dir / "gt_hubs_px.csv", delimiter=",", skiprows=1, ndmin=2)
+    vehicle = meta.vehicle
+    if rotor_z_fix and "simulation" in meta.extra:
+        # The simulator draws the rotors rotor_z above the body origin, but writes the motors
+        # at z = 0 in meta.toml: with the true hub heights the layout is what the camera sees.
+        import dataclasses
+
+        from propsense.sim.vehicle import BodyGeometry
+
+        rz = BodyGeometry().rotor_z
+        vehicle = dataclasses.replace(vehicle, motors=tuple(
+            dataclasses.replace(m, position_m=(m.position_m[0], m.position_m[1], rz)) for m in vehicle.motors))
     fe = Frontend(meta.camera, meta.vehicle)
-    measurers = {k: Measurer(meta.camera, meta.vehicle, meta.T_fcu_camera, **v) for k, v in CONFIGS.items()}
+    measurers = {k: Measurer(meta.camera, vehicle, meta.T_fcu_camera, **v) for k, v in CONFIGS.items()}
+    branch_ok = {k: [] for k in CONFIGS}
     rows = {k: [] for k in CONFIGS}
     times, hub_err = [], []
     t_meas = {k: 0.0 for k in CONFIGS}
     for chunk in log.iter_chunks():
         res = fe.process(chunk)
         pose = observer.transform_at(res.t_s) if observer.covers(res.t_s) else None
+        bz_true_w = quat_to_rotmat(slerp_quat(res.t_s, truth.t_s, truth.q_xyzw))[0][:, 2]
         for k, M in measurers.items():
             t0 = time.perf_counter()
             rows[k].append(M.measure(res.t_s, res.events, res.detections, pose))
             t_meas[k] += time.perf_counter() - t0
+            main = next((f for f in M.last.fits if f.prop_id == M.last.main_prop_id and f.circles), None)
+            if main is not None and M.last.bz_alternative is not None and pose is not None:
+                bz_true_c = (pose.R @ meta.T_fcu_camera.R).T @ bz_true_w
+                chosen_err = geo.angle_between(M.last.bz_alternative, bz_true_c)
+                best = min(geo.angle_between(c.normal, bz_true_c) for c in main.circles)
+                best = min(best, min(geo.angle_between(-c.normal, bz_true_c) for c in main.circles))
+                # right branch: the rejected solution is not the one nearer the truth
+                branch_ok[k].append(chosen_err > best + 1e-9)
         times.append(res.t_s)
         d = res.detections[res.detections["valid"].astype(bool)] if len(res.detections) else res.detections
         if len(d):
@@ -131,6 +155,11 @@ def run_scenario(name: str, duration: float, work: Path, seed: int) -> dict:
     for k in CONFIGS:
         st = _stats(np.concatenate(rows[k]), truth_p, truth_bz)
         st["ms_per_chunk"] = 1e3 * t_meas[k] / max(len(t), 1)
+        st["branch_ok"] = float(np.mean(branch_ok[k])) if branch_ok[k] else math.nan
+        valid = np.concatenate(rows[k])["pos_valid"].astype(bool)
+        if valid.any():
+            p = np.column_stack([np.concatenate(rows[k])[c] for c in ("px", "py", "pz")])[valid]
+            st["p_bias"] = np.mean(p - truth_p[valid], axis=0)
         out[k] = st
         _print(k, st)
     return out
@@ -171,15 +200,21 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1, help="simulator seed")
     ap.add_argument("--work", type=Path, default=Path("/tmp/propsense_bench_geometry"),
                     help="directory caching the simulated logs")
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS_ALL), choices=list(CONFIGS_ALL),
+                    help="Measurer configurations (position/bz method; span/detect = the paper's hubs)")
+    ap.add_argument("--rotor-z-fix", action="store_true",
+                    help="simulated logs: give the motors the rotor plane's height (meta.toml says z = 0)")
     ap.add_argument("--synthetic", type=int, default=0, metavar="N",
                     help="instead, N synthetic cv2-projected scenes")
     args = ap.parse_args(argv)
+    CONFIGS.clear()
+    CONFIGS.update({k: CONFIGS_ALL[k] for k in args.configs})
     if args.synthetic:
         run_synthetic(args.synthetic, args.seed)
         return 0
     args.work.mkdir(parents=True, exist_ok=True)
     for name in args.scenarios:
-        run_scenario(name, args.duration, args.work, args.seed)
+        run_scenario(name, args.duration, args.work, args.seed, args.rotor_z_fix)
     return 0
 
 

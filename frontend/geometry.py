@@ -553,14 +553,15 @@ def numeric_jacobian(f, x: np.ndarray, step: float) -> np.ndarray:
 
 
 def span_position_covariance(
-    camera: CameraConfig, hubs_ideal: np.ndarray, diagonal_m: float, sigma_px: float
+    camera: CameraConfig, hubs_ideal: np.ndarray, diagonal_m: float, sigma_px: float | np.ndarray
 ) -> np.ndarray:
     """3×3 camera-frame covariance of :func:`span_position_camera` for independent ``sigma_px``
-    noise on every hub coordinate: ``σ² J Jᵀ`` with J the Jacobian w.r.t. the hub pixels. Its
+    noise (one value, or one per hub) on every hub coordinate: ``J diag(σ²) Jᵀ`` with J the Jacobian w.r.t. the hub pixels. Its
     lateral part is ``≈ Z σ/f`` and its depth part ``≈ Z² σ/(f D)`` (G5), along the ray."""
     hubs = np.asarray(hubs_ideal, float).reshape(-1, 2)
     J = numeric_jacobian(lambda h: span_position_camera(camera, h.reshape(-1, 2), diagonal_m), hubs.ravel(), 1e-3)
-    return sigma_px**2 * (J @ J.T)
+    s2 = np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(hubs),)) ** 2, 2)
+    return (J * s2) @ J.T
 
 
 # --------------------------------------------------------------------------- planar PnP on the hubs (G6)
@@ -583,17 +584,24 @@ def solve_planar_pnp(camera: CameraConfig, hubs_uv: np.ndarray, hubs_body: np.nd
     """Both IPPE solutions (``cv2.solvePnPGeneric(..., SOLVEPNP_IPPE)``) for ≥ 4 coplanar
     body points seen at distorted pixels ``hubs_uv``, best reprojection first; [] on failure."""
     uv = np.asarray(hubs_uv, float).reshape(-1, 1, 2)
-    X = np.asarray(hubs_body, float).reshape(-1, 1, 3)
+    X = np.asarray(hubs_body, float).reshape(-1, 3)
     if len(uv) < 4:
         return []
+    # The points are solved on the plane z = 0 of a frame shifted by their mean height, and the
+    # shift is put back (OpenCV's IPPE re-fits the plane itself and may hand back the plane's
+    # mirror image for points off z = 0).
+    zm = float(X[:, 2].mean())
+    X0 = X - np.array([0.0, 0.0, zm])
     try:
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(X, uv, camera.K, camera.dist_coeffs, flags=cv2.SOLVEPNP_IPPE)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(X0.reshape(-1, 1, 3), uv, camera.K, camera.dist_coeffs,
+                                                    flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
         return []
     out = []
     for k in range(n):
         R, _ = cv2.Rodrigues(rvecs[k])
-        out.append(PnPSolution(R=R, t=tvecs[k].ravel().astype(float), rms_px=float(np.ravel(errs)[k])))
+        t = tvecs[k].ravel().astype(float) - zm * R[:, 2]
+        out.append(PnPSolution(R=R, t=t, rms_px=float(np.ravel(errs)[k])))
     return sorted(out, key=lambda s: s.rms_px)
 
 
@@ -610,24 +618,55 @@ def refine_pnp(camera: CameraConfig, sol: PnPSolution, hubs_uv: np.ndarray, hubs
     return PnPSolution(R=R, t=tvec.ravel().astype(float), rms_px=rms)
 
 
+def _pose_residual(camera: CameraConfig, sol: PnPSolution, X: np.ndarray):
+    def residual(xi: np.ndarray) -> np.ndarray:
+        dR, _ = cv2.Rodrigues(xi[:3])
+        return project_points(camera, X @ (dR @ sol.R).T + (sol.t + xi[3:])).ravel()
+    return residual
+
+
+def _apply_pose_step(sol: PnPSolution, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    dR, _ = cv2.Rodrigues(xi[:3])
+    return dR @ sol.R, sol.t + xi[3:]
+
+
+def refine_pnp_weighted(
+    camera: CameraConfig, sol: PnPSolution, hubs_uv: np.ndarray, hubs_body: np.ndarray,
+    sigma_px: np.ndarray, n_iter: int = 8,
+) -> PnPSolution:
+    """Gauss–Newton on the reprojection error whitened by each point's 1σ (a hub known only to
+    a few pixels counts for little), pose perturbed as in :func:`pnp_covariance`."""
+    X = np.asarray(hubs_body, float).reshape(-1, 3)
+    uv = np.asarray(hubs_uv, float).ravel()
+    w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
+    for _ in range(n_iter):
+        f = _pose_residual(camera, sol, X)
+        r = (f(np.zeros(6)) - uv) * w
+        J = numeric_jacobian(f, np.zeros(6), 1e-6) * w[:, None]
+        H = J.T @ J
+        step = -sym_inverse(H + np.eye(6) * 1e-9 * np.trace(H)) @ (J.T @ r)
+        R, t = _apply_pose_step(sol, step)
+        sol = PnPSolution(R=R, t=t, rms_px=sol.rms_px)
+        if np.linalg.norm(step) < 1e-10:
+            break
+    proj = project_points(camera, X @ sol.R.T + sol.t)
+    rms = float(np.sqrt(np.mean(np.sum((proj - uv.reshape(-1, 2)) ** 2, axis=1))))
+    return PnPSolution(R=sol.R, t=sol.t, rms_px=rms)
+
+
 def pnp_covariance(
-    camera: CameraConfig, sol: PnPSolution, hubs_body: np.ndarray, sigma_px: float
+    camera: CameraConfig, sol: PnPSolution, hubs_body: np.ndarray, sigma_px: float | np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Covariances (camera frame) of the body origin ``t`` (3×3) and of ``b_z = R e_z`` (3×3)
-    for independent ``sigma_px`` pixel noise: ``Σ_ξ = σ² (JᵀJ)⁻¹`` (G6) over the pose
+    for independent ``sigma_px`` pixel noise (one value or one per point):
+    ``Σ_ξ = (Jᵀ W J)⁻¹``, ``W = diag(σ⁻²)`` (G6) over the pose
     ``ξ = (δθ, t)`` with the rotation perturbed on the left, ``R ← exp([δθ]×) R``, so that
     ``δb_z = δθ × b_z``."""
     X = np.asarray(hubs_body, float).reshape(-1, 3)
-
-    def residual(xi: np.ndarray) -> np.ndarray:
-        dR, _ = cv2.Rodrigues(xi[:3])
-        R = dR @ sol.R
-        P = X @ R.T + (sol.t + xi[3:])
-        return project_points(camera, P).ravel()
-
-    J = numeric_jacobian(residual, np.zeros(6), 1e-6)
+    w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
+    J = numeric_jacobian(_pose_residual(camera, sol, X), np.zeros(6), 1e-6) * w[:, None]
     H = J.T @ J
-    cov = sigma_px**2 * sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
+    cov = sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
     bz = sol.R[:, 2]
     S = -np.array([[0, -bz[2], bz[1]], [bz[2], 0, -bz[0]], [-bz[1], bz[0], 0]])  # δb = −[b]× δθ
     return cov[3:, 3:], S @ cov[:3, :3] @ S.T

@@ -183,7 +183,7 @@ class Measurer:
         self.min_axis_ratio = float(min_axis_ratio)
         self.max_rim_gap_deg = float(max_rim_gap_deg)
         self.detection_sigma_px = float(detection_sigma_px)
-        self._sigma_hub = self.sigma_px
+        self._sigma_hub = np.full(4, self.sigma_px)  # per hub [px], set per chunk
         motors = vehicle.motors
         self._motor_body = np.array([m.position_m for m in motors], float)
         self._motor_angle_order = np.argsort(np.arctan2(self._motor_body[:, 1] - self._motor_body[:, 1].mean(),
@@ -286,8 +286,12 @@ class Measurer:
                 pos_reason = pos_reason or REASON_NONFINITE
         rec["reason"] = pos_reason or bz_reason
 
+    @property
+    def _sigma_rms(self) -> float:
+        return float(np.sqrt(np.mean(np.asarray(self._sigma_hub) ** 2)))
+
     def _hub_centres(self, dets: np.ndarray, fits: list[PropellerFit], bz_camera: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, float]:
+                     ) -> tuple[np.ndarray, np.ndarray]:
         """Hub pixels for span and PnP, and their 1σ [px].
 
         ``hub_source="ellipse"``: the centre of the propeller's fitted outline where the fit
@@ -297,7 +301,7 @@ class Measurer:
         centres' own uncertainty. ``"detection"``: the detection centres, σ = ``sigma_px``."""
         hubs = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
         if self.hub_source != "ellipse":
-            return hubs, self.sigma_px
+            return hubs, np.full(len(hubs), self.sigma_px)
         var = []
         for k, f in enumerate(fits):
             if f.reason == REASON_OK and f.ellipse is not None:
@@ -312,7 +316,7 @@ class Measurer:
                 var.append(v)
             else:
                 var.append(self.detection_sigma_px**2)
-        return hubs, math.sqrt(self.sigma_px**2 + float(np.mean(var)))
+        return hubs, np.sqrt(self.sigma_px**2 + np.asarray(var))
 
     def _fit_propellers(self, events: np.ndarray, dets: np.ndarray) -> list[PropellerFit]:
         """Ellipse of every detected propeller from the chunk's events.
@@ -433,9 +437,9 @@ class Measurer:
             if pnp_cands:
                 near = min(pnp_cands, key=lambda s: geo.angle_between(s.bz_camera, n))
                 if geo.angle_between(near.bz_camera, n) < 3.0 * math.sqrt(var_main) + math.radians(5.0):
-                    logL[j] += -0.5 * 4 * near.rms_px**2 / self._sigma_hub**2
+                    logL[j] += -0.5 * 4 * near.rms_px**2 / self._sigma_rms**2
                 else:
-                    logL[j] += -0.5 * 4 * (max(s.rms_px for s in pnp_cands) + 2 * self._sigma_hub) ** 2 / self._sigma_hub**2
+                    logL[j] += -0.5 * 4 * (max(s.rms_px for s in pnp_cands) + 2 * self._sigma_rms) ** 2 / self._sigma_rms**2
             if T_world_camera is not None:
                 tilt = geo.angle_between(T_world_camera.R @ n, np.array([0.0, 0.0, 1.0]))
                 logL[j] += -0.5 * (tilt / self.tilt_prior_rad) ** 2
@@ -497,10 +501,10 @@ class Measurer:
         hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
         D = self.vehicle.hub_diagonal_m
         if self.position_method == "pnp" and pnp_cands:
-            sol, body, uv = self._select_pnp(pnp_cands)
+            sol, body, uv, order = self._select_pnp(pnp_cands)
             if sol.t[2] <= 0:
                 return REASON_BEHIND
-            cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, body, self._sigma_hub)
+            cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, body, np.asarray(self._sigma_hub)[order])
             self.last.pnp = sol
             self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             self.last.position_method_used = "pnp"
@@ -509,6 +513,10 @@ class Measurer:
                 self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
                     self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * (0.05 * self.bz_floor_rad) ** 2)
             return REASON_OK
+        sig = np.asarray(self._sigma_hub, float)
+        good = sig <= 3.0 * max(float(np.min(sig)), self.sigma_px)
+        if 3 <= good.sum() < len(sig):  # a hub known only from its detection blob: leave it out
+            hubs_ideal, sig = hubs_ideal[good], sig[good]
         sr = geo.hub_span(hubs_ideal)
         if sr is None or sr.span_px < 2.0:
             return REASON_TOO_FEW
@@ -517,7 +525,7 @@ class Measurer:
             return REASON_NONFINITE
         if P[2] <= 0:
             return REASON_BEHIND
-        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, self._sigma_hub)
+        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, sig)
         bz = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
         if bz is not None:
             # The hubs' plane lies mean(z_motor) above the body origin along b_z.
@@ -552,10 +560,10 @@ class Measurer:
                 for sol in geo.solve_planar_pnp(self.camera, uv, body):
                     if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
                         continue
-                    cands.append((sol, body, uv))
+                    cands.append((sol, body, uv, order))
         if not cands:
             return []
-        tol = min(s.rms_px for s, _, _ in cands) + 2.0 * self._sigma_hub
+        tol = min(c[0].rms_px for c in cands) + 2.0 * self._sigma_rms
         return [c for c in cands if c[0].rms_px <= tol]
 
     def _select_pnp(self, cands):
@@ -566,15 +574,15 @@ class Measurer:
 
         def score(item):
             sol = item[0]
-            s = 4 * (sol.rms_px / max(self._sigma_hub, 1e-3)) ** 2
+            s = 4 * (sol.rms_px / max(self._sigma_rms, 1e-3)) ** 2
             if bz_ref is not None:
                 s += (geo.angle_between(sol.bz_camera, bz_ref) / math.radians(5.0)) ** 2
             if self.prev_yaw_camera is not None:
                 s += 1e-3 * abs(math.remainder(geo.yaw_in_plane(sol.R) - self.prev_yaw_camera, 2 * math.pi))
             return s
 
-        sol, body, uv = min(cands, key=score)
-        sol = geo.refine_pnp(self.camera, sol, uv, body)
+        sol, body, uv, order = min(cands, key=score)
+        sol = geo.refine_pnp_weighted(self.camera, sol, uv, body, np.asarray(self._sigma_hub)[order])
         self.prev_yaw_camera = geo.yaw_in_plane(sol.R)
         self.last.yaw_camera_rad = self.prev_yaw_camera
-        return sol, body, uv
+        return sol, body, uv, order
