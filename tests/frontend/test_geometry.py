@@ -249,3 +249,35 @@ def test_fusion_of_unit_vectors_is_information_weighted():
     fused, C = geo.fuse_unit_vectors(a, P * 1e-4, b, P * 1e-4)
     assert math.atan2(fused[0], fused[2]) == pytest.approx(0.01, rel=1e-3)
     assert np.trace(C) == pytest.approx(1e-4, rel=1e-6)
+
+
+def test_planar_pnp_with_the_layout_off_the_body_origin():
+    """Rotors above the body origin (z = 0.045 m): the pose of the body, not of the rotor plane."""
+    hubs = HUBS_BODY + np.array([0.0, 0.0, 0.045])
+    rng = np.random.default_rng(6)
+    for R_cb, t_cb in _poses(rng, 20):
+        uv = _project(DISTORTED, hubs @ R_cb.T + t_cb)
+        best = min(geo.solve_planar_pnp(DISTORTED, uv, hubs), key=lambda s: geo.angle_between(s.bz_camera, R_cb[:, 2]))
+        assert np.linalg.norm(best.t - t_cb) < 1e-3
+        assert math.degrees(geo.angle_between(best.bz_camera, R_cb[:, 2])) < 0.1
+
+
+def test_envelope_fit_of_a_disk_seen_in_patches():
+    """A filled ellipse whose events exist only in random blobs (blades over a textured
+    background) plus isolated noise inside: the envelope fit recovers the outline to a pixel,
+    where the moments of the same points are far off."""
+    rng = np.random.default_rng(7)
+    e = geo.Ellipse(400.0, 300.0, 40.0, 31.0, 25.0)
+    g = np.mgrid[200:400, 300:500].reshape(2, -1).T[:, ::-1].astype(float)  # (x, y) on pixel centres
+    inside = geo.sampson_distances(e, g) < 0
+    pts = g[inside]
+    blobs = rng.uniform([350, 250], [450, 350], (12, 2))
+    near_blob = np.min(np.linalg.norm(pts[:, None, :] - blobs[None], axis=2), axis=1) < 14
+    seen = pts[near_blob | (rng.uniform(size=len(pts)) < 0.02)]
+    env = geo.fit_ellipse_envelope(seen, np.array([395.0, 305.0]), 38.0)
+    assert env is not None
+    fit, rim = env
+    assert abs(fit.u - e.u) < 1.0 and abs(fit.v - e.v) < 1.0
+    assert abs(fit.a - e.a) < 1.5 and abs(fit.b - e.b) < 1.5
+    mom = geo.ellipse_from_moments(seen)
+    assert abs(mom.a - e.a) + abs(mom.b - e.b) > abs(fit.a - e.a) + abs(fit.b - e.b)
