@@ -7,6 +7,10 @@ noise over a 100 ms window (causal for kf and fixed-lag, centre-stamped for batc
 
     .venv/bin/python bench/accuracy_estimators.py [--scenarios a,b] [--duration 20] [--lag 0.5]
 
+Variants: ``batch:window`` is told the RPM's 100 ms window (RPM-window factors; the others
+take the RPM as instantaneous at the chunk); ``batch:paper-rot`` uses the paper's
+ω = k ΔΩ² rate model in the graph instead of the torque model.
+
 Prints RMSE per axis (after the paper's 0.3 s warm-up), the fraction of samples whose
 8-dof NEES is inside the 95% χ² band, and each smoother's gain over the KF.
 """
@@ -31,20 +35,21 @@ from factors import GraphModel, NoiseParams  # noqa: E402
 
 COLS = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]
 TEST_SCENARIOS = ["hover_gusts", "lateral_sweep", "aggressive_lateral", "climb_descent", "yaw_turns"]
-VARIANTS = {
-    "kf": ("kf", None),
-    "fixed-lag": ("fixed-lag", None),
-    "batch": ("batch", None),
-    "batch:paper-rot": ("batch", GraphModel(rotation="paper")),
+VARIANTS = {  # name: (back-end, graph model, tell the estimator the RPM window)
+    "kf": ("kf", None, False),
+    "fixed-lag": ("fixed-lag", None, False),
+    "batch": ("batch", None, False),
+    "batch:window": ("batch", None, True),
+    "batch:paper-rot": ("batch", GraphModel(rotation="paper"), False),
 }
 
 
 def run(variant: str, causal, centre, lag_s: float, noise: NoiseParams) -> tuple[dict, float]:
-    backend, model = VARIANTS[variant]
+    backend, model, window = VARIANTS[variant]
     fl = centre if backend == "batch" else causal
     est = factors.make_estimator(backend, fl.vehicle, noise, lag_s=lag_s, model=model)
     start = time.perf_counter()
-    for inp in fl.inputs():
+    for inp in fl.inputs(window=window):
         est.push(inp)
     out = est.finish()
     wall = time.perf_counter() - start

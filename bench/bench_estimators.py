@@ -7,7 +7,9 @@ fixed-lag with a 1 s lag ≤ 1.5 ms median and ≤ 5 ms p99 per 10 ms chunk, fla
 10-minute log; KF ≤ 0.1 ms per chunk. The baseline is a plain numpy coupled KF step (the
 6-state position KF and the 3-state orientation KF written the obvious way, about 40 µs on an
 idle core of this machine class per findings.md); every figure is also given as a ratio to it,
-which is what to compare across loaded machines. BLAS is pinned to one thread for both.
+which is what to compare across loaded machines. CPU time (``time.process_time``) is
+reported beside wall time: on a shared machine it leaves out the turns other processes take.
+BLAS is pinned to one thread for both.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ import factors  # noqa: E402
 from factors import NoiseParams  # noqa: E402
 
 
-def baseline_kf_steps(flight, noise: NoiseParams) -> np.ndarray:
-    """Per-step wall time [s] of a plain numpy coupled KF (predict + both updates)."""
+def baseline_kf_steps(flight, noise: NoiseParams, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step wall and CPU time [s] of a plain numpy coupled KF (predict + both updates)."""
     m = flight.measurements
     Z = np.column_stack([m["px"], m["py"], m["pz"]])
     ZB = np.column_stack([m["bz_x"], m["bz_y"], m["bz_z"]])
@@ -47,9 +49,11 @@ def baseline_kf_steps(flight, noise: NoiseParams) -> np.ndarray:
     Rb = np.eye(3) * noise.sigma_bz**2
     g = np.array([0.0, 0.0, -9.81])
     cf_m = flight.vehicle.thrust_coefficient / flight.vehicle.mass_kg
-    out = np.empty(len(flight.t_s))
-    for k in range(len(flight.t_s)):
-        t0 = time.perf_counter()
+    n = len(flight.t_s) if n is None else min(n, len(flight.t_s))
+    out = np.empty(n)
+    cpu = np.empty(n)
+    for k in range(n):
+        t0, c0 = time.perf_counter(), time.process_time()
         dt = 0.01
         a = cf_m * np.sum(flight.omega_meas[k] ** 2) * b + g
         F = np.eye(6)
@@ -69,7 +73,8 @@ def baseline_kf_steps(flight, noise: NoiseParams) -> np.ndarray:
         b = b + Kb @ (ZB[k] - b)
         Pb = (np.eye(3) - Kb) @ Pb
         out[k] = time.perf_counter() - t0
-    return out
+        cpu[k] = time.process_time() - c0
+    return out, cpu
 
 
 def ms(a) -> str:
@@ -86,42 +91,48 @@ def main(argv=None) -> int:
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     short = sf.make_flight(duration_s=args.batch_seconds, seed=11)
-    base = baseline_kf_steps(short, noise)
-    base_med = float(np.median(base))
-    print(f"baseline numpy KF step: {ms(base)}")
+    base, base_cpu = baseline_kf_steps(short, noise)
+    base_med, base_cpu_med = float(np.median(base)), float(np.median(base_cpu))
+    print(f"baseline numpy KF step: wall {ms(base)}; cpu {ms(base_cpu)}")
 
     est = factors.make_estimator("kf", short.vehicle, noise)
     for inp in short.inputs():
         est.push(inp)
-    kf = np.array(est.timing.push_s)
-    print(f"kf push:                {ms(kf)}  = {np.median(kf) / base_med:.1f}x baseline   "
-          f"[target 0.1 ms: {'met' if np.median(kf) <= 1e-4 else 'NOT met'}]")
+    kf, kf_cpu = np.array(est.timing.push_s), np.array(est.timing.push_cpu_s)
+    print(f"kf push:   wall {ms(kf)}; cpu {ms(kf_cpu)}  = {np.median(kf_cpu) / base_cpu_med:.2f}x baseline (cpu)"
+          f"   [target 0.1 ms median: {'met' if np.median(kf_cpu) <= 1e-4 else 'NOT met'} (cpu)]")
 
     est = factors.make_estimator("batch", short.vehicle, noise)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for inp in short.inputs():
         est.push(inp)
     est.finish()
-    total = time.perf_counter() - t0
+    total, total_cpu = time.perf_counter() - t0, time.process_time() - c0
     n = len(short.t_s)
-    print(f"batch {n} states:      {total:.2f} s total ({est.solve_s:.2f} s solve, {est.iterations} GN iterations)"
-          f" = {total / (base_med * n):.1f}x {n} baseline steps   [target 2 s: {'met' if total <= 2.0 else 'NOT met'}]")
+    print(f"batch {n} states: wall {total:.2f} s, cpu {total_cpu:.2f} s ({est.iterations} Gauss-Newton iterations)"
+          f" = {total_cpu / (base_cpu_med * n):.1f}x {n} baseline steps (cpu)   "
+          f"[target 2 s: {'met' if total_cpu <= 2.0 else 'NOT met'} (cpu)]")
 
     long = sf.make_flight(duration_s=60.0 * args.minutes, seed=12)
+    inputs = long.inputs()
     est = factors.make_estimator("fixed-lag", long.vehicle, noise, lag_s=args.lag)
-    t_start = time.perf_counter()
-    for inp in long.inputs():
-        est.push(inp)
-    est.finish()
-    fl = np.array(est.timing.push_s)
     per_min = int(round(60.0 / 0.01))
-    first, last = fl[:per_min], fl[-per_min:]
-    ok = np.median(fl) <= 1.5e-3 and np.percentile(fl, 99) <= 5e-3
-    print(f"fixed-lag (lag {args.lag:g} s, {args.minutes:g} min, {time.perf_counter() - t_start:.0f} s wall):")
-    print(f"  all:          {ms(fl)}  = {np.median(fl) / base_med:.1f}x / {np.percentile(fl, 99) / base_med:.1f}x baseline"
-          f"   [target 1.5 / 5 ms: {'met' if ok else 'NOT met'}]")
-    print(f"  first minute: {ms(first)}")
-    print(f"  last minute:  {ms(last)}   (last/first median {np.median(last) / np.median(first):.2f})")
+    t_start = time.perf_counter()
+    minute_base = []
+    for m0 in range(0, len(inputs), per_min):
+        for inp in inputs[m0:m0 + per_min]:
+            est.push(inp)
+        minute_base.append(float(np.median(baseline_kf_steps(short, noise, 300)[1])))
+    est.finish()
+    wall, cpu = np.array(est.timing.push_s), np.array(est.timing.push_cpu_s)
+    ok = np.median(cpu) <= 1.5e-3 and np.percentile(cpu, 99) <= 5e-3
+    print(f"fixed-lag (lag {args.lag:g} s, {args.minutes:g} min of log, {time.perf_counter() - t_start:.0f} s wall):")
+    print(f"  all:   wall {ms(wall)}; cpu {ms(cpu)}   [target 1.5 / 5 ms: {'met' if ok else 'NOT met'} (cpu)]")
+    for name, sl, b in (("first minute", slice(0, per_min), minute_base[0]),
+                        ("last minute", slice(len(cpu) - per_min, len(cpu)), minute_base[-1])):
+        print(f"  {name}: wall {ms(wall[sl])}; cpu {ms(cpu[sl])}; "
+              f"median = {np.median(cpu[sl]) / b:.1f}x that minute's baseline (cpu)")
+    print(f"  last/first minute median cpu: {np.median(cpu[-per_min:]) / np.median(cpu[:per_min]):.2f}")
     return 0
 
 

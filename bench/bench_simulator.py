@@ -7,7 +7,8 @@
    written EVT3 file with the project's reader (a pure decode pass). The ratio
    simulator / baseline is what to compare across machines.
 2. Event rates: every scenario for a few seconds at 1280x720 (in memory, no file): events
-   per simulated second split into target, ground and noise, and its RPM range.
+   per simulated second split into target, ground and noise, CPU seconds per simulated
+   second, and the RPM range over a whole 20 s flight (dynamics only).
 
 Usage::
 
@@ -65,8 +66,11 @@ def throughput(scenario: str, duration: float, resolution, noise: str, seed: int
     print(f"baseline (read)   {n_read / wall_read / 1e6:.2f} Mev/s wall, {n_read / cpu_read / 1e6:.2f} Mev/s CPU "
           f"(decoding the {size_mb:.0f} MB EVT3 file it wrote)")
     print(f"ratio sim/read    {(s.events / cpu) / (n_read / cpu_read):.3f} (CPU)")
-    print(f"memory            RSS {rss0:.0f} MB before, {max(peak):.0f} MB after "
-          f"(the stream is written in blocks of at most 100 ms)")
+    import resource
+
+    print(f"memory            RSS {rss0:.0f} MB before, {max(peak):.0f} MB after, peak of the process "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB "
+          f"(the stream is written in blocks of at most 150 ms)")
 
 
 def rates(duration: float, resolution, noise: str, seed: int) -> None:
@@ -79,7 +83,9 @@ def rates(duration: float, resolution, noise: str, seed: int) -> None:
         n = sum(len(ev) for ev in flight.renderer.stream(int(duration * 1e6)))
         cpu = time.process_time() - c0
         st = flight.renderer.stats
-        rpm = flight.trajectory.rpm[: int(duration * 1000)]
+        # the RPM range over a whole default-length flight (dynamics only, cheap)
+        rpm = build_flight(name, duration_s=max(duration, 20.0), seed=seed, resolution=(64, 36),
+                           noise=noise).trajectory.rpm
         bp = rpm / 60 * flight.params.blades
         print(f"{name:<20}{n / duration / 1e6:>7.2f}{st.target_events / duration / 1e6:>8.2f}"
               f"{st.ground_events / duration / 1e6:>8.2f}{st.noise_events / duration / 1e6:>7.2f}  "

@@ -14,6 +14,10 @@ covariances, ``flag``):
               (those still in the window at the end are smoothed over what remains).
 ``batch``     whole-log smoothing by Gauss–Newton from Python over hand-linearised GTSAM
               factors. ``push`` only stores; ``finish`` returns the smoothed trajectory.
+              Given ``EstimatorInput.rpm_window_s`` it adds RPM-window factors (the RPM as
+              the mean angular acceleration over its FFT window): more accurate in fast
+              manoeuvres, about 5x slower (the factors span ~10 states). ``fixed-lag``
+              and ``kf`` take the RPM as instantaneous whatever the window.
 
 ``.timing.push_s`` holds the wall time of every ``push`` (the fixed-lag's includes the
 marginal covariances it computes).
@@ -30,7 +34,10 @@ import numpy as np
 from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE
 
-from .graph import StepArrays, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks
+from .graph import (
+    StepArrays, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks, window_blocks,
+    window_pairs,
+)
 from .graph_factors import B, P, V, GraphModel, jacobian_factor
 from .inputs import InputConditioner, StepData
 from .kf import PaperKF, initial_prior
@@ -57,7 +64,7 @@ class _Estimator:
         self._position_seen = False
 
     def push(self, inp: EstimatorInput) -> np.ndarray:
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         s = self.condition(inp)
         if self._t_last is not None and s.t_s < self._t_last:
             raise ValueError(f"inputs must be in time order: t={s.t_s} after t={self._t_last}")
@@ -67,6 +74,7 @@ class _Estimator:
             s.flag |= FLAG_UNOBSERVED
         out = self._push(s)
         self.timing.push_s.append(time.perf_counter() - start)
+        self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
 
     def _push(self, s: StepData) -> np.ndarray:  # pragma: no cover - abstract
@@ -135,6 +143,8 @@ class FixedLagEstimator(_Estimator):
         # process noise at 100 Hz); squaring that condition number in normal equations made
         # iSAM2 report an indeterminate system.
         params.setFactorization("QR")
+        # reuse the slots of marginalised factors: without it the factor list grows for ever
+        params.findUnusedFactorSlots = True
         return gtsam.IncrementalFixedLagSmoother(self._window_s, params)
 
     def _restart(self, s: StepData, x_pred: np.ndarray) -> None:
@@ -175,6 +185,9 @@ class FixedLagEstimator(_Estimator):
             self.smoothed.append(rows_from_states(np.array([t_s]), x[None], C[None], np.array([flag]))[0])
 
     def _push(self, s: StepData) -> np.ndarray:
+        # RPM-window factors span many states and fill in the Bayes tree (too slow online);
+        # online, the RPM is taken as the instantaneous value at the chunk.
+        s.rpm_window_s = 0.0
         D = self.model.dim
         k = self.k
         graph = gtsam.NonlinearFactorGraph()
@@ -290,6 +303,13 @@ class BatchEstimator(_Estimator):
             unit = gtsam.noiseModel.Unit.Create(blk.b.shape[1])
             for k in range(1, len(st)):
                 g.add(gtsam.JacobianFactor(k - 1, blk.A_prev[k - 1], k, blk.A_next[k - 1], blk.b[k - 1], unit))
+        if self.model.rotation == "torque" and not self.model.kf_linear:
+            k, i, j = window_pairs(st.t_s, st.rpm_window_s, st.rpm_centred)
+            if len(k):
+                wb = window_blocks(self.noise, X[i], X[j], st.t_s[j] - st.t_s[i], st.torque_accel[k])
+                unit2 = gtsam.noiseModel.Unit.Create(2)
+                for n in range(len(k)):
+                    g.add(gtsam.JacobianFactor(int(i[n]), wb.A_prev[n], int(j[n]), wb.A_next[n], wb.b[n], unit2))
         return g
 
     def finish(self) -> np.ndarray:

@@ -36,6 +36,8 @@ class StepArrays:
     paper_rates: np.ndarray  # (N, 2)
     torque_accel: np.ndarray  # (N, 2)
     yaw: np.ndarray
+    rpm_window_s: np.ndarray  # (N,) 0 where the RPM is instantaneous
+    rpm_centred: np.ndarray
     pos_ok: np.ndarray
     z_pos: np.ndarray  # (N, 3)
     W_pos: np.ndarray  # (N, 3, 3) square-root information of the position measurement
@@ -61,6 +63,8 @@ class StepArrays:
             paper_rates=np.stack([s.paper_rates for s in steps]),
             torque_accel=np.stack([s.torque_accel for s in steps]),
             yaw=np.array([s.yaw for s in steps]),
+            rpm_window_s=np.array([s.rpm_window_s for s in steps], float),
+            rpm_centred=np.array([s.rpm_centred for s in steps], bool),
             pos_ok=pos_ok,
             z_pos=np.where(pos_ok[:, None], np.stack([s.z_pos for s in steps]), 0.0),
             W_pos=W_pos,
@@ -102,15 +106,18 @@ def _process_noise_density(model: GraphModel, noise: NoiseParams) -> tuple[np.nd
     q_m = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
     if model.rotation == "torque" and not model.kf_linear:
         q_r = np.r_[np.full(3, noise.q_bz_torque), np.full(2, noise.q_rate), np.full(2, noise.q_torque_bias)]
+        q_w = q_r.copy()
+        q_w[3:5] = noise.q_rate_windowed
     else:
-        q_r = np.full(3, noise.q_bz)
-    return q_m, q_r
+        q_r = q_w = np.full(3, noise.q_bz)
+    return q_m, q_r, q_w
 
 
 def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray, st: StepArrays) -> gf.Block:
     """Whitened blocks of N transitions (st describes the *next* steps; st.dt their Δt)."""
     dt = np.maximum(st.dt, MIN_DT_S)
-    q_m, q_r = _process_noise_density(model, noise)
+    q_m, q_r, q_w = _process_noise_density(model, noise)
+    windowed = st.rpm_window_s > 0
     inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
     r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear)
     r_m, (Jp_m, Jn_m) = gf.whiten(inv_sqrt_dt / np.sqrt(q_m), r_m, Jp_m, Jn_m)
@@ -120,13 +127,45 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     elif model.rotation == "paper":
         r_r, Jp_r, Jn_r = gf.rotation_prior_paper(x_prev, x_next, dt, st.paper_rates, st.yaw)
     else:
-        r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, st.torque_accel, st.yaw, noise.rate_damping_per_s)
-    r_r, (Jp_r, Jn_r) = gf.whiten(inv_sqrt_dt / np.sqrt(q_r), r_r, Jp_r, Jn_r)
+        # with a windowed RPM the torque enters through the window factors instead
+        alpha = np.where(windowed[:, None], 0.0, st.torque_accel)
+        r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, alpha, st.yaw, noise.rate_damping_per_s)
+    q_rows = np.where(windowed[:, None], q_w[None, :], q_r[None, :])
+    r_r, (Jp_r, Jn_r) = gf.whiten(inv_sqrt_dt / np.sqrt(q_rows), r_r, Jp_r, Jn_r)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
     r = np.concatenate([r_m, r_r, r_z], axis=1)
     A_prev = np.concatenate([Jp_m, Jp_r, np.zeros_like(Jn_z)], axis=1)
     A_next = np.concatenate([Jn_m, Jn_r, Jn_z], axis=1)
     return gf.Block(A_prev, A_next, -r)
+
+
+def window_pairs(t_s: np.ndarray, window_s: np.ndarray, centred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every step with a windowed RPM, the states nearest the window's start and end.
+
+    Returns (k, start, end) index arrays; steps whose window reaches outside the log, or
+    spans fewer than one step, are left out.
+    """
+    k = np.flatnonzero(window_s > 0)
+    half = np.where(centred[k], 0.5 * window_s[k], 0.0)
+    t_end = t_s[k] + half
+    t_start = t_end - window_s[k]
+    start = np.clip(np.searchsorted(t_s, t_start), 0, len(t_s) - 1)
+    end = np.clip(np.searchsorted(t_s, t_end), 0, len(t_s) - 1)
+    # nearest, not next: step back where the previous sample is closer
+    for idx, tq in ((start, t_start), (end, t_end)):
+        prev = np.maximum(idx - 1, 0)
+        closer = np.abs(t_s[prev] - tq) < np.abs(t_s[idx] - tq)
+        idx[closer] = prev[closer]
+    inside = (t_start >= t_s[0] - 1e-9) & (t_end <= t_s[-1] + 1e-9) & (end > start)
+    return k[inside], start[inside], end[inside]
+
+
+def window_blocks(noise: NoiseParams, X_start: np.ndarray, X_end: np.ndarray, span: np.ndarray,
+                  alpha_mean: np.ndarray) -> gf.Block:
+    """Whitened RPM-window factors (see :func:`factors.graph_factors.rate_window`)."""
+    r, Js, Je = gf.rate_window(X_start, X_end, span, alpha_mean)
+    r, (Js, Je) = gf.whiten(np.full(2, 1.0 / noise.sigma_window_rate), r, Js, Je)
+    return gf.Block(Js, Je, -r)
 
 
 def prior_rows(model: GraphModel, noise: NoiseParams, x0: np.ndarray, prior_mean: np.ndarray,
@@ -150,7 +189,8 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     x[:, V] = x_prev[:, V] + a * dt[:, None]
     if model.rotation == "torque":
         rates = x_prev[:, W]
-        x[:, W] = rates + (st.torque_accel + x_prev[:, TB] - noise.rate_damping_per_s * rates) * dt[:, None]
+        alpha = np.where((st.rpm_window_s > 0)[:, None], 0.0, st.torque_accel)
+        x[:, W] = rates + (alpha + x_prev[:, TB] - noise.rate_damping_per_s * rates) * dt[:, None]
         x[:, TB] = x_prev[:, TB]
     else:
         rates = st.paper_rates

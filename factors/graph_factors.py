@@ -152,6 +152,25 @@ def rotation_prior_torque(x_prev, x_next, dt, angular_accel, yaw, damping: float
     return r, Jp, Jn
 
 
+def rate_window(x_start, x_end, span, angular_accel_mean):
+    """RPM window factor: an RPM that is a mean over a window [t_s, t_e] of span W gives the
+    mean angular acceleration there, so r = ω_e − ω_s − W (ᾱ + δ_s) (N, 2); Jacobians (N, 2, D).
+
+    This is exact for the torque model ω̇ = τ/J + δ (∫ω̇ dt = ω_e − ω_s) with τ linear in Ω²,
+    and replaces the instantaneous α of :func:`rotation_prior_torque`, which an averaged,
+    delayed RPM only approximates in fast manoeuvres.
+    """
+    N, D = x_start.shape
+    span = np.asarray(span, float).reshape(N)
+    r = x_end[:, W] - x_start[:, W] - span[:, None] * (angular_accel_mean + x_start[:, TB])
+    Js = np.zeros((N, 2, D))
+    Je = np.zeros((N, 2, D))
+    Js[:, :, W] = -np.eye(2)
+    Js[:, :, TB] = -np.eye(2) * span[:, None, None]
+    Je[:, :, W] = np.eye(2)
+    return r, Js, Je
+
+
 def unit_normal_measurement(x, z_bz):
     """Body z-axis measurement: residual (N, 3) = b_k − z, Jacobian (N, 3, D) (H = I on b_z)."""
     N, D = x.shape

@@ -37,6 +37,8 @@ class StepData:
     paper_rates: np.ndarray  # (2,) ω_x, ω_y of the paper's model [rad/s]
     torque_accel: np.ndarray  # (2,) α_x, α_y [rad/s²]
     yaw: float
+    rpm_window_s: float  # 0: instantaneous
+    rpm_centred: bool
     pos_ok: bool
     z_pos: np.ndarray  # (3,)
     R_pos: np.ndarray  # (3, 3) world covariance
@@ -152,6 +154,8 @@ class InputConditioner:
             paper_rates=self._paper_rates_matrix @ sq,
             torque_accel=self._torque_matrix @ sq,
             yaw=yaw,
+            rpm_window_s=float(inp.rpm_window_s) if np.isfinite(inp.rpm_window_s) and inp.rpm_window_s > 0 else 0.0,
+            rpm_centred=bool(inp.rpm_centre_stamped),
             pos_ok=pos_ok,
             z_pos=z,
             R_pos=R,

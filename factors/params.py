@@ -29,6 +29,11 @@ class EstimatorInput:
                      NaN where unknown. Online back-ends should be given the RPM as known
                      at ``t_s`` (causal); the batch smoother may be given centre-stamped RPM.
     ``measurement``  one ``MEASUREMENT_DTYPE`` row; it may be invalid or hold NaN.
+    ``rpm_window_s`` the span of the window the RPM is a mean over (the frontend's FFT window,
+                     2·(t_avail_s − t_s) of its RPM rows); 0 treats it as instantaneous. With a
+                     window, the graph's torque model uses the RPM as what it is: the mean
+                     angular acceleration over that window (see graph_factors.rate_window).
+    ``rpm_centre_stamped`` the window is centred on ``t_s`` (batch) rather than ending at it.
     ``yaw_rad``      the heading assumed for the target (body x-axis azimuth in world) when
                      rotating the body-frame RPM differential into the world; the paper's
                      yaw-free model is 0. Yaw is unobservable from the ellipses, so this is an
@@ -39,6 +44,8 @@ class EstimatorInput:
     omega_rad_s: np.ndarray
     measurement: np.void | None = None
     yaw_rad: float = 0.0
+    rpm_window_s: float = 0.0
+    rpm_centre_stamped: bool = False
 
 
 @dataclass(frozen=True)
@@ -58,6 +65,11 @@ class NoiseParams:
                       τ_x = c_f Σ y_i Ω_i², τ_y = −c_f Σ x_i Ω_i² (hub positions from the
                       vehicle) gives ω̇ = τ/J − β ω.
       ``rate_damping_per_s`` β  [1/s], the paper's ω̇ = −β ω (eq. quad_dynamics2).
+      ``q_rate_windowed`` [rad²/s³] angular-acceleration density between RPM windows when the
+                      RPM is a window mean (then the rates follow a random walk between the
+                      window factors, which carry the torque).
+      ``sigma_window_rate`` [rad/s] σ of a window factor ω(t_end) − ω(t_start) = W (ᾱ + δ):
+                      RPM noise through c_f/J times W, and the frontend's RPM filter lag.
       ``q_torque_bias`` [rad²/s⁵] random walk of the torque bias δ (angular acceleration the
                       hub geometry does not explain: centre-of-mass offset, motor mismatch).
     Measurements:
@@ -82,6 +94,8 @@ class NoiseParams:
     inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 0.0
     q_torque_bias: float = 0.01
+    q_rate_windowed: float = 50.0
+    sigma_window_rate: float = 0.1
     sigma_bz: float = 0.087
     pos_cov_scale: float = 1.0
     sigma_lat_m: float = 0.05
@@ -107,6 +121,8 @@ def empty_measurement(t_s: float) -> np.void:
 
 @dataclass
 class StepTiming:
-    """Wall time of each ``push`` [s], for the benchmark."""
+    """Wall and CPU (this process) time of each ``push`` [s], for the benchmark; on a busy
+    machine the CPU time is the one that does not count other processes' turns."""
 
     push_s: list = field(default_factory=list)
+    push_cpu_s: list = field(default_factory=list)

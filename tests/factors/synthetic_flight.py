@@ -55,10 +55,15 @@ class SyntheticFlight:
     omega_meas: np.ndarray  # (N, 4)
     measurements: np.ndarray  # MEASUREMENT_DTYPE (N,)
     yaw: np.ndarray
+    rpm_window_s: float = 0.0
+    centre_stamped: bool = False
 
-    def inputs(self, yaw: bool = True) -> list[EstimatorInput]:
+    def inputs(self, yaw: bool = True, window: bool = True) -> list[EstimatorInput]:
+        """Estimator inputs; ``window`` tells the estimators the RPM's averaging window."""
+        w = self.rpm_window_s if window else 0.0
         return [EstimatorInput(t_s=float(self.t_s[k]), omega_rad_s=self.omega_meas[k], measurement=self.measurements[k],
-                               yaw_rad=float(self.yaw[k]) if yaw else 0.0) for k in range(len(self.t_s))]
+                               yaw_rad=float(self.yaw[k]) if yaw else 0.0, rpm_window_s=w,
+                               rpm_centre_stamped=self.centre_stamped) for k in range(len(self.t_s))]
 
     def truth_matrix(self) -> np.ndarray:
         return np.column_stack([self.p, self.v, self.roll_deg, self.pitch_deg])
@@ -197,7 +202,7 @@ def flight_from_truth(tf, P, Vf, b, w, om_true_f, yaw, t, obs, optical_axis, rng
     k_roll = float(d_roll @ w[:, 0] / (d_roll @ d_roll))
     k_pitch = float(d_pitch @ w[:, 1] / (d_pitch @ d_pitch))
     return SyntheticFlight(x500_vehicle(k_roll, k_pitch), t, p, v, bz, np.degrees(roll), np.degrees(pitch), wb,
-                           om_true, om_meas, meas, yk)
+                           om_true, om_meas, meas, yk, rpm_window_s, centre_stamped)
 
 
 def sim_flight(scenario: str, duration_s: float = 20.0, seed: int = 0, chunk_s: float = 0.01,

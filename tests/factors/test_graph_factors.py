@@ -182,3 +182,25 @@ def test_jacobian_factor_error_is_half_the_whitened_squared_residual(rng):
     d.insert(1, dn)
     expected = 0.5 * np.sum((rw[0] + Ap[0] @ dp + An[0] @ dn) ** 2)
     assert f.error(d) == pytest.approx(expected, rel=1e-12)
+
+
+def test_rate_window_factor_jacobians_and_meaning(rng):
+    """ω_e − ω_s = W (ᾱ + δ_s): zero residual for a rate that integrated ᾱ + δ over W."""
+    xs, xe = random_states(rng, 2, 13), random_states(rng, 2, 13)
+    span, alpha = np.array([0.1, 0.05]), rng.normal(0, 5, (2, 2))
+    for i in range(2):
+        check_pair(lambda a, b: gf.rate_window(a, b, span[i:i + 1], alpha[i:i + 1]), xs[i:i + 1], xe[i:i + 1])
+    xe[:, 9:11] = xs[:, 9:11] + span[:, None] * (alpha + xs[:, 11:13])
+    r, _, _ = gf.rate_window(xs, xe, span, alpha)
+    np.testing.assert_allclose(r, 0, atol=1e-12)
+
+
+def test_window_pairs_pick_the_states_at_the_window_ends():
+    from factors.graph import window_pairs
+
+    t = np.arange(0, 1.0, 0.01)
+    w = np.full(len(t), 0.1)
+    k, i, j = window_pairs(t, w, np.zeros(len(t), bool))  # causal: [t − W, t]
+    assert k[0] == 10 and np.all(j == k) and np.all(i == k - 10)
+    k, i, j = window_pairs(t, w, np.ones(len(t), bool))  # centred: [t − W/2, t + W/2]
+    assert k[0] == 5 and k[-1] == len(t) - 6 and np.all(i == k - 5) and np.all(j == k + 5)
