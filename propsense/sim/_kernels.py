@@ -221,6 +221,8 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
             yn = rays[y, x, 1]
             t_cur = t_sub[0]
             L_cur = lprev[idx]
+            prev_rotor = -1
+            prev_phi = 0.0
             for k in range(K):
                 tb = t_sub[k + 1]
                 R = Rbc[k]
@@ -295,7 +297,16 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
                                      out_y, out_p, n)
                     L_cur = Ls
                     t_cur = tb
+                    prev_rotor = -1
                     continue
+                # the pixel's angle drifts as the target moves: use the slice's middle
+                phi_end = phi
+                if prev_rotor == rotor:
+                    dphi = phi - prev_phi
+                    dphi -= 2.0 * math.pi * math.floor(dphi / (2.0 * math.pi) + 0.5)
+                    phi = prev_phi + 0.5 * dphi
+                prev_rotor = rotor
+                prev_phi = phi_end
                 # a pixel of rotor `rotor`: blade coverage as a trapezoid in spin phase
                 frac = (rho - blade_root) / (R_prop - blade_root)
                 if frac < 0.0:

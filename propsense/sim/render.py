@@ -5,7 +5,8 @@ the ground, sampled once per block, moves at most 5 px between samples; its text
 no detail finer than about 12 px). In each block:
 
 - the target's bounding box over the block is traced pixel by pixel in sub-slices short
-  enough that the target moves at most 2 px per sub-slice (``target_kernel``: body,
+  enough that the target moves at most 4 px per sub-slice (a pixel's angle in a rotor disk
+  is taken at the sub-slice's middle) (``target_kernel``: body,
   arms, motor bells, blade edges from each rotor's integrated spin phase, ground behind);
 - every other pixel samples the ground at the block's end (``ground_kernel``): with the
   observer still the ground produces nothing, with ego-motion it produces real
@@ -35,7 +36,7 @@ from .sensor import SensorNoise
 from .vehicle import QuadrotorParams
 
 BLUR_PX = 1.3  # optical blur plus pixel integration, in pixels
-TARGET_SUBSLICE_PX = 2.0
+TARGET_SUBSLICE_PX = 4.0
 GROUND_STEP_PX = 5.0
 BLOCK_MIN_US = 5_000
 BLOCK_MAX_US = 150_000

@@ -65,9 +65,9 @@ def _below(depth, dx=0.0, dy=0.0):
 
 def _validation(t):
     r = _ramp(t)
-    x = r * (_sin(t, 0.9, 14.0) + _sin(t, 0.25, 3.7, 1.0))
-    y = r * (_sin(t, 1.0, 9.0, 0.5) + _sin(t, 0.3, 2.9, 2.0))
-    depth = 4.5 + r * (_sin(t, 1.0, 11.0) + _sin(t, 0.25, 4.3, 0.3))
+    x = r * (_sin(t, 0.9, 14.0) + _sin(t, 0.45, 3.7, 1.0))
+    y = r * (_sin(t, 1.0, 9.0, 0.5) + _sin(t, 0.45, 2.9, 2.0))
+    depth = 4.5 + r * (_sin(t, 1.0, 11.0) + _sin(t, 0.3, 3.1, 0.3))
     yaw = r * np.deg2rad(25.0) * np.sin(2 * np.pi * t / 17.0)
     p = np.stack([x, y, OBSERVER_ALTITUDE_M - depth], axis=1)
     return p, yaw
@@ -86,8 +86,8 @@ def _lateral_sweep(t):
 
 
 def _aggressive_lateral(t):
-    y = min_jerk_path(t, [0, 1.0, 2.3, 3.3, 4.7, 5.7, 7.1, 8.1, 9.4], [0, 0, 1.7, 1.7, -1.7, -1.7, 1.7, 1.7, 0])
-    x = min_jerk_path(t, [0, 3.3, 4.3, 7.1, 8.1, 9.4], [0, 0, 0.8, 0.8, 0.0, 0.0])
+    y = min_jerk_path(t, [0, 1.0, 2.5, 3.5, 5.2, 6.2, 7.9, 8.9, 10.4], [0, 0, 1.7, 1.7, -1.7, -1.7, 1.7, 1.7, 0])
+    x = min_jerk_path(t, [0, 3.5, 4.5, 7.9, 8.9, 10.4], [0, 0, 0.8, 0.8, 0.0, 0.0])
     p = np.stack([x, y, np.full_like(t, OBSERVER_ALTITUDE_M - 4.5)], axis=1)
     return p, np.zeros_like(t)
 
