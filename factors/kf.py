@@ -39,11 +39,6 @@ def position_transition(dt: float, accel: np.ndarray) -> tuple[np.ndarray, np.nd
     return F, u
 
 
-def process_noise_pv(noise: NoiseParams, dt: float) -> np.ndarray:
-    """Q Δt with Q = diag(q_p I₃, q_v I₃)."""
-    return np.diag(np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]) * dt
-
-
 def inv3_sym(S: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite 3×3 by the adjugate.
 
@@ -67,15 +62,6 @@ def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, 
     S = PHt[sl, :] + R
     K = PHt @ inv3_sym(S)
     x = x + K @ (z - x[sl])
-    P = P - K @ S @ K.T
-    return x, 0.5 * (P + P.T)
-
-
-def kalman_update(x: np.ndarray, P: np.ndarray, z: np.ndarray, H: np.ndarray, R: np.ndarray):
-    """Standard update for a general H (reference form; the filters use :func:`kalman_update_block`)."""
-    S = H @ P @ H.T + R
-    K = np.linalg.solve(S, H @ P).T
-    x = x + K @ (z - H @ x)
     P = P - K @ S @ K.T
     return x, 0.5 * (P + P.T)
 
