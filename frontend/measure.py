@@ -122,7 +122,8 @@ class Measurer:
     ellipse_sigma_scale
         Multiplies the boundary-residual noise when computing the ellipse parameter
         covariance: boundary quantisation errors are correlated along the contour, so the
-        independent-noise covariance is optimistic (calibrated in the tests).
+        independent-noise covariance is optimistic (3: tuned on the simulator's validation
+        scenario, for 3σ coverage of the b_z error; the test scenarios were not used).
     tilt_prior_deg
         1σ of the level-flight prior on the tilt, used only to choose between the two circle
         solutions.
@@ -149,9 +150,9 @@ class Measurer:
         sigma_px: float = 0.5,
         bz_method: str = "main",
         bz_floor_deg: float = 1.0,
-        ellipse_sigma_scale: float = 2.0,
+        ellipse_sigma_scale: float = 3.0,
         tilt_prior_deg: float = 30.0,
-        hypothesis_memory: float = 0.9,
+        hypothesis_memory: float = 0.5,
         border_margin_px: int = 1,
         min_events: int = 20,
         hub_source: str = "ellipse",
