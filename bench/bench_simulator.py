@@ -10,10 +10,14 @@
    per simulated second split into target, ground and noise, CPU seconds per simulated
    second, and the RPM range over a whole 20 s flight (dynamics only).
 
+3. ``--frame PATH``: an accumulated 10 ms event frame of the validation scenario as a PNG
+   (ON blue, OFF red, both black), with each motor's true RPM and the target's centre.
+
 Usage::
 
     .venv/bin/python bench/bench_simulator.py                       # 10 s validation + 3 s of each scenario
     .venv/bin/python bench/bench_simulator.py --duration 60 --rates-duration 0
+    .venv/bin/python bench/bench_simulator.py --duration 0 --rates-duration 0 --frame /tmp/frame.png
 """
 
 from __future__ import annotations
@@ -92,6 +96,52 @@ def rates(duration: float, resolution, noise: str, seed: int) -> None:
               f"{rpm.min():>5.0f}-{rpm.max():<6.0f}  {bp.min():>4.0f}-{bp.max():<4.0f}  {cpu / duration:>7.2f}")
 
 
+def frame_png(path: str, t0: float = 6.0, window: float = 0.010, resolution=(1280, 720)) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from propsense.sim.camera import project
+
+    w, h = resolution
+    f = build_flight("validation", duration_s=t0 + window + 0.01, seed=0, resolution=resolution, noise="paper")
+    r = f.renderer
+    counts = np.zeros((h, w, 2), np.int32)
+    n = 0
+    for ev in r.stream(int((t0 + window) * 1e6)):
+        e = ev[ev["t"] >= t0 * 1e6]
+        n += len(e)
+        np.add.at(counts, (e["y"], e["x"], e["p"]), 1)
+    a_on, a_off = np.clip(counts[..., 1] / 2.0, 0, 1), np.clip(counts[..., 0] / 2.0, 0, 1)
+    img = np.ones((h, w, 3))
+    img[..., 0] -= a_on
+    img[..., 1] -= np.maximum(a_on, a_off)
+    img[..., 2] -= a_off
+    t = np.array([t0 + window / 2])
+    R_wc, o_wc = r.camera_pose(t)
+    R_wb, p_wb = r.target_pose(t)
+    hubs = np.asarray(f.params.motor_positions, float).copy()
+    hubs[:, 2] = f.params.geometry.rotor_z
+    uv, _ = project(r.cam, (hubs @ R_wb[0].T + p_wb[0] - o_wc[0]) @ R_wc[0])
+    c, _ = project(r.cam, ((p_wb[0] - o_wc[0]) @ R_wc[0])[None])
+    rpm = f.trajectory.rpm[int(t[0] / f.trajectory.dt_s)]
+    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    ax = fig.add_axes([0, 0, 1, 1])
+    ax.imshow(np.clip(img, 0, 1))
+    ax.set_axis_off()
+    for i in range(4):
+        d = uv[i] - c[0]
+        q = uv[i] + 1.1 * d
+        ax.text(q[0], q[1], f"motor {i + 1}\n{rpm[i]:.0f} RPM", fontsize=10, ha="left" if d[0] > 0 else "right",
+                va="bottom" if d[1] < 0 else "top")
+    ax.plot(c[0, 0], c[0, 1], "g+", ms=14, mew=2)
+    ax.text(10, 25, f"validation, t = {t0:.2f}-{t0 + window:.2f} s ({window * 1e3:.0f} ms), {n:,} events, "
+            f"{w}x{h}, noise 'paper'", fontsize=12)
+    fig.savefig(path)
+    print(f"frame: {path} ({n:,} events in {window * 1e3:.0f} ms)")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="validation", help="scenario of the throughput run (default: validation)")
@@ -101,12 +151,15 @@ def main() -> int:
     ap.add_argument("--resolution", default="1280x720", help="WxH (default: 1280x720)")
     ap.add_argument("--noise", default="paper", help="noise level (default: paper)")
     ap.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    ap.add_argument("--frame", default=None, help="write a 10 ms event frame of the validation scenario (PNG)")
     a = ap.parse_args()
     w, h = (int(v) for v in a.resolution.lower().split("x"))
     if a.duration > 0:
         throughput(a.scenario, a.duration, (w, h), a.noise, a.seed)
     if a.rates_duration > 0:
         rates(a.rates_duration, (w, h), a.noise, a.seed)
+    if a.frame:
+        frame_png(a.frame, resolution=(w, h))
     return 0
 
 

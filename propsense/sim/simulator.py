@@ -25,7 +25,7 @@ from .vehicle import QuadrotorParams, vehicle_config, x500
 
 EVENTS_FILE = "events.raw"
 GROUND_TRUTH_RATE_HZ = 200.0
-MAX_DURATION_S = 3600.0
+MAX_DURATION_S = 600.0  # the 1 kHz trajectory (about 170 B per step) is held whole
 
 
 @dataclass
