@@ -17,8 +17,10 @@ the count of events stays nearly constant, and what modulation survives sits at 
 the paper does, the ROI is a sub-quadrant of the propeller's bounding box: here the quadrant
 on the side away from the quadrotor centre (the body and arms stay out of it).
 
-"refined" adds, beyond the paper: zero-padding (M = N·zero_pad, an interpolated spectrum) and a
-harmonic check — when the strongest line f₀ has a sub-harmonic f₀/2 or f₀/3 inside the band
+"refined" adds, beyond the paper: zero-padding (M = N·zero_pad, an interpolated spectrum),
+linear detrending of the counts, a band-edge maximum rejected (the spectrum still rising
+beyond the band is drift, not a blade line), and a harmonic check — when the strongest line
+f₀ has a sub-harmonic f₀/2 or f₀/3 inside the band
 holding a spectral peak of at least 0.3 |X(f₀)|, that sub-harmonic is the fundamental (a pulse
 train whose second harmonic outgrew its first is not read at twice its rate). A propeller's
 shaft line (f_b / B, from unequal blades) is normally far weaker than that.
@@ -69,11 +71,20 @@ def _hann(n: int) -> np.ndarray:
     return _HANN[n]
 
 
-def spectrum(counts: np.ndarray, zero_pad: int = 1) -> np.ndarray:
-    """|X[k]| of the mean-removed, Hann-windowed counts (last axis), FFT length N · zero_pad."""
+def detrend(c: np.ndarray) -> np.ndarray:
+    """Counts minus their least-squares line (last axis): a drifting count level (the region
+    of interest growing as the target approaches) leaks less into the band than with the mean."""
+    n = c.shape[-1]
+    t = np.arange(n) - 0.5 * (n - 1)
+    slope = (c * t).sum(axis=-1, keepdims=True) / (t * t).sum()
+    return c - c.mean(axis=-1, keepdims=True) - slope * t
+
+
+def spectrum(counts: np.ndarray, zero_pad: int = 1, linear_detrend: bool = False) -> np.ndarray:
+    """|X[k]| of the mean-removed (or detrended), Hann-windowed counts (last axis), FFT length N · zero_pad."""
     c = np.asarray(counts, float)
     n = c.shape[-1]
-    x = (c - c.mean(axis=-1, keepdims=True)) * _hann(n)
+    x = (detrend(c) if linear_detrend else c - c.mean(axis=-1, keepdims=True)) * _hann(n)
     return np.abs(np.fft.rfft(x, n=n * max(int(zero_pad), 1), axis=-1))
 
 
@@ -85,8 +96,12 @@ def _local_max(mag: np.ndarray, k: int, half_width: int) -> int:
 
 
 def peak_of_magnitude(mag: np.ndarray, bin_s: float, n_fft: int, f_lo: float, f_hi: float, zero_pad: int = 1,
-                      log_parabola: bool = False, harmonic_check: bool = False) -> Peak:
-    """Peak of a magnitude spectrum (rfft of length ``n_fft``) in [f_lo, f_hi], refined by a parabola."""
+                      log_parabola: bool = False, harmonic_check: bool = False, require_local_max: bool = False) -> Peak:
+    """Peak of a magnitude spectrum (rfft of length ``n_fft``) in [f_lo, f_hi], refined by a parabola.
+
+    ``require_local_max``: a maximum on the band's edge (the spectrum still rising beyond it,
+    e.g. leakage from a slow drift of the count level) is no blade-passage line: NaN.
+    """
     df = 1.0 / (n_fft * bin_s)
     k_lo = max(int(np.ceil(f_lo / df)), 1)
     k_hi = min(int(np.floor(f_hi / df)), len(mag) - 2)
@@ -97,6 +112,8 @@ def peak_of_magnitude(mag: np.ndarray, bin_s: float, n_fft: int, f_lo: float, f_
     floor = float(np.median(band))
     if mag[k] <= 0:
         return Peak(np.nan, 0.0, 0.0)
+    if require_local_max and not (mag[k] > mag[k - 1] and mag[k] >= mag[k + 1]):
+        return Peak(np.nan, float(mag[k]), 0.0)
     if harmonic_check:
         k = _harmonic_fundamental(mag, k, k_lo, max(int(zero_pad), 1))
     peak_mag = float(mag[k])
@@ -114,8 +131,10 @@ def dominant_frequencies(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: fl
     if n < 8:
         return [Peak(np.nan, 0.0, 0.0) for _ in counts]
     zp = max(int(zero_pad), 1)
-    mags = spectrum(counts, zp)
-    return [peak_of_magnitude(m, bin_s, n * zp, f_lo, f_hi, zp, log_parabola, harmonic_check) for m in mags]
+    # "refined" (log-parabola) also detrends and wants a true local maximum; the paper's way does not.
+    mags = spectrum(counts, zp, linear_detrend=log_parabola)
+    return [peak_of_magnitude(m, bin_s, n * zp, f_lo, f_hi, zp, log_parabola, harmonic_check, log_parabola)
+            for m in mags]
 
 
 def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
@@ -386,10 +405,10 @@ class RpmBank:
                 pk = dominant_frequency(counts[0], bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
                                         log_parabola=refined, harmonic_check=refined)
             else:
-                c = counts - counts.mean(axis=1, keepdims=True)
+                c = detrend(counts)
                 X = np.fft.rfft(c * _hann(self.n_window), n=self.n_window * self.zero_pad, axis=1)
                 pk = peak_of_magnitude(quadrant_combined_spectrum(X, self.blades), bin_s, self.n_window * self.zero_pad,
-                                       self.f_lo, self.f_hi, self.zero_pad, refined, refined)
+                                       self.f_lo, self.f_hi, self.zero_pad, refined, refined, refined)
             if np.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
                 raw[i] = 60.0 * pk.f_hz / self.blades
         return t_centre, t_avail, raw
