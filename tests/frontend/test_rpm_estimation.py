@@ -133,3 +133,23 @@ def test_quadrants_combine_in_phase_where_the_whole_disk_cancels(blades):
     combined = quadrant_combined_spectrum(X, blades)
     assert combined[k] == pytest.approx(4 * np.abs(X[0, k]), rel=1e-3)
     assert np.abs(X.sum(axis=0))[k] < 1e-6 * combined[k]  # the whole disk: no line left
+
+
+def test_refined_sees_a_tone_through_a_drifting_count_level():
+    # The region of interest grows as the target approaches: counts ramp 50 -> 250 per bin over
+    # the window. Mean removal leaves a sawtooth whose leakage swamps a weak 166 Hz line near
+    # the band's low edge in the plain spectrum; the linear detrend removes it.
+    f = 166.0
+    t = (np.arange(N) + 0.5) * BIN_S
+    c = np.linspace(50, 250, N) + 4.0 * np.cos(2 * np.pi * f * t)
+    pk = dominant_frequency(c, BIN_S, 50.0, 1000.0, zero_pad=8, log_parabola=True, harmonic_check=True)
+    assert abs(pk.f_hz - f) < 0.5
+
+
+def test_band_edge_maximum_is_no_peak():
+    from frontend.rpm import peak_of_magnitude
+
+    mag = np.linspace(10.0, 1.0, 500)  # falling from DC: the band's largest value is its first bin
+    pk = peak_of_magnitude(mag, BIN_S, 998, 50.0, 1000.0, require_local_max=True)
+    assert np.isnan(pk.f_hz)
+    assert np.isfinite(peak_of_magnitude(mag, BIN_S, 998, 50.0, 1000.0).f_hz)  # the paper's pick takes it
