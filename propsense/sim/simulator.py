@@ -78,6 +78,8 @@ def _check_args(scenario: str, duration_s, seed, resolution, noise: str) -> Scen
         raise PropsenseError(f"duration must be a number of seconds, got {duration_s!r}") from None
     if not math.isfinite(d) or d <= 0:
         raise PropsenseError(f"duration must be a positive number of seconds, got {duration_s!r}")
+    if d < 1e-3:
+        raise PropsenseError(f"duration must be at least 0.001 s (one physics step), got {duration_s!r}")
     if d > MAX_DURATION_S:
         raise PropsenseError(f"duration {d:g} s is longer than the {MAX_DURATION_S:g} s a simulation may run")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:

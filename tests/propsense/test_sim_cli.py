@@ -74,6 +74,7 @@ def test_cli_list_names_every_scenario(capsys):
     (["--duration", "0"], "positive"),
     (["--duration", "-2"], "positive"),
     (["--duration", "nan"], "positive"),
+    (["--duration", "1e-5"], "at least 0.001 s"),
     (["--scenario", "loop_the_loop"], "unknown scenario"),
     (["--resolution", "12"], "WxH"),
     (["--resolution", "8x8"], "resolution"),
