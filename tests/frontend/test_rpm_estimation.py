@@ -141,9 +141,11 @@ def test_refined_sees_a_tone_through_a_drifting_count_level():
     # the band's low edge in the plain spectrum; the linear detrend removes it.
     f = 166.0
     t = (np.arange(N) + 0.5) * BIN_S
-    c = np.linspace(50, 250, N) + 4.0 * np.cos(2 * np.pi * f * t)
+    c = np.linspace(50, 250, N) + 0.5 * np.cos(2 * np.pi * f * t)
+    plain = dominant_frequency(c, BIN_S, 50.0, 1000.0, zero_pad=8, log_parabola=False)
     pk = dominant_frequency(c, BIN_S, 50.0, 1000.0, zero_pad=8, log_parabola=True, harmonic_check=True)
-    assert abs(pk.f_hz - f) < 0.5
+    assert plain.f_hz < 60.0  # the paper's way: the ramp's leakage at the band edge wins
+    assert abs(pk.f_hz - f) < 0.1
 
 
 def test_band_edge_maximum_is_no_peak():
