@@ -35,8 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="propeller detector: connected components or HDBSCAN (default: cc)")
     p.add_argument("--chunk-ms", type=float, default=10.0, help="chunk (event-frame) length [ms] (default: 10)")
     p.add_argument("--rpm-method", default="refined", choices=["refined", "paper"],
-                   help="paper: one sub-quadrant, Hann FFT, parabolic peak; refined: the four sub-quadrants "
-                        "combined coherently, zero-padding, log-parabola, harmonic check (default: refined)")
+                   help="paper: one sub-quadrant, Hann FFT, parabolic peak; refined: also detrending, x8 "
+                        "zero-padding, parabola on the log-magnitude, harmonic check (default: refined)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set any FrontendConfig parameter, e.g. --param rpm_window_ms=80 (repeatable)")
     p.add_argument("--no-measurements", action="store_true", help="skip measurements.csv (geometry stage)")
