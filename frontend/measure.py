@@ -463,11 +463,14 @@ class Measurer:
         p_other = 1.0 / (1.0 + math.exp(-float(logw[1 - j])))  # logw[j] == 0
         self.last.bz_p_ambiguous = p_other
         self.last.bz_alternative = cands[1 - j]
-        if self.bz_method == "fused":
+        if self.bz_method == "fused" and others:
             for o in others:
                 n = max((s.normal for s in o.circles), key=lambda m: abs(float(m @ bz)))
                 n = self._oriented_up(n, None, like=bz)
                 bz, cov = geo.fuse_unit_vectors(bz, cov, n, self._normal_covariance(o, n))
+            # The propellers' outline errors are not independent (the same background texture,
+            # the same viewing geometry): the fused covariance is widened by sqrt(n).
+            cov = cov * math.sqrt(1 + len(others))
         self.last.bz_camera, self.last.cov_bz_camera = bz, cov
         self.prev_bz_camera = bz
         return REASON_OK
