@@ -110,7 +110,7 @@ class FixedLagEstimator(_Estimator):
     name = "fixed-lag"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
-                 model: GraphModel | None = None, emit_period_s: float = 0.1):
+                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 10):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s}")
@@ -132,6 +132,14 @@ class FixedLagEstimator(_Estimator):
         self.filtered: list = []
         self.smoothed: list = []
         self._new_smoothed = 0
+        # Each step's factor is linearised at the filtered estimate and the prediction; once
+        # ``relinearize_after`` more chunks have arrived it is replaced by one linearised at
+        # the smoothed estimate (the bilinear b_z–rate terms are poor at a filtered b_z when
+        # the b_z measurements are noisy). 0 disables.
+        # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
+        self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
+        self._step_factor: dict[int, tuple[int, object]] = {}  # key -> (factor index, StepArrays)
+        self._last_estimate = None
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
@@ -210,14 +218,21 @@ class FixedLagEstimator(_Estimator):
             lin.insert(k, x_pred)
             values.insert(k, x_pred)
         graph.add(gtsam.LinearContainerFactor(factor, lin))
+        remove, relinearized = self._relinearize(graph)
         # States this update will marginalise (after a gap in the data) are read out first.
         self._emit(s.t_s - self._window_s)
         try:
-            self.smoother.update(graph, values, {k: s.t_s})
+            self.smoother.update(graph, values, {k: s.t_s}, remove)
+            new_idx = list(self.smoother.getISAM2Result().getNewFactorsIndices())
+            if k > 0 and self.relinearize_after > 0:
+                self._step_factor[k] = (int(new_idx[0]), StepArrays.from_steps([s], self._t_prev))
+            if relinearized is not None:
+                self._step_factor.pop(relinearized, None)
         except RuntimeError:
             if x_pred is None:
                 raise
             self._restart(s, x_pred)
+            self._step_factor.clear()
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
         # The whole window's estimate (a copy of ~lag/Δt vectors) is cheaper than
@@ -226,6 +241,7 @@ class FixedLagEstimator(_Estimator):
         x = np.asarray(estimate.atVector(k)).reshape(D)
         C = np.asarray(self.smoother.marginalCovariance(k))
         self.x_last, self.C_last = x, C
+        self._last_estimate = estimate
         self._t_prev = s.t_s
         self._pending.append((k, s.t_s, s.flag))
         self.k += 1
@@ -235,6 +251,28 @@ class FixedLagEstimator(_Estimator):
         row = rows_from_states(np.array([s.t_s]), x[None], C[None], np.array([s.flag]))[0]
         self.filtered.append(row)
         return _as_rows([row])
+
+    def _relinearize(self, graph: gtsam.NonlinearFactorGraph):
+        """Queue the replacement of the step factor ``relinearize_after`` chunks old.
+
+        Adds to ``graph`` the factor of step j over (j−1, j) linearised at the current
+        smoothed estimates; returns the GTSAM index of the factor it replaces (to remove)
+        and j, or ([], None)."""
+        j = self.k - self.relinearize_after
+        if self.relinearize_after <= 0 or j not in self._step_factor or self._last_estimate is None:
+            return [], None
+        est = self._last_estimate
+        if not (est.exists(j - 1) and est.exists(j)):
+            self._step_factor.pop(j, None)
+            return [], None
+        index, st = self._step_factor[j]
+        x0, x1 = np.asarray(est.atVector(j - 1)), np.asarray(est.atVector(j))
+        blk = step_blocks(self.model, self.noise, x0[None], x1[None], st)
+        lin = gtsam.Values()
+        lin.insert(j - 1, x0)
+        lin.insert(j, x1)
+        graph.add(gtsam.LinearContainerFactor(jacobian_factor((j - 1, j), (blk.A_prev[0], blk.A_next[0]), -blk.b[0]), lin))
+        return [index], j
 
     def pop_smoothed(self) -> np.ndarray:
         """Smoothed rows emitted since the last call."""
