@@ -236,3 +236,19 @@ def test_fixed_lag_restarts_after_a_failed_solve(flight):
     assert np.isfinite(np.column_stack([out[c] for c in COLS])).all()
     e = sf.estimate_errors(out[150:], flight)
     assert e["pz"] < 0.2 and e["roll_deg"] < 3.0
+
+
+def test_fixed_lag_relinearisation_pays_with_noisy_normals():
+    """With 15° b_z noise the filtered b_z is a poor point to linearise the bilinear b_z–rate
+    terms at; relinearising each step's factor 10 chunks later at the smoothed estimate
+    gives clearly better attitude and velocity (about 40% here)."""
+    fl = sf.make_flight(duration_s=6.0, seed=5, bz_sigma_deg=15.0)
+    noise = NoiseParams(sigma_bz=np.radians(15.0))
+    errs = {}
+    for n in (0, 10):
+        est = factors.FixedLagEstimator(fl.vehicle, noise, lag_s=0.5, relinearize_after=n)
+        for inp in fl.inputs():
+            est.push(inp)
+        errs[n] = sf.estimate_errors(est.finish(), fl)
+    for c in ("vx", "vy", "roll_deg", "pitch_deg"):
+        assert errs[10][c] < 0.8 * errs[0][c], (c, errs[10][c], errs[0][c])
