@@ -184,10 +184,13 @@ def _coverage(u, psi, P, ho, hi, cmax):
 
 
 @numba.njit(cache=True)
-def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
+def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc,
                   hubs, spins, geo, phase, om, inv_du, dt_us, blur_px, inv_f, tex, inv_texel,
                   lprev, lref, con, coff, tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
     """Pixels of the target's bounding box [bx0, bx1) x [by0, by1), over sub-slices ``t_sub``.
+
+    ``sub_boxes[k]`` = (x0, x1, y0, y1) bounds the target at the end of sub-slice k: a pixel
+    outside it sees only the ground then, and skips the ray tracing through the target.
 
     For each sub-slice end the pixel's ray is traced through the target's layers (top box,
     rotor plane with motor bells, arms and centre plate at z = 0) down to the ground. A pixel
@@ -236,7 +239,9 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, Rbc, obc, Rwc, owc,
                 rho = 0.0
                 phi = 0.0
                 depth = 1.0
-                if dbz < -1e-9:
+                near = (x >= sub_boxes[k, 0] and x < sub_boxes[k, 1] and y >= sub_boxes[k, 2]
+                        and y < sub_boxes[k, 3])
+                if near and dbz < -1e-9:
                     lam = (top_z - oz) / dbz
                     if lam > 0.0:
                         px = ox + lam * dbx

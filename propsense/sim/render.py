@@ -196,7 +196,12 @@ class EventRenderer:
         R_bc = np.ascontiguousarray(R_bw @ R_wc)
         o_bc = np.ascontiguousarray(np.einsum("kij,kj->ki", R_bw, o_wc - p_wb))
         x0, x1, y0, y1 = bbox
-        args = (self.rays, x0, x1, y0, y1, np.ascontiguousarray(t_sub_us, dtype=np.float64), R_bc, o_bc,
+        sub_boxes = np.empty((len(t_s), 4), np.int64)
+        uv = self._target_pixels(t_s)
+        for k in range(len(t_s)):
+            b = self._bbox(uv[k])
+            sub_boxes[k] = b if b is not None else (0, 0, 0, 0)
+        args = (self.rays, x0, x1, y0, y1, np.ascontiguousarray(t_sub_us, dtype=np.float64), sub_boxes, R_bc, o_bc,
                 np.ascontiguousarray(R_wc), np.ascontiguousarray(o_wc), self.hubs, self.spins, self.geo, self.phase,
                 self.om_us, self.inv_du, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground.log_intensity,
                 1.0 / self.ground.texel_m, self.lprev, self.lref, self.con, self.coff, self.tlast,
