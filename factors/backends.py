@@ -12,6 +12,8 @@ covariances, ``flag``):
               every ``emit_period_s`` (0.1 s: a first marginal after an update costs most), so each is smoothed over at
               least ``lag_s``, at most ``lag_s + emit_period_s`` plus one step). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
+              Each step's factor is relinearised once, ``relinearize_after`` chunks later,
+              at the smoothed estimate.
 ``batch``     whole-log smoothing by Gauss–Newton from Python over hand-linearised GTSAM
               factors. ``push`` only stores; ``finish`` returns the smoothed trajectory.
               Given ``EstimatorInput.rpm_window_s`` it adds RPM-window factors (the RPM as
