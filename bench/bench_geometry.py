@@ -84,7 +84,9 @@ def _print(name: str, st: dict) -> None:
     if "p_med" in st:
         line += "pos |e| med x/y/z " + "/".join(f"{v:.3f}" for v in st["p_med"])
         line += " p95 " + "/".join(f"{v:.3f}" for v in st["p_p95"])
-        line += f" m in3σ {st['p_in3s']:.2f} bias " + "/".join(f"{v:+.3f}" for v in st["p_bias"])
+        line += f" m in3σ {st['p_in3s']:.2f}"
+        if "p_bias" in st:
+            line += " bias " + "/".join(f"{v:+.3f}" for v in st["p_bias"])
     line += f" | main branch right {f(st.get('branch_ok'))} | {st.get('ms_per_chunk', math.nan):.0f} ms/chunk"
     print(line, flush=True)
 
@@ -188,6 +190,9 @@ def run_synthetic(n: int, seed: int) -> dict:
     out = {}
     for k in CONFIGS:
         out[k] = _stats(np.concatenate(rows[k]), np.array(tp), np.array(tb))
+        valid = np.concatenate(rows[k])["pos_valid"].astype(bool)
+        p = np.column_stack([np.concatenate(rows[k])[c] for c in ("px", "py", "pz")])
+        out[k]["p_bias"] = np.mean(p[valid] - np.array(tp)[valid], axis=0)
         _print(k, out[k])
     return out
 

@@ -3,23 +3,31 @@
 :class:`Measurer` turns one chunk's events and tracked propeller detections into one
 ``MEASUREMENT_DTYPE`` row (paper Sec. III-E; the math is in :mod:`frontend.geometry`):
 
-1. **Propeller ellipses.** Each valid detection's events (inside its bounding box) are made
-   into a binary mask, closed (fills pixels the blades did not sweep in this chunk), opened
-   (drops isolated noise pixels) and reduced to its largest filled component. The ellipse is
-   taken from the second moments of the filled mask (:func:`~frontend.geometry.ellipse_from_moments`,
-   after undistorting the mask pixels). On rendered event disks this is as accurate in the
-   normal as a direct least-squares fit (Fitzgibbon, ``cv2.fitEllipseDirect``) on the mask's
-   boundary, and unbiased in size where the boundary fit is ~0.5 px small, while a direct
-   fit on *all* events of a filled disk is badly biased (see ``bench/bench_geometry.py``).
-   The fit-quality score is the RMS Sampson distance of the mask boundary to the ellipse.
+1. **Propeller outlines.** Every event of the chunk goes to the nearest detection centre
+   (within 1.6 expected radii, the expected radius being ``r/D`` times the hubs' image span);
+   isolated pixels are dropped as sensor noise. A propeller's blades make events only where
+   the background behind them has contrast, so its disk is seen in patches: the outline is
+   the *envelope* of its pixels — the farthest pixel of each of 36 angular sectors, trimmed
+   to those on the rim and fitted by Fitzgibbon's direct least squares
+   (:func:`~frontend.geometry.fit_ellipse_envelope`, after undistortion). A direct fit on
+   *all* events of a filled disk is badly biased, the second moments of the mask are exact
+   only for a fully filled disk (both measured in ``bench/bench_geometry.py`` and the tests).
+   Fit quality: the RMS Sampson distance of the rim points; an outline too flat, of the
+   wrong size for the span, or with its rim seen over less than 250° is "degenerate"; one
+   crossing the image edge is "at the border". The fitted circles also give the hub pixels
+   (the projection of the chosen circle's 3-D centre), far better than the detector's blob
+   centroids (``hub_source="detection"`` keeps those).
 2. **Body z-axis.** The ellipse of the propeller with the most events is back-projected
-   through the intrinsics to the two circles of the known propeller radius (G1–G3); the
-   solution agreeing best with the other propellers' solutions and with the previous
-   measurement (or, at the very first chunk, the one nearer the world vertical) is kept.
+   through the intrinsics to the two circles of the known propeller radius (G1–G3). The two
+   are scored by their agreement with the other propellers' solutions, with the hubs' planar
+   PnP and with a level-flight prior, and the scores are carried from chunk to chunk by a
+   two-hypothesis tracker (how the previous measurement enters); the better one is kept.
    ``bz_method="fused"`` additionally averages, weighted by information, the disambiguated
-   normals of every fully visible propeller (and the PnP z-axis when ``position_method="pnp"``).
-   Its covariance is the unscented spread of the ellipse-parameter covariance through the
-   back-projection, plus a floor.
+   normals of every fully visible propeller (and the PnP z-axis when ``position_method="pnp"``),
+   its covariance widened by sqrt(n) for the correlated errors. The covariance is the
+   unscented spread of the ellipse-parameter covariance through the back-projection, plus a
+   floor, plus half the distance to the rejected circle solution as 1σ along it when that
+   solution is not ruled out (probability > 10⁻³) or lies within 20°.
 3. **Position.** ``"span"`` is the paper's: ``Z = f D / d`` from the mean image diagonal of
    the hubs, the centre at the diagonals' intersection, pinhole back-projection. ``"pnp"``
    solves the planar PnP of the four hub centres on the known motor layout (IPPE), which
