@@ -25,7 +25,9 @@ at what instant it is stamped.
     (``MEASUREMENT_REASONS``).
 
 ``ESTIMATE_DTYPE`` (``estimates_<backend>.csv``) — one row per state: position, velocity,
-    roll, pitch and their 1σ, ``flag`` (0 ok, 1 predicted through missing measurements).
+    roll, pitch and their 1σ, ``flag``: a bit mask, 0 = ok; 1 = predicted through (no usable
+    measurement at this step); 2 = some motor speed unknown (substituted); 4 = no position
+    measurement seen yet (σ is the prior's); 8 = the fixed-lag solver restarted here.
 """
 
 from __future__ import annotations
