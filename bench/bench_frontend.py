@@ -181,6 +181,9 @@ def main(argv=None) -> int:
         total = sum(r["stages_s"].values())
         print("  per stage: " + ", ".join(f"{k} {v / total * 100:.0f}% ({r['events'] / v / 1e6:.0f} Mev/s)"
                                           for k, v in r["stages_s"].items() if v > 0))
+        r3 = bench_frontend(log, chunks, repeats=1, cc_full_frame_every=10)
+        print(f"  CC around the tracked propellers, whole frame every 10th chunk (cc_full_frame_every=10): "
+              f"{r3['mev_per_s']:.1f} Mev/s ({r3['mev_per_s'] / r['mev_per_s']:.2f}x)")
         r2 = bench_frontend(log, chunks, repeats=1, cc_kernel="rect")
         print(f"  with square morphology kernels (cc_kernel=rect): {r2['mev_per_s']:.1f} Mev/s "
               f"({r2['mev_per_s'] / r['mev_per_s']:.2f}x)")

@@ -52,6 +52,8 @@ class FrontendConfig:
     cc_erosion_cells: int = 1  # [cells] least radius of the erosion (and of the dilation restoring the blob)
     cc_erosion_fraction: float = 0.2  # erosion radius as a fraction of the tracked disks' radius (0: fixed)
     cc_closing_fraction: float = 0.15  # closing radius (before the erosion), same convention
+    cc_full_frame_every: int = 0  # [chunks] 0: CC on the whole frame; N: only around the four tracked
+    #                               propellers (their boxes + a disk radius), the whole frame every N-th chunk
     cc_kernel: str = "ellipse"  # structuring element: "ellipse" (disc) | "rect" (square: 3-4x faster morphology)
     cc_min_area_px: float = 150.0  # [px²] smaller blobs are not propellers
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller

@@ -173,13 +173,28 @@ class ConnectedComponentsDetector:
             self._kernels[g] = cv2.getStructuringElement(self._shape, (2 * g + 1, 2 * g + 1))
         return self._kernels[g]
 
-    def detect(self, frame: np.ndarray, events: np.ndarray, t_s: float) -> np.ndarray:
+    def detect(self, frame: np.ndarray, events: np.ndarray, t_s: float, crop=None) -> np.ndarray:
+        """Detections of one chunk; ``crop`` = (row0, row1, col0, col1) in cells restricts the
+        work to that part of the frame (the caller's region around the tracked propellers)."""
         from .event_frame import cell_lookup
 
+        rows, cols = frame.shape
+        if getattr(self, "_full_shape", None) != frame.shape:
+            self._full_shape = frame.shape
+            self._luts_full = (cell_lookup(cols * self.cell_px, self.cell_px), cell_lookup(rows * self.cell_px, self.cell_px))
+        self._luts = self._luts_full
+        if crop is not None:
+            r0, r1, c0, c1 = (int(max(crop[0], 0)), int(min(crop[1], rows)), int(max(crop[2], 0)), int(min(crop[3], cols)))
+            if r1 <= r0 or c1 <= c0:
+                return np.zeros(0, dtype=DETECTION_DTYPE)
+            frame = frame[r0:r1, c0:c1]
+            lx = self._luts_full[0] - c0
+            lx[(lx < 0) | (lx >= c1 - c0)] = -1
+            ly = self._luts_full[1] - r0
+            ly[(ly < 0) | (ly >= r1 - r0)] = -1
+            self._luts = (lx, ly)
         if self._binary is None or self._binary.shape != frame.shape:
             self._binary = np.empty(frame.shape, dtype=np.bool_)
-            rows, cols = frame.shape
-            self._luts = (cell_lookup(cols * self.cell_px, self.cell_px), cell_lookup(rows * self.cell_px, self.cell_px))
         if self.density_k > 1:
             # Density = mean count over a (2r+1)² cell window: a disk whose blades fired only where
             # they contrast with the ground behind them becomes one solid blob, a thin arm does not.

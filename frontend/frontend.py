@@ -84,6 +84,7 @@ class Frontend:
         self._warned: set[str] = set()
         self._last_t_end_us: int | None = None
         self._t_first_us: int | None = None
+        self._last_rows = None
         self._ever_tracked = set()
 
     # ------------------------------------------------------------------ helpers
@@ -109,6 +110,20 @@ class Frontend:
             return np.nan, np.nan
         best = min(hist, key=lambda h: abs(h[0] - t_s))
         return best[1], best[2]
+
+    def _crop_cells(self):
+        """Cell window around the four propellers tracked in the previous chunk, or None (whole frame)."""
+        cfg = self.config
+        rows = self._last_rows
+        if cfg.cc_full_frame_every <= 0 or rows is None or int(rows["valid"].sum()) < 4 \
+                or self.n_chunks % cfg.cc_full_frame_every == 0:
+            return None
+        r = float(np.median(rows["semi_major_px"]))
+        m = max(20.0, r)
+        c = cfg.frame_cell_px
+        x0, x1 = float(rows["bbox_x0"].min()) - m, float(rows["bbox_x1"].max()) + m
+        y0, y1 = float(rows["bbox_y0"].min()) - m, float(rows["bbox_y1"].max()) + m
+        return (int(y0 // c), int(y1 // c) + 1, int(x0 // c), int(x1 // c) + 1)
 
     # ------------------------------------------------------------------ processing
     def process(self, chunk: EventChunk) -> ChunkResult:
@@ -136,11 +151,14 @@ class Frontend:
         frame = accumulate_frame(events, self.camera.width, self.camera.height, cfg.frame_cell_px, self._frame) \
             if cfg.detector == "cc" else None
         t2 = time.perf_counter()
-        dets = self.detector.detect(frame, events, t_mid)
+        crop = self._crop_cells() if cfg.detector == "cc" else None
+        dets = self.detector.detect(frame, events, t_mid, crop) if crop is not None else \
+            self.detector.detect(frame, events, t_mid)
         if len(dets) > cfg.max_detections:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
         t3 = time.perf_counter()
         tracked = self.tracker.update(dets, t_mid)
+        self._last_rows = tracked.rows
         good = tracked.rows[tracked.rows["valid"]]
         if len(good) and hasattr(self.detector, "disk_radius_px"):
             self.detector.disk_radius_px = float(np.median(good["semi_major_px"]))

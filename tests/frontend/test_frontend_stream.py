@@ -22,11 +22,15 @@ def rows_of(results, field):
     return np.concatenate([getattr(r, field) for r in results])
 
 
-@pytest.mark.parametrize("detector", ["cc", "hdbscan"])
-def test_constant_rpm_recovered_per_propeller(camera, vehicle, synth, detector):
+@pytest.mark.parametrize("detector,full_every", [("cc", 0), ("cc", 10), ("hdbscan", 0)])
+def test_constant_rpm_recovered_per_propeller(camera, vehicle, synth, detector, full_every):
     rng = np.random.default_rng(11)
     ev = synth.quad_stream(rng, CENTRES, RPMS, duration_s=0.3)
-    fe = Frontend(camera, vehicle, FrontendConfig(detector=detector))
+    fe = Frontend(camera, vehicle, FrontendConfig(detector=detector, cc_full_frame_every=full_every))
+    if full_every:  # the detector then works on a window around the tracked propellers
+        crops = []
+        orig = fe._crop_cells
+        fe._crop_cells = lambda: crops.append(orig()) or crops[-1]
     res = run(fe, synth.chunks_of(ev))
     assert all(isinstance(r, ChunkResult) for r in res)
     rpm = rows_of(res, "rpm")
@@ -41,6 +45,8 @@ def test_constant_rpm_recovered_per_propeller(camera, vehicle, synth, detector):
         u, v = CENTRES[pid - 1]
         assert np.all(np.hypot(r["u_px"] - u, r["v_px"] - v) < 2.0)
     assert all(fe.timings_s[s] > 0 for s in ("filter", "detect", "track", "rpm"))
+    if full_every:
+        assert sum(c is not None for c in crops) > 0.7 * len(crops)
 
 
 def test_estimate_is_stamped_at_the_window_centre(camera, vehicle, synth):
