@@ -8,7 +8,7 @@ feeds :class:`frontend.Frontend`, and writes into ``out_dir``:
 ``measurements.csv``  ``MEASUREMENT_DTYPE`` rows, one per chunk (when :mod:`frontend.measure`
                       is installed), using the observer pose at the chunk's centre
 
-Tables are appended every ``flush_every`` chunks, so memory stays bounded whatever the log's
+Tables are appended every ``flush_rows`` rows, so memory stays bounded whatever the log's
 length. The frontend never sees ground truth.
 """
 
@@ -128,7 +128,7 @@ def _make_measurer(log: FlightLog):
 
 
 def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: bool = True,
-                 chunk_us: int | None = None, flush_every: int = 500, measure: bool = True) -> FrontendRun:
+                 chunk_us: int | None = None, flush_rows: int = 20000, measure: bool = True) -> FrontendRun:
     """Run the frontend over ``log`` and write rpm.csv, detections.csv (and measurements.csv).
 
     ``out_dir`` must exist (the CLI prepares it, refusing to overwrite without --force).
@@ -153,9 +153,9 @@ def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: boo
 
     run = FrontendRun(out_dir, out_dir / "rpm.csv", out_dir / "detections.csv",
                       out_dir / "measurements.csv" if measurer is not None else None, config.detector)
-    rpm_out = _TableAppender(run.rpm_path, RPM_DTYPE)
-    det_out = _TableAppender(run.detections_path, DETECTION_DTYPE)
-    meas_out = _TableAppender(run.measurements_path, MEASUREMENT_DTYPE) if measurer is not None else None
+    rpm_out = _TableAppender(run.rpm_path, RPM_DTYPE, flush_rows)
+    det_out = _TableAppender(run.detections_path, DETECTION_DTYPE, flush_rows)
+    meas_out = _TableAppender(run.measurements_path, MEASUREMENT_DTYPE, flush_rows) if measurer is not None else None
 
     span = _expected_span(log) if progress else None
     bar = task = None

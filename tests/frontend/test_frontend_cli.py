@@ -60,3 +60,19 @@ def test_cli_rejects_bad_parameters(log_dir, tmp_path, capsys):
     assert main(["frontend", str(log_dir), "--out", str(out), "--param", "rpm_window_ms=abc"]) == 2
     assert main(["frontend", str(log_dir), "--out", str(out), "--chunk-ms", "0.1"]) == 2
     assert main(["frontend", str(tmp_path / "missing"), "--out", str(out)]) == 2
+
+
+def test_run_frontend_appends_tables_in_batches(log_dir, tmp_path):
+    # Tiny batches: the CSV written in pieces equals the one written at once.
+    from propsense.flightlog import FlightLog
+    from propsense.pipeline import run_frontend
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    ra = run_frontend(FlightLog(log_dir), a, progress=False, measure=False, flush_rows=7)
+    rb = run_frontend(FlightLog(log_dir), b, progress=False, measure=False)
+    assert (a / "rpm.csv").read_text() == (b / "rpm.csv").read_text()
+    assert (a / "detections.csv").read_text() == (b / "detections.csv").read_text()
+    assert ra.n_rpm_rows == rb.n_rpm_rows > 0
+    t = ra.timing_dict()
+    assert t["events"] > 0 and set(t["stages_s"]) == {"filter", "frames", "detect", "track", "rpm"}
