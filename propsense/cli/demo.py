@@ -29,7 +29,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("propsense-demo"), help="output directory (default: ./propsense-demo)")
     p.add_argument("--full", action="store_true", help="60 s flights instead of 20 s")
     p.add_argument("--duration", type=float, default=None, help="flight duration [s], overrides --full")
-    p.add_argument("--resolution", default="1280x720", help="sensor resolution WxH (default: 1280x720)")
+    p.add_argument("--resolution", default="640x360",
+                   help="sensor resolution WxH; intrinsics scale with it (default: 640x360, half the IMX636's "
+                        "1280x720, so the default demo finishes in minutes; use 1280x720 for the full sensor)")
     p.add_argument("--seed", type=int, default=0, help="simulation seed (default: 0)")
     p.add_argument("--jobs", type=int, default=2, help="logs processed in parallel (default: 2)")
     p.add_argument("--scenarios", default=None, help="comma-separated subset of scenarios (default: validation and all five tests)")
