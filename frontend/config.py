@@ -64,6 +64,9 @@ class FrontendConfig:
     hdbscan_min_samples: int = 10  # [points]
     hdbscan_min_major_px: float = 6.0  # [px] clusters with a smaller PCA semi-major axis are rejected
     hdbscan_min_events: int = 200  # [events] (subsample count scaled to the chunk) to keep a cluster
+    hdbscan_full_every: int = 10  # [chunks] HDBSCAN on the whole chunk every N-th chunk (and whenever fewer
+    #                               than four propellers are tracked); in between, each tracked propeller is
+    #                               re-detected from the events inside its grown ellipse (1: HDBSCAN every chunk)
 
     # --- detections handed to the tracker
     max_detections: int = 8  # keep the largest (by event count)
@@ -114,7 +117,8 @@ class FrontendConfig:
             if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
                 bad(f.name, f"must be >= 0, got {v!r}")
         for name in ("filter_window_us", "frame_cell_px", "rpm_bin_us", "rpm_window_ms", "rpm_zero_pad",
-                     "rpm_min", "rpm_max", "hdbscan_max_points", "hdbscan_min_cluster_size"):
+                     "rpm_min", "rpm_max", "hdbscan_max_points", "hdbscan_min_cluster_size",
+                     "hdbscan_full_every"):
             if getattr(self, name) <= 0:
                 bad(name, "must be > 0")
         if self.rpm_max <= self.rpm_min:

@@ -240,22 +240,106 @@ class ConnectedComponentsDetector:
         return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)
 
 
+@numba.njit(cache=True, nogil=True)
+def _window_moments(ev, win, mom, bbox):
+    """Event sums (n, Σx, Σy, Σx², Σxy, Σy²) and bounding boxes of the events inside each
+    elliptical window ``win[j] = (u, v, A, B, C, x0, y0, x1, y1)``: the events with
+    A du² + 2B du dv + C dv² <= 1 (du, dv from the centre (u, v)), within the window's pixel box
+    (x0..y1, for a cheap rejection). An event goes to the first window holding it."""
+    n_win = win.shape[0]
+    for i in range(ev.shape[0]):
+        xf = np.float64(ev[i].x)
+        yf = np.float64(ev[i].y)
+        for j in range(n_win):
+            if xf < win[j, 5] or xf > win[j, 7] or yf < win[j, 6] or yf > win[j, 8]:
+                continue
+            du = xf - win[j, 0]
+            dv = yf - win[j, 1]
+            if win[j, 2] * du * du + 2.0 * win[j, 3] * du * dv + win[j, 4] * dv * dv > 1.0:
+                continue
+            mom[j, 0] += 1.0
+            mom[j, 1] += xf
+            mom[j, 2] += yf
+            mom[j, 3] += xf * xf
+            mom[j, 4] += xf * yf
+            mom[j, 5] += yf * yf
+            xi = np.int64(ev[i].x)
+            yi = np.int64(ev[i].y)
+            if xi < bbox[j, 0]:
+                bbox[j, 0] = xi
+            if yi < bbox[j, 1]:
+                bbox[j, 1] = yi
+            if xi > bbox[j, 2]:
+                bbox[j, 2] = xi
+            if yi > bbox[j, 3]:
+                bbox[j, 3] = yi
+            break
+
+
+def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, scale: float = 1.25,
+                        margin_px: float = 4.0, min_events: int = 0, min_major_px: float = 0.0) -> np.ndarray:
+    """ROI-local re-detection around tracked propellers (the chunks between two full detections).
+
+    For each tracked row (its centre already predicted to this chunk by the tracker) the window
+    is its ellipse grown to semi-axes ``scale``·a + ``margin_px`` and ``scale``·b + ``margin_px``
+    (same angle); the events inside it give the detection's centroid and PCA ellipse as in the
+    module docstring (eq. 3). A disk moves a few pixels per chunk, far less than the margin the
+    window leaves, so its events all fall inside; sparse clutter inside the window biases the
+    axes little. Windows with fewer than ``min_events`` events or a semi-major axis below
+    ``min_major_px`` give no row.
+    """
+    if len(tracked) == 0:
+        return np.zeros(0, dtype=DETECTION_DTYPE)
+    a = scale * np.maximum(tracked["semi_major_px"].astype(float), 1.0) + margin_px
+    b = scale * np.maximum(tracked["semi_minor_px"].astype(float), 1.0) + margin_px
+    th = np.radians(tracked["angle_deg"].astype(float))
+    c, s = np.cos(th), np.sin(th)
+    # Quadratic form of the ellipse (du c + dv s)²/a² + (−du s + dv c)²/b² <= 1.
+    A = c * c / a**2 + s * s / b**2
+    B = c * s * (1.0 / a**2 - 1.0 / b**2)
+    C = s * s / a**2 + c * c / b**2
+    u, v = tracked["u_px"].astype(float), tracked["v_px"].astype(float)
+    ext_x = np.sqrt((a * c) ** 2 + (b * s) ** 2)
+    ext_y = np.sqrt((a * s) ** 2 + (b * c) ** 2)
+    win = np.stack([u, v, A, B, C, u - ext_x, v - ext_y, u + ext_x, v + ext_y], axis=1)
+    ok_win = np.isfinite(win).all(axis=1)
+    win = np.ascontiguousarray(win[ok_win])
+    m = len(win)
+    mom = np.zeros((m, 6))
+    bbox = np.empty((m, 4), dtype=np.int64)
+    bbox[:, :2] = np.iinfo(np.int64).max
+    bbox[:, 2:] = -1
+    if len(events) and m:
+        _window_moments(events, win, mom, bbox)
+    ok = mom[:, 0] >= max(3, min_events)
+    mom, bbox = mom[ok], bbox[ok]
+    rows = _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], np.zeros(len(mom)), bbox)
+    rows["area_px"] = np.pi * rows["semi_major_px"] * rows["semi_minor_px"]
+    return rows[rows["semi_major_px"] >= min_major_px]
+
+
 class HdbscanDetector:
     """HDBSCAN on subsampled event coordinates, PCA ellipse per cluster (paper Sec. III-B.2).
 
     Every k-th event is kept so that at most ``max_points`` reach HDBSCAN (a deterministic
     stride, so runs repeat exactly). Clusters with a semi-major axis below ``min_major_px`` or
     fewer than ``min_events`` events (the subsample count times the stride) are rejected.
+    The minimum spanning tree is built with ``algorithm`` (HDBSCAN's Borůvka on a k-d tree by
+    default: the fastest for 2-D points), on one thread.
+
+    :meth:`redetect` is the cheap step the frontend runs between full detections (every
+    ``hdbscan_full_every``-th chunk): see :func:`redetect_in_windows`.
     """
 
     def __init__(self, max_points: int = 1500, min_cluster_size: int = 40, min_samples: int = 10,
-                 min_major_px: float = 6.0, min_events: int = 200):
+                 min_major_px: float = 6.0, min_events: int = 200, algorithm: str = "boruvka_kdtree"):
         import hdbscan  # slow to import: only when this detector is chosen
 
         self._hdbscan = hdbscan
         self.max_points = int(max_points)
         self.min_cluster_size, self.min_samples = int(min_cluster_size), int(min_samples)
         self.min_major_px, self.min_events = float(min_major_px), int(min_events)
+        self.algorithm = algorithm
 
     def detect(self, frame: np.ndarray | None, events: np.ndarray, t_s: float) -> np.ndarray:
         n = len(events)
@@ -267,7 +351,8 @@ class HdbscanDetector:
         if len(pts) < self.min_cluster_size:
             return np.zeros(0, dtype=DETECTION_DTYPE)
         clusterer = self._hdbscan.HDBSCAN(
-            min_cluster_size=self.min_cluster_size, min_samples=self.min_samples, core_dist_n_jobs=1
+            min_cluster_size=self.min_cluster_size, min_samples=self.min_samples, core_dist_n_jobs=1,
+            algorithm=self.algorithm,
         )
         labels = clusterer.fit_predict(pts)
         n_clusters = int(labels.max()) + 1 if len(labels) else 0
@@ -292,3 +377,7 @@ class HdbscanDetector:
         rows = _rows(t_s, cnt[keep], sx[keep], sy[keep], sxx[keep], sxy[keep], syy[keep], area[keep], bbox[keep])
         rows["n_events"] = (cnt[keep] * stride).astype(np.int32)
         return rows
+
+    def redetect(self, events: np.ndarray, tracked: np.ndarray, t_s: float) -> np.ndarray:
+        """Detections in windows around the ``tracked`` rows (see :func:`redetect_in_windows`)."""
+        return redetect_in_windows(events, tracked, t_s, min_events=self.min_events, min_major_px=self.min_major_px)

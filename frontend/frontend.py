@@ -125,6 +125,13 @@ class Frontend:
         y0, y1 = float(rows["bbox_y0"].min()) - m, float(rows["bbox_y1"].max()) + m
         return (int(y0 // c), int(y1 // c) + 1, int(x0 // c), int(x1 // c) + 1)
 
+    def _hdbscan_full_due(self) -> bool:
+        """HDBSCAN on the whole chunk: every ``hdbscan_full_every``-th chunk, and whenever the
+        previous chunk did not track all four propellers (a lost or new one must be found)."""
+        rows = self._last_rows
+        every = self.config.hdbscan_full_every
+        return every <= 1 or rows is None or int(rows["valid"].sum()) < 4 or self.n_chunks % every == 1
+
     # ------------------------------------------------------------------ processing
     def process(self, chunk: EventChunk) -> ChunkResult:
         cfg = self.config
@@ -151,9 +158,14 @@ class Frontend:
         frame = accumulate_frame(events, self.camera.width, self.camera.height, cfg.frame_cell_px, self._frame) \
             if cfg.detector == "cc" else None
         t2 = time.perf_counter()
-        crop = self._crop_cells() if cfg.detector == "cc" else None
-        dets = self.detector.detect(frame, events, t_mid, crop) if crop is not None else \
-            self.detector.detect(frame, events, t_mid)
+        if cfg.detector == "cc":
+            crop = self._crop_cells()
+            dets = self.detector.detect(frame, events, t_mid, crop) if crop is not None else \
+                self.detector.detect(frame, events, t_mid)
+        elif self._hdbscan_full_due():
+            dets = self.detector.detect(None, events, t_mid)
+        else:
+            dets = self.detector.redetect(events, self._last_rows, t_mid)
         if len(dets) > cfg.max_detections:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
         t3 = time.perf_counter()
