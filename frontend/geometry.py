@@ -48,6 +48,7 @@ import math
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from propsense.config import CameraConfig
@@ -213,6 +214,40 @@ def conic_to_ellipse(C: np.ndarray) -> Ellipse | None:
                    math.degrees(math.atan2(major[1], major[0])) % 180.0)
 
 
+def conics_from_params(params: np.ndarray) -> np.ndarray:
+    """Conic matrices (M, 3, 3) of ellipses given as rows ``(u, v, a, b, θ [rad])`` (M, 5):
+    :func:`ellipse_to_conic` for a batch (no per-ellipse Python work)."""
+    p = np.asarray(params, float).reshape(-1, 5)
+    u, v, a, b, th = p.T
+    c, s = np.cos(th), np.sin(th)
+    ia, ib = 1.0 / a**2, 1.0 / b**2
+    # C = Tᵀ diag(1/a², 1/b², −1) T, T = R·translate(−u, −v): expanded
+    A = c * c * ia + s * s * ib
+    B = c * s * (ia - ib)
+    Cc = s * s * ia + c * c * ib
+    D = -(A * u + B * v)
+    E = -(B * u + Cc * v)
+    F = A * u * u + 2.0 * B * u * v + Cc * v * v - 1.0
+    out = np.empty((len(p), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = A, B, D
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = B, Cc, E
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = D, E, F
+    return out
+
+
+def sampson_distances_batch(conics: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """:func:`sampson_distances` (M, N) of N points to each of M conics (M, 3, 3)."""
+    P = np.asarray(pts, float).reshape(-1, 2)
+    x, y = P[:, 0], P[:, 1]
+    C = conics
+    gx = C[:, 0, 0, None] * x + C[:, 0, 1, None] * y + C[:, 0, 2, None]
+    gy = C[:, 1, 0, None] * x + C[:, 1, 1, None] * y + C[:, 1, 2, None]
+    gw = C[:, 2, 0, None] * x + C[:, 2, 1, None] * y + C[:, 2, 2, None]
+    f = gx * x + gy * y + gw
+    g = 2.0 * np.sqrt(gx * gx + gy * gy)
+    return f / np.maximum(g, 1e-12)
+
+
 def sampson_distances(e: Ellipse, pts: np.ndarray) -> np.ndarray:
     """First-order geometric distance of points (N, 2) to the ellipse: ``f / |∇f|`` of the
     conic form ``f(x) = x̃ᵀ C x̃`` (Sampson), in pixels; signed, negative inside."""
@@ -224,6 +259,93 @@ def sampson_distances(e: Ellipse, pts: np.ndarray) -> np.ndarray:
     return f / np.maximum(g, 1e-12)
 
 
+@numba.njit(cache=True)
+def _direct_fit_kernel(pts: np.ndarray) -> np.ndarray:
+    """:func:`fit_ellipse_direct`'s algebra, compiled: ``(ok, u, v, a, b, angle_deg)``, with
+    ``ok`` 0 (degenerate), 1 (an ellipse) or −1 (complex eigenvalues: use the numpy path)."""
+    out = np.zeros(6)
+    n = pts.shape[0]
+    mx = 0.0
+    my = 0.0
+    for i in range(n):
+        mx += pts[i, 0]
+        my += pts[i, 1]
+    mx /= n
+    my /= n
+    ss = 0.0
+    for i in range(n):
+        ss += (pts[i, 0] - mx) ** 2 + (pts[i, 1] - my) ** 2
+    scale = math.sqrt(ss / n)
+    if not scale > 0:
+        return out
+    D1 = np.empty((n, 3))
+    D2 = np.empty((n, 3))
+    for i in range(n):
+        x = (pts[i, 0] - mx) / scale
+        y = (pts[i, 1] - my) / scale
+        D1[i, 0], D1[i, 1], D1[i, 2] = x * x, x * y, y * y
+        D2[i, 0], D2[i, 1], D2[i, 2] = x, y, 1.0
+    S1 = D1.T @ D1
+    S2 = D1.T @ D2
+    S3 = D2.T @ D2
+    w, V = np.linalg.eigh(S3)
+    wmax = max(w[2], 1e-300)
+    for k in range(3):
+        w[k] = max(w[k], 1e-12 * wmax)
+    S3inv = (V / w) @ V.T
+    T = -S3inv @ S2.T
+    M = S1 + S2 @ T
+    M2 = np.empty((3, 3))
+    for j in range(3):
+        M2[0, j] = M[2, j] / 2.0
+        M2[1, j] = -M[1, j]
+        M2[2, j] = M[0, j] / 2.0
+    if not np.all(np.isfinite(M2)):
+        return out
+    # the characteristic cubic has real roots in exact arithmetic; numba's eig refuses complex ones
+    ev, EV = np.linalg.eig(M2)
+    k_ok = -1
+    for k in range(3):
+        if 4.0 * EV[0, k] * EV[2, k] - EV[1, k] ** 2 > 0:
+            k_ok = k
+            break
+    if k_ok < 0:
+        return out
+    a, b, c = EV[0, k_ok], EV[1, k_ok], EV[2, k_ok]
+    d = T[0, 0] * a + T[0, 1] * b + T[0, 2] * c
+    e = T[1, 0] * a + T[1, 1] * b + T[1, 2] * c
+    f = T[2, 0] * a + T[2, 1] * b + T[2, 2] * c
+    # back to pixels: q = (p − m)/scale
+    A = a / scale**2
+    B = b / scale**2  # coefficient of x y
+    Cq = c / scale**2
+    Dl = d / scale - 2 * A * mx - B * my
+    El = e / scale - 2 * Cq * my - B * mx
+    F = f + A * mx * mx + B * mx * my + Cq * my * my - d * mx / scale - e * my / scale
+    # conic [[A, B/2, Dl/2], [B/2, Cq, El/2], [Dl/2, El/2, F]] to an ellipse (conic_to_ellipse)
+    p00, p01, p11 = A, B / 2, Cq
+    if p00 + p11 < 0:
+        p00, p01, p11, Dl, El, F = -p00, -p01, -p11, -Dl, -El, -F
+    det = p00 * p11 - p01 * p01
+    if not det > 0:
+        return out
+    u = -(p11 * Dl / 2 - p01 * El / 2) / det
+    v = -(p00 * El / 2 - p01 * Dl / 2) / det
+    kk = F + Dl / 2 * u + El / 2 * v
+    half = 0.5 * (p00 + p11)
+    rad = math.sqrt(0.25 * (p00 - p11) ** 2 + p01 * p01)
+    w0, w1 = half - rad, half + rad  # ascending
+    if not (kk * w0 < 0 and kk * w1 < 0):
+        return out
+    # the major axis is the eigenvector of the smaller eigenvalue
+    phi = 0.5 * math.atan2(2 * p01, p00 - p11)  # direction of the larger eigenvalue's eigenvector
+    out[0] = 1.0
+    out[1], out[2] = u, v
+    out[3], out[4] = math.sqrt(-kk / w0), math.sqrt(-kk / w1)
+    out[5] = (math.degrees(phi) + 90.0) % 180.0
+    return out
+
+
 def fit_ellipse_direct(pts: np.ndarray) -> Ellipse | None:
     """Fitzgibbon's direct least-squares ellipse of points (N, 2), in float64.
 
@@ -233,9 +355,23 @@ def fit_ellipse_direct(pts: np.ndarray) -> Ellipse | None:
     (``cv2.fitEllipseDirect`` is the same estimator, but computes in float32.)
     None for fewer than 5 points or a degenerate (collinear, non-finite, non-elliptic) set.
     """
-    pts = np.asarray(pts, float).reshape(-1, 2)
+    pts = np.ascontiguousarray(pts, float).reshape(-1, 2)
     if len(pts) < 5 or not np.all(np.isfinite(pts)):
         return None
+    try:
+        ok, u, v, a, b, ang = _direct_fit_kernel(pts)
+    except (ValueError, np.linalg.LinAlgError):
+        ok = -1.0
+    if ok == 0:
+        return None
+    if ok > 0:
+        if not all(np.isfinite([u, v, a, b])) or b <= 1e-9 * math.sqrt(float(np.mean(np.sum((pts - pts.mean(0)) ** 2, 1)))):
+            return None
+        return Ellipse(float(u), float(v), float(a), float(b), float(ang))
+    return _fit_ellipse_direct_numpy(pts)
+
+
+def _fit_ellipse_direct_numpy(pts: np.ndarray) -> Ellipse | None:
     mu = pts.mean(axis=0)
     q = pts - mu
     scale = math.sqrt(float(np.mean(np.sum(q * q, axis=1))))
@@ -300,6 +436,24 @@ def farthest_per_angle(pts: np.ndarray, centre: np.ndarray, n_bins: int) -> np.n
     return pts[order][first]
 
 
+@numba.njit(cache=True)
+def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int) -> np.ndarray:
+    """Indices into ``pts`` of :func:`farthest_per_angle`'s points, in sector order (the first
+    of equally far points, as the stable sort there)."""
+    best = np.full(n_bins, -1.0)
+    idx = np.full(n_bins, -1, np.int64)
+    for i in range(pts.shape[0]):
+        rx = pts[i, 0] - cx
+        ry = pts[i, 1] - cy
+        ang = math.atan2(ry, rx)
+        r2 = rx * rx + ry * ry
+        b = np.int64(math.floor((ang + np.pi) / (2 * np.pi) * n_bins)) % n_bins
+        if r2 > best[b]:
+            best[b] = r2
+            idx[b] = i
+    return idx[idx >= 0]
+
+
 def fit_ellipse_envelope(
     pts: np.ndarray, centre0: np.ndarray, radius0: float, n_bins: int = 36, n_iter: int = 4,
     tol_px: float = 1.0, tol_rel: float = 0.06, min_points: int = 8,
@@ -320,20 +474,25 @@ def fit_ellipse_envelope(
     c = np.asarray(centre0, float)
     e = None
     rim = None
+    prev = None
     for _ in range(n_iter):
-        cand = farthest_per_angle(pts, c, n_bins)
+        sel = _farthest_per_angle_index(pts, float(c[0]), float(c[1]), n_bins)
+        cand = pts[sel]
         if e is None:
-            cand = cand[np.hypot(*(cand - c).T) > 0.75 * radius0]
+            keep = np.hypot(*(cand - c).T) > 0.75 * radius0
         else:
             res = sampson_distances(e, cand)
             tau = tol_px + tol_rel * e.a
-            cand = cand[np.abs(res) < tau]
+            keep = np.abs(res) < tau
+        sel, cand = sel[keep], cand[keep]
         if len(cand) < min_points:
             return None
+        if prev is not None and np.array_equal(sel, prev):
+            break  # the same rim points as the last pass: the same fit, a fixed point
         e_new = fit_ellipse_direct(cand)
         if e_new is None:
             return None
-        e, rim = e_new, cand
+        e, rim, prev = e_new, cand, sel
         c = np.array([e.u, e.v])
     return e, rim
 
@@ -345,13 +504,9 @@ def ellipse_param_covariance(e: Ellipse, pts: np.ndarray, sigma_px: float) -> np
     pts = np.asarray(pts, float).reshape(-1, 2)
     p0 = e.params()
     steps = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-5])
-    J = np.empty((len(pts), 5))
-    for k in range(5):
-        dp = np.zeros(5)
-        dp[k] = steps[k]
-        ep = Ellipse(p0[0] + dp[0], p0[1] + dp[1], p0[2] + dp[2], p0[3] + dp[3], math.degrees(p0[4] + dp[4]))
-        em = Ellipse(p0[0] - dp[0], p0[1] - dp[1], p0[2] - dp[2], p0[3] - dp[3], math.degrees(p0[4] - dp[4]))
-        J[:, k] = (sampson_distances(ep, pts) - sampson_distances(em, pts)) / (2 * steps[k])
+    dP = np.diag(steps)
+    f = sampson_distances_batch(conics_from_params(np.vstack([p0 + dP, p0 - dP])), pts)
+    J = ((f[:5] - f[5:]) / (2 * steps[:, None])).T
     H = J.T @ J
     H += np.eye(5) * 1e-9 * np.trace(H)
     return sigma_px**2 * sym_inverse(H)
@@ -419,28 +574,83 @@ def circles_from_ellipse(camera: CameraConfig, e_ideal: Ellipse, radius: float) 
     return circles_from_cone(cone_of_ellipse(camera, e_ideal), radius)
 
 
+def circles_from_params_batch(camera: CameraConfig, params: np.ndarray, radius: float
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`circles_from_ellipse` (G1–G3) for a batch of ideal-pixel ellipses ``(u, v, a, b, θ)``
+    (M, 5), vectorised: unit normals (M, 2, 3) and centres (M, 2, 3) of the ``(+, −)`` solutions,
+    oriented as there, and a mask (M,) of the ellipses whose cone is non-degenerate."""
+    p = np.asarray(params, float).reshape(-1, 5)
+    M = len(p)
+    normals = np.full((M, 2, 3), np.nan)
+    centres = np.full((M, 2, 3), np.nan)
+    ok = (p[:, 2] > 0) & (p[:, 3] > 0) & np.isfinite(p[:, 2])
+    if not ok.any():
+        return normals, centres, ok
+    K = camera.K
+    Q = np.einsum("ji,mjk,kl->mil", K, conics_from_params(np.where(ok[:, None], p, [0, 0, 1, 1, 0])), K)
+    Q = Q / np.linalg.norm(Q, axis=(1, 2))[:, None, None]
+    Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+    w, V = np.linalg.eigh(Q)
+    flip = np.sum(w > 0, axis=1) == 1  # one positive, two negative: flip the sign
+    w = np.where(flip[:, None], -w[:, ::-1], w)
+    V = np.where(flip[:, None, None], V[:, :, ::-1], V)
+    l1, l2, l3 = w[:, 2], w[:, 1], w[:, 0]
+    ok &= (l1 >= l2) & (l2 > 0) & (0 > l3) & (-l1 * l3 > 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sq = np.sqrt(np.maximum((l1 - l2) / (l1 - l3), 0.0))
+        cq = np.sqrt(np.maximum((l2 - l3) / (l1 - l3), 0.0))
+        d = radius * l2 / np.sqrt(-l1 * l3)
+        Qinv = np.einsum("mik,mk,mjk->mij", V, 1.0 / w, V)
+        e1, e3 = V[:, :, 2], V[:, :, 0]
+        for j, sign in enumerate((1.0, -1.0)):
+            n = sign * sq[:, None] * e1 + cq[:, None] * e3
+            m = np.einsum("mij,mj->mi", Qinv, n)
+            nm = np.sum(n * m, axis=1)
+            ok &= np.abs(nm) >= 1e-15
+            centre = d[:, None] * m / nm[:, None]
+            centre = np.where(centre[:, 2:3] < 0, -centre, centre)
+            n = np.where(np.sum(n * centre, axis=1)[:, None] < 0, n, -n)
+            normals[:, j] = n / np.linalg.norm(n, axis=1)[:, None]
+            centres[:, j] = centre
+    normals[~ok] = np.nan
+    centres[~ok] = np.nan
+    return normals, centres, ok
+
+
+def sigma_point_params(e_ideal: Ellipse, cov5: np.ndarray) -> np.ndarray:
+    """The 2·5+1 unscented sigma points (11, 5) of ellipse parameters: the nominal ellipse, then
+    ±sqrt(5·λ) along each eigen-direction of ``cov5``."""
+    p0 = e_ideal.params()
+    w, V = np.linalg.eigh(0.5 * (cov5 + cov5.T))
+    steps = (np.sqrt(5.0 * np.clip(w, 0.0, None)) * V).T  # row k: step along eigenvector k
+    pts = np.empty((11, 5))
+    pts[0] = p0
+    pts[1::2] = p0 + steps
+    pts[2::2] = p0 - steps
+    return pts
+
+
+def normal_samples_from_batch(normals: np.ndarray, ok: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Per sigma point, the circle solution's normal (of :func:`circles_from_params_batch`) nearest
+    ``reference``, the failed sigma points skipped: :func:`circle_normal_samples` for any
+    reference, from one batch."""
+    nv = normals[ok]
+    if len(nv) == 0:
+        return np.zeros((0, 3))
+    dots = nv @ np.asarray(reference, float)
+    pick = np.where(dots[:, 0] >= dots[:, 1], 0, 1)  # max(), which keeps the first of equals
+    return nv[np.arange(len(nv)), pick]
+
+
 def circle_normal_samples(
     camera: CameraConfig, e_ideal: Ellipse, cov5: np.ndarray, radius: float, reference: np.ndarray
 ) -> np.ndarray:
     """Normals (2·5+1, 3) of sigma-point ellipses (unscented spread of ``cov5`` along its
     eigen-directions, ±sqrt(5·λ)), each taking the solution nearest ``reference``. Row 0 is the
     nominal ellipse. Sigma points whose back-projection fails are skipped."""
-    p0 = e_ideal.params()
-    w, V = np.linalg.eigh(0.5 * (cov5 + cov5.T))
-    w = np.clip(w, 0.0, None)
-    pts = [p0]
-    for k in range(5):
-        step = math.sqrt(5.0 * w[k]) * V[:, k]
-        pts += [p0 + step, p0 - step]
-    normals = []
-    for p in pts:
-        if p[2] <= 0 or p[3] <= 0:
-            continue
-        sols = circles_from_ellipse(camera, Ellipse.from_params(p), radius)
-        if sols is None:
-            continue
-        normals.append(max((s.normal for s in sols), key=lambda n: float(n @ reference)))
-    return np.array(normals)
+    pts = sigma_point_params(e_ideal, cov5)
+    normals, _, ok = circles_from_params_batch(camera, pts, radius)
+    return normal_samples_from_batch(normals, ok, reference)
 
 
 def unit_vector_covariance(samples: np.ndarray, mean: np.ndarray, floor_rad: float) -> np.ndarray:
@@ -625,6 +835,22 @@ def _pose_residual(camera: CameraConfig, sol: PnPSolution, X: np.ndarray):
     return residual
 
 
+def _pose_residual_and_jacobian(camera: CameraConfig, R: np.ndarray, t: np.ndarray, X: np.ndarray
+                                ) -> tuple[np.ndarray, np.ndarray]:
+    """Distorted projections (2N,) of body points ``X`` under ``(R, t)`` and their Jacobian
+    (2N, 6) w.r.t. the pose perturbation ``ξ = (δθ, δt)`` of :func:`pnp_covariance`: with
+    ``Y = R X + t``, ``δY = −[R X]× δθ + δt``, chained with the lens Jacobian ``∂uv/∂Y``
+    (``cv2.projectPoints``' derivative w.r.t. a translation, at the identity pose)."""
+    RX = X @ R.T
+    uv, jac = cv2.projectPoints(RX + t, np.zeros(3), np.zeros(3), camera.K, camera.dist_coeffs)
+    Jy = jac[:, 3:6].reshape(-1, 2, 3)  # ∂uv_i/∂Y_i
+    z = np.zeros(len(X))
+    skew = np.stack([np.stack([z, -RX[:, 2], RX[:, 1]], 1), np.stack([RX[:, 2], z, -RX[:, 0]], 1),
+                     np.stack([-RX[:, 1], RX[:, 0], z], 1)], 1)  # [R X]×
+    J = np.concatenate([-Jy @ skew, Jy], axis=2).reshape(-1, 6)
+    return uv.ravel(), J
+
+
 def _apply_pose_step(sol: PnPSolution, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     dR, _ = cv2.Rodrigues(xi[:3])
     return dR @ sol.R, sol.t + xi[3:]
@@ -639,19 +865,26 @@ def refine_pnp_weighted(
     X = np.asarray(hubs_body, float).reshape(-1, 3)
     uv = np.asarray(hubs_uv, float).ravel()
     w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
+    R, t = sol.R, sol.t
+    proj, J = _pose_residual_and_jacobian(camera, R, t, X)
+    cost = float(np.sum(((proj - uv) * w) ** 2))
     for _ in range(n_iter):
-        f = _pose_residual(camera, sol, X)
-        r = (f(np.zeros(6)) - uv) * w
-        J = numeric_jacobian(f, np.zeros(6), 1e-6) * w[:, None]
-        H = J.T @ J
-        step = -sym_inverse(H + np.eye(6) * 1e-9 * np.trace(H)) @ (J.T @ r)
-        R, t = _apply_pose_step(sol, step)
-        sol = PnPSolution(R=R, t=t, rms_px=sol.rms_px)
-        if np.linalg.norm(step) < 1e-10:
-            break
-    proj = project_points(camera, X @ sol.R.T + sol.t)
-    rms = float(np.sqrt(np.mean(np.sum((proj - uv.reshape(-1, 2)) ** 2, axis=1))))
-    return PnPSolution(R=sol.R, t=sol.t, rms_px=rms)
+        r = (proj - uv) * w
+        Jw = J * w[:, None]
+        H = Jw.T @ Jw
+        step = -sym_inverse(H + np.eye(6) * 1e-9 * np.trace(H)) @ (Jw.T @ r)
+        dR, _ = cv2.Rodrigues(step[:3])
+        R_new, t_new = dR @ R, t + step[3:]
+        proj_new, J_new = _pose_residual_and_jacobian(camera, R_new, t_new, X)
+        cost_new = float(np.sum(((proj_new - uv) * w) ** 2))
+        if cost_new > cost:
+            break  # converged to rounding: the step no longer lowers the cost
+        gain = cost - cost_new
+        R, t, proj, J, cost = R_new, t_new, proj_new, J_new, cost_new
+        if np.linalg.norm(step) < 1e-10 or gain <= 1e-12 * cost:
+            break  # converged: no further iteration (each costs a projection)
+    rms = float(np.sqrt(np.mean(np.sum((proj - uv).reshape(-1, 2) ** 2, axis=1))))
+    return PnPSolution(R=R, t=t, rms_px=rms)
 
 
 def pnp_covariance(
@@ -664,7 +897,7 @@ def pnp_covariance(
     ``δb_z = δθ × b_z``."""
     X = np.asarray(hubs_body, float).reshape(-1, 3)
     w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
-    J = numeric_jacobian(_pose_residual(camera, sol, X), np.zeros(6), 1e-6) * w[:, None]
+    J = _pose_residual_and_jacobian(camera, sol.R, sol.t, X)[1] * w[:, None]
     H = J.T @ J
     cov = sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
     bz = sol.R[:, 2]
@@ -699,6 +932,11 @@ def fuse_unit_vectors(a: np.ndarray, Ca: np.ndarray, b: np.ndarray, Cb: np.ndarr
 
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Angle [rad] between two vectors (robust near 0 and π)."""
+    if len(a) == 3 and len(b) == 3:  # the hot path: plain floats beat numpy on 3-vectors
+        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+        b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+        cx, cy, cz = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), a0 * b0 + a1 * b1 + a2 * b2)
     a = np.asarray(a, float)
     b = np.asarray(b, float)
     return float(math.atan2(np.linalg.norm(np.cross(a, b)), float(a @ b)))

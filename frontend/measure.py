@@ -47,7 +47,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import cv2
+import numba
 import numpy as np
 
 from propsense.config import CameraConfig, VehicleConfig
@@ -82,6 +82,7 @@ class PropellerFit:
     circles: list[geo.CircleSolution] | None = None
     reason: int = REASON_OK
     _normal_covs: dict = field(default_factory=dict)  # per circle solution, cached
+    _sigma_normals: tuple | None = None  # circle normals (11, 2, 3) of the sigma points, their mask
 
 
 @dataclass
@@ -102,13 +103,88 @@ class MeasurementDetail:
     error: str = ""
 
 
-def _nan_row(t_s: float) -> np.ndarray:
+def _make_nan_row() -> np.ndarray:
     rec = np.zeros(1, dtype=MEASUREMENT_DTYPE)
     for name in MEASUREMENT_DTYPE.names:
         if MEASUREMENT_DTYPE[name].kind == "f":
             rec[name] = np.nan
+    return rec
+
+
+_NAN_ROW = _make_nan_row()
+
+
+def _nan_row(t_s: float) -> np.ndarray:
+    rec = _NAN_ROW.copy()
     rec["t_s"] = t_s
     return rec
+
+
+@numba.njit(cache=True)
+def _propeller_pixels(x, y, centres, gates, label):
+    """Each event to the nearest centre (the first of equals) when closer than that centre's
+    gate; returns the distinct pixels (x, y, owner index) having an 8-neighbour pixel with
+    the same owner (an isolated pixel is sensor noise), and the event count per owner.
+    ``label`` (height, width) is zero scratch space, left zero."""
+    n_c = centres.shape[0]
+    height, width = label.shape
+    n_events = np.zeros(n_c, np.int64)
+    px = np.empty(len(x), np.int64)
+    py = np.empty(len(x), np.int64)
+    own = np.empty(len(x), np.int64)
+    n = 0
+    for i in range(len(x)):
+        xi = np.float64(x[i])
+        yi = np.float64(y[i])
+        best = np.inf
+        k = -1
+        for j in range(n_c):
+            dx = xi - centres[j, 0]
+            dy = yi - centres[j, 1]
+            d2 = dx * dx + dy * dy
+            if d2 < best:
+                best = d2
+                k = j
+        if k < 0 or not (math.sqrt(best) < gates[k]):
+            continue
+        n_events[k] += 1
+        ix, iy = np.int64(x[i]), np.int64(y[i])
+        if ix >= width or iy >= height:
+            continue
+        if label[iy, ix] == 0:
+            label[iy, ix] = k + 1
+            px[n], py[n], own[n] = ix, iy, k
+            n += 1
+    keep = np.zeros(n, np.bool_)
+    for i in range(n):
+        lab = own[i] + 1
+        for dy in range(-1, 2):
+            yy = py[i] + dy
+            if yy < 0 or yy >= height:
+                continue
+            for dx in range(-1, 2):
+                xx = px[i] + dx
+                if (dx != 0 or dy != 0) and 0 <= xx < width and label[yy, xx] == lab:
+                    keep[i] = True
+    for i in range(n):
+        label[py[i], px[i]] = 0
+    return px[:n][keep], py[:n][keep], own[:n][keep], n_events
+
+
+_UNDISTORT_LUTS: dict = {}
+
+
+def _undistort_lut(camera: CameraConfig) -> np.ndarray:
+    """Ideal pixel of every integer pixel (height, width, 2), filled on demand (NaN = not yet),
+    shared by the Measurers of one camera: events sit on integer pixels, so each is undistorted
+    once per process instead of once per chunk."""
+    key = (camera.width, camera.height, camera.fx, camera.fy, camera.cx, camera.cy, tuple(np.ravel(camera.dist_coeffs)))
+    lut = _UNDISTORT_LUTS.get(key)
+    if lut is None:
+        if len(_UNDISTORT_LUTS) >= 4:
+            _UNDISTORT_LUTS.pop(next(iter(_UNDISTORT_LUTS)))
+        lut = _UNDISTORT_LUTS[key] = np.full((camera.height, camera.width, 2), np.nan)
+    return lut
 
 
 class Measurer:
@@ -193,6 +269,8 @@ class Measurer:
         self.max_rim_gap_deg = float(max_rim_gap_deg)
         self.detection_sigma_px = float(detection_sigma_px)
         self._sigma_hub = np.full(4, self.sigma_px)  # per hub [px], set per chunk
+        self._label: np.ndarray | None = None  # scratch image of the pixel-to-propeller assignment
+        self._lut = _undistort_lut(camera)
         motors = vehicle.motors
         self._motor_body = np.array([m.position_m for m in motors], float)
         self._motor_angle_order = np.argsort(np.arctan2(self._motor_body[:, 1] - self._motor_body[:, 1].mean(),
@@ -345,44 +423,35 @@ class Measurer:
             for f in fits:
                 f.reason = REASON_DEGENERATE
             return fits
-        xy = np.column_stack([events["x"], events["y"]]).astype(float)
-        # coarse gate first: only events near some detection take part in the assignment
-        near = np.zeros(len(xy), bool)
-        for c, r in zip(centres, r0):
-            near |= (np.abs(xy[:, 0] - c[0]) < 1.6 * r + 2) & (np.abs(xy[:, 1] - c[1]) < 1.6 * r + 2)
-        xy = xy[near]
-        if len(xy) == 0:
-            for f in fits:
-                f.reason = REASON_DEGENERATE
-            return fits
-        d2 = ((xy[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
-        owner = np.argmin(d2, axis=1)
-        dist = np.sqrt(d2[np.arange(len(xy)), owner])
+        if self._label is None:
+            self._label = np.zeros((cam.height, cam.width), np.int16)
+        px, py, own, n_events = _propeller_pixels(events["x"], events["y"], centres, 1.6 * r0 + 2, self._label)
+        order = np.lexsort((py * 65536 + px, own))  # per propeller, pixels in raster order
+        px, py, own = px[order], py[order], own[order]
+        ideal = self._lut[py, px]
+        todo = np.isnan(ideal[:, 0])
+        if todo.any():
+            ideal[todo] = geo.undistort_pixels(cam, np.column_stack([px[todo], py[todo]]).astype(float))
+            self._lut[py[todo], px[todo]] = ideal[todo]
+        bounds = np.searchsorted(own, np.arange(len(fits) + 1))
+        centres_ideal = geo.undistort_pixels(cam, centres)
         for k, fit in enumerate(fits):
-            sel = (owner == k) & (dist < 1.6 * r0[k] + 2)
-            self._fit_one(fit, xy[sel], centres[k], float(r0[k]))
+            sl = slice(bounds[k], bounds[k + 1])
+            fit.n_events = int(n_events[k])
+            self._fit_one(fit, ideal[sl], centres_ideal[k], float(r0[k]))
         return fits
 
-    def _fit_one(self, fit: PropellerFit, xy: np.ndarray, centre0: np.ndarray, r0: float) -> None:
+    def _fit_one(self, fit: PropellerFit, pix_ideal: np.ndarray, centre0_ideal: np.ndarray, r0: float) -> None:
+        """The envelope ellipse of one propeller's (supported, distinct) pixels, undistorted."""
         cam = self.camera
-        fit.n_events = len(xy)
         if fit.n_events < max(self.min_events, 5) or not np.isfinite(r0) or r0 < 2:
             fit.reason = REASON_DEGENERATE
             return
-        xi = xy.astype(np.int64)
-        lin = np.unique(xi[:, 1] * 65536 + xi[:, 0])  # each pixel once, whatever its event count
-        # an isolated pixel (no 8-neighbour with an event) is sensor noise, not a blade edge
-        support = np.zeros(len(lin), bool)
-        for off in (-65537, -65536, -65535, -1, 1, 65535, 65536, 65537):
-            support |= np.isin(lin + off, lin, assume_unique=True)
-        lin = lin[support]
-        pix = np.column_stack([lin % 65536, lin // 65536])
-        if len(pix) < 5:
+        if len(pix_ideal) < 5:
             fit.reason = REASON_DEGENERATE
             return
         m = self.border_margin_px
-        env = geo.fit_ellipse_envelope(geo.undistort_pixels(cam, pix.astype(float)),
-                                       geo.undistort_pixels(cam, centre0[None])[0], r0)
+        env = geo.fit_ellipse_envelope(pix_ideal, centre0_ideal, r0)
         if env is None:
             fit.reason = REASON_DEGENERATE
             return
@@ -405,9 +474,15 @@ class Measurer:
         fit.rms_px = float(np.sqrt(np.mean(res**2)))
         sigma = self.ellipse_sigma_scale * max(fit.rms_px, 0.3)
         fit.cov5 = geo.ellipse_param_covariance(e, rim, sigma)
-        fit.circles = geo.circles_from_ellipse(cam, e, self.vehicle.propeller_radius_m)
-        if fit.circles is None:
+        # The nominal ellipse and its unscented sigma points, back-projected in one batch: row 0
+        # gives the two circle solutions, the rest their covariances (_normal_covariance).
+        normals, centres, ok = geo.circles_from_params_batch(
+            cam, geo.sigma_point_params(e, fit.cov5), self.vehicle.propeller_radius_m)
+        if not ok[0]:
             fit.reason = REASON_DEGENERATE
+            return
+        fit.circles = [geo.CircleSolution(normal=normals[0, j], centre=centres[0, j]) for j in range(2)]
+        fit._sigma_normals = (normals, ok)
 
     def _body_z(self, fits: list[PropellerFit], T_world_camera: RigidTransform | None,
                 pnp_cands: list[geo.PnPSolution]) -> int:
@@ -503,8 +578,9 @@ class Measurer:
         return C  # tangent-plane covariance: the same for ±m
 
     def _normal_covariance_uncached(self, fit: PropellerFit, n: np.ndarray) -> np.ndarray:
-        samples = geo.circle_normal_samples(self.camera, fit.ellipse, fit.cov5, self.vehicle.propeller_radius_m, n)
-        samples = np.array([s if float(s @ n) >= 0 else -s for s in samples]) if len(samples) else samples
+        # geo.circle_normal_samples, from the sigma points back-projected once in _fit_one
+        samples = geo.normal_samples_from_batch(*fit._sigma_normals, n)
+        samples = np.where((samples @ n)[:, None] >= 0, samples, -samples)
         return geo.unit_vector_covariance(samples, n, 0.05 * self.bz_floor_rad)
 
     def _position(self, hubs_px: np.ndarray, pnp_cands) -> int:
