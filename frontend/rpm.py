@@ -397,18 +397,30 @@ class RpmBank:
             return t_centre, t_avail, raw
         refined = self.method == "refined"
         bin_s = self.bin_us * 1e-6
+        if self.rings_per_prop == 1:
+            # One FFT call for every propeller with a usable window (the per-call overhead of
+            # numpy's detrend / window / rfft dominates at four rows of a few hundred bins).
+            usable, rows = [], []
+            for i, p in enumerate(props):
+                counts, covered = self.window(p, t_end_us)
+                if covered and counts.sum() >= self.min_window_events:
+                    usable.append(i)
+                    rows.append(counts[0])
+            if usable:
+                peaks = dominant_frequencies(np.array(rows), bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
+                                             log_parabola=refined, harmonic_check=refined)
+                for i, pk in zip(usable, peaks):
+                    if np.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
+                        raw[i] = 60.0 * pk.f_hz / self.blades
+            return t_centre, t_avail, raw
         for i, p in enumerate(props):
             counts, covered = self.window(p, t_end_us)
             if not covered or counts.sum() < self.min_window_events:
                 continue
-            if self.rings_per_prop == 1:
-                pk = dominant_frequency(counts[0], bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
-                                        log_parabola=refined, harmonic_check=refined)
-            else:
-                c = detrend(counts)
-                X = np.fft.rfft(c * _hann(self.n_window), n=self.n_window * self.zero_pad, axis=1)
-                pk = peak_of_magnitude(quadrant_combined_spectrum(X, self.blades), bin_s, self.n_window * self.zero_pad,
-                                       self.f_lo, self.f_hi, self.zero_pad, refined, refined, refined)
+            c = detrend(counts)
+            X = np.fft.rfft(c * _hann(self.n_window), n=self.n_window * self.zero_pad, axis=1)
+            pk = peak_of_magnitude(quadrant_combined_spectrum(X, self.blades), bin_s, self.n_window * self.zero_pad,
+                                   self.f_lo, self.f_hi, self.zero_pad, refined, refined, refined)
             if np.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
                 raw[i] = 60.0 * pk.f_hz / self.blades
         return t_centre, t_avail, raw
