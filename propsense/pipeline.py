@@ -118,20 +118,30 @@ def _expected_span(log: FlightLog) -> tuple[float, float] | None:
     return (float(obs.t_s[0]), float(obs.t_s[-1])) if len(obs.t_s) else None
 
 
-def _make_measurer(log: FlightLog):
+POSITION_METHODS = ("span", "pnp")
+BZ_METHODS = ("main", "fused")
+DEFAULT_POSITION_METHOD = "pnp"  # validation scenario: position error p95 z 0.28 m vs 0.55 m (span)
+DEFAULT_BZ_METHOD = "main"
+
+
+def _make_measurer(log: FlightLog, position_method: str = DEFAULT_POSITION_METHOD,
+                   bz_method: str = DEFAULT_BZ_METHOD):
     try:
         from frontend.measure import Measurer
     except ImportError:
         return None
     m = log.meta
-    return Measurer(m.camera, m.vehicle, m.T_fcu_camera)
+    return Measurer(m.camera, m.vehicle, m.T_fcu_camera, position_method=position_method, bz_method=bz_method)
 
 
 def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: bool = True,
-                 chunk_us: int | None = None, flush_rows: int = 20000, measure: bool = True) -> FrontendRun:
+                 chunk_us: int | None = None, flush_rows: int = 20000, measure: bool = True,
+                 position_method: str = DEFAULT_POSITION_METHOD, bz_method: str = DEFAULT_BZ_METHOD) -> FrontendRun:
     """Run the frontend over ``log`` and write rpm.csv, detections.csv (and measurements.csv).
 
     ``out_dir`` must exist (the CLI prepares it, refusing to overwrite without --force).
+    ``position_method`` ("span": the paper's hub span; "pnp": planar PnP on the hubs) and
+    ``bz_method`` ("main" or "fused") configure :class:`frontend.measure.Measurer`.
     """
     from frontend import Frontend, FrontendConfig
 
@@ -142,7 +152,11 @@ def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: boo
     if not out_dir.is_dir():
         raise PropsenseError("output directory does not exist", out_dir)
     fe = Frontend(log.meta.camera, log.meta.vehicle, config)
-    measurer = _make_measurer(log) if measure else None
+    if position_method not in POSITION_METHODS:
+        raise PropsenseError(f"position method must be one of {', '.join(POSITION_METHODS)}, got {position_method!r}")
+    if bz_method not in BZ_METHODS:
+        raise PropsenseError(f"b_z method must be one of {', '.join(BZ_METHODS)}, got {bz_method!r}")
+    measurer = _make_measurer(log, position_method, bz_method) if measure else None
     observer = None
     if measurer is not None:
         try:

@@ -39,6 +39,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "zero-padding, parabola on the log-magnitude, harmonic check (default: refined)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set any FrontendConfig parameter, e.g. --param rpm_window_ms=80 (repeatable)")
+    p.add_argument("--position", default="pnp", choices=["span", "pnp"],
+                   help="measured position: span (the paper's Z = f D / d from the hubs' image diagonal) or "
+                        "pnp (planar PnP on the four hubs, corrects the span's foreshortening under tilt) "
+                        "(default: pnp)")
+    p.add_argument("--bz", default="main", choices=["main", "fused"],
+                   help="measured body z-axis: main (the propeller with the most events, as the paper) or "
+                        "fused (information-weighted over every fully seen propeller) (default: main)")
     p.add_argument("--no-measurements", action="store_true", help="skip measurements.csv (geometry stage)")
     p.add_argument("--force", action="store_true", help="overwrite an output directory that already holds rpm.csv")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -79,7 +86,7 @@ def run(args) -> int:
     out = prepare_output_dir(args.out, args.force, ("rpm.csv",))
     logging.basicConfig(format="propsense frontend: warning: %(message)s", level=logging.WARNING)
     result = run_frontend(log, out, config, progress=not args.quiet, chunk_us=chunk_us,
-                          measure=not args.no_measurements)
+                          measure=not args.no_measurements, position_method=args.position, bz_method=args.bz)
     timing = result.timing_dict()
     (out / "timing.json").write_text(json.dumps(timing, indent=2))
     print(f"{result.n_events} events in {result.duration_s:.2f} s of log, {result.n_chunks} chunks; "

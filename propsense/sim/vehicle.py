@@ -109,9 +109,13 @@ def x500() -> QuadrotorParams:
 
 
 def vehicle_config(params: QuadrotorParams, k_roll: float, k_pitch: float) -> VehicleConfig:
-    """The ``[vehicle]`` table of meta.toml for these parameters (motor ids 1..4)."""
+    """The ``[vehicle]`` table of meta.toml for these parameters (motor ids 1..4).
+
+    A motor's ``position_m`` is its hub as drawn: in the rotor plane, ``geometry.rotor_z`` above
+    the body origin (the dynamics' torque arms ignore z: thrust is along body z)."""
+    rotor_z = float(params.geometry.rotor_z)
     motors = tuple(
-        Motor(id=i + 1, position_m=tuple(float(c) for c in pos), spin="ccw" if s > 0 else "cw")
+        Motor(id=i + 1, position_m=(float(pos[0]), float(pos[1]), rotor_z), spin="ccw" if s > 0 else "cw")
         for i, (pos, s) in enumerate(zip(params.motor_positions, params.motor_spins))
     )
     p = np.asarray(params.motor_positions)
