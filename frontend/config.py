@@ -54,6 +54,8 @@ class FrontendConfig:
     cc_closing_fraction: float = 0.15  # closing radius (before the erosion), same convention
     cc_full_frame_every: int = 0  # [chunks] 0: CC on the whole frame; N: only around the four tracked
     #                               propellers (their boxes + a disk radius), the whole frame every N-th chunk
+    cc_redetect_every: int = 10  # [chunks] 0: CC on every chunk; N: CC every N-th chunk (and whenever fewer than
+    #                             four propellers are tracked), re-detection in the tracked ellipses in between
     cc_kernel: str = "ellipse"  # structuring element: "ellipse" (disc) | "rect" (square: 3-4x faster morphology)
     cc_min_area_px: float = 150.0  # [px²] smaller blobs are not propellers
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
@@ -67,6 +69,10 @@ class FrontendConfig:
     hdbscan_full_every: int = 10  # [chunks] HDBSCAN on the whole chunk every N-th chunk (and whenever fewer
     #                               than four propellers are tracked); in between, each tracked propeller is
     #                               re-detected from the events inside its grown ellipse (1: HDBSCAN every chunk)
+
+    # --- re-detection between full detections (cc_redetect_every, hdbscan_full_every)
+    redetect_min_events: int = 200  # [events] in a tracked propeller's grown ellipse to re-detect it
+    redetect_min_major_px: float = 6.0  # [px] least semi-major axis of a re-detected propeller
 
     # --- detections handed to the tracker
     max_detections: int = 8  # keep the largest (by event count)

@@ -327,8 +327,8 @@ class HdbscanDetector:
     The minimum spanning tree is built with ``algorithm`` (HDBSCAN's Borůvka on a k-d tree by
     default: the fastest for 2-D points), on one thread.
 
-    :meth:`redetect` is the cheap step the frontend runs between full detections (every
-    ``hdbscan_full_every``-th chunk): see :func:`redetect_in_windows`.
+    Between full detections (every ``hdbscan_full_every``-th chunk) the frontend re-detects the
+    tracked propellers with :func:`redetect_in_windows` instead.
     """
 
     def __init__(self, max_points: int = 1500, min_cluster_size: int = 40, min_samples: int = 10,
@@ -377,7 +377,3 @@ class HdbscanDetector:
         rows = _rows(t_s, cnt[keep], sx[keep], sy[keep], sxx[keep], sxy[keep], syy[keep], area[keep], bbox[keep])
         rows["n_events"] = (cnt[keep] * stride).astype(np.int32)
         return rows
-
-    def redetect(self, events: np.ndarray, tracked: np.ndarray, t_s: float) -> np.ndarray:
-        """Detections in windows around the ``tracked`` rows (see :func:`redetect_in_windows`)."""
-        return redetect_in_windows(events, tracked, t_s, min_events=self.min_events, min_major_px=self.min_major_px)

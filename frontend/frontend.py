@@ -19,7 +19,7 @@ from propsense.events import EVENT_DTYPE, EventChunk
 from propsense.records import DETECTION_DTYPE, RPM_DTYPE
 
 from .config import FrontendConfig
-from .detection import ConnectedComponentsDetector, HdbscanDetector
+from .detection import ConnectedComponentsDetector, HdbscanDetector, redetect_in_windows
 from .event_frame import accumulate_frame, frame_shape
 from .noise_filter import NoiseFilter
 from .rpm import RpmBank, sub_quadrant_rois
@@ -125,11 +125,12 @@ class Frontend:
         y0, y1 = float(rows["bbox_y0"].min()) - m, float(rows["bbox_y1"].max()) + m
         return (int(y0 // c), int(y1 // c) + 1, int(x0 // c), int(x1 // c) + 1)
 
-    def _hdbscan_full_due(self) -> bool:
-        """HDBSCAN on the whole chunk: every ``hdbscan_full_every``-th chunk, and whenever the
-        previous chunk did not track all four propellers (a lost or new one must be found)."""
+    def _full_detection_due(self, every: int) -> bool:
+        """The detector on the whole chunk: every ``every``-th chunk (``hdbscan_full_every`` or
+        ``cc_redetect_every``; 0 or 1: always), and whenever the previous chunk did not track all
+        four propellers (a lost or new one must be found); otherwise the tracked propellers are
+        re-detected in windows around them (:func:`frontend.detection.redetect_in_windows`)."""
         rows = self._last_rows
-        every = self.config.hdbscan_full_every
         return every <= 1 or rows is None or int(rows["valid"].sum()) < 4 or self.n_chunks % every == 1
 
     # ------------------------------------------------------------------ processing
@@ -155,17 +156,19 @@ class Frontend:
         if self.filter.n_out_of_sensor:
             self.warn_once("outside", f"events outside the {self.camera.width}x{self.camera.height} sensor dropped")
         t1 = time.perf_counter()
+        full_cc = cfg.detector == "cc" and self._full_detection_due(cfg.cc_redetect_every)
         frame = accumulate_frame(events, self.camera.width, self.camera.height, cfg.frame_cell_px, self._frame) \
-            if cfg.detector == "cc" else None
+            if full_cc else None
         t2 = time.perf_counter()
-        if cfg.detector == "cc":
+        if full_cc:
             crop = self._crop_cells()
             dets = self.detector.detect(frame, events, t_mid, crop) if crop is not None else \
                 self.detector.detect(frame, events, t_mid)
-        elif self._hdbscan_full_due():
+        elif cfg.detector == "hdbscan" and self._full_detection_due(cfg.hdbscan_full_every):
             dets = self.detector.detect(None, events, t_mid)
         else:
-            dets = self.detector.redetect(events, self._last_rows, t_mid)
+            dets = redetect_in_windows(events, self._last_rows, t_mid, min_events=cfg.redetect_min_events,
+                                       min_major_px=cfg.redetect_min_major_px)
         if len(dets) > cfg.max_detections:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
         t3 = time.perf_counter()

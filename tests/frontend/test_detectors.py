@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from frontend.detection import ConnectedComponentsDetector, HdbscanDetector, ellipse_from_moments
+from frontend.detection import ConnectedComponentsDetector, HdbscanDetector, ellipse_from_moments, redetect_in_windows
 from frontend.event_frame import accumulate_frame
 from propsense.events import EVENT_DTYPE
 from propsense.records import DETECTION_DTYPE
@@ -93,3 +93,24 @@ def test_erosion_follows_the_disk_size():
     assert det.erosion_radius_cells() == 4 and det.closing_radius_cells() == 3
     det.disk_radius_px = 10.0  # far: never below the fixed radius
     assert det.erosion_radius_cells() == 1
+
+
+def test_redetection_in_tracked_windows_recovers_moved_disks(synth):
+    ev = _chunk(synth)
+    # Tracked rows from the "previous" chunk: centres 4 px off (the disks moved), a slightly
+    # small radius, plus a fifth track over empty ground that must give no detection.
+    tracked = np.zeros(5, dtype=DETECTION_DTYPE)
+    tracked["u_px"] = np.append(CENTRES[:, 0] + 4.0, 560.0)
+    tracked["v_px"] = np.append(CENTRES[:, 1] - 3.0, 420.0)
+    tracked["semi_major_px"] = tracked["semi_minor_px"] = 0.9 * RADIUS
+    dets = redetect_in_windows(ev, tracked, 0.005, min_events=200, min_major_px=6.0)
+    assert dets.dtype == DETECTION_DTYPE and len(dets) == 4
+    # The grown window (1.25 a + 4 px) holds the whole disk, so the centroid and the
+    # uniform-disk semi-axes come back to within the noise events' pull.
+    assert np.all(_match(dets) < 1.0)
+    assert np.all(np.abs(dets["semi_major_px"] - RADIUS) < 0.1 * RADIUS)
+    assert np.all(np.abs(dets["semi_minor_px"] - RADIUS) < 0.1 * RADIUS)
+    for d in dets:
+        assert d["bbox_x1"] - d["bbox_x0"] == pytest.approx(2 * RADIUS, abs=3)
+    assert len(redetect_in_windows(ev[:0], tracked, 0.0)) == 0
+    assert len(redetect_in_windows(ev, tracked[:0], 0.0)) == 0

@@ -22,15 +22,20 @@ def rows_of(results, field):
     return np.concatenate([getattr(r, field) for r in results])
 
 
-@pytest.mark.parametrize("detector,full_every", [("cc", 0), ("cc", 10), ("hdbscan", 0)])
-def test_constant_rpm_recovered_per_propeller(camera, vehicle, synth, detector, full_every):
+@pytest.mark.parametrize("detector,full_every,redetect_every",
+                         [("cc", 0, 1), ("cc", 10, 1), ("cc", 0, 10), ("hdbscan", 0, 1), ("hdbscan", 0, 10)])
+def test_constant_rpm_recovered_per_propeller(camera, vehicle, synth, detector, full_every, redetect_every):
     rng = np.random.default_rng(11)
     ev = synth.quad_stream(rng, CENTRES, RPMS, duration_s=0.3)
-    fe = Frontend(camera, vehicle, FrontendConfig(detector=detector, cc_full_frame_every=full_every))
+    fe = Frontend(camera, vehicle, FrontendConfig(detector=detector, cc_full_frame_every=full_every,
+                                                  cc_redetect_every=redetect_every, hdbscan_full_every=redetect_every))
     if full_every:  # the detector then works on a window around the tracked propellers
         crops = []
         orig = fe._crop_cells
         fe._crop_cells = lambda: crops.append(orig()) or crops[-1]
+    n_full = [0]
+    orig_detect = fe.detector.detect
+    fe.detector.detect = lambda *a: n_full.__setitem__(0, n_full[0] + 1) or orig_detect(*a)
     res = run(fe, synth.chunks_of(ev))
     assert all(isinstance(r, ChunkResult) for r in res)
     rpm = rows_of(res, "rpm")
@@ -47,6 +52,11 @@ def test_constant_rpm_recovered_per_propeller(camera, vehicle, synth, detector, 
     assert all(fe.timings_s[s] > 0 for s in ("filter", "detect", "track", "rpm"))
     if full_every:
         assert sum(c is not None for c in crops) > 0.7 * len(crops)
+    n_chunks = len(res) - 1
+    if redetect_every > 1:  # full detections on every 10th chunk once the four are tracked, re-detection between
+        assert n_full[0] <= n_chunks // redetect_every + 3
+    else:
+        assert n_full[0] == n_chunks
 
 
 def test_estimate_is_stamped_at_the_window_centre(camera, vehicle, synth):
