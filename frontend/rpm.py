@@ -108,8 +108,13 @@ def peak_of_magnitude(mag: np.ndarray, bin_s: float, n_fft: int, f_lo: float, f_
     if k_hi <= k_lo:
         return Peak(np.nan, 0.0, 0.0)
     band = mag[k_lo : k_hi + 1]
-    k = k_lo + int(np.argmax(band))
-    floor = float(np.median(band))
+    return _refine_peak(mag, k_lo + int(np.argmax(band)), float(np.median(band)), df, k_lo, zero_pad, log_parabola,
+                        harmonic_check, require_local_max)
+
+
+def _refine_peak(mag: np.ndarray, k: int, floor: float, df: float, k_lo: int, zero_pad: int, log_parabola: bool,
+                 harmonic_check: bool, require_local_max: bool) -> Peak:
+    """:func:`peak_of_magnitude` after the band's maximum ``k`` and median ``floor`` are known."""
     if mag[k] <= 0:
         return Peak(np.nan, 0.0, 0.0)
     if require_local_max and not (mag[k] > mag[k - 1] and mag[k] >= mag[k + 1]):
@@ -133,8 +138,18 @@ def dominant_frequencies(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: fl
     zp = max(int(zero_pad), 1)
     # "refined" (log-parabola) also detrends and wants a true local maximum; the paper's way does not.
     mags = spectrum(counts, zp, linear_detrend=log_parabola)
-    return [peak_of_magnitude(m, bin_s, n * zp, f_lo, f_hi, zp, log_parabola, harmonic_check, log_parabola)
-            for m in mags]
+    n_fft = n * zp
+    df = 1.0 / (n_fft * bin_s)
+    k_lo = max(int(np.ceil(f_lo / df)), 1)
+    k_hi = min(int(np.floor(f_hi / df)), mags.shape[1] - 2)
+    if k_hi <= k_lo:
+        return [Peak(np.nan, 0.0, 0.0) for _ in counts]
+    # The band's maxima and medians of all rows in two calls, then each row's refinement.
+    band = mags[:, k_lo : k_hi + 1]
+    ks = k_lo + np.argmax(band, axis=1)
+    floors = np.median(band, axis=1)
+    return [_refine_peak(m, int(k), float(fl), df, k_lo, zp, log_parabola, harmonic_check, log_parabola)
+            for m, k, fl in zip(mags, ks, floors)]
 
 
 def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
