@@ -50,18 +50,18 @@ def load_chunks(log_dir: Path, max_s: float | None = None):
     return log, chunks
 
 
-def bench_frontend(log, chunks, repeats: int = 2, **params) -> dict:
+def bench_frontend(log, chunks, repeats: int = 2, detector: str = "cc", **params) -> dict:
     from frontend import Frontend, FrontendConfig
 
     n = sum(len(c) for c in chunks)
     span_s = (chunks[-1].t_end_us - chunks[0].t_start_us) * 1e-6
     # Warm-up: load the numba cache and the first-call paths.
-    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc", **params))
+    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector=detector, **params))
     for c in chunks[:20]:
         fe.process(c)
     best = None
     for _ in range(repeats):
-        fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector="cc", **params))
+        fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector=detector, **params))
         t0 = time.perf_counter()
         for c in chunks:
             fe.process(c)
@@ -181,12 +181,22 @@ def main(argv=None) -> int:
         total = sum(r["stages_s"].values())
         print("  per stage: " + ", ".join(f"{k} {v / total * 100:.0f}% ({r['events'] / v / 1e6:.0f} Mev/s)"
                                           for k, v in r["stages_s"].items() if v > 0))
+        r0 = bench_frontend(log, chunks, repeats=1, cc_redetect_every=0)
+        print(f"  CC on every chunk (cc_redetect_every=0, the default before re-detection): "
+              f"{r0['mev_per_s']:.1f} Mev/s (default / this = {r['mev_per_s'] / r0['mev_per_s']:.2f}x)")
         r3 = bench_frontend(log, chunks, repeats=1, cc_full_frame_every=10)
         print(f"  CC around the tracked propellers, whole frame every 10th chunk (cc_full_frame_every=10): "
               f"{r3['mev_per_s']:.1f} Mev/s ({r3['mev_per_s'] / r['mev_per_s']:.2f}x)")
         r2 = bench_frontend(log, chunks, repeats=1, cc_kernel="rect")
         print(f"  with square morphology kernels (cc_kernel=rect): {r2['mev_per_s']:.1f} Mev/s "
               f"({r2['mev_per_s'] / r['mev_per_s']:.2f}x)")
+        # HDBSCAN on every chunk costs ~0.1 s per chunk here: time it on the first 2 s only.
+        head = [c for c in chunks if c.t_end_us - chunks[0].t_start_us <= 2_000_000]
+        h10 = bench_frontend(log, head, repeats=1, detector="hdbscan")
+        h1 = bench_frontend(log, head, repeats=1, detector="hdbscan", hdbscan_full_every=1)
+        print(f"whole frontend (HDBSCAN), first 2 s: {h10['mev_per_s']:.2f} Mev/s with HDBSCAN every 10th chunk and "
+              f"re-detection between (default), {h1['mev_per_s']:.2f} Mev/s with HDBSCAN on every chunk "
+              f"(hdbscan_full_every=1): {h10['mev_per_s'] / h1['mev_per_s']:.1f}x")
         f = bench_filters(log, chunks)
         print(f"noise filters on the same {f['events']} events (10 ms batches, 2 ms window):")
         print(f"  propsense STC {f['propsense_stc_mev_per_s']:.1f} Mev/s, propsense BAF {f['propsense_baf_mev_per_s']:.1f} Mev/s")
@@ -194,7 +204,8 @@ def main(argv=None) -> int:
             print(f"  dv-processing BackgroundActivityNoiseFilter {f['dv_baf_mev_per_s']:.1f} Mev/s ({f['dv_events']} events)")
             print(f"  ratio STC / dv BAF = {f['propsense_stc_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}, "
                   f"BAF / dv BAF = {f['propsense_baf_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}")
-            print(f"  whole frontend (CC) / dv BAF alone = {r['mev_per_s'] / f['dv_baf_mev_per_s']:.2f} "
+            print(f"  whole frontend (CC) / dv BAF alone = {r['mev_per_s'] / f['dv_baf_mev_per_s']:.2f} (CC on every chunk: "
+                  f"{r0['mev_per_s'] / f['dv_baf_mev_per_s']:.2f}; HDBSCAN default: {h10['mev_per_s'] / f['dv_baf_mev_per_s']:.3f}) "
                   "(findings.md measured dv BAF at 29-36 Mev/s on an idle core of this machine type)")
             kf = f["kept_fraction"]
             print(f"  kept: STC {kf['propsense_stc']:.3f}, BAF {kf['propsense_baf']:.3f}, dv BAF {kf['dv_baf']:.3f}")
