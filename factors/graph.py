@@ -44,6 +44,7 @@ class StepArrays:
     W_pos_kf: np.ndarray  # (N, 3) the paper KF's diag(1/σ_lat, 1/σ_lat, 1/σ_depth) in world axes
     bz_ok: np.ndarray
     z_bz: np.ndarray  # (N, 3)
+    sigma_bz: np.ndarray  # (N,) σ_m of each b_z component (1 where there is no b_z)
     flag: np.ndarray
 
     @staticmethod
@@ -71,6 +72,7 @@ class StepArrays:
             W_pos_kf=W_kf,
             bz_ok=bz_ok,
             z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
+            sigma_bz=np.array([s.sigma_bz if s.bz_ok else 1.0 for s in steps], float),
             flag=np.array([s.flag for s in steps], np.int8),
         )
 
@@ -89,7 +91,7 @@ def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: S
     rp, Jp = gf.position_measurement(x, st.z_pos)
     rp, (Jp,) = gf.whiten(st.W_pos_kf if model.kf_linear else st.W_pos, rp, Jp)
     rb, Jb = gf.unit_normal_measurement(x, st.z_bz)
-    wb = np.where(st.bz_ok, 1.0 / noise.sigma_bz, 0.0)[:, None] * np.ones(3)
+    wb = np.where(st.bz_ok, 1.0 / st.sigma_bz, 0.0)[:, None] * np.ones(3)
     rb, (Jb,) = gf.whiten(wb, rb, Jb)
     rows_r, rows_J = [rp, rb], [Jp, Jb]
     if not model.kf_linear:

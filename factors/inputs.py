@@ -5,12 +5,16 @@ The same conditioning runs for every back-end, so they see identical inputs:
 * Motor speeds: an unknown Ω_i is held at its last known value; a motor never seen takes the
   mean Ω² of the known ones; with none ever known, hover (T = m g shared equally). Any
   substitution sets ``FLAG_RPM_INCOMPLETE``.
-* Position: the frontend's covariance (times ``pos_cov_scale``) when it is finite and positive
-  definite, else the fallback σ_lat, σ_depth = k Z² along the camera ray. The lateral and depth
+* Position: the frontend's covariance plus ``sigma_lat_floor_m``² across the camera ray (an
+  error source the frontend's covariance does not carry), times ``pos_cov_scale`` (the
+  residuals are correlated over many chunks, see NoiseParams), when finite and positive definite, else the fallback σ_lat, σ_depth = k Z² along the ray. The lateral and depth
   σ (σ_depth² = rayᵀ C ray, σ_lat² = (tr C − σ_depth²)/2) feed the paper's KF as
   R = diag(σ_lat², σ_lat², σ_depth²); the graph uses the full world covariance, i.e. the same
   σ rotated from the camera ray into the world.
-* b_z: any finite measurement with ``bz_valid`` is used, normalised; R = σ_m² I₃ (paper).
+* b_z: any finite measurement with ``bz_valid`` is used, normalised; R = σ_m² I₃ (paper) with
+  σ_m = max(``sigma_bz``, √(``bz_cov_scale``·tr C_bz / 2)) from the frontend's own b_z
+  covariance C_bz (its error lies in the 2-D tangent plane, hence tr/2); ``sigma_bz`` alone
+  when ``bz_cov_scale`` is 0 or the covariance is not finite.
 """
 
 from __future__ import annotations
@@ -46,11 +50,13 @@ class StepData:
     sigma_depth: float
     bz_ok: bool
     z_bz: np.ndarray  # (3,) unit
+    sigma_bz: float  # σ_m of each b_z component (NaN without a b_z measurement)
     flag: int
 
 
 _F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
 _COV_P = [_F[f"cov_p_{c}"] for c in ("xx", "xy", "xz", "yy", "yz", "zz")]
+_COV_BZ_DIAG = [_F[f"cov_bz_{c}"] for c in ("xx", "yy", "zz")]
 _NAN3 = np.full(3, np.nan)
 _I3 = np.eye(3)
 _DOWN = np.array([0.0, 0.0, -1.0])
@@ -113,7 +119,10 @@ class InputConditioner:
         ray_norm = math.sqrt(ray @ ray) if np.isfinite(ray).all() else 0.0
         ray = ray / ray_norm if ray_norm > 1e-9 else _DOWN
         xx, xy, xz, yy, yz, zz = (f[i] for i in _COV_P)
-        C = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], float) * self.noise.pos_cov_scale
+        C = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], float)
+        if self.noise.sigma_lat_floor_m > 0 and np.isfinite(C).all():
+            C = C + self.noise.sigma_lat_floor_m**2 * (_I3 - np.outer(ray, ray))
+        C = C * self.noise.pos_cov_scale
         if not _finite_positive_definite(C):
             depth = float(f[_F["depth_m"]])
             if not (np.isfinite(depth) and depth > 0):
@@ -124,18 +133,23 @@ class InputConditioner:
         s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
         return True, z, C, math.sqrt(s_lat2), math.sqrt(max(s_depth2, 1e-12))
 
-    @staticmethod
-    def bz(m) -> tuple[bool, np.ndarray]:
+    def bz(self, m) -> tuple[bool, np.ndarray, float]:
+        """(ok, unit b_z, σ_m of each component) of a measurement row (or its ``item()`` tuple)."""
         if m is None:
-            return False, _NAN3
+            return False, _NAN3, math.nan
         f = m if isinstance(m, tuple) else m.item()
         if not f[_F["bz_valid"]]:
-            return False, _NAN3
+            return False, _NAN3, math.nan
         x, y, z = float(f[_F["bz_x"]]), float(f[_F["bz_y"]]), float(f[_F["bz_z"]])
         nz = math.sqrt(x * x + y * y + z * z)
         if not (math.isfinite(nz) and nz > 1e-6):
-            return False, _NAN3
-        return True, np.array([x / nz, y / nz, z / nz])
+            return False, _NAN3, math.nan
+        sigma = self.noise.sigma_bz
+        if self.noise.bz_cov_scale > 0:
+            trace = sum(float(f[i]) for i in _COV_BZ_DIAG)
+            if math.isfinite(trace) and trace > 0:
+                sigma = max(sigma, math.sqrt(self.noise.bz_cov_scale * trace / 2.0))
+        return True, np.array([x / nz, y / nz, z / nz]), sigma
 
     def __call__(self, inp: EstimatorInput) -> StepData:
         if not np.isfinite(inp.t_s):
@@ -143,7 +157,7 @@ class InputConditioner:
         sq, incomplete = self.condition_rpm(inp.omega_rad_s)
         f = inp.measurement.item() if inp.measurement is not None else None
         pos_ok, z, R, s_lat, s_depth = self.position(f)
-        bz_ok, zb = self.bz(f)
+        bz_ok, zb, s_bz = self.bz(f)
         yaw = float(inp.yaw_rad) if np.isfinite(inp.yaw_rad) else 0.0
         flag = (0 if (pos_ok and bz_ok) else FLAG_PREDICTED) | (FLAG_RPM_INCOMPLETE if incomplete else 0)
         n = self.noise
@@ -163,5 +177,6 @@ class InputConditioner:
             sigma_depth=s_depth,
             bz_ok=bz_ok,
             z_bz=zb,
+            sigma_bz=s_bz,
             flag=flag,
         )

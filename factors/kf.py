@@ -3,11 +3,13 @@
 Position KF on x = [p, v] (6 states):
     a = (T/m) b̂_z + g,   F = [[I, I Δt], [0, I]],   u = [½ a Δt², a Δt]
     x ← F x + u,         P ← F P Fᵀ + Q Δt,          Q = diag(q_p I₃, q_v I₃)
+    (plus, beyond the paper, P_vv += (T/m)² P_b τ Δt: the thrust direction is the uncertain
+    estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's)
     update with H = [I 0], R = diag(σ_lat², σ_lat², σ_depth²).
 Orientation KF on b̂_z (3 states):
     ω_b = [k_roll (Σ_right Ω² − Σ_left Ω²), k_pitch (Σ_front Ω² − Σ_rear Ω²), 0]
     b̂ ← normalise(b̂ + (R(b̂) ω_b × b̂) Δt),   P ← P + Q_ori Δt
-    update with H = I, R = σ_m² I (the ellipse normal).
+    update with H = I, R = σ_m² I (the ellipse normal; σ_m per measurement, see inputs).
 Coupling: the thrust direction of the position prediction over (t_{k−1}, t_k] is the
 orientation estimate at t_{k−1}; thrust and rates come from the RPM given at t_k (the newest
 known online). b̂_z starts at hover [0, 0, 1].
@@ -105,7 +107,6 @@ class PaperKF:
         self.Pb = np.eye(3)
         self.position_seen = False
         self._q_pv = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
-        self._R_bz = _I3 * noise.sigma_bz**2
 
     def _initialise(self, s: StepData) -> None:
         """The prior shared with the graph back-ends (:func:`initial_prior`)."""
@@ -119,12 +120,16 @@ class PaperKF:
         F, u = position_transition(dt, accel)
         self.x = F @ self.x + u
         self.P = F @ self.P @ F.T + np.diag(self._q_pv * dt)
+        if n.thrust_dir_corr_s > 0:
+            # The thrust direction is the estimate b̂_z, uncertain by P_b; its error persists
+            # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
+            self.P[3:6, 3:6] += (s.specific_thrust**2 * n.thrust_dir_corr_s * dt) * self.Pb
         self.b = paper_orientation_predict(self.b, s.paper_rates, dt, s.yaw)
         self.Pb = self.Pb + _I3 * (n.q_bz * dt)
 
     def update(self, s: StepData) -> None:
         if s.bz_ok:
-            self.b, self.Pb = kalman_update_block(self.b, self.Pb, s.z_bz, _ALL3, self._R_bz)
+            self.b, self.Pb = kalman_update_block(self.b, self.Pb, s.z_bz, _ALL3, _I3 * s.sigma_bz**2)
         if s.pos_ok:
             R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
             self.x, self.P = kalman_update_block(self.x, self.P, s.z_pos, _POS, R)

@@ -52,15 +52,36 @@ class EstimatorInput:
 class NoiseParams:
     """Process and measurement noise shared by every back-end, with the physics behind each.
 
+    The values marked *validation* were tuned through the real pipeline (simulator → frontend
+    → measurements.csv / rpm.csv → estimators) on the simulator's ``validation`` scenario only
+    (12 s, 640x360, seed 0), never on the test scenarios; ``bench/tune_estimators.py``
+    reproduces the residual statistics and the figures quoted here. The previous defaults
+    (tuned on synthetic measurements) left every back-end's 6-D NEES inside its 95 % band
+    0–2 % of the time.
+
     Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
-                          thrust direction error (g·sin of a few degrees), drag and wind.
+                          thrust direction error, drag and wind. *validation*: 0.2 (was 0.005:
+                          velocity σ 3–5x too small; 0.1 left the graph over-confident, 0.3
+                          under-confident in v).
+      ``thrust_dir_corr_s`` τ [s], KF only (the graphs estimate b_z jointly with v, so its
+                          uncertainty reaches v through the motion prior): the KF's thrust
+                          direction is its estimate b̂_z, uncertain by P_b and wrong for about τ,
+                          so v gets the extra density (T/m)² P_b τ. *validation*: 0.15 s
+                          (KF velocity e/σ RMS 0.9, 0.7 at 0.3 s, 1.1 at 0.1 s); 0 is the paper.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
-      ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model.
+      ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the
+                          causal RPM lags by half its FFT window, and ω = k ΔΩ² is no dynamics).
+                          *validation*: 10 (KF roll/pitch e/σ RMS 0.95; at 3 it was 1.4 and the
+                          RMSE larger, the rate model being worse than the measurements).
     Orientation, the torque model (differential thrust → angular acceleration):
       ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states.
-      ``q_rate``      [rad²/s³] angular-acceleration density (RPM noise through c_f/J, gusts).
+                      *validation*: 1e-3 (1e-6 made b_z rigid on the rates).
+      ``q_rate``      [rad²/s³] angular-acceleration density (RPM noise through c_f/J, the
+                      causal RPM's lag, gusts). *validation*: 1000 (1: fixed-lag roll e/σ RMS
+                      60; 100: 3.6; 1000: 1.6; the torque model with lagged RPM is weak
+                      online, so the rates follow the b_z measurements).
       ``inertia_xx_kg_m2``, ``inertia_yy_kg_m2``  body inertia about x and y; the torque
                       τ_x = c_f Σ y_i Ω_i², τ_y = −c_f Σ x_i Ω_i² (hub positions from the
                       vehicle) gives ω̇ = τ/J − β ω.
@@ -72,9 +93,27 @@ class NoiseParams:
                       RPM noise through c_f/J times W, and the frontend's RPM filter lag.
       ``q_torque_bias`` [rad²/s⁵] random walk of the torque bias δ (angular acceleration the
                       hub geometry does not explain: centre-of-mass offset, motor mismatch).
-    Measurements:
-      ``sigma_bz``  σ_m of each b_z component (R_ori = σ_m² I₃, paper): ellipse back-projection.
-      ``pos_cov_scale``  multiplies the frontend's position covariance (1 trusts it as is).
+    Measurements (validation residuals against the truth: ``tune_estimators.py calibrate``):
+      ``bz_cov_scale``  σ_m of a b_z measurement is √(bz_cov_scale · tr C_bz / 2) from the
+                    frontend's own b_z covariance C_bz (its error is 2-D, in the tangent plane).
+                    *validation*: 1: the frontend's C_bz is consistent (normalised RMS 0.88)
+                    and informative (residual RMS per component 0.13–0.15 where C_bz says
+                    ≤ 0.24, 0.43 where it says 0.4–0.6). 0 uses ``sigma_bz`` alone (paper).
+      ``sigma_bz``  floor on (and, without C_bz, the value of) σ_m of each b_z component
+                    (R_ori = σ_m² I₃, paper). *validation*: 0.12 (was 0.087): the circle-
+                    ambiguity tails: where the frontend claims σ < 0.19 the residual RMS is
+                    still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
+                    the angle error 13° median, 36° at p90, 52° at p99.
+      ``pos_cov_scale``  multiplies the (floored) frontend position covariance. *validation*:
+                    40. The frontend's σ along the camera ray is right for one chunk
+                    (normalised RMS 1.19, median-based scale 0.93) but the residuals are
+                    correlated over ~0.4–1 s: their integrated autocorrelation time is 39
+                    chunks along the ray, 50–100 across it, so an estimator that treats them
+                    as white averages 40x too many independent samples; scaling R by the
+                    autocorrelation time restores the information it really carries.
+      ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
+                    *validation*: 0.014: the lateral residual is ~1.4 cm per axis whatever the
+                    frontend's lateral σ (2.6–6 mm): normalised RMS 3.2 across the ray.
       ``sigma_lat_m``, ``sigma_depth_per_m2``  fallback when a measurement has no usable
                       covariance: σ_lat constant, σ_depth = k·Z² (disparity depth error grows
                       with the square of the range Z).
@@ -86,18 +125,21 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.005
-    q_bz: float = 3.0
-    q_bz_torque: float = 1e-6
-    q_rate: float = 1.0
+    q_vel: float = 0.2
+    q_bz: float = 10.0
+    q_bz_torque: float = 1e-3
+    q_rate: float = 1000.0
     inertia_xx_kg_m2: float = 0.0217
     inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 0.0
     q_torque_bias: float = 0.01
     q_rate_windowed: float = 50.0
     sigma_window_rate: float = 0.1
-    sigma_bz: float = 0.087
-    pos_cov_scale: float = 1.0
+    sigma_bz: float = 0.12
+    bz_cov_scale: float = 1.0
+    pos_cov_scale: float = 40.0
+    sigma_lat_floor_m: float = 0.014
+    thrust_dir_corr_s: float = 0.15
     sigma_lat_m: float = 0.05
     sigma_depth_per_m2: float = 0.03
     init_sigma_pos_m: float = 10.0

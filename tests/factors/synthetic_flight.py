@@ -16,11 +16,11 @@ Measurements at the chunk rate (100 Hz), modelled on the frontend's error model:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
-from factors import EstimatorInput
+from factors import EstimatorInput, NoiseParams
 from propsense.config import Motor, VehicleConfig
 from propsense.frames import GRAVITY, GRAVITY_WORLD, roll_pitch_from_bz
 from propsense.records import MEASUREMENT_DTYPE, set_cov_upper
@@ -32,6 +32,19 @@ MASS, JXX, JYY, JZZ = 2.0, 0.0217, 0.0217, 0.040
 CF = MASS * GRAVITY / (4 * (4850 * 2 * np.pi / 60) ** 2)
 CT = 0.014 * CF
 K_OMEGA = 0.004
+
+
+def synthetic_noise(**overrides) -> NoiseParams:
+    """NoiseParams matching these synthetic flights, not the real frontend's defaults.
+
+    Their measurements are white with exactly the covariance they state (the defaults inflate
+    the frontend's covariance for its correlated residuals and floor its lateral σ), σ_bz is
+    one fixed value (no per-measurement b_z covariance), the KF is the paper's (no thrust-
+    direction term), and the process noises are those these flights were tuned with.
+    """
+    base = NoiseParams(q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, sigma_bz=0.087, bz_cov_scale=0.0,
+                       pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0)
+    return replace(base, **overrides)
 
 
 def x500_vehicle(k_roll: float = -1e-5, k_pitch: float = 1e-5) -> VehicleConfig:

@@ -12,7 +12,7 @@ import synthetic_flight as sf  # noqa: E402
 
 import factors  # noqa: E402
 from factors import (  # noqa: E402
-    FLAG_PREDICTED, FLAG_RPM_INCOMPLETE, EstimatorInput, GraphModel, NoiseParams, empty_measurement, make_estimator,
+    FLAG_PREDICTED, FLAG_RPM_INCOMPLETE, EstimatorInput, GraphModel, empty_measurement, make_estimator,
 )
 from propsense.records import ESTIMATE_DTYPE, MEASUREMENT_DTYPE, set_cov_upper  # noqa: E402
 
@@ -21,7 +21,7 @@ BACKENDS = ["kf", "fixed-lag", "batch"]
 
 
 def run(backend, vehicle, inputs, lag_s=0.5, model=None, noise=None):
-    est = make_estimator(backend, vehicle, noise or NoiseParams(), lag_s=lag_s, model=model)
+    est = make_estimator(backend, vehicle, noise or sf.synthetic_noise(), lag_s=lag_s, model=model)
     pushed = [est.push(i) for i in inputs]
     return est, pushed, est.finish()
 
@@ -61,7 +61,7 @@ def test_sigma_is_honest_on_a_linear_gaussian_truth():
     With ~10 independent velocity error episodes in 12 s the sample mean of z² has a spread of
     about ±40%, hence the band."""
     rng = np.random.default_rng(0)
-    noise = NoiseParams(q_pos=1e-4, q_vel=0.2, q_bz=1e-3, sigma_bz=0.05)
+    noise = sf.synthetic_noise(q_pos=1e-4, q_vel=0.2, q_bz=1e-3, sigma_bz=0.05)
     veh = sf.x500_vehicle()
     N, dt = 1200, 0.01
     om = np.full(4, np.sqrt(veh.mass_kg * 9.81 / (4 * veh.thrust_coefficient)))
@@ -101,7 +101,7 @@ def test_sigma_is_honest_on_a_linear_gaussian_truth():
 
 def test_fixed_lag_emits_filtered_now_and_smoothed_after_the_lag(flight):
     lag = 0.5
-    est = make_estimator("fixed-lag", flight.vehicle, NoiseParams(), lag_s=lag)
+    est = make_estimator("fixed-lag", flight.vehicle, sf.synthetic_noise(), lag_s=lag)
     seen = []
     for inp in flight.inputs():
         row = est.push(inp)
@@ -120,14 +120,14 @@ def test_fixed_lag_emits_filtered_now_and_smoothed_after_the_lag(flight):
 
 
 def test_batch_emits_nothing_until_finish(flight):
-    est = make_estimator("batch", flight.vehicle, NoiseParams())
+    est = make_estimator("batch", flight.vehicle, sf.synthetic_noise())
     assert all(len(est.push(i)) == 0 for i in flight.inputs()[:10])
     assert len(est.finish()) == 10
 
 
 def test_unknown_backend_is_refused(flight):
     with pytest.raises(ValueError, match="unknown backend"):
-        make_estimator("ukf", flight.vehicle, NoiseParams())
+        make_estimator("ukf", flight.vehicle, sf.synthetic_noise())
 
 
 # --------------------------------------------------------------------------- bad input
@@ -200,7 +200,7 @@ def test_no_measurement_at_all_still_emits_finite_prior_estimates(flight, backen
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_time_going_backwards_is_refused(flight, backend):
-    est = make_estimator(backend, flight.vehicle, NoiseParams())
+    est = make_estimator(backend, flight.vehicle, sf.synthetic_noise())
     inputs = flight.inputs()
     est.push(inputs[5])
     with pytest.raises(ValueError, match="time order"):
@@ -210,7 +210,7 @@ def test_time_going_backwards_is_refused(flight, backend):
 def test_fixed_lag_restarts_after_a_failed_solve(flight):
     """A solver failure (GTSAM's indeterminate-system error) does not end the run: the
     smoother restarts from its last estimate, flags the step, and carries on finite."""
-    est = make_estimator("fixed-lag", flight.vehicle, NoiseParams(), lag_s=0.5)
+    est = make_estimator("fixed-lag", flight.vehicle, sf.synthetic_noise(), lag_s=0.5)
     inputs = flight.inputs()[:200]
     for inp in inputs[:100]:
         est.push(inp)
@@ -243,7 +243,7 @@ def test_fixed_lag_relinearisation_pays_with_noisy_normals():
     terms at; relinearising each step's factor 10 chunks later at the smoothed estimate
     gives clearly better attitude and velocity (about 40% here)."""
     fl = sf.make_flight(duration_s=6.0, seed=5, bz_sigma_deg=15.0)
-    noise = NoiseParams(sigma_bz=np.radians(15.0))
+    noise = sf.synthetic_noise(sigma_bz=np.radians(15.0))
     errs = {}
     for n in (0, 10):
         est = factors.FixedLagEstimator(fl.vehicle, noise, lag_s=0.5, relinearize_after=n)

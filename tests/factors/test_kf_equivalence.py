@@ -10,7 +10,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_flight as sf  # noqa: E402
 
-from factors import FixedLagEstimator, GraphModel, KFEstimator, NoiseParams  # noqa: E402
+from factors import FixedLagEstimator, GraphModel, KFEstimator  # noqa: E402
 from factors.inputs import InputConditioner  # noqa: E402
 from factors.kf import PaperKF  # noqa: E402
 from factors.models import yaw_free_attitude  # noqa: E402
@@ -31,7 +31,7 @@ def flight():
 
 def test_kf_prediction_is_the_papers(flight):
     """One predict: x ← F x + u with a = (T/m) b̂ + g, P ← F P Fᵀ + Q Δt; b̂ ← normalise(b̂ + (R(b̂) ω × b̂) Δt)."""
-    noise = NoiseParams()
+    noise = sf.synthetic_noise()
     cond = InputConditioner(flight.vehicle, noise)
     inp = flight.inputs()
     kf = PaperKF(flight.vehicle, noise)
@@ -63,7 +63,7 @@ def test_kf_prediction_is_the_papers(flight):
 
 
 def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
-    noise = NoiseParams()
+    noise = sf.synthetic_noise()
     cond = InputConditioner(flight.vehicle, noise)
     m = flight.measurements[0].copy()
     m["bz_valid"] = False
@@ -81,7 +81,7 @@ def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
 
 def test_graph_as_a_filter_reproduces_the_kf(flight):
     """iSAM2 fixed-lag on the KF's linear models: every newest-state estimate and σ equals the KF's."""
-    noise = NoiseParams()
+    noise = sf.synthetic_noise()
     inputs = flight.inputs()
     kf = KFEstimator(flight.vehicle, noise)
     graph = FixedLagEstimator(flight.vehicle, noise, lag_s=0.2, model=GraphModel(rotation="paper", kf_linear=True))

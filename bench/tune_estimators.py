@@ -1,0 +1,214 @@
+"""Tune and check the estimators' NoiseParams through the real frontend (not synthetic data).
+
+Usage (simulate and run the frontend once per log first, see README "Estimators")::
+
+    .venv/bin/python bench/tune_estimators.py calibrate LOG FE_DIR      # measurement residuals
+    .venv/bin/python bench/tune_estimators.py evaluate LOG FE_DIR [LOG FE_DIR ...] [--old]
+
+``calibrate`` compares the frontend's measurements with the ground truth: the position
+residual whitened by the frontend's own covariance (per world axis, along the camera ray and
+across it; a consistent covariance gives RMS 1 and a mean NIS of 3) and the b_z residual
+against the σ_bz the estimators assume. That is where ``pos_cov_scale`` and ``sigma_bz``
+come from. ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
+defaults (``--old`` for the previous, synthetic-data tuning) and prints RMSE per axis and the
+NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
+NEES with the diagonal σ columns, share inside the two-sided 95 % χ²(6) band).
+
+Tuning is done on the ``validation`` scenario only; the test scenarios are evaluated with
+the defaults chosen there, never tuned on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import factors
+from eval import metrics as M
+from eval.sequence import STATE_COMPONENTS, evaluate_state
+from eval.truth import GroundTruth
+from propsense.estimation import backend_file_stem, run_backend
+from propsense.flightlog import FlightLog
+from propsense.frames import quat_to_rotmat, slerp_quat
+from propsense.io.tables import read_table
+from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE, cov_from_upper
+
+#: The defaults before this tuning (tuned on synthetic measurements), for comparison.
+OLD_NOISE = factors.NoiseParams(
+    q_pos=1e-6, q_vel=0.005, q_bz=3.0, q_rate=1.0, sigma_bz=0.087, pos_cov_scale=1.0,
+)
+
+
+@dataclasses.dataclass
+class Sequence:
+    name: str
+    log: FlightLog
+    gt: GroundTruth
+    rpm: np.ndarray
+    detections: np.ndarray
+    measurements: np.ndarray
+    t_start_s: float
+
+
+def load(log_dir: Path, fe_dir: Path) -> Sequence:
+    log = FlightLog(log_dir)
+    gt = GroundTruth(log)
+    t_start = gt.t_start_s
+    timing = fe_dir / "timing.json"
+    if timing.is_file():
+        t_start = float(json.loads(timing.read_text()).get("t_start_s", t_start) or t_start)
+    return Sequence(
+        name=Path(log_dir).name, log=log, gt=gt,
+        rpm=read_table(fe_dir / "rpm.csv", RPM_DTYPE),
+        detections=read_table(fe_dir / "detections.csv", DETECTION_DTYPE),
+        measurements=read_table(fe_dir / "measurements.csv", MEASUREMENT_DTYPE),
+        t_start_s=t_start,
+    )
+
+
+# --------------------------------------------------------------------------- measurement calibration
+
+
+def truth_bz(gt: GroundTruth, t: np.ndarray) -> np.ndarray:
+    return quat_to_rotmat(slerp_quat(t, gt.target.t_s, gt.target.q_xyzw))[:, :, 2]
+
+
+def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
+    """Normalised measurement residuals against the truth (frontend covariance as written)."""
+    m = seq.measurements
+    m = m[m["t_s"] >= seq.t_start_s + M.WARMUP_S]
+    t = m["t_s"].astype(float)
+    out: dict = {}
+
+    pos = m[m["pos_valid"]]
+    tp = pos["t_s"].astype(float)
+    e = np.column_stack([pos["px"], pos["py"], pos["pz"]]) - seq.gt.state_at(tp).p
+    C = cov_from_upper(pos, "cov_p_")
+    ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
+    e, C = e[ok], C[ok]
+    nis = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
+    ray = np.column_stack([pos["ray_x"], pos["ray_y"], pos["ray_z"]])[ok]
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    e_ray = np.einsum("ni,ni->n", e, ray)
+    s_ray = np.sqrt(np.einsum("ni,nij,nj->n", ray, C, ray))
+    e_lat = e - e_ray[:, None] * ray
+    s_lat2 = 0.5 * (np.trace(C, axis1=1, axis2=2) - s_ray**2)
+    out["pos_n"] = int(len(e))
+    out["pos_rmse_m"] = np.sqrt(np.mean(e**2, axis=0))
+    out["pos_sigma_median_m"] = np.median(np.sqrt(np.diagonal(C, axis1=1, axis2=2)), axis=0)
+    out["pos_normalised_rms_xyz"] = np.sqrt(np.mean(e**2 / np.diagonal(C, axis1=1, axis2=2), axis=0))
+    out["pos_normalised_rms_ray"] = float(np.sqrt(np.mean((e_ray / s_ray) ** 2)))
+    out["pos_normalised_rms_lateral"] = float(np.sqrt(np.mean(np.sum(e_lat**2, axis=1) / (2 * s_lat2))))
+    out["pos_nis_mean"] = float(np.mean(nis))  # 3 when consistent
+    out["pos_nis_median"] = float(np.median(nis))  # 2.37 (χ²(3) median) when consistent
+    out["pos_nis_in_band_pct"] = M.nees_in_band(nis, 3)
+    # Scale s with NIS/s ~ χ²(3): the median matches when s = median(NIS)/2.366 (robust to the
+    # heavy tails of mismatched ellipses); the mean when s = mean(NIS)/3.
+    out["pos_scale_median"] = float(np.median(nis) / 2.366)
+    out["pos_scale_mean"] = float(np.mean(nis) / 3.0)
+
+    bz = m[m["bz_valid"]]
+    tb = bz["t_s"].astype(float)
+    zb = np.column_stack([bz["bz_x"], bz["bz_y"], bz["bz_z"]])
+    zb /= np.linalg.norm(zb, axis=1, keepdims=True)
+    eb = zb - truth_bz(seq.gt, tb)
+    okb = np.isfinite(eb).all(axis=1)
+    eb = eb[okb]
+    ang = np.degrees(2 * np.arcsin(np.clip(np.linalg.norm(eb, axis=1) / 2, 0, 1)))
+    out["bz_n"] = int(len(eb))
+    out["bz_rms_per_component"] = np.sqrt(np.mean(eb**2, axis=0))
+    out["bz_angle_deg_p50_p90_p99"] = np.percentile(ang, [50, 90, 99])
+    # b_z is a unit vector: its error lives in the 2-D tangent plane, so the per-component σ
+    # with NIS ~ χ²(2) over the two tangent directions is sqrt(mean |e|² / 2).
+    out["bz_sigma_from_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1)) / 2))
+    out["bz_sigma_from_median"] = float(np.sqrt(np.median(np.sum(eb**2, axis=1)) / (2 * 0.6931)))
+    Cb = cov_from_upper(bz, "cov_bz_")[okb]
+    if np.isfinite(Cb).all() and len(Cb):
+        tr = np.trace(Cb, axis1=1, axis2=2)
+        out["bz_frontend_sigma_median"] = float(np.median(np.sqrt(tr / 2)))
+        out["bz_frontend_normalised_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / np.maximum(tr, 1e-12))))
+    out["bz_normalised_rms_at_sigma_bz"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / 2)) / noise.sigma_bz)
+    out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
+    return out
+
+
+# --------------------------------------------------------------------------- back-ends
+
+
+def run_all(seq: Sequence, noise: factors.NoiseParams, backends=("kf", "fixed-lag", "batch")) -> dict:
+    res = {}
+    obs = seq.log.observer()
+    for b in backends:
+        start = time.perf_counter()
+        run = run_backend(b, seq.log.meta, obs, seq.rpm, seq.detections, seq.measurements, noise=noise)
+        r = evaluate_state(backend_file_stem(b), run.estimates, seq.gt, seq.t_start_s)
+        res[b] = r
+        res[b].wall_s = time.perf_counter() - start
+    return res
+
+
+def format_results(name: str, res: dict) -> str:
+    lines = [f"{name}: {'backend':<10} {'px':>6} {'py':>6} {'pz':>6} [cm] {'vx':>5} {'vy':>5} {'vz':>5} [m/s]"
+             f" {'roll':>5} {'pitch':>5} [deg]  NEES-in-band %  (pos / vel / att)  mean NEES"]
+    for b, r in res.items():
+        p = [100 * x for x in r.pos_rmse_m]
+        v = r.vel_rmse_mps
+        lines.append(
+            f"{'':{len(name)}}  {b:<10} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f}      {v[0]:5.2f} {v[1]:5.2f} {v[2]:5.2f}"
+            f"       {r.roll_rmse_deg:5.2f} {r.pitch_rmse_deg:5.2f}        {r.nees_in_band_pct:5.1f}"
+            f"        ({r.nees_pos_in_band_pct:5.1f} / {r.nees_vel_in_band_pct:5.1f} / {r.nees_att_in_band_pct:5.1f})"
+            f"  {r.nees_mean:7.2f}")
+        lo, hi = M.chi2_band(6)
+        v = r.nees[np.isfinite(r.nees)]
+        below, above = 100 * np.mean(v < lo), 100 * np.mean(v > hi)
+        z = np.sqrt(np.nanmean((r.error / r.sigma) ** 2, axis=0))
+        lines.append(f"{'':{len(name)}}  {'':<10} NEES below band {below:.1f} %, above {above:.1f} %")
+        lines.append(f"{'':{len(name)}}  {'':<10} normalised error RMS (e/σ; 1 when consistent): "
+                     + " ".join(f"{c}={v:.2f}" for c, v in zip(STATE_COMPONENTS, z)))
+    return "\n".join(lines)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, np.ndarray):
+        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+    if isinstance(v, tuple):
+        return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("command", choices=("calibrate", "evaluate"), help="what to do")
+    ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
+    ap.add_argument("--old", action="store_true", help="use the previous (synthetic-data) defaults")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="override one NoiseParams field (exploration only; the defaults are what is reported)")
+    ap.add_argument("--backends", default="kf,fixed-lag,batch", help="comma-separated back-ends (default: all)")
+    args = ap.parse_args(argv)
+    if len(args.pairs) % 2:
+        ap.error("give LOG_DIR FE_DIR pairs")
+    noise = OLD_NOISE if args.old else factors.NoiseParams()
+    if args.set:
+        noise = dataclasses.replace(noise, **{k: float(v) for k, v in (s.split("=", 1) for s in args.set)})
+    print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" for f in dataclasses.fields(noise)))
+    for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
+        seq = load(Path(log_dir), Path(fe_dir))
+        if args.command == "calibrate":
+            print(f"{seq.name}: measurement residuals against the truth")
+            for k, v in calibrate(seq, noise).items():
+                print(f"  {k:<32} {_fmt(v)}")
+        else:
+            res = run_all(seq, noise, tuple(args.backends.split(",")))
+            print(format_results(seq.name, res))
+        sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
