@@ -61,12 +61,12 @@ class FrontendConfig:
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
 
     # --- HDBSCAN detector
-    hdbscan_max_points: int = 1500  # [events] subsample of the chunk's events fed to HDBSCAN
+    hdbscan_max_points: int = 1000  # [events] subsample of the chunk's events fed to HDBSCAN (1500: ~1.3x slower, validation MAPE 0.46% vs 0.44%)
     hdbscan_min_cluster_size: int = 40  # [points]
     hdbscan_min_samples: int = 10  # [points]
     hdbscan_min_major_px: float = 6.0  # [px] clusters with a smaller PCA semi-major axis are rejected
     hdbscan_min_events: int = 200  # [events] (subsample count scaled to the chunk) to keep a cluster
-    hdbscan_full_every: int = 10  # [chunks] HDBSCAN on the whole chunk every N-th chunk (and whenever fewer
+    hdbscan_full_every: int = 20  # [chunks] HDBSCAN on the whole chunk every N-th chunk (and whenever fewer
     #                               than four propellers are tracked); in between, each tracked propeller is
     #                               re-detected from the events inside its grown ellipse (1: HDBSCAN every chunk)
 
