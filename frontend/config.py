@@ -61,7 +61,8 @@ class FrontendConfig:
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
 
     # --- HDBSCAN detector
-    hdbscan_max_points: int = 1000  # [events] subsample of the chunk's events fed to HDBSCAN (1500: ~1.3x slower, validation MAPE 0.46% vs 0.44%)
+    hdbscan_max_points: int = 1500  # [events] subsample of the chunk's events fed to HDBSCAN (1000: ~1.3x faster, but
+    #                                 its cluster boxes jitter more when HDBSCAN runs on every chunk)
     hdbscan_min_cluster_size: int = 40  # [points]
     hdbscan_min_samples: int = 10  # [points]
     hdbscan_min_major_px: float = 6.0  # [px] clusters with a smaller PCA semi-major axis are rejected
