@@ -454,6 +454,70 @@ def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int
     return idx[idx >= 0]
 
 
+@numba.njit(cache=True)
+def _envelope_kernel(pts, cx, cy, radius0, n_bins, n_iter, tol_px, tol_rel, min_points):
+    """:func:`fit_ellipse_envelope`'s iterations, compiled: ``(status, ellipse (u, v, a, b,
+    angle_deg), rim indices)``; status 1 = fitted, 0 = none, −1 = the direct fit needs the
+    numpy path (complex eigenvalues)."""
+    ell = np.zeros(5)
+    prev = np.zeros(0, np.int64)
+    have = False
+    for it in range(n_iter):
+        sel = _farthest_per_angle_index(pts, cx, cy, n_bins)
+        keep = np.zeros(len(sel), np.bool_)
+        if not have:
+            for i in range(len(sel)):
+                keep[i] = math.hypot(pts[sel[i], 0] - cx, pts[sel[i], 1] - cy) > 0.75 * radius0
+        else:
+            th = math.radians(ell[4])
+            c, s = math.cos(th), math.sin(th)
+            ia, ib = 1.0 / ell[2] ** 2, 1.0 / ell[3] ** 2
+            A = c * c * ia + s * s * ib
+            B = c * s * (ia - ib)
+            C = s * s * ia + c * c * ib
+            u, v = ell[0], ell[1]
+            D = -(A * u + B * v)
+            E = -(B * u + C * v)
+            F = A * u * u + 2.0 * B * u * v + C * v * v - 1.0
+            tau = tol_px + tol_rel * ell[2]
+            for i in range(len(sel)):
+                x, y = pts[sel[i], 0], pts[sel[i], 1]
+                gx = A * x + B * y + D
+                gy = B * x + C * y + E
+                f = gx * x + gy * y + (D * x + E * y + F)
+                g = max(2.0 * math.sqrt(gx * gx + gy * gy), 1e-12)
+                keep[i] = abs(f / g) < tau
+        sel = sel[keep]
+        if len(sel) < min_points:
+            return 0, ell, prev
+        if have and len(sel) == len(prev) and np.all(sel == prev):
+            break  # the same rim points as the last pass: the same fit, a fixed point
+        cand = np.empty((len(sel), 2))
+        for i in range(len(sel)):
+            cand[i, 0], cand[i, 1] = pts[sel[i], 0], pts[sel[i], 1]
+        r = _direct_fit_kernel(cand)
+        if r[0] < 0:
+            return -1, ell, prev
+        if r[0] == 0 or not (np.isfinite(r[1]) and np.isfinite(r[2]) and np.isfinite(r[3]) and np.isfinite(r[4])):
+            return 0, ell, prev
+        mx, my = 0.0, 0.0
+        for i in range(len(cand)):
+            mx += cand[i, 0]
+            my += cand[i, 1]
+        mx /= len(cand)
+        my /= len(cand)
+        ss = 0.0
+        for i in range(len(cand)):
+            ss += (cand[i, 0] - mx) ** 2 + (cand[i, 1] - my) ** 2
+        if r[4] <= 1e-9 * math.sqrt(ss / len(cand)):
+            return 0, ell, prev
+        ell = r[1:].copy()
+        prev = sel
+        have = True
+        cx, cy = ell[0], ell[1]
+    return 1, ell, prev
+
+
 def fit_ellipse_envelope(
     pts: np.ndarray, centre0: np.ndarray, radius0: float, n_bins: int = 36, n_iter: int = 4,
     tol_px: float = 1.0, tol_rel: float = 0.06, min_points: int = 8,
@@ -468,10 +532,23 @@ def fit_ellipse_envelope(
     ellipse (Sampson distance), refitted by the direct least-squares fit (Fitzgibbon).
     Returns the ellipse and the rim points used, or None (too few sectors, degenerate fit).
     """
-    pts = np.asarray(pts, float).reshape(-1, 2)
+    pts = np.ascontiguousarray(pts, float).reshape(-1, 2)
     if len(pts) < min_points:
         return None
     c = np.asarray(centre0, float)
+    try:
+        status, ell, sel = _envelope_kernel(pts, float(c[0]), float(c[1]), float(radius0), int(n_bins), int(n_iter),
+                                            float(tol_px), float(tol_rel), int(min_points))
+    except (ValueError, np.linalg.LinAlgError):
+        status = -1
+    if status == 0:
+        return None
+    if status == 1:
+        return Ellipse(*(float(x) for x in ell)), pts[sel]
+    return _fit_ellipse_envelope_numpy(pts, c, radius0, n_bins, n_iter, tol_px, tol_rel, min_points)
+
+
+def _fit_ellipse_envelope_numpy(pts, c, radius0, n_bins, n_iter, tol_px, tol_rel, min_points):
     e = None
     rim = None
     prev = None
@@ -579,41 +656,71 @@ def circles_from_params_batch(camera: CameraConfig, params: np.ndarray, radius: 
     """:func:`circles_from_ellipse` (G1–G3) for a batch of ideal-pixel ellipses ``(u, v, a, b, θ)``
     (M, 5), vectorised: unit normals (M, 2, 3) and centres (M, 2, 3) of the ``(+, −)`` solutions,
     oriented as there, and a mask (M,) of the ellipses whose cone is non-degenerate."""
-    p = np.asarray(params, float).reshape(-1, 5)
-    M = len(p)
+    p = np.ascontiguousarray(params, float).reshape(-1, 5)
+    return _circles_kernel(p, np.ascontiguousarray(camera.K, float), float(radius))
+
+
+@numba.njit(cache=True)
+def _circles_kernel(p, K, radius):
+    M = p.shape[0]
     normals = np.full((M, 2, 3), np.nan)
     centres = np.full((M, 2, 3), np.nan)
-    ok = (p[:, 2] > 0) & (p[:, 3] > 0) & np.isfinite(p[:, 2])
-    if not ok.any():
-        return normals, centres, ok
-    K = camera.K
-    Q = np.einsum("ji,mjk,kl->mil", K, conics_from_params(np.where(ok[:, None], p, [0, 0, 1, 1, 0])), K)
-    Q = Q / np.linalg.norm(Q, axis=(1, 2))[:, None, None]
-    Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
-    w, V = np.linalg.eigh(Q)
-    flip = np.sum(w > 0, axis=1) == 1  # one positive, two negative: flip the sign
-    w = np.where(flip[:, None], -w[:, ::-1], w)
-    V = np.where(flip[:, None, None], V[:, :, ::-1], V)
-    l1, l2, l3 = w[:, 2], w[:, 1], w[:, 0]
-    ok &= (l1 >= l2) & (l2 > 0) & (0 > l3) & (-l1 * l3 > 0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sq = np.sqrt(np.maximum((l1 - l2) / (l1 - l3), 0.0))
-        cq = np.sqrt(np.maximum((l2 - l3) / (l1 - l3), 0.0))
-        d = radius * l2 / np.sqrt(-l1 * l3)
-        Qinv = np.einsum("mik,mk,mjk->mij", V, 1.0 / w, V)
-        e1, e3 = V[:, :, 2], V[:, :, 0]
-        for j, sign in enumerate((1.0, -1.0)):
-            n = sign * sq[:, None] * e1 + cq[:, None] * e3
-            m = np.einsum("mij,mj->mi", Qinv, n)
-            nm = np.sum(n * m, axis=1)
-            ok &= np.abs(nm) >= 1e-15
-            centre = d[:, None] * m / nm[:, None]
-            centre = np.where(centre[:, 2:3] < 0, -centre, centre)
-            n = np.where(np.sum(n * centre, axis=1)[:, None] < 0, n, -n)
-            normals[:, j] = n / np.linalg.norm(n, axis=1)[:, None]
-            centres[:, j] = centre
-    normals[~ok] = np.nan
-    centres[~ok] = np.nan
+    ok = np.zeros(M, np.bool_)
+    Ccon = np.empty((3, 3))
+    for m in range(M):
+        u, v, a, b, th = p[m, 0], p[m, 1], p[m, 2], p[m, 3], p[m, 4]
+        if not (a > 0 and b > 0 and np.isfinite(a)):
+            continue
+        c, s = math.cos(th), math.sin(th)
+        ia, ib = 1.0 / a**2, 1.0 / b**2
+        A = c * c * ia + s * s * ib
+        B = c * s * (ia - ib)
+        Cc = s * s * ia + c * c * ib
+        D = -(A * u + B * v)
+        E = -(B * u + Cc * v)
+        F = A * u * u + 2.0 * B * u * v + Cc * v * v - 1.0
+        Ccon[0, 0], Ccon[0, 1], Ccon[0, 2] = A, B, D
+        Ccon[1, 0], Ccon[1, 1], Ccon[1, 2] = B, Cc, E
+        Ccon[2, 0], Ccon[2, 1], Ccon[2, 2] = D, E, F
+        Q = K.T @ Ccon @ K
+        Q = Q / math.sqrt(np.sum(Q * Q))
+        Q = 0.5 * (Q + Q.T)
+        w, V = np.linalg.eigh(Q)
+        if (w[0] > 0) + (w[1] > 0) + (w[2] > 0) == 1:  # one positive, two negative: flip the sign
+            w = -w[::-1].copy()
+            V = V[:, ::-1].copy()
+        l1, l2, l3 = w[2], w[1], w[0]
+        if not (l1 >= l2 and l2 > 0 and 0 > l3) or not (-l1 * l3 > 0):
+            continue
+        sq = math.sqrt(max((l1 - l2) / (l1 - l3), 0.0))
+        cq = math.sqrt(max((l2 - l3) / (l1 - l3), 0.0))
+        d = radius * l2 / math.sqrt(-l1 * l3)
+        Qinv = np.ascontiguousarray(V / w) @ np.ascontiguousarray(V.T)
+        good = True
+        for j in range(2):
+            sign = 1.0 if j == 0 else -1.0
+            n = sign * sq * V[:, 2] + cq * V[:, 0]
+            mm = Qinv @ n
+            nm = n[0] * mm[0] + n[1] * mm[1] + n[2] * mm[2]
+            if abs(nm) < 1e-15:
+                good = False
+                break
+            centre = d * mm / nm
+            if centre[2] < 0:
+                centre = -centre
+            if n[0] * centre[0] + n[1] * centre[1] + n[2] * centre[2] >= 0:
+                n = -n
+            n = n / math.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+            for k in range(3):
+                normals[m, j, k] = n[k]
+                centres[m, j, k] = centre[k]
+        if not good:
+            for j in range(2):
+                for k in range(3):
+                    normals[m, j, k] = np.nan
+                    centres[m, j, k] = np.nan
+            continue
+        ok[m] = True
     return normals, centres, ok
 
 

@@ -275,6 +275,7 @@ class Measurer:
         self._motor_body = np.array([m.position_m for m in motors], float)
         self._motor_angle_order = np.argsort(np.arctan2(self._motor_body[:, 1] - self._motor_body[:, 1].mean(),
                                                         self._motor_body[:, 0] - self._motor_body[:, 0].mean()))
+        self._layout_centre, self._layout_rot90 = self._square_layout()
         self.prev_bz_world: np.ndarray | None = None
         self.prev_bz_camera: np.ndarray | None = None
         self.prev_yaw_camera: float | None = None
@@ -630,6 +631,21 @@ class Measurer:
 
     # ------------------------------------------------------------------ PnP on the hubs
 
+    def _square_layout(self):
+        """(centre, [Rz(k·90°) for k = 0..3]) when turning the motor layout by 90° about its centre
+        maps each motor onto the next by body angle (a square, coplanar layout), else (None, None)."""
+        X, mo = self._motor_body, self._motor_angle_order
+        if len(X) != 4:
+            return None, None
+        c = X.mean(axis=0)
+        rots = [np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+                for a in (0.0, 0.5 * math.pi, math.pi, 1.5 * math.pi)]
+        for k in range(4):
+            for j in range(4):
+                if np.linalg.norm(rots[k] @ (X[mo[j]] - c) + c - X[mo[(j + k) % 4]]) > 1e-9 * max(1.0, np.abs(X).max()):
+                    return None, None
+        return c, rots
+
     def _pnp_candidates(self, hubs_px: np.ndarray) -> list[tuple[geo.PnPSolution, np.ndarray, np.ndarray]]:
         """Planar PnP over the layout's cyclic correspondences (hubs ordered by image angle,
         motors by body angle, both directions, every rotation), each with both IPPE solutions;
@@ -643,9 +659,19 @@ class Measurer:
         uv = hubs_px[order]
         cands = []
         for direction in (1, -1):
+            body0 = self._motor_body[mo[(direction * np.arange(4)) % 4]]
+            sols0 = geo.solve_planar_pnp(self.camera, uv, body0) if self._layout_rot90 is not None else []
             for shift in range(4):
-                body = np.array([self._motor_body[mo[(direction * k + shift) % 4]] for k in range(4)])
-                for sol in geo.solve_planar_pnp(self.camera, uv, body):
+                body = self._motor_body[mo[(direction * np.arange(4) + shift) % 4]]
+                if self._layout_rot90 is None:
+                    sols = geo.solve_planar_pnp(self.camera, uv, body)
+                else:
+                    # A square layout: relabelling by `shift` is the layout turned by shift·90° about
+                    # its centre c, so the pose is the unshifted one turned back (the same reprojection).
+                    c, Rz = self._layout_centre, self._layout_rot90[shift]
+                    sols = [geo.PnPSolution(R=s0.R @ Rz.T, t=s0.t + s0.R @ (c - Rz.T @ c), rms_px=s0.rms_px)
+                            for s0 in sols0]
+                for sol in sols:
                     if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
                         continue
                     cands.append((sol, body, uv, order))
