@@ -65,7 +65,9 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated of {', '.join(VARIANTS)}")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    noise = NoiseParams()
+    # The synthetic frontend's errors are white with exactly their stated covariance: the noise
+    # it was tuned with, not the defaults (tuned through the real frontend, see NoiseParams).
+    noise = sf.synthetic_noise()
     variants = args.variants.split(",")
     agg = {v: [] for v in variants}
     for sc in args.scenarios.split(","):

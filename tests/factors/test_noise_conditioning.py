@@ -1,0 +1,79 @@
+"""How the measurement noise reaches the estimators: b_z σ from the frontend's own covariance
+with a floor, the lateral position floor and covariance scale, and the KF's thrust-direction
+process noise (the NoiseParams tuned on the validation scenario)."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+import synthetic_flight as sf  # noqa: E402
+
+from factors import EstimatorInput, empty_measurement  # noqa: E402
+from factors.inputs import InputConditioner  # noqa: E402
+from factors.kf import PaperKF  # noqa: E402
+from propsense.records import set_cov_upper  # noqa: E402
+
+
+def _measurement(cov_bz_diag, cov_p=np.diag([1e-6, 4e-6, 0.01])):
+    m = empty_measurement(0.0)
+    m["px"], m["py"], m["pz"] = 0.1, -0.2, -5.0
+    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
+    rec = np.zeros(1, m.dtype)
+    rec[0] = m
+    set_cov_upper(rec, "cov_p_", cov_p)
+    rec["bz_x"], rec["bz_y"], rec["bz_z"] = 0.1, 0.0, 1.0
+    rec["cov_bz_xx"], rec["cov_bz_yy"], rec["cov_bz_zz"] = cov_bz_diag
+    rec["cov_bz_xy"] = rec["cov_bz_xz"] = rec["cov_bz_yz"] = 0.0
+    rec["pos_valid"] = rec["bz_valid"] = True
+    return rec[0]
+
+
+def test_bz_sigma_is_the_frontends_with_a_floor():
+    """σ_m = max(σ_floor, √(s · tr C_bz / 2)): a tangent-plane covariance diag(σ², σ², 0) gives σ."""
+    veh = sf.x500_vehicle()
+    cond = InputConditioner(veh, sf.synthetic_noise(bz_cov_scale=1.0, sigma_bz=0.12))
+    ok, zb, sigma = cond.bz(_measurement((0.3**2, 0.3**2, 0.0)))
+    assert ok and np.isclose(np.linalg.norm(zb), 1.0)
+    assert np.isclose(sigma, 0.3)
+    assert np.isclose(cond.bz(_measurement((0.05**2, 0.05**2, 0.0)))[2], 0.12)  # the floor
+    assert np.isclose(cond.bz(_measurement((np.nan, np.nan, np.nan)))[2], 0.12)  # no covariance
+    scaled = InputConditioner(veh, sf.synthetic_noise(bz_cov_scale=4.0, sigma_bz=0.12))
+    assert np.isclose(scaled.bz(_measurement((0.3**2, 0.3**2, 0.0)))[2], 0.6)
+    paper = InputConditioner(veh, sf.synthetic_noise(bz_cov_scale=0.0, sigma_bz=0.087))
+    assert np.isclose(paper.bz(_measurement((0.3**2, 0.3**2, 0.0)))[2], 0.087)
+
+
+def test_position_covariance_floor_across_the_ray_then_scale():
+    """R = s · (C + σ_floor² (I − r rᵀ)): the floor adds only across the camera ray."""
+    veh = sf.x500_vehicle()
+    C = np.diag([1e-6, 4e-6, 0.01])
+    cond = InputConditioner(veh, sf.synthetic_noise(pos_cov_scale=40.0, sigma_lat_floor_m=0.014))
+    ok, z, R, s_lat, s_depth = cond.position(_measurement((0.01, 0.01, 0.0), C).item())
+    assert ok
+    expected = 40.0 * (C + 0.014**2 * np.diag([1.0, 1.0, 0.0]))
+    np.testing.assert_allclose(R, expected, rtol=1e-12)
+    assert np.isclose(s_depth, np.sqrt(40.0 * 0.01))
+    assert np.isclose(s_lat, np.sqrt(0.5 * (expected[0, 0] + expected[1, 1])))
+
+
+def test_kf_thrust_direction_noise_reaches_velocity():
+    """P_vv grows by (T/m)² P_b τ Δt over the paper's F P Fᵀ + Q Δt; τ = 0 is the paper's KF."""
+    fl = sf.make_flight(duration_s=0.5, seed=1)
+    inp = fl.inputs()
+    P = {}
+    for tau in (0.0, 0.2):
+        noise = sf.synthetic_noise(thrust_dir_corr_s=tau)
+        cond = InputConditioner(fl.vehicle, noise)
+        kf = PaperKF(fl.vehicle, noise)
+        kf.step(cond(inp[0]))
+        Pb0 = kf.Pb.copy()
+        s1 = cond(inp[1])
+        dt = s1.t_s - inp[0].t_s
+        kf.predict(s1, dt)
+        P[tau] = kf.P.copy()
+    extra = P[0.2] - P[0.0]
+    np.testing.assert_allclose(extra[3:6, 3:6], s1.specific_thrust**2 * 0.2 * dt * Pb0, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(extra[0:3, :], 0.0, atol=1e-15)
+    assert isinstance(inp[0], EstimatorInput)
