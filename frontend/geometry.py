@@ -984,11 +984,9 @@ def refine_pnp_weighted(
         R_new, t_new = dR @ R, t + step[3:]
         proj_new, J_new = _pose_residual_and_jacobian(camera, R_new, t_new, X)
         cost_new = float(np.sum(((proj_new - uv) * w) ** 2))
-        if cost_new > cost:
-            break  # converged to rounding: the step no longer lowers the cost
-        gain = cost - cost_new
+        change = abs(cost - cost_new)
         R, t, proj, J, cost = R_new, t_new, proj_new, J_new, cost_new
-        if np.linalg.norm(step) < 1e-10 or gain <= 1e-12 * cost:
+        if np.linalg.norm(step) < 1e-10 or change <= 1e-12 * cost:
             break  # converged: no further iteration (each costs a projection)
     rms = float(np.sqrt(np.mean(np.sum((proj - uv).reshape(-1, 2) ** 2, axis=1))))
     return PnPSolution(R=R, t=t, rms_px=rms)

@@ -124,7 +124,8 @@ def _nan_row(t_s: float) -> np.ndarray:
 def _propeller_pixels(x, y, centres, gates, label):
     """Each event to the nearest centre (the first of equals) when closer than that centre's
     gate; returns the distinct pixels (x, y, owner index) having an 8-neighbour pixel with
-    the same owner (an isolated pixel is sensor noise), and the event count per owner.
+    the same owner (an isolated pixel is sensor noise), grouped by owner in raster order, and
+    the event count per owner.
     ``label`` (height, width) is zero scratch space, left zero."""
     n_c = centres.shape[0]
     height, width = label.shape
@@ -155,20 +156,39 @@ def _propeller_pixels(x, y, centres, gates, label):
             label[iy, ix] = k + 1
             px[n], py[n], own[n] = ix, iy, k
             n += 1
-    keep = np.zeros(n, np.bool_)
-    for i in range(n):
-        lab = own[i] + 1
-        for dy in range(-1, 2):
-            yy = py[i] + dy
-            if yy < 0 or yy >= height:
-                continue
-            for dx in range(-1, 2):
-                xx = px[i] + dx
-                if (dx != 0 or dy != 0) and 0 <= xx < width and label[yy, xx] == lab:
-                    keep[i] = True
+    # per owner, its pixels in raster order (a scan of its gate's box), kept when supported
+    ox = np.empty(n, np.int64)
+    oy = np.empty(n, np.int64)
+    oo = np.empty(n, np.int64)
+    m = 0
+    for k in range(n_c):
+        g = gates[k]
+        if not (g > 0):
+            continue
+        x0 = max(int(math.floor(centres[k, 0] - g)), 0)
+        x1 = min(int(math.ceil(centres[k, 0] + g)), width - 1)
+        y0 = max(int(math.floor(centres[k, 1] - g)), 0)
+        y1 = min(int(math.ceil(centres[k, 1] + g)), height - 1)
+        lab = k + 1
+        for yy in range(y0, y1 + 1):
+            for xx in range(x0, x1 + 1):
+                if label[yy, xx] != lab:
+                    continue
+                ok = False
+                for dy in range(-1, 2):
+                    y2 = yy + dy
+                    if y2 < 0 or y2 >= height:
+                        continue
+                    for dx in range(-1, 2):
+                        x2 = xx + dx
+                        if (dx != 0 or dy != 0) and 0 <= x2 < width and label[y2, x2] == lab:
+                            ok = True
+                if ok:
+                    ox[m], oy[m], oo[m] = xx, yy, k
+                    m += 1
     for i in range(n):
         label[py[i], px[i]] = 0
-    return px[:n][keep], py[:n][keep], own[:n][keep], n_events
+    return ox[:m], oy[:m], oo[:m], n_events
 
 
 _UNDISTORT_LUTS: dict = {}
@@ -427,8 +447,6 @@ class Measurer:
         if self._label is None:
             self._label = np.zeros((cam.height, cam.width), np.int16)
         px, py, own, n_events = _propeller_pixels(events["x"], events["y"], centres, 1.6 * r0 + 2, self._label)
-        order = np.lexsort((py * 65536 + px, own))  # per propeller, pixels in raster order
-        px, py, own = px[order], py[order], own[order]
         ideal = self._lut[py, px]
         todo = np.isnan(ideal[:, 0])
         if todo.any():
