@@ -41,7 +41,8 @@ from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE, cov
 
 #: The defaults before this tuning (tuned on synthetic measurements), for comparison.
 OLD_NOISE = factors.NoiseParams(
-    q_pos=1e-6, q_vel=0.005, q_bz=3.0, q_rate=1.0, sigma_bz=0.087, pos_cov_scale=1.0,
+    q_pos=1e-6, q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, sigma_bz=0.087, bz_cov_scale=0.0,
+    pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0,
 )
 
 
