@@ -6,8 +6,11 @@ thresholds, ``tlast`` the time of its last event (refractory period). Between tw
 the log intensity is taken as linear in time (a segment); every threshold crossing inside a
 segment is an event at the interpolated instant. Times are float µs.
 
-Kernels return ``(n_events, next_row)``: they stop before a row when the output buffer has
-less than ``margin`` free entries, and are called again from ``next_row``.
+Kernels append to the block's output buffers from entry ``n0`` and return
+``(n_events, next_row)`` (``n_events`` counts from the buffer's start): they stop before a
+row when the buffer has less than ``margin`` free entries; the caller grows the buffer and
+calls again from ``next_row``. ``finish_block`` then adds the latency jitter, rounds to
+integer µs and sorts the block straight into the output records.
 """
 
 from __future__ import annotations
@@ -17,8 +20,14 @@ import math
 import numba
 import numpy as np
 
+# Reassociation, contraction and reciprocals, but no finite-math assumption (no kernel relies on
+# NaN or inf, yet a wrong one would be silent). With them and numpy's error model (no zero
+# check before each division) the kernels run about 20 % faster; the events are the same
+# physics, though not the same bits as the strict IEEE build.
+_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
-@numba.njit(cache=True, inline="always")
+
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _segment(idx, x, y, ta, la, tb, lb, lref, con, coff, tlast, refr, out_t, out_x, out_y, out_p, n):
     """Events of the linear log-intensity change la→lb over [ta, tb] at pixel idx (ideal DVS + refractory)."""
     if lb > la:
@@ -66,7 +75,7 @@ def _segment(idx, x, y, ta, la, tb, lb, lref, con, coff, tlast, refr, out_t, out
     return n
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _texture(tex, gx, gy, inv_texel):
     """Bilinear, wrap-around sample of the ground tile at world (gx, gy) [m]."""
     m = tex.shape[0] - 1
@@ -84,9 +93,9 @@ def _texture(tex, gx, gy, inv_texel):
             + (1 - au) * av * tex[j1, i0] + au * av * tex[j1, i1])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lprev, lref, con, coff,
-                  tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
+                  tlast, refr, emit, out_t, out_x, out_y, out_p, n0, start_row, margin):
     """The ground seen at ``tb`` by every pixel outside the rectangle [mx0, mx1) x [my0, my1).
 
     The camera pose (R_world_camera, camera origin in world) is that at ``tb``; the intensity
@@ -97,7 +106,7 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
     H = rays.shape[0]
     W = rays.shape[1]
     cap = out_t.shape[0]
-    n = 0
+    n = n0
     f32 = np.float32
     # single precision: 8 lanes per vector; 1e-7 of 30 m is far below a texel
     r00, r01, r02 = f32(Rwc[0, 0]), f32(Rwc[0, 1]), f32(Rwc[0, 2])
@@ -144,7 +153,7 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
     return n, H
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _phase_at(phase, om, i, t, dt):
     """Spin phase of rotor i at t [µs]: Ω linear between physics samples (om in rad/µs)."""
     N = phase.shape[0]
@@ -158,7 +167,7 @@ def _phase_at(phase, om, i, t, dt):
     return phase[j, i] + om[j, i] * tau + 0.5 * a * tau * tau
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _time_at_phase(phase, inv_du, i, U, j, dt):
     """The instant rotor i reaches phase U, searching forward from physics sample j.
 
@@ -171,7 +180,7 @@ def _time_at_phase(phase, inv_du, i, U, j, dt):
     return j * dt + (U - phase[j, i]) * inv_du[j, i], j
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _coverage(u, psi, P, ho, hi, cmax):
     d = u - psi
     d -= P * math.floor(d / P + 0.5)
@@ -183,10 +192,10 @@ def _coverage(u, psi, P, ho, hi, cmax):
     return 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
 def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc,
                   hubs, spins, geo, phase, om, inv_du, dt_us, blur_px, inv_f, tex, inv_texel,
-                  lprev, lref, con, coff, tlast, refr, emit, out_t, out_x, out_y, out_p, start_row, margin):
+                  lprev, lref, con, coff, tlast, refr, emit, out_t, out_x, out_y, out_p, n0, start_row, margin):
     """Pixels of the target's bounding box [bx0, bx1) x [by0, by1), over sub-slices ``t_sub``.
 
     ``sub_boxes[k]`` = (x0, x1, y0, y1) bounds the target at the end of sub-slice k: a pixel
@@ -214,7 +223,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     I_blade = math.exp(log_blade)
     R2 = R_prop * R_prop
     rm2 = r_motor * r_motor
-    n = 0
+    n = n0
     for y in range(max(start_row, by0), by1):
         if n > cap - margin:
             return n, y
@@ -409,30 +418,60 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     return n, by1
 
 
-@numba.njit(cache=True)
-def sort_events(t, x, y, p, out_t, out_x, out_y, out_p):
-    """Stable counting sort by integer time t (µs) into the out arrays; returns nothing."""
-    n = t.shape[0]
-    if n == 0:
-        return
-    t0 = t[0]
-    t1 = t[0]
-    for i in range(n):
-        if t[i] < t0:
-            t0 = t[i]
-        if t[i] > t1:
-            t1 = t[i]
+@numba.njit(cache=True, error_model="numpy")
+def finish_block(tf, jitter, x, y, p, n, carry_t, carry_x, carry_y, carry_p, limit, out_t, out_x, out_y, out_p):
+    """The block's events as integer-µs records sorted by time, into the ``out`` field arrays.
+
+    Entries ``[0, n)`` of ``tf`` (float µs), ``x``, ``y``, ``p`` are the block's events;
+    ``jitter`` (n latency draws [µs], or empty) is added before rounding down. The carried
+    events (integer µs, already sorted) follow them. A stable counting sort by time: events of
+    the same microsecond keep that order. Returns how many sorted events lie before ``limit``.
+    """
+    m = n + carry_t.shape[0]
+    if m == 0:
+        return 0
+    ti = np.empty(m, np.int64)
+    if jitter.shape[0] > 0:
+        for i in range(n):
+            ti[i] = np.int64(math.floor(tf[i] + jitter[i]))
+    else:
+        for i in range(n):
+            ti[i] = np.int64(math.floor(tf[i]))
+    for i in range(carry_t.shape[0]):
+        ti[n + i] = carry_t[i]
+    t0 = ti[0]
+    t1 = ti[0]
+    for i in range(m):
+        if ti[i] < t0:
+            t0 = ti[i]
+        if ti[i] > t1:
+            t1 = ti[i]
     nb = t1 - t0 + 1
     counts = np.zeros(nb + 1, np.int64)
-    for i in range(n):
-        counts[t[i] - t0 + 1] += 1
+    for i in range(m):
+        counts[ti[i] - t0 + 1] += 1
     for b in range(nb):
         counts[b + 1] += counts[b]
+    if limit <= t0:
+        split = 0
+    elif limit > t1:
+        split = m
+    else:
+        split = counts[limit - t0]
     for i in range(n):
-        k = t[i] - t0
+        k = ti[i] - t0
         j = counts[k]
         counts[k] = j + 1
-        out_t[j] = t[i]
+        out_t[j] = ti[i]
         out_x[j] = x[i]
         out_y[j] = y[i]
         out_p[j] = p[i]
+    for i in range(carry_t.shape[0]):
+        k = ti[n + i] - t0
+        j = counts[k]
+        counts[k] = j + 1
+        out_t[j] = ti[n + i]
+        out_x[j] = carry_x[i]
+        out_y[j] = carry_y[i]
+        out_p[j] = carry_p[i]
+    return split

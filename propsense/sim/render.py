@@ -14,6 +14,10 @@ no detail finer than about 12 px). In each block:
 - background activity and hot pixels are added, latency jitter applied, events merged
   and sorted; events pushed past the block's end by the jitter are carried into the next.
 
+All sources append to one reusable block buffer (grown when a block needs more, never
+shrunk), which ``finish_block`` jitters, rounds and counting-sorts straight into the
+block's event records: no per-part copies, concatenations or intermediate sort arrays.
+
 Pixel state (reference levels, last event times) persists across blocks, so memory is
 bounded by the sensor size and one block of events.
 """
@@ -40,7 +44,7 @@ TARGET_SUBSLICE_PX = 4.0
 GROUND_STEP_PX = 5.0
 BLOCK_MIN_US = 5_000
 BLOCK_MAX_US = 150_000
-_BUFFER = 131_072  # events; small enough to stay in cache while a kernel writes it
+_BUFFER = 1 << 19  # events; the buffer of one block, doubled when a block needs more
 
 
 @dataclass
@@ -164,31 +168,34 @@ class EventRenderer:
 
     # ------------------------------------------------------------------ kernels
 
-    def _grow(self, size: int) -> None:
-        self._out_t = np.empty(size, np.float64)
-        self._out_x = np.empty(size, np.uint16)
-        self._out_y = np.empty(size, np.uint16)
-        self._out_p = np.empty(size, np.uint8)
+    def _grow(self, size: int, keep: int) -> None:
+        """Make the block buffer at least ``size`` long, keeping its first ``keep`` events."""
+        size = max(size, 2 * len(self._out_t))
+        for name, dtype in (("_out_t", np.float64), ("_out_x", np.uint16), ("_out_y", np.uint16),
+                            ("_out_p", np.uint8)):
+            new = np.empty(size, dtype)
+            new[:keep] = getattr(self, name)[:keep]
+            setattr(self, name, new)
 
-    def _ground(self, ta_us, tb_us, mask, emit):
+    def _ground(self, ta_us, tb_us, mask, emit, n):
+        """Append the ground's events to the block buffer from entry ``n``; returns the new fill."""
         t_s = tb_us * 1e-6
         R_wc, o_wc = self.camera_pose([t_s])
         args = (self.rays, np.ascontiguousarray(R_wc[0]), np.ascontiguousarray(o_wc[0]), self.ground.log_intensity,
                 1.0 / self.ground.texel_m, mask[0], mask[1], mask[2], mask[3], float(ta_us), float(tb_us),
                 self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
-        parts = []
+        margin = self.cam.width * 8
         row = 0
         while True:
-            n, row = K.ground_kernel(*args, self._out_t, self._out_x, self._out_y, self._out_p, row,
-                                     self.cam.width * 8)
-            if n:
-                parts.append((self._out_t[:n].copy(), self._out_x[:n].copy(), self._out_y[:n].copy(),
-                              self._out_p[:n].copy()))
+            if len(self._out_t) - n < 2 * margin:
+                self._grow(n + 2 * margin, n)
+            n, row = K.ground_kernel(*args, self._out_t, self._out_x, self._out_y, self._out_p, n, row, margin)
             if row >= self.cam.height:
-                return parts
+                return n
 
-    def _target(self, t_sub_us, bbox, emit):
+    def _target(self, t_sub_us, bbox, emit, n):
+        """Append the target's events to the block buffer from entry ``n``; returns the new fill."""
         t_s = t_sub_us[1:] * 1e-6
         R_wc, o_wc = self.camera_pose(t_s)
         R_wb, p_wb = self.target_pose(t_s)
@@ -207,17 +214,13 @@ class EventRenderer:
                 1.0 / self.ground.texel_m, self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
         margin = max(1, x1 - x0) * 300  # a row's worst case (every pixel of a disk, 150 ms of passages)
-        if len(self._out_t) < 2 * margin:
-            self._grow(2 * margin)
-        parts = []
         row = y0
         while True:
-            n, row = K.target_kernel(*args, self._out_t, self._out_x, self._out_y, self._out_p, row, margin)
-            if n:
-                parts.append((self._out_t[:n].copy(), self._out_x[:n].copy(), self._out_y[:n].copy(),
-                              self._out_p[:n].copy()))
+            if len(self._out_t) - n < 2 * margin:
+                self._grow(n + 2 * margin, n)
+            n, row = K.target_kernel(*args, self._out_t, self._out_x, self._out_y, self._out_p, n, row, margin)
             if row >= y1:
-                return parts
+                return n
 
     def _bbox(self, uv: np.ndarray) -> tuple[int, int, int, int] | None:
         if np.isnan(uv).any():
@@ -233,7 +236,8 @@ class EventRenderer:
             return None
         return x0, x1, y0, y1
 
-    def _noise(self, ta_us, tb_us):
+    def _noise(self, ta_us, tb_us, n0):
+        """Append background activity and hot-pixel events from entry ``n0``; returns the new fill."""
         nz, rng = self.noise, self.rng
         W, H = self.cam.width, self.cam.height
         dt_s = (tb_us - ta_us) * 1e-6
@@ -242,11 +246,18 @@ class EventRenderer:
         n_hot = int(counts.sum())
         n = n_ba + n_hot
         if n == 0:
-            return []
+            return n0
+        if len(self._out_t) < n0 + n:
+            self._grow(n0 + n, n0)
         t = rng.uniform(ta_us, tb_us, n)
         idx = np.concatenate([rng.integers(0, W * H, n_ba), np.repeat(self.hot_idx, counts)])
         p = np.concatenate([rng.integers(0, 2, n_ba).astype(np.uint8), np.repeat(self.hot_pol, counts)])
-        return [(t, (idx % W).astype(np.uint16), (idx // W).astype(np.uint16), p)]
+        end = n0 + n
+        self._out_t[n0:end] = t
+        self._out_x[n0:end] = idx % W
+        self._out_y[n0:end] = idx // W
+        self._out_p[n0:end] = p
+        return end
 
     # ------------------------------------------------------------------ streaming
 
@@ -255,18 +266,23 @@ class EventRenderer:
         bbox = None
         if self.traj is not None:
             bbox = self._bbox(self._target_pixels(np.array([t_us * 1e-6])))
-        self._ground(t_us, t_us, (0, 0, 0, 0), False)
+        self._ground(t_us, t_us, (0, 0, 0, 0), False, 0)
         if bbox is not None:
-            self._target(np.array([t_us, t_us], float), bbox, False)
+            self._target(np.array([t_us, t_us], float), bbox, False, 0)
         u = self.rng.uniform(-1.0, 1.0, self.lprev.shape)
         self.lref[:] = self.lprev + np.where(u < 0, u * self.con, u * self.coff) * 0.98
         self._initialised = True
 
-    def render_block(self, ta_us: int, tb_us: int):
-        """Events of [ta_us, tb_us) before jitter: (t float µs, x, y, p) parts."""
+    def render_block(self, ta_us: int, tb_us: int) -> int:
+        """Render [ta_us, tb_us) into the block buffer; returns its event count.
+
+        Entries ``[0, n)`` of ``_out_t`` (float µs, before jitter), ``_out_x``, ``_out_y``,
+        ``_out_p`` are the block's events, target first, then ground, then noise; they are
+        valid until the next call.
+        """
         if not self._initialised:
             self.initialise(ta_us)
-        parts = []
+        n = 0
         bbox = None
         mask = (0, 0, 0, 0)
         if self.traj is not None:
@@ -278,22 +294,21 @@ class EventRenderer:
                     np.linalg.norm(uv[2] - uv[1], axis=1))
                 k = int(np.clip(np.ceil(disp / TARGET_SUBSLICE_PX), 1, 250))
                 t_sub = np.linspace(ta_us, tb_us, k + 1)
-                tp = self._target(t_sub, bbox, True)
-                self.stats.target_events += sum(len(p[0]) for p in tp)
-                parts += tp
+                n = self._target(t_sub, bbox, True, n)
+                self.stats.target_events += n
                 mask = bbox
         flow = self._ground_flow_px_per_s(ta_us * 1e-6)
         n_ground = int(max(1, np.ceil(flow * (tb_us - ta_us) * 1e-6 / GROUND_STEP_PX)))
         edges = np.linspace(ta_us, tb_us, n_ground + 1)
         for a, b in zip(edges[:-1], edges[1:]):
-            gp = self._ground(a, b, mask, True)
-            self.stats.ground_events += sum(len(p[0]) for p in gp)
-            parts += gp
-        npart = self._noise(ta_us, tb_us)
-        self.stats.noise_events += sum(len(p[0]) for p in npart)
-        parts += npart
+            n_before = n
+            n = self._ground(a, b, mask, True, n)
+            self.stats.ground_events += n - n_before
+        n_before = n
+        n = self._noise(ta_us, tb_us, n)
+        self.stats.noise_events += n - n_before
         self.stats.blocks += 1
-        return parts
+        return n
 
     def block_length_us(self, t_us: int) -> int:
         flow = self._ground_flow_px_per_s(t_us * 1e-6)
@@ -305,31 +320,16 @@ class EventRenderer:
     def stream(self, duration_us: int, progress=None):
         """Yield time-sorted EVENT_DTYPE arrays covering [0, duration_us), back to back."""
         carry = np.zeros(0, EVENT_DTYPE)
+        no_jitter = np.zeros(0, np.float64)
         t = 0
         jitter = self.noise.jitter_us
         while t < duration_us:
             tb = min(t + self.block_length_us(t), duration_us)
-            parts = self.render_block(t, tb)
-            n = sum(len(p[0]) for p in parts)
-            tt = np.empty(n + len(carry), np.int64)
-            xx = np.empty(n + len(carry), np.uint16)
-            yy = np.empty_like(xx)
-            pp = np.empty(n + len(carry), np.uint8)
-            if n:
-                tf = np.concatenate([p[0] for p in parts])
-                if jitter > 0:
-                    tf += self.rng.exponential(jitter, n)
-                tt[:n] = np.floor(tf)
-                xx[:n] = np.concatenate([p[1] for p in parts])
-                yy[:n] = np.concatenate([p[2] for p in parts])
-                pp[:n] = np.concatenate([p[3] for p in parts])
-            tt[n:], xx[n:], yy[n:], pp[n:] = carry["t"], carry["x"], carry["y"], carry["p"]
-            st, sx, sy, sp = np.empty_like(tt), np.empty_like(xx), np.empty_like(yy), np.empty_like(pp)
-            K.sort_events(tt, xx, yy, pp, st, sx, sy, sp)
-            ev = np.empty(len(tt), EVENT_DTYPE)
-            ev["t"], ev["x"], ev["y"], ev["p"] = st, sx, sy, sp
-            limit = tb if tb < duration_us else duration_us
-            split = int(np.searchsorted(ev["t"], limit, side="left"))
+            n = self.render_block(t, tb)
+            lat = self.rng.exponential(jitter, n) if (n and jitter > 0) else no_jitter
+            ev = np.empty(n + len(carry), EVENT_DTYPE)
+            split = K.finish_block(self._out_t, lat, self._out_x, self._out_y, self._out_p, n, carry["t"],
+                                   carry["x"], carry["y"], carry["p"], tb, ev["t"], ev["x"], ev["y"], ev["p"])
             out, carry = ev[:split], ev[split:]
             if tb >= duration_us:
                 carry = carry[:0]
