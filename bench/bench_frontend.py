@@ -194,8 +194,10 @@ def main(argv=None) -> int:
         head = [c for c in chunks if c.t_end_us - chunks[0].t_start_us <= 2_000_000]
         h10 = bench_frontend(log, head, repeats=1, detector="hdbscan")
         h1 = bench_frontend(log, head, repeats=1, detector="hdbscan", hdbscan_full_every=1)
-        print(f"whole frontend (HDBSCAN), first 2 s: {h10['mev_per_s']:.2f} Mev/s with HDBSCAN every 10th chunk and "
-              f"re-detection between (default), {h1['mev_per_s']:.2f} Mev/s with HDBSCAN on every chunk "
+        from frontend import FrontendConfig
+
+        print(f"whole frontend (HDBSCAN), first 2 s: {h10['mev_per_s']:.2f} Mev/s with HDBSCAN every "
+              f"{FrontendConfig().hdbscan_full_every}th chunk and re-detection between (default), {h1['mev_per_s']:.2f} Mev/s with HDBSCAN on every chunk "
               f"(hdbscan_full_every=1): {h10['mev_per_s'] / h1['mev_per_s']:.1f}x")
         f = bench_filters(log, chunks)
         print(f"noise filters on the same {f['events']} events (10 ms batches, 2 ms window):")
