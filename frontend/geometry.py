@@ -724,6 +724,85 @@ def _circles_kernel(p, K, radius):
     return normals, centres, ok
 
 
+@numba.njit(cache=True)
+def _conic_coeffs(u, v, a, b, th):
+    c, s = math.cos(th), math.sin(th)
+    ia, ib = 1.0 / a**2, 1.0 / b**2
+    A = c * c * ia + s * s * ib
+    B = c * s * (ia - ib)
+    C = s * s * ia + c * c * ib
+    D = -(A * u + B * v)
+    E = -(B * u + C * v)
+    F = A * u * u + 2.0 * B * u * v + C * v * v - 1.0
+    return A, B, C, D, E, F
+
+
+@numba.njit(cache=True)
+def _sampson_into(out, p, pts):
+    A, B, C, D, E, F = _conic_coeffs(p[0], p[1], p[2], p[3], p[4])
+    for i in range(pts.shape[0]):
+        x, y = pts[i, 0], pts[i, 1]
+        gx = A * x + B * y + D
+        gy = B * x + C * y + E
+        f = gx * x + gy * y + (D * x + E * y + F)
+        out[i] = f / max(2.0 * math.sqrt(gx * gx + gy * gy), 1e-12)
+
+
+@numba.njit(cache=True)
+def _fit_statistics_kernel(p0, rim, sigma_scale, sigma_min, K, radius):
+    n = rim.shape[0]
+    res = np.empty(n)
+    _sampson_into(res, p0, rim)
+    rms = math.sqrt(np.mean(res**2))
+    sigma = sigma_scale * max(rms, sigma_min)
+    steps = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-5])
+    J = np.empty((n, 5))
+    fp = np.empty(n)
+    fm = np.empty(n)
+    for k in range(5):
+        pp = p0.copy()
+        pm = p0.copy()
+        pp[k] += steps[k]
+        pm[k] -= steps[k]
+        _sampson_into(fp, pp, rim)
+        _sampson_into(fm, pm, rim)
+        for i in range(n):
+            J[i, k] = (fp[i] - fm[i]) / (2 * steps[k])
+    H = J.T @ J
+    tr = 0.0
+    for k in range(5):
+        tr += H[k, k]
+    for k in range(5):
+        H[k, k] += 1e-9 * tr
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    wmax = max(w.max(), 1e-300)
+    for k in range(5):
+        w[k] = max(w[k], 1e-12 * wmax)
+    cov5 = sigma**2 * (np.ascontiguousarray(V / w) @ np.ascontiguousarray(V.T))
+    w2, V2 = np.linalg.eigh(0.5 * (cov5 + cov5.T))
+    pts = np.empty((11, 5))
+    pts[0] = p0
+    for k in range(5):
+        st = math.sqrt(5.0 * max(w2[k], 0.0))
+        for j in range(5):
+            pts[1 + 2 * k, j] = p0[j] + st * V2[j, k]
+            pts[2 + 2 * k, j] = p0[j] - st * V2[j, k]
+    normals, centres, ok = _circles_kernel(pts, K, radius)
+    return rms, cov5, normals, centres, ok
+
+
+def ellipse_fit_statistics(camera: CameraConfig, e_ideal: Ellipse, rim: np.ndarray, sigma_scale: float,
+                           sigma_min_px: float, radius: float):
+    """Everything the measurement needs of a fitted outline, in one compiled pass:
+    the RMS Sampson distance of the rim points, the parameter covariance
+    :func:`ellipse_param_covariance` with ``σ = sigma_scale · max(rms, sigma_min_px)``, and the
+    two circle solutions (G1–G3) of the nominal ellipse and of its 10 unscented sigma points
+    (:func:`sigma_point_params`, :func:`circles_from_params_batch`).
+    Returns ``(rms, cov5, normals (11, 2, 3), centres (11, 2, 3), ok (11,))``."""
+    return _fit_statistics_kernel(e_ideal.params(), np.ascontiguousarray(rim, float), float(sigma_scale),
+                                  float(sigma_min_px), np.ascontiguousarray(camera.K, float), float(radius))
+
+
 def sigma_point_params(e_ideal: Ellipse, cov5: np.ndarray) -> np.ndarray:
     """The 2·5+1 unscented sigma points (11, 5) of ellipse parameters: the nominal ellipse, then
     ±sqrt(5·λ) along each eigen-direction of ``cov5``."""
@@ -951,9 +1030,9 @@ def _pose_residual_and_jacobian(camera: CameraConfig, R: np.ndarray, t: np.ndarr
     RX = X @ R.T
     uv, jac = cv2.projectPoints(RX + t, np.zeros(3), np.zeros(3), camera.K, camera.dist_coeffs)
     Jy = jac[:, 3:6].reshape(-1, 2, 3)  # ∂uv_i/∂Y_i
-    z = np.zeros(len(X))
-    skew = np.stack([np.stack([z, -RX[:, 2], RX[:, 1]], 1), np.stack([RX[:, 2], z, -RX[:, 0]], 1),
-                     np.stack([-RX[:, 1], RX[:, 0], z], 1)], 1)  # [R X]×
+    skew = np.zeros((len(X), 3, 3))  # [R X]×
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -RX[:, 2], RX[:, 1], -RX[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = RX[:, 2], -RX[:, 1], RX[:, 0]
     J = np.concatenate([-Jy @ skew, Jy], axis=2).reshape(-1, 6)
     return uv.ravel(), J
 

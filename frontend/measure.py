@@ -488,15 +488,13 @@ class Measurer:
                 or max_gap > math.radians(self.max_rim_gap_deg)):
             fit.reason = REASON_DEGENERATE
             return
-        res = geo.sampson_distances(e, rim)
         fit.ellipse, fit.boundary = e, rim
-        fit.rms_px = float(np.sqrt(np.mean(res**2)))
-        sigma = self.ellipse_sigma_scale * max(fit.rms_px, 0.3)
-        fit.cov5 = geo.ellipse_param_covariance(e, rim, sigma)
-        # The nominal ellipse and its unscented sigma points, back-projected in one batch: row 0
+        # RMS Sampson distance, parameter covariance (σ = scale · max(rms, 0.3 px)), and the
+        # nominal ellipse with its unscented sigma points back-projected in one batch: row 0
         # gives the two circle solutions, the rest their covariances (_normal_covariance).
-        normals, centres, ok = geo.circles_from_params_batch(
-            cam, geo.sigma_point_params(e, fit.cov5), self.vehicle.propeller_radius_m)
+        rms, fit.cov5, normals, centres, ok = geo.ellipse_fit_statistics(
+            cam, e, rim, self.ellipse_sigma_scale, 0.3, self.vehicle.propeller_radius_m)
+        fit.rms_px = float(rms)
         if not ok[0]:
             fit.reason = REASON_DEGENERATE
             return
