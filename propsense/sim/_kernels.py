@@ -76,6 +76,44 @@ def _segment(idx, x, y, ta, la, tb, lb, lref, con, coff, tlast, refr, out_t, out
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def _segment_local(x, y, ta, la, tb, lb, ref, con, coff, tl, refr, out_t, out_x, out_y, out_p, n):
+    """``_segment`` on a pixel state held in locals: returns (n, reference level, last event time)."""
+    if lb > la:
+        lev = ref + con
+        if lb < lev:
+            return n, ref, tl
+        inv = (tb - ta) / (lb - la)
+        while lb >= lev:
+            te = ta + max(lev - la, 0.0) * inv
+            if te - tl >= refr:
+                out_t[n] = te
+                out_x[n] = x
+                out_y[n] = y
+                out_p[n] = 1
+                n += 1
+                tl = te
+            ref = lev
+            lev = ref + con
+    elif lb < la:
+        lev = ref - coff
+        if lb > lev:
+            return n, ref, tl
+        inv = (tb - ta) / (la - lb)
+        while lb <= lev:
+            te = ta + max(la - lev, 0.0) * inv
+            if te - tl >= refr:
+                out_t[n] = te
+                out_x[n] = x
+                out_y[n] = y
+                out_p[n] = 0
+                n += 1
+                tl = te
+            ref = lev
+            lev = ref - coff
+    return n, ref, tl
+
+
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _texture(tex, gx, gy, inv_texel):
     """Bilinear, wrap-around sample of the ground tile at world (gx, gy) [m]."""
     m = tex.shape[0] - 1
@@ -229,6 +267,11 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
             return n, y
         for x in range(bx0, bx1):
             idx = y * W + x
+            # the pixel's detector state lives in registers while its sub-slices are processed
+            ref_px = lref[idx]
+            tl_px = tlast[idx]
+            con_px = con[idx]
+            coff_px = coff[idx]
             xn = rays[y, x, 0]
             yn = rays[y, x, 1]
             t_cur = t_sub[0]
@@ -307,8 +350,8 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                         Ls = _texture(tex, gx, gy, inv_texel)
                 if rotor < 0:
                     if emit:
-                        n = _segment(idx, x, y, t_cur, L_cur, tb, Ls, lref, con, coff, tlast, refr, out_t, out_x,
-                                     out_y, out_p, n)
+                        n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, tb, Ls, ref_px, con_px, coff_px, tl_px,
+                                 refr, out_t, out_x, out_y, out_p, n)
                     L_cur = Ls
                     t_cur = tb
                     prev_rotor = -1
@@ -344,7 +387,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 # pixel's two thresholds, no blade edge can fire it (a low-contrast pixel)
                 lo = min(L_cur, min(Ls, L_peak))
                 hi_l = max(L_cur, max(Ls, L_peak))
-                quiet = lo > lref[idx] - coff[idx] and hi_l < lref[idx] + con[idx]
+                quiet = lo > ref_px - coff_px and hi_l < ref_px + con_px
                 if emit and u1 > u0 and not quiet:
                     j = int(t_cur / dt_us)
                     if j < 0:
@@ -367,12 +410,12 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                             t2 = max(t2, t1)
                             t3 = min(max(t3, t2), tb)
                             if L_cur != Ls:
-                                n = _segment(idx, x, y, t_cur, L_cur, t0, Ls, lref, con, coff, tlast, refr,
-                                             out_t, out_x, out_y, out_p, n)
-                            n = _segment(idx, x, y, t0, Ls, t1, L_peak, lref, con, coff, tlast, refr, out_t, out_x,
-                                         out_y, out_p, n)
-                            n = _segment(idx, x, y, t2, L_peak, t3, Ls, lref, con, coff, tlast, refr, out_t, out_x,
-                                         out_y, out_p, n)
+                                n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px,
+                                 refr, out_t, out_x, out_y, out_p, n)
+                            n, ref_px, tl_px = _segment_local(x, y, t0, Ls, t1, L_peak, ref_px, con_px, coff_px, tl_px,
+                                 refr, out_t, out_x, out_y, out_p, n)
+                            n, ref_px, tl_px = _segment_local(x, y, t2, L_peak, t3, Ls, ref_px, con_px, coff_px, tl_px,
+                                 refr, out_t, out_x, out_y, out_p, n)
                             t_cur = t3
                             L_cur = Ls
                             nn += 1
@@ -402,19 +445,21 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                 t_b = tb
                             L_b = L_peak if cov > 0.0 else Ls
                             if L_b != L_cur:
-                                n = _segment(idx, x, y, t_cur, L_cur, t_b, L_b, lref, con, coff, tlast, refr,
-                                             out_t, out_x, out_y, out_p, n)
+                                n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px, tl_px,
+                                 refr, out_t, out_x, out_y, out_p, n)
                             t_cur = t_b
                             L_cur = L_b
                         nn += 1
                 cov = _coverage(u1, psi, P, ho, hi, cmax)
                 L_end = math.log((1.0 - cov) * I_bg + cov * I_blade)
                 if emit:
-                    n = _segment(idx, x, y, t_cur, L_cur, tb, L_end, lref, con, coff, tlast, refr, out_t, out_x,
-                                 out_y, out_p, n)
+                    n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, tb, L_end, ref_px, con_px, coff_px, tl_px,
+                                 refr, out_t, out_x, out_y, out_p, n)
                 L_cur = L_end
                 t_cur = tb
             lprev[idx] = L_cur
+            lref[idx] = ref_px
+            tlast[idx] = tl_px
     return n, by1
 
 
