@@ -447,7 +447,9 @@ def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int
         ry = pts[i, 1] - cy
         ang = math.atan2(ry, rx)
         r2 = rx * rx + ry * ry
-        b = np.int64(math.floor((ang + np.pi) / (2 * np.pi) * n_bins)) % n_bins
+        b = np.int64((ang + np.pi) / (2 * np.pi) * n_bins)  # ≥ 0: truncation is the floor
+        if b >= n_bins:  # ang = π exactly
+            b -= n_bins
         if r2 > best[b]:
             best[b] = r2
             idx[b] = i

@@ -348,7 +348,8 @@ class Measurer:
             # Second pass: an ellipse's centre is not the image of the circle's centre under
             # perspective; with the branch chosen, use the projected 3-D centre instead.
             hubs_px, self._sigma_hub = self._hub_centres(dets, fits, self.last.bz_camera)
-            pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 else []
+            # (the span needs no PnP from here on)
+            pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 and self.position_method == "pnp" else []
         pos_reason = self._position(hubs_px, pnp_cands)
 
         if self.last.bz_camera is not None:
