@@ -28,56 +28,14 @@ _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
-def _segment(idx, x, y, ta, la, tb, lb, lref, con, coff, tlast, refr, out_t, out_x, out_y, out_p, n):
-    """Events of the linear log-intensity change la→lb over [ta, tb] at pixel idx (ideal DVS + refractory)."""
-    if lb > la:
-        ref = lref[idx]
-        c = con[idx]
-        lev = ref + c
-        if lb < lev:
-            return n
-        inv = (tb - ta) / (lb - la)
-        tl = tlast[idx]
-        while lb >= lev:
-            te = ta + max(lev - la, 0.0) * inv
-            if te - tl >= refr:
-                out_t[n] = te
-                out_x[n] = x
-                out_y[n] = y
-                out_p[n] = 1
-                n += 1
-                tl = te
-            ref = lev
-            lev = ref + c
-        tlast[idx] = tl
-        lref[idx] = ref
-    elif lb < la:
-        ref = lref[idx]
-        c = coff[idx]
-        lev = ref - c
-        if lb > lev:
-            return n
-        inv = (tb - ta) / (la - lb)
-        tl = tlast[idx]
-        while lb <= lev:
-            te = ta + max(la - lev, 0.0) * inv
-            if te - tl >= refr:
-                out_t[n] = te
-                out_x[n] = x
-                out_y[n] = y
-                out_p[n] = 0
-                n += 1
-                tl = te
-            ref = lev
-            lev = ref - c
-        tlast[idx] = tl
-        lref[idx] = ref
-    return n
+def _segment(x, y, ta, la, tb, lb, ref, con, coff, tl, refr, out_t, out_x, out_y, out_p, n):
+    """Events of the linear log-intensity change la→lb over [ta, tb] (ideal DVS + refractory).
 
-
-@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
-def _segment_local(x, y, ta, la, tb, lb, ref, con, coff, tl, refr, out_t, out_x, out_y, out_p, n):
-    """``_segment`` on a pixel state held in locals: returns (n, reference level, last event time)."""
+    The pixel's state (reference level ``ref``, thresholds, last event time ``tl``) is passed
+    and returned by value: the caller keeps it in locals and stores it once. Reading and
+    writing it through the state arrays at every call made the kernels about 1.5x slower.
+    Returns (n, reference level, last event time).
+    """
     if lb > la:
         lev = ref + con
         if lb < lev:
@@ -185,8 +143,10 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
             if emit:
                 ref = lref[idx]
                 if L - ref >= con[idx] or ref - L >= coff[idx]:
-                    n = _segment(idx, x, y, ta, lprev[idx], tb, L, lref, con, coff, tlast, refr, out_t, out_x,
-                                 out_y, out_p, n)
+                    n, r_new, tl_new = _segment(x, y, ta, lprev[idx], tb, L, ref, con[idx], coff[idx],
+                                                      tlast[idx], refr, out_t, out_x, out_y, out_p, n)
+                    lref[idx] = r_new
+                    tlast[idx] = tl_new
             lprev[idx] = L
     return n, H
 
@@ -350,7 +310,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                         Ls = _texture(tex, gx, gy, inv_texel)
                 if rotor < 0:
                     if emit:
-                        n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, tb, Ls, ref_px, con_px, coff_px, tl_px,
+                        n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, tb, Ls, ref_px, con_px, coff_px, tl_px,
                                  refr, out_t, out_x, out_y, out_p, n)
                     L_cur = Ls
                     t_cur = tb
@@ -410,11 +370,11 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                             t2 = max(t2, t1)
                             t3 = min(max(t3, t2), tb)
                             if L_cur != Ls:
-                                n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px,
+                                n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px,
                                  refr, out_t, out_x, out_y, out_p, n)
-                            n, ref_px, tl_px = _segment_local(x, y, t0, Ls, t1, L_peak, ref_px, con_px, coff_px, tl_px,
+                            n, ref_px, tl_px = _segment(x, y, t0, Ls, t1, L_peak, ref_px, con_px, coff_px, tl_px,
                                  refr, out_t, out_x, out_y, out_p, n)
-                            n, ref_px, tl_px = _segment_local(x, y, t2, L_peak, t3, Ls, ref_px, con_px, coff_px, tl_px,
+                            n, ref_px, tl_px = _segment(x, y, t2, L_peak, t3, Ls, ref_px, con_px, coff_px, tl_px,
                                  refr, out_t, out_x, out_y, out_p, n)
                             t_cur = t3
                             L_cur = Ls
@@ -445,7 +405,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                 t_b = tb
                             L_b = L_peak if cov > 0.0 else Ls
                             if L_b != L_cur:
-                                n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px, tl_px,
+                                n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px, tl_px,
                                  refr, out_t, out_x, out_y, out_p, n)
                             t_cur = t_b
                             L_cur = L_b
@@ -453,7 +413,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 cov = _coverage(u1, psi, P, ho, hi, cmax)
                 L_end = math.log((1.0 - cov) * I_bg + cov * I_blade)
                 if emit:
-                    n, ref_px, tl_px = _segment_local(x, y, t_cur, L_cur, tb, L_end, ref_px, con_px, coff_px, tl_px,
+                    n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, tb, L_end, ref_px, con_px, coff_px, tl_px,
                                  refr, out_t, out_x, out_y, out_p, n)
                 L_cur = L_end
                 t_cur = tb
