@@ -19,9 +19,13 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(BIN)/python -m pytest -q
 
+# The speed benchmarks that need no input (each simulates what it measures on). Others under
+# bench/ take a log: see their --help.
+BENCHES = bench_readers bench_simulator bench_frontend bench_estimators
+
 bench: $(VENV)/.installed
 	$(BIN)/python -m pip install --quiet -e '.[test,bench]'
-	for b in bench/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	for b in $(BENCHES); do $(BIN)/python bench/$$b.py || exit 1; done
 
 clean:
 	rm -rf $(VENV) build *.egg-info propsense-demo
