@@ -70,6 +70,11 @@ def run(args) -> int:
     if args.scenarios:
         scenarios = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
     out = args.out
+    if out.exists() and not out.is_dir():
+        raise PropsenseError("exists and is not a directory", out)
+    foreign = [f for f in ("report.md", "summary.json", "meta.toml") if (out / f).exists()]
+    if foreign and not (out / "demo_settings.json").is_file() and not args.force:
+        raise PropsenseError(f"already holds {foreign[0]} not written by propsense demo; choose another --out or pass --force", out)
     out.mkdir(parents=True, exist_ok=True)
     settings = {"duration_s": duration, "resolution": list(resolution), "seed": args.seed}
     settings_path = out / "demo_settings.json"
