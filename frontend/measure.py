@@ -83,6 +83,7 @@ class PropellerFit:
     reason: int = REASON_OK
     _normal_covs: dict = field(default_factory=dict)  # per circle solution, cached
     _sigma_normals: tuple | None = None  # circle normals (11, 2, 3) of the sigma points, their mask
+    _sigma_centres: np.ndarray | None = None  # circle centres (11, 2, 3) of the same sigma points
 
 
 @dataclass
@@ -243,6 +244,9 @@ class Measurer:
         when its rim points leave an angular gap wider than this.
     border_margin_px
         A propeller whose mask comes this close to the image edge is "at the border".
+    circle_depth_floor
+        With only one or two propellers the position comes from their outlines' circles; their
+        depth gets this relative 1σ as model error (the envelope outline's size error).
     """
 
     def __init__(
@@ -263,6 +267,7 @@ class Measurer:
         min_axis_ratio: float = 0.42,
         max_rim_gap_deg: float = 110.0,
         detection_sigma_px: float = 8.0,
+        circle_depth_floor: float = 0.03,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -288,6 +293,7 @@ class Measurer:
         self.min_axis_ratio = float(min_axis_ratio)
         self.max_rim_gap_deg = float(max_rim_gap_deg)
         self.detection_sigma_px = float(detection_sigma_px)
+        self.circle_depth_floor = float(circle_depth_floor)
         self._sigma_hub = np.full(4, self.sigma_px)  # per hub [px], set per chunk
         self._label: np.ndarray | None = None  # scratch image of the pixel-to-propeller assignment
         self._lut = _undistort_lut(camera)
@@ -299,6 +305,8 @@ class Measurer:
         self.prev_bz_world: np.ndarray | None = None
         self.prev_bz_camera: np.ndarray | None = None
         self.prev_yaw_camera: float | None = None
+        self._depth_ref: tuple[float, float] | None = None  # (camera depth [m], t_s) last measured
+        self._t_s = math.nan
         self.last = MeasurementDetail()
 
     # ------------------------------------------------------------------ public
@@ -309,6 +317,7 @@ class Measurer:
         self.prev_bz_camera = None
         self.prev_yaw_camera = None
         self._hyp = []
+        self._depth_ref = None
 
     def measure(
         self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None
@@ -316,6 +325,7 @@ class Measurer:
         """One ``MEASUREMENT_DTYPE`` row (shape (1,)) for the chunk centred at ``t_s``."""
         rec = _nan_row(t_s)
         self.last = MeasurementDetail()
+        self._t_s = float(t_s)
         try:
             self._measure(rec, events, detections, T_world_fcu)
         except Exception as exc:  # the pipeline must go on; the row says why it is invalid
@@ -351,6 +361,8 @@ class Measurer:
             # (the span needs no PnP from here on)
             pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 and self.position_method == "pnp" else []
         pos_reason = self._position(hubs_px, pnp_cands)
+        if pos_reason == REASON_OK and self.last.position_camera is not None:
+            self._depth_ref = (float(self.last.position_camera[2]), self._t_s)
 
         if self.last.bz_camera is not None:
             # Added after any fusion: the model error (a disk's events are not an exact filled
@@ -447,7 +459,10 @@ class Measurer:
             return fits
         if self._label is None:
             self._label = np.zeros((cam.height, cam.width), np.int16)
-        px, py, own, n_events = _propeller_pixels(events["x"], events["y"], centres, 1.6 * r0 + 2, self._label)
+        # From a bounding box the radius is that of the blob itself, not of a span's guess: a
+        # tighter gate, as an undetected neighbour's rim lies only ~1.5 r away at 25° tilt.
+        gate = (1.6 if len(dets) >= 3 else 1.3) * r0 + 2
+        px, py, own, n_events = _propeller_pixels(events["x"], events["y"], centres, gate, self._label)
         ideal = self._lut[py, px]
         todo = np.isnan(ideal[:, 0])
         if todo.any():
@@ -501,6 +516,7 @@ class Measurer:
             return
         fit.circles = [geo.CircleSolution(normal=normals[0, j], centre=centres[0, j]) for j in range(2)]
         fit._sigma_normals = (normals, ok)
+        fit._sigma_centres = centres
 
     def _body_z(self, fits: list[PropellerFit], T_world_camera: RigidTransform | None,
                 pnp_cands: list[geo.PnPSolution]) -> int:
@@ -603,7 +619,7 @@ class Measurer:
 
     def _position(self, hubs_px: np.ndarray, pnp_cands) -> int:
         if len(hubs_px) < 3:
-            return REASON_TOO_FEW
+            return self._position_from_circles()
         hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
         D = self.vehicle.hub_diagonal_m
         if self.position_method == "pnp" and pnp_cands:
@@ -644,6 +660,96 @@ class Measurer:
         cov = cov + sigma_fs**2 * np.outer(ray, ray) / ray[2] ** 2
         self.last.position_camera, self.last.cov_position_camera = P, cov
         self.last.position_method_used = "span"
+        return REASON_OK
+
+    def _circle_centre(self, fit: PropellerFit, bz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The 3-D hub (camera frame) of one propeller: the centre of its outline's circle
+        solution of the known radius nearest ``bz`` (G1–G3), and its covariance: the unscented
+        spread of the sigma-point centres (same branch), the other branch's centre at half
+        their distance as 1σ when the choice is not certain, and a depth floor of
+        ``circle_depth_floor`` · Z along the ray (the envelope outline's size error)."""
+        k = int(np.argmax([abs(float(c.normal @ bz)) for c in fit.circles]))
+        c0 = fit.circles[k].centre
+        normals, ok = fit._sigma_normals
+        dots = np.abs(normals[ok] @ bz)
+        pick = np.where(dots[:, 0] >= dots[:, 1], 0, 1)
+        samples = fit._sigma_centres[ok][np.arange(int(ok.sum())), pick][1:]
+        d = samples - c0
+        cov = d.T @ d / max(len(d), 1)
+        ray = c0 / np.linalg.norm(c0)
+        cov = cov + (self.circle_depth_floor * c0[2]) ** 2 * np.outer(ray, ray) / ray[2] ** 2
+        alt = fit.circles[1 - k].centre
+        if self.last.bz_p_ambiguous > 1e-3 or geo.angle_between(self.last.bz_alternative, bz) < self.hypothesis_gate_rad:
+            cov = cov + 0.25 * np.outer(alt - c0, alt - c0)
+        return c0, cov
+
+    def _position_from_circles(self) -> int:
+        """Position from one or two propellers, whose outlines each give the hub in 3-D.
+
+        The target centre is ``hub − z̄ b_z − R(b_z, ψ) x_i`` (``x_i`` the motor's in-plane
+        offset from the layout centre, ``z̄`` the hubs' mean height): the yaw ψ and which motor
+        it is are unknown, so the centre lies on a ring of radius ``|x_i|`` about the hub in the
+        plane normal to ``b_z``. The estimate is the ring's centre and the ring's exact second
+        moment (``|x_i|²/2`` on each in-plane axis) is added to the hub's covariance. Two hubs
+        whose 3-D distance matches a diagonal of the layout (the layout's midpoint offset
+        ``m = (x_i + x_j)/2`` ≈ 0) give the centre at their midpoint; matching only adjacent
+        motors, the centre is ``|m|`` off the midpoint on one side or the other, counted as
+        ``|m|²`` of in-plane variance; unmatched, the better-fitted hub alone is used."""
+        bz = self.last.bz_camera
+        fits = [f for f in self.last.fits if f.reason == REASON_OK and f.circles]
+        if bz is None or not fits or len(self._motor_body) < 2:
+            return REASON_TOO_FEW
+        centres = [self._circle_centre(f, bz) for f in fits]
+        X = self._motor_body
+        layout_c = X.mean(axis=0)
+        offsets = X[:, :2] - layout_c[:2]
+        z_off = float(layout_c[2])
+        P_plane = np.eye(3) - np.outer(bz, bz)
+        chosen = None
+        if len(centres) == 2:
+            (c1, C1), (c2, C2) = centres
+            dist = float(np.linalg.norm(c2 - c1))
+            u = (c2 - c1) / max(dist, 1e-9)
+            sigma_d = math.sqrt(max(float(u @ (C1 + C2) @ u), 0.0))
+            pair_m = []
+            for i in range(len(X)):
+                for j in range(i + 1, len(X)):
+                    dij = float(np.linalg.norm(offsets[i] - offsets[j]))
+                    if abs(dist - dij) <= 3.0 * sigma_d + 0.1 * dij:
+                        pair_m.append(float(np.linalg.norm(0.5 * (offsets[i] + offsets[j]))))
+            if pair_m:
+                # The errors of the two hubs share the outline model's bias: averaged as if
+                # fully correlated (the larger of the two, not their mean halved).
+                centre = 0.5 * (c1 + c2)
+                cov = 0.5 * (C1 + C2)
+                spread2 = max(pair_m) ** 2
+                chosen = (centre, cov + spread2 * P_plane)
+            else:
+                # Two outlines no motor pair of the layout can be: a blob of merged propellers.
+                return REASON_TOO_FEW
+        if chosen is None:
+            k = int(np.argmin([np.trace(C) for _, C in centres]))
+            hub, cov = centres[k]
+            ring2 = float(np.max(np.sum(offsets**2, axis=1)))
+            chosen = (hub, cov + 0.5 * ring2 * P_plane)
+        P, cov = chosen
+        # The hubs' plane lies z̄ above the body origin along b_z; b_z's own error moves it.
+        P = P - z_off * bz
+        cov = cov + z_off**2 * self.last.cov_bz_camera
+        if not (np.all(np.isfinite(P)) and np.all(np.isfinite(cov))):
+            return REASON_NONFINITE
+        if P[2] <= 0:
+            return REASON_BEHIND
+        if self._depth_ref is not None:
+            # A detection covering several merged propellers fits an outline two or three
+            # times too large: the depth must stay near the last one measured, the allowance
+            # growing with the time since (ln 1.3, plus 0.2 per second).
+            z_ref, t_ref = self._depth_ref
+            allowed = math.log(1.3) + 0.2 * max(self._t_s - t_ref, 0.0)
+            if abs(math.log(P[2] / z_ref)) > allowed:
+                return REASON_TOO_FEW
+        self.last.position_camera, self.last.cov_position_camera = P, cov
+        self.last.position_method_used = "circles"
         return REASON_OK
 
     # ------------------------------------------------------------------ PnP on the hubs

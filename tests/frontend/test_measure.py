@@ -201,12 +201,83 @@ def test_no_detection():
         assert not r["pos_valid"][0] and not r["bz_valid"][0] and _reason(r) == "no detection"
 
 
-def test_two_propellers_are_too_few_for_the_span_but_give_bz():
+def test_two_propellers_without_outlines_are_too_few_for_the_span_but_give_bz():
+    """Two hubs whose disks give no outline: no position (the span needs three); with one of
+    the two outlines, b_z and a position from its circle."""
     _, T_world_fcu, _, ev, dets = _scene()
-    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, ev, dets[:2], T_world_fcu)
-    assert not r["pos_valid"][0] and r["bz_valid"][0]
-    assert _reason(r) == "too few propellers for the span"
-    assert np.isnan(r["px"][0])
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA)
+    r = M.measure(0.0, ev[:0], dets[:2], T_world_fcu)
+    assert not r["pos_valid"][0] and _reason(r) == "too few propellers for the span"
+    d = dets[:2].copy()
+    d["u_px"][1] += 300.0  # the second detection far from its disk: no outline there
+    r = M.measure(0.0, ev, d, T_world_fcu)
+    assert r["bz_valid"][0] and r["pos_valid"][0] and M.last.position_method_used == "circles"
+
+
+# Which motors of VEHICLE the subsets are: 1 and 2 on a diagonal, 1 and 3 adjacent.
+_SUBSETS = {"one": [0], "diagonal": [0, 1], "adjacent": [0, 2]}
+
+
+def test_one_or_two_propellers_noise_free_position():
+    """Noise-free disks, fresh Measurer: the position from the propellers' circles (G1–G3) sits
+    at the hub(s) minus the unknown in-plane motor offset. One propeller: the error in the disk
+    plane is the ring radius |x_i| = D/2 = 0.25 m (the yaw is unknown); a diagonal pair: the
+    midpoint, at the outlines' accuracy (≤ 1.5 % of the depth, the envelope fit's pixel
+    quantisation at 10 m); adjacent: the side's midpoint, D/(2√2) from the centre."""
+    rng = np.random.default_rng(11)
+    ring = {"one": 0.25, "diagonal": 0.0, "adjacent": 0.25 / math.sqrt(2)}
+    for _ in range(15):
+        T_world_fcu, T_wb, T_cb = random_scene(rng, 25)
+        ev, dets = render(T_cb, rng)
+        Z = T_cb.t[2]
+        for name, idx in _SUBSETS.items():
+            M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA)
+            r = M.measure(0.0, ev, dets[idx], T_world_fcu)
+            assert r["pos_valid"][0] and _reason(r) == "ok", name
+            e = _vec(r[0], ["px", "py", "pz"]) - T_wb.t
+            bz = T_wb.R[:, 2]
+            in_plane = np.linalg.norm(e - (e @ bz) * bz)
+            if name == "one" and M.last.bz_p_ambiguous > 1e-3:
+                # one disk alone may leave its circle's reversal ambiguity open (the tilt
+                # prior only): the other branch's hub then counts in the covariance
+                assert np.all(np.abs(e) <= 3 * np.sqrt(np.diag(cov_from_upper(r, "cov_p_")[0]))), name
+                continue
+            assert abs(in_plane - ring[name]) < 0.015 * Z, (name, in_plane, Z)
+            assert abs(e @ bz) < 0.015 * Z, (name, e @ bz, Z)
+
+
+def test_one_or_two_propellers_covariance_covers_the_errors():
+    """Hub noise 0.5 px, background noise, tilt up to 25°, no history: with one propeller, a
+    diagonal or an adjacent pair, every axis of the position inside 3σ in ≥ 99% of 100 trials."""
+    rng = np.random.default_rng(12)
+    inside = {name: [] for name in _SUBSETS}
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA)
+    for _ in range(100):
+        T_world_fcu, T_wb, T_cb = random_scene(rng, 25)
+        ev, dets = render(T_cb, rng, noise_events=3000, hub_sigma_px=0.5)
+        for name, idx in _SUBSETS.items():
+            M.reset()
+            r = M.measure(0.0, ev, dets[idx], T_world_fcu)
+            assert r["pos_valid"][0], name
+            e = _vec(r[0], ["px", "py", "pz"]) - T_wb.t
+            inside[name].append(np.abs(e) <= 3 * np.sqrt(np.diag(cov_from_upper(r, "cov_p_")[0])))
+    for name in _SUBSETS:
+        assert np.all(np.mean(inside[name], axis=0) >= 0.99), (name, np.mean(inside[name], axis=0))
+
+
+def test_one_propeller_at_a_depth_far_from_the_last_is_rejected():
+    """A detection covering merged propellers fits an outline too large, so a depth far from
+    the last one measured: the row stays 'too few propellers'."""
+    _, T_world_fcu, _, ev, dets = _scene()
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA)
+    r = M.measure(0.0, ev, dets, T_world_fcu)
+    assert r["pos_valid"][0]
+    z_true = M.last.position_camera[2]
+    r = M.measure(0.01, ev, dets[:1], T_world_fcu)
+    assert r["pos_valid"][0] and M.last.position_method_used == "circles"
+    M._depth_ref = (2.5 * z_true, 0.01)
+    r = M.measure(0.02, ev, dets[:1], T_world_fcu)
+    assert not r["pos_valid"][0] and _reason(r) == "too few propellers for the span"
 
 
 @pytest.mark.parametrize("kind", ["four_events", "line", "empty"])
