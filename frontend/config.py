@@ -95,7 +95,8 @@ class FrontendConfig:
     rpm_min: float = 1500.0  # [RPM] search band
     rpm_max: float = 15000.0  # [RPM]
     rpm_min_window_events: int = 300  # [events] in the ROI over the window for a valid peak
-    rpm_min_peak_ratio: float = 4.0  # peak magnitude over the band's median magnitude for a valid peak
+    rpm_min_peak_ratio: float = 5.0  # peak magnitude over the band's median magnitude for a valid peak (4: far
+    #                                  disks of few events gave band-floor peaks, ~1600 RPM, on validation)
     rpm_kf_process_rpm_per_sqrt_s: float = 300.0  # [RPM/√s] random-walk process noise density
     rpm_kf_measurement_sigma_rpm: float = 30.0  # [RPM] 1σ of one raw FFT measurement
     rpm_kf_gate_sigma: float = 5.0  # [σ] innovations beyond this are rejected as outliers

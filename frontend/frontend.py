@@ -31,6 +31,38 @@ STAGES = ("filter", "frames", "detect", "track", "rpm")
 FLOOD_EVENTS_PER_CHUNK = 2_000_000  # a warning, not a limit: above this a chunk is most likely a flicker
 
 
+def radius_over_spacing(vehicle: VehicleConfig) -> float:
+    """Propeller radius over the distance between neighbouring hubs (a body constant, no unit)."""
+    p = np.array([m.position_m[:2] for m in vehicle.motors], float)
+    d = np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1))
+    d[np.arange(len(p)), np.arange(len(p))] = np.inf
+    return float(vehicle.propeller_radius_m / np.min(d))
+
+
+def apparent_disk_radius_px(detected: np.ndarray, tracked: np.ndarray, radius_over_spacing: float) -> float:
+    """Apparent propeller radius [px] the CC morphology is sized by.
+
+    The blobs' own size, the median semi-minor axis of the ``detected`` rows (one disk: b ≈ r;
+    two disks merged into one blob: still b ≈ r, where a doubles), capped by the size the hub
+    spacing implies: radius and spacing shrink alike with depth (r = f R / Z, s = f d / Z), so
+    r ≤ (R / d) · s, with s the median distance of each ``tracked`` centre (detected or
+    predicted) to its nearest neighbour (no cap with fewer than two). The cap stops a runaway
+    seen at range on 640x360: four disks merged into one round blob gave b ≈ 3 r, a closing
+    sized by it merged them again on the next chunk (CC recall 0.42 at 5-6 m on validation; the
+    blobs' semi-major axes were used then, which two touching disks double as well). Merged disks give a centre between their hubs, a shorter spacing, a smaller
+    closing, and the disks part again. A viewing tilt shortens s by at most its cosine, which
+    errs the safe way (less closing).
+    """
+    r = float(np.median(detected["semi_minor_px"]))
+    ok = np.isfinite(tracked["u_px"]) & np.isfinite(tracked["v_px"])
+    uv = np.stack([tracked["u_px"][ok], tracked["v_px"][ok]], axis=1).astype(float)
+    if len(uv) < 2:
+        return r
+    d = np.hypot(*(uv[:, None, :] - uv[None, :, :]).transpose(2, 0, 1))
+    d[np.arange(len(uv)), np.arange(len(uv))] = np.inf
+    return min(r, float(radius_over_spacing * np.median(np.min(d, axis=1))))
+
+
 @dataclass
 class ChunkResult:
     """What one chunk produced.
@@ -53,6 +85,7 @@ class Frontend:
 
     def __init__(self, camera: CameraConfig, vehicle: VehicleConfig, config: FrontendConfig | None = None):
         self.camera, self.vehicle = camera, vehicle
+        self._radius_over_spacing = radius_over_spacing(vehicle)
         self.config = cfg = config or FrontendConfig()
         cfg.validate()
         self.filter = NoiseFilter(camera.width, camera.height, cfg.filter_mode, cfg.filter_window_us,
@@ -176,7 +209,7 @@ class Frontend:
         self._last_rows = tracked.rows
         good = tracked.rows[tracked.rows["valid"]]
         if len(good) and hasattr(self.detector, "disk_radius_px"):
-            self.detector.disk_radius_px = float(np.median(good["semi_major_px"]))
+            self.detector.disk_radius_px = apparent_disk_radius_px(good, tracked.rows, self._radius_over_spacing)
         t4 = time.perf_counter()
         rpm_rows = self._rpm_step(chunk, events, tracked.rows, tracked.centre_px)
         t5 = time.perf_counter()
