@@ -105,7 +105,8 @@ def run_scenario(name: str, duration: float, work: Path, seed: int, rotor_z_fix:
     meta = log.meta
     observer = log.observer()
     truth = log.target_truth()
-    hubs_t = np.loadtxt(log_dir / "gt_hubs_px.csv", delimiter=",", skiprows=1, ndmin=2)
+    hubs = log.hubs_truth()  # the project's CSV reader: empty (NaN) fields for hubs outside the image
+    hubs_t = np.column_stack([hubs.t_s, hubs.uv.reshape(len(hubs.t_s), -1)])
     vehicle = meta.vehicle
     if rotor_z_fix and "simulation" in meta.extra:
         # The simulator draws the rotors rotor_z above the body origin, but writes the motors
