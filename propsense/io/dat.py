@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import FormatError
 from ..events import TRIGGER_DTYPE, SensorSize
 from .raw import read_raw_header
-from .source import BATCH_EVENTS, EventSource, no_geometry_error
+from .source import BATCH_EVENTS, EventSource, resolve_sensor
 
 CD_TYPES = (0x00, 0x0C)  # Event2D and EventCD
 
@@ -42,11 +42,7 @@ class DatSource(EventSource):
                 geometry = header.geometry
         except ValueError:
             raise FormatError(f"DAT header Width/Height are not integers: {f.get('Width')!r}, {f.get('Height')!r}", path) from None
-        if geometry is not None and sensor is not None and sensor != geometry:
-            raise FormatError(f"the header says the sensor is {geometry} but {sensor} was given; drop --sensor or fix it", path)
-        sensor = geometry or sensor
-        if sensor is None:
-            raise no_geometry_error(path, "the DAT header (no Width/Height)")
+        sensor = resolve_sensor(path, geometry, sensor, "the DAT header (no Width/Height)", says="the header says")
         super().__init__(path, sensor)
         size = path.stat().st_size
         if size < header.data_offset + 2:

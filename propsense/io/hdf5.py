@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
-from .source import BATCH_EVENTS, EventSource, no_geometry_error, polarity_from
+from .source import BATCH_EVENTS, EventSource, resolve_sensor, polarity_from
 
 EVENT_FIELDS = ("t", "x", "y", "p")
 TRIGGER_FIELDS = ("t", "id", "p")
@@ -59,11 +59,7 @@ class Hdf5Source(EventSource):
                     geometry = SensorSize(int(obj.attrs["width"]), int(obj.attrs["height"]))
                     break
             self.has_triggers = "triggers" in f and all(k in f["triggers"] for k in TRIGGER_FIELDS)
-        if geometry is not None and sensor is not None and sensor != geometry:
-            raise FormatError(f"the file says the sensor is {geometry} but {sensor} was given; drop --sensor or fix it", path)
-        sensor = geometry or sensor
-        if sensor is None:
-            raise no_geometry_error(path, "the file (no width/height attributes)")
+        sensor = resolve_sensor(path, geometry, sensor, "the file (no width/height attributes)")
         super().__init__(path, sensor)
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:

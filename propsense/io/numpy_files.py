@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
-from .source import BATCH_EVENTS, EventSource, no_geometry_error, polarity_from
+from .source import BATCH_EVENTS, EventSource, no_geometry_error, resolve_sensor, polarity_from
 
 
 def _as_events(path: Path, block: np.ndarray, first_index: int) -> np.ndarray:
@@ -114,11 +114,7 @@ class NpzSource(EventSource):
                 self.has_triggers = "triggers.npy" in names
         except zipfile.BadZipFile as exc:
             raise FormatError(f"not a readable .npz archive ({exc})", path) from None
-        if geometry is not None and sensor is not None and sensor != geometry:
-            raise FormatError(f"the file says the sensor is {geometry} but {sensor} was given; drop --sensor or fix it", path)
-        sensor = geometry or sensor
-        if sensor is None:
-            raise no_geometry_error(path, "the archive (no width/height arrays)")
+        sensor = resolve_sensor(path, geometry, sensor, "the archive (no width/height arrays)")
         super().__init__(path, sensor)
 
     def _batches(self) -> Iterator[tuple[np.ndarray, np.ndarray]]:

@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
 from . import evt_codec as codec
-from .source import BATCH_EVENTS, PLUGIN_SENSORS, EventSource, no_geometry_error, trimmed
+from .source import BATCH_EVENTS, PLUGIN_SENSORS, EventSource, resolve_sensor, trimmed
 
 MAX_HEADER_BYTES = 1 << 20
 
@@ -88,18 +88,12 @@ def read_raw_header(path: Path) -> RawHeader:
 
 
 def resolve_raw_sensor(path: Path, header: RawHeader, sensor: SensorSize | None) -> SensorSize:
-    if header.geometry is not None:
-        if sensor is not None and sensor != header.geometry:
-            raise FormatError(
-                f"the header says the sensor is {header.geometry} but {sensor} was given; drop --sensor or fix it", path
-            )
-        return header.geometry
-    if sensor is not None:
-        return sensor
-    if header.plugin in PLUGIN_SENSORS:
-        return PLUGIN_SENSORS[header.plugin]
+    """Header geometry, else ``--sensor``, else the size known for the header's plugin name."""
+    geometry = header.geometry
+    if geometry is None and sensor is None:
+        geometry = PLUGIN_SENSORS.get(header.plugin)
     where = "the RAW header (no geometry" + (f", unknown plugin {header.plugin!r})" if header.plugin else ", no plugin name)")
-    raise no_geometry_error(path, where)
+    return resolve_sensor(path, geometry, sensor, where, says="the header says")
 
 
 class RawSource(EventSource):

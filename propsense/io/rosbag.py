@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
 from . import evt_codec as codec
-from .source import BATCH_EVENTS, EventSource, no_geometry_error
+from .source import BATCH_EVENTS, EventSource, resolve_sensor
 
 # Public message definitions (ros-event-camera/event_camera_msgs, uzh-rpg/rpg_dvs_ros,
 # prophesee-ai/prophesee_ros_wrapper). ROS 1 "Header"/"time" and ROS 2 spellings differ.
@@ -157,11 +157,7 @@ class RosbagSource(EventSource):
                 break
         finally:
             bag.close()
-        if geometry is not None and sensor is not None and sensor != geometry:
-            raise FormatError(f"the messages say the sensor is {geometry} but {sensor} was given; drop --sensor or fix it", path)
-        sensor = geometry or sensor
-        if sensor is None:
-            raise no_geometry_error(path, f"the messages on {self.topic} (width/height 0)")
+        sensor = resolve_sensor(path, geometry, sensor, f"the messages on {self.topic} (width/height 0)", says="the messages say")
         super().__init__(path, sensor)
 
     def _geometry(self, bag: _Bag, raw) -> tuple[int, int, str]:

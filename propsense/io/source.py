@@ -58,6 +58,20 @@ def no_geometry_error(path: Path, where: str) -> FormatError:
     return FormatError(f"{where} gives no sensor size; pass it with --sensor WIDTHxHEIGHT (e.g. --sensor 1280x720)", path)
 
 
+def resolve_sensor(path: Path, geometry: SensorSize | None, sensor: SensorSize | None, where: str,
+                   says: str = "the file says") -> SensorSize:
+    """The sensor size of a file: its own ``geometry`` if it has one, else the user's ``--sensor``.
+
+    Both given and different is an error (never a silent choice); neither is an error naming
+    ``where`` the size was looked for.
+    """
+    if geometry is not None and sensor is not None and sensor != geometry:
+        raise FormatError(f"{says} the sensor is {geometry} but {sensor} was given; drop --sensor or fix it", path)
+    if geometry is None and sensor is None:
+        raise no_geometry_error(path, where)
+    return geometry or sensor
+
+
 class EventSource:
     """An events file opened for streaming; subclasses implement :meth:`_batches`."""
 

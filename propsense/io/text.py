@@ -19,7 +19,7 @@ import pandas as pd
 
 from ..errors import FormatError
 from ..events import EVENT_DTYPE, TRIGGER_DTYPE, SensorSize
-from .source import BATCH_EVENTS, EventSource, no_geometry_error, parse_sensor
+from .source import BATCH_EVENTS, EventSource, resolve_sensor, parse_sensor
 
 COLUMN_ALIASES = {"t": ("t", "t_us", "timestamp"), "x": ("x",), "y": ("y",), "p": ("p", "on", "polarity")}
 _SENSOR_COMMENT = re.compile(r"^#\s*sensor[\s=:]+(\S+)", re.IGNORECASE)
@@ -118,11 +118,7 @@ class CsvSource(EventSource):
         if missing:
             raise FormatError(f"missing column(s) {', '.join(missing)} in the header row {','.join(header)!r}; "
                               "expected a header t,x,y,p", path)
-        if geometry is not None and sensor is not None and sensor != geometry:
-            raise FormatError(f"the file says the sensor is {geometry} but {sensor} was given; drop --sensor or fix it", path)
-        sensor = geometry or sensor
-        if sensor is None:
-            raise no_geometry_error(path, "the CSV (no '# sensor WIDTHxHEIGHT' line)")
+        sensor = resolve_sensor(path, geometry, sensor, "the CSV (no '# sensor WIDTHxHEIGHT' line)")
         super().__init__(path, sensor)
         # The numba parser handles the usual file: exactly the four columns, integers only.
         self._order = [next(f for f, a in COLUMN_ALIASES.items() if c in a) for c in header] \
