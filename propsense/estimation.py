@@ -40,13 +40,12 @@ def motor_of_detections(
     observer's heading (see :mod:`propsense.motors`).
     Returns ``(chunk_times, motor_ids)`` with motor_ids aligned to ``detections``.
     """
+    if np.any(np.diff(detections["t_s"]) < 0):
+        raise ValueError("detections must be sorted by t_s")
     motor_ids = np.zeros(len(detections), dtype=np.int16)
     times = np.unique(detections["t_s"])
     starts = np.searchsorted(detections["t_s"], times, side="left")
     ends = np.searchsorted(detections["t_s"], times, side="right")
-    order_ok = np.all(np.diff(detections["t_s"]) >= 0) if len(detections) > 1 else True
-    if not order_ok:
-        raise ValueError("detections must be sorted by t_s")
     R_fcu_camera = meta.T_fcu_camera.R
     for t, a, b in zip(times, starts, ends):
         rows = detections[a:b]
