@@ -673,14 +673,7 @@ def _circles_kernel(p, K, radius):
         u, v, a, b, th = p[m, 0], p[m, 1], p[m, 2], p[m, 3], p[m, 4]
         if not (a > 0 and b > 0 and np.isfinite(a)):
             continue
-        c, s = math.cos(th), math.sin(th)
-        ia, ib = 1.0 / a**2, 1.0 / b**2
-        A = c * c * ia + s * s * ib
-        B = c * s * (ia - ib)
-        Cc = s * s * ia + c * c * ib
-        D = -(A * u + B * v)
-        E = -(B * u + Cc * v)
-        F = A * u * u + 2.0 * B * u * v + Cc * v * v - 1.0
+        A, B, Cc, D, E, F = _conic_coeffs(u, v, a, b, th)
         Ccon[0, 0], Ccon[0, 1], Ccon[0, 2] = A, B, D
         Ccon[1, 0], Ccon[1, 1], Ccon[1, 2] = B, Cc, E
         Ccon[2, 0], Ccon[2, 1], Ccon[2, 2] = D, E, F
