@@ -37,7 +37,7 @@ from propsense.estimation import backend_file_stem, run_backend
 from propsense.flightlog import FlightLog
 from propsense.frames import quat_to_rotmat, slerp_quat
 from propsense.io.tables import read_table
-from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE, cov_from_upper
+from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, cov_from_upper
 
 #: The defaults before this tuning (tuned on synthetic measurements), for comparison.
 OLD_NOISE = factors.NoiseParams(
@@ -68,7 +68,7 @@ def load(log_dir: Path, fe_dir: Path) -> Sequence:
         name=Path(log_dir).name, log=log, gt=gt,
         rpm=read_table(fe_dir / "rpm.csv", RPM_DTYPE),
         detections=read_table(fe_dir / "detections.csv", DETECTION_DTYPE),
-        measurements=read_table(fe_dir / "measurements.csv", MEASUREMENT_DTYPE),
+        measurements=read_table(fe_dir / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS),
         t_start_s=t_start,
     )
 
@@ -142,12 +142,12 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
 # --------------------------------------------------------------------------- back-ends
 
 
-def run_all(seq: Sequence, noise: factors.NoiseParams, backends=("kf", "fixed-lag", "batch")) -> dict:
+def run_all(seq: Sequence, noise: factors.NoiseParams, backends=("kf", "fixed-lag", "batch"), lag_s: float = 0.5) -> dict:
     res = {}
     obs = seq.log.observer()
     for b in backends:
         start = time.perf_counter()
-        run = run_backend(b, seq.log.meta, obs, seq.rpm, seq.detections, seq.measurements, noise=noise)
+        run = run_backend(b, seq.log.meta, obs, seq.rpm, seq.detections, seq.measurements, lag_s=lag_s, noise=noise)
         r = evaluate_state(backend_file_stem(b), run.estimates, seq.gt, seq.t_start_s)
         res[b] = r
         res[b].wall_s = time.perf_counter() - start
@@ -191,6 +191,7 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override one NoiseParams field (exploration only; the defaults are what is reported)")
     ap.add_argument("--backends", default="kf,fixed-lag,batch", help="comma-separated back-ends (default: all)")
+    ap.add_argument("--lag", type=float, default=0.5, help="fixed-lag window [s] (default: 0.5, the issue's accuracy setting)")
     args = ap.parse_args(argv)
     if len(args.pairs) % 2:
         ap.error("give LOG_DIR FE_DIR pairs")
@@ -205,7 +206,7 @@ def main(argv=None) -> int:
             for k, v in calibrate(seq, noise).items():
                 print(f"  {k:<32} {_fmt(v)}")
         else:
-            res = run_all(seq, noise, tuple(args.backends.split(",")))
+            res = run_all(seq, noise, tuple(args.backends.split(",")), lag_s=args.lag)
             print(format_results(seq.name, res))
         sys.stdout.flush()
     return 0

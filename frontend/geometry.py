@@ -1066,22 +1066,37 @@ def refine_pnp_weighted(
     return PnPSolution(R=R, t=t, rms_px=rms)
 
 
-def pnp_covariance(
+def pnp_pose_covariance(
     camera: CameraConfig, sol: PnPSolution, hubs_body: np.ndarray, sigma_px: float | np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Covariances (camera frame) of the body origin ``t`` (3×3) and of ``b_z = R e_z`` (3×3)
-    for independent ``sigma_px`` pixel noise (one value or one per point):
-    ``Σ_ξ = (Jᵀ W J)⁻¹``, ``W = diag(σ⁻²)`` (G6) over the pose
-    ``ξ = (δθ, t)`` with the rotation perturbed on the left, ``R ← exp([δθ]×) R``, so that
-    ``δb_z = δθ × b_z``."""
+) -> np.ndarray:
+    """Covariance (6×6) of the pose ``ξ = (δθ, t)`` of a planar-PnP solution for independent
+    ``sigma_px`` pixel noise (one value or one per point): ``Σ_ξ = (Jᵀ W J)⁻¹``,
+    ``W = diag(σ⁻²)`` (G6), the rotation perturbed on the left in the camera frame,
+    ``R ← exp([δθ]×) R``."""
     X = np.asarray(hubs_body, float).reshape(-1, 3)
     w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
     J = _pose_residual_and_jacobian(camera, sol.R, sol.t, X)[1] * w[:, None]
     H = J.T @ J
-    cov = sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
+    return sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
+
+
+def pnp_covariance_parts(sol: PnPSolution, cov_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """From the pose covariance of :func:`pnp_pose_covariance`: the covariances (camera frame)
+    of the body origin ``t`` (3×3) and of ``b_z = R e_z`` (3×3, ``δb_z = δθ × b_z``), and the
+    1σ [rad] of the rotation about ``b_z`` (the yaw), ``sqrt(b_zᵀ Σ_θ b_z)``."""
     bz = sol.R[:, 2]
     S = -np.array([[0, -bz[2], bz[1]], [bz[2], 0, -bz[0]], [-bz[1], bz[0], 0]])  # δb = −[b]× δθ
-    return cov[3:, 3:], S @ cov[:3, :3] @ S.T
+    C_rot = cov_pose[:3, :3]
+    return cov_pose[3:, 3:], S @ C_rot @ S.T, float(np.sqrt(max(float(bz @ C_rot @ bz), 0.0)))
+
+
+def pnp_covariance(
+    camera: CameraConfig, sol: PnPSolution, hubs_body: np.ndarray, sigma_px: float | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Covariances (camera frame) of the body origin ``t`` (3×3) and of ``b_z`` (3×3) for
+    independent ``sigma_px`` pixel noise (:func:`pnp_pose_covariance`, :func:`pnp_covariance_parts`)."""
+    cov_t, cov_bz, _ = pnp_covariance_parts(sol, pnp_pose_covariance(camera, sol, hubs_body, sigma_px))
+    return cov_t, cov_bz
 
 
 def yaw_in_plane(R_ref_body: np.ndarray) -> float:

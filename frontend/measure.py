@@ -31,10 +31,20 @@
 3. **Position.** ``"span"`` is the paper's: ``Z = f D / d`` from the mean image diagonal of
    the hubs, the centre at the diagonals' intersection, pinhole back-projection. ``"pnp"``
    solves the planar PnP of the four hub centres on the known motor layout (IPPE), which
-   corrects the span's foreshortening under tilt; the layout's symmetric ambiguities are
-   resolved by the camera-facing constraint, the ellipse normal and the previous yaw. With
-   fewer than four hubs ``"pnp"`` falls back to the span.
-4. **Frames.** camera → observer FCU (``T_fcu_camera``) → world (the observer pose at the
+   corrects the span's foreshortening under tilt. With fewer than four hubs ``"pnp"`` falls
+   back to the span. Both are computed whenever possible and written side by side
+   (``px_span ..``, ``px_pnp ..``) so evaluation compares them on the same chunks.
+4. **Yaw.** The PnP pose gives the heading up to the layout's symmetries: the planar
+   reversal is resolved by the camera-facing constraint and the ellipse normal; the four
+   relabellings of a square layout (yaw + k·90°) by the rotors' spin directions, seen in the
+   order of each disk's events (:mod:`frontend.spin`; needs each propeller's RPM, passed as
+   ``rpm`` rows), which tells the diagonal pairs apart, and by tracking: the candidate yaws
+   are carried from chunk to chunk as hypotheses (evidence forgotten by ``yaw_memory`` per
+   chunk, a small bonus for the one chosen before). What no view from above can tell —
+   the layout turned by 180°, same spins — is settled when the track starts by a prior
+   towards the observer's heading (σ ``yaw_prior_deg``, the leader–follower formation) and
+   then kept by tracking.
+5. **Frames.** camera → observer FCU (``T_fcu_camera``) → world (the observer pose at the
    chunk's time, supplied by the caller); covariances rotated with them.
 
 ``measure`` never raises: bad input yields a row with ``pos_valid``/``bz_valid`` False and
@@ -55,6 +65,7 @@ from propsense.frames import RigidTransform, roll_pitch_from_bz
 from propsense.records import MEASUREMENT_DTYPE, set_cov_upper
 
 from . import geometry as geo
+from . import spin as spin_sense
 
 POSITION_METHODS = ("span", "pnp")
 BZ_METHODS = ("main", "fused")
@@ -98,9 +109,14 @@ class MeasurementDetail:
     cov_position_camera: np.ndarray | None = None
     position_method_used: str = ""
     pnp: geo.PnPSolution | None = None
-    yaw_camera_rad: float = math.nan
     bz_p_ambiguous: float = math.nan  # probability left on the rejected circle solution
     bz_alternative: np.ndarray | None = None  # the rejected circle solution
+    position_span_camera: np.ndarray | None = None  # both methods, whichever was selected
+    position_pnp_camera: np.ndarray | None = None
+    yaw_world_rad: float = math.nan  # (camera frame without an observer pose: not written)
+    yaw_sigma_rad: float = math.nan
+    spin_evidence: np.ndarray | None = None  # per detection [nats] for image sense +1 (frontend.spin)
+    motor_of_hub: dict | None = None  # detection index -> motor id under the chosen PnP labelling
     error: str = ""
 
 
@@ -247,6 +263,15 @@ class Measurer:
     circle_depth_floor
         With only one or two propellers the position comes from their outlines' circles; their
         depth gets this relative 1σ as model error (the envelope outline's size error).
+    yaw_prior_deg
+        1σ of the prior towards the observer's heading when a yaw track starts.
+    yaw_memory, yaw_hysteresis_nats, yaw_gate_deg, yaw_reset_s
+        Per-chunk forgetting factor of the yaw hypotheses' evidence; the bonus of the one chosen
+        in the previous chunk (what keeps the 180° choice once made); how far a candidate may be
+        from a hypothesis to inherit its evidence; after how long without a yaw the track restarts.
+    spin_cap_nats, rpm_max_age_s
+        Cap of one disk's spin-sense evidence per chunk (:func:`frontend.spin.sense_evidence`);
+        the oldest RPM estimate used for it.
     """
 
     def __init__(
@@ -268,6 +293,13 @@ class Measurer:
         max_rim_gap_deg: float = 110.0,
         detection_sigma_px: float = 8.0,
         circle_depth_floor: float = 0.03,
+        yaw_prior_deg: float = 45.0,
+        yaw_memory: float = 0.8,
+        yaw_hysteresis_nats: float = 0.5,
+        yaw_gate_deg: float = 30.0,
+        yaw_reset_s: float = 1.0,
+        spin_cap_nats: float = 4.0,
+        rpm_max_age_s: float = 0.25,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -294,6 +326,18 @@ class Measurer:
         self.max_rim_gap_deg = float(max_rim_gap_deg)
         self.detection_sigma_px = float(detection_sigma_px)
         self.circle_depth_floor = float(circle_depth_floor)
+        self.yaw_prior_rad = math.radians(yaw_prior_deg)
+        self.yaw_memory = float(yaw_memory)
+        self.yaw_hysteresis_nats = float(yaw_hysteresis_nats)
+        self.yaw_gate_rad = math.radians(yaw_gate_deg)
+        self.yaw_reset_s = float(yaw_reset_s)
+        self.spin_cap_nats = float(spin_cap_nats)
+        self.rpm_max_age_s = float(rpm_max_age_s)
+        self._yaw_hyps: list[tuple[float, float]] = []  # (yaw [rad] in world or camera, log-weight)
+        self._yaw_chosen: float | None = None
+        self._yaw_t = -math.inf
+        self._rpm_latest: dict[int, tuple[float, float]] = {}  # prop_id -> (t_s, rpm)
+        self._motor_spin = np.array([m.spin_sign for m in vehicle.motors], float)
         self._sigma_hub = np.full(4, self.sigma_px)  # per hub [px], set per chunk
         self._label: np.ndarray | None = None  # scratch image of the pixel-to-propeller assignment
         self._lut = _undistort_lut(camera)
@@ -304,7 +348,6 @@ class Measurer:
         self._layout_centre, self._layout_rot90 = self._square_layout()
         self.prev_bz_world: np.ndarray | None = None
         self.prev_bz_camera: np.ndarray | None = None
-        self.prev_yaw_camera: float | None = None
         self._depth_ref: tuple[float, float] | None = None  # (camera depth [m], t_s) last measured
         self._t_s = math.nan
         self.last = MeasurementDetail()
@@ -315,17 +358,26 @@ class Measurer:
         """Forget the carried state (previous b_z, hypotheses, yaw): a new, unrelated sequence."""
         self.prev_bz_world = None
         self.prev_bz_camera = None
-        self.prev_yaw_camera = None
         self._hyp = []
         self._depth_ref = None
+        self._yaw_hyps, self._yaw_chosen, self._yaw_t = [], None, -math.inf
+        self._rpm_latest = {}
 
     def measure(
-        self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None
+        self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None,
+        rpm: np.ndarray | None = None,
     ) -> np.ndarray:
-        """One ``MEASUREMENT_DTYPE`` row (shape (1,)) for the chunk centred at ``t_s``."""
+        """One ``MEASUREMENT_DTYPE`` row (shape (1,)) for the chunk centred at ``t_s``.
+
+        ``rpm``: the frontend's RPM_DTYPE rows emitted so far at this chunk (only their newest
+        valid value per propeller is kept); used for the spin senses that resolve the yaw."""
         rec = _nan_row(t_s)
         self.last = MeasurementDetail()
         self._t_s = float(t_s)
+        if rpm is not None and len(rpm):
+            for r in np.atleast_1d(rpm):
+                if r["valid"] and np.isfinite(r["rpm"]):
+                    self._rpm_latest[int(r["prop_id"])] = (float(r["t_s"]), float(r["rpm"]))
         try:
             self._measure(rec, events, detections, T_world_fcu)
         except Exception as exc:  # the pipeline must go on; the row says why it is invalid
@@ -358,9 +410,12 @@ class Measurer:
             # Second pass: an ellipse's centre is not the image of the circle's centre under
             # perspective; with the branch chosen, use the projected 3-D centre instead.
             hubs_px, self._sigma_hub = self._hub_centres(dets, fits, self.last.bz_camera)
-            # (the span needs no PnP from here on)
-            pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 and self.position_method == "pnp" else []
-        pos_reason = self._position(hubs_px, pnp_cands)
+            pnp_cands = self._pnp_candidates(hubs_px) if len(hubs_px) == 4 else []
+        chosen_pnp = None
+        if pnp_cands:
+            evidence = self._spin_evidence(events, dets, fits, hubs_px)
+            chosen_pnp = self._select_pnp(pnp_cands, evidence, T_world_camera, T_world_fcu, dets)
+        pos_reason = self._position(hubs_px, chosen_pnp)
         if pos_reason == REASON_OK and self.last.position_camera is not None:
             self._depth_ref = (float(self.last.position_camera[2]), self._t_s)
 
@@ -392,6 +447,13 @@ class Measurer:
                 self.prev_bz_world = bz_w
             else:
                 bz_reason = bz_reason or REASON_NONFINITE
+        if np.isfinite(self.last.yaw_world_rad):
+            rec["yaw_deg"] = math.degrees(self.last.yaw_world_rad)
+            rec["yaw_sigma_deg"] = math.degrees(self.last.yaw_sigma_rad)
+            rec["yaw_valid"] = bool(np.isfinite(self.last.yaw_sigma_rad))
+        for name, P_c in (("span", self.last.position_span_camera), ("pnp", self.last.position_pnp_camera)):
+            if P_c is not None and np.all(np.isfinite(P_c)):
+                rec[f"px_{name}"], rec[f"py_{name}"], rec[f"pz_{name}"] = T_world_camera.apply(P_c)
         if self.last.position_camera is not None:
             P_c = self.last.position_camera
             p_w = T_world_camera.apply(P_c)
@@ -617,17 +679,20 @@ class Measurer:
         samples = np.where((samples @ n)[:, None] >= 0, samples, -samples)
         return geo.unit_vector_covariance(samples, n, 0.05 * self.bz_floor_rad)
 
-    def _position(self, hubs_px: np.ndarray, pnp_cands) -> int:
+    def _position(self, hubs_px: np.ndarray, chosen_pnp) -> int:
+        """Position of the selected method into ``self.last`` (both methods' when available)."""
         if len(hubs_px) < 3:
             return self._position_from_circles()
-        hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
-        D = self.vehicle.hub_diagonal_m
-        if self.position_method == "pnp" and pnp_cands:
-            sol, body, uv, order = self._select_pnp(pnp_cands)
+        span = self._span_position(hubs_px)
+        if not isinstance(span, int):
+            self.last.position_span_camera = span[0]
+        if chosen_pnp is not None and chosen_pnp[0].t[2] > 0:
+            self.last.position_pnp_camera = chosen_pnp[0].t
+        if self.position_method == "pnp" and chosen_pnp is not None:
+            sol, cov_pose = chosen_pnp
             if sol.t[2] <= 0:
                 return REASON_BEHIND
-            cov_t, cov_bz = geo.pnp_covariance(self.camera, sol, body, np.asarray(self._sigma_hub)[order])
-            self.last.pnp = sol
+            cov_t, cov_bz, _ = geo.pnp_covariance_parts(sol, cov_pose)
             self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             self.last.position_method_used = "pnp"
             if self.bz_method == "fused" and self.last.bz_camera is not None:
@@ -635,6 +700,17 @@ class Measurer:
                 self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
                     self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * (0.05 * self.bz_floor_rad) ** 2)
             return REASON_OK
+        if isinstance(span, int):
+            return span
+        self.last.position_camera, self.last.cov_position_camera = span
+        self.last.position_method_used = "span"
+        return REASON_OK
+
+    def _span_position(self, hubs_px: np.ndarray) -> tuple[np.ndarray, np.ndarray] | int:
+        """The paper's position (G4, G5) from three or four hubs: (P, covariance) in the camera
+        frame, or a reason code."""
+        hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
+        D = self.vehicle.hub_diagonal_m
         sig = np.asarray(self._sigma_hub, float)
         good = sig <= 3.0 * max(float(np.min(sig)), self.sigma_px)
         if 3 <= good.sum() < len(sig):  # a hub known only from its detection blob: leave it out
@@ -657,10 +733,7 @@ class Measurer:
         ray = P / np.linalg.norm(P)
         cos_t = abs(float(bz @ ray)) if bz is not None else math.cos(math.radians(20.0))
         sigma_fs = P[2] * (1.0 - cos_t) / 2.0
-        cov = cov + sigma_fs**2 * np.outer(ray, ray) / ray[2] ** 2
-        self.last.position_camera, self.last.cov_position_camera = P, cov
-        self.last.position_method_used = "span"
-        return REASON_OK
+        return P, cov + sigma_fs**2 * np.outer(ray, ray) / ray[2] ** 2
 
     def _circle_centre(self, fit: PropellerFit, bz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The 3-D hub (camera frame) of one propeller: the centre of its outline's circle
@@ -769,11 +842,13 @@ class Measurer:
                     return None, None
         return c, rots
 
-    def _pnp_candidates(self, hubs_px: np.ndarray) -> list[tuple[geo.PnPSolution, np.ndarray, np.ndarray]]:
+    def _pnp_candidates(self, hubs_px: np.ndarray) -> list[tuple]:
         """Planar PnP over the layout's cyclic correspondences (hubs ordered by image angle,
         motors by body angle, both directions, every rotation), each with both IPPE solutions;
         kept: the camera-facing ones (``b_z · t < 0``) within 2σ of the best reprojection RMS.
-        The layout's symmetries leave several with equal error (differing in yaw only)."""
+        The layout's symmetries leave several with equal error (differing in yaw only).
+        Each is ``(solution, motor positions, hub pixels, hub order, motor indices)``: the i-th
+        of the ordered hubs (detection ``order[i]``) is motor ``motor_indices[i]``."""
         mo = self._motor_angle_order
         if len(mo) != 4 or len(hubs_px) != 4:
             return []
@@ -785,7 +860,8 @@ class Measurer:
             body0 = self._motor_body[mo[(direction * np.arange(4)) % 4]]
             sols0 = geo.solve_planar_pnp(self.camera, uv, body0) if self._layout_rot90 is not None else []
             for shift in range(4):
-                body = self._motor_body[mo[(direction * np.arange(4) + shift) % 4]]
+                motor_idx = mo[(direction * np.arange(4) + shift) % 4]
+                body = self._motor_body[motor_idx]
                 if self._layout_rot90 is None:
                     sols = geo.solve_planar_pnp(self.camera, uv, body)
                 else:
@@ -797,29 +873,103 @@ class Measurer:
                 for sol in sols:
                     if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
                         continue
-                    cands.append((sol, body, uv, order))
+                    cands.append((sol, body, uv, order, motor_idx))
         if not cands:
             return []
         tol = min(c[0].rms_px for c in cands) + 2.0 * self._sigma_rms
         return [c for c in cands if c[0].rms_px <= tol]
 
-    def _select_pnp(self, cands):
-        """The PnP solution whose z-axis is nearest the disambiguated ellipse normal (the planar
-        reversal ambiguity), then with the least reprojection error, then the yaw nearest the
-        previous one (the layout's rotational symmetry); refined by Levenberg–Marquardt."""
-        bz_ref = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+    def _spin_evidence(self, events: np.ndarray, dets: np.ndarray, fits: list[PropellerFit],
+                       hubs_px: np.ndarray) -> np.ndarray | None:
+        """Per detection, the evidence [nats] that its blades turn towards increasing image angle
+        (:mod:`frontend.spin`, S1–S3), or None when no propeller has a recent RPM estimate."""
+        omega = np.full(len(dets), np.nan)
+        for k, d in enumerate(dets):
+            known = self._rpm_latest.get(int(d["prop_id"]))
+            if known is not None and self._t_s - known[0] <= self.rpm_max_age_s:
+                omega[k] = known[1] * 2.0 * math.pi / 60.0
+        if events is None or len(events) == 0 or not np.isfinite(omega).any():
+            return None
+        a = dets["semi_major_px"].astype(float)
+        b = dets["semi_minor_px"].astype(float)
+        ang = np.radians(dets["angle_deg"].astype(float))
+        centres = np.asarray(hubs_px, float).copy()
+        for k, f in enumerate(fits):
+            if f.ellipse is not None:  # the outline's shape, about its centre (not the hub's image)
+                a[k], b[k], ang[k] = f.ellipse.a, f.ellipse.b, math.radians(f.ellipse.angle_deg)
+                centres[k] = geo.distort_ideal(self.camera, np.array([[f.ellipse.u, f.ellipse.v]]))[0]
+        ok = (a > 1.0) & (b > 1.0)
+        a, b = np.where(ok, a, 1.0), np.where(ok, b, 1.0)
+        omega = np.where(ok, omega, np.nan)
+        powers, counts = spin_sense.rotation_sense_powers(events, centres, spin_sense.ellipse_whitening(a, b, ang),
+                                                          omega, self.vehicle.blades, 1.2 * a + 2.0)
+        evidence = spin_sense.sense_evidence(powers, self.spin_cap_nats)
+        evidence[counts < self.min_events] = 0.0
+        self.last.spin_evidence = evidence
+        return evidence
 
-        def score(item):
+    def _select_pnp(self, cands, spin_evidence: np.ndarray | None, T_world_camera: RigidTransform | None,
+                    T_world_fcu: RigidTransform | None, dets: np.ndarray):
+        """The PnP pose, refined by weighted Gauss–Newton, and its 6×6 covariance.
+
+        The planar reversal: the solution whose z-axis is nearest the disambiguated ellipse
+        normal, with the least reprojection error. The layout's relabellings (same error,
+        yaws k·90° apart) are scored by the spin senses (each hub's evidence for the sense its
+        motor would show, S4) and tracked as hypotheses in the world frame (see the module
+        docstring); a new track gets the prior towards the observer's heading."""
+        bz_ref = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+        two_pi = 2.0 * math.pi
+
+        def geometric_score(item):
             sol = item[0]
             s = 4 * (sol.rms_px / max(self._sigma_rms, 1e-3)) ** 2
             if bz_ref is not None:
                 s += (geo.angle_between(sol.bz_camera, bz_ref) / math.radians(5.0)) ** 2
-            if self.prev_yaw_camera is not None:
-                s += 1e-3 * abs(math.remainder(geo.yaw_in_plane(sol.R) - self.prev_yaw_camera, 2 * math.pi))
             return s
 
-        sol, body, uv, order = min(cands, key=score)
-        sol = geo.refine_pnp_weighted(self.camera, sol, uv, body, np.asarray(self._sigma_hub)[order])
-        self.prev_yaw_camera = geo.yaw_in_plane(sol.R)
-        self.last.yaw_camera_rad = self.prev_yaw_camera
-        return sol, body, uv, order
+        scores = np.array([geometric_score(c) for c in cands])
+        s0 = float(scores.min())
+        R_ref = T_world_camera.R if T_world_camera is not None else np.eye(3)
+        items = []  # (yaw, candidate, log-likelihood), one per distinct yaw
+        for i in np.argsort(scores, kind="stable"):
+            if scores[i] > s0 + 4.0:
+                break
+            c = cands[i]
+            yaw = geo.yaw_in_plane(R_ref @ c[0].R)
+            if any(abs(math.remainder(yaw - y, two_pi)) < math.radians(5.0) for y, _, _ in items):
+                continue
+            ll = -0.5 * (float(scores[i]) - s0)
+            if spin_evidence is not None:
+                sense = spin_sense.image_rotation_sense(self._motor_spin[c[4]], c[0].bz_camera)
+                ll += 0.5 * float(np.sum(sense * spin_evidence[c[3]]))
+            items.append((yaw, c, ll))
+        tracking = bool(self._yaw_hyps) and (self._t_s - self._yaw_t) <= self.yaw_reset_s
+        logw = np.empty(len(items))
+        for j, (yaw, _, ll) in enumerate(items):
+            w = ll
+            if tracking:
+                prev_y, prev_w = min(self._yaw_hyps, key=lambda h: abs(math.remainder(h[0] - yaw, two_pi)))
+                if abs(math.remainder(prev_y - yaw, two_pi)) < self.yaw_gate_rad:
+                    w += self.yaw_memory * prev_w
+                    if self._yaw_chosen is not None and abs(math.remainder(self._yaw_chosen - yaw, two_pi)) < self.yaw_gate_rad:
+                        w += self.yaw_hysteresis_nats
+                else:
+                    w += self.yaw_memory * min(h[1] for h in self._yaw_hyps)
+            elif T_world_fcu is not None and T_world_camera is not None:
+                heading = geo.yaw_in_plane(T_world_fcu.R)
+                w += -0.5 * (math.remainder(yaw - heading, two_pi) / self.yaw_prior_rad) ** 2
+            logw[j] = w
+        logw = np.maximum(logw - logw.max(), -50.0)
+        self._yaw_hyps = [(items[j][0], float(logw[j])) for j in range(len(items))]
+        _, (sol, body, uv, order, motor_idx), _ = items[int(np.argmax(logw))]
+        sigma = np.asarray(self._sigma_hub)[order]
+        sol = geo.refine_pnp_weighted(self.camera, sol, uv, body, sigma)
+        cov_pose = geo.pnp_pose_covariance(self.camera, sol, body, sigma)
+        self._yaw_chosen = geo.yaw_in_plane(R_ref @ sol.R)
+        self._yaw_t = self._t_s
+        self.last.pnp = sol
+        self.last.motor_of_hub = {int(order[i]): self.vehicle.motors[int(motor_idx[i])].id for i in range(len(order))}
+        if T_world_camera is not None:
+            self.last.yaw_world_rad = self._yaw_chosen
+            self.last.yaw_sigma_rad = geo.pnp_covariance_parts(sol, cov_pose)[2]
+        return sol, cov_pose

@@ -202,7 +202,7 @@ def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: boo
             if measurer is not None:
                 m0 = time.perf_counter()
                 pose = observer.transform_at(res.t_s) if observer is not None and observer.covers(res.t_s) else None
-                meas_out.add(measurer.measure(res.t_s, res.events, res.detections, pose))
+                meas_out.add(measurer.measure(res.t_s, res.events, res.detections, pose, res.rpm))
                 meas_s += time.perf_counter() - m0
             if bar is not None and fe.n_chunks % 20 == 0:
                 done = t_last - (span[0] if span else t_first)

@@ -22,7 +22,13 @@ at what instant it is stamped.
     and its covariance; ``roll_deg, pitch_deg`` implied by it (yaw-free decomposition);
     ``depth_m`` the camera-frame depth; the camera-frame ray ``ray_x, ray_y, ray_z`` (world
     frame) along which depth noise lies; validity flags and a reason code
-    (``MEASUREMENT_REASONS``).
+    (``MEASUREMENT_REASONS``). ``yaw_deg`` the target's heading in world (the body x axis
+    about world z, from the hubs' planar PnP with the layout's symmetry resolved by the
+    rotors' spin directions and tracking), its 1σ ``yaw_sigma_deg`` and ``yaw_valid``. Both
+    position methods side by side, whichever ``px, py, pz`` holds: ``px_span .. pz_span``
+    (the paper's span depth) and ``px_pnp .. pz_pnp`` (planar PnP), NaN where a method had
+    no answer. The columns after ``reason`` were added later: a file without them reads with
+    NaN / False there (``MEASUREMENT_LATER_COLUMNS``).
 
 ``ESTIMATE_DTYPE`` (``estimates_<backend>.csv``) — one row per state: position, velocity,
     roll, pitch and their 1σ, ``flag``: a bit mask, 0 = ok; 1 = predicted through (no usable
@@ -61,8 +67,13 @@ MEASUREMENT_DTYPE = np.dtype(
         ("roll_deg", "f8"), ("pitch_deg", "f8"), ("depth_m", "f8"),
         ("ray_x", "f8"), ("ray_y", "f8"), ("ray_z", "f8"),
         ("pos_valid", "?"), ("bz_valid", "?"), ("reason", "i1"),
+        ("yaw_deg", "f8"), ("yaw_sigma_deg", "f8"), ("yaw_valid", "?"),
+        ("px_span", "f8"), ("py_span", "f8"), ("pz_span", "f8"),
+        ("px_pnp", "f8"), ("py_pnp", "f8"), ("pz_pnp", "f8"),
     ]
 )
+MEASUREMENT_LATER_COLUMNS = ("yaw_deg", "yaw_sigma_deg", "yaw_valid", "px_span", "py_span", "pz_span",
+                             "px_pnp", "py_pnp", "pz_pnp")
 
 MEASUREMENT_REASONS = {
     0: "ok",

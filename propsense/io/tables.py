@@ -49,12 +49,19 @@ def read_columns(path: str | Path, columns: list[str], optional: tuple[str, ...]
     return out
 
 
-def read_table(path: str | Path, dtype: np.dtype) -> np.ndarray:
-    """Read a CSV written by :func:`write_table` back into a structured array of ``dtype``."""
-    cols = read_columns(path, list(dtype.names))
+def read_table(path: str | Path, dtype: np.dtype, optional: tuple[str, ...] = ()) -> np.ndarray:
+    """Read a CSV written by :func:`write_table` back into a structured array of ``dtype``.
+
+    Columns named in ``optional`` may be absent (a file written before they existed): they
+    read as NaN (floats) or False (flags)."""
+    cols = read_columns(path, [n for n in dtype.names if n not in optional], optional)
     n = len(next(iter(cols.values()))) if cols else 0
     rec = np.zeros(n, dtype=dtype)
     for name in dtype.names:
+        if name not in cols:
+            if dtype[name].kind == "f":
+                rec[name] = np.nan
+            continue
         rec[name] = cols[name].astype(dtype[name]) if dtype[name] != np.bool_ else cols[name] != 0
     return rec
 
