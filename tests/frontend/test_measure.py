@@ -11,7 +11,7 @@ from frontend.measure import Measurer
 from propsense.config import CameraConfig, Motor, VehicleConfig
 from propsense.events import EVENT_DTYPE
 from propsense.frames import R_FCU_CAMERA_DOWNWARD, RigidTransform, roll_pitch_from_bz, rotmat_from_rpy
-from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_REASONS, cov_from_upper
+from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_REASONS, RPM_DTYPE, cov_from_upper
 
 CAMERA = CameraConfig(1280, 720, 1030.5, 1029.2, 641.3, 358.4, (-0.085, 0.045, 0.0003, -0.0002, 0.0))
 ARM = 0.5 / (2 * math.sqrt(2))
@@ -352,3 +352,125 @@ def test_garbage_never_raises(bad):
 def test_constructor_rejects_unknown_methods():
     with pytest.raises(ValueError):
         Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="stereo")
+
+
+# --------------------------------------------------------------------------- yaw
+
+
+def render_spinning(T_cam_body, rng, rpm=5000.0, blade_width_rad=0.4, events_per_prop=6000):
+    """A 10 ms chunk of the four 2-blade rotors turning by their motors' spin (ccw about body
+    z for "ccw"): events on the blade edges at the angles they reach at each event's time (ON
+    at the leading edge, OFF at the trailing one), projected with the lens; detections as
+    :func:`render`; and the RPM rows the frontend would give."""
+    R = VEHICLE.propeller_radius_m
+    omega = rpm * 2 * math.pi / 60
+    parts, dets = [], np.zeros(4, DETECTION_DTYPE)
+    for k, m in enumerate(VEHICLE.motors):
+        n = events_per_prop
+        t = rng.integers(0, 10_000, n)
+        trailing = rng.random(n) < 0.5
+        th = rng.uniform(0, 2 * math.pi) + m.spin_sign * omega * t * 1e-6 + math.pi * rng.integers(0, 2, n) \
+            - m.spin_sign * trailing * blade_width_rad
+        r = R * np.sqrt(rng.uniform(0.05, 1.0, n))
+        P_b = np.array(m.position_m) + np.column_stack([r * np.cos(th), r * np.sin(th), np.zeros(n)])
+        xy = np.round(_project(T_cam_body.apply(P_b))).astype(int)
+        ev = np.zeros(n, EVENT_DTYPE)
+        ev["t"], ev["x"], ev["y"], ev["p"] = t, xy[:, 0], xy[:, 1], (~trailing).astype(np.uint8)
+        parts.append(ev)
+        d = dets[k]
+        d["prop_id"] = k + 1
+        d["u_px"], d["v_px"] = _project(T_cam_body.apply(np.array(m.position_m))[None])[0]
+        d["n_events"] = n
+        d["bbox_x0"], d["bbox_y0"] = xy.min(axis=0)
+        d["bbox_x1"], d["bbox_y1"] = xy.max(axis=0)
+        d["valid"] = True
+    ev = np.concatenate(parts)
+    ev = ev[np.argsort(ev["t"], kind="stable")]
+    rpm_rows = np.zeros(4, RPM_DTYPE)
+    rpm_rows["prop_id"] = np.arange(1, 5)
+    rpm_rows["rpm"] = rpm * rng.uniform(0.98, 1.02, 4)
+    rpm_rows["valid"] = True
+    return ev, dets, rpm_rows
+
+
+def _yaw_error_deg(rec, T_wb):
+    truth = math.atan2(T_wb.R[1, 0], T_wb.R[0, 0])
+    return abs(math.degrees(math.remainder(math.radians(float(rec["yaw_deg"][0])) - truth, 2 * math.pi)))
+
+
+def _scene_with_heading_offset(rng, offset_deg):
+    """A random scene whose target heading is ``offset_deg`` from the observer's."""
+    T_world_fcu, T_wb, _ = random_scene(rng, 30)
+    heading = math.atan2(T_world_fcu.R[1, 0], T_world_fcu.R[0, 0])
+    yaw_now = math.atan2(T_wb.R[1, 0], T_wb.R[0, 0])
+    Rz = rotmat_from_rpy(0, 0, heading + math.radians(offset_deg) - yaw_now)
+    T_wb = RigidTransform(Rz @ T_wb.R, T_wb.t)
+    T_cb = T_world_fcu.compose(T_FCU_CAMERA).inverse().compose(T_wb)
+    return T_world_fcu, T_wb, T_cb
+
+
+def test_yaw_from_spin_senses_resolves_the_square_layout():
+    """Targets turned up to ±85° from the observer's heading: the PnP yaw is right within 1°
+    on the first chunk with the spin senses (the diagonal pairs spin opposite ways), while
+    the heading prior alone (no RPM, so no spin) picks the relabelling nearest the observer's
+    heading, 90° wrong beyond ±45°; the prior settles only the 180° turn no view from above
+    can tell."""
+    rng = np.random.default_rng(7)
+    for offset in (-85, -60, -20, 0, 30, 55, 85):
+        T_world_fcu, T_wb, T_cb = _scene_with_heading_offset(rng, offset)
+        ev, dets, rpm = render_spinning(T_cb, rng)
+        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu, rpm)
+        assert r["yaw_valid"][0] and _yaw_error_deg(r, T_wb) < 1.0, offset
+        assert 0 < r["yaw_sigma_deg"][0] < 2.0
+        r0 = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu)
+        if abs(offset) < 45:
+            assert _yaw_error_deg(r0, T_wb) < 1.0, offset
+        else:  # the layout turned by 90° (about 90° of heading: the target is tilted)
+            assert _yaw_error_deg(r0, T_wb) > 60.0, offset
+
+
+def test_yaw_follows_the_spins_the_vehicle_declares():
+    """The same events with the declared spins swapped: the yaw comes out about 90° off, so it is the
+    spin senses that choose it (not the prior)."""
+    rng = np.random.default_rng(8)
+    swapped = VehicleConfig(*[getattr(VEHICLE, f) for f in ("mass_kg", "thrust_coefficient", "torque_coefficient",
+                                                           "k_roll", "k_pitch", "hub_diagonal_m", "propeller_radius_m",
+                                                           "blades")],
+                            tuple(Motor(m.id, m.position_m, "cw" if m.spin == "ccw" else "ccw") for m in VEHICLE.motors))
+    T_world_fcu, T_wb, T_cb = _scene_with_heading_offset(rng, 10)
+    ev, dets, rpm = render_spinning(T_cb, rng)
+    r = Measurer(CAMERA, swapped, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu, rpm)
+    assert _yaw_error_deg(r, T_wb) > 60.0
+    r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu, rpm)
+    assert _yaw_error_deg(r, T_wb) < 1.0
+
+
+def test_yaw_is_tracked_through_a_full_turn():
+    """A target turning 360° at 120°/s under a still observer: every chunk's yaw within 1°
+    (tracking carries the relabelling across the layout's 90° symmetry, and past the 180° the
+    prior alone would get wrong)."""
+    rng = np.random.default_rng(9)
+    T_world_fcu = RigidTransform(np.eye(3), np.array([0.0, 0.0, 10.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="span")
+    for k in range(0, 300, 10):  # every 10th chunk of 3 s, so 12° apart
+        t = 0.01 * k
+        T_wb = RigidTransform(rotmat_from_rpy(0.1, -0.05, math.radians(120.0 * t)), np.array([0.3, -0.2, 5.0]))
+        ev, dets, rpm = render_spinning(T_wc.inverse().compose(T_wb), rng, events_per_prop=3000)
+        rpm["t_s"] = t
+        r = M.measure(t, ev, dets, T_world_fcu, rpm)
+        assert r["yaw_valid"][0] and _yaw_error_deg(r, T_wb) < 1.0, t
+
+
+def test_both_position_methods_are_written_side_by_side():
+    """Whichever method fills px, py, pz, the row carries both; each equals what the Measurer
+    selecting that method writes."""
+    rng = np.random.default_rng(10)
+    T_world_fcu, T_wb, T_cb = random_scene(rng, 20)
+    ev, dets = render(T_cb, rng)
+    rows = {m: Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=m).measure(0.0, ev, dets, T_world_fcu)[0]
+            for m in ("span", "pnp")}
+    for m, r in rows.items():
+        for other in ("span", "pnp"):
+            side = _vec(r, [f"px_{other}", f"py_{other}", f"pz_{other}"])
+            assert np.allclose(side, _vec(rows[other], ["px", "py", "pz"]), atol=1e-9), (m, other)
