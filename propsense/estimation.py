@@ -5,6 +5,12 @@ available online (``t_avail_s``, the window's end). Online back-ends (``kf``, ``
 consume RPM *causally*: at a chunk, the newest estimate already available. The offline
 ``batch`` smoother consumes the *centre-stamped* RPM interpolated to each chunk's time, which
 removes the half-window lag.
+
+The target's heading (which propeller is which motor, and which way the RPM differential
+turns the body) is the frontend's yaw measurement (``yaw_deg``: planar PnP with the spin
+senses, :mod:`frontend.measure`), the newest one at or before each time and at most
+``YAW_HOLD_S`` old (causal, the same for every back-end); where there is none, the observer's
+own heading (the leader–follower assumption of :mod:`propsense.motors`).
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from .motors import assign_motors, heading_of, image_offsets_to_world_azimuths
 from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
 
 BACKENDS = ("kf", "fixed-lag", "batch")
+YAW_HOLD_S = 1.0
 CAUSAL_BACKENDS = {"kf": True, "fixed-lag": True, "batch": False}
 
 
@@ -31,13 +38,15 @@ def backend_file_stem(backend: str) -> str:
 
 
 def motor_of_detections(
-    detections: np.ndarray, meta: FlightLogMeta, observer: PoseTrajectory
+    detections: np.ndarray, meta: FlightLogMeta, observer: PoseTrajectory,
+    measurements: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """For every detection row, the motor id it is assigned to (0 when unassigned).
 
     Per chunk, the valid detections' offsets from their mean centre are turned into world
-    azimuths and matched jointly to the motor layout, assuming the target faces the
-    observer's heading (see :mod:`propsense.motors`).
+    azimuths and matched jointly to the motor layout turned by the target's heading
+    (:func:`target_heading`: the measured yaw from ``measurements``, else the observer's
+    heading; see :mod:`propsense.motors`).
     Returns ``(chunk_times, motor_ids)`` with motor_ids aligned to ``detections``.
     """
     if np.any(np.diff(detections["t_s"]) < 0):
@@ -47,7 +56,8 @@ def motor_of_detections(
     starts = np.searchsorted(detections["t_s"], times, side="left")
     ends = np.searchsorted(detections["t_s"], times, side="right")
     R_fcu_camera = meta.T_fcu_camera.R
-    for t, a, b in zip(times, starts, ends):
+    headings = target_heading(times, measurements, observer) if measurements is not None else None
+    for k, (t, a, b) in enumerate(zip(times, starts, ends)):
         rows = detections[a:b]
         good = rows["valid"] & np.isfinite(rows["u_px"]) & np.isfinite(rows["v_px"])
         if good.sum() < 2 or not observer.covers(t):
@@ -55,7 +65,8 @@ def motor_of_detections(
         R_world_fcu = observer.transform_at(t).R
         uv = np.column_stack([rows["u_px"][good], rows["v_px"][good]])
         az = image_offsets_to_world_azimuths(uv, uv.mean(axis=0), meta.camera, R_world_fcu @ R_fcu_camera)
-        mapping = assign_motors(rows["prop_id"][good], az, meta.vehicle, heading_of(R_world_fcu))
+        heading = headings[k] if headings is not None else heading_of(R_world_fcu)
+        mapping = assign_motors(rows["prop_id"][good], az, meta.vehicle, heading)
         idx = np.flatnonzero(good) + a
         motor_ids[idx] = [mapping[int(p)] for p in rows["prop_id"][good]]
     return times, motor_ids
@@ -100,19 +111,27 @@ def omega_per_motor(
         if len(rows) == 0:
             continue
         if causal:
-            order = np.argsort(rows["t_avail_s"], kind="stable")
-            ta, val = rows["t_avail_s"][order], rows["rpm"][order]
-            j = np.searchsorted(ta, t_query + 1e-9, side="right") - 1
-            have = (j >= 0)
-            jj = np.clip(j, 0, len(ta) - 1)
-            fresh = have & (t_query - ta[jj] <= max_age_s)
-            out[fresh, k] = val[jj[fresh]] * rad_per_rpm
+            fresh, val = newest_known(t_query, rows["t_avail_s"], rows["rpm"], max_age_s)
+            out[fresh, k] = val[fresh] * rad_per_rpm
         else:
             order = np.argsort(rows["t_s"], kind="stable")
             ts, val = rows["t_s"][order], rows["rpm"][order]
             inside = (t_query >= ts[0] - max_age_s) & (t_query <= ts[-1] + max_age_s)
             out[inside, k] = np.interp(t_query[inside], ts, val) * rad_per_rpm
     return out
+
+
+def newest_known(t_query: np.ndarray, t_known: np.ndarray, values: np.ndarray, max_age_s: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """For each query time, the newest value known at or before it and at most ``max_age_s``
+    old (causal): ``(have, value)``, value undefined where ``have`` is False."""
+    order = np.argsort(t_known, kind="stable")
+    tk, vk = np.asarray(t_known)[order], np.asarray(values)[order]
+    if len(tk) == 0:
+        return np.zeros(len(t_query), bool), np.full(len(t_query), np.nan)
+    j = np.searchsorted(tk, t_query + 1e-9, side="right") - 1
+    jj = np.clip(j, 0, len(tk) - 1)
+    return (j >= 0) & (t_query - tk[jj] <= max_age_s), vk[jj]
 
 
 def assumed_target_heading(t_s: np.ndarray, observer: PoseTrajectory) -> np.ndarray:
@@ -124,6 +143,18 @@ def assumed_target_heading(t_s: np.ndarray, observer: PoseTrajectory) -> np.ndar
         return np.zeros(len(t_s))
     R = quat_to_rotmat(observer.quat_at(t_s))
     return np.arctan2(R[:, 1, 0], R[:, 0, 0])
+
+
+def target_heading(t_s: np.ndarray, measurements: np.ndarray, observer: PoseTrajectory,
+                   hold_s: float = YAW_HOLD_S) -> np.ndarray:
+    """The target heading [rad] at ``t_s``: the newest valid ``yaw_deg`` measurement at or
+    before each time, at most ``hold_s`` old; elsewhere :func:`assumed_target_heading`."""
+    t_s = np.asarray(t_s, float)
+    out = assumed_target_heading(t_s, observer)
+    ok = measurements["yaw_valid"].astype(bool) & np.isfinite(measurements["yaw_deg"])
+    have, yaw = newest_known(t_s, measurements["t_s"][ok], np.radians(measurements["yaw_deg"][ok]), hold_s)
+    out[have] = yaw[have]
+    return out
 
 
 @dataclass
@@ -153,12 +184,12 @@ def run_backend(
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
     assert rpm.dtype == RPM_DTYPE and detections.dtype == DETECTION_DTYPE and measurements.dtype == MEASUREMENT_DTYPE
-    _, det_motor = motor_of_detections(detections, meta, observer)
+    _, det_motor = motor_of_detections(detections, meta, observer, measurements)
     t = measurements["t_s"]
     omega = omega_per_motor(t, rpm, detections, det_motor, meta.vehicle.motor_ids(), causal=CAUSAL_BACKENDS[backend])
     noise = noise if noise is not None else factors.NoiseParams()
     est = factors.make_estimator(backend, meta.vehicle, noise, lag_s=lag_s)
-    yaw = assumed_target_heading(t, observer)
+    yaw = target_heading(t, measurements, observer)
     steps = np.zeros(len(t))
     start = time.perf_counter()
     for k in range(len(t)):

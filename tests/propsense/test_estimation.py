@@ -3,9 +3,9 @@
 import numpy as np
 
 from propsense.config import parse_meta
-from propsense.estimation import motor_of_detections, omega_per_motor
+from propsense.estimation import YAW_HOLD_S, motor_of_detections, omega_per_motor, target_heading
 from propsense.flightlog import PoseTrajectory
-from propsense.records import DETECTION_DTYPE, RPM_DTYPE
+from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
 
 
 def _observer_still(yaw=0.0):
@@ -51,3 +51,30 @@ def test_causal_uses_only_available_rows_and_batch_interpolates(tmp_path, minima
     np.testing.assert_allclose(causal[:, 0] * to_rpm, [np.nan, 6000, 6000, 6000], equal_nan=True)
     np.testing.assert_allclose(centre[:, 0] * to_rpm, [6240, 6300, 6600, 6600])
     assert np.all(np.isnan(causal[:, 1:])) and np.all(np.isnan(centre[:, 1:]))
+
+
+def _yaw_measurements(times, yaw_deg, valid=True):
+    m = np.zeros(len(times), MEASUREMENT_DTYPE)
+    m["t_s"], m["yaw_deg"], m["yaw_valid"] = times, yaw_deg, valid
+    return m
+
+
+def test_measured_yaw_turns_the_motor_assignment(tmp_path, minimal_meta):
+    """The target measured at yaw 90° (facing the observer's left): the layout turns with it,
+    so the image's top-left propeller is the front-right motor; with no valid yaw the
+    observer's heading is assumed as before."""
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    det = _detections_square([0.005], meta)
+    _, motor = motor_of_detections(det, meta, _observer_still(), _yaw_measurements([0.0], [90.0]))
+    # the layout turned +90° (counter-clockwise from above): front-right -> front-left place, ...
+    assert list(motor[:4]) == [4, 1, 3, 2]
+    _, motor = motor_of_detections(det, meta, _observer_still(), _yaw_measurements([0.0], [90.0], valid=False))
+    assert list(motor[:4]) == [1, 3, 2, 4]
+
+
+def test_target_heading_holds_the_newest_yaw_causally():
+    obs = _observer_still(yaw=0.3)
+    m = _yaw_measurements([0.1, 0.2, 0.3], [10.0, 20.0, np.nan])
+    t = np.array([0.05, 0.1, 0.15, 0.25, 0.2 + YAW_HOLD_S + 0.01])
+    got = target_heading(t, m, obs)
+    np.testing.assert_allclose(got, np.radians([np.degrees(0.3), 10.0, 10.0, 20.0, np.degrees(0.3)]))
