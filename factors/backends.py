@@ -40,7 +40,7 @@ from .graph import (
     StepArrays, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks, window_blocks,
     window_pairs,
 )
-from .graph_factors import B, P, V, GraphModel, jacobian_factor
+from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
 from .inputs import InputConditioner, StepData
 from .kf import PaperKF, initial_prior
 from .params import FLAG_RESET, FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
@@ -198,14 +198,15 @@ class FixedLagEstimator(_Estimator):
         # RPM-window factors span many states and fill in the Bayes tree (too slow online);
         # online, the RPM is taken as the instantaneous value at the chunk.
         s.rpm_window_s = 0.0
-        D = self.model.dim
+        D = state_layout(self.model, self.noise).dim
         k = self.k
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         lin = gtsam.Values()
         x_pred = None
         if k == 0:
-            x0, P0 = initial_prior(s, self.noise, rate_states=self.model.rotation == "torque")
+            x0, P0 = initial_prior(s, self.noise, rate_states=self.model.rotation == "torque",
+                                   kf_axes=self.model.kf_linear)
             A, b = prior_rows(self.model, self.noise, x0, x0, P0, StepArrays.from_steps([s]))
             factor = gtsam.JacobianFactor(k, A, b, gtsam.noiseModel.Unit.Create(len(b)))
             lin.insert(k, x0)
@@ -315,7 +316,7 @@ class BatchEstimator(_Estimator):
         (hover where there are none); rates and torque bias zero. The problem is linear in
         p, v for a given b_z, so the guess only has to put b_z on the right side of the sphere.
         """
-        N, D = len(st), self.model.dim
+        N = len(st)
         X = np.tile(x0, (N, 1))
         t = st.t_s
         if st.pos_ok.any():
@@ -358,7 +359,8 @@ class BatchEstimator(_Estimator):
         start = time.perf_counter()
         st = StepArrays.from_steps(self.steps)
         st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
-        prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque")
+        prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque",
+                              kf_axes=self.model.kf_linear)
         X = self.initial_guess(st, prior[0])
         N, D = X.shape
         self.step_norms = []

@@ -46,6 +46,9 @@ class StepArrays:
     z_bz: np.ndarray  # (N, 3)
     sigma_bz: np.ndarray  # (N,) σ_m of each b_z component (1 where there is no b_z)
     flag: np.ndarray
+    W_bias_pos: np.ndarray  # (N, 3, 3) square-root information of Σ_βp (the position bias's stationary covariance)
+    W_bias_pos_kf: np.ndarray  # (N, 3) the KF's diagonal form of it
+    bias_bz_var: np.ndarray  # (N,) Σ_βb / I₃
 
     @staticmethod
     def from_steps(steps: list[StepData], t_prev: float | None = None) -> "StepArrays":
@@ -74,10 +77,24 @@ class StepArrays:
             z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
             sigma_bz=np.array([s.sigma_bz if s.bz_ok else 1.0 for s in steps], float),
             flag=np.array([s.flag for s in steps], np.int8),
+            **_bias_arrays(steps),
         )
 
     def __len__(self) -> int:
         return len(self.t_s)
+
+
+def _bias_arrays(steps: list[StepData]) -> dict:
+    """The measurement biases' stationary covariances as square-root informations (zeros when
+    the biases are not carried: their scale is 0)."""
+    n = len(steps)
+    out = {"W_bias_pos": np.zeros((n, 3, 3)), "W_bias_pos_kf": np.zeros((n, 3)),
+           "bias_bz_var": np.array([s.bias_bz_var for s in steps], float)}
+    var_kf = np.stack([s.bias_pos_var_kf for s in steps]) if steps[0].bias_pos_var_kf is not None else None
+    if var_kf is not None and np.all(var_kf > 0):
+        out["W_bias_pos_kf"] = 1.0 / np.sqrt(var_kf)
+        out["W_bias_pos"] = gf.sqrt_information(np.stack([s.bias_pos_cov for s in steps]))
+    return out
 
 
 def kf_orientation_increment(b_prev: np.ndarray, rates: np.ndarray, yaw: np.ndarray, dt: np.ndarray) -> np.ndarray:
@@ -88,9 +105,10 @@ def kf_orientation_increment(b_prev: np.ndarray, rates: np.ndarray, yaw: np.ndar
 
 def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: StepArrays):
     """Whitened measurement rows at the steps of ``x`` (N, m) and their Jacobians (N, m, D)."""
-    rp, Jp = gf.position_measurement(x, st.z_pos)
+    lay = gf.state_layout(model, noise)
+    rp, Jp = gf.position_measurement(x, st.z_pos, lay.pos_bias)
     rp, (Jp,) = gf.whiten(st.W_pos_kf if model.kf_linear else st.W_pos, rp, Jp)
-    rb, Jb = gf.unit_normal_measurement(x, st.z_bz)
+    rb, Jb = gf.unit_normal_measurement(x, st.z_bz, lay.bz_bias)
     wb = np.where(st.bz_ok, 1.0 / st.sigma_bz, 0.0)[:, None] * np.ones(3)
     rb, (Jb,) = gf.whiten(wb, rb, Jb)
     rows_r, rows_J = [rp, rb], [Jp, Jb]
@@ -134,10 +152,28 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, alpha, st.yaw, noise.rate_damping_per_s)
     q_rows = np.where(windowed[:, None], q_w[None, :], q_r[None, :])
     r_r, (Jp_r, Jn_r) = gf.whiten(inv_sqrt_dt / np.sqrt(q_rows), r_r, Jp_r, Jn_r)
+    rs, Jps, Jns = [r_m, r_r], [Jp_m, Jp_r], [Jn_m, Jn_r]
+    lay = gf.state_layout(model, noise)
+    if lay.pos_bias is not None:
+        phi = np.exp(-dt / noise.pos_bias_tau_s)
+        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.pos_bias, phi)
+        scale = 1.0 / np.sqrt(1.0 - phi * phi)
+        if model.kf_linear:
+            Wb = st.W_bias_pos_kf * scale[:, None]
+        else:
+            Wb = st.W_bias_pos * scale[:, None, None]
+        r_b, (Jp_b, Jn_b) = gf.whiten(Wb, r_b, Jp_b, Jn_b)
+        rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
+    if lay.bz_bias is not None:
+        phi = np.exp(-dt / noise.bz_bias_tau_s)
+        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.bz_bias, phi)
+        w = 1.0 / np.sqrt((1.0 - phi * phi) * st.bias_bz_var)
+        r_b, (Jp_b, Jn_b) = gf.whiten(w[:, None] * np.ones(3), r_b, Jp_b, Jn_b)
+        rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
-    r = np.concatenate([r_m, r_r, r_z], axis=1)
-    A_prev = np.concatenate([Jp_m, Jp_r, np.zeros_like(Jn_z)], axis=1)
-    A_next = np.concatenate([Jn_m, Jn_r, Jn_z], axis=1)
+    r = np.concatenate(rs + [r_z], axis=1)
+    A_prev = np.concatenate(Jps + [np.zeros_like(Jn_z)], axis=1)
+    A_next = np.concatenate(Jns + [Jn_z], axis=1)
     return gf.Block(A_prev, A_next, -r)
 
 
@@ -198,6 +234,11 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
         rates = st.paper_rates
     bn = x_prev[:, B] + bz_rate(x_prev[:, B], rates, st.yaw) * dt[:, None]
     x[:, B] = bn / np.linalg.norm(bn, axis=1, keepdims=True)
+    lay = gf.state_layout(model, noise)
+    if lay.pos_bias is not None:
+        x[:, lay.pos_bias] = np.exp(-dt / noise.pos_bias_tau_s)[:, None] * x_prev[:, lay.pos_bias]
+    if lay.bz_bias is not None:
+        x[:, lay.bz_bias] = np.exp(-dt / noise.bz_bias_tau_s)[:, None] * x_prev[:, lay.bz_bias]
     return x
 
 

@@ -23,11 +23,15 @@ Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
   * unit-normal (body z-axis) measurement   r = b_k − z_b; Σ = σ_m² I (paper).
   * depth-anisotropic position measurement  r = p_k − z_p; Σ = R_wc diag(σ_lat², σ_lat², σ_depth²) R_wcᵀ.
   * unit norm   r = ‖b_k‖ − 1; σ_unit.
+  * measurement biases (beyond the paper; when ``NoiseParams`` carries them, see
+    :func:`state_layout`): first-order Gauss–Markov  r = β_k − φ β_{k−1}, φ = exp(−Δt/τ),
+    Σ = (1 − φ²) Σ_β; the measurements then read r = p_k + β_p,k − z_p and r = b_k + β_b,k − z_b.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import gtsam
 import numpy as np
@@ -64,6 +68,28 @@ class GraphModel:
     @property
     def dim(self) -> int:
         return 13 if self.rotation == "torque" else 9
+
+
+@dataclass(frozen=True)
+class StateLayout:
+    """Where the measurement-bias states sit in the state vector (appended after the model's)."""
+
+    dim: int
+    pos_bias: slice | None  # β_p (3), or None when not carried
+    bz_bias: slice | None  # β_b (3), or None
+
+
+@lru_cache(maxsize=32)
+def state_layout(model: GraphModel, noise) -> StateLayout:
+    """The state of one step: the model's [p, v, b_z, (ω, δ)] then β_p and β_b when
+    ``noise.pos_bias`` / ``noise.bz_bias`` (the same bias states the KF carries)."""
+    d = model.dim
+    pb = bb = None
+    if noise.pos_bias:
+        pb, d = slice(d, d + 3), d + 3
+    if noise.bz_bias:
+        bb, d = slice(d, d + 3), d + 3
+    return StateLayout(d, pb, bb)
 
 
 @dataclass
@@ -171,22 +197,40 @@ def rate_window(x_start, x_end, span, angular_accel_mean):
     return r, Js, Je
 
 
-def unit_normal_measurement(x, z_bz):
-    """Body z-axis measurement: residual (N, 3) = b_k − z, Jacobian (N, 3, D) (H = I on b_z)."""
+def unit_normal_measurement(x, z_bz, bias: slice | None = None):
+    """Body z-axis measurement: residual (N, 3) = b_k (+ β_b,k) − z, Jacobian (N, 3, D) (H = I on b_z, and on β_b)."""
     N, D = x.shape
     r = x[:, B] - z_bz
     J = np.zeros((N, 3, D))
     J[:, :, B] = np.eye(3)
+    if bias is not None:
+        r = r + x[:, bias]
+        J[:, :, bias] = np.eye(3)
     return r, J
 
 
-def position_measurement(x, z_pos):
-    """Position measurement: residual (N, 3) = p_k − z, Jacobian (N, 3, D) (H = [I 0])."""
+def position_measurement(x, z_pos, bias: slice | None = None):
+    """Position measurement: residual (N, 3) = p_k (+ β_p,k) − z, Jacobian (N, 3, D) (H = [I 0 (I)])."""
     N, D = x.shape
     r = x[:, P] - z_pos
     J = np.zeros((N, 3, D))
     J[:, :, P] = np.eye(3)
+    if bias is not None:
+        r = r + x[:, bias]
+        J[:, :, bias] = np.eye(3)
     return r, J
+
+
+def gauss_markov_prior(x_prev, x_next, bias: slice, phi):
+    """First-order Gauss–Markov bias between steps: r = β_k − φ β_{k−1} (N, 3), Jacobians (N, 3, D)."""
+    N, D = x_prev.shape
+    phi = np.asarray(phi, float).reshape(N)
+    r = x_next[:, bias] - phi[:, None] * x_prev[:, bias]
+    Jp = np.zeros((N, 3, D))
+    Jn = np.zeros((N, 3, D))
+    Jp[:, :, bias] = -np.eye(3) * phi[:, None, None]
+    Jn[:, :, bias] = np.eye(3)
+    return r, Jp, Jn
 
 
 def unit_norm(x):

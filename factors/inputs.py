@@ -11,6 +11,11 @@ The same conditioning runs for every back-end, so they see identical inputs:
   σ (σ_depth² = rayᵀ C ray, σ_lat² = (tr C − σ_depth²)/2) feed the paper's KF as
   R = diag(σ_lat², σ_lat², σ_depth²); the graph uses the full world covariance, i.e. the same
   σ rotated from the camera ray into the world.
+* Measurement biases (``NoiseParams.pos_bias_scale``, ``bz_bias_scale``): the stationary
+  covariance of each Gauss–Markov bias, Σ_βp = scale × the position's base covariance (the
+  frontend's plus the lateral floor, or the fallback model) and Σ_βb = scale × σ_m² I₃, held
+  from the last usable measurement through gaps; before the first, the fallback model at
+  ``BIAS_HOLD_DEPTH_M`` (position) and ``sigma_bz`` (b_z).
 * b_z: any finite measurement with ``bz_valid`` is used, normalised; R = σ_m² I₃ (paper) with
   σ_m = max(``sigma_bz``, √(``bz_cov_scale``·tr C_bz / 2)) from the frontend's own b_z
   covariance C_bz (its error lies in the 2-D tangent plane, hence tr/2); ``sigma_bz`` alone
@@ -52,6 +57,9 @@ class StepData:
     z_bz: np.ndarray  # (3,) unit
     sigma_bz: float  # σ_m of each b_z component (NaN without a b_z measurement)
     flag: int
+    bias_pos_cov: np.ndarray | None = None  # (3, 3) Σ_βp, stationary covariance of the position bias
+    bias_pos_var_kf: np.ndarray | None = None  # (3,) the KF's diag(σ_lat², σ_lat², σ_depth²) of Σ_βp
+    bias_bz_var: float = 0.0  # Σ_βb / I₃, stationary variance of each b_z-bias component
 
 
 _F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
@@ -60,6 +68,8 @@ _COV_BZ_DIAG = [_F[f"cov_bz_{c}"] for c in ("xx", "yy", "zz")]
 _NAN3 = np.full(3, np.nan)
 _I3 = np.eye(3)
 _DOWN = np.array([0.0, 0.0, -1.0])
+#: Range [m] of the fallback position covariance that stands for the bias's before any measurement.
+BIAS_HOLD_DEPTH_M = 5.0
 
 
 def _finite_positive_definite(C: np.ndarray) -> bool:
@@ -87,6 +97,16 @@ class InputConditioner:
         self._thrust_row = thrust_accel(eye, vehicle)
         self._paper_rates_matrix = paper_body_rates(eye, vehicle).T
         self._torque_matrix = torque_angular_accel(eye, vehicle, noise.inertia_xx_kg_m2, noise.inertia_yy_kg_m2).T
+        # The measurement biases' stationary covariances, held from the last usable measurement.
+        base0 = self._fallback_cov(BIAS_HOLD_DEPTH_M, _DOWN)
+        self._bias_pos_cov = noise.pos_bias_scale * base0
+        self._bias_pos_var_kf = noise.pos_bias_scale * np.diag(base0).copy()
+        self._bias_bz_var = noise.bz_bias_scale * noise.sigma_bz**2
+
+    def _fallback_cov(self, depth: float, ray: np.ndarray) -> np.ndarray:
+        """σ_lat constant across the ray, σ_depth = k Z² along it (no usable frontend covariance)."""
+        s_lat, s_depth = self.noise.sigma_lat_m, self.noise.sigma_depth_per_m2 * depth**2
+        return s_lat**2 * np.eye(3) + (s_depth**2 - s_lat**2) * np.outer(ray, ray)
 
     def condition_rpm(self, omega_rad_s) -> tuple[np.ndarray, bool]:
         n = len(self.vehicle.motors)
@@ -122,15 +142,21 @@ class InputConditioner:
         C = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], float)
         if self.noise.sigma_lat_floor_m > 0 and np.isfinite(C).all():
             C = C + self.noise.sigma_lat_floor_m**2 * (_I3 - np.outer(ray, ray))
+        base = C
         C = C * self.noise.pos_cov_scale
         if not _finite_positive_definite(C):
             depth = float(f[_F["depth_m"]])
             if not (np.isfinite(depth) and depth > 0):
                 return bad
-            s_lat, s_depth = self.noise.sigma_lat_m, self.noise.sigma_depth_per_m2 * depth**2
-            C = s_lat**2 * np.eye(3) + (s_depth**2 - s_lat**2) * np.outer(ray, ray)
+            C = base = self._fallback_cov(depth, ray)
         s_depth2 = float(ray @ C @ ray)
         s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
+        if self.noise.pos_bias:
+            k = self.noise.pos_bias_scale
+            self._bias_pos_cov = k * base
+            b_depth2 = float(ray @ base @ ray)
+            b_lat2 = max(0.5 * (base[0, 0] + base[1, 1] + base[2, 2] - b_depth2), 1e-12)
+            self._bias_pos_var_kf = k * np.array([b_lat2, b_lat2, max(b_depth2, 1e-12)])
         return True, z, C, math.sqrt(s_lat2), math.sqrt(max(s_depth2, 1e-12))
 
     def bz(self, m) -> tuple[bool, np.ndarray, float]:
@@ -149,6 +175,7 @@ class InputConditioner:
             trace = sum(float(f[i]) for i in _COV_BZ_DIAG)
             if math.isfinite(trace) and trace > 0:
                 sigma = max(sigma, math.sqrt(self.noise.bz_cov_scale * trace / 2.0))
+        self._bias_bz_var = self.noise.bz_bias_scale * sigma * sigma
         return True, np.array([x / nz, y / nz, z / nz]), sigma
 
     def __call__(self, inp: EstimatorInput) -> StepData:
@@ -179,4 +206,7 @@ class InputConditioner:
             z_bz=zb,
             sigma_bz=s_bz,
             flag=flag,
+            bias_pos_cov=self._bias_pos_cov,
+            bias_pos_var_kf=self._bias_pos_var_kf,
+            bias_bz_var=self._bias_bz_var,
         )

@@ -10,12 +10,22 @@ Orientation KF on b̂_z (3 states):
     ω_b = [k_roll (Σ_right Ω² − Σ_left Ω²), k_pitch (Σ_front Ω² − Σ_rear Ω²), 0]
     b̂ ← normalise(b̂ + (R(b̂) ω_b × b̂) Δt),   P ← P + Q_ori Δt
     update with H = I, R = σ_m² I (the ellipse normal; σ_m per measurement, see inputs).
+Measurement biases (beyond the paper, on when ``NoiseParams.pos_bias_scale`` /
+``bz_bias_scale`` > 0; ``NoiseParams.paper()`` turns them off): the frontend's errors are
+correlated over many chunks, so each filter is augmented with a first-order Gauss–Markov
+bias on its measurement, the same model the graph back-ends carry:
+    x = [p, v, β_p],  β_p ← φ_p β_p,  P_ββ += (1 − φ_p²) Σ_βp,  H = [I 0 I]
+    x_b = [b̂_z, β_b], β_b ← φ_b β_b,  P_ββ += (1 − φ_b²) Σ_βb,  H = [I I]
+with φ = exp(−Δt/τ) and Σ_β the bias's stationary covariance (diag(σ_lat², σ_lat², σ_depth²)
+of the held base covariance times ``pos_bias_scale``; ``bz_bias_scale`` σ_m² I₃).
 Coupling: the thrust direction of the position prediction over (t_{k−1}, t_k] is the
 orientation estimate at t_{k−1}; thrust and rates come from the RPM given at t_k (the newest
 known online). b̂_z starts at hover [0, 0, 1].
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -31,6 +41,9 @@ _G = gravity()
 _I3 = np.eye(3)
 _POS = slice(0, 3)
 _ALL3 = slice(0, 3)
+_BIAS3 = slice(3, 6)  # β_b in the orientation filter's state
+_PBIAS = slice(6, 9)  # β_p in the position filter's state
+_D6 = np.arange(6)
 
 
 def position_transition(dt: float, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -68,19 +81,42 @@ def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, 
     return x, 0.5 * (P + P.T)
 
 
-def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool) -> tuple[np.ndarray, np.ndarray]:
-    """First-state prior [p, v, b_z, (ω_x, ω_y)] and its diagonal covariance.
+def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
+                  kf_axes: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b)] and its covariance.
 
     p at the first position measurement when there is one (else the origin), with the wide
     ``init_sigma_pos_m`` so the first measurement decides it; v at rest; b_z at hover
-    [0, 0, 1] (paper); body rates and torque bias (torque model only) at zero.
+    [0, 0, 1] (paper); body rates and torque bias (torque model only) at zero; measurement
+    biases (when carried) at zero with their stationary covariance (the KF's world-diagonal
+    form when ``kf_axes``, else the full one).
     """
     p0 = s.z_pos if s.pos_ok else np.zeros(3)
     nr = 2 if rate_states else 0
-    x = np.r_[p0, np.zeros(3), E_Z, np.zeros(2 * nr)]
+    nbp = 3 if noise.pos_bias else 0
+    nbb = 3 if noise.bz_bias else 0
+    x = np.r_[p0, np.zeros(3), E_Z, np.zeros(2 * nr + nbp + nbb)]
     sig = np.r_[np.full(3, noise.init_sigma_pos_m), np.full(3, noise.init_sigma_vel), np.full(3, noise.init_sigma_bz),
                 np.full(nr, noise.init_sigma_rate), np.full(nr, noise.init_sigma_torque_bias)]
-    return x, np.diag(sig**2)
+    P = np.zeros((len(x), len(x)))
+    n0 = len(sig)
+    P[:n0, :n0] = np.diag(sig**2)
+    if nbp:
+        P[n0:n0 + 3, n0:n0 + 3] = np.diag(s.bias_pos_var_kf) if kf_axes else s.bias_pos_cov
+    if nbb:
+        P[n0 + nbp:, n0 + nbp:] = _I3 * s.bias_bz_var
+    return x, P
+
+
+def kalman_update_sum(x: np.ndarray, P: np.ndarray, z: np.ndarray, a: slice, b: slice, R: np.ndarray):
+    """Update with H x = x[a] + x[b] (a state plus its measurement bias), as
+    :func:`kalman_update_block`: K = P Hᵀ S⁻¹, S = H P Hᵀ + R."""
+    PHt = P[:, a] + P[:, b]
+    S = PHt[a, :] + PHt[b, :] + R
+    K = PHt @ inv3_sym(S)
+    x = x + K @ (z - x[a] - x[b])
+    P = P - K @ S @ K.T
+    return x, 0.5 * (P + P.T)
 
 
 def estimate_row(t_s: float, p, v, b, P_pv: np.ndarray, P_b: np.ndarray, flag: int) -> np.ndarray:
@@ -101,38 +137,85 @@ class PaperKF:
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         self.vehicle, self.noise = vehicle, noise
         self.t: float | None = None
-        self.x = np.zeros(6)
-        self.P = np.eye(6)
-        self.b = E_Z.copy()  # hover default before the first orientation
-        self.Pb = np.eye(3)
+        self.pos_bias, self.bz_bias = noise.pos_bias, noise.bz_bias
+        npos = 9 if self.pos_bias else 6
+        self.x = np.zeros(npos)
+        self.P = np.eye(npos)
+        self.xb = np.r_[E_Z, np.zeros(3)] if self.bz_bias else E_Z.copy()  # hover before the first orientation
+        self.Pb_full = np.eye(len(self.xb))
         self.position_seen = False
         self._q_pv = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
+        self._diag_pos = np.arange(npos)
+
+    @property
+    def b(self) -> np.ndarray:
+        """The orientation estimate b̂_z."""
+        return self.xb[0:3]
+
+    @property
+    def Pb(self) -> np.ndarray:
+        """Its covariance (3×3)."""
+        return self.Pb_full[0:3, 0:3]
 
     def _initialise(self, s: StepData) -> None:
         """The prior shared with the graph back-ends (:func:`initial_prior`)."""
-        x0, P0 = initial_prior(s, self.noise, rate_states=False)
-        self.x, self.P = x0[0:6], P0[0:6, 0:6]
-        self.b, self.Pb = x0[6:9], P0[6:9, 6:9]
+        x0, P0 = initial_prior(s, self.noise, rate_states=False, kf_axes=True)
+        ip = np.r_[0:6, 9:9 + (3 if self.pos_bias else 0)]
+        ib = np.r_[6:9, 9 + (3 if self.pos_bias else 0):len(x0)]
+        self.x, self.P = x0[ip], P0[np.ix_(ip, ip)]
+        self.xb, self.Pb_full = x0[ib], P0[np.ix_(ib, ib)]
 
     def predict(self, s: StepData, dt: float) -> None:
+        """x ← F x + u, P ← F P Fᵀ + Q Δt (and the biases' β ← φ β), written out on F's
+        blocks (F = [[I, IΔt, 0], [0, I, 0], [0, 0, φI]]) rather than as 9×9 products: the
+        same numbers, a fraction of numpy's per-call overhead at 100 Hz."""
         n = self.noise
-        accel = s.specific_thrust * self.b + _G
-        F, u = position_transition(dt, accel)
-        self.x = F @ self.x + u
-        self.P = F @ self.P @ F.T + np.diag(self._q_pv * dt)
+        b = self.xb[0:3]
+        accel = s.specific_thrust * b + _G
+        x, P = self.x.copy(), self.P.copy()
+        x[0:3] += x[3:6] * dt + accel * (0.5 * dt * dt)
+        x[3:6] += accel * dt
+        P[0:3, :] += dt * P[3:6, :]
+        P[:, 0:3] += dt * P[:, 3:6]
+        diag = self._diag_pos
+        if self.pos_bias:
+            phi = math.exp(-dt / n.pos_bias_tau_s)
+            x[6:9] *= phi
+            P[6:9, :] *= phi
+            P[:, 6:9] *= phi
+            P[diag[6:9], diag[6:9]] += (1.0 - phi * phi) * s.bias_pos_var_kf
+        P[diag[0:6], diag[0:6]] += self._q_pv * dt
         if n.thrust_dir_corr_s > 0:
             # The thrust direction is the estimate b̂_z, uncertain by P_b; its error persists
             # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
-            self.P[3:6, 3:6] += (s.specific_thrust**2 * n.thrust_dir_corr_s * dt) * self.Pb
-        self.b = paper_orientation_predict(self.b, s.paper_rates, dt, s.yaw)
-        self.Pb = self.Pb + _I3 * (n.q_bz * dt)
+            P[3:6, 3:6] += (s.specific_thrust**2 * n.thrust_dir_corr_s * dt) * self.Pb_full[0:3, 0:3]
+        self.x, self.P = x, P
+        b_next = paper_orientation_predict(b, s.paper_rates, dt, s.yaw)
+        Pb = self.Pb_full.copy()
+        if self.bz_bias:
+            phi_b = math.exp(-dt / n.bz_bias_tau_s)
+            self.xb = np.concatenate([b_next, phi_b * self.xb[3:6]])
+            Pb[3:6, :] *= phi_b
+            Pb[:, 3:6] *= phi_b
+            Pb[_D6[3:6], _D6[3:6]] += (1.0 - phi_b * phi_b) * s.bias_bz_var
+        else:
+            self.xb = b_next
+        Pb[_D6[0:3], _D6[0:3]] += n.q_bz * dt
+        self.Pb_full = Pb
 
     def update(self, s: StepData) -> None:
         if s.bz_ok:
-            self.b, self.Pb = kalman_update_block(self.b, self.Pb, s.z_bz, _ALL3, _I3 * s.sigma_bz**2)
+            Rb = _I3 * s.sigma_bz**2
+            if self.bz_bias:
+                self.xb, self.Pb_full = kalman_update_sum(self.xb, self.Pb_full, s.z_bz, _ALL3, _BIAS3, Rb)
+            else:
+                self.xb, self.Pb_full = kalman_update_block(self.xb, self.Pb_full, s.z_bz, _ALL3, Rb)
         if s.pos_ok:
             R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
-            self.x, self.P = kalman_update_block(self.x, self.P, s.z_pos, _POS, R)
+            if self.pos_bias:
+                self.x, self.P = kalman_update_sum(self.x, self.P, s.z_pos, _POS, _PBIAS, R)
+            else:
+                self.x, self.P = kalman_update_block(self.x, self.P, s.z_pos, _POS, R)
             self.position_seen = True
 
     def step(self, s: StepData) -> np.ndarray:
@@ -147,4 +230,4 @@ class PaperKF:
         self.t = s.t_s
         self.update(s)
         flag = s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)
-        return estimate_row(s.t_s, self.x[0:3], self.x[3:6], self.b, self.P, self.Pb, flag)
+        return estimate_row(s.t_s, self.x[0:3], self.x[3:6], self.b, self.P, self.Pb_full[0:3, 0:3], flag)

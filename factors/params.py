@@ -117,6 +117,22 @@ class NoiseParams:
       ``sigma_lat_m``, ``sigma_depth_per_m2``  fallback when a measurement has no usable
                       covariance: σ_lat constant, σ_depth = k·Z² (disparity depth error grows
                       with the square of the range Z).
+    Measurement biases (beyond the paper: the frontend's errors are not white). The position
+    and b_z measurement errors of the frontend are correlated over many chunks (the same
+    blobs and ellipse fits persist): on validation about half the normalised position error
+    variance has a correlation time of ~1 s (autocorrelation 0.47 at one chunk, still 0.35 at
+    50 chunks), the b_z error a third of its variance over ~0.1 s. Every back-end therefore
+    carries first-order Gauss–Markov bias states on the measurements (the same model and noise
+    in each): z_p = p + β_p + n_p and z_b = b_z + β_b + n_b with
+    β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β (stationary covariance Σ_β).
+      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes).
+      ``pos_bias_scale`` Σ_βp = scale × the measurement's base covariance (the frontend's, with
+                    the lateral floor; the fallback model without one), held through gaps, so
+                    the bias grows with the range as the frontend's error does. 0 removes the
+                    bias states (the paper's white-noise model); then ``pos_cov_scale`` alone
+                    has to stand for the correlation.
+      ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.
+      ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction term.
     Priors and numerics:
       ``init_sigma_pos_m`` σ of the position prior before any position measurement,
       ``init_sigma_vel``, ``init_sigma_bz``, ``init_sigma_rate``, ``init_sigma_torque_bias``
@@ -137,7 +153,7 @@ class NoiseParams:
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
     bz_cov_scale: float = 1.0
-    pos_cov_scale: float = 40.0
+    pos_cov_scale: float = 0.6
     sigma_lat_floor_m: float = 0.014
     thrust_dir_corr_s: float = 0.15
     sigma_lat_m: float = 0.05
@@ -148,6 +164,27 @@ class NoiseParams:
     init_sigma_rate: float = 0.5
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
+    pos_bias_tau_s: float = 1.0
+    pos_bias_scale: float = 0.6
+    bz_bias_tau_s: float = 0.1
+    bz_bias_scale: float = 0.0
+
+    @property
+    def pos_bias(self) -> bool:
+        """Position-measurement bias states are carried (``pos_bias_scale`` > 0)."""
+        return self.pos_bias_scale > 0 and self.pos_bias_tau_s > 0
+
+    @property
+    def bz_bias(self) -> bool:
+        """b_z-measurement bias states are carried (``bz_bias_scale`` > 0)."""
+        return self.bz_bias_scale > 0 and self.bz_bias_tau_s > 0
+
+    def paper(self) -> "NoiseParams":
+        """These noises on the paper's model: white measurement noise (no bias states) and the
+        KF's process noise exactly as the paper's (no thrust-direction term)."""
+        from dataclasses import replace
+
+        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0)
 
 
 def empty_measurement(t_s: float) -> np.void:

@@ -204,3 +204,37 @@ def test_window_pairs_pick_the_states_at_the_window_ends():
     assert k[0] == 10 and np.all(j == k) and np.all(i == k - 10)
     k, i, j = window_pairs(t, w, np.ones(len(t), bool))  # centred: [t − W/2, t + W/2]
     assert k[0] == 5 and k[-1] == len(t) - 6 and np.all(i == k - 5) and np.all(j == k + 5)
+
+
+def test_measurement_bias_factor_jacobians(rng):
+    """The Gauss–Markov bias prior r = β_k − φ β_{k−1} and the measurements with a bias
+    (p + β_p − z, b + β_b − z) against central differences, on a 19-D state (torque model
+    plus both biases)."""
+    xp, xn = random_states(rng, 3, 19), random_states(rng, 3, 19)
+    pos_bias, bz_bias = slice(13, 16), slice(16, 19)
+    phi = rng.uniform(0.5, 1.0, 3)
+    for sl in (pos_bias, bz_bias):
+        check_pair(lambda a, b: gf.gauss_markov_prior(a, b, sl, np.full(len(a), 0.8)), xp, xn)
+    r, Jp, Jn = gf.gauss_markov_prior(xp, xn, pos_bias, phi)
+    np.testing.assert_allclose(r, xn[:, pos_bias] - phi[:, None] * xp[:, pos_bias])
+    z = rng.normal(size=(3, 3))
+    for fun in (lambda y: gf.position_measurement(y, z[:len(y)], pos_bias),
+                lambda y: gf.unit_normal_measurement(y, z[:len(y)], bz_bias)):
+        r, J = fun(xn)
+        for i in range(3):
+            num = numeric_jacobian(lambda y: fun(np.vstack([xn[:i], y[None], xn[i + 1:]]))[0][i], xn[i])
+            np.testing.assert_allclose(J[i], num, atol=TOL)
+    r, _ = gf.position_measurement(xn, z, pos_bias)
+    np.testing.assert_allclose(r, xn[:, 0:3] + xn[:, pos_bias] - z)
+
+
+def test_state_layout_appends_the_biases_the_noise_carries():
+    from factors import NoiseParams
+
+    torque, paper = gf.GraphModel(), gf.GraphModel(rotation="paper")
+    both = NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3)
+    lay = gf.state_layout(torque, both)
+    assert (lay.dim, lay.pos_bias, lay.bz_bias) == (19, slice(13, 16), slice(16, 19))
+    lay = gf.state_layout(paper, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.0))
+    assert (lay.dim, lay.pos_bias, lay.bz_bias) == (12, slice(9, 12), None)
+    assert gf.state_layout(paper, NoiseParams().paper()).dim == 9

@@ -96,3 +96,59 @@ def test_graph_as_a_filter_reproduces_the_kf(flight):
         # Double precision through two different factorisations of a problem whose first
         # prior is 100 m wide: agreement to ~1e-9 relative is numerical precision here.
         np.testing.assert_allclose(b[c], a[c], rtol=0, atol=1e-8 * scale, err_msg=c)
+
+
+def _bias_noise():
+    return sf.synthetic_noise(pos_bias_scale=0.5, pos_bias_tau_s=0.7, bz_bias_scale=0.4, bz_bias_tau_s=0.1)
+
+
+def test_kf_bias_states_follow_the_gauss_markov_model(flight):
+    """With measurement biases the KF predicts β ← φ β, P_ββ ← φ² P_ββ + (1 − φ²) Σ_β
+    (φ = exp(−Δt/τ)) beside the paper's prediction, and updates with H = [I 0 I] / [I I]."""
+    noise = _bias_noise()
+    cond = InputConditioner(flight.vehicle, noise)
+    inp = flight.inputs()
+    kf = PaperKF(flight.vehicle, noise)
+    for i in range(20):
+        kf.step(cond(inp[i]))
+    x0, P0, xb0, Pb0 = kf.x.copy(), kf.P.copy(), kf.xb.copy(), kf.Pb_full.copy()
+    s = cond(inp[20])
+    dt = s.t_s - inp[19].t_s
+    kf.predict(s, dt)
+    phi = np.exp(-dt / noise.pos_bias_tau_s)
+    np.testing.assert_allclose(kf.x[6:9], phi * x0[6:9], atol=1e-15)
+    np.testing.assert_allclose(kf.P[6:9, 6:9], phi**2 * P0[6:9, 6:9] + np.diag((1 - phi**2) * s.bias_pos_var_kf),
+                               rtol=1e-12, atol=1e-18)
+    F = np.eye(6)
+    F[0:3, 3:6] = np.eye(3) * dt
+    np.testing.assert_allclose(kf.P[0:6, 6:9], F @ P0[0:6, 6:9] * phi, rtol=1e-12, atol=1e-18)
+    phi_b = np.exp(-dt / noise.bz_bias_tau_s)
+    np.testing.assert_allclose(kf.xb[3:6], phi_b * xb0[3:6], atol=1e-15)
+    np.testing.assert_allclose(kf.Pb_full[3:6, 3:6], phi_b**2 * Pb0[3:6, 3:6] + np.eye(3) * (1 - phi_b**2) * s.bias_bz_var,
+                               rtol=1e-12, atol=1e-18)
+    # the update: the innovation is z − (p + β)
+    x_pred, P_pred = kf.x.copy(), kf.P.copy()
+    kf.update(s)
+    H = np.hstack([np.eye(3), np.zeros((3, 3)), np.eye(3)])
+    R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
+    K = P_pred @ H.T @ np.linalg.inv(H @ P_pred @ H.T + R)
+    np.testing.assert_allclose(kf.x, x_pred + K @ (s.z_pos - H @ x_pred), atol=1e-10)
+    np.testing.assert_allclose(kf.P, (np.eye(9) - K @ H) @ P_pred, atol=1e-10)
+
+
+def test_graph_as_a_filter_reproduces_the_kf_with_measurement_biases(flight):
+    """The same equivalence with the Gauss–Markov bias states in both (the default model):
+    the graph's bias factors are the KF's augmented filters, to numerical precision."""
+    noise = _bias_noise()
+    inputs = flight.inputs()
+    kf = KFEstimator(flight.vehicle, noise)
+    graph = FixedLagEstimator(flight.vehicle, noise, lag_s=0.2, model=GraphModel(rotation="paper", kf_linear=True))
+    a = np.concatenate([kf.push(i) for i in inputs])
+    b = np.concatenate([graph.push(i) for i in inputs])
+    white = np.concatenate([KFEstimator(flight.vehicle, noise.paper()).push(i) for i in inputs])
+    assert np.max(np.abs(white["px_sigma"] - a["px_sigma"])) > 1e-3  # the biases do change the KF
+    for c in a.dtype.names:
+        if c == "flag":
+            continue
+        scale = max(1.0, float(np.max(np.abs(a[c]))))
+        np.testing.assert_allclose(b[c], a[c], rtol=0, atol=1e-8 * scale, err_msg=c)
