@@ -47,7 +47,7 @@ def throughput(scenario: str, duration: float, resolution, noise: str, seed: int
 
     # compile the kernels outside the measurement
     with tempfile.TemporaryDirectory() as tmp:
-        simulate(Path(tmp) / "warm", scenario=scenario, duration_s=0.05, resolution=resolution, progress=False)
+        simulate(Path(tmp) / "warm", scenario=scenario, duration_s=0.4, resolution=resolution, progress=False)
     with tempfile.TemporaryDirectory() as tmp:
         rss0 = _rss_mb()
         peak = [rss0]

@@ -11,6 +11,12 @@ Kernels append to the block's output buffers from entry ``n0`` and return
 row when the buffer has less than ``margin`` free entries; the caller grows the buffer and
 calls again from ``next_row``. ``finish_block`` then adds the latency jitter, rounds to
 integer µs and sorts the block straight into the output records.
+
+The per-edge helpers (``segment``, ``phase_at``, ``time_at_phase``, ``texture``) are closures
+inside each kernel, capturing the arrays they read and write. A module-level helper taking
+array arguments, inlined or not, costs a reference-count increment and decrement per array
+per call (measured: about 70 ns per call with four output arrays against 7 ns for the
+closure), which made the blade-edge loop about 3x slower than its arithmetic.
 """
 
 from __future__ import annotations
@@ -25,68 +31,6 @@ import numpy as np
 # check before each division) the kernels run about 20 % faster; the events are the same
 # physics, though not the same bits as the strict IEEE build.
 _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
-
-
-@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
-def _segment(x, y, ta, la, tb, lb, ref, con, coff, tl, refr, out_t, out_x, out_y, out_p, n):
-    """Events of the linear log-intensity change la→lb over [ta, tb] (ideal DVS + refractory).
-
-    The pixel's state (reference level ``ref``, thresholds, last event time ``tl``) is passed
-    and returned by value: the caller keeps it in locals and stores it once. Reading and
-    writing it through the state arrays at every call made the kernels about 1.5x slower.
-    Returns (n, reference level, last event time).
-    """
-    if lb > la:
-        lev = ref + con
-        if lb < lev:
-            return n, ref, tl
-        inv = (tb - ta) / (lb - la)
-        while lb >= lev:
-            te = ta + max(lev - la, 0.0) * inv
-            if te - tl >= refr:
-                out_t[n] = te
-                out_x[n] = x
-                out_y[n] = y
-                out_p[n] = 1
-                n += 1
-                tl = te
-            ref = lev
-            lev = ref + con
-    elif lb < la:
-        lev = ref - coff
-        if lb > lev:
-            return n, ref, tl
-        inv = (tb - ta) / (la - lb)
-        while lb <= lev:
-            te = ta + max(la - lev, 0.0) * inv
-            if te - tl >= refr:
-                out_t[n] = te
-                out_x[n] = x
-                out_y[n] = y
-                out_p[n] = 0
-                n += 1
-                tl = te
-            ref = lev
-            lev = ref - coff
-    return n, ref, tl
-
-
-@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
-def _texture(tex, gx, gy, inv_texel):
-    """Bilinear, wrap-around sample of the ground tile at world (gx, gy) [m]."""
-    m = tex.shape[0] - 1
-    u = gx * inv_texel
-    v = gy * inv_texel
-    fu = math.floor(u)
-    fv = math.floor(v)
-    au = u - fu
-    av = v - fv
-    i0 = int(fu) & m
-    j0 = int(fv) & m
-    i1 = (i0 + 1) & m
-    j1 = (j0 + 1) & m
-    return ((1 - au) * (1 - av) * tex[j0, i0] + au * (1 - av) * tex[j0, i1]
-            + (1 - au) * av * tex[j1, i0] + au * av * tex[j1, i1])
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
@@ -113,6 +57,48 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
     m = tex.shape[0] - 1
     lim = f32(-1e-6)
     Lrow = np.empty(W, np.float32)
+    fire = np.empty(W, np.bool_)
+
+    def segment(x, y, ta, la, tb, lb, ref, c_on, c_off, tl, n):
+        """Events of the linear log-intensity change la→lb over [ta, tb] (ideal DVS + refractory).
+
+        The pixel's state (reference level ``ref``, last event time ``tl``) is passed and
+        returned by value: the caller keeps it in locals and stores it once.
+        Returns (n, reference level, last event time).
+        """
+        if lb > la:
+            lev = ref + c_on
+            if lb < lev:
+                return n, ref, tl
+            inv = (tb - ta) / (lb - la)
+            while lb >= lev:
+                te = ta + max(lev - la, 0.0) * inv
+                if te - tl >= refr:
+                    out_t[n] = te
+                    out_x[n] = x
+                    out_y[n] = y
+                    out_p[n] = 1
+                    n += 1
+                    tl = te
+                ref = lev
+                lev = ref + c_on
+        elif lb < la:
+            lev = ref - c_off
+            if lb > lev:
+                return n, ref, tl
+            inv = (tb - ta) / (la - lb)
+            while lb <= lev:
+                te = ta + max(la - lev, 0.0) * inv
+                if te - tl >= refr:
+                    out_t[n] = te
+                    out_x[n] = x
+                    out_y[n] = y
+                    out_p[n] = 0
+                    n += 1
+                    tl = te
+                ref = lev
+                lev = ref - c_off
+        return n, ref, tl
     for y in range(start_row, H):
         if n > cap - margin:
             return n, y
@@ -133,49 +119,32 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
             j1 = (j0 + 1) & m
             Lrow[x] = ((f32(1) - au) * ((f32(1) - av) * tex[j0, i0] + av * tex[j1, i0])
                        + au * ((f32(1) - av) * tex[j0, i1] + av * tex[j1, i1]))
-        inside_rows = y >= my0 and y < my1
         base = y * W
-        for x in range(W):
-            if inside_rows and x >= mx0 and x < mx1:
-                continue
-            idx = base + x
-            L = Lrow[x]
+        # the row outside the target's rectangle: one span, or the two beside the rectangle
+        a0, b0, a1, b1 = 0, W, W, W
+        if y >= my0 and y < my1:
+            a0, b0, a1, b1 = 0, max(0, min(mx0, W)), max(0, min(mx1, W)), W
+        for a, b in ((a0, b0), (a1, b1)):
             if emit:
-                ref = lref[idx]
-                if L - ref >= con[idx] or ref - L >= coff[idx]:
-                    n, r_new, tl_new = _segment(x, y, ta, lprev[idx], tb, L, ref, con[idx], coff[idx],
-                                                      tlast[idx], refr, out_t, out_x, out_y, out_p, n)
-                    lref[idx] = r_new
-                    tlast[idx] = tl_new
-            lprev[idx] = L
+                # which pixels cross a threshold, in a branch-free pass the compiler vectorises
+                fired = 0
+                for x in range(a, b):
+                    idx = base + x
+                    d = Lrow[x] - lref[idx]
+                    f = (d >= con[idx]) | (-d >= coff[idx])
+                    fire[x] = f
+                    fired += f
+                if fired:
+                    for x in range(a, b):
+                        if fire[x]:
+                            idx = base + x
+                            n, r_new, tl_new = segment(x, y, ta, lprev[idx], tb, Lrow[x], lref[idx], con[idx],
+                                                       coff[idx], tlast[idx], n)
+                            lref[idx] = r_new
+                            tlast[idx] = tl_new
+            for x in range(a, b):
+                lprev[base + x] = Lrow[x]
     return n, H
-
-
-@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
-def _phase_at(phase, om, i, t, dt):
-    """Spin phase of rotor i at t [µs]: Ω linear between physics samples (om in rad/µs)."""
-    N = phase.shape[0]
-    j = int(t / dt)
-    if j > N - 2:
-        j = N - 2
-    if j < 0:
-        j = 0
-    tau = t - j * dt
-    a = (om[j + 1, i] - om[j, i]) / dt
-    return phase[j, i] + om[j, i] * tau + 0.5 * a * tau * tau
-
-
-@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
-def _time_at_phase(phase, inv_du, i, U, j, dt):
-    """The instant rotor i reaches phase U, searching forward from physics sample j.
-
-    Linear in phase between physics samples: u is quadratic in t over a 1 ms step, and the
-    chord's error, α dt²/8 (0.25 mrad at 2000 rad/s²), is well under a microsecond.
-    """
-    N = phase.shape[0]
-    while j < N - 2 and phase[j + 1, i] < U:
-        j += 1
-    return j * dt + (U - phase[j, i]) * inv_du[j, i], j
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
@@ -221,6 +190,87 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     I_blade = math.exp(log_blade)
     R2 = R_prop * R_prop
     rm2 = r_motor * r_motor
+
+    def segment(x, y, ta, la, tb, lb, ref, c_on, c_off, tl, n):
+        """Events of the linear log-intensity change la→lb over [ta, tb] (ideal DVS + refractory).
+
+        The pixel's state (reference level ``ref``, last event time ``tl``) is passed and
+        returned by value: the caller keeps it in locals and stores it once.
+        Returns (n, reference level, last event time).
+        """
+        if lb > la:
+            lev = ref + c_on
+            if lb < lev:
+                return n, ref, tl
+            inv = (tb - ta) / (lb - la)
+            while lb >= lev:
+                te = ta + max(lev - la, 0.0) * inv
+                if te - tl >= refr:
+                    out_t[n] = te
+                    out_x[n] = x
+                    out_y[n] = y
+                    out_p[n] = 1
+                    n += 1
+                    tl = te
+                ref = lev
+                lev = ref + c_on
+        elif lb < la:
+            lev = ref - c_off
+            if lb > lev:
+                return n, ref, tl
+            inv = (tb - ta) / (la - lb)
+            while lb <= lev:
+                te = ta + max(la - lev, 0.0) * inv
+                if te - tl >= refr:
+                    out_t[n] = te
+                    out_x[n] = x
+                    out_y[n] = y
+                    out_p[n] = 0
+                    n += 1
+                    tl = te
+                ref = lev
+                lev = ref - c_off
+        return n, ref, tl
+
+    def phase_at(i, t):
+        """Spin phase of rotor i at t [µs]: Ω linear between physics samples (om in rad/µs)."""
+        N = phase.shape[0]
+        j = int(t / dt_us)
+        if j > N - 2:
+            j = N - 2
+        if j < 0:
+            j = 0
+        tau = t - j * dt_us
+        a = (om[j + 1, i] - om[j, i]) / dt_us
+        return phase[j, i] + om[j, i] * tau + 0.5 * a * tau * tau
+
+    def time_at_phase(i, U, j):
+        """The instant rotor i reaches phase U, searching forward from physics sample j.
+
+        Linear in phase between physics samples: u is quadratic in t over a 1 ms step, and the
+        chord's error, α dt²/8 (0.25 mrad at 2000 rad/s²), is well under a microsecond.
+        """
+        N = phase.shape[0]
+        while j < N - 2 and phase[j + 1, i] < U:
+            j += 1
+        return j * dt_us + (U - phase[j, i]) * inv_du[j, i], j
+
+    def texture(gx, gy):
+        """Bilinear, wrap-around sample of the ground tile at world (gx, gy) [m]."""
+        m = tex.shape[0] - 1
+        u = gx * inv_texel
+        v = gy * inv_texel
+        fu = math.floor(u)
+        fv = math.floor(v)
+        au = u - fu
+        av = v - fv
+        i0 = int(fu) & m
+        j0 = int(fv) & m
+        i1 = (i0 + 1) & m
+        j1 = (j0 + 1) & m
+        return ((1 - au) * (1 - av) * tex[j0, i0] + au * (1 - av) * tex[j0, i1]
+                + (1 - au) * av * tex[j1, i0] + au * av * tex[j1, i1])
+
     n = n0
     for y in range(max(start_row, by0), by1):
         if n > cap - margin:
@@ -240,10 +290,9 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
             prev_phi = 0.0
             for k in range(K):
                 tb = t_sub[k + 1]
-                R = Rbc[k]
-                dbx = R[0, 0] * xn + R[0, 1] * yn + R[0, 2]
-                dby = R[1, 0] * xn + R[1, 1] * yn + R[1, 2]
-                dbz = R[2, 0] * xn + R[2, 1] * yn + R[2, 2]
+                dbx = Rbc[k, 0, 0] * xn + Rbc[k, 0, 1] * yn + Rbc[k, 0, 2]
+                dby = Rbc[k, 1, 0] * xn + Rbc[k, 1, 1] * yn + Rbc[k, 1, 2]
+                dbz = Rbc[k, 2, 0] * xn + Rbc[k, 2, 1] * yn + Rbc[k, 2, 2]
                 ox, oy, oz = obc[k, 0], obc[k, 1], obc[k, 2]
                 rotor = -1
                 Ls = 0.0
@@ -301,17 +350,15 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                             body = True
                                             break
                 if not body:
-                    Rw = Rwc[k]
-                    dz = Rw[2, 0] * xn + Rw[2, 1] * yn + Rw[2, 2]
+                    dz = Rwc[k, 2, 0] * xn + Rwc[k, 2, 1] * yn + Rwc[k, 2, 2]
                     if dz < -1e-6:
                         lam = -owc[k, 2] / dz
-                        gx = owc[k, 0] + lam * (Rw[0, 0] * xn + Rw[0, 1] * yn + Rw[0, 2])
-                        gy = owc[k, 1] + lam * (Rw[1, 0] * xn + Rw[1, 1] * yn + Rw[1, 2])
-                        Ls = _texture(tex, gx, gy, inv_texel)
+                        gx = owc[k, 0] + lam * (Rwc[k, 0, 0] * xn + Rwc[k, 0, 1] * yn + Rwc[k, 0, 2])
+                        gy = owc[k, 1] + lam * (Rwc[k, 1, 0] * xn + Rwc[k, 1, 1] * yn + Rwc[k, 1, 2])
+                        Ls = texture(gx, gy)
                 if rotor < 0:
                     if emit:
-                        n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, tb, Ls, ref_px, con_px, coff_px, tl_px,
-                                 refr, out_t, out_x, out_y, out_p, n)
+                        n, ref_px, tl_px = segment(x, y, t_cur, L_cur, tb, Ls, ref_px, con_px, coff_px, tl_px, n)
                     L_cur = Ls
                     t_cur = tb
                     prev_rotor = -1
@@ -339,10 +386,12 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                     hi = ho - 1e-6
                 cmax = w / b if w < b else 1.0
                 psi = spins[rotor] * phi
-                I_bg = math.exp(Ls)
-                L_peak = math.log((1.0 - cmax) * I_bg + cmax * I_blade)
-                u0 = _phase_at(phase, om, rotor, t_cur, dt_us)
-                u1 = _phase_at(phase, om, rotor, tb, dt_us)
+                # intensities mix linearly; a blade wider than the blur covers the pixel whole
+                # (cmax = 1), so its peak level is the blade's own and needs no exp/log
+                I_bg = math.exp(Ls) if cmax < 1.0 else 0.0
+                L_peak = math.log((1.0 - cmax) * I_bg + cmax * I_blade) if cmax < 1.0 else log_blade
+                u0 = phase_at(rotor, t_cur)
+                u1 = phase_at(rotor, tb)
                 # exact shortcut: if every level this slice visits stays strictly between the
                 # pixel's two thresholds, no blade edge can fire it (a low-contrast pixel)
                 lo = min(L_cur, min(Ls, L_peak))
@@ -361,21 +410,18 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                         if c - ho > u0 and c + ho <= u1:
                             # the whole passage lies in this slice: ramp down to the blade and
                             # back up (the plateau between changes nothing)
-                            t0, j = _time_at_phase(phase, inv_du, rotor, c - ho, j, dt_us)
-                            t1, j = _time_at_phase(phase, inv_du, rotor, c - hi, j, dt_us)
-                            t2, j = _time_at_phase(phase, inv_du, rotor, c + hi, j, dt_us)
-                            t3, j = _time_at_phase(phase, inv_du, rotor, c + ho, j, dt_us)
+                            t0, j = time_at_phase(rotor, c - ho, j)
+                            t1, j = time_at_phase(rotor, c - hi, j)
+                            t2, j = time_at_phase(rotor, c + hi, j)
+                            t3, j = time_at_phase(rotor, c + ho, j)
                             t0 = max(t0, t_cur)
                             t1 = max(t1, t0)
                             t2 = max(t2, t1)
                             t3 = min(max(t3, t2), tb)
                             if L_cur != Ls:
-                                n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px,
-                                 refr, out_t, out_x, out_y, out_p, n)
-                            n, ref_px, tl_px = _segment(x, y, t0, Ls, t1, L_peak, ref_px, con_px, coff_px, tl_px,
-                                 refr, out_t, out_x, out_y, out_p, n)
-                            n, ref_px, tl_px = _segment(x, y, t2, L_peak, t3, Ls, ref_px, con_px, coff_px, tl_px,
-                                 refr, out_t, out_x, out_y, out_p, n)
+                                n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px, n)
+                            n, ref_px, tl_px = segment(x, y, t0, Ls, t1, L_peak, ref_px, con_px, coff_px, tl_px, n)
+                            n, ref_px, tl_px = segment(x, y, t2, L_peak, t3, Ls, ref_px, con_px, coff_px, tl_px, n)
                             t_cur = t3
                             L_cur = Ls
                             nn += 1
@@ -398,23 +444,26 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                             if U > u1:
                                 done = True
                                 break
-                            t_b, j = _time_at_phase(phase, inv_du, rotor, U, j, dt_us)
+                            t_b, j = time_at_phase(rotor, U, j)
                             if t_b < t_cur:
                                 t_b = t_cur
                             if t_b > tb:
                                 t_b = tb
                             L_b = L_peak if cov > 0.0 else Ls
                             if L_b != L_cur:
-                                n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px, tl_px,
-                                 refr, out_t, out_x, out_y, out_p, n)
+                                n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px, tl_px, n)
                             t_cur = t_b
                             L_cur = L_b
                         nn += 1
                 cov = _coverage(u1, psi, P, ho, hi, cmax)
-                L_end = math.log((1.0 - cov) * I_bg + cov * I_blade)
+                if cov <= 0.0:
+                    L_end = Ls
+                elif cov >= 1.0:
+                    L_end = log_blade
+                else:
+                    L_end = math.log((1.0 - cov) * math.exp(Ls) + cov * I_blade)
                 if emit:
-                    n, ref_px, tl_px = _segment(x, y, t_cur, L_cur, tb, L_end, ref_px, con_px, coff_px, tl_px,
-                                 refr, out_t, out_x, out_y, out_p, n)
+                    n, ref_px, tl_px = segment(x, y, t_cur, L_cur, tb, L_end, ref_px, con_px, coff_px, tl_px, n)
                 L_cur = L_end
                 t_cur = tb
             lprev[idx] = L_cur
