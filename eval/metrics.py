@@ -53,6 +53,15 @@ def mape(estimate, truth) -> float:
     return float(100.0 * np.mean(np.abs(e[nz] - g[nz]) / np.abs(g[nz])))
 
 
+def median_p95(abs_error) -> tuple[float, float]:
+    """Median and 95th percentile of absolute errors (finite values only; NaN when none)."""
+    e = np.asarray(abs_error, float)
+    e = e[np.isfinite(e)]
+    if e.size == 0:
+        return float("nan"), float("nan")
+    return float(np.median(e)), float(np.percentile(e, 95))
+
+
 def pearson(estimate, truth) -> float:
     """Pearson correlation coefficient of estimate and truth; NaN when either is constant."""
     e, g = _finite_pair(estimate, truth)

@@ -30,7 +30,8 @@ from propsense.errors import FormatError, PropsenseError
 from propsense.events import DEFAULT_CHUNK_US
 from propsense.flightlog import FlightLog
 from propsense.io.tables import read_table
-from propsense.records import DETECTION_DTYPE, ESTIMATE_DTYPE, RPM_DTYPE
+from propsense.records import (DETECTION_DTYPE, ESTIMATE_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS,
+                               RPM_DTYPE)
 
 from . import metrics as M
 from .truth import GroundTruth, match_to_motors
@@ -109,6 +110,33 @@ class StateResult:
 
 
 @dataclass
+class PositionErrors:
+    """One position method's measurement errors: share of chunks with a value, and the median
+    and 95th percentile of the absolute error per world axis [m]."""
+
+    valid_pct: float
+    median_m: list[float]
+    p95_m: list[float]
+
+
+@dataclass
+class MeasurementResult:
+    """One detector's per-chunk geometry measurements (``measurements.csv``) against truth,
+    after the warm-up: the b_z angle error, the position error of the method the run selected
+    (``selected``) and of both methods side by side (``span``: the paper's, ``pnp``), and the
+    yaw error (wrapped to ±180°). Percentages are of the chunks evaluated."""
+
+    detector: str
+    n: int
+    bz_valid_pct: float
+    bz_err_deg: tuple[float, float]  # median, p95
+    position: dict[str, PositionErrors]
+    yaw_valid_pct: float
+    yaw_err_deg: tuple[float, float]
+    yaw_within_10deg_pct: float
+
+
+@dataclass
 class RecallSamples:
     """Per motor and chunk after warm-up: was its hub visible, was it detected, how far."""
 
@@ -147,6 +175,7 @@ class SequenceResult:
     state: dict[str, StateResult]
     recall: dict[str, RecallSamples]
     timing: TimingResult
+    measurements: dict[str, MeasurementResult]
     # truth for the figures
     truth_t_s: np.ndarray
     truth_target_p: np.ndarray
@@ -296,6 +325,39 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
 # --------------------------------------------------------------------------- recall
 
 
+def evaluate_measurements(detector: str, meas: np.ndarray, gt: GroundTruth, t_start_s: float) -> MeasurementResult:
+    m = meas[meas["t_s"] >= t_start_s + M.WARMUP_S]
+    truth = gt.state_at(m["t_s"])
+    inside = np.isfinite(truth.p[:, 0])
+    m = m[inside]
+    p_true, bz_true, yaw_true = truth.p[inside], truth.bz[inside], truth.yaw_deg[inside]
+    n = len(m)
+
+    def pct(mask) -> float:
+        return float(100.0 * np.mean(mask)) if n else float("nan")
+
+    bz = np.column_stack([m["bz_x"], m["bz_y"], m["bz_z"]])
+    ok_bz = m["bz_valid"].astype(bool) & np.all(np.isfinite(bz), axis=1)
+    cos = np.sum(bz[ok_bz] * bz_true[ok_bz], axis=1) / np.linalg.norm(bz[ok_bz], axis=1)
+    bz_err = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    position = {}
+    for method, cols, valid in (("selected", ("px", "py", "pz"), m["pos_valid"].astype(bool)),
+                                ("span", ("px_span", "py_span", "pz_span"), None),
+                                ("pnp", ("px_pnp", "py_pnp", "pz_pnp"), None)):
+        p = np.column_stack([m[c] for c in cols])
+        ok = np.all(np.isfinite(p), axis=1) & (valid if valid is not None else True)
+        err = np.abs(p[ok] - p_true[ok])
+        stats = [M.median_p95(err[:, j]) for j in range(3)]
+        position[method] = PositionErrors(pct(ok), [a for a, _ in stats], [b for _, b in stats])
+    ok_yaw = m["yaw_valid"].astype(bool) & np.isfinite(m["yaw_deg"])
+    yaw_err = np.abs(M.angle_error_deg(m["yaw_deg"][ok_yaw], yaw_true[ok_yaw]))
+    return MeasurementResult(
+        detector=detector, n=n, bz_valid_pct=pct(ok_bz), bz_err_deg=M.median_p95(bz_err), position=position,
+        yaw_valid_pct=pct(ok_yaw), yaw_err_deg=M.median_p95(yaw_err),
+        yaw_within_10deg_pct=float(100.0 * np.mean(yaw_err <= 10.0)) if yaw_err.size else float("nan"),
+    )
+
+
 def _chunk_grid(det_t: np.ndarray, t_start_s: float, t_end_s: float) -> tuple[np.ndarray, float]:
     """Chunk centres covering [t_start, t_end], aligned to the detections' own stamps."""
     u = np.unique(det_t)
@@ -356,6 +418,7 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
 
     rpm_results: dict[str, RpmResult] = {}
     recall: dict[str, RecallSamples] = {}
+    measurements: dict[str, MeasurementResult] = {}
     for det in DETECTORS:
         fdir = run_dir / f"frontend_{det}"
         if (fdir / "rpm.csv").is_file():
@@ -366,6 +429,9 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
             notes.append(f"{det}: no {fdir.name}/rpm.csv, RPM not evaluated")
         if (fdir / "detections.csv").is_file():
             recall[det] = evaluate_recall(det, read_table(fdir / "detections.csv", DETECTION_DTYPE), gt, t_start_s, t_end_s)
+        if (fdir / "measurements.csv").is_file():
+            meas = read_table(fdir / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS)
+            measurements[det] = evaluate_measurements(det, meas, gt, t_start_s)
 
     state: dict[str, StateResult] = {}
     for b in BACKENDS:
@@ -383,7 +449,7 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
     tt = gt.target
     return SequenceResult(
         name=run_dir.name, log_dir=log_dir, run_dir=run_dir, t_start_s=t_start_s, t_end_s=t_end_s,
-        rpm=rpm_results, state=state, recall=recall, timing=timing,
+        rpm=rpm_results, state=state, recall=recall, timing=timing, measurements=measurements,
         truth_t_s=tt.t_s, truth_target_p=tt.p, truth_observer_p=gt.observer.position_at(tt.t_s),
         truth_rpm_t_s=gt.rpm.t_s, truth_rpm=gt.rpm.rpm, motor_ids=list(gt.motor_ids), notes=notes,
     )
@@ -391,5 +457,6 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
 
 __all__ = [
     "DETECTORS", "BACKENDS", "STATE_COMPONENTS", "PropMetrics", "RpmResult", "StateResult", "RecallSamples",
-    "TimingResult", "SequenceResult", "evaluate_sequence", "evaluate_rpm", "evaluate_state", "evaluate_recall",
+    "PositionErrors", "MeasurementResult", "TimingResult", "SequenceResult", "evaluate_sequence", "evaluate_rpm",
+    "evaluate_state", "evaluate_recall", "evaluate_measurements",
 ]

@@ -7,12 +7,17 @@ Contract (README, "Evaluation")::
                              "per_prop": {"1": {"mae_rpm": x, "corr": x}, ...}}},
         "state": {BACKEND:  {"pos_rmse_m": [x, y, z], "vel_rmse_mps": [x, y, z],
                              "roll_rmse_deg": x, "pitch_rmse_deg": x, "nees_in_band_pct": x}},
+        "measurements": {DETECTOR: {"bz_err_median_deg": x, "bz_err_p95_deg": x,
+                             METHOD + "_err_median_m": [x, y, z], METHOD + "_err_p95_m": [x, y, z],
+                             "yaw_err_median_deg": x, "yaw_err_p95_deg": x, ...}},
         "timing": {"events": n, "duration_s": x, "frontend_s": x, BACKEND + "_s": x}}},
      "aggregate": {"rpm": {DETECTOR: {KEY: {"mean": x, "std": x}}},
-                   "state": {BACKEND: {KEY: {"mean": ..., "std": ...}}}}}
+                   "state": {BACKEND: {KEY: {"mean": ..., "std": ...}}},
+                   "measurements": {DETECTOR: {KEY: {"mean": ..., "std": ...}}}}}
 
-DETECTOR is ``cc`` or ``hdbscan``, BACKEND ``kf``, ``fixed_lag`` or ``batch``; a detector
-or back-end that was not run is absent. A number is ``null`` when it is undefined (e.g. a
+DETECTOR is ``cc`` or ``hdbscan``, BACKEND ``kf``, ``fixed_lag`` or ``batch``, METHOD
+``selected`` (what ``px, py, pz`` held), ``span`` or ``pnp``; a detector or back-end that was
+not run is absent, and so is ``measurements`` for a run without ``measurements.csv``. A number is ``null`` when it is undefined (e.g. a
 correlation against a constant truth); JSON never holds NaN. Entries may carry more keys
 than the contract lists (``n``, ``rmse_rpm`` per propeller, ``nees_mean``, ...); readers
 ignore what they do not know. ``std`` is the population standard deviation (ddof = 0)
@@ -39,6 +44,11 @@ RPM_KEYS = ("mae_rpm", "rmse_rpm", "mape_pct", "corr")
 PER_PROP_KEYS = ("mae_rpm", "corr")
 STATE_VECTOR_KEYS = ("pos_rmse_m", "vel_rmse_mps")
 STATE_SCALAR_KEYS = ("roll_rmse_deg", "pitch_rmse_deg", "nees_in_band_pct")
+POSITION_METHODS = ("selected", "span", "pnp")
+MEASUREMENT_SCALAR_KEYS = ("bz_valid_pct", "bz_err_median_deg", "bz_err_p95_deg", "yaw_valid_pct",
+                           "yaw_err_median_deg", "yaw_err_p95_deg", "yaw_within_10deg_pct") + tuple(
+    f"{m}_valid_pct" for m in POSITION_METHODS)
+MEASUREMENT_VECTOR_KEYS = tuple(f"{m}_err_{q}_m" for m in POSITION_METHODS for q in ("median", "p95"))
 
 
 def _num(x) -> float | None:
@@ -75,6 +85,17 @@ def sequence_entry(res: "SequenceResult") -> dict:
             "nees_pos_in_band_pct": _num(s.nees_pos_in_band_pct), "nees_vel_in_band_pct": _num(s.nees_vel_in_band_pct),
             "nees_att_in_band_pct": _num(s.nees_att_in_band_pct), "n": s.n, "n_flagged": s.n_flagged,
         }
+    measurements = {}
+    for det, mr in res.measurements.items():
+        e = {"n": mr.n, "bz_valid_pct": _num(mr.bz_valid_pct), "bz_err_median_deg": _num(mr.bz_err_deg[0]),
+             "bz_err_p95_deg": _num(mr.bz_err_deg[1]), "yaw_valid_pct": _num(mr.yaw_valid_pct),
+             "yaw_err_median_deg": _num(mr.yaw_err_deg[0]), "yaw_err_p95_deg": _num(mr.yaw_err_deg[1]),
+             "yaw_within_10deg_pct": _num(mr.yaw_within_10deg_pct)}
+        for method, pe in mr.position.items():
+            e[f"{method}_valid_pct"] = _num(pe.valid_pct)
+            e[f"{method}_err_median_m"] = [_num(x) for x in pe.median_m]
+            e[f"{method}_err_p95_m"] = [_num(x) for x in pe.p95_m]
+        measurements[det] = e
     tm = res.timing
     timing: dict = {}
     if tm.events is not None:
@@ -93,7 +114,7 @@ def sequence_entry(res: "SequenceResult") -> dict:
         timing[f"{b}_rtf"] = _num(tm.real_time_factor(s))
     if tm.stages_s:
         timing["stages_s"] = {det: {k: _num(v) for k, v in st.items()} for det, st in tm.stages_s.items()}
-    return {"rpm": rpm, "state": state, "timing": timing, "t_start_s": _num(res.t_start_s),
+    return {"rpm": rpm, "state": state, "measurements": measurements, "timing": timing, "t_start_s": _num(res.t_start_s),
             "t_end_s": _num(res.t_end_s), "notes": list(res.notes)}
 
 
@@ -130,6 +151,11 @@ def aggregate_entry(sequences: dict[str, dict]) -> dict:
         keys = STATE_VECTOR_KEYS + STATE_SCALAR_KEYS + (
             "nees_mean", "nees_pos_in_band_pct", "nees_vel_in_band_pct", "nees_att_in_band_pct")
         out["state"][b] = {k: _agg([e.get(k) for e in entries]) for k in keys}
+    for det in DETECTORS:
+        entries = [s["measurements"][det] for s in sequences.values() if det in s.get("measurements", {})]
+        if entries:
+            out.setdefault("measurements", {})[det] = {
+                k: _agg([e.get(k) for e in entries]) for k in MEASUREMENT_SCALAR_KEYS + MEASUREMENT_VECTOR_KEYS}
     return out
 
 
@@ -226,6 +252,15 @@ def validate_summary(obj) -> None:
                 _check_vec3(_require(e, k, wb), f"{wb}.{k}")
             for k in STATE_SCALAR_KEYS:
                 _check_num(_require(e, k, wb), f"{wb}.{k}")
+        meas = _check_obj(seq.get("measurements", {}), f"{w}.measurements")
+        _check_names(meas, DETECTORS, f"{w}.measurements")
+        for det, e in meas.items():
+            wm = f"{w}.measurements.{det}"
+            _check_obj(e, wm)
+            for k in MEASUREMENT_SCALAR_KEYS:
+                _check_num(_require(e, k, wm), f"{wm}.{k}")
+            for k in MEASUREMENT_VECTOR_KEYS:
+                _check_vec3(_require(e, k, wm), f"{wm}.{k}")
         timing = _check_obj(_require(seq, "timing", w), f"{w}.timing")
         if "events" in timing and not (isinstance(timing["events"], int) and not isinstance(timing["events"], bool)
                                        and timing["events"] >= 0):
@@ -234,8 +269,9 @@ def validate_summary(obj) -> None:
             if k in timing:
                 _check_num(timing[k], f"{w}.timing.{k}")
     agg = _check_obj(_require(root, "aggregate", "summary"), "aggregate")
-    for part, names in (("rpm", DETECTORS), ("state", BACKENDS)):
-        sect = _check_obj(_require(agg, part, "aggregate"), f"aggregate.{part}")
+    for part, names in (("rpm", DETECTORS), ("state", BACKENDS), ("measurements", DETECTORS)):
+        sect = _check_obj(agg.get(part, {}) if part == "measurements" else _require(agg, part, "aggregate"),
+                          f"aggregate.{part}")
         _check_names(sect, names, f"aggregate.{part}")
         for name, keys in sect.items():
             wn = f"aggregate.{part}.{name}"

@@ -166,6 +166,49 @@ def table_state(summary: dict) -> Table:
     )
 
 
+def _pair(a, b, nd: int) -> str:
+    return f"{fmt(a, nd)} / {fmt(b, nd)}"
+
+
+def _measurement_cells(e: dict, mean: bool = False) -> list[str]:
+    g = (lambda k: e[k]["mean"]) if mean else (lambda k: e[k])
+    cells = [_pair(g("bz_err_median_deg"), g("bz_err_p95_deg"), 1), _pair(g("yaw_err_median_deg"), g("yaw_err_p95_deg"), 1)]
+    for m in ("span", "pnp"):
+        med = g(f"{m}_err_median_m")
+        cells += [" / ".join(fmt(x, 3) for x in med), fmt(g(f"{m}_err_p95_m")[2], 3), fmt(g(f"{m}_valid_pct"), 0)]
+    return cells
+
+
+def table_measurements(summary: dict) -> Table | None:
+    rows, breaks = [], []
+    for name, seq in summary["sequences"].items():
+        for d in DETECTORS:
+            if d in seq.get("measurements", {}):
+                rows.append([name, LABEL[d]] + _measurement_cells(seq["measurements"][d]))
+        breaks.append(len(rows))
+    if not rows:
+        return None
+    agg = summary["aggregate"]
+    names = agg.get("sequences", [])
+    if len(names) > 1:
+        for d in DETECTORS:
+            if d in agg.get("measurements", {}):
+                rows.append(["Mean", LABEL[d]] + _measurement_cells(agg["measurements"][d], mean=True))
+    return Table(
+        "Geometry measurements per chunk vs truth: b_z, yaw, and position by span (paper) and PnP",
+        ["Sequence", "Detector", "b_z error med / p95 [°]", "yaw error med / p95 [°]",
+         "span error x / y / z median [m]", "span error z p95 [m]", "span valid [%]",
+         "PnP error x / y / z median [m]", "PnP error z p95 [m]", "PnP valid [%]"],
+        rows,
+        caption=(f"Mean of the per-sequence figures over {len(names)} sequence(s): {', '.join(names)}. Absolute errors of the "
+                 "measurements the estimators are given (before any filtering), stamped at the chunk centre; both "
+                 "position methods on the same chunks (span: Z = f D / d as the paper; PnP: planar PnP on the four hubs). "
+                 "Yaw: PnP with the layout's symmetry resolved by the rotors' spin senses. The paper gives no "
+                 "per-measurement figures (its Table III is of the filtered state)."),
+        section_breaks=breaks,
+    )
+
+
 def recall_curves(results: list[SequenceResult], width_m: float | None = None):
     """Pooled recall per distance bin for each detector, with common edges."""
     pooled = {d: [r.recall[d] for r in results if d in r.recall] for d in DETECTORS}
@@ -249,6 +292,9 @@ def build_tables(results: list[SequenceResult], validation_name: str | None = "v
                  summary: dict | None = None) -> list[Table]:
     summary = summary or build_summary(results, validation_name)
     tables = [table_rpm(summary), table_per_prop(summary), table_state(summary)]
+    meas = table_measurements(summary)
+    if meas is not None:
+        tables.append(meas)
     agg = set(aggregate_names([r.name for r in results], validation_name))
     rec = table_recall([r for r in results if r.name in agg])
     tables += [t for t in (rec, table_timing(results), table_stages(results)) if t is not None]
@@ -262,7 +308,7 @@ def print_tables(results: list[SequenceResult], console=None, validation_name: s
 
         console = Console()
     for t in build_tables(results, validation_name):
-        if t.title.startswith("Table III") and len(t.rows) <= 8:
+        if (t.title.startswith("Table III") or t.title.startswith("Geometry")) and len(t.rows) <= 8:
             t = t.transposed(2)  # 11 metric columns do not fit a terminal; a few sequences do
         console.print(t.to_rich())
         console.print()

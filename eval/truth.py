@@ -59,6 +59,8 @@ class TruthState:
     v: np.ndarray  # (N, 3) [m/s]
     roll_deg: np.ndarray
     pitch_deg: np.ndarray
+    bz: np.ndarray | None = None  # (N, 3) body z axis in world
+    yaw_deg: np.ndarray | None = None  # heading of the body x axis about world z
 
     def as_matrix(self) -> np.ndarray:
         """(N, 8): px, py, pz, vx, vy, vz, roll_deg, pitch_deg (ESTIMATE_DTYPE order)."""
@@ -95,10 +97,13 @@ class GroundTruth:
         v = interp_inside(t, tt.t_s, tt.v)
         q = slerp_quat(t, tt.t_s, tt.q_xyzw)
         roll, pitch = truth_roll_pitch_deg(q)
+        R = quat_to_rotmat(q)
+        bz = R[:, :, 2].copy()
+        yaw = np.degrees(np.arctan2(R[:, 1, 0], R[:, 0, 0]))
         outside = ~np.isfinite(p[:, 0])
-        roll[outside] = np.nan
-        pitch[outside] = np.nan
-        return TruthState(t, p, v, roll, pitch)
+        for a in (roll, pitch, bz, yaw):
+            a[outside] = np.nan
+        return TruthState(t, p, v, roll, pitch, bz, yaw)
 
     def rpm_at(self, t_s, motor_index) -> np.ndarray:
         """Truth RPM of motor column ``motor_index[i]`` at ``t_s[i]`` (NaN outside the truth)."""

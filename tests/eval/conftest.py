@@ -10,6 +10,9 @@ computable by hand:
   the 95 % band); ``estimates_fixed_lag.csv``: same offsets, σ = |offset| / 3 (NEES = 54,
   outside); no ``estimates_batch.csv`` (a back-end not run).
 * ``detections.csv``: every visible hub detected, except motor 2 from t = 1 s on.
+* ``measurements.csv`` (CC only): the span position truth + ``SPAN_OFFSET`` (also in px, py, pz),
+  PnP truth + ``PNP_OFFSET`` except every fifth chunk (NaN), b_z tilted ``BZ_ERROR_DEG`` off
+  the truth, yaw truth + ``YAW_ERROR_DEG``; warm-up rows wildly wrong.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from propsense.config import CameraConfig, EventsFileConfig, FlightLogMeta, Moto
 from propsense.flightlog import GT_TARGET_COLUMNS, OBSERVER_COLUMNS, gt_hubs_columns, gt_rpm_columns
 from propsense.frames import R_FCU_CAMERA_DOWNWARD, RigidTransform, rotmat_from_rpy, rotmat_to_quat, roll_pitch_from_bz
 from propsense.io.tables import write_table
-from propsense.records import DETECTION_DTYPE, ESTIMATE_DTYPE, RPM_DTYPE
+from propsense.records import DETECTION_DTYPE, ESTIMATE_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
 
 DURATION_S = 2.0
 GT_DT = 0.005
@@ -37,6 +40,10 @@ CAMERA = CameraConfig(width=320, height=180, fx=200.0, fy=200.0, cx=160.0, cy=90
 OBSERVER_P = np.array([0.0, 0.0, 6.0])
 T_FCU_CAMERA = RigidTransform(R_FCU_CAMERA_DOWNWARD, np.array([0.0, 0.0, -0.08]))
 LOST_MOTOR, LOST_FROM_S = 2, 1.0
+SPAN_OFFSET = np.array([0.01, -0.02, 0.10])
+PNP_OFFSET = np.array([0.005, 0.004, -0.03])
+BZ_ERROR_DEG = 2.0
+YAW_ERROR_DEG = -3.0
 
 
 def _columns_table(path: Path, columns: list[str], data: np.ndarray) -> None:
@@ -108,6 +115,26 @@ def write_log(root: Path, with_truth: bool = True, with_hubs: bool = True) -> Pa
     return root
 
 
+def _measurements(tc: np.ndarray, p: np.ndarray, R: np.ndarray) -> np.ndarray:
+    m = np.zeros(len(tc), MEASUREMENT_DTYPE)
+    bad = np.where(tc >= 0.3, 0.0, 7.0)[:, None]  # warm-up rows must not count
+    m["t_s"] = tc
+    span = p + SPAN_OFFSET + bad
+    pnp = p + PNP_OFFSET + bad
+    pnp[np.arange(len(tc)) % 5 == 0] = np.nan
+    for j, a in enumerate("xyz"):
+        m[f"p{a}"] = m[f"p{a}_span"] = span[:, j]
+        m[f"p{a}_pnp"] = pnp[:, j]
+    # b_z turned by BZ_ERROR_DEG about the body x axis (perpendicular to it)
+    tilt = np.radians(BZ_ERROR_DEG)
+    bz = np.cos(tilt) * R[:, :, 2] + np.sin(tilt) * R[:, :, 1]
+    m["bz_x"], m["bz_y"], m["bz_z"] = bz.T
+    yaw = np.degrees(np.arctan2(R[:, 1, 0], R[:, 0, 0])) + YAW_ERROR_DEG + 90.0 * (tc < 0.3)
+    m["yaw_deg"] = yaw
+    m["pos_valid"] = m["bz_valid"] = m["yaw_valid"] = True
+    return m
+
+
 @dataclass
 class Fabricated:
     log_dir: Path
@@ -151,6 +178,8 @@ def write_run(run_dir: Path, log_dir: Path, detectors=("cc", "hdbscan"), backend
                 pid = int(quadrant_id(u, vv, *uv[k].mean(axis=0)))
                 drows.append((t, pid, u + 1.0, vv, 8, 6, 0, 150, 300, 0, 0, 0, 0, True))
         write_table(fdir / "detections.csv", np.array(drows, dtype=DETECTION_DTYPE))
+        if det == "cc":
+            write_table(fdir / "measurements.csv", _measurements(tc, p, R))
         (fdir / "timing.json").write_text(json.dumps(
             {"events": 123456, "duration_s": DURATION_S, "frontend_s": 1.0 if det == "cc" else 3.0,
              "stages_s": {"filter": 0.2, "detect": 0.5, "fft": 0.3}}))

@@ -139,3 +139,23 @@ def test_bad_inputs_raise_one_line_errors_naming_the_path(tmp_path, fabric, fabr
     (fabricated.run_dir / "timing.json").write_text("{not json")
     with pytest.raises(PropsenseError, match="timing.json"):
         evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
+
+
+def test_measurement_errors_match_construction(fabricated, fabric):
+    """b_z, yaw and both position methods' errors are the constant offsets written, the
+    warm-up rows excluded; PnP missing on every fifth chunk counts against its valid share."""
+    BZ_ERROR_DEG, PNP_OFFSET, SPAN_OFFSET, YAW_ERROR_DEG = (fabric.BZ_ERROR_DEG, fabric.PNP_OFFSET,
+                                                           fabric.SPAN_OFFSET, fabric.YAW_ERROR_DEG)
+
+    res = evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
+    assert set(res.measurements) == {"cc"}
+    m = res.measurements["cc"]
+    assert m.n == 170  # chunk centres 0.305 .. 1.995 s
+    assert m.bz_err_deg == pytest.approx((BZ_ERROR_DEG, BZ_ERROR_DEG), abs=1e-6)
+    assert m.yaw_err_deg == pytest.approx((abs(YAW_ERROR_DEG), abs(YAW_ERROR_DEG)), abs=1e-6)
+    assert m.yaw_within_10deg_pct == 100.0
+    for method, off in (("selected", SPAN_OFFSET), ("span", SPAN_OFFSET), ("pnp", PNP_OFFSET)):
+        pe = m.position[method]
+        assert pe.median_m == pytest.approx(np.abs(off), abs=1e-6) and pe.p95_m == pytest.approx(np.abs(off), abs=1e-6)
+    assert m.position["span"].valid_pct == 100.0
+    assert m.position["pnp"].valid_pct == pytest.approx(80.0, abs=1.0)
