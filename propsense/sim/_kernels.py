@@ -473,33 +473,40 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
 
 
 @numba.njit(cache=True, error_model="numpy")
-def finish_block(tf, jitter, x, y, p, n, carry_t, carry_x, carry_y, carry_p, limit, out_t, out_x, out_y, out_p):
+def finish_block(tf, jitter, jitter_scale, x, y, p, n, carry_t, carry_x, carry_y, carry_p, limit,
+                 out_t, out_x, out_y, out_p):
     """The block's events as integer-µs records sorted by time, into the ``out`` field arrays.
 
     Entries ``[0, n)`` of ``tf`` (float µs), ``x``, ``y``, ``p`` are the block's events;
-    ``jitter`` (n latency draws [µs], or empty) is added before rounding down. The carried
-    events (integer µs, already sorted) follow them. A stable counting sort by time: events of
-    the same microsecond keep that order. Returns how many sorted events lie before ``limit``.
+    ``jitter`` (n unit-mean exponential draws, or empty) times ``jitter_scale`` [µs] is the
+    latency added before rounding down. The carried events (integer µs, already sorted) follow
+    them. A stable counting sort by time: events of the same microsecond keep that order.
+    Returns how many sorted events lie before ``limit``.
     """
     m = n + carry_t.shape[0]
     if m == 0:
         return 0
     ti = np.empty(m, np.int64)
+    big = np.int64(1) << 62
+    t0 = big
+    t1 = -big
     if jitter.shape[0] > 0:
         for i in range(n):
-            ti[i] = np.int64(math.floor(tf[i] + jitter[i]))
+            v = np.int64(math.floor(tf[i] + jitter_scale * jitter[i]))
+            ti[i] = v
+            t0 = min(t0, v)
+            t1 = max(t1, v)
     else:
         for i in range(n):
-            ti[i] = np.int64(math.floor(tf[i]))
+            v = np.int64(math.floor(tf[i]))
+            ti[i] = v
+            t0 = min(t0, v)
+            t1 = max(t1, v)
     for i in range(carry_t.shape[0]):
-        ti[n + i] = carry_t[i]
-    t0 = ti[0]
-    t1 = ti[0]
-    for i in range(m):
-        if ti[i] < t0:
-            t0 = ti[i]
-        if ti[i] > t1:
-            t1 = ti[i]
+        v = carry_t[i]
+        ti[n + i] = v
+        t0 = min(t0, v)
+        t1 = max(t1, v)
     nb = t1 - t0 + 1
     counts = np.zeros(nb + 1, np.int64)
     for i in range(m):

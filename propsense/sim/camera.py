@@ -7,7 +7,7 @@ below its origin. Other resolutions scale the intrinsics (a binned or cropped se
 
 from __future__ import annotations
 
-import cv2
+import numba
 import numpy as np
 
 from ..config import CameraConfig
@@ -50,9 +50,42 @@ def project(cam: CameraConfig, P_cam: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 def pixel_rays(cam: CameraConfig) -> np.ndarray:
-    """Undistorted normalised ray (x/z, y/z) of every pixel centre, (H, W, 2) float32."""
-    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
-    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-9)
-    und = cv2.undistortPointsIter(pts, cam.K, cam.dist_coeffs, None, None, criteria)
-    return und.reshape(cam.height, cam.width, 2).astype(np.float32)
+    """Undistorted normalised ray (x/z, y/z) of every pixel centre, (H, W, 2) float32.
+
+    The inverse of ``project``'s lens model by fixed-point iteration (OpenCV's
+    ``undistortPoints`` scheme), until the ray reprojects within 1e-9 px or after 20 steps.
+    """
+    k1, k2, p1, p2, k3 = (list(cam.distortion) + [0.0] * 5)[:5]
+    return _undistort_grid(cam.width, cam.height, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                           float(k1), float(k2), float(p1), float(p2), float(k3))
+
+
+@numba.njit(cache=True)
+def _undistort_grid(W, H, fx, fy, cx, cy, k1, k2, p1, p2, k3):
+    out = np.empty((H, W, 2), np.float32)
+    for v in range(H):
+        for u in range(W):
+            x0 = (u - cx) / fx
+            y0 = (v - cy) / fy
+            x, y = x0, y0
+            for _ in range(20):
+                r2 = x * x + y * y
+                icdist = 1.0 / (1.0 + ((k3 * r2 + k2) * r2 + k1) * r2)
+                if icdist < 0.0:
+                    x, y = x0, y0
+                    break
+                dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                x = (x0 - dx) * icdist
+                y = (y0 - dy) * icdist
+                r2 = x * x + y * y
+                radial = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+                xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+                yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+                eu = fx * xd + cx - u
+                ev = fy * yd + cy - v
+                if eu * eu + ev * ev < 1e-18:
+                    break
+            out[v, u, 0] = x
+            out[v, u, 1] = y
+    return out

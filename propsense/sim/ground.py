@@ -36,6 +36,8 @@ def make_ground(rng: np.random.Generator, size: int = 1024, texel_m: float = 0.0
     fr[0, 0] = 1.0
     amp = fr ** (-beta / 2.0) * np.exp(-((fr * cutoff_m) ** 2)) * (1.0 - np.exp(-((fr * largest_m) ** 2)))
     amp[0, 0] = 0.0
-    field = np.fft.ifft2(np.fft.fft2(white) * amp).real
+    # amp depends on |f| only (Hermitian-symmetric), so the real transforms give the same field
+    # as ifft2(fft2(white) * amp).real at about half the cost
+    field = np.fft.irfft2(np.fft.rfft2(white) * amp[:, : size // 2 + 1], s=white.shape)
     field *= std_log / field.std()
     return GroundTexture(np.ascontiguousarray(field, dtype=np.float32), texel_m)

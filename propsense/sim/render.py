@@ -320,15 +320,16 @@ class EventRenderer:
     def stream(self, duration_us: int, progress=None):
         """Yield time-sorted EVENT_DTYPE arrays covering [0, duration_us), back to back."""
         carry = np.zeros(0, EVENT_DTYPE)
-        no_jitter = np.zeros(0, np.float64)
+        no_jitter = np.zeros(0, np.float32)
         t = 0
         jitter = self.noise.jitter_us
         while t < duration_us:
             tb = min(t + self.block_length_us(t), duration_us)
             n = self.render_block(t, tb)
-            lat = self.rng.exponential(jitter, n) if (n and jitter > 0) else no_jitter
+            # unit exponentials in single precision (about twice as fast to draw), scaled in the kernel
+            lat = self.rng.standard_exponential(n, dtype=np.float32) if (n and jitter > 0) else no_jitter
             ev = np.empty(n + len(carry), EVENT_DTYPE)
-            split = K.finish_block(self._out_t, lat, self._out_x, self._out_y, self._out_p, n, carry["t"],
+            split = K.finish_block(self._out_t, lat, float(jitter), self._out_x, self._out_y, self._out_p, n, carry["t"],
                                    carry["x"], carry["y"], carry["p"], tb, ev["t"], ev["x"], ev["y"], ev["p"])
             out, carry = ev[:split], ev[split:]
             if tb >= duration_us:
