@@ -42,7 +42,7 @@ CONFIGS = {
 
 
 def collect(log: FlightLog, detector: str, max_chunks: int):
-    """Per chunk: (t_s, events, detections, pose), and the frontend's time per chunk [s]."""
+    """Per chunk: (t_s, events, detections, pose, rpm rows), and the frontend's time per chunk [s]."""
     fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector=detector))
     observer = log.observer()
     chunks, fe_s = [], []
@@ -51,7 +51,7 @@ def collect(log: FlightLog, detector: str, max_chunks: int):
         res = fe.process(chunk)
         fe_s.append(time.perf_counter() - t0)
         pose = observer.transform_at(res.t_s) if observer.covers(res.t_s) else None
-        chunks.append((res.t_s, res.events, res.detections, pose))
+        chunks.append((res.t_s, res.events, res.detections, pose, res.rpm))
         if len(chunks) >= max_chunks:
             break
     return chunks, np.asarray(fe_s)
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     chunks, fe_s = collect(log, args.detector, args.max_chunks)
     n_ev = np.array([len(c[1]) for c in chunks])
     sort_s = []
-    for _, ev, _, _ in chunks:
+    for _, ev, _, _, _ in chunks:
         t0 = time.perf_counter()
         np.sort(ev["x"])
         sort_s.append(time.perf_counter() - t0)
@@ -83,9 +83,9 @@ def main(argv=None) -> int:
         per = np.zeros(len(chunks))
         for _ in range(args.repeat):
             M = Measurer(meta.camera, meta.vehicle, meta.T_fcu_camera, **CONFIGS[name])
-            for i, (t, ev, det, pose) in enumerate(chunks):
+            for i, (t, ev, det, pose, rpm) in enumerate(chunks):
                 t0 = time.perf_counter()
-                M.measure(t, ev, det, pose)
+                M.measure(t, ev, det, pose, rpm)
                 per[i] += time.perf_counter() - t0
         per /= args.repeat
         ratio_fe = np.median(per / np.maximum(fe_s, 1e-9))

@@ -864,20 +864,25 @@ def quad_diagonals(uv: np.ndarray) -> tuple[tuple[int, int], tuple[int, int]]:
     """Index pairs of the two diagonals of 4 image points: the pairing whose segments are
     longest in sum (for a convex quadrilateral the diagonals beat either pair of opposite
     sides, by the triangle inequality)."""
-    uv = np.asarray(uv, float)
+    uv = np.asarray(uv, float).tolist()
     pairings = [((0, 2), (1, 3)), ((0, 1), (2, 3)), ((0, 3), (1, 2))]
-    lengths = [np.linalg.norm(uv[a] - uv[b]) + np.linalg.norm(uv[c] - uv[d]) for (a, b), (c, d) in pairings]
+
+    def dist(i, j):
+        return math.hypot(uv[i][0] - uv[j][0], uv[i][1] - uv[j][1])
+
+    lengths = [dist(a, b) + dist(c, d) for (a, b), (c, d) in pairings]
     return pairings[int(np.argmax(lengths))]
 
 
 def line_intersection(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray) -> np.ndarray | None:
     """Intersection of the lines p0–p1 and q0–q1 (homogeneous cross products), or None if parallel."""
-    l1 = np.cross([*p0, 1.0], [*p1, 1.0])
-    l2 = np.cross([*q0, 1.0], [*q1, 1.0])
-    x = np.cross(l1, l2)
-    if abs(x[2]) < 1e-12 * max(1.0, np.abs(x).max()):
+    (a0, a1), (b0, b1), (c0, c1), (d0, d1) = (tuple(float(v) for v in p) for p in (p0, p1, q0, q1))
+    l1 = (a1 - b1, b0 - a0, a0 * b1 - a1 * b0)  # [a, 1] × [b, 1]
+    l2 = (c1 - d1, d0 - c0, c0 * d1 - c1 * d0)
+    x = (l1[1] * l2[2] - l1[2] * l2[1], l1[2] * l2[0] - l1[0] * l2[2], l1[0] * l2[1] - l1[1] * l2[0])
+    if abs(x[2]) < 1e-12 * max(1.0, abs(x[0]), abs(x[1]), abs(x[2])):
         return None
-    return x[:2] / x[2]
+    return np.array([x[0] / x[2], x[1] / x[2]])
 
 
 @dataclass(frozen=True)

@@ -683,7 +683,8 @@ class Measurer:
         """Position of the selected method into ``self.last`` (both methods' when available)."""
         if len(hubs_px) < 3:
             return self._position_from_circles()
-        span = self._span_position(hubs_px)
+        pnp_selected = self.position_method == "pnp" and chosen_pnp is not None
+        span = self._span_position(hubs_px, with_covariance=not pnp_selected)
         if not isinstance(span, int):
             self.last.position_span_camera = span[0]
         if chosen_pnp is not None and chosen_pnp[0].t[2] > 0:
@@ -706,9 +707,11 @@ class Measurer:
         self.last.position_method_used = "span"
         return REASON_OK
 
-    def _span_position(self, hubs_px: np.ndarray) -> tuple[np.ndarray, np.ndarray] | int:
+    def _span_position(self, hubs_px: np.ndarray, with_covariance: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray | None] | int:
         """The paper's position (G4, G5) from three or four hubs: (P, covariance) in the camera
-        frame, or a reason code."""
+        frame (covariance None unless ``with_covariance``: the side-by-side value needs none),
+        or a reason code."""
         hubs_ideal = geo.undistort_pixels(self.camera, hubs_px)
         D = self.vehicle.hub_diagonal_m
         sig = np.asarray(self._sigma_hub, float)
@@ -723,11 +726,13 @@ class Measurer:
             return REASON_NONFINITE
         if P[2] <= 0:
             return REASON_BEHIND
-        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, sig)
         bz = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
         if bz is not None:
             # The hubs' plane lies mean(z_motor) above the body origin along b_z.
             P = P - self._motor_body[:, 2].mean() * bz
+        if not with_covariance:
+            return P, None
+        cov = geo.span_position_covariance(self.camera, hubs_ideal, D, sig)
         # The span shrinks by the foreshortening of the tilted hub plane: Z is overestimated by
         # about Z (1 − cos θ)/2 (θ between the disk normal and the line of sight); counted as 1σ.
         ray = P / np.linalg.norm(P)

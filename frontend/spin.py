@@ -47,12 +47,12 @@ import numpy as np
 
 
 @numba.njit(cache=True)
-def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, blades, rho_min, rho_max):
+def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, blades, rho_min, rho_max, stride):
     n_c = centres.shape[0]
     # per centre, sense (+1, −1) × weighting (plain, polarity) × (re, im)
     acc = np.zeros((n_c, 2, 2, 2))
     count = np.zeros(n_c, np.int64)
-    for i in range(len(t_us)):
+    for i in range(0, len(t_us), stride):
         xi = np.float64(x[i])
         yi = np.float64(y[i])
         best = np.inf
@@ -74,18 +74,30 @@ def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, b
         if rho < rho_min or rho > rho_max:
             continue
         count[k] += 1
-        psi = math.atan2(qy, qx)
-        tt = (t_us[i] - t0_us) * 1e-6
+        # exp(i B ψ) as ((qx + i qy) / ρ)^B, no trigonometry
+        ux = qx / rho
+        uy = qy / rho
+        zr = 1.0
+        zi = 0.0
+        for _ in range(blades):
+            zr, zi = zr * ux - zi * uy, zr * uy + zi * ux
+        ph = blades * omega[k] * (t_us[i] - t0_us) * 1e-6
+        c = math.cos(ph)
+        sn = math.sin(ph)
+        # sense +1: exp(iBψ) exp(−iBωt); sense −1: exp(iBψ) exp(+iBωt)
+        pr = zr * c + zi * sn
+        pi = zi * c - zr * sn
+        mr = zr * c - zi * sn
+        mi = zi * c + zr * sn
         w = 1.0 if p[i] else -1.0
-        for si in range(2):
-            s = 1.0 if si == 0 else -1.0
-            ph = blades * (psi - s * omega[k] * tt)
-            c = math.cos(ph)
-            sn = math.sin(ph)
-            acc[k, si, 0, 0] += c
-            acc[k, si, 0, 1] += sn
-            acc[k, si, 1, 0] += w * c
-            acc[k, si, 1, 1] += w * sn
+        acc[k, 0, 0, 0] += pr
+        acc[k, 0, 0, 1] += pi
+        acc[k, 0, 1, 0] += w * pr
+        acc[k, 0, 1, 1] += w * pi
+        acc[k, 1, 0, 0] += mr
+        acc[k, 1, 0, 1] += mi
+        acc[k, 1, 1, 0] += w * mr
+        acc[k, 1, 1, 1] += w * mi
     power = np.zeros((n_c, 2))
     for k in range(n_c):
         if count[k] == 0:
@@ -117,6 +129,7 @@ def rotation_sense_powers(
     blades: int,
     gate_px: np.ndarray,
     rho_range: tuple[float, float] = (0.35, 1.1),
+    max_events: int = 20_000,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Normalised coherent powers ``(c₊, c₋)`` (S2) of each disk, shape (K, 2), and the number
     of events that entered.
@@ -125,7 +138,9 @@ def rotation_sense_powers(
     within ``gate_px``; those whose whitened radius lies in ``rho_range`` (the blades' span,
     clear of the hub and the motor bell) enter (S1) with ``ω = omega_rad_s[k]``. Sense ``+1``
     turns towards increasing ``atan2(v − v₀, u − u₀)``. A disk with no finite ω or no events
-    gets zero powers (no evidence either way).
+    gets zero powers (no evidence either way). Of a chunk with more than ``max_events`` events
+    every k-th enters (a blade pattern's power grows as N², far above the incoherent N, so a
+    few thousand events per disk decide the sense).
     """
     centres = np.ascontiguousarray(centres_px, dtype=np.float64).reshape(-1, 2)
     omega = np.asarray(omega_rad_s, dtype=np.float64).reshape(-1)
@@ -138,8 +153,8 @@ def rotation_sense_powers(
     t0 = int(events["t"][0])
     return _coherence_kernel(events["t"], events["x"], events["y"], events["p"], t0,
                              np.where(usable[:, None], centres, 0.0), np.where(usable[:, None, None], inv, 0.0),
-                             np.where(usable, gates2, 0.0), np.where(usable, omega, 0.0), float(blades),
-                             float(rho_range[0]), float(rho_range[1]))
+                             np.where(usable, gates2, 0.0), np.where(usable, omega, 0.0), int(blades),
+                             float(rho_range[0]), float(rho_range[1]), max(1, -(-len(events) // max_events)))
 
 
 def sense_evidence(powers: np.ndarray, cap_nats: float = 4.0) -> np.ndarray:
