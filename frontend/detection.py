@@ -16,6 +16,7 @@ are a = 2√λ₁, b = 2√λ₂. The angle is the major axis' direction from th
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numba
@@ -240,56 +241,87 @@ class ConnectedComponentsDetector:
         return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _add_to_window(xi, yi, owner, ox, oy, mom, bbox):
+    """Add the event at pixel (xi, yi) to its re-detection window, if any: ``owner[yi − oy,
+    xi − ox]`` is 1 + the index of the first window holding the pixel (0: none; see
+    :func:`_paint_windows`). Event sums (n, Σx, Σy, Σx², Σxy, Σy²) go to ``mom[j]``, the
+    bounding box to ``bbox[j]``. A lookup instead of testing each window per event: which
+    propeller an event belongs to is a coin flip for the branch predictor."""
+    xx = xi - ox
+    yy = yi - oy
+    if xx < 0 or yy < 0 or xx >= owner.shape[1] or yy >= owner.shape[0]:
+        return
+    j = np.int64(owner[yy, xx]) - 1
+    if j < 0:
+        return
+    xf = np.float64(xi)
+    yf = np.float64(yi)
+    mom[j, 0] += 1.0
+    mom[j, 1] += xf
+    mom[j, 2] += yf
+    mom[j, 3] += xf * xf
+    mom[j, 4] += xf * yf
+    mom[j, 5] += yf * yf
+    if xi < bbox[j, 0]:
+        bbox[j, 0] = xi
+    if yi < bbox[j, 1]:
+        bbox[j, 1] = yi
+    if xi > bbox[j, 2]:
+        bbox[j, 2] = xi
+    if yi > bbox[j, 3]:
+        bbox[j, 3] = yi
+
+
 @numba.njit(cache=True, nogil=True)
-def _window_moments(ev, win, mom, bbox):
-    """Event sums (n, Σx, Σy, Σx², Σxy, Σy²) and bounding boxes of the events inside each
-    elliptical window ``win[j] = (u, v, A, B, C, x0, y0, x1, y1)``: the events with
-    A du² + 2B du dv + C dv² <= 1 (du, dv from the centre (u, v)), within the window's pixel box
-    (x0..y1, for a cheap rejection). An event goes to the first window holding it."""
-    n_win = win.shape[0]
+def _paint_windows(win, ox, oy, owner):
+    """owner[y − oy, x − ox] = j + 1 for the first elliptical window ``win[j] = (u, v, A, B, C,
+    x0, y0, x1, y1)`` holding pixel (x, y): x0 <= x <= x1, y0 <= y <= y1 and
+    A du² + 2B du dv + C dv² <= 1 with (du, dv) = (x − u, y − v); 0 elsewhere."""
+    owner[:, :] = 0
+    h, w = owner.shape
+    for j in range(win.shape[0] - 1, -1, -1):  # backwards: the first window holding a pixel paints it last
+        xa = max(np.int64(np.ceil(win[j, 5])), ox)
+        xb = min(np.int64(np.floor(win[j, 7])), ox + w - 1)
+        ya = max(np.int64(np.ceil(win[j, 6])), oy)
+        yb = min(np.int64(np.floor(win[j, 8])), oy + h - 1)
+        for y in range(ya, yb + 1):
+            dv = np.float64(y) - win[j, 1]
+            for x in range(xa, xb + 1):
+                du = np.float64(x) - win[j, 0]
+                if win[j, 2] * du * du + 2.0 * win[j, 3] * du * dv + win[j, 4] * dv * dv <= 1.0:
+                    owner[y - oy, x - ox] = j + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_moments(ev, owner, ox, oy, mom, bbox):
+    """:func:`_add_to_window` for every event of ``ev``."""
     for i in range(ev.shape[0]):
-        xf = np.float64(ev[i].x)
-        yf = np.float64(ev[i].y)
-        for j in range(n_win):
-            if xf < win[j, 5] or xf > win[j, 7] or yf < win[j, 6] or yf > win[j, 8]:
-                continue
-            du = xf - win[j, 0]
-            dv = yf - win[j, 1]
-            if win[j, 2] * du * du + 2.0 * win[j, 3] * du * dv + win[j, 4] * dv * dv > 1.0:
-                continue
-            mom[j, 0] += 1.0
-            mom[j, 1] += xf
-            mom[j, 2] += yf
-            mom[j, 3] += xf * xf
-            mom[j, 4] += xf * yf
-            mom[j, 5] += yf * yf
-            xi = np.int64(ev[i].x)
-            yi = np.int64(ev[i].y)
-            if xi < bbox[j, 0]:
-                bbox[j, 0] = xi
-            if yi < bbox[j, 1]:
-                bbox[j, 1] = yi
-            if xi > bbox[j, 2]:
-                bbox[j, 2] = xi
-            if yi > bbox[j, 3]:
-                bbox[j, 3] = yi
-            break
+        _add_to_window(np.int64(ev[i].x), np.int64(ev[i].y), owner, ox, oy, mom, bbox)
 
 
-def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, scale: float = 1.25,
-                        margin_px: float = 4.0, min_events: int = 0, min_major_px: float = 0.0) -> np.ndarray:
-    """ROI-local re-detection around tracked propellers (the chunks between two full detections).
+@dataclass
+class RedetectWindows:
+    """The re-detection windows of the tracked rows and their event sums, filled by
+    :func:`_add_to_window` (the frontend does it in the noise filter's pass over the events).
 
-    For each tracked row (its centre already predicted to this chunk by the tracker) the window
-    is its ellipse grown to semi-axes ``scale``·a + ``margin_px`` and ``scale``·b + ``margin_px``
-    (same angle); the events inside it give the detection's centroid and PCA ellipse as in the
-    module docstring (eq. 3). A disk moves a few pixels per chunk, far less than the margin the
-    window leaves, so its events all fall inside; sparse clutter inside the window biases the
-    axes little. Windows with fewer than ``min_events`` events or a semi-major axis below
-    ``min_major_px`` give no row.
+    ``win`` (m, 9): centre, quadratic form and pixel box of each window; ``owner`` its first
+    window (1-based, 0: none) of each pixel of the windows' union box, whose top-left pixel is
+    (``ox``, ``oy``); ``mom`` (m, 6) the event sums, ``bbox`` (m, 4) the event boxes.
     """
-    if len(tracked) == 0:
-        return np.zeros(0, dtype=DETECTION_DTYPE)
+
+    win: np.ndarray
+    owner: np.ndarray
+    ox: int
+    oy: int
+    mom: np.ndarray
+    bbox: np.ndarray
+
+
+def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float = 4.0,
+                     sensor: tuple[int, int] = (65536, 65536)) -> RedetectWindows:
+    """The re-detection windows of the ``tracked`` rows (see :func:`redetect_in_windows`), their
+    pixel-owner image clipped to the ``sensor`` (width, height), and zeroed sums."""
     a = scale * np.maximum(tracked["semi_major_px"].astype(float), 1.0) + margin_px
     b = scale * np.maximum(tracked["semi_minor_px"].astype(float), 1.0) + margin_px
     th = np.radians(tracked["angle_deg"].astype(float))
@@ -302,20 +334,55 @@ def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, sca
     ext_x = np.sqrt((a * c) ** 2 + (b * s) ** 2)
     ext_y = np.sqrt((a * s) ** 2 + (b * c) ** 2)
     win = np.stack([u, v, A, B, C, u - ext_x, v - ext_y, u + ext_x, v + ext_y], axis=1)
-    ok_win = np.isfinite(win).all(axis=1)
-    win = np.ascontiguousarray(win[ok_win])
+    win = np.ascontiguousarray(win[np.isfinite(win).all(axis=1)][:255])
     m = len(win)
     mom = np.zeros((m, 6))
     bbox = np.empty((m, 4), dtype=np.int64)
     bbox[:, :2] = np.iinfo(np.int64).max
     bbox[:, 2:] = -1
-    if len(events) and m:
-        _window_moments(events, win, mom, bbox)
+    ox = oy = 0
+    owner = np.zeros((0, 0), dtype=np.uint8)
+    if m:
+        ox, oy = max(int(np.ceil(win[:, 5].min())), 0), max(int(np.ceil(win[:, 6].min())), 0)
+        x1 = min(int(np.floor(win[:, 7].max())), int(sensor[0]) - 1)
+        y1 = min(int(np.floor(win[:, 8].max())), int(sensor[1]) - 1)
+        if x1 >= ox and y1 >= oy:
+            owner = np.empty((y1 - oy + 1, x1 - ox + 1), dtype=np.uint8)
+            _paint_windows(win, ox, oy, owner)
+    return RedetectWindows(win, owner, ox, oy, mom, bbox)
+
+
+def rows_from_window_moments(mom: np.ndarray, bbox: np.ndarray, t_s: float, min_events: int = 0,
+                             min_major_px: float = 0.0) -> np.ndarray:
+    """Detections from the windows' event sums (see :func:`redetect_in_windows`)."""
     ok = mom[:, 0] >= max(3, min_events)
     mom, bbox = mom[ok], bbox[ok]
     rows = _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], np.zeros(len(mom)), bbox)
     rows["area_px"] = np.pi * rows["semi_major_px"] * rows["semi_minor_px"]
     return rows[rows["semi_major_px"] >= min_major_px]
+
+
+def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, scale: float = 1.25,
+                        margin_px: float = 4.0, min_events: int = 0, min_major_px: float = 0.0) -> np.ndarray:
+    """ROI-local re-detection around tracked propellers (the chunks between two full detections).
+
+    For each tracked row (its centre already predicted to this chunk by the tracker) the window
+    is its ellipse grown to semi-axes ``scale``·a + ``margin_px`` and ``scale``·b + ``margin_px``
+    (same angle); the events inside it give the detection's centroid and PCA ellipse as in the
+    module docstring (eq. 3). A disk moves a few pixels per chunk, far less than the margin the
+    window leaves, so its events all fall inside; sparse clutter inside the window biases the
+    axes little. Windows with fewer than ``min_events`` events or a semi-major axis below
+    ``min_major_px`` give no row. (The frontend sums the windows inside the noise filter's pass,
+    :meth:`frontend.noise_filter.NoiseFilter.filter`, then calls :func:`rows_from_window_moments`.)
+    """
+    if len(tracked) == 0:
+        return np.zeros(0, dtype=DETECTION_DTYPE)
+    if len(events) == 0:
+        return np.zeros(0, dtype=DETECTION_DTYPE)
+    w = redetect_windows(tracked, scale, margin_px, (int(events["x"].max()) + 1, int(events["y"].max()) + 1))
+    if w.owner.size:
+        _window_moments(events, w.owner, w.ox, w.oy, w.mom, w.bbox)
+    return rows_from_window_moments(w.mom, w.bbox, t_s, min_events, min_major_px)
 
 
 class HdbscanDetector:

@@ -8,6 +8,8 @@ per-propeller ROI binning, FFT and RPM Kalman filter. It never reads ground trut
 from __future__ import annotations
 
 import logging
+import math
+import statistics
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -19,8 +21,8 @@ from propsense.events import EVENT_DTYPE, EventChunk
 from propsense.records import DETECTION_DTYPE, RPM_DTYPE
 
 from .config import FrontendConfig
-from .detection import ConnectedComponentsDetector, HdbscanDetector, redetect_in_windows
-from .event_frame import accumulate_frame, frame_shape
+from .detection import ConnectedComponentsDetector, HdbscanDetector, redetect_windows, rows_from_window_moments
+from .event_frame import _luts, frame_shape
 from .noise_filter import NoiseFilter
 from .rpm import RpmBank, sub_quadrant_rois
 from .tracking import PROP_IDS, PropellerTracker
@@ -53,14 +55,15 @@ def apparent_disk_radius_px(detected: np.ndarray, tracked: np.ndarray, radius_ov
     closing, and the disks part again. A viewing tilt shortens s by at most its cosine, which
     errs the safe way (less closing).
     """
-    r = float(np.median(detected["semi_minor_px"]))
-    ok = np.isfinite(tracked["u_px"]) & np.isfinite(tracked["v_px"])
-    uv = np.stack([tracked["u_px"][ok], tracked["v_px"][ok]], axis=1).astype(float)
+    # At most a handful of rows: Python floats, not numpy calls on tiny arrays.
+    r = statistics.median(detected["semi_minor_px"].tolist())
+    uv = [(u, v) for u, v in zip(tracked["u_px"].tolist(), tracked["v_px"].tolist())
+          if math.isfinite(u) and math.isfinite(v)]
     if len(uv) < 2:
         return r
-    d = np.hypot(*(uv[:, None, :] - uv[None, :, :]).transpose(2, 0, 1))
-    d[np.arange(len(uv)), np.arange(len(uv))] = np.inf
-    return min(r, float(radius_over_spacing * np.median(np.min(d, axis=1))))
+    nearest = [min(math.hypot(u - u2, v - v2) for j, (u2, v2) in enumerate(uv) if j != i)
+               for i, (u, v) in enumerate(uv)]
+    return min(r, radius_over_spacing * statistics.median(nearest))
 
 
 @dataclass
@@ -108,7 +111,8 @@ class Frontend:
         )
         n_hist = int(np.ceil(self.rpm_bank.window_s / 0.005)) + 4  # chunks of >= 5 ms back to the window centre
         self._track_history: dict[int, deque] = {p: deque(maxlen=n_hist) for p in PROP_IDS}
-        self.timings_s = {s: 0.0 for s in STAGES}
+        self.timings_s = {s: 0.0 for s in STAGES}  # wall-clock seconds per stage
+        self.cpu_timings_s = {s: 0.0 for s in STAGES}  # CPU seconds of this thread per stage
         self.n_chunks = 0
         self.n_events_in = 0
         self.n_events_kept = 0
@@ -141,7 +145,11 @@ class Frontend:
         hist = self._track_history[pid]
         if not hist:
             return np.nan, np.nan
-        best = min(hist, key=lambda h: abs(h[0] - t_s))
+        best, best_d = hist[0], abs(hist[0][0] - t_s)
+        for h in hist:
+            d = abs(h[0] - t_s)
+            if d < best_d:
+                best, best_d = h, d
         return best[1], best[2]
 
     def _crop_cells(self):
@@ -183,38 +191,48 @@ class Frontend:
         elif n > FLOOD_EVENTS_PER_CHUNK:
             self.warn_once("flood", f"chunk at t = {t_mid:.3f} s holds {n} events (flicker or flood?)")
 
-        t0 = time.perf_counter()
-        events, _ = self.filter.filter(ev)
+        t0, c0 = time.perf_counter(), time.thread_time()
+        # Which detection this chunk gets is known before its events are read (it depends on the
+        # previous chunk's tracks), so the frame or the re-detection windows are filled in the
+        # noise filter's single pass over the events.
+        full_cc = cfg.detector == "cc" and self._full_detection_due(cfg.cc_redetect_every)
+        full_hdbscan = cfg.detector == "hdbscan" and self._full_detection_due(cfg.hdbscan_full_every)
+        frame = windows = None
+        if full_cc:
+            self._frame.fill(0)
+            frame = (self._frame,) + _luts(self.camera.width, self.camera.height, cfg.frame_cell_px)
+        elif not full_hdbscan:
+            windows = redetect_windows(self._last_rows, sensor=(self.camera.width, self.camera.height))
+        t1, c1 = time.perf_counter(), time.thread_time()
+        events, _ = self.filter.filter(ev, frame, windows, want_mask=False)
         self.n_events_kept += len(events)
         if self.filter.n_out_of_sensor:
             self.warn_once("outside", f"events outside the {self.camera.width}x{self.camera.height} sensor dropped")
-        t1 = time.perf_counter()
-        full_cc = cfg.detector == "cc" and self._full_detection_due(cfg.cc_redetect_every)
-        frame = accumulate_frame(events, self.camera.width, self.camera.height, cfg.frame_cell_px, self._frame) \
-            if full_cc else None
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.thread_time()
         if full_cc:
             crop = self._crop_cells()
-            dets = self.detector.detect(frame, events, t_mid, crop) if crop is not None else \
-                self.detector.detect(frame, events, t_mid)
-        elif cfg.detector == "hdbscan" and self._full_detection_due(cfg.hdbscan_full_every):
+            dets = self.detector.detect(self._frame, events, t_mid, crop) if crop is not None else \
+                self.detector.detect(self._frame, events, t_mid)
+        elif full_hdbscan:
             dets = self.detector.detect(None, events, t_mid)
         else:
-            dets = redetect_in_windows(events, self._last_rows, t_mid, min_events=cfg.redetect_min_events,
-                                       min_major_px=cfg.redetect_min_major_px)
+            dets = rows_from_window_moments(windows.mom, windows.bbox, t_mid, min_events=cfg.redetect_min_events,
+                                            min_major_px=cfg.redetect_min_major_px)
         if len(dets) > cfg.max_detections:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
-        t3 = time.perf_counter()
+        t3, c3 = time.perf_counter(), time.thread_time()
         tracked = self.tracker.update(dets, t_mid)
         self._last_rows = tracked.rows
         good = tracked.rows[tracked.rows["valid"]]
         if len(good) and hasattr(self.detector, "disk_radius_px"):
             self.detector.disk_radius_px = apparent_disk_radius_px(good, tracked.rows, self._radius_over_spacing)
-        t4 = time.perf_counter()
+        t4, c4 = time.perf_counter(), time.thread_time()
         rpm_rows = self._rpm_step(chunk, events, tracked.rows, tracked.centre_px)
-        t5 = time.perf_counter()
-        for s, dt in zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4)):
+        t5, c5 = time.perf_counter(), time.thread_time()
+        for s, dt, dc in zip(STAGES, (t2 - t1, t1 - t0, t3 - t2, t4 - t3, t5 - t4),
+                             (c2 - c1, c1 - c0, c3 - c2, c4 - c3, c5 - c4)):
             self.timings_s[s] += dt
+            self.cpu_timings_s[s] += dc
         if len(dets) == 0 and n:
             self.warn_once("no_props", f"no propeller detected at t = {t_mid:.3f} s (later such chunks are not reported)")
         return ChunkResult(t_s=t_mid, events=events, detections=tracked.rows, rpm=rpm_rows,

@@ -37,6 +37,7 @@ the measurement (the propeller really changed, or the filter locked on a harmoni
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba
@@ -50,9 +51,9 @@ SUBHARMONIC_RATIO = 0.3  # a line at f0/2 or f0/3 this strong (relative to f0) i
 def parabolic_offset(y_minus: float, y0: float, y_plus: float) -> float:
     """Vertex offset δ ∈ [−½, ½] (in bins) of the parabola through three equally spaced samples."""
     den = y_minus - 2.0 * y0 + y_plus
-    if den >= 0.0 or not np.isfinite(den):
+    if den >= 0.0 or not math.isfinite(den):
         return 0.0
-    return float(np.clip(0.5 * (y_minus - y_plus) / den, -0.5, 0.5))
+    return min(max(0.5 * (y_minus - y_plus) / den, -0.5), 0.5)
 
 
 @dataclass
@@ -88,11 +89,12 @@ def spectrum(counts: np.ndarray, zero_pad: int = 1, linear_detrend: bool = False
     return np.abs(np.fft.rfft(x, n=n * max(int(zero_pad), 1), axis=-1))
 
 
-def _local_max(mag: np.ndarray, k: int, half_width: int) -> int:
+def _local_max(mag, k: int, half_width: int) -> int:
     lo, hi = max(k - half_width, 1), min(k + half_width + 1, len(mag) - 1)
     if hi <= lo:
         return k
-    return lo + int(np.argmax(mag[lo:hi]))
+    seg = mag[lo:hi].tolist()
+    return lo + seg.index(max(seg))  # the first maximum, as np.argmax
 
 
 def peak_of_magnitude(mag: np.ndarray, bin_s: float, n_fft: int, f_lo: float, f_hi: float, zero_pad: int = 1,
@@ -115,6 +117,7 @@ def peak_of_magnitude(mag: np.ndarray, bin_s: float, n_fft: int, f_lo: float, f_
 def _refine_peak(mag: np.ndarray, k: int, floor: float, df: float, k_lo: int, zero_pad: int, log_parabola: bool,
                  harmonic_check: bool, require_local_max: bool) -> Peak:
     """:func:`peak_of_magnitude` after the band's maximum ``k`` and median ``floor`` are known."""
+    # Python floats from here: a handful of scalar reads, cheaper than numpy calls on scalars.
     if mag[k] <= 0:
         return Peak(np.nan, 0.0, 0.0)
     if require_local_max and not (mag[k] > mag[k - 1] and mag[k] >= mag[k + 1]):
@@ -123,8 +126,10 @@ def _refine_peak(mag: np.ndarray, k: int, floor: float, df: float, k_lo: int, ze
         k = _harmonic_fundamental(mag, k, k_lo, max(int(zero_pad), 1))
     peak_mag = float(mag[k])
     ratio = peak_mag / floor if floor > 0 else np.inf
-    y = np.log(np.maximum(mag[k - 1 : k + 2], 1e-300)) if log_parabola else mag[k - 1 : k + 2]
-    delta = parabolic_offset(float(y[0]), float(y[1]), float(y[2]))
+    y = [float(v) for v in mag[k - 1 : k + 2]]
+    if log_parabola:
+        y = [math.log(max(v, 1e-300)) for v in y]
+    delta = parabolic_offset(y[0], y[1], y[2])
     return Peak((k + delta) * df, peak_mag, ratio)
 
 
@@ -193,17 +198,17 @@ class RpmKalman:
 
     @property
     def initialised(self) -> bool:
-        return np.isfinite(self.x)
+        return math.isfinite(self.x)
 
     def predict(self, t: float) -> None:
-        if self.initialised and np.isfinite(self.t) and t > self.t:
+        if self.initialised and math.isfinite(self.t) and t > self.t:
             self.P += self.q2 * (t - self.t)
         self.t = t
 
     def update(self, t: float, z: float) -> bool:
         """Predict to ``t`` and fuse ``z`` (NaN: predict only). Returns True when accepted."""
         self.predict(t)
-        if not np.isfinite(z):
+        if not math.isfinite(z):
             return False
         if not self.initialised:
             self.x, self.P = float(z), self.r
@@ -229,7 +234,7 @@ class RpmKalman:
 
     @property
     def sigma(self) -> float:
-        return float(np.sqrt(self.P)) if self.initialised else np.nan
+        return math.sqrt(self.P) if self.initialised else np.nan
 
 
 # ------------------------------------------------------------------ ROI binning
@@ -241,24 +246,36 @@ def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
     (inclusive); ``t0_us`` is the start of ring bin ``b0``."""
     L = ring.shape[1]
     ux0, uy0, ux1, uy1 = np.int64(1 << 30), np.int64(1 << 30), np.int64(-1), np.int64(-1)
+    # Box tests as unsigned offsets (x − x0 <= x1 − x0), added as 0 or 1 to every ROI's bin: which
+    # propeller an event belongs to is a coin flip for the branch predictor, a branch per ROI cost
+    # more than the four adds. Empty boxes (x0 > x1) get a span no offset reaches.
+    x0 = np.empty(n_rois, np.uint64)
+    y0 = np.empty(n_rois, np.uint64)
+    wx = np.empty(n_rois, np.uint64)
+    wy = np.empty(n_rois, np.uint64)
     for r in range(n_rois):
-        if rois[r, 0] <= rois[r, 2] and rois[r, 1] <= rois[r, 3]:  # empty boxes have x0 > x1
+        if rois[r, 0] <= rois[r, 2] and rois[r, 1] <= rois[r, 3]:
             ux0, uy0 = min(ux0, rois[r, 0]), min(uy0, rois[r, 1])
             ux1, uy1 = max(ux1, rois[r, 2]), max(uy1, rois[r, 3])
+            x0[r], y0[r] = np.uint64(rois[r, 0]), np.uint64(rois[r, 1])
+            wx[r], wy[r] = np.uint64(rois[r, 2] - rois[r, 0]), np.uint64(rois[r, 3] - rois[r, 1])
+        else:
+            x0[r] = y0[r] = np.uint64(0)
+            wx[r] = wy[r] = np.uint64(0)
+            x0[r] = np.uint64(1 << 40)  # every x − x0 wraps to a huge offset
     for i in range(ev.shape[0]):
         xi = np.int64(ev[i].x)
         yi = np.int64(ev[i].y)
         if xi < ux0 or xi > ux1 or yi < uy0 or yi > uy1:
             continue
-        b = -1
+        # A multiply instead of an integer division; the 1e-9 keeps exact bin edges in their bin.
+        b = b0 + np.int64((ev[i].t - t0_us) * inv_bin_us + 1e-9)
+        while b >= L:
+            b -= L
+        xu = np.uint64(xi)
+        yu = np.uint64(yi)
         for r in range(n_rois):
-            if rois[r, 0] <= xi <= rois[r, 2] and rois[r, 1] <= yi <= rois[r, 3]:
-                if b < 0:
-                    # A multiply instead of an integer division; the 1e-9 keeps exact bin edges in their bin.
-                    b = b0 + np.int64((ev[i].t - t0_us) * inv_bin_us + 1e-9)
-                    while b >= L:
-                        b -= L
-                ring[r, b] += 1.0
+            ring[r, b] += np.float64(((xu - x0[r]) <= wx[r]) & ((yu - y0[r]) <= wy[r]))
 
 
 def sub_quadrant_roi(row, centre_px: np.ndarray, prop_id: int) -> tuple[int, int, int, int]:
@@ -390,12 +407,19 @@ class RpmBank:
     def window(self, p: int, t_end_us: int) -> tuple[np.ndarray, bool]:
         """Counts (rings_per_prop, N) of the N complete bins before ``t_end_us`` of propeller
         index ``p`` and whether its ROIs covered them all."""
+        counts, covered = self.windows([p], t_end_us)
+        return counts[0], bool(covered[0])
+
+    def windows(self, props: list[int], t_end_us: int) -> tuple[np.ndarray, np.ndarray]:
+        """Counts (len(props), rings_per_prop, N) of the N complete bins before ``t_end_us`` of
+        each propeller index in ``props`` and whether its ROIs covered them all (one gather)."""
         e = t_end_us // self.bin_us
         k = self.rings_per_prop
-        slices = self._ring_slices(e - self.n_window, e)
-        counts = np.concatenate([self.ring[p * k : (p + 1) * k, sl] for sl in slices], axis=1)
-        covered = np.concatenate([self.covered[p * k : (p + 1) * k, sl] for sl in slices], axis=1)
-        return counts, bool(covered.all())
+        cols = np.arange(e - self.n_window, e) % self.L
+        rings = (np.asarray(props, dtype=np.int64)[:, None] * k + np.arange(k)).ravel()
+        counts = self.ring[rings[:, None], cols].reshape(len(props), k, self.n_window)
+        covered = self.covered[rings[:, None], cols].reshape(len(props), -1).all(axis=1)
+        return counts, covered
 
     def measure(self, p: int, t_end_us: int) -> tuple[float, float, float]:
         """(t_s window centre, t_avail_s window end, raw RPM or NaN) of propeller index ``p``."""
@@ -415,17 +439,14 @@ class RpmBank:
         if self.rings_per_prop == 1:
             # One FFT call for every propeller with a usable window (the per-call overhead of
             # numpy's detrend / window / rfft dominates at four rows of a few hundred bins).
-            usable, rows = [], []
-            for i, p in enumerate(props):
-                counts, covered = self.window(p, t_end_us)
-                if covered and counts.sum() >= self.min_window_events:
-                    usable.append(i)
-                    rows.append(counts[0])
-            if usable:
-                peaks = dominant_frequencies(np.array(rows), bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
+            counts, covered = self.windows(props, t_end_us)
+            counts = counts[:, 0, :]
+            usable = np.flatnonzero(covered & (counts.sum(axis=1) >= self.min_window_events))
+            if len(usable):
+                peaks = dominant_frequencies(counts[usable], bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
                                              log_parabola=refined, harmonic_check=refined)
                 for i, pk in zip(usable, peaks):
-                    if np.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
+                    if math.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
                         raw[i] = 60.0 * pk.f_hz / self.blades
             return t_centre, t_avail, raw
         for i, p in enumerate(props):

@@ -24,6 +24,8 @@ from itertools import permutations
 
 import numpy as np
 from norfair import Detection, Tracker
+from norfair.distances import Distance
+from norfair.tracker import TrackedObject, _TrackedObjectFactory
 
 from propsense.records import DETECTION_DTYPE
 
@@ -45,6 +47,64 @@ def _bearing_gap(a: np.ndarray, b: np.ndarray) -> float:
     return float(abs((d + np.pi) % (2 * np.pi) - np.pi))
 
 
+class CentroidDistance(Distance):
+    """Norfair's ``"euclidean"`` distance between one-point detections and track estimates, as
+    one small numpy expression (Norfair's generic vectorised path groups by label and stacks
+    per object; with four centroids its bookkeeping cost more than the distances)."""
+
+    def get_distances(self, objects, candidates) -> np.ndarray:
+        out = np.full((len(candidates), len(objects)), np.inf, dtype=np.float32)
+        if not objects or not candidates:
+            return out
+        o = np.array([ob.filter.x[:2, 0] for ob in objects])
+        c = np.array([cd.points[0] if isinstance(cd, Detection) else cd.filter.x[:2, 0] for cd in candidates])
+        out[:] = np.hypot(c[:, None, 0] - o[None, :, 0], c[:, None, 1] - o[None, :, 1])
+        return out
+
+
+class _LeanTrackedObject(TrackedObject):
+    """Norfair's TrackedObject with the hit of a one-point, score-less detection in four numpy
+    calls instead of ~30. Same arithmetic as :meth:`TrackedObject.hit` for that case (its
+    sensor masks are then all ones: H = I, every point detected since the first hit); any
+    other detection goes through Norfair's own method. tests/frontend/test_tracking.py checks
+    the estimates against an unmodified Norfair tracker."""
+
+    def hit(self, detection: Detection, period: int = 1):
+        if detection.scores is not None or self.num_points != 1 or not self.detected_at_least_once_points.all():
+            return super().hit(detection, period)
+        self._conditionally_add_to_past_detections(detection)
+        self.last_detection = detection
+        self.hit_counter = min(self.hit_counter + 2 * period, self.hit_counter_max)
+        if self.is_initializing and self.hit_counter > self.initialization_delay:
+            self.is_initializing = False
+            self._acquire_ids()
+        self.point_hit_counter += 2 * period
+        np.clip(self.point_hit_counter, 0, self.pointwise_hit_counter_max, out=self.point_hit_counter)
+        self.filter.update(detection.absolute_points.reshape(-1, 1))
+
+
+class _LeanObjectFactory(_TrackedObjectFactory):
+    def create(self, initial_detection, hit_counter_max, initialization_delay, pointwise_hit_counter_max,
+               detection_threshold, period, filter_factory, past_detections_length, reid_hit_counter_max,
+               coord_transformations):
+        return _LeanTrackedObject(
+            obj_factory=self, initial_detection=initial_detection, hit_counter_max=hit_counter_max,
+            initialization_delay=initialization_delay, pointwise_hit_counter_max=pointwise_hit_counter_max,
+            detection_threshold=detection_threshold, period=period, filter_factory=filter_factory,
+            past_detections_length=past_detections_length, reid_hit_counter_max=reid_hit_counter_max,
+            coord_transformations=coord_transformations)
+
+
+def lean_norfair_tracker(**kwargs) -> Tracker:
+    """A Norfair ``Tracker`` (Euclidean distance on centroids) with the two cheap paths above;
+    matching, hit counters, initialisation delay and Norfair's constant-velocity Kalman filter are
+    Norfair's own."""
+    tracker = Tracker(distance_function="euclidean", **kwargs)
+    tracker.distance_function = CentroidDistance()
+    tracker._obj_factory = _LeanObjectFactory()
+    return tracker
+
+
 @dataclass
 class TrackedProps:
     """Output of one tracker update: one DETECTION_DTYPE row per tracked ID (valid False when
@@ -57,9 +117,9 @@ class TrackedProps:
 class PropellerTracker:
     def __init__(self, distance_threshold_px: float = 60.0, hit_counter_max: int = 10, id_min_hits: int = 2):
         self.hit_counter_max = int(hit_counter_max)
-        self.tracker = Tracker(
-            distance_function="euclidean",
+        self.tracker = lean_norfair_tracker(
             distance_threshold=float(distance_threshold_px),
+            past_detections_length=0,  # only last_detection is read
             hit_counter_max=self.hit_counter_max,
             initialization_delay=min(max(int(id_min_hits) - 1, 0), self.hit_counter_max - 1),
         )
