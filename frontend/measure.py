@@ -265,10 +265,15 @@ class Measurer:
         depth gets this relative 1σ as model error (the envelope outline's size error).
     yaw_prior_deg
         1σ of the prior towards the observer's heading when a yaw track starts.
-    yaw_memory, yaw_hysteresis_nats, yaw_gate_deg, yaw_reset_s
+    yaw_memory, yaw_hysteresis_nats, yaw_gate_deg, yaw_rate_max_deg_s, yaw_reset_s
         Per-chunk forgetting factor of the yaw hypotheses' evidence; the bonus of the one chosen
-        in the previous chunk (what keeps the 180° choice once made); how far a candidate may be
-        from a hypothesis to inherit its evidence; after how long without a yaw the track restarts.
+        in the previous chunk (what keeps the 180° choice once made); the largest yaw change
+        accepted from one measured yaw to the next (``yaw_gate_deg + yaw_rate_max_deg_s · Δt``; a
+        bigger jump is a bad hub configuration, not a turn); after how long without a yaw the
+        track restarts.
+    yaw_max_rms_sigma
+        A PnP pose gives a yaw only when its reprojection RMS is within this many hub σ and at
+        least three hubs come from fitted outlines (not from detection blobs).
     spin_cap_nats, rpm_max_age_s
         Cap of one disk's spin-sense evidence per chunk (:func:`frontend.spin.sense_evidence`);
         the oldest RPM estimate used for it.
@@ -297,7 +302,9 @@ class Measurer:
         yaw_memory: float = 0.8,
         yaw_hysteresis_nats: float = 0.5,
         yaw_gate_deg: float = 30.0,
+        yaw_rate_max_deg_s: float = 180.0,
         yaw_reset_s: float = 1.0,
+        yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
     ):
@@ -331,6 +338,8 @@ class Measurer:
         self.yaw_hysteresis_nats = float(yaw_hysteresis_nats)
         self.yaw_gate_rad = math.radians(yaw_gate_deg)
         self.yaw_reset_s = float(yaw_reset_s)
+        self.yaw_rate_max_rad_s = math.radians(yaw_rate_max_deg_s)
+        self.yaw_max_rms_sigma = float(yaw_max_rms_sigma)
         self.spin_cap_nats = float(spin_cap_nats)
         self.rpm_max_age_s = float(rpm_max_age_s)
         self._yaw_hyps: list[tuple[float, float]] = []  # (yaw [rad] in world or camera, log-weight)
@@ -414,7 +423,7 @@ class Measurer:
         chosen_pnp = None
         if pnp_cands:
             evidence = self._spin_evidence(events, dets, fits, hubs_px)
-            chosen_pnp = self._select_pnp(pnp_cands, evidence, T_world_camera, T_world_fcu, dets)
+            chosen_pnp = self._select_pnp(pnp_cands, evidence, T_world_camera, T_world_fcu, fits)
         pos_reason = self._position(hubs_px, chosen_pnp)
         if pos_reason == REASON_OK and self.last.position_camera is not None:
             self._depth_ref = (float(self.last.position_camera[2]), self._t_s)
@@ -914,14 +923,15 @@ class Measurer:
         return evidence
 
     def _select_pnp(self, cands, spin_evidence: np.ndarray | None, T_world_camera: RigidTransform | None,
-                    T_world_fcu: RigidTransform | None, dets: np.ndarray):
+                    T_world_fcu: RigidTransform | None, fits_of_dets: list[PropellerFit]):
         """The PnP pose, refined by weighted Gauss–Newton, and its 6×6 covariance.
 
         The planar reversal: the solution whose z-axis is nearest the disambiguated ellipse
         normal, with the least reprojection error. The layout's relabellings (same error,
         yaws k·90° apart) are scored by the spin senses (each hub's evidence for the sense its
         motor would show, S4) and tracked as hypotheses in the world frame (see the module
-        docstring); a new track gets the prior towards the observer's heading."""
+        docstring); a new track gets the prior towards the observer's heading. A pose that fits
+        badly, rests on blob centres, or jumps in yaw gives no yaw and leaves the track as it was."""
         bz_ref = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
         two_pi = 2.0 * math.pi
 
@@ -953,28 +963,34 @@ class Measurer:
         for j, (yaw, _, ll) in enumerate(items):
             w = ll
             if tracking:
+                # the hypotheses lie 90° apart: the nearest is the same relabelling, turned a little
                 prev_y, prev_w = min(self._yaw_hyps, key=lambda h: abs(math.remainder(h[0] - yaw, two_pi)))
-                if abs(math.remainder(prev_y - yaw, two_pi)) < self.yaw_gate_rad:
-                    w += self.yaw_memory * prev_w
-                    if self._yaw_chosen is not None and abs(math.remainder(self._yaw_chosen - yaw, two_pi)) < self.yaw_gate_rad:
-                        w += self.yaw_hysteresis_nats
-                else:
-                    w += self.yaw_memory * min(h[1] for h in self._yaw_hyps)
+                w += self.yaw_memory * prev_w
+                if abs(math.remainder(self._yaw_chosen - yaw, two_pi)) < math.pi / 4:
+                    w += self.yaw_hysteresis_nats
             elif T_world_fcu is not None and T_world_camera is not None:
                 heading = geo.yaw_in_plane(T_world_fcu.R)
                 w += -0.5 * (math.remainder(yaw - heading, two_pi) / self.yaw_prior_rad) ** 2
             logw[j] = w
-        logw = np.maximum(logw - logw.max(), -50.0)
-        self._yaw_hyps = [(items[j][0], float(logw[j])) for j in range(len(items))]
-        _, (sol, body, uv, order, motor_idx), _ = items[int(np.argmax(logw))]
+        best = int(np.argmax(logw))
+        n_fitted = sum(1 for f in fits_of_dets if f.reason == REASON_OK and f.ellipse is not None)
+        usable = n_fitted >= 3 and items[best][1][0].rms_px <= self.yaw_max_rms_sigma * self._sigma_rms
+        if usable and tracking:
+            gate = self.yaw_gate_rad + self.yaw_rate_max_rad_s * (self._t_s - self._yaw_t)
+            usable = abs(math.remainder(items[best][0] - self._yaw_chosen, two_pi)) <= gate
+        if usable:
+            logw = np.maximum(logw - logw.max(), -50.0)
+            self._yaw_hyps = [(items[j][0], float(logw[j])) for j in range(len(items))]
+        _, (sol, body, uv, order, motor_idx), _ = items[best]
         sigma = np.asarray(self._sigma_hub)[order]
         sol = geo.refine_pnp_weighted(self.camera, sol, uv, body, sigma)
         cov_pose = geo.pnp_pose_covariance(self.camera, sol, body, sigma)
-        self._yaw_chosen = geo.yaw_in_plane(R_ref @ sol.R)
-        self._yaw_t = self._t_s
         self.last.pnp = sol
-        self.last.motor_of_hub = {int(order[i]): self.vehicle.motors[int(motor_idx[i])].id for i in range(len(order))}
-        if T_world_camera is not None:
-            self.last.yaw_world_rad = self._yaw_chosen
-            self.last.yaw_sigma_rad = geo.pnp_covariance_parts(sol, cov_pose)[2]
+        if usable:
+            self._yaw_chosen = geo.yaw_in_plane(R_ref @ sol.R)
+            self._yaw_t = self._t_s
+            self.last.motor_of_hub = {int(order[i]): self.vehicle.motors[int(motor_idx[i])].id for i in range(len(order))}
+            if T_world_camera is not None:
+                self.last.yaw_world_rad = self._yaw_chosen
+                self.last.yaw_sigma_rad = geo.pnp_covariance_parts(sol, cov_pose)[2]
         return sol, cov_pose
