@@ -10,8 +10,9 @@
    per simulated second split into target, ground and noise, CPU seconds per simulated
    second, and the RPM range over a whole 20 s flight (dynamics only).
 
-3. ``--frame PATH``: an accumulated 10 ms event frame of the validation scenario as a PNG
-   (ON blue, OFF red, both black), with each motor's true RPM and the target's centre.
+3. ``--frame PATH``: an accumulated 10 ms event frame (default: the validation scenario at 6 s;
+   ``--frame-scenario``, ``--frame-time``) as a PNG (ON blue, OFF red, both black), with each
+   motor's true RPM and the target's centre.
 
 Usage::
 
@@ -96,7 +97,8 @@ def rates(duration: float, resolution, noise: str, seed: int) -> None:
               f"{rpm.min():>5.0f}-{rpm.max():<6.0f}  {bp.min():>4.0f}-{bp.max():<4.0f}  {cpu / duration:>7.2f}")
 
 
-def frame_png(path: str, t0: float = 6.0, window: float = 0.010, resolution=(1280, 720)) -> None:
+def frame_png(path: str, scenario: str = "validation", t0: float = 6.0, window: float = 0.010,
+              resolution=(1280, 720)) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -105,7 +107,7 @@ def frame_png(path: str, t0: float = 6.0, window: float = 0.010, resolution=(128
     from propsense.sim.camera import project
 
     w, h = resolution
-    f = build_flight("validation", duration_s=t0 + window + 0.01, seed=0, resolution=resolution, noise="paper")
+    f = build_flight(scenario, duration_s=t0 + window + 0.01, seed=0, resolution=resolution, noise="paper")
     r = f.renderer
     counts = np.zeros((h, w, 2), np.int32)
     n = 0
@@ -136,7 +138,7 @@ def frame_png(path: str, t0: float = 6.0, window: float = 0.010, resolution=(128
         ax.text(q[0], q[1], f"motor {i + 1}\n{rpm[i]:.0f} RPM", fontsize=10, ha="left" if d[0] > 0 else "right",
                 va="bottom" if d[1] < 0 else "top")
     ax.plot(c[0, 0], c[0, 1], "g+", ms=14, mew=2)
-    ax.text(10, 25, f"validation, t = {t0:.2f}-{t0 + window:.2f} s ({window * 1e3:.0f} ms), {n:,} events, "
+    ax.text(10, 25, f"{scenario}, t = {t0:.2f}-{t0 + window:.2f} s ({window * 1e3:.0f} ms), {n:,} events, "
             f"{w}x{h}, noise 'paper'", fontsize=12)
     fig.savefig(path)
     print(f"frame: {path} ({n:,} events in {window * 1e3:.0f} ms)")
@@ -151,7 +153,9 @@ def main() -> int:
     ap.add_argument("--resolution", default="1280x720", help="WxH (default: 1280x720)")
     ap.add_argument("--noise", default="paper", help="noise level (default: paper)")
     ap.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
-    ap.add_argument("--frame", default=None, help="write a 10 ms event frame of the validation scenario (PNG)")
+    ap.add_argument("--frame", default=None, help="write a 10 ms event frame (PNG) of --frame-scenario at --frame-time")
+    ap.add_argument("--frame-scenario", default="validation", help="scenario of the frame (default: validation)")
+    ap.add_argument("--frame-time", type=float, default=6.0, help="start of the frame's 10 ms window [s] (default: 6)")
     a = ap.parse_args()
     w, h = (int(v) for v in a.resolution.lower().split("x"))
     if a.duration > 0:
@@ -159,7 +163,7 @@ def main() -> int:
     if a.rates_duration > 0:
         rates(a.rates_duration, (w, h), a.noise, a.seed)
     if a.frame:
-        frame_png(a.frame, resolution=(w, h))
+        frame_png(a.frame, a.frame_scenario, a.frame_time, resolution=(w, h))
     return 0
 
 

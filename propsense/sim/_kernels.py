@@ -168,8 +168,10 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     ``sub_boxes[k]`` = (x0, x1, y0, y1) bounds the target at the end of sub-slice k: a pixel
     outside it sees only the ground then, and skips the ray tracing through the target.
 
-    For each sub-slice end the pixel's ray is traced through the target's layers (top box,
-    rotor plane with motor bells, arms and centre plate at z = 0) down to the ground. A pixel
+    For each sub-slice end the pixel's ray is traced through the target (the solid body box
+    from the plate up to ``top_z``, the rotor plane with motor bells, arms and centre plate at
+    z = 0) down to the ground, nearest surface first: seen obliquely, the box hides the part
+    of a disk behind it (no blade events there) and is the background of a disk in front. A pixel
     inside a rotor disk sees the blades pass: each blade covers the angular interval
     w(ρ) = chord(ρ)/ρ around its angle, blurred by the pixel footprint (a trapezoidal
     coverage in the spin phase u = ∫Ω dt). The blade edges are placed at the phases where the
@@ -303,15 +305,32 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 near = (x >= sub_boxes[k, 0] and x < sub_boxes[k, 1] and y >= sub_boxes[k, 2]
                         and y < sub_boxes[k, 3])
                 if near and dbz < -1e-9:
-                    lam = (top_z - oz) / dbz
-                    if lam > 0.0:
-                        px = ox + lam * dbx
-                        py = oy + lam * dby
-                        if abs(px) < top_hx and abs(py) < top_hy:
-                            Ls = log_top
-                            body = True
+                    # the body box (battery and electronics, on the plate) is solid: the slab test
+                    # gives where the ray enters and leaves [-top_hx, top_hx] x [-top_hy, top_hy] x
+                    # [0, top_z]. Seen obliquely it hides what lies behind it, blades included.
+                    box_lo = (top_z - oz) / dbz
+                    box_hi = -oz / dbz
+                    if abs(dbx) > 1e-12:
+                        t1 = (-top_hx - ox) / dbx
+                        t2 = (top_hx - ox) / dbx
+                        box_lo = max(box_lo, min(t1, t2))
+                        box_hi = min(box_hi, max(t1, t2))
+                    elif abs(ox) >= top_hx:
+                        box_hi = -1.0
+                    if abs(dby) > 1e-12:
+                        t1 = (-top_hy - oy) / dby
+                        t2 = (top_hy - oy) / dby
+                        box_lo = max(box_lo, min(t1, t2))
+                        box_hi = min(box_hi, max(t1, t2))
+                    elif abs(oy) >= top_hy:
+                        box_hi = -1.0
+                    box = box_hi > box_lo and box_lo > 0.0
+                    lam = (rotor_z - oz) / dbz
+                    if box and box_lo < lam:
+                        # the box stands between the camera and the rotor plane
+                        Ls = log_top
+                        body = True
                     if not body:
-                        lam = (rotor_z - oz) / dbz
                         if lam > 0.0:
                             px = ox + lam * dbx
                             py = oy + lam * dby
@@ -329,6 +348,10 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                         phi = math.atan2(ddy, ddx)
                                         depth = lam
                                     break
+                    if not body and box:
+                        # the box behind the rotor plane: what a disk pixel's blades pass over
+                        Ls = log_top
+                        body = True
                     if not body:
                         lam = -oz / dbz
                         if lam > 0.0:

@@ -20,6 +20,19 @@ _DISTORTION = (-0.085, 0.045, 0.0003, -0.0002, 0.0)
 T_FCU_CAMERA = RigidTransform(R_FCU_CAMERA_DOWNWARD.copy(), np.array([0.06, 0.0, -0.09]))
 
 
+def camera_mount(pitch_forward_deg: float = 0.0) -> RigidTransform:
+    """The camera under the FCU, its optical axis tilted forward from nadir by ``pitch_forward_deg``.
+
+    0 gives ``T_FCU_CAMERA`` (straight down); a positive tilt turns the axis towards the FCU's
+    +x (a rotation about the FCU's y axis), so the image's top looks further ahead.
+    """
+    if pitch_forward_deg == 0.0:
+        return T_FCU_CAMERA
+    a = np.deg2rad(pitch_forward_deg)
+    R_y = np.array([[np.cos(a), 0.0, -np.sin(a)], [0.0, 1.0, 0.0], [np.sin(a), 0.0, np.cos(a)]])
+    return RigidTransform(R_y @ R_FCU_CAMERA_DOWNWARD, T_FCU_CAMERA.t.copy())
+
+
 def default_camera(resolution: tuple[int, int] = NATIVE_RESOLUTION) -> CameraConfig:
     w, h = resolution
     sx, sy = w / NATIVE_RESOLUTION[0], h / NATIVE_RESOLUTION[1]

@@ -104,7 +104,7 @@ class EventRenderer:
     # ------------------------------------------------------------------ geometry
 
     def _target_outline(self) -> np.ndarray:
-        """Body-frame points bounding what the target shows (rotor rims, plate, top box)."""
+        """Body-frame points bounding what the target shows (rotor rims, plate, the body box's corners)."""
         g, R = self.params.geometry, self.params.propeller_radius_m
         a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
         pts = []
@@ -112,7 +112,8 @@ class EventRenderer:
             pts.append(np.stack([hx + R * np.cos(a), hy + R * np.sin(a), np.full_like(a, g.rotor_z)], axis=1))
         c = g.plate_half
         pts.append(np.array([[c, c, 0], [c, -c, 0], [-c, c, 0], [-c, -c, 0]], float))
-        pts.append(np.array([[g.top_half_x, g.top_half_y, g.top_z], [-g.top_half_x, -g.top_half_y, g.top_z]]))
+        sx, sy, sz = np.meshgrid([-1, 1], [-1, 1], [0, 1])
+        pts.append(np.stack([sx.ravel() * g.top_half_x, sy.ravel() * g.top_half_y, sz.ravel() * g.top_z], axis=1))
         return np.concatenate(pts)
 
     def camera_pose(self, t_s) -> tuple[np.ndarray, np.ndarray]:

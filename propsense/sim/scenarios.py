@@ -14,15 +14,19 @@ import numpy as np
 
 from ..errors import PropsenseError
 from .observer import ObserverMotionSpec
+from .vehicle import QuadrotorParams, x500_with_payload
 
 OBSERVER_ALTITUDE_M = 12.0
 
 
-def min_jerk_path(t: np.ndarray, knots_t, knots_v) -> np.ndarray:
+def min_jerk_path(t: np.ndarray, knots_t, knots_v, snap: bool = False) -> np.ndarray:
     """Piecewise minimum-jerk interpolation (rest at every knot), held after the last knot.
 
     ``knots_v`` is (K,) or (K, D); the path repeats with period ``knots_t[-1]`` when
     ``t`` goes beyond it (the last knot must equal the first for a seamless repeat).
+    With ``snap`` the pieces are minimum-snap instead (35s⁴ − 84s⁵ + 70s⁶ − 20s⁷): the jerk
+    too is zero at every knot, so a dash starts and ends without a step in the tilt rate
+    (a minimum-jerk dash demands its largest tilt rate at once, a motor-speed transient).
     """
     kt = np.asarray(knots_t, float)
     kv = np.asarray(knots_v, float)
@@ -30,7 +34,7 @@ def min_jerk_path(t: np.ndarray, knots_t, knots_v) -> np.ndarray:
     tt = np.mod(t, period) if period > 0 else t
     i = np.clip(np.searchsorted(kt, tt, side="right") - 1, 0, len(kt) - 2)
     s = np.clip((tt - kt[i]) / (kt[i + 1] - kt[i]), 0.0, 1.0)
-    h = 10 * s**3 - 15 * s**4 + 6 * s**5
+    h = s**4 * (35 - 84 * s + 70 * s**2 - 20 * s**3) if snap else 10 * s**3 - 15 * s**4 + 6 * s**5
     if kv.ndim == 1:
         return kv[i] + (kv[i + 1] - kv[i]) * h
     return kv[i] + (kv[i + 1] - kv[i]) * h[:, None]
@@ -57,6 +61,8 @@ class Scenario:
     gusts: tuple[tuple[float, float, float, float, float], ...] = ()  # (t0, duration, wx, wy, wz), repeating
     gust_period_s: float = 0.0
     torque_turbulence_nm: float = 0.008
+    camera_pitch_deg: float = 0.0  # the observer's camera tilted forward from nadir (camera.camera_mount)
+    vehicle: Callable[[], QuadrotorParams] | None = None  # the target's parameters; None: vehicle.x500()
 
 
 def _below(depth, dx=0.0, dy=0.0):
@@ -86,8 +92,11 @@ def _lateral_sweep(t):
 
 
 def _aggressive_lateral(t):
-    y = min_jerk_path(t, [0, 1.0, 2.5, 3.5, 5.2, 6.2, 7.9, 8.9, 10.4], [0, 0, 1.7, 1.7, -1.7, -1.7, 1.7, 1.7, 0])
-    x = min_jerk_path(t, [0, 3.5, 4.5, 7.9, 8.9, 10.4], [0, 0, 0.8, 0.8, 0.0, 0.0])
+    # 3.4 m dashes in 1.9 s; the 0.8 m shifts along x take the 1.4 s holds between them. A dash
+    # and a shift at once, or a shorter dash, asked for roll torques that dropped the unloaded
+    # motors below the paper's 143 Hz blade passage (137 Hz with 1.7 s dashes and shifts inside)
+    y = min_jerk_path(t, [0, 1.0, 2.7, 4.1, 6.0, 7.4, 9.3, 10.7, 12.4], [0, 0, 1.7, 1.7, -1.7, -1.7, 1.7, 1.7, 0])
+    x = min_jerk_path(t, [0, 2.7, 4.1, 9.3, 10.7, 12.4], [0, 0, 0.8, 0.8, 0.0, 0.0])
     p = np.stack([x, y, np.full_like(t, OBSERVER_ALTITUDE_M - 4.5)], axis=1)
     return p, np.zeros_like(t)
 
@@ -116,6 +125,17 @@ def _out_of_frame(t):
     return p, np.zeros_like(t)
 
 
+def _body_occlusion(t):
+    # 3 m below and 3.9 m ahead of the observer (53 degrees from nadir, seen through a camera
+    # tilted 45 degrees forward); yawing +-45 degrees turns motor 1, then motor 3, behind the
+    # body box (along the line of sight), hiding the inner part of that disk
+    yaw = min_jerk_path(t, [0, 1.5, 4.0, 6.0, 10.0, 12.0, 14.5, 16.0], np.deg2rad([0, 0, 45, 45, -45, -45, 0, 0]))
+    r = _ramp(t)
+    p = np.stack([3.9 + r * _sin(t, 0.25, 9.0), r * _sin(t, 0.3, 7.0), OBSERVER_ALTITUDE_M - 3.0 + r * _sin(t, 0.15, 11.0)],
+                 axis=1)
+    return p, yaw
+
+
 SCENARIOS: dict[str, Scenario] = {
     s.name: s
     for s in [
@@ -126,12 +146,15 @@ SCENARIOS: dict[str, Scenario] = {
                  gusts=((2.0, 1.2, 4.0, 0.0, 0.0), (6.5, 0.8, 0.0, -5.0, 0.0), (10.0, 1.5, -3.0, 3.0, -1.0)),
                  gust_period_s=12.0, torque_turbulence_nm=0.015),
         Scenario("lateral_sweep", "target sweeps side to side ±1.5 m (across the image) 5 m below", _lateral_sweep),
-        Scenario("aggressive_lateral", "fast ±1.7 m lateral dashes (about 7 m/s², 30° tilt) 4.5 m below",
+        Scenario("aggressive_lateral", "fast ±1.7 m lateral dashes (about 7 m/s², 35° tilt) 4.5 m below",
                  _aggressive_lateral),
         Scenario("climb_descent", "target climbs and descends: distance 2.5–8.5 m from the camera", _climb_descent),
         Scenario("yaw_turns", "target yaws through ±90–120° turns while holding 4 m below", _yaw_turns),
         Scenario("out_of_frame", "wide ±3 m sweeps 4 m below: propellers leave and re-enter the frame",
                  _out_of_frame),
+        Scenario("body_occlusion", "camera tilted 45° forward, target 3 m below and 3.9 m ahead carrying a tall "
+                 "payload; yawing ±45° puts a disk behind the body, which hides part of it", _body_occlusion,
+                 camera_pitch_deg=45.0, vehicle=x500_with_payload),
     ]
 }
 

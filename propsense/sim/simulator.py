@@ -14,7 +14,7 @@ from ..errors import PropsenseError
 from ..events import SensorSize
 from ..flightlog import GT_TARGET_COLUMNS, OBSERVER_COLUMNS, gt_hubs_columns, gt_rpm_columns, prepare_output_dir
 from ..frames import rotmat_to_quat
-from .camera import T_FCU_CAMERA, default_camera, project
+from .camera import camera_mount, default_camera, project
 from .dynamics import PHYSICS_DT_S, ControllerGains, FlightTrajectory, fly, hover_state
 from .ground import make_ground
 from .observer import ObserverMotion, ObserverMotionSpec
@@ -105,28 +105,40 @@ class SimulatedFlight:
     duration_s: float
 
 
+def _streams(seed: int) -> list[np.random.Generator]:
+    """Independent generators for the wind, the observer, the ground and the sensor."""
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(4)]
+
+
+def fly_scenario(scenario: str | Scenario = "validation", duration_s: float = 20.0, seed: int = 0,
+                 noise: str = "paper", params: QuadrotorParams | None = None) -> FlightTrajectory:
+    """The target's flight alone (dynamics and controller, no rendering): what ``build_flight`` flies."""
+    sc = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
+    params = params or (sc.vehicle() if sc.vehicle is not None else x500())
+    rng_wind = _streams(seed)[0]
+    n = int(math.ceil(duration_s / PHYSICS_DT_S)) + 3
+    t = np.arange(n) * PHYSICS_DT_S
+    ref = reference_from_path(sc, t)
+    wind, torque = wind_field(sc, t, noise_profile(noise).motion_scale, rng_wind)
+    return fly(params, ref, wind, torque, ControllerGains(), PHYSICS_DT_S, hover_state(params, ref.p[0], ref.yaw[0]))
+
+
 def build_flight(scenario: str | Scenario = "validation", duration_s: float = 20.0, seed: int = 0,
                  resolution=(1280, 720), noise: str = "paper", observer_still: bool = False,
                  with_target: bool = True, params: QuadrotorParams | None = None) -> SimulatedFlight:
     """Fly the scenario's dynamics and set up the renderer (no file is written)."""
     sc = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
-    params = params or x500()
+    params = params or (sc.vehicle() if sc.vehicle is not None else x500())
     prof = noise_profile(noise)
-    ss = np.random.SeedSequence(int(seed))
-    rng_wind, rng_obs, rng_ground, rng_sensor = [np.random.default_rng(s) for s in ss.spawn(4)]
-    n = int(math.ceil(duration_s / PHYSICS_DT_S)) + 3
-    t = np.arange(n) * PHYSICS_DT_S
-    ref = reference_from_path(sc, t)
-    wind, torque = wind_field(sc, t, prof.motion_scale, rng_wind)
-    traj = fly(params, ref, wind, torque, ControllerGains(), PHYSICS_DT_S,
-               hover_state(params, ref.p[0], ref.yaw[0]))
+    _, rng_obs, rng_ground, rng_sensor = _streams(seed)
+    traj = fly_scenario(sc, duration_s, seed, noise, params)
     spec = sc.observer
     if observer_still:
         spec = ObserverMotionSpec(**{**spec.__dict__, "still": True})
     obs = ObserverMotion.create(spec, prof.motion_scale, rng_obs)
     cam = default_camera(tuple(int(v) for v in resolution))
-    renderer = EventRenderer(cam, T_FCU_CAMERA, params, traj if with_target else None, obs, make_ground(rng_ground),
-                             prof, rng_sensor)
+    renderer = EventRenderer(cam, camera_mount(sc.camera_pitch_deg), params, traj if with_target else None, obs,
+                             make_ground(rng_ground), prof, rng_sensor)
     return SimulatedFlight(sc, params, traj, obs, renderer, float(duration_s))
 
 
@@ -190,7 +202,7 @@ def simulate(out_dir, scenario: str = "validation", duration_s: float = 20.0, se
     r = flight.renderer
     k_roll, k_pitch = rate_gains_from_physics(flight.params)
     meta = FlightLogMeta(
-        camera=r.cam, T_fcu_camera=T_FCU_CAMERA, vehicle=vehicle_config(flight.params, k_roll, k_pitch),
+        camera=r.cam, T_fcu_camera=r.T_fc, vehicle=vehicle_config(flight.params, k_roll, k_pitch),
         events=EventsFileConfig(file=EVENTS_FILE, format="evt3", t_offset_us=0),
         extra={"simulation": {
             "scenario": sc.name, "seed": int(seed), "noise": noise, "duration_s": float(duration_s),

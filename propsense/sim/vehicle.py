@@ -108,6 +108,18 @@ def x500() -> QuadrotorParams:
     return QuadrotorParams()
 
 
+def x500_with_payload() -> QuadrotorParams:
+    """The X500 carrying a tall stack on its top plate (battery, companion computer, GPS).
+
+    The body box grows to 18 x 12 cm and 16 cm high, 11.5 cm above the rotor plane: seen
+    obliquely it hides the inner part of the disks behind it. Mass and inertia unchanged
+    (the dynamics do not depend on what the stack looks like).
+    """
+    from dataclasses import replace
+
+    return QuadrotorParams(geometry=replace(BodyGeometry(), top_half_x=0.09, top_half_y=0.06, top_z=0.16))
+
+
 def vehicle_config(params: QuadrotorParams, k_roll: float, k_pitch: float) -> VehicleConfig:
     """The ``[vehicle]`` table of meta.toml for these parameters (motor ids 1..4).
 

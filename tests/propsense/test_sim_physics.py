@@ -1,10 +1,12 @@
 """Physics of the simulated target: hover thrust balance, Newton's law in the ground truth, RPM range."""
 
+import inspect
+
 import numpy as np
 import pytest
 
 from propsense.frames import GRAVITY, quat_to_rotmat
-from propsense.sim import SCENARIOS, build_flight, rate_gains_from_physics
+from propsense.sim import SCENARIOS, build_flight, fly_scenario, rate_gains_from_physics, simulate
 from propsense.sim.scenarios import Scenario
 from propsense.sim.vehicle import x500
 
@@ -49,13 +51,22 @@ def test_ground_truth_obeys_newton_with_rotor_thrust():
     assert np.ptp(tr.rpm[tr.t_s > 2.0], axis=0).min() > 200.0
 
 
-@pytest.mark.parametrize("name", ["validation", "hover_gusts", "climb_descent", "yaw_turns"])
-def test_rpm_stays_in_papers_range(name):
-    """Blade-passage frequency within (about) the paper's validation range 143–197 Hz, with transients."""
-    flight = build_flight(name, duration_s=12.0, seed=0, resolution=(64, 36))
-    bp = flight.trajectory.omega / (2 * np.pi) * 2
-    assert bp.min() > 140.0 and bp.max() < 200.0
-    assert np.ptp(bp) > 5.0  # not constant: transients of the manoeuvre or the gusts
+DEFAULT_DURATION_S = inspect.signature(simulate).parameters["duration_s"].default
+
+
+@pytest.mark.parametrize("name", list(SCENARIOS))
+def test_blade_passage_stays_in_papers_range_over_the_default_flight(name):
+    """Blade passage B·Ω/2π of every motor within the paper's 143–197 Hz over a whole default-length flight.
+
+    Dynamics only (no rendering), 'paper' wind, two seeds: the manoeuvres' RPM transients
+    included, the extremes must stay inside the range the paper flew.
+    """
+    assert DEFAULT_DURATION_S >= 20.0
+    for seed in (0, 1):
+        tr = fly_scenario(name, duration_s=DEFAULT_DURATION_S, seed=seed, noise="paper")
+        bp = tr.omega / (2 * np.pi) * (SCENARIOS[name].vehicle or x500)().blades
+        assert 143.0 <= bp.min() and bp.max() <= 197.0, (name, seed, bp.min(), bp.max())
+        assert np.ptp(bp) > 3.0  # not constant: transients of the manoeuvre or the gusts
 
 
 def test_rate_gains_signs_follow_flu_physics():
