@@ -218,6 +218,19 @@ def _check_names(obj: dict, allowed: tuple[str, ...], where: str) -> None:
             raise ValueError(f"{where}.{k}: unknown name (expected one of {', '.join(allowed)})")
 
 
+def _check_section(section, names: tuple[str, ...], scalar_keys: tuple[str, ...], vector_keys: tuple[str, ...],
+                   where: str) -> None:
+    """An object of named entries (back-ends or detectors), each with the given number keys."""
+    _check_names(_check_obj(section, where), names, where)
+    for name, e in section.items():
+        wn = f"{where}.{name}"
+        _check_obj(e, wn)
+        for k in vector_keys:
+            _check_vec3(_require(e, k, wn), f"{wn}.{k}")
+        for k in scalar_keys:
+            _check_num(_require(e, k, wn), f"{wn}.{k}")
+
+
 def validate_summary(obj) -> None:
     """Check a parsed ``summary.json`` against the contract; ``ValueError`` names the first bad key.
 
@@ -243,24 +256,9 @@ def validate_summary(obj) -> None:
                 _check_obj(pe, wp)
                 for k in PER_PROP_KEYS:
                     _check_num(_require(pe, k, wp), f"{wp}.{k}")
-        state = _check_obj(_require(seq, "state", w), f"{w}.state")
-        _check_names(state, BACKENDS, f"{w}.state")
-        for b, e in state.items():
-            wb = f"{w}.state.{b}"
-            _check_obj(e, wb)
-            for k in STATE_VECTOR_KEYS:
-                _check_vec3(_require(e, k, wb), f"{wb}.{k}")
-            for k in STATE_SCALAR_KEYS:
-                _check_num(_require(e, k, wb), f"{wb}.{k}")
-        meas = _check_obj(seq.get("measurements", {}), f"{w}.measurements")
-        _check_names(meas, DETECTORS, f"{w}.measurements")
-        for det, e in meas.items():
-            wm = f"{w}.measurements.{det}"
-            _check_obj(e, wm)
-            for k in MEASUREMENT_SCALAR_KEYS:
-                _check_num(_require(e, k, wm), f"{wm}.{k}")
-            for k in MEASUREMENT_VECTOR_KEYS:
-                _check_vec3(_require(e, k, wm), f"{wm}.{k}")
+        _check_section(_require(seq, "state", w), BACKENDS, STATE_SCALAR_KEYS, STATE_VECTOR_KEYS, f"{w}.state")
+        _check_section(seq.get("measurements", {}), DETECTORS, MEASUREMENT_SCALAR_KEYS, MEASUREMENT_VECTOR_KEYS,
+                       f"{w}.measurements")
         timing = _check_obj(_require(seq, "timing", w), f"{w}.timing")
         if "events" in timing and not (isinstance(timing["events"], int) and not isinstance(timing["events"], bool)
                                        and timing["events"] >= 0):

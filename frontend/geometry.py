@@ -54,6 +54,25 @@ import numpy as np
 from propsense.config import CameraConfig
 from propsense.frames import RigidTransform
 
+# --------------------------------------------------------------------------- points
+
+
+@numba.njit(cache=True)
+def nearest_centre(x: float, y: float, centres: np.ndarray) -> tuple[int, float]:
+    """Index of the centre (rows of ``centres``, (K, 2)) nearest the point, the first of equals,
+    and its squared distance; (−1, inf) without centres."""
+    best = np.inf
+    k = -1
+    for j in range(centres.shape[0]):
+        dx = x - centres[j, 0]
+        dy = y - centres[j, 1]
+        d2 = dx * dx + dy * dy
+        if d2 < best:
+            best = d2
+            k = j
+    return k, best
+
+
 # --------------------------------------------------------------------------- camera model
 
 

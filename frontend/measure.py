@@ -152,17 +152,7 @@ def _propeller_pixels(x, y, centres, gates, label):
     own = np.empty(len(x), np.int64)
     n = 0
     for i in range(len(x)):
-        xi = np.float64(x[i])
-        yi = np.float64(y[i])
-        best = np.inf
-        k = -1
-        for j in range(n_c):
-            dx = xi - centres[j, 0]
-            dy = yi - centres[j, 1]
-            d2 = dx * dx + dy * dy
-            if d2 < best:
-                best = d2
-                k = j
+        k, best = geo.nearest_centre(np.float64(x[i]), np.float64(y[i]), centres)
         if k < 0 or not (math.sqrt(best) < gates[k]):
             continue
         n_events[k] += 1

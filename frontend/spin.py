@@ -45,6 +45,8 @@ import math
 import numba
 import numpy as np
 
+from .geometry import nearest_centre
+
 
 @numba.njit(cache=True)
 def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, blades, rho_min, rho_max, stride):
@@ -55,15 +57,7 @@ def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, b
     for i in range(0, len(t_us), stride):
         xi = np.float64(x[i])
         yi = np.float64(y[i])
-        best = np.inf
-        k = -1
-        for j in range(n_c):
-            dx = xi - centres[j, 0]
-            dy = yi - centres[j, 1]
-            d2 = dx * dx + dy * dy
-            if d2 < best:
-                best = d2
-                k = j
+        k, best = nearest_centre(xi, yi, centres)
         if k < 0 or not (best < gates2[k]):
             continue
         dx = xi - centres[k, 0]
