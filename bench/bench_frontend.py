@@ -1,15 +1,18 @@
 """Frontend speed and memory, with baselines measured in the same run.
 
-1. Whole events -> RPM frontend (CC detector) on a simulated flight log: million events per
-   second of processing (reading the file excluded: chunks are decoded first), per stage,
-   and the ratio to real time (the log's own event rate).
+1. Whole events -> RPM frontend (CC detector; filter, frames, detection, tracking, RPM, not
+   the geometry Measurer) on a simulated flight log: million events per second of CPU time of
+   the processing thread (one core; reading the file excluded: chunks are decoded first) and
+   of wall time, CPU per stage, the ratio to real time, and ratios to two baselines measured
+   in the same run, alternated with it (np.sort of the same chunks' x coordinates, and the
+   STC filter alone).
 2. The STC filter (and our background-activity variant) side by side with dv-processing's
    ``BackgroundActivityNoiseFilter`` (C++) on the same events, 10 ms batches, 2 ms window.
    Events reach dv-processing through its AEDAT4 reader (written by faery); only the
    filter calls (``accept`` + ``generateEvents``) are timed.
 3. Peak RSS of ``propsense frontend`` on the same scenario simulated at two lengths.
 
-    .venv/bin/python bench/bench_frontend.py [--log LOG_DIR] [--duration 4] [--skip-rss]
+    .venv/bin/python bench/bench_frontend.py [--log LOG_DIR] [--seconds S] [--duration 4] [--skip-rss]
 
 Without ``--log`` the script simulates the ``validation`` scenario into a temporary directory
 with ``propsense simulate``. The machine is shared: read ratios, not absolute numbers.
@@ -50,28 +53,66 @@ def load_chunks(log_dir: Path, max_s: float | None = None):
     return log, chunks
 
 
-def bench_frontend(log, chunks, repeats: int = 2, detector: str = "cc", **params) -> dict:
+def _frontend_run(log, chunks, detector: str, params: dict):
     from frontend import Frontend, FrontendConfig
 
+    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector=detector, **params))
+    t0, c0 = time.perf_counter(), time.thread_time()
+    for c in chunks:
+        fe.process(c)
+    fe.finish()
+    return time.perf_counter() - t0, time.thread_time() - c0, fe
+
+
+def _baseline_run(chunks):
+    """CPU seconds of the same-run baselines: ``np.sort`` of every chunk's x coordinates, and our
+    STC filter alone over the same chunks (a fresh state)."""
+    from frontend.noise_filter import NoiseFilter
+
+    c0 = time.thread_time()
+    for c in chunks:
+        np.sort(c.events["x"])
+    sort_s = time.thread_time() - c0
+    w = int(max(c.events["x"].max() for c in chunks if len(c))) + 1
+    h = int(max(c.events["y"].max() for c in chunks if len(c))) + 1
+    f = NoiseFilter(w, h, "stc", 2000)
+    c0 = time.thread_time()
+    for c in chunks:
+        f.filter(c.events, want_mask=False)
+    return sort_s, time.thread_time() - c0
+
+
+def bench_frontend(log, chunks, repeats: int = 3, detector: str = "cc", **params) -> dict:
+    """Events -> per-propeller RPM (filter, frames, detection, tracking, RPM; the geometry
+    Measurer of frontend/measure.py is not part of it, see bench_measure.py). Best of
+    ``repeats`` runs alternated with the baselines, each the least CPU time seen."""
     n = sum(len(c) for c in chunks)
     span_s = (chunks[-1].t_end_us - chunks[0].t_start_us) * 1e-6
-    # Warm-up: load the numba cache and the first-call paths.
-    fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector=detector, **params))
-    for c in chunks[:20]:
-        fe.process(c)
+    _frontend_run(log, chunks[:20], detector, params)  # warm-up: numba cache, first-call paths
+    _baseline_run(chunks[:20])
     best = None
+    sort_s = stc_s = np.inf
     for _ in range(repeats):
-        fe = Frontend(log.meta.camera, log.meta.vehicle, FrontendConfig(detector=detector, **params))
-        t0 = time.perf_counter()
-        for c in chunks:
-            fe.process(c)
-        fe.finish()
-        wall = time.perf_counter() - t0
-        if best is None or wall < best[0]:
-            best = (wall, dict(fe.timings_s))
-    wall, stages = best
-    return {"events": n, "span_s": span_s, "log_mev_per_s": n / span_s / 1e6, "wall_s": wall,
-            "mev_per_s": n / wall / 1e6, "x_realtime": span_s / wall, "stages_s": stages}
+        wall, cpu, fe = _frontend_run(log, chunks, detector, params)
+        if best is None or cpu < best[1]:
+            best = (wall, cpu, dict(fe.cpu_timings_s), fe.n_chunks)
+        a, b = _baseline_run(chunks)
+        sort_s, stc_s = min(sort_s, a), min(stc_s, b)
+    wall, cpu, stages, n_chunks = best
+    return {"events": n, "span_s": span_s, "log_mev_per_s": n / span_s / 1e6, "wall_s": wall, "cpu_s": cpu,
+            "mev_per_s": n / cpu / 1e6, "wall_mev_per_s": n / wall / 1e6, "x_realtime": span_s / cpu,
+            "stages_s": stages, "n_chunks": n_chunks, "events_per_chunk": n / n_chunks,
+            "sort_mev_per_s": n / sort_s / 1e6, "stc_mev_per_s": n / stc_s / 1e6}
+
+
+def print_frontend(label: str, r: dict, ref: dict | None = None) -> None:
+    per_chunk = r["cpu_s"] / r["n_chunks"] * 1e3
+    rel = f"; {r['mev_per_s'] / ref['mev_per_s']:.2f}x the default" if ref else ""
+    print(f"{label}: {r['mev_per_s']:.1f} Mev/s of CPU time on one core ({r['wall_mev_per_s']:.1f} Mev/s wall), "
+          f"{per_chunk:.2f} ms CPU per chunk of {r['events_per_chunk'] / 1e3:.0f} k events{rel}")
+    print(f"  same-run baselines: np.sort of the chunks' x {r['sort_mev_per_s']:.1f} Mev/s, STC filter alone "
+          f"{r['stc_mev_per_s']:.1f} Mev/s -> frontend / sort = {r['mev_per_s'] / r['sort_mev_per_s']:.3f}, "
+          f"frontend / STC alone = {r['mev_per_s'] / r['stc_mev_per_s']:.3f}")
 
 
 def bench_filters(log, chunks, max_events: int = 5_000_000, window_us: int = 2000) -> dict:
@@ -166,6 +207,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--log", type=Path, help="flight log to benchmark on (default: simulate 'validation')")
     ap.add_argument("--duration", type=float, default=4.0, help="simulated length [s] (default: 4)")
+    ap.add_argument("--seconds", type=float, default=None, help="benchmark the first S seconds of the log only "
+                    "(the chunks are held in memory; default: the whole log)")
     ap.add_argument("--skip-rss", action="store_true", help="skip the peak-RSS runs (two more simulations)")
     ap.add_argument("--rss-logs", nargs=2, type=Path, metavar=("SHORT", "LONG"),
                     help="measure peak RSS on these two logs instead of simulating two lengths")
@@ -173,23 +216,24 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="propsense-bench-fe-"))
     try:
         log_dir = args.log or simulate(tmp / "validation", args.duration)
-        log, chunks = load_chunks(log_dir)
+        log, chunks = load_chunks(log_dir, args.seconds)
         r = bench_frontend(log, chunks)
         print(f"log: {log_dir}  {r['events']} events over {r['span_s']:.2f} s ({r['log_mev_per_s']:.2f} Mev/s of flight)")
-        print(f"whole frontend (CC): {r['mev_per_s']:.1f} Mev/s on one core = {r['x_realtime']:.1f}x real time "
-              f"(target >= 20 Mev/s)")
+        print("whole frontend = events -> per-propeller RPM (filter, frames, detection, tracking, RPM); "
+              "the geometry Measurer (issue 5) is not included: bench/bench_measure.py")
+        print_frontend("whole frontend (CC, defaults)", r)
+        print(f"  = {r['x_realtime']:.1f}x real time (target >= 20 Mev/s)")
         total = sum(r["stages_s"].values())
-        print("  per stage: " + ", ".join(f"{k} {v / total * 100:.0f}% ({r['events'] / v / 1e6:.0f} Mev/s)"
-                                          for k, v in r["stages_s"].items() if v > 0))
+        print("  CPU per stage [ms/chunk]: " + ", ".join(
+            f"{k} {v / r['n_chunks'] * 1e3:.2f} ({v / total * 100:.0f}%)" for k, v in r["stages_s"].items())
+            + "  (filter = the one pass over the events: noise filter + frame counts or re-detection sums;"
+              " frames = preparing them)")
+        r_every = bench_frontend(log, chunks, repeats=2, rpm_every=2)
+        print_frontend("  with spectra and rpm.csv rows every 2nd chunk (rpm_every=2, 50 Hz rows)", r_every, r)
         r0 = bench_frontend(log, chunks, repeats=1, cc_redetect_every=0)
-        print(f"  CC on every chunk (cc_redetect_every=0, the default before re-detection): "
-              f"{r0['mev_per_s']:.1f} Mev/s (default / this = {r['mev_per_s'] / r0['mev_per_s']:.2f}x)")
+        print_frontend("  CC on every chunk (cc_redetect_every=0)", r0, r)
         r3 = bench_frontend(log, chunks, repeats=1, cc_full_frame_every=10)
-        print(f"  CC around the tracked propellers, whole frame every 10th chunk (cc_full_frame_every=10): "
-              f"{r3['mev_per_s']:.1f} Mev/s ({r3['mev_per_s'] / r['mev_per_s']:.2f}x)")
-        r2 = bench_frontend(log, chunks, repeats=1, cc_kernel="rect")
-        print(f"  with square morphology kernels (cc_kernel=rect): {r2['mev_per_s']:.1f} Mev/s "
-              f"({r2['mev_per_s'] / r['mev_per_s']:.2f}x)")
+        print_frontend("  CC around the tracked propellers, whole frame every 10th chunk (cc_full_frame_every=10)", r3, r)
         # HDBSCAN on every chunk costs ~0.1 s per chunk here: time it on the first 2 s only.
         head = [c for c in chunks if c.t_end_us - chunks[0].t_start_us <= 2_000_000]
         h10 = bench_frontend(log, head, repeats=1, detector="hdbscan")
@@ -207,7 +251,8 @@ def main(argv=None) -> int:
             print(f"  ratio STC / dv BAF = {f['propsense_stc_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}, "
                   f"BAF / dv BAF = {f['propsense_baf_mev_per_s'] / f['dv_baf_mev_per_s']:.2f}")
             print(f"  whole frontend (CC) / dv BAF alone = {r['mev_per_s'] / f['dv_baf_mev_per_s']:.2f} (CC on every chunk: "
-                  f"{r0['mev_per_s'] / f['dv_baf_mev_per_s']:.2f}; HDBSCAN default: {h10['mev_per_s'] / f['dv_baf_mev_per_s']:.3f}) "
+                  f"{r0['mev_per_s'] / f['dv_baf_mev_per_s']:.2f}; HDBSCAN default: {h10['mev_per_s'] / f['dv_baf_mev_per_s']:.3f}; "
+                  f"rpm_every=2: {r_every['mev_per_s'] / f['dv_baf_mev_per_s']:.2f}) "
                   "(findings.md measured dv BAF at 29-36 Mev/s on an idle core of this machine type)")
             kf = f["kept_fraction"]
             print(f"  kept: STC {kf['propsense_stc']:.3f}, BAF {kf['propsense_baf']:.3f}, dv BAF {kf['dv_baf']:.3f}")

@@ -102,6 +102,9 @@ class FrontendConfig:
     rpm_kf_gate_sigma: float = 5.0  # [σ] innovations beyond this are rejected as outliers
     rpm_kf_reset_after: int = 5  # consecutive rejections after which the filter re-initialises
     rpm_max_predict_ms: float = 30.0  # [ms] rows stay valid this long after the last accepted measurement
+    rpm_every: int = 1  # [chunks] spectra, Kalman updates and rpm.csv rows every N-th chunk (the counts are
+    #                     binned on every chunk; each row is still stamped at its own window's centre): 2 gives
+    #                     rows at 50 Hz with 10 ms chunks and halves the FFT work
 
     def __post_init__(self) -> None:
         self.validate()
@@ -126,7 +129,7 @@ class FrontendConfig:
                 bad(f.name, f"must be >= 0, got {v!r}")
         for name in ("filter_window_us", "frame_cell_px", "rpm_bin_us", "rpm_window_ms", "rpm_zero_pad",
                      "rpm_min", "rpm_max", "hdbscan_max_points", "hdbscan_min_cluster_size",
-                     "hdbscan_full_every"):
+                     "hdbscan_full_every", "rpm_every"):
             if getattr(self, name) <= 0:
                 bad(name, "must be > 0")
         if self.rpm_max <= self.rpm_min:

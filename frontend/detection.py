@@ -318,23 +318,45 @@ class RedetectWindows:
     bbox: np.ndarray
 
 
+@numba.njit(cache=True, nogil=True)
+def _window_params(u, v, semi_major, semi_minor, angle_deg, scale, margin_px):
+    """(m, 9) windows (u, v, A, B, C, x0, y0, x1, y1) of the finite rows (see :func:`redetect_windows`)."""
+    n = u.shape[0]
+    win = np.empty((n, 9))
+    m = 0
+    for i in range(n):
+        a = scale * max(np.float64(semi_major[i]), 1.0) + margin_px
+        b = scale * max(np.float64(semi_minor[i]), 1.0) + margin_px
+        th = np.float64(angle_deg[i]) * (np.pi / 180.0)
+        c, s = np.cos(th), np.sin(th)
+        uu, vv = np.float64(u[i]), np.float64(v[i])
+        ext_x = np.sqrt((a * c) ** 2 + (b * s) ** 2)
+        ext_y = np.sqrt((a * s) ** 2 + (b * c) ** 2)
+        row = (uu, vv, c * c / a**2 + s * s / b**2, c * s * (1.0 / a**2 - 1.0 / b**2), s * s / a**2 + c * c / b**2,
+               uu - ext_x, vv - ext_y, uu + ext_x, vv + ext_y)
+        ok = True
+        for k in range(9):
+            if not np.isfinite(row[k]):
+                ok = False
+        if ok and m < 255:
+            for k in range(9):
+                win[m, k] = row[k]
+            m += 1
+    return win[:m]
+
+
 def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float = 4.0,
                      sensor: tuple[int, int] = (65536, 65536)) -> RedetectWindows:
     """The re-detection windows of the ``tracked`` rows (see :func:`redetect_in_windows`), their
-    pixel-owner image clipped to the ``sensor`` (width, height), and zeroed sums."""
-    a = scale * np.maximum(tracked["semi_major_px"].astype(float), 1.0) + margin_px
-    b = scale * np.maximum(tracked["semi_minor_px"].astype(float), 1.0) + margin_px
-    th = np.radians(tracked["angle_deg"].astype(float))
-    c, s = np.cos(th), np.sin(th)
-    # Quadratic form of the ellipse (du c + dv s)²/a² + (−du s + dv c)²/b² <= 1.
-    A = c * c / a**2 + s * s / b**2
-    B = c * s * (1.0 / a**2 - 1.0 / b**2)
-    C = s * s / a**2 + c * c / b**2
-    u, v = tracked["u_px"].astype(float), tracked["v_px"].astype(float)
-    ext_x = np.sqrt((a * c) ** 2 + (b * s) ** 2)
-    ext_y = np.sqrt((a * s) ** 2 + (b * c) ** 2)
-    win = np.stack([u, v, A, B, C, u - ext_x, v - ext_y, u + ext_x, v + ext_y], axis=1)
-    win = np.ascontiguousarray(win[np.isfinite(win).all(axis=1)][:255])
+    pixel-owner image clipped to the ``sensor`` (width, height), and zeroed sums.
+
+    Window j is row j's ellipse with semi-axes a = ``scale``·max(semi-major, 1) + ``margin_px``,
+    b likewise, same angle θ; as the quadratic form (du c + dv s)²/a² + (−du s + dv c)²/b² <= 1:
+    A = c²/a² + s²/b², B = c s (1/a² − 1/b²), C = s²/a² + c²/b² (c, s = cos θ, sin θ), and its
+    pixel box ± (√((a c)² + (b s)²), √((a s)² + (b c)²)) around the centre.
+    """
+    win = _window_params(tracked["u_px"], tracked["v_px"], tracked["semi_major_px"], tracked["semi_minor_px"],
+                         tracked["angle_deg"], float(scale), float(margin_px))
     m = len(win)
     mom = np.zeros((m, 6))
     bbox = np.empty((m, 4), dtype=np.int64)

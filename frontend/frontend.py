@@ -252,7 +252,7 @@ class Frontend:
         # Rows start once the first window lies inside the stream.
         if self._t_first_us is None:
             self._t_first_us = chunk.t_start_us
-        if chunk.t_end_us - self._t_first_us < bank.n_window * bank.bin_us:
+        if chunk.t_end_us - self._t_first_us < bank.n_window * bank.bin_us or self.n_chunks % self.config.rpm_every:
             return np.zeros(0, dtype=RPM_DTYPE)
         pids = sorted(self._ever_tracked)
         out = np.zeros(len(pids), dtype=RPM_DTYPE)

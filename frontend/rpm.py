@@ -133,28 +133,93 @@ def _refine_peak(mag: np.ndarray, k: int, floor: float, df: float, k_lo: int, ze
     return Peak((k + delta) * df, peak_mag, ratio)
 
 
+@numba.njit(cache=True, nogil=True)
+def _detrended_hann(counts, hann, linear):
+    """Rows of ``counts`` minus their mean or least-squares line (:func:`detrend`), times ``hann``."""
+    rows, n = counts.shape
+    out = np.empty((rows, n))
+    tt = 0.0
+    for j in range(n):
+        t = j - 0.5 * (n - 1)
+        tt += t * t
+    for r in range(rows):
+        mean = 0.0
+        ct = 0.0
+        for j in range(n):
+            mean += counts[r, j]
+            ct += counts[r, j] * (j - 0.5 * (n - 1))
+        mean /= n
+        slope = ct / tt if linear else 0.0
+        for j in range(n):
+            out[r, j] = (counts[r, j] - mean - slope * (j - 0.5 * (n - 1))) * hann[j]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_peaks(X, k_lo, k_hi, zp, log_parabola, harmonic_check, min_ratio):
+    """Per row of the complex spectrum ``X``: (peak bin with its parabolic offset, peak magnitude,
+    peak over the band's median magnitude), as :func:`_refine_peak` (NaN bin: no usable peak)."""
+    rows = X.shape[0]
+    nb = X.shape[1]
+    k_out = np.full(rows, np.nan)
+    mag_out = np.zeros(rows)
+    ratio_out = np.zeros(rows)
+    for r in range(rows):
+        mag = np.abs(X[r])
+        band = mag[k_lo : k_hi + 1]
+        k = k_lo + np.argmax(band)
+        floor = np.median(band)
+        if mag[k] <= 0:
+            continue
+        if log_parabola and not (mag[k] > mag[k - 1] and mag[k] >= mag[k + 1]):
+            mag_out[r] = mag[k]
+            continue
+        if harmonic_check:
+            k0 = k
+            for h in (3, 2):
+                kc = k0 / h
+                if kc < k_lo:
+                    continue
+                kr = np.int64(np.round(kc))
+                lo, hi = max(kr - zp, 1), min(kr + zp + 1, nb - 1)
+                kl = kr
+                if hi > lo:
+                    kl = lo + np.argmax(mag[lo:hi])
+                if mag[kl] >= mag[kl - 1] and mag[kl] >= mag[kl + 1] and mag[kl] >= min_ratio * mag[k0]:
+                    k = kl
+                    break
+        y0, y1, y2 = mag[k - 1], mag[k], mag[k + 1]
+        if log_parabola:
+            y0, y1, y2 = np.log(max(y0, 1e-300)), np.log(max(y1, 1e-300)), np.log(max(y2, 1e-300))
+        den = y0 - 2.0 * y1 + y2
+        delta = 0.0
+        if den < 0.0 and np.isfinite(den):
+            delta = min(max(0.5 * (y0 - y2) / den, -0.5), 0.5)
+        k_out[r] = k + delta
+        mag_out[r] = mag[k]
+        ratio_out[r] = mag[k] / floor if floor > 0 else np.inf
+    return k_out, mag_out, ratio_out
+
+
 def dominant_frequencies(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
                          log_parabola: bool = False, harmonic_check: bool = False) -> list[Peak]:
-    """Blade-passage frequency [Hz] of each row of event counts (one FFT call for all rows)."""
+    """Blade-passage frequency [Hz] of each row of event counts (one FFT call for all rows; the
+    windowing and the peak search of :func:`spectrum` and :func:`peak_of_magnitude` compiled)."""
     counts = np.atleast_2d(np.asarray(counts, float))
     n = counts.shape[1]
     if n < 8:
         return [Peak(np.nan, 0.0, 0.0) for _ in counts]
     zp = max(int(zero_pad), 1)
     # "refined" (log-parabola) also detrends and wants a true local maximum; the paper's way does not.
-    mags = spectrum(counts, zp, linear_detrend=log_parabola)
+    X = np.fft.rfft(_detrended_hann(np.ascontiguousarray(counts), _hann(n), log_parabola), n=n * zp, axis=-1)
     n_fft = n * zp
     df = 1.0 / (n_fft * bin_s)
     k_lo = max(int(np.ceil(f_lo / df)), 1)
-    k_hi = min(int(np.floor(f_hi / df)), mags.shape[1] - 2)
+    k_hi = min(int(np.floor(f_hi / df)), X.shape[1] - 2)
     if k_hi <= k_lo:
         return [Peak(np.nan, 0.0, 0.0) for _ in counts]
-    # The band's maxima and medians of all rows in two calls, then each row's refinement.
-    band = mags[:, k_lo : k_hi + 1]
-    ks = k_lo + np.argmax(band, axis=1)
-    floors = np.median(band, axis=1)
-    return [_refine_peak(m, int(k), float(fl), df, k_lo, zp, log_parabola, harmonic_check, log_parabola)
-            for m, k, fl in zip(mags, ks, floors)]
+    ks, mags, ratios = _band_peaks(X, k_lo, k_hi, zp, log_parabola, harmonic_check, SUBHARMONIC_RATIO)
+    return [Peak(k * df, m, q) for k, m, q in zip(ks.tolist(), mags.tolist(), ratios.tolist())]
 
 
 def dominant_frequency(counts: np.ndarray, bin_s: float, f_lo: float, f_hi: float, zero_pad: int = 1,
@@ -241,32 +306,40 @@ class RpmKalman:
 
 
 @numba.njit(cache=True, nogil=True)
-def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
-    """ring[r, (b0 + ⌊(t − t0)/Δ_b⌋) mod L] += 1 for every event inside ROI r = (x0, y0, x1, y1)
-    (inclusive); ``t0_us`` is the start of ring bin ``b0``."""
-    L = ring.shape[1]
-    ux0, uy0, ux1, uy1 = np.int64(1 << 30), np.int64(1 << 30), np.int64(-1), np.int64(-1)
-    # Box tests as unsigned offsets (x − x0 <= x1 − x0), added as 0 or 1 to every ROI's bin: which
-    # propeller an event belongs to is a coin flip for the branch predictor, a branch per ROI cost
-    # more than the four adds. Empty boxes (x0 > x1) get a span no offset reaches.
+def roi_tests(rois, n_rois):
+    """(x0, y0, wx, wy, union box) of the inclusive ROI boxes ``rois[r] = (x0, y0, x1, y1)`` for
+    :func:`_bin_roi_events`: box tests as unsigned offsets (x − x0 <= x1 − x0). Empty boxes
+    (x0 > x1) get an x0 no coordinate's offset stays within its span from."""
+    ux = np.array([1 << 30, 1 << 30, -1, -1], dtype=np.int64)
     x0 = np.empty(n_rois, np.uint64)
     y0 = np.empty(n_rois, np.uint64)
-    wx = np.empty(n_rois, np.uint64)
-    wy = np.empty(n_rois, np.uint64)
+    wx = np.zeros(n_rois, np.uint64)
+    wy = np.zeros(n_rois, np.uint64)
     for r in range(n_rois):
         if rois[r, 0] <= rois[r, 2] and rois[r, 1] <= rois[r, 3]:
-            ux0, uy0 = min(ux0, rois[r, 0]), min(uy0, rois[r, 1])
-            ux1, uy1 = max(ux1, rois[r, 2]), max(uy1, rois[r, 3])
+            ux[0], ux[1] = min(ux[0], rois[r, 0]), min(ux[1], rois[r, 1])
+            ux[2], ux[3] = max(ux[2], rois[r, 2]), max(ux[3], rois[r, 3])
             x0[r], y0[r] = np.uint64(rois[r, 0]), np.uint64(rois[r, 1])
             wx[r], wy[r] = np.uint64(rois[r, 2] - rois[r, 0]), np.uint64(rois[r, 3] - rois[r, 1])
         else:
-            x0[r] = y0[r] = np.uint64(0)
-            wx[r] = wy[r] = np.uint64(0)
-            x0[r] = np.uint64(1 << 40)  # every x − x0 wraps to a huge offset
+            x0[r] = np.uint64(1 << 40)
+            y0[r] = np.uint64(0)
+    return x0, y0, wx, wy, ux
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
+    """ring[r, (b0 + ⌊(t − t0)/Δ_b⌋) mod L] += 1 for every event inside ROI r = (x0, y0, x1, y1)
+    (inclusive); ``t0_us`` is the start of ring bin ``b0``. The per-ROI tests are added as 0 or 1
+    to every ROI's bin: which propeller an event belongs to is a coin flip for the branch
+    predictor, and a branch per ROI cost more than the adds. (The frontend does the same inside
+    the noise filter's pass, :func:`frontend.noise_filter._pass_kernel`.)"""
+    x0, y0, wx, wy, ux = roi_tests(rois, n_rois)
+    L = ring.shape[1]
     for i in range(ev.shape[0]):
         xi = np.int64(ev[i].x)
         yi = np.int64(ev[i].y)
-        if xi < ux0 or xi > ux1 or yi < uy0 or yi > uy1:
+        if xi < ux[0] or xi > ux[2] or yi < ux[1] or yi > ux[3]:
             continue
         # A multiply instead of an integer division; the 1e-9 keeps exact bin edges in their bin.
         b = b0 + np.int64((ev[i].t - t0_us) * inv_bin_us + 1e-9)
@@ -376,9 +449,10 @@ class RpmBank:
             self.ring[:, sl] = 0.0
             self.covered[:, sl] = False
 
-    def add_chunk(self, t_start_us: int, t_end_us: int, events: np.ndarray, rois: dict[int, list]) -> None:
-        """Count this chunk's events in each ROI (``rois``: prop index 0.. -> list of
-        ``rings_per_prop`` inclusive boxes, or one box)."""
+    def begin_chunk(self, t_start_us: int, t_end_us: int, rois: dict[int, list]):
+        """Open the bins of a chunk and mark its ROIs' propellers covered (``rois``: prop index
+        0.. -> list of ``rings_per_prop`` inclusive boxes, or one box). Returns the arguments
+        (boxes, t0_us, b0, 1/Δ_b, ring) with which :func:`_bin_roi_events` counts its events."""
         b_first = t_start_us // self.bin_us
         b_last = max((t_end_us - 1) // self.bin_us, b_first)
         if b_last - b_first + 1 > self.L - self.n_window:
@@ -388,9 +462,7 @@ class RpmBank:
         if b_last + 1 > self._zeroed_upto:
             self._clear(max(self._zeroed_upto, b_last + 1 - self.L), b_last + 1)
             self._zeroed_upto = b_last + 1
-        if not rois:
-            return
-        box = np.full((self.n_rings, 4), -1, dtype=np.int64)
+        box = np.full((self.n_rings if rois else 0, 4), -1, dtype=np.int64)
         box[:, 0] = box[:, 1] = 1  # empty: x0 > x1
         slices = self._ring_slices(b_first, b_last + 1)
         k = self.rings_per_prop
@@ -400,9 +472,13 @@ class RpmBank:
                 box[p * k + q] = b
             for sl in slices:
                 self.covered[p * k : (p + 1) * k, sl] = True
-        if len(events):
-            _bin_roi_events(events, box, self.n_rings, np.int64(b_first * self.bin_us), np.int64(b_first % self.L),
-                            1.0 / self.bin_us, self.ring)
+        return box, np.int64(b_first * self.bin_us), np.int64(b_first % self.L), 1.0 / self.bin_us, self.ring
+
+    def add_chunk(self, t_start_us: int, t_end_us: int, events: np.ndarray, rois: dict[int, list]) -> None:
+        """Count this chunk's events in each ROI (``rois`` as :meth:`begin_chunk`)."""
+        box, t0_us, b0, inv_bin_us, ring = self.begin_chunk(t_start_us, t_end_us, rois)
+        if len(box) and len(events):
+            _bin_roi_events(events, box, len(box), t0_us, b0, inv_bin_us, ring)
 
     def window(self, p: int, t_end_us: int) -> tuple[np.ndarray, bool]:
         """Counts (rings_per_prop, N) of the N complete bins before ``t_end_us`` of propeller

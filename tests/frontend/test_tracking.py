@@ -93,3 +93,31 @@ def test_spurious_far_blob_takes_no_id():
         out = tr.update(dets_at(np.vstack([pts[:3], [[620.0, 20.0]]])), 0.01 * k)
     got = ids_by_position(out.rows)
     assert 4 not in got and sorted(got) == [1, 2, 3]
+
+
+def test_lean_norfair_tracker_matches_plain_norfair():
+    # The frontend's Norfair tracker (vectorised centroid distance, lean hit) must give the
+    # tracks, hit counters and Kalman estimates of an unmodified Norfair tracker, through
+    # births, misses, deaths and jittered motion.
+    from norfair import Detection, Tracker
+
+    from frontend.tracking import lean_norfair_tracker
+
+    kw = dict(distance_threshold=60.0, hit_counter_max=10, initialization_delay=1)
+    plain, lean = Tracker(distance_function="euclidean", **kw), lean_norfair_tracker(**kw)
+    rng = np.random.default_rng(2)
+    base = square((320, 240), 80, 0.0)
+    for k in range(120):
+        pts = base + k * np.array([1.5, -0.7]) + rng.normal(0, 2.0, base.shape)
+        present = [i for i in range(4) if not (30 <= k < 34 and i == 1) and not (k >= 90 and i == 3)]
+        if k % 17 == 5:  # a clutter blob far away, born and dropped
+            pts = np.vstack([pts, [[40.0, 40.0]]])
+            present.append(4)
+        rng.shuffle(present)
+        out = []
+        for tr in (plain, lean):
+            active = tr.update([Detection(points=pts[i : i + 1].copy(), data=i) for i in present])
+            out.append(sorted((o.last_detection.data, o.hit_counter, tuple(np.round(o.estimate[0], 9)),
+                               tuple(np.round(o.estimate_velocity[0], 9))) for o in active))
+        assert out[0] == out[1], k
+    assert len(plain.tracked_objects) == len(lean.tracked_objects)
