@@ -189,10 +189,9 @@ class PropellerTracker:
         """Feed one chunk's detections (DETECTION_DTYPE, prop_id ignored)."""
         self._frame += 1
         frame = self._frame
-        dets = [
-            Detection(points=np.array([[float(d["u_px"]), float(d["v_px"])]]), data=(frame, i, int(d["n_events"])))
-            for i, d in enumerate(detections)
-        ]
+        uv = np.stack([detections["u_px"], detections["v_px"]], axis=1).astype(float)
+        dets = [Detection(points=uv[i : i + 1], data=(frame, i, n))
+                for i, n in enumerate(detections["n_events"].tolist())]
         active = self.tracker.update(detections=dets)
         alive_ids = {o.global_id for o in self.tracker.tracked_objects}
         self._id_of_track = {g: p for g, p in self._id_of_track.items() if g in alive_ids}
@@ -212,13 +211,14 @@ class PropellerTracker:
                 self._offset[pid] = p - centre
         self.centre_px = centre
 
-        rows = np.zeros(len(by_id), dtype=DETECTION_DTYPE)
-        for k, pid in enumerate(sorted(by_id)):
+        pids = sorted(by_id)
+        rows = np.zeros(len(pids), dtype=DETECTION_DTYPE)
+        detected = np.array([by_id[pid].last_detection.data[0] == frame for pid in pids], dtype=bool)
+        for k, pid in enumerate(pids):
             o = by_id[pid]
-            detected = o.last_detection.data[0] == frame
-            if detected:
-                row = detections[o.last_detection.data[1]].copy()
-                self._last_row[pid] = row
+            if detected[k]:
+                rows[k] = detections[o.last_detection.data[1]]
+                self._last_row[pid] = rows[k].copy()
             else:
                 row = self._last_row.get(pid, np.zeros((), dtype=DETECTION_DTYPE)).copy()
                 # Predicted: move the last box with the track, no events this chunk.
@@ -228,8 +228,8 @@ class PropellerTracker:
                     row[f] = int(round(float(row[f]) + d))
                 row["n_events"] = 0
                 row["u_px"], row["v_px"] = o.estimate[0]
-            row["t_s"] = t_s
-            row["prop_id"] = pid
-            row["valid"] = detected
-            rows[k] = row
+                rows[k] = row
+        rows["t_s"] = t_s
+        rows["prop_id"] = pids
+        rows["valid"] = detected
         return TrackedProps(rows=rows, centre_px=centre)
