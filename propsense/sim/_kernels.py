@@ -189,6 +189,13 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     top_hx, top_hy, top_z, plate_half, arm_hw = geo[7], geo[8], geo[9], geo[10], geo[11]
     log_top, log_plate, log_arm, log_motor, log_blade = geo[12], geo[13], geo[14], geo[15], geo[16]
     P = 2.0 * math.pi / blades
+    # reciprocals hoisted out of the pixel loops (divisions are the slow part of the ray cast)
+    inv_dt = 1.0 / dt_us
+    inv_P = 1.0 / P
+    inv_span = 1.0 / (R_prop - blade_root)
+    inv_hub2 = np.empty(hubs.shape[0])
+    for i in range(hubs.shape[0]):
+        inv_hub2[i] = 1.0 / (hubs[i, 0] * hubs[i, 0] + hubs[i, 1] * hubs[i, 1])
     I_blade = math.exp(log_blade)
     R2 = R_prop * R_prop
     rm2 = r_motor * r_motor
@@ -237,13 +244,13 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     def phase_at(i, t):
         """Spin phase of rotor i at t [µs]: Ω linear between physics samples (om in rad/µs)."""
         N = phase.shape[0]
-        j = int(t / dt_us)
+        j = int(t * inv_dt)
         if j > N - 2:
             j = N - 2
         if j < 0:
             j = 0
         tau = t - j * dt_us
-        a = (om[j + 1, i] - om[j, i]) / dt_us
+        a = (om[j + 1, i] - om[j, i]) * inv_dt
         return phase[j, i] + om[j, i] * tau + 0.5 * a * tau * tau
 
     def time_at_phase(i, U, j):
@@ -308,24 +315,27 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                     # the body box (battery and electronics, on the plate) is solid: the slab test
                     # gives where the ray enters and leaves [-top_hx, top_hx] x [-top_hy, top_hy] x
                     # [0, top_z]. Seen obliquely it hides what lies behind it, blades included.
-                    box_lo = (top_z - oz) / dbz
-                    box_hi = -oz / dbz
+                    inv_dz = 1.0 / dbz
+                    box_lo = (top_z - oz) * inv_dz
+                    box_hi = -oz * inv_dz
                     if abs(dbx) > 1e-12:
-                        t1 = (-top_hx - ox) / dbx
-                        t2 = (top_hx - ox) / dbx
+                        inv_d = 1.0 / dbx
+                        t1 = (-top_hx - ox) * inv_d
+                        t2 = (top_hx - ox) * inv_d
                         box_lo = max(box_lo, min(t1, t2))
                         box_hi = min(box_hi, max(t1, t2))
                     elif abs(ox) >= top_hx:
                         box_hi = -1.0
                     if abs(dby) > 1e-12:
-                        t1 = (-top_hy - oy) / dby
-                        t2 = (top_hy - oy) / dby
+                        inv_d = 1.0 / dby
+                        t1 = (-top_hy - oy) * inv_d
+                        t2 = (top_hy - oy) * inv_d
                         box_lo = max(box_lo, min(t1, t2))
                         box_hi = min(box_hi, max(t1, t2))
                     elif abs(oy) >= top_hy:
                         box_hi = -1.0
                     box = box_hi > box_lo and box_lo > 0.0
-                    lam = (rotor_z - oz) / dbz
+                    lam = (rotor_z - oz) * inv_dz
                     if box and box_lo < lam:
                         # the box stands between the camera and the rotor plane
                         Ls = log_top
@@ -353,7 +363,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                         Ls = log_top
                         body = True
                     if not body:
-                        lam = -oz / dbz
+                        lam = -oz * inv_dz
                         if lam > 0.0:
                             px = ox + lam * dbx
                             py = oy + lam * dby
@@ -363,8 +373,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                             else:
                                 for i in range(hubs.shape[0]):
                                     hx, hy = hubs[i, 0], hubs[i, 1]
-                                    h2 = hx * hx + hy * hy
-                                    s = (px * hx + py * hy) / h2
+                                    s = (px * hx + py * hy) * inv_hub2[i]
                                     if s > 0.0 and s < 1.0:
                                         ex = px - s * hx
                                         ey = py - s * hy
@@ -395,12 +404,13 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 prev_rotor = rotor
                 prev_phi = phi_end
                 # a pixel of rotor `rotor`: blade coverage as a trapezoid in spin phase
-                frac = (rho - blade_root) / (R_prop - blade_root)
+                inv_rho = 1.0 / rho
+                frac = (rho - blade_root) * inv_span
                 if frac < 0.0:
                     frac = 0.0
                 chord = chord_root + (chord_tip - chord_root) * frac
-                w = chord / rho
-                b = blur_px * depth * inv_f / rho
+                w = chord * inv_rho
+                b = blur_px * depth * inv_f * inv_rho
                 ho = 0.5 * (w + b)
                 if ho > 0.45 * P:
                     ho = 0.45 * P
@@ -421,10 +431,10 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 hi_l = max(L_cur, max(Ls, L_peak))
                 quiet = lo > ref_px - coff_px and hi_l < ref_px + con_px
                 if emit and u1 > u0 and not quiet:
-                    j = int(t_cur / dt_us)
+                    j = int(t_cur * inv_dt)
                     if j < 0:
                         j = 0
-                    nn = math.floor((u0 - psi - ho) / P)
+                    nn = math.floor((u0 - psi - ho) * inv_P)
                     done = False
                     while not done:
                         c = psi + nn * P

@@ -144,15 +144,13 @@ class EventRenderer:
         """Pixel positions (T, M, 2) of the outline points at times ``t_s``."""
         R_wc, o_wc = self.camera_pose(t_s)
         R_wb, p_wb = self.target_pose(t_s)
-        out = []
-        for k in range(len(t_s)):
-            Pw = self._outline @ R_wb[k].T + p_wb[k]
-            Pc = (Pw - o_wc[k]) @ R_wc[k]
-            uv, front = project(self.cam, Pc)
-            if not front.all():
-                uv[:] = np.nan
-            out.append(uv)
-        return np.stack(out)
+        T, M = len(R_wc), len(self._outline)
+        Pw = np.einsum("kij,mj->kmi", R_wb, self._outline) + p_wb[:, None, :]
+        Pc = np.einsum("kmi,kij->kmj", Pw - o_wc[:, None, :], R_wc)
+        uv, front = project(self.cam, Pc.reshape(T * M, 3))
+        uv = uv.reshape(T, M, 2)
+        uv[~front.reshape(T, M).all(axis=1)] = np.nan
+        return uv
 
     def _ground_flow_px_per_s(self, t_s: float, dt_s: float = 0.005) -> float:
         W, H = self.cam.width, self.cam.height
