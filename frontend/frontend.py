@@ -3,6 +3,15 @@
 ``Frontend.process(chunk)`` runs, on one chunk and with every stage's state carried to the next:
 noise filter → event frame → detector (CC or HDBSCAN) → Norfair tracker with quadrant IDs →
 per-propeller ROI binning, FFT and RPM Kalman filter. It never reads ground truth.
+
+The events are read once for the first three: which detection a chunk gets (CC on the frame,
+or re-detection in the tracked propellers' windows) depends only on the previous chunk's
+tracks, so the noise filter's compiled pass also counts each kept event in its frame cell or
+sums it into its window (:meth:`frontend.noise_filter.NoiseFilter.filter`). The stage timings
+(``timings_s`` wall, ``cpu_timings_s`` CPU of the calling thread) then mean: ``filter`` that
+pass, ``frames`` preparing it (zeroing the frame, painting the windows), ``detect`` the
+morphology and labelling (CC) or the rows from the window sums, ``track`` Norfair and the IDs,
+``rpm`` the ROI binning (a second, lighter pass over the kept events), spectra and filters.
 """
 
 from __future__ import annotations

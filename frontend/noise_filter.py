@@ -12,6 +12,13 @@ a map of the last timestamp of every pixel (padded by one pixel on each side so 
 
 Either way the event then writes its own pixel's entry (``T`` or ``T_{p_i}``), whether it
 passed or not, so a burst of noise at one pixel cannot support itself.
+
+Speed: one flat int32 map, the two STC polarity maps interleaved (a pixel's OFF and ON entries
+side by side), the support test as the maximum of the 8 neighbours' entries (min_support 1),
+the kept events written without a branch, and the map rows of the events ahead prefetched:
+background events land anywhere on the sensor and their map rows are cache misses. The same
+pass can accumulate the kept events into the CC frame and the re-detection windows (see
+:meth:`NoiseFilter.filter`), so the frontend reads each event once for all three.
 """
 
 from __future__ import annotations
