@@ -330,25 +330,70 @@ def roi_tests(rois, n_rois):
 @numba.njit(cache=True, nogil=True)
 def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
     """ring[r, (b0 + ⌊(t − t0)/Δ_b⌋) mod L] += 1 for every event inside ROI r = (x0, y0, x1, y1)
-    (inclusive); ``t0_us`` is the start of ring bin ``b0``. The per-ROI tests are added as 0 or 1
-    to every ROI's bin: which propeller an event belongs to is a coin flip for the branch
-    predictor, and a branch per ROI cost more than the adds. (The frontend does the same inside
-    the noise filter's pass, :func:`frontend.noise_filter._pass_kernel`.)"""
+    (inclusive); ``t0_us`` is the start of ring bin ``b0``.
+
+    Four ROIs per pass over the events, each counted in a register for the current bin (the
+    events come in time order; a bin is flushed when an event passes its end) and tested as
+    unsigned offsets added as 0 or 1: which propeller an event belongs to is a coin flip for
+    the branch predictor, and counts kept in the ring itself serialise on memory. An event
+    earlier than the current bin (out of order) is counted on its own.
+    """
     x0, y0, wx, wy, ux = roi_tests(rois, n_rois)
     L = ring.shape[1]
-    for i in range(ev.shape[0]):
-        xi = np.int64(ev[i].x)
-        yi = np.int64(ev[i].y)
-        if xi < ux[0] or xi > ux[2] or yi < ux[1] or yi > ux[3]:
-            continue
-        # A multiply instead of an integer division; the 1e-9 keeps exact bin edges in their bin.
-        b = b0 + np.int64((ev[i].t - t0_us) * inv_bin_us + 1e-9)
-        while b >= L:
-            b -= L
-        xu = np.uint64(xi)
-        yu = np.uint64(yi)
-        for r in range(n_rois):
-            ring[r, b] += np.float64(((xu - x0[r]) <= wx[r]) & ((yu - y0[r]) <= wy[r]))
+    bin_us = np.int64(round(1.0 / inv_bin_us))
+    for g in range(0, n_rois, 4):
+        r0, r1, r2, r3 = g, min(g + 1, n_rois - 1), min(g + 2, n_rois - 1), min(g + 3, n_rois - 1)
+        # a group of fewer than four repeats its last ROI; the repeats are not written back
+        ax0, ax1, ax2, ax3 = x0[r0], x0[r1], x0[r2], x0[r3]
+        ay0, ay1, ay2, ay3 = y0[r0], y0[r1], y0[r2], y0[r3]
+        wx0, wx1, wx2, wx3 = wx[r0], wx[r1], wx[r2], wx[r3]
+        wy0, wy1, wy2, wy3 = wy[r0], wy[r1], wy[r2], wy[r3]
+        n_g = min(4, n_rois - g)
+        c0 = c1 = c2 = c3 = 0
+        b = b0
+        edge = t0_us + bin_us
+        for i in range(ev.shape[0]):
+            xi = np.int64(ev[i].x)
+            yi = np.int64(ev[i].y)
+            if xi < ux[0] or xi > ux[2] or yi < ux[1] or yi > ux[3]:
+                continue
+            t = ev[i].t
+            xu = np.uint64(xi)
+            yu = np.uint64(yi)
+            if t < edge - bin_us:  # out of order: its own bin
+                bb = b0 + (t - t0_us) // bin_us
+                bb = bb % L
+                ring[r0, bb] += ((xu - ax0) <= wx0) & ((yu - ay0) <= wy0)
+                if n_g > 1:
+                    ring[r1, bb] += ((xu - ax1) <= wx1) & ((yu - ay1) <= wy1)
+                if n_g > 2:
+                    ring[r2, bb] += ((xu - ax2) <= wx2) & ((yu - ay2) <= wy2)
+                if n_g > 3:
+                    ring[r3, bb] += ((xu - ax3) <= wx3) & ((yu - ay3) <= wy3)
+                continue
+            if t >= edge:
+                ring[r0, b] += c0
+                if n_g > 1:
+                    ring[r1, b] += c1
+                if n_g > 2:
+                    ring[r2, b] += c2
+                if n_g > 3:
+                    ring[r3, b] += c3
+                c0 = c1 = c2 = c3 = 0
+                k = (t - edge) // bin_us + 1
+                edge += k * bin_us
+                b = (b + k) % L
+            c0 += ((xu - ax0) <= wx0) & ((yu - ay0) <= wy0)
+            c1 += ((xu - ax1) <= wx1) & ((yu - ay1) <= wy1)
+            c2 += ((xu - ax2) <= wx2) & ((yu - ay2) <= wy2)
+            c3 += ((xu - ax3) <= wx3) & ((yu - ay3) <= wy3)
+        ring[r0, b] += c0
+        if n_g > 1:
+            ring[r1, b] += c1
+        if n_g > 2:
+            ring[r2, b] += c2
+        if n_g > 3:
+            ring[r3, b] += c3
 
 
 def sub_quadrant_roi(row, centre_px: np.ndarray, prop_id: int) -> tuple[int, int, int, int]:
