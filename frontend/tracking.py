@@ -25,6 +25,7 @@ from itertools import permutations
 import numpy as np
 from norfair import Detection, Tracker
 from norfair.distances import Distance
+from norfair.filter import OptimizedKalmanFilter, OptimizedKalmanFilterFactory
 from norfair.tracker import TrackedObject, _TrackedObjectFactory
 
 from propsense.records import DETECTION_DTYPE
@@ -63,8 +64,8 @@ class CentroidDistance(Distance):
 
 
 class _LeanTrackedObject(TrackedObject):
-    """Norfair's TrackedObject with the hit of a one-point, score-less detection in four numpy
-    calls instead of ~30. Same arithmetic as :meth:`TrackedObject.hit` for that case (its
+    """Norfair's TrackedObject with the hit of a one-point, score-less detection in a few scalar
+    operations instead of ~30 numpy calls. Same arithmetic as :meth:`TrackedObject.hit` for that case (its
     sensor masks are then all ones: H = I, every point detected since the first hit); any
     other detection goes through Norfair's own method. tests/frontend/test_tracking.py checks
     the estimates against an unmodified Norfair tracker."""
@@ -78,9 +79,43 @@ class _LeanTrackedObject(TrackedObject):
         if self.is_initializing and self.hit_counter > self.initialization_delay:
             self.is_initializing = False
             self._acquire_ids()
-        self.point_hit_counter += 2 * period
-        np.clip(self.point_hit_counter, 0, self.pointwise_hit_counter_max, out=self.point_hit_counter)
+        count = int(self.point_hit_counter[0]) + 2 * period
+        self.point_hit_counter[0] = min(max(count, 0), self.pointwise_hit_counter_max)
         self.filter.update(detection.absolute_points.reshape(-1, 1))
+
+
+class _LeanKalmanFilter(OptimizedKalmanFilter):
+    """Norfair's OptimizedKalmanFilter with its update for a fully observed one-point detection
+    (H = I, default R) done per coordinate on Python floats, in the same operation order as
+    :meth:`OptimizedKalmanFilter.update` (so the same results); anything else goes to it."""
+
+    def update(self, detection_points_flatten, R=None, H=None):
+        if R is not None or H is not None or self.dim_z != 2:
+            return super().update(detection_points_flatten, R, H)
+        x, pv, pvc, vv, rr = self.x, self.pos_variance, self.pos_vel_covariance, self.vel_variance, self.default_r
+        q = self.q_Q
+        for i in (0, 1):
+            r = float(rr[i, 0])
+            error = float(detection_points_flatten[i, 0]) - float(x[i, 0])
+            vel_plus_cov = float(pvc[i, 0]) + float(vv[i, 0])
+            added = float(pv[i, 0]) + float(pvc[i, 0]) + vel_plus_cov + q + r
+            r_over = r / added
+            vel_over = vel_plus_cov / added
+            x[i, 0] += (1 - r_over) * error
+            x[2 + i, 0] += vel_over * error
+            pv[i, 0] = (1 - r_over) * r
+            pvc[i, 0] = vel_over * r
+            vv[i, 0] += q - vel_over * vel_over * added
+
+
+class _LeanKalmanFilterFactory(OptimizedKalmanFilterFactory):
+    def create_filter(self, initial_detection: np.ndarray):
+        dim_z = initial_detection.shape[0] * initial_detection.shape[1]
+        f = _LeanKalmanFilter(2 * dim_z, dim_z, pos_variance=self.pos_variance,
+                              pos_vel_covariance=self.pos_vel_covariance, vel_variance=self.vel_variance,
+                              q=self.Q, r=self.R)
+        f.x[:dim_z] = np.expand_dims(initial_detection.flatten(), 0).T
+        return f
 
 
 class _LeanObjectFactory(_TrackedObjectFactory):
@@ -96,10 +131,10 @@ class _LeanObjectFactory(_TrackedObjectFactory):
 
 
 def lean_norfair_tracker(**kwargs) -> Tracker:
-    """A Norfair ``Tracker`` (Euclidean distance on centroids) with the two cheap paths above;
-    matching, hit counters, initialisation delay and Norfair's constant-velocity Kalman filter are
-    Norfair's own."""
-    tracker = Tracker(distance_function="euclidean", **kwargs)
+    """A Norfair ``Tracker`` (Euclidean distance on centroids) with the cheap paths above (distance,
+    hit, Kalman update: the same arithmetic); matching, hit counters, initialisation delay and
+    the constant-velocity Kalman filter's model are Norfair's own."""
+    tracker = Tracker(distance_function="euclidean", filter_factory=_LeanKalmanFilterFactory(), **kwargs)
     tracker.distance_function = CentroidDistance()
     tracker._obj_factory = _LeanObjectFactory()
     return tracker

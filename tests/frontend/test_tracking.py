@@ -117,7 +117,9 @@ def test_lean_norfair_tracker_matches_plain_norfair():
         out = []
         for tr in (plain, lean):
             active = tr.update([Detection(points=pts[i : i + 1].copy(), data=i) for i in present])
-            out.append(sorted((o.last_detection.data, o.hit_counter, tuple(np.round(o.estimate[0], 9)),
-                               tuple(np.round(o.estimate_velocity[0], 9))) for o in active))
+            # exact floats: the lean paths do Norfair's arithmetic in Norfair's order
+            out.append(sorted((o.last_detection.data, o.hit_counter, tuple(o.estimate[0].tolist()),
+                               tuple(o.estimate_velocity[0].tolist()), tuple(o.point_hit_counter.tolist()))
+                              for o in active))
         assert out[0] == out[1], k
     assert len(plain.tracked_objects) == len(lean.tracked_objects)
