@@ -40,8 +40,9 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
 
     The camera pose (R_world_camera, camera origin in world) is that at ``tb``; the intensity
     is interpolated linearly from the pixel's previous sample, taken at the previous pass
-    ``ta`` (for a pixel the target just uncovered, at the end of the previous block). Each row is sampled first in a branch-free loop the compiler vectorises; only
-    pixels past a threshold then do event work. With ``emit`` false no event is produced.
+    ``ta`` (for a pixel the target just uncovered, at the end of the previous block). Each row
+    is sampled first in a branch-free loop the compiler vectorises, then a second one flags the
+    pixels past a threshold; only those do event work. With ``emit`` false no event is produced.
     """
     H = rays.shape[0]
     W = rays.shape[1]
@@ -452,7 +453,8 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                             t2 = max(t2, t1)
                             t3 = min(max(t3, t2), tb)
                             if L_cur != Ls:
-                                n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px, n)
+                                n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t0, Ls, ref_px, con_px, coff_px, tl_px,
+                                                           n)
                             n, ref_px, tl_px = segment(x, y, t0, Ls, t1, L_peak, ref_px, con_px, coff_px, tl_px, n)
                             n, ref_px, tl_px = segment(x, y, t2, L_peak, t3, Ls, ref_px, con_px, coff_px, tl_px, n)
                             t_cur = t3
@@ -484,7 +486,8 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                 t_b = tb
                             L_b = L_peak if cov > 0.0 else Ls
                             if L_b != L_cur:
-                                n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px, tl_px, n)
+                                n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t_b, L_b, ref_px, con_px, coff_px,
+                                                           tl_px, n)
                             t_cur = t_b
                             L_cur = L_b
                         nn += 1

@@ -328,8 +328,9 @@ class EventRenderer:
             # unit exponentials in single precision (about twice as fast to draw), scaled in the kernel
             lat = self.rng.standard_exponential(n, dtype=np.float32) if (n and jitter > 0) else no_jitter
             ev = np.empty(n + len(carry), EVENT_DTYPE)
-            split = K.finish_block(self._out_t, lat, float(jitter), self._out_x, self._out_y, self._out_p, n, carry["t"],
-                                   carry["x"], carry["y"], carry["p"], tb, ev["t"], ev["x"], ev["y"], ev["p"])
+            split = K.finish_block(self._out_t, lat, float(jitter), self._out_x, self._out_y, self._out_p, n,
+                                   carry["t"], carry["x"], carry["y"], carry["p"], tb, ev["t"], ev["x"], ev["y"],
+                                   ev["p"])
             out, carry = ev[:split], ev[split:]
             if tb >= duration_us:
                 carry = carry[:0]

@@ -131,8 +131,9 @@ def _body_occlusion(t):
     # body box (along the line of sight), hiding the inner part of that disk
     yaw = min_jerk_path(t, [0, 1.5, 4.0, 6.0, 10.0, 12.0, 14.5, 16.0], np.deg2rad([0, 0, 45, 45, -45, -45, 0, 0]))
     r = _ramp(t)
-    p = np.stack([3.9 + r * _sin(t, 0.25, 9.0), r * _sin(t, 0.3, 7.0), OBSERVER_ALTITUDE_M - 3.0 + r * _sin(t, 0.15, 11.0)],
-                 axis=1)
+    x = 3.9 + r * _sin(t, 0.25, 9.0)
+    z = OBSERVER_ALTITUDE_M - 3.0 + r * _sin(t, 0.15, 11.0)
+    p = np.stack([x, r * _sin(t, 0.3, 7.0), z], axis=1)
     return p, yaw
 
 
