@@ -60,44 +60,62 @@ def _rows(t_s, n, sx, sy, sxx, sxy, syy, area_px, bbox) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, cell_box, mom, bbox):
-    """Per-blob event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes.
-
-    An event's blob is the kept label of its cell or, when the cell lost its label to the
-    erosion (or never had one), the first kept label within ``grow`` cells: the dilation that
-    gives the rim back, done for the events only.
-    """
+def _blob_of_cell(labels, keep_lut, grow, cell_box):
+    """(image, r0, c0): the blob (1-based kept label, 0: none) each cell's events go to, over the
+    union of the blobs' grown cell boxes whose top-left cell is (r0, c0). A cell's blob is its
+    own kept label or, when the erosion took it (or it never had one), the first kept label
+    within ``grow`` cells in row-major order: the dilation that gives the rim back. Cells outside
+    every blob's grown box belong to none (most events of a textured scene lie far from any
+    blob). Computed once per cell, not per event."""
     rows, cols = labels.shape
     n_blobs = cell_box.shape[0]
-    for i in range(ev.shape[0]):
-        r = row_of_y[ev[i].y]
-        c = col_of_x[ev[i].x]
-        if r < 0 or c < 0:
-            continue
-        # Most events of a textured scene lie far from every kept blob: reject them on the
-        # blobs' (grown) cell boxes before touching the label image.
-        near = False
-        for j in range(n_blobs):
-            if cell_box[j, 0] <= c <= cell_box[j, 2] and cell_box[j, 1] <= r <= cell_box[j, 3]:
-                near = True
-                break
-        if not near:
-            continue
-        lab = keep_lut[labels[r, c]]
-        if lab == 0 and grow > 0:
-            for dr in range(-grow, grow + 1):
-                rr = r + dr
-                if rr < 0 or rr >= rows:
-                    continue
-                for dc in range(-grow, grow + 1):
-                    cc = c + dc
-                    if cc < 0 or cc >= cols:
+    r0, c0, r1, c1 = rows, cols, -1, -1
+    for j in range(n_blobs):
+        c0, r0 = min(c0, max(cell_box[j, 0], 0)), min(r0, max(cell_box[j, 1], 0))
+        c1, r1 = max(c1, min(cell_box[j, 2], cols - 1)), max(r1, min(cell_box[j, 3], rows - 1))
+    if r1 < r0 or c1 < c0:
+        return np.zeros((0, 0), np.int32), 0, 0
+    out = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.int32)
+    for r in range(r0, r1 + 1):
+        for c in range(c0, c1 + 1):
+            near = False
+            for j in range(n_blobs):
+                if cell_box[j, 0] <= c <= cell_box[j, 2] and cell_box[j, 1] <= r <= cell_box[j, 3]:
+                    near = True
+                    break
+            if not near:
+                continue
+            lab = keep_lut[labels[r, c]]
+            if lab == 0 and grow > 0:
+                for dr in range(-grow, grow + 1):
+                    rr = r + dr
+                    if rr < 0 or rr >= rows:
                         continue
-                    lab = keep_lut[labels[rr, cc]]
+                    for dc in range(-grow, grow + 1):
+                        cc = c + dc
+                        if cc < 0 or cc >= cols:
+                            continue
+                        lab = keep_lut[labels[rr, cc]]
+                        if lab != 0:
+                            break
                     if lab != 0:
                         break
-                if lab != 0:
-                    break
+            out[r - r0, c - c0] = lab
+    return out, r0, c0
+
+
+@numba.njit(cache=True, nogil=True)
+def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, cell_box, mom, bbox):
+    """Per-blob event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes, each event going
+    to the blob of its cell (:func:`_blob_of_cell`)."""
+    blob, r0, c0 = _blob_of_cell(labels, keep_lut, grow, cell_box)
+    h, w = blob.shape
+    for i in range(ev.shape[0]):
+        r = row_of_y[ev[i].y] - r0
+        c = col_of_x[ev[i].x] - c0
+        if r < 0 or c < 0 or r >= h or c >= w or row_of_y[ev[i].y] < 0 or col_of_x[ev[i].x] < 0:
+            continue
+        lab = blob[r, c]
         if lab == 0:
             continue
         xi = ev[i].x
