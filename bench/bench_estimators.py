@@ -9,7 +9,9 @@ fixed-lag with a 1 s lag ≤ 1.5 ms median and ≤ 5 ms p99 per 10 ms chunk, fla
 idle core of this machine class per findings.md); every figure is also given as a ratio to it,
 which is what to compare across loaded machines. CPU time (``time.process_time``) is
 reported beside wall time: on a shared machine it leaves out the turns other processes take.
-BLAS is pinned to one thread for both.
+BLAS is pinned to one thread for both. The default ``NoiseParams`` carry the measurement-bias
+states (KF 9 + 6 states, graph 19 per step); the KF is also timed on the paper's model
+(``NoiseParams.paper()``: 6 + 3 states).
 """
 
 from __future__ import annotations
@@ -95,12 +97,13 @@ def main(argv=None) -> int:
     base_med, base_cpu_med = float(np.median(base)), float(np.median(base_cpu))
     print(f"baseline numpy KF step: wall {ms(base)}; cpu {ms(base_cpu)}")
 
-    est = factors.make_estimator("kf", short.vehicle, noise)
-    for inp in short.inputs():
-        est.push(inp)
-    kf, kf_cpu = np.array(est.timing.push_s), np.array(est.timing.push_cpu_s)
-    print(f"kf push:   wall {ms(kf)}; cpu {ms(kf_cpu)}  = {np.median(kf_cpu) / base_cpu_med:.2f}x baseline (cpu)"
-          f"   [target 0.1 ms median: {'met' if np.median(kf_cpu) <= 1e-4 else 'NOT met'} (cpu)]")
+    for label, kf_noise in (("kf push", noise), ("kf push, paper model (no bias states)", noise.paper())):
+        est = factors.make_estimator("kf", short.vehicle, kf_noise)
+        for inp in short.inputs():
+            est.push(inp)
+        kf, kf_cpu = np.array(est.timing.push_s), np.array(est.timing.push_cpu_s)
+        print(f"{label}:   wall {ms(kf)}; cpu {ms(kf_cpu)}  = {np.median(kf_cpu) / base_cpu_med:.2f}x baseline (cpu)"
+              f"   [target 0.1 ms median: {'met' if np.median(kf_cpu) <= 1e-4 else 'NOT met'} (cpu)]")
 
     est = factors.make_estimator("batch", short.vehicle, noise)
     t0, c0 = time.perf_counter(), time.process_time()

@@ -151,7 +151,11 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         alpha = np.where(windowed[:, None], 0.0, st.torque_accel)
         r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, alpha, st.yaw, noise.rate_damping_per_s)
     q_rows = np.where(windowed[:, None], q_w[None, :], q_r[None, :])
-    r_r, (Jp_r, Jn_r) = gf.whiten(inv_sqrt_dt / np.sqrt(q_rows), r_r, Jp_r, Jn_r)
+    w_r = inv_sqrt_dt / np.sqrt(q_rows)
+    if model.rotation == "torque" and not model.kf_linear and noise.rate_damping_per_s > 0:
+        # the rates' exact discrete variance q (1 − φ²)/(2β) instead of q Δt
+        w_r[:, 3:5] = 1.0 / np.sqrt(q_rows[:, 3:5] * gf.rate_transition(dt, noise.rate_damping_per_s)[2][:, None])
+    r_r, (Jp_r, Jn_r) = gf.whiten(w_r, r_r, Jp_r, Jn_r)
     rs, Jps, Jns = [r_m, r_r], [Jp_m, Jp_r], [Jn_m, Jn_r]
     lay = gf.state_layout(model, noise)
     if lay.pos_bias is not None:
@@ -228,7 +232,8 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     if model.rotation == "torque":
         rates = x_prev[:, W]
         alpha = np.where((st.rpm_window_s > 0)[:, None], 0.0, st.torque_accel)
-        x[:, W] = rates + (alpha + x_prev[:, TB] - noise.rate_damping_per_s * rates) * dt[:, None]
+        phi, gain, _ = gf.rate_transition(dt, noise.rate_damping_per_s)
+        x[:, W] = phi[:, None] * rates + (alpha + x_prev[:, TB]) * gain[:, None]
         x[:, TB] = x_prev[:, TB]
     else:
         rates = st.paper_rates

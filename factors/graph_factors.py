@@ -18,8 +18,9 @@ Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
     a = s_k b_{k−1} + g, s_k = T_k/m; Σ = Q Δt (paper eqs. state/covariance propagation).
   * rotational prior, paper model   r = b_k − b_{k−1} − Δt ḃ(b_{k−1}, ω(RPM)); Σ = q_bz Δt I.
   * rotational prior, torque model  r = [b_k − b_{k−1} − Δt ḃ(b_{k−1}, ω_{k−1}),
-                                         ω_k − ω_{k−1} − Δt (α_k + δ_{k−1} − β ω_{k−1}),
-                                         δ_k − δ_{k−1}],  α = τ/J from the RPM differential.
+                                         ω_k − φ ω_{k−1} − g (α_k + δ_{k−1}),
+                                         δ_k − δ_{k−1}],  α = τ/J from the RPM differential,
+    φ = exp(−βΔt), g = (1 − φ)/β: ω̇ = τ/J + δ − βω discretised exactly (:func:`rate_transition`).
   * unit-normal (body z-axis) measurement   r = b_k − z_b; Σ = σ_m² I (paper).
   * depth-anisotropic position measurement  r = p_k − z_p; Σ = R_wc diag(σ_lat², σ_lat², σ_depth²) R_wcᵀ.
   * unit norm   r = ‖b_k‖ − 1; σ_unit.
@@ -155,22 +156,38 @@ def rotation_prior_kf_linear(x_prev, x_next, increment):
     return r, Jp, Jn
 
 
+def rate_transition(dt, damping: float):
+    """Exact discretisation of ω̇ = u − β ω over Δt with u held: ω_k = φ ω_{k−1} + g u,
+    φ = exp(−βΔt), g = (1 − φ)/β (= Δt when β = 0), and the variance factor
+    c = (1 − φ²)/(2β) (= Δt) of a white angular acceleration of density q (Σ = q c).
+    Unlike Euler's 1 − βΔt, φ stays in (0, 1] for any β Δt (stable through gaps)."""
+    dt = np.asarray(dt, float)
+    if damping <= 0:
+        return np.ones_like(dt), dt, dt
+    phi = np.exp(-damping * dt)
+    return phi, -np.expm1(-damping * dt) / damping, -np.expm1(-2.0 * damping * dt) / (2.0 * damping)
+
+
 def rotation_prior_torque(x_prev, x_next, dt, angular_accel, yaw, damping: float):
-    """Torque-model rotational prior: residual (N, 7) = [b (3), rates (2), torque bias (2)], Jacobians (N, 7, D)."""
+    """Torque-model rotational prior: residual (N, 7) = [b (3), rates (2), torque bias (2)], Jacobians (N, 7, D).
+
+    Rates: ω_k = φ ω_{k−1} + g (α_k + δ_{k−1}) (:func:`rate_transition`; the paper's
+    ω̇ = −β ω plus the torque)."""
     N, D = x_prev.shape
     dt = np.asarray(dt, float).reshape(N)
     w_prev = x_prev[:, W]
+    phi, gain, _ = rate_transition(dt, damping)
     rate, J_b, J_w = bz_rate_and_jacobians(x_prev[:, B], w_prev, yaw)
     r = np.empty((N, 7))
     r[:, 0:3] = x_next[:, B] - x_prev[:, B] - rate * dt[:, None]
-    r[:, 3:5] = x_next[:, W] - w_prev - (angular_accel + x_prev[:, TB] - damping * w_prev) * dt[:, None]
+    r[:, 3:5] = x_next[:, W] - phi[:, None] * w_prev - (angular_accel + x_prev[:, TB]) * gain[:, None]
     r[:, 5:7] = x_next[:, TB] - x_prev[:, TB]
     Jp = np.zeros((N, 7, D))
     Jn = np.zeros((N, 7, D))
     Jp[:, 0:3, B] = -np.eye(3) - J_b * dt[:, None, None]
     Jp[:, 0:3, W] = -J_w * dt[:, None, None]
-    Jp[:, 3:5, W] = -np.eye(2) * (1.0 - damping * dt)[:, None, None]
-    Jp[:, 3:5, TB] = -np.eye(2) * dt[:, None, None]
+    Jp[:, 3:5, W] = -np.eye(2) * phi[:, None, None]
+    Jp[:, 3:5, TB] = -np.eye(2) * gain[:, None, None]
     Jp[:, 5:7, TB] = -np.eye(2)
     Jn[:, 0:3, B] = np.eye(3)
     Jn[:, 3:5, W] = np.eye(2)

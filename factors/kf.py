@@ -43,7 +43,6 @@ _POS = slice(0, 3)
 _ALL3 = slice(0, 3)
 _BIAS3 = slice(3, 6)  # β_b in the orientation filter's state
 _PBIAS = slice(6, 9)  # β_p in the position filter's state
-_D6 = np.arange(6)
 
 
 def position_transition(dt: float, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,7 +144,6 @@ class PaperKF:
         self.Pb_full = np.eye(len(self.xb))
         self.position_seen = False
         self._q_pv = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
-        self._diag_pos = np.arange(npos)
 
     @property
     def b(self) -> np.ndarray:
@@ -177,14 +175,14 @@ class PaperKF:
         x[3:6] += accel * dt
         P[0:3, :] += dt * P[3:6, :]
         P[:, 0:3] += dt * P[:, 3:6]
-        diag = self._diag_pos
+        diag = P.reshape(-1)[::len(x) + 1]  # a view on P's diagonal
         if self.pos_bias:
             phi = math.exp(-dt / n.pos_bias_tau_s)
             x[6:9] *= phi
             P[6:9, :] *= phi
             P[:, 6:9] *= phi
-            P[diag[6:9], diag[6:9]] += (1.0 - phi * phi) * s.bias_pos_var_kf
-        P[diag[0:6], diag[0:6]] += self._q_pv * dt
+            diag[6:9] += (1.0 - phi * phi) * s.bias_pos_var_kf
+        diag[0:6] += self._q_pv * dt
         if n.thrust_dir_corr_s > 0:
             # The thrust direction is the estimate b̂_z, uncertain by P_b; its error persists
             # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
@@ -192,15 +190,16 @@ class PaperKF:
         self.x, self.P = x, P
         b_next = paper_orientation_predict(b, s.paper_rates, dt, s.yaw)
         Pb = self.Pb_full.copy()
+        diag_b = Pb.reshape(-1)[::len(Pb) + 1]
         if self.bz_bias:
             phi_b = math.exp(-dt / n.bz_bias_tau_s)
             self.xb = np.concatenate([b_next, phi_b * self.xb[3:6]])
             Pb[3:6, :] *= phi_b
             Pb[:, 3:6] *= phi_b
-            Pb[_D6[3:6], _D6[3:6]] += (1.0 - phi_b * phi_b) * s.bias_bz_var
+            diag_b[3:6] += (1.0 - phi_b * phi_b) * s.bias_bz_var
         else:
             self.xb = b_next
-        Pb[_D6[0:3], _D6[0:3]] += n.q_bz * dt
+        diag_b[0:3] += n.q_bz * dt
         self.Pb_full = Pb
 
     def update(self, s: StepData) -> None:

@@ -54,17 +54,18 @@ class NoiseParams:
 
     The values marked *validation* were tuned through the real pipeline (simulator → frontend
     → measurements.csv / rpm.csv → estimators) on the simulator's ``validation`` scenario only
-    (12 s, 640x360, seed 0), never on the test scenarios; ``bench/tune_estimators.py``
-    reproduces the residual statistics and the figures quoted here. The previous defaults
-    (tuned on synthetic measurements) left every back-end's 6-D NEES inside its 95 % band
-    0–2 % of the time.
+    (20 s, 640x360, seed 0, as ``propsense demo`` makes it; fixed-lag lag 0.5 s), never on the
+    test scenarios; ``bench/tune_estimators.py`` reproduces the residual statistics and the
+    figures quoted here (e/σ: RMS of error/σ, 1 when consistent). The synthetic-data defaults
+    before left every back-end's 6-D NEES inside its 95 % band 0–2 % of the time; the white-
+    noise set before the bias states (``pos_cov_scale`` 40) 59/82/85 % (kf/fixed-lag/batch).
 
     Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
-                          thrust direction error, drag and wind. *validation*: 0.2 (was 0.005:
-                          velocity σ 3–5x too small; 0.1 left the graph over-confident, 0.3
-                          under-confident in v).
+                          thrust direction error, drag and wind. *validation*: 0.1 with the
+                          bias states (smoothers' v e/σ 0.66–0.88; 0.2: 0.61–0.74; 0.05: up
+                          to 1.3 in y); the KF's v is set by its thrust-direction term.
       ``thrust_dir_corr_s`` τ [s], KF only (the graphs estimate b_z jointly with v, so its
                           uncertainty reaches v through the motion prior): the KF's thrust
                           direction is its estimate b̂_z, uncertain by P_b and wrong for about τ,
@@ -79,13 +80,18 @@ class NoiseParams:
       ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states.
                       *validation*: 1e-3 (1e-6 made b_z rigid on the rates).
       ``q_rate``      [rad²/s³] angular-acceleration density (RPM noise through c_f/J, the
-                      causal RPM's lag, gusts). *validation*: 1000 (1: fixed-lag roll e/σ RMS
-                      60; 100: 3.6; 1000: 1.6; the torque model with lagged RPM is weak
-                      online, so the rates follow the b_z measurements).
+                      causal RPM's lag, gusts). *validation*: 1000 with β = 100 (fixed-lag
+                      roll/pitch RMSE 2.4/2.0°, e/σ 0.6/0.5 — under-confident; 300: 2.9/1.9°,
+                      e/σ 1.0/0.6, the same 6-D NEES).
       ``inertia_xx_kg_m2``, ``inertia_yy_kg_m2``  body inertia about x and y; the torque
                       τ_x = c_f Σ y_i Ω_i², τ_y = −c_f Σ x_i Ω_i² (hub positions from the
                       vehicle) gives ω̇ = τ/J − β ω.
-      ``rate_damping_per_s`` β  [1/s], the paper's ω̇ = −β ω (eq. quad_dynamics2).
+      ``rate_damping_per_s`` β  [1/s], the paper's ω̇ = −β ω (eq. quad_dynamics2), discretised
+                      exactly (graph_factors.rate_transition). *validation*: 100: the target's
+                      attitude controller holds its rates near τ/(Jβ) (the paper's ω = k ΔΩ² is
+                      the limit β → ∞); open-loop integration of the lagged, noisy RPM torque
+                      (β = 0) drifts. Fixed-lag roll/pitch RMSE 7.7/4.9° at β = 0, 6.0/4.1 at
+                      10, 4.2/3.1 at 30, 2.8/2.0 at 100, 3.6/2.2 at 300.
       ``q_rate_windowed`` [rad²/s³] angular-acceleration density between RPM windows when the
                       RPM is a window mean (then the rates follow a random walk between the
                       window factors, which carry the torque).
@@ -104,13 +110,14 @@ class NoiseParams:
                     ambiguity tails: where the frontend claims σ < 0.19 the residual RMS is
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
-      ``pos_cov_scale``  multiplies the (floored) frontend position covariance. *validation*:
-                    40. The frontend's σ along the camera ray is right for one chunk
-                    (normalised RMS 1.19, median-based scale 0.93) but the residuals are
-                    correlated over ~0.4–1 s: their integrated autocorrelation time is 39
-                    chunks along the ray, 50–100 across it, so an estimator that treats them
-                    as white averages 40x too many independent samples; scaling R by the
-                    autocorrelation time restores the information it really carries.
+      ``pos_cov_scale``  multiplies the (floored) frontend position covariance to give the
+                    *white* part of the measurement noise. *validation*: 0.6 with
+                    ``pos_bias_scale`` 0.6: the frontend's σ is about right for one chunk
+                    (normalised RMS 1.24 along the ray, 0.95–1.03 across it, floor included),
+                    and about half of that variance is the correlated bias below (one-chunk
+                    autocorrelation 0.47 along the ray, 0.53–0.63 across it). Without the bias
+                    states (``pos_bias_scale`` 0) the correlation has to be paid for by
+                    inflating R by the autocorrelation time instead (40 was the value).
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
                     *validation*: 0.014: the lateral residual is ~1.4 cm per axis whatever the
                     frontend's lateral σ (2.6–6 mm): normalised RMS 3.2 across the ray.
@@ -125,13 +132,19 @@ class NoiseParams:
     carries first-order Gauss–Markov bias states on the measurements (the same model and noise
     in each): z_p = p + β_p + n_p and z_b = b_z + β_b + n_b with
     β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β (stationary covariance Σ_β).
-      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes).
+      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). *validation*: 1
+                    (the autocorrelation is still 0.35–0.40 at 30–50 chunks; 0.5 s and 2 s
+                    gave no better NEES).
       ``pos_bias_scale`` Σ_βp = scale × the measurement's base covariance (the frontend's, with
                     the lateral floor; the fallback model without one), held through gaps, so
                     the bias grows with the range as the frontend's error does. 0 removes the
                     bias states (the paper's white-noise model); then ``pos_cov_scale`` alone
-                    has to stand for the correlation.
+                    has to stand for the correlation. *validation*: 0.6 (with 1.5 the
+                    position σ was too wide: e/σ 0.7).
       ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.
+                    *validation*: 0.1 s, 0.5 (the b_z error's autocorrelation is 0.26–0.37 at
+                    one chunk, ~0.1 at ten); batch roll/pitch RMSE 7.4/5.2° → 4.5/3.8° and
+                    fixed-lag roll e/σ 2.2 → 1.4 at β = 0.
       ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction term.
     Priors and numerics:
       ``init_sigma_pos_m`` σ of the position prior before any position measurement,
@@ -141,13 +154,13 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.2
+    q_vel: float = 0.1
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 1000.0
     inertia_xx_kg_m2: float = 0.0217
     inertia_yy_kg_m2: float = 0.0217
-    rate_damping_per_s: float = 0.0
+    rate_damping_per_s: float = 100.0
     q_torque_bias: float = 0.01
     q_rate_windowed: float = 50.0
     sigma_window_rate: float = 0.1
@@ -167,7 +180,7 @@ class NoiseParams:
     pos_bias_tau_s: float = 1.0
     pos_bias_scale: float = 0.6
     bz_bias_tau_s: float = 0.1
-    bz_bias_scale: float = 0.0
+    bz_bias_scale: float = 0.5
 
     @property
     def pos_bias(self) -> bool:

@@ -238,3 +238,23 @@ def test_state_layout_appends_the_biases_the_noise_carries():
     lay = gf.state_layout(paper, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.0))
     assert (lay.dim, lay.pos_bias, lay.bz_bias) == (12, slice(9, 12), None)
     assert gf.state_layout(paper, NoiseParams().paper()).dim == 9
+
+
+def test_rate_transition_is_the_exact_damped_solution():
+    """ω̇ = u − βω with u held: ω(Δt) = e^{−βΔt} ω₀ + (1 − e^{−βΔt}) u/β, and the variance of a
+    white acceleration of density q over Δt is q ∫₀^Δt e^{−2βs} ds; stable for any βΔt (Euler's
+    1 − βΔt is not beyond 2), and the undamped limit is the random walk (φ = 1, g = c = Δt)."""
+    dt = np.array([0.001, 0.01, 0.1, 1.0])
+    for beta in (0.5, 30.0, 300.0):
+        phi, gain, c = gf.rate_transition(dt, beta)
+        w0, u = 0.7, -3.0
+        np.testing.assert_allclose(phi * w0 + gain * u, np.exp(-beta * dt) * w0 + (1 - np.exp(-beta * dt)) * u / beta,
+                                   rtol=1e-12)
+        s = np.linspace(0.0, 1.0, 200001)[None, :] * dt[:, None]
+        numeric = np.trapz(np.exp(-2 * beta * s), s, axis=1)
+        np.testing.assert_allclose(c, numeric, rtol=1e-6)
+        assert np.all((phi > 0) & (phi <= 1))
+    phi, gain, c = gf.rate_transition(dt, 0.0)
+    np.testing.assert_allclose(phi, 1.0)
+    np.testing.assert_allclose(gain, dt)
+    np.testing.assert_allclose(c, dt)
