@@ -195,8 +195,13 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     inv_P = 1.0 / P
     inv_span = 1.0 / (R_prop - blade_root)
     inv_hub2 = np.empty(hubs.shape[0])
+    hub_max = 0.0
     for i in range(hubs.shape[0]):
-        inv_hub2[i] = 1.0 / (hubs[i, 0] * hubs[i, 0] + hubs[i, 1] * hubs[i, 1])
+        h2 = hubs[i, 0] * hubs[i, 0] + hubs[i, 1] * hubs[i, 1]
+        inv_hub2[i] = 1.0 / h2
+        hub_max = max(hub_max, math.sqrt(h2))
+    disk_reach2 = (hub_max + R_prop) ** 2  # no disk point lies farther from the body axis
+    arm_reach2 = (hub_max + arm_hw) ** 2  # nor any arm point
     I_blade = math.exp(log_blade)
     R2 = R_prop * R_prop
     rm2 = r_motor * r_motor
@@ -345,7 +350,9 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                         if lam > 0.0:
                             px = ox + lam * dbx
                             py = oy + lam * dby
-                            for i in range(hubs.shape[0]):
+                            # most rays of the box pass beside every disk: one circle test first
+                            n_hubs = hubs.shape[0] if px * px + py * py < disk_reach2 else 0
+                            for i in range(n_hubs):
                                 ddx = px - hubs[i, 0]
                                 ddy = py - hubs[i, 1]
                                 r2 = ddx * ddx + ddy * ddy
@@ -372,7 +379,8 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                 Ls = log_plate
                                 body = True
                             else:
-                                for i in range(hubs.shape[0]):
+                                n_hubs = hubs.shape[0] if px * px + py * py < arm_reach2 else 0
+                                for i in range(n_hubs):
                                     hx, hy = hubs[i, 0], hubs[i, 1]
                                     s = (px * hx + py * hy) * inv_hub2[i]
                                     if s > 0.0 and s < 1.0:
