@@ -232,8 +232,8 @@ def main(argv=None) -> int:
         print_frontend("  with spectra and rpm.csv rows every 2nd chunk (rpm_every=2, 50 Hz rows)", r_every, r)
         r0 = bench_frontend(log, chunks, repeats=1, cc_redetect_every=0)
         print_frontend("  CC on every chunk (cc_redetect_every=0)", r0, r)
-        r3 = bench_frontend(log, chunks, repeats=1, cc_full_frame_every=10)
-        print_frontend("  CC around the tracked propellers, whole frame every 10th chunk (cc_full_frame_every=10)", r3, r)
+        r3 = bench_frontend(log, chunks, repeats=1, cc_full_frame_every=0)
+        print_frontend("  CC on the whole frame at every full detection (cc_full_frame_every=0, the default before)", r3, r)
         # HDBSCAN on every chunk costs ~0.1 s per chunk here: time it on the first 2 s only.
         head = [c for c in chunks if c.t_end_us - chunks[0].t_start_us <= 2_000_000]
         h10 = bench_frontend(log, head, repeats=1, detector="hdbscan")
