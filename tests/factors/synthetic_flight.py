@@ -40,7 +40,9 @@ def synthetic_noise(**overrides) -> NoiseParams:
     Their measurements are white with exactly the covariance they state (the defaults inflate
     the frontend's covariance for its correlated residuals and floor its lateral σ), σ_bz is
     one fixed value (no per-measurement b_z covariance), the KF is the paper's (no thrust-
-    direction term), and the process noises are those these flights were tuned with.
+    direction term), no measurement-bias states (the errors are white), no rate damping (the
+    synthetic rates follow the torque open-loop), and the process noises are those these
+    flights were tuned with.
     """
     base = NoiseParams(q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, sigma_bz=0.087, bz_cov_scale=0.0,
                        pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0, pos_bias_scale=0.0,
