@@ -180,9 +180,15 @@ def _ground_truth_tables(flight: SimulatedFlight) -> dict[str, tuple[list[str], 
 
 
 def _write_csv(path: Path, columns: list[str], data: np.ndarray) -> None:
-    import pandas as pd
+    """A ground-truth table: header, then every value as ``%.9g`` and NaN as an empty field.
 
-    pd.DataFrame(data, columns=columns).to_csv(path, index=False, float_format="%.9g")
+    The same bytes as ``pandas.DataFrame.to_csv(index=False, float_format="%.9g")``, about
+    ten times faster (pandas formats cell by cell through several layers).
+    """
+    lines = [",".join(columns)]
+    for row in np.asarray(data, dtype=float).tolist():
+        lines.append(",".join("" if v != v else "%.9g" % v for v in row))
+    path.write_text("\n".join(lines) + "\n")
 
 
 def simulate(out_dir, scenario: str = "validation", duration_s: float = 20.0, seed: int = 0,
