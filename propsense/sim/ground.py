@@ -30,14 +30,13 @@ def make_ground(rng: np.random.Generator, size: int = 1024, texel_m: float = 0.0
     are those larger than ``largest_m``, so that no large region is as dark as a blade.
     """
     white = rng.standard_normal((size, size))
-    f = np.fft.fftfreq(size, d=texel_m)
-    fx, fy = np.meshgrid(f, f)
+    # amp depends on |f| only (Hermitian-symmetric), so the real transforms on the half
+    # spectrum give the same field as ifft2(fft2(white) * amp).real at about half the cost
+    fx, fy = np.meshgrid(np.fft.rfftfreq(size, d=texel_m), np.fft.fftfreq(size, d=texel_m))
     fr = np.sqrt(fx * fx + fy * fy)
     fr[0, 0] = 1.0
     amp = fr ** (-beta / 2.0) * np.exp(-((fr * cutoff_m) ** 2)) * (1.0 - np.exp(-((fr * largest_m) ** 2)))
     amp[0, 0] = 0.0
-    # amp depends on |f| only (Hermitian-symmetric), so the real transforms give the same field
-    # as ifft2(fft2(white) * amp).real at about half the cost
-    field = np.fft.irfft2(np.fft.rfft2(white) * amp[:, : size // 2 + 1], s=white.shape)
+    field = np.fft.irfft2(np.fft.rfft2(white) * amp, s=white.shape)
     field *= std_log / field.std()
     return GroundTexture(np.ascontiguousarray(field, dtype=np.float32), texel_m)
