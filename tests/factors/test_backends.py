@@ -252,3 +252,52 @@ def test_fixed_lag_relinearisation_pays_with_noisy_normals():
         errs[n] = sf.estimate_errors(est.finish(), fl)
     for c in ("vx", "vy", "roll_deg", "pitch_deg"):
         assert errs[10][c] < 0.8 * errs[0][c], (c, errs[10][c], errs[0][c])
+
+
+def test_bias_states_make_sigma_honest_on_correlated_measurement_errors():
+    """Position measurements = truth + a Gauss–Markov bias (τ = 0.5 s, stationary σ equal to
+    the white part's) + white noise, the error model of the frontend. With the matching bias
+    states every back-end's position error is consistent (z² ≈ 1); with white R of the same
+    total variance (the paper's model) the same data make the KF over-confident: it averages
+    ~50 chunks of a bias that does not average out. The bands allow for the few independent
+    error episodes in 30 s (the error is the bias, correlated over τ and through the dynamics:
+    per axis the sample mean of z² spreads by about ±40%, the mean over the three axes less)."""
+    rng = np.random.default_rng(3)
+    veh = sf.x500_vehicle()
+    N, dt, tau = 3000, 0.01, 0.5
+    C = np.diag([0.03**2, 0.03**2, 0.2**2])
+    noise = sf.synthetic_noise(q_pos=1e-4, q_vel=0.2, q_bz=1e-3, sigma_bz=0.05, pos_bias_scale=1.0, pos_bias_tau_s=tau)
+    om = np.full(4, np.sqrt(veh.mass_kg * 9.81 / (4 * veh.thrust_coefficient)))
+    x = np.zeros(6)
+    X = np.zeros((N, 6))
+    beta = rng.normal(size=3) * np.sqrt(np.diag(C))
+    phi = np.exp(-dt / tau)
+    Z = np.zeros((N, 3))
+    for k in range(N):
+        if k:
+            x[:3] += x[3:] * dt + rng.normal(0, np.sqrt(noise.q_pos * dt), 3)
+            x[3:] += rng.normal(0, np.sqrt(noise.q_vel * dt), 3)
+            beta = phi * beta + rng.normal(size=3) * np.sqrt((1 - phi**2) * np.diag(C))
+        X[k] = x
+        Z[k] = x[:3] + beta + rng.normal(size=3) * np.sqrt(np.diag(C))
+    m = np.zeros(N, MEASUREMENT_DTYPE)
+    m["t_s"] = np.arange(N) * dt
+    m["px"], m["py"], m["pz"] = Z.T
+    set_cov_upper(m, "cov_p_", np.broadcast_to(C, (N, 3, 3)))
+    m["bz_x"], m["bz_y"], m["bz_z"] = rng.normal(0, 0.05, N), rng.normal(0, 0.05, N), 1.0
+    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
+    m["pos_valid"] = m["bz_valid"] = True
+    inputs = [EstimatorInput(float(m["t_s"][k]), om, m[k]) for k in range(N)]
+
+    def pos_z2(backend, nz):
+        out = run(backend, veh, inputs, model=GraphModel(rotation="paper"), noise=nz)[2]
+        E = np.column_stack([out[c] for c in COLS[:3]]) - X[:, :3]
+        S = np.column_stack([out[f"{c}_sigma"] for c in COLS[:3]])
+        return np.mean((E[100:] / S[100:]) ** 2, axis=0)
+
+    for backend in ("kf", "batch"):
+        z2 = pos_z2(backend, noise)
+        assert np.all((z2 > 0.5) & (z2 < 1.7)) and 0.7 < z2.mean() < 1.35, (backend, z2)
+    white = noise.paper()
+    white = type(white)(**{**white.__dict__, "pos_cov_scale": 2.0})  # the same total variance, all white
+    assert np.mean(pos_z2("kf", white)) > 3.0

@@ -77,3 +77,26 @@ def test_kf_thrust_direction_noise_reaches_velocity():
     np.testing.assert_allclose(extra[3:6, 3:6], s1.specific_thrust**2 * 0.2 * dt * Pb0, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(extra[0:3, :], 0.0, atol=1e-15)
     assert isinstance(inp[0], EstimatorInput)
+
+
+def test_measurement_bias_covariance_follows_the_measurement_and_is_held_through_gaps():
+    """Σ_βp = pos_bias_scale · (C + σ_floor² (I − r rᵀ)) (the white part's base, unscaled by
+    pos_cov_scale), Σ_βb = bz_bias_scale · σ_m² I; a chunk without a usable measurement keeps
+    the last ones (the bias persists while unobserved)."""
+    veh = sf.x500_vehicle()
+    C = np.diag([1e-6, 4e-6, 0.01])
+    noise = sf.synthetic_noise(pos_cov_scale=0.6, sigma_lat_floor_m=0.014, pos_bias_scale=0.5, bz_bias_scale=0.4,
+                               bz_cov_scale=1.0, sigma_bz=0.12)
+    cond = InputConditioner(veh, noise)
+    m = _measurement((0.3**2, 0.3**2, 0.0), C)
+    s = cond(EstimatorInput(0.0, np.full(4, 500.0), m))
+    base = C + 0.014**2 * np.diag([1.0, 1.0, 0.0])
+    np.testing.assert_allclose(s.R_pos, 0.6 * base, rtol=1e-12)
+    np.testing.assert_allclose(s.bias_pos_cov, 0.5 * base, rtol=1e-12)
+    lat2 = 0.5 * (base[0, 0] + base[1, 1])
+    np.testing.assert_allclose(s.bias_pos_var_kf, 0.5 * np.array([lat2, lat2, base[2, 2]]), rtol=1e-12)
+    assert np.isclose(s.bias_bz_var, 0.4 * 0.3**2)
+    gap = cond(EstimatorInput(0.01, np.full(4, 500.0), empty_measurement(0.01)))
+    assert not gap.pos_ok and not gap.bz_ok
+    np.testing.assert_allclose(gap.bias_pos_cov, s.bias_pos_cov)
+    assert gap.bias_bz_var == s.bias_bz_var
