@@ -55,7 +55,8 @@ class FrontendConfig:
     cc_full_frame_every: int = 10  # [chunks] 0: CC on the whole frame; N: only around the four tracked
     #                               propellers (their boxes + a disk radius), the whole frame every N-th chunk and
     #                               whenever fewer than four are tracked (validation, 10 s: MAPE 0.99 -> 0.92 %,
-    #                               CC recall at 3-4 m 0.77 -> 0.86, the frontend ~1.1x faster; was 0)
+    #                               CC recall at 3-4 m 0.77 -> 0.86, test scenarios unchanged; speed the same
+    #                               within the machine's noise; was 0)
     cc_redetect_every: int = 10  # [chunks] 0: CC on every chunk; N: CC every N-th chunk (and whenever fewer than
     #                             four propellers are tracked), re-detection in the tracked ellipses in between
     cc_kernel: str = "ellipse"  # structuring element: "ellipse" (disc) | "rect" (square: 3-4x faster morphology)
