@@ -142,22 +142,22 @@ class InputConditioner:
         C = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], float)
         if self.noise.sigma_lat_floor_m > 0 and np.isfinite(C).all():
             C = C + self.noise.sigma_lat_floor_m**2 * (_I3 - np.outer(ray, ray))
-        base = C
-        C = C * self.noise.pos_cov_scale
+        white_scale = self.noise.pos_cov_scale  # R = white_scale × base
+        C = C * white_scale
         if not _finite_positive_definite(C):
             depth = float(f[_F["depth_m"]])
             if not (np.isfinite(depth) and depth > 0):
                 return bad
-            C = base = self._fallback_cov(depth, ray)
-        s_depth2 = float(ray @ C @ ray)
+            C = self._fallback_cov(depth, ray)
+            white_scale = 1.0
+        s_depth2 = max(float(ray @ C @ ray), 1e-12)
         s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
         if self.noise.pos_bias:
-            k = self.noise.pos_bias_scale
-            self._bias_pos_cov = k * base
-            b_depth2 = float(ray @ base @ ray)
-            b_lat2 = max(0.5 * (base[0, 0] + base[1, 1] + base[2, 2] - b_depth2), 1e-12)
-            self._bias_pos_var_kf = k * np.array([b_lat2, b_lat2, max(b_depth2, 1e-12)])
-        return True, z, C, math.sqrt(s_lat2), math.sqrt(max(s_depth2, 1e-12))
+            # Σ_βp = pos_bias_scale × base, the same matrix as R up to the ratio of the scales
+            k = self.noise.pos_bias_scale / white_scale
+            self._bias_pos_cov = k * C
+            self._bias_pos_var_kf = np.array([k * s_lat2, k * s_lat2, k * s_depth2])
+        return True, z, C, math.sqrt(s_lat2), math.sqrt(s_depth2)
 
     def bz(self, m) -> tuple[bool, np.ndarray, float]:
         """(ok, unit b_z, σ_m of each component) of a measurement row (or its ``item()`` tuple)."""

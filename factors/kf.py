@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from propsense.config import VehicleConfig
@@ -41,8 +42,7 @@ _G = gravity()
 _I3 = np.eye(3)
 _POS = slice(0, 3)
 _ALL3 = slice(0, 3)
-_BIAS3 = slice(3, 6)  # β_b in the orientation filter's state
-_PBIAS = slice(6, 9)  # β_p in the position filter's state
+_ZERO3 = np.zeros(3)
 
 
 def position_transition(dt: float, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,6 +67,101 @@ def inv3_sym(S: np.ndarray) -> np.ndarray:
     det = a * A + b * B + c * C
     inv = np.array([[A, B, C], [B, a * f - c * c, b * c - a * e], [C, b * c - a * e, a * d - b * b]])
     return inv / det
+
+
+@numba.njit(cache=True)
+def _update3(x, P, z, R, a, b):
+    """In place: the update of :func:`kalman_update_block` (b < 0: H x = x[a:a+3]) or of
+    :func:`kalman_update_sum` (H x = x[a:a+3] + x[b:b+3]), with P ← P − K PHtᵀ (= K S Kᵀ),
+    symmetrised. Compiled: at 100 Hz numpy's per-call overhead on 3–9-element arrays is most
+    of a filter step."""
+    n = x.shape[0]
+    PHt = np.empty((n, 3))
+    for i in range(n):
+        for j in range(3):
+            v = P[i, a + j]
+            if b >= 0:
+                v += P[i, b + j]
+            PHt[i, j] = v
+    S = np.empty((3, 3))
+    y = np.empty(3)
+    for i in range(3):
+        for j in range(3):
+            v = PHt[a + i, j] + R[i, j]
+            if b >= 0:
+                v += PHt[b + i, j]
+            S[i, j] = v
+        yi = z[i] - x[a + i]
+        if b >= 0:
+            yi -= x[b + i]
+        y[i] = yi
+    s00, s01, s02 = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), 0.5 * (S[0, 2] + S[2, 0])
+    s11, s12, s22 = S[1, 1], 0.5 * (S[1, 2] + S[2, 1]), S[2, 2]
+    A = s11 * s22 - s12 * s12
+    B = s02 * s12 - s01 * s22
+    C = s01 * s12 - s02 * s11
+    det = s00 * A + s01 * B + s02 * C
+    Si = np.empty((3, 3))
+    Si[0, 0], Si[0, 1], Si[0, 2] = A / det, B / det, C / det
+    Si[1, 1], Si[1, 2] = (s00 * s22 - s02 * s02) / det, (s01 * s02 - s00 * s12) / det
+    Si[2, 2] = (s00 * s11 - s01 * s01) / det
+    Si[1, 0], Si[2, 0], Si[2, 1] = Si[0, 1], Si[0, 2], Si[1, 2]
+    K = PHt @ Si
+    for i in range(n):
+        x[i] += K[i, 0] * y[0] + K[i, 1] * y[1] + K[i, 2] * y[2]
+    for i in range(n):
+        for j in range(i, n):
+            kij = K[i, 0] * PHt[j, 0] + K[i, 1] * PHt[j, 1] + K[i, 2] * PHt[j, 2]
+            kji = K[j, 0] * PHt[i, 0] + K[j, 1] * PHt[i, 1] + K[j, 2] * PHt[i, 2]
+            v = 0.5 * ((P[i, j] - kij) + (P[j, i] - kji))
+            P[i, j] = v
+            P[j, i] = v
+
+
+@numba.njit(cache=True)
+def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var):
+    """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
+    for F = [[I, IΔt, 0], [0, I, 0], [0, 0, φI]] (the bias block only when x has 9 states)."""
+    n = x.shape[0]
+    for i in range(3):
+        x[i] += x[3 + i] * dt + 0.5 * accel[i] * dt * dt
+        x[3 + i] += accel[i] * dt
+    for i in range(3):
+        for j in range(n):
+            P[i, j] += dt * P[3 + i, j]
+    for i in range(n):
+        for j in range(3):
+            P[i, j] += dt * P[i, 3 + j]
+    if n == 9:
+        for i in range(3):
+            x[6 + i] *= phi
+        for i in range(6, 9):
+            for j in range(n):
+                P[i, j] *= phi
+                P[j, i] *= phi
+        for i in range(3):
+            P[6 + i, 6 + i] += (1.0 - phi * phi) * bias_var[i]
+    for i in range(6):
+        P[i, i] += q_pv[i] * dt
+    if thrust_var > 0:
+        for i in range(3):
+            for j in range(3):
+                P[3 + i, 3 + j] += thrust_var * Pb[i, j]
+
+
+@numba.njit(cache=True)
+def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
+    """In place: P_b ← F P_b Fᵀ + Q with F = diag(I, φ I) (the bias block only when P_b is 6×6)."""
+    n = Pb.shape[0]
+    if n == 6:
+        for i in range(3, 6):
+            for j in range(n):
+                Pb[i, j] *= phi
+                Pb[j, i] *= phi
+        for i in range(3, 6):
+            Pb[i, i] += (1.0 - phi * phi) * bias_var
+    for i in range(3):
+        Pb[i, i] += q_dt
 
 
 def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, R: np.ndarray):
@@ -164,57 +259,34 @@ class PaperKF:
         self.xb, self.Pb_full = x0[ib], P0[np.ix_(ib, ib)]
 
     def predict(self, s: StepData, dt: float) -> None:
-        """x ← F x + u, P ← F P Fᵀ + Q Δt (and the biases' β ← φ β), written out on F's
-        blocks (F = [[I, IΔt, 0], [0, I, 0], [0, 0, φI]]) rather than as 9×9 products: the
-        same numbers, a fraction of numpy's per-call overhead at 100 Hz."""
+        """x ← F x + u, P ← F P Fᵀ + Q Δt (and the biases' β ← φ β) on F's blocks
+        (F = [[I, IΔt, 0], [0, I, 0], [0, 0, φI]]), compiled (:func:`_predict_position`)."""
         n = self.noise
         b = self.xb[0:3]
         accel = s.specific_thrust * b + _G
-        x, P = self.x.copy(), self.P.copy()
-        x[0:3] += x[3:6] * dt + accel * (0.5 * dt * dt)
-        x[3:6] += accel * dt
-        P[0:3, :] += dt * P[3:6, :]
-        P[:, 0:3] += dt * P[:, 3:6]
-        diag = P.reshape(-1)[::len(x) + 1]  # a view on P's diagonal
-        if self.pos_bias:
-            phi = math.exp(-dt / n.pos_bias_tau_s)
-            x[6:9] *= phi
-            P[6:9, :] *= phi
-            P[:, 6:9] *= phi
-            diag[6:9] += (1.0 - phi * phi) * s.bias_pos_var_kf
-        diag[0:6] += self._q_pv * dt
-        if n.thrust_dir_corr_s > 0:
-            # The thrust direction is the estimate b̂_z, uncertain by P_b; its error persists
-            # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
-            P[3:6, 3:6] += (s.specific_thrust**2 * n.thrust_dir_corr_s * dt) * self.Pb_full[0:3, 0:3]
-        self.x, self.P = x, P
+        phi = math.exp(-dt / n.pos_bias_tau_s) if self.pos_bias else 1.0
+        bias_var = s.bias_pos_var_kf if self.pos_bias else _ZERO3
+        # The thrust direction is the estimate b̂_z, uncertain by P_b; its error persists
+        # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
+        thrust_var = s.specific_thrust**2 * n.thrust_dir_corr_s * dt
+        Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
+        _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var)
         b_next = paper_orientation_predict(b, s.paper_rates, dt, s.yaw)
-        Pb = self.Pb_full.copy()
-        diag_b = Pb.reshape(-1)[::len(Pb) + 1]
         if self.bz_bias:
             phi_b = math.exp(-dt / n.bz_bias_tau_s)
             self.xb = np.concatenate([b_next, phi_b * self.xb[3:6]])
-            Pb[3:6, :] *= phi_b
-            Pb[:, 3:6] *= phi_b
-            diag_b[3:6] += (1.0 - phi_b * phi_b) * s.bias_bz_var
         else:
+            phi_b = 1.0
             self.xb = b_next
-        diag_b[0:3] += n.q_bz * dt
-        self.Pb_full = Pb
+        _predict_orientation_cov(self.Pb_full, phi_b, n.q_bz * dt, s.bias_bz_var)
 
     def update(self, s: StepData) -> None:
         if s.bz_ok:
             Rb = _I3 * s.sigma_bz**2
-            if self.bz_bias:
-                self.xb, self.Pb_full = kalman_update_sum(self.xb, self.Pb_full, s.z_bz, _ALL3, _BIAS3, Rb)
-            else:
-                self.xb, self.Pb_full = kalman_update_block(self.xb, self.Pb_full, s.z_bz, _ALL3, Rb)
+            _update3(self.xb, self.Pb_full, s.z_bz, Rb, 0, 3 if self.bz_bias else -1)
         if s.pos_ok:
             R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
-            if self.pos_bias:
-                self.x, self.P = kalman_update_sum(self.x, self.P, s.z_pos, _POS, _PBIAS, R)
-            else:
-                self.x, self.P = kalman_update_block(self.x, self.P, s.z_pos, _POS, R)
+            _update3(self.x, self.P, s.z_pos, R, 0, 6 if self.pos_bias else -1)
             self.position_seen = True
 
     def step(self, s: StepData) -> np.ndarray:

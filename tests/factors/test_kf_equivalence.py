@@ -152,3 +152,25 @@ def test_graph_as_a_filter_reproduces_the_kf_with_measurement_biases(flight):
             continue
         scale = max(1.0, float(np.max(np.abs(a[c]))))
         np.testing.assert_allclose(b[c], a[c], rtol=0, atol=1e-8 * scale, err_msg=c)
+
+
+def test_compiled_kf_update_is_the_textbook_update():
+    """The compiled in-place update equals K = P Hᵀ S⁻¹, x + K (z − H x), P − K S Kᵀ (numpy,
+    :func:`kalman_update_block` / :func:`kalman_update_sum`) for H = [I 0] and H = [I 0 I]."""
+    from factors.kf import _update3, kalman_update_block, kalman_update_sum
+
+    rng = np.random.default_rng(5)
+    for n, bias in ((6, -1), (9, 6), (3, -1), (6, 3)):
+        A = rng.normal(size=(n, n))
+        P = A @ A.T + np.eye(n)
+        x, z = rng.normal(size=n), rng.normal(size=3)
+        B = rng.normal(size=(3, 3))
+        R = B @ B.T + 0.1 * np.eye(3)
+        if bias < 0:
+            x_ref, P_ref = kalman_update_block(x, P, z, slice(0, 3), R)
+        else:
+            x_ref, P_ref = kalman_update_sum(x, P, z, slice(0, 3), slice(bias, bias + 3), R)
+        x2, P2 = x.copy(), P.copy()
+        _update3(x2, P2, z, R, 0, bias)
+        np.testing.assert_allclose(x2, x_ref, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(P2, P_ref, rtol=1e-10, atol=1e-12)
