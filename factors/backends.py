@@ -228,7 +228,7 @@ class FixedLagEstimator(_Estimator):
             self.smoother.update(graph, values, {k: s.t_s}, remove)
             new_idx = list(self.smoother.getISAM2Result().getNewFactorsIndices())
             if k > 0 and self.relinearize_after > 0:
-                self._step_factor[k] = (int(new_idx[0]), StepArrays.from_steps([s], self._t_prev))
+                self._step_factor[k] = (int(new_idx[0]), st)  # st is not modified after this
             if relinearized is not None:
                 self._step_factor.pop(relinearized, None)
         except RuntimeError:
