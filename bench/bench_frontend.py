@@ -13,6 +13,7 @@
 3. Peak RSS of ``propsense frontend`` on the same scenario simulated at two lengths.
 
     .venv/bin/python bench/bench_frontend.py [--log LOG_DIR] [--seconds S] [--duration 4] [--skip-rss]
+    .venv/bin/python bench/bench_frontend.py --log LOG_DIR --seconds 3 --compare-with OLD_TREE   # before/after
 
 Without ``--log`` the script simulates the ``validation`` scenario into a temporary directory
 with ``propsense simulate``. The machine is shared: read ratios, not absolute numbers.
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import inspect
 import shutil
 import subprocess
 import sys
@@ -76,9 +78,10 @@ def _baseline_run(chunks):
     w = int(max(c.events["x"].max() for c in chunks if len(c))) + 1
     h = int(max(c.events["y"].max() for c in chunks if len(c))) + 1
     f = NoiseFilter(w, h, "stc", 2000)
+    lean = "want_mask" in inspect.signature(f.filter).parameters  # not in trees before the single pass
     c0 = time.thread_time()
     for c in chunks:
-        f.filter(c.events, want_mask=False)
+        f.filter(c.events, want_mask=False) if lean else f.filter(c.events)
     return sort_s, time.thread_time() - c0
 
 
@@ -95,7 +98,7 @@ def bench_frontend(log, chunks, repeats: int = 3, detector: str = "cc", **params
     for _ in range(repeats):
         wall, cpu, fe = _frontend_run(log, chunks, detector, params)
         if best is None or cpu < best[1]:
-            best = (wall, cpu, dict(fe.cpu_timings_s), fe.n_chunks)
+            best = (wall, cpu, dict(getattr(fe, "cpu_timings_s", fe.timings_s)), fe.n_chunks)
         a, b = _baseline_run(chunks)
         sort_s, stc_s = min(sort_s, a), min(stc_s, b)
     wall, cpu, stages, n_chunks = best
@@ -179,6 +182,41 @@ def bench_filters(log, chunks, max_events: int = 5_000_000, window_us: int = 200
     return out
 
 
+def _ab_child(log_dir: Path, seconds: float | None) -> int:
+    """One measurement of the default CC frontend with whatever ``frontend`` package is first on
+    the path (see ``--compare-with``), printed as one JSON line."""
+    import json
+
+    import frontend
+
+    log, chunks = load_chunks(log_dir, seconds)
+    r = bench_frontend(log, chunks, repeats=3)
+    print(json.dumps({"tree": str(Path(frontend.__file__).parents[1]), "mev_per_s": r["mev_per_s"],
+                      "wall_mev_per_s": r["wall_mev_per_s"], "ms_per_chunk": r["cpu_s"] / r["n_chunks"] * 1e3,
+                      "sort_mev_per_s": r["sort_mev_per_s"], "stc_mev_per_s": r["stc_mev_per_s"]}))
+    return 0
+
+
+def compare_trees(log_dir: Path, seconds: float | None, other: Path, pairs: int = 2) -> None:
+    """Before/after: the default CC frontend of ``other`` (a source tree holding ``frontend/`` and
+    ``propsense/``, e.g. ``git archive OLD frontend propsense | tar -x -C DIR``) and of this
+    checkout, measured in alternated child processes on the same chunks."""
+    import json
+    import os
+
+    for _ in range(pairs):
+        for tree in (other, ROOT):
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--log", str(log_dir), "--ab-child"]
+            if seconds is not None:
+                cmd += ["--seconds", str(seconds)]
+            out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
+            r = json.loads(out.strip().splitlines()[-1])
+            print(f"  {r['tree']}: {r['mev_per_s']:.2f} Mev/s CPU ({r['wall_mev_per_s']:.2f} wall), "
+                  f"{r['ms_per_chunk']:.2f} ms/chunk; / np.sort {r['mev_per_s'] / r['sort_mev_per_s']:.3f}, "
+                  f"/ STC alone {r['mev_per_s'] / r['stc_mev_per_s']:.3f}")
+
+
 def peak_rss_mb(log_dir: Path) -> float:
     """Peak resident memory of `propsense frontend` on ``log_dir``, polled every 20 ms.
 
@@ -209,10 +247,22 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=4.0, help="simulated length [s] (default: 4)")
     ap.add_argument("--seconds", type=float, default=None, help="benchmark the first S seconds of the log only "
                     "(the chunks are held in memory; default: the whole log)")
+    ap.add_argument("--compare-with", type=Path, metavar="TREE",
+                    help="only compare the default CC frontend of this source tree (holding frontend/ and "
+                         "propsense/, e.g. from git archive) with this checkout's, alternated child processes")
+    ap.add_argument("--ab-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--skip-rss", action="store_true", help="skip the peak-RSS runs (two more simulations)")
     ap.add_argument("--rss-logs", nargs=2, type=Path, metavar=("SHORT", "LONG"),
                     help="measure peak RSS on these two logs instead of simulating two lengths")
     args = ap.parse_args(argv)
+    if args.ab_child:
+        return _ab_child(args.log, args.seconds)
+    if args.compare_with:
+        if not args.log:
+            ap.error("--compare-with needs --log")
+        print(f"default CC frontend, {args.compare_with} vs {ROOT}, alternated:")
+        compare_trees(args.log, args.seconds, args.compare_with)
+        return 0
     tmp = Path(tempfile.mkdtemp(prefix="propsense-bench-fe-"))
     try:
         log_dir = args.log or simulate(tmp / "validation", args.duration)
