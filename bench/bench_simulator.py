@@ -19,6 +19,8 @@ Usage::
     .venv/bin/python bench/bench_simulator.py                       # 10 s validation + 3 s of each scenario
     .venv/bin/python bench/bench_simulator.py --duration 60 --rates-duration 0
     .venv/bin/python bench/bench_simulator.py --duration 0 --rates-duration 0 --frame /tmp/frame.png
+    .venv/bin/python bench/bench_simulator.py --duration 0 --rates-duration 0 --frame /tmp/occlusion.png \
+        --frame-scenario body_occlusion --frame-time 5
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from propsense.sim import SCENARIOS, build_flight, simulate  # noqa: E402
+from propsense.sim import SCENARIOS, build_flight, fly_scenario, simulate  # noqa: E402
 
 
 def _rss_mb() -> float:
@@ -89,8 +91,7 @@ def rates(duration: float, resolution, noise: str, seed: int) -> None:
         cpu = time.process_time() - c0
         st = flight.renderer.stats
         # the RPM range over a whole default-length flight (dynamics only, cheap)
-        rpm = build_flight(name, duration_s=max(duration, 20.0), seed=seed, resolution=(64, 36),
-                           noise=noise).trajectory.rpm
+        rpm = fly_scenario(name, duration_s=max(duration, 20.0), seed=seed, noise=noise).rpm
         bp = rpm / 60 * flight.params.blades
         print(f"{name:<20}{n / duration / 1e6:>7.2f}{st.target_events / duration / 1e6:>8.2f}"
               f"{st.ground_events / duration / 1e6:>8.2f}{st.noise_events / duration / 1e6:>7.2f}  "
