@@ -1,4 +1,4 @@
-"""Speed and event rates of the simulator (``propsense.sim``).
+r"""Speed and event rates of the simulator (``propsense.sim``).
 
 1. Throughput: one scenario (default ``validation``) simulated into a flight log at the full
    1280x720, through the EVT3 writer: events per second of wall time and of process CPU
