@@ -10,7 +10,8 @@ residual whitened by the frontend's own covariance (per world axis, along the ca
 across it; a consistent covariance gives RMS 1 and a mean NIS of 3) and the b_z residual
 against the σ_bz the estimators assume. That is where ``pos_cov_scale`` and ``sigma_bz``
 come from. ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
-defaults (``--old`` for the previous, synthetic-data tuning) and prints RMSE per axis and the
+defaults (``--old`` for the first, synthetic-data tuning, ``--previous`` for the white-noise
+set before the measurement-bias states; ``--lag`` the fixed-lag window, 0.5 s) and prints RMSE per axis and the
 NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
 NEES with the diagonal σ columns, share inside the two-sided 95 % χ²(6) band).
 
@@ -39,10 +40,16 @@ from propsense.frames import quat_to_rotmat, slerp_quat
 from propsense.io.tables import read_table
 from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, cov_from_upper
 
-#: The defaults before this tuning (tuned on synthetic measurements), for comparison.
+#: The first defaults (tuned on synthetic measurements), for comparison (``--old``).
 OLD_NOISE = factors.NoiseParams(
     q_pos=1e-6, q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, sigma_bz=0.087, bz_cov_scale=0.0,
-    pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0,
+    pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0, pos_bias_scale=0.0, bz_bias_scale=0.0,
+    rate_damping_per_s=0.0,
+)
+#: The defaults before the measurement-bias states (white R inflated by the errors' correlation
+#: time, undamped rates), for comparison (``--previous``).
+PREVIOUS_NOISE = factors.NoiseParams(
+    q_vel=0.2, q_rate=1000.0, rate_damping_per_s=0.0, pos_cov_scale=40.0, pos_bias_scale=0.0, bz_bias_scale=0.0,
 )
 
 
@@ -187,7 +194,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("command", choices=("calibrate", "evaluate"), help="what to do")
     ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
-    ap.add_argument("--old", action="store_true", help="use the previous (synthetic-data) defaults")
+    ap.add_argument("--old", action="store_true", help="use the first (synthetic-data) defaults")
+    ap.add_argument("--previous", action="store_true",
+                    help="use the defaults before the measurement-bias states (white R x 40, undamped rates)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override one NoiseParams field (exploration only; the defaults are what is reported)")
     ap.add_argument("--backends", default="kf,fixed-lag,batch", help="comma-separated back-ends (default: all)")
@@ -195,7 +204,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if len(args.pairs) % 2:
         ap.error("give LOG_DIR FE_DIR pairs")
-    noise = OLD_NOISE if args.old else factors.NoiseParams()
+    noise = OLD_NOISE if args.old else PREVIOUS_NOISE if args.previous else factors.NoiseParams()
     if args.set:
         noise = dataclasses.replace(noise, **{k: float(v) for k, v in (s.split("=", 1) for s in args.set)})
     print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" for f in dataclasses.fields(noise)))
