@@ -142,6 +142,34 @@ def nees(error: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return out
 
 
+def nees_full(error: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared ε_i = e_iᵀ P_i⁻¹ e_i with the full covariance
+    (N, d, d) of each sample. Rows with a non-finite error or covariance, or a covariance that
+    is not positive definite, are NaN."""
+    e = np.atleast_2d(np.asarray(error, float))
+    C = np.asarray(cov, float).reshape(len(e), e.shape[1], e.shape[1])
+    out = np.full(len(e), np.nan)
+    ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
+    if not ok.any():
+        return out
+    Cs = 0.5 * (C[ok] + np.swapaxes(C[ok], 1, 2))
+    pd = np.ones(len(Cs), bool)
+    try:
+        L = np.linalg.cholesky(Cs)
+    except np.linalg.LinAlgError:  # some sample is not positive definite: find which, one by one
+        L = np.zeros_like(Cs)
+        for k, Ck in enumerate(Cs):
+            try:
+                L[k] = np.linalg.cholesky(Ck)
+            except np.linalg.LinAlgError:
+                pd[k] = False
+    y = np.full((int(ok.sum()), e.shape[1]), np.nan)
+    if pd.any():
+        y[pd] = np.linalg.solve(L[pd], e[ok][pd][..., None])[..., 0]
+    out[ok] = np.sum(y * y, axis=1)
+    return out
+
+
 def nees_in_band(nees_values, dof: int, confidence: float = 0.95) -> float:
     """Percentage of NEES samples inside the two-sided ``confidence`` χ²(dof) interval.
 

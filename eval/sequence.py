@@ -30,8 +30,8 @@ from propsense.errors import FormatError, PropsenseError
 from propsense.events import DEFAULT_CHUNK_US
 from propsense.flightlog import FlightLog
 from propsense.io.tables import read_table
-from propsense.records import (DETECTION_DTYPE, ESTIMATE_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS,
-                               RPM_DTYPE)
+from propsense.records import (DETECTION_DTYPE, ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS, MEASUREMENT_DTYPE,
+                               MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, pv_covariance)
 
 from . import metrics as M
 from .truth import GroundTruth, match_to_motors
@@ -294,9 +294,10 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
     t = est["t_s"].astype(float)
     X = np.column_stack([est[c] for c in STATE_COMPONENTS]).astype(float)
     S = np.column_stack([est[f"{c}_sigma"] for c in STATE_COMPONENTS]).astype(float)
+    C = pv_covariance(est)
     truth = gt.state_at(t).as_matrix()
     inside = np.isfinite(truth).all(axis=1)
-    t, X, S, truth = t[inside], X[inside], S[inside], truth[inside]
+    t, X, S, C, truth = t[inside], X[inside], S[inside], C[inside], truth[inside]
     n_flagged = int(np.count_nonzero(est["flag"][inside]))
     E = X - truth
     E[:, 6:] = M.angle_error_deg(X[:, 6:], truth[:, 6:])
@@ -305,10 +306,14 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
     def comp_rmse(j: int) -> float:
         return M.rmse(E[:, j], zeros)
 
-    nees = M.nees(E[:, :6], S[:, :6]) if len(t) else np.zeros(0)
+    nees = M.nees_full(E[:, :6], C) if len(t) else np.zeros(0)
 
     def block(a: int, b: int) -> float:
-        return M.nees_in_band(M.nees(E[:, a:b], S[:, a:b]), b - a) if len(t) else float("nan")
+        if not len(t):
+            return float("nan")
+        if b <= 6:  # position or velocity: their block of the full covariance
+            return M.nees_in_band(M.nees_full(E[:, a:b], C[:, a:b, a:b]), b - a)
+        return M.nees_in_band(M.nees(E[:, a:b], S[:, a:b]), b - a)  # roll–pitch: diagonal
     finite_nees = nees[np.isfinite(nees)]
     return StateResult(
         backend=backend,
@@ -437,7 +442,7 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
     for b in BACKENDS:
         path = run_dir / f"estimates_{b}.csv"
         if path.is_file():
-            state[b] = evaluate_state(b, read_table(path, ESTIMATE_DTYPE), gt, t_start_s)
+            state[b] = evaluate_state(b, read_table(path, ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS), gt, t_start_s)
             if state[b].n == 0:
                 notes.append(f"{b}: {path.name} has no row inside the ground truth after the warm-up")
             elif state[b].n_flagged:

@@ -257,7 +257,7 @@ def estimates_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flag
 
     Roll and pitch by the yaw-free decomposition, their σ by first-order propagation of the
     b_z covariance (the same as :func:`factors.kf.estimate_row`)."""
-    from propsense.records import ESTIMATE_DTYPE
+    from propsense.records import ESTIMATE_DTYPE, set_pv_covariance
 
     N = len(t_s)
     out = np.zeros(N, ESTIMATE_DTYPE)
@@ -283,4 +283,5 @@ def estimates_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flag
     out["roll_deg_sigma"] = np.degrees(np.sqrt(np.maximum(var_rp[:, 0], 0.0)))
     out["pitch_deg_sigma"] = np.degrees(np.sqrt(np.maximum(var_rp[:, 1], 0.0)))
     out["flag"] = flags
+    set_pv_covariance(out, covs)
     return out

@@ -31,7 +31,7 @@ import numba
 import numpy as np
 
 from propsense.config import VehicleConfig
-from propsense.records import ESTIMATE_DTYPE
+from propsense.records import ESTIMATE_DTYPE, ESTIMATE_PV_PAIRS
 
 from .inputs import StepData
 from .models import E_Z, gravity, paper_orientation_predict, roll_pitch_and_jacobian
@@ -221,7 +221,8 @@ def estimate_row(t_s: float, p, v, b, P_pv: np.ndarray, P_b: np.ndarray, flag: i
     sig = np.sqrt(np.maximum(np.diagonal(P_pv)[:6], 0.0))
     deg = 180.0 / np.pi
     values = (float(t_s), *map(float, p), *map(float, v), roll * deg, pitch * deg, *map(float, sig),
-              np.sqrt(max(var_roll, 0.0)) * deg, np.sqrt(max(var_pitch, 0.0)) * deg, int(flag))
+              np.sqrt(max(var_roll, 0.0)) * deg, np.sqrt(max(var_pitch, 0.0)) * deg, int(flag),
+              *(float(P_pv[i, j]) for i, j, _ in ESTIMATE_PV_PAIRS))
     return np.array(values, ESTIMATE_DTYPE)
 
 

@@ -34,6 +34,10 @@ at what instant it is stamped.
     roll, pitch and their 1σ, ``flag``: a bit mask, 0 = ok; 1 = predicted through (no usable
     measurement at this step); 2 = some motor speed unknown (substituted); 4 = no position
     measurement seen yet (σ is the prior's); 8 = the fixed-lag solver restarted here.
+    ``cov_px_py .. cov_vy_vz``: the 15 off-diagonal entries of the position–velocity
+    covariance (upper triangle, row-major; its diagonal is the σ columns squared), so that the
+    NEES can use the full 6×6 block. Added later: a file without them reads as NaN there,
+    and :func:`pv_covariance` then falls back to the diagonal (``ESTIMATE_LATER_COLUMNS``).
 """
 
 from __future__ import annotations
@@ -87,8 +91,33 @@ MEASUREMENT_REASONS = {
 }
 
 _STATE = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]
-ESTIMATE_COLUMNS = ["t_s"] + _STATE + [f"{s}_sigma" for s in _STATE] + ["flag"]
+_PV = _STATE[:6]
+#: (i, j, column) of the upper off-diagonal position–velocity covariance entries
+ESTIMATE_PV_PAIRS = [(i, j, f"cov_{_PV[i]}_{_PV[j]}") for i in range(6) for j in range(i + 1, 6)]
+ESTIMATE_LATER_COLUMNS = tuple(c for _, _, c in ESTIMATE_PV_PAIRS)
+ESTIMATE_COLUMNS = ["t_s"] + _STATE + [f"{s}_sigma" for s in _STATE] + ["flag"] + list(ESTIMATE_LATER_COLUMNS)
 ESTIMATE_DTYPE = np.dtype([(c, "i1" if c == "flag" else "f8") for c in ESTIMATE_COLUMNS])
+
+
+def pv_covariance(rec: np.ndarray) -> np.ndarray:
+    """(N, 6, 6) position–velocity covariances of ESTIMATE_DTYPE rows: the σ columns squared on
+    the diagonal, the ``cov_*`` columns off it (NaN there, from an older file: 0)."""
+    rec = np.atleast_1d(rec)
+    C = np.zeros((len(rec), 6, 6))
+    for k, c in enumerate(_PV):
+        C[:, k, k] = np.asarray(rec[f"{c}_sigma"], float) ** 2
+    for i, j, c in ESTIMATE_PV_PAIRS:
+        v = np.nan_to_num(np.asarray(rec[c], float), nan=0.0)
+        C[:, i, j] = C[:, j, i] = v
+    return C
+
+
+def set_pv_covariance(rec: np.ndarray, C: np.ndarray) -> None:
+    """Write the off-diagonal entries of (N, ≥6, ≥6) or (≥6, ≥6) covariances (states p, v
+    first) into the ``cov_*`` columns of ESTIMATE_DTYPE rows."""
+    C = np.asarray(C, float)
+    for i, j, c in ESTIMATE_PV_PAIRS:
+        rec[c] = C[..., i, j]
 
 
 def cov_from_upper(rec: np.ndarray, prefix: str) -> np.ndarray:

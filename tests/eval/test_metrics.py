@@ -110,3 +110,18 @@ def test_match_to_motors_nearest_hub_with_gate():
     uv = np.array([[48.0, 12.0], [200.0, 200.0], [11.0, 49.0]])
     idx = match_to_motors(uv, hubs, np.full(3, 10.0))
     np.testing.assert_array_equal(idx, [1, -1, 3])
+
+
+def test_nees_full_uses_the_correlations():
+    """e = (1, 1) with unit variances: 2 when uncorrelated; with correlation ρ the quadratic form
+    eᵀP⁻¹e = 2 / (1 + ρ) (e along the correlated direction); a singular covariance gives NaN."""
+    e = np.array([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, -1.0]])
+    C = np.array([np.eye(2), [[1, 0.5], [0.5, 1]], [[1, 1.0], [1.0, 1]], [[1, 0.5], [0.5, 1]]])
+    got = M.nees_full(e, C)
+    np.testing.assert_allclose(got[:2], [2.0, 2.0 / 1.5])
+    assert np.isnan(got[2])
+    assert got[3] == pytest.approx(2.0 / 0.5)
+    # the diagonal case agrees with the σ form
+    rng = np.random.default_rng(0)
+    err, sig = rng.normal(size=(20, 6)), rng.uniform(0.5, 2, (20, 6))
+    np.testing.assert_allclose(M.nees_full(err, np.einsum("ni,ij->nij", sig**2, np.eye(6))), M.nees(err, sig))

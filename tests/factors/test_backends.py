@@ -45,6 +45,19 @@ def test_every_backend_returns_one_finite_row_per_state(flight, results):
         assert (vals[:, 8:] > 0).all(), b
 
 
+def test_estimates_carry_the_position_velocity_covariance(results):
+    """The cov_* columns complete the σ columns to a symmetric positive-definite 6×6 block, and
+    they are written: position and velocity are correlated (velocity is observed only through
+    position), which a diagonal-only block (zeros there) would hide."""
+    from propsense.records import pv_covariance
+
+    for b, out in results.items():
+        C = pv_covariance(out)
+        assert np.all(np.linalg.eigvalsh(C) > 0), b
+        rho = C[:, [0, 1, 2], [3, 4, 5]] / np.sqrt(C[:, [0, 1, 2], [0, 1, 2]] * C[:, [3, 4, 5], [3, 4, 5]])
+        assert np.all(np.abs(rho) < 1) and np.max(np.abs(rho)) > 0.1, b
+
+
 def test_smoothers_beat_the_kf_on_every_axis(flight, results):
     """Same model, same noise: smoothing over a window (and the whole log) must do better."""
     err = {b: sf.estimate_errors(out, flight) for b, out in results.items()}
