@@ -76,18 +76,126 @@ def nearest_centre(x: float, y: float, centres: np.ndarray) -> tuple[int, float]
 # --------------------------------------------------------------------------- camera model
 
 
+@dataclass(frozen=True)
+class _CameraConstants:
+    """Per-camera arrays, built once: ``K``, the distortion coefficients, whether any is non-zero,
+    and the five Brown–Conrady coefficients ``(k1, k2, p1, p2, k3)`` when the model has no other
+    terms (then :func:`_project_kernel` replaces ``cv2.projectPoints``), else None."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    has_distortion: bool
+    brown5: np.ndarray | None
+
+
+_CAMERA_CONSTANTS: dict = {}
+
+
+def _camera_constants(camera: CameraConfig) -> _CameraConstants:
+    c = _CAMERA_CONSTANTS.get(camera)
+    if c is None:
+        dist = np.ascontiguousarray(camera.dist_coeffs, float).ravel()
+        K = np.ascontiguousarray(camera.K, float)
+        brown5 = None
+        if len(dist) <= 5 or not np.any(dist[5:]):
+            brown5 = np.zeros(5)
+            brown5[:min(len(dist), 5)] = dist[:5]
+        for a in (K, dist):
+            a.flags.writeable = False
+        if len(_CAMERA_CONSTANTS) >= 16:
+            _CAMERA_CONSTANTS.pop(next(iter(_CAMERA_CONSTANTS)))
+        c = _CAMERA_CONSTANTS[camera] = _CameraConstants(K, dist, bool(np.any(dist != 0.0)), brown5)
+    return c
+
+
 def _has_distortion(camera: CameraConfig) -> bool:
-    return bool(np.any(camera.dist_coeffs != 0.0))
+    return _camera_constants(camera).has_distortion
+
+
+@numba.njit(cache=True)
+def _project_kernel(P, fx, fy, cx, cy, k, from_ideal):
+    """Distorted pixels (N, 2) of camera-frame points ``P`` (N, 3) through the Brown–Conrady model
+    ``k = (k1, k2, p1, p2, k3)``; with ``from_ideal``, ``P`` holds ideal pixels ``(u, v)`` (N, 2)
+    taken to normalised coordinates ``((u − cx)/fx, (v − cy)/fy)`` at ``z = 1`` first. With
+    ``x = X/Z, y = Y/Z, r² = x² + y²``:
+
+        x_d = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²)
+        y_d = y (1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2 y²) + 2 p2 x y,   u = fx x_d + cx
+
+    in ``cv2.projectPoints``' order of operations (``x = X · (1/Z)``, the same rounding), so the
+    results are OpenCV's to the bit for these five coefficients."""
+    n = P.shape[0]
+    out = np.empty((n, 2))
+    k1, k2, p1, p2, k3 = k[0], k[1], k[2], k[3], k[4]
+    for i in range(n):
+        if from_ideal:
+            x = (P[i, 0] - cx) / fx
+            y = (P[i, 1] - cy) / fy
+        else:
+            z = P[i, 2]
+            z = 1.0 / z if z != 0.0 else 1.0
+            x = P[i, 0] * z
+            y = P[i, 1] * z
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        a1 = 2 * x * y
+        a2 = r2 + 2 * x * x
+        a3 = r2 + 2 * y * y
+        cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
+        xd = x * cdist + p1 * a1 + p2 * a2
+        yd = y * cdist + p1 * a3 + p2 * a1
+        out[i, 0] = xd * fx + cx
+        out[i, 1] = yd * fy + cy
+    return out
+
+
+@numba.njit(cache=True)
+def _project_translation_jacobian_kernel(P, fx, fy, cx, cy, k):
+    """:func:`_project_kernel` of camera-frame points (N, 3) and the derivative (N, 2, 3) of each
+    pixel w.r.t. its point ``∂uv/∂P`` (the chain rule through ``x = X/Z``, ``y = Y/Z`` and the
+    Brown–Conrady polynomial), in ``cv2.projectPoints``' order of operations for its Jacobian
+    w.r.t. the translation at the identity pose (the same values to the bit)."""
+    n = P.shape[0]
+    uv = np.empty((n, 2))
+    jac = np.empty((n, 2, 3))
+    k1, k2, p1, p2, k3 = k[0], k[1], k[2], k[3], k[4]
+    for i in range(n):
+        z = P[i, 2]
+        z = 1.0 / z if z != 0.0 else 1.0
+        x = P[i, 0] * z
+        y = P[i, 1] * z
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        a1 = 2 * x * y
+        a2 = r2 + 2 * x * x
+        a3 = r2 + 2 * y * y
+        cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
+        uv[i, 0] = (x * cdist + p1 * a1 + p2 * a2) * fx + cx
+        uv[i, 1] = (y * cdist + p1 * a3 + p2 * a1) * fy + cy
+        for j in range(3):
+            dxdt = z if j == 0 else (0.0 if j == 1 else -x * z)
+            dydt = 0.0 if j == 0 else (z if j == 1 else -y * z)
+            dr2dt = 2 * x * dxdt + 2 * y * dydt
+            dcdist_dt = k1 * dr2dt + 2 * k2 * r2 * dr2dt + 3 * k3 * r4 * dr2dt
+            da1dt = 2 * (x * dydt + y * dxdt)
+            dmxdt = dxdt * cdist + x * dcdist_dt + p1 * da1dt + p2 * (dr2dt + 4 * x * dxdt)
+            dmydt = dydt * cdist + y * dcdist_dt + p1 * (dr2dt + 4 * y * dydt) + p2 * da1dt
+            jac[i, 0, j] = fx * dmxdt
+            jac[i, 1, j] = fy * dmydt
+    return uv, jac
 
 
 def undistort_pixels(camera: CameraConfig, uv: np.ndarray) -> np.ndarray:
     """Ideal (undistorted) pixel coordinates (N, 2) of distorted pixels ``uv`` (N, 2)."""
     uv = np.asarray(uv, float).reshape(-1, 2)
-    if len(uv) == 0 or not _has_distortion(camera):
+    cc = _camera_constants(camera)
+    if len(uv) == 0 or not cc.has_distortion:
         return uv.copy()
-    K = camera.K
+    K = cc.K
     out = cv2.undistortPointsIter(
-        uv.reshape(-1, 1, 2), K, camera.dist_coeffs, None, K,
+        uv.reshape(-1, 1, 2), K, cc.dist, None, K,
         (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10),
     )
     return out.reshape(-1, 2)
@@ -105,9 +213,13 @@ def ideal_from_normalized(camera: CameraConfig, xy: np.ndarray) -> np.ndarray:
 
 
 def project_points(camera: CameraConfig, P_cam: np.ndarray) -> np.ndarray:
-    """Distorted pixel coordinates (N, 2) of camera-frame points (N, 3) (``cv2.projectPoints``)."""
-    P = np.asarray(P_cam, float).reshape(-1, 3)
-    uv, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), camera.K, camera.dist_coeffs)
+    """Distorted pixel coordinates (N, 2) of camera-frame points (N, 3) (``cv2.projectPoints``,
+    or its five-coefficient model compiled, :func:`_project_kernel`)."""
+    P = np.ascontiguousarray(P_cam, float).reshape(-1, 3)
+    cc = _camera_constants(camera)
+    if cc.brown5 is not None:
+        return _project_kernel(P, camera.fx, camera.fy, camera.cx, camera.cy, cc.brown5, False)
+    uv, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), cc.K, cc.dist)
     return uv.reshape(-1, 2)
 
 
@@ -119,8 +231,12 @@ def project_ideal(camera: CameraConfig, P_cam: np.ndarray) -> np.ndarray:
 
 def distort_ideal(camera: CameraConfig, uv_ideal: np.ndarray) -> np.ndarray:
     """Distorted pixel coordinates of ideal (undistorted) pixels: the lens model applied."""
+    cc = _camera_constants(camera)
+    if cc.has_distortion and cc.brown5 is not None:
+        uv = np.ascontiguousarray(uv_ideal, float).reshape(-1, 2)
+        return _project_kernel(uv, camera.fx, camera.fy, camera.cx, camera.cy, cc.brown5, True)
     xy = normalized_from_ideal(camera, uv_ideal)
-    if not _has_distortion(camera):
+    if not cc.has_distortion:
         return ideal_from_normalized(camera, xy)
     return project_points(camera, np.column_stack([xy, np.ones(len(xy))]))
 
@@ -455,6 +571,46 @@ def farthest_per_angle(pts: np.ndarray, centre: np.ndarray, n_bins: int) -> np.n
     return pts[order][first]
 
 
+# Abramowitz & Stegun 4.4.49: atan t ≈ t (a1 + a3 t² + a5 t⁴ + a7 t⁶ + a9 t⁸), |error| < 1.2e-5 rad on
+# [0, 1] (with these 7-digit coefficients)
+_ATAN_A = (0.9998660, -0.3302995, 0.1801410, -0.0851330, 0.0208351)
+# Sector positions closer than this [sectors] to a boundary are recomputed with atan2: with at
+# most 120 sectors, 1e-3 sectors is ≥ 5.2e-5 rad, over 4 times the polynomial's error.
+_SECTOR_GUARD = 1e-3
+
+
+@numba.njit(cache=True)
+def _angle_sector(rx: float, ry: float, n_bins: int) -> int:
+    """Sector ``⌊(atan2(ry, rx) + π) / 2π · n_bins⌋`` (mod ``n_bins``) of an offset, exactly as
+    with ``math.atan2``, at a fraction of its cost: the angle from a polynomial arctangent of
+    the octant's slope ``min(|rx|, |ry|) / max(|rx|, |ry|)`` (error < 1.2e-5 rad), decided by it
+    when it lies farther than ``_SECTOR_GUARD`` sectors from a boundary, else by ``atan2``."""
+    ax, ay = abs(rx), abs(ry)
+    if ax > 0.0 and ay > 0.0 and n_bins <= 120:
+        if ax >= ay:
+            t = ay / ax
+        else:
+            t = ax / ay
+        t2 = t * t
+        a = t * (_ATAN_A[0] + t2 * (_ATAN_A[1] + t2 * (_ATAN_A[2] + t2 * (_ATAN_A[3] + t2 * _ATAN_A[4]))))
+        if ay > ax:
+            a = 0.5 * math.pi - a
+        if rx < 0.0:
+            a = math.pi - a
+        if ry < 0.0:
+            a = -a
+        pos = (a + math.pi) / (2 * math.pi) * n_bins
+        b = np.int64(pos)
+        frac = pos - b
+        if _SECTOR_GUARD < frac < 1.0 - _SECTOR_GUARD:
+            return b % n_bins
+    ang = math.atan2(ry, rx)
+    b = np.int64((ang + np.pi) / (2 * np.pi) * n_bins)  # ≥ 0: truncation is the floor
+    if b >= n_bins:  # ang = π exactly
+        b -= n_bins
+    return b
+
+
 @numba.njit(cache=True)
 def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int) -> np.ndarray:
     """Indices into ``pts`` of :func:`farthest_per_angle`'s points, in sector order (the first
@@ -464,11 +620,8 @@ def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int
     for i in range(pts.shape[0]):
         rx = pts[i, 0] - cx
         ry = pts[i, 1] - cy
-        ang = math.atan2(ry, rx)
         r2 = rx * rx + ry * ry
-        b = np.int64((ang + np.pi) / (2 * np.pi) * n_bins)  # ≥ 0: truncation is the floor
-        if b >= n_bins:  # ang = π exactly
-            b -= n_bins
+        b = _angle_sector(rx, ry, n_bins)
         if r2 > best[b]:
             best[b] = r2
             idx[b] = i
@@ -678,7 +831,7 @@ def circles_from_params_batch(camera: CameraConfig, params: np.ndarray, radius: 
     (M, 5), vectorised: unit normals (M, 2, 3) and centres (M, 2, 3) of the ``(+, −)`` solutions,
     oriented as there, and a mask (M,) of the ellipses whose cone is non-degenerate."""
     p = np.ascontiguousarray(params, float).reshape(-1, 5)
-    return _circles_kernel(p, np.ascontiguousarray(camera.K, float), float(radius))
+    return _circles_kernel(p, _camera_constants(camera).K, float(radius))
 
 
 @numba.njit(cache=True)
@@ -814,7 +967,7 @@ def ellipse_fit_statistics(camera: CameraConfig, e_ideal: Ellipse, rim: np.ndarr
     (:func:`sigma_point_params`, :func:`circles_from_params_batch`).
     Returns ``(rms, cov5, normals (11, 2, 3), centres (11, 2, 3), ok (11,))``."""
     return _fit_statistics_kernel(e_ideal.params(), np.ascontiguousarray(rim, float), float(sigma_scale),
-                                  float(sigma_min_px), np.ascontiguousarray(camera.K, float), float(radius))
+                                  float(sigma_min_px), _camera_constants(camera).K, float(radius))
 
 
 def sigma_point_params(e_ideal: Ellipse, cov5: np.ndarray) -> np.ndarray:
@@ -1008,8 +1161,8 @@ def solve_planar_pnp(camera: CameraConfig, hubs_uv: np.ndarray, hubs_body: np.nd
     zm = float(X[:, 2].mean())
     X0 = X - np.array([0.0, 0.0, zm])
     try:
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(X0.reshape(-1, 1, 3), uv, camera.K, camera.dist_coeffs,
-                                                    flags=cv2.SOLVEPNP_IPPE)
+        cc = _camera_constants(camera)
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(X0.reshape(-1, 1, 3), uv, cc.K, cc.dist, flags=cv2.SOLVEPNP_IPPE)
     except cv2.error:
         return []
     out = []
@@ -1047,8 +1200,13 @@ def _pose_residual_and_jacobian(camera: CameraConfig, R: np.ndarray, t: np.ndarr
     ``Y = R X + t``, ``δY = −[R X]× δθ + δt``, chained with the lens Jacobian ``∂uv/∂Y``
     (``cv2.projectPoints``' derivative w.r.t. a translation, at the identity pose)."""
     RX = X @ R.T
-    uv, jac = cv2.projectPoints(RX + t, np.zeros(3), np.zeros(3), camera.K, camera.dist_coeffs)
-    Jy = jac[:, 3:6].reshape(-1, 2, 3)  # ∂uv_i/∂Y_i
+    cc = _camera_constants(camera)
+    if cc.brown5 is not None:
+        uv, Jy = _project_translation_jacobian_kernel(np.ascontiguousarray(RX + t), camera.fx, camera.fy,
+                                                      camera.cx, camera.cy, cc.brown5)
+    else:
+        uv, jac = cv2.projectPoints(RX + t, np.zeros(3), np.zeros(3), cc.K, cc.dist)
+        Jy = jac[:, 3:6].reshape(-1, 2, 3)  # ∂uv_i/∂Y_i
     skew = np.zeros((len(X), 3, 3))  # [R X]×
     skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -RX[:, 2], RX[:, 1], -RX[:, 0]
     skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = RX[:, 2], -RX[:, 1], RX[:, 0]
