@@ -241,6 +241,46 @@ def distort_ideal(camera: CameraConfig, uv_ideal: np.ndarray) -> np.ndarray:
     return project_points(camera, np.column_stack([xy, np.ones(len(xy))]))
 
 
+@numba.njit(cache=True)
+def _outline_in_image_kernel(u, v, a, b, th, n, fx, fy, cx, cy, k, lo_x, hi_x, lo_y, hi_y, guard):
+    """1 when all ``n`` points of :meth:`Ellipse.boundary` (ideal pixels), distorted, lie within
+    ``[lo, hi]`` on both axes, 0 when one lies clearly outside, −1 when one lies within ``guard``
+    px of a limit (the caller then decides with numpy's own trigonometry)."""
+    c, si = math.cos(th), math.sin(th)
+    pts = np.empty((n, 2))
+    step = 2.0 * math.pi / n
+    for i in range(n):
+        t = i * step
+        x, y = a * math.cos(t), b * math.sin(t)
+        pts[i, 0] = u + c * x - si * y
+        pts[i, 1] = v + si * x + c * y
+    uv = _project_kernel(pts, fx, fy, cx, cy, k, True)
+    undecided = False
+    for i in range(n):
+        for val, lo, hi in ((uv[i, 0], lo_x, hi_x), (uv[i, 1], lo_y, hi_y)):
+            if not (val >= lo - guard and val <= hi + guard):
+                return 0
+            if not (val >= lo + guard and val <= hi - guard):
+                undecided = True
+    return -1 if undecided else 1
+
+
+def outline_in_image(camera: CameraConfig, e_ideal: Ellipse, margin_px: float = 0.0, n: int = 72) -> bool:
+    """Whether the distorted image of an ideal-pixel ellipse (``n`` points of its boundary) lies
+    inside the image, ``margin_px`` from its edges: ``all(point_in_image(distort_ideal(...)))``,
+    compiled for the five-coefficient lens model."""
+    cc = _camera_constants(camera)
+    if cc.brown5 is not None:
+        lo_x, lo_y = -0.5 + margin_px, -0.5 + margin_px
+        hi_x, hi_y = camera.width - 0.5 - margin_px, camera.height - 0.5 - margin_px
+        r = _outline_in_image_kernel(e_ideal.u, e_ideal.v, e_ideal.a, e_ideal.b, math.radians(e_ideal.angle_deg), n,
+                                     camera.fx, camera.fy, camera.cx, camera.cy, cc.brown5,
+                                     lo_x, hi_x, lo_y, hi_y, 1e-6)
+        if r >= 0:
+            return bool(r)
+    return bool(np.all(point_in_image(camera, distort_ideal(camera, e_ideal.boundary(n)), margin_px=margin_px)))
+
+
 def backproject(camera: CameraConfig, uv: np.ndarray, depth: np.ndarray | float) -> np.ndarray:
     """Pinhole back-projection of distorted pixels at camera-frame depth Z: ``P = Z · K⁻¹ ũ``."""
     xy = normalized_from_ideal(camera, undistort_pixels(camera, uv))

@@ -345,6 +345,7 @@ class Measurer:
         self._motor_angle_order = np.argsort(np.arctan2(self._motor_body[:, 1] - self._motor_body[:, 1].mean(),
                                                         self._motor_body[:, 0] - self._motor_body[:, 0].mean()))
         self._layout_centre, self._layout_rot90 = self._square_layout()
+        self._pnp_facing_direction = 1  # the correspondence direction whose PnP faced the camera last
         self.prev_bz_world: np.ndarray | None = None
         self.prev_bz_camera: np.ndarray | None = None
         self._depth_ref: tuple[float, float] | None = None  # (camera depth [m], t_s) last measured
@@ -469,8 +470,14 @@ class Measurer:
         rec["reason"] = pos_reason or bz_reason
 
     @property
-    def _sigma_rms(self) -> float:
-        return float(np.sqrt(np.mean(np.asarray(self._sigma_hub) ** 2)))
+    def _sigma_hub(self) -> np.ndarray:
+        return self._sigma_hub_px
+
+    @_sigma_hub.setter
+    def _sigma_hub(self, sigma: np.ndarray) -> None:
+        # the RMS is read many times per chunk: computed once per assignment
+        self._sigma_hub_px = sigma
+        self._sigma_rms = float(np.sqrt(np.mean(np.asarray(sigma) ** 2)))
 
     def _hub_centres(self, dets: np.ndarray, fits: list[PropellerFit], bz_camera: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:
@@ -508,8 +515,9 @@ class Measurer:
         hubs' image span (or half the bounding box with fewer than three hubs)."""
         cam = self.camera
         centres = np.column_stack([dets["u_px"], dets["v_px"]]).astype(float)
+        centres_ideal = geo.undistort_pixels(cam, centres)
         if len(dets) >= 3:
-            sr = geo.hub_span(geo.undistort_pixels(cam, centres))
+            sr = geo.hub_span(centres_ideal)
             r0 = np.full(len(dets), self.vehicle.propeller_radius_m / self.vehicle.hub_diagonal_m * sr.span_px)
         else:
             r0 = 0.5 * np.maximum(dets["bbox_x1"].astype(float) - dets["bbox_x0"], dets["bbox_y1"].astype(float) - dets["bbox_y0"])
@@ -530,7 +538,6 @@ class Measurer:
             ideal[todo] = geo.undistort_pixels(cam, np.column_stack([px[todo], py[todo]]).astype(float))
             self._lut[py[todo], px[todo]] = ideal[todo]
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
-        centres_ideal = geo.undistort_pixels(cam, centres)
         for k, fit in enumerate(fits):
             sl = slice(bounds[k], bounds[k + 1])
             fit.n_events = int(n_events[k])
@@ -553,8 +560,7 @@ class Measurer:
             return
         e, rim = env
         # The disk reaches the image edge: its outline there is the border, not the rim.
-        outline = geo.distort_ideal(cam, e.boundary(72))
-        if not np.all(geo.point_in_image(cam, outline, margin_px=m + 0.5)):
+        if not geo.outline_in_image(cam, e, margin_px=m + 0.5, n=72):
             fit.reason = REASON_BORDER
             return
         # A disk of the known radius: its major axis is r0 (up to the span's own error), its
@@ -859,21 +865,36 @@ class Measurer:
         c = hubs_px.mean(axis=0)
         order = np.argsort(np.arctan2(hubs_px[:, 1] - c[1], hubs_px[:, 0] - c[0]))
         uv = hubs_px[order]
+        square = self._layout_rot90 is not None
+        sols0 = {}
+        if square:
+            # The reversed correspondence of a square is its mirror image, the pose turned by π about
+            # an in-plane axis: the same reprojection with b_z·t negated. When the solutions of one
+            # direction all face the camera clearly (b_z·t < −10⁻³ |t|, far beyond IPPE's rounding),
+            # the other's all face away and would be rejected below: it is not solved. The direction
+            # that faced the camera last time is tried first.
+            first = self._pnp_facing_direction
+            for direction in (first, -first):
+                body0 = self._motor_body[self._motor_angle_order[(direction * np.arange(4)) % 4]]
+                sols0[direction] = geo.solve_planar_pnp(self.camera, uv, body0)
+                if sols0[direction] and all(float(s.bz_camera @ s.t) < -1e-3 * float(np.linalg.norm(s.t))
+                                            for s in sols0[direction]):
+                    self._pnp_facing_direction = direction
+                    sols0[-direction] = []
+                    break
         cands = []
         for direction in (1, -1):
-            body0 = self._motor_body[mo[(direction * np.arange(4)) % 4]]
-            sols0 = geo.solve_planar_pnp(self.camera, uv, body0) if self._layout_rot90 is not None else []
             for shift in range(4):
                 motor_idx = mo[(direction * np.arange(4) + shift) % 4]
                 body = self._motor_body[motor_idx]
-                if self._layout_rot90 is None:
+                if not square:
                     sols = geo.solve_planar_pnp(self.camera, uv, body)
                 else:
                     # A square layout: relabelling by `shift` is the layout turned by shift·90° about
                     # its centre c, so the pose is the unshifted one turned back (the same reprojection).
                     c, Rz = self._layout_centre, self._layout_rot90[shift]
                     sols = [geo.PnPSolution(R=s0.R @ Rz.T, t=s0.t + s0.R @ (c - Rz.T @ c), rms_px=s0.rms_px)
-                            for s0 in sols0]
+                            for s0 in sols0[direction]]
                 for sol in sols:
                     if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
                         continue

@@ -54,6 +54,11 @@ def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, b
     # per centre, sense (+1, −1) × weighting (plain, polarity) × (re, im)
     acc = np.zeros((n_c, 2, 2, 2))
     count = np.zeros(n_c, np.int64)
+    # the phase's cosine and sine per centre at the last timestamp seen: events come in bursts
+    # sharing a microsecond, and the same argument gives the same values
+    last_t = np.full(n_c, -(2**63), np.int64)  # no timestamp yet
+    last_c = np.zeros(n_c)
+    last_s = np.zeros(n_c)
     for i in range(0, len(t_us), stride):
         xi = np.float64(x[i])
         yi = np.float64(y[i])
@@ -75,9 +80,14 @@ def _coherence_kernel(t_us, x, y, p, t0_us, centres, inv_shape, gates2, omega, b
         zi = 0.0
         for _ in range(blades):
             zr, zi = zr * ux - zi * uy, zr * uy + zi * ux
-        ph = blades * omega[k] * (t_us[i] - t0_us) * 1e-6
-        c = math.cos(ph)
-        sn = math.sin(ph)
+        if t_us[i] == last_t[k]:
+            c = last_c[k]
+            sn = last_s[k]
+        else:
+            ph = blades * omega[k] * (t_us[i] - t0_us) * 1e-6
+            c = math.cos(ph)
+            sn = math.sin(ph)
+            last_t[k], last_c[k], last_s[k] = t_us[i], c, sn
         # sense +1: exp(iBψ) exp(−iBωt); sense −1: exp(iBψ) exp(+iBωt)
         pr = zr * c + zi * sn
         pi = zi * c - zr * sn
