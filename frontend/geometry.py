@@ -652,15 +652,18 @@ def _angle_sector(rx: float, ry: float, n_bins: int) -> int:
 
 
 @numba.njit(cache=True)
-def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int) -> np.ndarray:
+def _farthest_per_angle_index(pts: np.ndarray, cx: float, cy: float, n_bins: int, r2_min: float = -1.0) -> np.ndarray:
     """Indices into ``pts`` of :func:`farthest_per_angle`'s points, in sector order (the first
-    of equally far points, as the stable sort there)."""
+    of equally far points, as the stable sort there). Points closer than ``sqrt(r2_min)`` are
+    passed over: a sector whose farthest point is that close then has no entry."""
     best = np.full(n_bins, -1.0)
     idx = np.full(n_bins, -1, np.int64)
     for i in range(pts.shape[0]):
         rx = pts[i, 0] - cx
         ry = pts[i, 1] - cy
         r2 = rx * rx + ry * ry
+        if r2 < r2_min:
+            continue
         b = _angle_sector(rx, ry, n_bins)
         if r2 > best[b]:
             best[b] = r2
@@ -677,7 +680,10 @@ def _envelope_kernel(pts, cx, cy, radius0, n_bins, n_iter, tol_px, tol_rel, min_
     prev = np.zeros(0, np.int64)
     have = False
     for it in range(n_iter):
-        sel = _farthest_per_angle_index(pts, cx, cy, n_bins)
+        # First pass: a sector whose farthest point lies within 0.75 radius0 is dropped below, so
+        # points that close (less a relative 1e-9 for the rounding of hypot) need no sector.
+        r2_min = (0.75 * radius0) ** 2 * (1.0 - 1e-9) if not have else -1.0
+        sel = _farthest_per_angle_index(pts, cx, cy, n_bins, r2_min)
         keep = np.zeros(len(sel), np.bool_)
         if not have:
             for i in range(len(sel)):
