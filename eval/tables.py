@@ -161,7 +161,7 @@ def table_state(summary: dict) -> Table:
         ["Sequence", "Back-end"] + STATE_HEADERS + ["NEES in 95% band [%]"],
         rows,
         caption=(f"Mean ± std (ddof 0) over {len(names)} sequence(s): {', '.join(names)}. NEES: 6-D position–velocity "
-                 "with the diagonal σ; a consistent estimator has about 95% of samples in the band."),
+                 "with its full covariance; a consistent estimator has about 95% of samples in the band."),
         section_breaks=breaks,
     )
 
