@@ -1052,6 +1052,51 @@ def circle_normal_samples(
     return normal_samples_from_batch(normals, ok, reference)
 
 
+@numba.njit(cache=True)
+def _normal_covariance_kernel(normals, ok, n, floor_rad):
+    """:func:`normal_samples_from_batch` for reference ``n``, each sample turned to ``n``'s side,
+    then :func:`unit_vector_covariance` about ``n``: one compiled pass."""
+    nn = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    m = n / nn
+    P = np.eye(3)
+    for a in range(3):
+        for b in range(3):
+            P[a, b] -= m[a] * m[b]
+    C = np.zeros((3, 3))
+    count = 0
+    first = True
+    for i in range(normals.shape[0]):
+        if not ok[i]:
+            continue
+        d0 = normals[i, 0, 0] * n[0] + normals[i, 0, 1] * n[1] + normals[i, 0, 2] * n[2]
+        d1 = normals[i, 1, 0] * n[0] + normals[i, 1, 1] * n[1] + normals[i, 1, 2] * n[2]
+        j = 0 if d0 >= d1 else 1
+        dot = d0 if j == 0 else d1
+        sgn = 1.0 if dot >= 0 else -1.0
+        if first:  # the nominal point: not a spread sample
+            first = False
+            continue
+        d = np.empty(3)
+        for a in range(3):
+            d[a] = 0.0
+            for b in range(3):
+                d[a] += (sgn * normals[i, j, b] - m[b]) * P[b, a]
+        for a in range(3):
+            for b in range(3):
+                C[a, b] += d[a] * d[b]
+        count += 1
+    if count > 0:
+        C /= count
+    return C + P * floor_rad**2
+
+
+def normal_covariance_from_batch(normals: np.ndarray, ok: np.ndarray, n: np.ndarray, floor_rad: float) -> np.ndarray:
+    """Unscented covariance of the circle normal nearest ``n`` from a sigma-point batch
+    (:func:`circles_from_params_batch`): the samples of :func:`normal_samples_from_batch`, each
+    turned to ``n``'s side, spread as :func:`unit_vector_covariance`."""
+    return _normal_covariance_kernel(normals, ok, np.ascontiguousarray(n, float), float(floor_rad))
+
+
 def unit_vector_covariance(samples: np.ndarray, mean: np.ndarray, floor_rad: float) -> np.ndarray:
     """3×3 covariance, in the tangent plane of ``mean``, of the unscented sigma-point normals
     ``samples[1:]`` (equal weights; ``samples[0]`` is the nominal point), plus an isotropic
@@ -1265,6 +1310,91 @@ def _apply_pose_step(sol: PnPSolution, xi: np.ndarray) -> tuple[np.ndarray, np.n
     return dR @ sol.R, sol.t + xi[3:]
 
 
+@numba.njit(cache=True)
+def _rodrigues(r):
+    """Rotation matrix ``exp([r]×)`` of a rotation vector (Rodrigues' formula, as ``cv2.Rodrigues``):
+    ``R = cos θ I + (1 − cos θ) r̂ r̂ᵀ + sin θ [r̂]×``, θ = |r|; the identity below machine epsilon."""
+    theta = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    R = np.eye(3)
+    if theta < 2.220446049250313e-16:
+        return R
+    c, s = math.cos(theta), math.sin(theta)
+    c1 = 1.0 - c
+    itheta = 1.0 / theta if theta else 0.0
+    x, y, z = r[0] * itheta, r[1] * itheta, r[2] * itheta
+    R[0, 0], R[0, 1], R[0, 2] = c + c1 * x * x, c1 * x * y - s * z, c1 * x * z + s * y
+    R[1, 0], R[1, 1], R[1, 2] = c1 * x * y + s * z, c + c1 * y * y, c1 * y * z - s * x
+    R[2, 0], R[2, 1], R[2, 2] = c1 * x * z - s * y, c1 * y * z + s * x, c + c1 * z * z
+    return R
+
+
+@numba.njit(cache=True)
+def _pose_residual_jacobian_kernel(R, t, X, fx, fy, cx, cy, k):
+    """:func:`_pose_residual_and_jacobian` compiled (five-coefficient lens model): projections
+    (2N,) and the Jacobian (2N, 6) ``[−∂uv/∂Y [R X]×, ∂uv/∂Y]`` w.r.t. ``ξ = (δθ, δt)``."""
+    n = X.shape[0]
+    RX = np.empty((n, 3))
+    Y = np.empty((n, 3))
+    for i in range(n):
+        for a in range(3):
+            RX[i, a] = R[a, 0] * X[i, 0] + R[a, 1] * X[i, 1] + R[a, 2] * X[i, 2]
+            Y[i, a] = RX[i, a] + t[a]
+    uv, Jy = _project_translation_jacobian_kernel(Y, fx, fy, cx, cy, k)
+    J = np.empty((2 * n, 6))
+    proj = np.empty(2 * n)
+    for i in range(n):
+        px, py, pz = RX[i, 0], RX[i, 1], RX[i, 2]
+        for r in range(2):
+            j0, j1, j2 = Jy[i, r, 0], Jy[i, r, 1], Jy[i, r, 2]
+            row = 2 * i + r
+            proj[row] = uv[i, r]
+            # −Jy [p]×, [p]× = [[0, −pz, py], [pz, 0, −px], [−py, px, 0]]
+            J[row, 0] = -(j1 * pz - j2 * py)
+            J[row, 1] = -(-j0 * pz + j2 * px)
+            J[row, 2] = -(j0 * py - j1 * px)
+            J[row, 3], J[row, 4], J[row, 5] = j0, j1, j2
+    return proj, J
+
+
+@numba.njit(cache=True)
+def _sym_inverse_kernel(H):
+    """:func:`sym_inverse` compiled."""
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    wmax = max(w.max(), 1e-300)
+    for i in range(len(w)):
+        w[i] = max(w[i], 1e-12 * wmax)
+    return np.ascontiguousarray(V / w) @ np.ascontiguousarray(V.T)
+
+
+@numba.njit(cache=True)
+def _refine_pnp_kernel(R, t, X, uv, w, n_iter, fx, fy, cx, cy, k):
+    """:func:`refine_pnp_weighted`'s Gauss–Newton iterations compiled: ``(R, t, rms_px)``."""
+    proj, J = _pose_residual_jacobian_kernel(R, t, X, fx, fy, cx, cy, k)
+    cost = np.sum(((proj - uv) * w) ** 2)
+    for _ in range(n_iter):
+        r = (proj - uv) * w
+        Jw = J * w.reshape(-1, 1)
+        H = Jw.T @ Jw
+        tr = 0.0
+        for a in range(6):
+            tr += H[a, a]
+        for a in range(6):
+            H[a, a] += 1e-9 * tr
+        step = -(_sym_inverse_kernel(H) @ (Jw.T @ r))
+        dR = _rodrigues(step[:3])
+        R_new = dR @ R
+        t_new = t + step[3:]
+        proj_new, J_new = _pose_residual_jacobian_kernel(R_new, t_new, X, fx, fy, cx, cy, k)
+        cost_new = np.sum(((proj_new - uv) * w) ** 2)
+        change = abs(cost - cost_new)
+        R, t, proj, J, cost = R_new, t_new, proj_new, J_new, cost_new
+        if math.sqrt(np.sum(step * step)) < 1e-10 or change <= 1e-12 * cost:
+            break  # converged: no further iteration (each costs a projection)
+    d = proj - uv
+    rms = math.sqrt(np.sum(d * d) / (len(d) // 2))
+    return R, t, rms
+
+
 def refine_pnp_weighted(
     camera: CameraConfig, sol: PnPSolution, hubs_uv: np.ndarray, hubs_body: np.ndarray,
     sigma_px: np.ndarray, n_iter: int = 8,
@@ -1274,6 +1404,12 @@ def refine_pnp_weighted(
     X = np.asarray(hubs_body, float).reshape(-1, 3)
     uv = np.asarray(hubs_uv, float).ravel()
     w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
+    cc = _camera_constants(camera)
+    if cc.brown5 is not None:
+        R, t, rms = _refine_pnp_kernel(np.ascontiguousarray(sol.R, float), np.ascontiguousarray(sol.t, float),
+                                       np.ascontiguousarray(X), np.ascontiguousarray(uv), w, int(n_iter),
+                                       camera.fx, camera.fy, camera.cx, camera.cy, cc.brown5)
+        return PnPSolution(R=R, t=t, rms_px=float(rms))
     R, t = sol.R, sol.t
     proj, J = _pose_residual_and_jacobian(camera, R, t, X)
     cost = float(np.sum(((proj - uv) * w) ** 2))
@@ -1303,7 +1439,13 @@ def pnp_pose_covariance(
     ``R ← exp([δθ]×) R``."""
     X = np.asarray(hubs_body, float).reshape(-1, 3)
     w = 1.0 / np.repeat(np.broadcast_to(np.asarray(sigma_px, float), (len(X),)), 2)
-    J = _pose_residual_and_jacobian(camera, sol.R, sol.t, X)[1] * w[:, None]
+    cc = _camera_constants(camera)
+    if cc.brown5 is not None:
+        J = _pose_residual_jacobian_kernel(np.ascontiguousarray(sol.R, float), np.ascontiguousarray(sol.t, float),
+                                           np.ascontiguousarray(X), camera.fx, camera.fy, camera.cx, camera.cy,
+                                           cc.brown5)[1] * w[:, None]
+    else:
+        J = _pose_residual_and_jacobian(camera, sol.R, sol.t, X)[1] * w[:, None]
     H = J.T @ J
     return sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
 

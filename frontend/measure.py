@@ -680,9 +680,7 @@ class Measurer:
 
     def _normal_covariance_uncached(self, fit: PropellerFit, n: np.ndarray) -> np.ndarray:
         # geo.circle_normal_samples, from the sigma points back-projected once in _fit_one
-        samples = geo.normal_samples_from_batch(*fit._sigma_normals, n)
-        samples = np.where((samples @ n)[:, None] >= 0, samples, -samples)
-        return geo.unit_vector_covariance(samples, n, 0.05 * self.bz_floor_rad)
+        return geo.normal_covariance_from_batch(*fit._sigma_normals, n, 0.05 * self.bz_floor_rad)
 
     def _position(self, hubs_px: np.ndarray, chosen_pnp) -> int:
         """Position of the selected method into ``self.last`` (both methods' when available)."""
