@@ -346,6 +346,8 @@ class Measurer:
                                                         self._motor_body[:, 0] - self._motor_body[:, 0].mean()))
         self._layout_centre, self._layout_rot90 = self._square_layout()
         self._pnp_facing_direction = 1  # the correspondence direction whose PnP faced the camera last
+        self._layout_shift = ([(Rz.T, self._layout_centre - Rz.T @ self._layout_centre) for Rz in self._layout_rot90]
+                              if self._layout_rot90 is not None else None)
         self.prev_bz_world: np.ndarray | None = None
         self.prev_bz_camera: np.ndarray | None = None
         self._depth_ref: tuple[float, float] | None = None  # (camera depth [m], t_s) last measured
@@ -890,8 +892,8 @@ class Measurer:
                 else:
                     # A square layout: relabelling by `shift` is the layout turned by shift·90° about
                     # its centre c, so the pose is the unshifted one turned back (the same reprojection).
-                    c, Rz = self._layout_centre, self._layout_rot90[shift]
-                    sols = [geo.PnPSolution(R=s0.R @ Rz.T, t=s0.t + s0.R @ (c - Rz.T @ c), rms_px=s0.rms_px)
+                    RzT, offset = self._layout_shift[shift]  # Rz(shift·90°)ᵀ, c − Rzᵀ c
+                    sols = [geo.PnPSolution(R=s0.R @ RzT, t=s0.t + s0.R @ offset, rms_px=s0.rms_px)
                             for s0 in sols0[direction]]
                 for sol in sols:
                     if sol.t[2] <= 0 or float(sol.bz_camera @ sol.t) >= 0:
