@@ -680,9 +680,18 @@ def _envelope_kernel(pts, cx, cy, radius0, n_bins, n_iter, tol_px, tol_rel, min_
     prev = np.zeros(0, np.int64)
     have = False
     for it in range(n_iter):
-        # First pass: a sector whose farthest point lies within 0.75 radius0 is dropped below, so
-        # points that close (less a relative 1e-9 for the rounding of hypot) need no sector.
-        r2_min = (0.75 * radius0) ** 2 * (1.0 - 1e-9) if not have else -1.0
+        # A sector whose farthest point is dropped below needs no points that close to the centre.
+        # First pass: those within 0.75 radius0 (less a relative 1e-9 for the rounding of hypot).
+        # Later passes, about the fitted centre: at distance r ≤ ρ b inside the ellipse the conic
+        # f = dᵀ M d − 1 has |f| ≥ 1 − ρ² and |∇f| = 2 |M d| ≤ 2 ρ / b, so the Sampson distance is
+        # at least (1 − ρ²) b / (2ρ); ρ is the root where that equals τ (widened by 1e-6).
+        if not have:
+            r2_min = (0.75 * radius0) ** 2 * (1.0 - 1e-9)
+        else:
+            tau_w = (tol_px + tol_rel * ell[2]) * (1.0 + 1e-6) + 1e-6
+            q = tau_w / ell[3]
+            rho = (math.sqrt(q * q + 1.0) - q) * (1.0 - 1e-6)
+            r2_min = (rho * ell[3]) ** 2 * (1.0 - 1e-9) if rho > 0.0 else -1.0
         sel = _farthest_per_angle_index(pts, cx, cy, n_bins, r2_min)
         keep = np.zeros(len(sel), np.bool_)
         if not have:
