@@ -198,6 +198,19 @@ def _propeller_pixels(x, y, centres, gates, label):
     return ox[:m], oy[:m], oo[:m], n_events
 
 
+@numba.njit(cache=True)
+def _lut_lookup(lut, px, py):
+    """``lut[py, px]`` (N, 2) and how many of its rows are still NaN (not yet undistorted)."""
+    out = np.empty((len(px), 2))
+    n_nan = 0
+    for i in range(len(px)):
+        out[i, 0] = lut[py[i], px[i], 0]
+        out[i, 1] = lut[py[i], px[i], 1]
+        if np.isnan(out[i, 0]):
+            n_nan += 1
+    return out, n_nan
+
+
 _UNDISTORT_LUTS: dict = {}
 
 
@@ -534,9 +547,9 @@ class Measurer:
         # tighter gate, as an undetected neighbour's rim lies only ~1.5 r away at 25° tilt.
         gate = (1.6 if len(dets) >= 3 else 1.3) * r0 + 2
         px, py, own, n_events = _propeller_pixels(events["x"], events["y"], centres, gate, self._label)
-        ideal = self._lut[py, px]
-        todo = np.isnan(ideal[:, 0])
-        if todo.any():
+        ideal, n_todo = _lut_lookup(self._lut, px, py)
+        if n_todo:
+            todo = np.isnan(ideal[:, 0])
             ideal[todo] = geo.undistort_pixels(cam, np.column_stack([px[todo], py[todo]]).astype(float))
             self._lut[py[todo], px[todo]] = ideal[todo]
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
@@ -568,7 +581,7 @@ class Measurer:
         # A disk of the known radius: its major axis is r0 (up to the span's own error), its
         # minor axis no shorter than a 65° tilt makes it, and its rim seen all round.
         ang = np.sort(np.arctan2(rim[:, 1] - e.v, rim[:, 0] - e.u))
-        max_gap = float(np.max(np.diff(np.r_[ang, ang[0] + 2 * np.pi])))
+        max_gap = float(np.max(np.diff(np.append(ang, ang[0] + 2 * np.pi))))
         if (not (e.b >= 1.0 and e.b / e.a >= self.min_axis_ratio) or not (0.7 * r0 < e.a < 1.4 * r0)
                 or max_gap > math.radians(self.max_rim_gap_deg)):
             fit.reason = REASON_DEGENERATE
