@@ -359,6 +359,15 @@ class Measurer:
                                                         self._motor_body[:, 0] - self._motor_body[:, 0].mean()))
         self._layout_centre, self._layout_rot90 = self._square_layout()
         self._pnp_facing_direction = 1  # the correspondence direction whose PnP faced the camera last
+        # per (direction, shift): motor indices of the hubs ordered by image angle, their positions
+        self._correspondences = {}
+        if len(self._motor_angle_order) == 4:
+            for direction in (1, -1):
+                for shift in range(4):
+                    idx = self._motor_angle_order[(direction * np.arange(4) + shift) % 4]
+                    body = self._motor_body[idx]
+                    idx.flags.writeable = body.flags.writeable = False  # shared by every chunk's candidates
+                    self._correspondences[(direction, shift)] = (idx, body)
         self._layout_shift = ([(Rz.T, self._layout_centre - Rz.T @ self._layout_centre) for Rz in self._layout_rot90]
                               if self._layout_rot90 is not None else None)
         self.prev_bz_world: np.ndarray | None = None
@@ -897,9 +906,10 @@ class Measurer:
                     break
         cands = []
         for direction in (1, -1):
+            if square and not sols0[direction]:
+                continue
             for shift in range(4):
-                motor_idx = mo[(direction * np.arange(4) + shift) % 4]
-                body = self._motor_body[motor_idx]
+                motor_idx, body = self._correspondences[(direction, shift)]
                 if not square:
                     sols = geo.solve_planar_pnp(self.camera, uv, body)
                 else:
