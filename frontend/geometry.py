@@ -1506,8 +1506,8 @@ def fuse_unit_vectors(a: np.ndarray, Ca: np.ndarray, b: np.ndarray, Cb: np.ndarr
 def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     """Angle [rad] between two vectors (robust near 0 and π)."""
     if len(a) == 3 and len(b) == 3:  # the hot path: plain floats beat numpy on 3-vectors
-        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-        b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
+        a0, a1, a2 = a.tolist() if isinstance(a, np.ndarray) and a.ndim == 1 else (float(a[0]), float(a[1]), float(a[2]))
+        b0, b1, b2 = b.tolist() if isinstance(b, np.ndarray) and b.ndim == 1 else (float(b[0]), float(b[1]), float(b[2]))
         cx, cy, cz = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
         return math.atan2(math.sqrt(cx * cx + cy * cy + cz * cz), a0 * b0 + a1 * b1 + a2 * b2)
     a = np.asarray(a, float)
