@@ -112,6 +112,20 @@ def _has_distortion(camera: CameraConfig) -> bool:
     return _camera_constants(camera).has_distortion
 
 
+@numba.njit(cache=True, inline="always")
+def _brown_conrady(x, y, k1, k2, p1, p2, k3):
+    """The lens polynomial of :func:`_project_kernel` at normalised ``(x, y)``: the distorted
+    ``(x_d, y_d)`` and the terms the Jacobian reuses, ``(r², r⁴, 1 + k1 r² + k2 r⁴ + k3 r⁶)``."""
+    r2 = x * x + y * y
+    r4 = r2 * r2
+    r6 = r4 * r2
+    a1 = 2 * x * y
+    a2 = r2 + 2 * x * x
+    a3 = r2 + 2 * y * y
+    cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
+    return x * cdist + p1 * a1 + p2 * a2, y * cdist + p1 * a3 + p2 * a1, r2, r4, cdist
+
+
 @numba.njit(cache=True)
 def _project_kernel(P, fx, fy, cx, cy, k, from_ideal):
     """Distorted pixels (N, 2) of camera-frame points ``P`` (N, 3) through the Brown–Conrady model
@@ -136,15 +150,7 @@ def _project_kernel(P, fx, fy, cx, cy, k, from_ideal):
             z = 1.0 / z if z != 0.0 else 1.0
             x = P[i, 0] * z
             y = P[i, 1] * z
-        r2 = x * x + y * y
-        r4 = r2 * r2
-        r6 = r4 * r2
-        a1 = 2 * x * y
-        a2 = r2 + 2 * x * x
-        a3 = r2 + 2 * y * y
-        cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
-        xd = x * cdist + p1 * a1 + p2 * a2
-        yd = y * cdist + p1 * a3 + p2 * a1
+        xd, yd, _, _, _ = _brown_conrady(x, y, k1, k2, p1, p2, k3)
         out[i, 0] = xd * fx + cx
         out[i, 1] = yd * fy + cy
     return out
@@ -165,15 +171,9 @@ def _project_translation_jacobian_kernel(P, fx, fy, cx, cy, k):
         z = 1.0 / z if z != 0.0 else 1.0
         x = P[i, 0] * z
         y = P[i, 1] * z
-        r2 = x * x + y * y
-        r4 = r2 * r2
-        r6 = r4 * r2
-        a1 = 2 * x * y
-        a2 = r2 + 2 * x * x
-        a3 = r2 + 2 * y * y
-        cdist = 1 + k1 * r2 + k2 * r4 + k3 * r6
-        uv[i, 0] = (x * cdist + p1 * a1 + p2 * a2) * fx + cx
-        uv[i, 1] = (y * cdist + p1 * a3 + p2 * a1) * fy + cy
+        xd, yd, r2, r4, cdist = _brown_conrady(x, y, k1, k2, p1, p2, k3)
+        uv[i, 0] = xd * fx + cx
+        uv[i, 1] = yd * fy + cy
         for j in range(3):
             dxdt = z if j == 0 else (0.0 if j == 1 else -x * z)
             dydt = 0.0 if j == 0 else (z if j == 1 else -y * z)
