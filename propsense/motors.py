@@ -2,9 +2,10 @@
 
 The frontend numbers propellers by image quadrant (the paper's IDs 1–4); the estimators need
 motor identities (which are right, left, front, rear in the body frame) for the RPM
-differential. Yaw is unobservable from the propeller ellipses, so the assignment assumes a
-target heading: by default the observer's own heading (the paper's leader–follower formation,
-both vehicles facing the same way). Each propeller's offset from the quadrotor centre in the
+differential. Yaw is unobservable from the propeller ellipses alone, so the assignment takes a
+target heading: the frontend's yaw measurement (planar PnP on the hubs with the spin senses,
+passed by :mod:`propsense.estimation`) where there is one, else the observer's own heading (the
+paper's leader–follower formation, both vehicles facing the same way). Each propeller's offset from the quadrotor centre in the
 image is turned into a horizontal world direction through the camera intrinsics, the
 extrinsics ``T_fcu_camera`` and the observer attitude ``R_world_fcu``; the motor whose body
 azimuth (rotated by the assumed heading) is nearest is chosen, jointly for all propellers.
