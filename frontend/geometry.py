@@ -698,16 +698,7 @@ def _envelope_kernel(pts, cx, cy, radius0, n_bins, n_iter, tol_px, tol_rel, min_
             for i in range(len(sel)):
                 keep[i] = math.hypot(pts[sel[i], 0] - cx, pts[sel[i], 1] - cy) > 0.75 * radius0
         else:
-            th = math.radians(ell[4])
-            c, s = math.cos(th), math.sin(th)
-            ia, ib = 1.0 / ell[2] ** 2, 1.0 / ell[3] ** 2
-            A = c * c * ia + s * s * ib
-            B = c * s * (ia - ib)
-            C = s * s * ia + c * c * ib
-            u, v = ell[0], ell[1]
-            D = -(A * u + B * v)
-            E = -(B * u + C * v)
-            F = A * u * u + 2.0 * B * u * v + C * v * v - 1.0
+            A, B, C, D, E, F = _conic_coeffs(ell[0], ell[1], ell[2], ell[3], math.radians(ell[4]))
             tau = tol_px + tol_rel * ell[2]
             for i in range(len(sel)):
                 x, y = pts[sel[i], 0], pts[sel[i], 1]
@@ -948,6 +939,8 @@ def _circles_kernel(p, K, radius):
 
 @numba.njit(cache=True)
 def _conic_coeffs(u, v, a, b, th):
+    """Coefficients ``(A, B, C, D, E, F)`` of the ellipse's conic ``A x² + 2B xy + C y² + 2D x +
+    2E y + F = 0`` (centre ``(u, v)``, semi-axes ``a, b``, major axis at ``th`` [rad])."""
     c, s = math.cos(th), math.sin(th)
     ia, ib = 1.0 / a**2, 1.0 / b**2
     A = c * c * ia + s * s * ib
