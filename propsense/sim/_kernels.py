@@ -34,30 +34,41 @@ _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 
 @numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
-def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lprev, lref, con, coff,
+def ground_kernel(ray_x, ray_y, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lprev, lref, con, coff,
                   tlast, refr, emit, out_t, out_x, out_y, out_p, n0, start_row, margin):
     """The ground seen at ``tb`` by every pixel outside the rectangle [mx0, mx1) x [my0, my1).
 
-    The camera pose (R_world_camera, camera origin in world) is that at ``tb``; the intensity
-    is interpolated linearly from the pixel's previous sample, taken at the previous pass
-    ``ta`` (for a pixel the target just uncovered, at the end of the previous block). Each row
-    is sampled first in a branch-free loop the compiler vectorises, then a second one flags the
-    pixels past a threshold; only those do event work. With ``emit`` false no event is produced.
+    ``ray_x``, ``ray_y`` (H, W) are the pixels' normalised ray coordinates; ``tex`` is the
+    ground tile padded by one wrapped row and column (``padded_tile``), so a texel's right
+    and lower neighbours need no wrap. The camera pose (R_world_camera, camera origin in
+    world) is that at ``tb``; the intensity is interpolated linearly from the pixel's previous
+    sample, taken at the previous pass ``ta`` (for a pixel the target just uncovered, at the
+    end of the previous block). Each row is sampled in two branch-free loops: the ray-ground
+    intersection (which the compiler vectorises, 16 lanes) and the bilinear texel reads
+    (scalar loads: the compiler does not emit gathers for this CPU), then a third flags the
+    pixels past a threshold; only those do event work. With ``emit`` false no event is
+    produced. Splitting the sampling into the two loops with separate ray planes made it
+    about 5x faster than one loop over the interleaved (H, W, 2) rays.
     """
-    H = rays.shape[0]
-    W = rays.shape[1]
+    H = ray_x.shape[0]
+    W = ray_x.shape[1]
     cap = out_t.shape[0]
     n = n0
     f32 = np.float32
-    # single precision: 8 lanes per vector; 1e-7 of 30 m is far below a texel
+    # single precision: 16 lanes per vector; 1e-7 of 30 m is far below a texel
     r00, r01, r02 = f32(Rwc[0, 0]), f32(Rwc[0, 1]), f32(Rwc[0, 2])
     r10, r11, r12 = f32(Rwc[1, 0]), f32(Rwc[1, 1]), f32(Rwc[1, 2])
     r20, r21, r22 = f32(Rwc[2, 0]), f32(Rwc[2, 1]), f32(Rwc[2, 2])
     ox, oy, oz = f32(owc[0]), f32(owc[1]), f32(owc[2])
     itx = f32(inv_texel)
-    m = tex.shape[0] - 1
+    stride = np.int32(tex.shape[1])
+    m = np.int32(tex.shape[0] - 2)  # the unpadded size minus one (a power of two minus one)
+    texf = tex.ravel()
     lim = f32(-1e-6)
     Lrow = np.empty(W, np.float32)
+    frac_u = np.empty(W, np.float32)
+    frac_v = np.empty(W, np.float32)
+    corner = np.empty(W, np.uint32)
     fire = np.empty(W, np.bool_)
 
     def segment(x, y, ta, la, tb, lb, ref, c_on, c_off, tl, n):
@@ -104,22 +115,23 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
         if n > cap - margin:
             return n, y
         for x in range(W):
-            xn = rays[y, x, 0]
-            yn = rays[y, x, 1]
+            xn = ray_x[y, x]
+            yn = ray_y[y, x]
             dz = min(r20 * xn + r21 * yn + r22, lim)
             lam = -oz / dz
             u = (ox + lam * (r00 * xn + r01 * yn + r02)) * itx
             v = (oy + lam * (r10 * xn + r11 * yn + r12)) * itx
             fu = np.floor(u)
             fv = np.floor(v)
-            au = u - fu
-            av = v - fv
-            i0 = np.int32(fu) & m
-            j0 = np.int32(fv) & m
-            i1 = (i0 + 1) & m
-            j1 = (j0 + 1) & m
-            Lrow[x] = ((f32(1) - au) * ((f32(1) - av) * tex[j0, i0] + av * tex[j1, i0])
-                       + au * ((f32(1) - av) * tex[j0, i1] + av * tex[j1, i1]))
+            frac_u[x] = u - fu
+            frac_v[x] = v - fv
+            corner[x] = np.uint32((np.int32(fv) & m) * stride + (np.int32(fu) & m))
+        for x in range(W):
+            k = corner[x]
+            au = frac_u[x]
+            av = frac_v[x]
+            Lrow[x] = ((f32(1) - au) * ((f32(1) - av) * texf[k] + av * texf[k + stride])
+                       + au * ((f32(1) - av) * texf[k + 1] + av * texf[k + stride + 1]))
         base = y * W
         # the row outside the target's rectangle: one span, or the two beside the rectangle
         a0, b0, a1, b1 = 0, W, W, W
@@ -146,6 +158,16 @@ def ground_kernel(rays, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta, tb, lp
             for x in range(a, b):
                 lprev[base + x] = Lrow[x]
     return n, H
+
+
+def padded_tile(tex: np.ndarray) -> np.ndarray:
+    """The (N, N) ground tile with its first row and column repeated after the last: (N+1, N+1)."""
+    N = tex.shape[0]
+    out = np.empty((N + 1, N + 1), np.float32)
+    out[:N, :N] = tex
+    out[N, :N] = tex[0]
+    out[:, N] = out[:, 0]
+    return out
 
 
 @numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")

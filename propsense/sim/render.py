@@ -70,6 +70,9 @@ class EventRenderer:
         self.stats = RenderStats()
         W, H = camera.width, camera.height
         self.rays = pixel_rays(camera)
+        self.ray_x = np.ascontiguousarray(self.rays[..., 0], dtype=np.float32)
+        self.ray_y = np.ascontiguousarray(self.rays[..., 1], dtype=np.float32)
+        self.ground_tile = K.padded_tile(ground.log_intensity)
         npx = W * H
         self.lprev = np.zeros(npx, np.float32)
         self.lref = np.zeros(npx, np.float32)
@@ -180,7 +183,7 @@ class EventRenderer:
         """Append the ground's events to the block buffer from entry ``n``; returns the new fill."""
         t_s = tb_us * 1e-6
         R_wc, o_wc = self.camera_pose([t_s])
-        args = (self.rays, np.ascontiguousarray(R_wc[0]), np.ascontiguousarray(o_wc[0]), self.ground.log_intensity,
+        args = (self.ray_x, self.ray_y, np.ascontiguousarray(R_wc[0]), np.ascontiguousarray(o_wc[0]), self.ground_tile,
                 1.0 / self.ground.texel_m, mask[0], mask[1], mask[2], mask[3], float(ta_us), float(tb_us),
                 self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
