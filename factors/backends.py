@@ -42,7 +42,7 @@ from .graph import (
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
 from .inputs import InputConditioner, StepData
-from .kf import PaperKF, initial_prior
+from .kf import ROW_VALUES, PaperKF, initial_prior, rows_from_values
 from .params import FLAG_RESET, FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
 
 BACKENDS = ("kf", "fixed-lag", "batch")
@@ -94,16 +94,23 @@ class KFEstimator(_Estimator):
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         super().__init__(vehicle, noise)
         self.kf = PaperKF(vehicle, noise)
-        self.rows: list = []
+        # every row's float values and flag, grown by doubling (rows_from_values makes the records)
+        self._values = np.empty((1024, ROW_VALUES))
+        self._flags = np.zeros(1024, np.int8)
+        self._n = 0
 
     def _push(self, s: StepData) -> np.ndarray:
-        row = self.kf.step(s)
-        row["flag"] = s.flag
-        self.rows.append(row)
-        return _as_rows([row])
+        n = self._n
+        if n == len(self._values):
+            self._values = np.concatenate([self._values, np.empty_like(self._values)])
+            self._flags = np.concatenate([self._flags, np.zeros_like(self._flags)])
+        self.kf.step_values(s, self._values[n])
+        self._flags[n] = s.flag
+        self._n = n + 1
+        return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
 
     def finish(self) -> np.ndarray:
-        return _as_rows(self.rows)
+        return rows_from_values(self._values[:self._n], self._flags[:self._n])
 
 
 class FixedLagEstimator(_Estimator):

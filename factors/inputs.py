@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import math
 
+import numba
 import numpy as np
 
 from propsense.config import VehicleConfig
@@ -65,6 +66,8 @@ class StepData:
 _F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
 _COV_P = [_F[f"cov_p_{c}"] for c in ("xx", "xy", "xz", "yy", "yz", "zz")]
 _COV_BZ_DIAG = [_F[f"cov_bz_{c}"] for c in ("xx", "yy", "zz")]
+_F_POS_VALID, _F_PX, _F_PY, _F_PZ = _F["pos_valid"], _F["px"], _F["py"], _F["pz"]
+_F_RAY_X, _F_RAY_Y, _F_RAY_Z, _F_DEPTH = _F["ray_x"], _F["ray_y"], _F["ray_z"], _F["depth_m"]
 _NAN3 = np.full(3, np.nan)
 _I3 = np.eye(3)
 _DOWN = np.array([0.0, 0.0, -1.0])
@@ -83,6 +86,102 @@ def _finite_positive_definite(C: np.ndarray) -> bool:
     return bool(m1 > 1e-12 and m2 > 1e-24 and m3 > 1e-36)
 
 
+@numba.njit(cache=True)
+def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torque_matrix):
+    """Compiled :meth:`InputConditioner.condition_rpm` plus the three linear maps of Ω²
+    (thrust, the paper's rates, the torque's angular acceleration). Updates ``last_sq`` in place.
+    Compiled because at 100 Hz numpy's per-call overhead on 4-element arrays dominates."""
+    n = om.shape[0]
+    sq = np.empty(n)
+    incomplete = False
+    for i in range(n):
+        v = om[i] * om[i]
+        if math.isfinite(v):
+            last_sq[i] = v
+        else:
+            incomplete = True
+            v = last_sq[i]
+        sq[i] = v
+    if incomplete:
+        total, count = 0.0, 0
+        for i in range(n):
+            if math.isfinite(sq[i]):
+                total += sq[i]
+                count += 1
+        fill = total / count if count > 0 else hover_sq
+        for i in range(n):
+            if not math.isfinite(sq[i]):
+                sq[i] = fill
+    thrust = 0.0
+    for i in range(n):
+        thrust += thrust_row[i] * sq[i]
+    rates = np.zeros(2)
+    torque = np.zeros(2)
+    for j in range(2):
+        for i in range(n):
+            rates[j] += rates_matrix[j, i] * sq[i]
+            torque[j] += torque_matrix[j, i] * sq[i]
+    return sq, incomplete, thrust, rates, torque
+
+
+@numba.njit(cache=True)
+def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov_scale, sigma_lat_m, depth_k):
+    """Compiled body of :meth:`InputConditioner.position` after the validity checks: the
+    floored, scaled covariance (or the fallback model) and its σ_lat, σ_depth.
+    Returns (ok, z, C, σ_lat², σ_depth², white_scale)."""
+    z = np.empty(3)
+    z[0], z[1], z[2] = z0, z1, z2
+    C = np.empty((3, 3))
+    if not (math.isfinite(z0) and math.isfinite(z1) and math.isfinite(z2)):
+        return False, z, C, 0.0, 0.0, 0.0
+    ray = np.empty(3)
+    ray_norm = 0.0
+    if math.isfinite(r0) and math.isfinite(r1) and math.isfinite(r2):
+        ray_norm = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    if ray_norm > 1e-9:
+        ray[0], ray[1], ray[2] = r0 / ray_norm, r1 / ray_norm, r2 / ray_norm
+    else:
+        ray[0], ray[1], ray[2] = 0.0, 0.0, -1.0
+    xx, xy, xz, yy, yz, zz = cov6[0], cov6[1], cov6[2], cov6[3], cov6[4], cov6[5]
+    C[0, 0], C[0, 1], C[0, 2] = xx, xy, xz
+    C[1, 0], C[1, 1], C[1, 2] = xy, yy, yz
+    C[2, 0], C[2, 1], C[2, 2] = xz, yz, zz
+    finite = True
+    for i in range(3):
+        for j in range(3):
+            if not math.isfinite(C[i, j]):
+                finite = False
+    if floor_m > 0 and finite:
+        f2 = floor_m * floor_m
+        for i in range(3):
+            for j in range(3):
+                C[i, j] = C[i, j] + f2 * ((1.0 if i == j else 0.0) - ray[i] * ray[j])
+    white_scale = cov_scale
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = C[i, j] * white_scale
+    m1 = C[0, 0]
+    m2 = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
+    m3 = (C[0, 0] * (C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]) - C[0, 1] * (C[1, 0] * C[2, 2] - C[1, 2] * C[2, 0])
+          + C[0, 2] * (C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]))
+    pd = finite and m1 > 1e-12 and m2 > 1e-24 and m3 > 1e-36
+    if not pd:
+        if not (math.isfinite(depth) and depth > 0):
+            return False, z, C, 0.0, 0.0, 0.0
+        s_lat, s_depth = sigma_lat_m, depth_k * depth * depth
+        for i in range(3):
+            for j in range(3):
+                C[i, j] = s_lat * s_lat * (1.0 if i == j else 0.0) + (s_depth * s_depth - s_lat * s_lat) * ray[i] * ray[j]
+        white_scale = 1.0
+    s_depth2 = 0.0
+    for i in range(3):
+        for j in range(3):
+            s_depth2 += ray[i] * C[i, j] * ray[j]
+    s_depth2 = max(s_depth2, 1e-12)
+    s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
+    return True, z, C, s_lat2, s_depth2, white_scale
+
+
 class InputConditioner:
     """Turns a stream of :class:`EstimatorInput` into :class:`StepData` (carries RPM state)."""
 
@@ -94,9 +193,10 @@ class InputConditioner:
         # The three linear maps of Ω² (models.thrust_accel, paper_body_rates, torque_angular_accel)
         # as matrices, evaluated once.
         eye = np.eye(n)
-        self._thrust_row = thrust_accel(eye, vehicle)
-        self._paper_rates_matrix = paper_body_rates(eye, vehicle).T
-        self._torque_matrix = torque_angular_accel(eye, vehicle, noise.inertia_xx_kg_m2, noise.inertia_yy_kg_m2).T
+        self._thrust_row = np.ascontiguousarray(thrust_accel(eye, vehicle), float)
+        self._paper_rates_matrix = np.ascontiguousarray(paper_body_rates(eye, vehicle).T, float)
+        self._torque_matrix = np.ascontiguousarray(
+            torque_angular_accel(eye, vehicle, noise.inertia_xx_kg_m2, noise.inertia_yy_kg_m2).T, float)
         # The measurement biases' stationary covariances, held from the last usable measurement.
         base0 = self._fallback_cov(BIAS_HOLD_DEPTH_M, _DOWN)
         self._bias_pos_cov = noise.pos_bias_scale * base0
@@ -109,20 +209,16 @@ class InputConditioner:
         return s_lat**2 * np.eye(3) + (s_depth**2 - s_lat**2) * np.outer(ray, ray)
 
     def condition_rpm(self, omega_rad_s) -> tuple[np.ndarray, bool]:
+        return self._rpm(omega_rad_s)[:2]
+
+    def _rpm(self, omega_rad_s):
+        """(Ω², incomplete, T/m, the paper's rates, the torque's angular acceleration)."""
         n = len(self.vehicle.motors)
         om = np.asarray(omega_rad_s, float).ravel() if omega_rad_s is not None else np.full(n, np.nan)
         if om.shape != (n,):
             raise ValueError(f"omega_rad_s must have one value per motor ({n}), got shape {om.shape}")
-        sq = om * om
-        known = np.isfinite(sq)
-        self._last_omega_sq[known] = sq[known]
-        incomplete = not known.all()
-        if incomplete:
-            sq = np.where(known, sq, self._last_omega_sq)
-            missing = ~np.isfinite(sq)
-            if missing.any():
-                sq[missing] = np.mean(sq[~missing]) if (~missing).any() else self._hover_omega_sq
-        return sq, incomplete
+        return _condition_rpm_kernel(om, self._last_omega_sq, self._hover_omega_sq, self._thrust_row,
+                                     self._paper_rates_matrix, self._torque_matrix)
 
     def position(self, m) -> tuple[bool, np.ndarray, np.ndarray, float, float]:
         """(ok, z, world covariance, σ_lat, σ_depth) of a measurement row (or its ``item()`` tuple)."""
@@ -130,31 +226,18 @@ class InputConditioner:
         if m is None:
             return bad
         f = m if isinstance(m, tuple) else m.item()
-        if not f[_F["pos_valid"]]:
+        if not f[_F_POS_VALID]:
             return bad
-        z = np.array([f[_F["px"]], f[_F["py"]], f[_F["pz"]]], float)
-        if not np.isfinite(z).all():
+        n = self.noise
+        ok, z, C, s_lat2, s_depth2, white_scale = _condition_position_kernel(
+            float(f[_F_PX]), float(f[_F_PY]), float(f[_F_PZ]), float(f[_F_RAY_X]), float(f[_F_RAY_Y]),
+            float(f[_F_RAY_Z]), np.array([f[i] for i in _COV_P], float), float(f[_F_DEPTH]),
+            n.sigma_lat_floor_m, n.pos_cov_scale, n.sigma_lat_m, n.sigma_depth_per_m2)
+        if not ok:
             return bad
-        ray = np.array([f[_F["ray_x"]], f[_F["ray_y"]], f[_F["ray_z"]]], float)
-        ray_norm = math.sqrt(ray @ ray) if np.isfinite(ray).all() else 0.0
-        ray = ray / ray_norm if ray_norm > 1e-9 else _DOWN
-        xx, xy, xz, yy, yz, zz = (f[i] for i in _COV_P)
-        C = np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]], float)
-        if self.noise.sigma_lat_floor_m > 0 and np.isfinite(C).all():
-            C = C + self.noise.sigma_lat_floor_m**2 * (_I3 - np.outer(ray, ray))
-        white_scale = self.noise.pos_cov_scale  # R = white_scale × base
-        C = C * white_scale
-        if not _finite_positive_definite(C):
-            depth = float(f[_F["depth_m"]])
-            if not (np.isfinite(depth) and depth > 0):
-                return bad
-            C = self._fallback_cov(depth, ray)
-            white_scale = 1.0
-        s_depth2 = max(float(ray @ C @ ray), 1e-12)
-        s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
-        if self.noise.pos_bias:
+        if n.pos_bias:
             # Σ_βp = pos_bias_scale × base, the same matrix as R up to the ratio of the scales
-            k = self.noise.pos_bias_scale / white_scale
+            k = n.pos_bias_scale / white_scale
             self._bias_pos_cov = k * C
             self._bias_pos_var_kf = np.array([k * s_lat2, k * s_lat2, k * s_depth2])
         return True, z, C, math.sqrt(s_lat2), math.sqrt(s_depth2)
@@ -179,23 +262,26 @@ class InputConditioner:
         return True, np.array([x / nz, y / nz, z / nz]), sigma
 
     def __call__(self, inp: EstimatorInput) -> StepData:
-        if not np.isfinite(inp.t_s):
+        t_s = float(inp.t_s)
+        if not math.isfinite(t_s):
             raise ValueError(f"EstimatorInput.t_s must be finite, got {inp.t_s}")
-        sq, incomplete = self.condition_rpm(inp.omega_rad_s)
+        sq, incomplete, thrust, rates, torque = self._rpm(inp.omega_rad_s)
         f = inp.measurement.item() if inp.measurement is not None else None
         pos_ok, z, R, s_lat, s_depth = self.position(f)
         bz_ok, zb, s_bz = self.bz(f)
-        yaw = float(inp.yaw_rad) if np.isfinite(inp.yaw_rad) else 0.0
+        yaw = float(inp.yaw_rad)
+        if not math.isfinite(yaw):
+            yaw = 0.0
+        window = float(inp.rpm_window_s)
         flag = (0 if (pos_ok and bz_ok) else FLAG_PREDICTED) | (FLAG_RPM_INCOMPLETE if incomplete else 0)
-        n = self.noise
         return StepData(
-            t_s=float(inp.t_s),
+            t_s=t_s,
             omega_sq=sq,
-            specific_thrust=float(self._thrust_row @ sq),
-            paper_rates=self._paper_rates_matrix @ sq,
-            torque_accel=self._torque_matrix @ sq,
+            specific_thrust=thrust,
+            paper_rates=rates,
+            torque_accel=torque,
             yaw=yaw,
-            rpm_window_s=float(inp.rpm_window_s) if np.isfinite(inp.rpm_window_s) and inp.rpm_window_s > 0 else 0.0,
+            rpm_window_s=window if math.isfinite(window) and window > 0 else 0.0,
             rpm_centred=bool(inp.rpm_centre_stamped),
             pos_ok=pos_ok,
             z_pos=z,

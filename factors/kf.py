@@ -164,6 +164,90 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
         Pb[i, i] += q_dt
 
 
+@numba.njit(cache=True)
+def _orientation_predict(b0, b1, b2, wx, wy, dt, yaw):
+    """Compiled :func:`factors.models.paper_orientation_predict` (the same expressions)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    x, y, z = c * b0 + s * b1, -s * b0 + c * b1, b2
+    n = math.sqrt(max(x * x + z * z, 1e-24))
+    r = math.sqrt(n * n + y * y)
+    ct, st, sp, cp = z / n, x / n, -y / r, n / r
+    o0 = wx * ct + wy * st * sp
+    o1 = wy * cp
+    o2 = -wx * st + wy * ct * sp
+    w0, w1, w2 = c * o0 - s * o1, s * o0 + c * o1, o2
+    n0 = b0 + (w1 * b2 - w2 * b1) * dt
+    n1 = b1 + (w2 * b0 - w0 * b2) * dt
+    n2 = b2 + (w0 * b1 - w1 * b0) * dt
+    inv = 1.0 / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+    return n0 * inv, n1 * inv, n2 * inv
+
+
+@numba.njit(cache=True)
+def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
+             bias_pos_var, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos, sigma_lat,
+             sigma_depth, t_s, out):
+    """One whole :meth:`PaperKF.step` in place: predict (when ``predict``; the same operations
+    as :meth:`PaperKF.predict`), update (:meth:`PaperKF.update`), and the estimate row's
+    float values into ``out`` (32: t, the 8 states, their 8 σ, the 15 p–v covariances, in
+    ``ESTIMATE_DTYPE`` order without ``flag``; as :func:`estimate_row`). One compiled call:
+    at 100 Hz the Python and numpy call overhead of the separate steps was most of the cost."""
+    if predict:
+        accel = np.empty(3)
+        accel[0] = specific_thrust * xb[0] + _G[0]
+        accel[1] = specific_thrust * xb[1] + _G[1]
+        accel[2] = specific_thrust * xb[2] + _G[2]
+        thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
+        _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var)
+        nb0, nb1, nb2 = _orientation_predict(xb[0], xb[1], xb[2], rate_x, rate_y, dt, yaw)
+        xb[0], xb[1], xb[2] = nb0, nb1, nb2
+        for i in range(3, xb.shape[0]):
+            xb[i] *= phi_b
+        _predict_orientation_cov(Pb, phi_b, q_bz_dt, bias_bz_var)
+    if bz_ok:
+        Rb = np.zeros((3, 3))
+        for i in range(3):
+            Rb[i, i] = sigma_bz * sigma_bz
+        _update3(xb, Pb, z_bz, Rb, 0, 3 if xb.shape[0] == 6 else -1)
+    if pos_ok:
+        R = np.zeros((3, 3))
+        R[0, 0] = sigma_lat * sigma_lat
+        R[1, 1] = sigma_lat * sigma_lat
+        R[2, 2] = sigma_depth * sigma_depth
+        _update3(x, P, z_pos, R, 0, 6 if x.shape[0] == 9 else -1)
+    # the row: roll/pitch by the yaw-free decomposition, σ by first-order propagation
+    bx, by, bz = xb[0], xb[1], xb[2]
+    n2 = max(bx * bx + bz * bz, 1e-24)
+    n = math.sqrt(n2)
+    r2 = n2 + by * by
+    roll = math.asin(min(max(-by / math.sqrt(r2), -1.0), 1.0))
+    pitch = math.atan2(bx, bz)
+    k = by / r2
+    J = np.empty((2, 3))
+    J[0, 0], J[0, 1], J[0, 2] = k * bx / n, (k * by - 1.0) / n, k * bz / n
+    J[1, 0], J[1, 1], J[1, 2] = bz / n2, 0.0, -bx / n2
+    deg = 180.0 / np.pi
+    out[0] = t_s
+    for i in range(6):
+        out[1 + i] = x[i]
+    out[7], out[8] = roll * deg, pitch * deg
+    for i in range(6):
+        out[9 + i] = math.sqrt(max(P[i, i], 0.0))
+    for a in range(2):
+        v = 0.0
+        for i in range(3):
+            ji = 0.0
+            for j in range(3):
+                ji += Pb[i, j] * J[a, j]
+            v += J[a, i] * ji
+        out[15 + a] = math.sqrt(max(v, 0.0)) * deg
+    m = 17
+    for i in range(6):
+        for j in range(i + 1, 6):
+            out[m] = P[i, j]
+            m += 1
+
+
 def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, R: np.ndarray):
     """Standard update with H selecting the 3 states ``sl`` (H = [I 0] or I):
     K = P Hᵀ (H P Hᵀ + R)⁻¹, x ← x + K (z − H x), P ← P − K S Kᵀ."""
@@ -292,14 +376,49 @@ class PaperKF:
 
     def step(self, s: StepData) -> np.ndarray:
         """Predict to ``s.t_s`` (nothing on the first step) then update; returns the estimate row."""
+        values = np.empty(ROW_VALUES)
+        flag = self.step_values(s, values)
+        return rows_from_values(values[None], np.array([flag]))[0]
+
+    def step_values(self, s: StepData, out: np.ndarray) -> int:
+        """:meth:`step` in one compiled call (:func:`_kf_step`, the same operations as
+        :meth:`predict` then :meth:`update`); writes the row's float values into ``out``
+        (``ROW_VALUES``, see :func:`rows_from_values`) and returns its flag."""
         if self.t is None:
             self._initialise(s)
+            dt = 0.0
         else:
             dt = s.t_s - self.t
             if dt < 0:
                 raise ValueError(f"inputs must be in time order: {s.t_s} after {self.t}")
-            self.predict(s, dt)
+        predict = self.t is not None
+        n = self.noise
+        phi = math.exp(-dt / n.pos_bias_tau_s) if self.pos_bias else 1.0
+        phi_b = math.exp(-dt / n.bz_bias_tau_s) if self.bz_bias else 1.0
+        _kf_step(self.x, self.P, self.xb, self.Pb_full, predict, dt, float(s.specific_thrust),
+                 float(s.paper_rates[0]), float(s.paper_rates[1]), float(s.yaw), self._q_pv, n.thrust_dir_corr_s,
+                 phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_b, n.q_bz * dt, float(s.bias_bz_var),
+                 s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
+                 float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s), out)
         self.t = s.t_s
-        self.update(s)
-        flag = s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)
-        return estimate_row(s.t_s, self.x[0:3], self.x[3:6], self.b, self.P, self.Pb_full[0:3, 0:3], flag)
+        self.position_seen |= bool(s.pos_ok)
+        return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)
+
+
+#: Float values of one ESTIMATE_DTYPE row (all fields but ``flag``, in order).
+ROW_VALUES = len(ESTIMATE_DTYPE.names) - 1
+_FLAG_OFFSET = ESTIMATE_DTYPE.fields["flag"][1]
+assert _FLAG_OFFSET == 8 * 17 and ESTIMATE_DTYPE.names[17] == "flag" and ESTIMATE_DTYPE.itemsize == 8 * ROW_VALUES + 1
+
+
+def rows_from_values(values: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    """ESTIMATE_DTYPE rows from (N, ``ROW_VALUES``) floats in field order (flag left out) and
+    (N,) flags, by copying bytes (the dtype is packed: 17 float64, the int8 flag, 15 float64)."""
+    values = np.ascontiguousarray(values, np.float64)
+    N = len(values)
+    out = np.empty(N, ESTIMATE_DTYPE)
+    raw = out.view(np.uint8).reshape(N, ESTIMATE_DTYPE.itemsize)
+    raw[:, :_FLAG_OFFSET] = np.ascontiguousarray(values[:, :17]).view(np.uint8)
+    raw[:, _FLAG_OFFSET] = np.asarray(flags).astype(np.int8).view(np.uint8)
+    raw[:, _FLAG_OFFSET + 1:] = np.ascontiguousarray(values[:, 17:]).view(np.uint8)
+    return out

@@ -1,0 +1,121 @@
+"""The compiled fast paths of the estimators against the plain computations they replace:
+the fused KF step against predict/update/estimate_row, the compiled input conditioning
+against the numpy expressions of the conditioning rules."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import synthetic_flight as sf  # noqa: E402
+
+from factors import NoiseParams, empty_measurement  # noqa: E402
+from factors.inputs import InputConditioner  # noqa: E402
+from factors.kf import PaperKF, estimate_row  # noqa: E402
+from factors.models import paper_body_rates, thrust_accel, torque_angular_accel  # noqa: E402
+from propsense.records import ESTIMATE_DTYPE  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def flight():
+    fl = sf.make_flight(duration_s=4.0, seed=4, yaw_amp_rad=0.5)
+    m = fl.measurements.copy()
+    m["pos_valid"][50:80] = False
+    m["bz_valid"][100:130] = False
+    m["px"][150] = np.nan  # NaN behind a valid flag
+    m["cov_p_xx"][160:170] = np.nan  # no usable covariance: the fallback model
+    m["ray_x"][175] = np.nan  # no usable ray: straight down
+    m["cov_p_xy"][180] = 10.0  # not positive definite
+    fl.measurements = m
+    inputs = fl.inputs()
+    om = fl.omega_meas.copy()
+    om[200:230, 1] = np.nan  # one motor unknown: held
+    om[240:250] = np.nan  # all unknown: held
+    for k in range(200, 250):
+        inputs[k].omega_rad_s = om[k]
+    inputs[260].measurement = None
+    inputs[261].measurement = empty_measurement(inputs[261].t_s)
+    return fl, inputs
+
+
+@pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise()], ids=["bias", "paper", "synthetic"])
+def test_compiled_kf_step_is_predict_update_and_estimate_row(flight, noise):
+    fl, inputs = flight
+    cond = InputConditioner(fl.vehicle, noise)
+    fast, ref = PaperKF(fl.vehicle, noise), PaperKF(fl.vehicle, noise)
+    for k, inp in enumerate(inputs):
+        s = cond(inp)
+        got = fast.step(s)
+        if ref.t is None:
+            ref._initialise(s)
+        else:
+            ref.predict(s, s.t_s - ref.t)
+        ref.t = s.t_s
+        ref.update(s)
+        want = estimate_row(s.t_s, ref.x[0:3], ref.x[3:6], ref.b, ref.P, ref.Pb, s.flag | (0 if ref.position_seen else 4))
+        assert got.dtype == ESTIMATE_DTYPE
+        assert got["flag"] == want["flag"]
+        for c in ESTIMATE_DTYPE.names:
+            # the same operations in a different order of summation: rounding only
+            np.testing.assert_allclose(got[c], want[c], rtol=1e-12, atol=1e-12, err_msg=f"{c} at step {k}")
+        np.testing.assert_allclose(fast.P, ref.P, rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(fast.Pb_full, ref.Pb_full, rtol=1e-12, atol=1e-15)
+
+
+def _reference_position(noise, f, names):
+    """The position conditioning rules of factors.inputs written plainly in numpy."""
+    g = {n: f[i] for i, n in enumerate(names)}
+    if not g["pos_valid"]:
+        return None
+    z = np.array([g["px"], g["py"], g["pz"]], float)
+    if not np.isfinite(z).all():
+        return None
+    ray = np.array([g["ray_x"], g["ray_y"], g["ray_z"]], float)
+    nr = math.sqrt(ray @ ray) if np.isfinite(ray).all() else 0.0
+    ray = ray / nr if nr > 1e-9 else np.array([0.0, 0.0, -1.0])
+    c = [g[f"cov_p_{k}"] for k in ("xx", "xy", "xz", "yy", "yz", "zz")]
+    C = np.array([[c[0], c[1], c[2]], [c[1], c[3], c[4]], [c[2], c[4], c[5]]], float)
+    if noise.sigma_lat_floor_m > 0 and np.isfinite(C).all():
+        C = C + noise.sigma_lat_floor_m**2 * (np.eye(3) - np.outer(ray, ray))
+    C = C * noise.pos_cov_scale
+    if not (np.isfinite(C).all() and np.all(np.linalg.eigvalsh(C) > 1e-12)):
+        depth = float(g["depth_m"])
+        if not (np.isfinite(depth) and depth > 0):
+            return None
+        sl, sd = noise.sigma_lat_m, noise.sigma_depth_per_m2 * depth**2
+        C = sl**2 * np.eye(3) + (sd**2 - sl**2) * np.outer(ray, ray)
+    sd2 = max(float(ray @ C @ ray), 1e-12)
+    sl2 = max(0.5 * (np.trace(C) - sd2), 1e-12)
+    return z, C, math.sqrt(sl2), math.sqrt(sd2)
+
+
+@pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["default", "synthetic"])
+def test_compiled_conditioning_follows_the_rules(flight, noise):
+    fl, inputs = flight
+    cond = InputConditioner(fl.vehicle, noise)
+    names = fl.measurements.dtype.names
+    eye = np.eye(len(fl.vehicle.motors))
+    last = np.full(len(fl.vehicle.motors), np.nan)
+    for inp in inputs:
+        s = cond(inp)
+        # RPM: unknown speeds held, never-seen ones the mean of the others
+        sq = np.asarray(inp.omega_rad_s, float) ** 2
+        known = np.isfinite(sq)
+        last[known] = sq[known]
+        sq = np.where(known, sq, last)
+        np.testing.assert_allclose(s.omega_sq, sq, rtol=1e-15)
+        assert bool(s.flag & 2) == (not known.all())
+        np.testing.assert_allclose(s.specific_thrust, thrust_accel(eye, fl.vehicle) @ sq, rtol=1e-13)
+        np.testing.assert_allclose(s.paper_rates, paper_body_rates(eye, fl.vehicle).T @ sq, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(s.torque_accel, torque_angular_accel(eye, fl.vehicle, noise.inertia_xx_kg_m2,
+                                                                        noise.inertia_yy_kg_m2).T @ sq, rtol=1e-12, atol=1e-9)
+        ref = None if inp.measurement is None else _reference_position(noise, inp.measurement.item(), names)
+        assert s.pos_ok == (ref is not None)
+        if ref is not None:
+            z, C, sl, sd = ref
+            np.testing.assert_array_equal(s.z_pos, z)
+            np.testing.assert_allclose(s.R_pos, C, rtol=1e-13, atol=1e-18)
+            np.testing.assert_allclose([s.sigma_lat, s.sigma_depth], [sl, sd], rtol=1e-12)
