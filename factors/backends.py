@@ -37,7 +37,7 @@ from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE
 
 from .graph import (
-    StepArrays, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks, window_blocks,
+    StepArrays, chain_covariances, chain_solve, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks, window_blocks,
     window_pairs,
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
@@ -368,7 +368,50 @@ class BatchEstimator(_Estimator):
         st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
         prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque",
                               kf_axes=self.model.kf_linear)
-        X = self.initial_guess(st, prior[0])
+        X0 = self.initial_guess(st, prior[0])
+        solved = None
+        if not self._has_window_factors(st):
+            solved = self._solve_chain(X0, st, st_next, prior)
+        if solved is None:  # RPM-window factors (not a chain), or Cholesky found the system ill-conditioned
+            solved = self._solve_gtsam(X0, st, st_next, prior)
+        X, covs = solved
+        self.solve_s = time.perf_counter() - start
+        return estimates_from_states(st.t_s, X, covs, st.flag)
+
+    def _has_window_factors(self, st: StepArrays) -> bool:
+        return (self.model.rotation == "torque" and not self.model.kf_linear
+                and len(window_pairs(st.t_s, st.rpm_window_s, st.rpm_centred)[0]) > 0)
+
+    def _solve_chain(self, X: np.ndarray, st: StepArrays, st_next: StepArrays, prior):
+        """Gauss–Newton with the block-tridiagonal Cholesky of :func:`factors.graph.chain_solve`
+        (the same factorisation GTSAM's multifrontal Cholesky computes on a chain) and the
+        marginals by its backward recursion; None when a pivot is not positive."""
+        x0_mean, P0 = prior
+        N, D = X.shape
+        L = np.empty((N, D, D))
+        M = np.empty((max(N - 1, 0), D, D))
+        self.step_norms = []
+        for it in range(self.max_iterations):
+            A0, b0 = prior_rows(self.model, self.noise, X[0], x0_mean, P0, st_next_first(st))
+            if N > 1:
+                blk = step_blocks(self.model, self.noise, X[:-1], X[1:], st_next)
+                Ap, An, b = (np.ascontiguousarray(a) for a in (blk.A_prev, blk.A_next, blk.b))
+            else:
+                Ap = An = np.zeros((0, 1, D))
+                b = np.zeros((0, 1))
+            ok, dX = chain_solve(A0.T @ A0, A0.T @ b0, Ap, An, b, L, M)
+            if not ok:
+                return None
+            X = X + dX
+            self.iterations = it + 1
+            self.step_norms.append(float(np.max(np.abs(dX))))
+            if self.step_norms[-1] < self.tol:
+                break
+        # The last iteration's linearisation is the one at the converged point (its step < tol).
+        return X, chain_covariances(L, M)
+
+    def _solve_gtsam(self, X: np.ndarray, st: StepArrays, st_next: StepArrays, prior):
+        """Gauss–Newton over GTSAM JacobianFactors, multifrontal elimination (any factor span)."""
         N, D = X.shape
         self.step_norms = []
         for it in range(self.max_iterations):
@@ -381,14 +424,12 @@ class BatchEstimator(_Estimator):
             self.step_norms.append(float(np.max(np.abs(dX))))
             if np.max(np.abs(dX)) < self.tol:
                 break
-        # The last iteration's linearisation is the one at the converged point (its step < tol).
         try:
             covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
         except RuntimeError:
             bayes_tree = g.eliminateMultifrontal(function=gtsam.EliminateQR)
             covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
-        self.solve_s = time.perf_counter() - start
-        return estimates_from_states(st.t_s, X, covs, st.flag)
+        return X, covs
 
 
 def _eliminate(g: gtsam.GaussianFactorGraph) -> gtsam.GaussianBayesTree:

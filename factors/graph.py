@@ -8,9 +8,12 @@ a handful of numpy calls). Step 0 contributes the prior and its measurements.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 from propsense.frames import GRAVITY_WORLD
@@ -285,3 +288,122 @@ def estimates_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flag
     out["flag"] = flags
     set_pv_covariance(out, covs)
     return out
+
+
+# --------------------------------------------------------------------------- chain solver
+#
+# The batch graph without RPM-window factors is a chain: a unary block on x_0 and one block
+# per step over (x_{k−1}, x_k). Its normal equations H δ = g (H = AᵀA, g = Aᵀb of the whitened
+# rows ‖A δ − b‖²) are block tridiagonal, and the block Cholesky factorisation H = L Lᵀ along the
+# chain is what GTSAM's multifrontal Cholesky does on it (one clique per state), without the
+# per-factor Python objects: L has diagonal blocks L_k and sub-diagonal blocks M_kᵀ,
+#   S_0 = H_00,  L_k L_kᵀ = S_k,  M_k = L_k⁻¹ H_{k,k+1},  S_{k+1} = H_{k+1,k+1} − M_kᵀ M_k,
+#   y_k = L_k⁻¹ (g_k − M_{k−1}ᵀ y_{k−1}),  δ_k = L_k⁻ᵀ (y_k − M_k δ_{k+1}),
+# and the marginal covariances (the diagonal blocks of H⁻¹) follow backwards, RTS-like:
+#   Σ_{N−1} = L_{N−1}⁻ᵀ L_{N−1}⁻¹,  Σ_k = L_k⁻ᵀ (I + M_k Σ_{k+1} M_kᵀ) L_k⁻¹.
+
+
+@numba.njit(cache=True)
+def _cholesky_lower(S, L):
+    """L Lᵀ = S (lower, in ``L``); False when a pivot is not positive (S not positive definite)."""
+    n = S.shape[0]
+    for j in range(n):
+        d = S[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not (d > 0.0) or not math.isfinite(d):
+            return False
+        ljj = math.sqrt(d)
+        L[j, j] = ljj
+        for i in range(j + 1, n):
+            v = S[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / ljj
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@numba.njit(cache=True)
+def _forward_substitute(L, B):
+    """L⁻¹ B for lower-triangular L and B (n, m), in place in B."""
+    n, m = B.shape
+    for i in range(n):
+        inv = 1.0 / L[i, i]
+        for c in range(m):
+            v = B[i, c]
+            for k in range(i):
+                v -= L[i, k] * B[k, c]
+            B[i, c] = v * inv
+
+
+@numba.njit(cache=True)
+def _backward_substitute_t(L, v):
+    """L⁻ᵀ v for lower-triangular L and v (n,), in place."""
+    n = v.shape[0]
+    for i in range(n - 1, -1, -1):
+        s = v[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * v[k]
+        v[i] = s / L[i, i]
+
+
+@numba.njit(cache=True)
+def chain_solve(U0, g0, A_prev, A_next, b, L, M):
+    """Solve the chain's normal equations by block Cholesky (see the comment above).
+
+    ``U0`` (D, D), ``g0`` (D,): the unary rows' AᵀA and Aᵀb on x_0; ``A_prev``, ``A_next``
+    (K, m, D), ``b`` (K, m): the whitened step blocks over (x_k, x_{k+1}), K = N − 1.
+    Fills the factorisation ``L`` (N, D, D), ``M`` (K, D, D); returns (ok, δ (N, D)).
+    ok is False when a pivot is not positive (then δ is undefined)."""
+    K = A_prev.shape[0]
+    N = K + 1
+    D = U0.shape[0]
+    y = np.zeros((N, D))
+    delta = np.zeros((N, D))
+    S = U0.copy()
+    g = g0.copy()
+    for k in range(N):
+        if k < K:
+            Ap = A_prev[k]
+            S += Ap.T @ Ap
+            g += Ap.T @ b[k]
+        if not _cholesky_lower(S, L[k]):
+            return False, delta
+        yk = g.reshape(D, 1).copy()
+        _forward_substitute(L[k], yk)
+        y[k] = yk[:, 0]
+        if k < K:
+            An = A_next[k]
+            Mk = A_prev[k].T @ An
+            _forward_substitute(L[k], Mk)
+            M[k] = Mk
+            S = An.T @ An - Mk.T @ Mk
+            g = An.T @ b[k] - Mk.T @ y[k]
+    for k in range(N - 1, -1, -1):
+        v = y[k].copy()
+        if k < K:
+            v -= M[k] @ delta[k + 1]
+        _backward_substitute_t(L[k], v)
+        delta[k] = v
+    return True, delta
+
+
+@numba.njit(cache=True)
+def chain_covariances(L, M):
+    """Marginal covariances Σ_k (N, D, D) of the factorised chain (:func:`chain_solve`)."""
+    N, D = L.shape[0], L.shape[1]
+    covs = np.empty((N, D, D))
+    eye = np.eye(D)
+    Linv = np.empty((D, D))
+    for k in range(N - 1, -1, -1):
+        Linv[:, :] = eye
+        _forward_substitute(L[k], Linv)
+        if k == N - 1:
+            inner = eye.copy()
+        else:
+            inner = eye + M[k] @ covs[k + 1] @ M[k].T
+        C = Linv.T @ inner @ Linv
+        covs[k] = 0.5 * (C + C.T)
+    return covs

@@ -119,3 +119,54 @@ def test_compiled_conditioning_follows_the_rules(flight, noise):
             np.testing.assert_array_equal(s.z_pos, z)
             np.testing.assert_allclose(s.R_pos, C, rtol=1e-13, atol=1e-18)
             np.testing.assert_allclose([s.sigma_lat, s.sigma_depth], [sl, sd], rtol=1e-12)
+
+
+@pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["bias", "synthetic"])
+def test_batch_chain_solver_is_gtsams_elimination(flight, noise):
+    """The block-tridiagonal Cholesky and its backward marginal recursion give GTSAM's
+    multifrontal solution and marginal covariances (same Gauss–Newton iterations)."""
+    from factors import BatchEstimator
+
+    fl, inputs = flight
+    fast, ref = BatchEstimator(fl.vehicle, noise), BatchEstimator(fl.vehicle, noise)
+    ref._solve_chain = lambda *args: None  # force the GTSAM path
+    for inp in inputs[:250]:
+        fast.push(inp)
+        ref.push(inp)
+    a, b = fast.finish(), ref.finish()
+    assert fast.iterations == ref.iterations
+    for c in ESTIMATE_DTYPE.names:
+        if c == "flag":
+            np.testing.assert_array_equal(a[c], b[c])
+            continue
+        # two Cholesky factorisations of normal equations whose whitened rows span ~1e-1..1e4:
+        # they agree to ~1e-8 of each column's scale, not bitwise
+        scale = max(1.0, float(np.max(np.abs(b[c]))))
+        np.testing.assert_allclose(a[c], b[c], rtol=0, atol=1e-6 * scale, err_msg=c)
+
+
+def test_chain_covariances_are_the_inverse_of_the_normal_equations():
+    from factors.graph import chain_covariances, chain_solve
+
+    rng = np.random.default_rng(1)
+    N, D, m = 6, 4, 7
+    A0 = rng.normal(size=(D + 1, D))
+    b0 = rng.normal(size=D + 1)
+    Ap, An, b = rng.normal(size=(N - 1, m, D)), rng.normal(size=(N - 1, m, D)), rng.normal(size=(N - 1, m))
+    A = np.zeros(((D + 1) + (N - 1) * m, N * D))
+    rhs = np.zeros(len(A))
+    A[:D + 1, :D], rhs[:D + 1] = A0, b0
+    for k in range(N - 1):
+        r = slice(D + 1 + k * m, D + 1 + (k + 1) * m)
+        A[r, k * D:(k + 1) * D], A[r, (k + 1) * D:(k + 2) * D], rhs[r] = Ap[k], An[k], b[k]
+    L, M = np.empty((N, D, D)), np.empty((N - 1, D, D))
+    ok, delta = chain_solve(A0.T @ A0, A0.T @ b0, Ap, An, b, L, M)
+    assert ok
+    np.testing.assert_allclose(delta.ravel(), np.linalg.lstsq(A, rhs, rcond=None)[0], rtol=1e-10, atol=1e-12)
+    cov = np.linalg.inv(A.T @ A)
+    covs = chain_covariances(L, M)
+    for k in range(N):
+        np.testing.assert_allclose(covs[k], cov[k * D:(k + 1) * D, k * D:(k + 1) * D], rtol=1e-9, atol=1e-12)
+    bad = np.zeros((D, D))  # not positive definite: refused, not garbage
+    assert not chain_solve(bad, np.zeros(D), np.zeros((0, m, D)), np.zeros((0, m, D)), np.zeros((0, m)),
+                           np.empty((1, D, D)), np.empty((0, D, D)))[0]
