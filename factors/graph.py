@@ -114,6 +114,9 @@ def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: S
     rb, Jb = gf.unit_normal_measurement(x, st.z_bz, lay.bz_bias)
     wb = np.where(st.bz_ok, 1.0 / st.sigma_bz, 0.0)[:, None] * np.ones(3)
     rb, (Jb,) = gf.whiten(wb, rb, Jb)
+    if not model.kf_linear and noise.robust_huber_k > 0:  # Huber IRLS (smoothers only, see graph_factors)
+        wp, wb_ = gf.huber_sqrt_weights(rp, noise.robust_huber_k), gf.huber_sqrt_weights(rb, noise.robust_huber_k)
+        rp, Jp, rb, Jb = rp * wp[:, None], Jp * wp[:, None, None], rb * wb_[:, None], Jb * wb_[:, None, None]
     rows_r, rows_J = [rp, rb], [Jp, Jb]
     if not model.kf_linear:
         ru, Ju = gf.unit_norm(x)

@@ -24,6 +24,10 @@ Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
   * unit-normal (body z-axis) measurement   r = b_k − z_b; Σ = σ_m² I (paper).
   * depth-anisotropic position measurement  r = p_k − z_p; Σ = R_wc diag(σ_lat², σ_lat², σ_depth²) R_wcᵀ.
   * unit norm   r = ‖b_k‖ − 1; σ_unit.
+  * robust measurements (beyond the paper; both smoothers, never the KF or the graph run as
+    the KF): the position and b_z rows reweighted by the Huber loss of their whitened norm
+    (:func:`huber_sqrt_weights`, threshold ``NoiseParams.robust_huber_k`` σ), recomputed at
+    every relinearisation (IRLS).
   * measurement biases (beyond the paper; when ``NoiseParams`` carries them, see
     :func:`state_layout`): first-order Gauss–Markov  r = β_k − φ β_{k−1}, φ = exp(−Δt/τ),
     Σ = (1 − φ²) Σ_β; the measurements then read r = p_k + β_p,k − z_p and r = b_k + β_b,k − z_b.
@@ -314,6 +318,26 @@ def whiten(Wsq, r, *jacobians):
         rw = Wd * r
         Js = [Wd[:, :, None] * J for J in jacobians]
     return rw, Js
+
+
+def huber_sqrt_weights(r_whitened: np.ndarray, threshold: float) -> np.ndarray:
+    """Square roots of the Huber IRLS weights (N,) of whitened measurement residuals (N, m).
+
+    The Huber loss of the Mahalanobis norm s = ‖W r‖ is s²/2 for s ≤ k and k s − k²/2 beyond:
+    quadratic (Gaussian) for residuals the measurement's own covariance explains, linear for the
+    heavy tail (a mis-fitted outline, a merged blob). Minimised by iteratively reweighted least
+    squares, each Gauss–Newton linearisation weighting its rows by w = min(1, k/s) at the current
+    estimate, so whitened rows and Jacobians are multiplied by √w. ``threshold`` k is in units of
+    the measurement's σ (k ≤ 0: weights 1, the plain Gaussian factor). NaN residuals (rows a
+    missing measurement has zeroed) keep weight 1."""
+    r = np.asarray(r_whitened, float)
+    w = np.ones(r.shape[0])
+    if threshold <= 0:
+        return w
+    s = np.sqrt(np.sum(r * r, axis=1))
+    big = np.isfinite(s) & (s > threshold)
+    w[big] = np.sqrt(threshold / s[big])
+    return w
 
 
 def jacobian_factor(keys, jacobians, residual_whitened) -> gtsam.JacobianFactor:

@@ -146,6 +146,15 @@ class NoiseParams:
                     one chunk, ~0.1 at ten); batch roll/pitch RMSE 7.4/5.2° → 4.5/3.8° and
                     fixed-lag roll e/σ 2.2 → 1.4 at β = 0.
       ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction term.
+    Robust measurement loss (beyond the paper; the smoothers only: ``fixed-lag`` and ``batch``,
+    never ``kf`` nor the graph run as the KF, ``GraphModel(kf_linear=True)``):
+      ``robust_huber_k`` the Huber threshold on each measurement's Mahalanobis norm ‖W r‖, in
+                    units of that measurement's own σ (its R as above), applied to the position
+                    and the b_z rows by iteratively reweighted least squares at every
+                    relinearisation (graph_factors.huber_sqrt_weights); 0 = Gaussian. The
+                    frontend's errors are heavy-tailed (PnP depth median 3.7 cm, p95 25 cm on
+                    validation; b_z 14° median, 65° at p99): a quadratic loss lets one
+                    mis-fitted outline drag the smoothed trajectory.
     Priors and numerics:
       ``init_sigma_pos_m`` σ of the position prior before any position measurement,
       ``init_sigma_vel``, ``init_sigma_bz``, ``init_sigma_rate``, ``init_sigma_torque_bias``
@@ -181,6 +190,7 @@ class NoiseParams:
     pos_bias_scale: float = 0.6
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
+    robust_huber_k: float = 0.0
 
     @property
     def pos_bias(self) -> bool:
@@ -197,7 +207,7 @@ class NoiseParams:
         KF's process noise exactly as the paper's (no thrust-direction term)."""
         from dataclasses import replace
 
-        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0)
+        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, robust_huber_k=0.0)
 
 
 def empty_measurement(t_s: float) -> np.void:
