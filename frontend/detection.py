@@ -259,38 +259,6 @@ class ConnectedComponentsDetector:
         return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _add_to_window(xi, yi, owner, ox, oy, mom, bbox):
-    """Add the event at pixel (xi, yi) to its re-detection window, if any: ``owner[yi − oy,
-    xi − ox]`` is 1 + the index of the first window holding the pixel (0: none; see
-    :func:`_paint_windows`). Event sums (n, Σx, Σy, Σx², Σxy, Σy²) go to ``mom[j]``, the
-    bounding box to ``bbox[j]``. A lookup instead of testing each window per event: which
-    propeller an event belongs to is a coin flip for the branch predictor."""
-    xx = xi - ox
-    yy = yi - oy
-    if xx < 0 or yy < 0 or xx >= owner.shape[1] or yy >= owner.shape[0]:
-        return
-    j = np.int64(owner[yy, xx]) - 1
-    if j < 0:
-        return
-    xf = np.float64(xi)
-    yf = np.float64(yi)
-    mom[j, 0] += 1.0
-    mom[j, 1] += xf
-    mom[j, 2] += yf
-    mom[j, 3] += xf * xf
-    mom[j, 4] += xf * yf
-    mom[j, 5] += yf * yf
-    if xi < bbox[j, 0]:
-        bbox[j, 0] = xi
-    if yi < bbox[j, 1]:
-        bbox[j, 1] = yi
-    if xi > bbox[j, 2]:
-        bbox[j, 2] = xi
-    if yi > bbox[j, 3]:
-        bbox[j, 3] = yi
-
-
 @numba.njit(cache=True, nogil=True)
 def _paint_windows(win, ox, oy, owner):
     """owner[y − oy, x − ox] = j + 1 for the first elliptical window ``win[j] = (u, v, A, B, C,
@@ -312,28 +280,64 @@ def _paint_windows(win, ox, oy, owner):
 
 
 @numba.njit(cache=True, nogil=True)
-def _window_moments(ev, owner, ox, oy, mom, bbox):
-    """:func:`_add_to_window` for every event of ``ev``."""
+def _sum_windows(ev, owner, ox, oy, acc, box):
+    """Add every event of ``ev`` to its re-detection window: ``owner[y − oy, x − ox]`` is 1 +
+    the index of the first window holding pixel (x, y) (0: none; see :func:`_paint_windows`),
+    ``acc[j]`` the integer event sums (n, Σx, Σy, Σx², Σxy, Σy²) and ``box[j]`` the event
+    bounding box of window j − 1; row 0 takes the events outside every window, so that each
+    event is added somewhere without a branch (which propeller an event belongs to is a coin
+    flip for the branch predictor). The noise filter's pass does the same for its kept events
+    (:func:`frontend.noise_filter._filter_windows_kernel`)."""
+    oh = np.uint64(owner.shape[0])
+    ow = np.uint64(owner.shape[1])
+    flat = owner.reshape(-1)
     for i in range(ev.shape[0]):
-        _add_to_window(np.int64(ev[i].x), np.int64(ev[i].y), owner, ox, oy, mom, bbox)
+        x = np.int64(ev[i].x)
+        y = np.int64(ev[i].y)
+        xx = np.uint64(x - ox)  # wraps to a huge value left of / above the box
+        yy = np.uint64(y - oy)
+        inside = (xx < ow) & (yy < oh)
+        k = yy * ow + xx if inside else np.uint64(0)  # a select, then a load that is always in bounds
+        j = np.int64(flat[k]) * np.int64(inside)
+        acc[j, 0] += 1
+        acc[j, 1] += x
+        acc[j, 2] += y
+        acc[j, 3] += x * x
+        acc[j, 4] += x * y
+        acc[j, 5] += y * y
+        box[j, 0] = min(box[j, 0], x)
+        box[j, 1] = min(box[j, 1], y)
+        box[j, 2] = max(box[j, 2], x)
+        box[j, 3] = max(box[j, 3], y)
 
 
 @dataclass
 class RedetectWindows:
     """The re-detection windows of the tracked rows and their event sums, filled by
-    :func:`_add_to_window` (the frontend does it in the noise filter's pass over the events).
+    :func:`_sum_windows` (the frontend does it in the noise filter's pass over the events).
 
     ``win`` (m, 9): centre, quadratic form and pixel box of each window; ``owner`` its first
     window (1-based, 0: none) of each pixel of the windows' union box, whose top-left pixel is
-    (``ox``, ``oy``); ``mom`` (m, 6) the event sums, ``bbox`` (m, 4) the event boxes.
+    (``ox``, ``oy``); ``acc`` (m + 1, 6) the integer event sums and ``box`` (m + 1, 4) the event
+    boxes, row 0 for the events outside every window (exact: a chunk's sums stay far below
+    2⁵³, so the float moments from them equal float accumulation). ``mom`` (m, 6) and ``bbox``
+    (m, 4): the windows' rows.
     """
 
     win: np.ndarray
     owner: np.ndarray
     ox: int
     oy: int
-    mom: np.ndarray
-    bbox: np.ndarray
+    acc: np.ndarray
+    box: np.ndarray
+
+    @property
+    def mom(self) -> np.ndarray:
+        return self.acc[1:].astype(np.float64)
+
+    @property
+    def bbox(self) -> np.ndarray:
+        return self.box[1:]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -376,10 +380,10 @@ def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float 
     win = _window_params(tracked["u_px"], tracked["v_px"], tracked["semi_major_px"], tracked["semi_minor_px"],
                          tracked["angle_deg"], float(scale), float(margin_px))
     m = len(win)
-    mom = np.zeros((m, 6))
-    bbox = np.empty((m, 4), dtype=np.int64)
-    bbox[:, :2] = np.iinfo(np.int64).max
-    bbox[:, 2:] = -1
+    acc = np.zeros((m + 1, 6), dtype=np.int64)
+    box = np.empty((m + 1, 4), dtype=np.int64)
+    box[:, :2] = np.iinfo(np.int64).max
+    box[:, 2:] = -1
     ox = oy = 0
     owner = np.zeros((0, 0), dtype=np.uint8)
     if m:
@@ -389,7 +393,7 @@ def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float 
         if x1 >= ox and y1 >= oy:
             owner = np.empty((y1 - oy + 1, x1 - ox + 1), dtype=np.uint8)
             _paint_windows(win, ox, oy, owner)
-    return RedetectWindows(win, owner, ox, oy, mom, bbox)
+    return RedetectWindows(win, owner, ox, oy, acc, box)
 
 
 def rows_from_window_moments(mom: np.ndarray, bbox: np.ndarray, t_s: float, min_events: int = 0,
@@ -421,7 +425,7 @@ def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, sca
         return np.zeros(0, dtype=DETECTION_DTYPE)
     w = redetect_windows(tracked, scale, margin_px, (int(events["x"].max()) + 1, int(events["y"].max()) + 1))
     if w.owner.size:
-        _window_moments(events, w.owner, w.ox, w.oy, w.mom, w.bbox)
+        _sum_windows(events, w.owner, w.ox, w.oy, w.acc, w.box)
     return rows_from_window_moments(w.mom, w.bbox, t_s, min_events, min_major_px)
 
 

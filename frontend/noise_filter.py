@@ -13,12 +13,21 @@ a map of the last timestamp of every pixel (padded by one pixel on each side so 
 Either way the event then writes its own pixel's entry (``T`` or ``T_{p_i}``), whether it
 passed or not, so a burst of noise at one pixel cannot support itself.
 
-Speed: one flat int32 map, the two STC polarity maps interleaved (a pixel's OFF and ON entries
+Speed: one flat map of int16 offsets from a moving base (3.7 MB for the STC at 1280x720: a
+quarter of int64 timestamps, half of int32; 15 % less time per event in the frontend than
+int32 on `validation`), the two STC polarity maps interleaved (a pixel's OFF and ON entries
 side by side), the support test as the maximum of the 8 neighbours' entries (min_support 1),
 the kept events written without a branch, and the map rows of the events ahead prefetched:
 background events land anywhere on the sensor and their map rows are cache misses. The same
-pass can accumulate the kept events into the CC frame and the re-detection windows (see
-:meth:`NoiseFilter.filter`), so the frontend reads each event once for all three.
+pass can accumulate the kept events into the CC frame or the re-detection windows (one kernel
+per case, the accumulation branch-free; see :meth:`NoiseFilter.filter`), so the frontend reads
+each event once for all three.
+
+The offsets are exact: an int16 offset spans 32.7 ms, so before a span of events would leave
+it the base moves to t − Δt − 1 and the map is shifted in one vectorised sweep (every ~30 ms
+of events with Δt = 2 ms, ~0.2 ms each), entries older than the window saturating at "never"
+(they cannot support any later event, so nothing changes). A window too long for int16 spans
+(Δt > 8 ms) gets int32 offsets.
 """
 
 from __future__ import annotations
@@ -32,12 +41,19 @@ from numba.extending import intrinsic
 
 from propsense.events import EVENT_DTYPE
 
-from .detection import _add_to_window
+from .detection import _sum_windows
 
-# Last-timestamp maps hold int32 microseconds relative to ``base`` (half the memory traffic of
-# int64); ``base`` moves forward before the offsets could overflow.
+# The int32 maps' "never" (the int16 maps use -32768).
 _NEVER = np.int32(-(2**31))
-_REBASE_AFTER_US = 2**30
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_map(last, shift, never):
+    """last − shift, saturating at ``never`` (one vectorised sweep of the map)."""
+    lim = never + shift
+    for i in range(last.shape[0]):
+        v = last[i]
+        last[i] = v - shift if v >= lim else never
 
 
 @intrinsic
@@ -65,29 +81,55 @@ def _prefetch(typingctx, arr, idx):
 _PREFETCH_AHEAD = 24
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _prefetch_rows(ev, j, row, step, limit, last):
+    """Prefetch the three map rows event ``j`` will read (an address past the map is skipped)."""
+    f = ev[j]
+    cf = (np.int64(f.y) + 1) * row + step * (np.int64(f.x) + 1)
+    if cf + row < limit:
+        _prefetch(last, cf - row)
+        _prefetch(last, cf)
+        _prefetch(last, cf + row)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _supported(e, x, y, base, last, row, step, polarity_offset, window_us, min_support):
+    """The filter's test for event ``e`` at pixel (x, y), then its own map entry written: with
+    ``min_support`` 1 the maximum of the 8 neighbours' entries against t − Δt (one compare, no
+    branch), else the count of neighbours within Δt."""
+    ti = np.int32(e.t - base)
+    c = (y + 1) * row + step * (x + 1) + polarity_offset * np.int64(e.p != 0)
+    u = c - row
+    d = c + row
+    lo = np.int32(ti - window_us)
+    if min_support <= 1:
+        m = max(max(max(last[u - step], last[u]), max(last[u + step], last[c - step])),
+                max(max(last[c + step], last[d - step]), max(last[d], last[d + step])))
+        ok = m >= lo
+    else:
+        s = ((last[u - step] >= lo) + (last[u] >= lo) + (last[u + step] >= lo) + (last[c - step] >= lo)
+             + (last[c + step] >= lo) + (last[d - step] >= lo) + (last[d] >= lo) + (last[d + step] >= lo))
+        ok = s >= min_support
+    last[c] = ti
+    return ok
+
+
 @numba.njit(cache=True, nogil=True)
-def _pass_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, pass_all, width, height,
-                 keep, out, frame, col_of_x, row_of_y, owner, ox, oy, mom, bbox):
-    """One pass over a chunk's events: the filter, then for each kept event its copy to ``out``,
-    its frame cell (when ``frame`` is not empty) and its re-detection window (when ``owner`` is not
-    empty; see :func:`frontend.detection._add_to_window`). ``last`` is the flat last-timestamp map
-    with ``row`` entries per image row and ``step`` per pixel; the STC's two polarity maps are
-    interleaved (``step`` 2, ``polarity_offset`` 1: a pixel's OFF and ON entries share a cache
-    line). ``keep`` (empty: not written) gets the per-event outcome. Returns (kept, outside)."""
+def _filter_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, width, height, keep, out):
+    """The filter over a chunk's events: kept events copied to ``out`` (written whatever the
+    outcome, counted only when kept: no branch on a coin-flip outcome), ``keep`` (empty: not
+    written) the per-event outcome. ``last`` is the flat last-timestamp map with ``row`` entries
+    per image row and ``step`` per pixel; the STC's two polarity maps are interleaved (``step``
+    2, ``polarity_offset`` 1: a pixel's OFF and ON entries share a cache line). Returns (kept,
+    outside the sensor)."""
     n_kept = 0
     n_out = 0
     n = ev.shape[0]
-    do_frame = frame.shape[0] > 0
-    n_win = owner.size
     write_keep = keep.shape[0] > 0
+    limit = last.shape[0]
     for i in range(n):
-        if not pass_all and i + _PREFETCH_AHEAD < n:
-            f = ev[i + _PREFETCH_AHEAD]
-            if f.x < width and f.y < height:
-                cf = (np.int64(f.y) + 1) * row + step * (np.int64(f.x) + 1)
-                _prefetch(last, cf - row)
-                _prefetch(last, cf)
-                _prefetch(last, cf + row)
+        if i + _PREFETCH_AHEAD < n:
+            _prefetch_rows(ev, i + _PREFETCH_AHEAD, row, step, limit, last)
         e = ev[i]
         x = np.int64(e.x)
         y = np.int64(e.y)
@@ -96,45 +138,129 @@ def _pass_kernel(ev, base, last, row, step, polarity_offset, window_us, min_supp
                 keep[i] = False
             n_out += 1
             continue
-        ok = True
-        if not pass_all:
-            ti = np.int32(e.t - base)
-            c = (y + 1) * row + step * (x + 1) + polarity_offset * np.int64(e.p != 0)
-            u = c - row
-            d = c + row
-            lo = np.int32(ti - window_us)
-            if min_support <= 1:
-                m = max(max(max(last[u - step], last[u]), max(last[u + step], last[c - step])),
-                        max(max(last[c + step], last[d - step]), max(last[d], last[d + step])))
-                ok = m >= lo
-            else:
-                s = ((last[u - step] >= lo) + (last[u] >= lo) + (last[u + step] >= lo) + (last[c - step] >= lo)
-                     + (last[c + step] >= lo) + (last[d - step] >= lo) + (last[d] >= lo) + (last[d + step] >= lo))
-                ok = s >= min_support
-            last[c] = ti
+        ok = _supported(e, x, y, base, last, row, step, polarity_offset, window_us, min_support)
         if write_keep:
             keep[i] = ok
-        # Written whatever the outcome, counted only when kept: no branch on a coin-flip outcome.
         out[n_kept] = e
         n_kept += ok
-        if ok and (do_frame or n_win):
-            if do_frame:
-                r = row_of_y[y]
-                cc = col_of_x[x]
-                if r >= 0 and cc >= 0:
-                    v = frame[r, cc]
-                    if v < 65535:
-                        frame[r, cc] = v + 1
-            if n_win:
-                _add_to_window(x, y, owner, ox, oy, mom, bbox)
     return n_kept, n_out
 
 
-_NO_FRAME = np.zeros((0, 0), dtype=np.uint16)
-_NO_LUT = np.zeros(0, dtype=np.int32)
-_NO_OWNER = np.zeros((0, 0), dtype=np.uint8)
-_NO_MOM = np.zeros((0, 6))
-_NO_BBOX = np.zeros((0, 4), dtype=np.int64)
+@numba.njit(cache=True, nogil=True)
+def _filter_frame_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, width, height, keep,
+                         out, frame, col_of_x, row_of_y):
+    """:func:`_filter_kernel` that also counts every kept event in its cell of ``frame``
+    (uint16, saturating; cell lookups as :func:`frontend.event_frame.accumulate_frame`). The
+    count is added as 0 or 1 to a cell (cell 0 when the event is not kept): no branch."""
+    n_kept = 0
+    n_out = 0
+    n = ev.shape[0]
+    write_keep = keep.shape[0] > 0
+    limit = last.shape[0]
+    flat = frame.reshape(-1)
+    cols = np.int64(frame.shape[1])
+    for i in range(n):
+        if i + _PREFETCH_AHEAD < n:
+            _prefetch_rows(ev, i + _PREFETCH_AHEAD, row, step, limit, last)
+        e = ev[i]
+        x = np.int64(e.x)
+        y = np.int64(e.y)
+        if x >= width or y >= height:
+            if write_keep:
+                keep[i] = False
+            n_out += 1
+            continue
+        ok = _supported(e, x, y, base, last, row, step, polarity_offset, window_us, min_support)
+        if write_keep:
+            keep[i] = ok
+        out[n_kept] = e
+        n_kept += ok
+        r = np.int64(row_of_y[y])
+        cc = np.int64(col_of_x[x])
+        hit = ok & (r >= 0) & (cc >= 0)
+        k = r * cols + cc if hit else 0
+        v = flat[k]
+        flat[k] = v + np.uint16(hit & (v < 65535))
+    return n_kept, n_out
+
+
+@numba.njit(cache=True, nogil=True)
+def _filter_windows_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, width, height, keep,
+                           out, owner, ox, oy, acc, box):
+    """:func:`_filter_kernel` that also sums every kept event into its re-detection window:
+    ``owner[y − oy, x − ox]`` is 1 + the window's index (0: none; see
+    :func:`frontend.detection._paint_windows`), ``acc[j]`` the integer sums (n, Σx, Σy, Σx²,
+    Σxy, Σy²) and ``box[j]`` the event box of window j − 1; row 0 takes the events of no
+    window or not kept, so that every event is added somewhere without a branch (which
+    propeller an event belongs to is a coin flip for the branch predictor)."""
+    n_kept = 0
+    n_out = 0
+    n = ev.shape[0]
+    write_keep = keep.shape[0] > 0
+    limit = last.shape[0]
+    oh = np.uint64(owner.shape[0])
+    ow = np.uint64(owner.shape[1])
+    flat = owner.reshape(-1)
+    for i in range(n):
+        if i + _PREFETCH_AHEAD < n:
+            _prefetch_rows(ev, i + _PREFETCH_AHEAD, row, step, limit, last)
+        e = ev[i]
+        x = np.int64(e.x)
+        y = np.int64(e.y)
+        if x >= width or y >= height:
+            if write_keep:
+                keep[i] = False
+            n_out += 1
+            continue
+        ok = _supported(e, x, y, base, last, row, step, polarity_offset, window_us, min_support)
+        if write_keep:
+            keep[i] = ok
+        out[n_kept] = e
+        n_kept += ok
+        xx = np.uint64(x - ox)  # wraps to a huge value left of / above the box
+        yy = np.uint64(y - oy)
+        inside = ok & (xx < ow) & (yy < oh)
+        k = yy * ow + xx if inside else np.uint64(0)  # a select, then a load that is always in bounds
+        j = np.int64(flat[k]) * np.int64(inside)
+        acc[j, 0] += 1
+        acc[j, 1] += x
+        acc[j, 2] += y
+        acc[j, 3] += x * x
+        acc[j, 4] += x * y
+        acc[j, 5] += y * y
+        box[j, 0] = min(box[j, 0], x)
+        box[j, 1] = min(box[j, 1], y)
+        box[j, 2] = max(box[j, 2], x)
+        box[j, 3] = max(box[j, 3], y)
+    return n_kept, n_out
+
+
+@numba.njit(cache=True, nogil=True)
+def _copy_in_sensor(ev, width, height, keep, out):
+    """Mode "none": every event inside the sensor passes."""
+    n_kept = 0
+    n_out = 0
+    write_keep = keep.shape[0] > 0
+    for i in range(ev.shape[0]):
+        e = ev[i]
+        ok = np.int64(e.x) < width and np.int64(e.y) < height
+        if write_keep:
+            keep[i] = ok
+        out[n_kept] = e
+        n_kept += ok
+        n_out += not ok
+    return n_kept, n_out
+
+
+@numba.njit(cache=True, nogil=True)
+def _frame_of_kept(ev, frame, col_of_x, row_of_y):
+    for i in range(ev.shape[0]):
+        r = row_of_y[ev[i].y]
+        c = col_of_x[ev[i].x]
+        if r >= 0 and c >= 0:
+            v = frame[r, c]
+            if v < 65535:
+                frame[r, c] = v + 1
 
 
 class NoiseFilter:
@@ -142,10 +268,12 @@ class NoiseFilter:
 
     ``mode`` is ``"stc"``, ``"baf"`` or ``"none"``; ``window_us`` is Δt [µs]; ``min_support``
     the number of same-polarity neighbours the STC needs. Events outside the sensor are dropped
-    (counted in ``n_out_of_sensor``) rather than written out of bounds.
+    (counted in ``n_out_of_sensor``) rather than written out of bounds. ``map_bits`` 16 or 32:
+    the map's offsets (same results; 16 is faster, and falls back to 32 for Δt > 8 ms).
     """
 
-    def __init__(self, width: int, height: int, mode: str = "stc", window_us: int = 2000, min_support: int = 1):
+    def __init__(self, width: int, height: int, mode: str = "stc", window_us: int = 2000, min_support: int = 1,
+                 map_bits: int = 16):
         if mode not in ("stc", "baf", "none"):
             raise ValueError(f"unknown noise filter mode {mode!r}")
         self.width, self.height, self.mode = int(width), int(height), mode
@@ -155,23 +283,36 @@ class NoiseFilter:
         # an edge share cache lines. Padded by one pixel on each side.
         self._step = 2 if mode == "stc" else 1
         self._row = self._step * (self.width + 2)
-        self._last = np.full((self.height + 2) * self._row, _NEVER, dtype=np.int32)
+        # int16 offsets (half the map of int32, more of it stays in cache) when the window leaves
+        # room for spans of tens of ms between two rebases of the map.
+        dtype = np.int16 if map_bits == 16 else np.int32
+        self._never = int(np.iinfo(dtype).min)
+        self._max_offset = int(np.iinfo(dtype).max)
+        if self._max_offset < 4 * int(self.window_us) + 4:
+            dtype, self._never, self._max_offset = np.int32, int(_NEVER), 2**31 - 1
+        self._last = np.full((self.height + 2) * self._row, self._never, dtype=dtype)
         self._base: int | None = None
         self.n_in = 0
         self.n_kept = 0
         self.n_out_of_sensor = 0
 
-    def _rebase(self, t_first: int) -> None:
+    def _rebase(self, t_first: int, t_last: int) -> None:
+        """Move ``base`` (and the map's offsets) so that the span from ``t_first`` fits the
+        offsets as far as possible; only when ``t_last`` would not fit (entries older than the
+        window saturate at "never": they can support no later event)."""
         if self._base is None:
             self._base = int(t_first) - int(self.window_us) - 1
             return
         if int(t_first) - self._base < 0:
             raise ValueError("events go back in time across chunks")
-        if int(t_first) - self._base > _REBASE_AFTER_US:
-            shift = int(t_first) - self._base - 2 * int(self.window_us)
-            moved = self._last.astype(np.int64) - shift
-            self._last[...] = np.maximum(moved, int(_NEVER)).astype(np.int32)
-            self._base += shift
+        if int(t_last) - self._base > self._max_offset:
+            shift = int(t_first) - int(self.window_us) - 1 - self._base
+            if shift > 0:
+                if shift >= self._max_offset:  # every entry is then older than the window
+                    self._last.fill(self._never)
+                else:
+                    _shift_map(self._last, self._last.dtype.type(shift), self._last.dtype.type(self._never))
+                self._base += shift
 
     def filter(self, events: np.ndarray, frame=None, windows=None, want_mask: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(kept events, keep mask) of one chunk; updates the carried state.
@@ -190,26 +331,41 @@ class NoiseFilter:
         out = np.empty(n, dtype=EVENT_DTYPE)
         if n == 0:
             return out, keep
-        counts, col_of_x, row_of_y = frame if frame is not None else (_NO_FRAME, _NO_LUT, _NO_LUT)
-        if windows is not None and windows.owner.size:
-            owner, ox, oy, mom, bbox = windows.owner, windows.ox, windows.oy, windows.mom, windows.bbox
-        else:
-            owner, ox, oy, mom, bbox = _NO_OWNER, 0, 0, _NO_MOM, _NO_BBOX
-        pass_all = self.mode == "none"
+        use_windows = windows is not None and windows.owner.size > 0
+        if self.mode == "none":
+            k, outside = _copy_in_sensor(events, self.width, self.height, keep, out)
+            kept = out[:k]
+            if frame is not None:
+                _frame_of_kept(kept, *frame)
+            if use_windows:
+                _sum_windows(kept, windows.owner, windows.ox, windows.oy, windows.acc, windows.box)
+            self.n_out_of_sensor += outside
+            self.n_kept += int(k)
+            return kept, keep
+        min_support = self.min_support if self.mode == "stc" else 1
+        polarity_offset = int(self.mode == "stc")
         k = 0
         start = 0
         while start < n:
             # One kernel call per span the int32 offsets can hold (a 10 ms chunk is always one).
-            self._rebase(int(events["t"][start]))
+            t_end = int(events["t"][-1])
+            self._rebase(int(events["t"][start]), t_end)
             stop = n
-            if not pass_all and int(events["t"][-1]) - self._base >= 2**31 - 1:
-                stop = int(np.searchsorted(events["t"], self._base + _REBASE_AFTER_US, side="left"))
+            if t_end - self._base > self._max_offset:
+                stop = int(np.searchsorted(events["t"], self._base + self._max_offset, side="right"))
                 stop = max(stop, start + 1)
-            kept, outside = _pass_kernel(events[start:stop], np.int64(self._base), self._last, self._row,
-                                         self._step, int(self.mode == "stc"), self.window_us, self.min_support,
-                                         pass_all, self.width, self.height, keep[start:stop] if want_mask else keep,
-                                         out[k:], counts,
-                                         col_of_x, row_of_y, owner, ox, oy, mom, bbox)
+            args = (events[start:stop], np.int64(self._base), self._last, self._row, self._step, polarity_offset,
+                    self.window_us, min_support, self.width, self.height, keep[start:stop] if want_mask else keep,
+                    out[k:])
+            if frame is not None:
+                kept, outside = _filter_frame_kernel(*args, *frame)
+                if use_windows:  # both (not the frontend's case): the windows in a second pass
+                    _sum_windows(out[k:k + kept], windows.owner, windows.ox, windows.oy, windows.acc, windows.box)
+            elif use_windows:
+                kept, outside = _filter_windows_kernel(*args, windows.owner, windows.ox, windows.oy, windows.acc,
+                                                       windows.box)
+            else:
+                kept, outside = _filter_kernel(*args)
             k += kept
             self.n_out_of_sensor += outside
             start = stop

@@ -34,13 +34,16 @@ def random_events(rng, n, width, height, t_span_us):
     return ev
 
 
+@pytest.mark.parametrize("map_bits", [16, 32])
 @pytest.mark.parametrize("mode,min_support", [("stc", 1), ("stc", 2), ("baf", 1)])
-def test_filter_matches_slow_reference_across_chunks(mode, min_support):
+def test_filter_matches_slow_reference_across_chunks(mode, min_support, map_bits):
+    # 200 ms of events: the int16 offsets (32.7 ms span) are rebased several times, inside
+    # chunks and between them.
     rng = np.random.default_rng(7)
     w, h = 24, 16
     ev = random_events(rng, 6000, w, h, 200_000)
     expected = reference_filter(ev, w, h, mode, 2000, min_support)
-    f = NoiseFilter(w, h, mode, window_us=2000, min_support=min_support)
+    f = NoiseFilter(w, h, mode, window_us=2000, min_support=min_support, map_bits=map_bits)
     cuts = [0, 1, 999, 1000, 3500, 6000]  # uneven chunks, one empty
     got = np.concatenate([f.keep_mask(ev[a:b]) for a, b in zip(cuts[:-1], cuts[1:])])
     assert 0.05 < expected.mean() < 0.95  # the test exercises both outcomes
@@ -72,20 +75,63 @@ def test_out_of_sensor_events_are_dropped_not_written():
     assert f.n_out_of_sensor == 1
 
 
-def test_state_survives_hours_of_clock():
-    # The maps store int32 offsets from a moving base; bursts 40 min and 80 min later must
-    # filter exactly as the reference does (no wrap, no stale support across the gaps).
+@pytest.mark.parametrize("map_bits", [16, 32])
+def test_state_survives_hours_of_clock(map_bits):
+    # The maps store int16 (or int32) offsets from a moving base; bursts 40 min and 80 min
+    # later, and one starting 10 ms after the previous burst's end (within a window of the
+    # int16 span), must filter exactly as the reference does (no wrap, no stale support across
+    # the gaps).
     rng = np.random.default_rng(5)
     w, h = 16, 12
     bursts = []
-    for t0 in (0, 2_400_000_000, 4_800_000_000):
+    for t0 in (0, 2_400_000_000, 2_400_040_000, 4_800_000_000):
         ev = random_events(rng, 1500, w, h, 30_000)
         ev["t"] += t0
         bursts.append(ev)
     ev = np.concatenate(bursts)
     expected = reference_filter(ev, w, h, "stc", 2000)
-    f = NoiseFilter(w, h, "stc", 2000)
+    f = NoiseFilter(w, h, "stc", 2000, map_bits=map_bits)
     got = np.concatenate([f.keep_mask(b) for b in bursts])
     np.testing.assert_array_equal(got, expected)
-    kept = NoiseFilter(w, h, "stc", 2000)(ev)
+    kept = NoiseFilter(w, h, "stc", 2000, map_bits=map_bits)(ev)
     np.testing.assert_array_equal(kept, ev[expected])
+
+
+def test_long_window_falls_back_to_int32_offsets():
+    rng = np.random.default_rng(9)
+    w, h = 16, 12
+    ev = random_events(rng, 3000, w, h, 400_000)
+    expected = reference_filter(ev, w, h, "stc", 20_000)
+    f = NoiseFilter(w, h, "stc", 20_000)
+    assert f._last.dtype == np.int32
+    np.testing.assert_array_equal(np.concatenate([f.keep_mask(ev[:1700]), f.keep_mask(ev[1700:])]), expected)
+
+
+def test_frame_and_window_sums_of_the_single_pass():
+    # The pass that filters also counts the kept events in the CC frame or sums them into the
+    # re-detection windows: the same as counting / summing the kept events afterwards.
+    from frontend.detection import redetect_windows
+    from frontend.event_frame import _luts, accumulate_frame, frame_shape
+    from propsense.records import DETECTION_DTYPE
+
+    rng = np.random.default_rng(11)
+    w, h = 64, 48
+    ev = random_events(rng, 20_000, w, h, 50_000)
+    kept = NoiseFilter(w, h, "stc", 2000)(ev)
+    counts = np.zeros(frame_shape(w, h, 2), dtype=np.uint16)
+    got, _ = NoiseFilter(w, h, "stc", 2000).filter(ev, (counts,) + _luts(w, h, 2), None, want_mask=False)
+    np.testing.assert_array_equal(got, kept)
+    np.testing.assert_array_equal(counts, accumulate_frame(kept, w, h, 2))
+    rows = np.zeros(2, dtype=DETECTION_DTYPE)
+    rows["u_px"], rows["v_px"], rows["semi_major_px"], rows["semi_minor_px"] = (20, 40), (15, 30), (8, 6), (5, 6)
+    win = redetect_windows(rows, sensor=(w, h))
+    NoiseFilter(w, h, "stc", 2000).filter(ev, None, win, want_mask=False)
+    inside = np.zeros(len(kept), dtype=np.int64)
+    xx, yy = kept["x"].astype(np.int64) - win.ox, kept["y"].astype(np.int64) - win.oy
+    ok = (xx >= 0) & (yy >= 0) & (xx < win.owner.shape[1]) & (yy < win.owner.shape[0])
+    inside[ok] = win.owner[yy[ok], xx[ok]]
+    for j in range(2):
+        x, y = kept["x"][inside == j + 1].astype(float), kept["y"][inside == j + 1].astype(float)
+        assert len(x) > 50
+        np.testing.assert_array_equal(win.mom[j], [len(x), x.sum(), y.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum()])
+        np.testing.assert_array_equal(win.bbox[j], [x.min(), y.min(), x.max(), y.max()])
