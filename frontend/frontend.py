@@ -20,9 +20,9 @@ import logging
 import math
 import statistics
 import time
-from collections import deque
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from propsense.config import CameraConfig, VehicleConfig
@@ -33,7 +33,7 @@ from .config import FrontendConfig
 from .detection import ConnectedComponentsDetector, HdbscanDetector, redetect_windows, rows_from_window_moments
 from .event_frame import _luts, frame_shape
 from .noise_filter import NoiseFilter
-from .rpm import RpmBank, sub_quadrant_rois
+from .rpm import RpmBank, roi_boxes
 from .tracking import PROP_IDS, PropellerTracker
 
 log = logging.getLogger("propsense.frontend")
@@ -73,6 +73,39 @@ def apparent_disk_radius_px(detected: np.ndarray, tracked: np.ndarray, radius_ov
     nearest = [min(math.hypot(u - u2, v - v2) for j, (u2, v2) in enumerate(uv) if j != i)
                for i, (u, v) in enumerate(uv)]
     return min(r, radius_over_spacing * statistics.median(nearest))
+
+
+@numba.njit(cache=True, nogil=True)
+def _record_positions(prop_id, t_s, u_px, v_px, hist, hist_n):
+    """Append (t, u, v) of each row to its propeller's ring in ``hist`` (the oldest overwritten)."""
+    n_hist = hist.shape[1]
+    for i in range(prop_id.shape[0]):
+        p = np.int64(prop_id[i]) - 1
+        j = hist_n[p] % n_hist
+        hist[p, j, 0] = t_s[i]
+        hist[p, j, 1] = u_px[i]
+        hist[p, j, 2] = v_px[i]
+        hist_n[p] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _positions_at(hist, hist_n, pids, t_s):
+    """(u, v) of each propeller ID in ``pids`` at its recorded row nearest in time to ``t_s``
+    (the first of equally near ones, oldest first; NaN when none was recorded)."""
+    n_hist = hist.shape[1]
+    out = np.full((pids.shape[0], 2), np.nan)
+    for i in range(pids.shape[0]):
+        p = pids[i] - 1
+        n = min(hist_n[p], n_hist)
+        best_d = np.inf
+        for m in range(n):
+            j = (hist_n[p] - n + m) % n_hist
+            d = abs(hist[p, j, 0] - t_s)
+            if d < best_d:
+                best_d = d
+                out[i, 0] = hist[p, j, 1]
+                out[i, 1] = hist[p, j, 2]
+    return out
 
 
 @dataclass
@@ -119,7 +152,10 @@ class Frontend:
             cfg.rpm_kf_measurement_sigma_rpm, cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after, roi=cfg.rpm_roi,
         )
         n_hist = int(np.ceil(self.rpm_bank.window_s / 0.005)) + 4  # chunks of >= 5 ms back to the window centre
-        self._track_history: dict[int, deque] = {p: deque(maxlen=n_hist) for p in PROP_IDS}
+        # (t, u, v) of each propeller's last n_hist tracked rows, a ring per propeller; _hist_n
+        # counts the rows ever written.
+        self._hist = np.zeros((len(PROP_IDS), n_hist, 3))
+        self._hist_n = np.zeros(len(PROP_IDS), dtype=np.int64)
         self.timings_s = {s: 0.0 for s in STAGES}  # wall-clock seconds per stage
         self.cpu_timings_s = {s: 0.0 for s in STAGES}  # CPU seconds of this thread per stage
         self.n_chunks = 0
@@ -151,15 +187,8 @@ class Frontend:
 
     def _position_at(self, pid: int, t_s: float) -> tuple[float, float]:
         """The propeller's tracked centre at the chunk nearest ``t_s`` (the RPM window's centre)."""
-        hist = self._track_history[pid]
-        if not hist:
-            return np.nan, np.nan
-        best, best_d = hist[0], abs(hist[0][0] - t_s)
-        for h in hist:
-            d = abs(h[0] - t_s)
-            if d < best_d:
-                best, best_d = h, d
-        return best[1], best[2]
+        u, v = _positions_at(self._hist, self._hist_n, np.array([pid], dtype=np.int64), float(t_s))[0]
+        return float(u), float(v)
 
     def _crop_cells(self):
         """Cell window around the four propellers tracked in the previous chunk, or None (whole frame)."""
@@ -249,15 +278,14 @@ class Frontend:
 
     def _rpm_step(self, chunk: EventChunk, events: np.ndarray, rows: np.ndarray, centre: np.ndarray) -> np.ndarray:
         bank = self.rpm_bank
-        rois = {}
-        w, h = self.camera.width, self.camera.height
-        for r in rows:
-            pid = int(r["prop_id"])
-            self._ever_tracked.add(pid)
-            self._track_history[pid].append((float(r["t_s"]), float(r["u_px"]), float(r["v_px"])))
-            boxes = sub_quadrant_rois(r, centre, pid)[: bank.rings_per_prop]
-            rois[pid - 1] = [(max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)) for x0, y0, x1, y1 in boxes]
-        bank.add_chunk(chunk.t_start_us, chunk.t_end_us, events, rois)
+        pid_col = rows["prop_id"]
+        if len(rows):
+            self._ever_tracked.update(pid_col.tolist())
+            _record_positions(pid_col, rows["t_s"], rows["u_px"], rows["v_px"], self._hist, self._hist_n)
+        box, cover = roi_boxes(pid_col, rows["bbox_x0"], rows["bbox_y0"], rows["bbox_x1"], rows["bbox_y1"],
+                               float(centre[0]), float(centre[1]), bank.rings_per_prop, self.camera.width,
+                               self.camera.height, bank.n_props)
+        bank.add_chunk_boxes(chunk.t_start_us, chunk.t_end_us, events, box, cover)
         # Rows start once the first window lies inside the stream.
         if self._t_first_us is None:
             self._t_first_us = chunk.t_start_us
@@ -266,12 +294,14 @@ class Frontend:
         pids = sorted(self._ever_tracked)
         out = np.zeros(len(pids), dtype=RPM_DTYPE)
         t_c, t_avail, raws = bank.measure_all([p - 1 for p in pids], chunk.t_end_us)
-        for k, (pid, raw) in enumerate(zip(pids, raws)):
+        uv = _positions_at(self._hist, self._hist_n, np.asarray(pids, dtype=np.int64), t_c).tolist()
+        max_age = self.config.rpm_max_predict_ms * 1e-3 + 1e-9
+        for k, (pid, raw) in enumerate(zip(pids, raws.tolist())):
             kf = bank.kf[pid - 1]
             accepted = kf.update(t_c, raw)
-            u, v = self._position_at(pid, t_c)
-            fresh = kf.initialised and (t_c - kf.t_last_accept) <= self.config.rpm_max_predict_ms * 1e-3 + 1e-9
-            out[k] = (t_c, t_avail, pid, u, v, raw, kf.x, kf.sigma, bool(fresh and (accepted or not np.isfinite(raw))))
+            fresh = kf.initialised and (t_c - kf.t_last_accept) <= max_age
+            out[k] = (t_c, t_avail, pid, uv[k][0], uv[k][1], raw, kf.x, kf.sigma,
+                      bool(fresh and (accepted or not math.isfinite(raw))))
         self.n_rpm_rows += len(out)
         self.n_rpm_valid += int(out["valid"].sum())
         return out

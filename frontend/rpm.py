@@ -164,8 +164,14 @@ def _band_peaks(X, k_lo, k_hi, zp, log_parabola, harmonic_check, min_ratio):
     k_out = np.full(rows, np.nan)
     mag_out = np.zeros(rows)
     ratio_out = np.zeros(rows)
+    # Only the bins the search reads get a magnitude: the band, its neighbours and the
+    # sub-harmonic searches' ± zp (|X| is a hypot per bin, most of the spectrum lies above the band).
+    a = max(k_lo - zp - 1, 0)
+    b = min(k_hi + zp + 2, nb)
+    mag = np.zeros(nb)
     for r in range(rows):
-        mag = np.abs(X[r])
+        for j in range(a, b):
+            mag[j] = np.abs(X[r, j])
         band = mag[k_lo : k_hi + 1]
         k = k_lo + np.argmax(band)
         floor = np.median(band)
@@ -428,6 +434,94 @@ def sub_quadrant_rois(row, centre_px: np.ndarray, prop_id: int) -> list[tuple[in
     return boxes
 
 
+@numba.njit(cache=True, nogil=True)
+def roi_boxes(prop_id, x0, y0, x1, y1, cx, cy, rings_per_prop, width, height, n_props):
+    """:func:`sub_quadrant_rois` of every tracked row at once, clipped to the ``width`` x
+    ``height`` sensor: (boxes (n_props · rings_per_prop, 4) with ring p · k + q the q-th box of
+    propeller index p = prop_id − 1 (empty, x0 > x1, for untracked propellers), covered
+    (n_props,) bool). Same arithmetic as the Python function."""
+    k = rings_per_prop
+    box = np.full((n_props * k, 4), -1, dtype=np.int64)
+    box[:, 0] = 1
+    box[:, 1] = 1
+    cover = np.zeros(n_props, dtype=np.bool_)
+    centre_known = np.isfinite(cx) and np.isfinite(cy)
+    for i in range(prop_id.shape[0]):
+        pid = np.int64(prop_id[i])
+        p = pid - 1
+        bx0, by0, bx1, by1 = np.int64(x0[i]), np.int64(y0[i]), np.int64(x1[i]), np.int64(y1[i])
+        u = 0.5 * (bx0 + bx1)
+        v = 0.5 * (by0 + by1)
+        if centre_known and (u != cx or v != cy):
+            right, down = u >= cx, v >= cy
+        else:
+            right, down = pid == 1 or pid == 4, pid == 3 or pid == 4
+        ui = np.int64(np.floor(u + 0.5))
+        vi = np.int64(np.floor(v + 0.5))
+        # position of (right, down) in _AROUND = ((1, 1), (0, 1), (0, 0), (1, 0))
+        start = (0 if down else 3) if right else (1 if down else 2)
+        for q in range(k):
+            a = (start + q) % 4
+            r = a == 0 or a == 3
+            d = a == 0 or a == 1
+            xa, xb = (ui, bx1) if r else (bx0, ui - 1)
+            ya, yb = (vi, by1) if d else (by0, vi - 1)
+            box[p * k + q, 0] = max(xa, 0)
+            box[p * k + q, 1] = max(ya, 0)
+            box[p * k + q, 2] = min(xb, width - 1)
+            box[p * k + q, 3] = min(yb, height - 1)
+        cover[p] = True
+    return box, cover
+
+
+@numba.njit(cache=True, nogil=True)
+def _open_bins(ring, covered, clear_from, clear_to, b_first, b_last, cover, k):
+    """Zero the ring columns of absolute bins [clear_from, clear_to) (every column when that
+    spans the ring), then mark bins [b_first, b_last] covered for the rings of the propellers
+    with ``cover[p]`` (rings p · k .. p · k + k − 1)."""
+    n_rings, L = ring.shape
+    if clear_to - clear_from >= L:
+        ring[:, :] = 0.0
+        covered[:, :] = False
+    else:
+        for b in range(clear_from, clear_to):
+            col = b % L
+            for r in range(n_rings):
+                ring[r, col] = 0.0
+                covered[r, col] = False
+    for p in range(cover.shape[0]):
+        if cover[p]:
+            for b in range(b_first, b_last + 1):
+                col = b % L
+                for q in range(k):
+                    covered[p * k + q, col] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_signals(ring, covered, props, e, n_window, min_events, hann, linear):
+    """The N = ``n_window`` bins before absolute bin ``e`` of ring ``props[i]`` (one ring per
+    propeller), kept when all were covered and they hold at least ``min_events`` events, as
+    :func:`_detrended_hann` rows: (signals (m, N), index into ``props`` of each row)."""
+    L = ring.shape[1]
+    m = props.shape[0]
+    counts = np.empty((m, n_window))
+    usable = np.empty(m, dtype=np.int64)
+    n_use = 0
+    for i in range(m):
+        r = props[i]
+        ok = True
+        total = 0.0
+        for j in range(n_window):
+            col = (e - n_window + j) % L
+            ok = ok and covered[r, col]
+            counts[n_use, j] = ring[r, col]
+            total += ring[r, col]
+        if ok and total >= min_events:
+            usable[n_use] = i
+            n_use += 1
+    return _detrended_hann(counts[:n_use], hann, linear), usable[:n_use]
+
+
 def quadrant_combined_spectrum(X: np.ndarray, blades: int) -> np.ndarray:
     """|X| of four quadrant signals combined coherently at the blade-passage frequency.
 
@@ -494,29 +588,36 @@ class RpmBank:
             self.ring[:, sl] = 0.0
             self.covered[:, sl] = False
 
-    def begin_chunk(self, t_start_us: int, t_end_us: int, rois: dict[int, list]):
-        """Open the bins of a chunk and mark its ROIs' propellers covered (``rois``: prop index
-        0.. -> list of ``rings_per_prop`` inclusive boxes, or one box). Returns the arguments
-        (boxes, t0_us, b0, 1/Δ_b, ring) with which :func:`_bin_roi_events` counts its events."""
+    def _open(self, t_start_us: int, t_end_us: int, cover: np.ndarray) -> tuple[int, int]:
+        """Clear the ring bins a chunk opens and mark them covered for the propellers with
+        ``cover[p]``; returns (first, last) absolute bin of the chunk."""
         b_first = t_start_us // self.bin_us
         b_last = max((t_end_us - 1) // self.bin_us, b_first)
         if b_last - b_first + 1 > self.L - self.n_window:
             raise ValueError(f"chunk of {t_end_us - t_start_us} µs is too long for the RPM ring")
         if self._zeroed_upto is None:
             self._zeroed_upto = b_first
+        clear_from = clear_to = 0
         if b_last + 1 > self._zeroed_upto:
-            self._clear(max(self._zeroed_upto, b_last + 1 - self.L), b_last + 1)
+            clear_from, clear_to = max(self._zeroed_upto, b_last + 1 - self.L), b_last + 1
             self._zeroed_upto = b_last + 1
+        _open_bins(self.ring, self.covered, clear_from, clear_to, b_first, b_last, cover, self.rings_per_prop)
+        return b_first, b_last
+
+    def begin_chunk(self, t_start_us: int, t_end_us: int, rois: dict[int, list]):
+        """Open the bins of a chunk and mark its ROIs' propellers covered (``rois``: prop index
+        0.. -> list of ``rings_per_prop`` inclusive boxes, or one box). Returns the arguments
+        (boxes, t0_us, b0, 1/Δ_b, ring) with which :func:`_bin_roi_events` counts its events."""
         box = np.full((self.n_rings if rois else 0, 4), -1, dtype=np.int64)
         box[:, 0] = box[:, 1] = 1  # empty: x0 > x1
-        slices = self._ring_slices(b_first, b_last + 1)
+        cover = np.zeros(self.n_props, dtype=np.bool_)
         k = self.rings_per_prop
         for p, boxes in rois.items():
             boxes = [boxes] if np.ndim(boxes) == 1 else list(boxes)
             for q, b in enumerate(boxes[:k]):
                 box[p * k + q] = b
-            for sl in slices:
-                self.covered[p * k : (p + 1) * k, sl] = True
+            cover[p] = True
+        b_first, _ = self._open(t_start_us, t_end_us, cover)
         return box, np.int64(b_first * self.bin_us), np.int64(b_first % self.L), 1.0 / self.bin_us, self.ring
 
     def add_chunk(self, t_start_us: int, t_end_us: int, events: np.ndarray, rois: dict[int, list]) -> None:
@@ -524,6 +625,15 @@ class RpmBank:
         box, t0_us, b0, inv_bin_us, ring = self.begin_chunk(t_start_us, t_end_us, rois)
         if len(box) and len(events):
             _bin_roi_events(events, box, len(box), t0_us, b0, inv_bin_us, ring)
+
+    def add_chunk_boxes(self, t_start_us: int, t_end_us: int, events: np.ndarray, box: np.ndarray,
+                        cover: np.ndarray) -> None:
+        """:meth:`add_chunk` with the boxes of every ring and the covered propellers as arrays
+        (as :func:`roi_boxes` gives them)."""
+        b_first, _ = self._open(t_start_us, t_end_us, cover)
+        if cover.any() and len(events):
+            _bin_roi_events(events, box, len(box), np.int64(b_first * self.bin_us), np.int64(b_first % self.L),
+                            1.0 / self.bin_us, self.ring)
 
     def window(self, p: int, t_end_us: int) -> tuple[np.ndarray, bool]:
         """Counts (rings_per_prop, N) of the N complete bins before ``t_end_us`` of propeller
@@ -560,15 +670,22 @@ class RpmBank:
         if self.rings_per_prop == 1:
             # One FFT call for every propeller with a usable window (the per-call overhead of
             # numpy's detrend / window / rfft dominates at four rows of a few hundred bins).
-            counts, covered = self.windows(props, t_end_us)
-            counts = counts[:, 0, :]
-            usable = np.flatnonzero(covered & (counts.sum(axis=1) >= self.min_window_events))
-            if len(usable):
-                peaks = dominant_frequencies(counts[usable], bin_s, self.f_lo, self.f_hi, zero_pad=self.zero_pad,
-                                             log_parabola=refined, harmonic_check=refined)
-                for i, pk in zip(usable, peaks):
-                    if math.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
-                        raw[i] = 60.0 * pk.f_hz / self.blades
+            # The same windowing, rfft and peak search as dominant_frequencies, the gather and
+            # the detrend in one compiled call.
+            x, usable = _window_signals(self.ring, self.covered, np.asarray(props, dtype=np.int64), np.int64(e),
+                                        self.n_window, float(self.min_window_events), _hann(self.n_window), refined)
+            if len(usable) and self.n_window >= 8:
+                n_fft = self.n_window * self.zero_pad
+                X = np.fft.rfft(x, n=n_fft, axis=-1)
+                df = 1.0 / (n_fft * bin_s)
+                k_lo = max(int(np.ceil(self.f_lo / df)), 1)
+                k_hi = min(int(np.floor(self.f_hi / df)), X.shape[1] - 2)
+                if k_hi > k_lo:
+                    ks, _, ratios = _band_peaks(X, k_lo, k_hi, self.zero_pad, refined, refined, SUBHARMONIC_RATIO)
+                    for i, kb, q in zip(usable.tolist(), ks.tolist(), ratios.tolist()):
+                        f_hz = kb * df
+                        if math.isfinite(f_hz) and q >= self.min_peak_ratio:
+                            raw[i] = 60.0 * f_hz / self.blades
             return t_centre, t_avail, raw
         for i, p in enumerate(props):
             counts, covered = self.window(p, t_end_us)
