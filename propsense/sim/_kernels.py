@@ -201,6 +201,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
     coverage changes and their instants found by inverting u(t), so the events carry the
     rotor's true rate at every instant. Intensities mix linearly (blade over background).
 
+    ``tex`` is the padded ground tile (``padded_tile``).
     ``geo`` = [rotor_z, R_prop, r_motor, blades, chord_root, chord_tip, blade_root, top_hx,
     top_hy, top_z, plate_half, arm_hw, log_top, log_plate, log_arm, log_motor, log_blade].
     """
@@ -292,21 +293,38 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
             j += 1
         return j * dt_us + (U - phase[j, i]) * inv_du[j, i], j
 
+    tex_stride = tex.shape[1]
+    tex_mask = tex.shape[0] - 2  # the padded tile: the unpadded size minus one
+    texf = tex.ravel()
+
     def texture(gx, gy):
-        """Bilinear, wrap-around sample of the ground tile at world (gx, gy) [m]."""
-        m = tex.shape[0] - 1
+        """Bilinear, wrap-around sample of the (padded) ground tile at world (gx, gy) [m]."""
         u = gx * inv_texel
         v = gy * inv_texel
         fu = math.floor(u)
         fv = math.floor(v)
         au = u - fu
         av = v - fv
-        i0 = int(fu) & m
-        j0 = int(fv) & m
-        i1 = (i0 + 1) & m
-        j1 = (j0 + 1) & m
-        return ((1 - au) * (1 - av) * tex[j0, i0] + au * (1 - av) * tex[j0, i1]
-                + (1 - au) * av * tex[j1, i0] + au * av * tex[j1, i1])
+        k = (int(fv) & tex_mask) * tex_stride + (int(fu) & tex_mask)
+        return ((1 - au) * (1 - av) * texf[k] + au * (1 - av) * texf[k + 1]
+                + (1 - au) * av * texf[k + tex_stride] + au * av * texf[k + tex_stride + 1])
+
+    def ground_at(k, xn, yn):
+        """Log intensity of the ground seen along ray (xn, yn) at the end of sub-slice k (0 above the horizon)."""
+        dz = Rwc[k, 2, 0] * xn + Rwc[k, 2, 1] * yn + Rwc[k, 2, 2]
+        if dz < -1e-6:
+            lam = -owc[k, 2] / dz
+            gx = owc[k, 0] + lam * (Rwc[k, 0, 0] * xn + Rwc[k, 0, 1] * yn + Rwc[k, 0, 2])
+            gy = owc[k, 1] + lam * (Rwc[k, 1, 0] * xn + Rwc[k, 1, 1] * yn + Rwc[k, 1, 2])
+            return texture(gx, gy)
+        return 0.0
+
+    # every pixel's sub-slice k starts at t_sub[k] and ends at t_sub[k + 1]: the rotors' phases
+    # there are the same for all pixels
+    sub_phase = np.empty((K + 1, hubs.shape[0]))
+    for k in range(K + 1):
+        for i in range(hubs.shape[0]):
+            sub_phase[k, i] = phase_at(i, t_sub[k])
 
     n = n0
     for y in range(max(start_row, by0), by1):
@@ -325,12 +343,9 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
             L_cur = lprev[idx]
             prev_rotor = -1
             prev_phi = 0.0
+            ground_end = -1  # the last sub-slice of a pending run that sees only the ground
             for k in range(K):
                 tb = t_sub[k + 1]
-                dbx = Rbc[k, 0, 0] * xn + Rbc[k, 0, 1] * yn + Rbc[k, 0, 2]
-                dby = Rbc[k, 1, 0] * xn + Rbc[k, 1, 1] * yn + Rbc[k, 1, 2]
-                dbz = Rbc[k, 2, 0] * xn + Rbc[k, 2, 1] * yn + Rbc[k, 2, 2]
-                ox, oy, oz = obc[k, 0], obc[k, 1], obc[k, 2]
                 rotor = -1
                 Ls = 0.0
                 body = False
@@ -339,6 +354,12 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 depth = 1.0
                 near = (x >= sub_boxes[k, 0] and x < sub_boxes[k, 1] and y >= sub_boxes[k, 2]
                         and y < sub_boxes[k, 3])
+                dbz = 0.0
+                if near:
+                    dbx = Rbc[k, 0, 0] * xn + Rbc[k, 0, 1] * yn + Rbc[k, 0, 2]
+                    dby = Rbc[k, 1, 0] * xn + Rbc[k, 1, 1] * yn + Rbc[k, 1, 2]
+                    dbz = Rbc[k, 2, 0] * xn + Rbc[k, 2, 1] * yn + Rbc[k, 2, 2]
+                    ox, oy, oz = obc[k, 0], obc[k, 1], obc[k, 2]
                 if near and dbz < -1e-9:
                     # the body box (battery and electronics, on the plate) is solid: the slab test
                     # gives where the ray enters and leaves [-top_hx, top_hx] x [-top_hy, top_hy] x
@@ -412,13 +433,22 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                             Ls = log_arm
                                             body = True
                                             break
+                if not body and rotor < 0:
+                    # the ground alone: extend the pending ground run to this sub-slice's end
+                    ground_end = k
+                    prev_rotor = -1
+                    continue
+                if ground_end >= 0:
+                    # the run of ground-only sub-slices before this one as one linear segment
+                    t_g = t_sub[ground_end + 1]
+                    L_g = ground_at(ground_end, xn, yn)
+                    if emit:
+                        n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t_g, L_g, ref_px, con_px, coff_px, tl_px, n)
+                    L_cur = L_g
+                    t_cur = t_g
+                    ground_end = -1
                 if not body:
-                    dz = Rwc[k, 2, 0] * xn + Rwc[k, 2, 1] * yn + Rwc[k, 2, 2]
-                    if dz < -1e-6:
-                        lam = -owc[k, 2] / dz
-                        gx = owc[k, 0] + lam * (Rwc[k, 0, 0] * xn + Rwc[k, 0, 1] * yn + Rwc[k, 0, 2])
-                        gy = owc[k, 1] + lam * (Rwc[k, 1, 0] * xn + Rwc[k, 1, 1] * yn + Rwc[k, 1, 2])
-                        Ls = texture(gx, gy)
+                    Ls = ground_at(k, xn, yn)  # behind the blades
                 if rotor < 0:
                     if emit:
                         n, ref_px, tl_px = segment(x, y, t_cur, L_cur, tb, Ls, ref_px, con_px, coff_px, tl_px, n)
@@ -454,8 +484,8 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 # (cmax = 1), so its peak level is the blade's own and needs no exp/log
                 I_bg = math.exp(Ls) if cmax < 1.0 else 0.0
                 L_peak = math.log((1.0 - cmax) * I_bg + cmax * I_blade) if cmax < 1.0 else log_blade
-                u0 = phase_at(rotor, t_cur)
-                u1 = phase_at(rotor, tb)
+                u0 = sub_phase[k, rotor]  # t_cur is t_sub[k] here
+                u1 = sub_phase[k + 1, rotor]
                 # exact shortcut: if every level this slice visits stays strictly between the
                 # pixel's two thresholds, no blade edge can fire it (a low-contrast pixel)
                 lo = min(L_cur, min(Ls, L_peak))
@@ -532,6 +562,12 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                     n, ref_px, tl_px = segment(x, y, t_cur, L_cur, tb, L_end, ref_px, con_px, coff_px, tl_px, n)
                 L_cur = L_end
                 t_cur = tb
+            if ground_end >= 0:
+                t_g = t_sub[ground_end + 1]
+                L_g = ground_at(ground_end, xn, yn)
+                if emit:
+                    n, ref_px, tl_px = segment(x, y, t_cur, L_cur, t_g, L_g, ref_px, con_px, coff_px, tl_px, n)
+                L_cur = L_g
             lprev[idx] = L_cur
             lref[idx] = ref_px
             tlast[idx] = tl_px

@@ -212,7 +212,7 @@ class EventRenderer:
             sub_boxes[k] = b if b is not None else (0, 0, 0, 0)
         args = (self.rays, x0, x1, y0, y1, np.ascontiguousarray(t_sub_us, dtype=np.float64), sub_boxes, R_bc, o_bc,
                 np.ascontiguousarray(R_wc), np.ascontiguousarray(o_wc), self.hubs, self.spins, self.geo, self.phase,
-                self.om_us, self.inv_du, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground.log_intensity,
+                self.om_us, self.inv_du, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground_tile,
                 1.0 / self.ground.texel_m, self.lprev, self.lref, self.con, self.coff, self.tlast,
                 float(self.noise.refractory_us), emit)
         margin = max(1, x1 - x0) * 300  # a row's worst case (every pixel of a disk, 150 ms of passages)
