@@ -37,8 +37,8 @@ from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE
 
 from .graph import (
-    StepArrays, chain_covariances, chain_solve, estimates_from_states, predict_state, prior_rows, rows_from_states, step_blocks, window_blocks,
-    window_pairs,
+    StepArrays, chain_covariances, chain_solve, estimates_from_states, one_step, prior_rows, state_rows, step_blocks,
+    WindowChain, window_blocks, window_pairs,
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
 from .inputs import InputConditioner, StepData
@@ -49,10 +49,7 @@ BACKENDS = ("kf", "fixed-lag", "batch")
 
 
 def _as_rows(rows: list) -> np.ndarray:
-    out = np.zeros(len(rows), ESTIMATE_DTYPE)
-    for i, r in enumerate(rows):
-        out[i] = r
-    return out
+    return np.array(rows, ESTIMATE_DTYPE) if len(rows) else np.zeros(0, ESTIMATE_DTYPE)
 
 
 class _Estimator:
@@ -144,11 +141,18 @@ class FixedLagEstimator(_Estimator):
         # Each step's factor is linearised at the filtered estimate and the prediction; once
         # ``relinearize_after`` more chunks have arrived it is replaced by one linearised at
         # the smoothed estimate (the bilinear b_z–rate terms are poor at a filtered b_z when
-        # the b_z measurements are noisy). 0 disables.
+        # the b_z measurements are noisy). The replacements are made in batches, every
+        # ``relinearize_after`` chunks for all the factors that have reached that age (so each
+        # is relinearised once, at an age of relinearize_after to 2·relinearize_after − 1
+        # chunks): each replacement re-eliminates the Bayes tree from its state to the root,
+        # and one batch does that once where one replacement per chunk did it every chunk.
+        # A batch is not made on a chunk that reads smoothed states out (the p99). 0 disables.
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
-        self._step_factor: dict[int, tuple[int, object]] = {}  # key -> (factor index, StepArrays)
-        self._last_estimate = None
+        self._step_factor: dict[int, tuple[int, StepData, float]] = {}  # key -> (factor index, step, Δt)
+        self._last_relinearized_k = 0
+        # the same linear factors as a chain, for the read-out's marginal covariances
+        self._chain = WindowChain(state_layout(self.model, self.noise).dim)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
@@ -187,25 +191,29 @@ class FixedLagEstimator(_Estimator):
         lin.insert(self.k, x_pred)
         graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(self.k, A, b, gtsam.noiseModel.Unit.Create(len(b))), lin))
         self.smoother.update(graph, values, {self.k: s.t_s})
+        self._chain.reset(self.k, A.T @ A)
         s.flag |= FLAG_RESET
 
-    def _emit(self, until_t: float, estimate=None) -> None:
+    def _emit(self, until_t: float) -> None:
         """Read out, smoothed, every pending state stamped at or before ``until_t``."""
         if not (self._pending and self._pending[0][1] <= until_t):
             return
-        if estimate is None:
-            estimate = self.smoother.calculateEstimate()
+        keys, times, flags = [], [], []
         while self._pending and self._pending[0][1] <= until_t:
             key, t_s, flag = self._pending.popleft()
-            x = np.asarray(estimate.atVector(key))
-            C = np.asarray(self.smoother.marginalCovariance(key))
-            self.smoothed.append(rows_from_states(np.array([t_s]), x[None], C[None], np.array([flag]))[0])
+            keys.append(key)
+            times.append(t_s)
+            flags.append(flag)
+        X = np.stack([np.asarray(self.smoother.calculateEstimateVector(key)) for key in keys])
+        C = self._chain.covariances(keys[0], keys[-1])
+        if C is None:  # the chain's normal equations are not positive definite: ask iSAM2
+            C = np.stack([np.asarray(self.smoother.marginalCovariance(key)) for key in keys])
+        self.smoothed.extend(state_rows(np.array(times), X, C, np.array(flags, np.int8)))
 
     def _push(self, s: StepData) -> np.ndarray:
         # RPM-window factors span many states and fill in the Bayes tree (too slow online);
         # online, the RPM is taken as the instantaneous value at the chunk.
         s.rpm_window_s = 0.0
-        D = state_layout(self.model, self.noise).dim
         k = self.k
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -219,25 +227,31 @@ class FixedLagEstimator(_Estimator):
             lin.insert(k, x0)
             values.insert(k, x0)
         else:
-            st = StepArrays.from_steps([s], self._t_prev)
+            dt = s.t_s - self._t_prev
             x_prev = self.x_last
-            x_pred = predict_state(self.model, self.noise, x_prev[None], st)[0]
-            blk = step_blocks(self.model, self.noise, x_prev[None], x_pred[None], st)
-            factor = jacobian_factor((k - 1, k), (blk.A_prev[0], blk.A_next[0]), -blk.b[0])
+            x_pred, blk = one_step(self.model, self.noise, x_prev, s, dt)
+            factor = jacobian_factor((k - 1, k), (blk.A_prev, blk.A_next), -blk.b)
             lin.insert(k - 1, x_prev)
             lin.insert(k, x_pred)
             values.insert(k, x_pred)
         graph.add(gtsam.LinearContainerFactor(factor, lin))
-        remove, relinearized = self._relinearize(graph)
+        emitting = s.t_s - self._last_emit_t >= self.emit_period_s
+        remove, relinearized = self._relinearize(graph) if not emitting else ([], {})
         # States this update will marginalise (after a gap in the data) are read out first.
         self._emit(s.t_s - self._window_s)
         try:
             self.smoother.update(graph, values, {k: s.t_s}, remove)
             new_idx = list(self.smoother.getISAM2Result().getNewFactorsIndices())
             if k > 0 and self.relinearize_after > 0:
-                self._step_factor[k] = (int(new_idx[0]), st)  # st is not modified after this
-            if relinearized is not None:
-                self._step_factor.pop(relinearized, None)
+                self._step_factor[k] = (int(new_idx[0]), s, dt)  # s is not modified after this
+            keep_from = self._pending[0][0] if self._pending else k
+            if k == 0:
+                self._chain.reset(0, A.T @ A)
+            else:
+                self._chain.set_factor(k, blk.A_prev, blk.A_next, keep_from)
+            for j, blk_j in relinearized.items():
+                self._step_factor.pop(j, None)
+                self._chain.set_factor(j, blk_j.A_prev, blk_j.A_next, keep_from)
         except RuntimeError:
             if x_pred is None:
                 raise
@@ -245,44 +259,47 @@ class FixedLagEstimator(_Estimator):
             self._step_factor.clear()
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
-        # The whole window's estimate (a copy of ~lag/Δt vectors) is cheaper than
-        # calculateEstimateVector(k) in GTSAM 4.3.
-        estimate = self.smoother.calculateEstimate()
-        x = np.asarray(estimate.atVector(k)).reshape(D)
+        x = np.asarray(self.smoother.calculateEstimateVector(k), float)
         C = np.asarray(self.smoother.marginalCovariance(k))
         self.x_last, self.C_last = x, C
-        self._last_estimate = estimate
         self._t_prev = s.t_s
         self._pending.append((k, s.t_s, s.flag))
         self.k += 1
-        if s.t_s - self._last_emit_t >= self.emit_period_s:
-            self._emit(s.t_s - self.lag_s, estimate)
+        if emitting:
+            self._emit(s.t_s - self.lag_s)
             self._last_emit_t = s.t_s
-        row = rows_from_states(np.array([s.t_s]), x[None], C[None], np.array([s.flag]))[0]
-        self.filtered.append(row)
-        return _as_rows([row])
+        row = state_rows(s.t_s, x, C, s.flag)
+        self.filtered.append(row[0])
+        return row
 
     def _relinearize(self, graph: gtsam.NonlinearFactorGraph):
-        """Queue the replacement of the step factor ``relinearize_after`` chunks old.
+        """Queue the replacement of every step factor at least ``relinearize_after`` chunks
+        old, once that many chunks have passed since the last batch.
 
-        Adds to ``graph`` the factor of step j over (j−1, j) linearised at the current
-        smoothed estimates; returns the GTSAM index of the factor it replaces (to remove)
-        and j, or ([], None)."""
-        j = self.k - self.relinearize_after
-        if self.relinearize_after <= 0 or j not in self._step_factor or self._last_estimate is None:
-            return [], None
-        est = self._last_estimate
-        if not (est.exists(j - 1) and est.exists(j)):
-            self._step_factor.pop(j, None)
-            return [], None
-        index, st = self._step_factor[j]
-        x0, x1 = np.asarray(est.atVector(j - 1)), np.asarray(est.atVector(j))
-        blk = step_blocks(self.model, self.noise, x0[None], x1[None], st)
-        lin = gtsam.Values()
-        lin.insert(j - 1, x0)
-        lin.insert(j, x1)
-        graph.add(gtsam.LinearContainerFactor(jacobian_factor((j - 1, j), (blk.A_prev[0], blk.A_next[0]), -blk.b[0]), lin))
-        return [index], j
+        Adds to ``graph`` the factor of each such step j over (j−1, j) linearised at the
+        current smoothed estimates; returns the GTSAM indices of the factors they replace (to
+        remove) and {j: its new block}, or ([], {})."""
+        R = self.relinearize_after
+        if R <= 0 or self.k - self._last_relinearized_k < R:
+            return [], {}
+        self._last_relinearized_k = self.k
+        remove, steps = [], {}
+        for j in sorted(i for i in self._step_factor if self.k - i >= R):
+            index, s, dt = self._step_factor[j]
+            try:
+                x0 = np.asarray(self.smoother.calculateEstimateVector(j - 1), float)
+                x1 = np.asarray(self.smoother.calculateEstimateVector(j), float)
+            except (IndexError, RuntimeError):  # left the window (after a gap): keep as it is
+                self._step_factor.pop(j, None)
+                continue
+            _, blk = one_step(self.model, self.noise, x0, s, dt, x1)
+            lin = gtsam.Values()
+            lin.insert(j - 1, x0)
+            lin.insert(j, x1)
+            graph.add(gtsam.LinearContainerFactor(jacobian_factor((j - 1, j), (blk.A_prev, blk.A_next), -blk.b), lin))
+            remove.append(index)
+            steps[j] = blk
+        return remove, steps
 
     def pop_smoothed(self) -> np.ndarray:
         """Smoothed rows emitted since the last call."""

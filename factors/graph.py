@@ -410,3 +410,476 @@ def chain_covariances(L, M):
         C = Linv.T @ inner @ Linv
         covs[k] = 0.5 * (C + C.T)
     return covs
+
+
+# --------------------------------------------------------------------------- one step, compiled
+#
+# The fixed-lag back-end linearises one step per chunk. :func:`step_blocks` and
+# :func:`predict_state` are vectorised for whole logs; called on one step they spend almost
+# all their time in numpy's per-call overhead (~150 calls). The kernels below are the same
+# expressions for one step of the torque model (the default; any bias states, no RPM window),
+# written out; :func:`one_step` falls back to the vectorised functions for the other models.
+# tests/factors/test_estimator_fast_paths.py checks them against those functions.
+
+_GRAVITY = GRAVITY_WORLD.copy()
+
+
+@numba.njit(cache=True)
+def _sqrt_information3(C, W):
+    """:func:`factors.graph_factors.sqrt_information_3x3` of one 3×3 (into ``W``)."""
+    l00 = math.sqrt(C[0, 0])
+    l10 = C[1, 0] / l00
+    l20 = C[2, 0] / l00
+    l11 = math.sqrt(C[1, 1] - l10 * l10)
+    l21 = (C[2, 1] - l20 * l10) / l11
+    l22 = math.sqrt(C[2, 2] - l20 * l20 - l21 * l21)
+    W[:, :] = 0.0
+    W[0, 0] = 1.0 / l00
+    W[1, 1] = 1.0 / l11
+    W[2, 2] = 1.0 / l22
+    W[1, 0] = -l10 / (l00 * l11)
+    W[2, 1] = -l21 / (l11 * l22)
+    W[2, 0] = (l10 * l21 - l20 * l11) / (l00 * l11 * l22)
+
+
+@numba.njit(cache=True)
+def _bz_rate_one(b0, b1, b2, wx, wy, yaw, rate, J_b, J_w):
+    """:func:`factors.models.bz_rate_and_jacobians` of one step (into ``rate``, ``J_b``, ``J_w``)."""
+    rotate = yaw != 0.0
+    c, s = math.cos(yaw), math.sin(yaw)
+    if rotate:
+        bx, by, bz = c * b0 + s * b1, -s * b0 + c * b1, b2
+    else:
+        bx, by, bz = b0, b1, b2
+    n2 = max(bx * bx + bz * bz, 1e-12)
+    n = math.sqrt(n2)
+    r = math.sqrt(n2 + by * by)
+    u0, u1, u2 = bz, 0.0, -bx
+    A0, A1, A2 = (r / n) * u0, (r / n) * u1, (r / n) * u2
+    C0, C1, C2 = bx * by / n, -n, bz * by / n
+    rp = np.empty(3)
+    rp[0], rp[1], rp[2] = wy * A0 + wx * C0, wy * A1 + wx * C1, wy * A2 + wx * C2
+    dn0, dn1, dn2 = bx / n, 0.0, bz / n
+    rn = r * n
+    d0 = bx / rn - (r / n2) * dn0
+    d1 = by / rn - (r / n2) * dn1
+    d2 = bz / rn - (r / n2) * dn2
+    dA = np.empty((3, 3))
+    u = (u0, u1, u2)
+    d = (d0, d1, d2)
+    for i in range(3):
+        for j in range(3):
+            dA[i, j] = u[i] * d[j]
+    dA[0, 2] += r / n
+    dA[2, 0] -= r / n
+    n3 = n2 * n
+    dC = np.empty((3, 3))
+    dC[0, 0] = by / n - bx * bx * by / n3
+    dC[0, 1] = bx / n
+    dC[0, 2] = -bx * by * bz / n3
+    dC[1, 0], dC[1, 1], dC[1, 2] = -dn0, -dn1, -dn2
+    dC[2, 0] = -bz * by * bx / n3
+    dC[2, 1] = bz / n
+    dC[2, 2] = by / n - bz * bz * by / n3
+    Jbp = wy * dA + wx * dC
+    Jwp = np.empty((3, 2))
+    Jwp[0, 0], Jwp[1, 0], Jwp[2, 0] = C0, C1, C2
+    Jwp[0, 1], Jwp[1, 1], Jwp[2, 1] = A0, A1, A2
+    if not rotate:
+        rate[:] = rp
+        J_b[:, :] = Jbp
+        J_w[:, :] = Jwp
+        return
+    Rz = np.zeros((3, 3))
+    Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1], Rz[2, 2] = c, -s, s, c, 1.0
+    rate[:] = Rz @ rp
+    J_b[:, :] = Rz @ Jbp @ Rz.T
+    J_w[:, :] = Rz @ Jwp
+
+
+@numba.njit(cache=True)
+def _rate_transition_one(dt, damping):
+    if damping <= 0:
+        return 1.0, dt, dt
+    return math.exp(-damping * dt), -math.expm1(-damping * dt) / damping, -math.expm1(-2.0 * damping * dt) / (2.0 * damping)
+
+
+@numba.njit(cache=True)
+def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb):
+    """:func:`predict_state` of one step, torque model."""
+    x = np.empty_like(x_prev)
+    for i in range(3):
+        a = s_thrust * x_prev[6 + i] + _GRAVITY[i]
+        x[i] = x_prev[i] + x_prev[3 + i] * dt + 0.5 * a * (dt * dt)
+        x[3 + i] = x_prev[3 + i] + a * dt
+    phi, gain, _ = _rate_transition_one(dt, damping)
+    x[9] = phi * x_prev[9] + (alpha0 + x_prev[11]) * gain
+    x[10] = phi * x_prev[10] + (alpha1 + x_prev[12]) * gain
+    x[11], x[12] = x_prev[11], x_prev[12]
+    rate = np.empty(3)
+    J_b = np.empty((3, 3))
+    J_w = np.empty((3, 2))
+    _bz_rate_one(x_prev[6], x_prev[7], x_prev[8], x_prev[9], x_prev[10], yaw, rate, J_b, J_w)
+    b0 = x_prev[6] + rate[0] * dt
+    b1 = x_prev[7] + rate[1] * dt
+    b2 = x_prev[8] + rate[2] * dt
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    x[6], x[7], x[8] = b0 / nb, b1 / nb, b2 / nb
+    if pb >= 0:
+        f = math.exp(-dt / pos_tau)
+        for i in range(3):
+            x[pb + i] = f * x_prev[pb + i]
+    if bb >= 0:
+        f = math.exp(-dt / bz_tau)
+        for i in range(3):
+            x[bb + i] = f * x_prev[bb + i]
+    return x
+
+
+@numba.njit(cache=True)
+def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok, z_pos, R_pos, bz_ok, z_bz,
+                  sigma_bz, bias_pos_cov, bias_pos_ok, bias_bz_var, q_pos, q_vel, q_bz, q_rate, q_tb, damping,
+                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, A_prev, A_next, b):
+    """:func:`step_blocks` of one step, torque model without an RPM window (into A_prev, A_next
+    (m, D) and b (m,)): motion prior, rotational prior, bias priors, measurements, unit norm."""
+    A_prev[:, :] = 0.0
+    A_next[:, :] = 0.0
+    b[:] = 0.0
+    dt = max(dt_raw, MIN_DT_S)
+    isd = 1.0 / math.sqrt(dt)
+    r = np.zeros(b.shape[0])
+    # motion prior (rows 0-5)
+    for i in range(3):
+        a = s_thrust * x_prev[6 + i] + _GRAVITY[i]
+        r[i] = x_next[i] - x_prev[i] - x_prev[3 + i] * dt - 0.5 * a * (dt * dt)
+        r[3 + i] = x_next[3 + i] - x_prev[3 + i] - a * dt
+        A_prev[i, i] = -1.0
+        A_prev[i, 3 + i] = -dt
+        A_prev[3 + i, 3 + i] = -1.0
+        A_prev[i, 6 + i] = -(0.5 * s_thrust * dt * dt)
+        A_prev[3 + i, 6 + i] = -(s_thrust * dt)
+        A_next[i, i] = 1.0
+        A_next[3 + i, 3 + i] = 1.0
+    for i in range(6):
+        w = isd / math.sqrt(q_pos if i < 3 else q_vel)
+        r[i] *= w
+        for j in range(x_prev.shape[0]):
+            A_prev[i, j] *= w
+            A_next[i, j] *= w
+    # rotational prior (rows 6-12)
+    phi, gain, var_c = _rate_transition_one(dt, damping)
+    rate = np.empty(3)
+    J_b = np.empty((3, 3))
+    J_w = np.empty((3, 2))
+    _bz_rate_one(x_prev[6], x_prev[7], x_prev[8], x_prev[9], x_prev[10], yaw, rate, J_b, J_w)
+    for i in range(3):
+        r[6 + i] = x_next[6 + i] - x_prev[6 + i] - rate[i] * dt
+        for j in range(3):
+            A_prev[6 + i, 6 + j] = (-1.0 if i == j else 0.0) - J_b[i, j] * dt
+        A_prev[6 + i, 9] = -J_w[i, 0] * dt
+        A_prev[6 + i, 10] = -J_w[i, 1] * dt
+        A_next[6 + i, 6 + i] = 1.0
+    alpha = (alpha0, alpha1)
+    for i in range(2):
+        r[9 + i] = x_next[9 + i] - phi * x_prev[9 + i] - (alpha[i] + x_prev[11 + i]) * gain
+        r[11 + i] = x_next[11 + i] - x_prev[11 + i]
+        A_prev[9 + i, 9 + i] = -phi
+        A_prev[9 + i, 11 + i] = -gain
+        A_prev[11 + i, 11 + i] = -1.0
+        A_next[9 + i, 9 + i] = 1.0
+        A_next[11 + i, 11 + i] = 1.0
+    for i in range(7):
+        if i < 3:
+            w = isd / math.sqrt(q_bz)
+        elif i < 5:
+            w = 1.0 / math.sqrt(q_rate * var_c) if damping > 0 else isd / math.sqrt(q_rate)
+        else:
+            w = isd / math.sqrt(q_tb)
+        r[6 + i] *= w
+        for j in range(x_prev.shape[0]):
+            A_prev[6 + i, j] *= w
+            A_next[6 + i, j] *= w
+    row = 13
+    Wm = np.empty((3, 3))
+    if pb >= 0:
+        f = math.exp(-dt / pos_tau)
+        rb = np.empty(3)
+        for i in range(3):
+            rb[i] = x_next[pb + i] - f * x_prev[pb + i]
+        if bias_pos_ok:
+            _sqrt_information3(bias_pos_cov, Wm)
+            scale = 1.0 / math.sqrt(1.0 - f * f)
+            for i in range(3):
+                for j in range(3):
+                    w = Wm[i, j] * scale
+                    r[row + i] += w * rb[j]
+                    A_prev[row + i, pb + j] = -w * f
+                    A_next[row + i, pb + j] = w
+        row += 3
+    if bb >= 0:
+        f = math.exp(-dt / bz_tau)
+        w = 1.0 / math.sqrt((1.0 - f * f) * bias_bz_var)
+        for i in range(3):
+            r[row + i] = w * (x_next[bb + i] - f * x_prev[bb + i])
+            A_prev[row + i, bb + i] = -w * f
+            A_next[row + i, bb + i] = w
+        row += 3
+    # position measurement (whitened by its full square-root information), then b_z
+    if pos_ok:
+        _sqrt_information3(R_pos, Wm)
+        rp = np.empty(3)
+        for i in range(3):
+            rp[i] = x_next[i] - z_pos[i]
+            if pb >= 0:
+                rp[i] += x_next[pb + i]
+        for i in range(3):
+            v = 0.0
+            for j in range(3):
+                v += Wm[i, j] * rp[j]
+                A_next[row + i, j] = Wm[i, j]
+                if pb >= 0:
+                    A_next[row + i, pb + j] = Wm[i, j]
+            r[row + i] = v
+        _huber_rows(r, A_next, row, huber_k)
+    row += 3
+    if bz_ok:
+        w = 1.0 / sigma_bz
+        for i in range(3):
+            v = x_next[6 + i] - z_bz[i]
+            if bb >= 0:
+                v += x_next[bb + i]
+                A_next[row + i, bb + i] = w
+            r[row + i] = w * v
+            A_next[row + i, 6 + i] = w
+        _huber_rows(r, A_next, row, huber_k)
+    row += 3
+    nb = math.sqrt(x_next[6] * x_next[6] + x_next[7] * x_next[7] + x_next[8] * x_next[8])
+    w = 1.0 / sigma_unit
+    r[row] = w * (nb - 1.0)
+    for i in range(3):
+        A_next[row, 6 + i] = w * x_next[6 + i] / max(nb, 1e-12)
+    for i in range(b.shape[0]):
+        b[i] = -r[i]
+
+
+@numba.njit(cache=True)
+def _huber_rows(r, A, row, k):
+    """Huber IRLS square-root weight on the 3 whitened rows from ``row`` (see
+    :func:`factors.graph_factors.huber_sqrt_weights`): √(k/s) where s = ‖r‖ > k."""
+    if k <= 0:
+        return
+    s = math.sqrt(r[row] * r[row] + r[row + 1] * r[row + 1] + r[row + 2] * r[row + 2])
+    if math.isfinite(s) and s > k:
+        w = math.sqrt(k / s)
+        for i in range(row, row + 3):
+            r[i] *= w
+            for j in range(A.shape[1]):
+                A[i, j] *= w
+
+
+
+def block_rows(model: GraphModel, noise: NoiseParams) -> int:
+    """Rows of one step's block (:func:`step_blocks`)."""
+    lay = gf.state_layout(model, noise)
+    rot = 7 if (model.rotation == "torque" and not model.kf_linear) else 3
+    return 6 + rot + (3 if lay.pos_bias is not None else 0) + (3 if lay.bz_bias is not None else 0) + 6 + (
+        0 if model.kf_linear else 1)
+
+
+def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepData, dt: float,
+             x_next: np.ndarray | None = None) -> tuple[np.ndarray, gf.Block]:
+    """The prediction of step ``s`` from ``x_prev`` and its block (A_prev, A_next (m, D), b (m,))
+    linearised at (x_prev, x_next or the prediction). Compiled for the torque model with an
+    instantaneous RPM (what the fixed-lag back-end runs); else :func:`predict_state` and
+    :func:`step_blocks` on one step."""
+    lay = gf.state_layout(model, noise)
+    if model.rotation == "torque" and not model.kf_linear and not s.rpm_window_s > 0:
+        pb = lay.pos_bias.start if lay.pos_bias is not None else -1
+        bb = lay.bz_bias.start if lay.bz_bias is not None else -1
+        ta, yaw = s.torque_accel, float(s.yaw)
+        x_pred = _torque_predict(x_prev, float(dt), float(s.specific_thrust), float(ta[0]), float(ta[1]), yaw,
+                                 noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, pb, bb)
+        x_lin = x_pred if x_next is None else np.ascontiguousarray(x_next, float)
+        m, D = block_rows(model, noise), lay.dim
+        A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
+        bias_cov = s.bias_pos_cov if s.bias_pos_cov is not None else np.eye(3)
+        bias_ok = s.bias_pos_var_kf is not None and bool(np.all(s.bias_pos_var_kf > 0))
+        _torque_block(x_prev, x_lin, float(dt), float(s.specific_thrust), float(ta[0]), float(ta[1]), yaw,
+                      bool(s.pos_ok), s.z_pos, s.R_pos, bool(s.bz_ok), s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0,
+                      bias_cov, bias_ok, float(s.bias_bz_var), noise.q_pos, noise.q_vel, noise.q_bz_torque,
+                      noise.q_rate, noise.q_torque_bias, noise.rate_damping_per_s, noise.pos_bias_tau_s,
+                      noise.bz_bias_tau_s, noise.sigma_unit_norm, float(getattr(noise, "robust_huber_k", 0.0)),
+                      pb, bb, A_prev, A_next, b)
+        return x_pred, gf.Block(A_prev, A_next, b)
+    st = StepArrays.from_steps([s], s.t_s - dt)
+    x_pred = predict_state(model, noise, x_prev[None], st)[0]
+    x_lin = x_pred if x_next is None else x_next
+    blk = step_blocks(model, noise, x_prev[None], x_lin[None], st)
+    return x_pred, gf.Block(blk.A_prev[0], blk.A_next[0], blk.b[0])
+
+
+@numba.njit(cache=True)
+def _state_row_values(t_s, x, C, out):
+    """The float values of :func:`estimates_from_states` for one state (ESTIMATE_DTYPE order
+    without ``flag``, see :func:`factors.kf.rows_from_values`)."""
+    bx, by, bz = x[6], x[7], x[8]
+    n2 = max(bx * bx + bz * bz, 1e-24)
+    n = math.sqrt(n2)
+    r2 = n2 + by * by
+    roll = math.asin(min(max(-by / math.sqrt(r2), -1.0), 1.0))
+    pitch = math.atan2(bx, bz)
+    k = by / r2
+    J = np.empty((2, 3))
+    J[0, 0], J[0, 1], J[0, 2] = k * bx / n, (k * by - 1.0) / n, k * bz / n
+    J[1, 0], J[1, 1], J[1, 2] = bz / n2, 0.0, -bx / n2
+    deg = 180.0 / np.pi
+    out[0] = t_s
+    for i in range(6):
+        out[1 + i] = x[i]
+        out[9 + i] = math.sqrt(max(C[i, i], 0.0))
+    out[7], out[8] = roll * deg, pitch * deg
+    for a in range(2):
+        v = 0.0
+        for i in range(3):
+            for j in range(3):
+                v += J[a, i] * C[6 + i, 6 + j] * J[a, j]
+        out[15 + a] = deg * math.sqrt(max(v, 0.0))
+    m = 17
+    for i in range(6):
+        for j in range(i + 1, 6):
+            out[m] = C[i, j]
+            m += 1
+
+
+def state_rows(t_s, X: np.ndarray, covs: np.ndarray, flags) -> np.ndarray:
+    """:func:`estimates_from_states` for a few states, compiled (no per-call numpy overhead)."""
+    from .kf import ROW_VALUES, rows_from_values
+
+    X = np.atleast_2d(np.asarray(X, float))
+    covs = np.asarray(covs, float).reshape(len(X), X.shape[1], X.shape[1])
+    t_s = np.atleast_1d(np.asarray(t_s, float))
+    values = np.empty((len(X), ROW_VALUES))
+    for i in range(len(X)):
+        _state_row_values(float(t_s[i]), np.ascontiguousarray(X[i]), np.ascontiguousarray(covs[i]), values[i])
+    return rows_from_values(values, np.atleast_1d(flags))
+
+
+# --------------------------------------------------------------------------- window marginals
+
+
+@numba.njit(cache=True)
+def _window_covariances(A_prev, A_next, Y, L, M, valid, newest, lo):
+    """Forward from ``valid`` to ``newest`` (the chain recursion of :func:`chain_solve` on the
+    filtered informations Y_i: S_i = Y_i + A_p,i+1ᵀA_p,i+1 = L_i L_iᵀ, M_i = L_i⁻¹ A_p,i+1ᵀA_n,i+1,
+    Y_{i+1} = A_n,i+1ᵀA_n,i+1 − M_iᵀM_i), then the marginal covariances backwards from the
+    newest state (Σ = Y⁻¹) down to ``lo``: Σ_i = L_i⁻ᵀ (I + M_i Σ_{i+1} M_iᵀ) L_i⁻¹.
+    Returns (ok, Σ_lo..Σ_newest); ok is False when a pivot is not positive."""
+    D = Y.shape[1]
+    out = np.empty((newest - lo + 1, D, D))
+    for i in range(valid, newest):
+        Ap, An = A_prev[i + 1], A_next[i + 1]
+        S = Y[i] + Ap.T @ Ap
+        if not _cholesky_lower(S, L[i]):
+            return False, out
+        Mi = Ap.T @ An
+        _forward_substitute(L[i], Mi)
+        M[i] = Mi
+        Y[i + 1] = An.T @ An - Mi.T @ Mi
+    eye = np.eye(D)
+    Lk = np.empty((D, D))
+    if not _cholesky_lower(Y[newest], Lk):
+        return False, out
+    Linv = eye.copy()
+    _forward_substitute(Lk, Linv)
+    C = Linv.T @ Linv
+    out[newest - lo] = 0.5 * (C + C.T)
+    for i in range(newest - 1, lo - 1, -1):
+        Linv[:, :] = eye
+        _forward_substitute(L[i], Linv)
+        C = Linv.T @ (eye + M[i] @ out[i + 1 - lo] @ M[i].T) @ Linv
+        out[i - lo] = 0.5 * (C + C.T)
+    return True, out
+
+
+class WindowChain:
+    """The fixed-lag window's linear factors as a chain, for its marginal covariances.
+
+    The fixed-lag graph is a chain of linear factors (a unary block where it starts, one block
+    per step, each replaced when relinearised), and the marginals of its states are those of the
+    block-tridiagonal normal equations (GTSAM's marginalisation of the states that left the
+    window is exact for linear factors). iSAM2's ``marginalCovariance`` of a state a lag deep
+    walks the Bayes tree from the root down to it after every update (~0.1 ms per clique);
+    here the filtered informations are kept per step and the covariances of a whole read-out
+    follow from one backward recursion (:func:`_window_covariances`).
+    """
+
+    def __init__(self, dim: int, capacity: int = 1024):
+        self.dim, self.capacity = dim, capacity
+        self.base = 0  # key of index 0
+        self.valid = -1  # highest key whose filtered information Y is current
+        self.newest = -1
+        self._arrays = None
+
+    def _alloc(self, rows: int) -> None:
+        C, D = self.capacity, self.dim
+        self.A_prev, self.A_next = np.zeros((C, rows, D)), np.zeros((C, rows, D))
+        self.Y, self.L, self.M = np.zeros((C, D, D)), np.zeros((C, D, D)), np.zeros((C, D, D))
+        self._arrays = (self.A_prev, self.A_next, self.Y, self.L, self.M)
+
+    def reset(self, key: int, information: np.ndarray) -> None:
+        """Start at ``key`` with the information of its unary factors."""
+        self.base = self.valid = self.newest = key
+        if self._arrays is not None:
+            self.Y[0] = information
+
+        self._start_information = np.array(information, float)
+
+    def set_factor(self, key: int, A_prev: np.ndarray, A_next: np.ndarray, keep_from: int) -> None:
+        """The (new or replacing) block of the step factor over (key − 1, key); ``keep_from``
+        is the oldest key whose covariance may still be asked for."""
+        if self._arrays is None:
+            self._alloc(A_prev.shape[0])
+            self.Y[0] = self._start_information
+        if key - self.base >= self.capacity:
+            self._shift(min(keep_from - 1, self.valid))
+        i = key - self.base
+        self.A_prev[i], self.A_next[i] = A_prev, A_next
+        self.newest = max(self.newest, key)
+        self.valid = min(self.valid, key - 1)
+
+    def _shift(self, new_base: int) -> None:
+        d = new_base - self.base
+        if d <= 0 or self.newest - new_base + 2 > self.capacity:
+            # the live span does not fit: grow
+            self.capacity *= 2
+            for name in ("A_prev", "A_next", "Y", "L", "M"):
+                old = getattr(self, name)
+                new = np.zeros((self.capacity,) + old.shape[1:])
+                new[:len(old)] = old
+                setattr(self, name, new)
+            self._arrays = (self.A_prev, self.A_next, self.Y, self.L, self.M)
+            if d <= 0:
+                return
+        n = self.newest - self.base + 1
+        for a in self._arrays:
+            a[:n - d] = a[d:n]
+        self.base = new_base
+
+    def covariances(self, lo: int, hi: int) -> np.ndarray | None:
+        """Marginal covariances (hi − lo + 1, D, D) of the states lo..hi given every factor so
+        far; None when the normal equations are not positive definite (or ``lo`` precedes the
+        chain's start)."""
+        if lo < self.base or hi > self.newest or self._arrays is None and self.newest > self.base:
+            return None
+        if self._arrays is None:  # only the unary factor so far
+            try:
+                return np.linalg.inv(self._start_information)[None]
+            except np.linalg.LinAlgError:
+                return None
+        b = self.base
+        ok, covs = _window_covariances(self.A_prev, self.A_next, self.Y, self.L, self.M,
+                                       self.valid - b, self.newest - b, lo - b)
+        if not ok:
+            return None
+        self.valid = self.newest
+        return covs[:hi - lo + 1]

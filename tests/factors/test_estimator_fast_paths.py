@@ -170,3 +170,84 @@ def test_chain_covariances_are_the_inverse_of_the_normal_equations():
     bad = np.zeros((D, D))  # not positive definite: refused, not garbage
     assert not chain_solve(bad, np.zeros(D), np.zeros((0, m, D)), np.zeros((0, m, D)), np.zeros((0, m)),
                            np.empty((1, D, D)), np.empty((0, D, D)))[0]
+
+
+def _one_step_noises():
+    from dataclasses import fields, replace
+
+    out = [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(), replace(NoiseParams(), bz_bias_scale=0.0)]
+    if "robust_huber_k" in {f.name for f in fields(NoiseParams)}:
+        out.append(replace(NoiseParams(), robust_huber_k=1.5))
+    return out
+
+
+@pytest.mark.parametrize("noise", _one_step_noises())
+def test_compiled_one_step_is_the_vectorised_linearisation(flight, noise):
+    """The fixed-lag's compiled prediction and step block equal predict_state / step_blocks on
+    that step (torque model, with and without bias states, yaw, gaps, invalid measurements)."""
+    from factors import GraphModel
+    from factors.graph import StepArrays, one_step, predict_state, step_blocks
+    from factors.graph_factors import state_layout
+
+    fl, inputs = flight
+    model = GraphModel()
+    D = state_layout(model, noise).dim
+    cond = InputConditioner(fl.vehicle, noise)
+    rng = np.random.default_rng(3)
+    steps = [cond(i) for i in inputs]
+    for k in list(range(1, 40)) + list(range(45, 300, 7)):
+        s, t_prev = steps[k], steps[k - 1].t_s
+        x_prev = rng.normal(size=D) * 0.3
+        x_prev[6:9] = [0.1, -0.2, 1.0]
+        x_next = x_prev + rng.normal(size=D) * 0.05
+        dt = s.t_s - t_prev if k % 5 else 0.0  # equal stamps: the Δt floor
+        st = StepArrays.from_steps([s], s.t_s - dt)
+        x_pred, blk = one_step(model, noise, x_prev, s, dt, x_next)
+        np.testing.assert_allclose(x_pred, predict_state(model, noise, x_prev[None], st)[0], rtol=1e-13, atol=1e-14)
+        ref = step_blocks(model, noise, x_prev[None], x_next[None], st)
+        for got, want in ((blk.A_prev, ref.A_prev[0]), (blk.A_next, ref.A_next[0]), (blk.b, ref.b[0])):
+            scale = max(1.0, float(np.max(np.abs(want))))
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * scale, err_msg=f"step {k}")
+
+
+def test_compiled_state_rows_are_estimates_from_states():
+    from factors.graph import estimates_from_states, state_rows
+
+    rng = np.random.default_rng(8)
+    N, D = 20, 19
+    X = rng.normal(size=(N, D))
+    X[:, 6:9] = rng.normal(size=(N, 3)) * 0.3 + [0, 0, 1]
+    A = rng.normal(size=(N, D, D))
+    covs = A @ np.transpose(A, (0, 2, 1)) * 0.01
+    flags = rng.integers(0, 16, N).astype(np.int8)
+    t = np.arange(N) * 0.01
+    want = estimates_from_states(t, X, covs, flags)
+    got = state_rows(t, X, covs, flags)
+    np.testing.assert_array_equal(got["flag"], want["flag"])
+    for c in ESTIMATE_DTYPE.names:
+        np.testing.assert_allclose(got[c], want[c], rtol=1e-12, atol=1e-14, err_msg=c)
+
+
+@pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["bias", "synthetic"])
+def test_fixed_lag_read_out_covariances_are_isam2_marginals(flight, noise):
+    """The smoothed σ and covariances the fixed-lag reads out from its chain recursion equal
+    iSAM2's marginalCovariance of the same states (through gaps, relinearisation batches and
+    the marginalisation of the states that left the window)."""
+    from factors import FixedLagEstimator
+
+    fl, inputs = flight
+    fast = FixedLagEstimator(fl.vehicle, noise, lag_s=0.3)
+    ref = FixedLagEstimator(fl.vehicle, noise, lag_s=0.3)
+    ref._chain.covariances = lambda lo, hi: None  # iSAM2's marginals
+    for inp in inputs:
+        fast.push(inp)
+        ref.push(inp)
+    a, b = fast.finish(), ref.finish()
+    assert len(a) == len(b) == len(inputs)
+    for c in ESTIMATE_DTYPE.names:
+        if c == "flag":
+            np.testing.assert_array_equal(a[c], b[c])
+            continue
+        # normal equations (Cholesky) against iSAM2's QR: the information spans ~1e-2..1e8
+        scale = max(1e-3, float(np.max(np.abs(b[c]))))
+        np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
