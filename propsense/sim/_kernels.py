@@ -45,7 +45,7 @@ def ground_kernel(ray_x, ray_y, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta
     sample, taken at the previous pass ``ta`` (for a pixel the target just uncovered, at the
     end of the previous block). Each row is sampled in two branch-free loops: the ray-ground
     intersection (which the compiler vectorises, 16 lanes) and the bilinear texel reads
-    (scalar loads: the compiler does not emit gathers for this CPU), then a third flags the
+    (scalar loads: the compiler does not emit gathers for this CPU), then a third lists the
     pixels past a threshold; only those do event work. With ``emit`` false no event is
     produced. Splitting the sampling into the two loops with separate ray planes made it
     about 5x faster than one loop over the interleaved (H, W, 2) rays.
@@ -69,7 +69,8 @@ def ground_kernel(ray_x, ray_y, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta
     frac_u = np.empty(W, np.float32)
     frac_v = np.empty(W, np.float32)
     corner = np.empty(W, np.uint32)
-    fire = np.empty(W, np.bool_)
+    fire = np.empty(W, np.int64)
+    fire_prev = np.empty(W, np.float32)
 
     def segment(x, y, ta, la, tb, lb, ref, c_on, c_off, tl, n):
         """Events of the linear log-intensity change la→lb over [ta, tb] (ideal DVS + refractory).
@@ -139,24 +140,27 @@ def ground_kernel(ray_x, ray_y, Rwc, owc, tex, inv_texel, mx0, mx1, my0, my1, ta
             a0, b0, a1, b1 = 0, max(0, min(mx0, W)), max(0, min(mx1, W)), W
         for a, b in ((a0, b0), (a1, b1)):
             if emit:
-                # which pixels cross a threshold, in a branch-free pass the compiler vectorises
+                # the pixels past a threshold, listed (with their previous level) by a branch-free
+                # compaction that also stores the new levels: no mispredicted branch per pixel
                 fired = 0
                 for x in range(a, b):
                     idx = base + x
                     d = Lrow[x] - lref[idx]
                     f = (d >= con[idx]) | (-d >= coff[idx])
-                    fire[x] = f
+                    fire[fired] = x
+                    fire_prev[fired] = lprev[idx]
                     fired += f
-                if fired:
-                    for x in range(a, b):
-                        if fire[x]:
-                            idx = base + x
-                            n, r_new, tl_new = segment(x, y, ta, lprev[idx], tb, Lrow[x], lref[idx], con[idx],
-                                                       coff[idx], tlast[idx], n)
-                            lref[idx] = r_new
-                            tlast[idx] = tl_new
-            for x in range(a, b):
-                lprev[base + x] = Lrow[x]
+                    lprev[idx] = Lrow[x]
+                for q in range(fired):
+                    x = fire[q]
+                    idx = base + x
+                    n, r_new, tl_new = segment(x, y, ta, fire_prev[q], tb, Lrow[x], lref[idx], con[idx],
+                                               coff[idx], tlast[idx], n)
+                    lref[idx] = r_new
+                    tlast[idx] = tl_new
+            else:
+                for x in range(a, b):
+                    lprev[base + x] = Lrow[x]
     return n, H
 
 
