@@ -19,6 +19,7 @@ known offset from the centre, averaged.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from itertools import permutations
 
@@ -71,7 +72,7 @@ class _LeanTrackedObject(TrackedObject):
     the estimates against an unmodified Norfair tracker."""
 
     def hit(self, detection: Detection, period: int = 1):
-        if detection.scores is not None or self.num_points != 1 or not self.detected_at_least_once_points.all():
+        if detection.scores is not None or self.num_points != 1 or not self.detected_at_least_once_points[0]:
             return super().hit(detection, period)
         self._conditionally_add_to_past_detections(detection)
         self.last_detection = detection
@@ -108,6 +109,14 @@ class _LeanKalmanFilter(OptimizedKalmanFilter):
             vv[i, 0] += q - vel_over * vel_over * added
 
 
+    def predict(self):
+        if self.dim_z != 2:
+            return super().predict()
+        x = self.x  # x[:2] += x[2:], element by element (the same two additions)
+        x[0, 0] += x[2, 0]
+        x[1, 0] += x[3, 0]
+
+
 class _LeanKalmanFilterFactory(OptimizedKalmanFilterFactory):
     def create_filter(self, initial_detection: np.ndarray):
         dim_z = initial_detection.shape[0] * initial_detection.shape[1]
@@ -130,11 +139,93 @@ class _LeanObjectFactory(_TrackedObjectFactory):
             coord_transformations=coord_transformations)
 
 
+class _LeanTracker(Tracker):
+    """Norfair's ``Tracker`` whose :meth:`update` does, for one-point detections without scores
+    and no re-identification or camera motion, what :meth:`Tracker.update` does — drop the
+    objects whose hit counter went negative, step every object (hit counters, age, Kalman
+    predict), match the initialised objects to the detections greedily by the smallest float32
+    centroid distance below the threshold, then the initialising ones to the rest, and start
+    an object on every detection left — on Python lists instead of Norfair's numpy calls on
+    4 x 4 matrices (its greedy loop re-scans a copied matrix per match). The objects, their
+    filters and hits are Norfair's (the lean ones above); anything else goes to Norfair's
+    own update. tests/frontend/test_tracking.py checks it against an unmodified Norfair tracker."""
+
+    def _lean_ok(self, detections, coord_transformations) -> bool:
+        return (coord_transformations is None and self.reid_distance_function is None
+                and self.reid_hit_counter_max is None and isinstance(self.distance_function, CentroidDistance)
+                # a threshold float32 holds exactly compares the same against float32 distances
+                and float(np.float32(self.distance_threshold)) == float(self.distance_threshold)
+                and all(d.scores is None and d.absolute_points.shape == (1, 2) for d in detections or ()))
+
+    def update(self, detections=None, period: int = 1, coord_transformations=None):
+        if not self._lean_ok(detections, coord_transformations):
+            return super().update(detections, period, coord_transformations)
+        objs = [o for o in self.tracked_objects if o.hit_counter >= 0]
+        self.tracked_objects = objs
+        for o in objs:  # TrackedObject.tracker_step (reid_hit_counter stays None without re-identification)
+            if o.reid_hit_counter is None:
+                if o.hit_counter <= 0:
+                    o.reid_hit_counter = o.reid_hit_counter_max
+            else:
+                o.reid_hit_counter -= 1
+            o.hit_counter -= 1
+            o.point_hit_counter -= 1
+            o.age += 1
+            o.filter.predict()
+        dets = list(detections) if detections else []
+        dets = self._match_in_place([o for o in objs if not o.is_initializing], dets, period)
+        dets = self._match_in_place([o for o in objs if o.is_initializing], dets, period)
+        for detection in dets:
+            self.tracked_objects.append(self._obj_factory.create(
+                initial_detection=detection, hit_counter_max=self.hit_counter_max,
+                initialization_delay=self.initialization_delay,
+                pointwise_hit_counter_max=self.pointwise_hit_counter_max,
+                detection_threshold=self.detection_threshold, period=period, filter_factory=self.filter_factory,
+                past_detections_length=self.past_detections_length, reid_hit_counter_max=self.reid_hit_counter_max,
+                coord_transformations=None))
+        return [o for o in self.tracked_objects if not o.is_initializing and o.hit_counter >= 0]
+
+    def _match_in_place(self, objects: list, candidates: list, period: int) -> list:
+        """Tracker._update_objects_in_place for detections: hit the matched objects, return the
+        unmatched candidates in their order."""
+        if not candidates or not objects:
+            return candidates
+        ox = np.array([(o.filter.x[0, 0], o.filter.x[1, 0]) for o in objects])
+        cx = np.array([d.absolute_points[0] for d in candidates])
+        # as CentroidDistance: float64 hypot stored as float32 (Norfair's distance matrix)
+        dist = np.hypot(cx[:, None, 0] - ox[None, :, 0], cx[:, None, 1] - ox[None, :, 1]).astype(np.float32)
+        if np.isnan(dist).any():
+            raise ValueError("\nReceived nan values from distance function, please check your distance function for errors!")
+        thr = float(self.distance_threshold)
+        n_c, n_o = dist.shape
+        if dist.any():  # Norfair's debugging attribute
+            for o, m in zip(objects, dist.min(axis=0).tolist()):
+                o.current_min_distance = m if m < thr else None
+        # Norfair matches the smallest remaining distance below the threshold, the first in
+        # row-major order among equal ones (np.argmin), and masks its row and column until none
+        # is left: the same as walking the entries sorted by (distance, row-major index) and
+        # taking each whose row and column are still free.
+        used_c, used_o = [False] * n_c, [False] * n_o
+        matched = []
+        for dd, flat in sorted(zip(dist.ravel().tolist(), range(n_c * n_o))):
+            if not dd < thr:
+                break
+            i, j = divmod(flat, n_o)
+            if used_c[i] or used_o[j]:
+                continue
+            used_c[i] = used_o[j] = True
+            matched.append((i, j, dd))
+        for i, j, dd in matched:
+            objects[j].hit(candidates[i], period=period)
+            objects[j].last_distance = dd
+        return [c for i, c in enumerate(candidates) if not used_c[i]]
+
+
 def lean_norfair_tracker(**kwargs) -> Tracker:
-    """A Norfair ``Tracker`` (Euclidean distance on centroids) with the cheap paths above (distance,
-    hit, Kalman update: the same arithmetic); matching, hit counters, initialisation delay and
-    the constant-velocity Kalman filter's model are Norfair's own."""
-    tracker = Tracker(distance_function="euclidean", filter_factory=_LeanKalmanFilterFactory(), **kwargs)
+    """A Norfair ``Tracker`` (Euclidean distance on centroids) with the cheap paths above (update,
+    distance, hit, Kalman predict and update: the same arithmetic); matching, hit counters,
+    initialisation delay and the constant-velocity Kalman filter's model are Norfair's own."""
+    tracker = _LeanTracker(distance_function="euclidean", filter_factory=_LeanKalmanFilterFactory(), **kwargs)
     tracker.distance_function = CentroidDistance()
     tracker._obj_factory = _LeanObjectFactory()
     return tracker
@@ -177,7 +268,7 @@ class PropellerTracker:
         known = {pid: positions[pid] for pid in positions}
         cand_pos = np.array([np.asarray(o.estimate[0], float) for o in candidates])
         if known:
-            centre = self._centre_from(known)
+            centre = np.asarray(self._centre_from(known), float)
             if not np.all(np.isfinite(centre)):
                 centre = np.mean(np.concatenate([np.array(list(known.values())), cand_pos]), axis=0)
         else:
@@ -208,63 +299,97 @@ class PropellerTracker:
             self._id_of_track[obj.global_id] = pid
 
     # ------------------------------------------------------------------ centre
-    def _centre_from(self, pos: dict[int, np.ndarray]) -> np.ndarray:
+    def _centre_from(self, pos: dict) -> tuple[float, float]:
+        """Centre from the propellers' positions (u, v) (see the module docstring), in Python
+        floats with numpy's summation order (left to right, then the division)."""
         if len(pos) == 4:
-            return np.mean(np.array(list(pos.values())), axis=0)
+            (a, b), (c, d), (e, f), (g, h) = pos.values()
+            return ((a + c + e + g) / 4, (b + d + f + h) / 4)
         for a, b in _DIAGONALS:
             if a in pos and b in pos:
-                return 0.5 * (pos[a] + pos[b])
-        est = [pos[p] - self._offset[p] for p in pos if p in self._offset]
+                return (0.5 * (pos[a][0] + pos[b][0]), 0.5 * (pos[a][1] + pos[b][1]))
+        est = [(pos[p][0] - self._offset[p][0], pos[p][1] - self._offset[p][1]) for p in pos if p in self._offset]
         if est:
-            return np.mean(np.array(est), axis=0)
-        return np.array([np.nan, np.nan])
+            su, sv = est[0]
+            for u, v in est[1:]:
+                su += u
+                sv += v
+            return (su / len(est), sv / len(est))
+        return (np.nan, np.nan)
 
     # ------------------------------------------------------------------ update
     def update(self, detections: np.ndarray, t_s: float) -> TrackedProps:
         """Feed one chunk's detections (DETECTION_DTYPE, prop_id ignored)."""
         self._frame += 1
         frame = self._frame
-        uv = np.stack([detections["u_px"], detections["v_px"]], axis=1).astype(float)
-        dets = [Detection(points=uv[i : i + 1], data=(frame, i, n))
-                for i, n in enumerate(detections["n_events"].tolist())]
+        us, vs = detections["u_px"].tolist(), detections["v_px"].tolist()
+        dets = [_detection(np.array([[u, v]]), (frame, i, n))
+                for i, (u, v, n) in enumerate(zip(us, vs, detections["n_events"].tolist()))]
         active = self.tracker.update(detections=dets)
         alive_ids = {o.global_id for o in self.tracker.tracked_objects}
         self._id_of_track = {g: p for g, p in self._id_of_track.items() if g in alive_ids}
 
         by_id = {self._id_of_track[o.global_id]: o for o in active if o.global_id in self._id_of_track}
-        positions = {pid: np.asarray(o.estimate[0], float) for pid, o in by_id.items()}
         new = [o for o in active if o.global_id not in self._id_of_track and o.last_detection.data[0] == frame]
         if new:
-            self._assign_ids(new, positions)
+            self._assign_ids(new, {pid: _position(o) for pid, o in by_id.items()})
             by_id = {self._id_of_track[o.global_id]: o for o in active if o.global_id in self._id_of_track}
-            positions = {pid: np.asarray(o.estimate[0], float) for pid, o in by_id.items()}
+        positions = {pid: _position(o) for pid, o in by_id.items()}
 
-        centre = self._centre_from(positions) if positions else np.array([np.nan, np.nan])
-        if np.all(np.isfinite(centre)) and (len(positions) >= 3 or any(
+        centre = self._centre_from(positions) if positions else (np.nan, np.nan)
+        if math.isfinite(centre[0]) and math.isfinite(centre[1]) and (len(positions) >= 3 or any(
                 a in positions and b in positions for a, b in _DIAGONALS)):
-            for pid, p in positions.items():
-                self._offset[pid] = p - centre
-        self.centre_px = centre
+            for pid, (u, v) in positions.items():
+                self._offset[pid] = (u - centre[0], v - centre[1])
+        self.centre_px = np.array(centre)
 
         pids = sorted(by_id)
-        rows = np.zeros(len(pids), dtype=DETECTION_DTYPE)
-        detected = np.array([by_id[pid].last_detection.data[0] == frame for pid in pids], dtype=bool)
-        for k, pid in enumerate(pids):
-            o = by_id[pid]
-            if detected[k]:
-                rows[k] = detections[o.last_detection.data[1]]
-                self._last_row[pid] = rows[k].copy()
-            else:
-                row = self._last_row.get(pid, np.zeros((), dtype=DETECTION_DTYPE)).copy()
+        detected = [by_id[pid].last_detection.data[0] == frame for pid in pids]
+        if all(detected):
+            rows = detections[[by_id[pid].last_detection.data[1] for pid in pids]]
+        else:
+            rows = np.zeros(len(pids), dtype=DETECTION_DTYPE)
+            for k, pid in enumerate(pids):
+                o = by_id[pid]
+                if detected[k]:
+                    rows[k] = detections[o.last_detection.data[1]]
+                    continue
+                row = self._last_row[pid].copy() if pid in self._last_row else np.zeros((), dtype=DETECTION_DTYPE)
                 # Predicted: move the last box with the track, no events this chunk.
-                du = float(o.estimate[0][0]) - float(row["u_px"])
-                dv = float(o.estimate[0][1]) - float(row["v_px"])
+                eu, ev = positions[pid]
+                du = eu - float(row["u_px"])
+                dv = ev - float(row["v_px"])
                 for f, d in (("bbox_x0", du), ("bbox_x1", du), ("bbox_y0", dv), ("bbox_y1", dv)):
                     row[f] = int(round(float(row[f]) + d))
                 row["n_events"] = 0
-                row["u_px"], row["v_px"] = o.estimate[0]
+                row["u_px"], row["v_px"] = eu, ev
                 rows[k] = row
         rows["t_s"] = t_s
         rows["prop_id"] = pids
         rows["valid"] = detected
-        return TrackedProps(rows=rows, centre_px=centre)
+        if any(detected):
+            last = rows.copy()  # private: the caller may keep or change ``rows``
+            for k, pid in enumerate(pids):
+                if detected[k]:
+                    self._last_row[pid] = last[k]
+        return TrackedProps(rows=rows, centre_px=self.centre_px.copy())
+
+
+def _position(obj) -> tuple[float, float]:
+    """A Norfair object's position estimate (its ``estimate[0]``) as Python floats."""
+    x = obj.filter.x
+    return (float(x[0, 0]), float(x[1, 0]))
+
+
+def _detection(points: np.ndarray, data) -> Detection:
+    """``Detection(points, data=data)`` for a (1, 2) float array, without Norfair's argument
+    checks (the same attributes)."""
+    d = Detection.__new__(Detection)
+    d.points = points
+    d.scores = None
+    d.data = data
+    d.label = None
+    d.absolute_points = points.copy()
+    d.embedding = None
+    d.age = None
+    return d
