@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     # The synthetic frontend's errors are white with exactly their stated covariance: the noise
     # it was tuned with, not the defaults (tuned through the real frontend, see NoiseParams).
-    noise = sf.synthetic_noise()
+    noise = sf.synthetic_noise(robust_huber_k=0.0)  # white Gaussian errors: no tails for a robust loss to cut
     variants = args.variants.split(",")
     agg = {v: [] for v in variants}
     for sc in args.scenarios.split(","):

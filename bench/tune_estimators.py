@@ -9,11 +9,15 @@ Usage (simulate and run the frontend once per log first, see README "Estimators"
 residual whitened by the frontend's own covariance (per world axis, along the camera ray and
 across it; a consistent covariance gives RMS 1 and a mean NIS of 3) and the b_z residual
 against the σ_bz the estimators assume. That is where ``pos_cov_scale`` and ``sigma_bz``
-come from. ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
+come from. It also prints, for the PnP rows in camera axes, the normalised error binned by
+the target's image speed (true relative velocity across the ray) and by its tilt to the line
+of sight (what ``frontend.measure.position_error_covariance`` models: flat bins = honest), and
+the time shift of the truth that best matches the measurements (the image leads its stamp). ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
 defaults (``--old`` for the first, synthetic-data tuning, ``--previous`` for the white-noise
 set before the measurement-bias states; ``--lag`` the fixed-lag window, 0.5 s) and prints RMSE per axis and the
 NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
-NEES with the diagonal σ columns, share inside the two-sided 95 % χ²(6) band).
+NEES with the full covariance, ``eval.metrics.nees_full``, share inside the two-sided 95 %
+χ²(6) band), the shares below and above the band and e/σ per component.
 
 Tuning is done on the ``validation`` scenario only; the test scenarios are evaluated with
 the defaults chosen there, never tuned on.
@@ -143,6 +147,53 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         out["bz_frontend_normalised_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / np.maximum(tr, 1e-12))))
     out["bz_normalised_rms_at_sigma_bz"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / 2)) / noise.sigma_bz)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
+    out.update(camera_frame_diagnosis(seq, pos[ok]))
+    return out
+
+
+def camera_frame_diagnosis(seq: Sequence, pos: np.ndarray) -> dict:
+    """PnP-row position errors in camera axes, normalised by the written covariance, binned by
+    the true image speed and tilt; and the truth time shift that best matches the measurements."""
+    out: dict = {}
+    t = pos["t_s"].astype(float)
+    z = np.column_stack([pos["px"], pos["py"], pos["pz"]]).astype(float)
+    pnp = np.all(np.isclose(z, np.column_stack([pos["px_pnp"], pos["py_pnp"], pos["pz_pnp"]]), atol=1e-9, rtol=0), axis=1)
+    R_wc, o_wc = seq.gt.camera_pose_at(t)
+    good = pnp & np.isfinite(R_wc).all(axis=(1, 2))
+    t, z, R_wc, o_wc, pos = t[good], z[good], R_wc[good], o_wc[good], pos[good]
+    if len(t) < 20:
+        return out
+    to_cam = lambda R, v: np.einsum("nji,nj->ni", R, v)  # noqa: E731
+    zc = to_cam(R_wc, z - o_wc)
+    pc = to_cam(R_wc, seq.gt.state_at(t).p - o_wc)
+    e = zc - pc
+    C = np.einsum("nji,njk,nkl->nil", R_wc, cov_from_upper(pos, "cov_p_"), R_wc)
+    zn = e / np.sqrt(np.diagonal(C, axis1=1, axis2=2))
+    dt = 1e-3
+    R1, o1 = seq.gt.camera_pose_at(t + dt)
+    R0, o0 = seq.gt.camera_pose_at(t - dt)
+    v = (to_cam(R1, seq.gt.state_at(t + dt).p - o1) - to_cam(R0, seq.gt.state_at(t - dt).p - o0)) / (2 * dt)
+    speed = np.linalg.norm(v[:, :2], axis=1)
+    bt = to_cam(R_wc, truth_bz(seq.gt, t))
+    tilt = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ni,ni->n", bt, pc / np.linalg.norm(pc, axis=1, keepdims=True))), 0, 1)))
+    out["pnp_cam_err_rms_cm_xyz"] = 100 * np.sqrt(np.nanmean(e**2, axis=0))
+    out["pnp_cam_e/sigma_rms_xyz"] = np.sqrt(np.nanmean(zn**2, axis=0))
+    for name, f in (("image_speed_m_s", speed), ("tilt_deg", tilt)):
+        edges = np.nanpercentile(f, [0, 25, 50, 75, 100])
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (f >= a) & (f <= b)
+            lat = np.sqrt(np.nanmean(zn[sel, :2] ** 2))
+            dep = np.sqrt(np.nanmean(zn[sel, 2] ** 2))
+            out[f"{name} [{a:.3g}, {b:.3g}]"] = (lat, dep, 100 * np.sqrt(np.nanmean(e[sel, :2] ** 2)))
+    out["  (bins: lateral e/σ, depth e/σ, lateral RMS cm)"] = ""
+    shifts = np.arange(-20, 61, 5) * 1e-3
+    med = []
+    for sh in shifts:
+        Rs, os_ = seq.gt.camera_pose_at(t + sh)
+        es = zc - to_cam(Rs, seq.gt.state_at(t + sh).p - os_)
+        med.append(np.nanmedian(np.linalg.norm(es[:, :2], axis=1)))
+    out["lateral median |e| cm at truth shift -20..60 ms (5 ms)"] = 100 * np.array(med)
+    out["best truth shift ms"] = float(1e3 * shifts[int(np.nanargmin(med))])
     return out
 
 

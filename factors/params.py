@@ -110,17 +110,21 @@ class NoiseParams:
                     ambiguity tails: where the frontend claims σ < 0.19 the residual RMS is
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
-      ``pos_cov_scale``  multiplies the (floored) frontend position covariance to give the
-                    *white* part of the measurement noise. *validation*: 0.6 with
-                    ``pos_bias_scale`` 0.6: the frontend's σ is about right for one chunk
-                    (normalised RMS 1.24 along the ray, 0.95–1.03 across it, floor included),
-                    and about half of that variance is the correlated bias below (one-chunk
-                    autocorrelation 0.47 along the ray, 0.53–0.63 across it). Without the bias
-                    states (``pos_bias_scale`` 0) the correlation has to be paid for by
-                    inflating R by the autocorrelation time instead (40 was the value).
+      ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
+                    of the measurement noise. *validation*: 0.8 with ``pos_bias_scale`` 0.4 (the
+                    frontend's covariance, since it carries the moving/tilted target's error
+                    (frontend.measure.position_error_covariance), has normalised RMS 1.34 / 1.19
+                    / 1.06 per camera axis on the PnP rows and flat across image-speed and tilt
+                    bins; 6-D NEES in band kf / fixed-lag / batch 80 / 90 / 88 %; 0.6 / 0.6:
+                    81 / 87 / 88; 0.5 / 0.5: 81 / 90 / 89 with larger RMSE; 0.4 / 0.8: 81 / 87 /
+                    87). Before the frontend carried those errors: 0.6 / 0.6 with the lateral
+                    floor below (normalised RMS 1.24 along the ray, 0.95–1.03 across it with
+                    the floor), and without the bias states 40, to pay for the correlation.
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
-                    *validation*: 0.014: the lateral residual is ~1.4 cm per axis whatever the
-                    frontend's lateral σ (2.6–6 mm): normalised RMS 3.2 across the ray.
+                    *validation*: 0 (was 0.014, when the lateral residual was ~1.4 cm whatever
+                    the frontend's 3–6 mm σ: that residual is the image motion and the tilt,
+                    which the frontend's covariance now carries; a constant floor over-stated
+                    the error of slow, level flights ~2×).
       ``sigma_lat_m``, ``sigma_depth_per_m2``  fallback when a measurement has no usable
                       covariance: σ_lat constant, σ_depth = k·Z² (disparity depth error grows
                       with the square of the range Z).
@@ -154,7 +158,9 @@ class NoiseParams:
                     relinearisation (graph_factors.huber_sqrt_weights); 0 = Gaussian. The
                     frontend's errors are heavy-tailed (PnP depth median 3.7 cm, p95 25 cm on
                     validation; b_z 14° median, 65° at p99): a quadratic loss lets one
-                    mis-fitted outline drag the smoothed trajectory.
+                    mis-fitted outline drag the smoothed trajectory. *validation*: 2.5 (fixed-lag
+                    RMSE x / y / z 2.6 / 2.2 / 11.5 cm, NEES 89.5 %; 0: 2.9 / 2.3 / 11.8, 90.5 %;
+                    1.5: 2.4 / 2.2 / 10.9, 88.6 %).
     Priors and numerics:
       ``init_sigma_pos_m`` σ of the position prior before any position measurement,
       ``init_sigma_vel``, ``init_sigma_bz``, ``init_sigma_rate``, ``init_sigma_torque_bias``
@@ -175,8 +181,8 @@ class NoiseParams:
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
     bz_cov_scale: float = 1.0
-    pos_cov_scale: float = 0.6
-    sigma_lat_floor_m: float = 0.014
+    pos_cov_scale: float = 0.8
+    sigma_lat_floor_m: float = 0.0
     thrust_dir_corr_s: float = 0.15
     sigma_lat_m: float = 0.05
     sigma_depth_per_m2: float = 0.03
@@ -187,10 +193,10 @@ class NoiseParams:
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
     pos_bias_tau_s: float = 1.0
-    pos_bias_scale: float = 0.6
+    pos_bias_scale: float = 0.4
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
-    robust_huber_k: float = 0.0
+    robust_huber_k: float = 2.5
 
     @property
     def pos_bias(self) -> bool:

@@ -120,6 +120,68 @@ class MeasurementDetail:
     error: str = ""
 
 
+def image_velocity_px_s(tracks: dict, t_s: float, window_s: float, min_fill: float = 0.6,
+                        chunk_s: float = 0.01) -> np.ndarray:
+    """The target's image motion [px/s] (2,): the median over propellers of the least-squares
+    slope of each tracked centre over ``(t_s − window_s, t_s]``; a track needs ``min_fill`` of
+    the window's chunks (``chunk_s`` apart). Zero when no track qualifies (no motion known)."""
+    slopes = []
+    need = max(3, int(math.ceil(min_fill * window_s / chunk_s)))
+    for hist in tracks.values():
+        h = np.array([r for r in hist if t_s - window_s - 1e-9 < r[0] <= t_s + 1e-9])
+        if len(h) < need:
+            continue
+        dt = h[:, 0] - h[:, 0].mean()
+        den = float(dt @ dt)
+        if den > 0:
+            slopes.append(dt @ (h[:, 1:] - h[:, 1:].mean(axis=0)) / den)
+    return np.median(np.array(slopes), axis=0) if slopes else np.zeros(2)
+
+
+def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndarray | None, v_img_px_s: np.ndarray,
+                              fx: float, fy: float, var_scale: np.ndarray, motion_sigma_s: float,
+                              motion_depth_sigma_s: float, tilt_sigma_lat: float, tilt_sigma_depth: float) -> np.ndarray:
+    """The position covariance (camera frame) written with a measurement: the geometric one
+    ``C_geom`` (independent hub-pixel noise through PnP/span), each camera axis scaled by
+    ``sqrt(var_scale)``, plus the errors it does not model, diagonal in camera axes:
+
+        σ_x² += (motion_sigma_s v_x)² + (tilt_sigma_lat Z sin θ)²   (likewise y)
+        σ_z² += (motion_depth_sigma_s |v|)² + (tilt_sigma_depth Z sin θ)²
+
+    with v = (v_u Z / f_x, v_v Z / f_y) the image motion at the target's depth Z [m/s], θ the
+    angle between b_z and the line of sight.
+
+    Why (simulator validation flight, per-chunk error against the truth, PnP rows): the lateral
+    error is ~1.4–2.7 cm RMS where the hub-noise covariance says 0.3–1.9 cm, and it grows with
+    the image motion (1.5 cm RMS below 0.65 m/s, 3.3 cm above 1.3 m/s; the events of a 10 ms
+    chunk, and the simulator's target held at each sub-slice's end pose, put the outline
+    ~10 ms ahead of the chunk's stamp: the detections match the true hubs best at +10 ms) and
+    with the tilt (2.0 cm below 7°, 3.0 cm above 15°: the fitted outlines of a tilted disk);
+    the depth error likewise (e/σ 0.66 → 1.48 with speed, 0.62 → 1.36 with tilt), while at rest
+    the hub-noise depth σ over-states it ~3×. A least-squares fit of the squared errors (98 %
+    trimmed) on [C_geom, v², Z² sin²θ] gave the defaults of :class:`Measurer` (lateral scale
+    0.18–0.25, 10–12 ms, 9–10 mm/m; depth 0.086, 36 ms, 48 mm/m); no constant term, which is
+    what made a fixed lateral floor over-state the error of slow, level flights."""
+    C = np.asarray(C_geom, float)
+    s = np.sqrt(np.asarray(var_scale, float))
+    C = C * np.outer(s, s)
+    Z = float(P_c[2])
+    v = np.asarray(v_img_px_s, float) * np.array([Z / fx, Z / fy])
+    if not np.all(np.isfinite(v)):
+        v = np.zeros(2)
+    sin2 = 0.0
+    if bz_c is not None and np.all(np.isfinite(bz_c)):
+        ray = P_c / np.linalg.norm(P_c)
+        sin2 = max(0.0, 1.0 - float(bz_c @ ray) ** 2 / max(float(bz_c @ bz_c), 1e-12))
+    tilt2 = sin2 * Z * Z
+    add = np.array([
+        (motion_sigma_s * v[0]) ** 2 + tilt_sigma_lat**2 * tilt2,
+        (motion_sigma_s * v[1]) ** 2 + tilt_sigma_lat**2 * tilt2,
+        motion_depth_sigma_s**2 * float(v @ v) + tilt_sigma_depth**2 * tilt2,
+    ])
+    return C + np.diag(add)
+
+
 def _make_nan_row() -> np.ndarray:
     rec = np.zeros(1, dtype=MEASUREMENT_DTYPE)
     for name in MEASUREMENT_DTYPE.names:
@@ -280,6 +342,15 @@ class Measurer:
     spin_cap_nats, rpm_max_age_s
         Cap of one disk's spin-sense evidence per chunk (:func:`frontend.spin.sense_evidence`);
         the oldest RPM estimate used for it.
+    pnp_lateral_var_scale, pnp_depth_var_scale, motion_sigma_s, motion_depth_sigma_s,
+    tilt_sigma_lat, tilt_sigma_depth, motion_window_s
+        The position covariance written (:func:`position_error_covariance`): the PnP pose
+        covariance of independent hub noise, scaled per camera axis (lateral, depth), plus the
+        error of a moving, tilted target: σ = ``motion_sigma_s`` · v per lateral camera axis
+        (v the target's image motion over the last ``motion_window_s`` of its tracks, in m/s at
+        its depth), ``motion_depth_sigma_s`` · |v| in depth, and ``tilt_sigma_lat`` ·
+        Z sin θ, ``tilt_sigma_depth`` · Z sin θ (θ between the measured b_z and the ray). Fitted
+        to the per-chunk errors of the simulator's validation scenario (see the function).
     """
 
     def __init__(
@@ -310,6 +381,13 @@ class Measurer:
         yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
+        pnp_lateral_var_scale: float = 0.22,
+        pnp_depth_var_scale: float = 0.09,
+        motion_sigma_s: float = 0.011,
+        motion_depth_sigma_s: float = 0.036,
+        tilt_sigma_lat: float = 0.0095,
+        tilt_sigma_depth: float = 0.048,
+        motion_window_s: float = 0.1,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -345,6 +423,13 @@ class Measurer:
         self.yaw_max_rms_sigma = float(yaw_max_rms_sigma)
         self.spin_cap_nats = float(spin_cap_nats)
         self.rpm_max_age_s = float(rpm_max_age_s)
+        self.pnp_var_scale = np.array([pnp_lateral_var_scale, pnp_lateral_var_scale, pnp_depth_var_scale], float)
+        self.motion_sigma_s = float(motion_sigma_s)
+        self.motion_depth_sigma_s = float(motion_depth_sigma_s)
+        self.tilt_sigma_lat = float(tilt_sigma_lat)
+        self.tilt_sigma_depth = float(tilt_sigma_depth)
+        self.motion_window_s = float(motion_window_s)
+        self._tracks: dict[int, list[tuple[float, float, float]]] = {}  # prop_id -> [(t_s, u, v)] in the window
         self._yaw_hyps: list[tuple[float, float]] = []  # (yaw [rad] in world or camera, log-weight)
         self._yaw_chosen: float | None = None
         self._yaw_t = -math.inf
@@ -386,6 +471,7 @@ class Measurer:
         self._depth_ref = None
         self._yaw_hyps, self._yaw_chosen, self._yaw_t = [], None, -math.inf
         self._rpm_latest = {}
+        self._tracks = {}
 
     def measure(
         self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None,
@@ -403,6 +489,7 @@ class Measurer:
                 if r["valid"] and np.isfinite(r["rpm"]):
                     self._rpm_latest[int(r["prop_id"])] = (float(r["t_s"]), float(r["rpm"]))
         try:
+            self._remember_tracks(detections)
             self._measure(rec, events, detections, T_world_fcu)
         except Exception as exc:  # the pipeline must go on; the row says why it is invalid
             rec = _nan_row(t_s)
@@ -481,6 +568,12 @@ class Measurer:
         if self.last.position_camera is not None:
             P_c = self.last.position_camera
             p_w = T_world_camera.apply(P_c)
+            bz_c = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+            self.last.cov_position_camera = position_error_covariance(
+                self.last.cov_position_camera, P_c, bz_c, image_velocity_px_s(self._tracks, self._t_s, self.motion_window_s),
+                self.camera.fx, self.camera.fy,
+                self.pnp_var_scale if self.last.position_method_used == "pnp" else np.ones(3),
+                self.motion_sigma_s, self.motion_depth_sigma_s, self.tilt_sigma_lat, self.tilt_sigma_depth)
             cov_w = geo.rotate_covariance(R_wc, self.last.cov_position_camera)
             ray_w = R_wc @ (P_c / np.linalg.norm(P_c))
             if np.all(np.isfinite(p_w)) and np.all(np.isfinite(cov_w)):
@@ -492,6 +585,22 @@ class Measurer:
             else:
                 pos_reason = pos_reason or REASON_NONFINITE
         rec["reason"] = pos_reason or bz_reason
+
+    def _remember_tracks(self, detections) -> None:
+        """Keep each propeller's tracked centre over the last ``motion_window_s`` (image motion)."""
+        dets = np.atleast_1d(detections)
+        if dets.dtype.names is None:
+            return
+        for r in dets:
+            if r["valid"] and np.isfinite(r["u_px"]) and np.isfinite(r["v_px"]):
+                self._tracks.setdefault(int(r["prop_id"]), []).append((self._t_s, float(r["u_px"]), float(r["v_px"])))
+        oldest = self._t_s - self.motion_window_s - 1e-9
+        for pid in list(self._tracks):
+            kept = [h for h in self._tracks[pid] if h[0] > oldest]
+            if kept:
+                self._tracks[pid] = kept
+            else:
+                del self._tracks[pid]
 
     @property
     def _sigma_hub(self) -> np.ndarray:
