@@ -37,7 +37,8 @@ from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE
 
 from .graph import (
-    StepArrays, chain_covariances, chain_solve, estimates_from_states, one_step, prior_rows, state_rows, step_blocks,
+    StepArrays, chain_covariances, chain_solve, estimates_from_states, one_step, prior_rows, state_row, state_rows,
+    step_blocks,
     WindowChain, window_blocks, window_pairs,
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
@@ -260,7 +261,7 @@ class FixedLagEstimator(_Estimator):
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
         x = np.asarray(self.smoother.calculateEstimateVector(k), float)
-        C = np.asarray(self.smoother.marginalCovariance(k))
+        C = np.ascontiguousarray(self.smoother.marginalCovariance(k), float)
         self.x_last, self.C_last = x, C
         self._t_prev = s.t_s
         self._pending.append((k, s.t_s, s.flag))
@@ -268,7 +269,7 @@ class FixedLagEstimator(_Estimator):
         if emitting:
             self._emit(s.t_s - self.lag_s)
             self._last_emit_t = s.t_s
-        row = state_rows(s.t_s, x, C, s.flag)
+        row = state_row(s.t_s, x, C, s.flag)
         self.filtered.append(row[0])
         return row
 

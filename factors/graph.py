@@ -686,30 +686,53 @@ def block_rows(model: GraphModel, noise: NoiseParams) -> int:
         0 if model.kf_linear else 1)
 
 
+@numba.njit(cache=True)
+def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz, bias_pos_cov, cv, A_prev, A_next, b):
+    """:func:`_torque_predict` and :func:`_torque_block` in one call, their scalars packed
+    (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb;
+    ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
+    offsets): a numba call costs per argument."""
+    pb, bb = int(cv[10]), int(cv[11])
+    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb)
+    x_lin = x_pred if linearise_at_prediction else x_next
+    _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
+                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
+                  cv[8], cv[9], pb, bb, A_prev, A_next, b)
+    return x_pred
+
+
+@lru_cache(maxsize=16)
+def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray, int, int]:
+    lay = gf.state_layout(model, noise)
+    pb = lay.pos_bias.start if lay.pos_bias is not None else -1
+    bb = lay.bz_bias.start if lay.bz_bias is not None else -1
+    cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
+                   noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
+                   float(getattr(noise, "robust_huber_k", 0.0)), pb, bb], float)
+    cv.setflags(write=False)
+    return cv, block_rows(model, noise), lay.dim
+
+
+_EYE3 = np.eye(3)
+
+
 def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepData, dt: float,
              x_next: np.ndarray | None = None) -> tuple[np.ndarray, gf.Block]:
     """The prediction of step ``s`` from ``x_prev`` and its block (A_prev, A_next (m, D), b (m,))
     linearised at (x_prev, x_next or the prediction). Compiled for the torque model with an
     instantaneous RPM (what the fixed-lag back-end runs); else :func:`predict_state` and
     :func:`step_blocks` on one step."""
-    lay = gf.state_layout(model, noise)
     if model.rotation == "torque" and not model.kf_linear and not s.rpm_window_s > 0:
-        pb = lay.pos_bias.start if lay.pos_bias is not None else -1
-        bb = lay.bz_bias.start if lay.bz_bias is not None else -1
-        ta, yaw = s.torque_accel, float(s.yaw)
-        x_pred = _torque_predict(x_prev, float(dt), float(s.specific_thrust), float(ta[0]), float(ta[1]), yaw,
-                                 noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, pb, bb)
-        x_lin = x_pred if x_next is None else np.ascontiguousarray(x_next, float)
-        m, D = block_rows(model, noise), lay.dim
+        cv, m, D = _torque_constants(model, noise)
+        ta = s.torque_accel
+        var_kf = s.bias_pos_var_kf
+        bias_ok = var_kf is not None and var_kf[0] > 0 and var_kf[1] > 0 and var_kf[2] > 0
+        sv = np.array([dt, s.specific_thrust, ta[0], ta[1], s.yaw, s.pos_ok, s.bz_ok,
+                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var], float)
         A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
-        bias_cov = s.bias_pos_cov if s.bias_pos_cov is not None else np.eye(3)
-        bias_ok = s.bias_pos_var_kf is not None and bool(np.all(s.bias_pos_var_kf > 0))
-        _torque_block(x_prev, x_lin, float(dt), float(s.specific_thrust), float(ta[0]), float(ta[1]), yaw,
-                      bool(s.pos_ok), s.z_pos, s.R_pos, bool(s.bz_ok), s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0,
-                      bias_cov, bias_ok, float(s.bias_bz_var), noise.q_pos, noise.q_vel, noise.q_bz_torque,
-                      noise.q_rate, noise.q_torque_bias, noise.rate_damping_per_s, noise.pos_bias_tau_s,
-                      noise.bz_bias_tau_s, noise.sigma_unit_norm, float(getattr(noise, "robust_huber_k", 0.0)),
-                      pb, bb, A_prev, A_next, b)
+        x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
+                              x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,
+                              s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3, cv, A_prev, A_next, b)
         return x_pred, gf.Block(A_prev, A_next, b)
     st = StepArrays.from_steps([s], s.t_s - dt)
     x_pred = predict_state(model, noise, x_prev[None], st)[0]
@@ -751,6 +774,15 @@ def _state_row_values(t_s, x, C, out):
             m += 1
 
 
+def state_row(t_s: float, x: np.ndarray, C: np.ndarray, flag: int) -> np.ndarray:
+    """:func:`state_rows` of one state (a 1-row ESTIMATE_DTYPE array)."""
+    from .kf import ROW_VALUES, rows_from_values
+
+    values = np.empty((1, ROW_VALUES))
+    _state_row_values(float(t_s), x, C, values[0])
+    return rows_from_values(values, np.array([flag]))
+
+
 def state_rows(t_s, X: np.ndarray, covs: np.ndarray, flags) -> np.ndarray:
     """:func:`estimates_from_states` for a few states, compiled (no per-call numpy overhead)."""
     from .kf import ROW_VALUES, rows_from_values
@@ -768,35 +800,48 @@ def state_rows(t_s, X: np.ndarray, covs: np.ndarray, flags) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _window_covariances(A_prev, A_next, Y, L, M, valid, newest, lo):
+def _lower_inverse(L, X):
+    """X = L⁻¹ for lower-triangular L (into ``X``)."""
+    n = L.shape[0]
+    X[:, :] = 0.0
+    for j in range(n):
+        X[j, j] = 1.0 / L[j, j]
+        for i in range(j + 1, n):
+            s = 0.0
+            for k in range(j, i):
+                s += L[i, k] * X[k, j]
+            X[i, j] = -s / L[i, i]
+
+
+@numba.njit(cache=True)
+def _window_covariances(A_prev, A_next, Y, P, G, valid, newest, lo):
     """Forward from ``valid`` to ``newest`` (the chain recursion of :func:`chain_solve` on the
     filtered informations Y_i: S_i = Y_i + A_p,i+1ᵀA_p,i+1 = L_i L_iᵀ, M_i = L_i⁻¹ A_p,i+1ᵀA_n,i+1,
-    Y_{i+1} = A_n,i+1ᵀA_n,i+1 − M_iᵀM_i), then the marginal covariances backwards from the
-    newest state (Σ = Y⁻¹) down to ``lo``: Σ_i = L_i⁻ᵀ (I + M_i Σ_{i+1} M_iᵀ) L_i⁻¹.
+    Y_{i+1} = A_n,i+1ᵀA_n,i+1 − M_iᵀM_i, kept with P_i = S_i⁻¹ and G_i = L_i⁻ᵀ M_i), then the
+    marginal covariances backwards from the newest state (Σ = Y⁻¹) down to ``lo``:
+    Σ_i = L_i⁻ᵀ (I + M_i Σ_{i+1} M_iᵀ) L_i⁻¹ = P_i + G_i Σ_{i+1} G_iᵀ.
     Returns (ok, Σ_lo..Σ_newest); ok is False when a pivot is not positive."""
     D = Y.shape[1]
     out = np.empty((newest - lo + 1, D, D))
+    L = np.empty((D, D))
+    X = np.empty((D, D))
     for i in range(valid, newest):
         Ap, An = A_prev[i + 1], A_next[i + 1]
         S = Y[i] + Ap.T @ Ap
-        if not _cholesky_lower(S, L[i]):
+        if not _cholesky_lower(S, L):
             return False, out
-        Mi = Ap.T @ An
-        _forward_substitute(L[i], Mi)
-        M[i] = Mi
+        _lower_inverse(L, X)
+        Mi = X @ (Ap.T @ An)
         Y[i + 1] = An.T @ An - Mi.T @ Mi
-    eye = np.eye(D)
-    Lk = np.empty((D, D))
-    if not _cholesky_lower(Y[newest], Lk):
+        P[i] = X.T @ X
+        G[i] = X.T @ Mi
+    if not _cholesky_lower(Y[newest], L):
         return False, out
-    Linv = eye.copy()
-    _forward_substitute(Lk, Linv)
-    C = Linv.T @ Linv
-    out[newest - lo] = 0.5 * (C + C.T)
+    _lower_inverse(L, X)
+    C = X.T @ X
+    out[newest - lo] = C
     for i in range(newest - 1, lo - 1, -1):
-        Linv[:, :] = eye
-        _forward_substitute(L[i], Linv)
-        C = Linv.T @ (eye + M[i] @ out[i + 1 - lo] @ M[i].T) @ Linv
+        C = P[i] + G[i] @ C @ G[i].T
         out[i - lo] = 0.5 * (C + C.T)
     return True, out
 
@@ -823,8 +868,8 @@ class WindowChain:
     def _alloc(self, rows: int) -> None:
         C, D = self.capacity, self.dim
         self.A_prev, self.A_next = np.zeros((C, rows, D)), np.zeros((C, rows, D))
-        self.Y, self.L, self.M = np.zeros((C, D, D)), np.zeros((C, D, D)), np.zeros((C, D, D))
-        self._arrays = (self.A_prev, self.A_next, self.Y, self.L, self.M)
+        self.Y, self.P, self.G = np.zeros((C, D, D)), np.zeros((C, D, D)), np.zeros((C, D, D))
+        self._arrays = (self.A_prev, self.A_next, self.Y, self.P, self.G)
 
     def reset(self, key: int, information: np.ndarray) -> None:
         """Start at ``key`` with the information of its unary factors."""
@@ -852,12 +897,12 @@ class WindowChain:
         if d <= 0 or self.newest - new_base + 2 > self.capacity:
             # the live span does not fit: grow
             self.capacity *= 2
-            for name in ("A_prev", "A_next", "Y", "L", "M"):
+            for name in ("A_prev", "A_next", "Y", "P", "G"):
                 old = getattr(self, name)
                 new = np.zeros((self.capacity,) + old.shape[1:])
                 new[:len(old)] = old
                 setattr(self, name, new)
-            self._arrays = (self.A_prev, self.A_next, self.Y, self.L, self.M)
+            self._arrays = (self.A_prev, self.A_next, self.Y, self.P, self.G)
             if d <= 0:
                 return
         n = self.newest - self.base + 1
@@ -877,7 +922,7 @@ class WindowChain:
             except np.linalg.LinAlgError:
                 return None
         b = self.base
-        ok, covs = _window_covariances(self.A_prev, self.A_next, self.Y, self.L, self.M,
+        ok, covs = _window_covariances(self.A_prev, self.A_next, self.Y, self.P, self.G,
                                        self.valid - b, self.newest - b, lo - b)
         if not ok:
             return None
