@@ -44,30 +44,65 @@ def ellipse_from_moments(n, sx, sy, sxx, sxy, syy):
     return mx, my, 2.0 * np.sqrt(lam1), 2.0 * np.sqrt(lam2), angle
 
 
+@numba.njit(cache=True, nogil=True)
+def _fill_rows(out, t_s, mom, area_px, bbox, area_from_axes):
+    """Detection rows from event sums ``mom[j]`` = (n, Σx, Σy, Σx², Σxy, Σy²): the arithmetic
+    of :func:`ellipse_from_moments` (the same float64 operations in the same order, so the
+    same values) stored in ``out``'s float32 fields. ``area_from_axes``: the area is π a b
+    from the stored float32 semi-axes (in float32, as numpy computes it), else ``area_px``."""
+    pi32 = np.float32(np.pi)
+    for j in range(out.shape[0]):
+        n = mom[j, 0]
+        mx = mom[j, 1] / n
+        my = mom[j, 2] / n
+        d = max(n - 1.0, 1.0)
+        cxx = (mom[j, 3] - n * mx * mx) / d
+        cyy = (mom[j, 5] - n * my * my) / d
+        cxy = (mom[j, 4] - n * mx * my) / d
+        half_tr = 0.5 * (cxx + cyy)
+        dd = cxx - cyy
+        disc = np.sqrt(max(0.25 * (dd * dd) + cxy * cxy, 0.0))
+        lam1 = max(half_tr + disc, 0.0)
+        lam2 = max(half_tr - disc, 0.0)
+        angle = (0.5 * np.arctan2(2.0 * cxy, cxx - cyy)) * (180.0 / np.pi) % 180.0
+        r = out[j]
+        r.t_s = t_s
+        r.u_px = mx
+        r.v_px = my
+        r.semi_major_px = 2.0 * np.sqrt(lam1)
+        r.semi_minor_px = 2.0 * np.sqrt(lam2)
+        r.angle_deg = angle
+        if area_from_axes:
+            r.area_px = pi32 * r.semi_major_px * r.semi_minor_px
+        else:
+            r.area_px = area_px[j]
+        r.n_events = np.int32(n)
+        r.bbox_x0 = bbox[j, 0]
+        r.bbox_y0 = bbox[j, 1]
+        r.bbox_x1 = bbox[j, 2]
+        r.bbox_y1 = bbox[j, 3]
+        r.valid = True
+
+
 def _rows(t_s, n, sx, sy, sxx, sxy, syy, area_px, bbox) -> np.ndarray:
     out = np.zeros(len(n), dtype=DETECTION_DTYPE)
     if len(n) == 0:
         return out
-    mx, my, a, b, ang = ellipse_from_moments(n, sx, sy, sxx, sxy, syy)
-    out["t_s"] = t_s
-    out["u_px"], out["v_px"] = mx, my
-    out["semi_major_px"], out["semi_minor_px"], out["angle_deg"] = a, b, ang
-    out["area_px"] = area_px
-    out["n_events"] = n
-    out["bbox_x0"], out["bbox_y0"], out["bbox_x1"], out["bbox_y1"] = bbox.T
-    out["valid"] = True
+    mom = np.ascontiguousarray(np.stack([np.asarray(v, float) for v in (n, sx, sy, sxx, sxy, syy)], axis=1))
+    _fill_rows(out, float(t_s), mom, np.asarray(area_px, np.float64), np.asarray(bbox, np.int64), False)
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _blob_of_cell(labels, keep_lut, grow, cell_box):
+def _blob_of_cell(labels, ly, lx, rows, cols, keep_lut, grow, cell_box):
     """(image, r0, c0): the blob (1-based kept label, 0: none) each cell's events go to, over the
-    union of the blobs' grown cell boxes whose top-left cell is (r0, c0). A cell's blob is its
-    own kept label or, when the erosion took it (or it never had one), the first kept label
-    within ``grow`` cells in row-major order: the dilation that gives the rim back. Cells outside
-    every blob's grown box belong to none (most events of a textured scene lie far from any
-    blob). Computed once per cell, not per event."""
-    rows, cols = labels.shape
+    union of the blobs' grown cell boxes whose top-left cell is (r0, c0). The frame is ``rows``
+    x ``cols`` cells; ``labels`` covers its cells from (``ly``, ``lx``) on (label 0 beyond it).
+    A cell's blob is its own kept label or, when the erosion took it (or it never had one),
+    the first kept label within ``grow`` cells in row-major order: the dilation that gives the
+    rim back. Cells outside every blob's grown box belong to none (most events of a textured
+    scene lie far from any blob). Computed once per cell, not per event."""
+    lh, lw = labels.shape
     n_blobs = cell_box.shape[0]
     r0, c0, r1, c1 = rows, cols, -1, -1
     for j in range(n_blobs):
@@ -76,6 +111,18 @@ def _blob_of_cell(labels, keep_lut, grow, cell_box):
     if r1 < r0 or c1 < c0:
         return np.zeros((0, 0), np.int32), 0, 0
     out = np.zeros((r1 - r0 + 1, c1 - c0 + 1), np.int32)
+    # Kept-label counts summed over the cells [pr0, pr0 + i) x [pc0, pc0 + j): a window without
+    # any kept label is known empty without searching it (most cells of the boxes lie away
+    # from every blob; the search below then only runs in the rims).
+    pr0, pc0 = max(r0 - grow, 0), max(c0 - grow, 0)
+    pr1, pc1 = min(r1 + grow, rows - 1), min(c1 + grow, cols - 1)
+    ps = np.zeros((pr1 - pr0 + 2, pc1 - pc0 + 2), np.int32)
+    for r in range(pr0, pr1 + 1):
+        run = 0
+        for c in range(pc0, pc1 + 1):
+            if 0 <= r - ly < lh and 0 <= c - lx < lw and keep_lut[labels[r - ly, c - lx]] != 0:
+                run += 1
+            ps[r - pr0 + 1, c - pc0 + 1] = ps[r - pr0, c - pc0 + 1] + run
     for r in range(r0, r1 + 1):
         for c in range(c0, c1 + 1):
             near = False
@@ -85,8 +132,14 @@ def _blob_of_cell(labels, keep_lut, grow, cell_box):
                     break
             if not near:
                 continue
-            lab = keep_lut[labels[r, c]]
+            lab = 0
+            if 0 <= r - ly < lh and 0 <= c - lx < lw:
+                lab = keep_lut[labels[r - ly, c - lx]]
             if lab == 0 and grow > 0:
+                wa, wb = max(r - grow, 0) - pr0, min(r + grow, rows - 1) - pr0 + 1
+                ca, cb = max(c - grow, 0) - pc0, min(c + grow, cols - 1) - pc0 + 1
+                if ps[wb, cb] - ps[wa, cb] - ps[wb, ca] + ps[wa, ca] == 0:
+                    continue
                 for dr in range(-grow, grow + 1):
                     rr = r + dr
                     if rr < 0 or rr >= rows:
@@ -95,7 +148,8 @@ def _blob_of_cell(labels, keep_lut, grow, cell_box):
                         cc = c + dc
                         if cc < 0 or cc >= cols:
                             continue
-                        lab = keep_lut[labels[rr, cc]]
+                        if 0 <= rr - ly < lh and 0 <= cc - lx < lw:
+                            lab = keep_lut[labels[rr - ly, cc - lx]]
                         if lab != 0:
                             break
                     if lab != 0:
@@ -105,38 +159,49 @@ def _blob_of_cell(labels, keep_lut, grow, cell_box):
 
 
 @numba.njit(cache=True, nogil=True)
-def _label_moments(ev, col_of_x, row_of_y, labels, keep_lut, grow, cell_box, mom, bbox):
+def _label_moments(ev, col_of_x, row_of_y, fr0, fc0, rows, cols, labels, ly, lx, keep_lut, grow, cell_box, mom,
+                   bbox):
     """Per-blob event sums (n, Σx, Σy, Σx², Σxy, Σy²) and event bounding boxes, each event going
-    to the blob of its cell (:func:`_blob_of_cell`)."""
-    blob, r0, c0 = _blob_of_cell(labels, keep_lut, grow, cell_box)
-    h, w = blob.shape
+    to the blob of its cell (:func:`_blob_of_cell`). The cell lookups are the whole frame's; the
+    detector's frame is its ``rows`` x ``cols`` cells from cell (``fr0``, ``fc0``) on."""
+    blob, r0, c0 = _blob_of_cell(labels, ly, lx, rows, cols, keep_lut, grow, cell_box)
+    h = np.uint64(blob.shape[0])
+    w = np.uint64(blob.shape[1])
+    if blob.size == 0:
+        return
+    flat = blob.reshape(-1)
+    # Sums in integers (exact, as the float sums of integer coordinates below 2^53 are) and
+    # every event added to some row, row 0 for the events of no blob: no branch on which
+    # blob an event belongs to.
+    acc = np.zeros((mom.shape[0], 6), dtype=np.int64)
+    box = bbox.copy()
     for i in range(ev.shape[0]):
-        r = row_of_y[ev[i].y] - r0
-        c = col_of_x[ev[i].x] - c0
-        if r < 0 or c < 0 or r >= h or c >= w or row_of_y[ev[i].y] < 0 or col_of_x[ev[i].x] < 0:
-            continue
-        lab = blob[r, c]
-        if lab == 0:
-            continue
-        xi = ev[i].x
-        yi = ev[i].y
-        # Pixel (x, y) stands for the image point (x, y), as in the camera model K.
-        xf = np.float64(xi)
-        yf = np.float64(yi)
-        mom[lab, 0] += 1.0
-        mom[lab, 1] += xf
-        mom[lab, 2] += yf
-        mom[lab, 3] += xf * xf
-        mom[lab, 4] += xf * yf
-        mom[lab, 5] += yf * yf
-        if xi < bbox[lab, 0]:
-            bbox[lab, 0] = xi
-        if yi < bbox[lab, 1]:
-            bbox[lab, 1] = yi
-        if xi > bbox[lab, 2]:
-            bbox[lab, 2] = xi
-        if yi > bbox[lab, 3]:
-            bbox[lab, 3] = yi
+        x = np.int64(ev[i].x)
+        y = np.int64(ev[i].y)
+        rf = np.int64(row_of_y[y])
+        cf = np.int64(col_of_x[x])
+        r = np.uint64(rf - fr0 - r0)  # wraps to a huge value above / left of the blob image
+        c = np.uint64(cf - fc0 - c0)
+        inside = (rf >= 0) & (cf >= 0) & (r < h) & (c < w)
+        k = r * w + c if inside else np.uint64(0)
+        lab = np.int64(flat[k]) * np.int64(inside)
+        acc[lab, 0] += 1
+        acc[lab, 1] += x
+        acc[lab, 2] += y
+        acc[lab, 3] += x * x
+        acc[lab, 4] += x * y
+        acc[lab, 5] += y * y
+        box[lab, 0] = min(box[lab, 0], x)
+        box[lab, 1] = min(box[lab, 1], y)
+        box[lab, 2] = max(box[lab, 2], x)
+        box[lab, 3] = max(box[lab, 3], y)
+    for j in range(1, mom.shape[0]):
+        for q in range(6):
+            mom[j, q] += np.float64(acc[j, q])
+        bbox[j, 0] = min(bbox[j, 0], box[j, 0])
+        bbox[j, 1] = min(bbox[j, 1], box[j, 1])
+        bbox[j, 2] = max(bbox[j, 2], box[j, 2])
+        bbox[j, 3] = max(bbox[j, 3], box[j, 3])
 
 
 class ConnectedComponentsDetector:
@@ -201,39 +266,32 @@ class ConnectedComponentsDetector:
         if getattr(self, "_full_shape", None) != frame.shape:
             self._full_shape = frame.shape
             self._luts_full = (cell_lookup(cols * self.cell_px, self.cell_px), cell_lookup(rows * self.cell_px, self.cell_px))
-        self._luts = self._luts_full
+        fr0 = fc0 = 0
         if crop is not None:
-            r0, r1, c0, c1 = (int(max(crop[0], 0)), int(min(crop[1], rows)), int(max(crop[2], 0)), int(min(crop[3], cols)))
-            if r1 <= r0 or c1 <= c0:
+            fr0, r1, fc0, c1 = (int(max(crop[0], 0)), int(min(crop[1], rows)), int(max(crop[2], 0)), int(min(crop[3], cols)))
+            if r1 <= fr0 or c1 <= fc0:
                 return np.zeros(0, dtype=DETECTION_DTYPE)
-            frame = frame[r0:r1, c0:c1]
-            lx = self._luts_full[0] - c0
-            lx[(lx < 0) | (lx >= c1 - c0)] = -1
-            ly = self._luts_full[1] - r0
-            ly[(ly < 0) | (ly >= r1 - r0)] = -1
-            self._luts = (lx, ly)
+            frame = frame[fr0:r1, fc0:c1]
         if self._binary is None or self._binary.shape != frame.shape:
             self._binary = np.empty(frame.shape, dtype=np.bool_)
-        if self.density_k > 1:
-            # Density = mean count over a (2r+1)² cell window: a disk whose blades fired only where
-            # they contrast with the ground behind them becomes one solid blob, a thin arm does not.
-            if self._frame_f is None or self._frame_f.shape != frame.shape:
-                self._frame_f = np.empty(frame.shape, dtype=np.float32)
-            np.copyto(self._frame_f, frame)
-            density = cv2.blur(self._frame_f, (self.density_k, self.density_k))
-            np.greater_equal(density, self.min_events_per_cell, out=self._binary)
-        else:
-            np.greater_equal(frame, self.min_events_per_cell, out=self._binary)
-        binary = self._binary.view(np.uint8)
-        c = self.closing_radius_cells()
-        if c > 0:  # fill the holes a disk has where its blades did not contrast with the ground
-            binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, self._kernel(c))
-        g = self.erosion_radius_cells()
-        if g > 0:
-            binary = cv2.erode(binary, self._kernel(g))
-        n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=8, ltype=cv2.CV_32S)
+        # OpenCV's worker threads: the morphology and labelling of a few hundred thousand cells
+        # cost more CPU on two busy cores than on one (measured 1.7x for the labelling).
+        n_threads = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        try:
+            binary = self._binary_map(frame)
+            # Labelling only the on cells' bounding box: components and their raster-order
+            # numbering are those of the whole map, at the cost of the box.
+            bx, by, bw, bh = cv2.boundingRect(binary)
+            if bw == 0 or bh == 0:
+                return np.zeros(0, dtype=DETECTION_DTYPE)
+            n_labels, labels, stats, _ = cv2.connectedComponentsWithStats(binary[by:by + bh, bx:bx + bw],
+                                                                          connectivity=8, ltype=cv2.CV_32S)
+        finally:
+            cv2.setNumThreads(n_threads)
         if n_labels <= 1:
             return np.zeros(0, dtype=DETECTION_DTYPE)
+        g = self.erosion_radius_cells()
         cell_area = float(self.cell_px * self.cell_px)
         area_px = stats[:, cv2.CC_STAT_AREA].astype(float) * cell_area
         keep = (area_px >= self.min_area_px) & (area_px <= self.max_area_px)
@@ -249,14 +307,45 @@ class ConnectedComponentsDetector:
         bbox[:, :2] = np.iinfo(np.int64).max
         bbox[:, 2:] = -1
         st = stats[kept]
-        cell_box = np.stack([st[:, cv2.CC_STAT_LEFT] - g, st[:, cv2.CC_STAT_TOP] - g,
-                             st[:, cv2.CC_STAT_LEFT] + st[:, cv2.CC_STAT_WIDTH] - 1 + g,
-                             st[:, cv2.CC_STAT_TOP] + st[:, cv2.CC_STAT_HEIGHT] - 1 + g], axis=1).astype(np.int64)
+        left, top = st[:, cv2.CC_STAT_LEFT] + bx, st[:, cv2.CC_STAT_TOP] + by
+        cell_box = np.stack([left - g, top - g, left + st[:, cv2.CC_STAT_WIDTH] - 1 + g,
+                             top + st[:, cv2.CC_STAT_HEIGHT] - 1 + g], axis=1).astype(np.int64)
         if len(events):
-            _label_moments(events, self._luts[0], self._luts[1], labels, keep_lut, g, cell_box, mom, bbox)
+            _label_moments(events, self._luts_full[0], self._luts_full[1], fr0, fc0, frame.shape[0], frame.shape[1],
+                           labels, by, bx, keep_lut, g, cell_box, mom, bbox)
         ok = mom[1:, 0] >= 3
         mom, bbox, area = mom[1:][ok], bbox[1:][ok], area_px[kept][ok]
-        return _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], area, bbox)
+        out = np.zeros(len(mom), dtype=DETECTION_DTYPE)
+        _fill_rows(out, float(t_s), np.ascontiguousarray(mom), np.ascontiguousarray(area), np.ascontiguousarray(bbox),
+                   False)
+        return out
+
+    def _binary_map(self, frame: np.ndarray) -> np.ndarray:
+        """The on cells (uint8 0/1) of ``frame`` after the density threshold, the closing and the erosion."""
+        if self.density_k > 1:
+            # Density = mean count over a (2r+1)² cell window: a disk whose blades fired only where
+            # they contrast with the ground behind them becomes one solid blob, a thin arm does not.
+            if self._frame_f is None or self._frame_f.shape != frame.shape:
+                self._frame_f = np.empty(frame.shape, dtype=np.float32)
+            np.copyto(self._frame_f, frame)
+            density = cv2.blur(self._frame_f, (self.density_k, self.density_k))
+            np.greater_equal(density, self.min_events_per_cell, out=self._binary)
+        else:
+            # Integer counts against the threshold rounded up (the same cells): a float
+            # threshold would make numpy convert every count.
+            t = math.ceil(self.min_events_per_cell)
+            if t > np.iinfo(frame.dtype).max:
+                self._binary.fill(False)
+            else:
+                np.greater_equal(frame, frame.dtype.type(max(t, 0)), out=self._binary)
+        binary = self._binary.view(np.uint8)
+        c = self.closing_radius_cells()
+        if c > 0:  # fill the holes a disk has where its blades did not contrast with the ground
+            binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, self._kernel(c))
+        g = self.erosion_radius_cells()
+        if g > 0:
+            binary = cv2.erode(binary, self._kernel(g))
+        return binary
 
 
 @numba.njit(cache=True, nogil=True)
@@ -398,12 +487,16 @@ def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float 
 
 def rows_from_window_moments(mom: np.ndarray, bbox: np.ndarray, t_s: float, min_events: int = 0,
                              min_major_px: float = 0.0) -> np.ndarray:
-    """Detections from the windows' event sums (see :func:`redetect_in_windows`)."""
+    """Detections from the windows' event sums (see :func:`redetect_in_windows`); the area is
+    π a b of the ellipse."""
     ok = mom[:, 0] >= max(3, min_events)
-    mom, bbox = mom[ok], bbox[ok]
-    rows = _rows(t_s, mom[:, 0], mom[:, 1], mom[:, 2], mom[:, 3], mom[:, 4], mom[:, 5], np.zeros(len(mom)), bbox)
-    rows["area_px"] = np.pi * rows["semi_major_px"] * rows["semi_minor_px"]
-    return rows[rows["semi_major_px"] >= min_major_px]
+    mom, bbox = np.ascontiguousarray(mom[ok], dtype=np.float64), np.ascontiguousarray(bbox[ok], dtype=np.int64)
+    rows = np.zeros(len(mom), dtype=DETECTION_DTYPE)
+    _fill_rows(rows, float(t_s), mom, _NO_AREA, bbox, True)
+    return rows[rows["semi_major_px"] >= np.float32(min_major_px)]
+
+
+_NO_AREA = np.zeros(0)
 
 
 def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, scale: float = 1.25,
