@@ -174,6 +174,41 @@ def padded_tile(tex: np.ndarray) -> np.ndarray:
     return out
 
 
+# atan(a) = a·P(a²) on [0, 1]: a degree-9 polynomial in a² fitted to near-minimax (weighted least
+# squares on Chebyshev nodes); largest error 9e-10 rad (1e-10 m at a rotor's rim, a blade-edge
+# time shift of 2e-12 s), where libm's atan2 costs about twice as much in the ray cast.
+_ATAN_POLY = (0.9999999805617396, -0.3333318038179318, 0.19996436866934006, -0.14247222949611263,
+              0.10878010624223365, -0.08213762553327608, 0.055028103197580044, -0.028490769903878818,
+              0.009567333788304058, -0.0015093012044458537)
+
+
+@numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
+def fast_atan2(y, x):
+    """atan2(y, x) in (−π, π] to 9e-10 rad (``_ATAN_POLY``); 0 at the origin."""
+    ax = abs(x)
+    ay = abs(y)
+    hi = max(ax, ay)
+    if hi == 0.0:
+        return 0.0
+    a = min(ax, ay) / hi
+    a2 = a * a
+    c = _ATAN_POLY
+    # Estrin's scheme: four independent chains instead of one long Horner chain
+    a4 = a2 * a2
+    a8 = a4 * a4
+    q0 = c[0] + c[1] * a2
+    q1 = c[2] + c[3] * a2
+    q2 = c[4] + c[5] * a2
+    q3 = c[6] + c[7] * a2
+    q4 = c[8] + c[9] * a2
+    r = a * ((q0 + q1 * a4) + a8 * ((q2 + q3 * a4) + a8 * q4))
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if x < 0.0:
+        r = math.pi - r
+    return -r if y < 0.0 else r
+
+
 @numba.njit(cache=True, inline="always", fastmath=_FAST, error_model="numpy")
 def _coverage(u, psi, P, ho, hi, cmax):
     d = u - psi
@@ -410,7 +445,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                     else:
                                         rotor = i
                                         rho = math.sqrt(r2)
-                                        phi = math.atan2(ddy, ddx)
+                                        phi = fast_atan2(ddy, ddx)
                                         depth = lam
                                     break
                     if not body and box:

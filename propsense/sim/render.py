@@ -103,6 +103,7 @@ class EventRenderer:
             self.dt_us = trajectory.dt_s * 1e6
             self.inv_du = np.ascontiguousarray(self.dt_us / np.maximum(np.diff(self.phase, axis=0), 1e-12))
         self._initialised = False
+        self._flow_memo = (None, 0.0)
 
     # ------------------------------------------------------------------ geometry
 
@@ -156,6 +157,14 @@ class EventRenderer:
         return uv
 
     def _ground_flow_px_per_s(self, t_s: float, dt_s: float = 0.005) -> float:
+        key = (t_s, dt_s)
+        if self._flow_memo[0] == key:  # a block's length and its render ask for the same instant
+            return self._flow_memo[1]
+        flow = self._ground_flow(t_s, dt_s)
+        self._flow_memo = (key, flow)
+        return flow
+
+    def _ground_flow(self, t_s: float, dt_s: float) -> float:
         W, H = self.cam.width, self.cam.height
         px = np.array([[0, 0], [W - 1, 0], [0, H - 1], [W - 1, H - 1], [W // 2, H // 2]])
         rays = self.rays[px[:, 1], px[:, 0]]

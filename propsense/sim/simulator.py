@@ -162,14 +162,14 @@ def _ground_truth_tables(flight: SimulatedFlight) -> dict[str, tuple[list[str], 
     R_wc, o_wc = r.camera_pose(t)
     hubs_b = np.asarray(flight.params.motor_positions, float).copy()
     hubs_b[:, 2] = flight.params.geometry.rotor_z
-    uv_all = np.full((len(t), 4, 2), np.nan)
-    for k in range(len(t)):
-        Pw = hubs_b @ R_wb[k].T + p_c[k]
-        uv, _ = project(r.cam, (Pw - o_wc[k]) @ R_wc[k])
-        inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < r.cam.width - 0.5) & (uv[:, 1] >= -0.5) & (
-            uv[:, 1] < r.cam.height - 0.5)
-        uv[~inside] = np.nan
-        uv_all[k] = uv
+    # every row's hubs in one projection (a per-row loop dominated the tables of a long flight)
+    Pw = np.einsum("kij,mj->kmi", R_wb, hubs_b) + p_c[:, None, :]
+    Pc = np.einsum("kmi,kij->kmj", Pw - o_wc[:, None, :], R_wc)
+    uv, _ = project(r.cam, Pc.reshape(-1, 3))
+    inside = (uv[:, 0] >= -0.5) & (uv[:, 0] < r.cam.width - 0.5) & (uv[:, 1] >= -0.5) & (
+        uv[:, 1] < r.cam.height - 0.5)
+    uv[~inside] = np.nan
+    uv_all = uv.reshape(len(t), 4, 2)
     hubs = np.column_stack([t, uv_all.reshape(len(t), 8)])
     return {
         "gt_target.csv": (GT_TARGET_COLUMNS, target),
