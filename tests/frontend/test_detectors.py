@@ -114,3 +114,33 @@ def test_redetection_in_tracked_windows_recovers_moved_disks(synth):
         assert d["bbox_x1"] - d["bbox_x0"] == pytest.approx(2 * RADIUS, abs=3)
     assert len(redetect_in_windows(ev[:0], tracked, 0.0)) == 0
     assert len(redetect_in_windows(ev, tracked[:0], 0.0)) == 0
+
+
+def test_compiled_rows_equal_the_numpy_ellipse_bit_for_bit():
+    # The detection rows are filled by one compiled call doing ellipse_from_moments' float64
+    # operations in its order: the stored float32 fields must be the ones numpy gives, also
+    # for degenerate (collinear) blobs, and the area from the axes in float32 as numpy does.
+    from frontend.detection import _fill_rows
+
+    rng = np.random.default_rng(4)
+    for trial in range(60):
+        m = int(rng.integers(1, 6))
+        mom = np.zeros((m, 6))
+        for j in range(m):
+            k = int(rng.integers(3, 20_000))
+            x = np.round(rng.normal(rng.uniform(0, 1280), rng.uniform(1, 40), k))
+            y = x.copy() if trial % 7 == 0 else np.round(rng.normal(rng.uniform(0, 720), rng.uniform(1, 40), k))
+            mom[j] = (k, x.sum(), y.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum())
+        area, bbox = rng.uniform(0, 1000, m), rng.integers(0, 700, (m, 4))
+        ref = np.zeros(m, dtype=DETECTION_DTYPE)
+        mx, my, a, b, ang = ellipse_from_moments(*mom.T)
+        ref["t_s"], ref["u_px"], ref["v_px"] = 0.5, mx, my
+        ref["semi_major_px"], ref["semi_minor_px"], ref["angle_deg"] = a, b, ang
+        ref["area_px"], ref["n_events"], ref["valid"] = area, mom[:, 0], True
+        ref["bbox_x0"], ref["bbox_y0"], ref["bbox_x1"], ref["bbox_y1"] = bbox.T
+        got = np.zeros(m, dtype=DETECTION_DTYPE)
+        _fill_rows(got, 0.5, mom, area, bbox, False)
+        assert got.tobytes() == ref.tobytes()
+        ref["area_px"] = np.pi * ref["semi_major_px"] * ref["semi_minor_px"]
+        _fill_rows(got, 0.5, mom, area, bbox, True)
+        assert got.tobytes() == ref.tobytes()
