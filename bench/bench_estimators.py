@@ -11,7 +11,8 @@ which is what to compare across loaded machines. CPU time (``time.process_time``
 reported beside wall time: on a shared machine it leaves out the turns other processes take.
 BLAS is pinned to one thread for both. The default ``NoiseParams`` carry the measurement-bias
 states (KF 9 + 6 states, graph 19 per step); the KF is also timed on the paper's model
-(``NoiseParams.paper()``: 6 + 3 states).
+(``NoiseParams.paper()``: 6 + 3 states). Each back-end runs once on a 2 s flight first, so that
+the compiled kernels' one-off loading (or, on a fresh checkout, compilation) is not timed.
 """
 
 from __future__ import annotations
@@ -91,6 +92,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     noise = NoiseParams()
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+    # Warm-up: the compiled (numba) kernels are loaded from their cache, or compiled on a fresh
+    # checkout, at their first call; that one-off cost is not what the targets are about.
+    warm = sf.make_flight(duration_s=2.0, seed=1)
+    for backend in factors.BACKENDS:
+        est = factors.make_estimator(backend, warm.vehicle, noise, lag_s=0.2)
+        for inp in warm.inputs():
+            est.push(inp)
+        est.finish()
 
     short = sf.make_flight(duration_s=args.batch_seconds, seed=11)
     base, base_cpu = baseline_kf_steps(short, noise)

@@ -4,25 +4,33 @@ Every back-end takes :class:`~factors.params.EstimatorInput` chunks through ``pu
 returns ``ESTIMATE_DTYPE`` rows (position, velocity, roll, pitch and 1σ from marginal
 covariances, ``flag``):
 
-``kf``        the paper's coupled KFs. ``push`` returns the filtered estimate of the step;
-              ``finish`` all filtered estimates.
+``kf``        the paper's coupled KFs, one compiled call per step. ``push`` returns the
+              filtered estimate of the step; ``finish`` all filtered estimates.
 ``fixed-lag`` iSAM2 through ``gtsam.IncrementalFixedLagSmoother``. ``push`` returns the
-              newest state's estimate (filtered: conditioned on data up to now); states whose
-              age reaches ``lag_s`` are emitted, smoothed, into ``.smoothed`` (checked
-              every ``emit_period_s`` (0.1 s: a first marginal after an update costs most), so each is smoothed over at
-              least ``lag_s``, at most ``lag_s + emit_period_s`` plus one step). ``finish`` returns the smoothed rows of every state
+              newest state's estimate (filtered: conditioned on data up to now; its
+              covariance is iSAM2's marginal of the root clique); states whose age reaches
+              ``lag_s`` are emitted, smoothed, into ``.smoothed`` (checked every
+              ``emit_period_s``, so each is smoothed over at least ``lag_s``, at most
+              ``lag_s + emit_period_s`` plus one step; their covariances come from a chain
+              recursion over the same linear factors, :class:`factors.graph.WindowChain`, equal
+              to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
-              Each step's factor is relinearised once, ``relinearize_after`` chunks later,
-              at the smoothed estimate.
-``batch``     whole-log smoothing by Gauss–Newton from Python over hand-linearised GTSAM
-              factors. ``push`` only stores; ``finish`` returns the smoothed trajectory.
+              Each step's factor is relinearised once at the smoothed estimate, in batches
+              every ``relinearize_every`` chunks (5), at an age of ``relinearize_after`` (10)
+              to ``relinearize_after + relinearize_every − 1`` chunks.
+``batch``     whole-log smoothing by Gauss–Newton driven from Python over the hand-linearised
+              factors: without RPM windows the graph is a chain, solved by a compiled block-
+              tridiagonal Cholesky (:func:`factors.graph.chain_solve`, GTSAM's multifrontal
+              Cholesky on a chain) with the marginals by its backward recursion; with them
+              (or should Cholesky fail) as GTSAM JacobianFactors eliminated by GTSAM.
+              ``push`` only stores; ``finish`` returns the smoothed trajectory.
               Given ``EstimatorInput.rpm_window_s`` it adds RPM-window factors (the RPM as
               the mean angular acceleration over its FFT window): more accurate in fast
-              manoeuvres, about 5x slower (the factors span ~10 states). ``fixed-lag``
+              manoeuvres, several times slower (the factors span ~10 states). ``fixed-lag``
               and ``kf`` take the RPM as instantaneous whatever the window.
 
-``.timing.push_s`` holds the wall time of every ``push`` (the fixed-lag's includes the
-marginal covariances it computes).
+``.timing.push_s`` / ``push_cpu_s`` hold the wall and CPU time of every ``push`` (the
+fixed-lag's include the read-out of the smoothed states and their covariances).
 """
 
 from __future__ import annotations
@@ -117,7 +125,8 @@ class FixedLagEstimator(_Estimator):
     name = "fixed-lag"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
-                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 10):
+                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 10,
+                 relinearize_every: int = 5):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s}")
@@ -143,13 +152,15 @@ class FixedLagEstimator(_Estimator):
         # ``relinearize_after`` more chunks have arrived it is replaced by one linearised at
         # the smoothed estimate (the bilinear b_z–rate terms are poor at a filtered b_z when
         # the b_z measurements are noisy). The replacements are made in batches, every
-        # ``relinearize_after`` chunks for all the factors that have reached that age (so each
-        # is relinearised once, at an age of relinearize_after to 2·relinearize_after − 1
-        # chunks): each replacement re-eliminates the Bayes tree from its state to the root,
-        # and one batch does that once where one replacement per chunk did it every chunk.
-        # A batch is not made on a chunk that reads smoothed states out (the p99). 0 disables.
+        # ``relinearize_every`` chunks for all the factors that have reached that age (so each
+        # is relinearised once, at an age of relinearize_after to relinearize_after +
+        # relinearize_every − 1 chunks): each replacement re-eliminates the Bayes tree from its
+        # state to the root, and one batch does that once where one replacement per chunk did
+        # it every chunk (10/5: ~15 cliques every 5 chunks instead of ~11 every chunk). A batch
+        # is not made on a chunk that reads smoothed states out (the p99). 0 disables.
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
+        self.relinearize_every = max(int(relinearize_every), 1)
         self._step_factor: dict[int, tuple[int, StepData, float]] = {}  # key -> (factor index, step, Δt)
         self._last_relinearized_k = 0
         # the same linear factors as a chain, for the read-out's marginal covariances
@@ -275,13 +286,13 @@ class FixedLagEstimator(_Estimator):
 
     def _relinearize(self, graph: gtsam.NonlinearFactorGraph):
         """Queue the replacement of every step factor at least ``relinearize_after`` chunks
-        old, once that many chunks have passed since the last batch.
+        old, once ``relinearize_every`` chunks have passed since the last batch.
 
         Adds to ``graph`` the factor of each such step j over (j−1, j) linearised at the
         current smoothed estimates; returns the GTSAM indices of the factors they replace (to
         remove) and {j: its new block}, or ([], {})."""
         R = self.relinearize_after
-        if R <= 0 or self.k - self._last_relinearized_k < R:
+        if R <= 0 or self.k - self._last_relinearized_k < self.relinearize_every:
             return [], {}
         self._last_relinearized_k = self.k
         remove, steps = [], {}

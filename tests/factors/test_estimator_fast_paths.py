@@ -251,3 +251,30 @@ def test_fixed_lag_read_out_covariances_are_isam2_marginals(flight, noise):
         # normal equations (Cholesky) against iSAM2's QR: the information spans ~1e-2..1e8
         scale = max(1e-3, float(np.max(np.abs(b[c]))))
         np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
+
+
+def test_fixed_lag_relinearises_every_step_once_in_batches(flight):
+    """Every step factor is replaced once, at an age of relinearize_after to relinearize_after +
+    relinearize_every − 1 chunks (one more when its batch falls on a read-out chunk)."""
+    from factors import FixedLagEstimator
+
+    fl, inputs = flight
+    est = FixedLagEstimator(fl.vehicle, NoiseParams(), lag_s=0.5)
+    ages: dict[int, list[int]] = {}
+    relinearize = est._relinearize
+
+    def spy(graph):
+        remove, steps = relinearize(graph)
+        assert len(remove) == len(steps)
+        for j in steps:
+            ages.setdefault(j, []).append(est.k - j)
+        return remove, steps
+
+    est._relinearize = spy
+    n = 300
+    for inp in inputs[:n]:
+        est.push(inp)
+    R, E = est.relinearize_after, est.relinearize_every
+    assert all(len(a) == 1 for a in ages.values())
+    assert all(R <= a[0] <= R + E for a in ages.values())
+    assert set(range(1, n - R - E)) <= set(ages)
