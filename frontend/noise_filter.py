@@ -23,10 +23,11 @@ pass can accumulate the kept events into the CC frame or the re-detection window
 per case, the accumulation branch-free; see :meth:`NoiseFilter.filter`), so the frontend reads
 each event once for all three.
 
-The offsets are exact: an int16 offset spans 32.7 ms, so before a span of events would leave
-it the base moves to t − Δt − 1 and the map is shifted in one vectorised sweep (every ~30 ms
-of events with Δt = 2 ms, ~0.2 ms each), entries older than the window saturating at "never"
-(they cannot support any later event, so nothing changes). A window too long for int16 spans
+The offsets are exact: int16 offsets span 65.5 ms, so before a span of events would leave them
+the base moves (putting the span's first event at never + 1 + 2 Δt, see ``NoiseFilter._rebase``)
+and the map is shifted in one vectorised sweep (every ~61 ms of events with Δt = 2 ms, 0.2 to
+0.45 ms each), entries older than the window saturating at "never" (they cannot support any
+later event, so nothing changes). A window too long for int16 spans
 (Δt > 8 ms) gets int32 offsets.
 """
 
@@ -48,12 +49,15 @@ _NEVER = np.int32(-(2**31))
 
 
 @numba.njit(cache=True, nogil=True)
-def _shift_map(last, shift, never):
-    """last − shift, saturating at ``never`` (one vectorised sweep of the map)."""
-    lim = never + shift
+def _shift_map16(last, shift, never):
+    """last − shift for an int16 map, saturating at ``never`` (one vectorised sweep; int32
+    arithmetic: the shift may exceed int16)."""
+    lim = np.int32(never + shift)
+    sh = np.int32(shift)
+    nv = np.int16(never)
     for i in range(last.shape[0]):
-        v = last[i]
-        last[i] = v - shift if v >= lim else never
+        v = np.int32(last[i])
+        last[i] = np.int16(v - sh) if v >= lim else nv
 
 
 @intrinsic
@@ -288,7 +292,7 @@ class NoiseFilter:
         dtype = np.int16 if map_bits == 16 else np.int32
         self._never = int(np.iinfo(dtype).min)
         self._max_offset = int(np.iinfo(dtype).max)
-        if self._max_offset < 4 * int(self.window_us) + 4:
+        if self._max_offset - self._never < 8 * int(self.window_us) + 4:
             dtype, self._never, self._max_offset = np.int32, int(_NEVER), 2**31 - 1
         self._last = np.full((self.height + 2) * self._row, self._never, dtype=dtype)
         self._base: int | None = None
@@ -298,21 +302,30 @@ class NoiseFilter:
 
     def _rebase(self, t_first: int, t_last: int) -> None:
         """Move ``base`` (and the map's offsets) so that the span from ``t_first`` fits the
-        offsets as far as possible; only when ``t_last`` would not fit (entries older than the
-        window saturate at "never": they can support no later event)."""
+        offsets as far as possible; only when ``t_last`` would not fit. Offsets run from
+        never + 1 to max: the base puts ``t_first`` at never + 1 + 2 Δt, so that every entry
+        the span's events (even up to Δt earlier) can still find within Δt stays above "never"
+        and the span runs for max − never − 1 − 2 Δt µs (61.5 ms for int16 and Δt = 2 ms). Entries older than the
+        window saturate at "never": they can support no later event."""
+        w = int(self.window_us)
+        # t_first at never + 1 + 2 Δt: events up to Δt earlier (overlapping chunks) still fit
+        base = int(t_first) - self._never - 1 - 2 * w
         if self._base is None:
-            self._base = int(t_first) - int(self.window_us) - 1
+            self._base = base
             return
-        if int(t_first) - self._base < 0:
+        if int(t_first) - self._base < self._never + 1 + w:
             raise ValueError("events go back in time across chunks")
         if int(t_last) - self._base > self._max_offset:
-            shift = int(t_first) - int(self.window_us) - 1 - self._base
+            shift = base - self._base
             if shift > 0:
-                if shift >= self._max_offset:  # every entry is then older than the window
+                if shift >= self._max_offset - self._never:  # every entry is then older than the window
                     self._last.fill(self._never)
+                elif self._last.dtype == np.int16:
+                    _shift_map16(self._last, np.int32(shift), np.int32(self._never))
                 else:
-                    _shift_map(self._last, self._last.dtype.type(shift), self._last.dtype.type(self._never))
-                self._base += shift
+                    moved = self._last.astype(np.int64) - shift
+                    self._last[...] = np.maximum(moved, self._never).astype(self._last.dtype)
+                self._base = base
 
     def filter(self, events: np.ndarray, frame=None, windows=None, want_mask: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(kept events, keep mask) of one chunk; updates the carried state.

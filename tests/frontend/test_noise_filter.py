@@ -135,3 +135,17 @@ def test_frame_and_window_sums_of_the_single_pass():
         assert len(x) > 50
         np.testing.assert_array_equal(win.mom[j], [len(x), x.sum(), y.sum(), (x * x).sum(), (x * y).sum(), (y * y).sum()])
         np.testing.assert_array_equal(win.bbox[j], [x.min(), y.min(), x.max(), y.max()])
+
+
+@pytest.mark.parametrize("map_bits", [16, 32])
+def test_chunks_overlapping_by_less_than_the_window(map_bits):
+    # A chunk may start up to Δt before the previous one ended (the frontend warns, the
+    # filter must still answer as the reference, which does not care about order).
+    rng = np.random.default_rng(13)
+    w, h = 20, 14
+    a = random_events(rng, 3000, w, h, 100_000)
+    b = random_events(rng, 3000, w, h, 100_000)
+    b["t"] += 100_000 - 1500
+    expected = reference_filter(np.concatenate([a, b]), w, h, "stc", 2000)
+    f = NoiseFilter(w, h, "stc", 2000, map_bits=map_bits)
+    np.testing.assert_array_equal(np.concatenate([f.keep_mask(a), f.keep_mask(b)]), expected)
