@@ -375,8 +375,8 @@ def _sum_windows(ev, owner, ox, oy, acc, box):
     ``acc[j]`` the integer event sums (n, Σx, Σy, Σx², Σxy, Σy²) and ``box[j]`` the event
     bounding box of window j − 1; row 0 takes the events outside every window, so that each
     event is added somewhere without a branch (which propeller an event belongs to is a coin
-    flip for the branch predictor). The noise filter's pass does the same for its kept events
-    (:func:`frontend.noise_filter._filter_windows_kernel`)."""
+    flip for the branch predictor). The noise filter's pass counts its kept events per pixel
+    instead (:func:`frontend.noise_filter._filter_windows_kernel`, :func:`_fold_window_hist`)."""
     oh = np.uint64(owner.shape[0])
     ow = np.uint64(owner.shape[1])
     flat = owner.reshape(-1)
@@ -398,6 +398,32 @@ def _sum_windows(ev, owner, ox, oy, acc, box):
         box[j, 1] = min(box[j, 1], y)
         box[j, 2] = max(box[j, 2], x)
         box[j, 3] = max(box[j, 3], y)
+
+
+@numba.njit(cache=True, nogil=True)
+def _fold_window_hist(owner, hist, ox, oy, acc, box):
+    """Add the per-pixel event counts ``hist`` (flat over ``owner``'s pixels, one slot more for
+    the events of no pixel) to the windows' integer sums and boxes, as :func:`_sum_windows`
+    would have added the events one by one (the same integers)."""
+    oh, ow = owner.shape
+    for yy in range(oh):
+        y = np.int64(oy + yy)
+        for xx in range(ow):
+            h = np.int64(hist[yy * ow + xx])
+            j = np.int64(owner[yy, xx])
+            if h == 0 or j == 0:
+                continue
+            x = np.int64(ox + xx)
+            acc[j, 0] += h
+            acc[j, 1] += h * x
+            acc[j, 2] += h * y
+            acc[j, 3] += h * x * x
+            acc[j, 4] += h * x * y
+            acc[j, 5] += h * y * y
+            box[j, 0] = min(box[j, 0], x)
+            box[j, 1] = min(box[j, 1], y)
+            box[j, 2] = max(box[j, 2], x)
+            box[j, 3] = max(box[j, 3], y)
 
 
 @dataclass

@@ -42,7 +42,7 @@ from numba.extending import intrinsic
 
 from propsense.events import EVENT_DTYPE
 
-from .detection import _sum_windows
+from .detection import _fold_window_hist, _sum_windows
 
 # The int32 maps' "never" (the int16 maps use -32768).
 _NEVER = np.int32(-(2**31))
@@ -190,21 +190,21 @@ def _filter_frame_kernel(ev, base, last, row, step, polarity_offset, window_us, 
 
 @numba.njit(cache=True, nogil=True)
 def _filter_windows_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, width, height, keep,
-                           out, owner, ox, oy, acc, box):
-    """:func:`_filter_kernel` that also sums every kept event into its re-detection window:
-    ``owner[y − oy, x − ox]`` is 1 + the window's index (0: none; see
-    :func:`frontend.detection._paint_windows`), ``acc[j]`` the integer sums (n, Σx, Σy, Σx²,
-    Σxy, Σy²) and ``box[j]`` the event box of window j − 1; row 0 takes the events of no
-    window or not kept, so that every event is added somewhere without a branch (which
-    propeller an event belongs to is a coin flip for the branch predictor)."""
+                           out, ox, oy, oh, ow, hist):
+    """:func:`_filter_kernel` that also counts every kept event of the re-detection windows'
+    union box (``oh`` x ``ow`` pixels from (``ox``, ``oy``)) in its pixel of ``hist`` (flat;
+    slot oh · ow takes the events outside the box or not kept, so that every event adds one
+    count somewhere without a branch). :func:`frontend.detection._fold_window_hist` then sums
+    the pixels into each window's moments: one count per event instead of ten sums and
+    extrema per event, which serialise on the few rows of the window they all go to."""
     n_kept = 0
     n_out = 0
     n = ev.shape[0]
     write_keep = keep.shape[0] > 0
     limit = last.shape[0]
-    oh = np.uint64(owner.shape[0])
-    ow = np.uint64(owner.shape[1])
-    flat = owner.reshape(-1)
+    uh = np.uint64(oh)
+    uw = np.uint64(ow)
+    none = uh * uw
     for i in range(n):
         if i + _PREFETCH_AHEAD < n:
             _prefetch_rows(ev, i + _PREFETCH_AHEAD, row, step, limit, last)
@@ -223,19 +223,9 @@ def _filter_windows_kernel(ev, base, last, row, step, polarity_offset, window_us
         n_kept += ok
         xx = np.uint64(x - ox)  # wraps to a huge value left of / above the box
         yy = np.uint64(y - oy)
-        inside = ok & (xx < ow) & (yy < oh)
-        k = yy * ow + xx if inside else np.uint64(0)  # a select, then a load that is always in bounds
-        j = np.int64(flat[k]) * np.int64(inside)
-        acc[j, 0] += 1
-        acc[j, 1] += x
-        acc[j, 2] += y
-        acc[j, 3] += x * x
-        acc[j, 4] += x * y
-        acc[j, 5] += y * y
-        box[j, 0] = min(box[j, 0], x)
-        box[j, 1] = min(box[j, 1], y)
-        box[j, 2] = max(box[j, 2], x)
-        box[j, 3] = max(box[j, 3], y)
+        inside = ok & (xx < uw) & (yy < uh)
+        k = yy * uw + xx if inside else none
+        hist[k] += 1
     return n_kept, n_out
 
 
@@ -359,6 +349,7 @@ class NoiseFilter:
         polarity_offset = int(self.mode == "stc")
         k = 0
         start = 0
+        hist = None
         while start < n:
             # One kernel call per span the int32 offsets can hold (a 10 ms chunk is always one).
             t_end = int(events["t"][-1])
@@ -375,13 +366,17 @@ class NoiseFilter:
                 if use_windows:  # both (not the frontend's case): the windows in a second pass
                     _sum_windows(out[k:k + kept], windows.owner, windows.ox, windows.oy, windows.acc, windows.box)
             elif use_windows:
-                kept, outside = _filter_windows_kernel(*args, windows.owner, windows.ox, windows.oy, windows.acc,
-                                                       windows.box)
+                oh, ow = windows.owner.shape
+                if hist is None:
+                    hist = np.zeros(oh * ow + 1, dtype=np.int32)
+                kept, outside = _filter_windows_kernel(*args, windows.ox, windows.oy, oh, ow, hist)
             else:
                 kept, outside = _filter_kernel(*args)
             k += kept
             self.n_out_of_sensor += outside
             start = stop
+        if hist is not None:
+            _fold_window_hist(windows.owner, hist, windows.ox, windows.oy, windows.acc, windows.box)
         self.n_kept += int(k)
         return out[:k], keep
 
