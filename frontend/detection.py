@@ -401,29 +401,35 @@ def _sum_windows(ev, owner, ox, oy, acc, box):
 
 
 @numba.njit(cache=True, nogil=True)
-def _fold_window_hist(owner, hist, ox, oy, acc, box):
+def _fold_window_hist(win, owner, hist, ox, oy, acc, box):
     """Add the per-pixel event counts ``hist`` (flat over ``owner``'s pixels, one slot more for
     the events of no pixel) to the windows' integer sums and boxes, as :func:`_sum_windows`
-    would have added the events one by one (the same integers)."""
+    would have added the events one by one (the same integers), visiting each window's own
+    pixel box; then zero ``hist`` (reused by the next chunk)."""
     oh, ow = owner.shape
-    for yy in range(oh):
-        y = np.int64(oy + yy)
-        for xx in range(ow):
-            h = np.int64(hist[yy * ow + xx])
-            j = np.int64(owner[yy, xx])
-            if h == 0 or j == 0:
-                continue
-            x = np.int64(ox + xx)
-            acc[j, 0] += h
-            acc[j, 1] += h * x
-            acc[j, 2] += h * y
-            acc[j, 3] += h * x * x
-            acc[j, 4] += h * x * y
-            acc[j, 5] += h * y * y
-            box[j, 0] = min(box[j, 0], x)
-            box[j, 1] = min(box[j, 1], y)
-            box[j, 2] = max(box[j, 2], x)
-            box[j, 3] = max(box[j, 3], y)
+    for j in range(win.shape[0]):
+        xa = max(np.int64(np.ceil(win[j, 5])), ox)
+        xb = min(np.int64(np.floor(win[j, 7])), ox + ow - 1)
+        ya = max(np.int64(np.ceil(win[j, 6])), oy)
+        yb = min(np.int64(np.floor(win[j, 8])), oy + oh - 1)
+        lab = j + 1
+        for y in range(ya, yb + 1):
+            base = (y - oy) * ow - ox
+            for x in range(xa, xb + 1):
+                h = np.int64(hist[base + x])
+                if h == 0 or owner[y - oy, x - ox] != lab:
+                    continue
+                acc[lab, 0] += h
+                acc[lab, 1] += h * x
+                acc[lab, 2] += h * y
+                acc[lab, 3] += h * x * x
+                acc[lab, 4] += h * x * y
+                acc[lab, 5] += h * y * y
+                box[lab, 0] = min(box[lab, 0], x)
+                box[lab, 1] = min(box[lab, 1], y)
+                box[lab, 2] = max(box[lab, 2], x)
+                box[lab, 3] = max(box[lab, 3], y)
+    hist[:] = 0
 
 
 @dataclass
@@ -492,9 +498,17 @@ def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float 
     A = c²/a² + s²/b², B = c s (1/a² − 1/b²), C = s²/a² + c²/b² (c, s = cos θ, sin θ), and its
     pixel box ± (√((a c)² + (b s)²), √((a s)² + (b c)²)) around the centre.
     """
-    win = _window_params(tracked["u_px"], tracked["v_px"], tracked["semi_major_px"], tracked["semi_minor_px"],
-                         tracked["angle_deg"], float(scale), float(margin_px))
-    m = len(win)
+    win, owner, ox, oy, acc, box = _windows_and_owner(
+        tracked["u_px"], tracked["v_px"], tracked["semi_major_px"], tracked["semi_minor_px"], tracked["angle_deg"],
+        float(scale), float(margin_px), int(sensor[0]), int(sensor[1]))
+    return RedetectWindows(win, owner, int(ox), int(oy), acc, box)
+
+
+@numba.njit(cache=True, nogil=True)
+def _windows_and_owner(u, v, semi_major, semi_minor, angle_deg, scale, margin_px, width, height):
+    """:func:`redetect_windows` in one compiled call: (win, owner, ox, oy, acc, box)."""
+    win = _window_params(u, v, semi_major, semi_minor, angle_deg, scale, margin_px)
+    m = win.shape[0]
     acc = np.zeros((m + 1, 6), dtype=np.int64)
     box = np.empty((m + 1, 4), dtype=np.int64)
     box[:, :2] = np.iinfo(np.int64).max
@@ -502,13 +516,17 @@ def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float 
     ox = oy = 0
     owner = np.zeros((0, 0), dtype=np.uint8)
     if m:
-        ox, oy = max(int(np.ceil(win[:, 5].min())), 0), max(int(np.ceil(win[:, 6].min())), 0)
-        x1 = min(int(np.floor(win[:, 7].max())), int(sensor[0]) - 1)
-        y1 = min(int(np.floor(win[:, 8].max())), int(sensor[1]) - 1)
+        xmin, ymin, xmax, ymax = win[0, 5], win[0, 6], win[0, 7], win[0, 8]
+        for j in range(1, m):
+            xmin, ymin = min(xmin, win[j, 5]), min(ymin, win[j, 6])
+            xmax, ymax = max(xmax, win[j, 7]), max(ymax, win[j, 8])
+        ox, oy = max(np.int64(np.ceil(xmin)), 0), max(np.int64(np.ceil(ymin)), 0)
+        x1 = min(np.int64(np.floor(xmax)), width - 1)
+        y1 = min(np.int64(np.floor(ymax)), height - 1)
         if x1 >= ox and y1 >= oy:
             owner = np.empty((y1 - oy + 1, x1 - ox + 1), dtype=np.uint8)
             _paint_windows(win, ox, oy, owner)
-    return RedetectWindows(win, owner, ox, oy, acc, box)
+    return win, owner, ox, oy, acc, box
 
 
 def rows_from_window_moments(mom: np.ndarray, bbox: np.ndarray, t_s: float, min_events: int = 0,

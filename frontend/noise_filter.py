@@ -286,6 +286,7 @@ class NoiseFilter:
             dtype, self._never, self._max_offset = np.int32, int(_NEVER), 2**31 - 1
         self._last = np.full((self.height + 2) * self._row, self._never, dtype=dtype)
         self._base: int | None = None
+        self._hist = np.zeros(0, dtype=np.int32)  # per-pixel counts of the re-detection windows' box
         self.n_in = 0
         self.n_kept = 0
         self.n_out_of_sensor = 0
@@ -368,7 +369,9 @@ class NoiseFilter:
             elif use_windows:
                 oh, ow = windows.owner.shape
                 if hist is None:
-                    hist = np.zeros(oh * ow + 1, dtype=np.int32)
+                    if len(self._hist) < oh * ow + 1:
+                        self._hist = np.zeros(oh * ow + 1, dtype=np.int32)
+                    hist = self._hist[: oh * ow + 1]  # all zeros: the fold zeroes what it used
                 kept, outside = _filter_windows_kernel(*args, windows.ox, windows.oy, oh, ow, hist)
             else:
                 kept, outside = _filter_kernel(*args)
@@ -376,7 +379,7 @@ class NoiseFilter:
             self.n_out_of_sensor += outside
             start = stop
         if hist is not None:
-            _fold_window_hist(windows.owner, hist, windows.ox, windows.oy, windows.acc, windows.box)
+            _fold_window_hist(windows.win, windows.owner, hist, windows.ox, windows.oy, windows.acc, windows.box)
         self.n_kept += int(k)
         return out[:k], keep
 
