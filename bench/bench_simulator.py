@@ -1,8 +1,10 @@
 r"""Speed and event rates of the simulator (``propsense.sim``).
 
 1. Throughput: one scenario (default ``validation``) simulated into a flight log at the full
-   1280x720, through the EVT3 writer: events per second of wall time and of process CPU
-   time, the event rate of the flight (events per simulated second), peak memory growth.
+   1280x720, through the EVT3 writer, for each ``--duration`` (default 20 s and 60 s), each
+   in a fresh process: events per second of wall time and of process CPU time, the event
+   rate of the flight (events per simulated second), the run's peak RSS (the same for both
+   lengths when memory is bounded).
    Baseline measured in the same run, on the same events: reading them back from the
    written EVT3 file with the project's reader (a pure decode pass). The ratio
    simulator / baseline is what to compare across machines.
@@ -16,8 +18,8 @@ r"""Speed and event rates of the simulator (``propsense.sim``).
 
 Usage::
 
-    .venv/bin/python bench/bench_simulator.py                       # 10 s validation + 3 s of each scenario
-    .venv/bin/python bench/bench_simulator.py --duration 60 --rates-duration 0
+    .venv/bin/python bench/bench_simulator.py                       # 20 s and 60 s validation + 3 s of each scenario
+    .venv/bin/python bench/bench_simulator.py --duration 20 60 --rates-duration 0
     .venv/bin/python bench/bench_simulator.py --duration 0 --rates-duration 0 --frame /tmp/frame.png
     .venv/bin/python bench/bench_simulator.py --duration 0 --rates-duration 0 --frame /tmp/occlusion.png \
         --frame-scenario body_occlusion --frame-time 5
@@ -45,39 +47,60 @@ def _rss_mb() -> float:
     return psutil.Process().memory_info().rss / 2**20
 
 
-def throughput(scenario: str, duration: float, resolution, noise: str, seed: int) -> None:
+def _throughput_run(scenario: str, duration: float, resolution, noise: str, seed: int) -> dict:
+    """One throughput measurement, in its own process (so its peak RSS is this run's alone)."""
+    import resource
+
     from propsense.flightlog import FlightLog
 
-    # compile the kernels outside the measurement
+    # compile (or load) the kernels outside the measurement
     with tempfile.TemporaryDirectory() as tmp:
         simulate(Path(tmp) / "warm", scenario=scenario, duration_s=0.4, resolution=resolution, progress=False)
     with tempfile.TemporaryDirectory() as tmp:
         rss0 = _rss_mb()
-        peak = [rss0]
         c0, w0 = time.process_time(), time.perf_counter()
         s = simulate(Path(tmp) / "log", scenario=scenario, duration_s=duration, seed=seed, resolution=resolution,
                      noise=noise, progress=False)
         cpu, wall = time.process_time() - c0, time.perf_counter() - w0
-        peak.append(_rss_mb())
+        peak_sim = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         c1, w1 = time.process_time(), time.perf_counter()
         n_read = sum(len(ch.events) for ch in FlightLog(s.path).iter_chunks())
         cpu_read, wall_read = time.process_time() - c1, time.perf_counter() - w1
         size_mb = (s.path / "events.raw").stat().st_size / 2**20
-    print(f"== throughput: {scenario}, {duration:g} s at {resolution[0]}x{resolution[1]}, noise {noise}")
-    print(f"events            {s.events:,}  ({s.event_rate / 1e6:.2f} Mev per simulated second; "
-          f"target {s.target_events / duration / 1e6:.2f}, ground {s.ground_events / duration / 1e6:.2f}, "
-          f"noise {s.noise_events / duration / 1e6:.2f})")
-    print(f"simulator         {s.events / wall / 1e6:.2f} Mev/s wall, {s.events / cpu / 1e6:.2f} Mev/s CPU "
-          f"({wall:.1f} s wall, {cpu:.1f} s CPU, including dynamics, ground truth and the EVT3 writer; "
-          f"{wall / duration:.2f} s of wall per simulated second)")
-    print(f"baseline (read)   {n_read / wall_read / 1e6:.2f} Mev/s wall, {n_read / cpu_read / 1e6:.2f} Mev/s CPU "
-          f"(decoding the {size_mb:.0f} MB EVT3 file it wrote)")
-    print(f"ratio sim/read    {(s.events / cpu) / (n_read / cpu_read):.3f} (CPU)")
-    import resource
+    return dict(events=s.events, event_rate=s.event_rate, target=s.target_events, ground=s.ground_events,
+                noise=s.noise_events, cpu=cpu, wall=wall, n_read=n_read, cpu_read=cpu_read, wall_read=wall_read,
+                size_mb=size_mb, rss0=rss0, peak_sim=peak_sim,
+                peak_all=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
-    print(f"memory            RSS {rss0:.0f} MB before, {max(peak):.0f} MB after, peak of the process "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB "
-          f"(the stream is written in blocks of at most 150 ms)")
+
+def throughput(scenario: str, durations, resolution, noise: str, seed: int) -> None:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    peaks = []
+    for duration in durations:
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+            r = pool.submit(_throughput_run, scenario, duration, resolution, noise, seed).result()
+        ev, cpu, wall = r["events"], r["cpu"], r["wall"]
+        print(f"== throughput: {scenario}, {duration:g} s at {resolution[0]}x{resolution[1]}, noise {noise}")
+        print(f"events            {ev:,}  ({r['event_rate'] / 1e6:.2f} Mev per simulated second; "
+              f"target {r['target'] / duration / 1e6:.2f}, ground {r['ground'] / duration / 1e6:.2f}, "
+              f"noise {r['noise'] / duration / 1e6:.2f})")
+        print(f"simulator         {ev / wall / 1e6:.2f} Mev/s wall, {ev / cpu / 1e6:.2f} Mev/s CPU "
+              f"({wall:.1f} s wall, {cpu:.1f} s CPU, including dynamics, ground truth and the EVT3 writer; "
+              f"{wall / duration:.2f} s of wall per simulated second)")
+        print(f"baseline (read)   {r['n_read'] / r['wall_read'] / 1e6:.2f} Mev/s wall, "
+              f"{r['n_read'] / r['cpu_read'] / 1e6:.2f} Mev/s CPU (decoding the {r['size_mb']:.0f} MB EVT3 file "
+              f"it wrote, same process)")
+        print(f"ratio sim/read    {(ev / cpu) / (r['n_read'] / r['cpu_read']):.3f} (CPU), "
+              f"{(ev / wall) / (r['n_read'] / r['wall_read']):.3f} (wall)")
+        print(f"memory            RSS {r['rss0']:.0f} MB before the run, peak {r['peak_sim']:.0f} MB at its end "
+              f"(a fresh process per run; the stream is written in blocks of at most 150 ms)")
+        peaks.append((duration, r["peak_sim"]))
+    if len(peaks) > 1:
+        (d0, m0), (d1, m1) = peaks[0], peaks[-1]
+        print("peak RSS by length " + ", ".join(f"{d:g} s: {m:.0f} MB" for d, m in peaks)
+              + f" ({m1 - m0:+.0f} MB from {d0:g} s to {d1:g} s of flight)")
 
 
 def rates(duration: float, resolution, noise: str, seed: int) -> None:
@@ -148,7 +171,8 @@ def frame_png(path: str, scenario: str = "validation", t0: float = 6.0, window: 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="validation", help="scenario of the throughput run (default: validation)")
-    ap.add_argument("--duration", type=float, default=10.0, help="throughput run length [s] (default: 10; 0 skips)")
+    ap.add_argument("--duration", type=float, nargs="+", default=[20.0, 60.0],
+                    help="throughput run length(s) [s], each in a fresh process (default: 20 60; 0 skips)")
     ap.add_argument("--rates-duration", type=float, default=3.0,
                     help="seconds of each scenario for the rate table (default: 3; 0 skips)")
     ap.add_argument("--resolution", default="1280x720", help="WxH (default: 1280x720)")
@@ -159,8 +183,9 @@ def main() -> int:
     ap.add_argument("--frame-time", type=float, default=6.0, help="start of the frame's 10 ms window [s] (default: 6)")
     a = ap.parse_args()
     w, h = (int(v) for v in a.resolution.lower().split("x"))
-    if a.duration > 0:
-        throughput(a.scenario, a.duration, (w, h), a.noise, a.seed)
+    durations = [d for d in a.duration if d > 0]
+    if durations:
+        throughput(a.scenario, durations, (w, h), a.noise, a.seed)
     if a.rates_duration > 0:
         rates(a.rates_duration, (w, h), a.noise, a.seed)
     if a.frame:
