@@ -341,10 +341,12 @@ def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
     Four ROIs per pass over the events, each counted in a register for the current bin (the
     events come in time order; a bin is flushed when an event passes its end) and tested as
     unsigned offsets added as 0 or 1: which propeller an event belongs to is a coin flip for
-    the branch predictor, and counts kept in the ring itself serialise on memory. An event
-    earlier than the current bin (out of order) is counted on its own.
+    the branch predictor, and counts kept in the ring itself serialise on memory. No test of
+    the ROIs' union box first (its branch cost more than the four box tests it skipped: 7.7 ->
+    6.2 ns per event on validation). An event earlier than the current bin (out of order) is
+    counted on its own.
     """
-    x0, y0, wx, wy, ux = roi_tests(rois, n_rois)
+    x0, y0, wx, wy, _ = roi_tests(rois, n_rois)
     L = ring.shape[1]
     bin_us = np.int64(round(1.0 / inv_bin_us))
     for g in range(0, n_rois, 4):
@@ -361,8 +363,6 @@ def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
         for i in range(ev.shape[0]):
             xi = np.int64(ev[i].x)
             yi = np.int64(ev[i].y)
-            if xi < ux[0] or xi > ux[2] or yi < ux[1] or yi > ux[3]:
-                continue
             t = ev[i].t
             xu = np.uint64(xi)
             yu = np.uint64(yi)

@@ -155,3 +155,27 @@ def test_band_edge_maximum_is_no_peak():
     pk = peak_of_magnitude(mag, BIN_S, 998, 50.0, 1000.0, require_local_max=True)
     assert np.isnan(pk.f_hz)
     assert np.isfinite(peak_of_magnitude(mag, BIN_S, 998, 50.0, 1000.0).f_hz)  # the paper's pick takes it
+
+
+def test_roi_binning_counts_each_event_in_its_own_bin():
+    # The compiled binning (four ROIs per pass, counts in registers per bin) against a direct
+    # count: overlapping and empty ROIs, events outside every ROI, a few out of time order.
+    from frontend.rpm import _bin_roi_events
+
+    rng = np.random.default_rng(8)
+    n, bin_us, L, b0, t0 = 20_000, 250, 64, 13, 1_000_000
+    ev = np.zeros(n, dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+    ev["t"] = np.sort(rng.integers(t0, t0 + 10_000, n))
+    late = rng.choice(n, 50, replace=False)
+    ev["t"][late] -= rng.integers(0, 3000, 50)  # out of order, some before the chunk's first bin
+    ev["x"], ev["y"] = rng.integers(0, 200, n), rng.integers(0, 150, n)
+    rois = np.array([(10, 10, 80, 60), (50, 40, 120, 100), (130, 0, 199, 149), (1, 1, -1, -1), (0, 0, 0, 0),
+                     (60, 20, 70, 140)], dtype=np.int64)
+    ring = np.zeros((len(rois), L))
+    _bin_roi_events(ev, rois, len(rois), np.int64(t0), np.int64(b0), 1.0 / bin_us, ring)
+    expected = np.zeros_like(ring)
+    col = (b0 + (ev["t"] - t0) // bin_us) % L
+    for r, (x0, y0, x1, y1) in enumerate(rois):
+        inside = (ev["x"] >= x0) & (ev["x"] <= x1) & (ev["y"] >= y0) & (ev["y"] <= y1)
+        np.add.at(expected[r], col[inside], 1)
+    np.testing.assert_array_equal(ring, expected)
