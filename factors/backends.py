@@ -15,9 +15,8 @@ covariances, ``flag``):
               recursion over the same linear factors, :class:`factors.graph.WindowChain`, equal
               to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
-              Each step's factor is relinearised once at the smoothed estimate, in batches
-              every ``relinearize_every`` chunks (5), at an age of ``relinearize_after`` (10)
-              to ``relinearize_after + relinearize_every − 1`` chunks.
+              Each step's factor is relinearised once at the smoothed estimate,
+              ``relinearize_after`` (10) chunks later (``relinearize_every`` > 1: in batches).
 ``batch``     whole-log smoothing by Gauss–Newton driven from Python over the hand-linearised
               factors: without RPM windows the graph is a chain, solved by a compiled block-
               tridiagonal Cholesky (:func:`factors.graph.chain_solve`, GTSAM's multifrontal
@@ -126,7 +125,7 @@ class FixedLagEstimator(_Estimator):
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
                  model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 10,
-                 relinearize_every: int = 5):
+                 relinearize_every: int = 1):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s}")
@@ -151,13 +150,15 @@ class FixedLagEstimator(_Estimator):
         # Each step's factor is linearised at the filtered estimate and the prediction; once
         # ``relinearize_after`` more chunks have arrived it is replaced by one linearised at
         # the smoothed estimate (the bilinear b_z–rate terms are poor at a filtered b_z when
-        # the b_z measurements are noisy). The replacements are made in batches, every
-        # ``relinearize_every`` chunks for all the factors that have reached that age (so each
-        # is relinearised once, at an age of relinearize_after to relinearize_after +
-        # relinearize_every − 1 chunks): each replacement re-eliminates the Bayes tree from its
-        # state to the root, and one batch does that once where one replacement per chunk did
-        # it every chunk (10/5: ~15 cliques every 5 chunks instead of ~11 every chunk). A batch
-        # is not made on a chunk that reads smoothed states out (the p99). 0 disables.
+        # the b_z measurements are noisy). 0 disables. ``relinearize_every`` > 1 makes the
+        # replacements in batches, every that many chunks for all the factors that have reached
+        # the age (so each is relinearised once, at an age of relinearize_after to
+        # relinearize_after + relinearize_every − 1 chunks), never on a chunk that reads
+        # smoothed states out: each replacement re-eliminates the Bayes tree from its state to
+        # the root, and a batch does that once for all (10/5: ~15 cliques every 5 chunks instead
+        # of ~11 every chunk; 0.7–0.9 against 1.0 ms median per chunk in one same-load run) but
+        # the estimates change (on validation through the frontend at lag 0.5 s px 3.29 → 3.41
+        # cm, roll 2.39 → 2.43°), so the default is 1: one replacement per chunk, as before.
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
         self.relinearize_every = max(int(relinearize_every), 1)
@@ -248,7 +249,9 @@ class FixedLagEstimator(_Estimator):
             values.insert(k, x_pred)
         graph.add(gtsam.LinearContainerFactor(factor, lin))
         emitting = s.t_s - self._last_emit_t >= self.emit_period_s
-        remove, relinearized = self._relinearize(graph) if not emitting else ([], {})
+        # a batch of replacements is not queued on a read-out chunk (one replacement is)
+        batch = self.relinearize_every > 1
+        remove, relinearized = self._relinearize(graph) if not (emitting and batch) else ([], {})
         # States this update will marginalise (after a gap in the data) are read out first.
         self._emit(s.t_s - self._window_s)
         try:

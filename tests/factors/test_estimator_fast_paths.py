@@ -253,13 +253,15 @@ def test_fixed_lag_read_out_covariances_are_isam2_marginals(flight, noise):
         np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
 
 
-def test_fixed_lag_relinearises_every_step_once_in_batches(flight):
-    """Every step factor is replaced once, at an age of relinearize_after to relinearize_after +
-    relinearize_every − 1 chunks (one more when its batch falls on a read-out chunk)."""
+@pytest.mark.parametrize("every", [1, 5])
+def test_fixed_lag_relinearises_every_step_once(flight, every):
+    """Every step factor is replaced once, relinearize_after chunks later (in batches every
+    ``relinearize_every`` chunks: at an age of relinearize_after to relinearize_after +
+    relinearize_every − 1, one more when the batch falls on a read-out chunk)."""
     from factors import FixedLagEstimator
 
     fl, inputs = flight
-    est = FixedLagEstimator(fl.vehicle, NoiseParams(), lag_s=0.5)
+    est = FixedLagEstimator(fl.vehicle, NoiseParams(), lag_s=0.5, relinearize_every=every)
     ages: dict[int, list[int]] = {}
     relinearize = est._relinearize
 
@@ -276,5 +278,8 @@ def test_fixed_lag_relinearises_every_step_once_in_batches(flight):
         est.push(inp)
     R, E = est.relinearize_after, est.relinearize_every
     assert all(len(a) == 1 for a in ages.values())
-    assert all(R <= a[0] <= R + E for a in ages.values())
+    if E == 1:
+        assert all(a[0] == R for a in ages.values())
+    else:
+        assert all(R <= a[0] <= R + E for a in ages.values())
     assert set(range(1, n - R - E)) <= set(ages)
