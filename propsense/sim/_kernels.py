@@ -227,8 +227,10 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                   lprev, lref, con, coff, tlast, refr, emit, out_t, out_x, out_y, out_p, n0, start_row, margin):
     """Pixels of the target's bounding box [bx0, bx1) x [by0, by1), over sub-slices ``t_sub``.
 
-    ``sub_boxes[k]`` = (x0, x1, y0, y1) bounds the target at the end of sub-slice k: a pixel
-    outside it sees only the ground then, and skips the ray tracing through the target.
+    ``sub_boxes[k]`` = (x0, x1, y0, y1, bx0, bx1, by0, by1): (x0, x1, y0, y1) bounds the target at
+    the end of sub-slice k (a pixel outside it sees only the ground then, and skips the ray
+    tracing through the target), (bx0, bx1, by0, by1) the body box alone (a pixel outside it
+    skips the box's slab test). Both rectangles carry a margin of several pixels.
 
     For each sub-slice end the pixel's ray is traced through the target (the solid body box
     from the plate up to ``top_z``, the rotor plane with motor bells, arms and centre plate at
@@ -403,26 +405,31 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                     # the body box (battery and electronics, on the plate) is solid: the slab test
                     # gives where the ray enters and leaves [-top_hx, top_hx] x [-top_hy, top_hy] x
                     # [0, top_z]. Seen obliquely it hides what lies behind it, blades included.
+                    # (only for pixels inside the box's own image rectangle, a small part of the target's)
                     inv_dz = 1.0 / dbz
-                    box_lo = (top_z - oz) * inv_dz
-                    box_hi = -oz * inv_dz
-                    if abs(dbx) > 1e-12:
-                        inv_d = 1.0 / dbx
-                        t1 = (-top_hx - ox) * inv_d
-                        t2 = (top_hx - ox) * inv_d
-                        box_lo = max(box_lo, min(t1, t2))
-                        box_hi = min(box_hi, max(t1, t2))
-                    elif abs(ox) >= top_hx:
-                        box_hi = -1.0
-                    if abs(dby) > 1e-12:
-                        inv_d = 1.0 / dby
-                        t1 = (-top_hy - oy) * inv_d
-                        t2 = (top_hy - oy) * inv_d
-                        box_lo = max(box_lo, min(t1, t2))
-                        box_hi = min(box_hi, max(t1, t2))
-                    elif abs(oy) >= top_hy:
-                        box_hi = -1.0
-                    box = box_hi > box_lo and box_lo > 0.0
+                    box = False
+                    box_lo = 0.0
+                    if (x >= sub_boxes[k, 4] and x < sub_boxes[k, 5] and y >= sub_boxes[k, 6]
+                            and y < sub_boxes[k, 7]):
+                        box_lo = (top_z - oz) * inv_dz
+                        box_hi = -oz * inv_dz
+                        if abs(dbx) > 1e-12:
+                            inv_d = 1.0 / dbx
+                            t1 = (-top_hx - ox) * inv_d
+                            t2 = (top_hx - ox) * inv_d
+                            box_lo = max(box_lo, min(t1, t2))
+                            box_hi = min(box_hi, max(t1, t2))
+                        elif abs(ox) >= top_hx:
+                            box_hi = -1.0
+                        if abs(dby) > 1e-12:
+                            inv_d = 1.0 / dby
+                            t1 = (-top_hy - oy) * inv_d
+                            t2 = (top_hy - oy) * inv_d
+                            box_lo = max(box_lo, min(t1, t2))
+                            box_hi = min(box_hi, max(t1, t2))
+                        elif abs(oy) >= top_hy:
+                            box_hi = -1.0
+                        box = box_hi > box_lo and box_lo > 0.0
                     lam = (rotor_z - oz) * inv_dz
                     if box and box_lo < lam:
                         # the box stands between the camera and the rotor plane

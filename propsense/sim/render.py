@@ -214,11 +214,16 @@ class EventRenderer:
         R_bc = np.ascontiguousarray(R_bw @ R_wc)
         o_bc = np.ascontiguousarray(np.einsum("kij,kj->ki", R_bw, o_wc - p_wb))
         x0, x1, y0, y1 = bbox
-        sub_boxes = np.empty((len(t_s), 4), np.int64)
+        sub_boxes = np.empty((len(t_s), 8), np.int64)
         uv = self._target_pixels(t_s)
+        W, H = self.cam.width, self.cam.height
         for k in range(len(t_s)):
             b = self._bbox(uv[k])
-            sub_boxes[k] = b if b is not None else (0, 0, 0, 0)
+            sub_boxes[k, :4] = b if b is not None else (0, 0, 0, 0)
+            # the body box's rectangle: its 8 corners, the outline's last points (see _target_outline).
+            # A box seen partly behind the camera (NaN corners) keeps the whole image.
+            box = self._bbox(uv[k, -8:]) if not np.isnan(uv[k, -8:]).any() else (0, W, 0, H)
+            sub_boxes[k, 4:] = box if box is not None else (0, 0, 0, 0)
         args = (self.rays, x0, x1, y0, y1, np.ascontiguousarray(t_sub_us, dtype=np.float64), sub_boxes, R_bc, o_bc,
                 np.ascontiguousarray(R_wc), np.ascontiguousarray(o_wc), self.hubs, self.spins, self.geo, self.phase,
                 self.om_us, self.inv_du, self.dt_us, BLUR_PX, 1.0 / self.cam.focal_px, self.ground_tile,
