@@ -104,6 +104,7 @@ class EventRenderer:
             self.inv_du = np.ascontiguousarray(self.dt_us / np.maximum(np.diff(self.phase, axis=0), 1e-12))
         self._initialised = False
         self._flow_memo = (None, 0.0)
+        self._latency = np.empty(_BUFFER, np.float32)
 
     # ------------------------------------------------------------------ geometry
 
@@ -342,8 +343,13 @@ class EventRenderer:
         while t < duration_us:
             tb = min(t + self.block_length_us(t), duration_us)
             n = self.render_block(t, tb)
-            # unit exponentials in single precision (about twice as fast to draw), scaled in the kernel
-            lat = self.rng.standard_exponential(n, dtype=np.float32) if (n and jitter > 0) else no_jitter
+            # unit exponentials in single precision (about twice as fast to draw), scaled in the kernel;
+            # drawn into a reused buffer (the same stream as a fresh array, without its page faults)
+            lat = no_jitter
+            if n and jitter > 0:
+                if len(self._latency) < n:
+                    self._latency = np.empty(max(n, 2 * len(self._latency)), np.float32)
+                lat = self.rng.standard_exponential(out=self._latency[:n], dtype=np.float32)
             ev = np.empty(n + len(carry), EVENT_DTYPE)
             split = K.finish_block(self._out_t, lat, float(jitter), self._out_x, self._out_y, self._out_p, n,
                                    carry["t"], carry["x"], carry["y"], carry["p"], tb, ev["t"], ev["x"], ev["y"],
