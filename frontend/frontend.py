@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import logging
 import math
-import statistics
 import time
 from dataclasses import dataclass, field
 
@@ -65,14 +64,25 @@ def apparent_disk_radius_px(detected: np.ndarray, tracked: np.ndarray, radius_ov
     errs the safe way (less closing).
     """
     # At most a handful of rows: Python floats, not numpy calls on tiny arrays.
-    r = statistics.median(detected["semi_minor_px"].tolist())
+    r = _median(detected["semi_minor_px"].tolist())
     uv = [(u, v) for u, v in zip(tracked["u_px"].tolist(), tracked["v_px"].tolist())
           if math.isfinite(u) and math.isfinite(v)]
     if len(uv) < 2:
         return r
-    nearest = [min(math.hypot(u - u2, v - v2) for j, (u2, v2) in enumerate(uv) if j != i)
-               for i, (u, v) in enumerate(uv)]
-    return min(r, radius_over_spacing * statistics.median(nearest))
+    nearest = []
+    for i, (u, v) in enumerate(uv):
+        d = [math.hypot(u - u2, v - v2) for j, (u2, v2) in enumerate(uv) if j != i]
+        nearest.append(min(d))
+    return min(r, radius_over_spacing * _median(nearest))
+
+
+def _median(values: list) -> float:
+    """statistics.median of a non-empty list of floats (the same arithmetic, less overhead)."""
+    data = sorted(values)
+    n = len(data)
+    if n % 2:
+        return data[n // 2]
+    return (data[n // 2 - 1] + data[n // 2]) / 2
 
 
 @numba.njit(cache=True, nogil=True)
