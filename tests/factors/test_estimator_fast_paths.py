@@ -283,3 +283,27 @@ def test_fixed_lag_relinearises_every_step_once(flight, every):
     else:
         assert all(R <= a[0] <= R + E for a in ages.values())
     assert set(range(1, n - R - E)) <= set(ages)
+
+
+@pytest.mark.parametrize("capacity", [40, 160])
+def test_window_chain_keeps_its_covariances_through_shifts_and_growth(flight, capacity):
+    """The read-out covariances stay iSAM2's when the chain's buffers slide (160) or have to
+    grow (40: fewer slots than states in the window)."""
+    from factors import FixedLagEstimator
+    from factors.graph import WindowChain
+
+    fl, inputs = flight
+    noise = NoiseParams()
+    fast = FixedLagEstimator(fl.vehicle, noise, lag_s=0.3)
+    fast._chain = WindowChain(fast._chain.dim, capacity=capacity)
+    ref = FixedLagEstimator(fl.vehicle, noise, lag_s=0.3)
+    ref._chain.covariances = lambda lo, hi: None
+    for inp in inputs:
+        fast.push(inp)
+        ref.push(inp)
+    a, b = fast.finish(), ref.finish()
+    assert fast._chain.base > 0
+    assert (fast._chain.capacity > capacity) == (capacity == 40)
+    for c in ("px_sigma", "pz_sigma", "vy_sigma", "roll_deg_sigma", "cov_py_pz", "cov_px_vx"):
+        scale = max(1e-3, float(np.max(np.abs(b[c]))))
+        np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
