@@ -207,8 +207,12 @@ class EventRenderer:
                 return n
 
     def _target(self, t_sub_us, bbox, emit, n):
-        """Append the target's events to the block buffer from entry ``n``; returns the new fill."""
-        t_s = t_sub_us[1:] * 1e-6
+        """Append the target's events to the block buffer from entry ``n``; returns the new fill.
+
+        The target (and camera) are posed at each sub-slice's midpoint: the pose is held over the
+        sub-slice, and holding its end pose put the rendered outline up to a sub-slice
+        (``TARGET_SUBSLICE_PX``) ahead of the truth, on average half of one."""
+        t_s = 0.5 * (t_sub_us[1:] + t_sub_us[:-1]) * 1e-6
         R_wc, o_wc = self.camera_pose(t_s)
         R_wb, p_wb = self.target_pose(t_s)
         R_bw = np.transpose(R_wb, (0, 2, 1))
