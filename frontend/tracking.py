@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 from itertools import permutations
 
+import numba
 import numpy as np
 from norfair import Detection, Tracker
 from norfair.distances import Distance
@@ -85,28 +86,80 @@ class _LeanTrackedObject(TrackedObject):
         self.filter.update(detection.absolute_points.reshape(-1, 1))
 
 
+@numba.njit(cache=True, nogil=True)
+def _kf_point_update(x, pv, pvc, vv, rr, z, q):
+    """OptimizedKalmanFilter.update for H = I and the default R, coordinate by coordinate
+    (Norfair's expressions in Norfair's order)."""
+    for i in range(2):
+        r = rr[i, 0]
+        error = z[i, 0] - x[i, 0]
+        vel_plus_cov = pvc[i, 0] + vv[i, 0]
+        added = pv[i, 0] + pvc[i, 0] + vel_plus_cov + q + r
+        r_over = r / added
+        vel_over = vel_plus_cov / added
+        x[i, 0] += (1.0 - r_over) * error
+        x[2 + i, 0] += vel_over * error
+        pv[i, 0] = (1.0 - r_over) * r
+        pvc[i, 0] = vel_over * r
+        vv[i, 0] += q - vel_over * vel_over * added
+
+
+@numba.njit(cache=True, nogil=True)
+def _greedy_match(c, o, thr):
+    """Norfair's matching of candidates ``c`` (n, 2) to objects ``o`` (m, 2): the distance
+    matrix as CentroidDistance gives it (float64 hypot stored as float32), then, while its
+    minimum is below ``thr``, the first minimum (np.argmin) is matched and its row and column
+    set to float32(thr + 1). Returns (matches (k, 3): candidate, object, distance in match
+    order; column minima; any distance non-zero; any NaN)."""
+    n_c, n_o = c.shape[0], o.shape[0]
+    d = np.empty((n_c, n_o), dtype=np.float32)
+    has_nan = False
+    nonzero = False
+    for i in range(n_c):
+        for j in range(n_o):
+            v = np.float32(np.hypot(c[i, 0] - o[j, 0], c[i, 1] - o[j, 1]))
+            d[i, j] = v
+            has_nan = has_nan or v != v
+            nonzero = nonzero or v != 0
+    mins = np.empty(n_o)
+    for j in range(n_o):
+        m = d[0, j]
+        for i in range(1, n_c):
+            m = min(m, d[i, j])
+        mins[j] = m
+    out = np.empty((min(n_c, n_o), 3))
+    k = 0
+    if has_nan:
+        return out[:0], mins, nonzero, has_nan
+    mask = np.float32(thr + 1.0)
+    while True:
+        best = np.float32(np.inf)
+        bi, bj = -1, -1
+        for i in range(n_c):
+            for j in range(n_o):
+                if d[i, j] < best:
+                    best, bi, bj = d[i, j], i, j
+        if bi < 0 or not best < thr:
+            break
+        out[k, 0], out[k, 1], out[k, 2] = bi, bj, best
+        k += 1
+        for j in range(n_o):
+            d[bi, j] = mask
+        for i in range(n_c):
+            d[i, bj] = mask
+    return out[:k], mins, nonzero, has_nan
+
+
 class _LeanKalmanFilter(OptimizedKalmanFilter):
     """Norfair's OptimizedKalmanFilter with its update for a fully observed one-point detection
-    (H = I, default R) done per coordinate on Python floats, in the same operation order as
+    (H = I, default R) done per coordinate in one compiled call, in the same operation order as
     :meth:`OptimizedKalmanFilter.update` (so the same results); anything else goes to it."""
 
     def update(self, detection_points_flatten, R=None, H=None):
         if R is not None or H is not None or self.dim_z != 2:
             return super().update(detection_points_flatten, R, H)
-        x, pv, pvc, vv, rr = self.x, self.pos_variance, self.pos_vel_covariance, self.vel_variance, self.default_r
-        q = self.q_Q
-        for i in (0, 1):
-            r = float(rr[i, 0])
-            error = float(detection_points_flatten[i, 0]) - float(x[i, 0])
-            vel_plus_cov = float(pvc[i, 0]) + float(vv[i, 0])
-            added = float(pv[i, 0]) + float(pvc[i, 0]) + vel_plus_cov + q + r
-            r_over = r / added
-            vel_over = vel_plus_cov / added
-            x[i, 0] += (1 - r_over) * error
-            x[2 + i, 0] += vel_over * error
-            pv[i, 0] = (1 - r_over) * r
-            pvc[i, 0] = vel_over * r
-            vv[i, 0] += q - vel_over * vel_over * added
+        _kf_point_update(self.x, self.pos_variance, self.pos_vel_covariance, self.vel_variance, self.default_r,
+                         detection_points_flatten, float(self.q_Q))
 
 
     def predict(self):
@@ -145,8 +198,8 @@ class _LeanTracker(Tracker):
     objects whose hit counter went negative, step every object (hit counters, age, Kalman
     predict), match the initialised objects to the detections greedily by the smallest float32
     centroid distance below the threshold, then the initialising ones to the rest, and start
-    an object on every detection left — on Python lists instead of Norfair's numpy calls on
-    4 x 4 matrices (its greedy loop re-scans a copied matrix per match). The objects, their
+    an object on every detection left — with the distances and the greedy loop in one compiled
+    call instead of Norfair's numpy calls on 4 x 4 matrices. The objects, their
     filters and hits are Norfair's (the lean ones above); anything else goes to Norfair's
     own update. tests/frontend/test_tracking.py checks it against an unmodified Norfair tracker."""
 
@@ -190,35 +243,22 @@ class _LeanTracker(Tracker):
         unmatched candidates in their order."""
         if not candidates or not objects:
             return candidates
-        ox = np.array([(o.filter.x[0, 0], o.filter.x[1, 0]) for o in objects])
-        cx = np.array([d.absolute_points[0] for d in candidates])
-        # as CentroidDistance: float64 hypot stored as float32 (Norfair's distance matrix)
-        dist = np.hypot(cx[:, None, 0] - ox[None, :, 0], cx[:, None, 1] - ox[None, :, 1]).astype(np.float32)
-        if np.isnan(dist).any():
-            raise ValueError("\nReceived nan values from distance function, please check your distance function for errors!")
+        o_xy = np.array([(o.filter.x[0, 0], o.filter.x[1, 0]) for o in objects])
+        c_xy = np.array([d.absolute_points[0] for d in candidates])
         thr = float(self.distance_threshold)
-        n_c, n_o = dist.shape
-        if dist.any():  # Norfair's debugging attribute
-            for o, m in zip(objects, dist.min(axis=0).tolist()):
+        matches, mins, nonzero, has_nan = _greedy_match(c_xy, o_xy, thr)
+        if has_nan:
+            raise ValueError("\nReceived nan values from distance function, please check your distance function for errors!")
+        if nonzero:  # Norfair's debugging attribute
+            for o, m in zip(objects, mins.tolist()):
                 o.current_min_distance = m if m < thr else None
-        # Norfair matches the smallest remaining distance below the threshold, the first in
-        # row-major order among equal ones (np.argmin), and masks its row and column until none
-        # is left: the same as walking the entries sorted by (distance, row-major index) and
-        # taking each whose row and column are still free.
-        used_c, used_o = [False] * n_c, [False] * n_o
-        matched = []
-        for dd, flat in sorted(zip(dist.ravel().tolist(), range(n_c * n_o))):
-            if not dd < thr:
-                break
-            i, j = divmod(flat, n_o)
-            if used_c[i] or used_o[j]:
-                continue
-            used_c[i] = used_o[j] = True
-            matched.append((i, j, dd))
-        for i, j, dd in matched:
+        used = set()
+        for i, j, dd in matches.tolist():
+            i, j = int(i), int(j)
             objects[j].hit(candidates[i], period=period)
             objects[j].last_distance = dd
-        return [c for i, c in enumerate(candidates) if not used_c[i]]
+            used.add(i)
+        return [c for i, c in enumerate(candidates) if i not in used]
 
 
 def lean_norfair_tracker(**kwargs) -> Tracker:

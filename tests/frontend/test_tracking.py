@@ -123,3 +123,29 @@ def test_lean_norfair_tracker_matches_plain_norfair():
                               for o in active))
         assert out[0] == out[1], k
     assert len(plain.tracked_objects) == len(lean.tracked_objects)
+
+
+def test_lean_norfair_tracker_breaks_distance_ties_as_norfair():
+    # Detections on an integer grid, some exactly as far from two tracks (and two detections
+    # exactly as far from one track): the compiled greedy matching must pick what Norfair's
+    # repeated argmin picks, through births and deaths, with the same estimates.
+    from norfair import Detection, Tracker
+
+    from frontend.tracking import lean_norfair_tracker
+
+    kw = dict(distance_threshold=60.0, hit_counter_max=6, initialization_delay=1)
+    plain, lean = Tracker(distance_function="euclidean", **kw), lean_norfair_tracker(**kw)
+    rng = np.random.default_rng(3)
+    for k in range(80):
+        pts = [(100.0 + 20 * i + (k % 3), 200.0) for i in range(4)]
+        pts += [(110.0 + 20 * int(rng.integers(0, 3)), 200.0)]  # midway between two tracks
+        if k % 5 == 0:
+            pts += [(100.0, 210.0), (100.0, 190.0)]  # equidistant pair around track 0
+        keep = [p for p in pts if rng.random() > 0.2]
+        out = []
+        for tr in (plain, lean):
+            active = tr.update([Detection(points=np.array([p]), data=i) for i, p in enumerate(keep)])
+            out.append(sorted((o.last_detection.data, o.hit_counter, tuple(o.estimate[0].tolist()),
+                               tuple(o.estimate_velocity[0].tolist())) for o in active))
+        assert out[0] == out[1], k
+    assert len(plain.tracked_objects) == len(lean.tracked_objects)
