@@ -25,6 +25,7 @@ import math
 
 import numba
 import numpy as np
+from numba.cpython.unsafe.numbers import leading_zeros
 
 # Reassociation, contraction and reciprocals, but no finite-math assumption (no kernel relies on
 # NaN or inf, yet a wrong one would be silent). With them and numpy's error model (no zero
@@ -618,6 +619,38 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
             lref[idx] = ref_px
             tlast[idx] = tl_px
     return n, by1
+
+
+# log2(f) on [1, 2) as a degree-8 polynomial in (f − 1.5) (Chebyshev fit; 5e-8 in exact arithmetic,
+# 1e-6 absolute on the latency once evaluated in single precision)
+_LOG2_POLY = (0.5849624944953493, 0.9617959716674681, -0.3205976658681796, 0.14252637152270528,
+              -0.07128301260542735, 0.03746292451590609, -0.02068584558987603, 0.014778755424577239,
+              -0.00887471806940696)
+
+
+@numba.njit(cache=True, fastmath=_FAST, error_model="numpy")
+def unit_exponentials(bits, out):
+    """Unit-mean exponential draws −ln u from 32 random bits each (uint32 ``bits``), into ``out``.
+
+    u = r / 2³² with r the bits (the lowest forced to 1, so u > 0). With z the leading zeros
+    of r and f = r·2^z / 2³¹ in [1, 2): −ln u = ln 2 · (1 + z − log₂ f), log₂ f by
+    ``_LOG2_POLY``. Branch-free, so the compiler vectorises it (16 lanes); about 0.7 ns a draw
+    against 5 ns for numpy's single-precision ziggurat, and 32 random bits are the cheapest
+    draw the generator makes. Largest value 22.2 (r = 1); absolute error below 1e-6.
+    """
+    f32 = np.float32
+    c = _LOG2_POLY
+    c0, c1, c2, c3, c4 = f32(c[0]), f32(c[1]), f32(c[2]), f32(c[3]), f32(c[4])
+    c5, c6, c7, c8 = f32(c[5]), f32(c[6]), f32(c[7]), f32(c[8])
+    ln2 = f32(math.log(2.0))
+    for i in range(bits.shape[0]):
+        r = np.int64(bits[i]) | np.int64(1)
+        z = np.int64(leading_zeros(r)) - np.int64(32)  # r < 2^32 as a 64-bit value
+        x = f32(r << z) * f32(1.0 / 2147483648.0) - f32(1.5)
+        x2 = x * x
+        x4 = x2 * x2
+        log2_f = ((c0 + c1 * x) + x2 * (c2 + c3 * x)) + x4 * ((c4 + c5 * x) + x2 * (c6 + c7 * x) + x4 * c8)
+        out[i] = ln2 * (f32(z) + f32(1.0) - log2_f)
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -347,13 +347,14 @@ class EventRenderer:
         while t < duration_us:
             tb = min(t + self.block_length_us(t), duration_us)
             n = self.render_block(t, tb)
-            # unit exponentials in single precision (about twice as fast to draw), scaled in the kernel;
-            # drawn into a reused buffer (the same stream as a fresh array, without its page faults)
+            # unit exponentials from 32 raw random bits each (a compiled, vectorised transform, about
+            # 2x cheaper than numpy's draws), into a reused buffer, scaled in finish_block
             lat = no_jitter
             if n and jitter > 0:
                 if len(self._latency) < n:
                     self._latency = np.empty(max(n, 2 * len(self._latency)), np.float32)
-                lat = self.rng.standard_exponential(out=self._latency[:n], dtype=np.float32)
+                lat = self._latency[:n]
+                K.unit_exponentials(self.rng.bit_generator.random_raw((n + 1) // 2).view(np.uint32)[:n], lat)
             ev = np.empty(n + len(carry), EVENT_DTYPE)
             split = K.finish_block(self._out_t, lat, float(jitter), self._out_x, self._out_y, self._out_p, n,
                                    carry["t"], carry["x"], carry["y"], carry["p"], tb, ev["t"], ev["x"], ev["y"],

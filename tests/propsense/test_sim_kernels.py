@@ -74,3 +74,19 @@ def test_ground_kernel_samples_the_tile_bilinearly_with_wraparound():
     # float32 ray arithmetic at ~450 texels from the origin: ~1e-4 texel, far below a feature
     assert np.abs(lprev.reshape(H, W) - ref).max() < 2e-4
 
+
+
+def test_unit_exponentials_are_minus_log_of_the_uniform_and_exponential():
+    bits = np.random.default_rng(5).bit_generator.random_raw(1_000_000).view(np.uint32)
+    e = np.empty(bits.size, np.float32)
+    K.unit_exponentials(bits, e)
+    u = (bits.astype(np.int64) | 1) / 2.0**32
+    assert np.abs(e - (-np.log(u))).max() < 2e-6  # 3e-5 µs at the paper's 15 µs mean
+    n = e.size
+    # moments and tail of Exp(1), each within 5 standard errors of 2M draws
+    assert abs(e.mean() - 1.0) < 5 / np.sqrt(n)
+    assert abs(e.var() - 1.0) < 5 * np.sqrt(8 / n)
+    for a in (0.01, 1.0, 4.0):
+        p = np.exp(-a)
+        assert abs((e > a).mean() - p) < 5 * np.sqrt(p * (1 - p) / n)
+    assert e.min() > 0 and e.max() <= 32 * np.log(2) + 1e-5
