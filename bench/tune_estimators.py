@@ -4,6 +4,7 @@ Usage (simulate and run the frontend once per log first, see README "Estimators"
 
     .venv/bin/python bench/tune_estimators.py calibrate LOG FE_DIR      # measurement residuals
     .venv/bin/python bench/tune_estimators.py evaluate LOG FE_DIR [LOG FE_DIR ...] [--old]
+    .venv/bin/python bench/tune_estimators.py fit LOG FE_DIR           # the frontend's position-error model
 
 ``calibrate`` compares the frontend's measurements with the ground truth: the position
 residual whitened by the frontend's own covariance (per world axis, along the camera ray and
@@ -12,7 +13,11 @@ against the σ_bz the estimators assume. That is where ``pos_cov_scale`` and ``s
 come from. It also prints, for the PnP rows in camera axes, the normalised error binned by
 the target's image speed (true relative velocity across the ray) and by its tilt to the line
 of sight (what ``frontend.measure.position_error_covariance`` models: flat bins = honest), and
-the time shift of the truth that best matches the measurements (the image leads its stamp). ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
+the time shift of the truth that best matches the measurements (the image leads its stamp).
+``fit`` fits that model's coefficients (the Measurer's ``pnp_*_var_scale``, ``motion_*sigma_s``,
+``tilt_sigma_*``) to the PnP rows' errors, see :func:`fit_position_error_model`; the geometric
+covariance is recovered from the written one by undoing the parameters the frontend run had
+(the current defaults unless ``--used`` says otherwise). ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
 defaults (``--old`` for the first, synthetic-data tuning, ``--previous`` for the white-noise
 set before the measurement-bias states; ``--lag`` the fixed-lag window, 0.5 s) and prints RMSE per axis and the
 NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
@@ -197,6 +202,175 @@ def camera_frame_diagnosis(seq: Sequence, pos: np.ndarray) -> dict:
     return out
 
 
+# --------------------------------------------------------------------------- position-error model fit
+
+#: The Measurer parameters of the written position covariance (frontend.measure.position_error_covariance).
+POSITION_ERROR_PARAMS = ("pnp_lateral_var_scale", "pnp_depth_var_scale", "motion_sigma_s", "motion_depth_sigma_s",
+                         "tilt_sigma_lat", "tilt_sigma_depth")
+
+
+def _trimmed_consistency(keep: float) -> float:
+    """E[z² | |z| < c] for z ~ N(0, 1) and P(|z| < c) = ``keep``: what trimming at the
+    two-sided ``keep`` quantile leaves of a Gaussian's variance (0.873 at 0.98)."""
+    from scipy.stats import norm
+
+    c = float(norm.ppf(0.5 + keep / 2))
+    return 1.0 - 2.0 * c * float(norm.pdf(c)) / keep
+
+
+def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: np.ndarray, tilt2_m2: np.ndarray,
+                             keep: float = 0.98) -> dict:
+    """Fit the coefficients of :func:`frontend.measure.position_error_covariance` to per-chunk
+    PnP position errors in camera axes.
+
+    The model is, per sample n (no constant term)::
+
+        E[e_x²] = s_lat C_geom,xx + m_lat² v_x² + t_lat² Z² sin²θ      (likewise y, the same coefficients)
+        E[e_z²] = s_dep C_geom,zz + m_dep² |v|² + t_dep² Z² sin²θ
+
+    linear in (s, m², t²): a non-negative least-squares fit of the squared errors on
+    [C_geom, v², Z² sin²θ], the lateral axes pooled, trimmed in two passes: the plain fit (all
+    samples) predicts each sample's σ²; the samples whose e²/σ² exceeds the χ²(1) ``keep``
+    quantile (|e| > 2.33σ at 0.98: mis-fitted outlines, circle-ambiguity flips) are left out,
+    and the kept ones fitted again with their squared errors divided by the variance that
+    trimming leaves of a Gaussian (:func:`_trimmed_consistency`): unbiased for Gaussian errors
+    of the model, and robust to gross outliers. ``keep = 1`` is the plain fit.
+
+    Two alternatives were rejected: trimming the largest squared errors themselves (the
+    previous fit's 98 % trim) removes mostly the large-σ samples, so on data drawn from the
+    model it returned the motion variance at 0.46 of the truth, the depth scale at 0.7;
+    iterating the normalised trimming to convergence, on validation's heavy-tailed fast chunks
+    (7 % beyond 2.33σ instead of 2 %), let them fall out one pass after the other and drove the
+    lateral motion term to ~0 (the image-speed bins then rise 0.8 → 1.6 in e/σ).
+
+    ``e_cam`` (N, 3) errors [m], ``c_geom_diag`` (N, 3) the geometric covariance's diagonal
+    [m²] (hub-pixel noise through PnP, before any scaling), ``v_m_s`` (N, 2) the image motion
+    at the target's depth [m/s], ``tilt2_m2`` (N,) Z² sin²θ [m²]. Returns the coefficients under
+    the Measurer's parameter names (σ's as square roots) plus ``n_lateral``/``n_depth``, the
+    samples kept per group.
+    """
+    from scipy.optimize import nnls
+    from scipy.stats import chi2
+
+    e = np.asarray(e_cam, float)
+    C = np.asarray(c_geom_diag, float)
+    v = np.asarray(v_m_s, float)
+    t2 = np.asarray(tilt2_m2, float)
+    ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=1) & np.isfinite(v).all(axis=1) & np.isfinite(t2)
+    e, C, v, t2 = e[ok], C[ok], v[ok], t2[ok]
+    groups = {
+        "lateral": (np.concatenate([e[:, 0], e[:, 1]]) ** 2,
+                    np.column_stack([np.concatenate([C[:, 0], C[:, 1]]), np.concatenate([v[:, 0], v[:, 1]]) ** 2,
+                                     np.concatenate([t2, t2])])),
+        "depth": (e[:, 2] ** 2, np.column_stack([C[:, 2], np.sum(v**2, axis=1), t2])),
+    }
+    out: dict = {}
+    for name, (y, A) in groups.items():
+        if len(y) < 3:
+            raise ValueError(f"fit_position_error_model: {len(y)} {name} samples, need at least 3")
+        col = np.maximum(np.abs(A).max(axis=0), 1e-300)  # column scaling for NNLS's conditioning
+        coef = nnls(A / col, y)[0] / col
+        kept = np.ones(len(y), bool)
+        if keep < 1:
+            kept = y <= float(chi2.ppf(keep, 1)) * np.maximum(A @ coef, 1e-300)
+            coef = nnls(A[kept] / col, y[kept] / _trimmed_consistency(keep))[0] / col
+        scale, motion2, tilt2 = coef
+        if name == "lateral":
+            out.update(pnp_lateral_var_scale=scale, motion_sigma_s=np.sqrt(motion2), tilt_sigma_lat=np.sqrt(tilt2),
+                       n_lateral=int(kept.sum()))
+        else:
+            out.update(pnp_depth_var_scale=scale, motion_depth_sigma_s=np.sqrt(motion2),
+                       tilt_sigma_depth=np.sqrt(tilt2), n_depth=int(kept.sum()))
+    return out
+
+
+def measurer_defaults() -> dict:
+    """The current defaults of the position-error parameters (and ``motion_window_s``)."""
+    import inspect
+
+    from frontend.measure import Measurer
+
+    sig = inspect.signature(Measurer.__init__).parameters
+    return {k: float(sig[k].default) for k in POSITION_ERROR_PARAMS + ("motion_window_s",)}
+
+
+def position_error_regressors(seq: Sequence, used: dict) -> dict:
+    """The fit's samples from a frontend run: the PnP rows' errors in camera axes against the
+    truth, and the regressors as the Measurer computed them — the image motion from the
+    tracked detection centres (``frontend.measure.image_velocity_px_s`` over the same window,
+    the chunks' detections as detections.csv has them), θ from the measured b_z (the newest,
+    as the Measurer holds it), Z the measured depth — and the geometric covariance C_geom,
+    recovered from the written one by undoing ``used`` (the Measurer parameters the run had):
+    C_geom = S⁻¹ (C_cam − diag(added)) S⁻¹, S = diag(√scale)."""
+    from frontend.measure import image_velocity_px_s
+
+    cam = seq.log.meta.camera
+    m = seq.measurements
+    dets = seq.detections
+    window = used["motion_window_s"]
+    det_t = dets["t_s"].astype(float)
+    order = np.argsort(det_t, kind="stable")
+    dets, det_t = dets[order], det_t[order]
+    tracks: dict = {}
+    rows = []
+    prev_bz_w = None
+    j = 0
+    for i in range(len(m)):
+        t = float(m["t_s"][i])
+        # the Measurer's _remember_tracks: this chunk's valid detections, then the window's
+        k = j
+        while k < len(dets) and det_t[k] <= t + 1e-9:
+            k += 1
+        for r in dets[j:k]:
+            if abs(float(r["t_s"]) - t) < 1e-6 and r["valid"] and np.isfinite(r["u_px"]) and np.isfinite(r["v_px"]):
+                tracks.setdefault(int(r["prop_id"]), []).append((t, float(r["u_px"]), float(r["v_px"])))
+        j = k
+        oldest = t - window - 1e-9
+        for pid in list(tracks):
+            kept = [h for h in tracks[pid] if h[0] > oldest]
+            if kept:
+                tracks[pid] = kept
+            else:
+                del tracks[pid]
+        bz_w = np.array([m["bz_x"][i], m["bz_y"][i], m["bz_z"][i]], float)
+        if m["bz_valid"][i] and np.isfinite(bz_w).all():
+            prev_bz_w = bz_w
+        if m["pos_valid"][i] and t >= seq.t_start_s + M.WARMUP_S:
+            rows.append((i, image_velocity_px_s(tracks, t, window), prev_bz_w))
+    if not rows:
+        raise ValueError("no valid position measurements")
+    idx = np.array([r[0] for r in rows])
+    v_px = np.array([r[1] for r in rows], float)
+    bz_w = np.array([r[2] if r[2] is not None else np.full(3, np.nan) for r in rows], float)
+    pos = m[idx]
+    t = pos["t_s"].astype(float)
+    z = np.column_stack([pos["px"], pos["py"], pos["pz"]]).astype(float)
+    pnp = np.all(np.isclose(z, np.column_stack([pos["px_pnp"], pos["py_pnp"], pos["pz_pnp"]]), atol=1e-9, rtol=0), axis=1)
+    R_wc, o_wc = seq.gt.camera_pose_at(t)
+    to_cam = lambda R, x: np.einsum("nji,nj->ni", R, x)  # noqa: E731
+    zc = to_cam(R_wc, z - o_wc)
+    e = zc - to_cam(R_wc, seq.gt.state_at(t).p - o_wc)
+    C_cam = np.einsum("nji,njk,nkl->nil", R_wc, cov_from_upper(pos, "cov_p_"), R_wc)
+    Z = zc[:, 2]
+    v = v_px * np.column_stack([Z / cam.fx, Z / cam.fy])
+    v[~np.isfinite(v).all(axis=1)] = 0.0
+    bc = to_cam(R_wc, bz_w)
+    ray = zc / np.linalg.norm(zc, axis=1, keepdims=True)
+    cos2 = np.einsum("ni,ni->n", bc, ray) ** 2 / np.maximum(np.einsum("ni,ni->n", bc, bc), 1e-12)
+    sin2 = np.where(np.isfinite(cos2), np.maximum(0.0, 1.0 - cos2), 0.0)
+    tilt2 = sin2 * Z**2
+    added = np.column_stack([
+        (used["motion_sigma_s"] * v[:, 0]) ** 2 + used["tilt_sigma_lat"] ** 2 * tilt2,
+        (used["motion_sigma_s"] * v[:, 1]) ** 2 + used["tilt_sigma_lat"] ** 2 * tilt2,
+        used["motion_depth_sigma_s"] ** 2 * np.sum(v**2, axis=1) + used["tilt_sigma_depth"] ** 2 * tilt2,
+    ])
+    scale = np.array([used["pnp_lateral_var_scale"], used["pnp_lateral_var_scale"], used["pnp_depth_var_scale"]])
+    c_geom = (np.diagonal(C_cam, axis1=1, axis2=2) - added) / scale
+    good = pnp & np.isfinite(e).all(axis=1) & np.isfinite(c_geom).all(axis=1)
+    return {"e_cam": e[good], "c_geom_diag": c_geom[good], "v_m_s": v[good], "tilt2_m2": tilt2[good],
+            "n_pnp": int(good.sum()), "n_c_geom_nonpositive": int(np.sum(np.any(c_geom[good] <= 0, axis=1)))}
+
+
 # --------------------------------------------------------------------------- back-ends
 
 
@@ -243,7 +417,7 @@ def _fmt(v) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("command", choices=("calibrate", "evaluate"), help="what to do")
+    ap.add_argument("command", choices=("calibrate", "evaluate", "fit"), help="what to do")
     ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
     ap.add_argument("--old", action="store_true", help="use the first (synthetic-data) defaults")
     ap.add_argument("--previous", action="store_true",
@@ -252,6 +426,11 @@ def main(argv=None) -> int:
                     help="override one NoiseParams field (exploration only; the defaults are what is reported)")
     ap.add_argument("--backends", default="kf,fixed-lag,batch", help="comma-separated back-ends (default: all)")
     ap.add_argument("--lag", type=float, default=0.5, help="fixed-lag window [s] (default: 0.5, the issue's accuracy setting)")
+    ap.add_argument("--used", action="append", default=[], metavar="NAME=VALUE",
+                    help="fit: a Measurer position-error parameter the frontend run had, when not the current "
+                         "default (to recover the geometric covariance from the written one)")
+    ap.add_argument("--keep", type=float, default=0.98,
+                    help="fit: the trimming keeps |e| below this two-sided Gaussian quantile of the plain fit's σ (default: 0.98)")
     args = ap.parse_args(argv)
     if len(args.pairs) % 2:
         ap.error("give LOG_DIR FE_DIR pairs")
@@ -261,6 +440,24 @@ def main(argv=None) -> int:
     print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" for f in dataclasses.fields(noise)))
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
+        if args.command == "fit":
+            used = measurer_defaults()
+            for item in args.used:
+                k, _, v = item.partition("=")
+                if k not in used:
+                    ap.error(f"--used {item!r}: NAME must be one of {', '.join(used)}")
+                used[k] = float(v)
+            reg = position_error_regressors(seq, used)
+            coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep)
+            print(f"{seq.name}: position-error model fitted on {reg['n_pnp']} PnP rows (kept lateral "
+                  f"{coef['n_lateral']} of {2 * reg['n_pnp']}, depth {coef['n_depth']}; recovered C_geom "
+                  f"non-positive on {reg['n_c_geom_nonpositive']} rows); the run had "
+                  + ", ".join(f"{k}={v:g}" for k, v in used.items()))
+            for k in POSITION_ERROR_PARAMS:
+                print(f"  {k:<24} {coef[k]:.4g}")
+            print("  Measurer(" + ", ".join(f"{k}={coef[k]:.3g}" for k in POSITION_ERROR_PARAMS) + ")")
+            sys.stdout.flush()
+            continue
         if args.command == "calibrate":
             print(f"{seq.name}: measurement residuals against the truth")
             for k, v in calibrate(seq, noise).items():

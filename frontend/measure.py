@@ -151,17 +151,22 @@ def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndar
     with v = (v_u Z / f_x, v_v Z / f_y) the image motion at the target's depth Z [m/s], θ the
     angle between b_z and the line of sight.
 
-    Why (simulator validation flight, per-chunk error against the truth, PnP rows): the lateral
-    error is ~1.4–2.7 cm RMS where the hub-noise covariance says 0.3–1.9 cm, and it grows with
-    the image motion (1.5 cm RMS below 0.65 m/s, 3.3 cm above 1.3 m/s; the events of a 10 ms
-    chunk, and the simulator's target held at each sub-slice's end pose, put the outline
-    ~10 ms ahead of the chunk's stamp: the detections match the true hubs best at +10 ms) and
-    with the tilt (2.0 cm below 7°, 3.0 cm above 15°: the fitted outlines of a tilted disk);
-    the depth error likewise (e/σ 0.66 → 1.48 with speed, 0.62 → 1.36 with tilt), while at rest
-    the hub-noise depth σ over-states it ~3×. A least-squares fit of the squared errors (98 %
-    trimmed) on [C_geom, v², Z² sin²θ] gave the defaults of :class:`Measurer` (lateral scale
-    0.18–0.25, 10–12 ms, 9–10 mm/m; depth 0.086, 36 ms, 48 mm/m); no constant term, which is
-    what made a fixed lateral floor over-state the error of slow, level flights."""
+    Why (simulator validation flight, per-chunk error against the truth, PnP rows): the
+    hub-noise covariance over-states the error of a slow, level target, while the error grows
+    with the image motion (lateral 1.2 cm RMS below 0.65 m/s, 3.9 cm above 1.3 m/s; depth
+    6 → 20 cm: the 10 ms chunk's events smear the outlines) and with the tilt (lateral 1.4 →
+    4.2 cm, depth 6 → 22 cm from the lowest to the highest quarter of Z sin θ: the fitted
+    outlines of a tilted disk). Before commit bb948c7 the simulator also drew the target ~15 ms
+    ahead of its stamp; with that fixed the best truth shift is 0 ms and the motion terms are
+    smear, not lead. The defaults of :class:`Measurer` are the trimmed least-squares fit of the
+    squared errors on [C_geom, v², Z² sin²θ] (``bench/tune_estimators.py fit``: |e| > 2.33σ
+    of the untrimmed fit left out, Gaussian-consistent; validation, 20 s, 640x360, seed 0, at
+    bb948c7): lateral scale 0.24, 9.6 ms, 11.3 mm/m; depth 0.10, 67 ms, 76 mm/m (before the
+    simulator fix, by a fit trimming the largest squared errors: 0.22, 11 ms, 9.5 mm/m; 0.09,
+    36 ms, 48 mm/m); no constant term, which is what made a fixed lateral floor over-state the
+    error of slow, level flights. The model cannot make the speed bins flat (lateral e/σ
+    still ~0.7 → 1.3 from the slowest to the fastest quarter of image speed): the fast
+    chunks' errors are heavier-tailed than v² scales."""
     C = np.asarray(C_geom, float)
     s = np.sqrt(np.asarray(var_scale, float))
     C = C * np.outer(s, s)
@@ -381,12 +386,12 @@ class Measurer:
         yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
-        pnp_lateral_var_scale: float = 0.22,
-        pnp_depth_var_scale: float = 0.09,
-        motion_sigma_s: float = 0.011,
-        motion_depth_sigma_s: float = 0.036,
-        tilt_sigma_lat: float = 0.0095,
-        tilt_sigma_depth: float = 0.048,
+        pnp_lateral_var_scale: float = 0.24,
+        pnp_depth_var_scale: float = 0.10,
+        motion_sigma_s: float = 0.0096,
+        motion_depth_sigma_s: float = 0.067,
+        tilt_sigma_lat: float = 0.0113,
+        tilt_sigma_depth: float = 0.076,
         motion_window_s: float = 0.1,
     ):
         if position_method not in POSITION_METHODS:

@@ -1,0 +1,95 @@
+"""bench/tune_estimators.py's fit of the frontend's position-error model recovers known coefficients."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+_PATH = Path(__file__).resolve().parents[2] / "bench" / "tune_estimators.py"
+_spec = importlib.util.spec_from_file_location("tune_estimators_under_test", _PATH)
+tune = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = tune  # its dataclasses look their module up
+_spec.loader.exec_module(tune)
+
+TRUE = dict(pnp_lateral_var_scale=0.25, pnp_depth_var_scale=0.1, motion_sigma_s=0.012, motion_depth_sigma_s=0.04,
+            tilt_sigma_lat=0.01, tilt_sigma_depth=0.05)
+
+
+def synthetic(n: int, rng: np.random.Generator, outlier_share: float = 0.0):
+    """Errors drawn from the model itself, regressors spread like a validation flight's."""
+    Z = rng.uniform(3.0, 7.0, n)
+    c_geom = np.column_stack([(rng.uniform(0.002, 0.02, n) * Z / 4) ** 2, (rng.uniform(0.002, 0.02, n) * Z / 4) ** 2,
+                              (rng.uniform(0.02, 0.2, n) * (Z / 4) ** 2) ** 2])
+    v = rng.normal(0.0, 1.0, (n, 2)) * rng.uniform(0.1, 2.0, (n, 1))
+    tilt2 = (Z * np.sin(np.radians(rng.uniform(0.0, 30.0, n)))) ** 2
+    var = np.column_stack([
+        TRUE["pnp_lateral_var_scale"] * c_geom[:, 0] + (TRUE["motion_sigma_s"] * v[:, 0]) ** 2 + TRUE["tilt_sigma_lat"] ** 2 * tilt2,
+        TRUE["pnp_lateral_var_scale"] * c_geom[:, 1] + (TRUE["motion_sigma_s"] * v[:, 1]) ** 2 + TRUE["tilt_sigma_lat"] ** 2 * tilt2,
+        TRUE["pnp_depth_var_scale"] * c_geom[:, 2] + TRUE["motion_depth_sigma_s"] ** 2 * np.sum(v**2, axis=1)
+        + TRUE["tilt_sigma_depth"] ** 2 * tilt2,
+    ])
+    e = rng.normal(size=(n, 3)) * np.sqrt(var)
+    bad = rng.random(n) < outlier_share
+    e[bad] *= 30.0  # mis-fitted outlines: far outside the model
+    return e, c_geom, v, tilt2
+
+
+def test_plain_fit_recovers_known_coefficients():
+    rng = np.random.default_rng(3)
+    e, c_geom, v, tilt2 = synthetic(20000, rng)
+    got = tune.fit_position_error_model(e, c_geom, v, tilt2, keep=1.0)
+    # 20000 samples (40000 lateral): a variance coefficient's relative standard error is a
+    # few percent where its regressor carries a fair share of the variance; σ's are square
+    # roots (half the relative error). 10 % on σ's, 15 % on the variance scales.
+    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
+    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
+    assert got["n_lateral"] == 2 * len(e) and got["n_depth"] == len(e)
+
+
+def test_trimmed_fit_recovers_known_coefficients():
+    """The default (trimmed, Gaussian-consistent) fit is unbiased on Gaussian errors of the
+    model: the same tolerances as the plain fit; it leaves out the 2 % beyond 2.33σ."""
+    rng = np.random.default_rng(4)
+    e, c_geom, v, tilt2 = synthetic(20000, rng)
+    got = tune.fit_position_error_model(e, c_geom, v, tilt2)
+    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
+    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
+    assert got["n_depth"] == pytest.approx(0.98 * len(e), abs=0.005 * len(e))
+
+
+def test_trimmed_fit_resists_gross_outliers():
+    """1 % gross outliers (30σ) inflate the plain fit several-fold; the trimmed one, whose
+    threshold comes from that inflated plain fit, leaves most of them out and stays within
+    20 % on the σ's, 35 % on the variance scales (1.1-1.3 in trials: some outliers of the
+    small-σ samples stay below the inflated threshold)."""
+    rng = np.random.default_rng(4)
+    e, c_geom, v, tilt2 = synthetic(20000, rng, 0.01)
+    plain = tune.fit_position_error_model(e, c_geom, v, tilt2, keep=1.0)
+    trimmed = tune.fit_position_error_model(e, c_geom, v, tilt2)
+    variance_ratio = lambda fit, k: fit[k] / TRUE[k] if "scale" in k else (fit[k] / TRUE[k]) ** 2  # noqa: E731
+    assert np.mean([variance_ratio(plain, k) for k in tune.POSITION_ERROR_PARAMS]) > 2.0
+    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
+        assert trimmed[k] == pytest.approx(TRUE[k], rel=0.20), k
+    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
+        assert trimmed[k] == pytest.approx(TRUE[k], rel=0.35), k
+
+
+def test_trimmed_gaussian_consistency_factor():
+    rng = np.random.default_rng(5)
+    z = rng.normal(size=400000)
+    keep = 0.98
+    c = np.quantile(np.abs(z), keep)
+    assert tune._trimmed_consistency(keep) == pytest.approx(np.mean(z[np.abs(z) <= c] ** 2), abs=0.005)
+
+
+def test_fit_rejects_too_few_samples():
+    with pytest.raises(ValueError):
+        tune.fit_position_error_model(np.zeros((2, 3)), np.ones((2, 3)), np.zeros((2, 2)), np.zeros(2))
