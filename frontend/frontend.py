@@ -7,7 +7,8 @@ per-propeller ROI binning, FFT and RPM Kalman filter. It never reads ground trut
 The events are read once for the first three: which detection a chunk gets (CC on the frame,
 or re-detection in the tracked propellers' windows) depends only on the previous chunk's
 tracks, so the noise filter's compiled pass also counts each kept event in its frame cell or
-sums it into its window (:meth:`frontend.noise_filter.NoiseFilter.filter`). The stage timings
+in its pixel of the re-detection windows' box, summed per window right after
+(:meth:`frontend.noise_filter.NoiseFilter.filter`). The stage timings
 (``timings_s`` wall, ``cpu_timings_s`` CPU of the calling thread) then mean: ``filter`` that
 pass, ``frames`` preparing it (zeroing the frame, painting the windows), ``detect`` the
 morphology and labelling (CC) or the rows from the window sums, ``track`` Norfair and the IDs,
