@@ -543,6 +543,35 @@ def rows_from_window_moments(mom: np.ndarray, bbox: np.ndarray, t_s: float, min_
 _NO_AREA = np.zeros(0)
 
 
+def rows_from_windows(windows: RedetectWindows, t_s: float, min_events: int = 0, min_major_px: float = 0.0) -> np.ndarray:
+    """:func:`rows_from_window_moments` of ``windows`` (their integer sums) in one compiled call."""
+    rows = np.zeros(max(len(windows.acc) - 1, 0), dtype=DETECTION_DTYPE)
+    k = _window_rows(rows, windows.acc, windows.box, float(t_s), max(3, int(min_events)), np.float32(min_major_px))
+    return rows[:k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_rows(rows, acc, box, t_s, min_n, min_major):
+    """Rows of the windows j (acc[j + 1]) with at least ``min_n`` events and a semi-major axis of
+    at least ``min_major`` (float32), in window order, written to the front of ``rows``; returns
+    their number. The same arithmetic as :func:`rows_from_window_moments`."""
+    mom = np.empty((1, 6))
+    bb = np.empty((1, 4), dtype=np.int64)
+    no_area = np.zeros(0)
+    k = 0
+    for j in range(1, acc.shape[0]):
+        if acc[j, 0] < min_n:
+            continue
+        for q in range(6):
+            mom[0, q] = np.float64(acc[j, q])
+        for q in range(4):
+            bb[0, q] = box[j, q]
+        _fill_rows(rows[k : k + 1], t_s, mom, no_area, bb, True)
+        if rows[k].semi_major_px >= min_major:
+            k += 1
+    return k
+
+
 def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, scale: float = 1.25,
                         margin_px: float = 4.0, min_events: int = 0, min_major_px: float = 0.0) -> np.ndarray:
     """ROI-local re-detection around tracked propellers (the chunks between two full detections).
@@ -563,7 +592,7 @@ def redetect_in_windows(events: np.ndarray, tracked: np.ndarray, t_s: float, sca
     w = redetect_windows(tracked, scale, margin_px, (int(events["x"].max()) + 1, int(events["y"].max()) + 1))
     if w.owner.size:
         _sum_windows(events, w.owner, w.ox, w.oy, w.acc, w.box)
-    return rows_from_window_moments(w.mom, w.bbox, t_s, min_events, min_major_px)
+    return rows_from_windows(w, t_s, min_events, min_major_px)
 
 
 class HdbscanDetector:

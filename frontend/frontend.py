@@ -30,7 +30,7 @@ from propsense.events import EVENT_DTYPE, EventChunk
 from propsense.records import DETECTION_DTYPE, RPM_DTYPE
 
 from .config import FrontendConfig
-from .detection import ConnectedComponentsDetector, HdbscanDetector, redetect_windows, rows_from_window_moments
+from .detection import ConnectedComponentsDetector, HdbscanDetector, redetect_windows, rows_from_windows
 from .event_frame import _luts, frame_shape
 from .noise_filter import NoiseFilter
 from .rpm import RpmBank, roi_boxes
@@ -265,8 +265,8 @@ class Frontend:
         elif full_hdbscan:
             dets = self.detector.detect(None, events, t_mid)
         else:
-            dets = rows_from_window_moments(windows.mom, windows.bbox, t_mid, min_events=cfg.redetect_min_events,
-                                            min_major_px=cfg.redetect_min_major_px)
+            dets = rows_from_windows(windows, t_mid, min_events=cfg.redetect_min_events,
+                                     min_major_px=cfg.redetect_min_major_px)
         if len(dets) > cfg.max_detections:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
         t3, c3 = time.perf_counter(), time.thread_time()

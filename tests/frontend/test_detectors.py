@@ -144,3 +144,20 @@ def test_compiled_rows_equal_the_numpy_ellipse_bit_for_bit():
         ref["area_px"] = np.pi * ref["semi_major_px"] * ref["semi_minor_px"]
         _fill_rows(got, 0.5, mom, area, bbox, True)
         assert got.tobytes() == ref.tobytes()
+
+
+def test_window_rows_compiled_equal_the_numpy_path(synth):
+    # The frontend's compiled rows from the window sums against rows_from_window_moments on
+    # the same sums: same rows, same order, same gates (events, semi-major axis).
+    from frontend.detection import _sum_windows, redetect_windows, rows_from_window_moments, rows_from_windows
+
+    ev = _chunk(synth)
+    tracked = np.zeros(5, dtype=DETECTION_DTYPE)
+    tracked["u_px"], tracked["v_px"] = [*CENTRES[:, 0], 600.0], [*CENTRES[:, 1], 30.0]
+    tracked["semi_major_px"], tracked["semi_minor_px"] = [RADIUS, RADIUS, 4.0, RADIUS, 3.0], [RADIUS, RADIUS, 2.0, 20.0, 3.0]
+    w = redetect_windows(tracked, sensor=(640, 480))
+    _sum_windows(ev, w.owner, w.ox, w.oy, w.acc, w.box)
+    for min_events, min_major in ((0, 0.0), (200, 6.0), (5000, 6.0), (0, 23.7)):
+        a = rows_from_windows(w, 0.25, min_events, min_major)
+        b = rows_from_window_moments(w.mom, w.bbox, 0.25, min_events, min_major)
+        assert a.tobytes() == b.tobytes()
