@@ -352,7 +352,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                 + (1 - au) * av * texf[k + tex_stride] + au * av * texf[k + tex_stride + 1])
 
     def ground_at(k, xn, yn):
-        """Log intensity of the ground seen along ray (xn, yn) at the end of sub-slice k (0 above the horizon)."""
+        """Log intensity of the ground along ray (xn, yn) in sub-slice k's camera pose (0 above the horizon)."""
         dz = Rwc[k, 2, 0] * xn + Rwc[k, 2, 1] * yn + Rwc[k, 2, 2]
         if dz < -1e-6:
             lam = -owc[k, 2] / dz
@@ -386,6 +386,7 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
             prev_rotor = -1
             prev_phi = 0.0
             ground_end = -1  # the last sub-slice of a pending run that sees only the ground
+            prev_ground = False  # the previous sub-slice saw only the ground (unknown at the first)
             for k in range(K):
                 tb = t_sub[k + 1]
                 rotor = -1
@@ -481,10 +482,22 @@ def target_kernel(rays, bx0, bx1, by0, by1, t_sub, sub_boxes, Rbc, obc, Rwc, owc
                                             body = True
                                             break
                 if not body and rotor < 0:
-                    # the ground alone: extend the pending ground run to this sub-slice's end
-                    ground_end = k
+                    if prev_ground:
+                        # the ground again: extend the pending ground run to this sub-slice's end
+                        ground_end = k
+                    else:
+                        # the block's first sub-slice, or the pixel just left the target: this
+                        # sub-slice's ramp is the transition to the ground, rendered on its own
+                        L_g = ground_at(k, xn, yn)
+                        if emit:
+                            n, ref_px, tl_px = segment(x, y, t_cur, L_cur, tb, L_g, ref_px, con_px, coff_px, tl_px,
+                                                       n)
+                        L_cur = L_g
+                        t_cur = tb
+                        prev_ground = True
                     prev_rotor = -1
                     continue
+                prev_ground = False
                 if ground_end >= 0:
                     # the run of ground-only sub-slices before this one as one linear segment
                     t_g = t_sub[ground_end + 1]
