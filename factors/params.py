@@ -111,13 +111,19 @@ class NoiseParams:
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
       ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
-                    of the measurement noise. *validation*: 0.8 with ``pos_bias_scale`` 0.4 (the
-                    frontend's covariance, since it carries the moving/tilted target's error
-                    (frontend.measure.position_error_covariance), has normalised RMS 1.34 / 1.19
-                    / 1.06 per camera axis on the PnP rows and flat across image-speed and tilt
-                    bins; 6-D NEES in band kf / fixed-lag / batch 80 / 90 / 88 %; 0.6 / 0.6:
-                    81 / 87 / 88; 0.5 / 0.5: 81 / 90 / 89 with larger RMSE; 0.4 / 0.8: 81 / 87 /
-                    87). Before the frontend carried those errors: 0.6 / 0.6 with the lateral
+                    of the measurement noise. *validation*: 0.5 with ``pos_bias_scale`` 0.2,
+                    refitted after the simulator's midpoint-pose fix (bb948c7) and the
+                    Measurer's refit (``tune_estimators.py fit``): the frontend's covariance,
+                    which carries the moving/tilted target's error
+                    (frontend.measure.position_error_covariance), has normalised RMS 1.12 / 0.94
+                    / 0.76 per camera axis on the PnP rows, rising from the slowest to the
+                    fastest image-speed quarter 0.65 → 1.26 (lateral), 0.58 → 0.91 (depth);
+                    6-D NEES in band kf / fixed-lag / batch 71 / 81 / 83 %; 0.8 / 0.4 (the
+                    previous defaults): 57 / 73 / 74 (below the band 24–40 %); 0.8 / 0.25:
+                    63 / 79 / 78; 0.5 / 0.15: 72 / 81 / 83; 0.5 / 0.25: 69 / 82 / 82;
+                    0.35 / 0.2: 72 / 83 / 83 with larger RMSE; q_vel 0.05 or 0.03 instead of
+                    0.1 made batch over-confident (79 / 73 %). Before the simulator fix: 0.8 /
+                    0.4. Before the frontend carried those errors: 0.6 / 0.6 with the lateral
                     floor below (normalised RMS 1.24 along the ray, 0.95–1.03 across it with
                     the floor), and without the bias states 40, to pay for the correlation.
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
@@ -143,8 +149,9 @@ class NoiseParams:
                     the lateral floor; the fallback model without one), held through gaps, so
                     the bias grows with the range as the frontend's error does. 0 removes the
                     bias states (the paper's white-noise model); then ``pos_cov_scale`` alone
-                    has to stand for the correlation. *validation*: 0.6 (with 1.5 the
-                    position σ was too wide: e/σ 0.7).
+                    has to stand for the correlation. *validation*: 0.2 with ``pos_cov_scale``
+                    0.5 (see there; 0.6 before the frontend carried the moving/tilted target's
+                    error, with 1.5 the position σ was too wide: e/σ 0.7).
       ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.
                     *validation*: 0.1 s, 0.5 (the b_z error's autocorrelation is 0.26–0.37 at
                     one chunk, ~0.1 at ten); batch roll/pitch RMSE 7.4/5.2° → 4.5/3.8° and
@@ -158,9 +165,11 @@ class NoiseParams:
                     relinearisation (graph_factors.huber_sqrt_weights); 0 = Gaussian. The
                     frontend's errors are heavy-tailed (PnP depth median 3.7 cm, p95 25 cm on
                     validation; b_z 14° median, 65° at p99): a quadratic loss lets one
-                    mis-fitted outline drag the smoothed trajectory. *validation*: 2.5 (fixed-lag
-                    RMSE x / y / z 2.6 / 2.2 / 11.5 cm, NEES 89.5 %; 0: 2.9 / 2.3 / 11.8, 90.5 %;
-                    1.5: 2.4 / 2.2 / 10.9, 88.6 %).
+                    mis-fitted outline drag the smoothed trajectory. *validation*: 2.5, rechecked
+                    after the simulator fix with pos_cov_scale / pos_bias_scale 0.5 / 0.2
+                    (fixed-lag RMSE x / y / z 1.88 / 1.90 / 7.10 cm, NEES in band fixed-lag /
+                    batch 81.4 / 83.0 %; 0: 1.97 / 1.96 / 7.17 cm, 82.3 / 82.8 %; 1.5: 1.80 /
+                    1.82 / 6.38 cm, 79.5 / 78.6 %; 4: 1.96 / 1.97 / 7.33 cm, 82.0 / 82.9 %).
     Priors and numerics:
       ``init_sigma_pos_m`` σ of the position prior before any position measurement,
       ``init_sigma_vel``, ``init_sigma_bz``, ``init_sigma_rate``, ``init_sigma_torque_bias``
@@ -181,7 +190,7 @@ class NoiseParams:
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
     bz_cov_scale: float = 1.0
-    pos_cov_scale: float = 0.8
+    pos_cov_scale: float = 0.5
     sigma_lat_floor_m: float = 0.0
     thrust_dir_corr_s: float = 0.15
     sigma_lat_m: float = 0.05
@@ -193,7 +202,7 @@ class NoiseParams:
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
     pos_bias_tau_s: float = 1.0
-    pos_bias_scale: float = 0.4
+    pos_bias_scale: float = 0.2
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
     robust_huber_k: float = 2.5
