@@ -376,7 +376,7 @@ def _sum_windows(ev, owner, ox, oy, acc, box):
     bounding box of window j − 1; row 0 takes the events outside every window, so that each
     event is added somewhere without a branch (which propeller an event belongs to is a coin
     flip for the branch predictor). The noise filter's pass counts its kept events per pixel
-    instead (:func:`frontend.noise_filter._filter_windows_kernel`, :func:`_fold_window_hist`)."""
+    instead (:func:`frontend.noise_filter._count_in_box`, :func:`_fold_window_hist`)."""
     oh = np.uint64(owner.shape[0])
     ow = np.uint64(owner.shape[1])
     flat = owner.reshape(-1)
@@ -407,28 +407,47 @@ def _fold_window_hist(win, owner, hist, ox, oy, acc, box):
     would have added the events one by one (the same integers), visiting each window's own
     pixel box; then zero ``hist`` (reused by the next chunk)."""
     oh, ow = owner.shape
+    big = np.iinfo(np.int64).max
     for j in range(win.shape[0]):
         xa = max(np.int64(np.ceil(win[j, 5])), ox)
         xb = min(np.int64(np.floor(win[j, 7])), ox + ow - 1)
         ya = max(np.int64(np.ceil(win[j, 6])), oy)
         yb = min(np.int64(np.floor(win[j, 8])), oy + oh - 1)
         lab = j + 1
+        # Integer sums row by row (exact, so in any order): per row Σh, Σh x, Σh x², then the
+        # row's y factors; without a branch per pixel (h is 0 off the window's own pixels).
+        s0 = s1 = s2 = s3 = s4 = s5 = np.int64(0)
+        bx0, by0, bx1, by1 = big, big, np.int64(-1), np.int64(-1)
         for y in range(ya, yb + 1):
             base = (y - oy) * ow - ox
+            r0 = r1 = r2 = np.int64(0)
+            rx0, rx1 = big, np.int64(-1)
             for x in range(xa, xb + 1):
-                h = np.int64(hist[base + x])
-                if h == 0 or owner[y - oy, x - ox] != lab:
-                    continue
-                acc[lab, 0] += h
-                acc[lab, 1] += h * x
-                acc[lab, 2] += h * y
-                acc[lab, 3] += h * x * x
-                acc[lab, 4] += h * x * y
-                acc[lab, 5] += h * y * y
-                box[lab, 0] = min(box[lab, 0], x)
-                box[lab, 1] = min(box[lab, 1], y)
-                box[lab, 2] = max(box[lab, 2], x)
-                box[lab, 3] = max(box[lab, 3], y)
+                h = np.int64(hist[base + x]) * np.int64(owner[y - oy, x - ox] == lab)
+                r0 += h
+                r1 += h * x
+                r2 += h * x * x
+                rx0 = min(rx0, x if h != 0 else big)
+                rx1 = max(rx1, x if h != 0 else np.int64(-1))
+            if r0 != 0:
+                s0 += r0
+                s1 += r1
+                s2 += y * r0
+                s3 += r2
+                s4 += y * r1
+                s5 += y * y * r0
+                bx0, bx1 = min(bx0, rx0), max(bx1, rx1)
+                by0, by1 = min(by0, y), max(by1, y)
+        acc[lab, 0] += s0
+        acc[lab, 1] += s1
+        acc[lab, 2] += s2
+        acc[lab, 3] += s3
+        acc[lab, 4] += s4
+        acc[lab, 5] += s5
+        box[lab, 0] = min(box[lab, 0], bx0)
+        box[lab, 1] = min(box[lab, 1], by0)
+        box[lab, 2] = max(box[lab, 2], bx1)
+        box[lab, 3] = max(box[lab, 3], by1)
     hist[:] = 0
 
 

@@ -242,8 +242,8 @@ class Frontend:
 
         t0, c0 = time.perf_counter(), time.thread_time()
         # Which detection this chunk gets is known before its events are read (it depends on the
-        # previous chunk's tracks), so the frame or the re-detection windows are filled in the
-        # noise filter's single pass over the events.
+        # previous chunk's tracks), so the noise filter fills the frame or the re-detection
+        # windows from the kept events.
         full_cc = cfg.detector == "cc" and self._full_detection_due(cfg.cc_redetect_every)
         full_hdbscan = cfg.detector == "hdbscan" and self._full_detection_due(cfg.hdbscan_full_every)
         frame = windows = None

@@ -18,10 +18,10 @@ quarter of int64 timestamps, half of int32; 15 % less time per event in the fron
 int32 on `validation`), the two STC polarity maps interleaved (a pixel's OFF and ON entries
 side by side), the support test as the maximum of the 8 neighbours' entries (min_support 1),
 the kept events written without a branch, and the map rows of the events ahead prefetched:
-background events land anywhere on the sensor and their map rows are cache misses. The same
-pass can accumulate the kept events into the CC frame or the re-detection windows (one kernel
-per case, the accumulation branch-free; see :meth:`NoiseFilter.filter`), so the frontend reads
-each event once for all three.
+background events land anywhere on the sensor and their map rows are cache misses. The kept
+events are then accumulated into the CC frame or the re-detection windows' per-pixel counts by
+a second, tight pass over them (see :meth:`NoiseFilter.filter`): folding the accumulation into
+the filter's loop cost more (21-24 against 19 ns per event with it in a replay of `validation`).
 
 The offsets are exact: int16 offsets span 65.5 ms, so before a span of events would leave them
 the base moves (putting the span's first event at never + 1 + 2 Δt, see ``NoiseFilter._rebase``)
@@ -42,7 +42,7 @@ from numba.extending import intrinsic
 
 from propsense.events import EVENT_DTYPE
 
-from .detection import _fold_window_hist, _sum_windows
+from .detection import _fold_window_hist
 
 # The int32 maps' "never" (the int16 maps use -32768).
 _NEVER = np.int32(-(2**31))
@@ -151,82 +151,21 @@ def _filter_kernel(ev, base, last, row, step, polarity_offset, window_us, min_su
 
 
 @numba.njit(cache=True, nogil=True)
-def _filter_frame_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, width, height, keep,
-                         out, frame, col_of_x, row_of_y):
-    """:func:`_filter_kernel` that also counts every kept event in its cell of ``frame``
-    (uint16, saturating; cell lookups as :func:`frontend.event_frame.accumulate_frame`). The
-    count is added as 0 or 1 to a cell (cell 0 when the event is not kept): no branch."""
-    n_kept = 0
-    n_out = 0
-    n = ev.shape[0]
-    write_keep = keep.shape[0] > 0
-    limit = last.shape[0]
-    flat = frame.reshape(-1)
-    cols = np.int64(frame.shape[1])
-    for i in range(n):
-        if i + _PREFETCH_AHEAD < n:
-            _prefetch_rows(ev, i + _PREFETCH_AHEAD, row, step, limit, last)
-        e = ev[i]
-        x = np.int64(e.x)
-        y = np.int64(e.y)
-        if x >= width or y >= height:
-            if write_keep:
-                keep[i] = False
-            n_out += 1
-            continue
-        ok = _supported(e, x, y, base, last, row, step, polarity_offset, window_us, min_support)
-        if write_keep:
-            keep[i] = ok
-        out[n_kept] = e
-        n_kept += ok
-        r = np.int64(row_of_y[y])
-        cc = np.int64(col_of_x[x])
-        hit = ok & (r >= 0) & (cc >= 0)
-        k = r * cols + cc if hit else 0
-        v = flat[k]
-        flat[k] = v + np.uint16(hit & (v < 65535))
-    return n_kept, n_out
-
-
-@numba.njit(cache=True, nogil=True)
-def _filter_windows_kernel(ev, base, last, row, step, polarity_offset, window_us, min_support, width, height, keep,
-                           out, ox, oy, oh, ow, hist):
-    """:func:`_filter_kernel` that also counts every kept event of the re-detection windows'
-    union box (``oh`` x ``ow`` pixels from (``ox``, ``oy``)) in its pixel of ``hist`` (flat;
-    slot oh · ow takes the events outside the box or not kept, so that every event adds one
-    count somewhere without a branch). :func:`frontend.detection._fold_window_hist` then sums
-    the pixels into each window's moments: one count per event instead of ten sums and
-    extrema per event, which serialise on the few rows of the window they all go to."""
-    n_kept = 0
-    n_out = 0
-    n = ev.shape[0]
-    write_keep = keep.shape[0] > 0
-    limit = last.shape[0]
+def _count_in_box(ev, ox, oy, oh, ow, hist):
+    """Count every event of ``ev`` inside the ``oh`` x ``ow`` pixel box from (``ox``, ``oy``)
+    in its pixel of ``hist`` (flat; slot oh · ow takes the events outside the box, so that
+    every event adds one count somewhere without a branch). :func:`frontend.detection._fold_window_hist`
+    then sums the pixels into each window's moments: one count per event instead of ten sums
+    and extrema per event, which serialise on the few rows of the window they all go to."""
     uh = np.uint64(oh)
     uw = np.uint64(ow)
     none = uh * uw
-    for i in range(n):
-        if i + _PREFETCH_AHEAD < n:
-            _prefetch_rows(ev, i + _PREFETCH_AHEAD, row, step, limit, last)
-        e = ev[i]
-        x = np.int64(e.x)
-        y = np.int64(e.y)
-        if x >= width or y >= height:
-            if write_keep:
-                keep[i] = False
-            n_out += 1
-            continue
-        ok = _supported(e, x, y, base, last, row, step, polarity_offset, window_us, min_support)
-        if write_keep:
-            keep[i] = ok
-        out[n_kept] = e
-        n_kept += ok
-        xx = np.uint64(x - ox)  # wraps to a huge value left of / above the box
-        yy = np.uint64(y - oy)
-        inside = ok & (xx < uw) & (yy < uh)
+    for i in range(ev.shape[0]):
+        xx = np.uint64(np.int64(ev[i].x) - ox)  # wraps to a huge value left of / above the box
+        yy = np.uint64(np.int64(ev[i].y) - oy)
+        inside = (xx < uw) & (yy < uh)
         k = yy * uw + xx if inside else none
         hist[k] += 1
-    return n_kept, n_out
 
 
 @numba.njit(cache=True, nogil=True)
@@ -321,7 +260,7 @@ class NoiseFilter:
     def filter(self, events: np.ndarray, frame=None, windows=None, want_mask: bool = True) -> tuple[np.ndarray, np.ndarray]:
         """(kept events, keep mask) of one chunk; updates the carried state.
 
-        In the same pass over the events (one read of each event instead of three):
+        The kept events are also accumulated (a second, tight pass over them, still in cache):
         ``frame`` = (counts, col_of_x, row_of_y) adds every kept event to its cell of the
         zeroed count image (as :func:`frontend.event_frame.accumulate_frame`), and
         ``windows`` (:class:`frontend.detection.RedetectWindows`) sums the kept events of each
@@ -335,53 +274,45 @@ class NoiseFilter:
         out = np.empty(n, dtype=EVENT_DTYPE)
         if n == 0:
             return out, keep
-        use_windows = windows is not None and windows.owner.size > 0
         if self.mode == "none":
             k, outside = _copy_in_sensor(events, self.width, self.height, keep, out)
-            kept = out[:k]
-            if frame is not None:
-                _frame_of_kept(kept, *frame)
-            if use_windows:
-                _sum_windows(kept, windows.owner, windows.ox, windows.oy, windows.acc, windows.box)
             self.n_out_of_sensor += outside
-            self.n_kept += int(k)
-            return kept, keep
-        min_support = self.min_support if self.mode == "stc" else 1
-        polarity_offset = int(self.mode == "stc")
-        k = 0
-        start = 0
-        hist = None
-        while start < n:
-            # One kernel call per span the int32 offsets can hold (a 10 ms chunk is always one).
-            t_end = int(events["t"][-1])
-            self._rebase(int(events["t"][start]), t_end)
-            stop = n
-            if t_end - self._base > self._max_offset:
-                stop = int(np.searchsorted(events["t"], self._base + self._max_offset, side="right"))
-                stop = max(stop, start + 1)
-            args = (events[start:stop], np.int64(self._base), self._last, self._row, self._step, polarity_offset,
+        else:
+            min_support = self.min_support if self.mode == "stc" else 1
+            polarity_offset = int(self.mode == "stc")
+            k = 0
+            start = 0
+            t = events["t"]
+            t_end = int(t[-1])
+            while start < n:
+                # One kernel call per span the int16 offsets can hold (a 10 ms chunk is always one).
+                self._rebase(int(t[start]), t_end)
+                stop = n
+                if t_end - self._base > self._max_offset:
+                    stop = int(np.searchsorted(t, self._base + self._max_offset, side="right"))
+                    stop = max(stop, start + 1)
+                kept, outside = _filter_kernel(
+                    events[start:stop], np.int64(self._base), self._last, self._row, self._step, polarity_offset,
                     self.window_us, min_support, self.width, self.height, keep[start:stop] if want_mask else keep,
                     out[k:])
-            if frame is not None:
-                kept, outside = _filter_frame_kernel(*args, *frame)
-                if use_windows:  # both (not the frontend's case): the windows in a second pass
-                    _sum_windows(out[k:k + kept], windows.owner, windows.ox, windows.oy, windows.acc, windows.box)
-            elif use_windows:
-                oh, ow = windows.owner.shape
-                if hist is None:
-                    if len(self._hist) < oh * ow + 1:
-                        self._hist = np.zeros(oh * ow + 1, dtype=np.int32)
-                    hist = self._hist[: oh * ow + 1]  # all zeros: the fold zeroes what it used
-                kept, outside = _filter_windows_kernel(*args, windows.ox, windows.oy, oh, ow, hist)
-            else:
-                kept, outside = _filter_kernel(*args)
-            k += kept
-            self.n_out_of_sensor += outside
-            start = stop
-        if hist is not None:
-            _fold_window_hist(windows.win, windows.owner, hist, windows.ox, windows.oy, windows.acc, windows.box)
+                k += kept
+                self.n_out_of_sensor += outside
+                start = stop
+        kept = out[:k]
         self.n_kept += int(k)
-        return out[:k], keep
+        # The accumulations as separate passes over the kept events: measured on a replay of
+        # `validation`, 19 ns per event with the filter against 21-24 ns when they were folded into
+        # the filter's loop (their stores then queue behind the map's cache misses).
+        if frame is not None:
+            _frame_of_kept(kept, *frame)
+        if windows is not None and windows.owner.size > 0:
+            oh, ow = windows.owner.shape
+            if len(self._hist) < oh * ow + 1:
+                self._hist = np.zeros(oh * ow + 1, dtype=np.int32)
+            hist = self._hist[: oh * ow + 1]  # all zeros: the fold zeroes what it used
+            _count_in_box(kept, windows.ox, windows.oy, oh, ow, hist)
+            _fold_window_hist(windows.win, windows.owner, hist, windows.ox, windows.oy, windows.acc, windows.box)
+        return kept, keep
 
     def keep_mask(self, events: np.ndarray) -> np.ndarray:
         """Boolean mask of the events that pass; updates the carried state."""

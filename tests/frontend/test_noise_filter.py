@@ -107,8 +107,8 @@ def test_long_window_falls_back_to_int32_offsets():
     np.testing.assert_array_equal(np.concatenate([f.keep_mask(ev[:1700]), f.keep_mask(ev[1700:])]), expected)
 
 
-def test_frame_and_window_sums_of_the_single_pass():
-    # The pass that filters also counts the kept events in the CC frame or sums them into the
+def test_frame_and_window_sums_of_the_filter():
+    # The filter also counts the kept events in the CC frame or sums them into the
     # re-detection windows: the same as counting / summing the kept events afterwards.
     from frontend.detection import redetect_windows
     from frontend.event_frame import _luts, accumulate_frame, frame_shape
@@ -149,3 +149,26 @@ def test_chunks_overlapping_by_less_than_the_window(map_bits):
     expected = reference_filter(np.concatenate([a, b]), w, h, "stc", 2000)
     f = NoiseFilter(w, h, "stc", 2000, map_bits=map_bits)
     np.testing.assert_array_equal(np.concatenate([f.keep_mask(a), f.keep_mask(b)]), expected)
+
+
+def test_window_sums_from_pixel_counts_equal_event_sums_for_overlapping_clipped_and_empty_windows():
+    # The per-pixel counts folded row by row into each window's integer sums give the same
+    # integers as summing the kept events one by one: windows that overlap (a pixel belongs to
+    # its first window), one clipped by the sensor's edge, one far from every event.
+    from frontend.detection import _sum_windows, redetect_windows
+    from propsense.records import DETECTION_DTYPE
+
+    rng = np.random.default_rng(12)
+    w, h = 96, 64
+    ev = random_events(rng, 40_000, w, h, 60_000)
+    rows = np.zeros(4, dtype=DETECTION_DTYPE)
+    rows["u_px"], rows["v_px"] = (30, 38, 2, 90), (30, 34, 60, 5)
+    rows["semi_major_px"], rows["semi_minor_px"], rows["angle_deg"] = (12, 9, 8, 3), (6, 9, 5, 3), (30, 0, -60, 0)
+    ev = ev[~((ev["x"] > 80) & (ev["y"] < 15))]  # no events around the last window
+    got = redetect_windows(rows, sensor=(w, h))
+    kept = NoiseFilter(w, h, "stc", 2000).filter(ev, None, got, want_mask=False)[0]
+    expected = redetect_windows(rows, sensor=(w, h))
+    _sum_windows(kept, expected.owner, expected.ox, expected.oy, expected.acc, expected.box)
+    assert (expected.acc[1:4, 0] > 30).all() and expected.acc[4, 0] == 0
+    np.testing.assert_array_equal(got.acc[1:], expected.acc[1:])
+    np.testing.assert_array_equal(got.box[1:], expected.box[1:])
