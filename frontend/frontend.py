@@ -303,18 +303,21 @@ class Frontend:
         if chunk.t_end_us - self._t_first_us < bank.n_window * bank.bin_us or self.n_chunks % self.config.rpm_every:
             return np.zeros(0, dtype=RPM_DTYPE)
         pids = sorted(self._ever_tracked)
-        out = np.zeros(len(pids), dtype=RPM_DTYPE)
         t_c, t_avail, raws = bank.measure_all([p - 1 for p in pids], chunk.t_end_us)
         uv = _positions_at(self._hist, self._hist_n, np.asarray(pids, dtype=np.int64), t_c).tolist()
         max_age = self.config.rpm_max_predict_ms * 1e-3 + 1e-9
-        for k, (pid, raw) in enumerate(zip(pids, raws.tolist())):
+        records = []
+        n_valid = 0
+        for pid, raw, (u, v) in zip(pids, raws.tolist(), uv):
             kf = bank.kf[pid - 1]
             accepted = kf.update(t_c, raw)
             fresh = kf.initialised and (t_c - kf.t_last_accept) <= max_age
-            out[k] = (t_c, t_avail, pid, uv[k][0], uv[k][1], raw, kf.x, kf.sigma,
-                      bool(fresh and (accepted or not math.isfinite(raw))))
+            valid = bool(fresh and (accepted or not math.isfinite(raw)))
+            n_valid += valid
+            records.append((t_c, t_avail, pid, u, v, raw, kf.x, kf.sigma, valid))
+        out = np.array(records, dtype=RPM_DTYPE) if records else np.zeros(0, dtype=RPM_DTYPE)
         self.n_rpm_rows += len(out)
-        self.n_rpm_valid += int(out["valid"].sum())
+        self.n_rpm_valid += n_valid
         return out
 
     def finish(self) -> ChunkResult:

@@ -566,6 +566,9 @@ class RpmBank:
         self.covered = np.zeros((self.n_rings, self.L), dtype=bool)
         self._zeroed_upto: int | None = None  # first absolute bin not yet cleared
         self.kf = [RpmKalman(kf_q, kf_r, kf_gate, kf_reset_after) for _ in range(self.n_props)]
+        # The zero-padded FFT input, its tail zero for good: rfft of it is rfft(x, n=n_fft) without
+        # numpy padding a new array per call.
+        self._padded = np.zeros((self.n_props, self.n_window * self.zero_pad))
 
     @property
     def latency_s(self) -> float:
@@ -676,7 +679,12 @@ class RpmBank:
                                         self.n_window, float(self.min_window_events), _hann(self.n_window), refined)
             if len(usable) and self.n_window >= 8:
                 n_fft = self.n_window * self.zero_pad
-                X = np.fft.rfft(x, n=n_fft, axis=-1)
+                if len(usable) <= len(self._padded):
+                    padded = self._padded[: len(usable)]
+                    padded[:, : self.n_window] = x
+                    X = np.fft.rfft(padded, axis=-1)
+                else:  # more rows than propellers (a caller's repeated indices)
+                    X = np.fft.rfft(x, n=n_fft, axis=-1)
                 df = 1.0 / (n_fft * bin_s)
                 k_lo = max(int(np.ceil(self.f_lo / df)), 1)
                 k_hi = min(int(np.floor(self.f_hi / df)), X.shape[1] - 2)
