@@ -348,11 +348,25 @@ class ConnectedComponentsDetector:
         return binary
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _in_window(win, j, x, dv):
+    """Pixel x of the row at dv = y − v inside elliptical window j (the exact test)."""
+    du = np.float64(x) - win[j, 0]
+    return win[j, 2] * du * du + 2.0 * win[j, 3] * du * dv + win[j, 4] * dv * dv <= 1.0
+
+
 @numba.njit(cache=True, nogil=True)
 def _paint_windows(win, ox, oy, owner):
     """owner[y − oy, x − ox] = j + 1 for the first elliptical window ``win[j] = (u, v, A, B, C,
     x0, y0, x1, y1)`` holding pixel (x, y): x0 <= x <= x1, y0 <= y <= y1 and
-    A du² + 2B du dv + C dv² <= 1 with (du, dv) = (x − u, y − v); 0 elsewhere."""
+    A du² + 2B du dv + C dv² <= 1 with (du, dv) = (x − u, y − v); 0 elsewhere.
+
+    Along a row the form is A (du − m)² + c with m = −B dv / A: the window's pixels are
+    |du − m| <= h, h = √(B² dv² − A (C dv² − 1)) / A. Pixels 2 px or more inside that interval
+    are painted without the test (there the form is below 1 − 4 A (h − 1), far beyond its
+    rounding error), pixels 2 px or more outside it are skipped (above 1 + 4 A (h + 1)); the
+    pixels between, and every pixel of a row with h < 3, get the exact test: the same pixels
+    as testing all of them."""
     owner[:, :] = 0
     h, w = owner.shape
     for j in range(win.shape[0] - 1, -1, -1):  # backwards: the first window holding a pixel paints it last
@@ -360,11 +374,28 @@ def _paint_windows(win, ox, oy, owner):
         xb = min(np.int64(np.floor(win[j, 7])), ox + w - 1)
         ya = max(np.int64(np.ceil(win[j, 6])), oy)
         yb = min(np.int64(np.floor(win[j, 8])), oy + h - 1)
+        A, B, C = win[j, 2], win[j, 3], win[j, 4]
         for y in range(ya, yb + 1):
             dv = np.float64(y) - win[j, 1]
-            for x in range(xa, xb + 1):
-                du = np.float64(x) - win[j, 0]
-                if win[j, 2] * du * du + 2.0 * win[j, 3] * du * dv + win[j, 4] * dv * dv <= 1.0:
+            disc = B * B * dv * dv - A * (C * dv * dv - 1.0)
+            half = np.sqrt(disc) / A if disc > 0.0 and A > 0.0 else 0.0
+            if not (half >= 3.0 and np.isfinite(half)):
+                for x in range(xa, xb + 1):
+                    if _in_window(win, j, x, dv):
+                        owner[y - oy, x - ox] = j + 1
+                continue
+            m = win[j, 0] - B * dv / A
+            lo_out = max(np.int64(np.ceil(m - half - 2.0)), xa)
+            lo_in = max(np.int64(np.ceil(m - half + 2.0)), xa)
+            hi_in = min(np.int64(np.floor(m + half - 2.0)), xb)
+            hi_out = min(np.int64(np.floor(m + half + 2.0)), xb)
+            for x in range(lo_out, min(lo_in, hi_out + 1)):
+                if _in_window(win, j, x, dv):
+                    owner[y - oy, x - ox] = j + 1
+            if hi_in >= lo_in:
+                owner[y - oy, lo_in - ox : hi_in + 1 - ox] = j + 1
+            for x in range(max(hi_in + 1, lo_in, lo_out), hi_out + 1):
+                if _in_window(win, j, x, dv):
                     owner[y - oy, x - ox] = j + 1
 
 

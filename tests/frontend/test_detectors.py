@@ -161,3 +161,31 @@ def test_window_rows_compiled_equal_the_numpy_path(synth):
         a = rows_from_windows(w, 0.25, min_events, min_major)
         b = rows_from_window_moments(w.mom, w.bbox, 0.25, min_events, min_major)
         assert a.tobytes() == b.tobytes()
+
+
+def test_window_painting_by_row_intervals_equals_the_per_pixel_test():
+    # _paint_windows tests only the pixels near each row's interval of the ellipse; the owner
+    # image must equal testing every pixel of every window's box (the first window wins),
+    # for thin, round, tilted, overlapping and sensor-clipped windows.
+    from frontend.detection import _paint_windows, _window_params
+
+    rng = np.random.default_rng(21)
+    for trial in range(40):
+        n = int(rng.integers(1, 6))
+        u, v = rng.uniform(-20, 220, n), rng.uniform(-20, 160, n)
+        major = rng.uniform(0.5, 60, n)
+        minor = major * rng.uniform(0.02, 1.0, n)
+        angle = rng.uniform(-180, 180, n)
+        win = _window_params(u, v, major, minor, angle, 1.25, 4.0)
+        ox, oy, w, h = 0, 0, 200, 140
+        got = np.empty((h, w), dtype=np.uint8)
+        _paint_windows(win, ox, oy, got)
+        expected = np.zeros((h, w), dtype=np.uint8)
+        yy, xx = np.mgrid[0:h, 0:w].astype(float)
+        for j in range(len(win) - 1, -1, -1):
+            du, dv = xx - win[j, 0], yy - win[j, 1]
+            inside = (win[j, 2] * du * du + 2.0 * win[j, 3] * du * dv + win[j, 4] * dv * dv <= 1.0)
+            inside &= (xx >= np.ceil(win[j, 5])) & (xx <= np.floor(win[j, 7]))
+            inside &= (yy >= np.ceil(win[j, 6])) & (yy <= np.floor(win[j, 8]))
+            expected[inside] = j + 1
+        np.testing.assert_array_equal(got, expected, err_msg=f"trial {trial}")
