@@ -449,12 +449,17 @@ def _fold_window_hist(win, owner, hist, ox, oy, acc, box):
         # row's y factors; without a branch per pixel (h is 0 off the window's own pixels).
         s0 = s1 = s2 = s3 = s4 = s5 = np.int64(0)
         bx0, by0, bx1, by1 = big, big, np.int64(-1), np.int64(-1)
+        if xb < xa:
+            continue
         for y in range(ya, yb + 1):
             base = (y - oy) * ow - ox
+            hrow = hist[base + xa : base + xb + 1]
+            orow = owner[y - oy, xa - ox : xb + 1 - ox]
             r0 = r1 = r2 = np.int64(0)
             rx0, rx1 = big, np.int64(-1)
-            for x in range(xa, xb + 1):
-                h = np.int64(hist[base + x]) * np.int64(owner[y - oy, x - ox] == lab)
+            for i in range(hrow.shape[0]):
+                x = xa + i
+                h = np.int64(hrow[i]) * np.int64(orow[i] == lab)
                 r0 += h
                 r1 += h * x
                 r2 += h * x * x
