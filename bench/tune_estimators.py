@@ -206,7 +206,7 @@ def camera_frame_diagnosis(seq: Sequence, pos: np.ndarray) -> dict:
 
 #: The Measurer parameters of the written position covariance (frontend.measure.position_error_covariance).
 POSITION_ERROR_PARAMS = ("pnp_lateral_var_scale", "pnp_depth_var_scale", "motion_sigma_s", "motion_depth_sigma_s",
-                         "tilt_sigma_lat", "tilt_sigma_depth")
+                         "tilt_sigma_lat", "tilt_sigma_depth", "motion_geom_lat_s2", "motion_geom_depth_s2")
 
 
 def _trimmed_consistency(keep: float) -> float:
@@ -219,17 +219,18 @@ def _trimmed_consistency(keep: float) -> float:
 
 
 def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: np.ndarray, tilt2_m2: np.ndarray,
-                             keep: float = 0.98) -> dict:
+                             keep: float = 0.98, geom_motion: bool = False) -> dict:
     """Fit the coefficients of :func:`frontend.measure.position_error_covariance` to per-chunk
     PnP position errors in camera axes.
 
-    The model is, per sample n (no constant term)::
+    The model is, per sample n (no constant term; :func:`frontend.measure.position_error_added_variance`)::
 
-        E[e_x²] = s_lat C_geom,xx + m_lat² v_x² + t_lat² Z² sin²θ      (likewise y, the same coefficients)
-        E[e_z²] = s_dep C_geom,zz + m_dep² |v|² + t_dep² Z² sin²θ
+        E[e_x²] = s_lat C_geom,xx + m_lat² v_x² + t_lat² Z² sin²θ + g_lat |v|² C_geom,xx   (likewise y, the same coefficients)
+        E[e_z²] = s_dep C_geom,zz + m_dep² |v|² + t_dep² Z² sin²θ + g_dep |v|² C_geom,zz
 
-    linear in (s, m², t²): a non-negative least-squares fit of the squared errors on
-    [C_geom, v², Z² sin²θ], the lateral axes pooled, trimmed in two passes: the plain fit (all
+    linear in (s, m², t², g): a non-negative least-squares fit of the squared errors on
+    [C_geom, v², Z² sin²θ, |v|² C_geom] (the last left out, g = 0, when ``geom_motion`` is
+    False), the lateral axes pooled, trimmed in two passes: the plain fit (all
     samples) predicts each sample's σ²; the samples whose e²/σ² exceeds the χ²(1) ``keep``
     quantile (|e| > 2.33σ at 0.98: mis-fitted outlines, circle-ambiguity flips) are left out,
     and the kept ones fitted again with their squared errors divided by the variance that
@@ -245,7 +246,8 @@ def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: 
 
     ``e_cam`` (N, 3) errors [m], ``c_geom_diag`` (N, 3) the geometric covariance's diagonal
     [m²] (hub-pixel noise through PnP, before any scaling), ``v_m_s`` (N, 2) the image motion
-    at the target's depth [m/s], ``tilt2_m2`` (N,) Z² sin²θ [m²]. Returns the coefficients under
+    at the target's depth [m/s], ``tilt2_m2`` (N,) Z² sin²θ [m²] (sin²θ from
+    :func:`frontend.measure.tilt_sin2`, as the Measurer computes it). Returns the coefficients under
     the Measurer's parameter names (σ's as square roots) plus ``n_lateral``/``n_depth``, the
     samples kept per group.
     """
@@ -258,14 +260,17 @@ def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: 
     t2 = np.asarray(tilt2_m2, float)
     ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=1) & np.isfinite(v).all(axis=1) & np.isfinite(t2)
     e, C, v, t2 = e[ok], C[ok], v[ok], t2[ok]
+    v2 = np.sum(v**2, axis=1)
     groups = {
         "lateral": (np.concatenate([e[:, 0], e[:, 1]]) ** 2,
                     np.column_stack([np.concatenate([C[:, 0], C[:, 1]]), np.concatenate([v[:, 0], v[:, 1]]) ** 2,
-                                     np.concatenate([t2, t2])])),
-        "depth": (e[:, 2] ** 2, np.column_stack([C[:, 2], np.sum(v**2, axis=1), t2])),
+                                     np.concatenate([t2, t2]), np.concatenate([v2 * C[:, 0], v2 * C[:, 1]])])),
+        "depth": (e[:, 2] ** 2, np.column_stack([C[:, 2], v2, t2, v2 * C[:, 2]])),
     }
     out: dict = {}
     for name, (y, A) in groups.items():
+        if not geom_motion:
+            A = A[:, :3]
         if len(y) < 3:
             raise ValueError(f"fit_position_error_model: {len(y)} {name} samples, need at least 3")
         col = np.maximum(np.abs(A).max(axis=0), 1e-300)  # column scaling for NNLS's conditioning
@@ -274,13 +279,14 @@ def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: 
         if keep < 1:
             kept = y <= float(chi2.ppf(keep, 1)) * np.maximum(A @ coef, 1e-300)
             coef = nnls(A[kept] / col, y[kept] / _trimmed_consistency(keep))[0] / col
-        scale, motion2, tilt2 = coef
+        scale, motion2, tilt2 = coef[:3]
+        geom = float(coef[3]) if geom_motion else 0.0
         if name == "lateral":
             out.update(pnp_lateral_var_scale=scale, motion_sigma_s=np.sqrt(motion2), tilt_sigma_lat=np.sqrt(tilt2),
-                       n_lateral=int(kept.sum()))
+                       motion_geom_lat_s2=geom, n_lateral=int(kept.sum()))
         else:
             out.update(pnp_depth_var_scale=scale, motion_depth_sigma_s=np.sqrt(motion2),
-                       tilt_sigma_depth=np.sqrt(tilt2), n_depth=int(kept.sum()))
+                       tilt_sigma_depth=np.sqrt(tilt2), motion_geom_depth_s2=geom, n_depth=int(kept.sum()))
     return out
 
 
@@ -294,15 +300,19 @@ def measurer_defaults() -> dict:
     return {k: float(sig[k].default) for k in POSITION_ERROR_PARAMS + ("motion_window_s",)}
 
 
-def position_error_regressors(seq: Sequence, used: dict) -> dict:
+def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True) -> dict:
     """The fit's samples from a frontend run: the PnP rows' errors in camera axes against the
     truth, and the regressors as the Measurer computed them — the image motion from the
     tracked detection centres (``frontend.measure.image_velocity_px_s`` over the same window,
-    the chunks' detections as detections.csv has them), θ from the measured b_z (the newest,
-    as the Measurer holds it), Z the measured depth — and the geometric covariance C_geom,
-    recovered from the written one by undoing ``used`` (the Measurer parameters the run had):
-    C_geom = S⁻¹ (C_cam − diag(added)) S⁻¹, S = diag(√scale)."""
-    from frontend.measure import image_velocity_px_s
+    the chunks' detections as detections.csv has them), sin²θ by ``frontend.measure.tilt_sin2``
+    from the measured b_z and its written covariance (the newest, as the Measurer holds it)
+    and the written ray, Z the measured depth — and the geometric covariance's diagonal,
+    recovered from the written one by undoing ``used`` (the Measurer parameters the run had;
+    ``used["tilt_bz_cov"] = 0`` for a run by the Measurer before its tilt term was corrected for
+    the b_z noise, commit 0921699 and earlier)
+    with ``frontend.measure.position_error_added_variance``, the Measurer's own function:
+    C_geom,ii = (C_cam,ii − added_i) / (scale_i + g_i |v|²), ``added`` without the g term."""
+    from frontend.measure import image_velocity_px_s, position_error_added_variance, tilt_sin2
 
     cam = seq.log.meta.camera
     m = seq.measurements
@@ -311,9 +321,10 @@ def position_error_regressors(seq: Sequence, used: dict) -> dict:
     det_t = dets["t_s"].astype(float)
     order = np.argsort(det_t, kind="stable")
     dets, det_t = dets[order], det_t[order]
+    cov_bz_all = cov_from_upper(m, "cov_bz_")
     tracks: dict = {}
     rows = []
-    prev_bz_w = None
+    prev_bz_w = prev_cov_bz_w = None
     j = 0
     for i in range(len(m)):
         t = float(m["t_s"][i])
@@ -334,14 +345,15 @@ def position_error_regressors(seq: Sequence, used: dict) -> dict:
                 del tracks[pid]
         bz_w = np.array([m["bz_x"][i], m["bz_y"][i], m["bz_z"][i]], float)
         if m["bz_valid"][i] and np.isfinite(bz_w).all():
-            prev_bz_w = bz_w
+            prev_bz_w, prev_cov_bz_w = bz_w, cov_bz_all[i]
         if m["pos_valid"][i] and t >= seq.t_start_s + M.WARMUP_S:
-            rows.append((i, image_velocity_px_s(tracks, t, window), prev_bz_w))
+            rows.append((i, image_velocity_px_s(tracks, t, window), prev_bz_w, prev_cov_bz_w))
     if not rows:
         raise ValueError("no valid position measurements")
     idx = np.array([r[0] for r in rows])
     v_px = np.array([r[1] for r in rows], float)
     bz_w = np.array([r[2] if r[2] is not None else np.full(3, np.nan) for r in rows], float)
+    cov_bz_w = np.array([r[3] if r[3] is not None else np.full((3, 3), np.nan) for r in rows], float)
     pos = m[idx]
     t = pos["t_s"].astype(float)
     z = np.column_stack([pos["px"], pos["py"], pos["pz"]]).astype(float)
@@ -354,17 +366,16 @@ def position_error_regressors(seq: Sequence, used: dict) -> dict:
     Z = zc[:, 2]
     v = v_px * np.column_stack([Z / cam.fx, Z / cam.fy])
     v[~np.isfinite(v).all(axis=1)] = 0.0
-    bc = to_cam(R_wc, bz_w)
-    ray = zc / np.linalg.norm(zc, axis=1, keepdims=True)
-    cos2 = np.einsum("ni,ni->n", bc, ray) ** 2 / np.maximum(np.einsum("ni,ni->n", bc, bc), 1e-12)
-    sin2 = np.where(np.isfinite(cos2), np.maximum(0.0, 1.0 - cos2), 0.0)
+    ray_w = np.column_stack([pos["ray_x"], pos["ray_y"], pos["ray_z"]]).astype(float)
+    # frame-free: b_z, its covariance and the ray in world axes
+    sin2 = tilt_sin2(bz_w, ray_w, cov_bz_w if use_bz_cov else None)
+    sin2_run = tilt_sin2(bz_w, ray_w, cov_bz_w if used.get("tilt_bz_cov", 1.0) else None)
     tilt2 = sin2 * Z**2
-    added = np.column_stack([
-        (used["motion_sigma_s"] * v[:, 0]) ** 2 + used["tilt_sigma_lat"] ** 2 * tilt2,
-        (used["motion_sigma_s"] * v[:, 1]) ** 2 + used["tilt_sigma_lat"] ** 2 * tilt2,
-        used["motion_depth_sigma_s"] ** 2 * np.sum(v**2, axis=1) + used["tilt_sigma_depth"] ** 2 * tilt2,
-    ])
-    scale = np.array([used["pnp_lateral_var_scale"], used["pnp_lateral_var_scale"], used["pnp_depth_var_scale"]])
+    added = position_error_added_variance(Z, v, sin2_run, np.zeros_like(zc), used["motion_sigma_s"], used["motion_depth_sigma_s"],
+                                          used["tilt_sigma_lat"], used["tilt_sigma_depth"])
+    v2 = np.sum(v**2, axis=1)
+    scale = np.column_stack([used["pnp_lateral_var_scale"] + used["motion_geom_lat_s2"] * v2] * 2
+                            + [used["pnp_depth_var_scale"] + used["motion_geom_depth_s2"] * v2])
     c_geom = (np.diagonal(C_cam, axis1=1, axis2=2) - added) / scale
     good = pnp & np.isfinite(e).all(axis=1) & np.isfinite(c_geom).all(axis=1)
     return {"e_cam": e[good], "c_geom_diag": c_geom[good], "v_m_s": v[good], "tilt2_m2": tilt2[good],
@@ -428,9 +439,15 @@ def main(argv=None) -> int:
     ap.add_argument("--lag", type=float, default=0.5, help="fixed-lag window [s] (default: 0.5, the issue's accuracy setting)")
     ap.add_argument("--used", action="append", default=[], metavar="NAME=VALUE",
                     help="fit: a Measurer position-error parameter the frontend run had, when not the current "
-                         "default (to recover the geometric covariance from the written one)")
+                         "default (to recover the geometric covariance from the written one); tilt_bz_cov=0 for "
+                         "a run before the tilt term's b_z-noise correction")
     ap.add_argument("--keep", type=float, default=0.98,
                     help="fit: the trimming keeps |e| below this two-sided Gaussian quantile of the plain fit's σ (default: 0.98)")
+    ap.add_argument("--geom-motion", action="store_true",
+                    help="fit: add the |v|² C_geom regressor (motion_geom_*_s2; rejected on validation, see the README)")
+    ap.add_argument("--raw-tilt", action="store_true",
+                    help="fit: regress on the sin²θ of the measured b_z uncorrected for its noise (the model "
+                         "before the correction), for comparison")
     args = ap.parse_args(argv)
     if len(args.pairs) % 2:
         ap.error("give LOG_DIR FE_DIR pairs")
@@ -441,14 +458,15 @@ def main(argv=None) -> int:
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
         if args.command == "fit":
-            used = measurer_defaults()
+            used = measurer_defaults() | {"tilt_bz_cov": 1.0}
             for item in args.used:
                 k, _, v = item.partition("=")
                 if k not in used:
                     ap.error(f"--used {item!r}: NAME must be one of {', '.join(used)}")
                 used[k] = float(v)
-            reg = position_error_regressors(seq, used)
-            coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep)
+            reg = position_error_regressors(seq, used, use_bz_cov=not args.raw_tilt)
+            coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
+                                            geom_motion=args.geom_motion)
             print(f"{seq.name}: position-error model fitted on {reg['n_pnp']} PnP rows (kept lateral "
                   f"{coef['n_lateral']} of {2 * reg['n_pnp']}, depth {coef['n_depth']}; recovered C_geom "
                   f"non-positive on {reg['n_c_geom_nonpositive']} rows); the run had "

@@ -138,53 +138,109 @@ def image_velocity_px_s(tracks: dict, t_s: float, window_s: float, min_fill: flo
     return np.median(np.array(slopes), axis=0) if slopes else np.zeros(2)
 
 
+def tilt_sin2(bz, ray, cov_bz=None) -> np.ndarray:
+    """sin²θ, θ the angle between the body z-axis ``bz`` and the line of sight ``ray`` (any
+    frame, the same for all three; vectorised over leading axes; 0 where ``bz`` is not finite).
+
+    With the covariance ``cov_bz`` of the measured axis (tangent-plane, as written with the
+    measurement), the estimate is corrected for that measurement's own noise: for
+    b = b_true + δ, δ ⊥ b_true, E[δδᵀ] = C, to second order in δ
+
+        E[(b·r)²] = cos²θ_true (1 − tr C) + rᵀ C r
+        E[sin²θ_meas] = sin²θ_true + cos²θ_true tr C − rᵀ C r
+
+    (for a level target on the optical axis: sin²θ_true + tr C, the noise across the ray), so
+
+        sin²θ = max(0, sin²θ_meas − (cos²θ_meas tr C − rᵀ C r))
+
+    is unbiased wherever the floor does not bite. Why it matters: the ellipse b_z error
+    (validation: 13° median, frontend σ ≈ 0.25 rad per tangent axis, normalised RMS 1.05)
+    exceeds the true tilt of a level flight (median ~12°), so the raw sin²θ is mostly noise
+    (E ≈ 0.12 against a true ~0.04) and the tilt term it drives over-stated the error of calm
+    flights 1.5–3×."""
+    b = np.asarray(bz, float)
+    r = np.asarray(ray, float)
+    bb = np.einsum("...i,...i->...", b, b)
+    rr = np.einsum("...i,...i->...", r, r)
+    br = np.einsum("...i,...i->...", b, r)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos2 = br**2 / np.maximum(bb * rr, 1e-300)
+        sin2 = np.maximum(0.0, 1.0 - cos2)
+        if cov_bz is not None:
+            C = np.asarray(cov_bz, float)
+            bias = cos2 * np.trace(C, axis1=-2, axis2=-1) - np.einsum("...i,...ij,...j->...", r, C, r) / np.maximum(rr, 1e-300)
+            sin2 = np.where(np.isfinite(bias), np.maximum(0.0, sin2 - bias), sin2)
+    return np.where(np.isfinite(sin2), sin2, 0.0)
+
+
+def position_error_added_variance(Z, v_m_s, sin2, c_geom_diag, motion_sigma_s: float, motion_depth_sigma_s: float,
+                                  tilt_sigma_lat: float, tilt_sigma_depth: float, motion_geom_lat_s2: float = 0.0,
+                                  motion_geom_depth_s2: float = 0.0) -> np.ndarray:
+    """The variance [m²] (..., 3) that :func:`position_error_covariance` adds to the scaled
+    geometric covariance's diagonal, per camera axis (x, y lateral, z depth)::
+
+        σ_x² += (motion_sigma_s v_x)² + (tilt_sigma_lat Z sin θ)² + motion_geom_lat_s2 |v|² C_geom,xx   (likewise y)
+        σ_z² += (motion_depth_sigma_s |v|)² + (tilt_sigma_depth Z sin θ)² + motion_geom_depth_s2 |v|² C_geom,zz
+
+    ``Z`` the depth [m], ``v_m_s`` (..., 2) the image motion at that depth [m/s], ``sin2`` from
+    :func:`tilt_sin2`, ``c_geom_diag`` (..., 3) the geometric covariance's diagonal (only its
+    diagonal enters here; :func:`position_error_covariance` scales the whole matrix). The one
+    function both the Measurer and ``bench/tune_estimators.py fit`` use."""
+    Z = np.asarray(Z, float)
+    v = np.asarray(v_m_s, float)
+    tilt2 = np.asarray(sin2, float) * Z * Z
+    v2 = np.einsum("...i,...i->...", v, v)
+    cg = np.asarray(c_geom_diag, float)
+    return np.stack([
+        (motion_sigma_s * v[..., 0]) ** 2 + tilt_sigma_lat**2 * tilt2 + motion_geom_lat_s2 * v2 * cg[..., 0],
+        (motion_sigma_s * v[..., 1]) ** 2 + tilt_sigma_lat**2 * tilt2 + motion_geom_lat_s2 * v2 * cg[..., 1],
+        motion_depth_sigma_s**2 * v2 + tilt_sigma_depth**2 * tilt2 + motion_geom_depth_s2 * v2 * cg[..., 2],
+    ], axis=-1)
+
+
 def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndarray | None, v_img_px_s: np.ndarray,
                               fx: float, fy: float, var_scale: np.ndarray, motion_sigma_s: float,
-                              motion_depth_sigma_s: float, tilt_sigma_lat: float, tilt_sigma_depth: float) -> np.ndarray:
+                              motion_depth_sigma_s: float, tilt_sigma_lat: float, tilt_sigma_depth: float,
+                              cov_bz_c: np.ndarray | None = None, motion_geom_lat_s2: float = 0.0,
+                              motion_geom_depth_s2: float = 0.0) -> np.ndarray:
     """The position covariance (camera frame) written with a measurement: the geometric one
     ``C_geom`` (independent hub-pixel noise through PnP/span), each camera axis scaled by
-    ``sqrt(var_scale)``, plus the errors it does not model, diagonal in camera axes:
+    ``sqrt(var_scale)``, plus the errors it does not model, diagonal in camera axes
+    (:func:`position_error_added_variance`):
 
-        σ_x² += (motion_sigma_s v_x)² + (tilt_sigma_lat Z sin θ)²   (likewise y)
-        σ_z² += (motion_depth_sigma_s |v|)² + (tilt_sigma_depth Z sin θ)²
+        σ_x² += (motion_sigma_s v_x)² + (tilt_sigma_lat Z sin θ)² + motion_geom_lat_s2 |v|² C_geom,xx   (likewise y)
+        σ_z² += (motion_depth_sigma_s |v|)² + (tilt_sigma_depth Z sin θ)² + motion_geom_depth_s2 |v|² C_geom,zz
 
     with v = (v_u Z / f_x, v_v Z / f_y) the image motion at the target's depth Z [m/s], θ the
-    angle between b_z and the line of sight.
+    angle between b_z and the line of sight, sin²θ by :func:`tilt_sin2`: corrected for the
+    noise of the measured b_z when its covariance ``cov_bz_c`` is given (the Measurer always
+    gives it; without it, the raw sin²θ of the measured axis).
 
     Why (simulator validation flight, per-chunk error against the truth, PnP rows): the
     hub-noise covariance over-states the error of a slow, level target, while the error grows
-    with the image motion (lateral 1.2 cm RMS below 0.65 m/s, 3.9 cm above 1.3 m/s; depth
-    6 → 20 cm: the 10 ms chunk's events smear the outlines) and with the tilt (lateral 1.4 →
-    4.2 cm, depth 6 → 22 cm from the lowest to the highest quarter of Z sin θ: the fitted
-    outlines of a tilted disk). Before commit bb948c7 the simulator also drew the target ~15 ms
-    ahead of its stamp; with that fixed the best truth shift is 0 ms and the motion terms are
-    smear, not lead. The defaults of :class:`Measurer` are the trimmed least-squares fit of the
-    squared errors on [C_geom, v², Z² sin²θ] (``bench/tune_estimators.py fit``: |e| > 2.33σ
-    of the untrimmed fit left out, Gaussian-consistent; validation, 20 s, 640x360, seed 0, at
-    bb948c7): lateral scale 0.24, 9.6 ms, 11.3 mm/m; depth 0.10, 67 ms, 76 mm/m (before the
-    simulator fix, by a fit trimming the largest squared errors: 0.22, 11 ms, 9.5 mm/m; 0.09,
-    36 ms, 48 mm/m); no constant term, which is what made a fixed lateral floor over-state the
-    error of slow, level flights. The model cannot make the speed bins flat (lateral e/σ
-    still ~0.7 → 1.3 from the slowest to the fastest quarter of image speed): the fast
-    chunks' errors are heavier-tailed than v² scales."""
+    with the image motion (lateral 1.3 cm RMS in the slowest quarter, 3.8 cm in the fastest;
+    the 10 ms chunk's events smear the outlines) and with the tilt (the fitted outlines of a
+    tilted disk). The ``|v|² C_geom`` term is the smear acting on the hub-pixel noise itself
+    (the outlines' rims are blurred in proportion to the image motion): a variance that grows
+    with speed where C_geom is large (far, small targets), which the absolute v² terms cannot
+    express. The coefficients (defaults of :class:`Measurer`) are the trimmed least-squares fit
+    of the squared errors on [C_geom, v², Z² sin²θ] (``bench/tune_estimators.py
+    fit``, its ``fit_position_error_model``; validation only, 20 s, 640x360, seed 0, logs
+    simulated at bb948c7); see the Measurer's docstring for their values and history (the
+    ``|v|² C_geom`` term is there, 0 by default: rejected on validation). No constant term: a
+    fixed lateral floor over-stated slow, level flights."""
     C = np.asarray(C_geom, float)
     s = np.sqrt(np.asarray(var_scale, float))
-    C = C * np.outer(s, s)
     Z = float(P_c[2])
     v = np.asarray(v_img_px_s, float) * np.array([Z / fx, Z / fy])
     if not np.all(np.isfinite(v)):
         v = np.zeros(2)
     sin2 = 0.0
     if bz_c is not None and np.all(np.isfinite(bz_c)):
-        ray = P_c / np.linalg.norm(P_c)
-        sin2 = max(0.0, 1.0 - float(bz_c @ ray) ** 2 / max(float(bz_c @ bz_c), 1e-12))
-    tilt2 = sin2 * Z * Z
-    add = np.array([
-        (motion_sigma_s * v[0]) ** 2 + tilt_sigma_lat**2 * tilt2,
-        (motion_sigma_s * v[1]) ** 2 + tilt_sigma_lat**2 * tilt2,
-        motion_depth_sigma_s**2 * float(v @ v) + tilt_sigma_depth**2 * tilt2,
-    ])
-    return C + np.diag(add)
+        sin2 = float(tilt_sin2(bz_c, P_c, cov_bz_c))
+    add = position_error_added_variance(Z, v, sin2, np.diag(C), motion_sigma_s, motion_depth_sigma_s, tilt_sigma_lat,
+                                        tilt_sigma_depth, motion_geom_lat_s2, motion_geom_depth_s2)
+    return C * np.outer(s, s) + np.diag(add)
 
 
 def _make_nan_row() -> np.ndarray:
@@ -354,8 +410,21 @@ class Measurer:
         error of a moving, tilted target: σ = ``motion_sigma_s`` · v per lateral camera axis
         (v the target's image motion over the last ``motion_window_s`` of its tracks, in m/s at
         its depth), ``motion_depth_sigma_s`` · |v| in depth, and ``tilt_sigma_lat`` ·
-        Z sin θ, ``tilt_sigma_depth`` · Z sin θ (θ between the measured b_z and the ray). Fitted
-        to the per-chunk errors of the simulator's validation scenario (see the function).
+        Z sin θ, ``tilt_sigma_depth`` · Z sin θ (θ between the measured b_z and the ray, sin²θ
+        corrected for that b_z's own noise by :func:`tilt_sin2`). Fitted to the per-chunk errors
+        of the simulator's validation scenario only (``bench/tune_estimators.py fit``; 20 s,
+        640x360, seed 0, logs simulated at bb948c7): lateral scale 0.26, 15.2 ms, 14.0 mm/m;
+        depth 0.133, 93 ms, 94 mm/m. Before the b_z-noise correction (raw sin²θ of the measured
+        axis, whose noise E ≈ tr C_bz ≈ 0.18 exceeded validation's true mean sin²θ of 0.05) the
+        same fit gave 0.24, 9.6 ms, 11.3 mm/m; 0.10, 67 ms, 76 mm/m, and its noise-driven tilt
+        term made σ 1.5–3× the calm test flights' error (PnP e/σ 0.33–0.70); corrected, e/σ
+        is 1.1–1.4 lateral, 0.6–1.1 in depth on every flight (``calibrate``).
+    motion_geom_lat_s2, motion_geom_depth_s2
+        [s²/m²] the geometric variance's growth with the image speed, |v|² C_geom,ii
+        (:func:`position_error_added_variance`). 0: fitted on validation together with the
+        rest, it is nearly collinear with the ``pnp_*_var_scale`` term and took the lateral
+        scale to 0 (0.43 s²/m²), leaving a still, level target with σ ≈ 0 (e/σ ≈ 70 in the
+        slowest quarter of validation's chunks).
     """
 
     def __init__(
@@ -386,12 +455,14 @@ class Measurer:
         yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
-        pnp_lateral_var_scale: float = 0.24,
-        pnp_depth_var_scale: float = 0.10,
-        motion_sigma_s: float = 0.0096,
-        motion_depth_sigma_s: float = 0.067,
-        tilt_sigma_lat: float = 0.0113,
-        tilt_sigma_depth: float = 0.076,
+        pnp_lateral_var_scale: float = 0.26,
+        pnp_depth_var_scale: float = 0.133,
+        motion_sigma_s: float = 0.0152,
+        motion_depth_sigma_s: float = 0.0934,
+        tilt_sigma_lat: float = 0.0140,
+        tilt_sigma_depth: float = 0.0937,
+        motion_geom_lat_s2: float = 0.0,
+        motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
     ):
         if position_method not in POSITION_METHODS:
@@ -433,6 +504,7 @@ class Measurer:
         self.motion_depth_sigma_s = float(motion_depth_sigma_s)
         self.tilt_sigma_lat = float(tilt_sigma_lat)
         self.tilt_sigma_depth = float(tilt_sigma_depth)
+        self.motion_geom_s2 = (float(motion_geom_lat_s2), float(motion_geom_depth_s2))
         self.motion_window_s = float(motion_window_s)
         self._tracks: dict[int, list[tuple[float, float, float]]] = {}  # prop_id -> [(t_s, u, v)] in the window
         self._yaw_hyps: list[tuple[float, float]] = []  # (yaw [rad] in world or camera, log-weight)
@@ -462,6 +534,7 @@ class Measurer:
                               if self._layout_rot90 is not None else None)
         self.prev_bz_world: np.ndarray | None = None
         self.prev_bz_camera: np.ndarray | None = None
+        self.prev_cov_bz_camera: np.ndarray | None = None  # with the floor and ambiguity terms, as written
         self._depth_ref: tuple[float, float] | None = None  # (camera depth [m], t_s) last measured
         self._t_s = math.nan
         self.last = MeasurementDetail()
@@ -472,6 +545,7 @@ class Measurer:
         """Forget the carried state (previous b_z, hypotheses, yaw): a new, unrelated sequence."""
         self.prev_bz_world = None
         self.prev_bz_camera = None
+        self.prev_cov_bz_camera = None
         self._hyp = []
         self._depth_ref = None
         self._yaw_hyps, self._yaw_chosen, self._yaw_t = [], None, -math.inf
@@ -547,6 +621,7 @@ class Measurer:
                 # near-coincident solutions swap easily between chunks: keep the other in reach
                 d = self.last.bz_alternative - bz
                 self.last.cov_bz_camera = self.last.cov_bz_camera + 0.25 * np.outer(d, d)
+            self.prev_cov_bz_camera = self.last.cov_bz_camera
         if T_world_camera is None:
             rec["reason"] = REASON_NO_POSE
             return
@@ -573,12 +648,16 @@ class Measurer:
         if self.last.position_camera is not None:
             P_c = self.last.position_camera
             p_w = T_world_camera.apply(P_c)
-            bz_c = self.last.bz_camera if self.last.bz_camera is not None else self.prev_bz_camera
+            if self.last.bz_camera is not None:
+                bz_c, cov_bz_c = self.last.bz_camera, self.last.cov_bz_camera
+            else:
+                bz_c, cov_bz_c = self.prev_bz_camera, self.prev_cov_bz_camera
             self.last.cov_position_camera = position_error_covariance(
                 self.last.cov_position_camera, P_c, bz_c, image_velocity_px_s(self._tracks, self._t_s, self.motion_window_s),
                 self.camera.fx, self.camera.fy,
                 self.pnp_var_scale if self.last.position_method_used == "pnp" else np.ones(3),
-                self.motion_sigma_s, self.motion_depth_sigma_s, self.tilt_sigma_lat, self.tilt_sigma_depth)
+                self.motion_sigma_s, self.motion_depth_sigma_s, self.tilt_sigma_lat, self.tilt_sigma_depth,
+                cov_bz_c=cov_bz_c, motion_geom_lat_s2=self.motion_geom_s2[0], motion_geom_depth_s2=self.motion_geom_s2[1])
             cov_w = geo.rotate_covariance(R_wc, self.last.cov_position_camera)
             ray_w = R_wc @ (P_c / np.linalg.norm(P_c))
             if np.all(np.isfinite(p_w)) and np.all(np.isfinite(cov_w)):

@@ -75,7 +75,7 @@ def test_trimmed_fit_resists_gross_outliers():
     plain = tune.fit_position_error_model(e, c_geom, v, tilt2, keep=1.0)
     trimmed = tune.fit_position_error_model(e, c_geom, v, tilt2)
     variance_ratio = lambda fit, k: fit[k] / TRUE[k] if "scale" in k else (fit[k] / TRUE[k]) ** 2  # noqa: E731
-    assert np.mean([variance_ratio(plain, k) for k in tune.POSITION_ERROR_PARAMS]) > 2.0
+    assert np.mean([variance_ratio(plain, k) for k in TRUE]) > 2.0
     for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
         assert trimmed[k] == pytest.approx(TRUE[k], rel=0.20), k
     for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
@@ -93,3 +93,29 @@ def test_trimmed_gaussian_consistency_factor():
 def test_fit_rejects_too_few_samples():
     with pytest.raises(ValueError):
         tune.fit_position_error_model(np.zeros((2, 3)), np.ones((2, 3)), np.zeros((2, 2)), np.zeros(2))
+
+
+def test_fit_recovers_the_geometric_motion_term_and_leaves_it_zero_without_one():
+    """Errors whose geometric variance grows by g |v|² C_geom: the fit (``geom_motion=True``)
+    finds g within 25 % (lateral and depth; seeds 6-10 gave 0.86-1.11 and 0.77-1.22 of it)
+    and the σ's within 20 %; the geometric scales are left unchecked: the g column is nearly
+    collinear with C_geom (they came out at 0.77-1.6 of the truth), which is how, on
+    validation, it drove the lateral scale to 0. On data without it, g stays near 0; the
+    default fit leaves it out (0)."""
+    rng = np.random.default_rng(6)
+    e, c_geom, v, tilt2 = synthetic(20000, rng)
+    none = tune.fit_position_error_model(e, c_geom, v, tilt2, geom_motion=True)
+    assert none["motion_geom_lat_s2"] < 0.05 * TRUE["pnp_lateral_var_scale"]
+    assert none["motion_geom_depth_s2"] < 0.05 * TRUE["pnp_depth_var_scale"]
+    off = tune.fit_position_error_model(e, c_geom, v, tilt2)  # the default: no g term
+    assert off["motion_geom_lat_s2"] == 0.0 and off["motion_geom_depth_s2"] == 0.0
+    g_lat, g_dep = 0.3, 0.05
+    v2 = np.sum(v**2, axis=1)
+    # an independent Gaussian of variance g |v|² C_geom,ii added to the model's error
+    extra = rng.normal(size=e.shape) * np.sqrt(np.column_stack([g_lat * v2 * c_geom[:, 0], g_lat * v2 * c_geom[:, 1],
+                                                                g_dep * v2 * c_geom[:, 2]]))
+    got = tune.fit_position_error_model(e + extra, c_geom, v, tilt2, geom_motion=True)
+    assert got["motion_geom_lat_s2"] == pytest.approx(g_lat, rel=0.25)
+    assert got["motion_geom_depth_s2"] == pytest.approx(g_dep, rel=0.25)
+    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.20), k

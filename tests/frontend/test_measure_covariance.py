@@ -60,3 +60,57 @@ def test_nonfinite_velocity_adds_nothing_and_the_result_stays_positive_definite(
                                     FX, FY, np.ones(3), 0.011, 0.036, 0.0095, 0.048)
     np.testing.assert_allclose(out, C)
     assert np.all(np.linalg.eigvalsh(out) > 0)
+
+
+def test_tilt_sin2_is_unbiased_for_a_noisy_measured_axis():
+    """A body axis tilted 8° from the ray, measured with 0.2 rad of tangent noise per axis:
+    the raw sin²θ of the measurement is mostly noise (≈ sin²θ + 2σ²), the corrected one
+    averages to the true sin²θ (second order in σ: within a few percent of 2σ²)."""
+    from frontend.measure import tilt_sin2
+
+    rng = np.random.default_rng(7)
+    ray = np.array([0.1, -0.05, 1.0])
+    ray /= np.linalg.norm(ray)
+    perp = np.cross(ray, [1.0, 0.0, 0.0])
+    perp /= np.linalg.norm(perp)
+    theta = math.radians(8.0)
+    b_true = -(math.cos(theta) * ray + math.sin(theta) * perp)
+    t1 = np.cross(b_true, perp)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(b_true, t1)
+    sigma = 0.2
+    n = 200000
+    d = rng.normal(0.0, sigma, (n, 2))
+    b = b_true + d[:, :1] * t1 + d[:, 1:] * t2
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    C = sigma**2 * (np.outer(t1, t1) + np.outer(t2, t2))
+    raw = tilt_sin2(b, ray)
+    fixed = tilt_sin2(b, np.broadcast_to(ray, b.shape), np.broadcast_to(C, (n, 3, 3)))
+    true = math.sin(theta) ** 2
+    assert raw.mean() > true + 1.5 * sigma**2  # the bias the correction removes
+    # The floor at 0 only adds (E[max(0, x)] ≥ E[x], here by up to a third of 2σ²); below
+    # the truth only by the second-order remainder of the expansion (≪ 0.15·2σ² at σ = 0.2).
+    assert -0.15 * 2 * sigma**2 < fixed.mean() - true < 0.35 * 2 * sigma**2
+    assert np.all(fixed >= 0) and np.all(fixed <= raw + 1e-12)
+    # exact without noise, and in any frame
+    assert math.isclose(float(tilt_sin2(b_true, ray, np.zeros((3, 3)))), true, rel_tol=1e-12)
+    assert float(tilt_sin2(np.array([np.nan, 0.0, 1.0]), ray)) == 0.0
+
+
+def test_added_variance_geometric_motion_term_scales_the_geometric_diagonal_by_speed_squared():
+    from frontend.measure import position_error_added_variance
+
+    cg = np.array([4e-4, 9e-4, 1e-2])
+    v = np.array([0.6, -0.8])  # |v| = 1 m/s
+    add = position_error_added_variance(5.0, v, 0.0, cg, 0.0, 0.0, 0.0, 0.0, 0.4, 0.02)
+    np.testing.assert_allclose(add, [0.4 * 4e-4, 0.4 * 9e-4, 0.02 * 1e-2], rtol=1e-12)
+    out = position_error_covariance(np.diag(cg), np.array([0.0, 0.0, 5.0]), None, v * np.array([FX, FY]) / 5.0, FX, FY,
+                                    np.array([0.2, 0.2, 0.1]), 0.0, 0.0, 0.0, 0.0, motion_geom_lat_s2=0.4,
+                                    motion_geom_depth_s2=0.02)
+    np.testing.assert_allclose(np.diag(out), [0.6 * 4e-4, 0.6 * 9e-4, 0.12 * 1e-2], rtol=1e-12)
+    # with the b_z covariance given, a level target's noise-only tilt adds nothing
+    bz = np.array([0.0, 0.05, -1.0])
+    bz /= np.linalg.norm(bz)
+    level = position_error_covariance(np.zeros((3, 3)), np.array([0.0, 0.0, 5.0]), bz, np.zeros(2), FX, FY, np.ones(3),
+                                      0.0, 0.0, 0.01, 0.08, cov_bz_c=np.diag([0.01, 0.01, 0.0]))
+    np.testing.assert_array_equal(level, np.zeros((3, 3)))
