@@ -338,6 +338,72 @@ def _bin_roi_events(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
     """ring[r, (b0 + ⌊(t − t0)/Δ_b⌋) mod L] += 1 for every event inside ROI r = (x0, y0, x1, y1)
     (inclusive); ``t0_us`` is the start of ring bin ``b0``.
 
+    Events in time order from ``t0_us`` on (a chunk's, as the frontend passes them): the bins'
+    event ranges are found first (a binary search per bin), then four ROIs per pass count each
+    range in registers with no test of time per event, added to the ring once per bin (the same
+    integers as :func:`_bin_roi_events_any_order`, which takes any other input: 5.5 -> 4.8 ns
+    per event in a replay of `validation`, the order check included)."""
+    n = ev.shape[0]
+    in_order = n == 0 or ev[0].t >= t0_us
+    for i in range(1, n):
+        if ev[i].t < ev[i - 1].t:
+            in_order = False
+            break
+    if not in_order:
+        _bin_roi_events_any_order(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring)
+        return
+    x0, y0, wx, wy, _ = roi_tests(rois, n_rois)
+    L = ring.shape[1]
+    bin_us = np.int64(round(1.0 / inv_bin_us))
+    # (first event, end, ring column) of each non-empty bin
+    seg = np.empty((min(n, (ev[n - 1].t - t0_us) // bin_us + 1) if n else 0, 3), dtype=np.int64)
+    n_seg = 0
+    i = 0
+    while i < n:
+        k = (ev[i].t - t0_us) // bin_us
+        edge = t0_us + (k + 1) * bin_us
+        lo, hi = i + 1, n  # first index at or after edge
+        while lo < hi:
+            mid = (lo + hi) >> 1
+            if ev[mid].t < edge:
+                lo = mid + 1
+            else:
+                hi = mid
+        seg[n_seg, 0], seg[n_seg, 1], seg[n_seg, 2] = i, lo, (b0 + k) % L
+        n_seg += 1
+        i = lo
+    for g in range(0, n_rois, 4):
+        r0, r1, r2, r3 = g, min(g + 1, n_rois - 1), min(g + 2, n_rois - 1), min(g + 3, n_rois - 1)
+        # a group of fewer than four repeats its last ROI; the repeats are not written back
+        ax0, ax1, ax2, ax3 = x0[r0], x0[r1], x0[r2], x0[r3]
+        ay0, ay1, ay2, ay3 = y0[r0], y0[r1], y0[r2], y0[r3]
+        wx0, wx1, wx2, wx3 = wx[r0], wx[r1], wx[r2], wx[r3]
+        wy0, wy1, wy2, wy3 = wy[r0], wy[r1], wy[r2], wy[r3]
+        n_g = min(4, n_rois - g)
+        for q in range(n_seg):
+            c0 = c1 = c2 = c3 = 0
+            for i in range(seg[q, 0], seg[q, 1]):
+                xu = np.uint64(ev[i].x)
+                yu = np.uint64(ev[i].y)
+                c0 += ((xu - ax0) <= wx0) & ((yu - ay0) <= wy0)
+                c1 += ((xu - ax1) <= wx1) & ((yu - ay1) <= wy1)
+                c2 += ((xu - ax2) <= wx2) & ((yu - ay2) <= wy2)
+                c3 += ((xu - ax3) <= wx3) & ((yu - ay3) <= wy3)
+            b = seg[q, 2]
+            ring[r0, b] += c0
+            if n_g > 1:
+                ring[r1, b] += c1
+            if n_g > 2:
+                ring[r2, b] += c2
+            if n_g > 3:
+                ring[r3, b] += c3
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin_roi_events_any_order(ev, rois, n_rois, t0_us, b0, inv_bin_us, ring):
+    """ring[r, (b0 + ⌊(t − t0)/Δ_b⌋) mod L] += 1 for every event inside ROI r = (x0, y0, x1, y1)
+    (inclusive); ``t0_us`` is the start of ring bin ``b0``.
+
     Four ROIs per pass over the events, each counted in a register for the current bin (the
     events come in time order; a bin is flushed when an event passes its end) and tested as
     unsigned offsets added as 0 or 1: which propeller an event belongs to is a coin flip for

@@ -179,3 +179,36 @@ def test_roi_binning_counts_each_event_in_its_own_bin():
         inside = (ev["x"] >= x0) & (ev["x"] <= x1) & (ev["y"] >= y0) & (ev["y"] <= y1)
         np.add.at(expected[r], col[inside], 1)
     np.testing.assert_array_equal(ring, expected)
+
+
+@pytest.mark.parametrize("case", ["in_order", "first_before_t0", "empty_bins", "one_event"])
+def test_roi_binning_of_events_in_time_order_equals_a_direct_count(case):
+    # The in-order path (bin ranges by binary search, no time test per event) against a direct
+    # count, with gaps of empty bins and the ring's wrap-around; events starting before t0 go
+    # to the any-order path and must still count right.
+    from frontend.rpm import _bin_roi_events
+
+    rng = np.random.default_rng(9)
+    n, bin_us, L, b0, t0 = 15_000, 250, 48, 40, 2_000_000
+    ev = np.zeros(n, dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+    ev["t"] = np.sort(rng.integers(t0, t0 + 10_000, n))
+    if case == "first_before_t0":
+        ev["t"][0] = t0 - 600
+    if case == "empty_bins":
+        ev = ev[(ev["t"] - t0) % 2000 < 700]  # runs of empty bins
+    if case == "one_event":
+        ev = ev[:1]
+    ev["x"], ev["y"] = rng.integers(0, 200, len(ev)), rng.integers(0, 150, len(ev))
+    rois = np.array([(10, 10, 80, 60), (50, 40, 120, 100), (130, 0, 199, 149), (1, 1, -1, -1), (60, 20, 70, 140)],
+                    dtype=np.int64)
+    ring = np.zeros((len(rois), L))
+    ring[:, 5] = 3.0  # counts already there stay and are added to
+    _bin_roi_events(ev, rois, len(rois), np.int64(t0), np.int64(b0), 1.0 / bin_us, ring)
+    expected = np.zeros_like(ring)
+    expected[:, 5] = 3.0
+    col = (b0 + (ev["t"] - t0) // bin_us) % L
+    for r, (x0, y0, x1, y1) in enumerate(rois):
+        inside = (ev["x"] >= x0) & (ev["x"] <= x1) & (ev["y"] >= y0) & (ev["y"] <= y1)
+        np.add.at(expected[r], col[inside], 1)
+    np.testing.assert_array_equal(ring, expected)
+    assert ring.sum() > 9.0 * len(rois) or case == "one_event"
