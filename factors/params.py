@@ -112,13 +112,17 @@ class NoiseParams:
                     the angle error 13° median, 36° at p90, 52° at p99.
       ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
                     of the measurement noise. *validation*: 0.5 with ``pos_bias_scale`` 0.2,
-                    refitted after the simulator's midpoint-pose fix (bb948c7) and the
-                    Measurer's refit (``tune_estimators.py fit``): the frontend's covariance,
-                    which carries the moving/tilted target's error
-                    (frontend.measure.position_error_covariance), has normalised RMS 1.12 / 0.94
-                    / 0.76 per camera axis on the PnP rows, rising from the slowest to the
-                    fastest image-speed quarter 0.65 → 1.26 (lateral), 0.58 → 0.91 (depth);
-                    6-D NEES in band kf / fixed-lag / batch 71 / 81 / 83 %; 0.8 / 0.4 (the
+                    rechecked after the Measurer's bias-corrected tilt term (83c3d99): NEES
+                    in band kf / fixed-lag / batch 78 / 87 / 89 % (0.35 / 0.2: 80 / 85 / 87
+                    with larger RMSE; 0.7 / 0.2: 75 / 87 / 88; 1.0 / 0.2: 73 / 86 / 88;
+                    0.7 / 0.1: 76 / 82 / 82; 0.5 / 0.3: 77 / 88 / 89), the frontend's PnP
+                    e/σ per camera axis then 1.06–1.55 lateral, 0.84–0.98 depth across the
+                    image-speed quarters. Before that, refitted after the simulator's
+                    midpoint-pose fix (bb948c7) and the Measurer's first refit
+                    (``tune_estimators.py fit``), whose covariance had normalised RMS 1.12 /
+                    0.94 / 0.76 per camera axis, rising from the slowest to the fastest
+                    image-speed quarter 0.65 → 1.26 (lateral), 0.58 → 0.91 (depth); 6-D NEES
+                    in band 71 / 81 / 83 %; 0.8 / 0.4 (the
                     previous defaults): 57 / 73 / 74 (below the band 24–40 %); 0.8 / 0.25:
                     63 / 79 / 78; 0.5 / 0.15: 72 / 81 / 83; 0.5 / 0.25: 69 / 82 / 82;
                     0.35 / 0.2: 72 / 83 / 83 with larger RMSE; q_vel 0.05 or 0.03 instead of
