@@ -13,7 +13,7 @@
 3. Peak RSS of ``propsense frontend`` on the same scenario simulated at two lengths.
 
     .venv/bin/python bench/bench_frontend.py [--log LOG_DIR] [--seconds S] [--duration 4] [--skip-rss]
-    .venv/bin/python bench/bench_frontend.py --log LOG_DIR --seconds 3 --compare-with OLD_TREE   # before/after
+    .venv/bin/python bench/bench_frontend.py --log LOG_DIR --seconds 3 --compare-with OLD_TREE [--pairs 5]   # before/after
 
 Without ``--log`` the script simulates the ``validation`` scenario into a temporary directory
 with ``propsense simulate``. The machine is shared: read ratios, not absolute numbers.
@@ -204,7 +204,9 @@ def compare_trees(log_dir: Path, seconds: float | None, other: Path, pairs: int 
     import json
     import os
 
+    ratios, sort_ratios = [], []
     for _ in range(pairs):
+        pair = []
         for tree in (other, ROOT):
             env = dict(os.environ, PYTHONPATH=str(tree))
             cmd = [sys.executable, str(Path(__file__).resolve()), "--log", str(log_dir), "--ab-child"]
@@ -212,9 +214,16 @@ def compare_trees(log_dir: Path, seconds: float | None, other: Path, pairs: int 
                 cmd += ["--seconds", str(seconds)]
             out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True).stdout
             r = json.loads(out.strip().splitlines()[-1])
+            pair.append(r)
             print(f"  {r['tree']}: {r['mev_per_s']:.2f} Mev/s CPU ({r['wall_mev_per_s']:.2f} wall), "
                   f"{r['ms_per_chunk']:.2f} ms/chunk; / np.sort {r['mev_per_s'] / r['sort_mev_per_s']:.3f}, "
                   f"/ STC alone {r['mev_per_s'] / r['stc_mev_per_s']:.3f}")
+        old, new = pair
+        ratios.append(new["mev_per_s"] / old["mev_per_s"])
+        sort_ratios.append((new["mev_per_s"] / new["sort_mev_per_s"]) / (old["mev_per_s"] / old["sort_mev_per_s"]))
+    print(f"  this checkout / {other}: Mev/s ratio per pair {', '.join(f'{x:.2f}' for x in ratios)} "
+          f"(median {np.median(ratios):.2f}); of the ratios to np.sort {', '.join(f'{x:.2f}' for x in sort_ratios)} "
+          f"(median {np.median(sort_ratios):.2f})")
 
 
 def peak_rss_mb(log_dir: Path) -> float:
@@ -250,6 +259,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compare-with", type=Path, metavar="TREE",
                     help="only compare the default CC frontend of this source tree (holding frontend/ and "
                          "propsense/, e.g. from git archive) with this checkout's, alternated child processes")
+    ap.add_argument("--pairs", type=int, default=2, help="alternated (old, this) child-process pairs of "
+                    "--compare-with (default: 2)")
     ap.add_argument("--ab-child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--skip-rss", action="store_true", help="skip the peak-RSS runs (two more simulations)")
     ap.add_argument("--rss-logs", nargs=2, type=Path, metavar=("SHORT", "LONG"),
@@ -261,7 +272,7 @@ def main(argv=None) -> int:
         if not args.log:
             ap.error("--compare-with needs --log")
         print(f"default CC frontend, {args.compare_with} vs {ROOT}, alternated:")
-        compare_trees(args.log, args.seconds, args.compare_with)
+        compare_trees(args.log, args.seconds, args.compare_with, args.pairs)
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="propsense-bench-fe-"))
     try:
