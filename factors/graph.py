@@ -21,7 +21,7 @@ from propsense.frames import GRAVITY_WORLD
 from . import graph_factors as gf
 from .graph_factors import TB, B, P, V, W, GraphModel
 from .inputs import StepData
-from .kf import estimate_row
+from .kf import estimate_row, write_row_values
 from .models import bz_rate
 from .params import NoiseParams
 
@@ -744,34 +744,8 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
 @numba.njit(cache=True)
 def _state_row_values(t_s, x, C, out):
     """The float values of :func:`estimates_from_states` for one state (ESTIMATE_DTYPE order
-    without ``flag``, see :func:`factors.kf.rows_from_values`)."""
-    bx, by, bz = x[6], x[7], x[8]
-    n2 = max(bx * bx + bz * bz, 1e-24)
-    n = math.sqrt(n2)
-    r2 = n2 + by * by
-    roll = math.asin(min(max(-by / math.sqrt(r2), -1.0), 1.0))
-    pitch = math.atan2(bx, bz)
-    k = by / r2
-    J = np.empty((2, 3))
-    J[0, 0], J[0, 1], J[0, 2] = k * bx / n, (k * by - 1.0) / n, k * bz / n
-    J[1, 0], J[1, 1], J[1, 2] = bz / n2, 0.0, -bx / n2
-    deg = 180.0 / np.pi
-    out[0] = t_s
-    for i in range(6):
-        out[1 + i] = x[i]
-        out[9 + i] = math.sqrt(max(C[i, i], 0.0))
-    out[7], out[8] = roll * deg, pitch * deg
-    for a in range(2):
-        v = 0.0
-        for i in range(3):
-            for j in range(3):
-                v += J[a, i] * C[6 + i, 6 + j] * J[a, j]
-        out[15 + a] = deg * math.sqrt(max(v, 0.0))
-    m = 17
-    for i in range(6):
-        for j in range(i + 1, 6):
-            out[m] = C[i, j]
-            m += 1
+    without ``flag``, see :func:`factors.kf.rows_from_values`): p, v at x[:6], b_z at x[6:9]."""
+    write_row_values(t_s, x, C, x[6:9], C[6:9, 6:9], out)
 
 
 def state_row(t_s: float, x: np.ndarray, C: np.ndarray, flag: int) -> np.ndarray:

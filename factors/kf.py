@@ -34,7 +34,8 @@ from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE, ESTIMATE_PV_PAIRS
 
 from .inputs import StepData
-from .models import E_Z, gravity, paper_orientation_predict, roll_pitch_and_jacobian
+from .models import (E_Z, gravity, orientation_predict_scalar, paper_orientation_predict, roll_pitch_and_jacobian,
+                     roll_pitch_jacobian_scalar)
 from .params import FLAG_UNOBSERVED, NoiseParams
 
 
@@ -165,25 +166,6 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
 
 
 @numba.njit(cache=True)
-def _orientation_predict(b0, b1, b2, wx, wy, dt, yaw):
-    """Compiled :func:`factors.models.paper_orientation_predict` (the same expressions)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    x, y, z = c * b0 + s * b1, -s * b0 + c * b1, b2
-    n = math.sqrt(max(x * x + z * z, 1e-24))
-    r = math.sqrt(n * n + y * y)
-    ct, st, sp, cp = z / n, x / n, -y / r, n / r
-    o0 = wx * ct + wy * st * sp
-    o1 = wy * cp
-    o2 = -wx * st + wy * ct * sp
-    w0, w1, w2 = c * o0 - s * o1, s * o0 + c * o1, o2
-    n0 = b0 + (w1 * b2 - w2 * b1) * dt
-    n1 = b1 + (w2 * b0 - w0 * b2) * dt
-    n2 = b2 + (w0 * b1 - w1 * b0) * dt
-    inv = 1.0 / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    return n0 * inv, n1 * inv, n2 * inv
-
-
-@numba.njit(cache=True)
 def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
              bias_pos_var, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos, sigma_lat,
              sigma_depth, t_s, out):
@@ -199,7 +181,7 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         accel[2] = specific_thrust * xb[2] + _G[2]
         thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
         _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var)
-        nb0, nb1, nb2 = _orientation_predict(xb[0], xb[1], xb[2], rate_x, rate_y, dt, yaw)
+        nb0, nb1, nb2 = orientation_predict_scalar(xb[0], xb[1], xb[2], rate_x, rate_y, dt, yaw)
         xb[0], xb[1], xb[2] = nb0, nb1, nb2
         for i in range(3, xb.shape[0]):
             xb[i] *= phi_b
@@ -215,24 +197,26 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         R[1, 1] = sigma_lat * sigma_lat
         R[2, 2] = sigma_depth * sigma_depth
         _update3(x, P, z_pos, R, 0, 6 if x.shape[0] == 9 else -1)
-    # the row: roll/pitch by the yaw-free decomposition, σ by first-order propagation
-    bx, by, bz = xb[0], xb[1], xb[2]
-    n2 = max(bx * bx + bz * bz, 1e-24)
-    n = math.sqrt(n2)
-    r2 = n2 + by * by
-    roll = math.asin(min(max(-by / math.sqrt(r2), -1.0), 1.0))
-    pitch = math.atan2(bx, bz)
-    k = by / r2
+    write_row_values(t_s, x, P, xb, Pb, out)
+
+
+@numba.njit(cache=True)
+def write_row_values(t_s, x, P, b, Pb, out):
+    """An estimate row's float values into ``out`` (``ROW_VALUES``: t, p, v, roll, pitch [°],
+    their 8 σ, the 15 p–v covariances, in ``ESTIMATE_DTYPE`` order without ``flag``) from
+    x[:6] = [p, v] with covariance P[:6, :6] and the body z-axis b[:3] with covariance
+    Pb[:3, :3]: roll and pitch by the paper's yaw-free decomposition, their σ by first-order
+    propagation, σ_φ² = J_φ P_b J_φᵀ (:func:`factors.models.roll_pitch_and_jacobian`)."""
+    roll, pitch, j00, j01, j02, j10, j11, j12 = roll_pitch_jacobian_scalar(b[0], b[1], b[2])
     J = np.empty((2, 3))
-    J[0, 0], J[0, 1], J[0, 2] = k * bx / n, (k * by - 1.0) / n, k * bz / n
-    J[1, 0], J[1, 1], J[1, 2] = bz / n2, 0.0, -bx / n2
+    J[0, 0], J[0, 1], J[0, 2] = j00, j01, j02
+    J[1, 0], J[1, 1], J[1, 2] = j10, j11, j12
     deg = 180.0 / np.pi
     out[0] = t_s
     for i in range(6):
         out[1 + i] = x[i]
-    out[7], out[8] = roll * deg, pitch * deg
-    for i in range(6):
         out[9 + i] = math.sqrt(max(P[i, i], 0.0))
+    out[7], out[8] = roll * deg, pitch * deg
     for a in range(2):
         v = 0.0
         for i in range(3):

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 
 from propsense.config import VehicleConfig
@@ -95,13 +96,19 @@ def paper_orientation_predict(b: np.ndarray, w_body: np.ndarray, dt: float, yaw:
     R e_x = R_z [cos θ, 0, −sin θ], R e_y = R_z [sin θ sin φ, cos φ, cos θ sin φ] with
     cos θ = b'_z/n, sin θ = b'_x/n, sin φ = −b'_y/r, cos φ = n/r (:func:`yaw_free_attitude`).
     """
+    return np.array(orientation_predict_scalar(float(b[0]), float(b[1]), float(b[2]), float(w_body[0]),
+                                               float(w_body[1]), float(dt), float(yaw)))
+
+
+@numba.njit(cache=True)
+def orientation_predict_scalar(b0, b1, b2, wx, wy, dt, yaw):
+    """:func:`paper_orientation_predict` on scalars, compiled (the one implementation: the KF's
+    compiled step calls it too); returns the three components of b⁺."""
     c, s = math.cos(yaw), math.sin(yaw)
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
     x, y, z = c * b0 + s * b1, -s * b0 + c * b1, b2
     n = math.sqrt(max(x * x + z * z, 1e-24))
     r = math.sqrt(n * n + y * y)
     ct, st, sp, cp = z / n, x / n, -y / r, n / r
-    wx, wy = float(w_body[0]), float(w_body[1])
     # ω in the yaw-free frame, then rotated by R_z(ψ)
     o0 = wx * ct + wy * st * sp
     o1 = wy * cp
@@ -111,7 +118,7 @@ def paper_orientation_predict(b: np.ndarray, w_body: np.ndarray, dt: float, yaw:
     n1 = b1 + (w2 * b0 - w0 * b2) * dt
     n2 = b2 + (w0 * b1 - w1 * b0) * dt
     inv = 1.0 / math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-    return np.array([n0 * inv, n1 * inv, n2 * inv])
+    return n0 * inv, n1 * inv, n2 * inv
 
 
 def bz_rate(b: np.ndarray, w: np.ndarray, yaw) -> np.ndarray:
@@ -180,15 +187,21 @@ def bz_rate_and_jacobians(b: np.ndarray, w: np.ndarray, yaw, jacobians: bool = T
 
 def roll_pitch_and_jacobian(b: np.ndarray) -> tuple[float, float, np.ndarray]:
     """φ = asin(−b_y/‖b‖), θ = atan2(b_x, b_z) [rad] and ∂(φ, θ)/∂b (2, 3) for one b."""
-    bx, by, bz = float(b[0]), float(b[1]), float(b[2])
+    roll, pitch, j00, j01, j02, j10, j11, j12 = roll_pitch_jacobian_scalar(float(b[0]), float(b[1]), float(b[2]))
+    return roll, pitch, np.array([[j00, j01, j02], [j10, j11, j12]])
+
+
+@numba.njit(cache=True)
+def roll_pitch_jacobian_scalar(bx, by, bz):
+    """:func:`roll_pitch_and_jacobian` on scalars, compiled (the one implementation: the compiled
+    estimate rows call it too); returns φ, θ and ∂(φ, θ)/∂b row by row."""
     n2 = max(bx * bx + bz * bz, 1e-24)
     n = math.sqrt(n2)
     r2 = n2 + by * by
     roll = math.asin(min(max(-by / math.sqrt(r2), -1.0), 1.0))
     pitch = math.atan2(bx, bz)
     k = by / r2
-    J = np.array([[k * bx / n, (k * by - 1.0) / n, k * bz / n], [bz / n2, 0.0, -bx / n2]])
-    return roll, pitch, J
+    return roll, pitch, k * bx / n, (k * by - 1.0) / n, k * bz / n, bz / n2, 0.0, -bx / n2
 
 
 def gravity() -> np.ndarray:
