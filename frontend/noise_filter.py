@@ -43,6 +43,7 @@ from numba.extending import intrinsic
 from propsense.events import EVENT_DTYPE
 
 from .detection import _fold_window_hist
+from .event_frame import _accumulate
 
 # The int32 maps' "never" (the int16 maps use -32768).
 _NEVER = np.int32(-(2**31))
@@ -185,17 +186,6 @@ def _copy_in_sensor(ev, width, height, keep, out):
     return n_kept, n_out
 
 
-@numba.njit(cache=True, nogil=True)
-def _frame_of_kept(ev, frame, col_of_x, row_of_y):
-    for i in range(ev.shape[0]):
-        r = row_of_y[ev[i].y]
-        c = col_of_x[ev[i].x]
-        if r >= 0 and c >= 0:
-            v = frame[r, c]
-            if v < 65535:
-                frame[r, c] = v + 1
-
-
 class NoiseFilter:
     """Streaming noise filter over a ``width`` x ``height`` sensor.
 
@@ -304,7 +294,7 @@ class NoiseFilter:
         # `validation`, 19 ns per event with the filter against 21-24 ns when they were folded into
         # the filter's loop (their stores then queue behind the map's cache misses).
         if frame is not None:
-            _frame_of_kept(kept, *frame)
+            _accumulate(kept, frame[1], frame[2], frame[0])
         if windows is not None and windows.owner.size > 0:
             oh, ow = windows.owner.shape
             if len(self._hist) < oh * ow + 1:
