@@ -43,6 +43,7 @@ import factors
 from eval import metrics as M
 from eval.sequence import STATE_COMPONENTS, evaluate_state
 from eval.truth import GroundTruth
+from propsense.errors import PropsenseError
 from propsense.estimation import backend_file_stem, run_backend
 from propsense.flightlog import FlightLog
 from propsense.frames import quat_to_rotmat, slerp_quat
@@ -488,4 +489,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    try:
+        raise SystemExit(main())
+    except PropsenseError as exc:  # a missing or malformed log / frontend output: one line
+        print(f"tune_estimators.py: {exc}", file=sys.stderr)
+        raise SystemExit(2)
