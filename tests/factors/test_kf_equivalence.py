@@ -81,7 +81,12 @@ def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
 
 def test_graph_as_a_filter_reproduces_the_kf(flight):
     """iSAM2 fixed-lag on the KF's linear models: every newest-state estimate and σ equals the KF's."""
-    noise = sf.synthetic_noise()
+    _assert_graph_filter_is_the_kf(flight, sf.synthetic_noise())
+
+
+def _assert_graph_filter_is_the_kf(flight, noise) -> np.ndarray:
+    """Run the KF and the fixed-lag graph on the KF's linear models over ``flight``; assert
+    that every newest-state row (flags, estimates, σ, covariances) agrees; return the KF's rows."""
     inputs = flight.inputs()
     kf = KFEstimator(flight.vehicle, noise)
     graph = FixedLagEstimator(flight.vehicle, noise, lag_s=0.2, model=GraphModel(rotation="paper", kf_linear=True))
@@ -96,6 +101,7 @@ def test_graph_as_a_filter_reproduces_the_kf(flight):
         # Double precision through two different factorisations of a problem whose first
         # prior is 100 m wide: agreement to ~1e-9 relative is numerical precision here.
         np.testing.assert_allclose(b[c], a[c], rtol=0, atol=1e-8 * scale, err_msg=c)
+    return a
 
 
 def _bias_noise():
@@ -140,18 +146,9 @@ def test_graph_as_a_filter_reproduces_the_kf_with_measurement_biases(flight):
     """The same equivalence with the Gauss–Markov bias states in both (the default model):
     the graph's bias factors are the KF's augmented filters, to numerical precision."""
     noise = _bias_noise()
-    inputs = flight.inputs()
-    kf = KFEstimator(flight.vehicle, noise)
-    graph = FixedLagEstimator(flight.vehicle, noise, lag_s=0.2, model=GraphModel(rotation="paper", kf_linear=True))
-    a = np.concatenate([kf.push(i) for i in inputs])
-    b = np.concatenate([graph.push(i) for i in inputs])
-    white = np.concatenate([KFEstimator(flight.vehicle, noise.paper()).push(i) for i in inputs])
+    a = _assert_graph_filter_is_the_kf(flight, noise)
+    white = np.concatenate([KFEstimator(flight.vehicle, noise.paper()).push(i) for i in flight.inputs()])
     assert np.max(np.abs(white["px_sigma"] - a["px_sigma"])) > 1e-3  # the biases do change the KF
-    for c in a.dtype.names:
-        if c == "flag":
-            continue
-        scale = max(1.0, float(np.max(np.abs(a[c]))))
-        np.testing.assert_allclose(b[c], a[c], rtol=0, atol=1e-8 * scale, err_msg=c)
 
 
 def test_compiled_kf_update_is_the_textbook_update():
