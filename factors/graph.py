@@ -21,7 +21,7 @@ from propsense.frames import GRAVITY_WORLD
 from . import graph_factors as gf
 from .graph_factors import TB, B, P, V, W, GraphModel
 from .inputs import StepData
-from .kf import estimate_row, write_row_values
+from .kf import write_row_values
 from .models import bz_rate
 from .params import NoiseParams
 
@@ -251,11 +251,6 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     if lay.bz_bias is not None:
         x[:, lay.bz_bias] = np.exp(-dt / noise.bz_bias_tau_s)[:, None] * x_prev[:, lay.bz_bias]
     return x
-
-
-def rows_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flags: np.ndarray) -> list[np.ndarray]:
-    """ESTIMATE_DTYPE rows of states (N, D) with covariances (N, D, D)."""
-    return list(estimates_from_states(t_s, X, covs, flags))
 
 
 def estimates_from_states(t_s: np.ndarray, X: np.ndarray, covs: np.ndarray, flags: np.ndarray) -> np.ndarray:

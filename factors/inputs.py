@@ -75,17 +75,6 @@ _DOWN = np.array([0.0, 0.0, -1.0])
 BIAS_HOLD_DEPTH_M = 5.0
 
 
-def _finite_positive_definite(C: np.ndarray) -> bool:
-    """Sylvester's criterion on a symmetric 3×3 (leading minors > 0), NaN-safe."""
-    if not np.isfinite(C).all():
-        return False
-    m1 = C[0, 0]
-    m2 = C[0, 0] * C[1, 1] - C[0, 1] * C[1, 0]
-    m3 = (C[0, 0] * (C[1, 1] * C[2, 2] - C[1, 2] * C[2, 1]) - C[0, 1] * (C[1, 0] * C[2, 2] - C[1, 2] * C[2, 0])
-          + C[0, 2] * (C[1, 0] * C[2, 1] - C[1, 1] * C[2, 0]))
-    return bool(m1 > 1e-12 and m2 > 1e-24 and m3 > 1e-36)
-
-
 @numba.njit(cache=True)
 def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torque_matrix):
     """Compiled :meth:`InputConditioner.condition_rpm` plus the three linear maps of Ω²

@@ -46,14 +46,6 @@ _ALL3 = slice(0, 3)
 _ZERO3 = np.zeros(3)
 
 
-def position_transition(dt: float, accel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The paper's F (6×6) and u (6,) for a step Δt with world acceleration a."""
-    F = np.eye(6)
-    F[0:3, 3:6] = np.eye(3) * dt
-    u = np.concatenate([0.5 * accel * dt * dt, accel * dt])
-    return F, u
-
-
 def inv3_sym(S: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive-definite 3×3 by the adjugate.
 

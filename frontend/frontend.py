@@ -196,11 +196,6 @@ class Frontend:
         """Delay between an RPM estimate's instant (window centre) and its availability (window end)."""
         return self.rpm_bank.latency_s
 
-    def _position_at(self, pid: int, t_s: float) -> tuple[float, float]:
-        """The propeller's tracked centre at the chunk nearest ``t_s`` (the RPM window's centre)."""
-        u, v = _positions_at(self._hist, self._hist_n, np.array([pid], dtype=np.int64), float(t_s))[0]
-        return float(u), float(v)
-
     def _crop_cells(self):
         """Cell window around the four propellers tracked in the previous chunk, or None (whole frame)."""
         cfg = self.config

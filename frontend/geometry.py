@@ -108,10 +108,6 @@ def _camera_constants(camera: CameraConfig) -> _CameraConstants:
     return c
 
 
-def _has_distortion(camera: CameraConfig) -> bool:
-    return _camera_constants(camera).has_distortion
-
-
 @numba.njit(cache=True, inline="always")
 def _brown_conrady(x, y, k1, k2, p1, p2, k3):
     """The lens polynomial of :func:`_project_kernel` at normalised ``(x, y)``: the distorted

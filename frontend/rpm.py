@@ -641,22 +641,6 @@ class RpmBank:
         """t_avail − t_s of every estimate: half the window."""
         return 0.5 * self.window_s
 
-    def _ring_slices(self, b_from: int, b_to: int) -> list[slice]:
-        """Ring positions of absolute bins [b_from, b_to) as at most two slices."""
-        a, n = b_from % self.L, b_to - b_from
-        if a + n <= self.L:
-            return [slice(a, a + n)]
-        return [slice(a, self.L), slice(0, a + n - self.L)]
-
-    def _clear(self, b_from: int, b_to: int) -> None:
-        if b_to - b_from >= self.L:
-            self.ring[:] = 0.0
-            self.covered[:] = False
-            return
-        for sl in self._ring_slices(b_from, b_to):
-            self.ring[:, sl] = 0.0
-            self.covered[:, sl] = False
-
     def _open(self, t_start_us: int, t_end_us: int, cover: np.ndarray) -> tuple[int, int]:
         """Clear the ring bins a chunk opens and mark them covered for the propellers with
         ``cover[p]``; returns (first, last) absolute bin of the chunk."""
