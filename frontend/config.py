@@ -30,7 +30,9 @@ class FrontendConfig:
         The last-timestamp map of every pixel carries across chunks.
     Event frames (Sec. III-B)
         one frame per chunk (the chunk length is the iterator's, 10 ms by default); counts
-        are accumulated on a grid of ``frame_cell_px`` x ``frame_cell_px`` pixel cells.
+        are accumulated on a grid of ``frame_cell_px`` x ``frame_cell_px`` pixel cells (by default
+        derived from ``max_range_m``, as the detector's other pixel thresholds: see
+        :func:`frontend.frontend.pixel_scale`).
     Detection (Sec. III-B.1 and III-B.2) — see :mod:`frontend.detection`.
     Tracking (Sec. III-C) — Norfair, Euclidean distance on centroids, see :mod:`frontend.tracking`.
     Frequency (Sec. III-D) — see :mod:`frontend.rpm`.
@@ -43,8 +45,20 @@ class FrontendConfig:
     filter_window_us: int = 2000  # [µs] neighbourhood support window
     filter_min_support: int = 1  # [neighbours] needed for "stc"
 
+    # --- pixel scale: the detector is sized for the farthest target it must see; its pixel thresholds
+    # (frame cell, blob area gate, re-detection gates, least morphology radius) follow from the apparent
+    # propeller radius there, r_far = f R / max_range_m (frontend.frontend.pixel_scale), so they carry over
+    # between resolutions and lenses. At 1280x720 (f = 1030 px, R = 0.127 m: r_far = 10.9 px) they equal the
+    # fixed values tuned before (2 px cells, 150 px², 6 px, 200 events); at 640x360 fixed ones lost the
+    # target beyond ~7 m (README, frontend).
+    max_range_m: float = 12.0  # [m] farthest observer-target distance the CC detector and re-detection look for
+
     # --- event frame
-    frame_cell_px: int = 2  # [px] side of the square cell the frame counts events in
+    frame_cell_px: int = 0  # [px] side of the square cell the frame counts events in; 0: the largest whole
+    #                         number of px (at most 2, the tuned cell) keeping r_far frame_cells_per_far_radius
+    #                         cells or more (2 at 1280x720, 1 at 640x360)
+    frame_cells_per_far_radius: float = 5.0  # [cells] so that the 1-cell morphology floor stays within
+    #                                          cc_erosion_fraction (0.2) of every disk in range
 
     # --- connected-components detector
     cc_density_radius_cells: int = 0  # [cells] the density map averages counts over (2r+1)² cells (0: none)
@@ -60,7 +74,9 @@ class FrontendConfig:
     cc_redetect_every: int = 10  # [chunks] 0: CC on every chunk; N: CC every N-th chunk (and whenever fewer than
     #                             four propellers are tracked), re-detection in the tracked ellipses in between
     cc_kernel: str = "ellipse"  # structuring element: "ellipse" (disc) | "rect" (square: 3-4x faster morphology)
-    cc_min_area_px: float = 150.0  # [px²] smaller blobs are not propellers
+    cc_min_area_fill: float = 0.6  # blobs whose eroded area is below this fraction of the eroded area of a disk
+    #                                at max_range_m, π (r_far − cc_erosion_cells · cell)², are not propellers
+    #                                (a fixed 150 px² before: a 640x360 disk beyond 7.3 m eroded below it)
     cc_max_area_px: float = 60000.0  # [px²] larger blobs are not one propeller
 
     # --- HDBSCAN detector
@@ -75,8 +91,11 @@ class FrontendConfig:
     #                               re-detected from the events inside its grown ellipse (1: HDBSCAN every chunk)
 
     # --- re-detection between full detections (cc_redetect_every, hdbscan_full_every)
-    redetect_min_events: int = 200  # [events] in a tracked propeller's grown ellipse to re-detect it
-    redetect_min_major_px: float = 6.0  # [px] least semi-major axis of a re-detected propeller
+    # (events of a disk scale with its area, its axes with its radius: both relative to the disk at max_range_m)
+    redetect_min_event_density: float = 0.536  # [events/px²] per chunk over that disk's area π r_far², in a tracked
+    #                                            propeller's grown ellipse to re-detect it (200 events at 1280x720)
+    redetect_min_major_fraction: float = 0.55  # least semi-major axis of a re-detected propeller, over r_far
+    #                                            (6 px at 1280x720)
 
     # --- detections handed to the tracker
     max_detections: int = 8  # keep the largest (by event count)
@@ -130,7 +149,7 @@ class FrontendConfig:
             v = getattr(self, f.name)
             if isinstance(v, (int, float)) and not isinstance(v, bool) and v < 0:
                 bad(f.name, f"must be >= 0, got {v!r}")
-        for name in ("filter_window_us", "frame_cell_px", "rpm_bin_us", "rpm_window_ms", "rpm_zero_pad",
+        for name in ("filter_window_us", "max_range_m", "frame_cells_per_far_radius", "rpm_bin_us", "rpm_window_ms", "rpm_zero_pad",
                      "rpm_min", "rpm_max", "hdbscan_max_points", "hdbscan_min_cluster_size",
                      "hdbscan_full_every", "rpm_every"):
             if getattr(self, name) <= 0:

@@ -219,14 +219,16 @@ class ConnectedComponentsDetector:
     a quarter of the propeller radius), whatever the distance, so with ``erosion_fraction`` > 0
     the erosion radius follows the disks' apparent size: ``max(erosion_cells,
     round(erosion_fraction · r / cell_px))`` with r = :attr:`disk_radius_px`, which the caller
-    sets from the tracked disks (None: the fixed radius). Before the erosion, a closing of
-    radius ``round(closing_fraction · r / cell_px)`` fills the holes of a disk whose blades did
-    not contrast with the ground behind everywhere.
+    sets from the tracked disks, never below ``min_disk_radius_px`` (the smallest disk in range;
+    r is that floor before any disk was tracked; the fixed radius when both are unset). Before
+    the erosion, a closing of radius ``round(closing_fraction · r / cell_px)`` fills the holes
+    of a disk whose blades did not contrast with the ground behind everywhere.
     """
 
     def __init__(self, cell_px: int, min_events_per_cell: float = 2.0, erosion_cells: int = 1,
                  min_area_px: float = 150.0, max_area_px: float = 60000.0, density_radius_cells: int = 0,
-                 erosion_fraction: float = 0.0, closing_fraction: float = 0.0, kernel_shape: str = "ellipse"):
+                 erosion_fraction: float = 0.0, closing_fraction: float = 0.0, kernel_shape: str = "ellipse",
+                 min_disk_radius_px: float = 0.0):
         self.cell_px = int(cell_px)
         self.min_events_per_cell = float(min_events_per_cell)
         self.density_k = 2 * int(density_radius_cells) + 1
@@ -238,18 +240,31 @@ class ConnectedComponentsDetector:
         # Square elements are separable (two 1-D passes): 3-4x faster than discs at radius 3-5.
         self._shape = cv2.MORPH_RECT if kernel_shape == "rect" else cv2.MORPH_ELLIPSE
         self.disk_radius_px: float | None = None
+        self.min_disk_radius_px = float(min_disk_radius_px)
         self._kernels: dict[int, np.ndarray] = {}
         self._binary = None
 
+    def sizing_radius_px(self) -> float | None:
+        """The disk radius the morphology is sized by: :attr:`disk_radius_px`, never below
+        :attr:`min_disk_radius_px` (the smallest disk looked for: sizing for a smaller one only
+        fragments the disks, whose radius then reads smaller still); None when neither is known."""
+        r = self.disk_radius_px
+        r = r if r is not None and np.isfinite(r) else None
+        if self.min_disk_radius_px > 0:
+            return max(r, self.min_disk_radius_px) if r is not None else self.min_disk_radius_px
+        return r
+
     def erosion_radius_cells(self) -> int:
         g = self.erosion_cells
-        if self.erosion_fraction > 0 and self.disk_radius_px is not None and np.isfinite(self.disk_radius_px):
-            g = max(g, int(round(self.erosion_fraction * self.disk_radius_px / self.cell_px)))
+        r = self.sizing_radius_px()
+        if self.erosion_fraction > 0 and r is not None:
+            g = max(g, int(round(self.erosion_fraction * r / self.cell_px)))
         return g
 
     def closing_radius_cells(self) -> int:
-        if self.closing_fraction > 0 and self.disk_radius_px is not None and np.isfinite(self.disk_radius_px):
-            return int(round(self.closing_fraction * self.disk_radius_px / self.cell_px))
+        r = self.sizing_radius_px()
+        if self.closing_fraction > 0 and r is not None:
+            return int(round(self.closing_fraction * r / self.cell_px))
         return 0
 
     def _kernel(self, g: int):

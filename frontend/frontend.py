@@ -50,6 +50,61 @@ def radius_over_spacing(vehicle: VehicleConfig) -> float:
     return float(vehicle.propeller_radius_m / np.min(d))
 
 
+TUNED_CELL_PX = 2  # [px] the frame cell the detector's fractions were tuned with (at 1280x720)
+
+
+@dataclass(frozen=True)
+class PixelScale:
+    """The CC detector's and the re-detection's pixel thresholds (see :func:`pixel_scale`).
+
+    ``far_radius_px`` r_far: apparent radius of a propeller at ``max_range_m``; ``cell_px`` the
+    frame cell; ``min_area_px`` the eroded-blob area gate; ``redetect_min_major_px`` and
+    ``redetect_min_events`` the re-detection gates; ``min_disk_radius_px`` the least disk radius
+    the morphology is sized for (r_far).
+    """
+
+    far_radius_px: float
+    cell_px: int
+    min_area_px: float
+    redetect_min_major_px: float
+    redetect_min_events: int
+
+    @property
+    def min_disk_radius_px(self) -> float:
+        return self.far_radius_px
+
+
+def pixel_scale(focal_px: float, propeller_radius_m: float, cfg: FrontendConfig) -> PixelScale:
+    """Pixel thresholds from the farthest target the detector looks for (``cfg.max_range_m``).
+
+    A propeller of radius R at depth Z appears with radius r = f R / Z (pinhole), so the
+    smallest disk in range is r_far = f R / Z_max. From it:
+
+    * cell c (unless ``frame_cell_px`` fixes it): the largest whole number of px, at most the
+      tuned 2, with r_far / c >= ``frame_cells_per_far_radius``. The morphology works in whole
+      cells (erosion at least 1 cell, radii round(fraction · r / c)); with 2 px cells a 640x360
+      disk at 9 m (r = 7.3 px) is 3.6 cells across its radius, so the 1-cell erosion floor took
+      0.27 r and the closing (round(0.15 · 3.6) = 1 cell) bridged the 1.7 cm between disk and
+      centre plate; 5 cells per radius keeps the 1-cell floor within ``cc_erosion_fraction`` r;
+    * area gate: ``cc_min_area_fill`` · π (r_far − ``cc_erosion_cells`` · c)², the eroded area
+      of the disk at Z_max, times the fraction of it a disk with holes still fills;
+    * re-detection: at least ``redetect_min_major_fraction`` · r_far semi-major axis and
+      ``redetect_min_event_density`` · π r_far² events (a disk's events scale with its area).
+
+    At 1280x720 (f = 1030 px, r_far = 10.9 px at 12 m) these are the fixed values tuned
+    before: 2 px cells, 149 px² (150), 6.0 px, 200 events.
+    """
+    r_far = float(focal_px) * float(propeller_radius_m) / float(cfg.max_range_m)
+    cell = int(cfg.frame_cell_px)
+    if cell <= 0:
+        cell = max(1, min(TUNED_CELL_PX, int(math.floor(r_far / cfg.frame_cells_per_far_radius))))
+    eroded = max(r_far - cfg.cc_erosion_cells * cell, 0.0)
+    return PixelScale(
+        far_radius_px=r_far, cell_px=cell, min_area_px=cfg.cc_min_area_fill * math.pi * eroded**2,
+        redetect_min_major_px=cfg.redetect_min_major_fraction * r_far,
+        redetect_min_events=int(round(cfg.redetect_min_event_density * math.pi * r_far**2)))
+
+
 def apparent_disk_radius_px(detected: np.ndarray, tracked: np.ndarray, radius_over_spacing: float) -> float:
     """Apparent propeller radius [px] the CC morphology is sized by.
 
@@ -146,12 +201,14 @@ class Frontend:
         cfg.validate()
         self.filter = NoiseFilter(camera.width, camera.height, cfg.filter_mode, cfg.filter_window_us,
                                   cfg.filter_min_support)
-        self._frame = np.zeros(frame_shape(camera.width, camera.height, cfg.frame_cell_px), dtype=np.uint16)
+        self.scale = scale = pixel_scale(camera.focal_px, vehicle.propeller_radius_m, cfg)
+        self._frame = np.zeros(frame_shape(camera.width, camera.height, scale.cell_px), dtype=np.uint16)
         if cfg.detector == "cc":
-            self.detector = ConnectedComponentsDetector(cfg.frame_cell_px, cfg.cc_min_events_per_cell,
-                                                        cfg.cc_erosion_cells, cfg.cc_min_area_px, cfg.cc_max_area_px,
+            self.detector = ConnectedComponentsDetector(scale.cell_px, cfg.cc_min_events_per_cell,
+                                                        cfg.cc_erosion_cells, scale.min_area_px, cfg.cc_max_area_px,
                                                         cfg.cc_density_radius_cells, cfg.cc_erosion_fraction,
-                                                        cfg.cc_closing_fraction, cfg.cc_kernel)
+                                                        cfg.cc_closing_fraction, cfg.cc_kernel,
+                                                        min_disk_radius_px=scale.min_disk_radius_px)
         else:
             self.detector = HdbscanDetector(cfg.hdbscan_max_points, cfg.hdbscan_min_cluster_size,
                                             cfg.hdbscan_min_samples, cfg.hdbscan_min_major_px, cfg.hdbscan_min_events)
@@ -205,7 +262,7 @@ class Frontend:
             return None
         r = float(np.median(rows["semi_major_px"]))
         m = max(20.0, r)
-        c = cfg.frame_cell_px
+        c = self.scale.cell_px
         x0, x1 = float(rows["bbox_x0"].min()) - m, float(rows["bbox_x1"].max()) + m
         y0, y1 = float(rows["bbox_y0"].min()) - m, float(rows["bbox_y1"].max()) + m
         return (int(y0 // c), int(y1 // c) + 1, int(x0 // c), int(x1 // c) + 1)
@@ -244,7 +301,7 @@ class Frontend:
         frame = windows = None
         if full_cc:
             self._frame.fill(0)
-            frame = (self._frame,) + _luts(self.camera.width, self.camera.height, cfg.frame_cell_px)
+            frame = (self._frame,) + _luts(self.camera.width, self.camera.height, self.scale.cell_px)
         elif not full_hdbscan:
             windows = redetect_windows(self._last_rows, sensor=(self.camera.width, self.camera.height))
         t1, c1 = time.perf_counter(), time.thread_time()
@@ -260,8 +317,8 @@ class Frontend:
         elif full_hdbscan:
             dets = self.detector.detect(None, events, t_mid)
         else:
-            dets = rows_from_windows(windows, t_mid, min_events=cfg.redetect_min_events,
-                                     min_major_px=cfg.redetect_min_major_px)
+            dets = rows_from_windows(windows, t_mid, min_events=self.scale.redetect_min_events,
+                                     min_major_px=self.scale.redetect_min_major_px)
         if len(dets) > cfg.max_detections:
             dets = dets[np.argsort(-dets["n_events"], kind="stable")[: cfg.max_detections]]
         t3, c3 = time.perf_counter(), time.thread_time()
