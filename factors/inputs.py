@@ -3,8 +3,10 @@
 The same conditioning runs for every back-end, so they see identical inputs:
 
 * Motor speeds: an unknown Ω_i is held at its last known value; a motor never seen takes the
-  mean Ω² of the known ones; with none ever known, hover (T = m g shared equally). Any
-  substitution sets ``FLAG_RPM_INCOMPLETE``.
+  mean Ω² of the known ones; with none ever known, hover (T = m g shared equally). An Ω_i whose
+  Ω² is more than ``NoiseParams.rpm_gate_ratio`` times off the median of the four (a spectral
+  peak at the band floor, a track on something else) counts as unknown. Any substitution sets
+  ``FLAG_RPM_INCOMPLETE``.
 * Position: the frontend's covariance plus ``sigma_lat_floor_m``² across the camera ray (an
   error source the frontend's covariance does not carry), times ``pos_cov_scale`` (the
   residuals are correlated over many chunks, see NoiseParams), when finite and positive definite, else the fallback σ_lat, σ_depth = k Z² along the ray. The lateral and depth
@@ -76,15 +78,42 @@ BIAS_HOLD_DEPTH_M = 5.0
 
 
 @numba.njit(cache=True)
-def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torque_matrix):
+def _median_finite(a):
+    """Median of the finite entries of a short array (NaN when there are none)."""
+    vals = np.sort(a[np.isfinite(a)])
+    m = vals.shape[0]
+    if m == 0:
+        return np.nan
+    return vals[m // 2] if m % 2 else 0.5 * (vals[m // 2 - 1] + vals[m // 2])
+
+
+@numba.njit(cache=True)
+def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torque_matrix, gate_ratio):
     """Compiled :meth:`InputConditioner.condition_rpm` plus the three linear maps of Ω²
     (thrust, the paper's rates, the torque's angular acceleration). Updates ``last_sq`` in place.
-    Compiled because at 100 Hz numpy's per-call overhead on 4-element arrays dominates."""
+    Compiled because at 100 Hz numpy's per-call overhead on 4-element arrays dominates.
+
+    With ``gate_ratio`` g > 1, a motor whose Ω² is outside [m/g, g m], m the median Ω² of all
+    motors (the given ones, else their held values), is treated as unknown: an attitude-controlled
+    quadrotor's motors stay close to each other in Ω² (±10 % on the validation flight's truth),
+    so such a value is a wrong spectral peak, not a speed."""
     n = om.shape[0]
+    given = np.empty(n)
+    for i in range(n):
+        given[i] = om[i] * om[i]
+    if gate_ratio > 1.0:
+        ref = np.empty(n)
+        for i in range(n):
+            ref[i] = given[i] if math.isfinite(given[i]) else last_sq[i]
+        med = _median_finite(ref)
+        if math.isfinite(med) and med > 0:
+            for i in range(n):
+                if math.isfinite(given[i]) and (given[i] > gate_ratio * med or given[i] * gate_ratio < med):
+                    given[i] = np.nan
     sq = np.empty(n)
     incomplete = False
     for i in range(n):
-        v = om[i] * om[i]
+        v = given[i]
         if math.isfinite(v):
             last_sq[i] = v
         else:
@@ -207,7 +236,7 @@ class InputConditioner:
         if om.shape != (n,):
             raise ValueError(f"omega_rad_s must have one value per motor ({n}), got shape {om.shape}")
         return _condition_rpm_kernel(om, self._last_omega_sq, self._hover_omega_sq, self._thrust_row,
-                                     self._paper_rates_matrix, self._torque_matrix)
+                                     self._paper_rates_matrix, self._torque_matrix, float(self.noise.rpm_gate_ratio))
 
     def position(self, m) -> tuple[bool, np.ndarray, np.ndarray, float, float]:
         """(ok, z, world covariance, σ_lat, σ_depth) of a measurement row (or its ``item()`` tuple)."""

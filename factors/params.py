@@ -174,6 +174,19 @@ class NoiseParams:
                     (fixed-lag RMSE x / y / z 1.88 / 1.90 / 7.10 cm, NEES in band fixed-lag /
                     batch 81.4 / 83.0 %; 0: 1.97 / 1.96 / 7.17 cm, 82.3 / 82.8 %; 1.5: 1.80 /
                     1.82 / 6.38 cm, 79.5 / 78.6 %; 4: 1.96 / 1.97 / 7.33 cm, 82.0 / 82.9 %).
+    Motor speeds (beyond the paper; every back-end, input conditioning, see inputs):
+      ``rpm_gate_ratio`` g: a motor's Ω² outside [m/g, g m] of the median m over the motors
+                    is treated as unknown (held). The frontend's rare wrong peaks sit at the
+                    band floor (~1500–1700 RPM against 4700–5600: Ω² ratio ~0.1; validation:
+                    19 of 7396 valid rows, held by the causal look-up for up to 0.1 s, which put
+                    up to −5 m/s² into T/m and −87 rad/s² into the torque), while the true Ω²
+                    stay within ±10 % of the median on validation. 2 leaves a 5× margin on that
+                    spread (the truth of every scenario stays inside +20 / −17 %, checked, not
+                    tuned on); 0 turns the gate off (paper). *validation*: kf / fixed-lag /
+                    batch pz RMSE 14.49 / 7.46 / 7.68 cm → 13.77 / 8.31 / 7.43, vz 0.52 / 0.10 /
+                    0.12 → 0.43 / 0.09 / 0.10 m/s, KF roll / pitch 14.2 / 15.7° → 13.5 / 13.3°;
+                    the fixed-lag's pz is worse (3–6 s, a partial view, where the wrong thrust
+                    dip happened to offset a drift).
     Priors and numerics:
       ``init_sigma_pos_m`` σ of the position prior before any position measurement,
       ``init_sigma_vel``, ``init_sigma_bz``, ``init_sigma_rate``, ``init_sigma_torque_bias``
@@ -210,6 +223,7 @@ class NoiseParams:
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
     robust_huber_k: float = 2.5
+    rpm_gate_ratio: float = 2.0
 
     @property
     def pos_bias(self) -> bool:
@@ -222,11 +236,13 @@ class NoiseParams:
         return self.bz_bias_scale > 0 and self.bz_bias_tau_s > 0
 
     def paper(self) -> "NoiseParams":
-        """These noises on the paper's model: white measurement noise (no bias states) and the
-        KF's process noise exactly as the paper's (no thrust-direction term)."""
+        """These noises on the paper's model: white measurement noise (no bias states), every
+        motor speed taken as given (no consistency gate) and the KF's process noise exactly as
+        the paper's (no thrust-direction term)."""
         from dataclasses import replace
 
-        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, robust_huber_k=0.0)
+        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, robust_huber_k=0.0,
+                       rpm_gate_ratio=0.0)
 
 
 def empty_measurement(t_s: float) -> np.void:

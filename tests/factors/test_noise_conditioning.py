@@ -100,3 +100,32 @@ def test_measurement_bias_covariance_follows_the_measurement_and_is_held_through
     assert not gap.pos_ok and not gap.bz_ok
     np.testing.assert_allclose(gap.bias_pos_cov, s.bias_pos_cov)
     assert gap.bias_bz_var == s.bias_bz_var
+
+
+def test_motor_speed_far_off_the_others_counts_as_unknown():
+    """A spectral peak at the band floor (Ω ≈ 0.3 of the other motors, Ω² ratio ≈ 0.09) is
+    treated as unknown: held at the motor's last speed and flagged. Speeds within the physical
+    spread of an attitude-controlled quadrotor (here ±15 % in Ω², inside the gate's factor 2)
+    pass unchanged; the paper's conditioning (``paper()``) takes every speed as given."""
+    from factors import FLAG_RPM_INCOMPLETE, NoiseParams
+
+    veh = sf.x500_vehicle()
+    hover = np.full(4, 4850 * 2 * np.pi / 60)
+    spread = hover * np.sqrt([1.15, 0.85, 1.0, 1.05])
+    floor_peak = spread.copy()
+    floor_peak[1] = 0.3 * hover[1]
+
+    def run(noise, speeds):
+        cond = InputConditioner(veh, noise)
+        return [cond(EstimatorInput(t_s=0.01 * k, omega_rad_s=om, measurement=empty_measurement(0.01 * k)))
+                for k, om in enumerate(speeds)]
+
+    gated = run(NoiseParams(), [spread, floor_peak])
+    np.testing.assert_allclose(gated[0].omega_sq, spread**2, rtol=1e-12)
+    assert not gated[0].flag & FLAG_RPM_INCOMPLETE
+    np.testing.assert_allclose(gated[1].omega_sq, spread**2, rtol=1e-12)  # motor 2 held at its last speed
+    assert gated[1].flag & FLAG_RPM_INCOMPLETE
+    assert np.isclose(gated[1].specific_thrust, gated[0].specific_thrust)
+    paper = run(NoiseParams().paper(), [spread, floor_peak])
+    np.testing.assert_allclose(paper[1].omega_sq, floor_peak**2, rtol=1e-12)
+    assert not paper[1].flag & FLAG_RPM_INCOMPLETE
