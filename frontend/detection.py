@@ -559,17 +559,24 @@ def _window_params(u, v, semi_major, semi_minor, angle_deg, scale, margin_px):
 
 
 def redetect_windows(tracked: np.ndarray, scale: float = 1.25, margin_px: float = 4.0,
-                     sensor: tuple[int, int] = (65536, 65536)) -> RedetectWindows:
+                     sensor: tuple[int, int] = (65536, 65536), max_axis_px: float = math.inf) -> RedetectWindows:
     """The re-detection windows of the ``tracked`` rows (see :func:`redetect_in_windows`), their
     pixel-owner image clipped to the ``sensor`` (width, height), and zeroed sums.
 
     Window j is row j's ellipse with semi-axes a = ``scale``·max(semi-major, 1) + ``margin_px``,
     b likewise, same angle θ; as the quadratic form (du c + dv s)²/a² + (−du s + dv c)²/b² <= 1:
     A = c²/a² + s²/b², B = c s (1/a² − 1/b²), C = s²/a² + c²/b² (c, s = cos θ, sin θ), and its
-    pixel box ± (√((a c)² + (b s)²), √((a s)² + (b c)²)) around the centre.
+    pixel box ± (√((a c)² + (b s)²), √((a s)² + (b c)²)) around the centre. The row's semi-axes
+    are first capped at ``max_axis_px`` (the caller's largest radius one disk can have): a
+    window that caught part of a neighbouring disk would otherwise grow with the axes it
+    measured, catch more of it on the next chunk, and end on both disks.
     """
+    major, minor = tracked["semi_major_px"], tracked["semi_minor_px"]
+    if math.isfinite(max_axis_px):
+        cap = np.float32(max_axis_px)
+        major, minor = np.minimum(major, cap), np.minimum(minor, cap)
     win, owner, ox, oy, acc, box = _windows_and_owner(
-        tracked["u_px"], tracked["v_px"], tracked["semi_major_px"], tracked["semi_minor_px"], tracked["angle_deg"],
+        tracked["u_px"], tracked["v_px"], major, minor, tracked["angle_deg"],
         float(scale), float(margin_px), int(sensor[0]), int(sensor[1]))
     return RedetectWindows(win, owner, int(ox), int(oy), acc, box)
 

@@ -120,16 +120,22 @@ def apparent_disk_radius_px(detected: np.ndarray, tracked: np.ndarray, radius_ov
     errs the safe way (less closing).
     """
     # At most a handful of rows: Python floats, not numpy calls on tiny arrays.
-    r = _median(detected["semi_minor_px"].tolist())
+    return min(_median(detected["semi_minor_px"].tolist()), spacing_radius_cap_px(tracked, radius_over_spacing))
+
+
+def spacing_radius_cap_px(tracked: np.ndarray, radius_over_spacing: float) -> float:
+    """The largest apparent radius [px] one disk can have next to the ``tracked`` centres:
+    (R / d) · s, with s the median distance of each finite centre to its nearest neighbour
+    (see :func:`apparent_disk_radius_px`); inf with fewer than two centres."""
     uv = [(u, v) for u, v in zip(tracked["u_px"].tolist(), tracked["v_px"].tolist())
           if math.isfinite(u) and math.isfinite(v)]
     if len(uv) < 2:
-        return r
+        return math.inf
     nearest = []
     for i, (u, v) in enumerate(uv):
         d = [math.hypot(u - u2, v - v2) for j, (u2, v2) in enumerate(uv) if j != i]
         nearest.append(min(d))
-    return min(r, radius_over_spacing * _median(nearest))
+    return radius_over_spacing * _median(nearest)
 
 
 def _median(values: list) -> float:
@@ -235,6 +241,7 @@ class Frontend:
         self._last_t_end_us: int | None = None
         self._t_first_us: int | None = None
         self._last_rows = None
+        self._window_axis_cap_px = math.inf
         self._ever_tracked = set()
 
     # ------------------------------------------------------------------ helpers
@@ -303,7 +310,8 @@ class Frontend:
             self._frame.fill(0)
             frame = (self._frame,) + _luts(self.camera.width, self.camera.height, self.scale.cell_px)
         elif not full_hdbscan:
-            windows = redetect_windows(self._last_rows, sensor=(self.camera.width, self.camera.height))
+            windows = redetect_windows(self._last_rows, sensor=(self.camera.width, self.camera.height),
+                                       max_axis_px=self._window_axis_cap_px)
         t1, c1 = time.perf_counter(), time.thread_time()
         events, _ = self.filter.filter(ev, frame, windows, want_mask=False)
         self.n_events_kept += len(events)
@@ -325,8 +333,12 @@ class Frontend:
         tracked = self.tracker.update(dets, t_mid)
         self._last_rows = tracked.rows
         good = tracked.rows[tracked.rows["valid"]]
+        cap = spacing_radius_cap_px(tracked.rows, self._radius_over_spacing)
+        # A re-detection window sized by more than one disk's radius reaches into the next disk
+        # (at 640x360 and 9 m the 1.25 a + 4 px window of a 7.3 px disk ends 0.2 px short of it).
+        self._window_axis_cap_px = max(cap, self.scale.far_radius_px)
         if len(good) and hasattr(self.detector, "disk_radius_px"):
-            self.detector.disk_radius_px = apparent_disk_radius_px(good, tracked.rows, self._radius_over_spacing)
+            self.detector.disk_radius_px = min(_median(good["semi_minor_px"].tolist()), cap)
         t4, c4 = time.perf_counter(), time.thread_time()
         rpm_rows = self._rpm_step(chunk, events, tracked.rows, tracked.centre_px)
         t5, c5 = time.perf_counter(), time.thread_time()
