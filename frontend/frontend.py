@@ -338,6 +338,7 @@ class Frontend:
         # (at 640x360 and 9 m the 1.25 a + 4 px window of a 7.3 px disk ends 0.2 px short of it).
         self._window_axis_cap_px = max(cap, self.scale.far_radius_px)
         if len(good) and hasattr(self.detector, "disk_radius_px"):
+            # apparent_disk_radius_px(good, tracked.rows, ...), its cap computed once
             self.detector.disk_radius_px = min(_median(good["semi_minor_px"].tolist()), cap)
         t4, c4 = time.perf_counter(), time.thread_time()
         rpm_rows = self._rpm_step(chunk, events, tracked.rows, tracked.centre_px)
