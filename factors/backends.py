@@ -28,6 +28,14 @@ covariances, ``flag``):
               manoeuvres, several times slower (the factors span ~10 states). ``fixed-lag``
               and ``kf`` take the RPM as instantaneous whatever the window.
 
+Every back-end starts at the first chunk with a position measurement. The chunks before it
+(the frontend's first chunks, before its tracks take IDs) get the first-state prior's estimate,
+flagged ``FLAG_UNOBSERVED``, and are not part of the filter or graph: the prior of the
+measurement-bias states is the stationary covariance of the first measurement's error, which
+is not known before it (before, the fallback model at 5 m — σ_depth 0.75 m — stood for it, and
+its slow decay, τ_p = 1 s, left the first ~2 s of depth loosely tied to the measurements: the
+smoothers' pz 3–8 cm off in their first second on validation, against the KF's < 1 cm).
+
 ``.timing.push_s`` / ``push_cpu_s`` hold the wall and CPU time of every ``push`` (the
 fixed-lag's include the read-out of the smoothed states and their covariances).
 """
@@ -50,7 +58,7 @@ from .graph import (
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
 from .inputs import InputConditioner, StepData
-from .kf import ROW_VALUES, PaperKF, initial_prior, rows_from_values
+from .kf import ROW_VALUES, PaperKF, estimate_row, initial_prior, rows_from_values
 from .params import FLAG_RESET, FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
 
 BACKENDS = ("kf", "fixed-lag", "batch")
@@ -69,6 +77,7 @@ class _Estimator:
         self.timing = StepTiming()
         self._t_last: float | None = None
         self._position_seen = False
+        self._unobserved_rows: list = []
 
     def push(self, inp: EstimatorInput) -> np.ndarray:
         start, start_cpu = time.perf_counter(), time.process_time()
@@ -77,17 +86,35 @@ class _Estimator:
             raise ValueError(f"inputs must be in time order: t={s.t_s} after t={self._t_last}")
         self._t_last = s.t_s
         self._position_seen |= s.pos_ok
-        if not self._position_seen:
+        if self._position_seen:
+            out = self._push(s)
+        else:
             s.flag |= FLAG_UNOBSERVED
-        out = self._push(s)
+            out = self._unobserved_row(s)
         self.timing.push_s.append(time.perf_counter() - start)
         self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
 
+    def _unobserved_row(self, s: StepData) -> np.ndarray:
+        """The first-state prior's estimate for a chunk before any position measurement (the
+        back-end starts at the first one; see the module docstring)."""
+        x0, P0 = initial_prior(s, self.noise, rate_states=False, kf_axes=True)
+        row = estimate_row(s.t_s, x0[P], x0[V], x0[B], P0[0:6, 0:6], P0[B, B], s.flag)[None]
+        self._unobserved_rows.append(row[0])
+        return row
+
     def _push(self, s: StepData) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def finish(self) -> np.ndarray:  # pragma: no cover - abstract
+    def finish(self) -> np.ndarray:
+        """Every estimate, in time order: the chunks before the first position measurement,
+        then the back-end's own (:meth:`_finish`)."""
+        own = self._finish()
+        if not self._unobserved_rows:
+            return own
+        return np.concatenate([_as_rows(self._unobserved_rows), own])
+
+    def _finish(self) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
 
@@ -114,7 +141,7 @@ class KFEstimator(_Estimator):
         self._n = n + 1
         return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
 
-    def finish(self) -> np.ndarray:
+    def _finish(self) -> np.ndarray:
         return rows_from_values(self._values[:self._n], self._flags[:self._n])
 
 
@@ -322,7 +349,7 @@ class FixedLagEstimator(_Estimator):
         self._new_smoothed = len(self.smoothed)
         return out
 
-    def finish(self) -> np.ndarray:
+    def _finish(self) -> np.ndarray:
         if self._pending:
             self._emit(np.inf)
         return _as_rows(self.smoothed)
@@ -392,7 +419,7 @@ class BatchEstimator(_Estimator):
                     g.add(gtsam.JacobianFactor(int(i[n]), wb.A_prev[n], int(j[n]), wb.A_next[n], wb.b[n], unit2))
         return g
 
-    def finish(self) -> np.ndarray:
+    def _finish(self) -> np.ndarray:
         if not self.steps:
             return np.zeros(0, ESTIMATE_DTYPE)
         start = time.perf_counter()

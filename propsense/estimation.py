@@ -80,17 +80,23 @@ def omega_per_motor(
     motor_ids: list[int],
     causal: bool,
     max_age_s: float = 0.1,
+    gate_ratio: float = 0.0,
 ) -> np.ndarray:
     """Motor speeds Ω [rad/s] at ``t_query`` (K, n_motors), NaN where no RPM is known.
 
     Each RPM row is attributed to the motor its propeller was assigned to in the nearest
     earlier chunk. ``causal``: the newest row with ``t_avail_s <= t`` (and not older than
-    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows.
+    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows across holes of
+    at most ``max_age_s`` (:func:`bridged`). ``gate_ratio`` > 1 first drops the rows that
+    :func:`consistent_rpm_rows` finds implausible (the estimators' ``rpm_gate_ratio``), so that
+    neither look-up carries a wrong peak into the neighbouring chunks.
     """
     K = len(t_query)
     out = np.full((K, len(motor_ids)), np.nan)
     ok = rpm["valid"] & np.isfinite(rpm["rpm"])
     rpm = rpm[ok]
+    if gate_ratio > 1.0 and len(rpm):
+        rpm = rpm[consistent_rpm_rows(rpm["t_s"], rpm["rpm"], gate_ratio)]
     if len(rpm) == 0:
         return out
     # attribute each rpm row to a motor through the detection of the same prop at the same or earlier chunk
@@ -116,9 +122,48 @@ def omega_per_motor(
         else:
             order = np.argsort(rows["t_s"], kind="stable")
             ts, val = rows["t_s"][order], rows["rpm"][order]
-            inside = (t_query >= ts[0] - max_age_s) & (t_query <= ts[-1] + max_age_s)
-            out[inside, k] = np.interp(t_query[inside], ts, val) * rad_per_rpm
+            known = bridged(t_query, ts, max_age_s)
+            out[known, k] = np.interp(t_query[known], ts, val) * rad_per_rpm
     return out
+
+
+def consistent_rpm_rows(t_s: np.ndarray, rpm: np.ndarray, ratio: float, window_s: float = 0.05) -> np.ndarray:
+    """Mask of the RPM rows whose RPM² lies within a factor ``ratio`` of the median RPM² of
+    all propellers' rows within ±``window_s`` (itself included). An attitude-controlled
+    quadrotor's motors stay within ~10 % of each other in Ω² (validation truth), so a row far
+    outside is a wrong spectral peak (in the simulator: the band floor, ~1500 RPM against
+    ~5000), not a speed; with four propellers the median ignores one such row."""
+    t = np.asarray(t_s, float)
+    sq = np.asarray(rpm, float) ** 2
+    order = np.argsort(t, kind="stable")
+    ts, vs = t[order], sq[order]
+    lo = np.searchsorted(ts, ts - window_s - 1e-9, side="left")
+    hi = np.searchsorted(ts, ts + window_s + 1e-9, side="right")
+    med = np.array([np.median(vs[a:b]) for a, b in zip(lo, hi)])
+    keep_sorted = (vs <= ratio * med) & (vs * ratio >= med)
+    keep = np.empty(len(t), bool)
+    keep[order] = keep_sorted
+    return keep
+
+
+def bridged(t_query: np.ndarray, t_known: np.ndarray, max_gap_s: float) -> np.ndarray:
+    """Where linear interpolation of samples at the sorted ``t_known`` is trusted: the two
+    samples around the query are at most ``max_gap_s`` apart, or the query is within
+    ``max_gap_s`` of the first or last sample. A longer hole (a propeller out of view, rows
+    rejected) is unknown, not a straight line across it, which would put a stale, wrong speed
+    into the thrust for as long as the hole lasts."""
+    tk = np.asarray(t_known, float)
+    if len(tk) == 0:
+        return np.zeros(len(t_query), bool)
+    j = np.searchsorted(tk, t_query, side="right")  # tk[j-1] <= t < tk[j]
+    left = tk[np.clip(j - 1, 0, len(tk) - 1)]
+    right = tk[np.clip(j, 0, len(tk) - 1)]
+    before, after = j == 0, j == len(tk)
+    ok = ~before & ~after & (right - left <= max_gap_s + 1e-9)
+    ok |= np.isclose(t_query, left, rtol=0, atol=1e-9) | np.isclose(t_query, right, rtol=0, atol=1e-9)
+    ok |= before & (tk[0] - t_query <= max_gap_s)
+    ok |= after & (t_query - tk[-1] <= max_gap_s)
+    return ok
 
 
 def newest_known(t_query: np.ndarray, t_known: np.ndarray, values: np.ndarray, max_age_s: float
@@ -186,8 +231,9 @@ def run_backend(
     assert rpm.dtype == RPM_DTYPE and detections.dtype == DETECTION_DTYPE and measurements.dtype == MEASUREMENT_DTYPE
     _, det_motor = motor_of_detections(detections, meta, observer, measurements)
     t = measurements["t_s"]
-    omega = omega_per_motor(t, rpm, detections, det_motor, meta.vehicle.motor_ids(), causal=CAUSAL_BACKENDS[backend])
     noise = noise if noise is not None else factors.NoiseParams()
+    omega = omega_per_motor(t, rpm, detections, det_motor, meta.vehicle.motor_ids(), causal=CAUSAL_BACKENDS[backend],
+                            gate_ratio=noise.rpm_gate_ratio)
     est = factors.make_estimator(backend, meta.vehicle, noise, lag_s=lag_s)
     yaw = target_heading(t, measurements, observer)
     steps = np.zeros(len(t))

@@ -212,6 +212,23 @@ def test_no_measurement_at_all_still_emits_finite_prior_estimates(flight, backen
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_each_backend_starts_at_the_first_position_measurement(flight, backend):
+    """Chunks before the first position measurement get the first-state prior, flagged
+    unobserved, and leave the estimates after it untouched: a run whose first five chunks have
+    no measurement equals, from the sixth on, a run that starts there (the bias states' prior
+    is the first measurement's, not the fallback model's)."""
+    noise = sf.synthetic_noise(pos_bias_scale=0.5, pos_bias_tau_s=1.0)
+    inputs = flight.inputs()[:120]
+    blank = [EstimatorInput(i.t_s, i.omega_rad_s, empty_measurement(i.t_s)) for i in inputs[:5]] + inputs[5:]
+    out = run(backend, flight.vehicle, blank, noise=noise)[2]
+    late = run(backend, flight.vehicle, inputs[5:], noise=noise)[2]
+    assert len(out) == len(inputs) and np.all(np.diff(out["t_s"]) > 0)
+    assert np.all(out["flag"][:5] & factors.FLAG_UNOBSERVED) and np.all(out["px_sigma"][:5] > 1.0)
+    for c in COLS + [f"{c}_sigma" for c in COLS]:
+        np.testing.assert_allclose(out[c][5:], late[c], rtol=1e-9, atol=1e-12, err_msg=c)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_time_going_backwards_is_refused(flight, backend):
     est = make_estimator(backend, flight.vehicle, sf.synthetic_noise())
     inputs = flight.inputs()

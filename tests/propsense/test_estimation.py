@@ -78,3 +78,47 @@ def test_target_heading_holds_the_newest_yaw_causally():
     t = np.array([0.05, 0.1, 0.15, 0.25, 0.2 + YAW_HOLD_S + 0.01])
     got = target_heading(t, m, obs)
     np.testing.assert_allclose(got, np.radians([np.degrees(0.3), 10.0, 10.0, 20.0, np.degrees(0.3)]))
+
+
+def test_centre_stamped_rpm_is_not_interpolated_across_a_long_hole(tmp_path, minimal_meta):
+    """A hole longer than the RPM's 0.1 s age limit (a propeller out of view) is unknown to
+    the batch as it is to the causal back-ends, not a straight line across it."""
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    det = _detections_square([0.0], meta)
+    _, motor = motor_of_detections(det, meta, _observer_still())
+    rpm = np.zeros(3, RPM_DTYPE)
+    rpm["prop_id"] = 11
+    rpm["t_s"] = [0.10, 0.15, 0.50]
+    rpm["t_avail_s"] = rpm["t_s"] + 0.05
+    rpm["rpm"] = [6000.0, 6100.0, 7000.0]
+    rpm["valid"] = True
+    t = np.array([0.125, 0.20, 0.30, 0.45, 0.55, 0.65])
+    centre = omega_per_motor(t, rpm, det, motor, [1, 2, 3, 4], causal=False) * 60 / (2 * np.pi)
+    np.testing.assert_allclose(centre[:, 0], [6050, np.nan, np.nan, np.nan, 7000, np.nan], equal_nan=True)
+
+
+def test_a_band_floor_peak_is_dropped_before_either_look_up(tmp_path, minimal_meta):
+    """Four propellers near 5000 RPM and one row at the FFT band's floor (1500 RPM, Ω² ratio
+    0.09): with the estimators' gate the wrong row is dropped, so motor 1 keeps its previous
+    speed (causal) or its neighbours' interpolation (centre-stamped); without it, it is used."""
+    from propsense.estimation import consistent_rpm_rows
+
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    det = _detections_square([0.0], meta)
+    _, motor = motor_of_detections(det, meta, _observer_still())
+    times = np.array([0.10, 0.11, 0.12])
+    rows = []
+    for k, t in enumerate(times):
+        for pid, value in zip([11, 13, 12, 14], [5000.0 if k != 1 else 1500.0, 5100.0, 4950.0, 5050.0]):
+            r = np.zeros(1, RPM_DTYPE)[0]
+            r["t_s"], r["t_avail_s"], r["prop_id"], r["rpm"], r["valid"] = t, t + 0.05, pid, value, True
+            rows.append(r)
+    rpm = np.array(rows, RPM_DTYPE)
+    keep = consistent_rpm_rows(rpm["t_s"], rpm["rpm"], 2.0)
+    assert list(np.flatnonzero(~keep)) == [4]
+    to_rpm = 60 / (2 * np.pi)
+    centre = omega_per_motor(np.array([0.11]), rpm, det, motor, [1, 2, 3, 4], causal=False, gate_ratio=2.0)
+    causal = omega_per_motor(np.array([0.165]), rpm, det, motor, [1, 2, 3, 4], causal=True, gate_ratio=2.0)
+    ungated = omega_per_motor(np.array([0.165]), rpm, det, motor, [1, 2, 3, 4], causal=True)
+    assert np.isclose(centre[0, 0] * to_rpm, 5000.0) and np.isclose(causal[0, 0] * to_rpm, 5000.0)
+    assert np.isclose(ungated[0, 0] * to_rpm, 1500.0)
