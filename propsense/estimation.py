@@ -86,8 +86,9 @@ def omega_per_motor(
 
     Each RPM row is attributed to the motor its propeller was assigned to in the nearest
     earlier chunk. ``causal``: the newest row with ``t_avail_s <= t`` (and not older than
-    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows across holes of
-    at most ``max_age_s`` (:func:`bridged`). ``gate_ratio`` > 1 first drops the rows that
+    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows (across holes
+    too: offline, the speeds on both sides of a hole say more than the last one before it).
+    ``gate_ratio`` > 1 first drops the rows that
     :func:`consistent_rpm_rows` finds implausible (the estimators' ``rpm_gate_ratio``), so that
     neither look-up carries a wrong peak into the neighbouring chunks.
     """
@@ -122,8 +123,8 @@ def omega_per_motor(
         else:
             order = np.argsort(rows["t_s"], kind="stable")
             ts, val = rows["t_s"][order], rows["rpm"][order]
-            known = bridged(t_query, ts, max_age_s)
-            out[known, k] = np.interp(t_query[known], ts, val) * rad_per_rpm
+            inside = (t_query >= ts[0] - max_age_s) & (t_query <= ts[-1] + max_age_s)
+            out[inside, k] = np.interp(t_query[inside], ts, val) * rad_per_rpm
     return out
 
 
@@ -144,26 +145,6 @@ def consistent_rpm_rows(t_s: np.ndarray, rpm: np.ndarray, ratio: float, window_s
     keep = np.empty(len(t), bool)
     keep[order] = keep_sorted
     return keep
-
-
-def bridged(t_query: np.ndarray, t_known: np.ndarray, max_gap_s: float) -> np.ndarray:
-    """Where linear interpolation of samples at the sorted ``t_known`` is trusted: the two
-    samples around the query are at most ``max_gap_s`` apart, or the query is within
-    ``max_gap_s`` of the first or last sample. A longer hole (a propeller out of view, rows
-    rejected) is unknown, not a straight line across it, which would put a stale, wrong speed
-    into the thrust for as long as the hole lasts."""
-    tk = np.asarray(t_known, float)
-    if len(tk) == 0:
-        return np.zeros(len(t_query), bool)
-    j = np.searchsorted(tk, t_query, side="right")  # tk[j-1] <= t < tk[j]
-    left = tk[np.clip(j - 1, 0, len(tk) - 1)]
-    right = tk[np.clip(j, 0, len(tk) - 1)]
-    before, after = j == 0, j == len(tk)
-    ok = ~before & ~after & (right - left <= max_gap_s + 1e-9)
-    ok |= np.isclose(t_query, left, rtol=0, atol=1e-9) | np.isclose(t_query, right, rtol=0, atol=1e-9)
-    ok |= before & (tk[0] - t_query <= max_gap_s)
-    ok |= after & (t_query - tk[-1] <= max_gap_s)
-    return ok
 
 
 def newest_known(t_query: np.ndarray, t_known: np.ndarray, values: np.ndarray, max_age_s: float

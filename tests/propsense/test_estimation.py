@@ -80,23 +80,6 @@ def test_target_heading_holds_the_newest_yaw_causally():
     np.testing.assert_allclose(got, np.radians([np.degrees(0.3), 10.0, 10.0, 20.0, np.degrees(0.3)]))
 
 
-def test_centre_stamped_rpm_is_not_interpolated_across_a_long_hole(tmp_path, minimal_meta):
-    """A hole longer than the RPM's 0.1 s age limit (a propeller out of view) is unknown to
-    the batch as it is to the causal back-ends, not a straight line across it."""
-    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
-    det = _detections_square([0.0], meta)
-    _, motor = motor_of_detections(det, meta, _observer_still())
-    rpm = np.zeros(3, RPM_DTYPE)
-    rpm["prop_id"] = 11
-    rpm["t_s"] = [0.10, 0.15, 0.50]
-    rpm["t_avail_s"] = rpm["t_s"] + 0.05
-    rpm["rpm"] = [6000.0, 6100.0, 7000.0]
-    rpm["valid"] = True
-    t = np.array([0.125, 0.20, 0.30, 0.45, 0.55, 0.65])
-    centre = omega_per_motor(t, rpm, det, motor, [1, 2, 3, 4], causal=False) * 60 / (2 * np.pi)
-    np.testing.assert_allclose(centre[:, 0], [6050, np.nan, np.nan, np.nan, 7000, np.nan], equal_nan=True)
-
-
 def test_a_band_floor_peak_is_dropped_before_either_look_up(tmp_path, minimal_meta):
     """Four propellers near 5000 RPM and one row at the FFT band's floor (1500 RPM, Ω² ratio
     0.09): with the estimators' gate the wrong row is dropped, so motor 1 keeps its previous
