@@ -8,7 +8,9 @@ The same conditioning runs for every back-end, so they see identical inputs:
   peak at the band floor, a track on something else) counts as unknown. Any substitution sets
   ``FLAG_RPM_INCOMPLETE``.
 * Position: the frontend's covariance plus ``sigma_lat_floor_m``² across the camera ray (an
-  error source the frontend's covariance does not carry), times ``pos_cov_scale`` (the
+  error source the frontend's covariance does not carry), its block across the ray times
+  ``pos_cov_lateral_scale`` (the frontend under-states its lateral error against its depth
+  error), times ``pos_cov_scale`` (the
   residuals are correlated over many chunks, see NoiseParams), when finite and positive definite, else the fallback σ_lat, σ_depth = k Z² along the ray. The lateral and depth
   σ (σ_depth² = rayᵀ C ray, σ_lat² = (tr C − σ_depth²)/2) feed the paper's KF as
   R = diag(σ_lat², σ_lat², σ_depth²); the graph uses the full world covariance, i.e. the same
@@ -143,7 +145,8 @@ def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torqu
 
 
 @numba.njit(cache=True)
-def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov_scale, sigma_lat_m, depth_k):
+def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov_scale, sigma_lat_m, depth_k,
+                               lateral_scale):
     """Compiled body of :meth:`InputConditioner.position` after the validity checks: the
     floored, scaled covariance (or the fallback model) and its σ_lat, σ_depth.
     Returns (ok, z, C, σ_lat², σ_depth², white_scale)."""
@@ -174,6 +177,16 @@ def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov
         for i in range(3):
             for j in range(3):
                 C[i, j] = C[i, j] + f2 * ((1.0 if i == j else 0.0) - ray[i] * ray[j])
+    if lateral_scale != 1.0 and finite:
+        # C + (k − 1) Π C Π with Π = I − r rᵀ: the block across the camera ray scaled by k
+        Pi = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                Pi[i, j] = (1.0 if i == j else 0.0) - ray[i] * ray[j]
+        PCP = Pi @ C @ Pi
+        for i in range(3):
+            for j in range(3):
+                C[i, j] = C[i, j] + (lateral_scale - 1.0) * PCP[i, j]
     white_scale = cov_scale
     for i in range(3):
         for j in range(3):
@@ -250,7 +263,7 @@ class InputConditioner:
         ok, z, C, s_lat2, s_depth2, white_scale = _condition_position_kernel(
             float(f[_F_PX]), float(f[_F_PY]), float(f[_F_PZ]), float(f[_F_RAY_X]), float(f[_F_RAY_Y]),
             float(f[_F_RAY_Z]), np.array([f[i] for i in _COV_P], float), float(f[_F_DEPTH]),
-            n.sigma_lat_floor_m, n.pos_cov_scale, n.sigma_lat_m, n.sigma_depth_per_m2)
+            n.sigma_lat_floor_m, n.pos_cov_scale, n.sigma_lat_m, n.sigma_depth_per_m2, n.pos_cov_lateral_scale)
         if not ok:
             return bad
         if n.pos_bias:

@@ -130,6 +130,17 @@ class NoiseParams:
                     0.4. Before the frontend carried those errors: 0.6 / 0.6 with the lateral
                     floor below (normalised RMS 1.24 along the ray, 0.95–1.03 across it with
                     the floor), and without the bias states 40, to pay for the correlation.
+      ``pos_cov_lateral_scale`` k: the frontend covariance's block across the camera ray is
+                    multiplied by k, C + (k − 1) Π C Π with Π = I − r rᵀ, before the two scales
+                    above (so the white part and the bias both carry it). The frontend states
+                    its lateral error too small against its depth error: validation's PnP e/σ
+                    is 1.39 across the ray against 0.92 along it (``tune_estimators.py
+                    calibrate``). *validation* (with the RPM gate and the start at the first
+                    position): 1.5: NEES in band kf / fixed-lag / batch 80.3 / 87.7 / 89.9 % →
+                    79.8 / 93.1 / 93.9 %, fixed-lag px / py 2.29 / 2.06 → 2.05 / 2.00 cm, roll /
+                    pitch 1.61 / 1.78 → 1.54 / 1.71°, batch pz 7.28 → 7.46 cm; 1.3: 80.4 / 92.8 /
+                    93.3 %; 1.7: 79.9 / 90.7 / 91.9 %; 2: 78.5 / 86.4 / 89.1 % (under-confident
+                    across the ray, e/σ 0.8). 1 is the frontend's own.
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
                     *validation*: 0 (was 0.014, when the lateral residual was ~1.4 cm whatever
                     the frontend's 3–6 mm σ: that residual is the image motion and the tilt,
@@ -224,6 +235,7 @@ class NoiseParams:
     bz_bias_scale: float = 0.5
     robust_huber_k: float = 2.5
     rpm_gate_ratio: float = 2.0
+    pos_cov_lateral_scale: float = 1.5
 
     @property
     def pos_bias(self) -> bool:

@@ -80,6 +80,9 @@ def _reference_position(noise, f, names):
     C = np.array([[c[0], c[1], c[2]], [c[1], c[3], c[4]], [c[2], c[4], c[5]]], float)
     if noise.sigma_lat_floor_m > 0 and np.isfinite(C).all():
         C = C + noise.sigma_lat_floor_m**2 * (np.eye(3) - np.outer(ray, ray))
+    if np.isfinite(C).all():
+        across = np.eye(3) - np.outer(ray, ray)
+        C = C + (noise.pos_cov_lateral_scale - 1.0) * across @ C @ across
     C = C * noise.pos_cov_scale
     if not (np.isfinite(C).all() and np.all(np.linalg.eigvalsh(C) > 1e-12)):
         depth = float(g["depth_m"])

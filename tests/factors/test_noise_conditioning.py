@@ -129,3 +129,25 @@ def test_motor_speed_far_off_the_others_counts_as_unknown():
     paper = run(NoiseParams().paper(), [spread, floor_peak])
     np.testing.assert_allclose(paper[1].omega_sq, floor_peak**2, rtol=1e-12)
     assert not paper[1].flag & FLAG_RPM_INCOMPLETE
+
+
+def test_lateral_scale_multiplies_only_the_block_across_the_ray():
+    """R = s · (C + (k − 1) Π C Π), Π = I − r rᵀ: the variance along the camera ray (and its
+    correlation with the lateral axes) is the frontend's, the lateral block is k times its."""
+    veh = sf.x500_vehicle()
+    ray = np.array([0.0, 0.6, -0.8])
+    m = _measurement((0.01, 0.01, 0.0))
+    m["ray_x"], m["ray_y"], m["ray_z"] = ray
+    Q = np.column_stack([[1.0, 0.0, 0.0], np.cross(ray, [1.0, 0.0, 0.0]), ray])  # camera axes in the world
+    C_cam = np.array([[4e-6, 1e-6, 2e-6], [1e-6, 9e-6, -3e-6], [2e-6, -3e-6, 0.01]])
+    rec = np.zeros(1, m.dtype)
+    rec[0] = m
+    set_cov_upper(rec, "cov_p_", Q @ C_cam @ Q.T)
+    for k in (1.0, 1.5, 3.0):
+        cond = InputConditioner(veh, sf.synthetic_noise(pos_cov_scale=0.5, pos_cov_lateral_scale=k))
+        ok, _, R, _, _ = cond.position(rec[0].item())
+        R_cam = Q.T @ R @ Q
+        want = 0.5 * C_cam.copy()
+        want[:2, :2] *= k
+        assert ok
+        np.testing.assert_allclose(R_cam, want, rtol=1e-9, atol=1e-15)
