@@ -63,7 +63,11 @@ class NoiseParams:
     Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
-                          thrust direction error, drag and wind. *validation*: 0.1 with the
+                          thrust direction error, drag and wind. *validation*: 0.05, rechecked
+                          with the RPM gate, the start at the first position and the lateral
+                          scale: NEES in band fixed-lag / batch 95.0 / 95.3 % (0.1: 93.1 /
+                          93.9; 0.07: 94.5 / 94.3; 0.03: 95.5 / 96.2 but fixed-lag pz 8.38
+                          against 8.26 cm, pitch 1.80 against 1.75°); before those, 0.1 with the
                           bias states (smoothers' v e/σ 0.66–0.88; 0.2: 0.61–0.74; 0.05: up
                           to 1.3 in y); the KF's v is set by its thrust-direction term.
       ``thrust_dir_corr_s`` τ [s], KF only (the graphs estimate b_z jointly with v, so its
@@ -206,7 +210,7 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.1
+    q_vel: float = 0.05
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 1000.0
