@@ -413,8 +413,11 @@ class Measurer:
         Z sin θ, ``tilt_sigma_depth`` · Z sin θ (θ between the measured b_z and the ray, sin²θ
         corrected for that b_z's own noise by :func:`tilt_sin2`). Fitted to the per-chunk errors
         of the simulator's validation scenario only (``bench/tune_estimators.py fit``; 20 s,
-        640x360, seed 0, logs simulated at bb948c7): lateral scale 0.26, 15.2 ms, 14.0 mm/m;
-        depth 0.133, 93 ms, 94 mm/m. Before the b_z-noise correction (raw sin²θ of the measured
+        640x360, seed 0, logs simulated at bb948c7), refitted after the CC detector's pixel
+        scale (1 px frame cells at 640x360, commit e668bfc): lateral scale 0.467, 0 ms (the
+        motion term is not needed once the tilt term is 21.1 mm/m), 21.1 mm/m; depth 0.293,
+        75 ms, 118 mm/m (with 2 px cells: 0.26, 15.2 ms, 14.0 mm/m; 0.133, 93 ms, 94 mm/m;
+        not refitted at 1280x720, where the cells are still 2 px). Before the b_z-noise correction (raw sin²θ of the measured
         axis, whose noise E ≈ tr C_bz ≈ 0.18 exceeded validation's true mean sin²θ of 0.05) the
         same fit gave 0.24, 9.6 ms, 11.3 mm/m; 0.10, 67 ms, 76 mm/m, and its noise-driven tilt
         term made σ 1.5–3× the calm test flights' error (PnP e/σ 0.33–0.70); corrected, e/σ
@@ -455,12 +458,12 @@ class Measurer:
         yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
-        pnp_lateral_var_scale: float = 0.26,
-        pnp_depth_var_scale: float = 0.133,
-        motion_sigma_s: float = 0.0152,
-        motion_depth_sigma_s: float = 0.0934,
-        tilt_sigma_lat: float = 0.0140,
-        tilt_sigma_depth: float = 0.0937,
+        pnp_lateral_var_scale: float = 0.467,
+        pnp_depth_var_scale: float = 0.293,
+        motion_sigma_s: float = 0.0,
+        motion_depth_sigma_s: float = 0.0753,
+        tilt_sigma_lat: float = 0.0211,
+        tilt_sigma_depth: float = 0.1185,
         motion_geom_lat_s2: float = 0.0,
         motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
