@@ -78,6 +78,7 @@ REASON_BORDER = 4
 REASON_BEHIND = 5
 REASON_NO_POSE = 6
 REASON_NONFINITE = 7
+REASON_INCONSISTENT_LAYOUT = 8
 
 
 @dataclass
@@ -422,6 +423,13 @@ class Measurer:
         same fit gave 0.24, 9.6 ms, 11.3 mm/m; 0.10, 67 ms, 76 mm/m, and its noise-driven tilt
         term made σ 1.5–3× the calm test flights' error (PnP e/σ 0.33–0.70); corrected, e/σ
         is 1.1–1.4 lateral, 0.6–1.1 in depth on every flight (``calibrate``).
+    pnp_span_depth_ratio
+        (lo, hi): a PnP position is used only when its depth is lo to hi times the span depth of
+        the same hubs (else the row's position is invalid). The span of a layout
+        tilted by θ to the line of sight shrinks by about cos θ, so the ratio is cos θ to 1
+        (0.7: up to 45°) plus the hubs' noise (1.4); a wrong hub (an arm a re-detection window
+        slid onto, a degenerate quadrilateral) puts it far outside. Validation (20 s, 640x360):
+        1 of 1922 rows outside (PnP error 0.44 m, the rest's median 5 cm). Reason 8.
     motion_geom_lat_s2, motion_geom_depth_s2
         [s²/m²] the geometric variance's growth with the image speed, |v|² C_geom,ii
         (:func:`position_error_added_variance`). 0: fitted on validation together with the
@@ -467,6 +475,7 @@ class Measurer:
         motion_geom_lat_s2: float = 0.0,
         motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
+        pnp_span_depth_ratio: tuple[float, float] = (0.7, 1.4),
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -500,6 +509,7 @@ class Measurer:
         self.yaw_reset_s = float(yaw_reset_s)
         self.yaw_rate_max_rad_s = math.radians(yaw_rate_max_deg_s)
         self.yaw_max_rms_sigma = float(yaw_max_rms_sigma)
+        self.pnp_span_depth_ratio = (float(pnp_span_depth_ratio[0]), float(pnp_span_depth_ratio[1]))
         self.spin_cap_nats = float(spin_cap_nats)
         self.rpm_max_age_s = float(rpm_max_age_s)
         self.pnp_var_scale = np.array([pnp_lateral_var_scale, pnp_lateral_var_scale, pnp_depth_var_scale], float)
@@ -916,6 +926,12 @@ class Measurer:
             sol, cov_pose = chosen_pnp
             if sol.t[2] <= 0:
                 return REASON_BEHIND
+            if not isinstance(span, int) and not (
+                    self.pnp_span_depth_ratio[0] * span[0][2] <= sol.t[2] <= self.pnp_span_depth_ratio[1] * span[0][2]):
+                # A rigid layout tilted by θ to the line of sight images its span shrunk by about
+                # cos θ, so the PnP depth is cos θ to 1 times the span's: outside, a "hub" is no
+                # hub (an arm, two blobs of one disk) and the pose is wrong by metres.
+                return REASON_INCONSISTENT_LAYOUT
             cov_t, cov_bz, _ = geo.pnp_covariance_parts(sol, cov_pose)
             self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             self.last.position_method_used = "pnp"

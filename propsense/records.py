@@ -88,6 +88,7 @@ MEASUREMENT_REASONS = {
     5: "target behind the camera",
     6: "no observer pose at this time",
     7: "non-finite value",
+    8: "hub layout inconsistent (PnP and span depths disagree)",
 }
 
 _STATE = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]

@@ -474,3 +474,24 @@ def test_both_position_methods_are_written_side_by_side():
         for other in ("span", "pnp"):
             side = _vec(r, [f"px_{other}", f"py_{other}", f"pz_{other}"])
             assert np.allclose(side, _vec(rows[other], ["px", "py", "pz"]), atol=1e-9), (m, other)
+
+
+def test_a_hub_on_an_arm_makes_the_position_invalid_not_metres_off():
+    """One of the four detections sits on the arm between two other hubs (a re-detection
+    window that slid off its disk): PnP on that quadrilateral is metres off, and its depth
+    leaves the range a rigid layout's span allows (cos θ to 1 times the span depth, with
+    noise), so the row's position is invalid (reason 8) instead; with the check off
+    (ratio range unbounded) the same row is accepted with a position error of metres."""
+    for seed in (0, 1, 2, 3, 5):
+        rng, T_world_fcu, T_cb, ev, dets = _scene(seed)
+        d = dets.copy()
+        mid = 0.5 * (np.array([d["u_px"][1], d["v_px"][1]]) + np.array([d["u_px"][2], d["v_px"][2]]))
+        d["u_px"][3], d["v_px"][3] = mid
+        d["bbox_x0"][3], d["bbox_y0"][3], d["bbox_x1"][3], d["bbox_y1"][3] = mid[0] - 4, mid[1] - 4, mid[0] + 4, mid[1] + 4
+        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, d, T_world_fcu)
+        M_off = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", pnp_span_depth_ratio=(0.0, np.inf))
+        r_off = M_off.measure(0.0, ev, d, T_world_fcu)
+        truth = T_world_fcu.compose(T_FCU_CAMERA).apply(T_cb.t)
+        err_off = np.linalg.norm(_vec(r_off, ("px", "py", "pz")) - truth)
+        assert r_off["pos_valid"][0] and err_off > 1.0
+        assert not r["pos_valid"][0] and int(r["reason"][0]) == 8
