@@ -65,9 +65,10 @@ class NoiseParams:
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
                           thrust direction error, drag and wind. *validation*: 0.05, rechecked
                           with the RPM gate, the start at the first position and the lateral
-                          scale: NEES in band fixed-lag / batch 95.0 / 95.3 % (0.1: 93.1 /
-                          93.9; 0.07: 94.5 / 94.3; 0.03: 95.5 / 96.2 but fixed-lag pz 8.38
-                          against 8.26 cm, pitch 1.80 against 1.75°); before those, 0.1 with the
+                          scale (frontend of 83c3d99): NEES in band fixed-lag / batch 95.0 /
+                          95.3 % (0.1: 93.1 / 93.9; 0.07: 94.5 / 94.3; 0.03: 95.5 / 96.2 but
+                          fixed-lag pz 8.38 against 8.26 cm, pitch 1.80 against 1.75°; through
+                          the frontend of 8621369 0.05: 86 / 83 %, 0.1: 85 / 84 %); before those, 0.1 with the
                           bias states (smoothers' v e/σ 0.66–0.88; 0.2: 0.61–0.74; 0.05: up
                           to 1.3 in y); the KF's v is set by its thrust-direction term.
       ``thrust_dir_corr_s`` τ [s], KF only (the graphs estimate b_z jointly with v, so its
@@ -139,12 +140,15 @@ class NoiseParams:
                     above (so the white part and the bias both carry it). The frontend states
                     its lateral error too small against its depth error: validation's PnP e/σ
                     is 1.39 across the ray against 0.92 along it (``tune_estimators.py
-                    calibrate``). *validation* (with the RPM gate and the start at the first
-                    position): 1.5: NEES in band kf / fixed-lag / batch 80.3 / 87.7 / 89.9 % →
+                    calibrate``; 1.56 / 1.40 / 0.93 per camera axis with the 1 px CC cells
+                    and the refitted Measurer). *validation* (frontend of 83c3d99, with the RPM
+                    gate and the start at the first position): 1.5: NEES in band kf / fixed-lag / batch 80.3 / 87.7 / 89.9 % →
                     79.8 / 93.1 / 93.9 %, fixed-lag px / py 2.29 / 2.06 → 2.05 / 2.00 cm, roll /
                     pitch 1.61 / 1.78 → 1.54 / 1.71°, batch pz 7.28 → 7.46 cm; 1.3: 80.4 / 92.8 /
                     93.3 %; 1.7: 79.9 / 90.7 / 91.9 %; 2: 78.5 / 86.4 / 89.1 % (under-confident
-                    across the ray, e/σ 0.8). 1 is the frontend's own.
+                    across the ray, e/σ 0.8). Through the frontend of 8621369 (1 px CC cells
+                    at 640x360, the Measurer refitted): 1: 75 / 83 / 83 %, 1.5: 70 / 86 / 84 %,
+                    2: 67 / 84 / 82 %. 1 is the frontend's own.
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
                     *validation*: 0 (was 0.014, when the lateral residual was ~1.4 cm whatever
                     the frontend's 3–6 mm σ: that residual is the image motion and the tilt,
