@@ -220,7 +220,7 @@ def _trimmed_consistency(keep: float) -> float:
 
 
 def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: np.ndarray, tilt2_m2: np.ndarray,
-                             keep: float = 0.98, geom_motion: bool = False) -> dict:
+                             keep: float = 0.98, geom_motion: bool = False, weighted_iterations: int = 0) -> dict:
     """Fit the coefficients of :func:`frontend.measure.position_error_covariance` to per-chunk
     PnP position errors in camera axes.
 
@@ -237,6 +237,11 @@ def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: 
     and the kept ones fitted again with their squared errors divided by the variance that
     trimming leaves of a Gaussian (:func:`_trimmed_consistency`): unbiased for Gaussian errors
     of the model, and robust to gross outliers. ``keep = 1`` is the plain fit.
+    ``weighted_iterations`` > 0 then refits that many times with each row divided by its fitted
+    σ² (Var(e²) = 2σ⁴ for Gaussian errors: the scoring step of the Gaussian likelihood),
+    re-trimming at the same quantile of e²/σ̂²: the unweighted fit is dominated by the chunks
+    with the largest variance (fast, tilted, far), so it can over-state the small variance of a
+    still, level target, which a regressor of little weight there sets.
 
     Two alternatives were rejected: trimming the largest squared errors themselves (the
     previous fit's 98 % trim) removes mostly the large-σ samples, so on data drawn from the
@@ -280,6 +285,15 @@ def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: 
         if keep < 1:
             kept = y <= float(chi2.ppf(keep, 1)) * np.maximum(A @ coef, 1e-300)
             coef = nnls(A[kept] / col, y[kept] / _trimmed_consistency(keep))[0] / col
+        for _ in range(weighted_iterations):
+            # Var(e²) = 2σ⁴: each row weighted by 1/σ̂² of the previous fit (Gaussian likelihood
+            # scoring), so still targets' small errors count as much as fast ones' large errors
+            w = 1.0 / np.maximum(A @ coef, 1e-300)
+            if keep < 1:
+                kept = y * w <= float(chi2.ppf(keep, 1))
+            Aw, yw = A[kept] * w[kept, None], y[kept] * w[kept] / (_trimmed_consistency(keep) if keep < 1 else 1.0)
+            colw = np.maximum(np.abs(Aw).max(axis=0), 1e-300)
+            coef = nnls(Aw / colw, yw)[0] / colw
         scale, motion2, tilt2 = coef[:3]
         geom = float(coef[3]) if geom_motion else 0.0
         if name == "lateral":
@@ -446,6 +460,9 @@ def main(argv=None) -> int:
                     help="fit: the trimming keeps |e| below this two-sided Gaussian quantile of the plain fit's σ (default: 0.98)")
     ap.add_argument("--geom-motion", action="store_true",
                     help="fit: add the |v|² C_geom regressor (motion_geom_*_s2; rejected on validation, see the README)")
+    ap.add_argument("--weighted", type=int, default=0, metavar="N",
+                    help="fit: N passes of the likelihood-weighted fit (rows / their fitted σ², Var(e²) = 2σ⁴), "
+                         "so that small-error chunks weigh as much as large ones (default: 0, the unweighted fit)")
     ap.add_argument("--raw-tilt", action="store_true",
                     help="fit: regress on the sin²θ of the measured b_z uncorrected for its noise (the model "
                          "before the correction), for comparison")
@@ -467,7 +484,7 @@ def main(argv=None) -> int:
                 used[k] = float(v)
             reg = position_error_regressors(seq, used, use_bz_cov=not args.raw_tilt)
             coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
-                                            geom_motion=args.geom_motion)
+                                            geom_motion=args.geom_motion, weighted_iterations=args.weighted)
             print(f"{seq.name}: position-error model fitted on {reg['n_pnp']} PnP rows (kept lateral "
                   f"{coef['n_lateral']} of {2 * reg['n_pnp']}, depth {coef['n_depth']}; recovered C_geom "
                   f"non-positive on {reg['n_c_geom_nonpositive']} rows); the run had "

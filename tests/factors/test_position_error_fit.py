@@ -119,3 +119,15 @@ def test_fit_recovers_the_geometric_motion_term_and_leaves_it_zero_without_one()
     assert got["motion_geom_depth_s2"] == pytest.approx(g_dep, rel=0.25)
     for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
         assert got[k] == pytest.approx(TRUE[k], rel=0.20), k
+
+
+def test_weighted_fit_recovers_known_coefficients():
+    """The likelihood-weighted passes are unbiased on data from the model too: the same
+    tolerances as the unweighted fits, with the trimming re-applied on e²/σ̂²."""
+    rng = np.random.default_rng(5)
+    e, c_geom, v, tilt2 = synthetic(20000, rng)
+    got = tune.fit_position_error_model(e, c_geom, v, tilt2, weighted_iterations=3)
+    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
+    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
+        assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
