@@ -415,15 +415,14 @@ class Measurer:
         corrected for that b_z's own noise by :func:`tilt_sin2`). Fitted to the per-chunk errors
         of the simulator's validation scenario only (``bench/tune_estimators.py fit``; 20 s,
         640x360, seed 0, logs simulated at bb948c7), refitted after the CC detector's pixel
-        scale (1 px frame cells at 640x360, commit e668bfc) with the likelihood-weighted fit
-        (``fit --weighted 4``: each chunk's squared error divided by its fitted variance, so the
-        still target's small errors count as much as the fast chunks' large ones): lateral scale
-        0.363, 8.6 ms, 12.8 mm/m; depth 0.0576, 52 ms, 115 mm/m. The unweighted fit on the same
-        run gave 0.467, 0 ms, 21.1 mm/m; 0.293, 75 ms, 118 mm/m, whose depth σ at rest was ~2×
-        the error (validation through the estimators: fixed-lag / batch pz 6.80 / 5.86 cm, with
-        the weighted one 5.58 / 5.09 cm; NEES in band 86 / 84 → 83 / 84 %). With 2 px cells,
-        unweighted: 0.26, 15.2 ms, 14.0 mm/m; 0.133, 93 ms, 94 mm/m (not refitted at 1280x720,
-        where the cells are still 2 px). Before the b_z-noise correction (raw sin²θ of the measured
+        scale (1 px frame cells at 640x360, commit e668bfc): lateral scale 0.467, 0 ms (the
+        motion term is not needed once the tilt term is 21.1 mm/m), 21.1 mm/m; depth 0.293,
+        75 ms, 118 mm/m. The likelihood-weighted fit (``fit --weighted 4``: each chunk's squared
+        error divided by its fitted variance) gave 0.363, 8.6 ms, 12.8 mm/m; 0.058, 52 ms,
+        115 mm/m: better RMSE through the estimators on validation (fixed-lag / batch pz 6.80 /
+        5.86 → 5.58 / 5.09 cm) but a lower NEES in band (86 / 84 → 83 / 84 %), the issue's unmet
+        target; not used. With 2 px cells: 0.26, 15.2 ms, 14.0 mm/m; 0.133, 93 ms, 94 mm/m (not
+        refitted at 1280x720, where the cells are still 2 px). Before the b_z-noise correction (raw sin²θ of the measured
         axis, whose noise E ≈ tr C_bz ≈ 0.18 exceeded validation's true mean sin²θ of 0.05) the
         same fit gave 0.24, 9.6 ms, 11.3 mm/m; 0.10, 67 ms, 76 mm/m, and its noise-driven tilt
         term made σ 1.5–3× the calm test flights' error (PnP e/σ 0.33–0.70); corrected, e/σ
@@ -471,12 +470,12 @@ class Measurer:
         yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
-        pnp_lateral_var_scale: float = 0.363,
-        pnp_depth_var_scale: float = 0.0576,
-        motion_sigma_s: float = 0.0086,
-        motion_depth_sigma_s: float = 0.0517,
-        tilt_sigma_lat: float = 0.0128,
-        tilt_sigma_depth: float = 0.1152,
+        pnp_lateral_var_scale: float = 0.467,
+        pnp_depth_var_scale: float = 0.293,
+        motion_sigma_s: float = 0.0,
+        motion_depth_sigma_s: float = 0.0753,
+        tilt_sigma_lat: float = 0.0211,
+        tilt_sigma_depth: float = 0.1185,
         motion_geom_lat_s2: float = 0.0,
         motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
