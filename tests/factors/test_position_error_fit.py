@@ -38,17 +38,21 @@ def synthetic(n: int, rng: np.random.Generator, outlier_share: float = 0.0):
     return e, c_geom, v, tilt2
 
 
-def test_plain_fit_recovers_known_coefficients():
-    rng = np.random.default_rng(3)
-    e, c_geom, v, tilt2 = synthetic(20000, rng)
-    got = tune.fit_position_error_model(e, c_geom, v, tilt2, keep=1.0)
-    # 20000 samples (40000 lateral): a variance coefficient's relative standard error is a
-    # few percent where its regressor carries a fair share of the variance; σ's are square
-    # roots (half the relative error). 10 % on σ's, 15 % on the variance scales.
+def assert_recovers_the_model(got):
+    """20000 samples (40000 lateral): a variance coefficient's relative standard error is a
+    few percent where its regressor carries a fair share of the variance; σ's are square roots
+    (half the relative error). 10 % on σ's, 15 % on the variance scales."""
     for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
         assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
     for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
         assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
+
+
+def test_plain_fit_recovers_known_coefficients():
+    rng = np.random.default_rng(3)
+    e, c_geom, v, tilt2 = synthetic(20000, rng)
+    got = tune.fit_position_error_model(e, c_geom, v, tilt2, keep=1.0)
+    assert_recovers_the_model(got)
     assert got["n_lateral"] == 2 * len(e) and got["n_depth"] == len(e)
 
 
@@ -58,10 +62,7 @@ def test_trimmed_fit_recovers_known_coefficients():
     rng = np.random.default_rng(4)
     e, c_geom, v, tilt2 = synthetic(20000, rng)
     got = tune.fit_position_error_model(e, c_geom, v, tilt2)
-    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
-        assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
-    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
-        assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
+    assert_recovers_the_model(got)
     assert got["n_depth"] == pytest.approx(0.98 * len(e), abs=0.005 * len(e))
 
 
@@ -127,7 +128,4 @@ def test_weighted_fit_recovers_known_coefficients():
     rng = np.random.default_rng(5)
     e, c_geom, v, tilt2 = synthetic(20000, rng)
     got = tune.fit_position_error_model(e, c_geom, v, tilt2, weighted_iterations=3)
-    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
-        assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
-    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
-        assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
+    assert_recovers_the_model(got)
