@@ -74,8 +74,12 @@ class NoiseParams:
       ``thrust_dir_corr_s`` τ [s], KF only (the graphs estimate b_z jointly with v, so its
                           uncertainty reaches v through the motion prior): the KF's thrust
                           direction is its estimate b̂_z, uncertain by P_b and wrong for about τ,
-                          so v gets the extra density (T/m)² P_b τ. *validation*: 0.15 s
-                          (KF velocity e/σ RMS 0.9, 0.7 at 0.3 s, 1.1 at 0.1 s); 0 is the paper.
+                          so v gets the extra density (T/m)² P_b τ. *validation*: 0.02 s,
+                          rechecked through the frontend of 0b94267 (KF NEES in band 80.0 %,
+                          velocity e/σ 0.92–1.08, px 2.26 cm; 0.15: 70.3 %, e/σ 0.69–0.78, px
+                          2.61 cm; 0.04: 76.4 %; 0.03: 79.2 %; 0.01: 79.0 %; 0: 57.4 %, e/σ 1.9–2.5);
+                          before, 0.15 s (KF velocity e/σ RMS 0.9, 0.7 at 0.3 s, 1.1 at 0.1 s);
+                          0 is the paper.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
       ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the
                           causal RPM lags by half its FFT window, and ω = k ΔΩ² is no dynamics).
@@ -228,7 +232,7 @@ class NoiseParams:
     bz_cov_scale: float = 1.0
     pos_cov_scale: float = 0.5
     sigma_lat_floor_m: float = 0.0
-    thrust_dir_corr_s: float = 0.15
+    thrust_dir_corr_s: float = 0.02
     sigma_lat_m: float = 0.05
     sigma_depth_per_m2: float = 0.03
     init_sigma_pos_m: float = 10.0
