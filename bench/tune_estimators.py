@@ -219,6 +219,11 @@ def _trimmed_consistency(keep: float) -> float:
     return 1.0 - 2.0 * c * float(norm.pdf(c)) / keep
 
 
+def _column_scale(A: np.ndarray) -> np.ndarray:
+    """Per-column scale of a regression matrix, for NNLS's conditioning (columns span decades)."""
+    return np.maximum(np.abs(A).max(axis=0), 1e-300)
+
+
 def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: np.ndarray, tilt2_m2: np.ndarray,
                              keep: float = 0.98, geom_motion: bool = False, weighted_iterations: int = 0) -> dict:
     """Fit the coefficients of :func:`frontend.measure.position_error_covariance` to per-chunk
@@ -279,20 +284,21 @@ def fit_position_error_model(e_cam: np.ndarray, c_geom_diag: np.ndarray, v_m_s: 
             A = A[:, :3]
         if len(y) < 3:
             raise ValueError(f"fit_position_error_model: {len(y)} {name} samples, need at least 3")
-        col = np.maximum(np.abs(A).max(axis=0), 1e-300)  # column scaling for NNLS's conditioning
+        col = _column_scale(A)
         coef = nnls(A / col, y)[0] / col
         kept = np.ones(len(y), bool)
+        threshold = float(chi2.ppf(keep, 1)) if keep < 1 else np.inf
+        consistency = _trimmed_consistency(keep) if keep < 1 else 1.0
         if keep < 1:
-            kept = y <= float(chi2.ppf(keep, 1)) * np.maximum(A @ coef, 1e-300)
-            coef = nnls(A[kept] / col, y[kept] / _trimmed_consistency(keep))[0] / col
+            kept = y <= threshold * np.maximum(A @ coef, 1e-300)
+            coef = nnls(A[kept] / col, y[kept] / consistency)[0] / col
         for _ in range(weighted_iterations):
             # Var(e²) = 2σ⁴: each row weighted by 1/σ̂² of the previous fit (Gaussian likelihood
             # scoring), so still targets' small errors count as much as fast ones' large errors
             w = 1.0 / np.maximum(A @ coef, 1e-300)
-            if keep < 1:
-                kept = y * w <= float(chi2.ppf(keep, 1))
-            Aw, yw = A[kept] * w[kept, None], y[kept] * w[kept] / (_trimmed_consistency(keep) if keep < 1 else 1.0)
-            colw = np.maximum(np.abs(Aw).max(axis=0), 1e-300)
+            kept = y * w <= threshold
+            Aw, yw = A[kept] * w[kept, None], y[kept] * w[kept] / consistency
+            colw = _column_scale(Aw)
             coef = nnls(Aw / colw, yw)[0] / colw
         scale, motion2, tilt2 = coef[:3]
         geom = float(coef[3]) if geom_motion else 0.0

@@ -172,18 +172,18 @@ def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov
         for j in range(3):
             if not math.isfinite(C[i, j]):
                 finite = False
+    across = np.empty((3, 3))  # Π = I − r rᵀ, the projection across the camera ray
+    for i in range(3):
+        for j in range(3):
+            across[i, j] = (1.0 if i == j else 0.0) - ray[i] * ray[j]
     if floor_m > 0 and finite:
         f2 = floor_m * floor_m
         for i in range(3):
             for j in range(3):
-                C[i, j] = C[i, j] + f2 * ((1.0 if i == j else 0.0) - ray[i] * ray[j])
+                C[i, j] = C[i, j] + f2 * across[i, j]
     if lateral_scale != 1.0 and finite:
-        # C + (k − 1) Π C Π with Π = I − r rᵀ: the block across the camera ray scaled by k
-        Pi = np.empty((3, 3))
-        for i in range(3):
-            for j in range(3):
-                Pi[i, j] = (1.0 if i == j else 0.0) - ray[i] * ray[j]
-        PCP = Pi @ C @ Pi
+        # C + (k − 1) Π C Π: the block across the camera ray scaled by k
+        PCP = across @ C @ across
         for i in range(3):
             for j in range(3):
                 C[i, j] = C[i, j] + (lateral_scale - 1.0) * PCP[i, j]

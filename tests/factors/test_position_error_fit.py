@@ -38,14 +38,14 @@ def synthetic(n: int, rng: np.random.Generator, outlier_share: float = 0.0):
     return e, c_geom, v, tilt2
 
 
-def assert_recovers_the_model(got):
+def assert_recovers_the_model(got, sigma_rel=0.10, scale_rel=0.15):
     """20000 samples (40000 lateral): a variance coefficient's relative standard error is a
     few percent where its regressor carries a fair share of the variance; σ's are square roots
-    (half the relative error). 10 % on σ's, 15 % on the variance scales."""
+    (half the relative error). By default 10 % on σ's, 15 % on the variance scales."""
     for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
-        assert got[k] == pytest.approx(TRUE[k], rel=0.10), k
+        assert got[k] == pytest.approx(TRUE[k], rel=sigma_rel), k
     for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
-        assert got[k] == pytest.approx(TRUE[k], rel=0.15), k
+        assert got[k] == pytest.approx(TRUE[k], rel=scale_rel), k
 
 
 def test_plain_fit_recovers_known_coefficients():
@@ -77,10 +77,7 @@ def test_trimmed_fit_resists_gross_outliers():
     trimmed = tune.fit_position_error_model(e, c_geom, v, tilt2)
     variance_ratio = lambda fit, k: fit[k] / TRUE[k] if "scale" in k else (fit[k] / TRUE[k]) ** 2  # noqa: E731
     assert np.mean([variance_ratio(plain, k) for k in TRUE]) > 2.0
-    for k in ("motion_sigma_s", "motion_depth_sigma_s", "tilt_sigma_lat", "tilt_sigma_depth"):
-        assert trimmed[k] == pytest.approx(TRUE[k], rel=0.20), k
-    for k in ("pnp_lateral_var_scale", "pnp_depth_var_scale"):
-        assert trimmed[k] == pytest.approx(TRUE[k], rel=0.35), k
+    assert_recovers_the_model(trimmed, sigma_rel=0.20, scale_rel=0.35)
 
 
 def test_trimmed_gaussian_consistency_factor():
