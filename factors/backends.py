@@ -15,8 +15,9 @@ covariances, ``flag``):
               recursion over the same linear factors, :class:`factors.graph.WindowChain`, equal
               to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
-              Each step's factor is relinearised once at the smoothed estimate,
-              ``relinearize_after`` (10) chunks later (``relinearize_every`` > 1: in batches).
+              Each step's factor is relinearised once at the smoothed estimate, 8–11
+              chunks later: in batches every ``relinearize_every`` (4) chunks for the
+              factors at least ``relinearize_after`` (8) chunks old.
 ``batch``     whole-log smoothing by Gauss–Newton driven from Python over the hand-linearised
               factors: without RPM windows the graph is a chain, solved by a compiled block-
               tridiagonal Cholesky (:func:`factors.graph.chain_solve`, GTSAM's multifrontal
@@ -151,8 +152,8 @@ class FixedLagEstimator(_Estimator):
     name = "fixed-lag"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
-                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 10,
-                 relinearize_every: int = 1):
+                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 8,
+                 relinearize_every: int = 4):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s}")
@@ -182,10 +183,13 @@ class FixedLagEstimator(_Estimator):
         # the age (so each is relinearised once, at an age of relinearize_after to
         # relinearize_after + relinearize_every − 1 chunks), never on a chunk that reads
         # smoothed states out: each replacement re-eliminates the Bayes tree from its state to
-        # the root, and a batch does that once for all (10/5: ~15 cliques every 5 chunks instead
-        # of ~11 every chunk; 0.7–0.9 against 1.0 ms median per chunk in one same-load run) but
-        # the estimates change (on validation through the frontend at lag 0.5 s px 3.29 → 3.41
-        # cm, roll 2.39 → 2.43°), so the default is 1: one replacement per chunk, as before.
+        # the root, and a batch does that once for all. The default, 8 / 4 (ages 8–11, 9.5 on
+        # average), costs 1.10 ms median / 1.40 ms mean CPU per chunk against 1.69 / 1.85 ms for
+        # one replacement per chunk at an age of 10 (10 / 1, the default before; a 30 s synthetic
+        # flight, lag 1 s, same run), and gives the same estimates on validation through the
+        # frontend at lag 0.5 s (px / pz 1.52 / 6.82 against 1.52 / 6.80 cm, roll / pitch 1.56 /
+        # 1.81° against 1.56 / 1.81°, NEES in band 85.8 against 86.1 %; 10 / 5, ages 10–14: pz
+        # 6.88 cm, roll 1.62°).
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
         self.relinearize_every = max(int(relinearize_every), 1)

@@ -256,7 +256,7 @@ def test_fixed_lag_read_out_covariances_are_isam2_marginals(flight, noise):
         np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
 
 
-@pytest.mark.parametrize("every", [1, 5])
+@pytest.mark.parametrize("every", [1, 4, 5])
 def test_fixed_lag_relinearises_every_step_once(flight, every):
     """Every step factor is replaced once, relinearize_after chunks later (in batches every
     ``relinearize_every`` chunks: at an age of relinearize_after to relinearize_after +
