@@ -89,9 +89,16 @@ class NoiseParams:
       ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states.
                       *validation*: 1e-3 (1e-6 made b_z rigid on the rates).
       ``q_rate``      [rad²/s³] angular-acceleration density (RPM noise through c_f/J, the
-                      causal RPM's lag, gusts). *validation*: 1000 with β = 100 (fixed-lag
-                      roll/pitch RMSE 2.4/2.0°, e/σ 0.6/0.5 — under-confident; 300: 2.9/1.9°,
-                      e/σ 1.0/0.6, the same 6-D NEES).
+                      causal RPM's lag, gusts). With β the attitude diffuses at about q_rate/β²
+                      [rad²/s] (β 200 with q_rate 300 gave about the figures of β 100 with
+                      q_rate 100; β 50 with 300 those of β 100 with 1000).
+                      *validation*: 300 with β = 100, rechecked through the frontend of 0b94267
+                      (fixed-lag / batch roll 1.25 / 1.50°, pitch 1.29 / 1.33°, px 1.49 / 1.38 cm,
+                      pz 6.81 / 5.83 cm, NEES in band 86.3 / 84.5 %; 1000: roll 1.56 / 1.92°, pitch
+                      1.81 / 1.92°, px 1.52 / 1.41 cm, 85.8 / 84.4 %; 500: 1.27 / 1.56°, 1.45 /
+                      1.52°; 200: 1.39 / 1.61°, 1.23 / 1.27°; 100: 1.88 / 2.18°, 1.28 / 1.34°);
+                      roll / pitch e/σ stay 0.5–0.6 from 200 to 1000. Before, 1000 (an older
+                      frontend: fixed-lag roll/pitch 2.4/2.0°; 300: 2.9/1.9°).
       ``inertia_xx_kg_m2``, ``inertia_yy_kg_m2``  body inertia about x and y; the torque
                       τ_x = c_f Σ y_i Ω_i², τ_y = −c_f Σ x_i Ω_i² (hub positions from the
                       vehicle) gives ω̇ = τ/J − β ω.
@@ -221,7 +228,7 @@ class NoiseParams:
     q_vel: float = 0.05
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
-    q_rate: float = 1000.0
+    q_rate: float = 300.0
     inertia_xx_kg_m2: float = 0.0217
     inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 100.0
