@@ -127,7 +127,19 @@ class NoiseParams:
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
       ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
-                    of the measurement noise. *validation*: 0.5 with ``pos_bias_scale`` 0.2,
+                    of the measurement noise. *validation*: 1.2 with ``pos_bias_scale`` 0.05,
+                    retuned (session 5) after the frontend's outline fits kept the arm and body
+                    edges out (``frontend.measure.Measurer.body_sector_deg``) and its error model
+                    was refitted: the PnP e/σ is then 0.8–1.4 in every image-speed and tilt bin
+                    and the normalised error's autocorrelation at 10 chunks 0.09 / 0.11 / 0.29
+                    (x / y / z; 0.22 / 0.34 / 0.23 before). NEES in band kf / fixed-lag / batch
+                    73.1 / 71.6 / 73.8 %, fixed-lag px / pz 0.83 / 3.29 cm (0.5 / 0.2: 73.2 /
+                    67.6 / 68.7 %, under-confident 20 % of the time, 1.08 / 3.37 cm; lateral scale
+                    1 instead of 1.5: 70.9 / 70.9 / 72.5 %; 1.5 / 0.05 with it: 71.1 / 70.1 /
+                    71.1 %; 1.0 / 0.1 with it: 72.3 / 70.1 / 71.7 %). On the outlines of the one-
+                    stage sector fit: 1.0 / 0.5: 75.7 / 51.7 / 47.3; 1.2 / 0 (no bias states):
+                    56.8 / 60.2 / 59.5, over-confident 39 %; 1.2 / 0.1 with τ_p 0.3 s: 67.8 /
+                    62.7 / 63.6. Before that, 0.5 with ``pos_bias_scale`` 0.2,
                     rechecked after the Measurer's bias-corrected tilt term (83c3d99): NEES
                     in band kf / fixed-lag / batch 78 / 87 / 89 % (0.35 / 0.2: 80 / 85 / 87
                     with larger RMSE; 0.7 / 0.2: 75 / 87 / 88; 1.0 / 0.2: 73 / 86 / 88;
@@ -237,7 +249,7 @@ class NoiseParams:
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
     bz_cov_scale: float = 1.0
-    pos_cov_scale: float = 0.5
+    pos_cov_scale: float = 1.2
     sigma_lat_floor_m: float = 0.0
     thrust_dir_corr_s: float = 0.02
     sigma_lat_m: float = 0.05
@@ -249,7 +261,7 @@ class NoiseParams:
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
     pos_bias_tau_s: float = 1.0
-    pos_bias_scale: float = 0.2
+    pos_bias_scale: float = 0.05
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
     robust_huber_k: float = 2.5

@@ -419,6 +419,16 @@ def sampson_distances_batch(conics: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return f / np.maximum(g, 1e-12)
 
 
+def ellipse_radius_ratio(e: Ellipse, pts: np.ndarray) -> np.ndarray:
+    """For each point, its distance from the centre of ``e`` over the ellipse's radius in that
+    direction (< 1 inside, 1 on the ellipse, > 1 outside)."""
+    d = np.asarray(pts, float).reshape(-1, 2) - np.array([e.u, e.v])
+    t = math.radians(e.angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    x, y = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+    return np.sqrt((x / e.a) ** 2 + (y / e.b) ** 2)
+
+
 def sampson_distances(e: Ellipse, pts: np.ndarray) -> np.ndarray:
     """First-order geometric distance of points (N, 2) to the ellipse: ``f / |∇f|`` of the
     conic form ``f(x) = x̃ᵀ C x̃`` (Sampson), in pixels; signed, negative inside."""

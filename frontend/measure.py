@@ -261,6 +261,47 @@ def _nan_row(t_s: float) -> np.ndarray:
     return rec
 
 
+#: [px] a body-sector pixel within this of the outline fitted without the sector is taken as rim
+RIM_MARGIN_PX = 0.5
+#: [px], [pixels] the sector holds arm or body edges when this many of its pixels lie farther
+#: than ARM_MARGIN_PX beyond that outline (else it is fitted with the rest, as without a sector)
+ARM_MARGIN_PX = 1.0
+ARM_MIN_PIXELS = 3
+
+
+def vehicle_centre_directions(centres: np.ndarray) -> np.ndarray:
+    """Unit image direction from each propeller centre towards the vehicle's centre (N, 2).
+
+    With four propellers the centre is their mean; with three, the midpoint of the farthest
+    pair (the diagonal of the hub rectangle); with fewer, unknown (NaN)."""
+    c = np.asarray(centres, float).reshape(-1, 2)
+    out = np.full_like(c, np.nan)
+    if len(c) >= 4:
+        centre = c.mean(axis=0)
+    elif len(c) == 3:
+        d = np.linalg.norm(c[:, None, :] - c[None, :, :], axis=2)
+        i, j = np.unravel_index(int(np.argmax(d)), d.shape)
+        centre = 0.5 * (c[i] + c[j])
+    else:
+        return out
+    v = centre - c
+    n = np.linalg.norm(v, axis=1)
+    ok = n > 1e-9
+    out[ok] = v[ok] / n[ok, None]
+    return out
+
+
+def in_body_sector(pix: np.ndarray, centre: np.ndarray, towards: np.ndarray, min_dist: float,
+                   half_width_rad: float) -> np.ndarray:
+    """Mask of the pixels farther than ``min_dist`` from ``centre`` whose bearing is within
+    ``half_width_rad`` of the unit direction ``towards`` (where the vehicle's arm and body are)."""
+    d = np.asarray(pix, float).reshape(-1, 2) - np.asarray(centre, float)
+    r = np.hypot(d[:, 0], d[:, 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_angle = (d @ np.asarray(towards, float)) / r
+    return (r > min_dist) & (cos_angle > math.cos(half_width_rad))
+
+
 @numba.njit(cache=True)
 def _propeller_pixels(x, y, centres, gates, label):
     """Each event to the nearest centre (the first of equals) when closer than that centre's
@@ -385,6 +426,20 @@ class Measurer:
     min_axis_ratio, max_rim_gap_deg
         A propeller outline is rejected as degenerate when flatter than this (cos 65°) or
         when its rim points leave an angular gap wider than this.
+    body_sector_deg
+        Half-width of the sector, seen from each propeller's centre towards the vehicle's
+        centre, where the arm, the centre plate and the top box lie just beyond the rim (hub
+        0.25 m from the centre, rim 0.127 m, plate corner 0.144 m, within ±15° of the arm).
+        When the target moves their edges make events, and the envelope's farthest points there
+        pulled each fitted centre towards the vehicle's centre: the hub layout came out 2.1 /
+        4.1 % small at 0.3–1 / 1–5 m/s on validation (640x360), PnP depths long by 6–18 cm.
+        The outline is therefore fitted without the sector's pixels beyond 0.75 expected radii
+        first; if at least ``ARM_MIN_PIXELS`` of them lie more than ``ARM_MARGIN_PX`` beyond
+        it, only those inside it (plus ``RIM_MARGIN_PX``) join the final fit, else all of them
+        do (:meth:`_fit_one`). Validation, layout scale error per speed band (0–0.3 / 0.3–1 /
+        1–5 m/s): −0.01 / −2.13 / −4.11 % (std 0.31 / 2.58 / 3.13) without, +0.04 / +0.03 /
+        −0.16 % (0.28 / 1.23 / 1.39) with 30°; failed outline fits per chunk 0.17 → 0.11. 0
+        turns it off.
     border_margin_px
         A propeller whose mask comes this close to the image edge is "at the border".
     circle_depth_floor
@@ -414,8 +469,12 @@ class Measurer:
         Z sin θ, ``tilt_sigma_depth`` · Z sin θ (θ between the measured b_z and the ray, sin²θ
         corrected for that b_z's own noise by :func:`tilt_sin2`). Fitted to the per-chunk errors
         of the simulator's validation scenario only (``bench/tune_estimators.py fit``; 20 s,
-        640x360, seed 0, logs simulated at bb948c7), refitted after the CC detector's pixel
-        scale (1 px frame cells at 640x360, commit e668bfc): lateral scale 0.467, 0 ms (the
+        640x360, seed 0, logs simulated at bb948c7), refitted after the outline fits left out
+        the body sector (``body_sector_deg``, session 5): lateral scale 0.607, 0 ms, 18.9 mm/m;
+        depth 0.286, 0 ms, 41.3 mm/m. The 75 ms depth motion term of the fit before was the
+        inward pull of the outlines by the moving arms (depth too long by 6–18 cm at 0.3–5 m/s),
+        which the outlines no longer have. Before that, after the CC detector's pixel scale (1 px
+        frame cells at 640x360, commit e668bfc): lateral scale 0.467, 0 ms (the
         motion term is not needed once the tilt term is 21.1 mm/m), 21.1 mm/m; depth 0.293,
         75 ms, 118 mm/m. The likelihood-weighted fit (``fit --weighted 4``: each chunk's squared
         error divided by its fitted variance) gave 0.363, 8.6 ms, 12.8 mm/m; 0.058, 52 ms,
@@ -459,6 +518,7 @@ class Measurer:
         hub_source: str = "ellipse",
         min_axis_ratio: float = 0.42,
         max_rim_gap_deg: float = 110.0,
+        body_sector_deg: float = 30.0,
         detection_sigma_px: float = 8.0,
         circle_depth_floor: float = 0.03,
         yaw_prior_deg: float = 45.0,
@@ -470,12 +530,12 @@ class Measurer:
         yaw_max_rms_sigma: float = 3.0,
         spin_cap_nats: float = 4.0,
         rpm_max_age_s: float = 0.25,
-        pnp_lateral_var_scale: float = 0.467,
-        pnp_depth_var_scale: float = 0.293,
+        pnp_lateral_var_scale: float = 0.607,
+        pnp_depth_var_scale: float = 0.286,
         motion_sigma_s: float = 0.0,
-        motion_depth_sigma_s: float = 0.0753,
-        tilt_sigma_lat: float = 0.0211,
-        tilt_sigma_depth: float = 0.1185,
+        motion_depth_sigma_s: float = 0.0,
+        tilt_sigma_lat: float = 0.0189,
+        tilt_sigma_depth: float = 0.0413,
         motion_geom_lat_s2: float = 0.0,
         motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
@@ -504,6 +564,7 @@ class Measurer:
         self.hub_source = hub_source
         self.min_axis_ratio = float(min_axis_ratio)
         self.max_rim_gap_deg = float(max_rim_gap_deg)
+        self.body_sector_deg = float(body_sector_deg)
         self.detection_sigma_px = float(detection_sigma_px)
         self.circle_depth_floor = float(circle_depth_floor)
         self.yaw_prior_rad = math.radians(yaw_prior_deg)
@@ -772,14 +833,30 @@ class Measurer:
             ideal[todo] = geo.undistort_pixels(cam, np.column_stack([px[todo], py[todo]]).astype(float))
             self._lut[py[todo], px[todo]] = ideal[todo]
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
+        towards = vehicle_centre_directions(centres_ideal) if self.body_sector_deg > 0 else None
         for k, fit in enumerate(fits):
             sl = slice(bounds[k], bounds[k + 1])
             fit.n_events = int(n_events[k])
-            self._fit_one(fit, ideal[sl], centres_ideal[k], float(r0[k]))
+            pix, sector_pix = ideal[sl], None
+            if towards is not None and np.isfinite(towards[k]).all():
+                in_sector = in_body_sector(pix, centres_ideal[k], towards[k], 0.75 * float(r0[k]),
+                                           math.radians(self.body_sector_deg))
+                pix, sector_pix = pix[~in_sector], pix[in_sector]
+            self._fit_one(fit, pix, centres_ideal[k], float(r0[k]), sector_pix)
         return fits
 
-    def _fit_one(self, fit: PropellerFit, pix_ideal: np.ndarray, centre0_ideal: np.ndarray, r0: float) -> None:
-        """The envelope ellipse of one propeller's (supported, distinct) pixels, undistorted."""
+    def _fit_one(self, fit: PropellerFit, pix_ideal: np.ndarray, centre0_ideal: np.ndarray, r0: float,
+                 sector_pix: np.ndarray | None = None) -> None:
+        """The envelope ellipse of one propeller's (supported, distinct) pixels, undistorted.
+
+        With ``sector_pix`` (its pixels in the body sector, left out of ``pix_ideal``), the
+        envelope is fitted without them first; then the ones inside that ellipse grown by
+        ``RIM_MARGIN_PX`` (the rim where the sector sees it) join the rest for the final fit,
+        while those beyond it (the arm and body edges) stay out; when fewer than
+        ``ARM_MIN_PIXELS`` of them lie beyond it (a still target's arms make no events) all of
+        its pixels are fitted together. Leaving the sector out altogether biased a still
+        target's hub layout outwards (hover_gusts, first 6 s: 0.69 % too large against 0.26 %
+        with every pixel; PnP depth 1.3 % short)."""
         cam = self.camera
         if fit.n_events < max(self.min_events, 5) or not np.isfinite(r0) or r0 < 2:
             fit.reason = REASON_DEGENERATE
@@ -789,6 +866,15 @@ class Measurer:
             return
         m = self.border_margin_px
         env = geo.fit_ellipse_envelope(pix_ideal, centre0_ideal, r0)
+        if sector_pix is not None and len(sector_pix):
+            ratio = geo.ellipse_radius_ratio(env[0], sector_pix) if env is not None else None
+            if ratio is not None and np.count_nonzero(ratio > 1.0 + ARM_MARGIN_PX / env[0].a) >= ARM_MIN_PIXELS:
+                # arm or body edges beyond the rim: only the sector's rim side joins the fit
+                rim_side = sector_pix[ratio <= 1.0 + RIM_MARGIN_PX / env[0].a]
+                e0 = env[0]
+                env = geo.fit_ellipse_envelope(np.concatenate([pix_ideal, rim_side]), np.array([e0.u, e0.v]), e0.a) or env
+            else:  # nothing beyond the rim there (a still target): every pixel, as without the sector
+                env = geo.fit_ellipse_envelope(np.concatenate([pix_ideal, sector_pix]), centre0_ideal, r0)
         if env is None:
             fit.reason = REASON_DEGENERATE
             return

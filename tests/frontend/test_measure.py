@@ -495,3 +495,60 @@ def test_a_hub_on_an_arm_makes_the_position_invalid_not_metres_off():
         err_off = np.linalg.norm(_vec(r_off, ("px", "py", "pz")) - truth)
         assert r_off["pos_valid"][0] and err_off > 1.0
         assert not r["pos_valid"][0] and int(r["reason"][0]) == 8
+
+
+def _arm_events(T_cam_body, rng, n_per_arm=600, half_width_m=0.013):
+    """Events of the arms just beyond each rim (from 1.0 to 1.12 propeller radii from the hub
+    towards the vehicle's centre, within the outline fit's Sampson tolerance), as a moving
+    target's arm edges make them."""
+    R = VEHICLE.propeller_radius_m
+    xy_all = []
+    for m in VEHICLE.motors:
+        hub = np.array(m.position_m, float)
+        inward = -hub / np.linalg.norm(hub)
+        side = np.array([-inward[1], inward[0], 0.0])
+        s = rng.uniform(1.0 * R, 1.12 * R, n_per_arm)
+        w = rng.uniform(-half_width_m, half_width_m, n_per_arm)
+        P_b = hub + s[:, None] * inward + w[:, None] * side
+        xy_all.append(np.round(_project(T_cam_body.apply(P_b))).astype(int))
+    xy = np.concatenate(xy_all)
+    ev = np.zeros(len(xy), EVENT_DTYPE)
+    ev["x"], ev["y"] = xy[:, 0], xy[:, 1]
+    ev["t"] = np.sort(rng.integers(0, 10_000, len(xy)))
+    return ev
+
+
+def test_arm_events_beyond_the_rims_do_not_shrink_the_hub_layout():
+    """A moving target's arms make events just beyond each rim, towards the vehicle's centre.
+    Fitted into the outlines they pull every hub inwards, the layout shrinks and the PnP depth
+    comes out long; with the body sector left out of the fits (the default, 30°) the depth stays
+    within the 0.5 % of the arm-free scene (test_noise_free_world_position), and without it
+    (``body_sector_deg=0``) it is long by more than that on every scene (0.8–1.1 % here)."""
+    for seed in range(5):
+        rng, T_world_fcu, T_cb, ev, dets = _scene(seed)
+        ev_arms = np.concatenate([ev, _arm_events(T_cb, rng)])
+        ev_arms = ev_arms[np.argsort(ev_arms["t"], kind="stable")]
+        depth = {}
+        for sector in (30.0, 0.0):
+            r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", body_sector_deg=sector).measure(
+                0.0, ev_arms, dets, T_world_fcu)
+            assert r["pos_valid"][0], (seed, sector, _reason(r))
+            depth[sector] = float(r["depth_m"][0]) / T_cb.t[2] - 1.0
+        assert abs(depth[30.0]) < 0.005, (seed, depth)
+        assert depth[0.0] > 0.005, (seed, depth)
+
+
+def test_vehicle_centre_directions_point_at_the_centre_with_three_or_four_hubs():
+    """Four hubs: towards their mean; three of a rectangle: towards the midpoint of the diagonal
+    pair; fewer: unknown."""
+    from frontend.measure import in_body_sector, vehicle_centre_directions
+
+    square = np.array([[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]])
+    for hubs in (square, square[[0, 1, 2]], square[[1, 2, 3]]):
+        d = vehicle_centre_directions(hubs)
+        expected = np.array([20.0, 20.0]) - hubs
+        np.testing.assert_allclose(d, expected / np.linalg.norm(expected, axis=1)[:, None], atol=1e-12)
+    assert np.isnan(vehicle_centre_directions(square[:2])).all()
+    pix = np.array([[15.0, 15.0], [12.0, 12.0], [15.0, 10.0], [5.0, 5.0]])  # seen from hub (10, 10)
+    mask = in_body_sector(pix, square[0], np.array([1.0, 1.0]) / math.sqrt(2), 3.0, math.radians(30))
+    assert mask.tolist() == [True, False, False, False]
