@@ -264,9 +264,13 @@ def _nan_row(t_s: float) -> np.ndarray:
 #: [px] a body-sector pixel within this of the outline fitted without the sector is taken as rim
 RIM_MARGIN_PX = 0.5
 #: [px], [pixels] the sector holds arm or body edges when this many of its pixels lie farther
-#: than ARM_MARGIN_PX beyond that outline (else it is fitted with the rest, as without a sector)
+#: than ARM_MARGIN_PX beyond that outline (else it is fitted with the rest, as without a sector).
+#: On validation a still target (< 0.3 m/s) has 0 such pixels at the median and 3 at p95 (the
+#: rim's own scatter), a moving one 10 (0.3–1 m/s) and 25 (1–5 m/s) at the median: 5 leaves 3 %
+#: of the still target's fits on the two-stage path, against 8 % at 3 (whose outline alone
+#: comes out 0.2 % large at rest there when every fit takes it).
 ARM_MARGIN_PX = 1.0
-ARM_MIN_PIXELS = 3
+ARM_MIN_PIXELS = 5
 
 
 def vehicle_centre_directions(centres: np.ndarray) -> np.ndarray:
@@ -440,6 +444,13 @@ class Measurer:
         1–5 m/s): −0.01 / −2.13 / −4.11 % (std 0.31 / 2.58 / 3.13) without, +0.04 / +0.03 /
         −0.16 % (0.28 / 1.23 / 1.39) with 30°; failed outline fits per chunk 0.17 → 0.11. 0
         turns it off.
+    body_sector_min_speed_px_s
+        The body sector is used only while the target's image motion (from its tracks over
+        ``motion_window_s``) is at least this: edges that move less than a quarter pixel per
+        10 ms chunk make next to no events. On validation without the sector the layout error
+        is −0.01 / +0.01 / −0.48 / −2.34 / −3.79 / −5.97 % at 0–10 / 10–25 / 25–50 / 50–100 /
+        100–200 / > 200 px/s, and with it +0.02 / +0.06 / +0.15 / +0.07 / −0.12 / −0.52 %. Forcing
+        the two-stage fit on every outline there made a still target's layout 0.2 % large.
     border_margin_px
         A propeller whose mask comes this close to the image edge is "at the border".
     circle_depth_floor
@@ -519,6 +530,7 @@ class Measurer:
         min_axis_ratio: float = 0.42,
         max_rim_gap_deg: float = 110.0,
         body_sector_deg: float = 30.0,
+        body_sector_min_speed_px_s: float = 25.0,
         detection_sigma_px: float = 8.0,
         circle_depth_floor: float = 0.03,
         yaw_prior_deg: float = 45.0,
@@ -565,6 +577,7 @@ class Measurer:
         self.min_axis_ratio = float(min_axis_ratio)
         self.max_rim_gap_deg = float(max_rim_gap_deg)
         self.body_sector_deg = float(body_sector_deg)
+        self.body_sector_min_speed_px_s = float(body_sector_min_speed_px_s)
         self.detection_sigma_px = float(detection_sigma_px)
         self.circle_depth_floor = float(circle_depth_floor)
         self.yaw_prior_rad = math.radians(yaw_prior_deg)
@@ -833,7 +846,9 @@ class Measurer:
             ideal[todo] = geo.undistort_pixels(cam, np.column_stack([px[todo], py[todo]]).astype(float))
             self._lut[py[todo], px[todo]] = ideal[todo]
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
-        towards = vehicle_centre_directions(centres_ideal) if self.body_sector_deg > 0 else None
+        moving = float(np.linalg.norm(image_velocity_px_s(self._tracks, self._t_s, self.motion_window_s))) \
+            >= self.body_sector_min_speed_px_s
+        towards = vehicle_centre_directions(centres_ideal) if self.body_sector_deg > 0 and moving else None
         for k, fit in enumerate(fits):
             sl = slice(bounds[k], bounds[k + 1])
             fit.n_events = int(n_events[k])

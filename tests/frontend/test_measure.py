@@ -521,21 +521,25 @@ def _arm_events(T_cam_body, rng, n_per_arm=600, half_width_m=0.013):
 def test_arm_events_beyond_the_rims_do_not_shrink_the_hub_layout():
     """A moving target's arms make events just beyond each rim, towards the vehicle's centre.
     Fitted into the outlines they pull every hub inwards, the layout shrinks and the PnP depth
-    comes out long; with the body sector left out of the fits (the default, 30°) the depth stays
-    within the 0.5 % of the arm-free scene (test_noise_free_world_position), and without it
-    (``body_sector_deg=0``) it is long by more than that on every scene (0.8–1.1 % here)."""
+    comes out long; with the body sector left out of the fits (30°, here without the image-speed
+    gate) the depth stays within the 0.5 % of the arm-free scene (test_noise_free_world_position),
+    and without it (``body_sector_deg=0``) it is long by more than that on every scene (0.8–1.1 %
+    here). With the defaults and no image motion known the sector is not used."""
     for seed in range(5):
         rng, T_world_fcu, T_cb, ev, dets = _scene(seed)
         ev_arms = np.concatenate([ev, _arm_events(T_cb, rng)])
         ev_arms = ev_arms[np.argsort(ev_arms["t"], kind="stable")]
         depth = {}
-        for sector in (30.0, 0.0):
-            r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", body_sector_deg=sector).measure(
-                0.0, ev_arms, dets, T_world_fcu)
-            assert r["pos_valid"][0], (seed, sector, _reason(r))
-            depth[sector] = float(r["depth_m"][0]) / T_cb.t[2] - 1.0
-        assert abs(depth[30.0]) < 0.005, (seed, depth)
-        assert depth[0.0] > 0.005, (seed, depth)
+        # min speed 0: the sector applies without a track history (one call has no image motion)
+        for key, kw in (("sector", dict(body_sector_min_speed_px_s=0.0)), ("off", dict(body_sector_deg=0.0)),
+                        ("still", {})):
+            r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", **kw).measure(0.0, ev_arms, dets, T_world_fcu)
+            assert r["pos_valid"][0], (seed, key, _reason(r))
+            depth[key] = float(r["depth_m"][0]) / T_cb.t[2] - 1.0
+        assert abs(depth["sector"]) < 0.005, (seed, depth)
+        assert depth["off"] > 0.005, (seed, depth)
+        # no image motion known: the sector is not used (a still target's arms make no events)
+        assert depth["still"] == depth["off"], (seed, depth)
 
 
 def test_vehicle_centre_directions_point_at_the_centre_with_three_or_four_hubs():
