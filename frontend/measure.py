@@ -442,8 +442,8 @@ class Measurer:
         it, only those inside it (plus ``RIM_MARGIN_PX``) join the final fit, else all of them
         do (:meth:`_fit_one`). Validation, layout scale error per speed band (0–0.3 / 0.3–1 /
         1–5 m/s): −0.01 / −2.13 / −4.11 % (std 0.31 / 2.58 / 3.13) without, +0.04 / +0.03 /
-        −0.16 % (0.28 / 1.23 / 1.39) with 30°; failed outline fits per chunk 0.17 → 0.11. 0
-        turns it off.
+        −0.16 % (0.28 / 1.23 / 1.39) with 30° (3 pixels, before the speed gate below); failed
+        outline fits per chunk 0.17 → 0.11. 0 turns it off.
     body_sector_min_speed_px_s
         The body sector is used only while the target's image motion (from its tracks over
         ``motion_window_s``) is at least this: edges that move less than a quarter pixel per
@@ -642,6 +642,7 @@ class Measurer:
         self._yaw_hyps, self._yaw_chosen, self._yaw_t = [], None, -math.inf
         self._rpm_latest = {}
         self._tracks = {}
+        self._image_velocity_px_s = np.zeros(2)
 
     def measure(
         self, t_s: float, events: np.ndarray, detections: np.ndarray, T_world_fcu: RigidTransform | None,
@@ -660,6 +661,8 @@ class Measurer:
                     self._rpm_latest[int(r["prop_id"])] = (float(r["t_s"]), float(r["rpm"]))
         try:
             self._remember_tracks(detections)
+            # the image motion of this chunk: the outline fits' body sector and the covariance
+            self._image_velocity_px_s = image_velocity_px_s(self._tracks, self._t_s, self.motion_window_s)
             self._measure(rec, events, detections, T_world_fcu)
         except Exception as exc:  # the pipeline must go on; the row says why it is invalid
             rec = _nan_row(t_s)
@@ -744,7 +747,7 @@ class Measurer:
             else:
                 bz_c, cov_bz_c = self.prev_bz_camera, self.prev_cov_bz_camera
             self.last.cov_position_camera = position_error_covariance(
-                self.last.cov_position_camera, P_c, bz_c, image_velocity_px_s(self._tracks, self._t_s, self.motion_window_s),
+                self.last.cov_position_camera, P_c, bz_c, self._image_velocity_px_s,
                 self.camera.fx, self.camera.fy,
                 self.pnp_var_scale if self.last.position_method_used == "pnp" else np.ones(3),
                 self.motion_sigma_s, self.motion_depth_sigma_s, self.tilt_sigma_lat, self.tilt_sigma_depth,
@@ -846,8 +849,7 @@ class Measurer:
             ideal[todo] = geo.undistort_pixels(cam, np.column_stack([px[todo], py[todo]]).astype(float))
             self._lut[py[todo], px[todo]] = ideal[todo]
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
-        moving = float(np.linalg.norm(image_velocity_px_s(self._tracks, self._t_s, self.motion_window_s))) \
-            >= self.body_sector_min_speed_px_s
+        moving = float(np.linalg.norm(self._image_velocity_px_s)) >= self.body_sector_min_speed_px_s
         towards = vehicle_centre_directions(centres_ideal) if self.body_sector_deg > 0 and moving else None
         for k, fit in enumerate(fits):
             sl = slice(bounds[k], bounds[k + 1])
@@ -869,9 +871,9 @@ class Measurer:
         ``RIM_MARGIN_PX`` (the rim where the sector sees it) join the rest for the final fit,
         while those beyond it (the arm and body edges) stay out; when fewer than
         ``ARM_MIN_PIXELS`` of them lie beyond it (a still target's arms make no events) all of
-        its pixels are fitted together. Leaving the sector out altogether biased a still
-        target's hub layout outwards (hover_gusts, first 6 s: 0.69 % too large against 0.26 %
-        with every pixel; PnP depth 1.3 % short)."""
+        its pixels are fitted together: the fit without the sector comes out slightly large
+        (validation's first 3 s with every outline on this path: the hub layout 0.2 % large at
+        rest, against 0.0 % with every pixel)."""
         cam = self.camera
         if fit.n_events < max(self.min_events, 5) or not np.isfinite(r0) or r0 < 2:
             fit.reason = REASON_DEGENERATE
