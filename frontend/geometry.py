@@ -421,12 +421,12 @@ def sampson_distances_batch(conics: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 def ellipse_radius_ratio(e: Ellipse, pts: np.ndarray) -> np.ndarray:
     """For each point, its distance from the centre of ``e`` over the ellipse's radius in that
-    direction (< 1 inside, 1 on the ellipse, > 1 outside)."""
-    d = np.asarray(pts, float).reshape(-1, 2) - np.array([e.u, e.v])
-    t = math.radians(e.angle_deg)
-    c, s = math.cos(t), math.sin(t)
-    x, y = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
-    return np.sqrt((x / e.a) ** 2 + (y / e.b) ** 2)
+    direction (< 1 inside, 1 on the ellipse, > 1 outside): √(x²/a² + y²/b²) in the ellipse's axes,
+    i.e. √(1 + [p 1] C [p 1]ᵀ) with C its conic (:func:`ellipse_to_conic`)."""
+    xy = np.asarray(pts, float).reshape(-1, 2)
+    P = np.column_stack([xy, np.ones(len(xy))])
+    q = np.einsum("ni,ij,nj->n", P, ellipse_to_conic(e), P)
+    return np.sqrt(np.maximum(q + 1.0, 0.0))
 
 
 def sampson_distances(e: Ellipse, pts: np.ndarray) -> np.ndarray:
