@@ -800,6 +800,67 @@ def _fit_ellipse_envelope_numpy(pts, c, radius0, n_bins, n_iter, tol_px, tol_rel
     return e, rim
 
 
+def fit_ellipse_centre(
+    pts: np.ndarray, shape: Ellipse, centre0: np.ndarray, cut: np.ndarray, n_bins: int = 36, n_iter: int = 10,
+    tol_px: float = 1.0, tol_rel: float = 0.06, min_points: int = 12, max_outside: float = 0.1,
+) -> tuple[Ellipse, np.ndarray, np.ndarray] | None:
+    """The centre of an outline of known shape (``shape``'s a, b and angle) from a region seen
+    only in part: a propeller disk cut by the image edge, whose envelope there is the edge.
+
+    As :func:`fit_ellipse_envelope`, the farthest point of each angular sector about the
+    current centre is the rim's candidate there; candidates flagged in ``cut`` (pixels on the
+    image edge, whose sector the edge truncates) are dropped; the first pass keeps those
+    beyond 0.75 a, later passes those within ``tol_px + tol_rel·a`` (Sampson distance) times
+    6, 3, 2, then 1 (the start, a cut region's centroid, lies several pixels off, too far for
+    the final tolerance to find the rim about it). The centre moves by Gauss–Newton on the
+    Sampson distances with the shape held (each residual's derivative w.r.t. the centre is
+    minus the outline's unit normal there).
+
+    Returns the ellipse, the rim points used and ``JᵀJ`` (2×2; the centre's covariance is
+    σ² (JᵀJ)⁻¹ for σ px of rim noise), or None: fewer than ``min_points`` rim points, the
+    centre not fixed by them, or more than ``max_outside`` of the region's pixels beyond the
+    outline by over 1.5 px (an envelope holds its region; a misplaced one does not). The
+    defaults are from validation's cut disks (640x360, hub inside the image): 218 of 259 kept,
+    centre error median 0.83 px, max 3.5 px, against 3.4 px median for the region's centroid;
+    with 8 points and no outside test, 7 of them were 5–13 px off."""
+    pts = np.ascontiguousarray(pts, float).reshape(-1, 2)
+    cut = np.asarray(cut, bool).reshape(-1)
+    c = np.asarray(centre0, float).copy()
+    tau = tol_px + tol_rel * shape.a
+    widen = (6.0, 3.0, 2.0)
+    e, rim, JtJ = None, None, None
+    for it in range(n_iter):
+        sel = _farthest_per_angle_index(pts, float(c[0]), float(c[1]), n_bins)
+        sel = sel[~cut[sel]]
+        trial = Ellipse(float(c[0]), float(c[1]), shape.a, shape.b, shape.angle_deg)
+        cand = pts[sel]
+        if it == 0:
+            keep = ellipse_radius_ratio(trial, cand) > 0.75
+        else:
+            keep = np.abs(sampson_distances(trial, cand)) < tau * (widen[it - 1] if it <= len(widen) else 1.0)
+        cand = cand[keep]
+        if len(cand) < min_points:
+            return None
+        C = ellipse_to_conic(trial)
+        P = np.column_stack([cand, np.ones(len(cand))])
+        CP = P @ C
+        grad = 2.0 * CP[:, :2]
+        g = np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
+        r = np.sum(CP * P, axis=1) / g
+        J = -grad / g[:, None]
+        JtJ = J.T @ J
+        if np.linalg.eigvalsh(JtJ)[0] < 1e-3 * len(cand):
+            return None  # an arc too short to fix the centre across it
+        step = -np.linalg.solve(JtJ, J.T @ r)
+        c = c + step
+        e, rim = Ellipse(float(c[0]), float(c[1]), shape.a, shape.b, shape.angle_deg), cand
+        if it > len(widen) and float(np.hypot(*step)) < 1e-3:
+            break  # at the final tolerance and no longer moving
+    if np.mean(ellipse_radius_ratio(e, pts) > 1.0 + 1.5 / shape.a) > max_outside:
+        return None
+    return e, rim, JtJ
+
+
 def ellipse_param_covariance(e: Ellipse, pts: np.ndarray, sigma_px: float) -> np.ndarray:
     """5×5 covariance of ``(u, v, a, b, θ)`` of an ellipse fitted to boundary points with
     independent ``sigma_px`` geometric noise: ``σ² (JᵀJ)⁻¹`` with ``J`` the Jacobian of the

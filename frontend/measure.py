@@ -93,6 +93,14 @@ class PropellerFit:
     cov5: np.ndarray | None = None
     circles: list[geo.CircleSolution] | None = None
     reason: int = REASON_OK
+    # A disk cut by the image edge (its own fit failed): the outline of the nearest fitted
+    # propeller's shape that its visible rim places (geo.fit_ellipse_centre), for its hub
+    # only (a borrowed shape says nothing of this disk's own tilt), and that centre's variance.
+    cut_outline: geo.Ellipse | None = None
+    cut_centre_var_px2: float = math.nan
+    # 1σ [px] of its blob centroid as the hub when the edge cuts the disk and no outline
+    # placed it: a visible sliver's centroid lies anywhere within the disk's radius of the hub.
+    centroid_sigma_px: float = math.nan
     _normal_covs: dict = field(default_factory=dict)  # per circle solution, cached
     _sigma_normals: tuple | None = None  # circle normals (11, 2, 3) of the sigma points, their mask
     _sigma_centres: np.ndarray | None = None  # circle centres (11, 2, 3) of the same sigma points
@@ -453,6 +461,9 @@ class Measurer:
         the two-stage fit on every outline there made a still target's layout 0.2 % large.
     border_margin_px
         A propeller whose mask comes this close to the image edge is "at the border".
+    cut_outlines
+        A propeller at the border gets its hub from its visible rim, with the shape of the
+        nearest fitted propeller (:meth:`_fit_cut_outline`), not from its blob's centroid.
     circle_depth_floor
         With only one or two propellers the position comes from their outlines' circles; their
         depth gets this relative 1σ as model error (the envelope outline's size error).
@@ -525,6 +536,7 @@ class Measurer:
         tilt_prior_deg: float = 30.0,
         hypothesis_memory: float = 0.5,
         border_margin_px: int = 1,
+        cut_outlines: bool = True,
         min_events: int = 20,
         hub_source: str = "ellipse",
         min_axis_ratio: float = 0.42,
@@ -570,6 +582,7 @@ class Measurer:
         self.hypothesis_gate_rad = math.radians(20.0)
         self._hyp: list[tuple[np.ndarray, float]] = []
         self.border_margin_px = int(border_margin_px)
+        self.cut_outlines = bool(cut_outlines)
         self.min_events = int(min_events)
         if hub_source not in ("ellipse", "detection"):
             raise ValueError(f"hub_source must be 'ellipse' or 'detection', got {hub_source!r}")
@@ -805,17 +818,21 @@ class Measurer:
         var = []
         for k, f in enumerate(fits):
             if f.reason == REASON_OK and f.ellipse is not None:
-                v = 0.5 * (f.cov5[0, 0] + f.cov5[1, 1])
-                if bz_camera is not None and f.circles:
-                    k_sol = int(np.argmax([abs(float(c.normal @ bz_camera)) for c in f.circles]))
-                    proj = geo.project_points(self.camera, np.array([c.centre for c in f.circles]))
-                    hubs[k] = proj[k_sol]
-                    v += 0.25 * float(np.sum((proj[0] - proj[1]) ** 2))  # the branch could be the other
-                else:
-                    hubs[k] = geo.distort_ideal(self.camera, np.array([[f.ellipse.u, f.ellipse.v]]))[0]
-                var.append(v)
+                e, circles, v = f.ellipse, f.circles, 0.5 * (f.cov5[0, 0] + f.cov5[1, 1])
+            elif f.cut_outline is not None:
+                e, v = f.cut_outline, f.cut_centre_var_px2
+                circles = geo.circles_from_ellipse(self.camera, e, self.vehicle.propeller_radius_m) if bz_camera is not None else None
             else:
-                var.append(self.detection_sigma_px**2)
+                var.append(np.nanmax([self.detection_sigma_px, f.centroid_sigma_px]) ** 2)
+                continue
+            if bz_camera is not None and circles:
+                k_sol = int(np.argmax([abs(float(c.normal @ bz_camera)) for c in circles]))
+                proj = geo.project_points(self.camera, np.array([c.centre for c in circles]))
+                hubs[k] = proj[k_sol]
+                v += 0.25 * float(np.sum((proj[0] - proj[1]) ** 2))  # the branch could be the other
+            else:
+                hubs[k] = geo.distort_ideal(self.camera, np.array([[e.u, e.v]]))[0]
+            var.append(v)
         return hubs, np.sqrt(self.sigma_px**2 + np.asarray(var))
 
     def _fit_propellers(self, events: np.ndarray, dets: np.ndarray) -> list[PropellerFit]:
@@ -851,6 +868,8 @@ class Measurer:
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
         moving = float(np.linalg.norm(self._image_velocity_px_s)) >= self.body_sector_min_speed_px_s
         towards = vehicle_centre_directions(centres_ideal) if self.body_sector_deg > 0 and moving else None
+        m = self.border_margin_px
+        on_edge = (px <= m) | (py <= m) | (px >= cam.width - 1 - m) | (py >= cam.height - 1 - m)
         for k, fit in enumerate(fits):
             sl = slice(bounds[k], bounds[k + 1])
             fit.n_events = int(n_events[k])
@@ -860,7 +879,46 @@ class Measurer:
                                            math.radians(self.body_sector_deg))
                 pix, sector_pix = pix[~in_sector], pix[in_sector]
             self._fit_one(fit, pix, centres_ideal[k], float(r0[k]), sector_pix)
+        if self.cut_outlines:
+            for k, fit in enumerate(fits):
+                sl = slice(bounds[k], bounds[k + 1])
+                if fit.reason != REASON_OK and np.any(on_edge[sl]):
+                    self._fit_cut_outline(fit, fits, ideal[sl], on_edge[sl], centres_ideal[k])
+                    if fit.cut_outline is None:
+                        fit.centroid_sigma_px = float(r0[k])
         return fits
+
+    def _fit_cut_outline(self, fit: PropellerFit, fits: list[PropellerFit], pix_ideal: np.ndarray,
+                         on_edge: np.ndarray, centre0_ideal: np.ndarray) -> None:
+        """The hub of a disk the image edge cuts (``fit.cut_outline``): the shape of the nearest
+        propeller fitted in this chunk, placed by this disk's visible rim
+        (:func:`~frontend.geometry.fit_ellipse_centre`), with the pixels on the edge left out.
+
+        Why: the blob centroid that stood in for it is pulled away from the edge by the missing
+        part of the disk, by up to half a radius, and not at random. On validation (640x360)
+        the two seconds with a propeller at the edge had PnP depths 15–20 cm long against a
+        1σ of 4–6 cm, the whole flight's largest estimator errors.
+
+        Its variance: the centre's from the rim's residuals (as for a full fit, σ =
+        ``ellipse_sigma_scale`` · max(rms, 0.3 px)) plus the borrowed shape's error, taken as
+        its own semi-axes' variance plus the spread of the semi-major axes of the chunk's fits
+        (disks at different depths image at different sizes)."""
+        done = [f for f in fits if f.reason == REASON_OK and f.ellipse is not None]
+        if not done or len(pix_ideal) < 5:
+            return
+        ref = min(done, key=lambda f: math.hypot(f.ellipse.u - centre0_ideal[0], f.ellipse.v - centre0_ideal[1]))
+        res = geo.fit_ellipse_centre(pix_ideal, ref.ellipse, centre0_ideal, on_edge)
+        if res is None:
+            return
+        e, rim, JtJ = res
+        if not geo.point_in_image(self.camera, geo.distort_ideal(self.camera, np.array([[e.u, e.v]])))[0]:
+            return  # a hub beyond the edge: too little of its disk is seen (validation: median 12 px off)
+        rms = float(np.sqrt(np.mean(geo.sampson_distances(e, rim) ** 2)))
+        sigma = self.ellipse_sigma_scale * max(rms, 0.3)
+        cov_c = sigma**2 * np.linalg.inv(JtJ)
+        spread = float(np.var([f.ellipse.a for f in done])) if len(done) > 1 else 0.0
+        fit.cut_outline = e
+        fit.cut_centre_var_px2 = 0.5 * float(np.trace(cov_c)) + 0.5 * float(ref.cov5[2, 2] + ref.cov5[3, 3]) + spread
 
     def _fit_one(self, fit: PropellerFit, pix_ideal: np.ndarray, centre0_ideal: np.ndarray, r0: float,
                  sector_pix: np.ndarray | None = None) -> None:

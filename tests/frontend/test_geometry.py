@@ -281,3 +281,27 @@ def test_envelope_fit_of_a_disk_seen_in_patches():
     assert abs(fit.a - e.a) < 1.5 and abs(fit.b - e.b) < 1.5
     mom = geo.ellipse_from_moments(seen)
     assert abs(mom.a - e.a) + abs(mom.b - e.b) > abs(fit.a - e.a) + abs(fit.b - e.b)
+
+
+def test_centre_of_a_cut_disk_from_its_visible_rim():
+    """A disk cut by the image's left edge (the part at x < 0 unseen), seen in patches: the
+    known-shape fit places its centre to a pixel, where the centroid of the visible part lies
+    several pixels inside; a sliver too small to fix the centre gives None."""
+    rng = np.random.default_rng(3)
+    e = geo.Ellipse(12.0, 200.0, 30.0, 26.0, 20.0)
+    g = np.mgrid[150:250, 0:60].reshape(2, -1).T[:, ::-1].astype(float)  # (x, y), x ≥ 0 only
+    pts = g[geo.sampson_distances(e, g) < 0]
+    blobs = rng.uniform([0, 170], [45, 230], (10, 2))
+    seen = pts[np.min(np.linalg.norm(pts[:, None, :] - blobs[None], axis=2), axis=1) < 12]
+    cut = seen[:, 0] <= 1.0
+    centroid = seen.mean(axis=0)
+    assert np.hypot(centroid[0] - e.u, centroid[1] - e.v) > 5.0
+    shape = geo.Ellipse(0.0, 0.0, e.a * 1.01, e.b * 0.99, e.angle_deg + 1.0)  # a neighbour's outline
+    res = geo.fit_ellipse_centre(seen, shape, centroid, cut)
+    assert res is not None
+    fit, rim, JtJ = res
+    assert np.hypot(fit.u - e.u, fit.v - e.v) < 1.0
+    assert (fit.a, fit.b, fit.angle_deg) == (shape.a, shape.b, shape.angle_deg)
+    assert len(rim) >= 12 and np.all(np.linalg.eigvalsh(JtJ) > 0)
+    sliver = seen[seen[:, 0] > e.u + 0.8 * e.a]  # only the far tip of the disk
+    assert geo.fit_ellipse_centre(sliver, shape, sliver.mean(axis=0), sliver[:, 0] <= 1.0) is None

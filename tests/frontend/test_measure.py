@@ -321,6 +321,65 @@ def test_propeller_at_the_image_border():
     assert M.last.fits[0].reason == 4
 
 
+def _near_left_edge(seed, u_centre_px):
+    """A level target 3 m below whose centre images ``u_centre_px`` from the left edge, with
+    each detection at its blob's centroid (as the detector gives it: a cut disk's centroid
+    lies inside the image, away from its hub)."""
+    rng = np.random.default_rng(seed)
+    T_world_fcu = RigidTransform(np.eye(3), np.array([0.0, 0.0, 10.0]))
+    p_cam = np.array([(u_centre_px - CAMERA.cx) / CAMERA.fx * 3.0, rng.uniform(-0.3, 0.3), 3.0])
+    T_cb = RigidTransform(np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0.1 * rng.normal(), 0.1 * rng.normal(),
+                                                                      rng.uniform(-0.1, 0.1)), p_cam)
+    ev, dets = render(T_cb, rng)
+    hubs_true = _project(T_cb.apply(np.array([m.position_m for m in VEHICLE.motors])))
+    xy = np.column_stack([ev["x"], ev["y"]]).astype(float)
+    own = np.argmin(np.linalg.norm(xy[:, None] - hubs_true[None], axis=2), axis=1)
+    for k in range(len(dets)):
+        dets[k]["u_px"], dets[k]["v_px"] = xy[own == k].mean(axis=0)
+    return T_world_fcu, ev, dets, hubs_true
+
+
+def test_a_disk_cut_by_the_image_edge_gets_its_hub_from_its_visible_rim():
+    """Hubs ~35 px inside the left edge, disks of ~44 px radius: the edge cuts some. Each cut
+    disk's hub comes from its rim with a neighbour's shape, within 1.5 px (pixel-quantised rim,
+    the shape off by the disks' depth differences) and 3σ of the truth, and nearer than the
+    blob centroid that stood in for it before (1.7–3.9 px off on these scenes)."""
+    n_cut = 0
+    for seed in (0, 3, 4, 5, 6):
+        T_world_fcu, ev, dets, hubs_true = _near_left_edge(seed, 80.0)
+        M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp")
+        r = M.measure(0.0, ev, dets, T_world_fcu)
+        assert r["pos_valid"][0], (seed, _reason(r))
+        hubs, sigma = M._hub_centres(dets, M.last.fits)
+        centroid, centroid_sigma = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, cut_outlines=False)._hub_centres(
+            dets, M.last.fits)
+        for k, f in enumerate(M.last.fits):
+            if f.cut_outline is None:
+                continue
+            n_cut += 1
+            err = np.linalg.norm(hubs[k] - hubs_true[k])
+            assert err < 1.5 and err < 3 * sigma[k], (seed, k, err, sigma[k])
+            assert err < np.linalg.norm(np.array([dets[k]["u_px"], dets[k]["v_px"]]) - hubs_true[k]), (seed, k)
+    assert n_cut >= 5
+
+
+def test_a_hub_beyond_the_image_edge_keeps_its_centroid_with_a_radius_of_doubt():
+    """Hubs beyond the left edge (target centre 40 px from it): too little of those disks is
+    seen to place them, so their blob centroids stand in, with 1σ the disk's expected radius
+    (a sliver's centroid lies within a radius of the hub), which covers their error."""
+    for seed in range(3):
+        T_world_fcu, ev, dets, hubs_true = _near_left_edge(seed, 40.0)
+        M = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp")
+        M.measure(0.0, ev, dets, T_world_fcu)
+        hubs, sigma = M._hub_centres(dets, M.last.fits)
+        beyond = hubs_true[:, 0] < 0
+        assert beyond.any()
+        for k in np.flatnonzero(beyond):
+            f = M.last.fits[k]
+            assert f.cut_outline is None and f.centroid_sigma_px > M.detection_sigma_px, (seed, k)
+            assert np.linalg.norm(hubs[k] - hubs_true[k]) < 2 * sigma[k], (seed, k)
+
+
 def test_missing_observer_pose():
     _, _, _, ev, dets = _scene()
     r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA).measure(0.0, ev, dets, None)
