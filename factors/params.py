@@ -63,16 +63,18 @@ class NoiseParams:
     Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
-                          thrust direction error, drag and wind. *validation*: 0.01 with
-                          ``pos_bias_scale`` 0.02 (session 6, after the frontend placed the hubs
-                          of disks cut by the image edge, ``Measurer.cut_outlines``): NEES in
-                          band kf / fixed-lag / batch 75.1 / 83.2 / 83.9 %, batch pz 1.32 cm
-                          (0.05 / 0.05: 73.4 / 76.1 / 75.1 %, 1.85 cm, 17–19 % below the band;
-                          0.02 / 0.02: 74.3 / 81.6 / 82.0; 0.03 / 0.02: 73.7 / 79.5 / 80.9;
-                          0.005 / 0.02: 75.4 / 82.1 / 81.6; 0.01 / 0.03: 75.1 / 83.1 / 82.6;
-                          0.02 / 0.05: 74.1 / 78.8 / 76.2; 0.02 / 0.02 with pos_cov_scale 1.0:
-                          73.6 / 81.0 / 82.0; 0.02 / 0 (no bias states): 64 / 66 %, above the
-                          band 33 %). Before that 0.05, rechecked
+                          thrust direction error, drag and wind. *validation*: 0.02 with
+                          ``pos_bias_scale`` 0.05 (session 6, after the frontend placed the hubs
+                          of disks cut by the image edge, ``Measurer.cut_outlines``), chosen on
+                          five flights of the validation scenario (seeds 0 and 100–103, 20 s,
+                          640x360; README "Estimators"): mean NEES in band kf / fixed-lag / batch
+                          71.2 / 76.2 / 74.6 %, batch pz 2.80 cm (0.05 / 0.05: 71.1 / 75.0 / 74.0,
+                          3.15 cm; 0.02 / 0.08: 72.9 / 74.8 / 73.7; 0.03 / 0.05: 71.2 / 74.9 /
+                          73.9; 0.05 / 0.1: 73.2 / 73.3 / 74.0; 0.05 / 0.02: 67.3 / 72.0 / 71.8;
+                          0.1 / 0.05: 70.7 / 74.8 / 74.2; 0.01 / 0.02: 67.6 / 71.5 / 72.0). Seed 0
+                          alone had pointed to 0.01 / 0.02 (75.1 / 83.2 / 83.9 % there, against
+                          73.4 / 76.1 / 75.1 at 0.05 / 0.05), which the other four seeds and the
+                          test flights did not bear out. Before that 0.05, rechecked
                           with the RPM gate, the start at the first position and the lateral
                           scale (frontend of 83c3d99): NEES in band fixed-lag / batch 95.0 /
                           95.3 % (0.1: 93.1 / 93.9; 0.07: 94.5 / 94.3; 0.03: 95.5 / 96.2 but
@@ -136,8 +138,8 @@ class NoiseParams:
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
       ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
-                    of the measurement noise. *validation*: 1.2, with ``pos_bias_scale`` 0.02
-                    since session 6 (see ``q_vel``); before that with 0.05,
+                    of the measurement noise. *validation*: 1.2 with ``pos_bias_scale`` 0.05
+                    (rechecked in session 6 with ``q_vel``, see there),
                     retuned (session 5) after the frontend's outline fits kept the arm and body
                     edges out (``frontend.measure.Measurer.body_sector_deg``) and its error model
                     was refitted: the PnP e/σ is then 0.8–1.4 in every image-speed and tilt bin
@@ -205,8 +207,8 @@ class NoiseParams:
                     the lateral floor; the fallback model without one), held through gaps, so
                     the bias grows with the range as the frontend's error does. 0 removes the
                     bias states (the paper's white-noise model); then ``pos_cov_scale`` alone
-                    has to stand for the correlation. *validation*: 0.02 (session 6, with
-                    ``q_vel`` 0.01; the grid is there), 0.05 in session 5; before that 0.2 with ``pos_cov_scale``
+                    has to stand for the correlation. *validation*: 0.05 (session 5; rechecked
+                    in session 6 with ``q_vel`` 0.02, the grid is there); before that 0.2 with ``pos_cov_scale``
                     0.5 (see there; 0.6 before the frontend carried the moving/tilted target's
                     error, with 1.5 the position σ was too wide: e/σ 0.7).
       ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.
@@ -248,7 +250,7 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.01
+    q_vel: float = 0.02
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 300.0
@@ -272,7 +274,7 @@ class NoiseParams:
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
     pos_bias_tau_s: float = 1.0
-    pos_bias_scale: float = 0.02
+    pos_bias_scale: float = 0.05
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
     robust_huber_k: float = 2.5
