@@ -6,7 +6,11 @@ The same conditioning runs for every back-end, so they see identical inputs:
   mean Ω² of the known ones; with none ever known, hover (T = m g shared equally). An Ω_i whose
   Ω² is more than ``NoiseParams.rpm_gate_ratio`` times off the median of the four (a spectral
   peak at the band floor, a track on something else) counts as unknown. Any substitution sets
-  ``FLAG_RPM_INCOMPLETE``.
+  ``FLAG_RPM_INCOMPLETE``, and then only the collective thrust uses the substituted speeds: the
+  differential terms (the paper's body rates, the torque's angular acceleration) are zero, the
+  mean of an attitude-controlled vehicle's differential. Held speeds next to fresh ones made a
+  differential that was no torque: on validation seed 103, with two propellers out of view for
+  0.8 s, the KF's b_z tumbled by up to 170° and its vz error reached 8 m/s.
 * Position: the frontend's covariance plus ``sigma_lat_floor_m``² across the camera ray (an
   error source the frontend's covariance does not carry), its block across the ray times
   ``pos_cov_lateral_scale`` (the frontend under-states its lateral error against its depth
@@ -137,6 +141,10 @@ def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torqu
         thrust += thrust_row[i] * sq[i]
     rates = np.zeros(2)
     torque = np.zeros(2)
+    if incomplete:
+        # An unknown differential is zero, not one made of fresh and held speeds: the held ones
+        # are from before the gap, so their difference to the fresh ones is no torque at all.
+        return sq, incomplete, thrust, rates, torque
     for j in range(2):
         for i in range(n):
             rates[j] += rates_matrix[j, i] * sq[i]

@@ -112,9 +112,11 @@ def test_compiled_conditioning_follows_the_rules(flight, noise):
         np.testing.assert_allclose(s.omega_sq, sq, rtol=1e-15)
         assert bool(s.flag & 2) == (not known.all())
         np.testing.assert_allclose(s.specific_thrust, thrust_accel(eye, fl.vehicle) @ sq, rtol=1e-13)
-        np.testing.assert_allclose(s.paper_rates, paper_body_rates(eye, fl.vehicle).T @ sq, rtol=1e-12, atol=1e-12)
+        # the differential only from a complete set of speeds (an unknown one: zero)
+        diff = sq if known.all() else np.zeros_like(sq)
+        np.testing.assert_allclose(s.paper_rates, paper_body_rates(eye, fl.vehicle).T @ diff, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(s.torque_accel, torque_angular_accel(eye, fl.vehicle, noise.inertia_xx_kg_m2,
-                                                                        noise.inertia_yy_kg_m2).T @ sq, rtol=1e-12, atol=1e-9)
+                                                                        noise.inertia_yy_kg_m2).T @ diff, rtol=1e-12, atol=1e-9)
         ref = None if inp.measurement is None else _reference_position(noise, inp.measurement.item(), names)
         assert s.pos_ok == (ref is not None)
         if ref is not None:
