@@ -74,7 +74,10 @@ class NoiseParams:
                           0.1 / 0.05: 70.7 / 74.8 / 74.2; 0.01 / 0.02: 67.6 / 71.5 / 72.0). Seed 0
                           alone had pointed to 0.01 / 0.02 (75.1 / 83.2 / 83.9 % there, against
                           73.4 / 76.1 / 75.1 at 0.05 / 0.05), which the other four seeds and the
-                          test flights did not bear out. Before that 0.05, rechecked
+                          test flights did not bear out. Tried with it and not kept: a depth bias
+                          of its own, Σ_βp += (ε Z)² r rᵀ (the hub layout's scale error; ε 0.003 /
+                          0.006: mean NEES 73.4 / 75.2 / 73.8 and 74.0 / 72.7 / 69.0 %, pz the
+                          same). Before that 0.05, rechecked
                           with the RPM gate, the start at the first position and the lateral
                           scale (frontend of 83c3d99): NEES in band fixed-lag / batch 95.0 /
                           95.3 % (0.1: 93.1 / 93.9; 0.07: 94.5 / 94.3; 0.03: 95.5 / 96.2 but
