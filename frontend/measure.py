@@ -868,8 +868,6 @@ class Measurer:
         bounds = np.searchsorted(own, np.arange(len(fits) + 1))
         moving = float(np.linalg.norm(self._image_velocity_px_s)) >= self.body_sector_min_speed_px_s
         towards = vehicle_centre_directions(centres_ideal) if self.body_sector_deg > 0 and moving else None
-        m = self.border_margin_px
-        on_edge = (px <= m) | (py <= m) | (px >= cam.width - 1 - m) | (py >= cam.height - 1 - m)
         for k, fit in enumerate(fits):
             sl = slice(bounds[k], bounds[k + 1])
             fit.n_events = int(n_events[k])
@@ -880,6 +878,8 @@ class Measurer:
                 pix, sector_pix = pix[~in_sector], pix[in_sector]
             self._fit_one(fit, pix, centres_ideal[k], float(r0[k]), sector_pix)
         if self.cut_outlines:
+            m = self.border_margin_px
+            on_edge = (px <= m) | (py <= m) | (px >= cam.width - 1 - m) | (py >= cam.height - 1 - m)
             for k, fit in enumerate(fits):
                 sl = slice(bounds[k], bounds[k + 1])
                 if fit.reason != REASON_OK and np.any(on_edge[sl]):

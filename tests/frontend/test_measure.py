@@ -351,8 +351,6 @@ def test_a_disk_cut_by_the_image_edge_gets_its_hub_from_its_visible_rim():
         r = M.measure(0.0, ev, dets, T_world_fcu)
         assert r["pos_valid"][0], (seed, _reason(r))
         hubs, sigma = M._hub_centres(dets, M.last.fits)
-        centroid, centroid_sigma = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, cut_outlines=False)._hub_centres(
-            dets, M.last.fits)
         for k, f in enumerate(M.last.fits):
             if f.cut_outline is None:
                 continue
