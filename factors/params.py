@@ -204,6 +204,10 @@ class NoiseParams:
     in each): z_p = p + β_p + n_p and z_b = b_z + β_b + n_b with
     β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β (stationary covariance Σ_β).
       ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). *validation*: 1
+                    (rechecked on the five seeds in session 6 with ``q_vel`` 0.02: τ / scale 1 /
+                    0.05: mean NEES 72.2 / 76.1 / 74.6 %; 2 / 0.05: 73.0 / 76.3 / 76.2 with batch
+                    pz 3.20 against 2.80 cm; 2 / 0.1: 74.5 / 76.3 / 75.5; 0.5 / 0.1: 74.3 / 73.3 /
+                    72.3; 0.3 / 0.2: 75.2 / 73.8 / 75.2 with batch pz 2.25 cm; none near 90 %)
                     (the autocorrelation is still 0.35–0.40 at 30–50 chunks; 0.5 s and 2 s
                     gave no better NEES).
       ``pos_bias_scale`` Σ_βp = scale × the measurement's base covariance (the frontend's, with
