@@ -832,21 +832,22 @@ def fit_ellipse_centre(
     for it in range(n_iter):
         sel = _farthest_per_angle_index(pts, float(c[0]), float(c[1]), n_bins)
         sel = sel[~cut[sel]]
-        trial = Ellipse(float(c[0]), float(c[1]), shape.a, shape.b, shape.angle_deg)
         cand = pts[sel]
-        if it == 0:
-            keep = ellipse_radius_ratio(trial, cand) > 0.75
-        else:
-            keep = np.abs(sampson_distances(trial, cand)) < tau * (widen[it - 1] if it <= len(widen) else 1.0)
-        cand = cand[keep]
-        if len(cand) < min_points:
-            return None
-        C = ellipse_to_conic(trial)
+        # the conic form f = [p 1] C [p 1]ᵀ once: √(1 + f) is the radius ratio
+        # (ellipse_radius_ratio), f / |∇f| the Sampson distance (sampson_distances)
         P = np.column_stack([cand, np.ones(len(cand))])
-        CP = P @ C
+        CP = P @ ellipse_to_conic(Ellipse(float(c[0]), float(c[1]), shape.a, shape.b, shape.angle_deg))
+        f = np.sum(CP * P, axis=1)
         grad = 2.0 * CP[:, :2]
         g = np.maximum(np.linalg.norm(grad, axis=1), 1e-12)
-        r = np.sum(CP * P, axis=1) / g
+        r = f / g
+        if it == 0:
+            keep = np.sqrt(np.maximum(f + 1.0, 0.0)) > 0.75
+        else:
+            keep = np.abs(r) < tau * (widen[it - 1] if it <= len(widen) else 1.0)
+        cand, grad, g, r = cand[keep], grad[keep], g[keep], r[keep]
+        if len(cand) < min_points:
+            return None
         J = -grad / g[:, None]
         JtJ = J.T @ J
         if np.linalg.eigvalsh(JtJ)[0] < 1e-3 * len(cand):
