@@ -1520,6 +1520,31 @@ def pnp_pose_covariance(
     return sym_inverse(H + np.eye(6) * 1e-12 * np.trace(H))
 
 
+#: g(x) = −a / (1 + (x / c)^p) of :func:`pnp_range_bias`, fitted by ``bench/pnp_depth_bias.py``.
+PNP_RANGE_BIAS_A = 0.62
+PNP_RANGE_BIAS_C = 1.27
+PNP_RANGE_BIAS_P = 2.7
+
+
+def pnp_range_bias(tilt_rad, sigma_rel):
+    """Expected relative range error E[|t̂|/|t| − 1] of planar PnP (IPPE) on a square layout.
+
+    Near face-on the layout's tilt to the line of sight is poorly observed, so pixel noise
+    makes a spurious tilt of order √ρ rad, and a tilted layout images smaller: the range that
+    reproduces the hubs' span comes out short. Over tilt θ (between the body z-axis and the
+    line of sight), hub noise σ and range, the bias is one curve of x = θ/√ρ,
+
+        E[|t̂|/|t| − 1] = ρ g(θ/√ρ),  g(x) = −a / (1 + (x/c)^p),  ρ = σ / r,
+
+    σ the hubs' 1σ pixel noise, r their mean image distance from their centre [px]; a = 0.62,
+    c = 1.27, p = 2.7 from 30 000 Monte Carlo solves (``bench/pnp_depth_bias.py``; the fit is
+    within 0.02 ρ of every bin's mean): −0.6 ρ face-on, as large as the solution's own spread
+    (0.57 ρ), −0.1 ρ at x = 2, ~0 beyond 30°. Divide the range by (1 + bias) to remove it."""
+    rho = np.asarray(sigma_rel, float)
+    x = np.abs(np.asarray(tilt_rad, float)) / np.sqrt(rho)
+    return -PNP_RANGE_BIAS_A * rho / (1.0 + (x / PNP_RANGE_BIAS_C) ** PNP_RANGE_BIAS_P)
+
+
 def pnp_covariance_parts(sol: PnPSolution, cov_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """From the pose covariance of :func:`pnp_pose_covariance`: the covariances (camera frame)
     of the body origin ``t`` (3×3) and of ``b_z = R e_z`` (3×3, ``δb_z = δθ × b_z``), and the

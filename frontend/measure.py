@@ -515,6 +515,17 @@ class Measurer:
         (0.7: up to 45°) plus the hubs' noise (1.4); a wrong hub (an arm a re-detection window
         slid onto, a degenerate quadrilateral) puts it far outside. Validation (20 s, 640x360):
         1 of 1922 rows outside (PnP error 0.44 m, the rest's median 5 cm). Reason 8.
+    pnp_bias_window_s, pnp_bias_max_sigma_rel
+        The PnP range is divided by 1 + :func:`frontend.geometry.pnp_range_bias` (IPPE's
+        range is short near face-on: by 0.6 ρ, ρ = σ/r the hubs' noise over their image
+        radius, fading with the tilt θ to the line of sight; Monte Carlo in
+        ``bench/pnp_depth_bias.py``), with θ the median over the last ``pnp_bias_window_s``
+        of the measured b_z's angle to the ray (one chunk's b_z is ~8° off, its median over
+        0.1 s ~4–5°) and σ the hubs' RMS 1σ; only when ρ < ``pnp_bias_max_sigma_rel`` (every
+        hub from a fitted outline: a blob-centre hub, σ ~ the disk radius, is no small-noise
+        case). 0 turns it off. Every validation seed's depth was short by 0.30–0.66 σ on
+        average before; 0.06–0.44 σ after (the measured tilt, inflated by its own noise,
+        under-states the correction). Not tuned: σ is the Measurer's own hub σ.
     motion_geom_lat_s2, motion_geom_depth_s2
         [s²/m²] the geometric variance's growth with the image speed, |v|² C_geom,ii
         (:func:`position_error_added_variance`). 0: fitted on validation together with the
@@ -564,6 +575,8 @@ class Measurer:
         motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
         pnp_span_depth_ratio: tuple[float, float] = (0.7, 1.4),
+        pnp_bias_window_s: float = 0.1,
+        pnp_bias_max_sigma_rel: float = 0.04,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -601,6 +614,9 @@ class Measurer:
         self.yaw_rate_max_rad_s = math.radians(yaw_rate_max_deg_s)
         self.yaw_max_rms_sigma = float(yaw_max_rms_sigma)
         self.pnp_span_depth_ratio = (float(pnp_span_depth_ratio[0]), float(pnp_span_depth_ratio[1]))
+        self.pnp_bias_window_s = float(pnp_bias_window_s)
+        self.pnp_bias_max_sigma_rel = float(pnp_bias_max_sigma_rel)
+        self._tilts: list[tuple[float, float]] = []  # (t_s, angle of b_z to the ray [rad]) of recent PnP chunks
         self.spin_cap_nats = float(spin_cap_nats)
         self.rpm_max_age_s = float(rpm_max_age_s)
         self.pnp_var_scale = np.array([pnp_lateral_var_scale, pnp_lateral_var_scale, pnp_depth_var_scale], float)
@@ -655,6 +671,7 @@ class Measurer:
         self._yaw_hyps, self._yaw_chosen, self._yaw_t = [], None, -math.inf
         self._rpm_latest = {}
         self._tracks = {}
+        self._tilts = []
         self._image_velocity_px_s = np.zeros(2)
 
     def measure(
@@ -1085,8 +1102,10 @@ class Measurer:
         span = self._span_position(hubs_px, with_covariance=not pnp_selected)
         if not isinstance(span, int):
             self.last.position_span_camera = span[0]
+        k_range = 1.0
         if chosen_pnp is not None and chosen_pnp[0].t[2] > 0:
-            self.last.position_pnp_camera = chosen_pnp[0].t
+            k_range = self._pnp_range_scale(chosen_pnp[0], hubs_px)
+            self.last.position_pnp_camera = k_range * chosen_pnp[0].t
         if self.position_method == "pnp" and chosen_pnp is not None:
             sol, cov_pose = chosen_pnp
             if sol.t[2] <= 0:
@@ -1098,18 +1117,36 @@ class Measurer:
                 # hub (an arm, two blobs of one disk) and the pose is wrong by metres.
                 return REASON_INCONSISTENT_LAYOUT
             cov_t, cov_bz, _ = geo.pnp_covariance_parts(sol, cov_pose)
-            self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             self.last.position_method_used = "pnp"
             if self.bz_method == "fused" and self.last.bz_camera is not None:
                 bz_p = sol.bz_camera if float(sol.bz_camera @ self.last.bz_camera) >= 0 else -sol.bz_camera
                 self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
                     self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * (0.05 * self.bz_floor_rad) ** 2)
+            self.last.position_camera = self.last.position_pnp_camera
+            self.last.cov_position_camera = k_range * k_range * cov_t
             return REASON_OK
         if isinstance(span, int):
             return span
         self.last.position_camera, self.last.cov_position_camera = span
         self.last.position_method_used = "span"
         return REASON_OK
+
+    def _pnp_range_scale(self, sol, hubs_px: np.ndarray) -> float:
+        """1 / (1 + expected relative range bias) of this chunk's PnP solution (see the class
+        docstring, ``pnp_bias_window_s``); 1 when off or when a hub is not a small-noise one.
+        The tilt is the outlines' b_z (before the PnP axis is fused into it), else the PnP's."""
+        if self.pnp_bias_window_s <= 0:
+            return 1.0
+        bz = self.last.bz_camera if self.last.bz_camera is not None else sol.bz_camera
+        ray = sol.t / np.linalg.norm(sol.t)
+        self._tilts = [(t, a) for t, a in self._tilts if self._t_s - t < self.pnp_bias_window_s - 1e-9]
+        self._tilts.append((self._t_s, math.acos(min(1.0, abs(float(bz @ ray))))))
+        r_px = float(np.mean(np.linalg.norm(hubs_px - hubs_px.mean(axis=0), axis=1)))
+        rho = float(np.sqrt(np.mean(np.asarray(self._sigma_hub, float) ** 2))) / max(r_px, 1e-9)
+        if not rho < self.pnp_bias_max_sigma_rel:
+            return 1.0
+        tilt = float(np.median([a for _, a in self._tilts]))
+        return 1.0 / (1.0 + float(geo.pnp_range_bias(tilt, rho)))
 
     def _span_position(self, hubs_px: np.ndarray, with_covariance: bool = True
                        ) -> tuple[np.ndarray, np.ndarray | None] | int:

@@ -242,6 +242,31 @@ def test_pnp_covariance_covers_pixel_noise():
     assert np.all(_coverage(errs_b, covs_b) >= 0.97)  # the nearer of two solutions is a biased pick
 
 
+@pytest.mark.parametrize("tilt_deg", [0.0, 6.0, 25.0])
+def test_pnp_range_bias_is_the_solver_s_mean_range_error(tilt_deg):
+    """IPPE's range is short near face-on (a spurious tilt from the hub noise); pnp_range_bias gives
+    the mean relative error of 800 noisy solves within 4 standard errors of that mean."""
+    rng = np.random.default_rng(int(tilt_deg) + 21)
+    sigma = 0.5
+    R_cb = cv2.Rodrigues(np.array([0.6, 0.8, 0.0]) * math.radians(tilt_deg))[0] @ np.diag([1.0, -1.0, -1.0])
+    t_cb = np.array([0.3, -0.2, 5.0])
+    uv0 = _project(DISTORTED, HUBS_BODY @ R_cb.T + t_cb)
+    rho = sigma / np.mean(np.linalg.norm(uv0 - uv0.mean(axis=0), axis=1))
+    ray = t_cb / np.linalg.norm(t_cb)
+    theta = math.acos(abs(float(R_cb[:, 2] @ ray)))
+    err = []
+    for _ in range(800):
+        sols = geo.solve_planar_pnp(DISTORTED, uv0 + rng.normal(0, sigma, uv0.shape), HUBS_BODY)
+        sol = max(sols, key=lambda s: float(s.bz_camera @ R_cb[:, 2]))
+        err.append(np.linalg.norm(sol.t) / np.linalg.norm(t_cb) - 1.0)
+    err = np.array(err)
+    se = err.std() / math.sqrt(len(err))
+    assert abs(err.mean() - float(geo.pnp_range_bias(theta, rho))) < 4 * se
+    if tilt_deg == 0.0:
+        assert err.mean() < -10 * se  # face-on the bias is many standard errors, and about one spread
+        assert err.mean() == pytest.approx(-err.std(), rel=0.25)
+
+
 def test_fusion_of_unit_vectors_is_information_weighted():
     a = np.array([0.0, 0.0, 1.0])
     b = np.array([math.sin(0.02), 0.0, math.cos(0.02)])

@@ -80,6 +80,38 @@ def _vec(rec, names):
     return np.array([float(rec[n]) for n in names])
 
 
+def test_pnp_range_of_a_level_target_with_noisy_hubs_is_unbiased():
+    """Hubs with 0.5 px noise (the Measurer's ``sigma_px``) on a level target 6 m away: IPPE's range is
+    short by about 0.6 σ/r (``geometry.pnp_range_bias``); the Measurer's corrected range is not.
+    Tolerances are 4 standard errors of the trials' mean."""
+    rng = np.random.default_rng(11)
+    T_world_fcu = RigidTransform(np.eye(3), np.array([0.0, 0.0, 12.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    R_cb = np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0, 0, 0.3)
+    T_cb = RigidTransform(R_cb, np.array([0.2, -0.1, 6.0]))
+    truth = np.linalg.norm(T_cb.t)
+    ev, dets0 = render(T_cb, rng)
+    errs = {True: [], False: []}
+    for on in (True, False):
+        me = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", hub_source="detection",
+                      pnp_bias_window_s=0.1 if on else 0.0)
+        for k in range(150):
+            dets = dets0.copy()
+            dets["u_px"] += rng.normal(0.0, me.sigma_px, len(dets))
+            dets["v_px"] += rng.normal(0.0, me.sigma_px, len(dets))
+            r = me.measure(float(k), ev, dets, T_world_fcu)[0]
+            assert r["pos_valid"]
+            errs[on].append(np.linalg.norm(_vec(r, ["px", "py", "pz"]) - T_wc.t) / truth - 1.0)
+    raw, corrected = np.array(errs[False]), np.array(errs[True])
+    hubs_uv = np.column_stack([dets0["u_px"], dets0["v_px"]])
+    r_px = np.mean(np.linalg.norm(hubs_uv - hubs_uv.mean(axis=0), axis=1))
+    expected = float(geo.pnp_range_bias(0.0, me.sigma_px / r_px))
+    se = raw.std() / math.sqrt(len(raw))
+    assert raw.mean() < -6 * se  # the bias is real, and well resolved by the trials
+    assert abs(raw.mean() - expected) < 4 * se
+    assert abs(corrected.mean()) < 4 * corrected.std() / math.sqrt(len(corrected))
+
+
 def test_row_has_the_measurement_dtype_and_roll_pitch_follow_bz():
     rng = np.random.default_rng(0)
     T_world_fcu, T_wb, T_cb = random_scene(rng, 25)
@@ -101,7 +133,8 @@ def test_row_has_the_measurement_dtype_and_roll_pitch_follow_bz():
 def test_noise_free_world_position(method):
     """Exact hub pixels: PnP within 1 cm at any tilt; span exact only for a hub plane facing the camera (its
     depth is the paper's Z = f D / d, which foreshortening biases), within 0.5% in depth. Hubs
-    from the fitted event disks: PnP within 0.5% of the depth."""
+    from the fitted event disks: PnP within 0.5% of the depth. The PnP range-bias correction is
+    for noisy hubs (``pnp_bias_window_s``, tested below): off here, where the hubs are exact."""
     rng = np.random.default_rng(1)
     for _ in range(15):
         T_world_fcu, T_wb, T_cb = random_scene(rng, 40 if method == "pnp" else 0.0)
@@ -110,12 +143,13 @@ def test_noise_free_world_position(method):
             T_cb = RigidTransform(R_cb, T_cb.t)
             T_wb = T_world_fcu.compose(T_FCU_CAMERA).compose(T_cb)
         ev, dets = render(T_cb, rng)
-        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, hub_source="detection").measure(
-            0.0, ev, dets, T_world_fcu)[0]
+        r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, hub_source="detection",
+                     pnp_bias_window_s=0.0).measure(0.0, ev, dets, T_world_fcu)[0]
         assert r["pos_valid"]
         err = np.linalg.norm(_vec(r, ["px", "py", "pz"]) - T_wb.t)
         # hubs from the fitted outlines of the quantised event disks instead of exact centres
-        r2 = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method).measure(0.0, ev, dets, T_world_fcu)[0]
+        r2 = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, pnp_bias_window_s=0.0).measure(
+            0.0, ev, dets, T_world_fcu)[0]
         err2 = np.linalg.norm(_vec(r2, ["px", "py", "pz"]) - T_wb.t)
         if method == "pnp":
             assert err < 0.01
@@ -581,7 +615,8 @@ def test_arm_events_beyond_the_rims_do_not_shrink_the_hub_layout():
     comes out long; with the body sector left out of the fits (30°, here without the image-speed
     gate) the depth stays within the 0.5 % of the arm-free scene (test_noise_free_world_position),
     and without it (``body_sector_deg=0``) it is long by more than that on every scene (0.8–1.1 %
-    here). With the defaults and no image motion known the sector is not used."""
+    here). With the defaults and no image motion known the sector is not used. The hubs are
+    exact here, so the PnP range-bias correction for noisy hubs is off."""
     for seed in range(5):
         rng, T_world_fcu, T_cb, ev, dets = _scene(seed)
         ev_arms = np.concatenate([ev, _arm_events(T_cb, rng)])
@@ -590,7 +625,8 @@ def test_arm_events_beyond_the_rims_do_not_shrink_the_hub_layout():
         # min speed 0: the sector applies without a track history (one call has no image motion)
         for key, kw in (("sector", dict(body_sector_min_speed_px_s=0.0)), ("off", dict(body_sector_deg=0.0)),
                         ("still", {})):
-            r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", **kw).measure(0.0, ev_arms, dets, T_world_fcu)
+            r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", pnp_bias_window_s=0.0,
+                         **kw).measure(0.0, ev_arms, dets, T_world_fcu)
             assert r["pos_valid"][0], (seed, key, _reason(r))
             depth[key] = float(r["depth_m"][0]) / T_cb.t[2] - 1.0
         assert abs(depth["sector"]) < 0.005, (seed, depth)
