@@ -215,7 +215,15 @@ class NoiseParams:
                     the bias grows with the range as the frontend's error does. 0 removes the
                     bias states (the paper's white-noise model); then ``pos_cov_scale`` alone
                     has to stand for the correlation. *validation*: 0.05 (session 5; rechecked
-                    in session 6 with ``q_vel`` 0.02, the grid is there); before that 0.2 with ``pos_cov_scale``
+                    in session 6 with ``q_vel`` 0.02, the grid is there; in session 7 after the
+                    frontend's PnP range correction, five seeds, kf / fixed-lag / batch mean NEES
+                    in band at q_vel / pos_bias_scale / pos_cov_scale 0.02 / 0.05 / 1.2: 72.2 /
+                    72.2 / 71.4 %; 0.01 / 0.05 / 1.2: 72.5 / 73.2 / 71.9; 0.05 / 0.05 / 1.2: 71.7
+                    / 71.6 / 69.9; 0.02 / 0.02 / 1.2: 71.2 / 71.1 / 70.7; 0.02 / 0.1 / 1.2: 73.7 /
+                    70.0 / 69.6; 0.02 / 0.05 / 0.8: 68.5 / 70.4 / 70.1; 0.02 / 0.05 / 1.6: 74.1 /
+                    72.6 / 73.0; 0.02 / 0.02 / 1.6: 73.9 / 73.8 / 74.0; 0.02 / 0.1 / 0.8: 71.8 /
+                    70.1 / 69.0: within ±2 points, kept; a bias scale of its own along the camera
+                    ray, 0.2 / 0.5 / 1.0 with 0.05 across it: 71–77 / 67–73 %, not kept); before that 0.2 with ``pos_cov_scale``
                     0.5 (see there; 0.6 before the frontend carried the moving/tilted target's
                     error, with 1.5 the position σ was too wide: e/σ 0.7).
       ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.

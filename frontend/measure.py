@@ -515,17 +515,21 @@ class Measurer:
         (0.7: up to 45°) plus the hubs' noise (1.4); a wrong hub (an arm a re-detection window
         slid onto, a degenerate quadrilateral) puts it far outside. Validation (20 s, 640x360):
         1 of 1922 rows outside (PnP error 0.44 m, the rest's median 5 cm). Reason 8.
-    pnp_bias_window_s, pnp_bias_max_sigma_rel
-        The PnP range is divided by 1 + :func:`frontend.geometry.pnp_range_bias` (IPPE's
-        range is short near face-on: by 0.6 ρ, ρ = σ/r the hubs' noise over their image
-        radius, fading with the tilt θ to the line of sight; Monte Carlo in
-        ``bench/pnp_depth_bias.py``), with θ the median over the last ``pnp_bias_window_s``
-        of the measured b_z's angle to the ray (one chunk's b_z is ~8° off, its median over
-        0.1 s ~4–5°) and σ the hubs' RMS 1σ; only when ρ < ``pnp_bias_max_sigma_rel`` (every
-        hub from a fitted outline: a blob-centre hub, σ ~ the disk radius, is no small-noise
-        case). 0 turns it off. Every validation seed's depth was short by 0.30–0.66 σ on
-        average before; 0.06–0.44 σ after (the measured tilt, inflated by its own noise,
-        under-states the correction). Not tuned: σ is the Measurer's own hub σ.
+    pnp_bias_window_s, pnp_bias_noise_window_s, pnp_bias_max_sigma_rel
+        The PnP range is divided by 1 + :func:`frontend.geometry.pnp_range_bias`: IPPE's
+        range is short near face-on, by 0.6 ρ (ρ = σ/r, the hubs' independent pixel noise over
+        their image radius), fading with the tilt θ to the line of sight (Monte Carlo in
+        ``bench/pnp_depth_bias.py``). σ is estimated from the data: over the last
+        ``pnp_bias_noise_window_s`` the median squared reprojection error of the chosen PnP
+        solution is σ² ln 2 / 2 (four hubs, six pose parameters: σ² χ²(2) / 4). θ is from the
+        mean over the last ``pnp_bias_window_s`` of sin²θ of the written b_z, corrected for its
+        own noise (:func:`tilt_sin2`; median error 2–4° against the truth on the simulator's
+        flights, where one chunk's b_z is ~8° off). Only when every hub is a small-noise one
+        (σ_hub/r < ``pnp_bias_max_sigma_rel``: a blob-centre hub, σ ~ the disk radius, is
+        not). 0 turns it off. Not tuned: on the simulator's flights (640x360) σ comes out
+        0.13–0.3 px, half the Measurer's hub σ, which also covers correlated errors that the
+        PnP absorbs into the pose; the median relative depth error goes from −0.22 / −0.36 %
+        (validation seeds 0 / 100) to +0.02 / −0.05 %, with the true tilt −0.05 / −0.08 %.
     motion_geom_lat_s2, motion_geom_depth_s2
         [s²/m²] the geometric variance's growth with the image speed, |v|² C_geom,ii
         (:func:`position_error_added_variance`). 0: fitted on validation together with the
@@ -575,7 +579,8 @@ class Measurer:
         motion_geom_depth_s2: float = 0.0,
         motion_window_s: float = 0.1,
         pnp_span_depth_ratio: tuple[float, float] = (0.7, 1.4),
-        pnp_bias_window_s: float = 0.1,
+        pnp_bias_window_s: float = 0.2,
+        pnp_bias_noise_window_s: float = 0.5,
         pnp_bias_max_sigma_rel: float = 0.04,
     ):
         if position_method not in POSITION_METHODS:
@@ -616,7 +621,9 @@ class Measurer:
         self.pnp_span_depth_ratio = (float(pnp_span_depth_ratio[0]), float(pnp_span_depth_ratio[1]))
         self.pnp_bias_window_s = float(pnp_bias_window_s)
         self.pnp_bias_max_sigma_rel = float(pnp_bias_max_sigma_rel)
-        self._tilts: list[tuple[float, float]] = []  # (t_s, angle of b_z to the ray [rad]) of recent PnP chunks
+        self.pnp_bias_noise_window_s = float(pnp_bias_noise_window_s)
+        self._pnp_rms2: list[tuple[float, float]] = []  # (t_s, PnP RMS reprojection error² [px²])
+        self._tilt_sin2: list[tuple[float, float]] = []  # (t_s, noise-corrected sin² of b_z to the ray)
         self.spin_cap_nats = float(spin_cap_nats)
         self.rpm_max_age_s = float(rpm_max_age_s)
         self.pnp_var_scale = np.array([pnp_lateral_var_scale, pnp_lateral_var_scale, pnp_depth_var_scale], float)
@@ -671,7 +678,7 @@ class Measurer:
         self._yaw_hyps, self._yaw_chosen, self._yaw_t = [], None, -math.inf
         self._rpm_latest = {}
         self._tracks = {}
-        self._tilts = []
+        self._pnp_rms2, self._tilt_sin2 = [], []
         self._image_velocity_px_s = np.zeros(2)
 
     def measure(
@@ -746,6 +753,8 @@ class Measurer:
                 d = self.last.bz_alternative - bz
                 self.last.cov_bz_camera = self.last.cov_bz_camera + 0.25 * np.outer(d, d)
             self.prev_cov_bz_camera = self.last.cov_bz_camera
+        if len(hubs_px) == 4:
+            self._correct_pnp_range(hubs_px)
         if T_world_camera is None:
             rec["reason"] = REASON_NO_POSE
             return
@@ -1102,10 +1111,8 @@ class Measurer:
         span = self._span_position(hubs_px, with_covariance=not pnp_selected)
         if not isinstance(span, int):
             self.last.position_span_camera = span[0]
-        k_range = 1.0
         if chosen_pnp is not None and chosen_pnp[0].t[2] > 0:
-            k_range = self._pnp_range_scale(chosen_pnp[0], hubs_px)
-            self.last.position_pnp_camera = k_range * chosen_pnp[0].t
+            self.last.position_pnp_camera = chosen_pnp[0].t
         if self.position_method == "pnp" and chosen_pnp is not None:
             sol, cov_pose = chosen_pnp
             if sol.t[2] <= 0:
@@ -1122,8 +1129,7 @@ class Measurer:
                 bz_p = sol.bz_camera if float(sol.bz_camera @ self.last.bz_camera) >= 0 else -sol.bz_camera
                 self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
                     self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * (0.05 * self.bz_floor_rad) ** 2)
-            self.last.position_camera = self.last.position_pnp_camera
-            self.last.cov_position_camera = k_range * k_range * cov_t
+            self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             return REASON_OK
         if isinstance(span, int):
             return span
@@ -1131,22 +1137,38 @@ class Measurer:
         self.last.position_method_used = "span"
         return REASON_OK
 
-    def _pnp_range_scale(self, sol, hubs_px: np.ndarray) -> float:
-        """1 / (1 + expected relative range bias) of this chunk's PnP solution (see the class
-        docstring, ``pnp_bias_window_s``); 1 when off or when a hub is not a small-noise one.
-        The tilt is the outlines' b_z (before the PnP axis is fused into it), else the PnP's."""
-        if self.pnp_bias_window_s <= 0:
-            return 1.0
-        bz = self.last.bz_camera if self.last.bz_camera is not None else sol.bz_camera
-        ray = sol.t / np.linalg.norm(sol.t)
-        self._tilts = [(t, a) for t, a in self._tilts if self._t_s - t < self.pnp_bias_window_s - 1e-9]
-        self._tilts.append((self._t_s, math.acos(min(1.0, abs(float(bz @ ray))))))
+    def _correct_pnp_range(self, hubs_px: np.ndarray) -> None:
+        """Divide this chunk's PnP range by 1 + :func:`geo.pnp_range_bias` (class docstring,
+        ``pnp_bias_window_s``): ρ from the hubs' noise σ̂ (a running median of the PnP
+        reprojection error) over their image radius, θ from the mean noise-corrected sin²θ of
+        the written b_z over the window. Not when off, without a PnP solution, or when some hub
+        is not a small-noise one (σ_hub / r ≥ ``pnp_bias_max_sigma_rel``)."""
+        P = self.last.position_pnp_camera
+        if self.pnp_bias_window_s <= 0 or self.last.pnp is None or P is None:
+            return
+        t = self._t_s
+        ray = P / np.linalg.norm(P)
         r_px = float(np.mean(np.linalg.norm(hubs_px - hubs_px.mean(axis=0), axis=1)))
-        rho = float(np.sqrt(np.mean(np.asarray(self._sigma_hub, float) ** 2))) / max(r_px, 1e-9)
-        if not rho < self.pnp_bias_max_sigma_rel:
-            return 1.0
-        tilt = float(np.median([a for _, a in self._tilts]))
-        return 1.0 / (1.0 + float(geo.pnp_range_bias(tilt, rho)))
+        small = float(np.sqrt(np.mean(np.asarray(self._sigma_hub, float) ** 2))) < self.pnp_bias_max_sigma_rel * r_px
+        if small:
+            self._pnp_rms2.append((t, self.last.pnp.rms_px**2))
+        if self.last.bz_camera is not None:
+            sin2 = float(tilt_sin2(self.last.bz_camera, ray, self.last.cov_bz_camera))
+            if math.isfinite(sin2):
+                self._tilt_sin2.append((t, sin2))
+        self._pnp_rms2 = [(ti, v) for ti, v in self._pnp_rms2 if t - ti < self.pnp_bias_noise_window_s - 1e-9]
+        self._tilt_sin2 = [(ti, v) for ti, v in self._tilt_sin2 if t - ti < self.pnp_bias_window_s - 1e-9]
+        if not (small and self._pnp_rms2 and self._tilt_sin2):
+            return
+        # four hubs, six pose parameters: the squared reprojection residual is σ² χ²(2) / 4 per
+        # hub, whose median is σ² ln 2 / 2
+        sigma_px = math.sqrt(2.0 * float(np.median([v for _, v in self._pnp_rms2])) / math.log(2.0))
+        theta = math.asin(math.sqrt(min(1.0, max(0.0, float(np.mean([v for _, v in self._tilt_sin2]))))))
+        k = 1.0 / (1.0 + float(geo.pnp_range_bias(theta, sigma_px / max(r_px, 1e-9))))
+        self.last.position_pnp_camera = k * P
+        if self.last.position_method_used == "pnp":
+            self.last.position_camera = k * self.last.position_camera
+            self.last.cov_position_camera = k * k * self.last.cov_position_camera
 
     def _span_position(self, hubs_px: np.ndarray, with_covariance: bool = True
                        ) -> tuple[np.ndarray, np.ndarray | None] | int:

@@ -81,9 +81,10 @@ def _vec(rec, names):
 
 
 def test_pnp_range_of_a_level_target_with_noisy_hubs_is_unbiased():
-    """Hubs with 0.5 px noise (the Measurer's ``sigma_px``) on a level target 6 m away: IPPE's range is
-    short by about 0.6 σ/r (``geometry.pnp_range_bias``); the Measurer's corrected range is not.
-    Tolerances are 4 standard errors of the trials' mean."""
+    """Hubs with 0.5 px noise on a level target 6 m away, chunk after chunk: IPPE's range is short
+    by about 0.6 σ/r (``geometry.pnp_range_bias``); the Measurer, which estimates σ from the PnP
+    residuals and the tilt from the outlines, corrects it. Tolerances: 4 standard errors of the
+    trials' mean."""
     rng = np.random.default_rng(11)
     T_world_fcu = RigidTransform(np.eye(3), np.array([0.0, 0.0, 12.0]))
     T_wc = T_world_fcu.compose(T_FCU_CAMERA)
@@ -94,18 +95,18 @@ def test_pnp_range_of_a_level_target_with_noisy_hubs_is_unbiased():
     errs = {True: [], False: []}
     for on in (True, False):
         me = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", hub_source="detection",
-                      pnp_bias_window_s=0.1 if on else 0.0)
+                      pnp_bias_window_s=0.2 if on else 0.0)
         for k in range(150):
             dets = dets0.copy()
-            dets["u_px"] += rng.normal(0.0, me.sigma_px, len(dets))
-            dets["v_px"] += rng.normal(0.0, me.sigma_px, len(dets))
-            r = me.measure(float(k), ev, dets, T_world_fcu)[0]
+            dets["u_px"] += rng.normal(0.0, 0.5, len(dets))
+            dets["v_px"] += rng.normal(0.0, 0.5, len(dets))
+            r = me.measure(0.01 * k, ev, dets, T_world_fcu)[0]
             assert r["pos_valid"]
             errs[on].append(np.linalg.norm(_vec(r, ["px", "py", "pz"]) - T_wc.t) / truth - 1.0)
     raw, corrected = np.array(errs[False]), np.array(errs[True])
     hubs_uv = np.column_stack([dets0["u_px"], dets0["v_px"]])
     r_px = np.mean(np.linalg.norm(hubs_uv - hubs_uv.mean(axis=0), axis=1))
-    expected = float(geo.pnp_range_bias(0.0, me.sigma_px / r_px))
+    expected = float(geo.pnp_range_bias(0.0, 0.5 / r_px))
     se = raw.std() / math.sqrt(len(raw))
     assert raw.mean() < -6 * se  # the bias is real, and well resolved by the trials
     assert abs(raw.mean() - expected) < 4 * se
