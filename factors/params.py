@@ -63,7 +63,16 @@ class NoiseParams:
     Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
-                          thrust direction error, drag and wind. *validation*: 0.02 with
+                          thrust direction error, drag and wind. *validation*: 0.01 with
+                          ``pos_bias_scale`` 0.02 and ``pos_cov_scale`` 2.5 (session 7, after the
+                          frontend's PnP range correction, five validation seeds: mean NEES in
+                          band kf / fixed-lag / batch 76.0 / 76.4 / 75.8 %, batch pz / px 2.39 /
+                          3.38 cm, against 72.2 / 72.2 / 71.4 %, 2.64 / 3.65 cm at the session-6
+                          values 0.02 / 0.05 / 1.2; 0.01 / 0.02 / 2.0: 75.6 / 76.1 / 75.0; 0.01 /
+                          0.02 / 3.0: 76.0 / 76.3 / 75.0; 0.005 / 0.02 / 2.0: 75.8 / 75.9 / 75.3;
+                          0.01 / 0.01 / 2.0: 74.0 / 77.0 / 75.1; 0.01 / 0.05 / 1.6: 74.5 / 73.9 /
+                          73.0; 0.01 / 0.02 / 1.6: 74.4 / 75.2 / 74.5; 0.02 / 0.02 / 2.0: 75.0 /
+                          74.8 / 74.8; the rest of the grid under ``pos_bias_scale``). Before, 0.02 with
                           ``pos_bias_scale`` 0.05 (session 6, after the frontend placed the hubs
                           of disks cut by the image edge, ``Measurer.cut_outlines``), chosen on
                           five flights of the validation scenario (seeds 0 and 100–103, 20 s,
@@ -141,7 +150,8 @@ class NoiseParams:
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
       ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
-                    of the measurement noise. *validation*: 1.2 with ``pos_bias_scale`` 0.05
+                    of the measurement noise. *validation*: 2.5 with ``pos_bias_scale`` 0.02 and
+                    ``q_vel`` 0.01 (session 7, see ``q_vel``); before, 1.2 with ``pos_bias_scale`` 0.05
                     (rechecked in session 6 with ``q_vel``, see there),
                     retuned (session 5) after the frontend's outline fits kept the arm and body
                     edges out (``frontend.measure.Measurer.body_sector_deg``) and its error model
@@ -214,7 +224,8 @@ class NoiseParams:
                     the lateral floor; the fallback model without one), held through gaps, so
                     the bias grows with the range as the frontend's error does. 0 removes the
                     bias states (the paper's white-noise model); then ``pos_cov_scale`` alone
-                    has to stand for the correlation. *validation*: 0.05 (session 5; rechecked
+                    has to stand for the correlation. *validation*: 0.02 (session 7, with
+                    ``q_vel`` 0.01 and ``pos_cov_scale`` 2.5, see ``q_vel``); before, 0.05 (session 5; rechecked
                     in session 6 with ``q_vel`` 0.02, the grid is there; in session 7 after the
                     frontend's PnP range correction, five seeds, kf / fixed-lag / batch mean NEES
                     in band at q_vel / pos_bias_scale / pos_cov_scale 0.02 / 0.05 / 1.2: 72.2 /
@@ -222,7 +233,8 @@ class NoiseParams:
                     / 71.6 / 69.9; 0.02 / 0.02 / 1.2: 71.2 / 71.1 / 70.7; 0.02 / 0.1 / 1.2: 73.7 /
                     70.0 / 69.6; 0.02 / 0.05 / 0.8: 68.5 / 70.4 / 70.1; 0.02 / 0.05 / 1.6: 74.1 /
                     72.6 / 73.0; 0.02 / 0.02 / 1.6: 73.9 / 73.8 / 74.0; 0.02 / 0.1 / 0.8: 71.8 /
-                    70.1 / 69.0: within ±2 points, kept; a bias scale of its own along the camera
+                    70.1 / 69.0; extended to lower q_vel and larger white scales, see
+                    ``q_vel``; a bias scale of its own along the camera
                     ray, 0.2 / 0.5 / 1.0 with 0.05 across it: 71–77 / 67–73 %, not kept); before that 0.2 with ``pos_cov_scale``
                     0.5 (see there; 0.6 before the frontend carried the moving/tilted target's
                     error, with 1.5 the position σ was too wide: e/σ 0.7).
@@ -265,7 +277,7 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.02
+    q_vel: float = 0.01
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 300.0
@@ -277,7 +289,7 @@ class NoiseParams:
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
     bz_cov_scale: float = 1.0
-    pos_cov_scale: float = 1.2
+    pos_cov_scale: float = 2.5
     sigma_lat_floor_m: float = 0.0
     thrust_dir_corr_s: float = 0.02
     sigma_lat_m: float = 0.05
@@ -289,7 +301,7 @@ class NoiseParams:
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
     pos_bias_tau_s: float = 1.0
-    pos_bias_scale: float = 0.05
+    pos_bias_scale: float = 0.02
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.5
     robust_huber_k: float = 2.5
