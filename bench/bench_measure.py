@@ -38,6 +38,8 @@ CONFIGS = {
     "span/main": dict(position_method="span", bz_method="main"),
     "pnp/main": dict(position_method="pnp", bz_method="main"),
     "pnp/fused": dict(position_method="pnp", bz_method="fused"),
+    # the same without the PnP range-bias correction (Measurer.pnp_bias_window_s): its cost
+    "pnp/main-no-range-correction": dict(position_method="pnp", bz_method="main", pnp_bias_window_s=0.0),
 }
 
 
