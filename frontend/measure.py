@@ -1124,12 +1124,12 @@ class Measurer:
                 # hub (an arm, two blobs of one disk) and the pose is wrong by metres.
                 return REASON_INCONSISTENT_LAYOUT
             cov_t, cov_bz, _ = geo.pnp_covariance_parts(sol, cov_pose)
+            self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             self.last.position_method_used = "pnp"
             if self.bz_method == "fused" and self.last.bz_camera is not None:
                 bz_p = sol.bz_camera if float(sol.bz_camera @ self.last.bz_camera) >= 0 else -sol.bz_camera
                 self.last.bz_camera, self.last.cov_bz_camera = geo.fuse_unit_vectors(
                     self.last.bz_camera, self.last.cov_bz_camera, bz_p, cov_bz + np.eye(3) * (0.05 * self.bz_floor_rad) ** 2)
-            self.last.position_camera, self.last.cov_position_camera = sol.t, cov_t
             return REASON_OK
         if isinstance(span, int):
             return span
@@ -1160,8 +1160,8 @@ class Measurer:
         self._tilt_sin2 = [(ti, v) for ti, v in self._tilt_sin2 if t - ti < self.pnp_bias_window_s - 1e-9]
         if not (small and self._pnp_rms2 and self._tilt_sin2):
             return
-        # four hubs, six pose parameters: the squared reprojection residual is σ² χ²(2) / 4 per
-        # hub, whose median is σ² ln 2 / 2
+        # four hubs, six pose parameters: the RMS² of the residuals over the four hubs is
+        # σ² χ²(2) / 4, whose median is σ² ln 2 / 2 (a median: the residuals are heavy-tailed)
         sigma_px = math.sqrt(2.0 * float(np.median([v for _, v in self._pnp_rms2])) / math.log(2.0))
         theta = math.asin(math.sqrt(min(1.0, max(0.0, float(np.mean([v for _, v in self._tilt_sin2]))))))
         k = 1.0 / (1.0 + float(geo.pnp_range_bias(theta, sigma_px / max(r_px, 1e-9))))
