@@ -54,8 +54,8 @@ class NoiseParams:
 
     The values marked *validation* were tuned through the real pipeline (simulator → frontend
     → measurements.csv / rpm.csv → estimators) on the simulator's ``validation`` scenario only
-    (20 s, 640x360, seed 0, as ``propsense demo`` makes it; fixed-lag lag 0.5 s), never on the
-    test scenarios; ``bench/tune_estimators.py`` reproduces the residual statistics and the
+    (20 s, 640x360, seed 0 as ``propsense demo`` makes it, and since session 6 also seeds
+    100–103; fixed-lag lag 0.5 s), never on the test scenarios; ``bench/tune_estimators.py`` reproduces the residual statistics and the
     figures quoted here (e/σ: RMS of error/σ, 1 when consistent). The synthetic-data defaults
     before left every back-end's 6-D NEES inside its 95 % band 0–2 % of the time; the white-
     noise set before the bias states (``pos_cov_scale`` 40) 59/82/85 % (kf/fixed-lag/batch).
