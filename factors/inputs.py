@@ -76,11 +76,16 @@ _COV_P = [_F[f"cov_p_{c}"] for c in ("xx", "xy", "xz", "yy", "yz", "zz")]
 _COV_BZ_DIAG = [_F[f"cov_bz_{c}"] for c in ("xx", "yy", "zz")]
 _F_POS_VALID, _F_PX, _F_PY, _F_PZ = _F["pos_valid"], _F["px"], _F["py"], _F["pz"]
 _F_RAY_X, _F_RAY_Y, _F_RAY_Z, _F_DEPTH = _F["ray_x"], _F["ray_y"], _F["ray_z"], _F["depth_m"]
+_F_T = _F["t_s"]
 _NAN3 = np.full(3, np.nan)
 _I3 = np.eye(3)
 _DOWN = np.array([0.0, 0.0, -1.0])
 #: Range [m] of the fallback position covariance that stands for the bias's before any measurement.
 BIAS_HOLD_DEPTH_M = 5.0
+#: Positions the local-scatter window can hold (0.3 s at 100 Hz is 30; older ones drop out).
+SCATTER_BUFFER_CAPACITY = 256
+#: Ceiling on the scatter scale: a guard against one wild position swamping a window, not a tuning.
+SCATTER_MAX_SCALE = 100.0
 
 
 @numba.njit(cache=True)
@@ -157,7 +162,7 @@ def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov
                                lateral_scale):
     """Compiled body of :meth:`InputConditioner.position` after the validity checks: the
     floored, scaled covariance (or the fallback model) and its σ_lat, σ_depth.
-    Returns (ok, z, C, σ_lat², σ_depth², white_scale)."""
+    Returns (ok, z, C, σ_lat², σ_depth², white_scale); white_scale is 0 for the fallback model."""
     z = np.empty(3)
     z[0], z[1], z[2] = z0, z1, z2
     C = np.empty((3, 3))
@@ -211,7 +216,7 @@ def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov
         for i in range(3):
             for j in range(3):
                 C[i, j] = s_lat * s_lat * (1.0 if i == j else 0.0) + (s_depth * s_depth - s_lat * s_lat) * ray[i] * ray[j]
-        white_scale = 1.0
+        white_scale = 0.0
     s_depth2 = 0.0
     for i in range(3):
         for j in range(3):
@@ -219,6 +224,75 @@ def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov
     s_depth2 = max(s_depth2, 1e-12)
     s_lat2 = max(0.5 * (C[0, 0] + C[1, 1] + C[2, 2] - s_depth2), 1e-12)
     return True, z, C, s_lat2, s_depth2, white_scale
+
+
+@numba.njit(cache=True)
+def _scatter_push_and_scale(t_buf, z_buf, cinv_buf, w_buf, ring, t_now, z, C_base, window_s, min_points):
+    """Push one position (its base covariance C) into the ring buffer and return the local
+    scatter scale ŝ of the buffered positions no older than ``window_s`` (NaN with fewer than
+    ``min_points``, or a degenerate spread of times).
+
+    ŝ = Σ_j r_jᵀ C_j⁻¹ r_j / (3 (n − 3)): r_j the residuals of a quadratic in time fitted to each
+    world axis (weights 1/tr C_j; the same weights on every axis, so with a common C the fit
+    leaves E Σ r_jᵀ C⁻¹ r_j = 3 (n − 3) exactly and ŝ is 1 on average when C is the error's
+    covariance). ``ring`` holds (head, count). A time before the newest buffered one empties
+    the buffer first (a restarted or out-of-order stream).
+    """
+    cap = t_buf.shape[0]
+    head, count = ring[0], ring[1]
+    if count > 0 and t_now < t_buf[(head - 1) % cap]:
+        count = 0
+    # store C⁻¹ (adjugate / determinant) and the fit weight
+    a, b, c = C_base[0, 0], C_base[0, 1], C_base[0, 2]
+    d, e, f = C_base[1, 1], C_base[1, 2], C_base[2, 2]
+    A00, A01, A02 = d * f - e * e, c * e - b * f, b * e - c * d
+    A11, A12, A22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * A00 + b * A01 + c * A02
+    if not (det > 0.0):
+        return math.nan
+    cinv_buf[head, 0, 0], cinv_buf[head, 0, 1], cinv_buf[head, 0, 2] = A00 / det, A01 / det, A02 / det
+    cinv_buf[head, 1, 0], cinv_buf[head, 1, 1], cinv_buf[head, 1, 2] = A01 / det, A11 / det, A12 / det
+    cinv_buf[head, 2, 0], cinv_buf[head, 2, 1], cinv_buf[head, 2, 2] = A02 / det, A12 / det, A22 / det
+    w_buf[head] = 1.0 / (a + d + f)
+    t_buf[head] = t_now
+    z_buf[head, 0], z_buf[head, 1], z_buf[head, 2] = z[0], z[1], z[2]
+    head = (head + 1) % cap
+    count = min(count + 1, cap)
+    ring[0], ring[1] = head, count
+    # the newest n entries inside the window
+    n = 0
+    while n < count and t_now - t_buf[(head - 1 - n) % cap] <= window_s:
+        n += 1
+    if n < max(min_points, 4):
+        return math.nan
+    # weighted least squares of z(τ) = c0 + c1 u + c2 u², u = τ / window (conditioning)
+    N = np.zeros((3, 3))
+    rhs = np.zeros((3, 3))
+    scale = window_s if window_s > 0 else 1.0
+    for i in range(n):
+        j = (head - 1 - i) % cap
+        u = (t_buf[j] - t_now) / scale
+        basis = (1.0, u, u * u)
+        w = w_buf[j]
+        for r in range(3):
+            for k in range(3):
+                N[r, k] += w * basis[r] * basis[k]
+            for ax in range(3):
+                rhs[r, ax] += w * basis[r] * z_buf[j, ax]
+    if abs(np.linalg.det(N)) < 1e-12 * max(N[0, 0], 1e-300) ** 3:
+        return math.nan
+    coef = np.linalg.solve(N, rhs)
+    total = 0.0
+    res = np.empty(3)
+    for i in range(n):
+        j = (head - 1 - i) % cap
+        u = (t_buf[j] - t_now) / scale
+        for ax in range(3):
+            res[ax] = z_buf[j, ax] - (coef[0, ax] + coef[1, ax] * u + coef[2, ax] * u * u)
+        for r in range(3):
+            for k in range(3):
+                total += res[r] * cinv_buf[j, r, k] * res[k]
+    return total / (3.0 * (n - 3))
 
 
 class InputConditioner:
@@ -241,6 +315,13 @@ class InputConditioner:
         self._bias_pos_cov = noise.pos_bias_scale * base0
         self._bias_pos_var_kf = noise.pos_bias_scale * np.diag(base0).copy()
         self._bias_bz_var = noise.bz_bias_scale * noise.sigma_bz**2
+        # The last positions with a frontend covariance, for their local scatter (pos_scatter_*).
+        cap = SCATTER_BUFFER_CAPACITY
+        self._scatter_t, self._scatter_z = np.zeros(cap), np.zeros((cap, 3))
+        self._scatter_cinv, self._scatter_w = np.zeros((cap, 3, 3)), np.zeros(cap)
+        self._scatter_ring = np.zeros(2, np.int64)
+        #: the scatter scale applied to the last usable position (1 when off or not yet known)
+        self.last_scatter_scale = 1.0
 
     def _fallback_cov(self, depth: float, ray: np.ndarray) -> np.ndarray:
         """σ_lat constant across the ray, σ_depth = k Z² along it (no usable frontend covariance)."""
@@ -268,15 +349,25 @@ class InputConditioner:
         if not f[_F_POS_VALID]:
             return bad
         n = self.noise
+        t_s = float(f[_F_T])
         ok, z, C, s_lat2, s_depth2, white_scale = _condition_position_kernel(
             float(f[_F_PX]), float(f[_F_PY]), float(f[_F_PZ]), float(f[_F_RAY_X]), float(f[_F_RAY_Y]),
             float(f[_F_RAY_Z]), np.array([f[i] for i in _COV_P], float), float(f[_F_DEPTH]),
             n.sigma_lat_floor_m, n.pos_cov_scale, n.sigma_lat_m, n.sigma_depth_per_m2, n.pos_cov_lateral_scale)
         if not ok:
             return bad
+        if white_scale > 0 and n.pos_scatter_window_s > 0 and math.isfinite(t_s):
+            s_hat = _scatter_push_and_scale(self._scatter_t, self._scatter_z, self._scatter_cinv, self._scatter_w,
+                                            self._scatter_ring, t_s, z, C / white_scale,
+                                            n.pos_scatter_window_s, n.pos_scatter_min_points)
+            scatter = min(max(n.pos_scatter_min_scale, s_hat), SCATTER_MAX_SCALE) if math.isfinite(s_hat) else 1.0
+            self.last_scatter_scale = scatter
+            if scatter != 1.0:
+                C = C * scatter
+                s_lat2, s_depth2 = s_lat2 * scatter, s_depth2 * scatter
         if n.pos_bias:
             # Σ_βp = pos_bias_scale × base, the same matrix as R up to the ratio of the scales
-            k = n.pos_bias_scale / white_scale
+            k = n.pos_bias_scale / (white_scale if white_scale > 0 else 1.0)
             self._bias_pos_cov = k * C
             self._bias_pos_var_kf = np.array([k * s_lat2, k * s_lat2, k * s_depth2])
         return True, z, C, math.sqrt(s_lat2), math.sqrt(s_depth2)

@@ -307,6 +307,9 @@ class NoiseParams:
     robust_huber_k: float = 2.5
     rpm_gate_ratio: float = 2.0
     pos_cov_lateral_scale: float = 1.5
+    pos_scatter_window_s: float = 0.3
+    pos_scatter_min_points: int = 8
+    pos_scatter_min_scale: float = 1.0
 
     @property
     def pos_bias(self) -> bool:

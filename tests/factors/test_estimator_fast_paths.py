@@ -65,8 +65,28 @@ def test_compiled_kf_step_is_predict_update_and_estimate_row(flight, noise):
         np.testing.assert_allclose(fast.Pb_full, ref.Pb_full, rtol=1e-12, atol=1e-15)
 
 
-def _reference_position(noise, f, names):
-    """The position conditioning rules of factors.inputs written plainly in numpy."""
+def _reference_scatter_scale(noise, history, t, z, C_base):
+    """The local-scatter rule written plainly: a quadratic in time fitted by weighted least
+    squares (weights 1/tr C) to each axis of the positions of the last window, ŝ the mean of
+    rᵀ C⁻¹ r over the window divided by 3 (n − 3) / n, then floored and capped."""
+    history.append((t, z, C_base))
+    inside = [h for h in history if t - h[0] <= noise.pos_scatter_window_s]
+    if len(inside) < max(noise.pos_scatter_min_points, 4):
+        return 1.0
+    tt = np.array([h[0] for h in inside]) - t
+    Z = np.array([h[1] for h in inside])
+    w = np.array([1.0 / np.trace(h[2]) for h in inside])
+    A = np.vander(tt, 3) * np.sqrt(w)[:, None]
+    coef, *_ = np.linalg.lstsq(A, Z * np.sqrt(w)[:, None], rcond=None)
+    r = Z - np.vander(tt, 3) @ coef
+    total = sum(float(r[i] @ np.linalg.solve(inside[i][2], r[i])) for i in range(len(inside)))
+    s_hat = total / (3.0 * (len(inside) - 3))
+    return min(max(noise.pos_scatter_min_scale, s_hat), 100.0)
+
+
+def _reference_position(noise, f, names, history=None):
+    """The position conditioning rules of factors.inputs written plainly in numpy (``history``
+    the list of earlier positions with a frontend covariance, for the local scatter)."""
     g = {n: f[i] for i, n in enumerate(names)}
     if not g["pos_valid"]:
         return None
@@ -90,6 +110,8 @@ def _reference_position(noise, f, names):
             return None
         sl, sd = noise.sigma_lat_m, noise.sigma_depth_per_m2 * depth**2
         C = sl**2 * np.eye(3) + (sd**2 - sl**2) * np.outer(ray, ray)
+    elif noise.pos_scatter_window_s > 0 and history is not None:
+        C = C * _reference_scatter_scale(noise, history, float(g["t_s"]), z, C / noise.pos_cov_scale)
     sd2 = max(float(ray @ C @ ray), 1e-12)
     sl2 = max(0.5 * (np.trace(C) - sd2), 1e-12)
     return z, C, math.sqrt(sl2), math.sqrt(sd2)
@@ -102,6 +124,8 @@ def test_compiled_conditioning_follows_the_rules(flight, noise):
     names = fl.measurements.dtype.names
     eye = np.eye(len(fl.vehicle.motors))
     last = np.full(len(fl.vehicle.motors), np.nan)
+    history = []
+    scaled = 0
     for inp in inputs:
         s = cond(inp)
         # RPM: unknown speeds held, never-seen ones the mean of the others
@@ -117,13 +141,17 @@ def test_compiled_conditioning_follows_the_rules(flight, noise):
         np.testing.assert_allclose(s.paper_rates, paper_body_rates(eye, fl.vehicle).T @ diff, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(s.torque_accel, torque_angular_accel(eye, fl.vehicle, noise.inertia_xx_kg_m2,
                                                                         noise.inertia_yy_kg_m2).T @ diff, rtol=1e-12, atol=1e-9)
-        ref = None if inp.measurement is None else _reference_position(noise, inp.measurement.item(), names)
+        ref = None if inp.measurement is None else _reference_position(noise, inp.measurement.item(), names, history)
         assert s.pos_ok == (ref is not None)
         if ref is not None:
             z, C, sl, sd = ref
             np.testing.assert_array_equal(s.z_pos, z)
-            np.testing.assert_allclose(s.R_pos, C, rtol=1e-13, atol=1e-18)
-            np.testing.assert_allclose([s.sigma_lat, s.sigma_depth], [sl, sd], rtol=1e-12)
+            # the scatter's normal equations and solve differ from lstsq's in rounding
+            np.testing.assert_allclose(s.R_pos, C, rtol=1e-9 if noise.pos_scatter_window_s > 0 else 1e-13, atol=1e-18)
+            np.testing.assert_allclose([s.sigma_lat, s.sigma_depth], [sl, sd], rtol=1e-9)
+            scaled += cond.last_scatter_scale > 1.0
+    # the default noise scales some positions by their scatter (the synthetic turns it off)
+    assert (scaled > 0) == (noise.pos_scatter_window_s > 0)
 
 
 @pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["bias", "synthetic"])

@@ -151,3 +151,61 @@ def test_lateral_scale_multiplies_only_the_block_across_the_ray():
         want[:2, :2] *= k
         assert ok
         np.testing.assert_allclose(R_cam, want, rtol=1e-9, atol=1e-15)
+
+
+def _scatter_stream(noise_sigma_m, stated_sigma_m, n=2000, seed=0, burst=None):
+    """Positions along a smooth manoeuvre (0.5 m at 0.2 Hz, a climb at 0.3 m/s) every 10 ms,
+    with white errors of ``noise_sigma_m`` per axis while stating ``stated_sigma_m``;
+    ``burst`` = (k0, k1, factor) multiplies the errors of chunks k0..k1−1."""
+    rng = np.random.default_rng(seed)
+    t = 0.01 * np.arange(n)
+    truth = np.column_stack([0.5 * np.sin(2 * np.pi * 0.2 * t), 0.3 * np.cos(2 * np.pi * 0.2 * t), -5.0 + 0.3 * t])
+    err = rng.standard_normal((n, 3)) * noise_sigma_m
+    if burst is not None:
+        err[burst[0]:burst[1]] *= burst[2]
+    rec = np.zeros(n, _measurement((0.01, 0.01, 0.0)).dtype)
+    for k in range(n):
+        rec[k] = _measurement((0.01, 0.01, 0.0), np.eye(3) * stated_sigma_m**2)
+    rec["t_s"] = t
+    rec["px"], rec["py"], rec["pz"] = (truth + err).T
+    return rec
+
+
+def _scales(noise, rec):
+    cond = InputConditioner(sf.x500_vehicle(), noise)
+    out = np.empty(len(rec))
+    for k in range(len(rec)):
+        ok, _, R, _, _ = cond.position(rec[k].item())
+        assert ok
+        out[k] = R[0, 0] / (noise.pos_cov_scale * rec["cov_p_xx"][k])
+    return out
+
+
+def test_scatter_scale_is_one_when_the_covariance_is_the_error_s():
+    """White errors with exactly the stated covariance along a manoeuvring, climbing track:
+    the local scatter ŝ (a quadratic fitted over 0.3 s, 3 (n − 3) degrees of freedom) averages 1.
+    Each window of 31 positions gives ŝ with a standard deviation √(2 / 84) ≈ 0.15; the
+    windows overlap, so the 2000 chunks hold ~65 independent ones: the mean is 1 within
+    4 × 0.15 / √65 ≈ 0.08, a track the quadratic did not follow would add to it."""
+    noise = sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=0.0)
+    s = _scales(noise, _scatter_stream(0.01, 0.01))
+    assert np.all(s[:7] == 1.0)  # fewer than pos_scatter_min_points: the frontend's own
+    assert abs(np.mean(s[30:]) - 1.0) < 0.08
+    assert 0.1 < np.std(s[30:]) < 0.25
+
+
+def test_scatter_scale_follows_errors_larger_than_stated_and_only_from_the_past():
+    """Errors twice their stated σ give ŝ ≈ 4 (within the same 0.08 relative); a burst of
+    errors five times larger raises the scale only from its first chunk (the rule is causal)
+    and for one window after it (0.3 s); the floor ``pos_scatter_min_scale`` 1 never lets the
+    scale shrink the frontend's covariance."""
+    noise = sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=0.0)
+    s = _scales(noise, _scatter_stream(0.02, 0.01))
+    assert abs(np.mean(s[30:]) / 4.0 - 1.0) < 0.08
+    calm = _scales(noise, _scatter_stream(0.01, 0.01, seed=3))
+    burst = _scales(noise, _scatter_stream(0.01, 0.01, seed=3, burst=(1000, 1050, 5.0)))
+    np.testing.assert_array_equal(burst[:1000], calm[:1000])
+    assert np.min(burst[1020:1050]) > 4.0  # 25× the variance in most of the window
+    np.testing.assert_array_equal(burst[1081:], calm[1081:])  # the burst has left the window
+    floored = _scales(sf.synthetic_noise(pos_scatter_window_s=0.3), _scatter_stream(0.005, 0.01))
+    assert np.all(floored >= 1.0) and np.mean(floored[30:]) < 1.05
