@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -194,6 +195,9 @@ class FixedLagEstimator(_Estimator):
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
         self.relinearize_every = max(int(relinearize_every), 1)
         self._step_factor: dict[int, tuple[int, StepData, float]] = {}  # key -> (factor index, step, Δt)
+        # every pushed step's (t, T/m, α_x, α_y, RPM delay), for the thrust a relinearised step
+        # re-takes from the speeds pushed a delay after it (EstimatorInput.rpm_delay_s)
+        self._rpm_history: deque = deque()
         self._last_relinearized_k = 0
         # the same linear factors as a chain, for the read-out's marginal covariances
         self._chain = WindowChain(state_layout(self.model, self.noise).dim)
@@ -254,10 +258,33 @@ class FixedLagEstimator(_Estimator):
             C = np.stack([np.asarray(self.smoother.marginalCovariance(key)) for key in keys])
         self.smoothed.extend(state_rows(np.array(times), X, C, np.array(flags, np.int8)))
 
+    def _restamped(self, s: StepData) -> StepData:
+        """``s`` with its thrust and torque re-taken at ``s.t_s + delay`` from the pushed steps
+        (linear interpolation between the two around it), which is what the speeds say about
+        ``s.t_s`` itself; ``s`` unchanged when the delay is 0 or that instant has not been pushed
+        yet. The substitution flag stays the step's own."""
+        h = self._rpm_history
+        delay = s.rpm_delay_s
+        if not delay > 0 or not h or h[-1][0] < s.t_s + delay:
+            return s
+        t_q = s.t_s + delay
+        hi = len(h) - 1  # t_q is a few chunks old: search from the newest
+        while hi > 0 and h[hi - 1][0] >= t_q:
+            hi -= 1
+        if hi == 0:
+            return s
+        (t0, a0, x0, y0, _), (t1, a1, x1, y1, _) = h[hi - 1], h[hi]
+        w = (t_q - t0) / (t1 - t0) if t1 > t0 else 1.0
+        return replace(s, specific_thrust=a0 + w * (a1 - a0),
+                       torque_accel=np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]))
+
     def _push(self, s: StepData) -> np.ndarray:
         # RPM-window factors span many states and fill in the Bayes tree (too slow online);
         # online, the RPM is taken as the instantaneous value at the chunk.
         s.rpm_window_s = 0.0
+        self._rpm_history.append((s.t_s, s.specific_thrust, s.torque_accel[0], s.torque_accel[1], s.rpm_delay_s))
+        while len(self._rpm_history) > 2 and self._rpm_history[1][0] < s.t_s - self._window_s - 0.5:
+            self._rpm_history.popleft()
         k = self.k
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
@@ -338,7 +365,7 @@ class FixedLagEstimator(_Estimator):
             except (IndexError, RuntimeError):  # left the window (after a gap): keep as it is
                 self._step_factor.pop(j, None)
                 continue
-            _, blk = one_step(self.model, self.noise, x0, s, dt, x1)
+            _, blk = one_step(self.model, self.noise, x0, self._restamped(s), dt, x1)
             lin = gtsam.Values()
             lin.insert(j - 1, x0)
             lin.insert(j, x1)

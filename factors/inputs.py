@@ -57,6 +57,7 @@ class StepData:
     yaw: float
     rpm_window_s: float  # 0: instantaneous
     rpm_centred: bool
+    rpm_delay_s: float
     pos_ok: bool
     z_pos: np.ndarray  # (3,)
     R_pos: np.ndarray  # (3, 3) world covariance
@@ -413,6 +414,7 @@ class InputConditioner:
             yaw=yaw,
             rpm_window_s=window if math.isfinite(window) and window > 0 else 0.0,
             rpm_centred=bool(inp.rpm_centre_stamped),
+            rpm_delay_s=float(inp.rpm_delay_s) if math.isfinite(inp.rpm_delay_s) and inp.rpm_delay_s > 0 else 0.0,
             pos_ok=pos_ok,
             z_pos=z,
             R_pos=R,

@@ -34,6 +34,13 @@ class EstimatorInput:
                      window, the graph's torque model uses the RPM as what it is: the mean
                      angular acceleration over that window (see graph_factors.rate_window).
     ``rpm_centre_stamped`` the window is centred on ``t_s`` (batch) rather than ending at it.
+    ``rpm_delay_s``  for causal RPM: how long after the instant it describes a motor speed
+                     becomes known (half the FFT window: the newest window at ``t_s`` is centred
+                     ``rpm_delay_s`` earlier). The fixed-lag back-end uses it when it
+                     relinearises a step, by then older than the delay: the step's thrust and
+                     torque are re-taken from the speeds pushed ``rpm_delay_s`` after it, which
+                     describe the step itself. 0 (the default) takes the speeds as describing
+                     ``t_s``.
     ``yaw_rad``      the heading assumed for the target (body x-axis azimuth in world) when
                      rotating the body-frame RPM differential into the world; the paper's
                      yaw-free model is 0. Yaw is unobservable from the ellipses, so this is an
@@ -46,6 +53,7 @@ class EstimatorInput:
     yaw_rad: float = 0.0
     rpm_window_s: float = 0.0
     rpm_centre_stamped: bool = False
+    rpm_delay_s: float = 0.0
 
 
 @dataclass(frozen=True)

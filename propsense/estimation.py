@@ -193,6 +193,15 @@ class EstimationRun:
     tum_path: Path | None = None
 
 
+def rpm_delay_s(rpm: np.ndarray) -> float:
+    """How long after the instant it describes an RPM row becomes known: the median of
+    ``t_avail_s − t_s`` over the valid rows (half the frontend's FFT window), 0 without any."""
+    ok = rpm["valid"] & np.isfinite(rpm["t_avail_s"]) & np.isfinite(rpm["t_s"])
+    if not ok.any():
+        return 0.0
+    return max(float(np.median(rpm["t_avail_s"][ok] - rpm["t_s"][ok])), 0.0)
+
+
 def run_backend(
     backend: str,
     meta: FlightLogMeta,
@@ -217,11 +226,13 @@ def run_backend(
                             gate_ratio=noise.rpm_gate_ratio)
     est = factors.make_estimator(backend, meta.vehicle, noise, lag_s=lag_s)
     yaw = target_heading(t, measurements, observer)
+    delay = rpm_delay_s(rpm) if CAUSAL_BACKENDS[backend] else 0.0
     steps = np.zeros(len(t))
     start = time.perf_counter()
     for k in range(len(t)):
         s = time.perf_counter()
-        est.push(factors.EstimatorInput(t_s=float(t[k]), omega_rad_s=omega[k], measurement=measurements[k], yaw_rad=yaw[k]))
+        est.push(factors.EstimatorInput(t_s=float(t[k]), omega_rad_s=omega[k], measurement=measurements[k], yaw_rad=yaw[k],
+                                        rpm_delay_s=delay))
         steps[k] = time.perf_counter() - s
         if progress is not None:
             progress()

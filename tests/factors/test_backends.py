@@ -331,3 +331,32 @@ def test_bias_states_make_sigma_honest_on_correlated_measurement_errors():
     white = noise.paper()
     white = type(white)(**{**white.__dict__, "pos_cov_scale": 2.0})  # the same total variance, all white
     assert np.mean(pos_z2("kf", white)) > 3.0
+
+
+def test_fixed_lag_relinearises_with_the_speeds_that_describe_the_step():
+    """Causal RPM describes the instant half an FFT window back. Pushed speeds delayed by
+    50 ms with ``rpm_delay_s`` = 0.05 s: when the fixed-lag relinearises a step (8–11 chunks
+    later) it re-takes the thrust and torque from the speeds pushed 50 ms after it, so its
+    graph becomes the one of undelayed speeds; only the first linearisation points differ.
+    Its smoothed estimates are then over five times closer to those of the undelayed speeds
+    than the same delayed speeds taken as describing their own chunk (the last 0.3 s, not
+    yet relinearised everywhere, left out)."""
+    from dataclasses import replace
+
+    fl = sf.make_flight(duration_s=6.0, seed=2)
+    noise = sf.synthetic_noise()
+    ideal = fl.inputs(window=False)
+    delayed = [replace(inp, omega_rad_s=fl.omega_meas[max(k - 5, 0)]) for k, inp in enumerate(ideal)]
+    restamped = [replace(inp, rpm_delay_s=0.05) for inp in delayed]
+
+    def smoothed(inputs):
+        est = factors.FixedLagEstimator(fl.vehicle, noise, lag_s=0.5)
+        for inp in inputs:
+            est.push(inp)
+        return est.finish()[50:-30]
+
+    want, late, fixed = smoothed(ideal), smoothed(delayed), smoothed(restamped)
+    for c in ("pz", "vx", "vz", "roll_deg", "pitch_deg"):
+        off = np.sqrt(np.mean((late[c] - want[c]) ** 2))
+        left = np.sqrt(np.mean((fixed[c] - want[c]) ** 2))
+        assert left < 0.2 * off, (c, left, off)

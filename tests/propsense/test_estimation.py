@@ -3,7 +3,7 @@
 import numpy as np
 
 from propsense.config import parse_meta
-from propsense.estimation import YAW_HOLD_S, motor_of_detections, omega_per_motor, target_heading
+from propsense.estimation import YAW_HOLD_S, motor_of_detections, omega_per_motor, rpm_delay_s, target_heading
 from propsense.flightlog import PoseTrajectory
 from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
 
@@ -105,3 +105,17 @@ def test_a_band_floor_peak_is_dropped_before_either_look_up(tmp_path, minimal_me
     ungated = omega_per_motor(np.array([0.165]), rpm, det, motor, [1, 2, 3, 4], causal=True)
     assert np.isclose(centre[0, 0] * to_rpm, 5000.0) and np.isclose(causal[0, 0] * to_rpm, 5000.0)
     assert np.isclose(ungated[0, 0] * to_rpm, 1500.0)
+
+
+def test_rpm_delay_is_half_the_fft_window_of_the_valid_rows():
+    """A row centred at t_s becomes known at t_avail_s, half the FFT window later: the delay
+    the fixed-lag re-stamps the causal speeds by. Invalid rows do not count; none: 0."""
+    rpm = np.zeros(5, RPM_DTYPE)
+    rpm["t_s"] = np.arange(5) * 0.01
+    rpm["t_avail_s"] = rpm["t_s"] + 0.05
+    rpm["valid"] = True
+    rpm["t_avail_s"][0] = rpm["t_s"][0] + 9.0
+    rpm["valid"][0] = False
+    assert np.isclose(rpm_delay_s(rpm), 0.05)
+    rpm["valid"] = False
+    assert rpm_delay_s(rpm) == 0.0
