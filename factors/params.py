@@ -71,7 +71,11 @@ class NoiseParams:
     Position / velocity (paper eq. for P ← F P Fᵀ + Q Δt; Q = diag(q_p I₃, q_v I₃)):
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses).
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g),
-                          thrust direction error, drag and wind. *validation*: 0.01 with
+                          thrust direction error, drag and wind. *validation*: 0.003 with the
+                          fast position bias (τ_p 0.05 s, ``pos_bias_scale`` 1.0, ``pos_cov_scale``
+                          0.7; session 8, grid under ``pos_bias_tau_s``; 0.002: fixed-lag 80.4 %,
+                          0.005: batch 82.1 %). The KF's velocity noise is its thrust-direction
+                          term, so its NEES does not move with q_vel. Before, 0.01 with
                           ``pos_bias_scale`` 0.02 and ``pos_cov_scale`` 2.5 (session 7, after the
                           frontend's PnP range correction, five validation seeds: mean NEES in
                           band kf / fixed-lag / batch 76.0 / 76.4 / 75.8 %, batch pz / px 2.39 /
@@ -158,7 +162,8 @@ class NoiseParams:
                     still 0.15 (median-based 0.09). Overall b_z RMS is 0.26 per component,
                     the angle error 13° median, 36° at p90, 52° at p99.
       ``pos_cov_scale``  multiplies the frontend position covariance to give the *white* part
-                    of the measurement noise. *validation*: 2.5 with ``pos_bias_scale`` 0.02 and
+                    of the measurement noise. *validation*: 0.7 (session 8, see ``pos_bias_tau_s``;
+                    0.5 / 1.0: 79.2 / 83.1 / 85.1 and 78.2 / 83.9 / 84.5 %); before, 2.5 with ``pos_bias_scale`` 0.02 and
                     ``q_vel`` 0.01 (session 7, see ``q_vel``); before, 1.2 with ``pos_bias_scale`` 0.05
                     (rechecked in session 6 with ``q_vel``, see there),
                     retuned (session 5) after the frontend's outline fits kept the arm and body
@@ -205,6 +210,22 @@ class NoiseParams:
                     across the ray, e/σ 0.8). Through the frontend of 8621369 (1 px CC cells
                     at 640x360, the Measurer refitted): 1: 75 / 83 / 83 %, 1.5: 70 / 86 / 84 %,
                     2: 67 / 84 / 82 %. 1 is the frontend's own.
+      ``pos_scatter_window_s``, ``pos_scatter_min_points``, ``pos_scatter_min_scale``  the
+                    covariance follows the positions' local scatter (beyond the paper; every
+                    back-end, causal): the frontend's covariance is right in calm flight and
+                    several times too small in stretches (small or far disks, a climbing target:
+                    on validation the ratio of the error to it, over 0.3 s windows, spans 0.4–4.4
+                    from p10 to p90). Over the last ``window`` of positions (at least
+                    ``min_points``) a quadratic in time is fitted to each world axis and
+                    ŝ = Σ rᵀ C⁻¹ r / (3 (n − 3)) (1 on average when C is the error's covariance,
+                    the fit's degrees of freedom taken out; ``inputs._scatter_push_and_scale``);
+                    the covariance (white part and bias) is multiplied by max(min_scale, ŝ).
+                    The scatter sees the error above the quadratic's band, not a bias: on
+                    validation its log correlates 0.9 with the same windows' true error ratio.
+                    *validation*: 0.3 s, 8, 1 (session 8; off: 77.6 / 75.4 / 82.2 % against
+                    78.9 / 78.4 / 85.8 % at the same noises; 0.2 s / 0.5 s: 80.0 / 85.2 / 86.5 and
+                    80.3 / 85.2 / 86.3 % against 80.0 / 85.9 / 86.5; min_scale 0.5: 80.9 / 84.1 /
+                    85.5). 0 s turns it off.
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
                     *validation*: 0 (was 0.014, when the lateral residual was ~1.4 cm whatever
                     the frontend's 3–6 mm σ: that residual is the image motion and the tilt,
@@ -221,7 +242,22 @@ class NoiseParams:
     carries first-order Gauss–Markov bias states on the measurements (the same model and noise
     in each): z_p = p + β_p + n_p and z_b = b_z + β_b + n_b with
     β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β (stationary covariance Σ_β).
-      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). *validation*: 1
+      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). *validation*: 0.05
+                    with ``pos_bias_scale`` 1.0, ``pos_cov_scale`` 0.7, ``q_vel`` 0.003 (session 8:
+                    the depth error's autocorrelation falls 0.45 / 0.29 / 0.18 / 0.10 at 1 / 3 / 8 /
+                    20 chunks, a correlated part as large as the white one over ~0.05–0.1 s, which
+                    a white model averages as if independent; five validation seeds, mean NEES in
+                    band kf / fixed-lag / batch 80.0 / 85.9 / 86.5 %, batch pz / px 2.02 / 2.01 cm,
+                    against 76.0 / 76.4 / 75.8 %, 2.39 / 3.38 cm at session 7's 1 / 0.02 / 2.5 /
+                    0.01 without the scatter and the re-stamped RPM; around it, each change
+                    alone (with ``bz_bias_scale`` 0.5): τ 0.03 / 0.08: 78.2 / 82.7 / 82.8 and
+                    79.3 / 82.9 / 85.1; scale 0.7 / 1.5: 78.7 / 83.1 / 83.8 and 78.7 / 83.1 /
+                    85.2; τ 0.1 / scale 0.5 / cov 1.0: 77.9 / 82.2 / 73.3 before the lower q_vel;
+                    the bias's block across the ray 0.1 / 0.3 / 2 times: 75.4 / 79.2 / 78.0, 78.0
+                    / 82.5 / 80.8, 79.1 / 84.0 / 84.3, not kept; a vertical-only extra velocity
+                    noise for the thrust magnitude, q_vel / q_z 0.001 / 0.004: 78.9 / 85.1 / 83.2,
+                    not kept; an external-acceleration Gauss–Markov state for drag and wind, σ
+                    0.1–0.3 m/s², τ 0.5–5 s: smoothers within ±1.3 points, not kept). Before, 1
                     (rechecked on the five seeds in session 6 with ``q_vel`` 0.02: τ / scale 1 /
                     0.05: mean NEES 72.2 / 76.1 / 74.6 %; 2 / 0.05: 73.0 / 76.3 / 76.2 with batch
                     pz 3.20 against 2.80 cm; 2 / 0.1: 74.5 / 76.3 / 75.5; 0.5 / 0.1: 74.3 / 73.3 /
@@ -247,7 +283,10 @@ class NoiseParams:
                     0.5 (see there; 0.6 before the frontend carried the moving/tilted target's
                     error, with 1.5 the position σ was too wide: e/σ 0.7).
       ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.
-                    *validation*: 0.1 s, 0.5 (the b_z error's autocorrelation is 0.26–0.37 at
+                    *validation*: 0.1 s, 0.2 (session 8, with the position noises above: 80.0 /
+                    85.9 / 86.5 % against 78.9 / 83.8 / 85.8 at 0.5; 0.1: 80.3 / 85.8 / 86.7
+                    with batch roll 1.46 against 1.38°; 0: 79.9 / 82.4 / 85.3, roll 1.78°;
+                    τ 0.05 s: 79.9 / 86.1 / 87.0, roll 1.41°). Before, 0.1 s, 0.5 (the b_z error's autocorrelation is 0.26–0.37 at
                     one chunk, ~0.1 at ten); batch roll/pitch RMSE 7.4/5.2° → 4.5/3.8° and
                     fixed-lag roll e/σ 2.2 → 1.4 at β = 0.
       ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction term.
@@ -285,7 +324,7 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.01
+    q_vel: float = 0.003
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 300.0
@@ -297,7 +336,7 @@ class NoiseParams:
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
     bz_cov_scale: float = 1.0
-    pos_cov_scale: float = 2.5
+    pos_cov_scale: float = 0.7
     sigma_lat_floor_m: float = 0.0
     thrust_dir_corr_s: float = 0.02
     sigma_lat_m: float = 0.05
@@ -308,10 +347,10 @@ class NoiseParams:
     init_sigma_rate: float = 0.5
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
-    pos_bias_tau_s: float = 1.0
-    pos_bias_scale: float = 0.02
+    pos_bias_tau_s: float = 0.05
+    pos_bias_scale: float = 1.0
     bz_bias_tau_s: float = 0.1
-    bz_bias_scale: float = 0.5
+    bz_bias_scale: float = 0.2
     robust_huber_k: float = 2.5
     rpm_gate_ratio: float = 2.0
     pos_cov_lateral_scale: float = 1.5
