@@ -109,7 +109,7 @@ def kf_orientation_increment(b_prev: np.ndarray, rates: np.ndarray, yaw: np.ndar
 def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: StepArrays):
     """Whitened measurement rows at the steps of ``x`` (N, m) and their Jacobians (N, m, D)."""
     lay = gf.state_layout(model, noise)
-    rp, Jp = gf.position_measurement(x, st.z_pos, lay.pos_bias)
+    rp, Jp = gf.position_measurement(x, st.z_pos, lay.pos_bias, lay.pos_bias_slow)
     rp, (Jp,) = gf.whiten(st.W_pos_kf if model.kf_linear else st.W_pos, rp, Jp)
     rb, Jb = gf.unit_normal_measurement(x, st.z_bz, lay.bz_bias)
     wb = np.where(st.bz_ok, 1.0 / st.sigma_bz, 0.0)[:, None] * np.ones(3)
@@ -179,6 +179,14 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.bz_bias, phi)
         w = 1.0 / np.sqrt((1.0 - phi * phi) * st.bias_bz_var)
         r_b, (Jp_b, Jn_b) = gf.whiten(w[:, None] * np.ones(3), r_b, Jp_b, Jn_b)
+        rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
+    if lay.pos_bias_slow is not None:
+        # Σ_slow = ratio × Σ_βp: the first bias's square-root information over √ratio
+        phi = np.exp(-dt / noise.pos_bias_slow_tau_s)
+        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.pos_bias_slow, phi)
+        scale = 1.0 / np.sqrt((1.0 - phi * phi) * noise.pos_bias_slow_ratio)
+        Wb = (st.W_bias_pos_kf * scale[:, None]) if model.kf_linear else (st.W_bias_pos * scale[:, None, None])
+        r_b, (Jp_b, Jn_b) = gf.whiten(Wb, r_b, Jp_b, Jn_b)
         rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
     r = np.concatenate(rs + [r_z], axis=1)
@@ -250,6 +258,8 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
         x[:, lay.pos_bias] = np.exp(-dt / noise.pos_bias_tau_s)[:, None] * x_prev[:, lay.pos_bias]
     if lay.bz_bias is not None:
         x[:, lay.bz_bias] = np.exp(-dt / noise.bz_bias_tau_s)[:, None] * x_prev[:, lay.bz_bias]
+    if lay.pos_bias_slow is not None:
+        x[:, lay.pos_bias_slow] = np.exp(-dt / noise.pos_bias_slow_tau_s)[:, None] * x_prev[:, lay.pos_bias_slow]
     return x
 
 
@@ -500,7 +510,7 @@ def _rate_transition_one(dt, damping):
 
 
 @numba.njit(cache=True)
-def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb):
+def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb, slow_tau, ps):
     """:func:`predict_state` of one step, torque model."""
     x = np.empty_like(x_prev)
     for i in range(3):
@@ -528,13 +538,17 @@ def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau,
         f = math.exp(-dt / bz_tau)
         for i in range(3):
             x[bb + i] = f * x_prev[bb + i]
+    if ps >= 0:
+        f = math.exp(-dt / slow_tau)
+        for i in range(3):
+            x[ps + i] = f * x_prev[ps + i]
     return x
 
 
 @numba.njit(cache=True)
 def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok, z_pos, R_pos, bz_ok, z_bz,
                   sigma_bz, bias_pos_cov, bias_pos_ok, bias_bz_var, q_pos, q_vel, q_bz, q_rate, q_tb, damping,
-                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, A_prev, A_next, b):
+                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, A_prev, A_next, b):
     """:func:`step_blocks` of one step, torque model without an RPM window (into A_prev, A_next
     (m, D) and b (m,)): motion prior, rotational prior, bias priors, measurements, unit norm."""
     A_prev[:, :] = 0.0
@@ -619,6 +633,21 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
             A_prev[row + i, bb + i] = -w * f
             A_next[row + i, bb + i] = w
         row += 3
+    if ps >= 0:
+        f = math.exp(-dt / slow_tau)
+        rb = np.empty(3)
+        for i in range(3):
+            rb[i] = x_next[ps + i] - f * x_prev[ps + i]
+        if bias_pos_ok:
+            _sqrt_information3(bias_pos_cov, Wm)
+            scale = 1.0 / math.sqrt((1.0 - f * f) * slow_ratio)
+            for i in range(3):
+                for j in range(3):
+                    w = Wm[i, j] * scale
+                    r[row + i] += w * rb[j]
+                    A_prev[row + i, ps + j] = -w * f
+                    A_next[row + i, ps + j] = w
+        row += 3
     # position measurement (whitened by its full square-root information), then b_z
     if pos_ok:
         _sqrt_information3(R_pos, Wm)
@@ -627,6 +656,8 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
             rp[i] = x_next[i] - z_pos[i]
             if pb >= 0:
                 rp[i] += x_next[pb + i]
+            if ps >= 0:
+                rp[i] += x_next[ps + i]
         for i in range(3):
             v = 0.0
             for j in range(3):
@@ -634,6 +665,8 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
                 A_next[row + i, j] = Wm[i, j]
                 if pb >= 0:
                     A_next[row + i, pb + j] = Wm[i, j]
+                if ps >= 0:
+                    A_next[row + i, ps + j] = Wm[i, j]
             r[row + i] = v
         _huber_rows(r, A_next, row, huber_k)
     row += 3
@@ -677,8 +710,8 @@ def block_rows(model: GraphModel, noise: NoiseParams) -> int:
     """Rows of one step's block (:func:`step_blocks`)."""
     lay = gf.state_layout(model, noise)
     rot = 7 if (model.rotation == "torque" and not model.kf_linear) else 3
-    return 6 + rot + (3 if lay.pos_bias is not None else 0) + (3 if lay.bz_bias is not None else 0) + 6 + (
-        0 if model.kf_linear else 1)
+    return 6 + rot + (3 if lay.pos_bias is not None else 0) + (3 if lay.bz_bias is not None else 0) + (
+        3 if lay.pos_bias_slow is not None else 0) + 6 + (0 if model.kf_linear else 1)
 
 
 @numba.njit(cache=True)
@@ -686,13 +719,13 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     """:func:`_torque_predict` and :func:`_torque_block` in one call, their scalars packed
     (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb;
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
-    offsets): a numba call costs per argument."""
-    pb, bb = int(cv[10]), int(cv[11])
-    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb)
+    offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp): a numba call costs per argument."""
+    pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
+    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps)
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
                   sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
-                  cv[8], cv[9], pb, bb, A_prev, A_next, b)
+                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], A_prev, A_next, b)
     return x_pred
 
 
@@ -701,9 +734,11 @@ def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray
     lay = gf.state_layout(model, noise)
     pb = lay.pos_bias.start if lay.pos_bias is not None else -1
     bb = lay.bz_bias.start if lay.bz_bias is not None else -1
+    ps = lay.pos_bias_slow.start if lay.pos_bias_slow is not None else -1
     cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
                    noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
-                   float(getattr(noise, "robust_huber_k", 0.0)), pb, bb], float)
+                   float(getattr(noise, "robust_huber_k", 0.0)), pb, bb, ps, noise.pos_bias_slow_tau_s,
+                   noise.pos_bias_slow_ratio], float)
     cv.setflags(write=False)
     return cv, block_rows(model, noise), lay.dim
 

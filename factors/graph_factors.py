@@ -31,6 +31,8 @@ Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
   * measurement biases (beyond the paper; when ``NoiseParams`` carries them, see
     :func:`state_layout`): first-order Gauss–Markov  r = β_k − φ β_{k−1}, φ = exp(−Δt/τ),
     Σ = (1 − φ²) Σ_β; the measurements then read r = p_k + β_p,k − z_p and r = b_k + β_b,k − z_b.
+    A second, slower position bias β_p,slow (its own τ, Σ a fixed multiple of Σ_βp) adds to the
+    first: the frontend's position error decorrelates on two time scales.
 """
 
 from __future__ import annotations
@@ -82,19 +84,24 @@ class StateLayout:
     dim: int
     pos_bias: slice | None  # β_p (3), or None when not carried
     bz_bias: slice | None  # β_b (3), or None
+    pos_bias_slow: slice | None = None  # β_p,slow (3), the second, slower position bias, or None
 
 
 @lru_cache(maxsize=32)
 def state_layout(model: GraphModel, noise) -> StateLayout:
-    """The state of one step: the model's [p, v, b_z, (ω, δ)] then β_p and β_b when
-    ``noise.pos_bias`` / ``noise.bz_bias`` (the same bias states the KF carries)."""
+    """The state of one step: the model's [p, v, b_z, (ω, δ)] then β_p, β_b and β_p,slow when
+    ``noise.pos_bias`` / ``noise.bz_bias`` / ``noise.pos_bias_slow`` (the same bias states the
+    KF carries)."""
     d = model.dim
     pb = bb = None
     if noise.pos_bias:
         pb, d = slice(d, d + 3), d + 3
     if noise.bz_bias:
         bb, d = slice(d, d + 3), d + 3
-    return StateLayout(d, pb, bb)
+    ps = None
+    if getattr(noise, "pos_bias_slow", False):
+        ps, d = slice(d, d + 3), d + 3
+    return StateLayout(d, pb, bb, ps)
 
 
 @dataclass
@@ -230,15 +237,17 @@ def unit_normal_measurement(x, z_bz, bias: slice | None = None):
     return r, J
 
 
-def position_measurement(x, z_pos, bias: slice | None = None):
-    """Position measurement: residual (N, 3) = p_k (+ β_p,k) − z, Jacobian (N, 3, D) (H = [I 0 (I)])."""
+def position_measurement(x, z_pos, bias: slice | None = None, bias_slow: slice | None = None):
+    """Position measurement: residual (N, 3) = p_k (+ β_p,k + β_p,slow,k) − z, Jacobian (N, 3, D)
+    (H = [I 0 (I) (I)])."""
     N, D = x.shape
     r = x[:, P] - z_pos
     J = np.zeros((N, 3, D))
     J[:, :, P] = np.eye(3)
-    if bias is not None:
-        r = r + x[:, bias]
-        J[:, :, bias] = np.eye(3)
+    for sl in (bias, bias_slow):
+        if sl is not None:
+            r = r + x[:, sl]
+            J[:, :, sl] = np.eye(3)
     return r, J
 
 

@@ -63,9 +63,10 @@ def inv3_sym(S: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
-def _update3(x, P, z, R, a, b):
+def _update3(x, P, z, R, a, b, c):
     """In place: the update of :func:`kalman_update_block` (b < 0: H x = x[a:a+3]) or of
-    :func:`kalman_update_sum` (H x = x[a:a+3] + x[b:b+3]), with P ← P − K PHtᵀ (= K S Kᵀ),
+    :func:`kalman_update_sum` (H x = x[a:a+3] + x[b:b+3], and + x[c:c+3] when c ≥ 0: the
+    slow position bias), with P ← P − K PHtᵀ (= K S Kᵀ),
     symmetrised. Compiled: at 100 Hz numpy's per-call overhead on 3–9-element arrays is most
     of a filter step."""
     n = x.shape[0]
@@ -75,6 +76,8 @@ def _update3(x, P, z, R, a, b):
             v = P[i, a + j]
             if b >= 0:
                 v += P[i, b + j]
+            if c >= 0:
+                v += P[i, c + j]
             PHt[i, j] = v
     S = np.empty((3, 3))
     y = np.empty(3)
@@ -83,10 +86,14 @@ def _update3(x, P, z, R, a, b):
             v = PHt[a + i, j] + R[i, j]
             if b >= 0:
                 v += PHt[b + i, j]
+            if c >= 0:
+                v += PHt[c + i, j]
             S[i, j] = v
         yi = z[i] - x[a + i]
         if b >= 0:
             yi -= x[b + i]
+        if c >= 0:
+            yi -= x[c + i]
         y[i] = yi
     s00, s01, s02 = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), 0.5 * (S[0, 2] + S[2, 0])
     s11, s12, s22 = S[1, 1], 0.5 * (S[1, 2] + S[2, 1]), S[2, 2]
@@ -112,9 +119,10 @@ def _update3(x, P, z, R, a, b):
 
 
 @numba.njit(cache=True)
-def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var):
+def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio):
     """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
-    for F = [[I, IΔt, 0], [0, I, 0], [0, 0, φI]] (the bias block only when x has 9 states)."""
+    for F = [[I, IΔt, 0, 0], [0, I, 0, 0], [0, 0, φI, 0], [0, 0, 0, φ_s I]] (the bias block
+    only when x has 9 states, the slow bias's, of variance slow_ratio × bias_var, when 12)."""
     n = x.shape[0]
     for i in range(3):
         x[i] += x[3 + i] * dt + 0.5 * accel[i] * dt * dt
@@ -125,7 +133,7 @@ def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var):
     for i in range(n):
         for j in range(3):
             P[i, j] += dt * P[i, 3 + j]
-    if n == 9:
+    if n >= 9:
         for i in range(3):
             x[6 + i] *= phi
         for i in range(6, 9):
@@ -134,6 +142,15 @@ def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var):
                 P[j, i] *= phi
         for i in range(3):
             P[6 + i, 6 + i] += (1.0 - phi * phi) * bias_var[i]
+    if n == 12:
+        for i in range(3):
+            x[9 + i] *= phi_slow
+        for i in range(9, 12):
+            for j in range(n):
+                P[i, j] *= phi_slow
+                P[j, i] *= phi_slow
+        for i in range(3):
+            P[9 + i, 9 + i] += (1.0 - phi_slow * phi_slow) * slow_ratio * bias_var[i]
     for i in range(6):
         P[i, i] += q_pv[i] * dt
     if thrust_var > 0:
@@ -159,8 +176,8 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
 
 @numba.njit(cache=True)
 def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
-             bias_pos_var, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos, sigma_lat,
-             sigma_depth, t_s, out):
+             bias_pos_var, phi_slow, slow_ratio, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos,
+             sigma_lat, sigma_depth, t_s, out):
     """One whole :meth:`PaperKF.step` in place: predict (when ``predict``; the same operations
     as :meth:`PaperKF.predict`), update (:meth:`PaperKF.update`), and the estimate row's
     float values into ``out`` (32: t, the 8 states, their 8 σ, the 15 p–v covariances, in
@@ -172,7 +189,8 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         accel[1] = specific_thrust * xb[1] + _G[1]
         accel[2] = specific_thrust * xb[2] + _G[2]
         thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
-        _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var)
+        _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var, phi_slow,
+                          slow_ratio)
         nb0, nb1, nb2 = orientation_predict_scalar(xb[0], xb[1], xb[2], rate_x, rate_y, dt, yaw)
         xb[0], xb[1], xb[2] = nb0, nb1, nb2
         for i in range(3, xb.shape[0]):
@@ -182,13 +200,13 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         Rb = np.zeros((3, 3))
         for i in range(3):
             Rb[i, i] = sigma_bz * sigma_bz
-        _update3(xb, Pb, z_bz, Rb, 0, 3 if xb.shape[0] == 6 else -1)
+        _update3(xb, Pb, z_bz, Rb, 0, 3 if xb.shape[0] == 6 else -1, -1)
     if pos_ok:
         R = np.zeros((3, 3))
         R[0, 0] = sigma_lat * sigma_lat
         R[1, 1] = sigma_lat * sigma_lat
         R[2, 2] = sigma_depth * sigma_depth
-        _update3(x, P, z_pos, R, 0, 6 if x.shape[0] == 9 else -1)
+        _update3(x, P, z_pos, R, 0, 6 if x.shape[0] >= 9 else -1, 9 if x.shape[0] == 12 else -1)
     write_row_values(t_s, x, P, xb, Pb, out)
 
 
@@ -237,7 +255,7 @@ def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, 
 
 def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
                   kf_axes: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b)] and its covariance.
+    """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b), (β_p,slow)] and its covariance.
 
     p at the first position measurement when there is one (else the origin), with the wide
     ``init_sigma_pos_m`` so the first measurement decides it; v at rest; b_z at hover
@@ -249,7 +267,8 @@ def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
     nr = 2 if rate_states else 0
     nbp = 3 if noise.pos_bias else 0
     nbb = 3 if noise.bz_bias else 0
-    x = np.r_[p0, np.zeros(3), E_Z, np.zeros(2 * nr + nbp + nbb)]
+    nbs = 3 if noise.pos_bias_slow else 0
+    x = np.r_[p0, np.zeros(3), E_Z, np.zeros(2 * nr + nbp + nbb + nbs)]
     sig = np.r_[np.full(3, noise.init_sigma_pos_m), np.full(3, noise.init_sigma_vel), np.full(3, noise.init_sigma_bz),
                 np.full(nr, noise.init_sigma_rate), np.full(nr, noise.init_sigma_torque_bias)]
     P = np.zeros((len(x), len(x)))
@@ -258,17 +277,22 @@ def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
     if nbp:
         P[n0:n0 + 3, n0:n0 + 3] = np.diag(s.bias_pos_var_kf) if kf_axes else s.bias_pos_cov
     if nbb:
-        P[n0 + nbp:, n0 + nbp:] = _I3 * s.bias_bz_var
+        P[n0 + nbp:n0 + nbp + 3, n0 + nbp:n0 + nbp + 3] = _I3 * s.bias_bz_var
+    if nbs:
+        base = np.diag(s.bias_pos_var_kf) if kf_axes else s.bias_pos_cov
+        P[n0 + nbp + nbb:, n0 + nbp + nbb:] = noise.pos_bias_slow_ratio * base
     return x, P
 
 
-def kalman_update_sum(x: np.ndarray, P: np.ndarray, z: np.ndarray, a: slice, b: slice, R: np.ndarray):
-    """Update with H x = x[a] + x[b] (a state plus its measurement bias), as
+def kalman_update_sum(x: np.ndarray, P: np.ndarray, z: np.ndarray, a: slice, b: slice, R: np.ndarray,
+                      c: slice | None = None):
+    """Update with H x = x[a] + x[b] (+ x[c]) (a state plus its measurement biases), as
     :func:`kalman_update_block`: K = P Hᵀ S⁻¹, S = H P Hᵀ + R."""
-    PHt = P[:, a] + P[:, b]
-    S = PHt[a, :] + PHt[b, :] + R
+    blocks = [a, b] + ([c] if c is not None else [])
+    PHt = sum(P[:, sl] for sl in blocks)
+    S = sum(PHt[sl, :] for sl in blocks) + R
     K = PHt @ inv3_sym(S)
-    x = x + K @ (z - x[a] - x[b])
+    x = x + K @ (z - sum(x[sl] for sl in blocks))
     P = P - K @ S @ K.T
     return x, 0.5 * (P + P.T)
 
@@ -292,8 +316,8 @@ class PaperKF:
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         self.vehicle, self.noise = vehicle, noise
         self.t: float | None = None
-        self.pos_bias, self.bz_bias = noise.pos_bias, noise.bz_bias
-        npos = 9 if self.pos_bias else 6
+        self.pos_bias, self.bz_bias, self.pos_bias_slow = noise.pos_bias, noise.bz_bias, noise.pos_bias_slow
+        npos = 6 + (3 if self.pos_bias else 0) + (3 if self.pos_bias_slow else 0)
         self.x = np.zeros(npos)
         self.P = np.eye(npos)
         self.xb = np.r_[E_Z, np.zeros(3)] if self.bz_bias else E_Z.copy()  # hover before the first orientation
@@ -314,8 +338,9 @@ class PaperKF:
     def _initialise(self, s: StepData) -> None:
         """The prior shared with the graph back-ends (:func:`initial_prior`)."""
         x0, P0 = initial_prior(s, self.noise, rate_states=False, kf_axes=True)
-        ip = np.r_[0:6, 9:9 + (3 if self.pos_bias else 0)]
-        ib = np.r_[6:9, 9 + (3 if self.pos_bias else 0):len(x0)]
+        nbp, nbb = (3 if self.pos_bias else 0), (3 if self.bz_bias else 0)
+        ip = np.r_[0:6, 9:9 + nbp, 9 + nbp + nbb:len(x0)]
+        ib = np.r_[6:9, 9 + nbp:9 + nbp + nbb]
         self.x, self.P = x0[ip], P0[np.ix_(ip, ip)]
         self.xb, self.Pb_full = x0[ib], P0[np.ix_(ib, ib)]
 
@@ -331,7 +356,9 @@ class PaperKF:
         # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
         thrust_var = s.specific_thrust**2 * n.thrust_dir_corr_s * dt
         Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
-        _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var)
+        phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
+        _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
+                          n.pos_bias_slow_ratio)
         b_next = paper_orientation_predict(b, s.paper_rates, dt, s.yaw)
         if self.bz_bias:
             phi_b = math.exp(-dt / n.bz_bias_tau_s)
@@ -344,10 +371,10 @@ class PaperKF:
     def update(self, s: StepData) -> None:
         if s.bz_ok:
             Rb = _I3 * s.sigma_bz**2
-            _update3(self.xb, self.Pb_full, s.z_bz, Rb, 0, 3 if self.bz_bias else -1)
+            _update3(self.xb, self.Pb_full, s.z_bz, Rb, 0, 3 if self.bz_bias else -1, -1)
         if s.pos_ok:
             R = np.diag([s.sigma_lat**2, s.sigma_lat**2, s.sigma_depth**2])
-            _update3(self.x, self.P, s.z_pos, R, 0, 6 if self.pos_bias else -1)
+            _update3(self.x, self.P, s.z_pos, R, 0, 6 if self.pos_bias else -1, 9 if self.pos_bias_slow else -1)
             self.position_seen = True
 
     def step(self, s: StepData) -> np.ndarray:
@@ -371,9 +398,11 @@ class PaperKF:
         n = self.noise
         phi = math.exp(-dt / n.pos_bias_tau_s) if self.pos_bias else 1.0
         phi_b = math.exp(-dt / n.bz_bias_tau_s) if self.bz_bias else 1.0
+        phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _kf_step(self.x, self.P, self.xb, self.Pb_full, predict, dt, float(s.specific_thrust),
                  float(s.paper_rates[0]), float(s.paper_rates[1]), float(s.yaw), self._q_pv, n.thrust_dir_corr_s,
-                 phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_b, n.q_bz * dt, float(s.bias_bz_var),
+                 phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_slow, n.pos_bias_slow_ratio, phi_b,
+                 n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s), out)
         self.t = s.t_s

@@ -354,6 +354,8 @@ class NoiseParams:
     robust_huber_k: float = 2.5
     rpm_gate_ratio: float = 2.0
     pos_cov_lateral_scale: float = 1.5
+    pos_bias_slow_tau_s: float = 0.0
+    pos_bias_slow_scale: float = 0.0
     pos_scatter_window_s: float = 0.3
     pos_scatter_min_points: int = 8
     pos_scatter_min_scale: float = 1.0
@@ -362,6 +364,16 @@ class NoiseParams:
     def pos_bias(self) -> bool:
         """Position-measurement bias states are carried (``pos_bias_scale`` > 0)."""
         return self.pos_bias_scale > 0 and self.pos_bias_tau_s > 0
+
+    @property
+    def pos_bias_slow(self) -> bool:
+        """A second, slower position bias is carried besides the first (both scales > 0)."""
+        return self.pos_bias and self.pos_bias_slow_scale > 0 and self.pos_bias_slow_tau_s > 0
+
+    @property
+    def pos_bias_slow_ratio(self) -> float:
+        """Σ_βp,slow / Σ_βp: the slow bias's stationary covariance in units of the first's."""
+        return self.pos_bias_slow_scale / self.pos_bias_scale if self.pos_bias_slow else 0.0
 
     @property
     def bz_bias(self) -> bool:

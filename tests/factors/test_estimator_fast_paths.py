@@ -41,7 +41,9 @@ def flight():
     return fl, inputs
 
 
-@pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise()], ids=["bias", "paper", "synthetic"])
+@pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(),
+                                   NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05)],
+                         ids=["bias", "paper", "synthetic", "slow-bias"])
 def test_compiled_kf_step_is_predict_update_and_estimate_row(flight, noise):
     fl, inputs = flight
     cond = InputConditioner(fl.vehicle, noise)
@@ -208,7 +210,8 @@ def test_chain_covariances_are_the_inverse_of_the_normal_equations():
 def _one_step_noises():
     from dataclasses import fields, replace
 
-    out = [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(), replace(NoiseParams(), bz_bias_scale=0.0)]
+    out = [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(), replace(NoiseParams(), bz_bias_scale=0.0),
+           replace(NoiseParams(), pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05)]
     if "robust_huber_k" in {f.name for f in fields(NoiseParams)}:
         out.append(replace(NoiseParams(), robust_huber_k=1.5))
     return out

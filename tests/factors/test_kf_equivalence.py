@@ -142,22 +142,30 @@ def test_kf_bias_states_follow_the_gauss_markov_model(flight):
     np.testing.assert_allclose(kf.P, (np.eye(9) - K @ H) @ P_pred, atol=1e-10)
 
 
-def test_graph_as_a_filter_reproduces_the_kf_with_measurement_biases(flight):
+@pytest.mark.parametrize("slow", [False, True], ids=["one-bias", "with-slow-bias"])
+def test_graph_as_a_filter_reproduces_the_kf_with_measurement_biases(flight, slow):
     """The same equivalence with the Gauss–Markov bias states in both (the default model):
-    the graph's bias factors are the KF's augmented filters, to numerical precision."""
+    the graph's bias factors are the KF's augmented filters, to numerical precision; also
+    with the second, slow position bias (H = [I 0 I I])."""
+    from dataclasses import replace
+
     noise = _bias_noise()
+    if slow:
+        noise = replace(noise, pos_bias_slow_tau_s=2.0, pos_bias_slow_scale=0.25)
     a = _assert_graph_filter_is_the_kf(flight, noise)
-    white = np.concatenate([KFEstimator(flight.vehicle, noise.paper()).push(i) for i in flight.inputs()])
-    assert np.max(np.abs(white["px_sigma"] - a["px_sigma"])) > 1e-3  # the biases do change the KF
+    without = replace(noise, pos_bias_slow_scale=0.0) if slow else noise.paper()
+    other = np.concatenate([KFEstimator(flight.vehicle, without).push(i) for i in flight.inputs()])
+    assert np.max(np.abs(other["px_sigma"] - a["px_sigma"])) > 1e-3  # the (slow) biases do change the KF
 
 
 def test_compiled_kf_update_is_the_textbook_update():
     """The compiled in-place update equals K = P Hᵀ S⁻¹, x + K (z − H x), P − K S Kᵀ (numpy,
-    :func:`kalman_update_block` / :func:`kalman_update_sum`) for H = [I 0] and H = [I 0 I]."""
+    :func:`kalman_update_block` / :func:`kalman_update_sum`) for H = [I 0], H = [I 0 I] and,
+    with the slow position bias, H = [I 0 I I]."""
     from factors.kf import _update3, kalman_update_block, kalman_update_sum
 
     rng = np.random.default_rng(5)
-    for n, bias in ((6, -1), (9, 6), (3, -1), (6, 3)):
+    for n, bias, slow in ((6, -1, -1), (9, 6, -1), (3, -1, -1), (6, 3, -1), (12, 6, 9)):
         A = rng.normal(size=(n, n))
         P = A @ A.T + np.eye(n)
         x, z = rng.normal(size=n), rng.normal(size=3)
@@ -166,8 +174,9 @@ def test_compiled_kf_update_is_the_textbook_update():
         if bias < 0:
             x_ref, P_ref = kalman_update_block(x, P, z, slice(0, 3), R)
         else:
-            x_ref, P_ref = kalman_update_sum(x, P, z, slice(0, 3), slice(bias, bias + 3), R)
+            x_ref, P_ref = kalman_update_sum(x, P, z, slice(0, 3), slice(bias, bias + 3), R,
+                                             slice(slow, slow + 3) if slow >= 0 else None)
         x2, P2 = x.copy(), P.copy()
-        _update3(x2, P2, z, R, 0, bias)
+        _update3(x2, P2, z, R, 0, bias, slow)
         np.testing.assert_allclose(x2, x_ref, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(P2, P_ref, rtol=1e-10, atol=1e-12)
