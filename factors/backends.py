@@ -15,9 +15,11 @@ covariances, ``flag``):
               recursion over the same linear factors, :class:`factors.graph.WindowChain`, equal
               to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
-              Each step's factor is relinearised once at the smoothed estimate, 8–11
+              Each step's factor is relinearised once at the smoothed estimate, 30–33
               chunks later: in batches every ``relinearize_every`` (4) chunks for the
-              factors at least ``relinearize_after`` (8) chunks old.
+              factors at least ``relinearize_after`` (30) chunks old, or sooner when the lag
+              would read the state out first; then with the thrust and torque of the speeds
+              that describe the step (``EstimatorInput.rpm_delay_s``).
 ``batch``     whole-log smoothing by Gauss–Newton driven from Python over the hand-linearised
               factors: without RPM windows the graph is a chain, solved by a compiled block-
               tridiagonal Cholesky (:func:`factors.graph.chain_solve`, GTSAM's multifrontal
@@ -153,7 +155,7 @@ class FixedLagEstimator(_Estimator):
     name = "fixed-lag"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
-                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 8,
+                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 30,
                  relinearize_every: int = 4):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
@@ -184,7 +186,14 @@ class FixedLagEstimator(_Estimator):
         # the age (so each is relinearised once, at an age of relinearize_after to
         # relinearize_after + relinearize_every − 1 chunks), never on a chunk that reads
         # smoothed states out: each replacement re-eliminates the Bayes tree from its state to
-        # the root, and a batch does that once for all. The default, 8 / 4 (ages 8–11, 9.5 on
+        # the root, and a batch does that once for all. The default, 30 / 4 (session 8, ages
+        # 30–33: the smoothed estimate is then conditioned on 0.3 s of data, where the bilinear
+        # thrust-direction terms of a fast manoeuvre are still poor after 0.1 s; five validation
+        # seeds at lag 0.5 s, the session-8 noises: fixed-lag NEES in band 86.1 % against 85.6
+        # at 8 and 45, pz / px 3.45 / 2.94 cm against 3.48 / 2.91 and 3.50 / 2.98; speed in the
+        # README). A step whose state the lag reads out before that age is relinearised just
+        # before; one whose earlier state was read out is left as it is (the read-out chain has
+        # let it go). Before, 8 / 4 (ages 8–11, 9.5 on
         # average), costs 1.10 ms median / 1.40 ms mean CPU per chunk against 1.69 / 1.85 ms for
         # one replacement per chunk at an age of 10 (10 / 1, the default before; a 30 s synthetic
         # flight, lag 1 s, same run), and gives the same estimates on validation through the
@@ -357,8 +366,17 @@ class FixedLagEstimator(_Estimator):
             return [], {}
         self._last_relinearized_k = self.k
         remove, steps = [], {}
-        for j in sorted(i for i in self._step_factor if self.k - i >= R):
+        # A step is due at the age R, or sooner when it would otherwise be read out first (a
+        # lag shorter than R chunks); one whose earlier state is already read out is left as it is.
+        horizon_t = self._t_prev - (self.lag_s - 2.0 * self.emit_period_s)
+        oldest_pending = self._pending[0][0] if self._pending else self.k
+        for j in sorted(self._step_factor):
             index, s, dt = self._step_factor[j]
+            if self.k - j < R and s.t_s > horizon_t:
+                continue
+            if j - 1 < oldest_pending:
+                self._step_factor.pop(j, None)
+                continue
             try:
                 x0 = np.asarray(self.smoother.calculateEstimateVector(j - 1), float)
                 x1 = np.asarray(self.smoother.calculateEstimateVector(j), float)

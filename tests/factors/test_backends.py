@@ -350,7 +350,7 @@ def test_fixed_lag_relinearises_with_the_speeds_that_describe_the_step():
     restamped = [replace(inp, rpm_delay_s=0.05) for inp in delayed]
 
     def smoothed(inputs):
-        est = factors.FixedLagEstimator(fl.vehicle, noise, lag_s=0.5)
+        est = factors.FixedLagEstimator(fl.vehicle, noise, lag_s=0.5, relinearize_after=8)
         for inp in inputs:
             est.push(inp)
         return est.finish()[50:-30]

@@ -232,12 +232,16 @@ def test_state_layout_appends_the_biases_the_noise_carries():
     from factors import NoiseParams
 
     torque, paper = gf.GraphModel(), gf.GraphModel(rotation="paper")
-    both = NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3)
+    both = NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.0)
     lay = gf.state_layout(torque, both)
-    assert (lay.dim, lay.pos_bias, lay.bz_bias) == (19, slice(13, 16), slice(16, 19))
-    lay = gf.state_layout(paper, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.0))
+    assert (lay.dim, lay.pos_bias, lay.bz_bias, lay.pos_bias_slow) == (19, slice(13, 16), slice(16, 19), None)
+    lay = gf.state_layout(paper, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.0, pos_bias_slow_scale=0.0))
     assert (lay.dim, lay.pos_bias, lay.bz_bias) == (12, slice(9, 12), None)
     assert gf.state_layout(paper, NoiseParams().paper()).dim == 9
+    # the slow position bias goes last, and only beside the first
+    lay = gf.state_layout(torque, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.1))
+    assert (lay.dim, lay.pos_bias_slow) == (22, slice(19, 22))
+    assert gf.state_layout(paper, NoiseParams(pos_bias_scale=0.0, bz_bias_scale=0.0, pos_bias_slow_scale=0.1)).dim == 9
 
 
 def test_rate_transition_is_the_exact_damped_solution():

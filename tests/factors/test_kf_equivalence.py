@@ -105,7 +105,8 @@ def _assert_graph_filter_is_the_kf(flight, noise) -> np.ndarray:
 
 
 def _bias_noise():
-    return sf.synthetic_noise(pos_bias_scale=0.5, pos_bias_tau_s=0.7, bz_bias_scale=0.4, bz_bias_tau_s=0.1)
+    return sf.synthetic_noise(pos_bias_scale=0.5, pos_bias_tau_s=0.7, bz_bias_scale=0.4, bz_bias_tau_s=0.1,
+                              pos_bias_slow_scale=0.0)
 
 
 def test_kf_bias_states_follow_the_gauss_markov_model(flight):
