@@ -611,19 +611,9 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
     row = 13
     Wm = np.empty((3, 3))
     if pb >= 0:
-        f = math.exp(-dt / pos_tau)
-        rb = np.empty(3)
-        for i in range(3):
-            rb[i] = x_next[pb + i] - f * x_prev[pb + i]
         if bias_pos_ok:
-            _sqrt_information3(bias_pos_cov, Wm)
-            scale = 1.0 / math.sqrt(1.0 - f * f)
-            for i in range(3):
-                for j in range(3):
-                    w = Wm[i, j] * scale
-                    r[row + i] += w * rb[j]
-                    A_prev[row + i, pb + j] = -w * f
-                    A_next[row + i, pb + j] = w
+            _position_bias_rows(x_prev, x_next, pb, math.exp(-dt / pos_tau), 1.0, bias_pos_cov, Wm, r, A_prev,
+                                A_next, row)
         row += 3
     if bb >= 0:
         f = math.exp(-dt / bz_tau)
@@ -634,19 +624,9 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
             A_next[row + i, bb + i] = w
         row += 3
     if ps >= 0:
-        f = math.exp(-dt / slow_tau)
-        rb = np.empty(3)
-        for i in range(3):
-            rb[i] = x_next[ps + i] - f * x_prev[ps + i]
         if bias_pos_ok:
-            _sqrt_information3(bias_pos_cov, Wm)
-            scale = 1.0 / math.sqrt((1.0 - f * f) * slow_ratio)
-            for i in range(3):
-                for j in range(3):
-                    w = Wm[i, j] * scale
-                    r[row + i] += w * rb[j]
-                    A_prev[row + i, ps + j] = -w * f
-                    A_next[row + i, ps + j] = w
+            _position_bias_rows(x_prev, x_next, ps, math.exp(-dt / slow_tau), slow_ratio, bias_pos_cov, Wm, r,
+                                A_prev, A_next, row)
         row += 3
     # position measurement (whitened by its full square-root information), then b_z
     if pos_ok:
@@ -688,6 +668,20 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
         A_next[row, 6 + i] = w * x_next[6 + i] / max(nb, 1e-12)
     for i in range(b.shape[0]):
         b[i] = -r[i]
+
+
+@numba.njit(cache=True)
+def _position_bias_rows(x_prev, x_next, off, f, ratio, bias_pos_cov, Wm, r, A_prev, A_next, row):
+    """The whitened Gauss–Markov prior rows β_k − f β_{k−1} of the position bias at ``off``
+    (stationary covariance ``ratio`` × Σ_βp) into rows ``row``..``row + 2``."""
+    _sqrt_information3(bias_pos_cov, Wm)
+    scale = 1.0 / math.sqrt((1.0 - f * f) * ratio)
+    for i in range(3):
+        for j in range(3):
+            w = Wm[i, j] * scale
+            r[row + i] += w * (x_next[off + j] - f * x_prev[off + j])
+            A_prev[row + i, off + j] = -w * f
+            A_next[row + i, off + j] = w
 
 
 @numba.njit(cache=True)

@@ -119,6 +119,21 @@ def _update3(x, P, z, R, a, b, c):
 
 
 @numba.njit(cache=True)
+def _gauss_markov_predict(x, P, off, phi, ratio, bias_var):
+    """In place: the bias block at ``off`` (3 states) β ← φ β, its rows and columns of P × φ, and
+    (1 − φ²) × ``ratio`` × ``bias_var`` added to its diagonal."""
+    n = x.shape[0]
+    for i in range(3):
+        x[off + i] *= phi
+    for i in range(off, off + 3):
+        for j in range(n):
+            P[i, j] *= phi
+            P[j, i] *= phi
+    for i in range(3):
+        P[off + i, off + i] += (1.0 - phi * phi) * ratio * bias_var[i]
+
+
+@numba.njit(cache=True)
 def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio):
     """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
     for F = [[I, IΔt, 0, 0], [0, I, 0, 0], [0, 0, φI, 0], [0, 0, 0, φ_s I]] (the bias block
@@ -134,23 +149,9 @@ def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_
         for j in range(3):
             P[i, j] += dt * P[i, 3 + j]
     if n >= 9:
-        for i in range(3):
-            x[6 + i] *= phi
-        for i in range(6, 9):
-            for j in range(n):
-                P[i, j] *= phi
-                P[j, i] *= phi
-        for i in range(3):
-            P[6 + i, 6 + i] += (1.0 - phi * phi) * bias_var[i]
+        _gauss_markov_predict(x, P, 6, phi, 1.0, bias_var)
     if n == 12:
-        for i in range(3):
-            x[9 + i] *= phi_slow
-        for i in range(9, 12):
-            for j in range(n):
-                P[i, j] *= phi_slow
-                P[j, i] *= phi_slow
-        for i in range(3):
-            P[9 + i, 9 + i] += (1.0 - phi_slow * phi_slow) * slow_ratio * bias_var[i]
+        _gauss_markov_predict(x, P, 9, phi_slow, slow_ratio, bias_var)
     for i in range(6):
         P[i, i] += q_pv[i] * dt
     if thrust_var > 0:
