@@ -15,11 +15,12 @@ covariances, ``flag``):
               recursion over the same linear factors, :class:`factors.graph.WindowChain`, equal
               to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
-              Each step's factor is relinearised once at the smoothed estimate, 30–33
-              chunks later: in batches every ``relinearize_every`` (4) chunks for the
-              factors at least ``relinearize_after`` (30) chunks old, or sooner when the lag
-              would read the state out first; then with the thrust and torque of the speeds
-              that describe the step (``EstimatorInput.rpm_delay_s``).
+              Each step's factor is relinearised twice at the smoothed estimate, 8–11 and
+              30–33 chunks later: in batches every ``relinearize_every`` (4) chunks for the
+              factors at least ``relinearize_after`` (8), then ``relinearize_again_after``
+              (30) chunks old (the first sooner when the lag would read the state out first);
+              each time with the thrust and torque of the speeds that describe the step
+              (``EstimatorInput.rpm_delay_s``).
 ``batch``     whole-log smoothing by Gauss–Newton driven from Python over the hand-linearised
               factors: without RPM windows the graph is a chain, solved by a compiled block-
               tridiagonal Cholesky (:func:`factors.graph.chain_solve`, GTSAM's multifrontal
@@ -155,8 +156,8 @@ class FixedLagEstimator(_Estimator):
     name = "fixed-lag"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
-                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 30,
-                 relinearize_every: int = 4):
+                 model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 8,
+                 relinearize_every: int = 4, relinearize_again_after: int = 30):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s}")
@@ -186,14 +187,16 @@ class FixedLagEstimator(_Estimator):
         # the age (so each is relinearised once, at an age of relinearize_after to
         # relinearize_after + relinearize_every − 1 chunks), never on a chunk that reads
         # smoothed states out: each replacement re-eliminates the Bayes tree from its state to
-        # the root, and a batch does that once for all. The default, 30 / 4 (session 8, ages
-        # 30–33: the smoothed estimate is then conditioned on 0.3 s of data, where the bilinear
-        # thrust-direction terms of a fast manoeuvre are still poor after 0.1 s; five validation
-        # seeds at lag 0.5 s, the session-8 noises: fixed-lag NEES in band 86.1 % against 85.6
-        # at 8 and 45, pz / px 3.45 / 2.94 cm against 3.48 / 2.91 and 3.50 / 2.98; speed in the
-        # README). A step whose state the lag reads out before that age is relinearised just
-        # before; one whose earlier state was read out is left as it is (the read-out chain has
-        # let it go). Before, 8 / 4 (ages 8–11, 9.5 on
+        # the root, and a batch does that once for all. ``relinearize_again_after`` (30, session
+        # 8) replaces each factor a second time at ages 30–33, at an estimate then conditioned on
+        # 0.3 s of data: the bilinear thrust-direction terms of a fast manoeuvre are still poor
+        # after 0.1 s. Five validation seeds at lag 0.5 s, the session-8 noises: fixed-lag NEES
+        # in band 85.7 % against 85.6 (once at 8) and 86.1 (once at 30), pz / px / roll 3.40 /
+        # 2.90 cm / 2.26° against 3.48 / 2.91 / 2.32 and 3.45 / 2.94 / 2.32; the synthetic test
+        # flight with 15° normals: 2–3 times closer to the batch's converged solution; and
+        # cheaper than one pass at 30 (README, speed). A step whose state the lag reads out
+        # before the first age is relinearised just before; one whose earlier state was read out
+        # is left as it is (the read-out chain has let it go). Before, 8 / 4 once (ages 8–11, 9.5 on
         # average), costs 1.10 ms median / 1.40 ms mean CPU per chunk against 1.69 / 1.85 ms for
         # one replacement per chunk at an age of 10 (10 / 1, the default before; a 30 s synthetic
         # flight, lag 1 s, same run), and gives the same estimates on validation through the
@@ -203,7 +206,10 @@ class FixedLagEstimator(_Estimator):
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
         self.relinearize_every = max(int(relinearize_every), 1)
-        self._step_factor: dict[int, tuple[int, StepData, float]] = {}  # key -> (factor index, step, Δt)
+        # a second relinearisation at this age (0: none; it must exceed relinearize_after)
+        self.relinearize_again_after = int(relinearize_again_after) if self.relinearize_after > 0 else 0
+        # key -> (factor index, step, Δt, relinearisations so far)
+        self._step_factor: dict[int, tuple[int, StepData, float, int]] = {}
         # every pushed step's (t, T/m, α_x, α_y, RPM delay), for the thrust a relinearised step
         # re-takes from the speeds pushed a delay after it (EstimatorInput.rpm_delay_s)
         self._rpm_history: deque = deque()
@@ -325,14 +331,16 @@ class FixedLagEstimator(_Estimator):
             self.smoother.update(graph, values, {k: s.t_s}, remove)
             new_idx = list(self.smoother.getISAM2Result().getNewFactorsIndices())
             if k > 0 and self.relinearize_after > 0:
-                self._step_factor[k] = (int(new_idx[0]), s, dt)  # s is not modified after this
+                self._step_factor[k] = (int(new_idx[0]), s, dt, 0)  # s is not modified after this
             keep_from = self._pending[0][0] if self._pending else k
             if k == 0:
                 self._chain.reset(0, A.T @ A)
             else:
                 self._chain.set_factor(k, blk.A_prev, blk.A_next, keep_from)
-            for j, blk_j in relinearized.items():
-                self._step_factor.pop(j, None)
+            for i, (j, blk_j) in enumerate(relinearized.items()):
+                _, s_j, dt_j, done = self._step_factor.pop(j)
+                if done == 0 and self.relinearize_again_after > self.relinearize_after:
+                    self._step_factor[j] = (int(new_idx[1 + i]), s_j, dt_j, 1)
                 self._chain.set_factor(j, blk_j.A_prev, blk_j.A_next, keep_from)
         except RuntimeError:
             if x_pred is None:
@@ -371,8 +379,11 @@ class FixedLagEstimator(_Estimator):
         horizon_t = self._t_prev - (self.lag_s - 2.0 * self.emit_period_s)
         oldest_pending = self._pending[0][0] if self._pending else self.k
         for j in sorted(self._step_factor):
-            index, s, dt = self._step_factor[j]
-            if self.k - j < R and s.t_s > horizon_t:
+            index, s, dt, done = self._step_factor[j]
+            if done:
+                if self.k - j < self.relinearize_again_after:
+                    continue
+            elif self.k - j < R and s.t_s > horizon_t:
                 continue
             if j - 1 < oldest_pending:
                 self._step_factor.pop(j, None)

@@ -360,3 +360,30 @@ def test_fixed_lag_relinearises_with_the_speeds_that_describe_the_step():
         off = np.sqrt(np.mean((late[c] - want[c]) ** 2))
         left = np.sqrt(np.mean((fixed[c] - want[c]) ** 2))
         assert left < 0.2 * off, (c, left, off)
+
+
+def test_fixed_lag_second_relinearisation_moves_it_towards_the_converged_solution():
+    """The batch relinearises every factor until Gauss–Newton converges; the fixed-lag once at
+    8–11 chunks, and with ``relinearize_again_after`` 30 once more at 30–33, at an estimate then
+    conditioned on 0.3 s of data. On the 15°-noisy-normals flight (where the bilinear b_z terms
+    make the linearisation point matter) the second pass brings its smoothed velocity and attitude
+    over 1.5 times closer to the batch's solution of the same model (about 2.5 times here), and
+    its errors down with them (the last 0.6 s, not relinearised twice, left out)."""
+    fl = sf.make_flight(duration_s=6.0, seed=5, bz_sigma_deg=15.0)
+    noise = sf.synthetic_noise(sigma_bz=np.radians(15.0))
+    inputs = fl.inputs(window=False)
+    batch = factors.BatchEstimator(fl.vehicle, noise)
+    for inp in inputs:
+        batch.push(inp)
+    converged = batch.finish()
+    off, errs = {}, {}
+    for again in (0, 30):
+        est = factors.FixedLagEstimator(fl.vehicle, noise, lag_s=0.5, relinearize_after=8, relinearize_again_after=again)
+        for inp in inputs:
+            est.push(inp)
+        out = est.finish()
+        off[again] = {c: np.sqrt(np.mean((out[c] - converged[c])[50:-60] ** 2)) for c in ("vx", "roll_deg", "pitch_deg")}
+        errs[again] = sf.estimate_errors(out, fl)
+    for c in ("vx", "roll_deg", "pitch_deg"):
+        assert off[30][c] < off[0][c] / 1.5, (c, off[30][c], off[0][c])
+        assert errs[30][c] < errs[0][c], (c, errs[30][c], errs[0][c])

@@ -289,15 +289,17 @@ def test_fixed_lag_read_out_covariances_are_isam2_marginals(flight, noise):
         np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
 
 
-@pytest.mark.parametrize("every", [1, 4, 5])
-def test_fixed_lag_relinearises_every_step_once(flight, every):
+@pytest.mark.parametrize("every,again", [(1, 0), (4, 0), (5, 0), (1, 30), (4, 30)])
+def test_fixed_lag_relinearises_every_step_once(flight, every, again):
     """Every step factor is replaced once, relinearize_after chunks later (in batches every
     ``relinearize_every`` chunks: at an age of relinearize_after to relinearize_after +
-    relinearize_every − 1, one more when the batch falls on a read-out chunk)."""
+    relinearize_every − 1, one more when the batch falls on a read-out chunk), and with
+    ``relinearize_again_after`` once more at that age (the same batching)."""
     from factors import FixedLagEstimator
 
     fl, inputs = flight
-    est = FixedLagEstimator(fl.vehicle, NoiseParams(), lag_s=0.5, relinearize_every=every)
+    est = FixedLagEstimator(fl.vehicle, NoiseParams(), lag_s=0.5, relinearize_every=every,
+                            relinearize_after=8, relinearize_again_after=again)
     ages: dict[int, list[int]] = {}
     relinearize = est._relinearize
 
@@ -313,11 +315,13 @@ def test_fixed_lag_relinearises_every_step_once(flight, every):
     for inp in inputs[:n]:
         est.push(inp)
     R, E = est.relinearize_after, est.relinearize_every
-    assert all(len(a) == 1 for a in ages.values())
-    if E == 1:
-        assert all(a[0] == R for a in ages.values())
-    else:
-        assert all(R <= a[0] <= R + E for a in ages.values())
+    want = [R] + ([again] if again else [])
+    last = max(want)
+    assert all(len(a) == len(want) for j, a in ages.items() if j < n - last - E)
+    assert all(len(a) <= len(want) for a in ages.values())
+    for a in ages.values():
+        for got, age in zip(a, want):
+            assert got == age if E == 1 else age <= got <= age + E
     assert set(range(1, n - R - E)) <= set(ages)
 
 
