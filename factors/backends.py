@@ -210,7 +210,7 @@ class FixedLagEstimator(_Estimator):
         self.relinearize_again_after = int(relinearize_again_after) if self.relinearize_after > 0 else 0
         # key -> (factor index, step, Δt, relinearisations so far)
         self._step_factor: dict[int, tuple[int, StepData, float, int]] = {}
-        # every pushed step's (t, T/m, α_x, α_y, RPM delay), for the thrust a relinearised step
+        # every pushed step's (t, T/m, α_x, α_y), for the thrust a relinearised step
         # re-takes from the speeds pushed a delay after it (EstimatorInput.rpm_delay_s)
         self._rpm_history: deque = deque()
         self._last_relinearized_k = 0
@@ -288,7 +288,7 @@ class FixedLagEstimator(_Estimator):
             hi -= 1
         if hi == 0:
             return s
-        (t0, a0, x0, y0, _), (t1, a1, x1, y1, _) = h[hi - 1], h[hi]
+        (t0, a0, x0, y0), (t1, a1, x1, y1) = h[hi - 1], h[hi]
         w = (t_q - t0) / (t1 - t0) if t1 > t0 else 1.0
         return replace(s, specific_thrust=a0 + w * (a1 - a0),
                        torque_accel=np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]))
@@ -297,7 +297,7 @@ class FixedLagEstimator(_Estimator):
         # RPM-window factors span many states and fill in the Bayes tree (too slow online);
         # online, the RPM is taken as the instantaneous value at the chunk.
         s.rpm_window_s = 0.0
-        self._rpm_history.append((s.t_s, s.specific_thrust, s.torque_accel[0], s.torque_accel[1], s.rpm_delay_s))
+        self._rpm_history.append((s.t_s, s.specific_thrust, s.torque_accel[0], s.torque_accel[1]))
         while len(self._rpm_history) > 2 and self._rpm_history[1][0] < s.t_s - self._window_s - 0.5:
             self._rpm_history.popleft()
         k = self.k
