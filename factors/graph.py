@@ -164,16 +164,18 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     r_r, (Jp_r, Jn_r) = gf.whiten(w_r, r_r, Jp_r, Jn_r)
     rs, Jps, Jns = [r_m, r_r], [Jp_m, Jp_r], [Jn_m, Jn_r]
     lay = gf.state_layout(model, noise)
-    if lay.pos_bias is not None:
-        phi = np.exp(-dt / noise.pos_bias_tau_s)
-        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.pos_bias, phi)
-        scale = 1.0 / np.sqrt(1.0 - phi * phi)
-        if model.kf_linear:
-            Wb = st.W_bias_pos_kf * scale[:, None]
-        else:
-            Wb = st.W_bias_pos * scale[:, None, None]
+
+    def position_bias_block(sl: slice, tau_s: float, ratio: float) -> None:
+        # Σ = ratio × Σ_βp: the first bias's square-root information over √ratio
+        phi = np.exp(-dt / tau_s)
+        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, sl, phi)
+        scale = 1.0 / np.sqrt((1.0 - phi * phi) * ratio)
+        Wb = (st.W_bias_pos_kf * scale[:, None]) if model.kf_linear else (st.W_bias_pos * scale[:, None, None])
         r_b, (Jp_b, Jn_b) = gf.whiten(Wb, r_b, Jp_b, Jn_b)
         rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
+
+    if lay.pos_bias is not None:
+        position_bias_block(lay.pos_bias, noise.pos_bias_tau_s, 1.0)
     if lay.bz_bias is not None:
         phi = np.exp(-dt / noise.bz_bias_tau_s)
         r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.bz_bias, phi)
@@ -181,13 +183,7 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         r_b, (Jp_b, Jn_b) = gf.whiten(w[:, None] * np.ones(3), r_b, Jp_b, Jn_b)
         rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
     if lay.pos_bias_slow is not None:
-        # Σ_slow = ratio × Σ_βp: the first bias's square-root information over √ratio
-        phi = np.exp(-dt / noise.pos_bias_slow_tau_s)
-        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.pos_bias_slow, phi)
-        scale = 1.0 / np.sqrt((1.0 - phi * phi) * noise.pos_bias_slow_ratio)
-        Wb = (st.W_bias_pos_kf * scale[:, None]) if model.kf_linear else (st.W_bias_pos * scale[:, None, None])
-        r_b, (Jp_b, Jn_b) = gf.whiten(Wb, r_b, Jp_b, Jn_b)
-        rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
+        position_bias_block(lay.pos_bias_slow, noise.pos_bias_slow_tau_s, noise.pos_bias_slow_ratio)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
     r = np.concatenate(rs + [r_z], axis=1)
     A_prev = np.concatenate(Jps + [np.zeros_like(Jn_z)], axis=1)
@@ -254,12 +250,10 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     bn = x_prev[:, B] + bz_rate(x_prev[:, B], rates, st.yaw) * dt[:, None]
     x[:, B] = bn / np.linalg.norm(bn, axis=1, keepdims=True)
     lay = gf.state_layout(model, noise)
-    if lay.pos_bias is not None:
-        x[:, lay.pos_bias] = np.exp(-dt / noise.pos_bias_tau_s)[:, None] * x_prev[:, lay.pos_bias]
-    if lay.bz_bias is not None:
-        x[:, lay.bz_bias] = np.exp(-dt / noise.bz_bias_tau_s)[:, None] * x_prev[:, lay.bz_bias]
-    if lay.pos_bias_slow is not None:
-        x[:, lay.pos_bias_slow] = np.exp(-dt / noise.pos_bias_slow_tau_s)[:, None] * x_prev[:, lay.pos_bias_slow]
+    for sl, tau_s in ((lay.pos_bias, noise.pos_bias_tau_s), (lay.bz_bias, noise.bz_bias_tau_s),
+                      (lay.pos_bias_slow, noise.pos_bias_slow_tau_s)):
+        if sl is not None:
+            x[:, sl] = np.exp(-dt / tau_s)[:, None] * x_prev[:, sl]
     return x
 
 
