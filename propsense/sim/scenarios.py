@@ -79,6 +79,35 @@ def _validation(t):
     return p, yaw
 
 
+def _validation_far(t):
+    # tuning only: the far range (6–8.5 m, ~7–10 px disks at 640x360) with slow wandering
+    r = _ramp(t)
+    x = r * (_sin(t, 0.6, 13.0, 0.7) + _sin(t, 0.25, 4.3))
+    y = r * (_sin(t, 0.7, 10.0, 2.1) + _sin(t, 0.2, 3.3, 0.4))
+    depth = 7.0 + r * (_sin(t, 1.2, 15.0, 0.5) + _sin(t, 0.3, 5.1))
+    p = np.stack([x, y, OBSERVER_ALTITUDE_M - depth], axis=1)
+    return p, r * np.deg2rad(15.0) * np.sin(2 * np.pi * t / 19.0)
+
+
+def _validation_gusty(t):
+    # tuning only: a slow 0.5 m box drift 3.8 m below through strong turbulence and gusts
+    x = min_jerk_path(t, [0, 2.0, 5.0, 8.0, 11.0, 14.0, 17.0, 20.0], [0, 0, 0.5, 0.5, 0.0, 0.0, 0.0, 0.0])
+    y = min_jerk_path(t, [0, 5.0, 8.0, 11.0, 14.0, 17.0, 20.0], [0, 0, 0.5, 0.5, 0.0, 0.0, 0.0])
+    p = np.stack([x, y, np.full_like(t, OBSERVER_ALTITUDE_M - 3.8)], axis=1)
+    return p, np.zeros_like(t)
+
+
+def _validation_dash(t):
+    # tuning only: diagonal dashes (±1.0 m in x and ±0.8 m in y at once, 1.8 s) 5 m below,
+    # with 0.4 m of depth change in each
+    knots = [0, 1.5, 3.3, 5.0, 6.8, 8.5, 10.3, 12.0, 13.8]
+    x = min_jerk_path(t, knots, [0, 0, 1.0, 1.0, -1.0, -1.0, 0.0, 0.0, 0.0])
+    y = min_jerk_path(t, knots, [0, 0, 0.8, 0.8, -0.8, -0.8, 0.8, 0.8, 0.0])
+    depth = min_jerk_path(t, knots, [5.0, 5.0, 5.4, 5.4, 5.0, 5.0, 5.4, 5.4, 5.0])
+    p = np.stack([x, y, OBSERVER_ALTITUDE_M - depth], axis=1)
+    return p, np.zeros_like(t)
+
+
 def _hover_gusts(t):
     p = np.repeat(_below(4.0)[None, :], len(t), axis=0)
     return p, np.zeros_like(t)
@@ -142,6 +171,14 @@ SCENARIOS: dict[str, Scenario] = {
     for s in [
         Scenario("validation", "target manoeuvres (lateral, vertical, yaw) 3.5–6 m below a near-hovering observer, "
                  "like the paper's validation flight", _validation),
+        Scenario("validation_far", "tuning: slow wandering 6–8.5 m below (small disks, depth noise)",
+                 _validation_far),
+        Scenario("validation_gusty", "tuning: a slow 0.5 m box drift 3.8 m below through turbulence and gusts",
+                 _validation_gusty, turbulence_mps=1.0, mean_wind_mps=(-1.5, 1.5, 0.0),
+                 gusts=((3.0, 1.0, 0.0, 4.0, 0.0), (8.5, 1.4, -4.0, -2.0, 0.5), (14.0, 0.9, 3.0, 0.0, -1.0)),
+                 gust_period_s=20.0, torque_turbulence_nm=0.012),
+        Scenario("validation_dash", "tuning: diagonal ±1.0/±0.8 m dashes in 1.8 s with 0.4 m depth steps, 5 m below",
+                 _validation_dash),
         Scenario("hover_gusts", "target holds 4 m below the observer through turbulence and strong gusts",
                  _hover_gusts, turbulence_mps=1.2, mean_wind_mps=(2.0, 1.0, 0.0),
                  gusts=((2.0, 1.2, 4.0, 0.0, 0.0), (6.5, 0.8, 0.0, -5.0, 0.0), (10.0, 1.5, -3.0, 3.0, -1.0)),
