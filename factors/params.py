@@ -222,10 +222,18 @@ class NoiseParams:
                     the covariance (white part and bias) is multiplied by max(min_scale, ŝ).
                     The scatter sees the error above the quadratic's band, not a bias: on
                     validation its log correlates 0.9 with the same windows' true error ratio.
-                    *validation*: 0.3 s, 8, 1 (session 8; off: 77.6 / 75.4 / 82.2 % against
+                    *validation*: 0.3 s, 8 (session 8; off: 77.6 / 75.4 / 82.2 % against
                     78.9 / 78.4 / 85.8 % at the same noises; 0.2 s / 0.5 s: 80.0 / 85.2 / 86.5 and
-                    80.3 / 85.2 / 86.3 % against 80.0 / 85.9 / 86.5; min_scale 0.5: 80.9 / 84.1 /
-                    85.5). 0 s turns it off.
+                    80.3 / 85.2 / 86.3 % against 80.0 / 85.9 / 86.5). 0 s turns it off.
+                    min_scale 0.2 (session 9, on the eleven tuning flights: the five validation
+                    seeds and ``validation_far`` / ``_gusty`` / ``_dash`` seeds 0 and 1; mean NEES
+                    in band kf / fixed-lag / batch 80.7 / 85.0 / 84.2 % against 79.9 / 82.0 / 81.7 at
+                    1, the session-8 value; 0.7 / 0.5 / 0.3 / 0.1: 80.2 / 82.9 / 82.3, 80.5 / 83.9 /
+                    83.1, 80.8 / 84.6 / 84.2, 80.7 / 84.8 / 84.4). Below 1 the scale also shrinks
+                    a covariance the frontend states too wide: in a calm hover in gusts the
+                    smoothers' velocity e/σ was 0.5–0.6 at 1 (``validation_gusty`` fixed-lag 70 /
+                    65 % in band, 86 / 74 % at 0.2). Session 8 chose 1 on the validation seeds
+                    alone, which never fly that calm (0.5 gave 80.9 / 84.1 / 85.5 % there).
       ``sigma_lat_floor_m`` [m] added in quadrature across the camera ray before scaling.
                     *validation*: 0 (was 0.014, when the lateral residual was ~1.4 cm whatever
                     the frontend's 3–6 mm σ: that residual is the image motion and the tilt,
@@ -373,7 +381,7 @@ class NoiseParams:
     pos_bias_slow_scale: float = 0.02
     pos_scatter_window_s: float = 0.3
     pos_scatter_min_points: int = 8
-    pos_scatter_min_scale: float = 1.0
+    pos_scatter_min_scale: float = 0.2
 
     @property
     def pos_bias(self) -> bool:

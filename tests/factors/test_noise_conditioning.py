@@ -10,7 +10,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_flight as sf  # noqa: E402
 
-from factors import EstimatorInput, empty_measurement  # noqa: E402
+from factors import EstimatorInput, NoiseParams, empty_measurement  # noqa: E402
 from factors.inputs import InputConditioner  # noqa: E402
 from factors.kf import PaperKF  # noqa: E402
 from propsense.records import set_cov_upper  # noqa: E402
@@ -197,8 +197,9 @@ def test_scatter_scale_is_one_when_the_covariance_is_the_error_s():
 def test_scatter_scale_follows_errors_larger_than_stated_and_only_from_the_past():
     """Errors twice their stated σ give ŝ ≈ 4 (within the same 0.08 relative); a burst of
     errors five times larger raises the scale only from its first chunk (the rule is causal)
-    and for one window after it (0.3 s); the floor ``pos_scatter_min_scale`` 1 never lets the
-    scale shrink the frontend's covariance."""
+    and for one window after it (0.3 s); errors half their stated σ give ŝ ≈ 1/4, and the
+    floor ``pos_scatter_min_scale`` holds (0.2 by default, 1 never shrinks the frontend's
+    covariance)."""
     noise = sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=0.0)
     s = _scales(noise, _scatter_stream(0.02, 0.01))
     assert abs(np.mean(s[30:]) / 4.0 - 1.0) < 0.08
@@ -207,5 +208,12 @@ def test_scatter_scale_follows_errors_larger_than_stated_and_only_from_the_past(
     np.testing.assert_array_equal(burst[:1000], calm[:1000])
     assert np.min(burst[1020:1050]) > 4.0  # 25× the variance in most of the window
     np.testing.assert_array_equal(burst[1081:], calm[1081:])  # the burst has left the window
-    floored = _scales(sf.synthetic_noise(pos_scatter_window_s=0.3), _scatter_stream(0.005, 0.01))
+    half = _scales(noise, _scatter_stream(0.005, 0.01))
+    assert abs(np.mean(half[30:]) * 4.0 - 1.0) < 0.08
+    default_floor = NoiseParams().pos_scatter_min_scale
+    quarter = _scales(sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=default_floor),
+                      _scatter_stream(0.0025, 0.01))  # ŝ ≈ 1/16, below the floor
+    assert np.all(quarter >= default_floor) and np.mean(quarter[30:]) < 1.05 * default_floor
+    floored = _scales(sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=1.0),
+                      _scatter_stream(0.005, 0.01))
     assert np.all(floored >= 1.0) and np.mean(floored[30:]) < 1.05
