@@ -4,7 +4,10 @@ Position KF on x = [p, v] (6 states):
     a = (T/m) b̂_z + g,   F = [[I, I Δt], [0, I]],   u = [½ a Δt², a Δt]
     x ← F x + u,         P ← F P Fᵀ + Q Δt,          Q = diag(q_p I₃, q_v I₃)
     (plus, beyond the paper, P_vv += (T/m)² P_b τ Δt: the thrust direction is the uncertain
-    estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's)
+    estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's;
+    and P_vv += c δa δaᵀ d Δt, δa = a_k − a(t_k − d): causal RPM describes the instant d =
+    ``StepData.rpm_delay_s`` earlier, so while the acceleration changes the one used is wrong
+    by about δa, for about d; c = ``rpm_staleness_scale``, off when d is 0)
     update with H = [I 0], R = diag(σ_lat², σ_lat², σ_depth²).
 Orientation KF on b̂_z (3 states):
     ω_b = [k_roll (Σ_right Ω² − Σ_left Ω²), k_pitch (Σ_front Ω² − Σ_rear Ω²), 0]
@@ -133,6 +136,43 @@ def _gauss_markov_predict(x, P, off, phi, ratio, bias_var):
         P[off + i, off + i] += (1.0 - phi * phi) * ratio * bias_var[i]
 
 
+#: Accelerations the staleness term keeps (0.3 s at 100 Hz; the RPM delay is ~50 ms).
+STALENESS_HISTORY = 32
+
+
+@numba.njit(cache=True)
+def _staleness_push(a_hist, t_hist, ring, t_s, accel, delay_s, out):
+    """Push (t_s, accel) into the ring (``ring`` = [next slot, count]) and write into ``out``
+    δa = accel − the newest pushed acceleration at or before t_s − delay_s (zeros when none is
+    that old, or delay_s is 0): the change the causal RPM has not yet shown. Returns whether
+    δa is known."""
+    cap = a_hist.shape[0]
+    found = -1
+    if delay_s > 0:
+        t_old = t_s - delay_s + 1e-9
+        best = -math.inf
+        for j in range(ring[1]):
+            if t_hist[j] <= t_old and t_hist[j] > best:
+                best, found = t_hist[j], j
+    for i in range(3):
+        out[i] = accel[i] - a_hist[found, i] if found >= 0 else 0.0
+    k = ring[0]
+    t_hist[k] = t_s
+    for i in range(3):
+        a_hist[k, i] = accel[i]
+    ring[0] = (k + 1) % cap
+    ring[1] = min(ring[1] + 1, cap)
+    return found >= 0
+
+
+@numba.njit(cache=True)
+def _add_staleness(P, da, scale_dt):
+    """P_vv += scale_dt · δa δaᵀ (velocity block of the position filter)."""
+    for i in range(3):
+        for j in range(3):
+            P[3 + i, 3 + j] += scale_dt * da[i] * da[j]
+
+
 @numba.njit(cache=True)
 def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio):
     """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
@@ -178,7 +218,7 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
 @numba.njit(cache=True)
 def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
              bias_pos_var, phi_slow, slow_ratio, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos,
-             sigma_lat, sigma_depth, t_s, out):
+             sigma_lat, sigma_depth, t_s, a_hist, t_hist, ring, rpm_delay_s, staleness_scale, out):
     """One whole :meth:`PaperKF.step` in place: predict (when ``predict``; the same operations
     as :meth:`PaperKF.predict`), update (:meth:`PaperKF.update`), and the estimate row's
     float values into ``out`` (32: t, the 8 states, their 8 σ, the 15 p–v covariances, in
@@ -192,6 +232,10 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
         _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var, phi_slow,
                           slow_ratio)
+        if staleness_scale > 0:
+            da = np.empty(3)
+            if _staleness_push(a_hist, t_hist, ring, t_s, accel, rpm_delay_s, da):
+                _add_staleness(P, da, staleness_scale * rpm_delay_s * dt)
         nb0, nb1, nb2 = orientation_predict_scalar(xb[0], xb[1], xb[2], rate_x, rate_y, dt, yaw)
         xb[0], xb[1], xb[2] = nb0, nb1, nb2
         for i in range(3, xb.shape[0]):
@@ -325,6 +369,9 @@ class PaperKF:
         self.Pb_full = np.eye(len(self.xb))
         self.position_seen = False
         self._q_pv = np.r_[np.full(3, noise.q_pos), np.full(3, noise.q_vel)]
+        # The accelerations of past predictions, for the RPM-staleness term.
+        self._a_hist, self._t_hist = np.zeros((STALENESS_HISTORY, 3)), np.zeros(STALENESS_HISTORY)
+        self._ring = np.zeros(2, np.int64)
 
     @property
     def b(self) -> np.ndarray:
@@ -360,6 +407,10 @@ class PaperKF:
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
                           n.pos_bias_slow_ratio)
+        if n.rpm_staleness_scale > 0:
+            da = np.empty(3)
+            if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
+                _add_staleness(self.P, da, n.rpm_staleness_scale * s.rpm_delay_s * dt)
         b_next = paper_orientation_predict(b, s.paper_rates, dt, s.yaw)
         if self.bz_bias:
             phi_b = math.exp(-dt / n.bz_bias_tau_s)
@@ -405,7 +456,8 @@ class PaperKF:
                  phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_slow, n.pos_bias_slow_ratio, phi_b,
                  n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
-                 float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s), out)
+                 float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
+                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, out)
         self.t = s.t_s
         self.position_seen |= bool(s.pos_ok)
         return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)

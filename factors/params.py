@@ -115,6 +115,17 @@ class NoiseParams:
                           2.61 cm; 0.04: 76.4 %; 0.03: 79.2 %; 0.01: 79.0 %; 0: 57.4 %, e/σ 1.9–2.5);
                           before, 0.15 s (KF velocity e/σ RMS 0.9, 0.7 at 0.3 s, 1.1 at 0.1 s);
                           0 is the paper.
+      ``rpm_staleness_scale`` c, KF only: causal RPM describes the instant d = ``rpm_delay_s``
+                          (half the FFT window, 50 ms) before it arrives, so while the
+                          acceleration changes, the one the KF integrates is wrong by about
+                          δa = a_k − a(t_k − d) for about d: v gets the extra density c δa δaᵀ d.
+                          It is zero for the graphs by construction (the batch takes centre-
+                          stamped RPM; the fixed-lag re-takes each step's thrust from the speeds
+                          d later before reading it out). *Eleven tuning flights* (session 9):
+                          0.3: KF NEES in band 82.0 % against 80.7 % at 0, dashes +4–6 points,
+                          far flights +4, validation seed 0 −3 (it is under-confident already);
+                          0.6 / 0.4 with ``thrust_dir_corr_s`` 0.015: 82.1 / 82.2 %; 1 with 0.01:
+                          81.9 %; 1 / 3 alone: 80.7 / 77.8 %.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
       ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the
                           causal RPM lags by half its FFT window, and ω = k ΔΩ² is no dynamics).
@@ -362,6 +373,7 @@ class NoiseParams:
     pos_cov_scale: float = 0.7
     sigma_lat_floor_m: float = 0.0
     thrust_dir_corr_s: float = 0.02
+    rpm_staleness_scale: float = 0.3
     sigma_lat_m: float = 0.05
     sigma_depth_per_m2: float = 0.03
     init_sigma_pos_m: float = 10.0
@@ -409,8 +421,8 @@ class NoiseParams:
         the paper's (no thrust-direction term)."""
         from dataclasses import replace
 
-        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, robust_huber_k=0.0,
-                       rpm_gate_ratio=0.0)
+        return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, rpm_staleness_scale=0.0,
+                       robust_huber_k=0.0, rpm_gate_ratio=0.0)
 
 
 def empty_measurement(t_s: float) -> np.void:

@@ -4,6 +4,7 @@ against the numpy expressions of the conditioning rules."""
 
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +43,12 @@ def flight():
 
 
 @pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(),
-                                   NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05)],
-                         ids=["bias", "paper", "synthetic", "slow-bias"])
+                                   NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
+                                   NoiseParams(rpm_staleness_scale=1.0)],
+                         ids=["bias", "paper", "synthetic", "slow-bias", "staleness"])
 def test_compiled_kf_step_is_predict_update_and_estimate_row(flight, noise):
     fl, inputs = flight
+    inputs = [replace(inp, rpm_delay_s=0.05) for inp in inputs]  # causal RPM, as propsense run gives the KF
     cond = InputConditioner(fl.vehicle, noise)
     fast, ref = PaperKF(fl.vehicle, noise), PaperKF(fl.vehicle, noise)
     for k, inp in enumerate(inputs):

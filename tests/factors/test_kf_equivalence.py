@@ -2,6 +2,7 @@
 filter on the same linear models reproducing it to numerical precision."""
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,50 @@ def test_kf_prediction_is_the_papers(flight):
     b = b0 + np.cross(w_world, b0) * dt
     np.testing.assert_allclose(kf.b, b / np.linalg.norm(b), atol=1e-12)
     np.testing.assert_allclose(kf.Pb, Pb0 + np.eye(3) * noise.q_bz * dt, atol=1e-15)
+
+
+def test_kf_staleness_term_adds_the_acceleration_change_the_causal_rpm_has_not_shown(flight):
+    """With causal RPM d = rpm_delay_s old, each predict adds c δa δaᵀ d Δt to P_vv, δa the
+    acceleration used now minus the one used at t − d; nothing before a d-old one exists, and
+    nothing at all when d is 0 (centre-stamped RPM) or c is 0 (the paper)."""
+    noise = sf.synthetic_noise(rpm_staleness_scale=0.3)
+    d = 0.05
+    inp = flight.inputs()
+    for x in inp:
+        x.rpm_delay_s = d
+    cond = InputConditioner(flight.vehicle, noise)
+    on, off = PaperKF(flight.vehicle, noise), PaperKF(flight.vehicle, replace(noise, rpm_staleness_scale=0.0))
+    used = {}  # t -> the acceleration the prediction into t used
+    for k in range(40):
+        s = cond(inp[k])
+        if k > 0:
+            used[s.t_s] = s.specific_thrust * on.b + G
+            dt = s.t_s - on.t
+            # the same predict without the term, from the same state
+            off.x, off.P, off.xb, off.Pb_full, off.t = on.x.copy(), on.P.copy(), on.xb.copy(), on.Pb_full.copy(), on.t
+            off.predict(s, dt)
+            on.predict(s, dt)
+            older = [t for t in used if t <= s.t_s - d + 1e-9]
+            extra = on.P - off.P
+            if older:
+                da = used[s.t_s] - used[max(older)]
+                want = np.zeros_like(on.P)
+                want[3:6, 3:6] = noise.rpm_staleness_scale * np.outer(da, da) * d * dt
+                np.testing.assert_allclose(extra, want, atol=1e-15, err_msg=f"step {k}")
+            else:
+                assert np.all(extra == 0.0), f"step {k}: no acceleration {d} s old yet"
+            on.t = s.t_s
+            on.update(s)
+        else:
+            on.step(s)
+    assert len(used) >= 30 and any(np.any(np.abs(used[t] - used[min(used)]) > 1e-3) for t in used)
+    for delay, scale in ((0.0, 0.3), (d, 0.0)):
+        a, b = PaperKF(flight.vehicle, replace(noise, rpm_staleness_scale=scale)), PaperKF(
+            flight.vehicle, replace(noise, rpm_staleness_scale=0.0))
+        ca, cb = InputConditioner(flight.vehicle, noise), InputConditioner(flight.vehicle, noise)
+        for x in inp[:40]:
+            x.rpm_delay_s = delay
+            np.testing.assert_array_equal(a.step(ca(x)).tolist(), b.step(cb(x)).tolist())
 
 
 def test_kf_starts_at_hover_and_updates_with_the_papers_R(flight):
