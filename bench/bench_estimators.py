@@ -10,8 +10,10 @@ idle core of this machine class per findings.md); every figure is also given as 
 which is what to compare across loaded machines. CPU time (``time.process_time``) is
 reported beside wall time: on a shared machine it leaves out the turns other processes take.
 BLAS is pinned to one thread for both. The default ``NoiseParams`` carry the measurement-bias
-states (KF 9 + 6 states, graph 19 per step); the KF is also timed on the paper's model
-(``NoiseParams.paper()``: 6 + 3 states). Each back-end runs once on a 2 s flight first, so that
+states (KF 12 + 6 states with the slow position bias, graph 22 per step); the KF is also timed
+on the paper's model (``NoiseParams.paper()``: 6 + 3 states). The KF and the fixed-lag get the
+RPM's delay as ``propsense run`` gives it (half the causal FFT window), so the KF's staleness
+term and the fixed-lag's re-stamped relinearisation are in the timings. Each back-end runs once on a 2 s flight first, so that
 the compiled kernels' one-off loading (or, on a fresh checkout, compilation) is not timed.
 """
 
@@ -23,6 +25,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -80,6 +83,14 @@ def baseline_kf_steps(flight, noise: NoiseParams, n: int | None = None) -> tuple
     return out, cpu
 
 
+def online_inputs(flight) -> list:
+    """The flight's inputs as ``propsense run`` gives the causal back-ends: the RPM's delay
+    (half its causal FFT window) set, so that the KF's staleness term and the fixed-lag's
+    re-stamped relinearisation are timed too."""
+    delay = 0.0 if flight.centre_stamped else 0.5 * flight.rpm_window_s
+    return [dataclasses.replace(inp, rpm_delay_s=delay) for inp in flight.inputs()]
+
+
 def ms(a) -> str:
     return f"{1e3 * np.median(a):.3f} ms median, {1e3 * np.percentile(a, 99):.3f} ms p99"
 
@@ -98,7 +109,7 @@ def main(argv=None) -> int:
     warm = sf.make_flight(duration_s=2.0, seed=1)
     for backend in factors.BACKENDS:
         est = factors.make_estimator(backend, warm.vehicle, noise, lag_s=0.2)
-        for inp in warm.inputs():
+        for inp in (warm.inputs() if backend == "batch" else online_inputs(warm)):
             est.push(inp)
         est.finish()
 
@@ -109,7 +120,7 @@ def main(argv=None) -> int:
 
     for label, kf_noise in (("kf push", noise), ("kf push, paper model (no bias states)", noise.paper())):
         est = factors.make_estimator("kf", short.vehicle, kf_noise)
-        for inp in short.inputs():
+        for inp in online_inputs(short):
             est.push(inp)
         kf, kf_cpu = np.array(est.timing.push_s), np.array(est.timing.push_cpu_s)
         print(f"{label}:   wall {ms(kf)}; cpu {ms(kf_cpu)}  = {np.median(kf_cpu) / base_cpu_med:.2f}x baseline (cpu)"
@@ -127,7 +138,7 @@ def main(argv=None) -> int:
           f"[target 2 s: {'met' if total_cpu <= 2.0 else 'NOT met'} (cpu)]")
 
     long = sf.make_flight(duration_s=60.0 * args.minutes, seed=12)
-    inputs = long.inputs()
+    inputs = online_inputs(long)
     est = factors.make_estimator("fixed-lag", long.vehicle, noise, lag_s=args.lag)
     per_min = int(round(60.0 / 0.01))
     t_start = time.perf_counter()
