@@ -24,7 +24,9 @@ NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D posi
 NEES with the full covariance, ``eval.metrics.nees_full``, share inside the two-sided 95 %
 χ²(6) band), the shares below and above the band and e/σ per component.
 
-Tuning is done on the ``validation`` scenario only; the test scenarios are evaluated with
+Tuning is done on the tuning flights only (the ``validation`` scenario's seeds 0 and 100–103 and,
+since session 9, ``validation_far`` / ``validation_gusty`` / ``validation_dash`` seeds 0 and 1);
+the test scenarios are evaluated with
 the defaults chosen there, never tuned on.
 """
 

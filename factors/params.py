@@ -63,8 +63,10 @@ class NoiseParams:
     The values marked *validation* were tuned through the real pipeline (simulator → frontend
     → measurements.csv / rpm.csv → estimators) on the simulator's ``validation`` scenario only
     (20 s, 640x360, seed 0 as ``propsense demo`` makes it, and since session 6 also seeds
-    100–103; fixed-lag lag 0.5 s), never on the test scenarios; ``bench/tune_estimators.py`` reproduces the residual statistics and the
-    figures quoted here (e/σ: RMS of error/σ, 1 when consistent). The synthetic-data defaults
+    100–103; fixed-lag lag 0.5 s), never on the test scenarios; those marked *eleven tuning
+    flights* (session 9) on the validation seeds and the tuning scenarios ``validation_far``,
+    ``validation_gusty`` and ``validation_dash``, seeds 0 and 1 (``propsense.sim.scenarios``).
+    ``bench/tune_estimators.py`` reproduces the residual statistics and the figures quoted here (e/σ: RMS of error/σ, 1 when consistent). The synthetic-data defaults
     before left every back-end's 6-D NEES inside its 95 % band 0–2 % of the time; the white-
     noise set before the bias states (``pos_cov_scale`` 40) 59/82/85 % (kf/fixed-lag/batch).
 
@@ -323,7 +325,7 @@ class NoiseParams:
                     τ 0.05 s: 79.9 / 86.1 / 87.0, roll 1.41°). Before, 0.1 s, 0.5 (the b_z error's autocorrelation is 0.26–0.37 at
                     one chunk, ~0.1 at ten); batch roll/pitch RMSE 7.4/5.2° → 4.5/3.8° and
                     fixed-lag roll e/σ 2.2 → 1.4 at β = 0.
-      ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction term.
+      ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction or RPM-staleness term.
     Robust measurement loss (beyond the paper; the smoothers only: ``fixed-lag`` and ``batch``,
     never ``kf`` nor the graph run as the KF, ``GraphModel(kf_linear=True)``):
       ``robust_huber_k`` the Huber threshold on each measurement's Mahalanobis norm ‖W r‖, in
@@ -418,7 +420,7 @@ class NoiseParams:
     def paper(self) -> "NoiseParams":
         """These noises on the paper's model: white measurement noise (no bias states), every
         motor speed taken as given (no consistency gate) and the KF's process noise exactly as
-        the paper's (no thrust-direction term)."""
+        the paper's (no thrust-direction or RPM-staleness term)."""
         from dataclasses import replace
 
         return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, rpm_staleness_scale=0.0,
