@@ -51,6 +51,8 @@ class StepArrays:
     flag: np.ndarray
     W_bias_pos: np.ndarray  # (N, 3, 3) square-root information of Σ_βp (the position bias's stationary covariance)
     W_bias_pos_kf: np.ndarray  # (N, 3) the KF's diagonal form of it
+    W_bias_pos_slow: np.ndarray  # (N, 3, 3) the same of the slow bias's shape (StepData.bias_pos_slow_cov)
+    W_bias_pos_slow_kf: np.ndarray  # (N, 3)
     bias_bz_var: np.ndarray  # (N,) Σ_βb / I₃
 
     @staticmethod
@@ -92,11 +94,19 @@ def _bias_arrays(steps: list[StepData]) -> dict:
     the biases are not carried: their scale is 0)."""
     n = len(steps)
     out = {"W_bias_pos": np.zeros((n, 3, 3)), "W_bias_pos_kf": np.zeros((n, 3)),
+           "W_bias_pos_slow": np.zeros((n, 3, 3)), "W_bias_pos_slow_kf": np.zeros((n, 3)),
            "bias_bz_var": np.array([s.bias_bz_var for s in steps], float)}
     var_kf = np.stack([s.bias_pos_var_kf for s in steps]) if steps[0].bias_pos_var_kf is not None else None
     if var_kf is not None and np.all(var_kf > 0):
         out["W_bias_pos_kf"] = 1.0 / np.sqrt(var_kf)
         out["W_bias_pos"] = gf.sqrt_information(np.stack([s.bias_pos_cov for s in steps]))
+        if all(s.bias_pos_slow_cov is None or s.bias_pos_slow_cov is s.bias_pos_cov for s in steps):
+            out["W_bias_pos_slow"], out["W_bias_pos_slow_kf"] = out["W_bias_pos"], out["W_bias_pos_kf"]
+        else:
+            out["W_bias_pos_slow_kf"] = 1.0 / np.sqrt(np.stack([
+                s.bias_pos_slow_var_kf if s.bias_pos_slow_var_kf is not None else s.bias_pos_var_kf for s in steps]))
+            out["W_bias_pos_slow"] = gf.sqrt_information(np.stack([
+                s.bias_pos_slow_cov if s.bias_pos_slow_cov is not None else s.bias_pos_cov for s in steps]))
     return out
 
 
@@ -165,17 +175,17 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     rs, Jps, Jns = [r_m, r_r], [Jp_m, Jp_r], [Jn_m, Jn_r]
     lay = gf.state_layout(model, noise)
 
-    def position_bias_block(sl: slice, tau_s: float, ratio: float) -> None:
-        # Σ = ratio × Σ_βp: the first bias's square-root information over √ratio
+    def position_bias_block(sl: slice, tau_s: float, ratio: float, W: np.ndarray, W_kf: np.ndarray) -> None:
+        # Σ = ratio × the shape whose square-root information is W (W_kf in the KF's form)
         phi = np.exp(-dt / tau_s)
         r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, sl, phi)
         scale = 1.0 / np.sqrt((1.0 - phi * phi) * ratio)
-        Wb = (st.W_bias_pos_kf * scale[:, None]) if model.kf_linear else (st.W_bias_pos * scale[:, None, None])
+        Wb = (W_kf * scale[:, None]) if model.kf_linear else (W * scale[:, None, None])
         r_b, (Jp_b, Jn_b) = gf.whiten(Wb, r_b, Jp_b, Jn_b)
         rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
 
     if lay.pos_bias is not None:
-        position_bias_block(lay.pos_bias, noise.pos_bias_tau_s, 1.0)
+        position_bias_block(lay.pos_bias, noise.pos_bias_tau_s, 1.0, st.W_bias_pos, st.W_bias_pos_kf)
     if lay.bz_bias is not None:
         phi = np.exp(-dt / noise.bz_bias_tau_s)
         r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.bz_bias, phi)
@@ -183,7 +193,8 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         r_b, (Jp_b, Jn_b) = gf.whiten(w[:, None] * np.ones(3), r_b, Jp_b, Jn_b)
         rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
     if lay.pos_bias_slow is not None:
-        position_bias_block(lay.pos_bias_slow, noise.pos_bias_slow_tau_s, noise.pos_bias_slow_ratio)
+        position_bias_block(lay.pos_bias_slow, noise.pos_bias_slow_tau_s, noise.pos_bias_slow_ratio,
+                            st.W_bias_pos_slow, st.W_bias_pos_slow_kf)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
     r = np.concatenate(rs + [r_z], axis=1)
     A_prev = np.concatenate(Jps + [np.zeros_like(Jn_z)], axis=1)
@@ -542,7 +553,8 @@ def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau,
 @numba.njit(cache=True)
 def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok, z_pos, R_pos, bz_ok, z_bz,
                   sigma_bz, bias_pos_cov, bias_pos_ok, bias_bz_var, q_pos, q_vel, q_bz, q_rate, q_tb, damping,
-                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, A_prev, A_next, b):
+                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, bias_pos_slow_cov,
+                  A_prev, A_next, b):
     """:func:`step_blocks` of one step, torque model without an RPM window (into A_prev, A_next
     (m, D) and b (m,)): motion prior, rotational prior, bias priors, measurements, unit norm."""
     A_prev[:, :] = 0.0
@@ -619,8 +631,8 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
         row += 3
     if ps >= 0:
         if bias_pos_ok:
-            _position_bias_rows(x_prev, x_next, ps, math.exp(-dt / slow_tau), slow_ratio, bias_pos_cov, Wm, r,
-                                A_prev, A_next, row)
+            _position_bias_rows(x_prev, x_next, ps, math.exp(-dt / slow_tau), slow_ratio, bias_pos_slow_cov, Wm,
+                                r, A_prev, A_next, row)
         row += 3
     # position measurement (whitened by its full square-root information), then b_z
     if pos_ok:
@@ -703,7 +715,8 @@ def block_rows(model: GraphModel, noise: NoiseParams) -> int:
 
 
 @numba.njit(cache=True)
-def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz, bias_pos_cov, cv, A_prev, A_next, b):
+def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz, bias_pos_cov, bias_pos_slow_cov,
+                 cv, A_prev, A_next, b):
     """:func:`_torque_predict` and :func:`_torque_block` in one call, their scalars packed
     (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb;
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
@@ -713,7 +726,7 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
                   sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
-                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], A_prev, A_next, b)
+                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, A_prev, A_next, b)
     return x_pred
 
 
@@ -750,7 +763,9 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
         A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
         x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
                               x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,
-                              s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3, cv, A_prev, A_next, b)
+                              s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3,
+                              s.bias_pos_slow_cov if s.bias_pos_slow_cov is not None else (
+                                  s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3), cv, A_prev, A_next, b)
         return x_pred, gf.Block(A_prev, A_next, b)
     st = StepArrays.from_steps([s], s.t_s - dt)
     x_pred = predict_state(model, noise, x_prev[None], st)[0]

@@ -70,6 +70,10 @@ class StepData:
     bias_pos_cov: np.ndarray | None = None  # (3, 3) Σ_βp, stationary covariance of the position bias
     bias_pos_var_kf: np.ndarray | None = None  # (3,) the KF's diag(σ_lat², σ_lat², σ_depth²) of Σ_βp
     bias_bz_var: float = 0.0  # Σ_βb / I₃, stationary variance of each b_z-bias component
+    #: (3, 3) the slow position bias's shape: Σ_βp,slow = pos_bias_slow_ratio × this; Σ_βp
+    #: unless the scatter scale shrank it (ŝ < 1), which the slow bias does not follow. None: Σ_βp.
+    bias_pos_slow_cov: np.ndarray | None = None
+    bias_pos_slow_var_kf: np.ndarray | None = None  # (3,) the same in the KF's diagonal form
 
 
 _F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
@@ -316,6 +320,7 @@ class InputConditioner:
         self._bias_pos_cov = noise.pos_bias_scale * base0
         self._bias_pos_var_kf = noise.pos_bias_scale * np.diag(base0).copy()
         self._bias_bz_var = noise.bz_bias_scale * noise.sigma_bz**2
+        self._bias_pos_slow_cov, self._bias_pos_slow_var_kf = self._bias_pos_cov, self._bias_pos_var_kf
         # The last positions with a frontend covariance, for their local scatter (pos_scatter_*).
         cap = SCATTER_BUFFER_CAPACITY
         self._scatter_t, self._scatter_z = np.zeros(cap), np.zeros((cap, 3))
@@ -371,6 +376,14 @@ class InputConditioner:
             k = n.pos_bias_scale / (white_scale if white_scale > 0 else 1.0)
             self._bias_pos_cov = k * C
             self._bias_pos_var_kf = np.array([k * s_lat2, k * s_lat2, k * s_depth2])
+            # the scatter sees only the error above a quadratic over its window, not a bias
+            # slower than that: it may widen the slow bias, never shrink it
+            shrink = self.last_scatter_scale if n.pos_scatter_window_s > 0 else 1.0
+            if shrink < 1.0:
+                self._bias_pos_slow_cov = self._bias_pos_cov / shrink
+                self._bias_pos_slow_var_kf = self._bias_pos_var_kf / shrink
+            else:
+                self._bias_pos_slow_cov, self._bias_pos_slow_var_kf = self._bias_pos_cov, self._bias_pos_var_kf
         return True, z, C, math.sqrt(s_lat2), math.sqrt(s_depth2)
 
     def bz(self, m) -> tuple[bool, np.ndarray, float]:
@@ -427,4 +440,6 @@ class InputConditioner:
             bias_pos_cov=self._bias_pos_cov,
             bias_pos_var_kf=self._bias_pos_var_kf,
             bias_bz_var=self._bias_bz_var,
+            bias_pos_slow_cov=self._bias_pos_slow_cov,
+            bias_pos_slow_var_kf=self._bias_pos_slow_var_kf,
         )

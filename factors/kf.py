@@ -174,10 +174,10 @@ def _add_staleness(P, da, scale_dt):
 
 
 @numba.njit(cache=True)
-def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio):
+def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio, bias_var_slow):
     """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
     for F = [[I, IΔt, 0, 0], [0, I, 0, 0], [0, 0, φI, 0], [0, 0, 0, φ_s I]] (the bias block
-    only when x has 9 states, the slow bias's, of variance slow_ratio × bias_var, when 12)."""
+    only when x has 9 states, the slow bias's, of variance slow_ratio × bias_var_slow, when 12)."""
     n = x.shape[0]
     for i in range(3):
         x[i] += x[3 + i] * dt + 0.5 * accel[i] * dt * dt
@@ -191,7 +191,7 @@ def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_
     if n >= 9:
         _gauss_markov_predict(x, P, 6, phi, 1.0, bias_var)
     if n == 12:
-        _gauss_markov_predict(x, P, 9, phi_slow, slow_ratio, bias_var)
+        _gauss_markov_predict(x, P, 9, phi_slow, slow_ratio, bias_var_slow)
     for i in range(6):
         P[i, i] += q_pv[i] * dt
     if thrust_var > 0:
@@ -217,7 +217,7 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
 
 @numba.njit(cache=True)
 def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
-             bias_pos_var, phi_slow, slow_ratio, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos,
+             bias_pos_var, phi_slow, slow_ratio, bias_pos_var_slow, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos,
              sigma_lat, sigma_depth, t_s, a_hist, t_hist, ring, rpm_delay_s, staleness_scale, out):
     """One whole :meth:`PaperKF.step` in place: predict (when ``predict``; the same operations
     as :meth:`PaperKF.predict`), update (:meth:`PaperKF.update`), and the estimate row's
@@ -231,7 +231,7 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         accel[2] = specific_thrust * xb[2] + _G[2]
         thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
         _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var, phi_slow,
-                          slow_ratio)
+                          slow_ratio, bias_pos_var_slow)
         if staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(a_hist, t_hist, ring, t_s, accel, rpm_delay_s, da):
@@ -298,6 +298,16 @@ def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, 
     return x, 0.5 * (P + P.T)
 
 
+def _slow_var_kf(s: StepData) -> np.ndarray:
+    """The slow position bias's shape in the KF's form (``StepData.bias_pos_slow_var_kf``, else Σ_βp's)."""
+    return s.bias_pos_slow_var_kf if s.bias_pos_slow_var_kf is not None else s.bias_pos_var_kf
+
+
+def _slow_cov(s: StepData) -> np.ndarray:
+    """The slow position bias's shape (``StepData.bias_pos_slow_cov``, else Σ_βp)."""
+    return s.bias_pos_slow_cov if s.bias_pos_slow_cov is not None else s.bias_pos_cov
+
+
 def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
                   kf_axes: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b), (β_p,slow)] and its covariance.
@@ -324,7 +334,7 @@ def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
     if nbb:
         P[n0 + nbp:n0 + nbp + 3, n0 + nbp:n0 + nbp + 3] = _I3 * s.bias_bz_var
     if nbs:
-        base = np.diag(s.bias_pos_var_kf) if kf_axes else s.bias_pos_cov
+        base = np.diag(_slow_var_kf(s)) if kf_axes else _slow_cov(s)
         P[n0 + nbp + nbb:, n0 + nbp + nbb:] = noise.pos_bias_slow_ratio * base
     return x, P
 
@@ -406,7 +416,7 @@ class PaperKF:
         Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
-                          n.pos_bias_slow_ratio)
+                          n.pos_bias_slow_ratio, _slow_var_kf(s) if self.pos_bias_slow else _ZERO3)
         if n.rpm_staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
@@ -453,7 +463,8 @@ class PaperKF:
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _kf_step(self.x, self.P, self.xb, self.Pb_full, predict, dt, float(s.specific_thrust),
                  float(s.paper_rates[0]), float(s.paper_rates[1]), float(s.yaw), self._q_pv, n.thrust_dir_corr_s,
-                 phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_slow, n.pos_bias_slow_ratio, phi_b,
+                 phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_slow, n.pos_bias_slow_ratio,
+                 _slow_var_kf(s) if self.pos_bias_slow else _ZERO3, phi_b,
                  n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),

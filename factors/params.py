@@ -232,7 +232,8 @@ class NoiseParams:
                     ``min_points``) a quadratic in time is fitted to each world axis and
                     ŝ = Σ rᵀ C⁻¹ r / (3 (n − 3)) (1 on average when C is the error's covariance,
                     the fit's degrees of freedom taken out; ``inputs._scatter_push_and_scale``);
-                    the covariance (white part and bias) is multiplied by max(min_scale, ŝ).
+                    the covariance (white part and fast bias) is multiplied by max(min_scale, ŝ),
+                    the slow bias's by max(1, ŝ) (see ``pos_bias_slow_scale``).
                     The scatter sees the error above the quadratic's band, not a bias: on
                     validation its log correlates 0.9 with the same windows' true error ratio.
                     *validation*: 0.3 s, 8 (session 8; off: 77.6 / 75.4 / 82.2 % against
@@ -315,7 +316,13 @@ class NoiseParams:
                     84.5; 0.5 s / 0.1: 80.5 / 82.5 / 83.6; 0.3 s / 0.15: 79.8 / 82.5 / 83.7).
                     Validation alone would leave it out; it is carried because the validation
                     errors' own autocorrelation has the slow part (the 50-chunk value), at the
-                    smallest scale tried. **Disclosure**: it was added after the test flights
+                    smallest scale tried. The local-scatter scale widens it but, since
+                    session 9, never shrinks it: the scatter sees the error above a quadratic
+                    over 0.3 s, not a bias slower than that (``StepData.bias_pos_slow_cov``;
+                    eleven tuning flights 82.0 / 85.0 / 84.2 → 82.1 / 85.1 / 84.6 %, four held-
+                    out tuning flights 80.8 / 79.4 → 81.7 / 80.8 %; with the rule, scale 0.03 /
+                    0.04 gave 85.2 / 85.8 and 85.5 / 86.0 % but validation_far_s0's fixed-lag
+                    depth 0.97 / 1.02 of the KF's, against 0.92). **Disclosure**: it was added after the test flights
                     had shown the fast bias alone over-confident in depth beyond 7 m
                     (climb_descent batch NEES in band 67 %).
       ``bz_bias_tau_s``, ``bz_bias_scale`` the same for b_z: Σ_βb = scale × σ_m² I₃.

@@ -188,16 +188,19 @@ def test_kf_bias_states_follow_the_gauss_markov_model(flight):
     np.testing.assert_allclose(kf.P, (np.eye(9) - K @ H) @ P_pred, atol=1e-10)
 
 
-@pytest.mark.parametrize("slow", [False, True], ids=["one-bias", "with-slow-bias"])
+@pytest.mark.parametrize("slow", [False, True, "scatter"], ids=["one-bias", "with-slow-bias", "slow-bias-scatter"])
 def test_graph_as_a_filter_reproduces_the_kf_with_measurement_biases(flight, slow):
     """The same equivalence with the Gauss–Markov bias states in both (the default model):
     the graph's bias factors are the KF's augmented filters, to numerical precision; also
-    with the second, slow position bias (H = [I 0 I I])."""
+    with the second, slow position bias (H = [I 0 I I]), and with the local-scatter scale on,
+    which the slow bias does not follow below 1."""
     from dataclasses import replace
 
     noise = _bias_noise()
     if slow:
         noise = replace(noise, pos_bias_slow_tau_s=2.0, pos_bias_slow_scale=0.25)
+    if slow == "scatter":
+        noise = replace(noise, pos_scatter_window_s=0.3, pos_scatter_min_scale=0.2)
     a = _assert_graph_filter_is_the_kf(flight, noise)
     without = replace(noise, pos_bias_slow_scale=0.0) if slow else noise.paper()
     other = np.concatenate([KFEstimator(flight.vehicle, without).push(i) for i in flight.inputs()])

@@ -217,3 +217,29 @@ def test_scatter_scale_follows_errors_larger_than_stated_and_only_from_the_past(
     floored = _scales(sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=1.0),
                       _scatter_stream(0.005, 0.01))
     assert np.all(floored >= 1.0) and np.mean(floored[30:]) < 1.05
+
+
+def test_the_slow_position_bias_is_widened_by_the_scatter_but_never_shrunk():
+    """The scatter sees the error above a quadratic over 0.3 s, not a bias slower than that: the
+    slow bias's shape is Σ_βp / ŝ while ŝ < 1 (the frontend's own, before the shrink) and Σ_βp
+    itself when ŝ ≥ 1; the fast bias follows ŝ both ways."""
+    noise = sf.synthetic_noise(pos_scatter_window_s=0.3, pos_scatter_min_scale=0.2, pos_bias_scale=1.0,
+                               pos_bias_tau_s=0.05, pos_bias_slow_scale=0.02, pos_bias_slow_tau_s=1.0)
+    for noise_sigma, shrinks in ((0.005, True), (0.02, False)):
+        rec = _scatter_stream(noise_sigma, 0.01)
+        cond = InputConditioner(sf.x500_vehicle(), noise)
+        seen = 0
+        for k in range(len(rec)):
+            inp = EstimatorInput(t_s=float(rec["t_s"][k]), omega_rad_s=None, measurement=rec[k])
+            s = cond(inp)
+            scale = cond.last_scatter_scale
+            if k < 40 or not s.pos_ok:
+                continue
+            assert (scale < 1.0) == shrinks
+            if shrinks:
+                np.testing.assert_allclose(s.bias_pos_slow_cov, s.bias_pos_cov / scale, rtol=1e-12)
+                np.testing.assert_allclose(s.bias_pos_slow_var_kf, s.bias_pos_var_kf / scale, rtol=1e-12)
+            else:
+                assert s.bias_pos_slow_cov is s.bias_pos_cov and s.bias_pos_slow_var_kf is s.bias_pos_var_kf
+            seen += 1
+        assert seen > 1500
