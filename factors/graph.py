@@ -103,10 +103,8 @@ def _bias_arrays(steps: list[StepData]) -> dict:
         if all(s.bias_pos_slow_cov is None or s.bias_pos_slow_cov is s.bias_pos_cov for s in steps):
             out["W_bias_pos_slow"], out["W_bias_pos_slow_kf"] = out["W_bias_pos"], out["W_bias_pos_kf"]
         else:
-            out["W_bias_pos_slow_kf"] = 1.0 / np.sqrt(np.stack([
-                s.bias_pos_slow_var_kf if s.bias_pos_slow_var_kf is not None else s.bias_pos_var_kf for s in steps]))
-            out["W_bias_pos_slow"] = gf.sqrt_information(np.stack([
-                s.bias_pos_slow_cov if s.bias_pos_slow_cov is not None else s.bias_pos_cov for s in steps]))
+            out["W_bias_pos_slow_kf"] = 1.0 / np.sqrt(np.stack([s.slow_bias_var_kf for s in steps]))
+            out["W_bias_pos_slow"] = gf.sqrt_information(np.stack([s.slow_bias_cov for s in steps]))
     return out
 
 
@@ -764,8 +762,7 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
         x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
                               x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,
                               s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3,
-                              s.bias_pos_slow_cov if s.bias_pos_slow_cov is not None else (
-                                  s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3), cv, A_prev, A_next, b)
+                              s.slow_bias_cov if s.slow_bias_cov is not None else _EYE3, cv, A_prev, A_next, b)
         return x_pred, gf.Block(A_prev, A_next, b)
     st = StepArrays.from_steps([s], s.t_s - dt)
     x_pred = predict_state(model, noise, x_prev[None], st)[0]

@@ -75,6 +75,16 @@ class StepData:
     bias_pos_slow_cov: np.ndarray | None = None
     bias_pos_slow_var_kf: np.ndarray | None = None  # (3,) the same in the KF's diagonal form
 
+    @property
+    def slow_bias_cov(self) -> np.ndarray | None:
+        """The slow position bias's shape: ``bias_pos_slow_cov``, else Σ_βp."""
+        return self.bias_pos_slow_cov if self.bias_pos_slow_cov is not None else self.bias_pos_cov
+
+    @property
+    def slow_bias_var_kf(self) -> np.ndarray | None:
+        """The same in the KF's diagonal form: ``bias_pos_slow_var_kf``, else Σ_βp's."""
+        return self.bias_pos_slow_var_kf if self.bias_pos_slow_var_kf is not None else self.bias_pos_var_kf
+
 
 _F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
 _COV_P = [_F[f"cov_p_{c}"] for c in ("xx", "xy", "xz", "yy", "yz", "zz")]

@@ -298,16 +298,6 @@ def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, 
     return x, 0.5 * (P + P.T)
 
 
-def _slow_var_kf(s: StepData) -> np.ndarray:
-    """The slow position bias's shape in the KF's form (``StepData.bias_pos_slow_var_kf``, else Σ_βp's)."""
-    return s.bias_pos_slow_var_kf if s.bias_pos_slow_var_kf is not None else s.bias_pos_var_kf
-
-
-def _slow_cov(s: StepData) -> np.ndarray:
-    """The slow position bias's shape (``StepData.bias_pos_slow_cov``, else Σ_βp)."""
-    return s.bias_pos_slow_cov if s.bias_pos_slow_cov is not None else s.bias_pos_cov
-
-
 def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
                   kf_axes: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b), (β_p,slow)] and its covariance.
@@ -334,7 +324,7 @@ def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
     if nbb:
         P[n0 + nbp:n0 + nbp + 3, n0 + nbp:n0 + nbp + 3] = _I3 * s.bias_bz_var
     if nbs:
-        base = np.diag(_slow_var_kf(s)) if kf_axes else _slow_cov(s)
+        base = np.diag(s.slow_bias_var_kf) if kf_axes else s.slow_bias_cov
         P[n0 + nbp + nbb:, n0 + nbp + nbb:] = noise.pos_bias_slow_ratio * base
     return x, P
 
@@ -416,7 +406,7 @@ class PaperKF:
         Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
-                          n.pos_bias_slow_ratio, _slow_var_kf(s) if self.pos_bias_slow else _ZERO3)
+                          n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3)
         if n.rpm_staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
@@ -464,7 +454,7 @@ class PaperKF:
         _kf_step(self.x, self.P, self.xb, self.Pb_full, predict, dt, float(s.specific_thrust),
                  float(s.paper_rates[0]), float(s.paper_rates[1]), float(s.yaw), self._q_pv, n.thrust_dir_corr_s,
                  phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_slow, n.pos_bias_slow_ratio,
-                 _slow_var_kf(s) if self.pos_bias_slow else _ZERO3, phi_b,
+                 s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, phi_b,
                  n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
