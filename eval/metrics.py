@@ -142,13 +142,13 @@ def nees(error: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return out
 
 
-def nees_full(error: np.ndarray, cov: np.ndarray) -> np.ndarray:
-    """Normalised estimation error squared ε_i = e_iᵀ P_i⁻¹ e_i with the full covariance
-    (N, d, d) of each sample. Rows with a non-finite error or covariance, or a covariance that
-    is not positive definite, are NaN."""
+def whitened_error(error: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """y_i = L_i⁻¹ e_i with P_i = L_i L_iᵀ (Cholesky) for each sample's full covariance (N, d, d):
+    independent N(0, 1) components when the estimator is consistent, and ε_i = |y_i|². Rows
+    with a non-finite error or covariance, or a covariance that is not positive definite, are NaN."""
     e = np.atleast_2d(np.asarray(error, float))
     C = np.asarray(cov, float).reshape(len(e), e.shape[1], e.shape[1])
-    out = np.full(len(e), np.nan)
+    out = np.full(e.shape, np.nan)
     ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
     if not ok.any():
         return out
@@ -166,8 +166,55 @@ def nees_full(error: np.ndarray, cov: np.ndarray) -> np.ndarray:
     y = np.full((int(ok.sum()), e.shape[1]), np.nan)
     if pd.any():
         y[pd] = np.linalg.solve(L[pd], e[ok][pd][..., None])[..., 0]
-    out[ok] = np.sum(y * y, axis=1)
+    out[ok] = y
     return out
+
+
+def nees_full(error: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """Normalised estimation error squared ε_i = e_iᵀ P_i⁻¹ e_i with the full covariance
+    (N, d, d) of each sample. Rows with a non-finite error or covariance, or a covariance that
+    is not positive definite, are NaN."""
+    y = whitened_error(error, cov)
+    out = np.sum(y * y, axis=1)
+    out[~np.isfinite(y).all(axis=1)] = np.nan
+    return out
+
+
+def consistent_in_band_shares(whitened: np.ndarray, n_draws: int = 1000, confidence: float = 0.95,
+                              rng: np.random.Generator | None = None) -> np.ndarray:
+    """In-band shares [%] that a *consistent* estimator with the same error correlation in time
+    would score over the same number of samples: the spread to expect of :func:`nees_in_band`
+    on one flight.
+
+    Each whitened component (a column of :func:`whitened_error`, its finite rows in order) is
+    scaled to unit RMS and its periodogram |Y_k|² taken as the power spectrum of a stationary
+    Gaussian process; ``n_draws`` realisations are drawn (complex Gaussian Fourier coefficients
+    of variance |Y_k|², so each realisation's variance is 1 on average, not exactly), their
+    NEES Σ_j s_j² summed over the independent components, and the share inside the two-sided
+    χ²(d) band returned per draw. White errors give the binomial spread, √(p(1 − p)/N); errors
+    correlated over n samples, about √n times more: an estimator whose errors are right in size
+    but slow still scores far from 95 % on a short flight.
+    """
+    y = np.asarray(whitened, float)
+    y = y[np.isfinite(y).all(axis=1)]
+    if len(y) < 2:
+        return np.full(n_draws, np.nan)
+    rng = np.random.default_rng() if rng is None else rng
+    n, d = y.shape
+    lo, hi = chi2_band(d, confidence)
+    y = y / np.sqrt(np.mean(y * y, axis=0))
+    amp = np.abs(np.fft.rfft(y, axis=0))  # (n//2 + 1, d)
+    shares = np.empty(n_draws)
+    for k in range(n_draws):
+        coef = amp * (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape)) / np.sqrt(2.0)
+        # the DC and (even n) Nyquist terms are real: their variance |Y_k|² in one real part
+        coef[0] = amp[0] * rng.standard_normal(d)
+        if n % 2 == 0:
+            coef[-1] = amp[-1] * rng.standard_normal(d)
+        s = np.fft.irfft(coef, n=n, axis=0)
+        e = np.sum(s * s, axis=1)
+        shares[k] = 100.0 * np.mean((e >= lo) & (e <= hi))
+    return shares
 
 
 def nees_in_band(nees_values, dof: int, confidence: float = 0.95) -> float:

@@ -107,6 +107,9 @@ class StateResult:
     sigma: np.ndarray  # (N, 8)
     error: np.ndarray  # (N, 8) estimate − truth (angles wrapped)
     nees: np.ndarray  # (N,) 6-D position–velocity NEES
+    #: (N, 6) the position–velocity error whitened by its full covariance (``metrics.whitened_error``):
+    #: independent N(0, 1) components when consistent; NEES is the row's squared norm
+    whitened: np.ndarray | None = None
 
 
 @dataclass
@@ -306,7 +309,9 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
     def comp_rmse(j: int) -> float:
         return M.rmse(E[:, j], zeros)
 
-    nees = M.nees_full(E[:, :6], C) if len(t) else np.zeros(0)
+    whitened = M.whitened_error(E[:, :6], C) if len(t) else np.zeros((0, 6))
+    nees = np.sum(whitened * whitened, axis=1)
+    nees[~np.isfinite(whitened).all(axis=1)] = np.nan
 
     def block(a: int, b: int) -> float:
         if not len(t):
@@ -323,7 +328,7 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
         nees_in_band_pct=M.nees_in_band(nees, NEES_DOF),
         nees_mean=float(finite_nees.mean()) if finite_nees.size else float("nan"),
         nees_pos_in_band_pct=block(0, 3), nees_vel_in_band_pct=block(3, 6), nees_att_in_band_pct=block(6, 8),
-        n=int(len(t)), n_flagged=n_flagged, t_s=t, estimate=X, sigma=S, error=E, nees=nees,
+        n=int(len(t)), n_flagged=n_flagged, t_s=t, estimate=X, sigma=S, error=E, nees=nees, whitened=whitened,
     )
 
 

@@ -125,3 +125,41 @@ def test_nees_full_uses_the_correlations():
     rng = np.random.default_rng(0)
     err, sig = rng.normal(size=(20, 6)), rng.uniform(0.5, 2, (20, 6))
     np.testing.assert_allclose(M.nees_full(err, np.einsum("ni,ij->nij", sig**2, np.eye(6))), M.nees(err, sig))
+
+
+def test_whitened_error_has_unit_covariance_and_is_nan_where_nees_is():
+    """y = L⁻¹ e of errors drawn from their own covariance has identity covariance; its squared
+    norm is the NEES, and a singular covariance gives a NaN row."""
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(3, 3))
+    P = A @ A.T + 0.1 * np.eye(3)
+    e = rng.multivariate_normal(np.zeros(3), P, size=20000)
+    C = np.broadcast_to(P, (len(e), 3, 3)).copy()
+    C[5] = np.ones((3, 3))
+    y = M.whitened_error(e, C)
+    assert np.isnan(y[5]).all()
+    ok = np.isfinite(y).all(axis=1)
+    # sample covariance of N(0, I) over 20 000 rows: each entry within 5 / sqrt(N) of I
+    np.testing.assert_allclose(np.cov(y[ok].T), np.eye(3), atol=5 / np.sqrt(ok.sum()))
+    np.testing.assert_allclose(np.sum(y[ok] ** 2, axis=1), M.nees_full(e, C)[ok])
+
+
+def test_consistent_in_band_shares_spread_grows_with_the_errors_correlation():
+    """White unit errors: the shares centre on 95 % with the binomial spread √(p(1 − p)/N).
+    An AR(1) error with φ = 0.99 (correlation time 100 samples) keeps the 95 % mean but spreads
+    far wider; the error's own scale does not matter (each component is rescaled to unit RMS)."""
+    rng = np.random.default_rng(2)
+    n = 2000
+    white = rng.standard_normal((n, 6))
+    s = M.consistent_in_band_shares(5.0 * white, 400, rng=rng)
+    binomial = 100 * math.sqrt(0.95 * 0.05 / n)
+    assert abs(s.mean() - 95.0) < 4 * binomial / math.sqrt(len(s)) + 0.05
+    assert 0.7 * binomial < s.std() < 1.3 * binomial
+    phi = 0.99
+    slow = np.zeros((n, 6))
+    for i in range(1, n):
+        slow[i] = phi * slow[i - 1] + math.sqrt(1 - phi**2) * rng.standard_normal(6)
+    s_slow = M.consistent_in_band_shares(slow, 400, rng=rng)
+    assert abs(s_slow.mean() - 95.0) < 1.0
+    assert s_slow.std() > 3 * s.std()
+    assert np.isnan(M.consistent_in_band_shares(np.full((5, 6), np.nan), 10)).all()

@@ -1,0 +1,83 @@
+"""How far from 95 % a consistent estimator's NEES-in-band share falls on one short flight.
+
+Usage (a simulated log and its frontend output per pair, as for ``tune_estimators.py``)::
+
+    .venv/bin/python bench/nees_spread.py LOG FE_DIR [LOG FE_DIR ...] [--backends kf,fixed-lag,batch]
+                                         [--lag 0.5] [--draws 1000] [--threshold 90] [--seed 0]
+
+A back-end's errors are correlated in time (a smoother's over seconds), so a flight of 20 s
+holds far fewer independent NEES samples than its 2000 chunks. For each flight and back-end
+this runs the back-end with the current ``NoiseParams()`` defaults, whitens its position–
+velocity error by its own full covariance (``eval.metrics.whitened_error``) and draws
+``--draws`` Gaussian surrogates with each whitened component's power spectrum but unit
+variance (``eval.metrics.consistent_in_band_shares``): errors exactly as slow as the real ones,
+from an estimator that is consistent by construction. It prints the observed share, the
+surrogates' mean, 5th percentile and the probability that they fall below ``--threshold``, and
+at the end the probability that a consistent estimator clears the threshold on every flight
+and back-end at once (the draws taken as independent between them).
+
+The spread is an estimate: the periodogram of one flight is a noisy power spectrum, and an
+estimator that is inconsistent in places (its errors too large in some stretches, too small in
+others) has a whitened error whose slow part the surrogates keep.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import tune_estimators as T  # noqa: E402
+
+import factors  # noqa: E402
+from eval import metrics as M  # noqa: E402
+from propsense.errors import PropsenseError  # noqa: E402
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
+    ap.add_argument("--backends", default="kf,fixed-lag,batch", help="comma-separated back-ends (default: all)")
+    ap.add_argument("--lag", type=float, default=0.5, help="fixed-lag window [s] (default: 0.5)")
+    ap.add_argument("--draws", type=int, default=1000, help="surrogate flights per back-end (default: 1000)")
+    ap.add_argument("--threshold", type=float, default=90.0, help="the in-band share to clear [%%] (default: 90)")
+    ap.add_argument("--seed", type=int, default=0, help="random seed of the surrogates (default: 0)")
+    args = ap.parse_args(argv)
+    if len(args.pairs) % 2:
+        ap.error("give LOG_DIR FE_DIR pairs")
+    if args.draws < 10:
+        ap.error("--draws must be at least 10")
+    rng = np.random.default_rng(args.seed)
+    backends = tuple(args.backends.split(","))
+    noise = factors.NoiseParams()
+    print(f"{'flight':<24} {'back-end':<10} {'observed':>8} {'consistent: mean':>17} {'p5':>6} "
+          f"{'P(<' + format(args.threshold, 'g') + ' %)':>10}")
+    p_clear_all = 1.0
+    observed_all, mean_all = [], []
+    for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
+        seq = T.load(Path(log_dir), Path(fe_dir))
+        for b, r in T.run_all(seq, noise, backends, lag_s=args.lag).items():
+            shares = M.consistent_in_band_shares(r.whitened, args.draws, rng=rng)
+            below = float(np.mean(shares < args.threshold))
+            p_clear_all *= 1.0 - below
+            observed_all.append(r.nees_in_band_pct)
+            mean_all.append(float(np.mean(shares)))
+            print(f"{seq.name:<24} {b:<10} {r.nees_in_band_pct:7.1f}% {np.mean(shares):16.1f}% "
+                  f"{np.percentile(shares, 5):5.1f}% {100 * below:9.1f}%")
+            sys.stdout.flush()
+    print(f"mean over {len(observed_all)}: observed {np.mean(observed_all):.1f} %, consistent {np.mean(mean_all):.1f} %")
+    print(f"probability that a consistent estimator clears {args.threshold:g} % on all {len(observed_all)} at once: "
+          f"{100 * p_clear_all:.1f} %")
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        raise SystemExit(main())
+    except PropsenseError as exc:  # a missing or malformed log / frontend output: one line
+        print(f"nees_spread.py: {exc}", file=sys.stderr)
+        raise SystemExit(2)
