@@ -155,7 +155,65 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         out["bz_frontend_normalised_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / np.maximum(tr, 1e-12))))
     out["bz_normalised_rms_at_sigma_bz"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / 2)) / noise.sigma_bz)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
+    out.update(error_correlation_and_range_bias(seq, m))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
+    return out
+
+
+#: Chunk lags of the error autocorrelations ``calibrate`` prints.
+AUTOCORR_LAGS = (1, 10, 50, 100)
+#: Depth bins [m] of the median relative range error ``calibrate`` prints.
+RANGE_BIAS_DEPTH_EDGES_M = (0.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 12.0)
+
+
+def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray) -> dict:
+    """How slow the position error is and how the range error grows with depth.
+
+    The autocorrelation at ``AUTOCORR_LAGS`` chunks of the error along the camera ray and of its
+    world-x part across the ray, each normalised by the written covariance's σ in that direction
+    (clipped at ±6 σ so that a few wild rows do not set it; rows without a position count as
+    gaps, not as neighbours). The estimators' position-bias states model this correlation
+    (``NoiseParams.pos_bias_*``). And the median relative range error (along the ray, % of the
+    depth) of the selected, PnP and span positions in ``RANGE_BIAS_DEPTH_EDGES_M`` depth bins."""
+    out: dict = {}
+    t = m["t_s"].astype(float)
+    truth = seq.gt.state_at(t).p
+    ray = np.column_stack([m["ray_x"], m["ray_y"], m["ray_z"]]).astype(float)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    e = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float) - truth
+    C = cov_from_upper(m, "cov_p_")
+    e_ray = np.einsum("ni,ni->n", e, ray)
+    with np.errstate(invalid="ignore"):
+        s_ray = np.sqrt(np.einsum("ni,nij,nj->n", ray, C, ray))
+        s_lat = np.sqrt(0.5 * (np.trace(C, axis1=1, axis2=2) - s_ray**2))
+        valid = m["pos_valid"].astype(bool)
+        z_ray = np.where(valid, np.clip(e_ray / s_ray, -6, 6), np.nan)
+        z_lat = np.where(valid, np.clip((e - e_ray[:, None] * ray)[:, 0] / s_lat, -6, 6), np.nan)
+    chunk = float(np.median(np.diff(t))) if len(t) > 1 else 0.01
+    k = np.round((t - t[0]) / chunk).astype(int) if len(t) else np.zeros(0, int)
+    for name, z in (("ray", z_ray), ("lateral", z_lat)):
+        grid = np.full(int(k.max()) + 1 if len(k) else 0, np.nan)
+        grid[k] = z
+        fin = np.isfinite(grid)
+        var = float(np.mean(grid[fin] ** 2)) if fin.any() else float("nan")
+        acf = []
+        for lag in AUTOCORR_LAGS:
+            a, b = grid[:-lag], grid[lag:]
+            g = np.isfinite(a) & np.isfinite(b)
+            acf.append(float(np.mean(a[g] * b[g]) / var) if g.sum() > 10 else float("nan"))
+        out[f"pos_{name}_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = np.array(acf)
+    depth = m["depth_m"].astype(float)
+    edges = RANGE_BIAS_DEPTH_EDGES_M
+    for label, cols in (("selected", ("px", "py", "pz")), ("pnp", ("px_pnp", "py_pnp", "pz_pnp")),
+                        ("span", ("px_span", "py_span", "pz_span"))):
+        p = np.column_stack([m[c] for c in cols]).astype(float)
+        rel = 100 * np.einsum("ni,ni->n", p - truth, ray) / depth
+        cells = []
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = np.isfinite(rel) & (depth >= a) & (depth < b)
+            if sel.sum() >= 30:
+                cells.append(f"{a:g}-{b:g} m: {np.median(rel[sel]):+.2f}")
+        out[f"range_err_median_pct_by_depth_{label}"] = ", ".join(cells) if cells else "none"
     return out
 
 
