@@ -43,7 +43,7 @@ import numpy as np
 
 import factors
 from eval import metrics as M
-from eval.sequence import STATE_COMPONENTS, evaluate_state
+from eval.sequence import STATE_COMPONENTS, evaluate_rpm, evaluate_state
 from eval.truth import GroundTruth
 from propsense.errors import PropsenseError
 from propsense.estimation import backend_file_stem, run_backend
@@ -154,6 +154,21 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         out["bz_frontend_sigma_median"] = float(np.median(np.sqrt(tr / 2)))
         out["bz_frontend_normalised_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / np.maximum(tr, 1e-12))))
     out["bz_normalised_rms_at_sigma_bz"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / 2)) / noise.sigma_bz)
+    if np.isfinite(Cb).all() and len(Cb):
+        # the b_z error over the σ_m the estimators give it (inputs: max(sigma_bz, sqrt(scale tr C / 2)))
+        s_m = np.maximum(noise.sigma_bz, np.sqrt(noise.bz_cov_scale * np.trace(Cb, axis1=1, axis2=2) / 2))
+        zb = np.full((len(m), 2), np.nan)
+        rows = np.flatnonzero(m["bz_valid"])[okb]
+        zb[rows] = np.clip(eb[:, :2] / s_m[:, None], -5, 5)
+        out["bz_err/sigma_m_variance"] = float(np.mean(zb[rows] ** 2))
+        out[f"bz_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = _autocorr_on_chunk_grid(
+            t, zb, AUTOCORR_LAGS)
+    rpm_res = evaluate_rpm("calibrate", seq.rpm, seq.gt, seq.t_start_s, float(t[-1]) if len(t) else seq.t_start_s)
+    if rpm_res.n:
+        rel = (rpm_res.rpm - rpm_res.truth_rpm) / rpm_res.truth_rpm
+        out["rpm_err_rms_pct / p99_pct"] = (float(100 * np.sqrt(np.mean(rel**2))), float(100 * np.percentile(np.abs(rel), 99)))
+        sig = seq.rpm["rpm_sigma"][seq.rpm["valid"]].astype(float)
+        out["rpm_sigma_written_p5 / p95"] = tuple(np.nanpercentile(sig, [5, 95])) if sig.size else (np.nan, np.nan)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
     out.update(error_correlation_and_range_bias(seq, m))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
@@ -164,6 +179,25 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
 AUTOCORR_LAGS = (1, 10, 50, 100)
 #: Depth bins [m] of the median relative range error ``calibrate`` prints.
 RANGE_BIAS_DEPTH_EDGES_M = (0.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 12.0)
+
+
+def _autocorr_on_chunk_grid(t: np.ndarray, z: np.ndarray, lags) -> np.ndarray:
+    """Normalised autocorrelation E[z_k z_{k+lag}] / E[z²] of the columns of z (pooled), rows
+    placed on the chunk grid of their stamps so that missing rows are gaps, not neighbours."""
+    if len(t) < 2:
+        return np.full(len(lags), np.nan)
+    chunk = float(np.median(np.diff(t)))
+    k = np.round((t - t[0]) / chunk).astype(int)
+    grid = np.full((int(k.max()) + 1, z.shape[1]), np.nan)
+    grid[k] = z
+    fin = np.isfinite(grid)
+    var = float(np.mean(grid[fin] ** 2)) if fin.any() else float("nan")
+    out = []
+    for lag in lags:
+        a, b = grid[:-lag], grid[lag:]
+        g = np.isfinite(a) & np.isfinite(b)
+        out.append(float(np.mean(a[g] * b[g]) / var) if g.sum() > 10 else float("nan"))
+    return np.array(out)
 
 
 def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray) -> dict:
@@ -189,19 +223,9 @@ def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray) -> dict:
         valid = m["pos_valid"].astype(bool)
         z_ray = np.where(valid, np.clip(e_ray / s_ray, -6, 6), np.nan)
         z_lat = np.where(valid, np.clip((e - e_ray[:, None] * ray)[:, 0] / s_lat, -6, 6), np.nan)
-    chunk = float(np.median(np.diff(t))) if len(t) > 1 else 0.01
-    k = np.round((t - t[0]) / chunk).astype(int) if len(t) else np.zeros(0, int)
     for name, z in (("ray", z_ray), ("lateral", z_lat)):
-        grid = np.full(int(k.max()) + 1 if len(k) else 0, np.nan)
-        grid[k] = z
-        fin = np.isfinite(grid)
-        var = float(np.mean(grid[fin] ** 2)) if fin.any() else float("nan")
-        acf = []
-        for lag in AUTOCORR_LAGS:
-            a, b = grid[:-lag], grid[lag:]
-            g = np.isfinite(a) & np.isfinite(b)
-            acf.append(float(np.mean(a[g] * b[g]) / var) if g.sum() > 10 else float("nan"))
-        out[f"pos_{name}_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = np.array(acf)
+        out[f"pos_{name}_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = _autocorr_on_chunk_grid(
+            t, z[:, None], AUTOCORR_LAGS)
     depth = m["depth_m"].astype(float)
     edges = RANGE_BIAS_DEPTH_EDGES_M
     for label, cols in (("selected", ("px", "py", "pz")), ("pnp", ("px_pnp", "py_pnp", "pz_pnp")),
