@@ -52,7 +52,10 @@ def main(argv=None) -> int:
     if args.draws < 10:
         ap.error("--draws must be at least 10")
     rng = np.random.default_rng(args.seed)
-    backends = tuple(args.backends.split(","))
+    backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
+    unknown = [b for b in backends if b not in factors.BACKENDS]
+    if unknown or not backends:
+        ap.error(f"--backends: unknown back-end {unknown[0] if unknown else '(none)'!r}; choose from {', '.join(factors.BACKENDS)}")
     noise = factors.NoiseParams()
     print(f"{'flight':<24} {'back-end':<10} {'observed':>8} {'consistent: mean':>17} {'p5':>6} "
           f"{'P(<' + format(args.threshold, 'g') + ' %)':>10}")
