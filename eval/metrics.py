@@ -174,7 +174,12 @@ def nees_full(error: np.ndarray, cov: np.ndarray) -> np.ndarray:
     """Normalised estimation error squared ε_i = e_iᵀ P_i⁻¹ e_i with the full covariance
     (N, d, d) of each sample. Rows with a non-finite error or covariance, or a covariance that
     is not positive definite, are NaN."""
-    y = whitened_error(error, cov)
+    return nees_of_whitened(whitened_error(error, cov))
+
+
+def nees_of_whitened(whitened: np.ndarray) -> np.ndarray:
+    """ε_i = |y_i|² of :func:`whitened_error` rows; NaN where the row is."""
+    y = np.atleast_2d(np.asarray(whitened, float))
     out = np.sum(y * y, axis=1)
     out[~np.isfinite(y).all(axis=1)] = np.nan
     return out
