@@ -149,20 +149,21 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     out["bz_sigma_from_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1)) / 2))
     out["bz_sigma_from_median"] = float(np.sqrt(np.median(np.sum(eb**2, axis=1)) / (2 * 0.6931)))
     Cb = cov_from_upper(bz, "cov_bz_")[okb]
+    against_sigma_m: dict = {}
     if np.isfinite(Cb).all() and len(Cb):
         tr = np.trace(Cb, axis1=1, axis2=2)
         out["bz_frontend_sigma_median"] = float(np.median(np.sqrt(tr / 2)))
         out["bz_frontend_normalised_rms"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / np.maximum(tr, 1e-12))))
-    out["bz_normalised_rms_at_sigma_bz"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / 2)) / noise.sigma_bz)
-    if np.isfinite(Cb).all() and len(Cb):
         # the b_z error over the σ_m the estimators give it (inputs: max(sigma_bz, sqrt(scale tr C / 2)))
-        s_m = np.maximum(noise.sigma_bz, np.sqrt(noise.bz_cov_scale * np.trace(Cb, axis1=1, axis2=2) / 2))
+        s_m = np.maximum(noise.sigma_bz, np.sqrt(noise.bz_cov_scale * tr / 2))
         zb = np.full((len(m), 2), np.nan)
         rows = np.flatnonzero(m["bz_valid"])[okb]
         zb[rows] = np.clip(eb[:, :2] / s_m[:, None], -5, 5)
-        out["bz_err/sigma_m_variance"] = float(np.mean(zb[rows] ** 2))
-        out[f"bz_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = _autocorr_on_chunk_grid(
+        against_sigma_m["bz_err/sigma_m_variance"] = float(np.mean(zb[rows] ** 2))
+        against_sigma_m[f"bz_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = _autocorr_on_chunk_grid(
             t, zb, AUTOCORR_LAGS)
+    out["bz_normalised_rms_at_sigma_bz"] = float(np.sqrt(np.mean(np.sum(eb**2, axis=1) / 2)) / noise.sigma_bz)
+    out.update(against_sigma_m)
     rpm_res = evaluate_rpm("calibrate", seq.rpm, seq.gt, seq.t_start_s, float(t[-1]) if len(t) else seq.t_start_s)
     if rpm_res.n:
         rel = (rpm_res.rpm - rpm_res.truth_rpm) / rpm_res.truth_rpm

@@ -310,7 +310,7 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
         return M.rmse(E[:, j], zeros)
 
     whitened = M.whitened_error(E[:, :6], C) if len(t) else np.zeros((0, 6))
-    nees = M.nees_of_whitened(whitened) if len(t) else np.zeros(0)
+    nees = M.nees_of_whitened(whitened)
 
     def block(a: int, b: int) -> float:
         if not len(t):
