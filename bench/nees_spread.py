@@ -16,6 +16,12 @@ surrogates' mean, 5th percentile and the probability that they fall below ``--th
 at the end the probability that a consistent estimator clears the threshold on every flight
 and back-end at once (the draws taken as independent between them).
 
+Two more columns say what a constant fix of the covariance could reach
+(``eval.metrics.reshaped_in_band``, fitted on the flight itself with hindsight, so no back-end
+can apply it): ``scaled``, every covariance multiplied by one factor; ``shaped``, a full 6×6
+correction of each axis's scale and of their correlations. Where even ``shaped`` stays below
+the threshold, the mismatch changes along the flight.
+
 The spread is an estimate: the periodogram of one flight is a noisy power spectrum, and an
 estimator that is inconsistent in places (its errors too large in some stretches, too small in
 others) has a whitened error whose slow part the surrogates keep.
@@ -58,9 +64,9 @@ def main(argv=None) -> int:
         ap.error(f"--backends: unknown back-end {unknown[0] if unknown else '(none)'!r}; choose from {', '.join(factors.BACKENDS)}")
     noise = factors.NoiseParams()
     print(f"{'flight':<24} {'back-end':<10} {'observed':>8} {'consistent: mean':>17} {'p5':>6} "
-          f"{'P(<' + format(args.threshold, 'g') + ' %)':>10}")
+          f"{'P(<' + format(args.threshold, 'g') + ' %)':>10} {'scaled':>7} {'shaped':>7}")
     p_clear_all = 1.0
-    observed_all, mean_all = [], []
+    observed_all, mean_all, shaped_all = [], [], []
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = T.load(Path(log_dir), Path(fe_dir))
         for b, r in T.run_all(seq, noise, backends, lag_s=args.lag).items():
@@ -69,10 +75,14 @@ def main(argv=None) -> int:
             p_clear_all *= 1.0 - below
             observed_all.append(r.nees_in_band_pct)
             mean_all.append(float(np.mean(shares)))
+            scaled, shaped = M.reshaped_in_band(r.whitened)
+            shaped_all.append(shaped)
             print(f"{seq.name:<24} {b:<10} {r.nees_in_band_pct:7.1f}% {np.mean(shares):16.1f}% "
-                  f"{np.percentile(shares, 5):5.1f}% {100 * below:9.1f}%")
+                  f"{np.percentile(shares, 5):5.1f}% {100 * below:9.1f}% {scaled:6.1f}% {shaped:6.1f}%")
             sys.stdout.flush()
-    print(f"mean over {len(observed_all)}: observed {np.mean(observed_all):.1f} %, consistent {np.mean(mean_all):.1f} %")
+    print(f"mean over {len(observed_all)}: observed {np.mean(observed_all):.1f} %, consistent {np.mean(mean_all):.1f} %, "
+          f"constant shape fix {np.nanmean(shaped_all):.1f} % ({int(np.sum(np.asarray(shaped_all) < args.threshold))} "
+          f"below {args.threshold:g} %)")
     print(f"probability that a consistent estimator clears {args.threshold:g} % on all {len(observed_all)} at once: "
           f"{100 * p_clear_all:.1f} %")
     return 0

@@ -222,6 +222,37 @@ def consistent_in_band_shares(whitened: np.ndarray, n_draws: int = 1000, confide
     return shares
 
 
+def reshaped_in_band(whitened: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
+    """In-band shares [%] after the best *constant* correction of the covariance, fitted with
+    hindsight to the flight itself: (one scale, a full d×d shape).
+
+    For whitened rows y (:func:`whitened_error`), one scale divides y by √(mean|y|² / d) (every
+    covariance multiplied by the flight's mean NEES over d); the full shape re-whitens by
+    A = mean(y yᵀ), y' = chol(A)⁻¹ y (every P_i replaced by L_i A L_iᵀ: a per-flight fix of
+    each axis's scale and of the correlations between them). An estimator whose covariance is
+    wrong by the same factor all flight scores about 95 % after it; what the shape correction
+    does not recover is a mismatch that changes along the flight (errors too large in some
+    stretches and too small in others) or a non-Gaussian error. No back-end can apply it online:
+    it is a diagnostic of where the shortfall lies, not a calibration. NaN without two finite
+    rows."""
+    y = np.atleast_2d(np.asarray(whitened, float))
+    y = y[np.isfinite(y).all(axis=1)]
+    n, d = y.shape
+    if n < 2:
+        return float("nan"), float("nan")
+    lo, hi = chi2_band(d, confidence)
+    e = np.sum(y * y, axis=1)
+    scaled = e * d / np.mean(e)
+    A = y.T @ y / n
+    try:
+        z = np.linalg.solve(np.linalg.cholesky(A), y.T).T
+    except np.linalg.LinAlgError:  # a component identically zero: only the scale is defined
+        return float(100.0 * np.mean((scaled >= lo) & (scaled <= hi))), float("nan")
+    shaped = np.sum(z * z, axis=1)
+    return (float(100.0 * np.mean((scaled >= lo) & (scaled <= hi))),
+            float(100.0 * np.mean((shaped >= lo) & (shaped <= hi))))
+
+
 def nees_in_band(nees_values, dof: int, confidence: float = 0.95) -> float:
     """Percentage of NEES samples inside the two-sided ``confidence`` χ²(dof) interval.
 

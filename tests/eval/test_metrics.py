@@ -163,3 +163,28 @@ def test_consistent_in_band_shares_spread_grows_with_the_errors_correlation():
     assert abs(s_slow.mean() - 95.0) < 1.0
     assert s_slow.std() > 3 * s.std()
     assert np.isnan(M.consistent_in_band_shares(np.full((5, 6), np.nan), 10)).all()
+
+
+def test_reshaped_in_band_recovers_a_constant_covariance_error_but_not_a_changing_one():
+    """Errors consistent with B Bᵀ but whitened by I (every axis's scale and their correlation
+    wrong by the same factor all flight): the raw share falls far below 95 %, the full-shape
+    correction brings it back within the binomial spread (N = 4000: 0.34 %, so 4σ ≈ 1.4 points),
+    the single scale only part way. Errors of the right covariance on average but 0.4× in one
+    half and 1.9× in the other (the rest of the variance) are not recovered by either: a
+    mismatch that changes along the flight is what the diagnostic leaves."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    B = np.diag([3.0, 0.4, 1.0, 0.5, 2.0, 1.0])
+    B[0, 2] = 1.5
+    y = rng.standard_normal((n, 6)) @ B.T
+    raw = M.nees_in_band(M.nees_of_whitened(y), 6)
+    scale, shape = M.reshaped_in_band(y)
+    binomial = 100 * math.sqrt(0.95 * 0.05 / n)
+    assert raw < 80.0
+    assert abs(shape - 95.0) < 4 * binomial
+    assert raw < scale < shape
+    k = np.sqrt(2.0 - 0.4**2)  # halves of variance 0.16 and k² average to 1
+    changing = rng.standard_normal((n, 6)) * np.where(np.arange(n) < n // 2, 0.4, k)[:, None]
+    scale_c, shape_c = M.reshaped_in_band(changing)
+    assert shape_c < 85.0 and scale_c < 85.0
+    assert np.isnan(M.reshaped_in_band(np.full((3, 6), np.nan))).all()
