@@ -42,13 +42,14 @@ from pathlib import Path
 import numpy as np
 
 import factors
+from factors.models import thrust_accel
 from eval import metrics as M
 from eval.sequence import STATE_COMPONENTS, evaluate_rpm, evaluate_state
-from eval.truth import GroundTruth
+from eval.truth import GroundTruth, interp_inside
 from propsense.errors import PropsenseError
 from propsense.estimation import backend_file_stem, run_backend
 from propsense.flightlog import FlightLog
-from propsense.frames import quat_to_rotmat, slerp_quat
+from propsense.frames import GRAVITY_WORLD, quat_to_rotmat, slerp_quat
 from propsense.io.tables import read_table
 from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, cov_from_upper
 
@@ -172,7 +173,52 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         out["rpm_sigma_written_p5 / p95"] = tuple(np.nanpercentile(sig, [5, 95])) if sig.size else (np.nan, np.nan)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
     out.update(error_correlation_and_range_bias(seq, m))
+    out.update(motion_model_residual(seq))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
+    return out
+
+
+#: Lags [s] of the motion-model residual's autocorrelation, and the block length [s] whose
+#: mean's variance gives its low-frequency density.
+MOTION_RESIDUAL_LAGS_S = (0.1, 0.5, 1.0)
+MOTION_RESIDUAL_BLOCK_S = 2.0
+
+
+def motion_model_residual(seq: Sequence, dt: float = 0.01) -> dict:
+    """What the estimators' motion model leaves out, with *true* inputs: r = a − ((T/m) b_z + g)
+    per world axis, a the truth's acceleration (central differences of its velocity), T/m from
+    the truth's motor speeds (:func:`factors.models.thrust_accel`), b_z the truth's.
+
+    Printed: r's mean, SD, autocorrelation at ``MOTION_RESIDUAL_LAGS_S`` and its low-frequency
+    density S = Var(mean of r over a block) · block [m²/s³], the white-acceleration density
+    (``NoiseParams.q_vel``) that would integrate to the same velocity error over a block; and the
+    linear drag κ [1/s] of the least-squares fit r_xy = −κ v_xy + c (one κ, c per axis: a steady
+    wind), which the model has not. The simulator's target has drag 0.25 N/(m/s) on 2 kg (κ
+    0.125 /s) in a mean wind of 1.0 / 0.5 m/s (x / y) plus turbulence, by default."""
+    t = np.arange(seq.t_start_s + M.WARMUP_S, seq.gt.t_end_s - 0.5, dt)
+    if len(t) < 10:
+        return {}
+    st = seq.gt.state_at(t)
+    omega_sq = (interp_inside(t, seq.gt.rpm.t_s, seq.gt.rpm.rpm) * (2 * np.pi / 60)) ** 2
+    a_model = thrust_accel(omega_sq, seq.log.meta.vehicle)[:, None] * truth_bz(seq.gt, t) + GRAVITY_WORLD
+    r = np.gradient(st.v, t, axis=0) - a_model
+    ok = np.isfinite(r).all(axis=1) & np.isfinite(st.v).all(axis=1)
+    r, v = r[ok], st.v[ok]
+    out: dict = {"motion_residual_mean_m_s2_xyz": r.mean(axis=0), "motion_residual_sd_m_s2_xyz": r.std(axis=0)}
+    rc = r - r.mean(axis=0)
+    acf = [np.mean(rc[:-k] * rc[k:], axis=0) / np.mean(rc**2, axis=0) for k in (int(round(L / dt)) for L in MOTION_RESIDUAL_LAGS_S)]
+    lags = "/".join(f"{L:g}" for L in MOTION_RESIDUAL_LAGS_S)
+    for i, axis in enumerate("xyz"):
+        out[f"motion_residual_autocorr_{axis}_at_{lags}_s"] = np.array([a[i] for a in acf])
+    nb = int(round(MOTION_RESIDUAL_BLOCK_S / dt))
+    blocks = rc[: len(rc) // nb * nb].reshape(-1, nb, 3).mean(axis=1)
+    out[f"motion_residual_density_m2_s3_xyz ({MOTION_RESIDUAL_BLOCK_S:g} s blocks)"] = (
+        blocks.var(axis=0) * MOTION_RESIDUAL_BLOCK_S if len(blocks) >= 3 else np.full(3, np.nan))
+    A = np.column_stack([np.concatenate([-v[:, 0], -v[:, 1]]),
+                         np.concatenate([np.ones(len(v)), np.zeros(len(v))]),
+                         np.concatenate([np.zeros(len(v)), np.ones(len(v))])])
+    kappa = np.linalg.lstsq(A, np.concatenate([r[:, 0], r[:, 1]]), rcond=None)[0][0]
+    out["motion_residual_drag_fit_per_s"] = float(kappa)
     return out
 
 

@@ -153,7 +153,8 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     q_m, q_r, q_w = _process_noise_density(model, noise)
     windowed = st.rpm_window_s > 0
     inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
-    r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear)
+    r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear,
+                                      drag_per_s=noise.drag_per_s)
     r_m, (Jp_m, Jn_m) = gf.whiten(inv_sqrt_dt / np.sqrt(q_m), r_m, Jp_m, Jn_m)
     if model.kf_linear:
         u = kf_orientation_increment(x_prev[:, B], st.paper_rates, st.yaw, dt)
@@ -245,7 +246,7 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     """The models' mean prediction of the next states (N, D), for initial guesses."""
     dt = st.dt
     x = np.empty_like(x_prev)
-    a = st.specific_thrust[:, None] * x_prev[:, B] + GRAVITY_WORLD
+    a = st.specific_thrust[:, None] * x_prev[:, B] + GRAVITY_WORLD - noise.drag_per_s * x_prev[:, V]
     x[:, P] = x_prev[:, P] + x_prev[:, V] * dt[:, None] + 0.5 * a * (dt * dt)[:, None]
     x[:, V] = x_prev[:, V] + a * dt[:, None]
     if model.rotation == "torque":
@@ -513,11 +514,11 @@ def _rate_transition_one(dt, damping):
 
 
 @numba.njit(cache=True)
-def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb, slow_tau, ps):
+def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb, slow_tau, ps, drag):
     """:func:`predict_state` of one step, torque model."""
     x = np.empty_like(x_prev)
     for i in range(3):
-        a = s_thrust * x_prev[6 + i] + _GRAVITY[i]
+        a = s_thrust * x_prev[6 + i] + _GRAVITY[i] - drag * x_prev[3 + i]
         x[i] = x_prev[i] + x_prev[3 + i] * dt + 0.5 * a * (dt * dt)
         x[3 + i] = x_prev[3 + i] + a * dt
     phi, gain, _ = _rate_transition_one(dt, damping)
@@ -551,7 +552,7 @@ def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau,
 @numba.njit(cache=True)
 def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok, z_pos, R_pos, bz_ok, z_bz,
                   sigma_bz, bias_pos_cov, bias_pos_ok, bias_bz_var, q_pos, q_vel, q_bz, q_rate, q_tb, damping,
-                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, bias_pos_slow_cov,
+                  pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, bias_pos_slow_cov, drag,
                   A_prev, A_next, b):
     """:func:`step_blocks` of one step, torque model without an RPM window (into A_prev, A_next
     (m, D) and b (m,)): motion prior, rotational prior, bias priors, measurements, unit norm."""
@@ -563,12 +564,12 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
     r = np.zeros(b.shape[0])
     # motion prior (rows 0-5)
     for i in range(3):
-        a = s_thrust * x_prev[6 + i] + _GRAVITY[i]
+        a = s_thrust * x_prev[6 + i] + _GRAVITY[i] - drag * x_prev[3 + i]
         r[i] = x_next[i] - x_prev[i] - x_prev[3 + i] * dt - 0.5 * a * (dt * dt)
         r[3 + i] = x_next[3 + i] - x_prev[3 + i] - a * dt
         A_prev[i, i] = -1.0
-        A_prev[i, 3 + i] = -dt
-        A_prev[3 + i, 3 + i] = -1.0
+        A_prev[i, 3 + i] = -(dt - 0.5 * drag * dt * dt)
+        A_prev[3 + i, 3 + i] = -(1.0 - drag * dt)
         A_prev[i, 6 + i] = -(0.5 * s_thrust * dt * dt)
         A_prev[3 + i, 6 + i] = -(s_thrust * dt)
         A_next[i, i] = 1.0
@@ -718,13 +719,13 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     """:func:`_torque_predict` and :func:`_torque_block` in one call, their scalars packed
     (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb;
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
-    offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp): a numba call costs per argument."""
+    offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
     pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
-    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps)
+    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
                   sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
-                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, A_prev, A_next, b)
+                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], A_prev, A_next, b)
     return x_pred
 
 
@@ -737,7 +738,7 @@ def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray
     cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
                    noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
                    float(getattr(noise, "robust_huber_k", 0.0)), pb, bb, ps, noise.pos_bias_slow_tau_s,
-                   noise.pos_bias_slow_ratio], float)
+                   noise.pos_bias_slow_ratio, noise.drag_per_s], float)
     cv.setflags(write=False)
     return cv, block_rows(model, noise), lay.dim
 

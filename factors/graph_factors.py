@@ -120,12 +120,16 @@ def _sqrt_info_diag(var: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- factor residuals
 
 
-def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True):
-    """Thrust-driven motion prior: residual (N, 6), ∂r/∂x_prev, ∂r/∂x_next (N, 6, D)."""
+def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True, drag_per_s: float = 0.0):
+    """Thrust-driven motion prior: residual (N, 6), ∂r/∂x_prev, ∂r/∂x_next (N, 6, D).
+
+    a = (T/m) b_z + g − κ v over the step, from the previous state (κ = ``drag_per_s``, the
+    linear drag over the mass; 0 is the paper's a = (T/m) b_z + g):
+    r_p = p' − p − v Δt − a Δt²/2, r_v = v' − v − a Δt."""
     N, D = x_prev.shape
     dt = np.asarray(dt, float).reshape(N)
     s = np.asarray(specific_thrust, float).reshape(N)
-    a = s[:, None] * x_prev[:, B] + GRAVITY_WORLD
+    a = s[:, None] * x_prev[:, B] + GRAVITY_WORLD - drag_per_s * x_prev[:, V]
     r = np.empty((N, 6))
     r[:, 0:3] = x_next[:, P] - x_prev[:, P] - x_prev[:, V] * dt[:, None] - 0.5 * a * (dt * dt)[:, None]
     r[:, 3:6] = x_next[:, V] - x_prev[:, V] - a * dt[:, None]
@@ -133,8 +137,8 @@ def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True):
     Jp = np.zeros((N, 6, D))
     Jn = np.zeros((N, 6, D))
     Jp[:, 0:3, P] = -I3
-    Jp[:, 0:3, V] = -I3 * dt[:, None, None]
-    Jp[:, 3:6, V] = -I3
+    Jp[:, 0:3, V] = -I3 * (dt - 0.5 * drag_per_s * dt * dt)[:, None, None]
+    Jp[:, 3:6, V] = -I3 * (1.0 - drag_per_s * dt)[:, None, None]
     if couple_bz:
         Jp[:, 0:3, B] = -I3 * (0.5 * s * dt * dt)[:, None, None]
         Jp[:, 3:6, B] = -I3 * (s * dt)[:, None, None]

@@ -3,6 +3,8 @@
 Position KF on x = [p, v] (6 states):
     a = (T/m) b̂_z + g,   F = [[I, I Δt], [0, I]],   u = [½ a Δt², a Δt]
     x ← F x + u,         P ← F P Fᵀ + Q Δt,          Q = diag(q_p I₃, q_v I₃)
+    (beyond the paper, a linear drag −κ v, κ = ``NoiseParams.drag_per_s``, shared with the
+    graphs: F = [[I, (Δt − κΔt²/2) I], [0, (1 − κΔt) I]]; 0 is the paper's F)
     (plus, beyond the paper, P_vv += (T/m)² P_b τ Δt: the thrust direction is the uncertain
     estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's;
     and P_vv += c δa δaᵀ d Δt, δa = a_k − a(t_k − d): causal RPM describes the instant d =
@@ -174,20 +176,26 @@ def _add_staleness(P, da, scale_dt):
 
 
 @numba.njit(cache=True)
-def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio, bias_var_slow):
+def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio, bias_var_slow, drag):
     """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
-    for F = [[I, IΔt, 0, 0], [0, I, 0, 0], [0, 0, φI, 0], [0, 0, 0, φ_s I]] (the bias block
-    only when x has 9 states, the slow bias's, of variance slow_ratio × bias_var_slow, when 12)."""
+    for F = [[I, c₁I, 0, 0], [0, c₂I, 0, 0], [0, 0, φI, 0], [0, 0, 0, φ_s I]] (the bias block
+    only when x has 9 states, the slow bias's, of variance slow_ratio × bias_var_slow, when 12),
+    c₁ = Δt − κΔt²/2, c₂ = 1 − κΔt: the acceleration is ``accel`` (thrust and gravity) − κ v,
+    κ = ``drag`` (0: the paper's F)."""
     n = x.shape[0]
+    c1 = dt - 0.5 * drag * dt * dt
+    c2 = 1.0 - drag * dt
     for i in range(3):
-        x[i] += x[3 + i] * dt + 0.5 * accel[i] * dt * dt
-        x[3 + i] += accel[i] * dt
+        x[i] += x[3 + i] * c1 + 0.5 * accel[i] * dt * dt
+        x[3 + i] = x[3 + i] * c2 + accel[i] * dt
     for i in range(3):
         for j in range(n):
-            P[i, j] += dt * P[3 + i, j]
+            P[i, j] += c1 * P[3 + i, j]
+            P[3 + i, j] *= c2
     for i in range(n):
         for j in range(3):
-            P[i, j] += dt * P[i, 3 + j]
+            P[i, j] += c1 * P[i, 3 + j]
+            P[i, 3 + j] *= c2
     if n >= 9:
         _gauss_markov_predict(x, P, 6, phi, 1.0, bias_var)
     if n == 12:
@@ -218,7 +226,7 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
 @numba.njit(cache=True)
 def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
              bias_pos_var, phi_slow, slow_ratio, bias_pos_var_slow, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos,
-             sigma_lat, sigma_depth, t_s, a_hist, t_hist, ring, rpm_delay_s, staleness_scale, out):
+             sigma_lat, sigma_depth, t_s, a_hist, t_hist, ring, rpm_delay_s, staleness_scale, drag, out):
     """One whole :meth:`PaperKF.step` in place: predict (when ``predict``; the same operations
     as :meth:`PaperKF.predict`), update (:meth:`PaperKF.update`), and the estimate row's
     float values into ``out`` (32: t, the 8 states, their 8 σ, the 15 p–v covariances, in
@@ -231,7 +239,7 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         accel[2] = specific_thrust * xb[2] + _G[2]
         thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
         _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var, phi_slow,
-                          slow_ratio, bias_pos_var_slow)
+                          slow_ratio, bias_pos_var_slow, drag)
         if staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(a_hist, t_hist, ring, t_s, accel, rpm_delay_s, da):
@@ -406,7 +414,7 @@ class PaperKF:
         Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
-                          n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3)
+                          n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, n.drag_per_s)
         if n.rpm_staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
@@ -458,7 +466,7 @@ class PaperKF:
                  n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
-                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, out)
+                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag_per_s, out)
         self.t = s.t_s
         self.position_seen |= bool(s.pos_ok)
         return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)

@@ -128,6 +128,16 @@ class NoiseParams:
                           far flights +4, validation seed 0 −3 (it is under-confident already);
                           0.6 / 0.4 with ``thrust_dir_corr_s`` 0.015: 82.1 / 82.2 %; 1 with 0.01:
                           81.9 %; 1 / 3 alone: 80.7 / 77.8 %.
+      ``drag_per_s`` κ [1/s]  linear drag over the mass, beyond the paper: a = (T/m) b_z + g − κ v
+                          in every back-end (the KF's F and the graphs' motion prior; the wind the
+                          drag acts against is left to ``q_vel``). With the truth's motor speeds and
+                          b_z, what the paper's a leaves out of the truth's acceleration is mostly
+                          that drag: ``tune_estimators.py calibrate`` fits r_xy = −κ v_xy + c
+                          (``motion_residual_drag_fit_per_s``): 0.119 /s on validation seed 0 (the
+                          simulator's target: 0.25 N/(m/s) on 2 kg, 0.125; its mean wind 1.0 / 0.5
+                          m/s in x / y is the constant c, 0.13 / 0.05 m/s²); with it the vertical
+                          residual's low-frequency density falls 0.010 → 0.0014 m²/s³. *validation*
+                          (measured, not tuned): 0.12. 0 is the paper's model.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
       ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the
                           causal RPM lags by half its FFT window, and ω = k ΔΩ² is no dynamics).
@@ -368,6 +378,7 @@ class NoiseParams:
 
     q_pos: float = 1e-6
     q_vel: float = 0.003
+    drag_per_s: float = 0.12
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 300.0
@@ -431,7 +442,7 @@ class NoiseParams:
         from dataclasses import replace
 
         return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, rpm_staleness_scale=0.0,
-                       robust_huber_k=0.0, rpm_gate_ratio=0.0)
+                       robust_huber_k=0.0, rpm_gate_ratio=0.0, drag_per_s=0.0)
 
 
 def empty_measurement(t_s: float) -> np.void:

@@ -98,6 +98,23 @@ def test_motion_prior_jacobians(rng, couple):
     np.testing.assert_allclose(Jp[2], Jp1[0])
 
 
+def test_motion_prior_jacobians_with_drag(rng):
+    """The drag −κ v of the previous state: its Jacobians against numerical derivatives, and a
+    zero residual on x_k = F x_{k−1} + u with F's velocity terms Δt − κΔt²/2 and 1 − κΔt."""
+    xp, xn = random_states(rng, 3, 9), random_states(rng, 3, 9)
+    dt, s = rng.uniform(0.005, 0.05, 3), rng.uniform(8, 12, 3)
+    for i in range(3):
+        check_pair(lambda a, b: gf.motion_prior(a, b, dt[i:i + 1], s[i:i + 1], True, drag_per_s=0.4),
+                   xp[i:i + 1], xn[i:i + 1])
+    kappa, d = 0.4, dt[0]
+    a0 = s[0] * xp[0, 6:9] + np.array([0, 0, -9.81])
+    x = xp[:1].copy()
+    x[0, 0:3] = xp[0, 0:3] + xp[0, 3:6] * (d - 0.5 * kappa * d * d) + 0.5 * a0 * d * d
+    x[0, 3:6] = xp[0, 3:6] * (1 - kappa * d) + a0 * d
+    r, _, _ = gf.motion_prior(xp[:1], x, [d], [s[0]], drag_per_s=kappa)
+    np.testing.assert_allclose(r, 0, atol=1e-13)
+
+
 def test_motion_prior_is_zero_on_the_paper_model(rng):
     """x_k = F x_{k−1} + u with a = (T/m) b + g gives a zero residual."""
     xp = random_states(rng, 1, 9)

@@ -129,6 +129,31 @@ def test_graph_as_a_filter_reproduces_the_kf(flight):
     _assert_graph_filter_is_the_kf(flight, sf.synthetic_noise())
 
 
+def test_kf_prediction_with_drag_and_the_graph_filter_agree(flight):
+    """With linear drag κ (a = (T/m) b̂ + g − κ v): F = [[I, (Δt − κΔt²/2) I], [0, (1 − κΔt) I]],
+    u = [½ a₀ Δt², a₀ Δt] with a₀ the thrust and gravity; and the graph run as a filter still
+    reproduces the KF (the drag is in both models, so KF vs smoother stays one model)."""
+    kappa = 0.3
+    noise = sf.synthetic_noise(drag_per_s=kappa)
+    cond = InputConditioner(flight.vehicle, noise)
+    inp = flight.inputs()
+    kf = PaperKF(flight.vehicle, noise)
+    kf.step(cond(inp[0]))
+    kf.step(cond(inp[1]))  # a non-zero velocity to drag
+    x0, P0, b0 = kf.x.copy(), kf.P.copy(), kf.b.copy()
+    s2 = cond(inp[2])
+    dt = s2.t_s - inp[1].t_s
+    kf.predict(s2, dt)
+    T = flight.vehicle.thrust_coefficient * np.sum(np.asarray(inp[2].omega_rad_s) ** 2)
+    a0 = T / flight.vehicle.mass_kg * b0 + G
+    F = np.block([[np.eye(3), np.eye(3) * (dt - 0.5 * kappa * dt**2)], [np.zeros((3, 3)), np.eye(3) * (1 - kappa * dt)]])
+    Q = np.diag([noise.q_pos] * 3 + [noise.q_vel] * 3)
+    assert np.linalg.norm(x0[3:6]) > 1e-3
+    np.testing.assert_allclose(kf.x, F @ x0 + np.r_[0.5 * a0 * dt**2, a0 * dt], atol=1e-12)
+    np.testing.assert_allclose(kf.P, F @ P0 @ F.T + Q * dt, atol=1e-12)
+    _assert_graph_filter_is_the_kf(flight, noise)
+
+
 def _assert_graph_filter_is_the_kf(flight, noise) -> np.ndarray:
     """Run the KF and the fixed-lag graph on the KF's linear models over ``flight``; assert
     that every newest-state row (flags, estimates, σ, covariances) agrees; return the KF's rows."""
