@@ -107,19 +107,14 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     t = m["t_s"].astype(float)
     out: dict = {}
 
+    res = position_residuals(seq, m)
     pos = m[m["pos_valid"]]
-    tp = pos["t_s"].astype(float)
-    e = np.column_stack([pos["px"], pos["py"], pos["pz"]]) - seq.gt.state_at(tp).p
-    C = cov_from_upper(pos, "cov_p_")
-    ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2))
-    e, C = e[ok], C[ok]
+    ok = (np.isfinite(res.e).all(axis=1) & np.isfinite(res.C).all(axis=(1, 2)))[m["pos_valid"]]
+    sel = np.flatnonzero(m["pos_valid"])[ok]
+    e, C, ray, e_ray, s_ray = res.e[sel], res.C[sel], res.ray[sel], res.e_ray[sel], res.s_ray[sel]
     nis = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
-    ray = np.column_stack([pos["ray_x"], pos["ray_y"], pos["ray_z"]])[ok]
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    e_ray = np.einsum("ni,ni->n", e, ray)
-    s_ray = np.sqrt(np.einsum("ni,nij,nj->n", ray, C, ray))
     e_lat = e - e_ray[:, None] * ray
-    s_lat2 = 0.5 * (np.trace(C, axis1=1, axis2=2) - s_ray**2)
+    s_lat2 = res.s_lat[sel] ** 2
     out["pos_n"] = int(len(e))
     out["pos_rmse_m"] = np.sqrt(np.mean(e**2, axis=0))
     out["pos_sigma_median_m"] = np.median(np.sqrt(np.diagonal(C, axis1=1, axis2=2)), axis=0)
@@ -172,7 +167,7 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         sig = seq.rpm["rpm_sigma"][seq.rpm["valid"]].astype(float)
         out["rpm_sigma_written_p5 / p95"] = tuple(np.nanpercentile(sig, [5, 95])) if sig.size else (np.nan, np.nan)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
-    out.update(error_correlation_and_range_bias(seq, m))
+    out.update(error_correlation_and_range_bias(seq, m, res))
     out.update(motion_model_residual(seq))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
     return out
@@ -247,7 +242,35 @@ def _autocorr_on_chunk_grid(t: np.ndarray, z: np.ndarray, lags) -> np.ndarray:
     return np.array(out)
 
 
-def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray) -> dict:
+@dataclasses.dataclass
+class PositionResiduals:
+    """Every measurement row's position error against the truth, in world axes and along /
+    across its camera ray, with the written covariance (NaN where a row has none)."""
+
+    e: np.ndarray  # (N, 3) measured − true position [m]
+    truth: np.ndarray  # (N, 3) the true position [m]
+    C: np.ndarray  # (N, 3, 3) the written covariance [m²]
+    ray: np.ndarray  # (N, 3) unit camera ray in world axes
+    e_ray: np.ndarray  # (N,) the error along the ray [m]
+    s_ray: np.ndarray  # (N,) the covariance's σ along the ray [m]
+    s_lat: np.ndarray  # (N,) its σ per axis across the ray, √((tr C − σ_ray²) / 2) [m]
+
+
+def position_residuals(seq: Sequence, m: np.ndarray) -> PositionResiduals:
+    """:class:`PositionResiduals` of the rows ``m`` (all of them, valid or not)."""
+    truth = seq.gt.state_at(m["t_s"].astype(float)).p
+    ray = np.column_stack([m["ray_x"], m["ray_y"], m["ray_z"]]).astype(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        e = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float) - truth
+        C = cov_from_upper(m, "cov_p_")
+        s_ray = np.sqrt(np.einsum("ni,nij,nj->n", ray, C, ray))
+        s_lat = np.sqrt(0.5 * (np.trace(C, axis1=1, axis2=2) - s_ray**2))
+    return PositionResiduals(e=e, truth=truth, C=C, ray=ray, e_ray=np.einsum("ni,ni->n", e, ray), s_ray=s_ray,
+                             s_lat=s_lat)
+
+
+def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: PositionResiduals | None = None) -> dict:
     """How slow the position error is and how the range error grows with depth.
 
     The autocorrelation at ``AUTOCORR_LAGS`` chunks of the error along the camera ray and of its
@@ -258,15 +281,9 @@ def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray) -> dict:
     depth) of the selected, PnP and span positions in ``RANGE_BIAS_DEPTH_EDGES_M`` depth bins."""
     out: dict = {}
     t = m["t_s"].astype(float)
-    truth = seq.gt.state_at(t).p
-    ray = np.column_stack([m["ray_x"], m["ray_y"], m["ray_z"]]).astype(float)
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
-    e = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float) - truth
-    C = cov_from_upper(m, "cov_p_")
-    e_ray = np.einsum("ni,ni->n", e, ray)
+    res = position_residuals(seq, m) if res is None else res
+    truth, ray, e, e_ray, s_ray, s_lat = res.truth, res.ray, res.e, res.e_ray, res.s_ray, res.s_lat
     with np.errstate(invalid="ignore"):
-        s_ray = np.sqrt(np.einsum("ni,nij,nj->n", ray, C, ray))
-        s_lat = np.sqrt(0.5 * (np.trace(C, axis1=1, axis2=2) - s_ray**2))
         valid = m["pos_valid"].astype(bool)
         z_ray = np.where(valid, np.clip(e_ray / s_ray, -6, 6), np.nan)
         z_lat = np.where(valid, np.clip((e - e_ray[:, None] * ray)[:, 0] / s_lat, -6, 6), np.nan)
