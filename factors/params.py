@@ -342,7 +342,7 @@ class NoiseParams:
                     τ 0.05 s: 79.9 / 86.1 / 87.0, roll 1.41°). Before, 0.1 s, 0.5 (the b_z error's autocorrelation is 0.26–0.37 at
                     one chunk, ~0.1 at ten); batch roll/pitch RMSE 7.4/5.2° → 4.5/3.8° and
                     fixed-lag roll e/σ 2.2 → 1.4 at β = 0.
-      ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction or RPM-staleness term.
+      ``NoiseParams.paper()`` is the paper's KF exactly: no bias states, no thrust-direction or RPM-staleness term, no drag.
     Robust measurement loss (beyond the paper; the smoothers only: ``fixed-lag`` and ``batch``,
     never ``kf`` nor the graph run as the KF, ``GraphModel(kf_linear=True)``):
       ``robust_huber_k`` the Huber threshold on each measurement's Mahalanobis norm ‖W r‖, in
@@ -437,8 +437,8 @@ class NoiseParams:
 
     def paper(self) -> "NoiseParams":
         """These noises on the paper's model: white measurement noise (no bias states), every
-        motor speed taken as given (no consistency gate) and the KF's process noise exactly as
-        the paper's (no thrust-direction or RPM-staleness term)."""
+        motor speed taken as given (no consistency gate), no drag (a = (T/m) b_z + g) and the
+        KF's process noise exactly as the paper's (no thrust-direction or RPM-staleness term)."""
         from dataclasses import replace
 
         return replace(self, pos_bias_scale=0.0, bz_bias_scale=0.0, thrust_dir_corr_s=0.0, rpm_staleness_scale=0.0,
