@@ -77,6 +77,7 @@ class _Estimator:
     name = ""
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
+        noise = noise.for_vehicle(vehicle)  # the vehicle's drag unless the parameters set one
         self.vehicle, self.noise = vehicle, noise
         self.condition = InputConditioner(vehicle, noise)
         self.timing = StepTiming()
@@ -130,7 +131,7 @@ class KFEstimator(_Estimator):
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         super().__init__(vehicle, noise)
-        self.kf = PaperKF(vehicle, noise)
+        self.kf = PaperKF(vehicle, self.noise)
         # every row's float values and flag, grown by doubling (rows_from_values makes the records)
         self._values = np.empty((1024, ROW_VALUES))
         self._flags = np.zeros(1024, np.int8)

@@ -154,7 +154,7 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     windowed = st.rpm_window_s > 0
     inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
     r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear,
-                                      drag_per_s=noise.drag_per_s)
+                                      drag_per_s=noise.drag)
     r_m, (Jp_m, Jn_m) = gf.whiten(inv_sqrt_dt / np.sqrt(q_m), r_m, Jp_m, Jn_m)
     if model.kf_linear:
         u = kf_orientation_increment(x_prev[:, B], st.paper_rates, st.yaw, dt)
@@ -246,7 +246,7 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     """The models' mean prediction of the next states (N, D), for initial guesses."""
     dt = st.dt
     x = np.empty_like(x_prev)
-    a = st.specific_thrust[:, None] * x_prev[:, B] + GRAVITY_WORLD - noise.drag_per_s * x_prev[:, V]
+    a = st.specific_thrust[:, None] * x_prev[:, B] + GRAVITY_WORLD - noise.drag * x_prev[:, V]
     x[:, P] = x_prev[:, P] + x_prev[:, V] * dt[:, None] + 0.5 * a * (dt * dt)[:, None]
     x[:, V] = x_prev[:, V] + a * dt[:, None]
     if model.rotation == "torque":
@@ -738,7 +738,7 @@ def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray
     cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
                    noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
                    float(getattr(noise, "robust_huber_k", 0.0)), pb, bb, ps, noise.pos_bias_slow_tau_s,
-                   noise.pos_bias_slow_ratio, noise.drag_per_s], float)
+                   noise.pos_bias_slow_ratio, noise.drag], float)
     cv.setflags(write=False)
     return cv, block_rows(model, noise), lay.dim
 

@@ -367,6 +367,7 @@ class PaperKF:
     """The coupled position and orientation KFs; one :meth:`step` per chunk."""
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
+        noise = noise.for_vehicle(vehicle)
         self.vehicle, self.noise = vehicle, noise
         self.t: float | None = None
         self.pos_bias, self.bz_bias, self.pos_bias_slow = noise.pos_bias, noise.bz_bias, noise.pos_bias_slow
@@ -414,7 +415,7 @@ class PaperKF:
         Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
-                          n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, n.drag_per_s)
+                          n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, n.drag)
         if n.rpm_staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
@@ -466,7 +467,7 @@ class PaperKF:
                  n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
-                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag_per_s, out)
+                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag, out)
         self.t = s.t_s
         self.position_seen |= bool(s.pos_ok)
         return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)

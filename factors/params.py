@@ -130,14 +130,20 @@ class NoiseParams:
                           81.9 %; 1 / 3 alone: 80.7 / 77.8 %.
       ``drag_per_s`` κ [1/s]  linear drag over the mass, beyond the paper: a = (T/m) b_z + g − κ v
                           in every back-end (the KF's F and the graphs' motion prior; the wind the
-                          drag acts against is left to ``q_vel``). With the truth's motor speeds and
+                          drag acts against is left to ``q_vel``). None (the default): the
+                          vehicle's, ``VehicleConfig.drag_per_s`` (``linear_drag_n_s_m`` / mass in
+                          meta.toml; 0 when the log does not give it), which every estimator
+                          resolves when it is made (:meth:`for_vehicle`); the model functions read
+                          None as 0. With the truth's motor speeds and
                           b_z, what the paper's a leaves out of the truth's acceleration is mostly
                           that drag: ``tune_estimators.py calibrate`` fits r_xy = −κ v_xy + c
                           (``motion_residual_drag_fit_per_s``): 0.119 /s on validation seed 0 (the
                           simulator's target: 0.25 N/(m/s) on 2 kg, 0.125; its mean wind 1.0 / 0.5
                           m/s in x / y is the constant c, 0.13 / 0.05 m/s²); with it the vertical
-                          residual's low-frequency density falls 0.010 → 0.0014 m²/s³. *validation*
-                          (measured, not tuned): 0.12. 0 is the paper's model.
+                          residual's low-frequency density falls 0.010 → 0.0014 m²/s³. Measured,
+                          not tuned; the figures in the README were run at 0.12 (the simulator
+                          now writes its 0.25 N/(m/s) into meta.toml: κ = 0.125). 0 is the paper's
+                          model.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
       ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the
                           causal RPM lags by half its FFT window, and ω = k ΔΩ² is no dynamics).
@@ -378,7 +384,7 @@ class NoiseParams:
 
     q_pos: float = 1e-6
     q_vel: float = 0.003
-    drag_per_s: float = 0.12
+    drag_per_s: float | None = None
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
     q_rate: float = 300.0
@@ -414,6 +420,17 @@ class NoiseParams:
     pos_scatter_window_s: float = 0.3
     pos_scatter_min_points: int = 8
     pos_scatter_min_scale: float = 0.2
+
+    @property
+    def drag(self) -> float:
+        """κ [1/s] as the model functions use it: ``drag_per_s``, 0 when unresolved (None)."""
+        return 0.0 if self.drag_per_s is None else float(self.drag_per_s)
+
+    def for_vehicle(self, vehicle) -> "NoiseParams":
+        """These parameters with ``drag_per_s`` resolved: the vehicle's κ when None."""
+        from dataclasses import replace
+
+        return self if self.drag_per_s is not None else replace(self, drag_per_s=float(vehicle.drag_per_s))
 
     @property
     def pos_bias(self) -> bool:

@@ -35,6 +35,8 @@ brackets; frames as in :mod:`propsense.frames`):
     hub_diagonal_m = 0.5                # hub-to-hub distance across the diagonal [m]
     propeller_radius_m = 0.127
     blades = 2
+    linear_drag_n_s_m = 0.25            # optional: linear drag k [N/(m/s)], F = −k v; the
+                                        # estimators' motion model uses k/m (absent: none, the paper's)
 
     [[vehicle.motors]]                  # one table per motor; ids 1..4
     id = 1
@@ -107,6 +109,12 @@ class VehicleConfig:
     propeller_radius_m: float
     blades: int
     motors: tuple[Motor, ...]
+    linear_drag_n_s_m: float | None = None  # k [N/(m/s)] of F = −k v; None: not known
+
+    @property
+    def drag_per_s(self) -> float:
+        """κ = k / m [1/s], the drag the estimators' motion model uses (0 when not known)."""
+        return 0.0 if self.linear_drag_n_s_m is None else self.linear_drag_n_s_m / self.mass_kg
 
     def motor_ids(self) -> list[int]:
         return [m.id for m in self.motors]
@@ -257,7 +265,10 @@ def parse_meta(data: dict, path: Path) -> FlightLogMeta:
         propeller_radius_m=veh.number("propeller_radius_m", positive=True),
         blades=veh.integer("blades", positive=True),
         motors=tuple(sorted(motors, key=lambda m: m.id)),
+        linear_drag_n_s_m=None if "linear_drag_n_s_m" not in veh.table else veh.number("linear_drag_n_s_m"),
     )
+    if vehicle.linear_drag_n_s_m is not None and vehicle.linear_drag_n_s_m < 0:
+        raise ConfigError(f"field 'vehicle.linear_drag_n_s_m' must be >= 0, got {vehicle.linear_drag_n_s_m!r}", path)
     known = {"format_version", "events", "camera", "extrinsics", "vehicle"}
     extra = {k: v for k, v in data.items() if k not in known}
     return FlightLogMeta(camera=camera, T_fcu_camera=T_fcu_camera, vehicle=vehicle, events=events, extra=extra)
@@ -298,6 +309,8 @@ def meta_to_dict(meta: FlightLogMeta) -> dict:
             "motors": [{"id": m.id, "position_m": list(m.position_m), "spin": m.spin} for m in v.motors],
         },
     }
+    if v.linear_drag_n_s_m is not None:
+        out["vehicle"]["linear_drag_n_s_m"] = v.linear_drag_n_s_m
     out.update(meta.extra)
     return out
 

@@ -142,4 +142,5 @@ def vehicle_config(params: QuadrotorParams, k_roll: float, k_pitch: float) -> Ve
         propeller_radius_m=params.propeller_radius_m,
         blades=params.blades,
         motors=motors,
+        linear_drag_n_s_m=float(params.drag_linear),
     )

@@ -11,7 +11,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_flight as sf  # noqa: E402
 
-from factors import FixedLagEstimator, GraphModel, KFEstimator  # noqa: E402
+from factors import BatchEstimator, FixedLagEstimator, GraphModel, KFEstimator  # noqa: E402
 from factors.inputs import InputConditioner  # noqa: E402
 from factors.kf import PaperKF  # noqa: E402
 from factors.models import yaw_free_attitude  # noqa: E402
@@ -254,3 +254,15 @@ def test_compiled_kf_update_is_the_textbook_update():
         _update3(x2, P2, z, R, 0, bias, slow)
         np.testing.assert_allclose(x2, x_ref, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(P2, P_ref, rtol=1e-10, atol=1e-12)
+
+
+def test_estimators_take_the_vehicles_drag_unless_the_parameters_set_one(flight):
+    """``NoiseParams.drag_per_s`` None (the default) is the vehicle's k / m in every back-end;
+    a value given is kept (0 is the paper's model)."""
+    veh = replace(flight.vehicle, linear_drag_n_s_m=0.3)
+    kappa = 0.3 / veh.mass_kg
+    for make in (KFEstimator, FixedLagEstimator, BatchEstimator):
+        assert make(veh, sf.synthetic_noise(drag_per_s=None)).noise.drag_per_s == pytest.approx(kappa)
+        assert make(veh, sf.synthetic_noise(drag_per_s=0.0)).noise.drag_per_s == 0.0
+    assert PaperKF(veh, sf.synthetic_noise(drag_per_s=None)).noise.drag == pytest.approx(kappa)
+    assert PaperKF(flight.vehicle, sf.synthetic_noise(drag_per_s=None)).noise.drag == 0.0

@@ -34,6 +34,8 @@ def test_motor_sides_follow_flu_body_frame(tmp_path, minimal_meta):
         (lambda d: d["vehicle"]["motors"][1].__setitem__("spin", "left"), "vehicle.motors[1].spin"),
         (lambda d: d["extrinsics"].__setitem__("t_fcu_camera", [0, 0]), "extrinsics.t_fcu_camera"),
         (lambda d: d.pop("events"), "events"),
+        (lambda d: d["vehicle"].__setitem__("linear_drag_n_s_m", -0.1), "vehicle.linear_drag_n_s_m"),
+        (lambda d: d["vehicle"].__setitem__("linear_drag_n_s_m", "some"), "vehicle.linear_drag_n_s_m"),
     ],
 )
 def test_bad_field_is_named(tmp_path, minimal_meta, mutate, field):
@@ -51,3 +53,15 @@ def test_missing_and_invalid_toml_files(tmp_path):
     (tmp_path / "meta.toml").write_text("[camera\nwidth=")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_meta(tmp_path)
+
+
+def test_linear_drag_is_optional_and_round_trips(tmp_path, minimal_meta):
+    """Absent: not known, and the estimators' drag κ is 0 (the paper's model); given: κ = k / m,
+    written back by meta_to_dict."""
+    v = parse_meta(minimal_meta, tmp_path / "meta.toml").vehicle
+    assert v.linear_drag_n_s_m is None and v.drag_per_s == 0.0
+    minimal_meta["vehicle"]["linear_drag_n_s_m"] = 0.25
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    assert meta.vehicle.drag_per_s == pytest.approx(0.25 / meta.vehicle.mass_kg)
+    write_meta(meta, tmp_path / "meta.toml")
+    assert load_meta(tmp_path).vehicle.linear_drag_n_s_m == 0.25
