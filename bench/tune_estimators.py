@@ -626,7 +626,9 @@ def main(argv=None) -> int:
     noise = OLD_NOISE if args.old else PREVIOUS_NOISE if args.previous else factors.NoiseParams()
     if args.set:
         noise = dataclasses.replace(noise, **{k: float(v) for k, v in (s.split("=", 1) for s in args.set)})
-    print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" for f in dataclasses.fields(noise)))
+    # drag_per_s None: each log's vehicle gives it (NoiseParams.for_vehicle)
+    print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" if getattr(noise, f.name) is not None
+                                    else f"{f.name}=the vehicle's" for f in dataclasses.fields(noise)))
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
         if args.command == "fit":
