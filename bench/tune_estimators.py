@@ -201,10 +201,10 @@ def motion_model_residual(seq: Sequence, dt: float = 0.01) -> dict:
     r, v = r[ok], st.v[ok]
     out: dict = {"motion_residual_mean_m_s2_xyz": r.mean(axis=0), "motion_residual_sd_m_s2_xyz": r.std(axis=0)}
     rc = r - r.mean(axis=0)
-    acf = [np.mean(rc[:-k] * rc[k:], axis=0) / np.mean(rc**2, axis=0) for k in (int(round(L / dt)) for L in MOTION_RESIDUAL_LAGS_S)]
+    lag_steps = [int(round(L / dt)) for L in MOTION_RESIDUAL_LAGS_S]
     lags = "/".join(f"{L:g}" for L in MOTION_RESIDUAL_LAGS_S)
     for i, axis in enumerate("xyz"):
-        out[f"motion_residual_autocorr_{axis}_at_{lags}_s"] = np.array([a[i] for a in acf])
+        out[f"motion_residual_autocorr_{axis}_at_{lags}_s"] = _autocorr_on_chunk_grid(t[ok], rc[:, i:i + 1], lag_steps)
     nb = int(round(MOTION_RESIDUAL_BLOCK_S / dt))
     blocks = rc[: len(rc) // nb * nb].reshape(-1, nb, 3).mean(axis=1)
     out[f"motion_residual_density_m2_s3_xyz ({MOTION_RESIDUAL_BLOCK_S:g} s blocks)"] = (
