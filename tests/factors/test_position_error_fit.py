@@ -126,3 +126,14 @@ def test_weighted_fit_recovers_known_coefficients():
     e, c_geom, v, tilt2 = synthetic(20000, rng)
     got = tune.fit_position_error_model(e, c_geom, v, tilt2, weighted_iterations=3)
     assert_recovers_the_model(got)
+
+
+def test_commands_print_the_default_noise_and_name_a_missing_log(tmp_path, capsys):
+    """Every command first prints the NoiseParams it runs with (drag_per_s None reads "the
+    vehicle's", not a format error), then a missing log is a PropsenseError naming the path."""
+    from propsense.errors import PropsenseError
+
+    with pytest.raises(PropsenseError, match="nowhere"):
+        tune.main(["evaluate", str(tmp_path / "nowhere"), str(tmp_path / "fe")])
+    header = capsys.readouterr().out
+    assert "drag_per_s=the vehicle's" in header and "q_vel=0.003" in header
