@@ -128,6 +128,10 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     # heavy tails of mismatched ellipses); the mean when s = mean(NIS)/3.
     out["pos_scale_median"] = float(np.median(nis) / 2.366)
     out["pos_scale_mean"] = float(np.mean(nis) / 3.0)
+    for w in POSITION_WINDOW_MEAN_S:
+        # what measurement averaging alone can reach over w: against pos_rmse_m / sqrt(n)
+        mean_e = information_weighted_window_mean(t[sel], e, C, w)
+        out[f"pos_info_mean_rms_m_xyz ({w:g} s windows)"] = np.sqrt(np.mean(mean_e**2, axis=0))
 
     bz = m[m["bz_valid"]]
     tb = bz["t_s"].astype(float)
@@ -172,6 +176,9 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     out.update(camera_frame_diagnosis(seq, pos[ok]))
     return out
 
+
+#: Windows [s] of the information-weighted mean position error ``calibrate`` prints.
+POSITION_WINDOW_MEAN_S = (0.5, 2.0)
 
 #: Lags [s] of the motion-model residual's autocorrelation, and the block length [s] whose
 #: mean's variance gives its low-frequency density.
@@ -240,6 +247,27 @@ def _autocorr_on_chunk_grid(t: np.ndarray, z: np.ndarray, lags) -> np.ndarray:
         g = np.isfinite(a) & np.isfinite(b)
         out.append(float(np.mean(a[g] * b[g]) / var) if g.sum() > 10 else float("nan"))
     return np.array(out)
+
+
+def information_weighted_window_mean(t: np.ndarray, e: np.ndarray, C: np.ndarray, window_s: float) -> np.ndarray:
+    """The information-weighted mean (Σ C⁻¹)⁻¹ Σ C⁻¹ e of the errors ``e`` (N, 3) with covariances
+    ``C`` (N, 3, 3) over each run of consecutive rows whose stamps ``t`` span less than
+    ``window_s``, one window starting at every row (the rows sorted by time); (M, 3).
+
+    This is the error a smoother left with the measurements alone (no motion model) would keep
+    over that window, weighting each row by the covariance it was given: white errors average
+    down as 1/√n, a slow error (a bias that lasts the window) does not; and where the weights
+    favour the rows whose errors are slow, it stays above the plain mean's."""
+    if len(t) == 0:
+        return np.empty((0, 3))
+    W = np.linalg.inv(C)
+    cW = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(W, axis=0)])
+    cWe = np.concatenate([np.zeros((1, 3)), np.cumsum(np.einsum("nij,nj->ni", W, e), axis=0)])
+    start = np.arange(len(t))
+    end = np.searchsorted(t, t + window_s - 1e-9)  # rows start..end-1 lie inside
+    full = t[np.minimum(end, len(t)) - 1] - t >= 0.5 * window_s  # the window mostly filled
+    start, end = start[full], end[full]
+    return np.linalg.solve(cW[end] - cW[start], (cWe[end] - cWe[start])[..., None])[..., 0]
 
 
 @dataclasses.dataclass

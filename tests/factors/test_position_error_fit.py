@@ -137,3 +137,28 @@ def test_commands_print_the_default_noise_and_name_a_missing_log(tmp_path, capsy
         tune.main(["evaluate", str(tmp_path / "nowhere"), str(tmp_path / "fe")])
     header = capsys.readouterr().out
     assert "drag_per_s=the vehicle's" in header and "q_vel=0.003" in header
+
+
+def test_information_weighted_window_mean_averages_white_errors_and_keeps_a_bias():
+    """White errors with the covariance they are given average down as 1/√n over a window of n
+    rows (within the RMS's sampling spread over ~4000 windows); a bias that lasts the window
+    stays whole; the weights are the given covariances' information."""
+    rng = np.random.default_rng(3)
+    n, dt = 4000, 0.01
+    t = np.arange(n) * dt
+    sig = np.array([0.01, 0.02, 0.10])
+    C = np.broadcast_to(np.diag(sig**2), (n, 3, 3)).copy()
+    e = rng.normal(size=(n, 3)) * sig
+    m = tune.information_weighted_window_mean(t, e, C, 0.5)
+    assert np.allclose(np.sqrt(np.mean(m**2, axis=0)), sig / np.sqrt(50), rtol=0.15)
+    bias = np.array([0.003, -0.002, 0.0])
+    m = tune.information_weighted_window_mean(t, e + bias, C, 0.5)
+    assert np.allclose(m[:, :2].mean(axis=0), bias[:2], atol=3 * sig[:2].max() / np.sqrt(50 * 40))
+    # half the rows 100× less certain in x: the mean is the certain rows' (their error only)
+    C2 = C.copy()
+    C2[1::2, 0, 0] *= 1e4
+    e2 = e.copy()
+    e2[1::2, 0] += 1.0  # a gross error where the covariance says so
+    m = tune.information_weighted_window_mean(t, e2, C2, 0.5)
+    assert np.sqrt(np.mean(m[:, 0] ** 2)) < 2 * sig[0] / np.sqrt(25)
+    assert tune.information_weighted_window_mean(t[:0], e[:0], C[:0], 0.5).shape == (0, 3)
