@@ -43,23 +43,24 @@ from propsense.errors import PropsenseError  # noqa: E402
 CASES = ("measured", "truth position", "truth b_z", "truth RPM", "all truth")
 
 
-def with_truth_positions(measurements: np.ndarray, p_true: np.ndarray) -> np.ndarray:
-    """A copy of ``measurements`` (``MEASUREMENT_DTYPE``) whose valid position rows hold ``p_true``
-    (N, 3) where it is finite; nothing else changes."""
+def _with_truth_columns(measurements: np.ndarray, valid: str, columns: tuple[str, ...], truth: np.ndarray) -> np.ndarray:
+    """A copy of ``measurements`` whose rows flagged ``valid`` hold ``truth`` (N, len(columns)) in
+    ``columns`` where it is finite; nothing else changes."""
     out = measurements.copy()
-    rows = out["pos_valid"].astype(bool) & np.isfinite(p_true).all(axis=1)
-    for i, c in enumerate(("px", "py", "pz")):
-        out[c][rows] = p_true[rows, i]
+    rows = out[valid].astype(bool) & np.isfinite(truth).all(axis=1)
+    for i, c in enumerate(columns):
+        out[c][rows] = truth[rows, i]
     return out
+
+
+def with_truth_positions(measurements: np.ndarray, p_true: np.ndarray) -> np.ndarray:
+    """``measurements`` (``MEASUREMENT_DTYPE``) with the valid positions replaced by ``p_true`` (N, 3)."""
+    return _with_truth_columns(measurements, "pos_valid", ("px", "py", "pz"), p_true)
 
 
 def with_truth_bz(measurements: np.ndarray, bz_true: np.ndarray) -> np.ndarray:
-    """A copy of ``measurements`` whose valid b_z rows hold ``bz_true`` (N, 3) where it is finite."""
-    out = measurements.copy()
-    rows = out["bz_valid"].astype(bool) & np.isfinite(bz_true).all(axis=1)
-    for i, c in enumerate(("bz_x", "bz_y", "bz_z")):
-        out[c][rows] = bz_true[rows, i]
-    return out
+    """``measurements`` with the valid b_z rows replaced by ``bz_true`` (N, 3)."""
+    return _with_truth_columns(measurements, "bz_valid", ("bz_x", "bz_y", "bz_z"), bz_true)
 
 
 def with_truth_rpm(rpm_rows: np.ndarray, rpm_true: np.ndarray) -> np.ndarray:
