@@ -12,8 +12,8 @@ Cases, each printed as RMSE per axis and the NEES in band per back-end:
   at its stamp;
 - ``truth b_z``: every valid b_z row's ``bz_x, bz_y, bz_z`` by the true body z-axis;
 - ``truth RPM``: every valid RPM row's ``rpm`` (and ``rpm_raw``) by the true motor speed at its
-  stamp ``t_s`` (the FFT window's centre), each tracked propeller matched to the motor whose
-  true hub pixel is nearest (within two propeller radii);
+  stamp ``t_s`` (the FFT window's centre), each tracked propeller matched to its motor as the
+  RPM evaluation matches it (``eval.sequence.truth_rpm_of_rows``);
 - ``all truth``: the three together.
 
 Only the values change: every covariance, validity flag and stamp stays the frontend's, so a case
@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import tune_estimators as T  # noqa: E402
 
 import factors  # noqa: E402
-from eval.truth import match_to_motors  # noqa: E402
+from eval.sequence import truth_rpm_of_rows  # noqa: E402
 from propsense.errors import PropsenseError  # noqa: E402
 
 CASES = ("measured", "truth position", "truth b_z", "truth RPM", "all truth")
@@ -73,17 +73,6 @@ def with_truth_rpm(rpm_rows: np.ndarray, rpm_true: np.ndarray) -> np.ndarray:
     return out
 
 
-def truth_rpm_of_rows(seq: T.Sequence) -> np.ndarray:
-    """The true motor speed at each RPM row's stamp, its propeller matched to the nearest true hub
-    pixel within two propeller radii; NaN where none is."""
-    t = seq.rpm["t_s"].astype(float)
-    hubs = seq.gt.hubs_px_at(t)
-    with np.errstate(invalid="ignore"):
-        gate = 2.0 * np.nanmax(seq.gt.propeller_radius_px_at(t), axis=1)
-    motor = match_to_motors(np.column_stack([seq.rpm["u_px"], seq.rpm["v_px"]]).astype(float), hubs, gate)
-    return seq.gt.rpm_at(t, motor)
-
-
 def case_sequence(seq: T.Sequence, case: str) -> T.Sequence:
     """``seq`` with the inputs of ``case`` (one of ``CASES``) replaced by the truth."""
     m, rpm = seq.measurements, seq.rpm
@@ -93,7 +82,7 @@ def case_sequence(seq: T.Sequence, case: str) -> T.Sequence:
     if case in ("truth b_z", "all truth"):
         m = with_truth_bz(m, T.truth_bz(seq.gt, t))
     if case in ("truth RPM", "all truth"):
-        rpm = with_truth_rpm(rpm, truth_rpm_of_rows(seq))
+        rpm = with_truth_rpm(rpm, truth_rpm_of_rows(rpm, seq.gt)[1])
     return dataclasses.replace(seq, measurements=m, rpm=rpm)
 
 

@@ -255,14 +255,21 @@ def _read_timing(run_dir: Path, detectors: list[str]) -> tuple[TimingResult, flo
 # --------------------------------------------------------------------------- RPM
 
 
+def truth_rpm_of_rows(rows: np.ndarray, gt: GroundTruth) -> tuple[np.ndarray, np.ndarray]:
+    """For ``rpm.csv`` rows: the motor column each row's propeller is (the nearest true hub within
+    ``MATCH_GATE_RADII`` of its propeller radius at the row's ``t_s``; −1 when none is) and that
+    motor's true RPM at ``t_s`` (NaN where there is none)."""
+    t = rows["t_s"].astype(float)
+    gate = MATCH_GATE_RADII * gt.propeller_radius_px_at(t)
+    idx = match_to_motors(np.column_stack([rows["u_px"], rows["v_px"]]).astype(float), gt.hubs_px_at(t), gate)
+    return idx, gt.rpm_at(t, idx)
+
+
 def evaluate_rpm(detector: str, rpm: np.ndarray, gt: GroundTruth, t_start_s: float, t_end_s: float) -> RpmResult:
     """RPM accuracy of one detector's ``rpm.csv`` rows (see the module docstring)."""
     rows = rpm[rpm["valid"] & np.isfinite(rpm["rpm"]) & (rpm["t_s"] >= t_start_s + M.WARMUP_S)]
     t = rows["t_s"].astype(float)
-    hubs = gt.hubs_px_at(t)
-    gate = MATCH_GATE_RADII * gt.propeller_radius_px_at(t)
-    idx = match_to_motors(np.column_stack([rows["u_px"], rows["v_px"]]).astype(float), hubs, gate)
-    truth = gt.rpm_at(t, idx)
+    idx, truth = truth_rpm_of_rows(rows, gt)
     keep = (idx >= 0) & np.isfinite(truth)
     n_unmatched = int(np.sum(idx < 0))
     rows, t, idx, truth = rows[keep], t[keep], idx[keep], truth[keep]
@@ -467,5 +474,5 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
 __all__ = [
     "DETECTORS", "BACKENDS", "STATE_COMPONENTS", "PropMetrics", "RpmResult", "StateResult", "RecallSamples",
     "PositionErrors", "MeasurementResult", "TimingResult", "SequenceResult", "evaluate_sequence", "evaluate_rpm",
-    "evaluate_state", "evaluate_recall", "evaluate_measurements",
+    "evaluate_state", "evaluate_recall", "evaluate_measurements", "truth_rpm_of_rows",
 ]
