@@ -265,7 +265,7 @@ def information_weighted_window_mean(t: np.ndarray, e: np.ndarray, C: np.ndarray
     cWe = np.concatenate([np.zeros((1, 3)), np.cumsum(np.einsum("nij,nj->ni", W, e), axis=0)])
     start = np.arange(len(t))
     end = np.searchsorted(t, t + window_s - 1e-9)  # rows start..end-1 lie inside
-    full = t[np.minimum(end, len(t)) - 1] - t >= 0.5 * window_s  # the window mostly filled
+    full = t[end - 1] - t >= 0.5 * window_s  # the window mostly filled (end > start: a row is in its own)
     start, end = start[full], end[full]
     return np.linalg.solve(cW[end] - cW[start], (cWe[end] - cWe[start])[..., None])[..., 0]
 
