@@ -51,7 +51,7 @@ from propsense.estimation import backend_file_stem, run_backend
 from propsense.flightlog import FlightLog
 from propsense.frames import GRAVITY_WORLD, quat_to_rotmat, slerp_quat
 from propsense.io.tables import read_table
-from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, cov_from_upper
+from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS, cov_from_upper
 
 #: The first defaults (tuned on synthetic measurements), for comparison (``--old``).
 OLD_NOISE = factors.NoiseParams(
@@ -86,7 +86,7 @@ def load(log_dir: Path, fe_dir: Path) -> Sequence:
         t_start = float(json.loads(timing.read_text()).get("t_start_s", t_start) or t_start)
     return Sequence(
         name=Path(log_dir).name, log=log, gt=gt,
-        rpm=read_table(fe_dir / "rpm.csv", RPM_DTYPE),
+        rpm=read_table(fe_dir / "rpm.csv", RPM_DTYPE, RPM_LATER_COLUMNS),
         detections=read_table(fe_dir / "detections.csv", DETECTION_DTYPE),
         measurements=read_table(fe_dir / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS),
         t_start_s=t_start,

@@ -31,7 +31,7 @@ from propsense.events import DEFAULT_CHUNK_US
 from propsense.flightlog import FlightLog
 from propsense.io.tables import read_table
 from propsense.records import (DETECTION_DTYPE, ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS, MEASUREMENT_DTYPE,
-                               MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, pv_covariance)
+                               MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS, pv_covariance)
 
 from . import metrics as M
 from .truth import GroundTruth, match_to_motors
@@ -438,7 +438,7 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
     for det in DETECTORS:
         fdir = run_dir / f"frontend_{det}"
         if (fdir / "rpm.csv").is_file():
-            rpm_results[det] = evaluate_rpm(det, read_table(fdir / "rpm.csv", RPM_DTYPE), gt, t_start_s, t_end_s)
+            rpm_results[det] = evaluate_rpm(det, read_table(fdir / "rpm.csv", RPM_DTYPE, RPM_LATER_COLUMNS), gt, t_start_s, t_end_s)
             if rpm_results[det].n == 0:
                 notes.append(f"{det}: rpm.csv has no valid row matched to a motor after the warm-up")
         else:

@@ -18,7 +18,7 @@ from propsense.errors import PropsenseError
 from propsense.events import DEFAULT_CHUNK_US
 from propsense.flightlog import FlightLog
 from propsense.io.tables import read_table
-from propsense.records import DETECTION_DTYPE, RPM_DTYPE
+from propsense.records import DETECTION_DTYPE, RPM_DTYPE, RPM_LATER_COLUMNS
 
 from .metrics import WARMUP_S
 from .sequence import SequenceResult
@@ -62,7 +62,7 @@ def render_video(res: SequenceResult, path: str | Path, detector: str = "cc", ma
     if not (fdir / "detections.csv").is_file():
         raise PropsenseError(f"no detections.csv for detector {detector}; cannot annotate the video", fdir)
     det = read_table(fdir / "detections.csv", DETECTION_DTYPE)
-    rpm = read_table(fdir / "rpm.csv", RPM_DTYPE) if (fdir / "rpm.csv").is_file() else np.zeros(0, RPM_DTYPE)
+    rpm = read_table(fdir / "rpm.csv", RPM_DTYPE, RPM_LATER_COLUMNS) if (fdir / "rpm.csv").is_file() else np.zeros(0, RPM_DTYPE)
     live = _live_rpm_lookup(rpm)
     log = FlightLog(res.log_dir)
     gt = GroundTruth(log)

@@ -224,6 +224,7 @@ class Frontend:
             vehicle.blades, cfg.rpm_bin_us, cfg.rpm_window_ms, cfg.rpm_method, cfg.rpm_zero_pad, cfg.rpm_min,
             cfg.rpm_max, cfg.rpm_min_window_events, cfg.rpm_min_peak_ratio, cfg.rpm_kf_process_rpm_per_sqrt_s,
             cfg.rpm_kf_measurement_sigma_rpm, cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after, roi=cfg.rpm_roi,
+            peak_sigma_scale=cfg.rpm_peak_sigma_scale,
         )
         n_hist = int(np.ceil(self.rpm_bank.window_s / 0.005)) + 4  # chunks of >= 5 ms back to the window centre
         # (t, u, v) of each propeller's last n_hist tracked rows, a ring per propeller; _hist_n
@@ -368,18 +369,18 @@ class Frontend:
         if chunk.t_end_us - self._t_first_us < bank.n_window * bank.bin_us or self.n_chunks % self.config.rpm_every:
             return np.zeros(0, dtype=RPM_DTYPE)
         pids = sorted(self._ever_tracked)
-        t_c, t_avail, raws = bank.measure_all([p - 1 for p in pids], chunk.t_end_us)
+        t_c, t_avail, raws, raw_sigmas = bank.measure_all([p - 1 for p in pids], chunk.t_end_us)
         uv = _positions_at(self._hist, self._hist_n, np.asarray(pids, dtype=np.int64), t_c).tolist()
         max_age = self.config.rpm_max_predict_ms * 1e-3 + 1e-9
         records = []
         n_valid = 0
-        for pid, raw, (u, v) in zip(pids, raws.tolist(), uv):
+        for pid, raw, raw_sigma, (u, v) in zip(pids, raws.tolist(), raw_sigmas.tolist(), uv):
             kf = bank.kf[pid - 1]
-            accepted = kf.update(t_c, raw)
+            accepted = kf.update(t_c, raw, raw_sigma)
             fresh = kf.initialised and (t_c - kf.t_last_accept) <= max_age
             valid = bool(fresh and (accepted or not math.isfinite(raw)))
             n_valid += valid
-            records.append((t_c, t_avail, pid, u, v, raw, kf.x, kf.sigma, valid))
+            records.append((t_c, t_avail, pid, u, v, raw, kf.x, kf.sigma, valid, raw_sigma))
         out = np.array(records, dtype=RPM_DTYPE) if records else np.zeros(0, dtype=RPM_DTYPE)
         self.n_rpm_rows += len(out)
         self.n_rpm_valid += n_valid

@@ -22,7 +22,7 @@ from .estimation import BACKENDS, backend_file_stem, run_backend
 from .flightlog import FlightLog
 from .io.tables import read_table, write_table
 from .io.trajectory import write_tum
-from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE
+from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS
 
 DETECTORS = ("cc", "hdbscan")
 FRONTEND_FILES = ("rpm.csv", "detections.csv", "measurements.csv")
@@ -66,7 +66,7 @@ def load_frontend_outputs(path: Path):
     if missing:
         raise PropsenseError(f"frontend output {missing[0]} not found; run `propsense frontend` first", path)
     return (
-        read_table(path / "rpm.csv", RPM_DTYPE),
+        read_table(path / "rpm.csv", RPM_DTYPE, RPM_LATER_COLUMNS),
         read_table(path / "detections.csv", DETECTION_DTYPE),
         read_table(path / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS),
     )

@@ -10,7 +10,9 @@ at what instant it is stamped.
     the latency is ``t_avail_s - t_s``); ``prop_id`` 1..4 numbered from the image's top-right
     quadrant anticlockwise as in the paper; ``u_px, v_px`` the propeller's centre in the
     image; ``rpm_raw`` the FFT peak converted to RPM (NaN when no valid peak);
-    ``rpm`` the RPM Kalman filter's estimate; ``rpm_sigma`` its 1σ; ``valid``.
+    ``rpm`` the RPM Kalman filter's estimate; ``rpm_sigma`` its 1σ; ``valid``;
+    ``rpm_raw_sigma`` the 1σ of ``rpm_raw`` from its spectral peak's height over the noise
+    floor (added later: a file without it reads with NaN there, ``RPM_LATER_COLUMNS``).
 
 ``DETECTION_DTYPE`` (``detections.csv``) — one row per tracked propeller per chunk, stamped
     at the chunk's centre: centre, ellipse (semi-axes in px, angle in degrees as OpenCV),
@@ -47,9 +49,10 @@ import numpy as np
 RPM_DTYPE = np.dtype(
     [
         ("t_s", "f8"), ("t_avail_s", "f8"), ("prop_id", "i1"), ("u_px", "f4"), ("v_px", "f4"),
-        ("rpm_raw", "f8"), ("rpm", "f8"), ("rpm_sigma", "f8"), ("valid", "?"),
+        ("rpm_raw", "f8"), ("rpm", "f8"), ("rpm_sigma", "f8"), ("valid", "?"), ("rpm_raw_sigma", "f8"),
     ]
 )
+RPM_LATER_COLUMNS = ("rpm_raw_sigma",)
 
 DETECTION_DTYPE = np.dtype(
     [

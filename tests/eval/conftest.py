@@ -163,10 +163,10 @@ def write_run(run_dir: Path, log_dir: Path, detectors=("cc", "hdbscan"), backend
                 u, vv = uv[k, j] + rng.normal(0, 0.5, 2)
                 pid = int(quadrant_id(u, vv, *uv[k].mean(axis=0)))
                 err = RPM_OFFSET[m] if t >= 0.3 else 5000.0  # warm-up rows are wildly wrong
-                rows.append((t, t + 0.01, pid, u, vv, rpm_gt[k, j] + err + 7.0, rpm_gt[k, j] + err, 20.0, True))
+                rows.append((t, t + 0.01, pid, u, vv, rpm_gt[k, j] + err + 7.0, rpm_gt[k, j] + err, 20.0, True, 20.0))
             if k % 10 == 5:  # an invalid row and a false track far from every hub
-                rows.append((t, t + 0.01, 1, uv[k, 0, 0], uv[k, 0, 1], np.nan, 99999.0, 1.0, False))
-                rows.append((t, t + 0.01, 3, 2.0, 2.0, 0.0, 20000.0, 1.0, True))
+                rows.append((t, t + 0.01, 1, uv[k, 0, 0], uv[k, 0, 1], np.nan, 99999.0, 1.0, False, np.nan))
+                rows.append((t, t + 0.01, 3, 2.0, 2.0, 0.0, 20000.0, 1.0, True, 1.0))
         rec = np.array(rows, dtype=RPM_DTYPE)
         write_table(fdir / "rpm.csv", rec)
         drows = []
