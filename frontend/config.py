@@ -119,11 +119,10 @@ class FrontendConfig:
     rpm_min_window_events: int = 300  # [events] in the ROI over the window for a valid peak
     rpm_min_peak_ratio: float = 5.0  # peak magnitude over the band's median magnitude for a valid peak (4: far
     #                                  disks of few events gave band-floor peaks, ~1600 RPM, on validation)
-    rpm_kf_process_rpm_per_sqrt_s: float = 100.0  # [RPM/√s] random-walk process noise density (300 before the
-    #                                               per-row σ: RPM error on the tuning flights 0.80 → 0.65 %, smoothed 0.68 → 0.47 %)
-    rpm_kf_measurement_sigma_rpm: float = 30.0  # [RPM] 1σ of one raw FFT measurement when rpm_peak_sigma_scale is 0
-    rpm_peak_sigma_scale: float = 2.5  # each raw RPM's 1σ = this · 60 / (blades · window · peak ratio)
-    #                                    (frontend.rpm.peak_rpm_sigma; fitted on the tuning flights; 0: the constant above)
+    rpm_kf_process_rpm_per_sqrt_s: float = 300.0  # [RPM/√s] random-walk process noise density
+    rpm_kf_measurement_sigma_rpm: float = 30.0  # [RPM] 1σ of one raw FFT measurement
+    rpm_peak_sigma_scale: float = 2.5  # rpm.csv's rpm_raw_sigma = this · 60 / (blades · window · peak ratio)
+    #                                    (frontend.rpm.peak_rpm_sigma; fitted on the tuning flights)
     rpm_kf_gate_sigma: float = 5.0  # [σ] innovations beyond this are rejected as outliers
     rpm_kf_reset_after: int = 5  # consecutive rejections after which the filter re-initialises
     rpm_max_predict_ms: float = 30.0  # [ms] rows stay valid this long after the last accepted measurement

@@ -376,7 +376,7 @@ class Frontend:
         n_valid = 0
         for pid, raw, raw_sigma, (u, v) in zip(pids, raws.tolist(), raw_sigmas.tolist(), uv):
             kf = bank.kf[pid - 1]
-            accepted = kf.update(t_c, raw, raw_sigma)
+            accepted = kf.update(t_c, raw)
             fresh = kf.initialised and (t_c - kf.t_last_accept) <= max_age
             valid = bool(fresh and (accepted or not math.isfinite(raw)))
             n_valid += valid

@@ -276,24 +276,22 @@ class RpmKalman:
             self.P += self.q2 * (t - self.t)
         self.t = t
 
-    def update(self, t: float, z: float, r_sigma: float = math.nan) -> bool:
-        """Predict to ``t`` and fuse ``z`` (NaN: predict only) with 1σ ``r_sigma`` (NaN: the
-        filter's constant ``r_sigma_rpm``). Returns True when accepted."""
+    def update(self, t: float, z: float) -> bool:
+        """Predict to ``t`` and fuse ``z`` (NaN: predict only). Returns True when accepted."""
         self.predict(t)
         if not math.isfinite(z):
             return False
-        r = r_sigma * r_sigma if math.isfinite(r_sigma) and r_sigma > 0 else self.r
         if not self.initialised:
-            self.x, self.P = float(z), r
+            self.x, self.P = float(z), self.r
             self.t_last_accept = t
             return True
         nu = z - self.x
-        s = self.P + r
+        s = self.P + self.r
         if nu * nu > self.gate2 * s:
             self.n_rejected += 1
             self.n_rejected_in_row += 1
             if self.n_rejected_in_row >= self.reset_after:
-                self.x, self.P = float(z), r
+                self.x, self.P = float(z), self.r
                 self.n_rejected_in_row = 0
                 self.t_last_accept = t
                 return True
@@ -321,55 +319,12 @@ def peak_rpm_sigma(peak_ratio, window_s: float, blades: int, scale: float):
         σ_RPM = scale · 60 / (B · T · q),
 
     B the blades (RPM = 60 f_b / B). ``scale`` carries the window's and the peak search's
-    constants; it is fitted to the raw FFT errors on the tuning flights (``FrontendConfig``).
-    NaN where q is not positive and finite."""
+    constants and what else scales with 1/q in the events (``FrontendConfig.rpm_peak_sigma_scale``,
+    fitted to the raw FFT errors on the tuning flights). NaN where q is not positive and finite."""
     q = np.asarray(peak_ratio, float)
     with np.errstate(divide="ignore", invalid="ignore"):
         out = float(scale) * 60.0 / (int(blades) * float(window_s) * q)
     return np.where(np.isfinite(q) & (q > 0), out, np.nan)
-
-
-def smooth_rpm_rows(rows: np.ndarray, q_rpm_per_sqrt_s: float, r_sigma_rpm: float, gate_sigma: float,
-                    reset_after: int) -> np.ndarray:
-    """Offline: the RPM of ``RPM_DTYPE`` rows smoothed over the whole log (Rauch–Tung–Striebel).
-
-    Per propeller, the causal filter of :class:`RpmKalman` runs forward over ``rpm_raw`` with
-    each row's own 1σ ``rpm_raw_sigma`` (``r_sigma_rpm`` where that is NaN: a file written
-    before it existed), rejecting as it does, and the backward pass
-    x̂_k = x_k + P_k / P⁻_{k+1} (x̂_{k+1} − x⁻_{k+1}) then removes the forward filter's lag and
-    uses the later windows too. A filter reset (the propeller re-acquired) ends one smoothed
-    stretch and starts the next. Returns a copy with ``rpm`` and ``rpm_sigma`` replaced where
-    the forward filter had an estimate; ``valid`` and the raw columns are unchanged. Stamps
-    stay at the window centres."""
-    out = rows.copy()
-    sig = rows["rpm_raw_sigma"] if "rpm_raw_sigma" in rows.dtype.names else np.full(len(rows), np.nan)
-    for pid in np.unique(rows["prop_id"]):
-        idx = np.flatnonzero(rows["prop_id"] == pid)
-        idx = idx[np.argsort(rows["t_s"][idx], kind="stable")]
-        n = len(idx)
-        xf, Pf, xp, Pp = (np.full(n, np.nan) for _ in range(4))
-        starts = np.zeros(n, dtype=bool)
-        kf = RpmKalman(q_rpm_per_sqrt_s, r_sigma_rpm, gate_sigma, reset_after)
-        for j, i in enumerate(idx):
-            was = kf.initialised
-            kf.predict(float(rows["t_s"][i]))
-            xp[j], Pp[j] = kf.x, kf.P
-            n_rej = kf.n_rejected
-            kf.update(float(rows["t_s"][i]), float(rows["rpm_raw"][i]), float(sig[i]))
-            # a first estimate or a re-initialisation on the measurement starts a new stretch
-            starts[j] = kf.initialised and (not was or (kf.n_rejected > n_rej and kf.n_rejected_in_row == 0))
-            xf[j], Pf[j] = kf.x, kf.P
-        xs, Ps = xf.copy(), Pf.copy()
-        for j in range(n - 2, -1, -1):
-            if starts[j + 1] or not (np.isfinite(xf[j]) and np.isfinite(Pp[j + 1]) and Pp[j + 1] > 0):
-                continue
-            c = Pf[j] / Pp[j + 1]
-            xs[j] = xf[j] + c * (xs[j + 1] - xp[j + 1])
-            Ps[j] = Pf[j] + c * c * (Ps[j + 1] - Pp[j + 1])
-        ok = np.isfinite(xs)
-        out["rpm"][idx[ok]] = xs[ok]
-        out["rpm_sigma"][idx[ok]] = np.sqrt(np.maximum(Ps[ok], 0.0))
-    return out
 
 
 # ------------------------------------------------------------------ ROI binning
@@ -676,10 +631,9 @@ class RpmBank:
     def __init__(self, blades: int, bin_us: int, window_ms: float, method: str = "refined", zero_pad: int = 8,
                  rpm_min: float = 1500.0, rpm_max: float = 15000.0, min_window_events: int = 300,
                  min_peak_ratio: float = 4.0, kf_q: float = 3000.0, kf_r: float = 15.0, kf_gate: float = 5.0,
-                 kf_reset_after: int = 5, n_props: int = 4, roi: str = "quadrants", peak_sigma_scale: float = 0.0):
+                 kf_reset_after: int = 5, n_props: int = 4, roi: str = "quadrants", peak_sigma_scale: float = 2.5):
         self.blades = int(blades)
-        #: σ of a raw RPM from its peak ratio (:func:`peak_rpm_sigma`); 0: the filters' constant kf_r
-        self.peak_sigma_scale = float(peak_sigma_scale)
+        self.peak_sigma_scale = float(peak_sigma_scale)  # σ of a raw RPM from its peak ratio (peak_rpm_sigma)
         self.bin_us = int(bin_us)
         self.n_window = max(int(round(window_ms * 1000.0 / self.bin_us)), 8)
         self.window_s = self.n_window * self.bin_us * 1e-6
@@ -778,24 +732,19 @@ class RpmBank:
 
     def measure_all(self, props: list[int], t_end_us: int) -> tuple[float, float, np.ndarray, np.ndarray]:
         """Window centre, window end [s], the raw RPM (NaN: no valid peak) of each index in
-        ``props`` and its 1σ [RPM] (:func:`peak_rpm_sigma` of the peak ratio when
-        ``peak_sigma_scale`` > 0, else the filters' constant; NaN without a peak)."""
+        ``props`` and its 1σ [RPM] (:func:`peak_rpm_sigma` of the peak ratio; NaN without a peak)."""
         e = t_end_us // self.bin_us
         t_avail = e * self.bin_us * 1e-6
         t_centre = t_avail - 0.5 * self.window_s
         raw = np.full(len(props), np.nan)
         ratio = np.full(len(props), np.nan)
-        if not props:
-            return t_centre, t_avail, raw, ratio.copy()
-        raw, ratio = self._peaks(props, e, raw, ratio)
-        if self.peak_sigma_scale > 0:
-            sigma = peak_rpm_sigma(ratio, self.window_s, self.blades, self.peak_sigma_scale)
-        else:
-            sigma = np.full(len(props), math.sqrt(self.kf[0].r) if self.kf else np.nan)
-        return t_centre, t_avail, raw, np.where(np.isfinite(raw), sigma, np.nan)
+        if props:
+            self._peaks(props, e, raw, ratio)
+        return t_centre, t_avail, raw, peak_rpm_sigma(ratio, self.window_s, self.blades, self.peak_sigma_scale)
 
-    def _peaks(self, props: list[int], e: int, raw: np.ndarray, ratio: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Raw RPM and peak ratio of each index in ``props`` for the window ending at bin ``e``."""
+    def _peaks(self, props: list[int], e: int, raw: np.ndarray, ratio: np.ndarray) -> None:
+        """Into ``raw`` and ``ratio``: the raw RPM and the peak ratio of each index in ``props``
+        for the window ending at bin ``e`` (left NaN without a valid peak)."""
         refined = self.method == "refined"
         bin_s = self.bin_us * 1e-6
         if self.rings_per_prop == 1:
@@ -823,7 +772,7 @@ class RpmBank:
                         if math.isfinite(f_hz) and q >= self.min_peak_ratio:
                             raw[i] = 60.0 * f_hz / self.blades
                             ratio[i] = q
-            return raw, ratio
+            return
         for i, p in enumerate(props):
             counts, covered = self.window(p, e * self.bin_us)
             if not covered or counts.sum() < self.min_window_events:
@@ -835,4 +784,3 @@ class RpmBank:
             if np.isfinite(pk.f_hz) and pk.peak_ratio >= self.min_peak_ratio:
                 raw[i] = 60.0 * pk.f_hz / self.blades
                 ratio[i] = pk.peak_ratio
-        return raw, ratio

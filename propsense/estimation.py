@@ -4,8 +4,7 @@ The frontend stamps each RPM at the centre of its FFT window (``t_s``) and says 
 available online (``t_avail_s``, the window's end). Online back-ends (``kf``, ``fixed-lag``)
 consume RPM *causally*: at a chunk, the newest estimate already available. The offline
 ``batch`` smoother consumes the *centre-stamped* RPM interpolated to each chunk's time, which
-removes the half-window lag, smoothed over the whole log by the frontend's RPM filter run
-forward and backward (:func:`smoothed_rpm`).
+removes the half-window lag.
 
 The target's heading (which propeller is which motor, and which way the RPM differential
 turns the body) is the frontend's yaw measurement (``yaw_deg``: planar PnP with the spin
@@ -194,20 +193,6 @@ class EstimationRun:
     tum_path: Path | None = None
 
 
-def smoothed_rpm(rpm: np.ndarray) -> np.ndarray:
-    """The offline back-end's RPM: the frontend's own RPM filter run forward and backward over
-    the whole log (:func:`frontend.rpm.smooth_rpm_rows`, with the default ``FrontendConfig``'s
-    random walk, gate and reset, and each raw row's own 1σ), in place of the causal filter's
-    ``rpm``. Causal filtering lags the speeds it follows and sees only earlier windows; the
-    batch smoother has the whole log, so it takes both sides. Stamps stay at the window centres."""
-    from frontend.config import FrontendConfig
-    from frontend.rpm import smooth_rpm_rows
-
-    cfg = FrontendConfig()
-    return smooth_rpm_rows(rpm, cfg.rpm_kf_process_rpm_per_sqrt_s, cfg.rpm_kf_measurement_sigma_rpm,
-                           cfg.rpm_kf_gate_sigma, cfg.rpm_kf_reset_after)
-
-
 def rpm_delay_s(rpm: np.ndarray) -> float:
     """How long after the instant it describes an RPM row becomes known: the median of
     ``t_avail_s − t_s`` over the valid rows (half the frontend's FFT window), 0 without any."""
@@ -237,8 +222,6 @@ def run_backend(
     _, det_motor = motor_of_detections(detections, meta, observer, measurements)
     t = measurements["t_s"]
     noise = noise if noise is not None else factors.NoiseParams()
-    if not CAUSAL_BACKENDS[backend]:
-        rpm = smoothed_rpm(rpm)
     omega = omega_per_motor(t, rpm, detections, det_motor, meta.vehicle.motor_ids(), causal=CAUSAL_BACKENDS[backend],
                             gate_ratio=noise.rpm_gate_ratio)
     est = factors.make_estimator(backend, meta.vehicle, noise, lag_s=lag_s)

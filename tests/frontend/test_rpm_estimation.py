@@ -238,64 +238,21 @@ def test_peak_sigma_follows_the_spread_of_the_peak_frequency():
     assert np.isnan(peak_rpm_sigma(np.array([0.0, np.nan]), 0.1, 2, 2.5)).all()
 
 
-def test_kalman_weights_each_measurement_by_its_own_sigma():
-    kf = RpmKalman(300.0, 10.0, 50.0, 5)
-    kf.update(0.0, 5000.0, 10.0)
-    P = kf.P + 300.0**2 * 0.01
-    kf.update(0.01, 5100.0, 1000.0)  # a barely informative row moves the state by K ν
-    assert kf.x == pytest.approx(5000.0 + 100.0 * P / (P + 1000.0**2))
-    P = kf.P + 300.0**2 * 0.01
-    x0 = kf.x
-    kf.update(0.02, 5100.0, 1.0)  # a sharp one nearly replaces it
-    assert kf.x == pytest.approx(x0 + (5100.0 - x0) * P / (P + 1.0))
-    kf2 = RpmKalman(300.0, 10.0, 50.0, 5)
-    kf2.update(0.0, 5000.0)
-    assert kf2.P == pytest.approx(100.0)  # NaN or no σ: the filter's constant
-
-
-def _rpm_rows(t, raw, sigma, prop_id=1):
-    from propsense.records import RPM_DTYPE
-    rows = np.zeros(len(t), dtype=RPM_DTYPE)
-    rows["t_s"], rows["t_avail_s"], rows["prop_id"] = t, t + 0.05, prop_id
-    rows["rpm_raw"], rows["rpm_raw_sigma"], rows["valid"] = raw, sigma, True
-    rows["rpm"], rows["rpm_sigma"] = raw, sigma
-    return rows
-
-
-def test_smoothed_rpm_removes_the_causal_lag_and_averages_both_sides():
-    # A ramp of 2000 RPM/s with 30 RPM of white noise per row: the causal filter lags by
-    # about rate × its time constant; the forward-backward pass is unbiased on the ramp and
-    # less noisy than either the raw rows or the causal filter.
-    from frontend.rpm import smooth_rpm_rows
-    rng = np.random.default_rng(4)
-    t = np.arange(400) * 0.01
-    truth = 5000.0 + 2000.0 * t
-    rows = _rpm_rows(t, truth + rng.normal(0, 30.0, len(t)), np.full(len(t), 30.0))
-    kf = RpmKalman(100.0, 30.0, 5.0, 5)
-    causal = np.array([(kf.update(ti, zi, 30.0), kf.x)[1] for ti, zi in zip(t, rows["rpm_raw"])])
-    smooth = smooth_rpm_rows(rows, 100.0, 30.0, 5.0, 5)
-    inner = slice(50, 350)
-    e_c, e_s = causal[inner] - truth[inner], smooth["rpm"][inner] - truth[inner]
-    assert np.mean(e_c) < -20.0  # lagging a rising speed
-    assert abs(np.mean(e_s)) < 5.0  # within ~4 σ of the mean of the smoothed errors (~1 RPM)
-    assert np.sqrt(np.mean(e_s**2)) < 0.6 * np.sqrt(np.mean(e_c**2))
-    assert np.sqrt(np.mean(e_s**2)) < 0.5 * 30.0
-    # the smoothed σ is below the causal filter's and within a factor 2 of the actual spread
-    assert np.all(smooth["rpm_sigma"][inner] < kf.sigma)
-    assert 0.5 < np.std(e_s) / np.median(smooth["rpm_sigma"][inner]) < 2.0
-    assert np.array_equal(smooth["rpm_raw"], rows["rpm_raw"]) and smooth is not rows
-
-
-def test_smoothed_rpm_does_not_smooth_across_a_reset():
-    # The propeller re-acquired at another speed (the filter re-initialises after 5 rejected
-    # rows): the rows before the jump keep their speed, nothing of the new one leaks back.
-    from frontend.rpm import smooth_rpm_rows
-    t = np.arange(100) * 0.01
-    raw = np.where(t < 0.5, 5000.0, 7000.0)
-    rows = _rpm_rows(t, raw, np.full(len(t), np.nan))  # a file without rpm_raw_sigma: the constant σ
-    rows = np.concatenate([rows, _rpm_rows(t, np.full(len(t), 6000.0), np.full(len(t), 20.0), prop_id=2)])
-    smooth = smooth_rpm_rows(rows, 100.0, 30.0, 5.0, 5)
-    p1 = smooth[smooth["prop_id"] == 1]
-    assert np.allclose(p1["rpm"][t < 0.5], 5000.0)
-    assert np.allclose(p1["rpm"][t >= 0.55], 7000.0)
-    assert np.allclose(smooth[smooth["prop_id"] == 2]["rpm"], 6000.0)
+def test_bank_gives_each_raw_rpm_its_sigma():
+    bank = RpmBank(blades=2, bin_us=250, window_ms=100.0, method="refined", roi="outer_quadrant", peak_sigma_scale=2.5)
+    rng = np.random.default_rng(5)
+    f = 5100 * 2 / 60
+    for k in range(12):
+        t0, t1 = k * 10_000, (k + 1) * 10_000
+        n = rng.poisson(4000)
+        t = np.sort(rng.integers(t0, t1, n))
+        keep = rng.random(n) < 0.5 * (1 + 0.5 * np.cos(2 * np.pi * f * t * 1e-6))
+        ev = np.zeros(int(keep.sum()), dtype=[("t", "<i8"), ("x", "<u2"), ("y", "<u2"), ("p", "u1")])
+        ev["t"], ev["x"], ev["y"] = t[keep], rng.integers(0, 10, len(ev)), rng.integers(0, 10, len(ev))
+        bank.add_chunk(t0, t1, ev, {0: (0, 0, 9, 9)})
+        _, _, raw, sigma = bank.measure_all([0, 1], t1)
+        assert np.array_equal(np.isfinite(raw), np.isfinite(sigma))  # propeller 1 is never covered
+        if k >= 9:
+            # 60 / (B T) = 300 RPM per unit of peak ratio; a strong tone's ratio is tens
+            assert 0.0 < sigma[0] < 2.5 * 300.0 / bank.min_peak_ratio
+            assert abs(raw[0] - 5100) < 5 * sigma[0]
