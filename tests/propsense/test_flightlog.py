@@ -76,3 +76,20 @@ def test_record_table_round_trip(tmp_path):
     np.testing.assert_array_equal(back["prop_id"], rec["prop_id"])
     np.testing.assert_array_equal(back["valid"], rec["valid"])
     np.testing.assert_allclose(back["rpm"], rec["rpm"], equal_nan=True)
+
+
+def test_rpm_table_written_before_rpm_raw_sigma_reads_with_nan_there(tmp_path):
+    from propsense.records import RPM_LATER_COLUMNS
+    rec = np.zeros(2, RPM_DTYPE)
+    rec["t_s"], rec["rpm"], rec["valid"], rec["rpm_raw_sigma"] = [0.1, 0.2], [5000.0, 5010.0], True, 12.5
+    old = np.zeros(2, np.dtype([(n, RPM_DTYPE[n]) for n in RPM_DTYPE.names if n not in RPM_LATER_COLUMNS]))
+    for n in old.dtype.names:
+        old[n] = rec[n]
+    write_table(tmp_path / "old.csv", old)
+    back = read_table(tmp_path / "old.csv", RPM_DTYPE, RPM_LATER_COLUMNS)
+    np.testing.assert_allclose(back["rpm"], rec["rpm"])
+    assert np.isnan(back["rpm_raw_sigma"]).all()
+    write_table(tmp_path / "new.csv", rec)
+    np.testing.assert_allclose(read_table(tmp_path / "new.csv", RPM_DTYPE, RPM_LATER_COLUMNS)["rpm_raw_sigma"], 12.5)
+    with pytest.raises(FormatError, match="rpm_raw_sigma"):
+        read_table(tmp_path / "old.csv", RPM_DTYPE)  # required unless the reader says it may be absent
