@@ -322,9 +322,10 @@ def peak_rpm_sigma(peak_ratio, window_s: float, blades: int, scale: float):
     constants and what else scales with 1/q in the events (``FrontendConfig.rpm_peak_sigma_scale``,
     fitted to the raw FFT errors on the tuning flights). NaN where q is not positive and finite."""
     q = np.asarray(peak_ratio, float)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = float(scale) * 60.0 / (int(blades) * float(window_s) * q)
-    return np.where(np.isfinite(q) & (q > 0), out, np.nan)
+    out = np.full(q.shape, np.nan)
+    good = (q > 0) & (q < np.inf)  # NaN compares False
+    out[good] = float(scale) * 60.0 / (int(blades) * float(window_s)) / q[good]
+    return out
 
 
 # ------------------------------------------------------------------ ROI binning
