@@ -129,6 +129,14 @@ class MeasurementDetail:
     error: str = ""
 
 
+def span_blended_position(P_pnp: np.ndarray, P_span: np.ndarray, w: float) -> np.ndarray:
+    """The PnP position moved along its own ray by ``w`` of the way to the span's range:
+    P + w ((P_span · û) − |P|) û, û = P / |P| (camera frame; the direction stays the PnP's)."""
+    r = float(np.linalg.norm(P_pnp))
+    u = P_pnp / r
+    return P_pnp + w * (float(P_span @ u) - r) * u
+
+
 def image_velocity_px_s(tracks: dict, t_s: float, window_s: float, min_fill: float = 0.6,
                         chunk_s: float = 0.01) -> np.ndarray:
     """The target's image motion [px/s] (2,): the median over propellers of the least-squares
@@ -530,6 +538,23 @@ class Measurer:
         0.13–0.3 px, half the Measurer's hub σ, which also covers correlated errors that the
         PnP absorbs into the pose; the median relative depth error goes from −0.22 / −0.36 %
         (validation seeds 0 / 100) to +0.02 / −0.05 %, with the true tilt −0.05 / −0.08 %.
+    span_blend_depths_m, span_blend_weight, span_blend_max_tilt_deg
+        Far away the PnP range is worse than the paper's span range from the same hubs: on the
+        eleven tuning flights (640x360) the relative range error, median / RMS, is −0.91 / 2.71 %
+        (PnP) against −0.50 / 2.05 % (span) at 6–7 m and −1.37 / 3.34 % against −0.40 / 2.55 % at
+        7–8 m, while at 3–6 m the PnP is the better (−0.03 / 1.06 % against −0.13 / 1.54 % at
+        3–5 m). So the written PnP position is moved along its ray towards the span's range by
+        w = ``span_blend_weight`` · the PnP depth's place between the two ``span_blend_depths_m``
+        (0 below the first, the full weight beyond the second; :func:`span_blended_position`),
+        times 1 − sin²θ / sin²(``span_blend_max_tilt_deg``): a layout tilted by θ to the line
+        of sight images its diagonals about (1 + cos θ) / 2 as long, so the span range is long
+        by about (1 − cos θ) / 2 (0.8 % at 10°, 7 % at 30°), and correcting it needs a tilt that far
+        away is not known well enough (the mean noise-corrected sin²θ of the written b_z is
+        0.009–0.038 at 7–9.5 m where the truth's is 0.002–0.008; with that correction the blend
+        lost its gain on the tuning flights); θ is the PnP pose's own tilt;
+        0.8 being about the best linear blend of the two errors at 6–8 m (0.76–0.86 for their
+        RMS and correlation 0.5–0.65). The written covariance stays the PnP's (at those depths
+        larger than the blend's error). ``px_pnp`` .. keep the PnP's own. 0 turns it off.
     motion_geom_lat_s2, motion_geom_depth_s2
         [s²/m²] the geometric variance's growth with the image speed, |v|² C_geom,ii
         (:func:`position_error_added_variance`). 0: fitted on validation together with the
@@ -582,6 +607,9 @@ class Measurer:
         pnp_bias_window_s: float = 0.2,
         pnp_bias_noise_window_s: float = 0.5,
         pnp_bias_max_sigma_rel: float = 0.04,
+        span_blend_depths_m: tuple[float, float] = (5.5, 6.5),
+        span_blend_weight: float = 0.8,
+        span_blend_max_tilt_deg: float = 30.0,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -619,6 +647,11 @@ class Measurer:
         self.yaw_rate_max_rad_s = math.radians(yaw_rate_max_deg_s)
         self.yaw_max_rms_sigma = float(yaw_max_rms_sigma)
         self.pnp_span_depth_ratio = (float(pnp_span_depth_ratio[0]), float(pnp_span_depth_ratio[1]))
+        if not (0.0 <= span_blend_weight <= 1.0 and span_blend_depths_m[0] < span_blend_depths_m[1]):
+            raise ValueError("span_blend_weight must lie in [0, 1] and span_blend_depths_m increase")
+        self.span_blend_depths_m = (float(span_blend_depths_m[0]), float(span_blend_depths_m[1]))
+        self.span_blend_weight = float(span_blend_weight)
+        self.span_blend_max_tilt_deg = float(span_blend_max_tilt_deg)
         self.pnp_bias_window_s = float(pnp_bias_window_s)
         self.pnp_bias_max_sigma_rel = float(pnp_bias_max_sigma_rel)
         self.pnp_bias_noise_window_s = float(pnp_bias_noise_window_s)
@@ -755,6 +788,8 @@ class Measurer:
             self.prev_cov_bz_camera = self.last.cov_bz_camera
         if len(hubs_px) == 4:
             self._correct_pnp_range(hubs_px)
+        if self.last.position_method_used == "pnp" and self.last.position_span_camera is not None:
+            self._blend_span_range()
         if T_world_camera is None:
             rec["reason"] = REASON_NO_POSE
             return
@@ -1136,6 +1171,22 @@ class Measurer:
         self.last.position_camera, self.last.cov_position_camera = span
         self.last.position_method_used = "span"
         return REASON_OK
+
+    def _blend_span_range(self) -> None:
+        """Move the PnP position towards the span's range beyond ``span_blend_depths_m`` (class
+        docstring), less the more the target is tilted to the line of sight: the weight falls
+        as 1 − sin²θ / sin²(``span_blend_max_tilt_deg``), θ the PnP pose's own tilt (at a large
+        tilt that is well observed; near face-on the hubs' noise adds a spurious tilt of order
+        √(σ/r), a few degrees at these depths, which lowers the weight by a few per cent)."""
+        P = self.last.position_camera
+        a, b = self.span_blend_depths_m
+        w = self.span_blend_weight * min(1.0, max(0.0, (float(P[2]) - a) / (b - a)))
+        if w <= 0 or self.last.pnp is None:
+            return
+        cos_t = float(self.last.pnp.R[:, 2] @ P) / float(np.linalg.norm(P))
+        w *= max(0.0, 1.0 - (1.0 - cos_t * cos_t) / math.sin(math.radians(self.span_blend_max_tilt_deg)) ** 2)
+        if w > 0:
+            self.last.position_camera = span_blended_position(P, self.last.position_span_camera, w)
 
     def _correct_pnp_range(self, hubs_px: np.ndarray) -> None:
         """Divide this chunk's PnP range by 1 + :func:`geo.pnp_range_bias` (class docstring,

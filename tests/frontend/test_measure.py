@@ -95,7 +95,7 @@ def test_pnp_range_of_a_level_target_with_noisy_hubs_is_unbiased():
     errs = {True: [], False: []}
     for on in (True, False):
         me = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", hub_source="detection",
-                      pnp_bias_window_s=0.2 if on else 0.0)
+                      pnp_bias_window_s=0.2 if on else 0.0, span_blend_weight=0.0)  # the PnP's own range
         for k in range(150):
             dets = dets0.copy()
             dets["u_px"] += rng.normal(0.0, 0.5, len(dets))
@@ -135,7 +135,9 @@ def test_noise_free_world_position(method):
     """Exact hub pixels: PnP within 1 cm at any tilt; span exact only for a hub plane facing the camera (its
     depth is the paper's Z = f D / d, which foreshortening biases), within 0.5% in depth. Hubs
     from the fitted event disks: PnP within 0.5% of the depth. The PnP range-bias correction is
-    for noisy hubs (``pnp_bias_window_s``, tested below): off here, where the hubs are exact."""
+    for noisy hubs (``pnp_bias_window_s``, tested below): off here, where the hubs are exact; so
+    is the far-range blend towards the span (tested on its own below), which trades the span's
+    foreshortening at a tilt for the noisy hubs' PnP range error."""
     rng = np.random.default_rng(1)
     for _ in range(15):
         T_world_fcu, T_wb, T_cb = random_scene(rng, 40 if method == "pnp" else 0.0)
@@ -145,12 +147,12 @@ def test_noise_free_world_position(method):
             T_wb = T_world_fcu.compose(T_FCU_CAMERA).compose(T_cb)
         ev, dets = render(T_cb, rng)
         r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, hub_source="detection",
-                     pnp_bias_window_s=0.0).measure(0.0, ev, dets, T_world_fcu)[0]
+                     pnp_bias_window_s=0.0, span_blend_weight=0.0).measure(0.0, ev, dets, T_world_fcu)[0]
         assert r["pos_valid"]
         err = np.linalg.norm(_vec(r, ["px", "py", "pz"]) - T_wb.t)
         # hubs from the fitted outlines of the quantised event disks instead of exact centres
-        r2 = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, pnp_bias_window_s=0.0).measure(
-            0.0, ev, dets, T_world_fcu)[0]
+        r2 = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=method, pnp_bias_window_s=0.0,
+                      span_blend_weight=0.0).measure(0.0, ev, dets, T_world_fcu)[0]
         err2 = np.linalg.norm(_vec(r2, ["px", "py", "pz"]) - T_wb.t)
         if method == "pnp":
             assert err < 0.01
@@ -556,12 +558,12 @@ def test_yaw_is_tracked_through_a_full_turn():
 
 def test_both_position_methods_are_written_side_by_side():
     """Whichever method fills px, py, pz, the row carries both; each equals what the Measurer
-    selecting that method writes."""
+    selecting that method writes (without the far-range blend of the PnP towards the span)."""
     rng = np.random.default_rng(10)
     T_world_fcu, T_wb, T_cb = random_scene(rng, 20)
     ev, dets = render(T_cb, rng)
-    rows = {m: Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=m).measure(0.0, ev, dets, T_world_fcu)[0]
-            for m in ("span", "pnp")}
+    rows = {m: Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method=m, span_blend_weight=0.0).measure(
+        0.0, ev, dets, T_world_fcu)[0] for m in ("span", "pnp")}
     for m, r in rows.items():
         for other in ("span", "pnp"):
             side = _vec(r, [f"px_{other}", f"py_{other}", f"pz_{other}"])
@@ -627,7 +629,7 @@ def test_arm_events_beyond_the_rims_do_not_shrink_the_hub_layout():
         for key, kw in (("sector", dict(body_sector_min_speed_px_s=0.0)), ("off", dict(body_sector_deg=0.0)),
                         ("still", {})):
             r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", pnp_bias_window_s=0.0,
-                         **kw).measure(0.0, ev_arms, dets, T_world_fcu)
+                         span_blend_weight=0.0, **kw).measure(0.0, ev_arms, dets, T_world_fcu)
             assert r["pos_valid"][0], (seed, key, _reason(r))
             depth[key] = float(r["depth_m"][0]) / T_cb.t[2] - 1.0
         assert abs(depth["sector"]) < 0.005, (seed, depth)
@@ -650,3 +652,66 @@ def test_vehicle_centre_directions_point_at_the_centre_with_three_or_four_hubs()
     pix = np.array([[15.0, 15.0], [12.0, 12.0], [15.0, 10.0], [5.0, 5.0]])  # seen from hub (10, 10)
     mask = in_body_sector(pix, square[0], np.array([1.0, 1.0]) / math.sqrt(2), 3.0, math.radians(30))
     assert mask.tolist() == [True, False, False, False]
+
+
+def test_span_blend_moves_only_the_range_and_the_span_is_long_when_tilted():
+    """span_blended_position keeps the PnP direction and moves w of the way to the span's range.
+    The span of a square layout tilted by θ, from exact hubs at 7 m, comes out long by about
+    (1 − cos θ) / 2 whatever the tilt's azimuth (within a fifth of it up to 30°: the two
+    diagonals foreshorten by cos θ and 1 at azimuth 0, both by √((1 + cos² θ)/2) at 45°), which
+    is why the blend fades with the tilt."""
+    from frontend.measure import span_blended_position
+    P, S = np.array([0.5, -0.2, 7.0]), np.array([0.52, -0.21, 7.3])
+    u = P / np.linalg.norm(P)
+    for w in (0.0, 0.3, 1.0):
+        Q = span_blended_position(P, S, w)
+        assert np.allclose(np.cross(Q, u), 0.0, atol=1e-12)
+        assert np.linalg.norm(Q) == pytest.approx(np.linalg.norm(P) + w * (S @ u - np.linalg.norm(P)))
+    D = VEHICLE.hub_diagonal_m
+    hubs_b = np.array([m.position_m for m in VEHICLE.motors])
+    for tilt_deg in (10.0, 20.0, 30.0):
+        for az_deg in (0.0, 30.0, 45.0):
+            az, th = math.radians(az_deg), math.radians(tilt_deg)
+            R_tilt, _ = cv2.Rodrigues(np.array([math.cos(az), math.sin(az), 0.0]) * th)
+            hubs_c = (R_tilt @ hubs_b.T).T + np.array([0.0, 0.0, 7.0])
+            uv = (CAMERA.K @ (hubs_c / hubs_c[:, 2:3]).T).T[:, :2]
+            long_by = geo.span_position_camera(CAMERA, uv, D)[2] / 7.0 - 1
+            assert long_by == pytest.approx((1 - math.cos(th)) / 2, rel=0.2), (tilt_deg, az_deg)
+
+
+def test_far_pnp_position_is_blended_towards_the_span_near_one_is_not():
+    """Beyond the blend's depths the written position moves along the PnP ray (px_pnp keeps the
+    PnP's own) by the configured share of the span's (foreshortening-corrected) range; at 4 m
+    nothing moves; weight 0 is the PnP alone."""
+    rng = np.random.default_rng(3)
+    T_world_fcu = RigidTransform(np.eye(3) @ rotmat_from_rpy(0, 0, 0.3), np.array([0.0, 0.0, 12.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    for Z, moved in ((4.0, False), (7.5, True)):
+        T_cb = RigidTransform(np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0.05, -0.04, 0.4), np.array([0.3, -0.2, Z]))
+        ev, dets = render(T_cb, rng)
+        on = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu)[0]
+        off = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", span_blend_weight=0.0).measure(
+            0.0, ev, dets, T_world_fcu)[0]
+        assert on["pos_valid"] and off["pos_valid"]
+        p_on, p_off = _vec(on, ("px", "py", "pz")), _vec(off, ("px", "py", "pz"))
+        assert np.allclose(_vec(on, ("px_pnp", "py_pnp", "pz_pnp")), p_off, atol=1e-12)
+        if not moved:
+            assert np.allclose(p_on, p_off, atol=1e-12)
+            continue
+        cam = T_wc.t
+        d_on, d_off = p_on - cam, p_off - cam
+        assert np.linalg.norm(np.cross(d_on, d_off)) < 1e-9 * np.linalg.norm(d_off) ** 2  # same ray
+        span_w = _vec(on, ("px_span", "py_span", "pz_span")) - cam
+        u = d_off / np.linalg.norm(d_off)
+        step = np.linalg.norm(d_on) - np.linalg.norm(d_off)
+        assert abs(step) > 1e-4  # the blend did move it
+        # 0.8 of the way to the span's range, the span shortened by (1 + cos θ)/2 ≤ 1
+        assert abs(step) <= 0.8 * abs(span_w @ u - np.linalg.norm(d_off)) + 0.8 * 0.01 * Z
+        truth = T_wc.apply(T_cb.t)
+        assert np.linalg.norm(p_on - truth) < 0.01 * Z  # still within 1 % of the range
+    # tilted by 35° to the line of sight, beyond span_blend_max_tilt_deg: the PnP alone
+    T_cb = RigidTransform(np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0.61, 0.0, 0.4), np.array([0.3, -0.2, 7.5]))
+    ev, dets = render(T_cb, rng)
+    on = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu)[0]
+    assert on["pos_valid"]
+    assert np.allclose(_vec(on, ("px", "py", "pz")), _vec(on, ("px_pnp", "py_pnp", "pz_pnp")), atol=1e-12)
