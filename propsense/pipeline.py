@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import PropsenseError
+from .errors import ConfigError, PropsenseError
 from .flightlog import FlightLog
 from .io.tables import write_table
 
@@ -125,23 +125,29 @@ DEFAULT_BZ_METHOD = "main"
 
 
 def _make_measurer(log: FlightLog, position_method: str = DEFAULT_POSITION_METHOD,
-                   bz_method: str = DEFAULT_BZ_METHOD):
+                   bz_method: str = DEFAULT_BZ_METHOD, options: dict | None = None):
     try:
         from frontend.measure import Measurer
     except ImportError:
         return None
     m = log.meta
-    return Measurer(m.camera, m.vehicle, m.T_fcu_camera, position_method=position_method, bz_method=bz_method)
+    try:
+        return Measurer(m.camera, m.vehicle, m.T_fcu_camera, position_method=position_method, bz_method=bz_method,
+                        **(options or {}))
+    except ValueError as exc:  # an option out of its range
+        raise ConfigError(f"geometry stage: {exc}") from None
 
 
 def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: bool = True,
                  chunk_us: int | None = None, flush_rows: int = 20000, measure: bool = True,
-                 position_method: str = DEFAULT_POSITION_METHOD, bz_method: str = DEFAULT_BZ_METHOD) -> FrontendRun:
+                 position_method: str = DEFAULT_POSITION_METHOD, bz_method: str = DEFAULT_BZ_METHOD,
+                 measurer_options: dict | None = None) -> FrontendRun:
     """Run the frontend over ``log`` and write rpm.csv, detections.csv (and measurements.csv).
 
     ``out_dir`` must exist (the CLI prepares it, refusing to overwrite without --force).
     ``position_method`` ("span": the paper's hub span; "pnp": planar PnP on the hubs) and
-    ``bz_method`` ("main" or "fused") configure :class:`frontend.measure.Measurer`.
+    ``bz_method`` ("main" or "fused") configure :class:`frontend.measure.Measurer`, and
+    ``measurer_options`` its other keyword arguments.
     """
     from frontend import Frontend, FrontendConfig
 
@@ -156,7 +162,7 @@ def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: boo
         raise PropsenseError(f"position method must be one of {', '.join(POSITION_METHODS)}, got {position_method!r}")
     if bz_method not in BZ_METHODS:
         raise PropsenseError(f"b_z method must be one of {', '.join(BZ_METHODS)}, got {bz_method!r}")
-    measurer = _make_measurer(log, position_method, bz_method) if measure else None
+    measurer = _make_measurer(log, position_method, bz_method, measurer_options) if measure else None
     observer = None
     if measurer is not None:
         try:

@@ -16,15 +16,19 @@ DESCRIPTION = """\
 Stream LOG_DIR's events chunk by chunk through the noise filter, the propeller detector,
 the tracker (IDs 1-4 from the top-right quadrant, anticlockwise) and the per-propeller FFT,
 writing into --out:
-  rpm.csv           t_s, t_avail_s, prop_id, u_px, v_px, rpm_raw, rpm, rpm_sigma, valid
-                    (t_s = centre of the FFT window the estimate describes; t_avail_s = its
-                    end, when the estimate exists online; rpm = Kalman-filtered)
+  rpm.csv           t_s, t_avail_s, prop_id, u_px, v_px, rpm_raw, rpm, rpm_sigma, valid,
+                    rpm_raw_sigma (t_s = centre of the FFT window the estimate describes;
+                    t_avail_s = its end, when the estimate exists online; rpm = Kalman-filtered;
+                    rpm_raw_sigma = 1 sigma of rpm_raw from its spectral peak's height)
   detections.csv    t_s, prop_id, centre, ellipse, area, event count, bounding box, valid
                     (valid 0 when the propeller was only predicted in that chunk)
   measurements.csv  position and body z-axis per chunk (when the geometry stage is present)
   timing.json       events, duration and processing time per stage
 Ground truth is never read. Every parameter of frontend.FrontendConfig can be set with
---param NAME=VALUE (see README, section "frontend").
+--param NAME=VALUE (see README, section "frontend"), and every numeric or on/off option of
+frontend.measure.Measurer (the geometry stage) with --measure-param NAME=VALUE, e.g.
+--measure-param span_blend_weight=0 (the PnP range alone, no far-range blend with the span) or
+--measure-param span_blend_depths_m=6,7 (a pair: two numbers, comma-separated).
 """
 
 
@@ -39,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "zero-padding, parabola on the log-magnitude, harmonic check (default: refined)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set any FrontendConfig parameter, e.g. --param rpm_window_ms=80 (repeatable)")
+    p.add_argument("--measure-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set a numeric or on/off option of the geometry stage (frontend.measure.Measurer), e.g. "
+                        "--measure-param span_blend_weight=0 (repeatable)")
     p.add_argument("--position", default="pnp", choices=["span", "pnp"],
                    help="measured position: span (the paper's Z = f D / d from the hubs' image diagonal) or "
                         "pnp (planar PnP on the four hubs, corrects the span's foreshortening under tilt) "
@@ -71,6 +78,41 @@ def _config_from_args(args):
     return FrontendConfig(**values)
 
 
+def _measurer_options_from_args(items: list[str]) -> dict:
+    """``--measure-param NAME=VALUE`` items as Measurer keyword arguments, each converted to the
+    type of that option's default (a number, true/false, or comma-separated numbers for a pair)."""
+    import inspect
+
+    from frontend.measure import Measurer
+
+    defaults = {name: prm.default for name, prm in inspect.signature(Measurer.__init__).parameters.items()
+                if isinstance(prm.default, (bool, int, float, tuple))}
+    out = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        name, text = name.strip(), text.strip()
+        if not sep or name not in defaults:
+            raise ConfigError(f"--measure-param {item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(defaults))}")
+        default = defaults[name]
+        try:
+            if isinstance(default, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[name] = text.lower() in ("true", "1")
+            elif isinstance(default, tuple):
+                parts = tuple(float(v) for v in text.split(","))
+                if len(parts) != len(default):
+                    raise ValueError
+                out[name] = parts
+            else:
+                out[name] = type(default)(float(text)) if isinstance(default, float) else int(text)
+        except ValueError:
+            kind = ("true or false" if isinstance(default, bool) else f"{len(default)} comma-separated numbers"
+                    if isinstance(default, tuple) else type(default).__name__)
+            raise ConfigError(f"--measure-param {name}: {text!r} is not {kind}") from None
+    return out
+
+
 def run(args) -> int:
     import json
 
@@ -80,13 +122,19 @@ def run(args) -> int:
         raise PropsenseError(f"--chunk-ms must be > 0, got {args.chunk_ms}")
     chunk_us = int(round(args.chunk_ms * 1000))
     config = _config_from_args(args)
+    measurer_options = _measurer_options_from_args(args.measure_param)
     if chunk_us % config.rpm_bin_us:
         raise ConfigError(f"--chunk-ms {args.chunk_ms} must be a multiple of rpm_bin_us ({config.rpm_bin_us} µs)")
     log = FlightLog(args.log_dir)
+    if measurer_options and not args.no_measurements:
+        from ..pipeline import _make_measurer
+
+        _make_measurer(log, args.position, args.bz, measurer_options)  # an option out of range fails here, before --out
     out = prepare_output_dir(args.out, args.force, ("rpm.csv",))
     logging.basicConfig(format="propsense frontend: warning: %(message)s", level=logging.WARNING)
     result = run_frontend(log, out, config, progress=not args.quiet, chunk_us=chunk_us,
-                          measure=not args.no_measurements, position_method=args.position, bz_method=args.bz)
+                          measure=not args.no_measurements, position_method=args.position, bz_method=args.bz,
+                          measurer_options=measurer_options)
     timing = result.timing_dict()
     (out / "timing.json").write_text(json.dumps(timing, indent=2))
     print(f"{result.n_events} events in {result.duration_s:.2f} s of log, {result.n_chunks} chunks; "

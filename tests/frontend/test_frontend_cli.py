@@ -76,3 +76,21 @@ def test_run_frontend_appends_tables_in_batches(log_dir, tmp_path):
     assert ra.n_rpm_rows == rb.n_rpm_rows > 0
     t = ra.timing_dict()
     assert t["events"] > 0 and set(t["stages_s"]) == {"filter", "frames", "detect", "track", "rpm"}
+
+
+def test_measure_params_reach_the_geometry_stage_and_bad_ones_are_one_line(log_dir, tmp_path, capsys):
+    from propsense.cli.frontend import _measurer_options_from_args
+
+    opts = _measurer_options_from_args(["span_blend_weight=0", "span_blend_depths_m=6, 7", "cut_outlines=false",
+                                        "pnp_bias_window_s=0.3"])
+    assert opts == {"span_blend_weight": 0.0, "span_blend_depths_m": (6.0, 7.0), "cut_outlines": False,
+                    "pnp_bias_window_s": 0.3}
+    out = tmp_path / "fe3"
+    for bad, says in (("nonsense=1", "nonsense"), ("span_blend_weight=abc", "span_blend_weight"),
+                      ("span_blend_depths_m=6", "2 comma-separated numbers"), ("cut_outlines=maybe", "true or false"),
+                      ("span_blend_weight=2", "span_blend_weight must lie in [0, 1]")):
+        assert main(["frontend", str(log_dir), "--out", str(out), "--quiet", "--measure-param", bad]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], (bad, err)
+        assert not out.exists()  # refused before anything was written
+    assert main(["frontend", str(log_dir), "--out", str(out), "--quiet", "--measure-param", "span_blend_weight=0"]) == 0
