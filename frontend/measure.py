@@ -1175,9 +1175,10 @@ class Measurer:
     def _blend_span_range(self) -> None:
         """Move the PnP position towards the span's range beyond ``span_blend_depths_m`` (class
         docstring), less the more the target is tilted to the line of sight: the weight falls
-        as 1 − sin²θ / sin²(``span_blend_max_tilt_deg``), θ the PnP pose's own tilt (at a large
-        tilt that is well observed; near face-on the hubs' noise adds a spurious tilt of order
-        √(σ/r), a few degrees at these depths, which lowers the weight by a few per cent)."""
+        as 1 − sin²θ / sin²(``span_blend_max_tilt_deg``), θ the PnP pose's own tilt. A large tilt
+        is well observed; near face-on the hubs' noise adds a spurious tilt of order √(σ/r), which
+        far away lowers the weight where it need not (on the tuning flights the batch's NEES
+        gained 0.3 points with this tilt against 1.5 with the written b_z's, README)."""
         P = self.last.position_camera
         a, b = self.span_blend_depths_m
         w = self.span_blend_weight * min(1.0, max(0.0, (float(P[2]) - a) / (b - a)))
