@@ -38,7 +38,7 @@ import tune_estimators as T  # noqa: E402
 
 import factors  # noqa: E402
 from eval.sequence import truth_rpm_of_rows  # noqa: E402
-from propsense.errors import PropsenseError  # noqa: E402
+from propsense.errors import run_script  # noqa: E402
 
 CASES = ("measured", "truth position", "truth b_z", "truth RPM", "all truth")
 
@@ -123,8 +123,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        raise SystemExit(main())
-    except PropsenseError as exc:  # a missing or malformed log / frontend output: one line
-        print(f"error_budget.py: {exc}", file=sys.stderr)
-        raise SystemExit(2)
+    run_script(main, "error_budget.py")

@@ -41,7 +41,7 @@ import tune_estimators as T  # noqa: E402
 
 import factors  # noqa: E402
 from eval import metrics as M  # noqa: E402
-from propsense.errors import PropsenseError  # noqa: E402
+from propsense.errors import run_script  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -89,8 +89,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        raise SystemExit(main())
-    except PropsenseError as exc:  # a missing or malformed log / frontend output: one line
-        print(f"nees_spread.py: {exc}", file=sys.stderr)
-        raise SystemExit(2)
+    run_script(main, "nees_spread.py")

@@ -17,7 +17,6 @@ assumes (``rpm_kf_measurement_sigma_rpm``). Needs ground truth: simulated logs o
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +25,7 @@ import numpy as np
 from eval.sequence import truth_rpm_of_rows
 from eval.truth import GroundTruth
 from frontend.config import FrontendConfig
-from propsense.errors import PropsenseError
+from propsense.errors import PropsenseError, run_script
 from propsense.flightlog import FlightLog
 from propsense.io.tables import read_table
 from propsense.records import RPM_DTYPE, RPM_LATER_COLUMNS
@@ -110,8 +109,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        raise SystemExit(main())
-    except PropsenseError as exc:  # a missing or malformed log / frontend output: one line
-        print(f"rpm_sigma_fit.py: {exc}", file=sys.stderr)
-        raise SystemExit(2)
+    run_script(main, "rpm_sigma_fit.py")

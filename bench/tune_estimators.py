@@ -46,7 +46,7 @@ from factors.models import thrust_accel
 from eval import metrics as M
 from eval.sequence import STATE_COMPONENTS, evaluate_rpm, evaluate_state
 from eval.truth import GroundTruth, interp_inside
-from propsense.errors import PropsenseError
+from propsense.errors import run_script
 from propsense.estimation import backend_file_stem, run_backend
 from propsense.flightlog import FlightLog
 from propsense.frames import GRAVITY_WORLD, quat_to_rotmat, slerp_quat
@@ -690,8 +690,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        raise SystemExit(main())
-    except PropsenseError as exc:  # a missing or malformed log / frontend output: one line
-        print(f"tune_estimators.py: {exc}", file=sys.stderr)
-        raise SystemExit(2)
+    run_script(main, "tune_estimators.py")

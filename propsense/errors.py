@@ -31,3 +31,17 @@ class ConfigError(PropsenseError):
 
 class OutputExistsError(PropsenseError):
     """An output directory already holds results; refused unless ``--force``."""
+
+
+def run_script(main, prog: str) -> None:
+    """Run a script's ``main()`` and exit with its status; a :class:`PropsenseError` (a missing or
+    malformed input) becomes one line ``prog: message`` on stderr and its ``exit_code``, never a
+    traceback. For the scripts under ``bench/``; the CLI has its own dispatcher."""
+    import sys
+
+    try:
+        status = main()
+    except PropsenseError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        raise SystemExit(exc.exit_code) from None
+    raise SystemExit(status)
