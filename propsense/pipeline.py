@@ -124,8 +124,11 @@ DEFAULT_POSITION_METHOD = "pnp"  # validation scenario: position error p95 z 0.2
 DEFAULT_BZ_METHOD = "main"
 
 
-def _make_measurer(log: FlightLog, position_method: str = DEFAULT_POSITION_METHOD,
+def make_measurer(log: FlightLog, position_method: str = DEFAULT_POSITION_METHOD,
                    bz_method: str = DEFAULT_BZ_METHOD, options: dict | None = None):
+    """The geometry stage for ``log`` (None without the frontend package): the one place a
+    :class:`frontend.measure.Measurer` is built from a flight log; ``options`` its other keyword
+    arguments, an out-of-range one a :class:`ConfigError`."""
     try:
         from frontend.measure import Measurer
     except ImportError:
@@ -162,7 +165,7 @@ def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: boo
         raise PropsenseError(f"position method must be one of {', '.join(POSITION_METHODS)}, got {position_method!r}")
     if bz_method not in BZ_METHODS:
         raise PropsenseError(f"b_z method must be one of {', '.join(BZ_METHODS)}, got {bz_method!r}")
-    measurer = _make_measurer(log, position_method, bz_method, measurer_options) if measure else None
+    measurer = make_measurer(log, position_method, bz_method, measurer_options) if measure else None
     observer = None
     if measurer is not None:
         try:

@@ -105,7 +105,7 @@ def _measurer_options_from_args(items: list[str]) -> dict:
                     raise ValueError
                 out[name] = parts
             else:
-                out[name] = type(default)(float(text)) if isinstance(default, float) else int(text)
+                out[name] = float(text) if isinstance(default, float) else int(text)
         except ValueError:
             kind = ("true or false" if isinstance(default, bool) else f"{len(default)} comma-separated numbers"
                     if isinstance(default, tuple) else type(default).__name__)
@@ -127,9 +127,9 @@ def run(args) -> int:
         raise ConfigError(f"--chunk-ms {args.chunk_ms} must be a multiple of rpm_bin_us ({config.rpm_bin_us} µs)")
     log = FlightLog(args.log_dir)
     if measurer_options and not args.no_measurements:
-        from ..pipeline import _make_measurer
+        from ..pipeline import make_measurer
 
-        _make_measurer(log, args.position, args.bz, measurer_options)  # an option out of range fails here, before --out
+        make_measurer(log, args.position, args.bz, measurer_options)  # an option out of range fails here, before --out
     out = prepare_output_dir(args.out, args.force, ("rpm.csv",))
     logging.basicConfig(format="propsense frontend: warning: %(message)s", level=logging.WARNING)
     result = run_frontend(log, out, config, progress=not args.quiet, chunk_us=chunk_us,
