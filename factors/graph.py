@@ -550,10 +550,43 @@ def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau,
 
 
 @numba.njit(cache=True)
+def _whiten_velocity_rows(x_prev, q_vel, q_hole, isd, r, A_prev, A_next):
+    """Whiten the motion prior's velocity rows 3-5 by Σ_v = (q_vel I + q_hole b bᵀ) Δt, b the
+    thrust direction at x_prev: (q_vel Δt)^-½ (I − b bᵀ) + ((q_vel + q_hole) Δt)^-½ b bᵀ."""
+    b0, b1, b2 = x_prev[6], x_prev[7], x_prev[8]
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    w_perp = isd / math.sqrt(q_vel)
+    if not q_hole > 0 or nb < 1e-9:
+        for i in range(3, 6):
+            r[i] *= w_perp
+            for j in range(x_prev.shape[0]):
+                A_prev[i, j] *= w_perp
+                A_next[i, j] *= w_perp
+        return
+    u = (b0 / nb, b1 / nb, b2 / nb)
+    w_par = isd / math.sqrt(q_vel + q_hole)
+    Wv = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Wv[i, j] = (w_par - w_perp) * u[i] * u[j] + (w_perp if i == j else 0.0)
+    rv = np.empty(3)
+    for i in range(3):
+        rv[i] = Wv[i, 0] * r[3] + Wv[i, 1] * r[4] + Wv[i, 2] * r[5]
+    for j in range(x_prev.shape[0]):
+        p0, p1, p2 = A_prev[3, j], A_prev[4, j], A_prev[5, j]
+        n0, n1, n2 = A_next[3, j], A_next[4, j], A_next[5, j]
+        for i in range(3):
+            A_prev[3 + i, j] = Wv[i, 0] * p0 + Wv[i, 1] * p1 + Wv[i, 2] * p2
+            A_next[3 + i, j] = Wv[i, 0] * n0 + Wv[i, 1] * n1 + Wv[i, 2] * n2
+    for i in range(3):
+        r[3 + i] = rv[i]
+
+
+@numba.njit(cache=True)
 def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok, z_pos, R_pos, bz_ok, z_bz,
                   sigma_bz, bias_pos_cov, bias_pos_ok, bias_bz_var, q_pos, q_vel, q_bz, q_rate, q_tb, damping,
                   pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, bias_pos_slow_cov, drag,
-                  A_prev, A_next, b):
+                  q_hole, A_prev, A_next, b):
     """:func:`step_blocks` of one step, torque model without an RPM window (into A_prev, A_next
     (m, D) and b (m,)): motion prior, rotational prior, bias priors, measurements, unit norm."""
     A_prev[:, :] = 0.0
@@ -574,12 +607,13 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
         A_prev[3 + i, 6 + i] = -(s_thrust * dt)
         A_next[i, i] = 1.0
         A_next[3 + i, 3 + i] = 1.0
-    for i in range(6):
-        w = isd / math.sqrt(q_pos if i < 3 else q_vel)
+    for i in range(3):
+        w = isd / math.sqrt(q_pos)
         r[i] *= w
         for j in range(x_prev.shape[0]):
             A_prev[i, j] *= w
             A_next[i, j] *= w
+    _whiten_velocity_rows(x_prev, q_vel, q_hole, isd, r, A_prev, A_next)
     # rotational prior (rows 6-12)
     phi, gain, var_c = _rate_transition_one(dt, damping)
     rate = np.empty(3)
@@ -721,11 +755,14 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
     offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
     pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
-    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
+    hole = sv[10] > 0 and cv[17] > 0
+    damping = cv[17] if hole else cv[5]
+    q_rate = 2.0 * cv[17] * cv[18] * cv[18] if hole else cv[3]
+    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], damping, cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
-                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
-                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], A_prev, A_next, b)
+                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], q_rate, cv[4], damping, cv[6], cv[7],
+                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], sv[10] * cv[16], A_prev, A_next, b)
     return x_pred
 
 
@@ -738,7 +775,8 @@ def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray
     cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
                    noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
                    float(getattr(noise, "robust_huber_k", 0.0)), pb, bb, ps, noise.pos_bias_slow_tau_s,
-                   noise.pos_bias_slow_ratio, noise.drag], float)
+                   noise.pos_bias_slow_ratio, noise.drag, noise.q_thrust_hole, noise.hole_rate_damping_per_s,
+                   noise.hole_rate_sigma_rad_s], float)
     cv.setflags(write=False)
     return cv, block_rows(model, noise), lay.dim
 
@@ -758,7 +796,7 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
         var_kf = s.bias_pos_var_kf
         bias_ok = var_kf is not None and var_kf[0] > 0 and var_kf[1] > 0 and var_kf[2] > 0
         sv = np.array([dt, s.specific_thrust, ta[0], ta[1], s.yaw, s.pos_ok, s.bz_ok,
-                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var], float)
+                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var, s.rpm_substituted], float)
         A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
         x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
                               x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,

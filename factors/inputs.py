@@ -74,6 +74,7 @@ class StepData:
     #: unless the scatter scale shrank it (ŝ < 1), which the slow bias does not follow. None: Σ_βp.
     bias_pos_slow_cov: np.ndarray | None = None
     bias_pos_slow_var_kf: np.ndarray | None = None  # (3,) the same in the KF's diagonal form
+    rpm_substituted: int = 0
 
     @property
     def slow_bias_cov(self) -> np.ndarray | None:
@@ -137,15 +138,16 @@ def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torqu
                 if math.isfinite(given[i]) and (given[i] > gate_ratio * med or given[i] * gate_ratio < med):
                     given[i] = np.nan
     sq = np.empty(n)
-    incomplete = False
+    missing = 0
     for i in range(n):
         v = given[i]
         if math.isfinite(v):
             last_sq[i] = v
         else:
-            incomplete = True
+            missing += 1
             v = last_sq[i]
         sq[i] = v
+    incomplete = missing > 0
     if incomplete:
         total, count = 0.0, 0
         for i in range(n):
@@ -164,12 +166,12 @@ def _condition_rpm_kernel(om, last_sq, hover_sq, thrust_row, rates_matrix, torqu
     if incomplete:
         # An unknown differential is zero, not one made of fresh and held speeds: the held ones
         # are from before the gap, so their difference to the fresh ones is no torque at all.
-        return sq, incomplete, thrust, rates, torque
+        return sq, missing, thrust, rates, torque
     for j in range(2):
         for i in range(n):
             rates[j] += rates_matrix[j, i] * sq[i]
             torque[j] += torque_matrix[j, i] * sq[i]
-    return sq, incomplete, thrust, rates, torque
+    return sq, missing, thrust, rates, torque
 
 
 @numba.njit(cache=True)
@@ -419,7 +421,8 @@ class InputConditioner:
         t_s = float(inp.t_s)
         if not math.isfinite(t_s):
             raise ValueError(f"EstimatorInput.t_s must be finite, got {inp.t_s}")
-        sq, incomplete, thrust, rates, torque = self._rpm(inp.omega_rad_s)
+        sq, missing, thrust, rates, torque = self._rpm(inp.omega_rad_s)
+        incomplete = missing > 0
         f = inp.measurement.item() if inp.measurement is not None else None
         pos_ok, z, R, s_lat, s_depth = self.position(f)
         bz_ok, zb, s_bz = self.bz(f)
@@ -452,4 +455,5 @@ class InputConditioner:
             bias_bz_var=self._bias_bz_var,
             bias_pos_slow_cov=self._bias_pos_slow_cov,
             bias_pos_slow_var_kf=self._bias_pos_slow_var_kf,
+            rpm_substituted=int(missing),
         )

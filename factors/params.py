@@ -392,6 +392,9 @@ class NoiseParams:
     inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 100.0
     q_torque_bias: float = 0.01
+    q_thrust_hole: float = 0.0
+    hole_rate_damping_per_s: float = 0.0
+    hole_rate_sigma_rad_s: float = 0.0
     q_rate_windowed: float = 50.0
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
