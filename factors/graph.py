@@ -49,6 +49,7 @@ class StepArrays:
     z_bz: np.ndarray  # (N, 3)
     sigma_bz: np.ndarray  # (N,) σ_m of each b_z component (1 where there is no b_z)
     flag: np.ndarray
+    rpm_substituted: np.ndarray  # (N,) motors whose speed was substituted (StepData.rpm_substituted)
     W_bias_pos: np.ndarray  # (N, 3, 3) square-root information of Σ_βp (the position bias's stationary covariance)
     W_bias_pos_kf: np.ndarray  # (N, 3) the KF's diagonal form of it
     W_bias_pos_slow: np.ndarray  # (N, 3, 3) the same of the slow bias's shape (StepData.bias_pos_slow_cov)
@@ -82,6 +83,7 @@ class StepArrays:
             z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
             sigma_bz=np.array([s.sigma_bz if s.bz_ok else 1.0 for s in steps], float),
             flag=np.array([s.flag for s in steps], np.int8),
+            rpm_substituted=np.array([s.rpm_substituted for s in steps], float),
             **_bias_arrays(steps),
         )
 
@@ -155,7 +157,12 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
     r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear,
                                       drag_per_s=noise.drag)
-    r_m, (Jp_m, Jn_m) = gf.whiten(inv_sqrt_dt / np.sqrt(q_m), r_m, Jp_m, Jn_m)
+    q_hole = noise.q_thrust_hole * st.rpm_substituted
+    if np.any(q_hole > 0):
+        W_m = gf.motion_prior_sqrt_information(x_prev, dt, q_m[0], q_m[3], q_hole)
+        r_m, (Jp_m, Jn_m) = gf.whiten(W_m, r_m, Jp_m, Jn_m)
+    else:
+        r_m, (Jp_m, Jn_m) = gf.whiten(inv_sqrt_dt / np.sqrt(q_m), r_m, Jp_m, Jn_m)
     if model.kf_linear:
         u = kf_orientation_increment(x_prev[:, B], st.paper_rates, st.yaw, dt)
         r_r, Jp_r, Jn_r = gf.rotation_prior_kf_linear(x_prev, x_next, u)

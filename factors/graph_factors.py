@@ -333,6 +333,22 @@ def whiten(Wsq, r, *jacobians):
     return rw, Js
 
 
+def motion_prior_sqrt_information(x_prev, dt, q_pos: float, q_vel: float, q_hole) -> np.ndarray:
+    """Square-root information (N, 6, 6) of the motion prior's noise Σ = diag(q_p I, Σ_v) Δt,
+    Σ_v = q_v I + q_hole b bᵀ with b the thrust direction at x_prev: the thrust of substituted
+    motor speeds is wrong along b (``NoiseParams.q_thrust_hole``; ``q_hole`` (N,) is q times
+    the number of substituted motors). Σ_v^-½ = q_v^-½ (I − b bᵀ) + (q_v + q_hole)^-½ b bᵀ."""
+    dt = np.asarray(dt, float)
+    N = len(dt)
+    u = x_prev[:, B] / np.maximum(np.linalg.norm(x_prev[:, B], axis=1, keepdims=True), 1e-12)
+    w_perp = 1.0 / np.sqrt(q_vel * dt)
+    w_par = 1.0 / np.sqrt((q_vel + np.asarray(q_hole, float)) * dt)
+    W = np.zeros((N, 6, 6))
+    W[:, 0:3, 0:3] = np.eye(3) / np.sqrt(q_pos * dt)[:, None, None]
+    W[:, 3:6, 3:6] = w_perp[:, None, None] * np.eye(3) + (w_par - w_perp)[:, None, None] * u[:, :, None] * u[:, None, :]
+    return W
+
+
 def huber_sqrt_weights(r_whitened: np.ndarray, threshold: float) -> np.ndarray:
     """Square roots of the Huber IRLS weights (N,) of whitened measurement residuals (N, m).
 

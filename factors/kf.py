@@ -176,6 +176,19 @@ def _add_staleness(P, da, scale_dt):
 
 
 @numba.njit(cache=True)
+def _add_thrust_hole(P, b0, b1, b2, var):
+    """P_vv += var · b bᵀ, b = b̂_z normalised: the substituted speeds' thrust error acts along
+    the thrust direction (``NoiseParams.q_thrust_hole``; var = q n Δt for n substituted motors)."""
+    nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+    if not var > 0 or nb < 1e-9:
+        return
+    u = (b0 / nb, b1 / nb, b2 / nb)
+    for i in range(3):
+        for j in range(3):
+            P[3 + i, 3 + j] += var * u[i] * u[j]
+
+
+@numba.njit(cache=True)
 def _predict_position(x, P, accel, dt, phi, q_pv, bias_var, Pb, thrust_var, phi_slow, slow_ratio, bias_var_slow, drag):
     """In place: x ← F x + u, P ← F P Fᵀ + diag(Q Δt) (+ thrust_var · P_b on the velocity block)
     for F = [[I, c₁I, 0, 0], [0, c₂I, 0, 0], [0, 0, φI, 0], [0, 0, 0, φ_s I]] (the bias block
@@ -226,7 +239,7 @@ def _predict_orientation_cov(Pb, phi, q_dt, bias_var):
 @numba.njit(cache=True)
 def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_pv, thrust_dir_corr_s, phi,
              bias_pos_var, phi_slow, slow_ratio, bias_pos_var_slow, phi_b, q_bz_dt, bias_bz_var, bz_ok, z_bz, sigma_bz, pos_ok, z_pos,
-             sigma_lat, sigma_depth, t_s, a_hist, t_hist, ring, rpm_delay_s, staleness_scale, drag, out):
+             sigma_lat, sigma_depth, t_s, a_hist, t_hist, ring, rpm_delay_s, staleness_scale, drag, thrust_hole_var, out):
     """One whole :meth:`PaperKF.step` in place: predict (when ``predict``; the same operations
     as :meth:`PaperKF.predict`), update (:meth:`PaperKF.update`), and the estimate row's
     float values into ``out`` (32: t, the 8 states, their 8 σ, the 15 p–v covariances, in
@@ -240,6 +253,7 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
         thrust_var = specific_thrust * specific_thrust * thrust_dir_corr_s * dt
         _predict_position(x, P, accel, dt, phi, q_pv, bias_pos_var, Pb[0:3, 0:3].copy(), thrust_var, phi_slow,
                           slow_ratio, bias_pos_var_slow, drag)
+        _add_thrust_hole(P, xb[0], xb[1], xb[2], thrust_hole_var)
         if staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(a_hist, t_hist, ring, t_s, accel, rpm_delay_s, da):
@@ -416,6 +430,7 @@ class PaperKF:
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
                           n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, n.drag)
+        _add_thrust_hole(self.P, b[0], b[1], b[2], n.q_thrust_hole * s.rpm_substituted * dt)
         if n.rpm_staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
@@ -467,7 +482,8 @@ class PaperKF:
                  n.q_bz * dt, float(s.bias_bz_var),
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
-                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag, out)
+                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag,
+                 n.q_thrust_hole * s.rpm_substituted * dt, out)
         self.t = s.t_s
         self.position_seen |= bool(s.pos_ok)
         return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)

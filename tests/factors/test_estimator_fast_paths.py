@@ -44,8 +44,8 @@ def flight():
 
 @pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(),
                                    NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
-                                   NoiseParams(rpm_staleness_scale=1.0)],
-                         ids=["bias", "paper", "synthetic", "slow-bias", "staleness"])
+                                   NoiseParams(rpm_staleness_scale=1.0), NoiseParams(q_thrust_hole=0.2)],
+                         ids=["bias", "paper", "synthetic", "slow-bias", "staleness", "thrust-hole"])
 def test_compiled_kf_step_is_predict_update_and_estimate_row(flight, noise):
     fl, inputs = flight
     inputs = [replace(inp, rpm_delay_s=0.05) for inp in inputs]  # causal RPM, as propsense run gives the KF
@@ -214,7 +214,8 @@ def _one_step_noises():
     from dataclasses import fields, replace
 
     out = [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(), replace(NoiseParams(), bz_bias_scale=0.0),
-           replace(NoiseParams(), pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05)]
+           replace(NoiseParams(), pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
+           replace(NoiseParams(), q_thrust_hole=0.2)]
     if "robust_huber_k" in {f.name for f in fields(NoiseParams)}:
         out.append(replace(NoiseParams(), robust_huber_k=1.5))
     return out
