@@ -292,13 +292,13 @@ class FixedLagEstimator(_Estimator):
         (t0, a0, x0, y0, n0), (t1, a1, x1, y1, n1) = h[hi - 1], h[hi]
         w = (t_q - t0) / (t1 - t0) if t1 > t0 else 1.0
         return replace(s, specific_thrust=a0 + w * (a1 - a0),
-                       torque_accel=np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]), rpm_substituted=max(n0, n1))
+                       torque_accel=np.array([x0 + w * (x1 - x0), y0 + w * (y1 - y0)]), thrust_noise_density=max(n0, n1))
 
     def _push(self, s: StepData) -> np.ndarray:
         # RPM-window factors span many states and fill in the Bayes tree (too slow online);
         # online, the RPM is taken as the instantaneous value at the chunk.
         s.rpm_window_s = 0.0
-        self._rpm_history.append((s.t_s, s.specific_thrust, s.torque_accel[0], s.torque_accel[1], s.rpm_substituted))
+        self._rpm_history.append((s.t_s, s.specific_thrust, s.torque_accel[0], s.torque_accel[1], s.thrust_noise_density))
         while len(self._rpm_history) > 2 and self._rpm_history[1][0] < s.t_s - self._window_s - 0.5:
             self._rpm_history.popleft()
         k = self.k

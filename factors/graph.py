@@ -49,7 +49,7 @@ class StepArrays:
     z_bz: np.ndarray  # (N, 3)
     sigma_bz: np.ndarray  # (N,) σ_m of each b_z component (1 where there is no b_z)
     flag: np.ndarray
-    rpm_substituted: np.ndarray  # (N,) motors whose speed was substituted (StepData.rpm_substituted)
+    thrust_noise_density: np.ndarray  # (N,) StepData.thrust_noise_density [m²/s³]
     W_bias_pos: np.ndarray  # (N, 3, 3) square-root information of Σ_βp (the position bias's stationary covariance)
     W_bias_pos_kf: np.ndarray  # (N, 3) the KF's diagonal form of it
     W_bias_pos_slow: np.ndarray  # (N, 3, 3) the same of the slow bias's shape (StepData.bias_pos_slow_cov)
@@ -83,7 +83,7 @@ class StepArrays:
             z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
             sigma_bz=np.array([s.sigma_bz if s.bz_ok else 1.0 for s in steps], float),
             flag=np.array([s.flag for s in steps], np.int8),
-            rpm_substituted=np.array([s.rpm_substituted for s in steps], float),
+            thrust_noise_density=np.array([s.thrust_noise_density for s in steps], float),
             **_bias_arrays(steps),
         )
 
@@ -157,7 +157,7 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
     r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear,
                                       drag_per_s=noise.drag)
-    q_hole = noise.q_thrust_hole * st.rpm_substituted
+    q_hole = st.thrust_noise_density
     if np.any(q_hole > 0):
         W_m = gf.motion_prior_sqrt_information(x_prev, dt, q_m[0], q_m[3], q_hole)
         r_m, (Jp_m, Jn_m) = gf.whiten(W_m, r_m, Jp_m, Jn_m)
@@ -762,14 +762,11 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
     offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
     pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
-    hole = sv[10] > 0 and cv[17] > 0
-    damping = cv[17] if hole else cv[5]
-    q_rate = 2.0 * cv[17] * cv[18] * cv[18] if hole else cv[3]
-    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], damping, cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
+    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
-                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], q_rate, cv[4], damping, cv[6], cv[7],
-                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], sv[10] * cv[16], A_prev, A_next, b)
+                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
+                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], sv[10], A_prev, A_next, b)
     return x_pred
 
 
@@ -782,8 +779,7 @@ def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray
     cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
                    noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
                    float(getattr(noise, "robust_huber_k", 0.0)), pb, bb, ps, noise.pos_bias_slow_tau_s,
-                   noise.pos_bias_slow_ratio, noise.drag, noise.q_thrust_hole, noise.hole_rate_damping_per_s,
-                   noise.hole_rate_sigma_rad_s], float)
+                   noise.pos_bias_slow_ratio, noise.drag], float)
     cv.setflags(write=False)
     return cv, block_rows(model, noise), lay.dim
 
@@ -803,7 +799,7 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
         var_kf = s.bias_pos_var_kf
         bias_ok = var_kf is not None and var_kf[0] > 0 and var_kf[1] > 0 and var_kf[2] > 0
         sv = np.array([dt, s.specific_thrust, ta[0], ta[1], s.yaw, s.pos_ok, s.bz_ok,
-                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var, s.rpm_substituted], float)
+                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var, s.thrust_noise_density], float)
         A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
         x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
                               x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,

@@ -178,7 +178,7 @@ def _add_staleness(P, da, scale_dt):
 @numba.njit(cache=True)
 def _add_thrust_hole(P, b0, b1, b2, var):
     """P_vv += var · b bᵀ, b = b̂_z normalised: the substituted speeds' thrust error acts along
-    the thrust direction (``NoiseParams.q_thrust_hole``; var = q n Δt for n substituted motors)."""
+    the thrust direction (var = ``StepData.thrust_noise_density`` Δt)."""
     nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
     if not var > 0 or nb < 1e-9:
         return
@@ -430,7 +430,7 @@ class PaperKF:
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
         _predict_position(self.x, self.P, accel, dt, phi, self._q_pv, bias_var, Pb3, thrust_var, phi_slow,
                           n.pos_bias_slow_ratio, s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, n.drag)
-        _add_thrust_hole(self.P, b[0], b[1], b[2], n.q_thrust_hole * s.rpm_substituted * dt)
+        _add_thrust_hole(self.P, b[0], b[1], b[2], s.thrust_noise_density * dt)
         if n.rpm_staleness_scale > 0:
             da = np.empty(3)
             if _staleness_push(self._a_hist, self._t_hist, self._ring, float(s.t_s), accel, float(s.rpm_delay_s), da):
@@ -483,7 +483,7 @@ class PaperKF:
                  s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
                  float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
                  self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag,
-                 n.q_thrust_hole * s.rpm_substituted * dt, out)
+                 s.thrust_noise_density * dt, out)
         self.t = s.t_s
         self.position_seen |= bool(s.pos_ok)
         return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)

@@ -44,7 +44,7 @@ def flight():
 
 @pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(),
                                    NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
-                                   NoiseParams(rpm_staleness_scale=1.0), NoiseParams(q_thrust_hole=0.2)],
+                                   NoiseParams(rpm_staleness_scale=1.0), NoiseParams(q_thrust_partial=0.05, q_thrust_blind=0.3)],
                          ids=["bias", "paper", "synthetic", "slow-bias", "staleness", "thrust-hole"])
 def test_compiled_kf_step_is_predict_update_and_estimate_row(flight, noise):
     fl, inputs = flight
@@ -215,7 +215,7 @@ def _one_step_noises():
 
     out = [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(), replace(NoiseParams(), bz_bias_scale=0.0),
            replace(NoiseParams(), pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
-           replace(NoiseParams(), q_thrust_hole=0.2)]
+           replace(NoiseParams(), q_thrust_partial=0.05, q_thrust_blind=0.3)]
     if "robust_huber_k" in {f.name for f in fields(NoiseParams)}:
         out.append(replace(NoiseParams(), robust_huber_k=1.5))
     return out
