@@ -132,7 +132,8 @@ def _condition_rpm_kernel(om, last_sq, peers_sq, hover_sq, thrust_row, rates_mat
     An unknown motor's Ω² is its last known value scaled by how much the motors known both
     then and now have changed since, Σ_j Ω²_j(now) / Σ_j Ω²_j(then) (held as it is when none
     is): the collective follows the manoeuvre, and each motor keeps its offset from the others
-    (``peers_sq[i]``, updated in place, holds the Ω² of every motor when motor i was last known).
+    (``peers_sq[i]``, updated in place, holds the given Ω² of every motor when motor i's was last
+    known or rescaled; ``last_sq[i]`` that value of motor i).
     On the eleven tuning flights this takes the substituted thrust's error from 0.50 to
     0.21 m/s² RMS (bias −0.22 → −0.02 m/s²) where some motors are known."""
     n = om.shape[0]
@@ -149,6 +150,7 @@ def _condition_rpm_kernel(om, last_sq, peers_sq, hover_sq, thrust_row, rates_mat
                 if math.isfinite(given[i]) and (given[i] > gate_ratio * med or given[i] * gate_ratio < med):
                     given[i] = np.nan
     sq = np.empty(n)
+    rescaled = np.zeros(n, np.bool_)
     missing = 0
     for i in range(n):
         v = given[i]
@@ -162,10 +164,13 @@ def _condition_rpm_kernel(om, last_sq, peers_sq, hover_sq, thrust_row, rates_mat
                     then += peers_sq[i, j]
             if math.isfinite(v) and then > 0 and now > 0:
                 v *= now / then
+                rescaled[i] = True
         sq[i] = v
+    # a known speed, or one rescaled by known ones, is the motor's latest value (the rescaled
+    # one chains: the next step scales it by the change from this step)
     for i in range(n):
-        if math.isfinite(given[i]):
-            last_sq[i] = given[i]
+        if math.isfinite(given[i]) or rescaled[i]:
+            last_sq[i] = sq[i]
             for j in range(n):
                 peers_sq[i, j] = given[j]
     incomplete = missing > 0

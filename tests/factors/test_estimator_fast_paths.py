@@ -33,7 +33,7 @@ def flight():
     fl.measurements = m
     inputs = fl.inputs()
     om = fl.omega_meas.copy()
-    om[200:230, 1] = np.nan  # one motor unknown: held
+    om[200:230, 1] = np.nan  # one motor unknown: scaled by the others
     om[240:250] = np.nan  # all unknown: held
     for k in range(200, 250):
         inputs[k].omega_rad_s = om[k]
@@ -128,17 +128,28 @@ def test_compiled_conditioning_follows_the_rules(flight, noise):
     cond = InputConditioner(fl.vehicle, noise)
     names = fl.measurements.dtype.names
     eye = np.eye(len(fl.vehicle.motors))
-    last = np.full(len(fl.vehicle.motors), np.nan)
+    n = len(fl.vehicle.motors)
+    last = np.full(n, np.nan)
+    peers = np.full((n, n), np.nan)  # every motor's Ω² when motor i was last known
     history = []
     scaled = 0
     for inp in inputs:
         s = cond(inp)
-        # RPM: unknown speeds held, never-seen ones the mean of the others
-        sq = np.asarray(inp.omega_rad_s, float) ** 2
-        known = np.isfinite(sq)
-        last[known] = sq[known]
-        sq = np.where(known, sq, last)
-        np.testing.assert_allclose(s.omega_sq, sq, rtol=1e-15)
+        # RPM: an unknown speed is its last one scaled by the change of the motors known both
+        # then and now (held when none is)
+        given = np.asarray(inp.omega_rad_s, float) ** 2
+        known = np.isfinite(given)
+        sq = given.copy()
+        latest = known.copy()
+        for i in np.flatnonzero(~known):
+            common = known & np.isfinite(peers[i])
+            common[i] = False
+            sq[i] = last[i] * (given[common].sum() / peers[i, common].sum() if common.any() else 1.0)
+            latest[i] = common.any() and np.isfinite(last[i])
+        last[latest] = sq[latest]
+        peers[latest] = given
+        np.testing.assert_allclose(s.omega_sq, sq, rtol=1e-13)
+        assert s.rpm_substituted == int((~known).sum())
         assert bool(s.flag & 2) == (not known.all())
         np.testing.assert_allclose(s.specific_thrust, thrust_accel(eye, fl.vehicle) @ sq, rtol=1e-13)
         # the differential only from a complete set of speeds (an unknown one: zero)

@@ -279,3 +279,24 @@ def test_rate_transition_is_the_exact_damped_solution():
     np.testing.assert_allclose(phi, 1.0)
     np.testing.assert_allclose(gain, dt)
     np.testing.assert_allclose(c, dt)
+
+
+def test_motion_prior_noise_adds_the_substituted_thrust_along_the_thrust_direction():
+    """W = Σ^-½ of Σ = diag(q_p I, q_v I + q_h b bᵀ) Δt: (Wᵀ W)⁻¹ is Σ for any tilt of b (not
+    unit-normalised) and Δt, and with q_h = 0 it is the isotropic prior."""
+    from factors.graph_factors import B, motion_prior_sqrt_information
+
+    rng = np.random.default_rng(7)
+    N, D = 5, 13
+    x = rng.normal(size=(N, D))
+    x[:, B] = rng.normal(size=(N, 3)) * 0.3 + [0.0, 0.0, 1.2]
+    dt = rng.uniform(0.005, 0.03, N)
+    q_p, q_v = 1e-6, 0.003
+    q_h = np.array([0.0, 0.01, 0.3, 1.0, 0.05])
+    W = motion_prior_sqrt_information(x, dt, q_p, q_v, q_h)
+    for k in range(N):
+        u = x[k, B] / np.linalg.norm(x[k, B])
+        want = np.zeros((6, 6))
+        want[:3, :3] = q_p * dt[k] * np.eye(3)
+        want[3:, 3:] = (q_v * np.eye(3) + q_h[k] * np.outer(u, u)) * dt[k]
+        np.testing.assert_allclose(np.linalg.inv(W[k].T @ W[k]), want, rtol=1e-10, atol=1e-18)

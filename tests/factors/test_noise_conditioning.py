@@ -243,3 +243,57 @@ def test_the_slow_position_bias_is_widened_by_the_scatter_but_never_shrunk():
                 assert s.bias_pos_slow_cov is s.bias_pos_cov and s.bias_pos_slow_var_kf is s.bias_pos_var_kf
             seen += 1
         assert seen > 1500
+
+
+def test_unknown_motor_speed_follows_the_collective_and_keeps_its_offset():
+    """While motor 2 is unknown the other three speed up by 10 % in Ω²: its substituted Ω² is
+    its last one times 1.1 (the change of the motors known both then and now), so the thrust
+    follows the manoeuvre; with every speed unknown nothing is known to scale by: each is held
+    at its latest value, the rescaled one included."""
+    from factors import NoiseParams
+
+    veh = sf.x500_vehicle()
+    hover = np.full(4, 4850 * 2 * np.pi / 60)
+    start = hover * np.sqrt([1.05, 0.95, 1.0, 1.02])
+    faster = start * np.sqrt(1.1)
+    one_unknown = faster.copy()
+    one_unknown[1] = np.nan
+    cond = InputConditioner(veh, NoiseParams())
+    speeds = [start, one_unknown, np.full(4, np.nan)]
+    steps = [cond(EstimatorInput(t_s=0.01 * k, omega_rad_s=om, measurement=empty_measurement(0.01 * k)))
+             for k, om in enumerate(speeds)]
+    np.testing.assert_allclose(steps[1].omega_sq, faster**2, rtol=1e-12)
+    assert steps[1].rpm_substituted == 1
+    np.testing.assert_allclose(steps[1].specific_thrust, 1.1 * steps[0].specific_thrust, rtol=1e-12)
+    np.testing.assert_allclose(steps[2].omega_sq, steps[1].omega_sq, rtol=1e-12)
+    assert steps[2].rpm_substituted == 4
+    # the substituted thrust's noise: none while every speed is known, one density while some
+    # are, a larger one when none is
+    noise = cond.noise
+    assert steps[0].thrust_noise_density == 0.0
+    assert steps[1].thrust_noise_density == noise.q_thrust_partial
+    assert steps[2].thrust_noise_density == noise.q_thrust_blind
+
+
+def test_kf_velocity_noise_of_a_substituted_thrust_is_along_the_thrust_direction():
+    """One KF prediction with a thrust noise density q_h on the step adds q_h Δt b̂ b̂ᵀ to the
+    velocity covariance, b̂ the filter's thrust direction, on top of the step without it."""
+    from dataclasses import replace
+
+    veh = sf.x500_vehicle()
+    noise = NoiseParams()
+    cond = InputConditioner(veh, noise)
+    om = np.full(4, 4850 * 2 * np.pi / 60)
+    s0 = cond(EstimatorInput(t_s=0.0, omega_rad_s=om, measurement=empty_measurement(0.0)))
+    s1 = cond(EstimatorInput(t_s=0.02, omega_rad_s=om, measurement=empty_measurement(0.02)))
+    covs = []
+    for q in (0.0, 0.3):
+        kf = PaperKF(veh, noise)
+        kf.step(s0)
+        kf.xb[0:3] = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
+        kf.step(replace(s1, thrust_noise_density=q))
+        covs.append(kf.P[3:6, 3:6].copy())
+        b = kf.xb[0:3].copy()
+    b_prev = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
+    np.testing.assert_allclose(covs[1] - covs[0], 0.3 * 0.02 * np.outer(b_prev, b_prev), rtol=1e-9, atol=1e-15)
+    assert np.allclose(b, b_prev, atol=0.05)  # the prediction barely turns b̂ (no measurement)
