@@ -2,15 +2,19 @@
 
 The same conditioning runs for every back-end, so they see identical inputs:
 
-* Motor speeds: an unknown Ω_i is held at its last known value; a motor never seen takes the
-  mean Ω² of the known ones; with none ever known, hover (T = m g shared equally). An Ω_i whose
+* Motor speeds: an unknown Ω_i is its last value rescaled by the change of the motors known
+  both then and now (held when none is known now); a motor never seen takes the mean Ω² of the
+  known ones; with none ever known, hover (T = m g shared equally). An Ω_i whose
   Ω² is more than ``NoiseParams.rpm_gate_ratio`` times off the median of the four (a spectral
   peak at the band floor, a track on something else) counts as unknown. Any substitution sets
   ``FLAG_RPM_INCOMPLETE``, and then only the collective thrust uses the substituted speeds: the
   differential terms (the paper's body rates, the torque's angular acceleration) are zero, the
   mean of an attitude-controlled vehicle's differential. Held speeds next to fresh ones made a
   differential that was no torque: on validation seed 103, with two propellers out of view for
-  0.8 s, the KF's b_z tumbled by up to 170° and its vz error reached 8 m/s.
+  0.8 s, the KF's b_z tumbled by up to 170° and its vz error reached 8 m/s. The substituted
+  thrust is uncertain along b_z: ``StepData.thrust_noise_density`` (``NoiseParams.q_thrust_partial``
+  while some speeds are known, ``q_thrust_blind`` when none is) adds to every back-end's
+  velocity noise along the thrust direction.
 * Position: the frontend's covariance plus ``sigma_lat_floor_m``² across the camera ray (an
   error source the frontend's covariance does not carry), its block across the ray times
   ``pos_cov_lateral_scale`` (the frontend under-states its lateral error against its depth

@@ -128,20 +128,21 @@ class NoiseParams:
                           far flights +4, validation seed 0 −3 (it is under-confident already);
                           0.6 / 0.4 with ``thrust_dir_corr_s`` 0.015: 82.1 / 82.2 %; 1 with 0.01:
                           81.9 %; 1 / 3 alone: 80.7 / 77.8 %.
-      ``q_thrust_hole`` q_h [m²/s³] per substituted motor, every back-end: where n motor speeds
-                          are unknown (no fresh RPM row, or gated) their Ω² is held or filled
-                          (``FLAG_RPM_INCOMPLETE``), so the thrust is wrong along its own direction:
-                          Σ_v = (q_vel I + n q_h b bᵀ) Δt, b the thrust direction (the KF's b̂_z,
-                          the graphs' b at the linearisation point). Measured, then checked: on the
-                          eleven tuning flights (session 14, causal RPM against the truth's) the
-                          substituted T/m is wrong by 0.36 m/s² RMS per substituted motor (0.28 /
-                          0.49 / 1.08 / 1.29 m/s² with 1 / 2 / 3 / 4 of them, 767 rows; 0.15 with
-                          every speed known), correlated over 0.14 s (1/e), so the white-noise
-                          density 2 σ² τ is 0.037. Fixed-lag NEES in band 84.0 → 85.2 / 85.1 %
-                          at 0.02 / 0.05, pz / vz RMSE −2 / −6 % and −3 / −7 % (the KF moves by
-                          < 0.1 point: its velocity noise is mostly the thrust-direction term; the
-                          batch interpolates the speeds across holes and has none); 0.1 / 0.2:
-                          84.8 / 84.6 %. 0 is the model before (and the paper's).
+      ``q_thrust_partial``, ``q_thrust_blind`` [m²/s³], every back-end: where motor speeds are
+                          unknown (no fresh RPM row, or gated; ``FLAG_RPM_INCOMPLETE``) their Ω²
+                          is substituted (:func:`factors.inputs._condition_rpm_kernel`: the last
+                          one, rescaled by the change of the motors known then and now; held when
+                          none is), so the thrust is wrong along its own direction, and the motion
+                          prior's velocity noise becomes Σ_v = (q_vel I + q_h b bᵀ) Δt, b the
+                          thrust direction (the KF's b̂_z, the graphs' b at the linearisation
+                          point), q_h = ``q_thrust_partial`` while some speeds are known,
+                          ``q_thrust_blind`` when none is (``StepData.thrust_noise_density``).
+                          Measured on the eleven tuning flights (session 14, the causal speeds
+                          against the truth's, 767 substituted rows): the substituted T/m is wrong
+                          by 0.23 m/s² RMS with one or two speeds unknown, 0.43 with three, 1.29
+                          with all four (0.15 where every speed is known; with the speeds held
+                          instead of rescaled 0.28 / 0.49 / 1.08 / 1.29), correlated over ~0.08 s
+                          (1/e), so the white densities 2 σ² τ are about 0.01 and 0.3. FIGURES_HOLE
       ``drag_per_s`` κ [1/s]  linear drag over the mass, beyond the paper: a = (T/m) b_z + g − κ v
                           in every back-end (the KF's F and the graphs' motion prior; the wind the
                           drag acts against is left to ``q_vel``). None (the default): the
@@ -406,8 +407,8 @@ class NoiseParams:
     inertia_yy_kg_m2: float = 0.0217
     rate_damping_per_s: float = 100.0
     q_torque_bias: float = 0.01
-    q_thrust_partial: float = 0.0
-    q_thrust_blind: float = 0.0
+    q_thrust_partial: float = 0.05
+    q_thrust_blind: float = 0.3
     q_rate_windowed: float = 50.0
     sigma_window_rate: float = 0.1
     sigma_bz: float = 0.12
