@@ -278,7 +278,8 @@ class FixedLagEstimator(_Estimator):
         """``s`` with its thrust and torque re-taken at ``s.t_s + delay`` from the pushed steps
         (linear interpolation between the two around it), which is what the speeds say about
         ``s.t_s`` itself; ``s`` unchanged when the delay is 0 or that instant has not been pushed
-        yet. The substitution flag stays the step's own."""
+        yet. The substitution flag stays the step's own; the thrust's noise density
+        (``StepData.thrust_noise_density``) is the larger of the two steps' it is taken from."""
         h = self._rpm_history
         delay = s.rpm_delay_s
         if not delay > 0 or not h or h[-1][0] < s.t_s + delay:

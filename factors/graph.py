@@ -758,7 +758,8 @@ def block_rows(model: GraphModel, noise: NoiseParams) -> int:
 def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz, bias_pos_cov, bias_pos_slow_cov,
                  cv, A_prev, A_next, b):
     """:func:`_torque_predict` and :func:`_torque_block` in one call, their scalars packed
-    (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb;
+    (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb, the
+    substituted thrust's noise density;
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
     offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
     pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])

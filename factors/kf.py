@@ -9,7 +9,9 @@ Position KF on x = [p, v] (6 states):
     estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's;
     and P_vv += c δa δaᵀ d Δt, δa = a_k − a(t_k − d): causal RPM describes the instant d =
     ``StepData.rpm_delay_s`` earlier, so while the acceleration changes the one used is wrong
-    by about δa, for about d; c = ``rpm_staleness_scale``, off when d is 0)
+    by about δa, for about d; c = ``rpm_staleness_scale``, off when d is 0; and P_vv += q_h Δt b̂ b̂ᵀ
+    where motor speeds were substituted, q_h = ``StepData.thrust_noise_density``: the thrust is
+    then wrong along its own direction, the same term as the graphs' motion prior)
     update with H = [I 0], R = diag(σ_lat², σ_lat², σ_depth²).
 Orientation KF on b̂_z (3 states):
     ω_b = [k_roll (Σ_right Ω² − Σ_left Ω²), k_pitch (Σ_front Ω² − Σ_rear Ω²), 0]
