@@ -387,3 +387,27 @@ def test_fixed_lag_second_relinearisation_moves_it_towards_the_converged_solutio
     for c in ("vx", "roll_deg", "pitch_deg"):
         assert off[30][c] < off[0][c] / 1.5, (c, off[30][c], off[0][c])
         assert errs[30][c] < errs[0][c], (c, errs[30][c], errs[0][c])
+
+
+def test_fixed_lag_restamped_step_takes_the_speeds_and_thrust_noise_that_describe_it():
+    """A relinearised step re-takes its thrust, torque and substituted-thrust noise from the
+    steps pushed ``rpm_delay_s`` after it (linear in time for the first two; the noise is the
+    larger of the two steps', so a hole next to the instant is not dropped)."""
+    from dataclasses import replace
+
+    from factors.inputs import InputConditioner
+
+    veh = sf.x500_vehicle()
+    noise = factors.NoiseParams()
+    est = factors.make_estimator("fixed-lag", veh, noise, lag_s=0.5)
+    cond = InputConditioner(veh, noise)
+    om = np.full(4, 4850 * 2 * np.pi / 60)
+    s = replace(cond(factors.EstimatorInput(t_s=1.0, omega_rad_s=om, rpm_delay_s=0.05)), specific_thrust=9.0)
+    # (t, T/m, α_x, α_y, thrust noise density) of the steps pushed after it
+    est._rpm_history.extend([(1.04, 9.5, 1.0, -1.0, 0.0), (1.06, 10.5, 3.0, 1.0, 0.01), (1.08, 11.0, 0.0, 0.0, 0.0)])
+    got = est._restamped(s)
+    np.testing.assert_allclose(got.specific_thrust, 10.0)  # halfway between 1.04 and 1.06
+    np.testing.assert_allclose(got.torque_accel, [2.0, 0.0])
+    assert got.thrust_noise_density == 0.01
+    assert got.flag == s.flag and s.specific_thrust == 9.0  # the step itself is left as it was
+    assert est._restamped(replace(s, rpm_delay_s=0.0)).specific_thrust == 9.0  # no delay: as pushed
