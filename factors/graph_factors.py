@@ -336,7 +336,8 @@ def whiten(Wsq, r, *jacobians):
 def motion_prior_sqrt_information(x_prev, dt, q_pos: float, q_vel: float, q_hole) -> np.ndarray:
     """Square-root information (N, 6, 6) of the motion prior's noise Σ = diag(q_p I, Σ_v) Δt,
     Σ_v = q_v I + q_hole b bᵀ with b the thrust direction at x_prev: the thrust of substituted
-    motor speeds is wrong along b (``q_hole`` (N,): ``StepData.thrust_noise_density``). Σ_v^-½ = q_v^-½ (I − b bᵀ) + (q_v + q_hole)^-½ b bᵀ."""
+    motor speeds is wrong along b (``q_hole`` (N,): ``StepData.thrust_noise_density``).
+    Σ_v^-½ = q_v^-½ (I − b bᵀ) + (q_v + q_hole)^-½ b bᵀ."""
     dt = np.asarray(dt, float)
     N = len(dt)
     u = x_prev[:, B] / np.maximum(np.linalg.norm(x_prev[:, B], axis=1, keepdims=True), 1e-12)

@@ -133,7 +133,7 @@ def _condition_rpm_kernel(om, last_sq, peers_sq, hover_sq, thrust_row, rates_mat
     quadrotor's motors stay close to each other in Ω² (±10 % on the validation flight's truth),
     so such a value is a wrong spectral peak, not a speed.
 
-    An unknown motor's Ω² is its last known value scaled by how much the motors known both
+    An unknown motor's Ω² is its latest value scaled by how much the motors known both
     then and now have changed since, Σ_j Ω²_j(now) / Σ_j Ω²_j(then) (held as it is when none
     is): the collective follows the manoeuvre, and each motor keeps its offset from the others
     (``peers_sq[i]``, updated in place, holds the given Ω² of every motor when motor i's was last
@@ -349,7 +349,8 @@ class InputConditioner:
         self.vehicle, self.noise = vehicle, noise
         n = len(vehicle.motors)
         self._last_omega_sq = np.full(n, np.nan)
-        self._peers_omega_sq = np.full((n, n), np.nan)  # every motor's Ω² when motor i was last known
+        # the given Ω² of every motor when motor i's was last known or rescaled (row i)
+        self._peers_omega_sq = np.full((n, n), np.nan)
         self._hover_omega_sq = vehicle.mass_kg * GRAVITY / (vehicle.thrust_coefficient * n)
         # The three linear maps of Ω² (models.thrust_accel, paper_body_rates, torque_angular_accel)
         # as matrices, evaluated once.
