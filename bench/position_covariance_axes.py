@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import chi2
 
-from eval.metrics import WARMUP_S
+from eval.metrics import WARMUP_S, nees_full
 from eval.truth import GroundTruth
 from propsense.errors import PropsenseError, run_script
 from propsense.flightlog import FlightLog
@@ -59,11 +59,6 @@ def los_aligned_covariance(C: np.ndarray, ray: np.ndarray) -> np.ndarray:
     s_l = 0.5 * (np.trace(C, axis1=1, axis2=2) - s_r)
     rr = np.einsum("ni,nj->nij", r, r)
     return s_l[:, None, None] * (np.eye(3) - rr) + s_r[:, None, None] * rr
-
-
-def normalised_innovation(e: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """e' C⁻¹ e (N,) of errors e (N, 3) with covariances C (N, 3, 3)."""
-    return np.einsum("ni,ni->n", e, np.linalg.solve(C, e[..., None])[..., 0])
 
 
 def principal_z(e: np.ndarray, C: np.ndarray) -> np.ndarray:
@@ -97,8 +92,8 @@ def axes_report(e: np.ndarray, C: np.ndarray, ray: np.ndarray) -> AxesReport:
     w = np.linalg.eigvalsh(C)
     ang = major_axis_angle_deg(C, ray)
     z = principal_z(e, C)
-    nis = normalised_innovation(e, C)
-    nis_los = normalised_innovation(e, los_aligned_covariance(C, ray))
+    nis = nees_full(e, C)  # of a measurement: its normalised innovation, e'C⁻¹e
+    nis_los = nees_full(e, los_aligned_covariance(C, ray))
     return AxesReport(
         n=len(e), angle_median_deg=float(np.median(ang)), angle_p90_deg=float(np.quantile(ang, 0.9)),
         elongation_median=float(np.median(np.sqrt(w[:, 2] / w[:, 0]))),
