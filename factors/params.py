@@ -254,7 +254,9 @@ class NoiseParams:
       ``pos_cov_lateral_scale`` k: the frontend covariance's block across the camera ray is
                     multiplied by k, C + (k − 1) Π C Π with Π = I − r rᵀ, before the two scales
                     above (so the white part and the bias both carry it). The frontend states
-                    its lateral error too small against its depth error: validation's PnP e/σ
+                    its lateral error too small against its depth error (at least in part because
+                    its covariance's long axis is off the line of sight, which puts range error
+                    across the ray: README, "The covariance's orientation"): validation's PnP e/σ
                     is 1.39 across the ray against 0.92 along it (``tune_estimators.py
                     calibrate``; 1.56 / 1.40 / 0.93 per camera axis with the 1 px CC cells
                     and the refitted Measurer). *validation* (frontend of 83c3d99, with the RPM
