@@ -21,24 +21,26 @@ after the warm-up:
   turned about the line of sight (:func:`los_aligned_covariance`: its variance along the line
   of sight kept, the rest spread evenly across it).
 
-Needs ground truth: simulated logs only.
+Needs ground truth: simulated logs only. The flights are read as ``bench/tune_estimators.py``
+reads them (the whole frontend output: ``measurements.csv``, ``rpm.csv``, ``detections.csv``).
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2
 
-from eval.metrics import WARMUP_S, nees_full
-from eval.truth import GroundTruth
-from propsense.errors import PropsenseError, run_script
-from propsense.flightlog import FlightLog
-from propsense.io.tables import read_table
-from propsense.records import MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, cov_from_upper
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import tune_estimators as T  # noqa: E402
+
+from eval.metrics import WARMUP_S, nees_full  # noqa: E402
+from propsense.errors import PropsenseError, run_script  # noqa: E402
 
 #: χ²(3) 99 % point: the share of normalised innovations beyond it is 1 % when consistent.
 NIS_TAIL = float(chi2.ppf(0.99, 3))
@@ -104,17 +106,16 @@ def axes_report(e: np.ndarray, C: np.ndarray, ray: np.ndarray) -> AxesReport:
 
 
 def flight_rows(log_dir: Path, fe_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(e, C, ray) in world axes of a flight's valid positions after the warm-up."""
+    """(e, C, ray) in world axes of a flight's valid positions after the warm-up
+    (``tune_estimators.position_residuals``, the residuals its ``calibrate`` reports)."""
     path = fe_dir / "measurements.csv"
     if not path.is_file():
         raise PropsenseError(f"{path}: no such file (run `propsense frontend {log_dir} --out {fe_dir}` first)")
-    gt = GroundTruth(FlightLog(log_dir))
-    m = read_table(path, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS)
-    m = m[m["pos_valid"] & (m["t_s"] >= gt.t_start_s + WARMUP_S)]
-    t = m["t_s"].astype(float)
-    e = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float) - gt.state_at(t).p
-    ray = np.column_stack([m["ray_x"], m["ray_y"], m["ray_z"]]).astype(float)
-    return e, cov_from_upper(m, "cov_p_"), ray
+    seq = T.load(log_dir, fe_dir)
+    m = seq.measurements
+    m = m[m["pos_valid"] & (m["t_s"] >= seq.t_start_s + WARMUP_S)]
+    res = T.position_residuals(seq, m)
+    return res.e, res.C, res.ray
 
 
 def format_report(name: str, r: AxesReport) -> str:
