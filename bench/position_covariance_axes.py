@@ -46,9 +46,10 @@ from propsense.errors import PropsenseError, run_script  # noqa: E402
 NIS_TAIL = float(chi2.ppf(0.99, 3))
 
 
-def major_axis_angle_deg(C: np.ndarray, ray: np.ndarray) -> np.ndarray:
-    """Angle [deg] (N,) between the long axis of each covariance C (N, 3, 3) and its unit ray (N, 3)."""
-    _, V = np.linalg.eigh(C)
+def major_axis_angle_deg(C: np.ndarray, ray: np.ndarray, V: np.ndarray | None = None) -> np.ndarray:
+    """Angle [deg] (N,) between the long axis of each covariance C (N, 3, 3) and its unit ray (N, 3);
+    ``V`` C's eigenvectors (``np.linalg.eigh``) when already at hand."""
+    V = np.linalg.eigh(C)[1] if V is None else V
     cos = np.abs(np.einsum("ni,ni->n", V[:, :, 2], ray))
     return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
 
@@ -63,9 +64,9 @@ def los_aligned_covariance(C: np.ndarray, ray: np.ndarray) -> np.ndarray:
     return s_l[:, None, None] * (np.eye(3) - rr) + s_r[:, None, None] * rr
 
 
-def principal_z(e: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """The errors (N, 3) in each covariance's principal directions over their σ, thinnest first."""
-    w, V = np.linalg.eigh(C)
+def principal_z(e: np.ndarray, w: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """The errors (N, 3) in each covariance's principal directions over their σ, thinnest first
+    (w, V: the covariances' ``np.linalg.eigh``)."""
     return np.einsum("nij,ni->nj", V, e) / np.sqrt(w)
 
 
@@ -87,13 +88,14 @@ def axes_report(e: np.ndarray, C: np.ndarray, ray: np.ndarray) -> AxesReport:
     """The report of the rows with finite errors, a positive-definite covariance and a ray."""
     ok = np.isfinite(e).all(axis=1) & np.isfinite(C).all(axis=(1, 2)) & np.isfinite(ray).all(axis=1)
     e, C, ray = e[ok], C[ok], ray[ok]
-    pd = np.linalg.eigvalsh(C)[:, 0] > 0 if len(C) else np.zeros(0, bool)
-    e, C, ray = e[pd], C[pd], ray[pd] / np.linalg.norm(ray[pd], axis=1, keepdims=True)
+    w, V = np.linalg.eigh(C) if len(C) else (np.zeros((0, 3)), np.zeros((0, 3, 3)))
+    pd = w[:, 0] > 0
+    e, C, w, V = e[pd], C[pd], w[pd], V[pd]
+    ray = ray[pd] / np.linalg.norm(ray[pd], axis=1, keepdims=True)
     if not len(e):
         raise PropsenseError("no valid position measurement with a positive-definite covariance and a ray")
-    w = np.linalg.eigvalsh(C)
-    ang = major_axis_angle_deg(C, ray)
-    z = principal_z(e, C)
+    ang = major_axis_angle_deg(C, ray, V)
+    z = principal_z(e, w, V)
     nis = nees_full(e, C)  # of a measurement: its normalised innovation, e'C⁻¹e
     nis_los = nees_full(e, los_aligned_covariance(C, ray))
     return AxesReport(
