@@ -5,6 +5,7 @@ Usage (simulate and run the frontend once per log first, see README "Estimators"
     .venv/bin/python bench/tune_estimators.py calibrate LOG FE_DIR      # measurement residuals
     .venv/bin/python bench/tune_estimators.py evaluate LOG FE_DIR [LOG FE_DIR ...] [--old]
     .venv/bin/python bench/tune_estimators.py fit LOG FE_DIR           # the frontend's position-error model
+    .venv/bin/python bench/tune_estimators.py disagreement LOG FE_DIR [LOG FE_DIR ...]  # its range-disagreement κ
 
 ``calibrate`` compares the frontend's measurements with the ground truth: the position
 residual whitened by the frontend's own covariance (per world axis, along the camera ray and
@@ -17,7 +18,10 @@ the time shift of the truth that best matches the measurements (the image leads 
 ``fit`` fits that model's coefficients (the Measurer's ``pnp_*_var_scale``, ``motion_*sigma_s``,
 ``tilt_sigma_*``) to the PnP rows' errors, see :func:`fit_position_error_model`; the geometric
 covariance is recovered from the written one by undoing the parameters the frontend run had
-(the current defaults unless ``--used`` says otherwise). ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
+(the current defaults unless ``--used`` says otherwise; the range-disagreement term first).
+``disagreement`` scans the Measurer's ``range_disagreement_var_scale`` κ: the pooled Gaussian
+log-likelihood of the position errors over every flight given, and their χ² tails, with the
+written covariance's own κ backed out (:func:`range_disagreement_scan`). ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
 defaults (``--old`` for the first, synthetic-data tuning, ``--previous`` for the white-noise
 set before the measurement-bias states; ``--lag`` the fixed-lag window, 0.5 s) and prints RMSE per axis and the
 NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
@@ -298,6 +302,71 @@ def position_residuals(seq: Sequence, m: np.ndarray) -> PositionResiduals:
                              s_lat=s_lat)
 
 
+def range_disagreement_m(m: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """Per row the d of ``frontend.measure.range_disagreement_covariance`` [m]: (p_pnp − p_span)
+    · û, û the written ray (the world frame's rotation and the camera's origin drop out of the
+    difference); 0 on the rows the Measurer adds nothing to: without both ranges, or whose
+    position is not on the PnP's ray (a span or circle position)."""
+    p = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float)
+    p_pnp = np.column_stack([m["px_pnp"], m["py_pnp"], m["pz_pnp"]]).astype(float)
+    p_span = np.column_stack([m["px_span"], m["py_span"], m["pz_span"]]).astype(float)
+    with np.errstate(invalid="ignore"):
+        d = np.einsum("ni,ni->n", p_pnp - p_span, ray)
+        off = p_pnp - p
+        across = np.linalg.norm(off - np.einsum("ni,ni->n", off, ray)[:, None] * ray, axis=1)
+        on_pnp_ray = across < 1e-6 * np.maximum(1.0, np.linalg.norm(p_pnp, axis=1))
+    return np.where(np.isfinite(d) & on_pnp_ray, d, 0.0)
+
+
+def without_range_disagreement(C: np.ndarray, d: np.ndarray, ray: np.ndarray, var_scale: float) -> np.ndarray:
+    """The written covariances ``C`` (N, 3, 3) less the term a Measurer with
+    ``range_disagreement_var_scale`` = ``var_scale`` added, κ d² û ûᵀ."""
+    return C - var_scale * (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+
+
+#: κ the ``disagreement`` command tries
+DISAGREEMENT_SCALES = (0.0, 0.05, 0.1, 0.25, 0.5, 1.0, 2.0)
+#: a row's NIS counts at most this in the log-likelihood (a few wrong hub labellings, NIS in the
+#: thousands, would otherwise decide the fit)
+NIS_CAP = 50.0
+
+
+def range_disagreement_scan(rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+                            scales=DISAGREEMENT_SCALES) -> list[dict]:
+    """For each κ in ``scales``: the pooled mean Gaussian log-likelihood per row of the position
+    errors under C₀ + κ d² û ûᵀ (up to the constant, NIS capped at ``NIS_CAP``), the share of
+    rows beyond the χ²(3) 99 % point (1 % if consistent) and the median NIS (2.37), pooled and
+    per flight. ``rows``: per flight (name, e, C₀, û, d), C₀ the covariance without the term."""
+    from scipy.stats import chi2
+
+    out = []
+    for k in scales:
+        ll, n, per_flight, nis_all = 0.0, 0, {}, []
+        for name, e, C0, ray, d in rows:
+            C = C0 + k * (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+            nis = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
+            ll += float(np.sum(-0.5 * (np.linalg.slogdet(C)[1] + np.minimum(nis, NIS_CAP))))
+            n += len(e)
+            per_flight[name] = 100 * float(np.mean(nis > chi2.ppf(0.99, 3)))
+            nis_all.append(nis)
+        nis_all = np.concatenate(nis_all)
+        out.append({"scale": float(k), "loglik_per_row": ll / n, "tails_pct": 100 * float(np.mean(nis_all > chi2.ppf(0.99, 3))),
+                    "median_nis": float(np.median(nis_all)), "tails_pct_per_flight": per_flight})
+    return out
+
+
+def disagreement_rows(seq: Sequence, used_scale: float) -> tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One flight's input to :func:`range_disagreement_scan`: its valid position rows after the
+    warm-up whose covariance is finite once the term (at the run's ``used_scale``) is backed out."""
+    m = seq.measurements
+    m = m[(m["t_s"] >= seq.t_start_s + M.WARMUP_S) & m["pos_valid"].astype(bool)]
+    res = position_residuals(seq, m)
+    d = range_disagreement_m(m, res.ray)
+    C0 = without_range_disagreement(res.C, d, res.ray, used_scale)
+    ok = np.isfinite(res.e).all(axis=1) & np.isfinite(C0).all(axis=(1, 2))
+    return seq.name, res.e[ok], C0[ok], res.ray[ok], d[ok]
+
+
 def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: PositionResiduals | None = None) -> dict:
     """How slow the position error is and how the range error grows with depth.
 
@@ -494,7 +563,7 @@ def measurer_defaults() -> dict:
     from frontend.measure import Measurer
 
     sig = inspect.signature(Measurer.__init__).parameters
-    return {k: float(sig[k].default) for k in POSITION_ERROR_PARAMS + ("motion_window_s",)}
+    return {k: float(sig[k].default) for k in POSITION_ERROR_PARAMS + ("motion_window_s", "range_disagreement_var_scale")}
 
 
 def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True) -> dict:
@@ -508,7 +577,9 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
     ``used["tilt_bz_cov"] = 0`` for a run by the Measurer before its tilt term was corrected for
     the b_z noise, commit 0921699 and earlier)
     with ``frontend.measure.position_error_added_variance``, the Measurer's own function:
-    C_geom,ii = (C_cam,ii − added_i) / (scale_i + g_i |v|²), ``added`` without the g term."""
+    C_geom,ii = (C_cam,ii − added_i) / (scale_i + g_i |v|²), ``added`` without the g term, C_cam
+    the written covariance less its range-disagreement term (:func:`without_range_disagreement`,
+    ``used["range_disagreement_var_scale"]``)."""
     from frontend.measure import image_velocity_px_s, position_error_added_variance, tilt_sin2
 
     cam = seq.log.meta.camera
@@ -559,11 +630,13 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
     to_cam = lambda R, x: np.einsum("nji,nj->ni", R, x)  # noqa: E731
     zc = to_cam(R_wc, z - o_wc)
     e = zc - to_cam(R_wc, seq.gt.state_at(t).p - o_wc)
-    C_cam = np.einsum("nji,njk,nkl->nil", R_wc, cov_from_upper(pos, "cov_p_"), R_wc)
+    ray_w = np.column_stack([pos["ray_x"], pos["ray_y"], pos["ray_z"]]).astype(float)
+    C_w = without_range_disagreement(cov_from_upper(pos, "cov_p_"), range_disagreement_m(pos, ray_w), ray_w,
+                                     used.get("range_disagreement_var_scale", 0.0))
+    C_cam = np.einsum("nji,njk,nkl->nil", R_wc, C_w, R_wc)
     Z = zc[:, 2]
     v = v_px * np.column_stack([Z / cam.fx, Z / cam.fy])
     v[~np.isfinite(v).all(axis=1)] = 0.0
-    ray_w = np.column_stack([pos["ray_x"], pos["ray_y"], pos["ray_z"]]).astype(float)
     # frame-free: b_z, its covariance and the ray in world axes
     sin2 = tilt_sin2(bz_w, ray_w, cov_bz_w if use_bz_cov else None)
     sin2_run = tilt_sin2(bz_w, ray_w, cov_bz_w if used.get("tilt_bz_cov", 1.0) else None)
@@ -625,7 +698,7 @@ def _fmt(v) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("command", choices=("calibrate", "evaluate", "fit"), help="what to do")
+    ap.add_argument("command", choices=("calibrate", "evaluate", "fit", "disagreement"), help="what to do")
     ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
     ap.add_argument("--old", action="store_true", help="use the first (synthetic-data) defaults")
     ap.add_argument("--previous", action="store_true",
@@ -635,9 +708,10 @@ def main(argv=None) -> int:
     ap.add_argument("--backends", default="kf,fixed-lag,batch", help="comma-separated back-ends (default: all)")
     ap.add_argument("--lag", type=float, default=0.5, help="fixed-lag window [s] (default: 0.5, the issue's accuracy setting)")
     ap.add_argument("--used", action="append", default=[], metavar="NAME=VALUE",
-                    help="fit: a Measurer position-error parameter the frontend run had, when not the current "
-                         "default (to recover the geometric covariance from the written one); tilt_bz_cov=0 for "
-                         "a run before the tilt term's b_z-noise correction")
+                    help="fit, disagreement: a Measurer position-error parameter the frontend run had, when not "
+                         "the current default (to recover the geometric covariance from the written one); "
+                         "tilt_bz_cov=0 for a run before the tilt term's b_z-noise correction, "
+                         "range_disagreement_var_scale=0 for a run before that term")
     ap.add_argument("--keep", type=float, default=0.98,
                     help="fit: the trimming keeps |e| below this two-sided Gaussian quantile of the plain fit's σ (default: 0.98)")
     ap.add_argument("--geom-motion", action="store_true",
@@ -657,6 +731,22 @@ def main(argv=None) -> int:
     # drag_per_s None: each log's vehicle gives it (NoiseParams.for_vehicle)
     print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" if getattr(noise, f.name) is not None
                                     else f"{f.name}=the vehicle's" for f in dataclasses.fields(noise)))
+    if args.command == "disagreement":
+        used = measurer_defaults()
+        for item in args.used:
+            k, _, v = item.partition("=")
+            if k != "range_disagreement_var_scale":
+                ap.error(f"--used {item!r}: disagreement takes only range_disagreement_var_scale")
+            used[k] = float(v)
+        rows = [disagreement_rows(load(Path(log_dir), Path(fe_dir)), used["range_disagreement_var_scale"])
+                for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2])]
+        print(f"range-disagreement scale κ, pooled over {len(rows)} flight(s), {sum(len(r[1]) for r in rows)} position "
+              f"rows (the run had κ = {used['range_disagreement_var_scale']:g}, backed out)")
+        print(f"  {'κ':>5} {'loglik/row':>10} {'>χ²99%':>7} {'median NIS':>10}   per flight >χ²99% [%]")
+        for r in range_disagreement_scan(rows):
+            print(f"  {r['scale']:5.2f} {r['loglik_per_row']:10.3f} {r['tails_pct']:6.1f}% {r['median_nis']:10.2f}   "
+                  + " ".join(f"{v:.1f}" for v in r["tails_pct_per_flight"].values()))
+        return 0
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
         if args.command == "fit":

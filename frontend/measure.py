@@ -137,6 +137,27 @@ def span_blended_position(P_pnp: np.ndarray, P_span: np.ndarray, w: float) -> np
     return P_pnp + w * (float(P_span @ u) - r) * u
 
 
+def range_disagreement_covariance(P_c: np.ndarray, P_pnp_c: np.ndarray, P_span_c: np.ndarray,
+                                  var_scale: float) -> np.ndarray:
+    """The variance that the disagreement of two ranges from the same hubs adds along the line
+    of sight of the written position ``P_c`` (camera frame, 3 x 3):
+
+        κ d² û ûᵀ,   d = (P_pnp − P_span) · û,   û = P / |P|,   κ = ``var_scale``.
+
+    The PnP range (G4 with the layout's tilt) and the paper's span range (G5, ``Z = f D / d``)
+    come from the same four hub pixels, so they differ by much more than the hubs' independent
+    noise only when some hub is off (an outline pulled by an arm, a blob centre, a cut disk):
+    the error the hub-noise covariance cannot see. d is a witness of that error, row by row,
+    and its square is added along the ray, where a hub error moves the range. The span's own
+    foreshortening under tilt (long by about (1 − cos θ) / 2) is left in d: corrected with the
+    measured tilt, the witness predicted the error less well (the measured b_z's noise adds a
+    spurious tilt; see the Measurer's ``range_disagreement_var_scale``)."""
+    P = np.asarray(P_c, float)
+    u = P / np.linalg.norm(P)
+    d = float((np.asarray(P_pnp_c, float) - np.asarray(P_span_c, float)) @ u)
+    return float(var_scale) * d * d * np.outer(u, u)
+
+
 def image_velocity_px_s(tracks: dict, t_s: float, window_s: float, min_fill: float = 0.6,
                         chunk_s: float = 0.01) -> np.ndarray:
     """The target's image motion [px/s] (2,): the median over propellers of the least-squares
@@ -555,6 +576,26 @@ class Measurer:
         0.8 being about the best linear blend of the two errors at 6–8 m (0.76–0.86 for their
         RMS and correlation 0.5–0.65). The written covariance stays the PnP's (at those depths
         larger than the blend's error). ``px_pnp`` .. keep the PnP's own. 0 turns it off.
+    range_disagreement_var_scale
+        κ of :func:`range_disagreement_covariance`: on a PnP row with a span range from the same
+        hubs, κ d² along the ray is added to the written covariance, d = the PnP range less the
+        span's (after the range correction, before the blend). The error the hub-noise
+        covariance misses grows with d: on the eleven tuning flights (640x360, PnP rows,
+        written covariance without the term) the RMS range error over its σ is 0.83 where |d|/σ
+        is in its lowest fifth and 1.75 in its highest, with 0.8 against 9.7 % of the rows
+        beyond 3σ. Pooled Gaussian log-likelihood per row of the position errors (``bench/
+        tune_estimators.py disagreement``): 9.47 at κ = 0, 9.84 at 0.25, 9.87 at 0.5 and at
+        1; rows beyond the χ²(3) 99 % point 17.3 → 13.7 % (0.25), 12.0 % (1). Through the
+        estimators on the same flights (mean NEES in band kf / fixed-lag / batch, README
+        "Estimators"): 82.5 / 84.9 / 82.9 % at 0, 82.1 / 86.0 / 85.4 at 0.1, 82.1 / 86.4 / 86.1
+        at 0.25, 82.1 / 86.1 at 0.5, 82.3 / 86.1 at 1. **Off (0) by default**: at 0.25, the five
+        test flights' NEES stays where it is (86.9 / 87.1 / 88.4 → 87.5 / 87.0 / 88.2 %) and
+        aggressive_lateral's fixed-lag pz goes from 0.99 to 1.09 of the KF's, which the issue
+        wants below it (batch pz −6 %, lateral_sweep's batch py −8 %; README, geometry
+        section "The range disagreement"). The tilt-corrected witness (the span
+        range times (1 + cos θ) / 2, θ from the measured b_z) and the selected position's
+        disagreement with the span (which far away is mostly the blend's) predicted the error
+        less well (log-likelihood at its best 0.05 and 0.02 below this witness's). 0 turns it off.
     motion_geom_lat_s2, motion_geom_depth_s2
         [s²/m²] the geometric variance's growth with the image speed, |v|² C_geom,ii
         (:func:`position_error_added_variance`). 0: fitted on validation together with the
@@ -610,6 +651,7 @@ class Measurer:
         span_blend_depths_m: tuple[float, float] = (5.5, 6.5),
         span_blend_weight: float = 0.8,
         span_blend_max_tilt_deg: float = 30.0,
+        range_disagreement_var_scale: float = 0.0,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -652,6 +694,9 @@ class Measurer:
         self.span_blend_depths_m = (float(span_blend_depths_m[0]), float(span_blend_depths_m[1]))
         self.span_blend_weight = float(span_blend_weight)
         self.span_blend_max_tilt_deg = float(span_blend_max_tilt_deg)
+        if not (range_disagreement_var_scale >= 0):
+            raise ValueError(f"range_disagreement_var_scale must be >= 0, got {range_disagreement_var_scale!r}")
+        self.range_disagreement_var_scale = float(range_disagreement_var_scale)
         self.pnp_bias_window_s = float(pnp_bias_window_s)
         self.pnp_bias_max_sigma_rel = float(pnp_bias_max_sigma_rel)
         self.pnp_bias_noise_window_s = float(pnp_bias_noise_window_s)
@@ -826,6 +871,11 @@ class Measurer:
                 self.pnp_var_scale if self.last.position_method_used == "pnp" else np.ones(3),
                 self.motion_sigma_s, self.motion_depth_sigma_s, self.tilt_sigma_lat, self.tilt_sigma_depth,
                 cov_bz_c=cov_bz_c, motion_geom_lat_s2=self.motion_geom_s2[0], motion_geom_depth_s2=self.motion_geom_s2[1])
+            if (self.range_disagreement_var_scale > 0 and self.last.position_method_used == "pnp"
+                    and self.last.position_span_camera is not None and self.last.position_pnp_camera is not None):
+                self.last.cov_position_camera = self.last.cov_position_camera + range_disagreement_covariance(
+                    P_c, self.last.position_pnp_camera, self.last.position_span_camera,
+                    self.range_disagreement_var_scale)
             cov_w = geo.rotate_covariance(R_wc, self.last.cov_position_camera)
             ray_w = R_wc @ (P_c / np.linalg.norm(P_c))
             if np.all(np.isfinite(p_w)) and np.all(np.isfinite(cov_w)):

@@ -162,3 +162,58 @@ def test_information_weighted_window_mean_averages_white_errors_and_keeps_a_bias
     m = tune.information_weighted_window_mean(t, e2, C2, 0.5)
     assert np.sqrt(np.mean(m[:, 0] ** 2)) < 2 * sig[0] / np.sqrt(25)
     assert tune.information_weighted_window_mean(t[:0], e[:0], C[:0], 0.5).shape == (0, 3)
+
+
+def _rows_with_positions(p_sel, p_pnp, p_span, ray):
+    from propsense.records import MEASUREMENT_DTYPE
+
+    m = np.zeros(len(p_sel), MEASUREMENT_DTYPE)
+    for name, p in (("", p_sel), ("_pnp", p_pnp), ("_span", p_span)):
+        for i, ax in enumerate("xyz"):
+            m[f"p{ax}{name}"] = p[:, i]
+    m["ray_x"], m["ray_y"], m["ray_z"] = ray.T
+    return m
+
+
+def test_range_disagreement_is_read_back_from_the_written_columns_and_backed_out_exactly():
+    """d = (p_pnp − p_span) · û on rows whose position is on the PnP's ray (PnP or blended), 0 on
+    a span position and where a range is missing; removing κ d² û ûᵀ restores the covariance."""
+    rng = np.random.default_rng(4)
+    cam = np.array([0.2, -0.1, 12.0])
+    ray = rng.normal(0.0, 0.1, (4, 3)) + np.array([0.0, 0.0, -1.0])
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    p_pnp = cam + 5.0 * ray
+    p_span = cam + 5.2 * ray + np.array([0.01, -0.02, 0.0])  # off the PnP ray, 0.2 m long
+    p_sel = p_pnp.copy()
+    p_sel[1] = cam + 5.15 * ray[1]  # blended along the PnP ray
+    p_sel[2] = p_span[2]  # a span position
+    p_span[3] = np.nan  # no span range
+    m = _rows_with_positions(p_sel, p_pnp, p_span, ray)
+    d = tune.range_disagreement_m(m, ray)
+    expected = np.einsum("ni,ni->n", p_pnp - np.nan_to_num(p_span), ray)
+    np.testing.assert_allclose(d[:2], expected[:2], rtol=1e-12)
+    assert d[2] == 0.0 and d[3] == 0.0
+    C0 = np.stack([np.diag(rng.uniform(1e-4, 1e-3, 3)) for _ in range(4)])
+    C = C0 + 0.25 * (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+    np.testing.assert_allclose(tune.without_range_disagreement(C, d, ray, 0.25), C0, rtol=0, atol=1e-15)
+
+
+def test_disagreement_scan_peaks_at_the_scale_the_errors_were_drawn_with():
+    """Errors drawn from C₀ + κ d² û ûᵀ with κ = 1: the log-likelihood is highest at 1 among 0.25 /
+    1 / 4 (per row where the term dominates, 1 beats 4 by ½(ln 4 − 3/4) = 0.32 and 0.25 by
+    ½(3 − ln 4) = 0.81 nats: 4000 rows resolve both), and its χ² tails there are those of a
+    Gaussian (1 % beyond the 99 % point, within 4 binomial standard errors)."""
+    rng = np.random.default_rng(8)
+    n = 4000
+    ray = rng.normal(0.0, 0.1, (n, 3)) + np.array([0.0, 0.0, -1.0])
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    C0 = np.stack([np.diag(s) for s in rng.uniform(1e-4, 4e-4, (n, 3))])
+    d = rng.normal(0.0, 0.1, n) * (rng.random(n) < 0.5)
+    C = C0 + (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+    e = np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.normal(size=(n, 3)))
+    scan = tune.range_disagreement_scan([("synthetic", e, C0, ray, d)], scales=(0.25, 1.0, 4.0))
+    best = max(scan, key=lambda r: r["loglik_per_row"])
+    assert best["scale"] == 1.0
+    se = 100 * np.sqrt(0.01 * 0.99 / n)
+    assert abs(best["tails_pct"] - 1.0) < 4 * se
+    assert scan[0]["tails_pct"] > best["tails_pct"] + 4 * se  # too small a κ leaves the tails

@@ -715,3 +715,29 @@ def test_far_pnp_position_is_blended_towards_the_span_near_one_is_not():
     on = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp").measure(0.0, ev, dets, T_world_fcu)[0]
     assert on["pos_valid"]
     assert np.allclose(_vec(on, ("px", "py", "pz")), _vec(on, ("px_pnp", "py_pnp", "pz_pnp")), atol=1e-12)
+
+
+def test_range_disagreement_widens_the_written_covariance_along_the_ray_by_its_written_ranges():
+    """A PnP row with one hub 6 px off (its span range and PnP range disagree): the covariance
+    written with κ = 0.25 is the one written with κ = 0 plus κ d² û ûᵀ, d and û from the row's
+    own columns (px_pnp − px_span along the written ray), so an evaluation can back it out;
+    the position and every other column are the same."""
+    rng = np.random.default_rng(5)
+    T_world_fcu = RigidTransform(rotmat_from_rpy(0, 0, 0.3), np.array([0.0, 0.0, 12.0]))
+    T_cb = RigidTransform(np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0.05, -0.04, 0.4), np.array([0.3, -0.2, 4.0]))
+    ev, dets = render(T_cb, rng)
+    dets["u_px"][0] += 6.0
+    rows = {k: Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", hub_source="detection",
+                        range_disagreement_var_scale=k).measure(0.0, ev, dets, T_world_fcu)[0] for k in (0.0, 0.25)}
+    on, off = rows[0.25], rows[0.0]
+    assert on["pos_valid"] and off["pos_valid"]
+    u = _vec(on, ("ray_x", "ray_y", "ray_z"))
+    d = float((_vec(on, ("px_pnp", "py_pnp", "pz_pnp")) - _vec(on, ("px_span", "py_span", "pz_span"))) @ u)
+    assert abs(d) > 2e-3  # the moved hub does make them disagree
+    np.testing.assert_allclose(cov_from_upper(on, "cov_p_"), cov_from_upper(off, "cov_p_") + 0.25 * d * d * np.outer(u, u),
+                               rtol=1e-9, atol=1e-15)
+    for name in MEASUREMENT_DTYPE.names:
+        if not name.startswith("cov_p_"):
+            np.testing.assert_equal(on[name], off[name], err_msg=name)
+    with pytest.raises(ValueError, match="range_disagreement_var_scale"):
+        Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, range_disagreement_var_scale=-1.0)

@@ -1,11 +1,12 @@
 """The position covariance the measurer writes: the image motion and tilt terms
-(frontend.measure.position_error_covariance) and the track-based image velocity."""
+(frontend.measure.position_error_covariance), the range-disagreement term
+(frontend.measure.range_disagreement_covariance) and the track-based image velocity."""
 
 import math
 
 import numpy as np
 
-from frontend.measure import image_velocity_px_s, position_error_covariance
+from frontend.measure import image_velocity_px_s, position_error_covariance, range_disagreement_covariance
 
 FX, FY = 515.0, 514.0
 
@@ -114,3 +115,21 @@ def test_added_variance_geometric_motion_term_scales_the_geometric_diagonal_by_s
     level = position_error_covariance(np.zeros((3, 3)), np.array([0.0, 0.0, 5.0]), bz, np.zeros(2), FX, FY, np.ones(3),
                                       0.0, 0.0, 0.01, 0.08, cov_bz_c=np.diag([0.01, 0.01, 0.0]))
     np.testing.assert_array_equal(level, np.zeros((3, 3)))
+
+
+def test_range_disagreement_adds_kappa_d_squared_along_the_ray_and_nothing_across():
+    """κ d² û ûᵀ: û an eigenvector with κ d², d the PnP range less the span's along the written
+    ray; nothing across the ray; zero when the two ranges agree, whatever their lateral offset."""
+    P = np.array([0.4, -0.3, 5.0])
+    u = P / np.linalg.norm(P)
+    across = np.cross(u, [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    P_pnp = P * 1.01
+    P_span = P * 0.98 + 0.05 * across
+    d = 0.03 * np.linalg.norm(P)
+    C = range_disagreement_covariance(P, P_pnp, P_span, 0.25)
+    np.testing.assert_allclose(C @ u, 0.25 * d * d * u, rtol=1e-12)
+    np.testing.assert_allclose(C @ across, 0.0, atol=1e-15)
+    np.testing.assert_allclose(C, C.T, atol=0)
+    np.testing.assert_allclose(range_disagreement_covariance(P, P_pnp, P_pnp + 0.1 * across, 0.25), 0.0, atol=1e-15)
+    np.testing.assert_array_equal(range_disagreement_covariance(P, P_pnp, P_span, 0.0), np.zeros((3, 3)))
