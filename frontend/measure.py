@@ -137,6 +137,24 @@ def span_blended_position(P_pnp: np.ndarray, P_span: np.ndarray, w: float) -> np
     return P_pnp + w * (float(P_span @ u) - r) * u
 
 
+def pnp_tilt_sin2_denoised(sin2: float, rms_px: float, r_px: float, excess_per_rho: float) -> float:
+    """sin²θ of a PnP pose's tilt to the line of sight less the part the hubs' noise adds:
+
+        max(0, sin²θ̂ − α ρ̂),   ρ̂ = σ̂ / r,   σ̂ = rms √(2 / ln 2),   α = ``excess_per_rho``,
+
+    r the hubs' mean image distance from their centre and rms the chosen solution's per-hub
+    reprojection RMS (four hubs, six pose parameters: rms² = σ² χ²(2) / 4, so σ̂ is the σ whose
+    median rms² is the one seen, as in the PnP range correction). Near face-on the layout's tilt
+    is poorly observed and noise makes a spurious one of order √ρ rad
+    (:func:`frontend.geometry.pnp_range_bias`), so sin²θ̂ exceeds the truth's by about α ρ; on
+    the eleven tuning flights (640x360) the mean excess over the true tilt's sin² is 1.1–1.3 ρ̂ in
+    every ρ̂ bin below 0.08 (0.5–0.7 ρ̂ beyond, where the excess saturates); a Monte Carlo of
+    IPPE solves (Gaussian hub noise, the solution nearer the true tilt) gives 2.1 ρ face-on,
+    1.1 ρ at θ = √ρ, under 0.1 ρ beyond 3 √ρ."""
+    rho = float(rms_px) * math.sqrt(2.0 / math.log(2.0)) / max(float(r_px), 1e-9)
+    return max(0.0, float(sin2) - float(excess_per_rho) * rho)
+
+
 def range_disagreement_covariance(P_c: np.ndarray, P_pnp_c: np.ndarray, P_span_c: np.ndarray,
                                   var_scale: float) -> np.ndarray:
     """The variance that the disagreement of two ranges from the same hubs adds along the line
@@ -559,7 +577,7 @@ class Measurer:
         0.13–0.3 px, half the Measurer's hub σ, which also covers correlated errors that the
         PnP absorbs into the pose; the median relative depth error goes from −0.22 / −0.36 %
         (validation seeds 0 / 100) to +0.02 / −0.05 %, with the true tilt −0.05 / −0.08 %.
-    span_blend_depths_m, span_blend_weight, span_blend_max_tilt_deg
+    span_blend_depths_m, span_blend_weight, span_blend_max_tilt_deg, span_blend_tilt_noise
         Far away the PnP range is worse than the paper's span range from the same hubs: on the
         eleven tuning flights (640x360) the relative range error, median / RMS, is −0.91 / 2.71 %
         (PnP) against −0.50 / 2.05 % (span) at 6–7 m and −1.37 / 3.34 % against −0.40 / 2.55 % at
@@ -576,6 +594,15 @@ class Measurer:
         0.8 being about the best linear blend of the two errors at 6–8 m (0.76–0.86 for their
         RMS and correlation 0.5–0.65). The written covariance stays the PnP's (at those depths
         larger than the blend's error). ``px_pnp`` .. keep the PnP's own. 0 turns it off.
+        Since session 16 sin²θ is that tilt's less the hubs' noise share,
+        ``span_blend_tilt_noise`` α times ρ̂ (:func:`pnp_tilt_sin2_denoised`; α 1.2, the mean
+        excess measured on the tuning flights; 0 = session 13's rule): far away a chunk whose
+        hubs are noisy gets a spurious PnP tilt of ~20° (ρ̂ ≥ 0.08 on a third of validation_far
+        seed 0's rows), so the old rule blended it half as much as a level target while its PnP
+        range was 3.5–4.6 % short against the span's −0.7 %. Pooled over the tuning flights the
+        written range error at 6.5–7.5 m goes from median / RMS −1.33 / 5.30 % to −1.07 / 4.24 %
+        (7.5 m and beyond −0.32 / 4.14 → −0.02 / 3.90 %), nothing moves below 5.5 m, and through
+        the estimators (README "Estimators", session 16) the NEES in band rises.
     range_disagreement_var_scale
         κ of :func:`range_disagreement_covariance`: on a PnP row with a span range from the same
         hubs, κ d² along the ray is added to the written covariance, d = the PnP range less the
@@ -651,6 +678,7 @@ class Measurer:
         span_blend_depths_m: tuple[float, float] = (5.5, 6.5),
         span_blend_weight: float = 0.8,
         span_blend_max_tilt_deg: float = 30.0,
+        span_blend_tilt_noise: float = 1.2,
         range_disagreement_var_scale: float = 0.0,
     ):
         if position_method not in POSITION_METHODS:
@@ -694,6 +722,9 @@ class Measurer:
         self.span_blend_depths_m = (float(span_blend_depths_m[0]), float(span_blend_depths_m[1]))
         self.span_blend_weight = float(span_blend_weight)
         self.span_blend_max_tilt_deg = float(span_blend_max_tilt_deg)
+        if not (span_blend_tilt_noise >= 0):
+            raise ValueError(f"span_blend_tilt_noise must be >= 0, got {span_blend_tilt_noise!r}")
+        self.span_blend_tilt_noise = float(span_blend_tilt_noise)
         if not (range_disagreement_var_scale >= 0):
             raise ValueError(f"range_disagreement_var_scale must be >= 0, got {range_disagreement_var_scale!r}")
         self.range_disagreement_var_scale = float(range_disagreement_var_scale)
@@ -834,7 +865,7 @@ class Measurer:
         if len(hubs_px) == 4:
             self._correct_pnp_range(hubs_px)
         if self.last.position_method_used == "pnp" and self.last.position_span_camera is not None:
-            self._blend_span_range()
+            self._blend_span_range(hubs_px)
         if T_world_camera is None:
             rec["reason"] = REASON_NO_POSE
             return
@@ -1222,20 +1253,21 @@ class Measurer:
         self.last.position_method_used = "span"
         return REASON_OK
 
-    def _blend_span_range(self) -> None:
+    def _blend_span_range(self, hubs_px: np.ndarray) -> None:
         """Move the PnP position towards the span's range beyond ``span_blend_depths_m`` (class
         docstring), less the more the target is tilted to the line of sight: the weight falls
-        as 1 − sin²θ / sin²(``span_blend_max_tilt_deg``), θ the PnP pose's own tilt. A large tilt
-        is well observed; near face-on the hubs' noise adds a spurious tilt of order √(σ/r), which
-        far away lowers the weight where it need not (on the tuning flights the batch's NEES
-        gained 0.3 points with this tilt against 1.5 with the written b_z's, README)."""
+        as 1 − s² / sin²(``span_blend_max_tilt_deg``), s² = :func:`pnp_tilt_sin2_denoised` of the
+        PnP pose's own tilt. A large tilt is well observed; near face-on the hubs' noise adds a
+        spurious tilt of order √(σ/r), which far away would lower the weight where it need not."""
         P = self.last.position_camera
         a, b = self.span_blend_depths_m
         w = self.span_blend_weight * min(1.0, max(0.0, (float(P[2]) - a) / (b - a)))
         if w <= 0 or self.last.pnp is None:
             return
         cos_t = float(self.last.pnp.R[:, 2] @ P) / float(np.linalg.norm(P))
-        w *= max(0.0, 1.0 - (1.0 - cos_t * cos_t) / math.sin(math.radians(self.span_blend_max_tilt_deg)) ** 2)
+        r_px = float(np.mean(np.linalg.norm(hubs_px - hubs_px.mean(axis=0), axis=1)))
+        sin2 = pnp_tilt_sin2_denoised(1.0 - cos_t * cos_t, self.last.pnp.rms_px, r_px, self.span_blend_tilt_noise)
+        w *= max(0.0, 1.0 - sin2 / math.sin(math.radians(self.span_blend_max_tilt_deg)) ** 2)
         if w > 0:
             self.last.position_camera = span_blended_position(P, self.last.position_span_camera, w)
 

@@ -741,3 +741,69 @@ def test_range_disagreement_widens_the_written_covariance_along_the_ray_by_its_w
             np.testing.assert_equal(on[name], off[name], err_msg=name)
     with pytest.raises(ValueError, match="range_disagreement_var_scale"):
         Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, range_disagreement_var_scale=-1.0)
+
+
+def test_pnp_tilt_sin2_denoised_removes_the_noise_share_face_on_and_little_of_a_real_tilt():
+    """sin²θ̂ − α ρ̂ (ρ̂ = rms √(2/ln 2) / r, clipped at 0). On IPPE solves of the hub layout at
+    7.5 m with Gaussian hub noise (400 each, refined as the Measurer refines them): face-on with
+    1 px the raw sin² exceeds the truth by more than 1.5 ρ (the spurious tilt; ~2.3 ρ) and α =
+    1.2 removes at least 40 % of that; a real 25° tilt with 0.3 px loses at most 1.5 ρ of its
+    sin² (α ρ̂ ≈ 1.2 ρ; the standard errors of the means are under 0.15 ρ)."""
+    from frontend.measure import pnp_tilt_sin2_denoised
+
+    rho = 0.5 * math.sqrt(2.0 / math.log(2.0)) / 20.0
+    assert pnp_tilt_sin2_denoised(0.1, 0.5, 20.0, 1.2) == pytest.approx(0.1 - 1.2 * rho, rel=1e-12)
+    assert pnp_tilt_sin2_denoised(0.01, 0.5, 20.0, 1.2) == 0.0
+    assert pnp_tilt_sin2_denoised(0.1, 0.5, 20.0, 0.0) == 0.1
+    rng = np.random.default_rng(2)
+    body = np.array([m.position_m for m in VEHICLE.motors])
+    for tilt_deg, sigma in ((0.0, 1.0), (25.0, 0.3)):
+        raw, den, rhos = [], [], []
+        for _ in range(400):
+            az = rng.uniform(0.0, 2 * np.pi)
+            R = np.diag([1.0, -1.0, -1.0]) @ cv2.Rodrigues(np.array([math.cos(az), math.sin(az), 0.0]) * math.radians(tilt_deg))[0]
+            uv = cv2.projectPoints(body, cv2.Rodrigues(R)[0], np.array([0.2, -0.1, 7.5]), CAMERA.K, CAMERA.dist_coeffs)[0]
+            uv = uv.reshape(-1, 2) + rng.normal(0.0, sigma, (4, 2))
+            sol = max(geo.solve_planar_pnp(CAMERA, uv, body), key=lambda s: float(s.bz_camera @ R[:, 2]))
+            sol = geo.refine_pnp_weighted(CAMERA, sol, uv, body, np.full(4, sigma))
+            r_px = float(np.mean(np.linalg.norm(uv - uv.mean(axis=0), axis=1)))
+            s2 = 1.0 - (float(sol.R[:, 2] @ sol.t) / float(np.linalg.norm(sol.t))) ** 2
+            raw.append(s2)
+            den.append(pnp_tilt_sin2_denoised(s2, sol.rms_px, r_px, 1.2))
+            rhos.append(sigma / r_px)
+        truth, rho = math.sin(math.radians(tilt_deg)) ** 2, float(np.mean(rhos))
+        if tilt_deg == 0.0:
+            assert np.mean(raw) - truth > 1.5 * rho
+            assert np.mean(den) - truth < 0.6 * (np.mean(raw) - truth)
+        else:
+            assert abs(np.mean(raw) - truth) < 0.5 * rho
+            assert truth - np.mean(den) < 1.5 * rho
+
+
+def test_far_face_on_noisy_layout_blends_at_least_as_much_as_without_the_tilt_noise_share():
+    """Chunk by chunk on a level target at 7.5 m whose hubs carry 1.5 px of noise: the written
+    range with the tilt's noise share removed (default) lies between the PnP's and the span's,
+    at least as far towards the span as with α = 0 (session 13's rule), and further on most chunks."""
+    rng = np.random.default_rng(9)
+    T_world_fcu = RigidTransform(rotmat_from_rpy(0, 0, 0.3), np.array([0.0, 0.0, 12.0]))
+    T_wc = T_world_fcu.compose(T_FCU_CAMERA)
+    T_cb = RigidTransform(np.diag([1.0, -1.0, -1.0]) @ rotmat_from_rpy(0.0, 0.0, 0.4), np.array([0.3, -0.2, 7.5]))
+    ev, dets0 = render(T_cb, rng)
+    further = 0
+    for _ in range(20):
+        dets = dets0.copy()
+        dets["u_px"] += rng.normal(0.0, 1.5, len(dets))
+        dets["v_px"] += rng.normal(0.0, 1.5, len(dets))
+        steps = {}
+        for alpha in (0.0, 1.2):
+            r = Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", hub_source="detection",
+                         span_blend_tilt_noise=alpha).measure(0.0, ev, dets, T_world_fcu)[0]
+            assert r["pos_valid"]
+            cam = T_wc.t
+            d_pnp = _vec(r, ("px_pnp", "py_pnp", "pz_pnp")) - cam
+            u = d_pnp / np.linalg.norm(d_pnp)
+            gap = float((_vec(r, ("px_span", "py_span", "pz_span")) - cam) @ u) - np.linalg.norm(d_pnp)
+            steps[alpha] = (float((_vec(r, ("px", "py", "pz")) - cam) @ u) - np.linalg.norm(d_pnp)) / gap
+        assert -1e-9 <= steps[0.0] <= steps[1.2] + 1e-9 and steps[1.2] <= 0.8 + 1e-9
+        further += steps[1.2] > steps[0.0] + 1e-6
+    assert further >= 10
