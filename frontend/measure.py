@@ -600,8 +600,8 @@ class Measurer:
         hubs are noisy gets a spurious PnP tilt of ~20° (ρ̂ ≥ 0.08 on a third of validation_far
         seed 0's rows), so the old rule blended it half as much as a level target while its PnP
         range was 3.5–4.6 % short against the span's −0.7 %. Pooled over the tuning flights the
-        written range error at 6.5–7.5 m goes from median / RMS −1.33 / 5.30 % to −1.07 / 4.24 %
-        (7.5 m and beyond −0.32 / 4.14 → −0.02 / 3.90 %), nothing moves below 5.5 m, and through
+        written range error at 6.5–7.5 m goes from median / RMS −1.33 / 5.30 % to −1.05 / 4.33 %
+        (7.5 m and beyond −0.32 / 4.14 → −0.19 / 3.98 %), nothing moves below 5.5 m, and through
         the estimators (README "Estimators", session 16) the NEES in band rises.
     range_disagreement_var_scale
         κ of :func:`range_disagreement_covariance`: on a PnP row with a span range from the same
