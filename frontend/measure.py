@@ -149,7 +149,7 @@ def pnp_tilt_sin2_denoised(sin2: float, rms_px: float, r_px: float, excess_per_r
     (:func:`frontend.geometry.pnp_range_bias`), so sin²θ̂ exceeds the truth's by about α ρ; on
     the eleven tuning flights (640x360) the mean excess over the true tilt's sin² is 1.1–1.3 ρ̂ in
     every ρ̂ bin below 0.08 (0.5–0.7 ρ̂ beyond, where the excess saturates); a Monte Carlo of
-    IPPE solves (Gaussian hub noise, the solution nearer the true tilt) gives 2.1 ρ face-on,
+    IPPE solves (Gaussian hub noise, the solution nearer the true tilt) gives 2.1–2.3 ρ face-on,
     1.1 ρ at θ = √ρ, under 0.1 ρ beyond 3 √ρ."""
     rho = float(rms_px) * math.sqrt(2.0 / math.log(2.0)) / max(float(r_px), 1e-9)
     return max(0.0, float(sin2) - float(excess_per_rho) * rho)
