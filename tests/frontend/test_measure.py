@@ -807,3 +807,5 @@ def test_far_face_on_noisy_layout_blends_at_least_as_much_as_without_the_tilt_no
         assert -1e-9 <= steps[0.0] <= steps[1.2] + 1e-9 and steps[1.2] <= 0.8 + 1e-9
         further += steps[1.2] > steps[0.0] + 1e-6
     assert further >= 10
+    with pytest.raises(ValueError, match="span_blend_tilt_noise"):
+        Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, span_blend_tilt_noise=-0.5)
