@@ -336,7 +336,8 @@ def range_disagreement_scan(rows: list[tuple[str, np.ndarray, np.ndarray, np.nda
     """For each κ in ``scales``: the pooled mean Gaussian log-likelihood per row of the position
     errors under C₀ + κ d² û ûᵀ (up to the constant, NIS capped at ``NIS_CAP``), the share of
     rows beyond the χ²(3) 99 % point (1 % if consistent) and the median NIS (2.37), pooled and
-    per flight. ``rows``: per flight (name, e, C₀, û, d), C₀ the covariance without the term."""
+    per flight, over the rows whose covariance is positive definite (``eval.metrics.nees_full``).
+    ``rows``: per flight (name, e, C₀, û, d), C₀ the covariance without the term."""
     from scipy.stats import chi2
 
     out = []
@@ -344,9 +345,11 @@ def range_disagreement_scan(rows: list[tuple[str, np.ndarray, np.ndarray, np.nda
         ll, n, per_flight, nis_all = 0.0, 0, {}, []
         for name, e, C0, ray, d in rows:
             C = C0 + k * (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
-            nis = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
-            ll += float(np.sum(-0.5 * (np.linalg.slogdet(C)[1] + np.minimum(nis, NIS_CAP))))
-            n += len(e)
+            nis = M.nees_full(e, C)  # of a measurement: its normalised innovation e'C⁻¹e
+            ok = np.isfinite(nis)
+            nis = nis[ok]
+            ll += float(np.sum(-0.5 * (np.linalg.slogdet(C[ok])[1] + np.minimum(nis, NIS_CAP))))
+            n += len(nis)
             per_flight[name] = 100 * float(np.mean(nis > chi2.ppf(0.99, 3)))
             nis_all.append(nis)
         nis_all = np.concatenate(nis_all)
@@ -741,7 +744,8 @@ def main(argv=None) -> int:
         rows = [disagreement_rows(load(Path(log_dir), Path(fe_dir)), used["range_disagreement_var_scale"])
                 for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2])]
         print(f"range-disagreement scale κ, pooled over {len(rows)} flight(s), {sum(len(r[1]) for r in rows)} position "
-              f"rows (the run had κ = {used['range_disagreement_var_scale']:g}, backed out)")
+              f"rows (the run had κ = {used['range_disagreement_var_scale']:g}, backed out); per-flight columns: "
+              + " ".join(r[0] for r in rows))
         print(f"  {'κ':>5} {'loglik/row':>10} {'>χ²99%':>7} {'median NIS':>10}   per flight >χ²99% [%]")
         for r in range_disagreement_scan(rows):
             print(f"  {r['scale']:5.2f} {r['loglik_per_row']:10.3f} {r['tails_pct']:6.1f}% {r['median_nis']:10.2f}   "
