@@ -390,6 +390,9 @@ class NoiseParams:
                     (fixed-lag RMSE x / y / z 1.88 / 1.90 / 7.10 cm, NEES in band fixed-lag /
                     batch 81.4 / 83.0 %; 0: 1.97 / 1.96 / 7.17 cm, 82.3 / 82.8 %; 1.5: 1.80 /
                     1.82 / 6.38 cm, 79.5 / 78.6 %; 4: 1.96 / 1.97 / 7.33 cm, 82.0 / 82.9 %).
+                    Rechecked in session 16 on the eleven tuning flights (the frontend with the
+                    denoised far blend, lag 0.5 s): fixed-lag NEES in band 85.1 % at 2.5, 84.9 %
+                    at 2.0 (RMSE −1 %), 85.5 % at 4.0 (px, vx +2–3 %).
     Motor speeds (beyond the paper; every back-end, input conditioning, see inputs):
       ``rpm_gate_ratio`` g: a motor's Ω² outside [m/g, g m] of the median m over the motors
                     is treated as unknown (held). The frontend's rare wrong peaks sit at the
