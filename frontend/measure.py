@@ -137,21 +137,34 @@ def span_blended_position(P_pnp: np.ndarray, P_span: np.ndarray, w: float) -> np
     return P_pnp + w * (float(P_span @ u) - r) * u
 
 
+def hub_image_radius_px(hubs_px: np.ndarray) -> float:
+    """r: the hubs' mean image distance from their centre [px] (the scale of ρ = σ / r)."""
+    hubs = np.asarray(hubs_px, float)
+    return float(np.mean(np.linalg.norm(hubs - hubs.mean(axis=0), axis=1)))
+
+
+def pnp_hub_sigma_px(rms2_px2: float) -> float:
+    """The hubs' pixel noise σ̂ whose median per-hub reprojection RMS² is ``rms2_px2``: four hubs,
+    six pose parameters, so rms² = σ² χ²(2) / 4, whose median is σ² ln 2 / 2 (a median: the
+    residuals are heavy-tailed)."""
+    return math.sqrt(2.0 * float(rms2_px2) / math.log(2.0))
+
+
 def pnp_tilt_sin2_denoised(sin2: float, rms_px: float, r_px: float, excess_per_rho: float) -> float:
     """sin²θ of a PnP pose's tilt to the line of sight less the part the hubs' noise adds:
 
-        max(0, sin²θ̂ − α ρ̂),   ρ̂ = σ̂ / r,   σ̂ = rms √(2 / ln 2),   α = ``excess_per_rho``,
+        max(0, sin²θ̂ − α ρ̂),   ρ̂ = σ̂ / r,   α = ``excess_per_rho``,
 
-    r the hubs' mean image distance from their centre and rms the chosen solution's per-hub
-    reprojection RMS (four hubs, six pose parameters: rms² = σ² χ²(2) / 4, so σ̂ is the σ whose
-    median rms² is the one seen, as in the PnP range correction). Near face-on the layout's tilt
+    r the hubs' mean image distance from their centre (:func:`hub_image_radius_px`), σ̂ =
+    :func:`pnp_hub_sigma_px` of the chosen solution's per-hub reprojection RMS², as in the PnP
+    range correction. Near face-on the layout's tilt
     is poorly observed and noise makes a spurious one of order √ρ rad
     (:func:`frontend.geometry.pnp_range_bias`), so sin²θ̂ exceeds the truth's by about α ρ; on
     the eleven tuning flights (640x360) the mean excess over the true tilt's sin² is 1.1–1.3 ρ̂ in
     every ρ̂ bin below 0.08 (0.5–0.7 ρ̂ beyond, where the excess saturates); a Monte Carlo of
     IPPE solves (Gaussian hub noise, the solution nearer the true tilt) gives 2.1–2.3 ρ face-on,
     1.1 ρ at θ = √ρ, under 0.1 ρ beyond 3 √ρ."""
-    rho = float(rms_px) * math.sqrt(2.0 / math.log(2.0)) / max(float(r_px), 1e-9)
+    rho = pnp_hub_sigma_px(float(rms_px) ** 2) / max(float(r_px), 1e-9)
     return max(0.0, float(sin2) - float(excess_per_rho) * rho)
 
 
@@ -862,10 +875,11 @@ class Measurer:
                 d = self.last.bz_alternative - bz
                 self.last.cov_bz_camera = self.last.cov_bz_camera + 0.25 * np.outer(d, d)
             self.prev_cov_bz_camera = self.last.cov_bz_camera
+        r_hubs_px = hub_image_radius_px(hubs_px) if len(hubs_px) == 4 else math.nan
         if len(hubs_px) == 4:
-            self._correct_pnp_range(hubs_px)
+            self._correct_pnp_range(r_hubs_px)
         if self.last.position_method_used == "pnp" and self.last.position_span_camera is not None:
-            self._blend_span_range(hubs_px)
+            self._blend_span_range(r_hubs_px)
         if T_world_camera is None:
             rec["reason"] = REASON_NO_POSE
             return
@@ -1253,36 +1267,36 @@ class Measurer:
         self.last.position_method_used = "span"
         return REASON_OK
 
-    def _blend_span_range(self, hubs_px: np.ndarray) -> None:
+    def _blend_span_range(self, r_px: float) -> None:
         """Move the PnP position towards the span's range beyond ``span_blend_depths_m`` (class
         docstring), less the more the target is tilted to the line of sight: the weight falls
         as 1 − s² / sin²(``span_blend_max_tilt_deg``), s² = :func:`pnp_tilt_sin2_denoised` of the
         PnP pose's own tilt. A large tilt is well observed; near face-on the hubs' noise adds a
-        spurious tilt of order √(σ/r), which far away would lower the weight where it need not."""
+        spurious tilt of order √(σ/r), which far away would lower the weight where it need not.
+        ``r_px``: :func:`hub_image_radius_px` of the four hubs."""
         P = self.last.position_camera
         a, b = self.span_blend_depths_m
         w = self.span_blend_weight * min(1.0, max(0.0, (float(P[2]) - a) / (b - a)))
         if w <= 0 or self.last.pnp is None:
             return
         cos_t = float(self.last.pnp.R[:, 2] @ P) / float(np.linalg.norm(P))
-        r_px = float(np.mean(np.linalg.norm(hubs_px - hubs_px.mean(axis=0), axis=1)))
         sin2 = pnp_tilt_sin2_denoised(1.0 - cos_t * cos_t, self.last.pnp.rms_px, r_px, self.span_blend_tilt_noise)
         w *= max(0.0, 1.0 - sin2 / math.sin(math.radians(self.span_blend_max_tilt_deg)) ** 2)
         if w > 0:
             self.last.position_camera = span_blended_position(P, self.last.position_span_camera, w)
 
-    def _correct_pnp_range(self, hubs_px: np.ndarray) -> None:
+    def _correct_pnp_range(self, r_px: float) -> None:
         """Divide this chunk's PnP range by 1 + :func:`geo.pnp_range_bias` (class docstring,
         ``pnp_bias_window_s``): ρ from the hubs' noise σ̂ (a running median of the PnP
         reprojection error) over their image radius, θ from the mean noise-corrected sin²θ of
         the written b_z over the window. Not when off, without a PnP solution, or when some hub
-        is not a small-noise one (σ_hub / r ≥ ``pnp_bias_max_sigma_rel``)."""
+        is not a small-noise one (σ_hub / r ≥ ``pnp_bias_max_sigma_rel``). ``r_px``:
+        :func:`hub_image_radius_px` of the four hubs."""
         P = self.last.position_pnp_camera
         if self.pnp_bias_window_s <= 0 or self.last.pnp is None or P is None:
             return
         t = self._t_s
         ray = P / np.linalg.norm(P)
-        r_px = float(np.mean(np.linalg.norm(hubs_px - hubs_px.mean(axis=0), axis=1)))
         small = float(np.sqrt(np.mean(np.asarray(self._sigma_hub, float) ** 2))) < self.pnp_bias_max_sigma_rel * r_px
         if small:
             self._pnp_rms2.append((t, self.last.pnp.rms_px**2))
@@ -1294,9 +1308,7 @@ class Measurer:
         self._tilt_sin2 = [(ti, v) for ti, v in self._tilt_sin2 if t - ti < self.pnp_bias_window_s - 1e-9]
         if not (small and self._pnp_rms2 and self._tilt_sin2):
             return
-        # four hubs, six pose parameters: the RMS² of the residuals over the four hubs is
-        # σ² χ²(2) / 4, whose median is σ² ln 2 / 2 (a median: the residuals are heavy-tailed)
-        sigma_px = math.sqrt(2.0 * float(np.median([v for _, v in self._pnp_rms2])) / math.log(2.0))
+        sigma_px = pnp_hub_sigma_px(float(np.median([v for _, v in self._pnp_rms2])))
         theta = math.asin(math.sqrt(min(1.0, max(0.0, float(np.mean([v for _, v in self._tilt_sin2]))))))
         k = 1.0 / (1.0 + float(geo.pnp_range_bias(theta, sigma_px / max(r_px, 1e-9))))
         self.last.position_pnp_camera = k * P
