@@ -318,10 +318,16 @@ def range_disagreement_m(m: np.ndarray, ray: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(d) & on_pnp_ray, d, 0.0)
 
 
+def range_disagreement_shape(d: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """d² û ûᵀ per row (N, 3, 3): the term ``frontend.measure.range_disagreement_covariance``
+    adds, per unit κ."""
+    return (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+
+
 def without_range_disagreement(C: np.ndarray, d: np.ndarray, ray: np.ndarray, var_scale: float) -> np.ndarray:
     """The written covariances ``C`` (N, 3, 3) less the term a Measurer with
     ``range_disagreement_var_scale`` = ``var_scale`` added, κ d² û ûᵀ."""
-    return C - var_scale * (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+    return C - var_scale * range_disagreement_shape(d, ray)
 
 
 #: κ the ``disagreement`` command tries
@@ -340,11 +346,12 @@ def range_disagreement_scan(rows: list[tuple[str, np.ndarray, np.ndarray, np.nda
     ``rows``: per flight (name, e, C₀, û, d), C₀ the covariance without the term."""
     from scipy.stats import chi2
 
+    shapes = [range_disagreement_shape(d, ray) for _, _, _, ray, d in rows]
     out = []
     for k in scales:
         ll, n, per_flight, nis_all = 0.0, 0, {}, []
-        for name, e, C0, ray, d in rows:
-            C = C0 + k * (d**2)[:, None, None] * ray[:, :, None] * ray[:, None, :]
+        for (name, e, C0, _, _), shape in zip(rows, shapes):
+            C = C0 + k * shape
             nis = M.nees_full(e, C)  # of a measurement: its normalised innovation e'C⁻¹e
             ok = np.isfinite(nis)
             nis = nis[ok]
@@ -699,6 +706,17 @@ def _fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
+def measurer_parameters_used(ap: argparse.ArgumentParser, items: list[str], used: dict) -> dict:
+    """``used`` with the ``--used NAME=VALUE`` items applied; a NAME not in it is a usage error."""
+    used = dict(used)
+    for item in items:
+        k, _, v = item.partition("=")
+        if k not in used:
+            ap.error(f"--used {item!r}: NAME must be one of {', '.join(used)}")
+        used[k] = float(v)
+    return used
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("command", choices=("calibrate", "evaluate", "fit", "disagreement"), help="what to do")
@@ -735,12 +753,8 @@ def main(argv=None) -> int:
     print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" if getattr(noise, f.name) is not None
                                     else f"{f.name}=the vehicle's" for f in dataclasses.fields(noise)))
     if args.command == "disagreement":
-        used = measurer_defaults()
-        for item in args.used:
-            k, _, v = item.partition("=")
-            if k != "range_disagreement_var_scale":
-                ap.error(f"--used {item!r}: disagreement takes only range_disagreement_var_scale")
-            used[k] = float(v)
+        used = measurer_parameters_used(
+            ap, args.used, {"range_disagreement_var_scale": measurer_defaults()["range_disagreement_var_scale"]})
         rows = [disagreement_rows(load(Path(log_dir), Path(fe_dir)), used["range_disagreement_var_scale"])
                 for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2])]
         print(f"range-disagreement scale κ, pooled over {len(rows)} flight(s), {sum(len(r[1]) for r in rows)} position "
@@ -751,15 +765,11 @@ def main(argv=None) -> int:
             print(f"  {r['scale']:5.2f} {r['loglik_per_row']:10.3f} {r['tails_pct']:6.1f}% {r['median_nis']:10.2f}   "
                   + " ".join(f"{v:.1f}" for v in r["tails_pct_per_flight"].values()))
         return 0
+    if args.command == "fit":
+        used = measurer_parameters_used(ap, args.used, measurer_defaults() | {"tilt_bz_cov": 1.0})
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
         if args.command == "fit":
-            used = measurer_defaults() | {"tilt_bz_cov": 1.0}
-            for item in args.used:
-                k, _, v = item.partition("=")
-                if k not in used:
-                    ap.error(f"--used {item!r}: NAME must be one of {', '.join(used)}")
-                used[k] = float(v)
             reg = position_error_regressors(seq, used, use_bz_cov=not args.raw_tilt)
             coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
                                             geom_motion=args.geom_motion, weighted_iterations=args.weighted)
