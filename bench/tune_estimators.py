@@ -6,6 +6,7 @@ Usage (simulate and run the frontend once per log first, see README "Estimators"
     .venv/bin/python bench/tune_estimators.py evaluate LOG FE_DIR [LOG FE_DIR ...] [--old]
     .venv/bin/python bench/tune_estimators.py fit LOG FE_DIR           # the frontend's position-error model
     .venv/bin/python bench/tune_estimators.py disagreement LOG FE_DIR [LOG FE_DIR ...]  # its range-disagreement κ
+    .venv/bin/python bench/tune_estimators.py rates LOG FE_DIR [LOG FE_DIR ...]  # the body-rate noise densities
 
 ``calibrate`` compares the frontend's measurements with the ground truth: the position
 residual whitened by the frontend's own covariance (per world axis, along the camera ray and
@@ -21,7 +22,9 @@ covariance is recovered from the written one by undoing the parameters the front
 (the current defaults unless ``--used`` says otherwise; the range-disagreement term first).
 ``disagreement`` scans the Measurer's ``range_disagreement_var_scale`` κ: the pooled Gaussian
 log-likelihood of the position errors over every flight given, and their χ² tails, with the
-written covariance's own κ backed out (:func:`range_disagreement_scan`). ``evaluate`` runs all three back-ends with the current ``NoiseParams()``
+written covariance's own κ backed out (:func:`range_disagreement_scan`). ``rates`` measures
+what the torque model's ``q_rate`` and ``q_rate_blind`` should be (:func:`rate_model_figures`).
+``evaluate`` runs all three back-ends with the current ``NoiseParams()``
 defaults (``--old`` for the first, synthetic-data tuning, ``--previous`` for the white-noise
 set before the measurement-bias states; ``--lag`` the fixed-lag window, 0.5 s) and prints RMSE per axis and the
 NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
@@ -39,6 +42,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -95,6 +99,76 @@ def load(log_dir: Path, fe_dir: Path) -> Sequence:
         measurements=read_table(fe_dir / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS),
         t_start_s=t_start,
     )
+
+
+# --------------------------------------------------------------------------- body-rate model
+
+
+def white_equivalent_density(x: np.ndarray, dt: float) -> tuple[float, float, float]:
+    """(RMS, correlation time τ, white-noise density 2 σ² τ) of a sampled signal: τ the
+    integral of its autocorrelation up to the first zero crossing. A signal correlated over τ
+    acts on an integrator, over times longer than τ, like white noise of that density."""
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)] - np.nanmean(x)
+    var = float(x.var())
+    if len(x) < 3 or not var > 0:
+        return math.nan, math.nan, math.nan
+    n = len(x)
+    spec = np.fft.rfft(x, 2 * n)
+    ac = np.fft.irfft(spec * np.conj(spec))[:n] / (var * n)
+    first_neg = int(np.argmax(ac < 0)) if np.any(ac < 0) else n
+    tau = float(ac[:first_neg].sum() * dt)
+    return math.sqrt(var), tau, 2.0 * var * tau
+
+
+def rate_model_figures(seq: Sequence, noise: factors.NoiseParams) -> dict:
+    """What the torque model's rate noise should be, measured against the truth.
+
+    * The simulated vehicle obeys ω̇ = τ/J: the correlation of the truth's ω̇ with the torque of
+      its true motor speeds (``models.torque_angular_accel``) and the RMS of ω̇ − τ/J against
+      that of ω̇; and the residual ω̇ + β ω − τ/J of the damped model at β = 100 (the default
+      before session 17), which its q_rate had to absorb.
+    * ``q_rate``: the white-equivalent density of the error of the torque the estimators take
+      from the frontend's speeds (causal as the fixed-lag takes them, centre-stamped as the
+      batch), at the chunks where every speed is known.
+    * ``q_rate_blind`` − ``q_rate``: the density of the true τ/J itself, which a zeroed torque
+      (a substituted speed) leaves out.
+    * The truth's body rates: RMS and correlation time."""
+    from factors.models import torque_angular_accel
+    from propsense.estimation import motor_of_detections, omega_per_motor
+
+    veh = seq.log.meta.vehicle
+    jxx, jyy = noise.inertia_xx_kg_m2, noise.inertia_yy_kg_m2
+    tt, rt = seq.gt.target, seq.gt.rpm
+    order = [rt.motor_ids.index(i) for i in veh.motor_ids()]
+    om_true = rt.rpm[:, order] * (2 * np.pi / 60)
+    alpha_rpm_grid = torque_angular_accel(om_true**2, veh, jxx, jyy)
+    dt_truth = float(np.median(np.diff(tt.t_s)))
+    alpha_true = np.column_stack([np.interp(tt.t_s, rt.t_s, alpha_rpm_grid[:, j]) for j in range(2)])
+    w = tt.w_body[:, :2]
+    w_dot = np.gradient(w, tt.t_s, axis=0)
+    out = {
+        "truth_corr_wdot_torque": [float(np.corrcoef(w_dot[:, j], alpha_true[:, j])[0, 1]) for j in range(2)],
+        "truth_rms_wdot": np.sqrt(np.mean(w_dot**2, axis=0)),
+        "truth_rms_wdot_minus_torque": np.sqrt(np.mean((w_dot - alpha_true) ** 2, axis=0)),
+        "truth_rms_damped_residual_beta100": np.sqrt(np.mean((w_dot + 100.0 * w - alpha_true) ** 2, axis=0)),
+        "truth_rate_rms_tau_s": [white_equivalent_density(w[:, j], dt_truth)[:2] for j in range(2)],
+        "truth_torque_rms_tau_density": [white_equivalent_density(alpha_true[:, j], dt_truth) for j in range(2)],
+    }
+    t = seq.measurements["t_s"].astype(float)
+    dt_chunk = float(np.median(np.diff(t)))
+    _, det_motor = motor_of_detections(seq.detections, seq.log.meta, seq.log.observer(), seq.measurements)
+    a_at_chunks = np.column_stack([np.interp(t, rt.t_s, alpha_rpm_grid[:, j]) for j in range(2)])
+    for label, causal in (("causal", True), ("centre", False)):
+        om = omega_per_motor(t, seq.rpm, seq.detections, det_motor, veh.motor_ids(), causal=causal,
+                             gate_ratio=noise.rpm_gate_ratio)
+        known = np.all(np.isfinite(om), axis=1)
+        err = torque_angular_accel(np.where(known[:, None], om, 0.0) ** 2, veh, jxx, jyy) - a_at_chunks
+        err[~known] = np.nan
+        out[f"frontend_torque_error_{label}_rms_tau_density"] = [white_equivalent_density(err[:, j], dt_chunk)
+                                                                 for j in range(2)]
+        out[f"frontend_speeds_known_{label}_share"] = float(known.mean())
+    return out
 
 
 # --------------------------------------------------------------------------- measurement calibration
@@ -702,7 +776,9 @@ def _fmt(v) -> str:
     if isinstance(v, np.ndarray):
         return "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
     if isinstance(v, tuple):
-        return "(" + ", ".join(f"{x:.4g}" for x in v) + ")"
+        return "(" + ", ".join(_fmt(x) for x in v) + ")"
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
@@ -719,7 +795,7 @@ def measurer_parameters_used(ap: argparse.ArgumentParser, items: list[str], used
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("command", choices=("calibrate", "evaluate", "fit", "disagreement"), help="what to do")
+    ap.add_argument("command", choices=("calibrate", "evaluate", "fit", "disagreement", "rates"), help="what to do")
     ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
     ap.add_argument("--old", action="store_true", help="use the first (synthetic-data) defaults")
     ap.add_argument("--previous", action="store_true",
@@ -780,6 +856,12 @@ def main(argv=None) -> int:
             for k in POSITION_ERROR_PARAMS:
                 print(f"  {k:<24} {coef[k]:.4g}")
             print("  Measurer(" + ", ".join(f"{k}={coef[k]:.3g}" for k in POSITION_ERROR_PARAMS) + ")")
+            sys.stdout.flush()
+            continue
+        if args.command == "rates":
+            print(f"{seq.name}: the body-rate model against the truth (x, y body axes; rms / τ [s] / white density)")
+            for k, v in rate_model_figures(seq, noise).items():
+                print(f"  {k:<48} {_fmt(v)}")
             sys.stdout.flush()
             continue
         if args.command == "calibrate":

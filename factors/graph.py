@@ -23,7 +23,7 @@ from .graph_factors import TB, B, P, V, W, GraphModel
 from .inputs import StepData
 from .kf import write_row_values
 from .models import bz_rate
-from .params import NoiseParams
+from .params import FLAG_RPM_INCOMPLETE, NoiseParams
 
 #: Smallest Δt the graph's process noise uses (equal timestamps would make Q Δt singular).
 MIN_DT_S = 1e-6
@@ -173,6 +173,10 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         alpha = np.where(windowed[:, None], 0.0, st.torque_accel)
         r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, alpha, st.yaw, noise.rate_damping_per_s)
     q_rows = np.where(windowed[:, None], q_w[None, :], q_r[None, :])
+    if model.rotation == "torque" and not model.kf_linear:
+        # the differential is unknown (zeroed) where a speed was substituted
+        q_rows[:, 3:5] = np.where(((st.flag & FLAG_RPM_INCOMPLETE) != 0)[:, None] & ~windowed[:, None],
+                                  noise.q_rate_blind, q_rows[:, 3:5])
     w_r = inv_sqrt_dt / np.sqrt(q_rows)
     if model.rotation == "torque" and not model.kf_linear and noise.rate_damping_per_s > 0:
         # the rates' exact discrete variance q (1 − φ²)/(2β) instead of q Δt
@@ -759,14 +763,15 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
                  cv, A_prev, A_next, b):
     """:func:`_torque_predict` and :func:`_torque_block` in one call, their scalars packed
     (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb, the
-    substituted thrust's noise density;
+    substituted thrust's noise density, the rates' noise density (q_rate, or q_rate_blind where
+    the differential is unknown);
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
     offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
     pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
     x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
-                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], cv[3], cv[4], cv[5], cv[6], cv[7],
+                  sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], sv[11], cv[4], cv[5], cv[6], cv[7],
                   cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], sv[10], A_prev, A_next, b)
     return x_pred
 
@@ -800,7 +805,8 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
         var_kf = s.bias_pos_var_kf
         bias_ok = var_kf is not None and var_kf[0] > 0 and var_kf[1] > 0 and var_kf[2] > 0
         sv = np.array([dt, s.specific_thrust, ta[0], ta[1], s.yaw, s.pos_ok, s.bz_ok,
-                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var, s.thrust_noise_density], float)
+                       s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var, s.thrust_noise_density,
+                       noise.q_rate_blind if s.flag & FLAG_RPM_INCOMPLETE else noise.q_rate], float)
         A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
         x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
                               x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,

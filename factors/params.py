@@ -145,8 +145,8 @@ class NoiseParams:
                           (1/e), so the white densities 2 σ² τ are about 0.01 and 0.3: the
                           defaults. With them (and the rescaled speeds) the tuning flights' mean
                           NEES in band goes 82.5 / 84.0 / 82.9 → 82.5 / 84.9 / 82.9 % (kf /
-                          fixed-lag / batch; the batch interpolates the speeds across holes and has
-                          none; the KF's velocity noise is mostly its thrust-direction term), the
+                          fixed-lag / batch; the batch then interpolated the speeds across holes and
+                          had none, since session 17 only across holes up to 0.2 s; the KF's velocity noise is mostly its thrust-direction term), the
                           fixed-lag's vz RMSE −3.5 %. The grid was flat in NEES (partial 0.0064 /
                           0.02 / 0.05: 84.8 / 85.0 / 85.0 %; blind 1.0: unchanged) and its RMSE
                           favoured 0.05 (pz / vz −4 / −7 %), but the test flights, looked at with
@@ -178,29 +178,42 @@ class NoiseParams:
     Orientation, the torque model (differential thrust → angular acceleration):
       ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states.
                       *validation*: 1e-3 (1e-6 made b_z rigid on the rates).
-      ``q_rate``      [rad²/s³] angular-acceleration density (RPM noise through c_f/J, the
-                      causal RPM's lag, gusts). With β the attitude diffuses at about q_rate/β²
-                      [rad²/s] (β 200 with q_rate 300 gave about the figures of β 100 with
-                      q_rate 100; β 50 with 300 those of β 100 with 1000).
-                      *validation*: 300 with β = 100, rechecked through the frontend of 0b94267
-                      (fixed-lag / batch roll 1.25 / 1.50°, pitch 1.29 / 1.33°, px 1.49 / 1.38 cm,
-                      pz 6.81 / 5.83 cm, NEES in band 86.3 / 84.5 %; 1000: roll 1.56 / 1.92°, pitch
-                      1.81 / 1.92°, px 1.52 / 1.41 cm, 85.8 / 84.4 %; 500: 1.27 / 1.56°, 1.45 /
-                      1.52°; 200: 1.39 / 1.61°, 1.23 / 1.27°; 100: 1.88 / 2.18°, 1.28 / 1.34°);
-                      roll / pitch e/σ stay 0.5–0.6 from 200 to 1000. Before, 1000 (an older
-                      frontend: fixed-lag roll/pitch 2.4/2.0°; 300: 2.9/1.9°).
+      ``q_rate``      [rad²/s³] angular-acceleration density of the rates while the torque is
+                      known: the error of the torque the frontend's speeds give. Measured
+                      (``tune_estimators.py rates``, session 17, eleven tuning flights): that
+                      error has RMS 1.0–2.5 rad/s², correlated over 30–100 ms, a white-equivalent
+                      density 2σ²τ of 0.08–0.84 (causal speeds, what the fixed-lag takes; median
+                      0.26) and 0.06–0.57 (centre-stamped, the batch's). *Eleven tuning flights*:
+                      0.6, at the upper end, with β = 1 (fixed-lag NEES in band 85.7 / 86.5 / 86.8
+                      / 86.6 % at 0.15 / 0.3 / 0.6 / 1, batch 87.8 / 87.9 / 87.7 / 87.3 %).
+                      Before, 300 with β = 100: the rates held near τ/(Jβ) ≈ 0 and the attitude a
+                      random walk of q_rate/β² = 0.03 rad²/s, the torque all but unused.
+      ``q_rate_blind`` [rad²/s³] the same where the differential is unknown (a substituted speed:
+                      the torque is zeroed, ``FLAG_RPM_INCOMPLETE``), so the vehicle's own angular
+                      acceleration is noise too: the truth's τ/J has a white-equivalent density of
+                      0.05–2.1 (mean 0.6; 0.1–0.2 hovering, ~2 in the dashes). 1.2 = ``q_rate`` +
+                      that mean (the tuning flights are flat in it: 1 / 3 gave the same NEES).
       ``inertia_xx_kg_m2``, ``inertia_yy_kg_m2``  body inertia about x and y; the torque
                       τ_x = c_f Σ y_i Ω_i², τ_y = −c_f Σ x_i Ω_i² (hub positions from the
                       vehicle) gives ω̇ = τ/J − β ω.
-      ``rate_damping_per_s`` β  [1/s], the paper's ω̇ = −β ω (eq. quad_dynamics2), discretised
-                      exactly (graph_factors.rate_transition). *validation*: 100: the target's
-                      attitude controller holds its rates near τ/(Jβ) (the paper's ω = k ΔΩ² is
-                      the limit β → ∞); open-loop integration of the lagged, noisy RPM torque
-                      (β = 0) drifts. Fixed-lag roll/pitch RMSE 7.7/4.9° at β = 0, 6.0/4.1 at
-                      10, 4.2/3.1 at 30, 2.8/2.0 at 100, 3.6/2.2 at 300.
+      ``rate_damping_per_s`` β  [1/s], the paper's ω̇ = −β ω (eq. quad_dynamics2) beside the
+                      torque, discretised exactly (graph_factors.rate_transition). The simulated
+                      vehicle obeys ω̇ = τ/J without damping: its ω̇ correlates 0.94–0.99 with the
+                      torque of its true motor speeds (0.64–0.80 in gusts and far flights), the
+                      residual ω̇ − τ/J has RMS 0.33–0.37 rad/s², while at β = 100 the residual
+                      ω̇ + βω − τ/J is 6–54 rad/s² (``tune_estimators.py rates``). A small β
+                      only bounds the drift of the integrated torque error; the truth's rates have
+                      RMS 0.06–0.54 rad/s, correlated over 0.2–0.4 s. *Eleven tuning flights*
+                      (session 17, q_rate 0.3): fixed-lag / batch NEES in band 85.9 / 88.1 % at
+                      0.5, 86.5 / 87.9 at 1, 86.7 / 87.5 at 2, 85.6 / 86.0 at 3 (q 0.3), 82.2 /
+                      83.4 at 10 (q 1); β 1 with q 0.6 against β 100 with q 300: fixed-lag 85.1 →
+                      86.8 %, batch 84.4 → 87.7 %, fixed-lag RMSE roll / vy / py −23 / −27 / −16 %.
+                      Before, 100 (an older frontend: fixed-lag roll/pitch RMSE 7.7/4.9° at β = 0,
+                      2.8/2.0 at 100; the q_rate of the β = 0 run is not recorded).
       ``q_rate_windowed`` [rad²/s³] angular-acceleration density between RPM windows when the
                       RPM is a window mean (then the rates follow a random walk between the
-                      window factors, which carry the torque).
+                      window factors, which carry the torque). Only with ``rpm_window_s`` > 0,
+                      which ``propsense run`` never sets; not retuned with β in session 17.
       ``sigma_window_rate`` [rad/s] σ of a window factor ω(t_end) − ω(t_start) = W (ᾱ + δ):
                       RPM noise through c_f/J times W, and the frontend's RPM filter lag.
       ``q_torque_bias`` [rad²/s⁵] random walk of the torque bias δ (angular acceleration the
@@ -418,10 +431,11 @@ class NoiseParams:
     drag_per_s: float | None = None
     q_bz: float = 10.0
     q_bz_torque: float = 1e-3
-    q_rate: float = 300.0
+    q_rate: float = 0.6
+    q_rate_blind: float = 1.2
     inertia_xx_kg_m2: float = 0.0217
     inertia_yy_kg_m2: float = 0.0217
-    rate_damping_per_s: float = 100.0
+    rate_damping_per_s: float = 1.0
     q_torque_bias: float = 0.01
     q_thrust_partial: float = 0.01
     q_thrust_blind: float = 0.3

@@ -86,8 +86,10 @@ def omega_per_motor(
 
     Each RPM row is attributed to the motor its propeller was assigned to in the nearest
     earlier chunk. ``causal``: the newest row with ``t_avail_s <= t`` (and not older than
-    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows (across holes
-    too: offline, the speeds on both sides of a hole say more than the last one before it).
+    ``max_age_s``); otherwise linear interpolation of the centre-stamped rows on either side,
+    each at most ``max_age_s`` away (a short hole is bridged; inside a longer one the speed is
+    unknown, as online: the line between the ends of a propeller's 0.5 s out of view is no
+    measurement, and differenced against the other motors it reads as a torque).
     ``gate_ratio`` > 1 first drops the rows that
     :func:`consistent_rpm_rows` finds implausible (the estimators' ``rpm_gate_ratio``), so that
     neither look-up carries a wrong peak into the neighbouring chunks.
@@ -123,7 +125,12 @@ def omega_per_motor(
         else:
             order = np.argsort(rows["t_s"], kind="stable")
             ts, val = rows["t_s"][order], rows["rpm"][order]
-            inside = (t_query >= ts[0] - max_age_s) & (t_query <= ts[-1] + max_age_s)
+            # between two rows each at most max_age_s away (beyond the ends: the end row within it)
+            nxt = np.clip(np.searchsorted(ts, t_query, side="left"), 0, len(ts) - 1)
+            prv = np.clip(np.searchsorted(ts, t_query, side="right") - 1, 0, len(ts) - 1)
+            near_next = np.abs(ts[nxt] - t_query) <= max_age_s
+            near_prev = np.abs(t_query - ts[prv]) <= max_age_s
+            inside = np.where(t_query < ts[0], near_next, np.where(t_query > ts[-1], near_prev, near_next & near_prev))
             out[inside, k] = np.interp(t_query[inside], ts, val) * rad_per_rpm
     return out
 

@@ -297,3 +297,52 @@ def test_kf_velocity_noise_of_a_substituted_thrust_is_along_the_thrust_direction
     b_prev = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
     np.testing.assert_allclose(covs[1] - covs[0], 0.3 * 0.02 * np.outer(b_prev, b_prev), rtol=1e-9, atol=1e-15)
     assert np.allclose(b, b_prev, atol=0.05)  # the prediction barely turns b̂ (no measurement)
+
+
+def test_body_rates_take_the_blind_density_where_the_differential_is_unknown():
+    """A substituted speed zeroes the torque (the differential is unknown), so the graph's rate
+    rows then carry the vehicle's own angular acceleration as noise: their whitening is
+    1/√(q_rate_blind c) instead of 1/√(q_rate c), c = (1 − φ²)/(2β) of the step, and nothing
+    else in the step's block changes. The compiled step (what the fixed-lag runs) agrees."""
+    from dataclasses import replace
+
+    from factors import GraphModel
+    from factors.graph import StepArrays, one_step, step_blocks
+    from factors.graph_factors import W, rate_transition, state_layout
+    from factors.params import FLAG_RPM_INCOMPLETE
+
+    veh = sf.x500_vehicle()
+    noise = replace(NoiseParams(), q_rate=0.5, q_rate_blind=2.0, rate_damping_per_s=1.0)
+    model = GraphModel()
+    lay = state_layout(model, noise)
+    cond = InputConditioner(veh, noise)
+    om = np.full(4, 4850 * 2 * np.pi / 60)
+    known = cond(EstimatorInput(t_s=0.01, omega_rad_s=om, measurement=empty_measurement(0.01)))
+    om_hole = om.copy()
+    om_hole[2] = np.nan
+    blind = cond(EstimatorInput(t_s=0.02, omega_rad_s=om_hole, measurement=empty_measurement(0.02)))
+    assert blind.flag & FLAG_RPM_INCOMPLETE and not known.flag & FLAG_RPM_INCOMPLETE
+    np.testing.assert_array_equal(blind.torque_accel, 0.0)
+    same = replace(blind, flag=blind.flag & ~FLAG_RPM_INCOMPLETE)  # the same step, differential "known"
+    rng = np.random.default_rng(1)
+    x_prev = rng.normal(size=lay.dim) * 0.1
+    x_prev[6:9] = [0.05, -0.1, 1.0]
+    x_next = x_prev + rng.normal(size=lay.dim) * 0.01
+    dt = 0.01
+    c = rate_transition(np.array([dt]), noise.rate_damping_per_s)[2][0]
+    rows = {}
+    for label, s in (("blind", blind), ("known", same)):
+        st = StepArrays.from_steps([s], s.t_s - dt)
+        blk = step_blocks(model, noise, x_prev[None], x_next[None], st)
+        _, fast = one_step(model, noise, x_prev, s, dt, x_next)
+        np.testing.assert_allclose(fast.A_next, blk.A_next[0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(fast.b, blk.b[0], rtol=1e-12, atol=1e-12)
+        rows[label] = blk.A_next[0]
+    # the motion prior has 6 rows, the rotational prior's rates are its rows 3 and 4
+    rate_rows = [6 + 3, 6 + 4]
+    for r, j in zip(rate_rows, np.arange(lay.dim)[W]):
+        assert np.isclose(rows["known"][r, j], 1.0 / np.sqrt(noise.q_rate * c), rtol=1e-12)
+        assert np.isclose(rows["blind"][r, j], 1.0 / np.sqrt(noise.q_rate_blind * c), rtol=1e-12)
+    others = np.ones(rows["known"].shape[0], bool)
+    others[rate_rows] = False
+    np.testing.assert_array_equal(rows["blind"][others], rows["known"][others])

@@ -53,6 +53,28 @@ def test_causal_uses_only_available_rows_and_batch_interpolates(tmp_path, minima
     assert np.all(np.isnan(causal[:, 1:])) and np.all(np.isnan(centre[:, 1:]))
 
 
+
+def test_centre_stamped_speeds_are_not_interpolated_across_a_long_hole(tmp_path, minimal_meta):
+    """Offline, a speed is interpolated between the rows on either side only when each is at
+    most ``max_age_s`` away: across a 0.5 s hole (a propeller out of view) the straight line
+    between its ends is no measurement of the speed, and differenced against the other motors
+    it would be read as a torque. Inside the hole the speed is unknown (NaN), as online."""
+    meta = parse_meta(minimal_meta, tmp_path / "meta.toml")
+    det = _detections_square([0.0], meta)
+    _, motor = motor_of_detections(det, meta, _observer_still())
+    rpm = np.zeros(4, RPM_DTYPE)
+    rpm["prop_id"] = 11  # -> motor 1
+    rpm["t_s"] = [0.10, 0.15, 0.65, 0.70]  # a 0.5 s hole between 0.15 and 0.65
+    rpm["t_avail_s"] = rpm["t_s"] + 0.05
+    rpm["rpm"] = [6000.0, 6100.0, 7100.0, 7200.0]
+    rpm["valid"] = True
+    t = np.array([0.05, 0.125, 0.2, 0.4, 0.6, 0.675, 0.75, 0.85])
+    centre = omega_per_motor(t, rpm, det, motor, [1, 2, 3, 4], causal=False, max_age_s=0.1)
+    to_rpm = 60 / (2 * np.pi)
+    np.testing.assert_allclose(centre[:, 0] * to_rpm, [6000, 6050, np.nan, np.nan, np.nan, 7150, 7200, np.nan],
+                               equal_nan=True)
+
+
 def _yaw_measurements(times, yaw_deg, valid=True):
     m = np.zeros(len(times), MEASUREMENT_DTYPE)
     m["t_s"], m["yaw_deg"], m["yaw_valid"] = times, yaw_deg, valid
