@@ -205,8 +205,8 @@ class NoiseParams:
                       only bounds the drift of the integrated torque error; the truth's rates have
                       RMS 0.06–0.54 rad/s, correlated over 0.2–0.4 s. *Eleven tuning flights*
                       (session 17, q_rate 0.3): fixed-lag / batch NEES in band 85.9 / 88.1 % at
-                      0.5, 86.5 / 87.9 at 1, 86.7 / 87.5 at 2, 85.6 / 86.0 at 3 (q 0.3), 82.2 /
-                      83.4 at 10 (q 1); β 1 with q 0.6 against β 100 with q 300: fixed-lag 85.1 →
+                      0.5, 86.5 / 87.9 at 1, 86.7 / 87.5 at 2, 86.0 / 87.0 at 3, 82.2 / 83.9 at 10
+                      (q 1); β 1 with q 0.6 against β 100 with q 300: fixed-lag 85.1 →
                       86.8 %, batch 84.4 → 87.7 %, fixed-lag RMSE roll / vy / py −23 / −27 / −16 %.
                       Before, 100 (an older frontend: fixed-lag roll/pitch RMSE 7.7/4.9° at β = 0,
                       2.8/2.0 at 100; the q_rate of the β = 0 run is not recorded).
