@@ -765,7 +765,8 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     (``sv`` per step: Δt, T/m, α_x, α_y, yaw, pos_ok, bz_ok, σ_bz, bias_pos_ok, Σ_βb, the
     substituted thrust's noise density, the rates' noise density (q_rate, or q_rate_blind where
     the differential is unknown);
-    ``cv`` per model: q_pos, q_vel, q_bz, q_rate, q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
+    ``cv`` per model: q_pos, q_vel, q_bz, q_rate (not read: the step's own rate density is in
+    ``sv``), q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
     offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
     pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
     x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15])

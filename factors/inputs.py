@@ -14,7 +14,9 @@ The same conditioning runs for every back-end, so they see identical inputs:
   0.8 s, the KF's b_z tumbled by up to 170° and its vz error reached 8 m/s. The substituted
   thrust is uncertain along b_z: ``StepData.thrust_noise_density`` (``NoiseParams.q_thrust_partial``
   while some speeds are known, ``q_thrust_blind`` when none is) adds to every back-end's
-  velocity noise along the thrust direction.
+  velocity noise along the thrust direction, and the graphs' body rates take
+  ``NoiseParams.q_rate_blind`` instead of ``q_rate`` (the zeroed torque leaves the vehicle's own
+  angular acceleration out).
 * Position: the frontend's covariance plus ``sigma_lat_floor_m``² across the camera ray (an
   error source the frontend's covariance does not carry), its block across the ray times
   ``pos_cov_lateral_scale`` (the frontend under-states its lateral error against its depth
