@@ -63,14 +63,15 @@ from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LA
 
 #: The first defaults (tuned on synthetic measurements), for comparison (``--old``).
 OLD_NOISE = factors.NoiseParams(
-    q_pos=1e-6, q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, sigma_bz=0.087, bz_cov_scale=0.0,
-    pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0, pos_bias_scale=0.0, bz_bias_scale=0.0,
-    rate_damping_per_s=0.0,
+    q_pos=1e-6, q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, q_rate_blind=1.0, sigma_bz=0.087,
+    bz_cov_scale=0.0, pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0, pos_bias_scale=0.0,
+    bz_bias_scale=0.0, rate_damping_per_s=0.0,
 )
 #: The defaults before the measurement-bias states (white R inflated by the errors' correlation
 #: time, undamped rates), for comparison (``--previous``).
 PREVIOUS_NOISE = factors.NoiseParams(
-    q_vel=0.2, q_rate=1000.0, rate_damping_per_s=0.0, pos_cov_scale=40.0, pos_bias_scale=0.0, bz_bias_scale=0.0,
+    q_vel=0.2, q_rate=1000.0, q_rate_blind=1000.0, rate_damping_per_s=0.0, pos_cov_scale=40.0, pos_bias_scale=0.0,
+    bz_bias_scale=0.0,
 )
 
 

@@ -44,10 +44,10 @@ def synthetic_noise(**overrides) -> NoiseParams:
     synthetic rates follow the torque open-loop), and the process noises are those these
     flights were tuned with.
     """
-    base = NoiseParams(q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, sigma_bz=0.087, bz_cov_scale=0.0,
-                       pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0, pos_bias_scale=0.0,
-                       bz_bias_scale=0.0, rate_damping_per_s=0.0, pos_cov_lateral_scale=1.0, pos_scatter_window_s=0.0,
-                       drag_per_s=0.0)
+    base = NoiseParams(q_vel=0.005, q_bz=3.0, q_bz_torque=1e-6, q_rate=1.0, q_rate_blind=1.0, sigma_bz=0.087,
+                       bz_cov_scale=0.0, pos_cov_scale=1.0, sigma_lat_floor_m=0.0, thrust_dir_corr_s=0.0,
+                       pos_bias_scale=0.0, bz_bias_scale=0.0, rate_damping_per_s=0.0, pos_cov_lateral_scale=1.0,
+                       pos_scatter_window_s=0.0, drag_per_s=0.0)
     return replace(base, **overrides)
 
 
