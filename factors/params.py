@@ -176,8 +176,14 @@ class NoiseParams:
                           *validation*: 10 (KF roll/pitch e/σ RMS 0.95; at 3 it was 1.4 and the
                           RMSE larger, the rate model being worse than the measurements).
     Orientation, the torque model (differential thrust → angular acceleration):
-      ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states.
-                      *validation*: 1e-3 (1e-6 made b_z rigid on the rates).
+      ``q_bz_torque`` [1/s]   residual random walk of b_z once body rates are states (what the
+                      kinematics ḃ = ω × b leaves out: the assumed heading that maps the body
+                      rates into the world, among others). *Eleven tuning flights* (session 17, with
+                      the rate model below): 3e-3, so that the smoothers' roll / pitch e/σ, 1.06 /
+                      1.31 (fixed-lag) and 0.96 / 1.24 (batch) at 1e-3, come to 0.95 / 1.18 and
+                      0.88 / 1.13; NEES in band 86.8 / 87.7 → 86.8 / 87.5 %, fixed-lag RMSE −0.6 to
+                      −3 %, batch +0 to +1.6 %; at 1e-2 the e/σ is 0.79 / 0.95 and 0.74 / 0.92 with
+                      batch RMSE +4–8 %. Before, 1e-3 (validation; 1e-6 made b_z rigid on the rates).
       ``q_rate``      [rad²/s³] angular-acceleration density of the rates while the torque is
                       known: the error of the torque the frontend's speeds give. Measured
                       (``tune_estimators.py rates``, session 17, eleven tuning flights): that
@@ -185,7 +191,8 @@ class NoiseParams:
                       density 2σ²τ of 0.08–0.84 (causal speeds, what the fixed-lag takes; median
                       0.26) and 0.06–0.57 (centre-stamped, the batch's). *Eleven tuning flights*:
                       0.6, at the upper end, with β = 1 (fixed-lag NEES in band 85.7 / 86.5 / 86.8
-                      / 86.6 % at 0.15 / 0.3 / 0.6 / 1, batch 87.8 / 87.9 / 87.7 / 87.3 %).
+                      / 86.6 % at 0.15 / 0.3 / 0.6 / 1, batch 87.8 / 87.9 / 87.7 / 87.3 %; these
+                      with ``q_bz_torque`` 1e-3).
                       Before, 300 with β = 100: the rates held near τ/(Jβ) ≈ 0 and the attitude a
                       random walk of q_rate/β² = 0.03 rad²/s, the torque all but unused.
       ``q_rate_blind`` [rad²/s³] the same where the differential is unknown (a substituted speed:
@@ -430,7 +437,7 @@ class NoiseParams:
     q_vel: float = 0.003
     drag_per_s: float | None = None
     q_bz: float = 10.0
-    q_bz_torque: float = 1e-3
+    q_bz_torque: float = 3e-3
     q_rate: float = 0.6
     q_rate_blind: float = 1.2
     inertia_xx_kg_m2: float = 0.0217
