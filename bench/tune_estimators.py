@@ -110,9 +110,12 @@ def white_equivalent_density(x: np.ndarray, dt: float) -> tuple[float, float, fl
     integral of its autocorrelation up to the first zero crossing. A signal correlated over τ
     acts on an integrator, over times longer than τ, like white noise of that density."""
     x = np.asarray(x, float)
-    x = x[np.isfinite(x)] - np.nanmean(x)
+    x = x[np.isfinite(x)]
+    if len(x) < 3:
+        return math.nan, math.nan, math.nan
+    x = x - x.mean()
     var = float(x.var())
-    if len(x) < 3 or not var > 0:
+    if not var > 0:
         return math.nan, math.nan, math.nan
     n = len(x)
     spec = np.fft.rfft(x, 2 * n)

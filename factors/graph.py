@@ -136,6 +136,15 @@ def measurement_rows(model: GraphModel, noise: NoiseParams, x: np.ndarray, st: S
     return np.concatenate(rows_r, axis=1), np.concatenate(rows_J, axis=1)
 
 
+def rate_noise_density(noise: NoiseParams, flag):
+    """The body rates' angular-acceleration density of a step (or of each, ``flag`` an array):
+    ``q_rate_blind`` where a substituted speed zeroed the torque (``FLAG_RPM_INCOMPLETE``), else
+    ``q_rate``."""
+    if np.ndim(flag) == 0:  # one step: the fixed-lag's per-chunk path, without numpy's overhead
+        return noise.q_rate_blind if int(flag) & FLAG_RPM_INCOMPLETE else noise.q_rate
+    return np.where((np.asarray(flag) & FLAG_RPM_INCOMPLETE) != 0, noise.q_rate_blind, noise.q_rate)
+
+
 @lru_cache(maxsize=16)
 def _process_noise_density(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
     """Per-row noise densities q of the motion prior and of the rotational prior (Σ = q Δt)."""
@@ -174,9 +183,7 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         r_r, Jp_r, Jn_r = gf.rotation_prior_torque(x_prev, x_next, dt, alpha, st.yaw, noise.rate_damping_per_s)
     q_rows = np.where(windowed[:, None], q_w[None, :], q_r[None, :])
     if model.rotation == "torque" and not model.kf_linear:
-        # the differential is unknown (zeroed) where a speed was substituted
-        q_rows[:, 3:5] = np.where(((st.flag & FLAG_RPM_INCOMPLETE) != 0)[:, None] & ~windowed[:, None],
-                                  noise.q_rate_blind, q_rows[:, 3:5])
+        q_rows[~windowed, 3:5] = rate_noise_density(noise, st.flag[~windowed])[:, None]
     w_r = inv_sqrt_dt / np.sqrt(q_rows)
     if model.rotation == "torque" and not model.kf_linear and noise.rate_damping_per_s > 0:
         # the rates' exact discrete variance q (1 − φ²)/(2β) instead of q Δt
@@ -807,7 +814,7 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
         bias_ok = var_kf is not None and var_kf[0] > 0 and var_kf[1] > 0 and var_kf[2] > 0
         sv = np.array([dt, s.specific_thrust, ta[0], ta[1], s.yaw, s.pos_ok, s.bz_ok,
                        s.sigma_bz if s.bz_ok else 1.0, bias_ok, s.bias_bz_var, s.thrust_noise_density,
-                       noise.q_rate_blind if s.flag & FLAG_RPM_INCOMPLETE else noise.q_rate], float)
+                       rate_noise_density(noise, s.flag)], float)
         A_prev, A_next, b = np.empty((m, D)), np.empty((m, D)), np.empty(m)
         x_pred = _torque_step(x_prev, x_prev if x_next is None else np.ascontiguousarray(x_next, float),
                               x_next is None, sv, s.z_pos, s.R_pos, s.z_bz,

@@ -125,12 +125,11 @@ def omega_per_motor(
         else:
             order = np.argsort(rows["t_s"], kind="stable")
             ts, val = rows["t_s"][order], rows["rpm"][order]
-            # between two rows each at most max_age_s away (beyond the ends: the end row within it)
+            # between two rows each at most max_age_s away; beyond an end both indices clip to the
+            # end row, so there the one condition is that row's distance
             nxt = np.clip(np.searchsorted(ts, t_query, side="left"), 0, len(ts) - 1)
             prv = np.clip(np.searchsorted(ts, t_query, side="right") - 1, 0, len(ts) - 1)
-            near_next = np.abs(ts[nxt] - t_query) <= max_age_s
-            near_prev = np.abs(t_query - ts[prv]) <= max_age_s
-            inside = np.where(t_query < ts[0], near_next, np.where(t_query > ts[-1], near_prev, near_next & near_prev))
+            inside = (np.abs(ts[nxt] - t_query) <= max_age_s) & (np.abs(t_query - ts[prv]) <= max_age_s)
             out[inside, k] = np.interp(t_query[inside], ts, val) * rad_per_rpm
     return out
 
