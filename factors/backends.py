@@ -309,7 +309,8 @@ class FixedLagEstimator(_Estimator):
         x_pred = None
         if k == 0:
             x0, P0 = initial_prior(s, self.noise, rate_states=self.model.rotation == "torque",
-                                   kf_axes=self.model.kf_linear)
+                                   kf_axes=self.model.kf_linear,
+                                   accel_bias=state_layout(self.model, self.noise).accel_bias is not None)
             A, b = prior_rows(self.model, self.noise, x0, x0, P0, StepArrays.from_steps([s]))
             factor = gtsam.JacobianFactor(k, A, b, gtsam.noiseModel.Unit.Create(len(b)))
             lin.insert(k, x0)
@@ -488,7 +489,8 @@ class BatchEstimator(_Estimator):
         st = StepArrays.from_steps(self.steps)
         st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
         prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque",
-                              kf_axes=self.model.kf_linear)
+                              kf_axes=self.model.kf_linear,
+                              accel_bias=state_layout(self.model, self.noise).accel_bias is not None)
         X0 = self.initial_guess(st, prior[0])
         solved = None
         if not self._has_window_factors(st):

@@ -164,8 +164,9 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     q_m, q_r, q_w = _process_noise_density(model, noise)
     windowed = st.rpm_window_s > 0
     inv_sqrt_dt = 1.0 / np.sqrt(dt)[:, None]
+    lay = gf.state_layout(model, noise)
     r_m, Jp_m, Jn_m = gf.motion_prior(x_prev, x_next, dt, st.specific_thrust, couple_bz=not model.kf_linear,
-                                      drag_per_s=noise.drag)
+                                      drag_per_s=noise.drag, accel_bias=lay.accel_bias)
     q_hole = st.thrust_noise_density
     if np.any(q_hole > 0):
         W_m = gf.motion_prior_sqrt_information(x_prev, dt, q_m[0], q_m[3], q_hole)
@@ -190,7 +191,6 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
         w_r[:, 3:5] = 1.0 / np.sqrt(q_rows[:, 3:5] * gf.rate_transition(dt, noise.rate_damping_per_s)[2][:, None])
     r_r, (Jp_r, Jn_r) = gf.whiten(w_r, r_r, Jp_r, Jn_r)
     rs, Jps, Jns = [r_m, r_r], [Jp_m, Jp_r], [Jn_m, Jn_r]
-    lay = gf.state_layout(model, noise)
 
     def position_bias_block(sl: slice, tau_s: float, ratio: float, W: np.ndarray, W_kf: np.ndarray) -> None:
         # Σ = ratio × the shape whose square-root information is W (W_kf in the KF's form)
@@ -212,6 +212,12 @@ def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_nex
     if lay.pos_bias_slow is not None:
         position_bias_block(lay.pos_bias_slow, noise.pos_bias_slow_tau_s, noise.pos_bias_slow_ratio,
                             st.W_bias_pos_slow, st.W_bias_pos_slow_kf)
+    if lay.accel_bias is not None:
+        phi = np.exp(-dt / noise.accel_bias_tau_s)
+        r_b, Jp_b, Jn_b = gf.gauss_markov_prior(x_prev, x_next, lay.accel_bias, phi)
+        w = 1.0 / (noise.accel_bias_sigma * np.sqrt(1.0 - phi * phi))
+        r_b, (Jp_b, Jn_b) = gf.whiten(w[:, None] * np.ones(3), r_b, Jp_b, Jn_b)
+        rs.append(r_b), Jps.append(Jp_b), Jns.append(Jn_b)
     r_z, Jn_z = measurement_rows(model, noise, x_next, st)
     r = np.concatenate(rs + [r_z], axis=1)
     A_prev = np.concatenate(Jps + [np.zeros_like(Jn_z)], axis=1)
@@ -264,7 +270,10 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
     """The models' mean prediction of the next states (N, D), for initial guesses."""
     dt = st.dt
     x = np.empty_like(x_prev)
+    lay = gf.state_layout(model, noise)
     a = st.specific_thrust[:, None] * x_prev[:, B] + GRAVITY_WORLD - noise.drag * x_prev[:, V]
+    if lay.accel_bias is not None:
+        a = a + x_prev[:, lay.accel_bias]
     x[:, P] = x_prev[:, P] + x_prev[:, V] * dt[:, None] + 0.5 * a * (dt * dt)[:, None]
     x[:, V] = x_prev[:, V] + a * dt[:, None]
     if model.rotation == "torque":
@@ -277,9 +286,8 @@ def predict_state(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, st:
         rates = st.paper_rates
     bn = x_prev[:, B] + bz_rate(x_prev[:, B], rates, st.yaw) * dt[:, None]
     x[:, B] = bn / np.linalg.norm(bn, axis=1, keepdims=True)
-    lay = gf.state_layout(model, noise)
     for sl, tau_s in ((lay.pos_bias, noise.pos_bias_tau_s), (lay.bz_bias, noise.bz_bias_tau_s),
-                      (lay.pos_bias_slow, noise.pos_bias_slow_tau_s)):
+                      (lay.pos_bias_slow, noise.pos_bias_slow_tau_s), (lay.accel_bias, noise.accel_bias_tau_s)):
         if sl is not None:
             x[:, sl] = np.exp(-dt / tau_s)[:, None] * x_prev[:, sl]
     return x
@@ -532,11 +540,14 @@ def _rate_transition_one(dt, damping):
 
 
 @numba.njit(cache=True)
-def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb, slow_tau, ps, drag):
+def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau, bz_tau, pb, bb, slow_tau, ps, drag,
+                    ab, ab_tau):
     """:func:`predict_state` of one step, torque model."""
     x = np.empty_like(x_prev)
     for i in range(3):
         a = s_thrust * x_prev[6 + i] + _GRAVITY[i] - drag * x_prev[3 + i]
+        if ab >= 0:
+            a += x_prev[ab + i]
         x[i] = x_prev[i] + x_prev[3 + i] * dt + 0.5 * a * (dt * dt)
         x[3 + i] = x_prev[3 + i] + a * dt
     phi, gain, _ = _rate_transition_one(dt, damping)
@@ -564,6 +575,10 @@ def _torque_predict(x_prev, dt, s_thrust, alpha0, alpha1, yaw, damping, pos_tau,
         f = math.exp(-dt / slow_tau)
         for i in range(3):
             x[ps + i] = f * x_prev[ps + i]
+    if ab >= 0:
+        f = math.exp(-dt / ab_tau)
+        for i in range(3):
+            x[ab + i] = f * x_prev[ab + i]
     return x
 
 
@@ -604,7 +619,7 @@ def _whiten_velocity_rows(x_prev, q_vel, q_hole, isd, r, A_prev, A_next):
 def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok, z_pos, R_pos, bz_ok, z_bz,
                   sigma_bz, bias_pos_cov, bias_pos_ok, bias_bz_var, q_pos, q_vel, q_bz, q_rate, q_tb, damping,
                   pos_tau, bz_tau, sigma_unit, huber_k, pb, bb, slow_tau, ps, slow_ratio, bias_pos_slow_cov, drag,
-                  q_hole, A_prev, A_next, b):
+                  q_hole, ab, ab_tau, ab_sigma, A_prev, A_next, b):
     """:func:`step_blocks` of one step, torque model without an RPM window (into A_prev, A_next
     (m, D) and b (m,)): motion prior, rotational prior, bias priors, measurements, unit norm."""
     A_prev[:, :] = 0.0
@@ -616,6 +631,10 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
     # motion prior (rows 0-5)
     for i in range(3):
         a = s_thrust * x_prev[6 + i] + _GRAVITY[i] - drag * x_prev[3 + i]
+        if ab >= 0:
+            a += x_prev[ab + i]
+            A_prev[i, ab + i] = -0.5 * dt * dt
+            A_prev[3 + i, ab + i] = -dt
         r[i] = x_next[i] - x_prev[i] - x_prev[3 + i] * dt - 0.5 * a * (dt * dt)
         r[3 + i] = x_next[3 + i] - x_prev[3 + i] - a * dt
         A_prev[i, i] = -1.0
@@ -684,6 +703,14 @@ def _torque_block(x_prev, x_next, dt_raw, s_thrust, alpha0, alpha1, yaw, pos_ok,
         if bias_pos_ok:
             _position_bias_rows(x_prev, x_next, ps, math.exp(-dt / slow_tau), slow_ratio, bias_pos_slow_cov, Wm,
                                 r, A_prev, A_next, row)
+        row += 3
+    if ab >= 0:
+        f = math.exp(-dt / ab_tau)
+        w = 1.0 / (ab_sigma * math.sqrt(1.0 - f * f))
+        for i in range(3):
+            r[row + i] = w * (x_next[ab + i] - f * x_prev[ab + i])
+            A_prev[row + i, ab + i] = -w * f
+            A_next[row + i, ab + i] = w
         row += 3
     # position measurement (whitened by its full square-root information), then b_z
     if pos_ok:
@@ -762,7 +789,8 @@ def block_rows(model: GraphModel, noise: NoiseParams) -> int:
     lay = gf.state_layout(model, noise)
     rot = 7 if (model.rotation == "torque" and not model.kf_linear) else 3
     return 6 + rot + (3 if lay.pos_bias is not None else 0) + (3 if lay.bz_bias is not None else 0) + (
-        3 if lay.pos_bias_slow is not None else 0) + 6 + (0 if model.kf_linear else 1)
+        3 if lay.pos_bias_slow is not None else 0) + (3 if lay.accel_bias is not None else 0) + 6 + (
+        0 if model.kf_linear else 1)
 
 
 @numba.njit(cache=True)
@@ -774,13 +802,16 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
     the differential is unknown);
     ``cv`` per model: q_pos, q_vel, q_bz, q_rate (not read: the step's own rate density is in
     ``sv``), q_δ, β, τ_p, τ_b, σ_unit, Huber k, bias
-    offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ): a numba call costs per argument."""
-    pb, bb, ps = int(cv[10]), int(cv[11]), int(cv[12])
-    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15])
+    offsets (β_p, β_b, β_p,slow), τ_p,slow, Σ_slow / Σ_βp, κ, the unmodelled acceleration's
+    offset, τ and σ): a numba call costs per argument."""
+    pb, bb, ps, ab = int(cv[10]), int(cv[11]), int(cv[12]), int(cv[16])
+    x_pred = _torque_predict(x_prev, sv[0], sv[1], sv[2], sv[3], sv[4], cv[5], cv[6], cv[7], pb, bb, cv[13], ps, cv[15],
+                             ab, cv[17])
     x_lin = x_pred if linearise_at_prediction else x_next
     _torque_block(x_prev, x_lin, sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, z_pos, R_pos, sv[6] > 0, z_bz,
                   sv[7], bias_pos_cov, sv[8] > 0, sv[9], cv[0], cv[1], cv[2], sv[11], cv[4], cv[5], cv[6], cv[7],
-                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], sv[10], A_prev, A_next, b)
+                  cv[8], cv[9], pb, bb, cv[13], ps, cv[14], bias_pos_slow_cov, cv[15], sv[10], ab, cv[17], cv[18],
+                  A_prev, A_next, b)
     return x_pred
 
 
@@ -790,10 +821,11 @@ def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray
     pb = lay.pos_bias.start if lay.pos_bias is not None else -1
     bb = lay.bz_bias.start if lay.bz_bias is not None else -1
     ps = lay.pos_bias_slow.start if lay.pos_bias_slow is not None else -1
+    ab = lay.accel_bias.start if lay.accel_bias is not None else -1
     cv = np.array([noise.q_pos, noise.q_vel, noise.q_bz_torque, noise.q_rate, noise.q_torque_bias,
                    noise.rate_damping_per_s, noise.pos_bias_tau_s, noise.bz_bias_tau_s, noise.sigma_unit_norm,
                    float(getattr(noise, "robust_huber_k", 0.0)), pb, bb, ps, noise.pos_bias_slow_tau_s,
-                   noise.pos_bias_slow_ratio, noise.drag], float)
+                   noise.pos_bias_slow_ratio, noise.drag, ab, noise.accel_bias_tau_s, noise.accel_bias_sigma], float)
     cv.setflags(write=False)
     return cv, block_rows(model, noise), lay.dim
 

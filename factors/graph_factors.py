@@ -85,6 +85,7 @@ class StateLayout:
     pos_bias: slice | None  # β_p (3), or None when not carried
     bz_bias: slice | None  # β_b (3), or None
     pos_bias_slow: slice | None = None  # β_p,slow (3), the second, slower position bias, or None
+    accel_bias: slice | None = None  # a_u (3), the unmodelled acceleration (graphs only), or None
 
 
 @lru_cache(maxsize=32)
@@ -101,7 +102,10 @@ def state_layout(model: GraphModel, noise) -> StateLayout:
     ps = None
     if getattr(noise, "pos_bias_slow", False):
         ps, d = slice(d, d + 3), d + 3
-    return StateLayout(d, pb, bb, ps)
+    ab = None
+    if getattr(noise, "accel_bias", False) and not model.kf_linear:
+        ab, d = slice(d, d + 3), d + 3
+    return StateLayout(d, pb, bb, ps, ab)
 
 
 @dataclass
@@ -120,16 +124,20 @@ def _sqrt_info_diag(var: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- factor residuals
 
 
-def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True, drag_per_s: float = 0.0):
+def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True, drag_per_s: float = 0.0,
+                 accel_bias: slice | None = None):
     """Thrust-driven motion prior: residual (N, 6), ∂r/∂x_prev, ∂r/∂x_next (N, 6, D).
 
-    a = (T/m) b_z + g − κ v over the step, from the previous state (κ = ``drag_per_s``, the
-    linear drag over the mass; 0 is the paper's a = (T/m) b_z + g):
+    a = (T/m) b_z + g − κ v (+ a_u) over the step, from the previous state (κ = ``drag_per_s``,
+    the linear drag over the mass; 0 is the paper's a = (T/m) b_z + g; a_u the unmodelled
+    acceleration state at ``accel_bias``, when carried):
     r_p = p' − p − v Δt − a Δt²/2, r_v = v' − v − a Δt."""
     N, D = x_prev.shape
     dt = np.asarray(dt, float).reshape(N)
     s = np.asarray(specific_thrust, float).reshape(N)
     a = s[:, None] * x_prev[:, B] + GRAVITY_WORLD - drag_per_s * x_prev[:, V]
+    if accel_bias is not None:
+        a = a + x_prev[:, accel_bias]
     r = np.empty((N, 6))
     r[:, 0:3] = x_next[:, P] - x_prev[:, P] - x_prev[:, V] * dt[:, None] - 0.5 * a * (dt * dt)[:, None]
     r[:, 3:6] = x_next[:, V] - x_prev[:, V] - a * dt[:, None]
@@ -142,6 +150,9 @@ def motion_prior(x_prev, x_next, dt, specific_thrust, couple_bz: bool = True, dr
     if couple_bz:
         Jp[:, 0:3, B] = -I3 * (0.5 * s * dt * dt)[:, None, None]
         Jp[:, 3:6, B] = -I3 * (s * dt)[:, None, None]
+    if accel_bias is not None:
+        Jp[:, 0:3, accel_bias] = -I3 * (0.5 * dt * dt)[:, None, None]
+        Jp[:, 3:6, accel_bias] = -I3 * dt[:, None, None]
     Jn[:, 0:3, P] = I3
     Jn[:, 3:6, V] = I3
     return r, Jp, Jn

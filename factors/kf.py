@@ -323,21 +323,23 @@ def kalman_update_block(x: np.ndarray, P: np.ndarray, z: np.ndarray, sl: slice, 
 
 
 def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
-                  kf_axes: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b), (β_p,slow)] and its covariance.
+                  kf_axes: bool = True, accel_bias: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """First-state prior [p, v, b_z, (ω_x, ω_y, δ_x, δ_y), (β_p), (β_b), (β_p,slow), (a_u)] and its covariance.
 
     p at the first position measurement when there is one (else the origin), with the wide
     ``init_sigma_pos_m`` so the first measurement decides it; v at rest; b_z at hover
     [0, 0, 1] (paper); body rates and torque bias (torque model only) at zero; measurement
     biases (when carried) at zero with their stationary covariance (the KF's world-diagonal
-    form when ``kf_axes``, else the full one).
+    form when ``kf_axes``, else the full one); the graphs' unmodelled acceleration a_u (when
+    ``accel_bias``) at zero with its stationary σ² I.
     """
     p0 = s.z_pos if s.pos_ok else np.zeros(3)
     nr = 2 if rate_states else 0
     nbp = 3 if noise.pos_bias else 0
     nbb = 3 if noise.bz_bias else 0
     nbs = 3 if noise.pos_bias_slow else 0
-    x = np.r_[p0, np.zeros(3), E_Z, np.zeros(2 * nr + nbp + nbb + nbs)]
+    nab = 3 if accel_bias else 0
+    x = np.r_[p0, np.zeros(3), E_Z, np.zeros(2 * nr + nbp + nbb + nbs + nab)]
     sig = np.r_[np.full(3, noise.init_sigma_pos_m), np.full(3, noise.init_sigma_vel), np.full(3, noise.init_sigma_bz),
                 np.full(nr, noise.init_sigma_rate), np.full(nr, noise.init_sigma_torque_bias)]
     P = np.zeros((len(x), len(x)))
@@ -349,7 +351,9 @@ def initial_prior(s: StepData, noise: NoiseParams, rate_states: bool,
         P[n0 + nbp:n0 + nbp + 3, n0 + nbp:n0 + nbp + 3] = _I3 * s.bias_bz_var
     if nbs:
         base = np.diag(s.slow_bias_var_kf) if kf_axes else s.slow_bias_cov
-        P[n0 + nbp + nbb:, n0 + nbp + nbb:] = noise.pos_bias_slow_ratio * base
+        P[n0 + nbp + nbb:n0 + nbp + nbb + 3, n0 + nbp + nbb:n0 + nbp + nbb + 3] = noise.pos_bias_slow_ratio * base
+    if nab:
+        P[-3:, -3:] = _I3 * noise.accel_bias_sigma**2
     return x, P
 
 

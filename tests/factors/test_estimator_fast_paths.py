@@ -226,7 +226,9 @@ def _one_step_noises():
 
     out = [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(), replace(NoiseParams(), bz_bias_scale=0.0),
            replace(NoiseParams(), pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
-           replace(NoiseParams(), q_thrust_partial=0.05, q_thrust_blind=0.3)]
+           replace(NoiseParams(), q_thrust_partial=0.05, q_thrust_blind=0.3),
+           replace(NoiseParams(), accel_bias_sigma=0.05, accel_bias_tau_s=0.7),
+           replace(NoiseParams(), accel_bias_sigma=0.0)]
     if "robust_huber_k" in {f.name for f in fields(NoiseParams)}:
         out.append(replace(NoiseParams(), robust_huber_k=1.5))
     return out

@@ -1,5 +1,7 @@
 """Analytic Jacobians of every factor against central differences, and the factor plumbing."""
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
@@ -112,6 +114,25 @@ def test_motion_prior_jacobians_with_drag(rng):
     x[0, 0:3] = xp[0, 0:3] + xp[0, 3:6] * (d - 0.5 * kappa * d * d) + 0.5 * a0 * d * d
     x[0, 3:6] = xp[0, 3:6] * (1 - kappa * d) + a0 * d
     r, _, _ = gf.motion_prior(xp[:1], x, [d], [s[0]], drag_per_s=kappa)
+    np.testing.assert_allclose(r, 0, atol=1e-13)
+
+
+def test_motion_prior_jacobians_with_unmodelled_acceleration(rng):
+    """The unmodelled acceleration a_u of the previous state adds to a: its Jacobians against
+    numerical derivatives, and a zero residual on x_k = x_{k−1} + [vΔt + aΔt²/2, aΔt] with
+    a = (T/m) b + g + a_u."""
+    D, au = 16, slice(13, 16)
+    xp, xn = random_states(rng, 3, D), random_states(rng, 3, D)
+    dt, s = rng.uniform(0.005, 0.05, 3), rng.uniform(8, 12, 3)
+    for i in range(3):
+        check_pair(lambda a, b: gf.motion_prior(a, b, dt[i:i + 1], s[i:i + 1], True, drag_per_s=0.2, accel_bias=au),
+                   xp[i:i + 1], xn[i:i + 1])
+    d = dt[0]
+    a0 = s[0] * xp[0, 6:9] + np.array([0, 0, -9.81]) + xp[0, au]
+    x = xp[:1].copy()
+    x[0, 0:3] = xp[0, 0:3] + xp[0, 3:6] * d + 0.5 * a0 * d * d
+    x[0, 3:6] = xp[0, 3:6] + a0 * d
+    r, _, _ = gf.motion_prior(xp[:1], x, [d], [s[0]], accel_bias=au)
     np.testing.assert_allclose(r, 0, atol=1e-13)
 
 
@@ -259,6 +280,13 @@ def test_state_layout_appends_the_biases_the_noise_carries():
     lay = gf.state_layout(torque, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.1))
     assert (lay.dim, lay.pos_bias_slow) == (22, slice(19, 22))
     assert gf.state_layout(paper, NoiseParams(pos_bias_scale=0.0, bz_bias_scale=0.0, pos_bias_slow_scale=0.1)).dim == 9
+    # the unmodelled acceleration goes after every bias, and never into the KF's linear model
+    wind = NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.1, accel_bias_sigma=0.05)
+    assert gf.state_layout(torque, wind).accel_bias == slice(22, 25)
+    assert gf.state_layout(torque, wind).dim == 25
+    kf_linear = gf.GraphModel(rotation="paper", kf_linear=True)
+    assert gf.state_layout(kf_linear, wind).accel_bias is None
+    assert gf.state_layout(torque, replace(wind, accel_bias_sigma=0.0)).accel_bias is None
 
 
 def test_rate_transition_is_the_exact_damped_solution():
