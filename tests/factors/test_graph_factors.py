@@ -270,16 +270,17 @@ def test_state_layout_appends_the_biases_the_noise_carries():
     from factors import NoiseParams
 
     torque, paper = gf.GraphModel(), gf.GraphModel(rotation="paper")
-    both = NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.0)
+    no_wind = NoiseParams(accel_bias_sigma=0.0)
+    both = replace(no_wind, pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.0)
     lay = gf.state_layout(torque, both)
     assert (lay.dim, lay.pos_bias, lay.bz_bias, lay.pos_bias_slow) == (19, slice(13, 16), slice(16, 19), None)
-    lay = gf.state_layout(paper, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.0, pos_bias_slow_scale=0.0))
+    lay = gf.state_layout(paper, replace(no_wind, pos_bias_scale=0.5, bz_bias_scale=0.0, pos_bias_slow_scale=0.0))
     assert (lay.dim, lay.pos_bias, lay.bz_bias) == (12, slice(9, 12), None)
-    assert gf.state_layout(paper, NoiseParams().paper()).dim == 9
-    # the slow position bias goes last, and only beside the first
-    lay = gf.state_layout(torque, NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.1))
+    assert gf.state_layout(paper, no_wind.paper()).dim == 9
+    # the slow position bias goes after the others, and only beside the first
+    lay = gf.state_layout(torque, replace(no_wind, pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.1))
     assert (lay.dim, lay.pos_bias_slow) == (22, slice(19, 22))
-    assert gf.state_layout(paper, NoiseParams(pos_bias_scale=0.0, bz_bias_scale=0.0, pos_bias_slow_scale=0.1)).dim == 9
+    assert gf.state_layout(paper, replace(no_wind, pos_bias_scale=0.0, bz_bias_scale=0.0, pos_bias_slow_scale=0.1)).dim == 9
     # the unmodelled acceleration goes after every bias, and never into the KF's linear model
     wind = NoiseParams(pos_bias_scale=0.5, bz_bias_scale=0.3, pos_bias_slow_scale=0.1, accel_bias_sigma=0.05)
     assert gf.state_layout(torque, wind).accel_bias == slice(22, 25)

@@ -136,7 +136,7 @@ def test_commands_print_the_default_noise_and_name_a_missing_log(tmp_path, capsy
     with pytest.raises(PropsenseError, match="nowhere"):
         tune.main(["evaluate", str(tmp_path / "nowhere"), str(tmp_path / "fe")])
     header = capsys.readouterr().out
-    assert "drag_per_s=the vehicle's" in header and "q_vel=0.003" in header
+    assert "drag_per_s=the vehicle's" in header and f"q_vel={tune.factors.NoiseParams().q_vel:g}" in header
 
 
 def test_information_weighted_window_mean_averages_white_errors_and_keeps_a_bias():
