@@ -388,6 +388,42 @@ def _backward_substitute_t(L, v):
 
 
 @numba.njit(cache=True)
+def _row_nonzeros(A, cols, counts):
+    """For each row i of A (m, D): its non-zero columns in ``cols[i, :counts[i]]``."""
+    m, D = A.shape
+    for i in range(m):
+        c = 0
+        for j in range(D):
+            if A[i, j] != 0.0:
+                cols[i, c] = j
+                c += 1
+        counts[i] = c
+
+
+@numba.njit(cache=True)
+def _add_gram(A, ca, na, B, cb, nb, out):
+    """out += Aᵀ B over the rows' non-zero entries (``_row_nonzeros`` of A and B): a step's
+    whitened rows each touch a few of the state's columns (a bias prior its own three), so
+    this is several times fewer products than the dense Aᵀ B."""
+    for i in range(A.shape[0]):
+        for p in range(na[i]):
+            j = ca[i, p]
+            a = A[i, j]
+            for q in range(nb[i]):
+                k = cb[i, q]
+                out[j, k] += a * B[i, k]
+
+
+@numba.njit(cache=True)
+def _add_At_b(A, ca, na, b, out):
+    """out += Aᵀ b over the rows' non-zero entries."""
+    for i in range(A.shape[0]):
+        for p in range(na[i]):
+            j = ca[i, p]
+            out[j] += A[i, j] * b[i]
+
+
+@numba.njit(cache=True)
 def chain_solve(U0, g0, A_prev, A_next, b, L, M):
     """Solve the chain's normal equations by block Cholesky (see the comment above).
 
@@ -402,23 +438,30 @@ def chain_solve(U0, g0, A_prev, A_next, b, L, M):
     delta = np.zeros((N, D))
     S = U0.copy()
     g = g0.copy()
+    m = A_prev.shape[1] if K > 0 else 0
+    cp, np_ = np.empty((m, D), np.int64), np.empty(m, np.int64)
+    cn, nn = np.empty((m, D), np.int64), np.empty(m, np.int64)
     for k in range(N):
         if k < K:
-            Ap = A_prev[k]
-            S += Ap.T @ Ap
-            g += Ap.T @ b[k]
+            Ap, An = A_prev[k], A_next[k]
+            _row_nonzeros(Ap, cp, np_)
+            _row_nonzeros(An, cn, nn)
+            _add_gram(Ap, cp, np_, Ap, cp, np_, S)
+            _add_At_b(Ap, cp, np_, b[k], g)
         if not _cholesky_lower(S, L[k]):
             return False, delta
         yk = g.reshape(D, 1).copy()
         _forward_substitute(L[k], yk)
         y[k] = yk[:, 0]
         if k < K:
-            An = A_next[k]
-            Mk = A_prev[k].T @ An
+            Mk = np.zeros((D, D))
+            _add_gram(Ap, cp, np_, An, cn, nn, Mk)
             _forward_substitute(L[k], Mk)
             M[k] = Mk
-            S = An.T @ An - Mk.T @ Mk
-            g = An.T @ b[k] - Mk.T @ y[k]
+            S = -(Mk.T @ Mk)
+            _add_gram(An, cn, nn, An, cn, nn, S)
+            g = -(Mk.T @ y[k])
+            _add_At_b(An, cn, nn, b[k], g)
     for k in range(N - 1, -1, -1):
         v = y[k].copy()
         if k < K:
@@ -918,14 +961,24 @@ def _window_covariances(A_prev, A_next, Y, P, G, valid, newest, lo):
     out = np.empty((newest - lo + 1, D, D))
     L = np.empty((D, D))
     X = np.empty((D, D))
+    m = A_prev.shape[1]
+    cp, np_ = np.empty((m, D), np.int64), np.empty(m, np.int64)
+    cn, nn = np.empty((m, D), np.int64), np.empty(m, np.int64)
     for i in range(valid, newest):
         Ap, An = A_prev[i + 1], A_next[i + 1]
-        S = Y[i] + Ap.T @ Ap
+        _row_nonzeros(Ap, cp, np_)
+        _row_nonzeros(An, cn, nn)
+        S = Y[i].copy()
+        _add_gram(Ap, cp, np_, Ap, cp, np_, S)
         if not _cholesky_lower(S, L):
             return False, out
         _lower_inverse(L, X)
-        Mi = X @ (Ap.T @ An)
-        Y[i + 1] = An.T @ An - Mi.T @ Mi
+        H = np.zeros((D, D))
+        _add_gram(Ap, cp, np_, An, cn, nn, H)
+        Mi = X @ H
+        Yn = -(Mi.T @ Mi)
+        _add_gram(An, cn, nn, An, cn, nn, Yn)
+        Y[i + 1] = Yn
         P[i] = X.T @ X
         G[i] = X.T @ Mi
     if not _cholesky_lower(Y[newest], L):
