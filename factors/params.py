@@ -434,7 +434,7 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.001
+    q_vel: float = 0.003
     drag_per_s: float | None = None
     q_bz: float = 10.0
     q_bz_torque: float = 3e-3
@@ -474,7 +474,7 @@ class NoiseParams:
     pos_scatter_window_s: float = 0.3
     pos_scatter_min_points: int = 8
     pos_scatter_min_scale: float = 0.2
-    accel_bias_sigma: float = 0.05
+    accel_bias_sigma: float = 0.0
     accel_bias_tau_s: float = 1.0
 
     @property

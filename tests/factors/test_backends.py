@@ -112,6 +112,58 @@ def test_sigma_is_honest_on_a_linear_gaussian_truth():
         assert 6.0 < z2.sum() < 11.0, (backend, z2.sum())
 
 
+def test_unmodelled_acceleration_state_keeps_sigma_honest_under_a_correlated_force():
+    """A truth whose acceleration has, beside white noise q_vel, a first-order Gauss–Markov
+    force per axis (σ_a 0.2 m/s², τ 2 s: a gusting wind on the airframe, which the thrust model
+    cannot know). With the graphs' unmodelled-acceleration state at the truth's σ_a and τ, every
+    velocity component's normalised squared error averages 1 (the band of the test above: ~12
+    episodes of τ in 24 s). Without it, at the same q_vel, the velocity σ is too small: with
+    20 cm lateral position noise the estimate's bandwidth is ω ≈ (q_vel / (σ_p² Δt))^¼ ≈ 1.5 rad/s,
+    where the force's density 2σ_a²τ / (1 + ω²τ²) ≈ 0.016 m²/s³ is eight times q_vel. That
+    makes z² several times 1 in the white-noise approximation; it is asserted above the band."""
+    from dataclasses import replace
+
+    rng = np.random.default_rng(1)
+    tau, sig_a = 2.0, 0.2
+    noise = sf.synthetic_noise(q_pos=1e-4, q_vel=0.002, q_bz=1e-3, sigma_bz=0.05, accel_bias_sigma=sig_a,
+                               accel_bias_tau_s=tau)
+    veh = sf.x500_vehicle()
+    N, dt = 2400, 0.01
+    om = np.full(4, np.sqrt(veh.mass_kg * 9.81 / (4 * veh.thrust_coefficient)))
+    phi = np.exp(-dt / tau)
+    x, a_u = np.zeros(6), rng.normal(0, sig_a, 3)
+    X = []
+    for k in range(N):
+        if k:
+            x[:3] += x[3:] * dt + 0.5 * a_u * dt * dt + rng.normal(0, np.sqrt(noise.q_pos * dt), 3)
+            x[3:] += a_u * dt + rng.normal(0, np.sqrt(noise.q_vel * dt), 3)
+            a_u = phi * a_u + rng.normal(0, sig_a * np.sqrt(1 - phi * phi), 3)
+        X.append(x.copy())
+    X = np.array(X)
+    m = np.zeros(N, MEASUREMENT_DTYPE)
+    m["t_s"] = np.arange(N) * dt
+    C = np.diag([0.2**2, 0.2**2, 0.5**2])
+    zp = X[:, :3] + rng.normal(size=(N, 3)) * np.sqrt(np.diag(C))
+    m["px"], m["py"], m["pz"] = zp.T
+    set_cov_upper(m, "cov_p_", np.broadcast_to(C, (N, 3, 3)))
+    m["bz_x"], m["bz_y"], m["bz_z"] = rng.normal(0, noise.sigma_bz, (3, N)) + np.array([[0], [0], [1]])
+    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
+    m["pos_valid"] = m["bz_valid"] = True
+    inputs = [EstimatorInput(float(m["t_s"][k]), om, m[k]) for k in range(N)]
+    vel = ["vx", "vy", "vz"]
+    for backend in ("batch", "fixed-lag"):
+        for carried in (True, False):
+            nz = noise if carried else replace(noise, accel_bias_sigma=0.0)
+            out = run(backend, veh, inputs, noise=nz)[2]
+            E = np.column_stack([out[c] for c in vel]) - X[:, 3:]
+            S = np.column_stack([out[f"{c}_sigma"] for c in vel])
+            z2 = np.mean((E[100:] / S[100:]) ** 2, axis=0)
+            if carried:
+                assert np.all((z2 > 0.5) & (z2 < 1.6)), (backend, z2)
+            else:
+                assert np.all(z2 > 1.6) and z2.mean() > 2.0, (backend, z2)
+
+
 def test_fixed_lag_emits_filtered_now_and_smoothed_after_the_lag(flight):
     lag = 0.5
     est = make_estimator("fixed-lag", flight.vehicle, sf.synthetic_noise(), lag_s=lag)
