@@ -254,7 +254,7 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         out["rpm_sigma_written_p5 / p95"] = tuple(np.nanpercentile(sig, [5, 95])) if sig.size else (np.nan, np.nan)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
     out.update(error_correlation_and_range_bias(seq, m, res))
-    out.update(motion_model_residual(seq))
+    out.update(motion_model_residual(seq, drag_per_s=noise.for_vehicle(seq.log.meta.vehicle).drag))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
     return out
 
@@ -268,7 +268,7 @@ MOTION_RESIDUAL_LAGS_S = (0.1, 0.5, 1.0)
 MOTION_RESIDUAL_BLOCK_S = 2.0
 
 
-def motion_model_residual(seq: Sequence, dt: float = 0.01) -> dict:
+def motion_model_residual(seq: Sequence, dt: float = 0.01, drag_per_s: float = 0.0) -> dict:
     """What the estimators' motion model leaves out, with *true* inputs: r = a − ((T/m) b_z + g)
     per world axis, a the truth's acceleration (central differences of its velocity), T/m from
     the truth's motor speeds (:func:`factors.models.thrust_accel`), b_z the truth's.
@@ -277,8 +277,11 @@ def motion_model_residual(seq: Sequence, dt: float = 0.01) -> dict:
     density S = Var(mean of r over a block) · block [m²/s³], the white-acceleration density
     (``NoiseParams.q_vel``) that would integrate to the same velocity error over a block; and the
     linear drag κ [1/s] of the least-squares fit r_xy = −κ v_xy + c (one κ, c per axis: a steady
-    wind), which the model has not. The simulator's target has drag 0.25 N/(m/s) on 2 kg (κ
-    0.125 /s) in a mean wind of 1.0 / 0.5 m/s (x / y) plus turbulence, by default."""
+    wind), which the paper's model has not. The simulator's target has drag 0.25 N/(m/s) on 2 kg
+    (κ 0.125 /s) in a mean wind of 1.0 / 0.5 m/s (x / y) plus turbulence, by default. Then, with
+    the estimators' drag ``drag_per_s`` κ put in (r + κ v), the mean, SD and autocorrelation at
+    0.5 s of what is left: the wind's κ w and its gusts, which ``NoiseParams.accel_bias_sigma``
+    and ``accel_bias_tau_s`` describe."""
     t = np.arange(seq.t_start_s + M.WARMUP_S, seq.gt.t_end_s - 0.5, dt)
     if len(t) < 10:
         return {}
@@ -303,6 +306,14 @@ def motion_model_residual(seq: Sequence, dt: float = 0.01) -> dict:
                          np.concatenate([np.zeros(len(v)), np.ones(len(v))])])
     kappa = np.linalg.lstsq(A, np.concatenate([r[:, 0], r[:, 1]]), rcond=None)[0][0]
     out["motion_residual_drag_fit_per_s"] = float(kappa)
+    if drag_per_s > 0:
+        rd = r + drag_per_s * v
+        rdc = rd - rd.mean(axis=0)
+        half_s = int(round(0.5 / dt))
+        out[f"with_drag_{drag_per_s:g}_residual_mean_m_s2_xyz"] = rd.mean(axis=0)
+        out[f"with_drag_{drag_per_s:g}_residual_sd_m_s2_xyz"] = rd.std(axis=0)
+        out[f"with_drag_{drag_per_s:g}_residual_autocorr_xyz_at_0.5_s"] = np.array(
+            [np.sum(rdc[:-half_s, i] * rdc[half_s:, i]) / np.sum(rdc[:, i] ** 2) for i in range(3)])
     return out
 
 

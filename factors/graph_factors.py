@@ -15,7 +15,8 @@ equivalence test compares like with like; a soft ‖b_z‖ = 1 factor keeps it o
 
 Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
   * thrust-driven motion prior   r = [p_k − p_{k−1} − v_{k−1}Δt − ½aΔt², v_k − v_{k−1} − aΔt],
-    a = s_k b_{k−1} + g, s_k = T_k/m; Σ = Q Δt (paper eqs. state/covariance propagation).
+    a = s_k b_{k−1} + g − κ v_{k−1} (+ a_u,k−1), s_k = T_k/m; Σ = Q Δt (paper eqs. state/covariance
+    propagation; the drag κ and the unmodelled acceleration a_u beyond the paper).
   * rotational prior, paper model   r = b_k − b_{k−1} − Δt ḃ(b_{k−1}, ω(RPM)); Σ = q_bz Δt I.
   * rotational prior, torque model  r = [b_k − b_{k−1} − Δt ḃ(b_{k−1}, ω_{k−1}),
                                          ω_k − φ ω_{k−1} − g (α_k + δ_{k−1}),
@@ -33,6 +34,9 @@ Factors (per step k−1 → k, Δt = t_k − t_{k−1}):
     Σ = (1 − φ²) Σ_β; the measurements then read r = p_k + β_p,k − z_p and r = b_k + β_b,k − z_b.
     A second, slower position bias β_p,slow (its own τ, Σ a fixed multiple of Σ_βp) adds to the
     first: the frontend's position error decorrelates on two time scales.
+  * unmodelled acceleration (beyond the paper; the graphs only, when
+    ``NoiseParams.accel_bias_sigma`` > 0): a_u, the same Gauss–Markov prior with Σ = σ_a² I, enters
+    the motion prior's a (a wind's κ w, and its gusts).
 """
 
 from __future__ import annotations

@@ -170,6 +170,32 @@ class NoiseParams:
                           not tuned; the figures in the README were run at 0.12 (the simulator
                           now writes its 0.25 N/(m/s) into meta.toml: κ = 0.125). 0 is the paper's
                           model.
+      ``accel_bias_sigma`` σ_a [m/s²], ``accel_bias_tau_s`` τ_a [s], the graphs only (never the KF
+                          nor the graph run as the KF): an unmodelled acceleration a_u (3-D) in
+                          the motion model, a = (T/m) b_z + g − κ v + a_u, a first-order
+                          Gauss–Markov state with stationary σ_a and time constant τ_a. Why: the
+                          drag acts on the velocity through the air, −κ (v − w), so a wind w puts
+                          κ w into the acceleration, and gusts make it vary over about a second.
+                          With the truth's motor speeds and b_z, what the model with the drag
+                          leaves out of the truth's acceleration has, on the eleven tuning
+                          flights, a mean of 0.07–0.18 m/s² in x and 0.01–0.07 in y (κ times the
+                          mean wind; −0.29 to +0.21 in the gusty flights), an SD of 0.06–0.11 m/s²
+                          per horizontal axis (0.12–0.18 gusty) and an autocorrelation of
+                          0.5–0.85 at 0.5 s. 0 (the default) leaves the state out. *Eleven
+                          tuning flights* (session 18, fixed-lag / batch NEES in band; 86.8 / 87.5 %
+                          without): σ_a 0.05, τ_a 1 s with ``q_vel`` 0.001: 87.5 / 88.0 %, RMSE
+                          within −4 / +1 % of without (vz −2 / −4 %); τ_a 0.5 or 2 s: the same;
+                          σ_a 0.1 (at ``q_vel`` 0.001): 87.0 / 88.0 %, py / pz RMSE +4 %; σ_a 0.15,
+                          τ_a 2, ``q_vel`` 0.0005: 87.1 / 88.2 %; ``q_vel`` 0.001 without the state:
+                          batch 87.4 %. On the five test flights, once, σ_a 0.05 with ``q_vel`` 0.001:
+                          kf / fixed-lag / batch NEES 86.9 / 87.8 / 86.5 → 87.0 / 88.6 / 88.9 %, vz
+                          RMSE −5 / −6.5 %, the fixed-lag's pz +2 %. Left off because of its cost:
+                          the three states take the graph from 22 to 25 per step, and the fixed-lag
+                          step from 1.32 to 1.67 ms median and 5.9 to 8.6 ms p99 CPU, the batch of
+                          6000 states from 3.1 to 3.5 s (``bench/bench_estimators.py``, back to
+                          back), for about half a point of NEES. Session 8 had tried the same
+                          state, before the drag was modelled, at σ_a 0.1–0.3 and ``q_vel``
+                          0.003–0.1: within ±1.3 points, not kept.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃):
       ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the
                           causal RPM lags by half its FFT window, and ω = k ΔΩ² is no dynamics).
