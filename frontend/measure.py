@@ -615,7 +615,7 @@ class Measurer:
         range was 3.5–4.6 % short against the span's −0.7 %. Pooled over the tuning flights the
         written range error at 6.5–7.5 m goes from median / RMS −1.33 / 5.30 % to −1.05 / 4.33 %
         (7.5 m and beyond −0.32 / 4.14 → −0.19 / 3.98 %), nothing moves below 5.5 m, and through
-        the estimators (README "Estimators", session 16) the NEES in band rises.
+        the estimators (docs/estimators-tuning-log.md, session 16) the NEES in band rises.
     range_disagreement_var_scale
         κ of :func:`range_disagreement_covariance`: on a PnP row with a span range from the same
         hubs, κ d² along the ray is added to the written covariance, d = the PnP range less the
@@ -626,13 +626,13 @@ class Measurer:
         beyond 3σ. Pooled Gaussian log-likelihood per row of the position errors (``bench/
         tune_estimators.py disagreement``): 9.47 at κ = 0, 9.84 at 0.25, 9.87 at 0.5 and at
         1; rows beyond the χ²(3) 99 % point 17.3 → 13.7 % (0.25), 12.0 % (1). Through the
-        estimators on the same flights (mean NEES in band kf / fixed-lag / batch, README
-        "Estimators"): 82.5 / 84.9 / 82.9 % at 0, 82.1 / 86.0 / 85.4 at 0.1, 82.1 / 86.4 / 86.1
+        estimators on the same flights (mean NEES in band kf / fixed-lag / batch,
+        docs/estimators-tuning-log.md): 82.5 / 84.9 / 82.9 % at 0, 82.1 / 86.0 / 85.4 at 0.1, 82.1 / 86.4 / 86.1
         at 0.25, 82.1 / 86.1 at 0.5, 82.3 / 86.1 at 1. **Off (0) by default**: at 0.25, the five
         test flights' NEES stays where it is (86.9 / 87.1 / 88.4 → 87.5 / 87.0 / 88.2 %) and
         aggressive_lateral's fixed-lag pz goes from 0.99 to 1.09 of the KF's, which the issue
-        wants below it (batch pz −6 %, lateral_sweep's batch py −8 %; README, geometry
-        section "The range disagreement"). The tilt-corrected witness (the span
+        wants below it (batch pz −6 %, lateral_sweep's batch py −8 %; docs/estimators-tuning-log.md,
+        "The range disagreement"). The tilt-corrected witness (the span
         range times (1 + cos θ) / 2, θ from the measured b_z) and the selected position's
         disagreement with the span (which far away is mostly the blend's) predicted the error
         less well (log-likelihood at its best 0.05 and 0.02 below this witness's). 0 turns it off.
