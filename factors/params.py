@@ -114,7 +114,7 @@ class NoiseParams:
                           −3.5 %. The grid was flat in NEES and its RMSE favoured partial 0.05. **Disclosure**:
                           the test flights, looked at with 0.05 first, had the fixed-lag's pz above the KF's
                           on aggressive_lateral and doubled on climb_descent; the kept value is the measured
-                          one (README, session 14). 0 and 0 are the model before (and the paper).
+                          one (docs/estimators-tuning-log.md, session 14). 0 and 0 are the model before (and the paper).
       ``drag_per_s`` κ [1/s]  linear drag over the mass, beyond the paper: a = (T/m) b_z + g − κ v in every
                           back-end (the KF's F and the graphs' motion prior; the wind it acts against is left
                           to ``q_vel``). Default None: the vehicle's ``VehicleConfig.drag_per_s``
@@ -140,10 +140,10 @@ class NoiseParams:
                           or 2 s the same. Left off because of its cost, for about half a point of NEES:
                           22 → 25 states per step, the fixed-lag step 1.32 → 1.67 ms median and 5.9 → 8.6 ms
                           p99 CPU, the batch of 6000 states 3.1 → 3.5 s (``bench/bench_estimators.py``).
-                          **Disclosure**: the five test flights were run once with σ_a 0.05, ``q_vel`` 0.001:
-                          NEES 86.9 / 87.8 / 86.5 → 87.0 / 88.6 / 88.9 %, vz RMSE −5 / −6.5 %, the
-                          fixed-lag's pz +2 %. Session 8 had tried the same state before the drag was
-                          modelled (σ_a 0.1–0.3): within ±1.3 points, not kept.
+                          **Disclosure**: the five test flights were run once with σ_a 0.05, ``q_vel`` 0.001,
+                          before it was left off (on its cost alone): NEES 86.9 / 87.8 / 86.5 → 87.0 / 88.6 /
+                          88.9 %, vz RMSE −5 / −6.5 %, the fixed-lag's pz +2 %. Session 8 had tried the same
+                          state before the drag was modelled (σ_a 0.1–0.3): within ±1.3 points, not kept.
     Orientation, the paper's model (ω = k·ΔΩ², P ← P + Q Δt, Q = q_bz I₃; the KF, and a graph with
     ``GraphModel(rotation="paper")``):
       ``q_bz``   [1/s]    random walk of b_z that absorbs the error of the rate model (the causal RPM lags by
@@ -194,8 +194,8 @@ class NoiseParams:
                       through c_f/J times W, and the frontend's RPM filter lag. Default 0.1; windowed RPM
                       only, as above.
       ``q_torque_bias`` [rad²/s⁵] random walk of the torque bias δ (angular acceleration the hub geometry does
-                      not explain: centre-of-mass offset, motor mismatch). Default 0.01; the tuning record
-                      gives no figures for it.
+                      not explain: centre-of-mass offset, motor mismatch). Default 0.01 (session 17, eleven
+                      tuning flights: 0.1 and 0.001 within ±1.3 points of NEES).
     Measurements (every back-end; validation residuals against the truth: ``tune_estimators.py calibrate``):
       ``bz_cov_scale``  σ_m of a b_z measurement is √(bz_cov_scale · tr C_bz / 2) from the frontend's own
                     b_z covariance C_bz (its error is 2-D, in the tangent plane). Default 1 (*validation*):
@@ -214,9 +214,10 @@ class NoiseParams:
       ``pos_cov_lateral_scale`` k: the frontend covariance's block across the camera ray is multiplied by
                     k, C + (k − 1) Π C Π with Π = I − r rᵀ, before the two scales above (so the white part
                     and the bias both carry it). The frontend states its lateral error too small against its
-                    depth error (in part because its covariance's long axis is off the line of sight: README,
-                    "The covariance's orientation"): validation's PnP e/σ is 1.39 across the ray against 0.92
-                    along it. Default 1.5 (*validation*, frontend of 83c3d99: it took NEES in band 80.3 /
+                    depth error (in part because its covariance's long axis is off the line of sight:
+                    docs/estimators-tuning-log.md, "The covariance's orientation"): validation's PnP e/σ
+                    is 1.39 across the ray against 0.92 along it. Default 1.5 (*validation*, frontend of
+                    83c3d99: it took NEES in band 80.3 /
                     87.7 / 89.9 % to 79.8 / 93.1 / 93.9 %; 2 is under-confident across the ray, e/σ 0.8); through
                     the frontend of 8621369 the smoothers were still best at 1.5 (1: 75 / 83 / 83 %, 1.5:
                     70 / 86 / 84 %, 2: 67 / 84 / 82 %), the KF not. 1 is the frontend's own.
@@ -247,7 +248,8 @@ class NoiseParams:
     validation about half the normalised position error variance has a correlation time of ~1 s
     (autocorrelation 0.47 at one chunk, still 0.35 at 50 chunks), the b_z error a third of its variance over
     ~0.1 s. So the measurements carry first-order Gauss–Markov bias states: z_p = p + β_p + n_p and
-    z_b = b_z + β_b + n_b with β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β (stationary Σ_β).
+    z_b = b_z + β_b + n_b with β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β
+    (stationary Σ_β).
       ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). Default 0.05 (*validation*,
                     session 8, with ``pos_bias_scale`` 1.0, ``pos_cov_scale`` 0.7, ``q_vel`` 0.003): the depth
                     error's autocorrelation falls 0.45 / 0.29 / 0.18 / 0.10 at 1 / 3 / 8 / 20 chunks, a
