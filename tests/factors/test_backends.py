@@ -68,6 +68,25 @@ def test_smoothers_beat_the_kf_on_every_axis(flight, results):
         assert err["batch"][c] < 0.7 * err["kf"][c], (c, err["batch"][c], err["kf"][c])
 
 
+def white_measurement_inputs(p, bz, sigma_pos, sigma_bz, dt, omega, rng) -> list:
+    """Estimator inputs at a constant motor speed ``omega`` with position and b_z measurements of
+    the truth ``p``, ``bz`` (N, 3), their errors white with exactly the stated covariance: position
+    σ ``sigma_pos`` per world axis (the camera looking straight down from 5 m), b_z ``sigma_bz`` per
+    component."""
+    N = len(p)
+    m = np.zeros(N, MEASUREMENT_DTYPE)
+    m["t_s"] = np.arange(N) * dt
+    C = np.diag(np.square(sigma_pos))
+    zp = p + rng.normal(size=(N, 3)) * np.asarray(sigma_pos)
+    m["px"], m["py"], m["pz"] = zp.T
+    set_cov_upper(m, "cov_p_", np.broadcast_to(C, (N, 3, 3)))
+    zb = bz + rng.normal(0, sigma_bz, (N, 3))
+    m["bz_x"], m["bz_y"], m["bz_z"] = zb.T
+    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
+    m["pos_valid"] = m["bz_valid"] = True
+    return [EstimatorInput(float(m["t_s"][k]), omega, m[k]) for k in range(N)]
+
+
 def test_sigma_is_honest_on_a_linear_gaussian_truth():
     """A truth drawn from the estimators' own model (random-walk velocity with Q, measurements
     with R): the normalised squared error of every component averages 1 (NEES of 8 dof ≈ 8).
@@ -88,17 +107,7 @@ def test_sigma_is_honest_on_a_linear_gaussian_truth():
         X.append(x.copy())
         Bz.append(b / np.linalg.norm(b))
     X, Bz = np.array(X), np.array(Bz)
-    m = np.zeros(N, MEASUREMENT_DTYPE)
-    m["t_s"] = np.arange(N) * dt
-    C = np.diag([0.05**2, 0.05**2, 0.5**2])
-    zp = X[:, :3] + rng.normal(size=(N, 3)) * np.sqrt(np.diag(C))
-    m["px"], m["py"], m["pz"] = zp.T
-    set_cov_upper(m, "cov_p_", np.broadcast_to(C, (N, 3, 3)))
-    zb = Bz + rng.normal(0, noise.sigma_bz, (N, 3))
-    m["bz_x"], m["bz_y"], m["bz_z"] = zb.T
-    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
-    m["pos_valid"] = m["bz_valid"] = True
-    inputs = [EstimatorInput(float(m["t_s"][k]), om, m[k]) for k in range(N)]
+    inputs = white_measurement_inputs(X[:, :3], Bz, [0.05, 0.05, 0.5], noise.sigma_bz, dt, om, rng)
     from propsense.frames import roll_pitch_from_bz
 
     r, p = roll_pitch_from_bz(Bz)
@@ -115,12 +124,13 @@ def test_sigma_is_honest_on_a_linear_gaussian_truth():
 def test_unmodelled_acceleration_state_keeps_sigma_honest_under_a_correlated_force():
     """A truth whose acceleration has, beside white noise q_vel, a first-order Gauss–Markov
     force per axis (σ_a 0.2 m/s², τ 2 s: a gusting wind on the airframe, which the thrust model
-    cannot know). With the graphs' unmodelled-acceleration state at the truth's σ_a and τ, every
-    velocity component's normalised squared error averages 1 (the band of the test above: ~12
-    episodes of τ in 24 s). Without it, at the same q_vel, the velocity σ is too small: with
-    20 cm lateral position noise the estimate's bandwidth is ω ≈ (q_vel / (σ_p² Δt))^¼ ≈ 1.5 rad/s,
-    where the force's density 2σ_a²τ / (1 + ω²τ²) ≈ 0.016 m²/s³ is eight times q_vel. That
-    makes z² several times 1 in the white-noise approximation; it is asserted above the band."""
+    cannot know). With the graphs' unmodelled-acceleration state at the truth's σ_a and τ, the
+    velocity's normalised squared error z² averages 1: with about a dozen independent episodes
+    of τ per axis in 24 s, z² of a consistent estimator is ~χ²₁₂/12 per axis (99 % inside
+    0.3–2.2) and ~χ²₃₆/36 averaged over the three (99 % inside 0.55–1.6). Without the state, at
+    the same q_vel, the velocity σ is too small: with 20 cm lateral position noise the estimate's
+    bandwidth is ω ≈ (q_vel / (σ_p² Δt))^¼ ≈ 1.5 rad/s, where the force's density
+    2σ_a²τ / (1 + ω²τ²) ≈ 0.016 m²/s³ is eight times q_vel, so the mean z² is above that band."""
     from dataclasses import replace
 
     rng = np.random.default_rng(1)
@@ -140,16 +150,8 @@ def test_unmodelled_acceleration_state_keeps_sigma_honest_under_a_correlated_for
             a_u = phi * a_u + rng.normal(0, sig_a * np.sqrt(1 - phi * phi), 3)
         X.append(x.copy())
     X = np.array(X)
-    m = np.zeros(N, MEASUREMENT_DTYPE)
-    m["t_s"] = np.arange(N) * dt
-    C = np.diag([0.2**2, 0.2**2, 0.5**2])
-    zp = X[:, :3] + rng.normal(size=(N, 3)) * np.sqrt(np.diag(C))
-    m["px"], m["py"], m["pz"] = zp.T
-    set_cov_upper(m, "cov_p_", np.broadcast_to(C, (N, 3, 3)))
-    m["bz_x"], m["bz_y"], m["bz_z"] = rng.normal(0, noise.sigma_bz, (3, N)) + np.array([[0], [0], [1]])
-    m["ray_x"], m["ray_y"], m["ray_z"], m["depth_m"] = 0.0, 0.0, -1.0, 5.0
-    m["pos_valid"] = m["bz_valid"] = True
-    inputs = [EstimatorInput(float(m["t_s"][k]), om, m[k]) for k in range(N)]
+    level = np.tile([0.0, 0.0, 1.0], (N, 1))
+    inputs = white_measurement_inputs(X[:, :3], level, [0.2, 0.2, 0.5], noise.sigma_bz, dt, om, rng)
     vel = ["vx", "vy", "vz"]
     for backend in ("batch", "fixed-lag"):
         for carried in (True, False):
@@ -159,9 +161,9 @@ def test_unmodelled_acceleration_state_keeps_sigma_honest_under_a_correlated_for
             S = np.column_stack([out[f"{c}_sigma"] for c in vel])
             z2 = np.mean((E[100:] / S[100:]) ** 2, axis=0)
             if carried:
-                assert np.all((z2 > 0.5) & (z2 < 1.6)), (backend, z2)
+                assert np.all((z2 > 0.3) & (z2 < 2.2)) and 0.55 < z2.mean() < 1.6, (backend, z2)
             else:
-                assert np.all(z2 > 1.6) and z2.mean() > 2.0, (backend, z2)
+                assert z2.mean() > 1.6, (backend, z2)
 
 
 def test_fixed_lag_emits_filtered_now_and_smoothed_after_the_lag(flight):
