@@ -424,6 +424,30 @@ def _add_At_b(A, ca, na, b, out):
 
 
 @numba.njit(cache=True)
+def _step_grams(Ap, An, work):
+    """The Gram blocks of one step's whitened rows A_p δ_{k−1} + A_n δ_k, (A_pᵀA_p, A_pᵀA_n,
+    A_nᵀA_n), into the buffers of ``work`` (:func:`_gram_work`; overwritten by the next call),
+    which also keep each row's non-zero columns for the Aᵀb products that follow."""
+    cp, n_p, cn, n_n, PP, PN, NN = work
+    _row_nonzeros(Ap, cp, n_p)
+    _row_nonzeros(An, cn, n_n)
+    PP[:, :] = 0.0
+    PN[:, :] = 0.0
+    NN[:, :] = 0.0
+    _add_gram(Ap, cp, n_p, Ap, cp, n_p, PP)
+    _add_gram(Ap, cp, n_p, An, cn, n_n, PN)
+    _add_gram(An, cn, n_n, An, cn, n_n, NN)
+    return PP, PN, NN
+
+
+@numba.njit(cache=True)
+def _gram_work(m, D):
+    """Buffers for :func:`_step_grams` of blocks with m rows over D columns."""
+    return (np.empty((m, D), np.int64), np.empty(m, np.int64), np.empty((m, D), np.int64), np.empty(m, np.int64),
+            np.empty((D, D)), np.empty((D, D)), np.empty((D, D)))
+
+
+@numba.njit(cache=True)
 def chain_solve(U0, g0, A_prev, A_next, b, L, M):
     """Solve the chain's normal equations by block Cholesky (see the comment above).
 
@@ -438,30 +462,24 @@ def chain_solve(U0, g0, A_prev, A_next, b, L, M):
     delta = np.zeros((N, D))
     S = U0.copy()
     g = g0.copy()
-    m = A_prev.shape[1] if K > 0 else 0
-    cp, np_ = np.empty((m, D), np.int64), np.empty(m, np.int64)
-    cn, nn = np.empty((m, D), np.int64), np.empty(m, np.int64)
+    work = _gram_work(A_prev.shape[1] if K > 0 else 0, D)
+    cp, n_p, cn, n_n = work[:4]
     for k in range(N):
         if k < K:
-            Ap, An = A_prev[k], A_next[k]
-            _row_nonzeros(Ap, cp, np_)
-            _row_nonzeros(An, cn, nn)
-            _add_gram(Ap, cp, np_, Ap, cp, np_, S)
-            _add_At_b(Ap, cp, np_, b[k], g)
+            PP, Mk, NN = _step_grams(A_prev[k], A_next[k], work)
+            S += PP
+            _add_At_b(A_prev[k], cp, n_p, b[k], g)
         if not _cholesky_lower(S, L[k]):
             return False, delta
         yk = g.reshape(D, 1).copy()
         _forward_substitute(L[k], yk)
         y[k] = yk[:, 0]
         if k < K:
-            Mk = np.zeros((D, D))
-            _add_gram(Ap, cp, np_, An, cn, nn, Mk)
             _forward_substitute(L[k], Mk)
             M[k] = Mk
-            S = -(Mk.T @ Mk)
-            _add_gram(An, cn, nn, An, cn, nn, S)
+            S = NN - Mk.T @ Mk
             g = -(Mk.T @ y[k])
-            _add_At_b(An, cn, nn, b[k], g)
+            _add_At_b(A_next[k], cn, n_n, b[k], g)
     for k in range(N - 1, -1, -1):
         v = y[k].copy()
         if k < K:
@@ -961,24 +979,15 @@ def _window_covariances(A_prev, A_next, Y, P, G, valid, newest, lo):
     out = np.empty((newest - lo + 1, D, D))
     L = np.empty((D, D))
     X = np.empty((D, D))
-    m = A_prev.shape[1]
-    cp, np_ = np.empty((m, D), np.int64), np.empty(m, np.int64)
-    cn, nn = np.empty((m, D), np.int64), np.empty(m, np.int64)
+    work = _gram_work(A_prev.shape[1], D)
     for i in range(valid, newest):
-        Ap, An = A_prev[i + 1], A_next[i + 1]
-        _row_nonzeros(Ap, cp, np_)
-        _row_nonzeros(An, cn, nn)
-        S = Y[i].copy()
-        _add_gram(Ap, cp, np_, Ap, cp, np_, S)
+        PP, PN, NN = _step_grams(A_prev[i + 1], A_next[i + 1], work)
+        S = Y[i] + PP
         if not _cholesky_lower(S, L):
             return False, out
         _lower_inverse(L, X)
-        H = np.zeros((D, D))
-        _add_gram(Ap, cp, np_, An, cn, nn, H)
-        Mi = X @ H
-        Yn = -(Mi.T @ Mi)
-        _add_gram(An, cn, nn, An, cn, nn, Yn)
-        Y[i + 1] = Yn
+        Mi = X @ PN
+        Y[i + 1] = NN - Mi.T @ Mi
         P[i] = X.T @ X
         G[i] = X.T @ Mi
     if not _cholesky_lower(Y[newest], L):
