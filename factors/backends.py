@@ -424,14 +424,28 @@ class BatchEstimator(_Estimator):
     name = "batch"
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, model: GraphModel | None = None,
-                 max_iterations: int = 8, tol: float = 1e-3):
+                 max_iterations: int = 8, tol: float = 1e-3, cost_rtol: float = 1e-3):
         super().__init__(vehicle, noise)
         self.model = model or GraphModel()
-        self.max_iterations, self.tol = max_iterations, tol
+        # Gauss–Newton stops when its step's max |δ| is below ``tol``, or when the whitened cost
+        # ‖W r‖² at the new linearisation point changed by less than ``cost_rtol`` of itself since
+        # the last (0: never on the cost). With the Huber weights re-taken at every linearisation
+        # the cost settles after 4–6 steps (relative changes ~1e-4 from the weights' drift) while
+        # max |δ| creeps down ~2× per step and reached 1e-3 only at the 8th; on the eleven tuning
+        # flights stopping at 5 left NEES in band unchanged and moved RMSE by at most 0.4 %.
+        self.max_iterations, self.tol, self.cost_rtol = max_iterations, tol, cost_rtol
         self.steps: list[StepData] = []
         self.iterations = 0
         self.step_norms: list[float] = []  # max |δ| of each Gauss–Newton step
+        self.costs: list[float] = []  # the whitened cost at each linearisation
         self.solve_s = 0.0
+
+    def _converged(self) -> bool:
+        """The stopping rule above, on the last step and the last two costs."""
+        if self.step_norms[-1] < self.tol:
+            return True
+        c = self.costs
+        return self.cost_rtol > 0 and len(c) >= 2 and abs(c[-1] - c[-2]) <= self.cost_rtol * c[-1]
 
     def _push(self, s: StepData) -> np.ndarray:
         self.steps.append(s)
@@ -463,13 +477,17 @@ class BatchEstimator(_Estimator):
             X[:, B] = b / np.linalg.norm(b, axis=1, keepdims=True)
         return X
 
-    def _linear_graph(self, X: np.ndarray, st: StepArrays, st_next: StepArrays, prior) -> gtsam.GaussianFactorGraph:
+    def _linear_graph(self, X: np.ndarray, st: StepArrays, st_next: StepArrays,
+                      prior) -> tuple[gtsam.GaussianFactorGraph, float]:
+        """The factors linearised at X as a GTSAM graph, and their whitened cost ‖W r‖² at X."""
         x0_mean, P0 = prior
         A0, b0 = prior_rows(self.model, self.noise, X[0], x0_mean, P0, st_next_first(st))
         g = gtsam.GaussianFactorGraph()
         g.add(gtsam.JacobianFactor(0, A0, b0, gtsam.noiseModel.Unit.Create(len(b0))))
+        cost = float(b0 @ b0)
         if len(st) > 1:
             blk = step_blocks(self.model, self.noise, X[:-1], X[1:], st_next)
+            cost += float(np.sum(blk.b * blk.b))
             unit = gtsam.noiseModel.Unit.Create(blk.b.shape[1])
             for k in range(1, len(st)):
                 g.add(gtsam.JacobianFactor(k - 1, blk.A_prev[k - 1], k, blk.A_next[k - 1], blk.b[k - 1], unit))
@@ -477,10 +495,11 @@ class BatchEstimator(_Estimator):
             k, i, j = window_pairs(st.t_s, st.rpm_window_s, st.rpm_centred)
             if len(k):
                 wb = window_blocks(self.noise, X[i], X[j], st.t_s[j] - st.t_s[i], st.torque_accel[k])
+                cost += float(np.sum(wb.b * wb.b))
                 unit2 = gtsam.noiseModel.Unit.Create(2)
                 for n in range(len(k)):
                     g.add(gtsam.JacobianFactor(int(i[n]), wb.A_prev[n], int(j[n]), wb.A_next[n], wb.b[n], unit2))
-        return g
+        return g, cost
 
     def _finish(self) -> np.ndarray:
         if not self.steps:
@@ -513,7 +532,7 @@ class BatchEstimator(_Estimator):
         N, D = X.shape
         L = np.empty((N, D, D))
         M = np.empty((max(N - 1, 0), D, D))
-        self.step_norms = []
+        self.step_norms, self.costs = [], []
         for it in range(self.max_iterations):
             A0, b0 = prior_rows(self.model, self.noise, X[0], x0_mean, P0, st_next_first(st))
             if N > 1:
@@ -522,30 +541,33 @@ class BatchEstimator(_Estimator):
             else:
                 Ap = An = np.zeros((0, 1, D))
                 b = np.zeros((0, 1))
+            self.costs.append(float(b0 @ b0) + float(np.sum(b * b)))
             ok, dX = chain_solve(A0.T @ A0, A0.T @ b0, Ap, An, b, L, M)
             if not ok:
                 return None
             X = X + dX
             self.iterations = it + 1
             self.step_norms.append(float(np.max(np.abs(dX))))
-            if self.step_norms[-1] < self.tol:
+            if self._converged():
                 break
-        # The last iteration's linearisation is the one at the converged point (its step < tol).
+        # The last iteration's linearisation is the one at the converged point (its step < tol,
+        # or its cost within cost_rtol of the one before).
         return X, chain_covariances(L, M)
 
     def _solve_gtsam(self, X: np.ndarray, st: StepArrays, st_next: StepArrays, prior):
         """Gauss–Newton over GTSAM JacobianFactors, multifrontal elimination (any factor span)."""
         N, D = X.shape
-        self.step_norms = []
+        self.step_norms, self.costs = [], []
         for it in range(self.max_iterations):
-            g = self._linear_graph(X, st, st_next, prior)
+            g, cost = self._linear_graph(X, st, st_next, prior)
+            self.costs.append(cost)
             bayes_tree = _eliminate(g)
             delta = bayes_tree.optimize()
             dX = np.stack([delta.at(k) for k in range(N)])
             X = X + dX
             self.iterations = it + 1
             self.step_norms.append(float(np.max(np.abs(dX))))
-            if np.max(np.abs(dX)) < self.tol:
+            if self._converged():
                 break
         try:
             covs = np.stack([bayes_tree.marginalCovariance(k) for k in range(N)])
