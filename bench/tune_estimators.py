@@ -313,7 +313,7 @@ def motion_model_residual(seq: Sequence, dt: float = 0.01, drag_per_s: float = 0
         out[f"with_drag_{drag_per_s:g}_residual_mean_m_s2_xyz"] = rd.mean(axis=0)
         out[f"with_drag_{drag_per_s:g}_residual_sd_m_s2_xyz"] = rd.std(axis=0)
         out[f"with_drag_{drag_per_s:g}_residual_autocorr_xyz_at_0.5_s"] = np.array(
-            [np.sum(rdc[:-half_s, i] * rdc[half_s:, i]) / np.sum(rdc[:, i] ** 2) for i in range(3)])
+            [_autocorr_on_chunk_grid(t[ok], rdc[:, i:i + 1], [half_s])[0] for i in range(3)])
     return out
 
 

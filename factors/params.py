@@ -133,7 +133,7 @@ class NoiseParams:
                           −κ (v − w), so a wind w puts κ w into the acceleration, and gusts vary it over
                           about a second (on the eleven tuning flights the residual of the model with the
                           drag has a mean of 0.07–0.18 m/s² in x, an SD of 0.06–0.11 per horizontal axis,
-                          0.12–0.18 gusty, and an autocorrelation of 0.5–0.85 at 0.5 s). Default σ_a 0: the
+                          0.12–0.19 gusty, and an autocorrelation of 0.28–0.88 at 0.5 s). Default σ_a 0: the
                           state is left out (τ_a, default 1 s, then unused). Session 18 (eleven tuning
                           flights): σ_a 0.05, τ_a 1 s with ``q_vel`` 0.001 gave fixed-lag / batch NEES in
                           band 87.5 / 88.0 % against 86.8 / 87.5 % without, RMSE within −4 / +1 %; τ_a 0.5
