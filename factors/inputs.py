@@ -98,14 +98,52 @@ class StepData:
 
 
 _F = {name: i for i, name in enumerate(MEASUREMENT_DTYPE.names)}
-_COV_P = [_F[f"cov_p_{c}"] for c in ("xx", "xy", "xz", "yy", "yz", "zz")]
-_COV_BZ_DIAG = [_F[f"cov_bz_{c}"] for c in ("xx", "yy", "zz")]
-_F_POS_VALID, _F_PX, _F_PY, _F_PZ = _F["pos_valid"], _F["px"], _F["py"], _F["pz"]
-_F_RAY_X, _F_RAY_Y, _F_RAY_Z, _F_DEPTH = _F["ray_x"], _F["ray_y"], _F["ray_z"], _F["depth_m"]
-_F_T = _F["t_s"]
 _NAN3 = np.full(3, np.nan)
 _I3 = np.eye(3)
 _DOWN = np.array([0.0, 0.0, -1.0])
+
+# The compiled conditioning reads a measurement row as its bytes (``np.frombuffer(row, np.uint8)``:
+# numba unboxes a byte array in under a µs, a record in ~14). MEASUREMENT_DTYPE is packed and
+# begins with 25 float64 fields, t_s … ray_z, then the two validity bytes; the kernels read the
+# floats as ``raw[:_N_LEADING_FLOATS * 8].view(np.float64)`` at these indices.
+_N_LEADING_FLOATS = 25
+_M_T, _M_PX, _M_PY, _M_PZ = _F["t_s"], _F["px"], _F["py"], _F["pz"]
+_M_COV_P = _F["cov_p_xx"]  # xx, xy, xz, yy, yz, zz follow
+_M_BZ_X, _M_COV_BZ_XX, _M_COV_BZ_YY, _M_COV_BZ_ZZ = _F["bz_x"], _F["cov_bz_xx"], _F["cov_bz_yy"], _F["cov_bz_zz"]
+_M_DEPTH, _M_RAY_X = _F["depth_m"], _F["ray_x"]
+_B_POS_VALID = MEASUREMENT_DTYPE.fields["pos_valid"][1]
+_B_BZ_VALID = MEASUREMENT_DTYPE.fields["bz_valid"][1]
+assert all(MEASUREMENT_DTYPE.fields[name] == (np.dtype("<f8"), 8 * i)
+           for i, name in enumerate(MEASUREMENT_DTYPE.names[:_N_LEADING_FLOATS]))
+assert MEASUREMENT_DTYPE.names[_M_COV_P:_M_COV_P + 6] == tuple(f"cov_p_{c}" for c in ("xx", "xy", "xz", "yy", "yz", "zz"))
+assert MEASUREMENT_DTYPE.names[_M_BZ_X:_M_BZ_X + 3] == ("bz_x", "bz_y", "bz_z")
+assert MEASUREMENT_DTYPE.names[_M_RAY_X:_M_RAY_X + 3] == ("ray_x", "ray_y", "ray_z")
+assert _B_POS_VALID >= 8 * _N_LEADING_FLOATS and _B_BZ_VALID >= 8 * _N_LEADING_FLOATS
+_NO_MEASUREMENT = np.zeros(MEASUREMENT_DTYPE.itemsize, np.uint8)  # both validity bytes 0
+
+# The conditioner's parameters as one float vector (``InputConditioner._params``), by index.
+(_P_FLOOR, _P_COV_SCALE, _P_SIGMA_LAT, _P_DEPTH_K, _P_LATERAL_SCALE, _P_SCATTER_WINDOW, _P_SCATTER_MIN_POINTS,
+ _P_SCATTER_MIN_SCALE, _P_POS_BIAS, _P_POS_BIAS_SCALE, _P_SIGMA_BZ, _P_BZ_COV_SCALE, _P_BZ_BIAS_SCALE,
+ _P_GATE_RATIO, _P_HOVER_SQ, _P_Q_PARTIAL, _P_Q_BLIND) = range(17)
+_N_PARAMS = 17
+
+# The held values (``InputConditioner._holds``): the measurement biases' stationary covariances
+# from the last usable measurement, and the last scatter scale.
+_H_BIAS_POS_COV = 0  # 9: Σ_βp
+_H_BIAS_POS_VAR_KF = 9  # 3: its KF diagonal form
+_H_SLOW_COV = 12  # 9: Σ_βp,slow's shape
+_H_SLOW_VAR_KF = 21  # 3
+_H_BIAS_BZ_VAR = 24
+_H_SCATTER_SCALE = 25
+_H_SLOW_DISTINCT = 26  # 1 when the slow shape is not Σ_βp itself (the scatter scale shrank Σ_βp)
+_N_HOLDS = 27
+
+# One conditioned step as a float vector (what :func:`_condition_kernel` writes; StepData views it).
+_O_THRUST, _O_RATES, _O_TORQUE, _O_YAW, _O_WINDOW, _O_DELAY = 0, 1, 3, 5, 6, 7
+_O_POS_OK, _O_Z_POS, _O_R_POS, _O_SIGMA_LAT, _O_SIGMA_DEPTH = 8, 9, 12, 21, 22
+_O_BZ_OK, _O_Z_BZ, _O_SIGMA_BZ, _O_FLAG, _O_MISSING, _O_THRUST_NOISE = 23, 24, 27, 28, 29, 30
+_O_HOLDS = 31  # _N_HOLDS values: the holds after this step
+_O_OMEGA_SQ = _O_HOLDS + _N_HOLDS  # n motors
 #: Range [m] of the fallback position covariance that stands for the bias's before any measurement.
 BIAS_HOLD_DEPTH_M = 5.0
 #: Positions the local-scatter window can hold (0.3 s at 100 Hz is 30; older ones drop out).
@@ -344,6 +382,120 @@ def _scatter_push_and_scale(t_buf, z_buf, cinv_buf, w_buf, ring, t_now, z, C_bas
     return total / (3.0 * (n - 3))
 
 
+@numba.njit(cache=True)
+def _position_kernel(raw, params, t_buf, z_buf, cinv_buf, w_buf, ring, holds, out):
+    """Compiled :meth:`InputConditioner.position` of a measurement row's bytes ``raw``: writes
+    z, the world covariance and σ_lat, σ_depth into ``out`` at the ``_O_*`` offsets, updates the
+    scatter buffer and the held bias covariances ``holds``; returns whether the position is usable."""
+    out[_O_POS_OK] = 0.0
+    for i in range(3):
+        out[_O_Z_POS + i] = math.nan
+        for j in range(3):
+            out[_O_R_POS + 3 * i + j] = 1.0 if i == j else 0.0
+    out[_O_SIGMA_LAT], out[_O_SIGMA_DEPTH] = math.nan, math.nan
+    if raw[_B_POS_VALID] == 0:
+        return False
+    f = raw[:8 * _N_LEADING_FLOATS].view(np.float64)
+    ok, z, C, s_lat2, s_depth2, white_scale = _condition_position_kernel(
+        f[_M_PX], f[_M_PY], f[_M_PZ], f[_M_RAY_X], f[_M_RAY_X + 1], f[_M_RAY_X + 2], f[_M_COV_P:_M_COV_P + 6],
+        f[_M_DEPTH], params[_P_FLOOR], params[_P_COV_SCALE], params[_P_SIGMA_LAT], params[_P_DEPTH_K],
+        params[_P_LATERAL_SCALE])
+    if not ok:
+        return False
+    t_s = f[_M_T]
+    window = params[_P_SCATTER_WINDOW]
+    if white_scale > 0 and window > 0 and math.isfinite(t_s):
+        s_hat = _scatter_push_and_scale(t_buf, z_buf, cinv_buf, w_buf, ring, t_s, z, C / white_scale, window,
+                                        int(params[_P_SCATTER_MIN_POINTS]))
+        scatter = min(max(params[_P_SCATTER_MIN_SCALE], s_hat), SCATTER_MAX_SCALE) if math.isfinite(s_hat) else 1.0
+        holds[_H_SCATTER_SCALE] = scatter
+        if scatter != 1.0:
+            C = C * scatter
+            s_lat2, s_depth2 = s_lat2 * scatter, s_depth2 * scatter
+    if params[_P_POS_BIAS] > 0:
+        # Σ_βp = pos_bias_scale × base, the same matrix as R up to the ratio of the scales
+        k = params[_P_POS_BIAS_SCALE] / (white_scale if white_scale > 0 else 1.0)
+        for i in range(3):
+            for j in range(3):
+                holds[_H_BIAS_POS_COV + 3 * i + j] = k * C[i, j]
+        holds[_H_BIAS_POS_VAR_KF], holds[_H_BIAS_POS_VAR_KF + 1] = k * s_lat2, k * s_lat2
+        holds[_H_BIAS_POS_VAR_KF + 2] = k * s_depth2
+        # the scatter sees only the error above a quadratic over its window, not a bias
+        # slower than that: it may widen the slow bias, never shrink it
+        shrink = holds[_H_SCATTER_SCALE] if window > 0 else 1.0
+        distinct = shrink < 1.0
+        holds[_H_SLOW_DISTINCT] = 1.0 if distinct else 0.0
+        for i in range(9):
+            holds[_H_SLOW_COV + i] = holds[_H_BIAS_POS_COV + i] / shrink if distinct else holds[_H_BIAS_POS_COV + i]
+        for i in range(3):
+            holds[_H_SLOW_VAR_KF + i] = holds[_H_BIAS_POS_VAR_KF + i] / shrink if distinct else holds[_H_BIAS_POS_VAR_KF + i]
+    out[_O_POS_OK] = 1.0
+    for i in range(3):
+        out[_O_Z_POS + i] = z[i]
+        for j in range(3):
+            out[_O_R_POS + 3 * i + j] = C[i, j]
+    out[_O_SIGMA_LAT], out[_O_SIGMA_DEPTH] = math.sqrt(s_lat2), math.sqrt(s_depth2)
+    return True
+
+
+@numba.njit(cache=True)
+def _bz_kernel(raw, params, holds, out):
+    """Compiled :meth:`InputConditioner.bz` of a measurement row's bytes: writes the unit b_z
+    and σ_m into ``out`` at the ``_O_*`` offsets, updates the held b_z-bias variance; returns
+    whether the b_z is usable."""
+    out[_O_BZ_OK] = 0.0
+    for i in range(3):
+        out[_O_Z_BZ + i] = math.nan
+    out[_O_SIGMA_BZ] = math.nan
+    if raw[_B_BZ_VALID] == 0:
+        return False
+    f = raw[:8 * _N_LEADING_FLOATS].view(np.float64)
+    x, y, z = f[_M_BZ_X], f[_M_BZ_X + 1], f[_M_BZ_X + 2]
+    nz = math.sqrt(x * x + y * y + z * z)
+    if not (math.isfinite(nz) and nz > 1e-6):
+        return False
+    sigma = params[_P_SIGMA_BZ]
+    if params[_P_BZ_COV_SCALE] > 0:
+        trace = f[_M_COV_BZ_XX] + f[_M_COV_BZ_YY] + f[_M_COV_BZ_ZZ]
+        if math.isfinite(trace) and trace > 0:
+            sigma = max(sigma, math.sqrt(params[_P_BZ_COV_SCALE] * trace / 2.0))
+    holds[_H_BIAS_BZ_VAR] = params[_P_BZ_BIAS_SCALE] * sigma * sigma
+    out[_O_BZ_OK] = 1.0
+    out[_O_Z_BZ], out[_O_Z_BZ + 1], out[_O_Z_BZ + 2] = x / nz, y / nz, z / nz
+    out[_O_SIGMA_BZ] = sigma
+    return True
+
+
+@numba.njit(cache=True)
+def _condition_kernel(raw, om, yaw, window, delay, last_sq, peers_sq, thrust_row, rates_matrix, torque_matrix,
+                      t_buf, z_buf, cinv_buf, w_buf, ring, holds, params, out):
+    """One whole :meth:`InputConditioner.__call__` after its argument checks, compiled into one
+    call (at 100 Hz the Python of the separate steps was most of a KF step): the motor speeds
+    (:func:`_condition_rpm_kernel`), the position (:func:`_position_kernel`), the b_z
+    (:func:`_bz_kernel`), the flag and the substituted thrust's noise density, into ``out``
+    at the ``_O_*`` offsets, the holds after the step included."""
+    n = om.shape[0]
+    sq, missing, thrust, rates, torque = _condition_rpm_kernel(om, last_sq, peers_sq, params[_P_HOVER_SQ], thrust_row,
+                                                               rates_matrix, torque_matrix, params[_P_GATE_RATIO])
+    pos_ok = _position_kernel(raw, params, t_buf, z_buf, cinv_buf, w_buf, ring, holds, out)
+    bz_ok = _bz_kernel(raw, params, holds, out)
+    out[_O_THRUST] = thrust
+    out[_O_RATES], out[_O_RATES + 1] = rates[0], rates[1]
+    out[_O_TORQUE], out[_O_TORQUE + 1] = torque[0], torque[1]
+    out[_O_YAW] = yaw if math.isfinite(yaw) else 0.0
+    out[_O_WINDOW] = window if math.isfinite(window) and window > 0 else 0.0
+    out[_O_DELAY] = delay if math.isfinite(delay) and delay > 0 else 0.0
+    out[_O_FLAG] = (0 if (pos_ok and bz_ok) else FLAG_PREDICTED) | (FLAG_RPM_INCOMPLETE if missing > 0 else 0)
+    out[_O_MISSING] = missing
+    # the substituted thrust's error density along b_z: q_thrust_partial while some speeds are
+    # known (their change scales the held ones), q_thrust_blind when none is
+    out[_O_THRUST_NOISE] = 0.0 if missing <= 0 else (params[_P_Q_BLIND] if missing >= n else params[_P_Q_PARTIAL])
+    for i in range(_N_HOLDS):
+        out[_O_HOLDS + i] = holds[i]
+    for i in range(n):
+        out[_O_OMEGA_SQ + i] = sq[i]
+
+
 class InputConditioner:
     """Turns a stream of :class:`EstimatorInput` into :class:`StepData` (carries RPM state)."""
 
@@ -361,19 +513,38 @@ class InputConditioner:
         self._paper_rates_matrix = np.ascontiguousarray(paper_body_rates(eye, vehicle).T, float)
         self._torque_matrix = np.ascontiguousarray(
             torque_angular_accel(eye, vehicle, noise.inertia_xx_kg_m2, noise.inertia_yy_kg_m2).T, float)
-        # The measurement biases' stationary covariances, held from the last usable measurement.
+        params = np.zeros(_N_PARAMS)
+        params[_P_FLOOR], params[_P_COV_SCALE] = noise.sigma_lat_floor_m, noise.pos_cov_scale
+        params[_P_SIGMA_LAT], params[_P_DEPTH_K] = noise.sigma_lat_m, noise.sigma_depth_per_m2
+        params[_P_LATERAL_SCALE], params[_P_SCATTER_WINDOW] = noise.pos_cov_lateral_scale, noise.pos_scatter_window_s
+        params[_P_SCATTER_MIN_POINTS], params[_P_SCATTER_MIN_SCALE] = noise.pos_scatter_min_points, noise.pos_scatter_min_scale
+        params[_P_POS_BIAS], params[_P_POS_BIAS_SCALE] = float(noise.pos_bias), noise.pos_bias_scale
+        params[_P_SIGMA_BZ], params[_P_BZ_COV_SCALE], params[_P_BZ_BIAS_SCALE] = (noise.sigma_bz, noise.bz_cov_scale,
+                                                                                  noise.bz_bias_scale)
+        params[_P_GATE_RATIO], params[_P_HOVER_SQ] = float(noise.rpm_gate_ratio), self._hover_omega_sq
+        params[_P_Q_PARTIAL], params[_P_Q_BLIND] = noise.q_thrust_partial, noise.q_thrust_blind
+        self._params = params
+        # The measurement biases' stationary covariances, held from the last usable measurement;
+        # before the first, the fallback model's at BIAS_HOLD_DEPTH_M.
         base0 = self._fallback_cov(BIAS_HOLD_DEPTH_M, _DOWN)
-        self._bias_pos_cov = noise.pos_bias_scale * base0
-        self._bias_pos_var_kf = noise.pos_bias_scale * np.diag(base0).copy()
-        self._bias_bz_var = noise.bz_bias_scale * noise.sigma_bz**2
-        self._bias_pos_slow_cov, self._bias_pos_slow_var_kf = self._bias_pos_cov, self._bias_pos_var_kf
+        holds = np.zeros(_N_HOLDS)
+        holds[_H_BIAS_POS_COV:_H_BIAS_POS_COV + 9] = (noise.pos_bias_scale * base0).ravel()
+        holds[_H_BIAS_POS_VAR_KF:_H_BIAS_POS_VAR_KF + 3] = noise.pos_bias_scale * np.diag(base0)
+        holds[_H_SLOW_COV:_H_SLOW_VAR_KF + 3] = holds[_H_BIAS_POS_COV:_H_BIAS_POS_VAR_KF + 3]
+        holds[_H_BIAS_BZ_VAR] = noise.bz_bias_scale * noise.sigma_bz**2
+        holds[_H_SCATTER_SCALE] = 1.0
+        self._holds = holds
         # The last positions with a frontend covariance, for their local scatter (pos_scatter_*).
         cap = SCATTER_BUFFER_CAPACITY
         self._scatter_t, self._scatter_z = np.zeros(cap), np.zeros((cap, 3))
         self._scatter_cinv, self._scatter_w = np.zeros((cap, 3, 3)), np.zeros(cap)
         self._scatter_ring = np.zeros(2, np.int64)
-        #: the scatter scale applied to the last usable position (1 when off or not yet known)
-        self.last_scatter_scale = 1.0
+        self._n_out = _O_OMEGA_SQ + n
+
+    @property
+    def last_scatter_scale(self) -> float:
+        """The scatter scale applied to the last usable position (1 when off or not yet known)."""
+        return float(self._holds[_H_SCATTER_SCALE])
 
     def _fallback_cov(self, depth: float, ray: np.ndarray) -> np.ndarray:
         """σ_lat constant across the ray, σ_depth = k Z² along it (no usable frontend covariance)."""
@@ -382,121 +553,88 @@ class InputConditioner:
 
     def condition_rpm(self, omega_rad_s) -> tuple[np.ndarray, int]:
         """(Ω² with the unknown speeds substituted, how many were substituted)."""
-        return self._rpm(omega_rad_s)[:2]
+        return _condition_rpm_kernel(self._omega(omega_rad_s), self._last_omega_sq, self._peers_omega_sq,
+                                     self._hover_omega_sq, self._thrust_row, self._paper_rates_matrix,
+                                     self._torque_matrix, float(self.noise.rpm_gate_ratio))[:2]
 
-    def thrust_noise_density(self, substituted: int) -> float:
-        """The substituted thrust's error density along b_z: ``q_thrust_partial`` while some
-        speeds are known (their change scales the held ones), ``q_thrust_blind`` when none is."""
-        if substituted <= 0:
-            return 0.0
-        return self.noise.q_thrust_blind if substituted >= len(self.vehicle.motors) else self.noise.q_thrust_partial
-
-    def _rpm(self, omega_rad_s):
-        """(Ω², incomplete, T/m, the paper's rates, the torque's angular acceleration)."""
+    def _omega(self, omega_rad_s) -> np.ndarray:
         n = len(self.vehicle.motors)
         om = np.asarray(omega_rad_s, float).ravel() if omega_rad_s is not None else np.full(n, np.nan)
         if om.shape != (n,):
             raise ValueError(f"omega_rad_s must have one value per motor ({n}), got shape {om.shape}")
-        return _condition_rpm_kernel(om, self._last_omega_sq, self._peers_omega_sq, self._hover_omega_sq, self._thrust_row,
-                                     self._paper_rates_matrix, self._torque_matrix, float(self.noise.rpm_gate_ratio))
+        return om
+
+    @staticmethod
+    def _raw(m) -> np.ndarray:
+        """A measurement row (or its ``item()`` tuple, or None) as the bytes the kernels read."""
+        if m is None:
+            return _NO_MEASUREMENT
+        if isinstance(m, tuple):
+            m = np.array(m, MEASUREMENT_DTYPE)[()]
+        if getattr(m, "dtype", None) != MEASUREMENT_DTYPE:
+            raise ValueError(f"EstimatorInput.measurement must be one MEASUREMENT_DTYPE row "
+                             f"(propsense.records), got {getattr(m, 'dtype', type(m).__name__)}")
+        return np.frombuffer(m, np.uint8)
 
     def position(self, m) -> tuple[bool, np.ndarray, np.ndarray, float, float]:
-        """(ok, z, world covariance, σ_lat, σ_depth) of a measurement row (or its ``item()`` tuple)."""
-        bad = (False, _NAN3, _I3, np.nan, np.nan)
-        if m is None:
-            return bad
-        f = m if isinstance(m, tuple) else m.item()
-        if not f[_F_POS_VALID]:
-            return bad
-        n = self.noise
-        t_s = float(f[_F_T])
-        ok, z, C, s_lat2, s_depth2, white_scale = _condition_position_kernel(
-            float(f[_F_PX]), float(f[_F_PY]), float(f[_F_PZ]), float(f[_F_RAY_X]), float(f[_F_RAY_Y]),
-            float(f[_F_RAY_Z]), np.array([f[i] for i in _COV_P], float), float(f[_F_DEPTH]),
-            n.sigma_lat_floor_m, n.pos_cov_scale, n.sigma_lat_m, n.sigma_depth_per_m2, n.pos_cov_lateral_scale)
-        if not ok:
-            return bad
-        if white_scale > 0 and n.pos_scatter_window_s > 0 and math.isfinite(t_s):
-            s_hat = _scatter_push_and_scale(self._scatter_t, self._scatter_z, self._scatter_cinv, self._scatter_w,
-                                            self._scatter_ring, t_s, z, C / white_scale,
-                                            n.pos_scatter_window_s, n.pos_scatter_min_points)
-            scatter = min(max(n.pos_scatter_min_scale, s_hat), SCATTER_MAX_SCALE) if math.isfinite(s_hat) else 1.0
-            self.last_scatter_scale = scatter
-            if scatter != 1.0:
-                C = C * scatter
-                s_lat2, s_depth2 = s_lat2 * scatter, s_depth2 * scatter
-        if n.pos_bias:
-            # Σ_βp = pos_bias_scale × base, the same matrix as R up to the ratio of the scales
-            k = n.pos_bias_scale / (white_scale if white_scale > 0 else 1.0)
-            self._bias_pos_cov = k * C
-            self._bias_pos_var_kf = np.array([k * s_lat2, k * s_lat2, k * s_depth2])
-            # the scatter sees only the error above a quadratic over its window, not a bias
-            # slower than that: it may widen the slow bias, never shrink it
-            shrink = self.last_scatter_scale if n.pos_scatter_window_s > 0 else 1.0
-            if shrink < 1.0:
-                self._bias_pos_slow_cov = self._bias_pos_cov / shrink
-                self._bias_pos_slow_var_kf = self._bias_pos_var_kf / shrink
-            else:
-                self._bias_pos_slow_cov, self._bias_pos_slow_var_kf = self._bias_pos_cov, self._bias_pos_var_kf
-        return True, z, C, math.sqrt(s_lat2), math.sqrt(s_depth2)
+        """(ok, z, world covariance, σ_lat, σ_depth) of a measurement row (or its ``item()`` tuple).
+
+        The frontend's covariance floored, scaled and scaled again by the local scatter (module
+        docstring), else the fallback model; updates the held bias covariances."""
+        out = np.empty(self._n_out)
+        if not _position_kernel(self._raw(m), self._params, self._scatter_t, self._scatter_z, self._scatter_cinv,
+                                self._scatter_w, self._scatter_ring, self._holds, out):
+            return False, _NAN3, _I3, math.nan, math.nan
+        return (True, out[_O_Z_POS:_O_Z_POS + 3], out[_O_R_POS:_O_R_POS + 9].reshape(3, 3),
+                float(out[_O_SIGMA_LAT]), float(out[_O_SIGMA_DEPTH]))
 
     def bz(self, m) -> tuple[bool, np.ndarray, float]:
         """(ok, unit b_z, σ_m of each component) of a measurement row (or its ``item()`` tuple)."""
-        if m is None:
+        out = np.empty(self._n_out)
+        if not _bz_kernel(self._raw(m), self._params, self._holds, out):
             return False, _NAN3, math.nan
-        f = m if isinstance(m, tuple) else m.item()
-        if not f[_F["bz_valid"]]:
-            return False, _NAN3, math.nan
-        x, y, z = float(f[_F["bz_x"]]), float(f[_F["bz_y"]]), float(f[_F["bz_z"]])
-        nz = math.sqrt(x * x + y * y + z * z)
-        if not (math.isfinite(nz) and nz > 1e-6):
-            return False, _NAN3, math.nan
-        sigma = self.noise.sigma_bz
-        if self.noise.bz_cov_scale > 0:
-            trace = sum(float(f[i]) for i in _COV_BZ_DIAG)
-            if math.isfinite(trace) and trace > 0:
-                sigma = max(sigma, math.sqrt(self.noise.bz_cov_scale * trace / 2.0))
-        self._bias_bz_var = self.noise.bz_bias_scale * sigma * sigma
-        return True, np.array([x / nz, y / nz, z / nz]), sigma
+        return True, out[_O_Z_BZ:_O_Z_BZ + 3], float(out[_O_SIGMA_BZ])
 
     def __call__(self, inp: EstimatorInput) -> StepData:
         t_s = float(inp.t_s)
         if not math.isfinite(t_s):
             raise ValueError(f"EstimatorInput.t_s must be finite, got {inp.t_s}")
-        sq, missing, thrust, rates, torque = self._rpm(inp.omega_rad_s)
-        incomplete = missing > 0
-        f = inp.measurement.item() if inp.measurement is not None else None
-        pos_ok, z, R, s_lat, s_depth = self.position(f)
-        bz_ok, zb, s_bz = self.bz(f)
-        yaw = float(inp.yaw_rad)
-        if not math.isfinite(yaw):
-            yaw = 0.0
-        window = float(inp.rpm_window_s)
-        flag = (0 if (pos_ok and bz_ok) else FLAG_PREDICTED) | (FLAG_RPM_INCOMPLETE if incomplete else 0)
+        v = np.empty(self._n_out)
+        _condition_kernel(self._raw(inp.measurement), self._omega(inp.omega_rad_s), float(inp.yaw_rad),
+                          float(inp.rpm_window_s), float(inp.rpm_delay_s), self._last_omega_sq, self._peers_omega_sq,
+                          self._thrust_row, self._paper_rates_matrix, self._torque_matrix, self._scatter_t,
+                          self._scatter_z, self._scatter_cinv, self._scatter_w, self._scatter_ring, self._holds,
+                          self._params, v)
+        (thrust, rate_x, rate_y, torque_x, torque_y, yaw, window, delay, pos_ok, pz0, pz1, pz2, _, _, _, _, _, _, _, _, _,
+         s_lat, s_depth, bz_ok, _, _, _, s_bz, flag, missing, q_hole) = v[:_O_HOLDS].tolist()
+        pos_ok, bz_ok = pos_ok > 0, bz_ok > 0
+        h = _O_HOLDS
+        slow_distinct = v[h + _H_SLOW_DISTINCT] > 0
         return StepData(
             t_s=t_s,
-            omega_sq=sq,
+            omega_sq=v[_O_OMEGA_SQ:],
             specific_thrust=thrust,
-            paper_rates=rates,
-            torque_accel=torque,
+            paper_rates=v[_O_RATES:_O_RATES + 2],
+            torque_accel=v[_O_TORQUE:_O_TORQUE + 2],
             yaw=yaw,
-            rpm_window_s=window if math.isfinite(window) and window > 0 else 0.0,
+            rpm_window_s=window,
             rpm_centred=bool(inp.rpm_centre_stamped),
-            rpm_delay_s=float(inp.rpm_delay_s) if math.isfinite(inp.rpm_delay_s) and inp.rpm_delay_s > 0 else 0.0,
+            rpm_delay_s=delay,
             pos_ok=pos_ok,
-            z_pos=z,
-            R_pos=R,
+            z_pos=v[_O_Z_POS:_O_Z_POS + 3] if pos_ok else _NAN3,
+            R_pos=v[_O_R_POS:_O_R_POS + 9].reshape(3, 3) if pos_ok else _I3,
             sigma_lat=s_lat,
             sigma_depth=s_depth,
             bz_ok=bz_ok,
-            z_bz=zb,
+            z_bz=v[_O_Z_BZ:_O_Z_BZ + 3] if bz_ok else _NAN3,
             sigma_bz=s_bz,
-            flag=flag,
-            bias_pos_cov=self._bias_pos_cov,
-            bias_pos_var_kf=self._bias_pos_var_kf,
-            bias_bz_var=self._bias_bz_var,
-            bias_pos_slow_cov=self._bias_pos_slow_cov,
-            bias_pos_slow_var_kf=self._bias_pos_slow_var_kf,
+            flag=int(flag),
+            bias_pos_cov=v[h + _H_BIAS_POS_COV:h + _H_BIAS_POS_COV + 9].reshape(3, 3),
+            bias_pos_var_kf=v[h + _H_BIAS_POS_VAR_KF:h + _H_BIAS_POS_VAR_KF + 3],
+            bias_bz_var=float(v[h + _H_BIAS_BZ_VAR]),
+            # None: the slow bias's shape is Σ_βp itself (StepData.slow_bias_cov)
+            bias_pos_slow_cov=v[h + _H_SLOW_COV:h + _H_SLOW_COV + 9].reshape(3, 3) if slow_distinct else None,
+            bias_pos_slow_var_kf=v[h + _H_SLOW_VAR_KF:h + _H_SLOW_VAR_KF + 3] if slow_distinct else None,
             rpm_substituted=int(missing),
-            thrust_noise_density=self.thrust_noise_density(int(missing)),
+            thrust_noise_density=q_hole,
         )

@@ -503,12 +503,14 @@ assert _FLAG_OFFSET == 8 * 17 and ESTIMATE_DTYPE.names[17] == "flag" and ESTIMAT
 
 def rows_from_values(values: np.ndarray, flags: np.ndarray) -> np.ndarray:
     """ESTIMATE_DTYPE rows from (N, ``ROW_VALUES``) floats in field order (flag left out) and
-    (N,) flags, by copying bytes (the dtype is packed: 17 float64, the int8 flag, 15 float64)."""
+    (N,) flags, by copying bytes (the dtype is packed: 17 float64, the int8 flag, 15 float64)
+    into a byte buffer the rows are a view of (creating a structured array of this dtype costs
+    more than the copies: ~6 µs for one row)."""
     values = np.ascontiguousarray(values, np.float64)
     N = len(values)
-    out = np.empty(N, ESTIMATE_DTYPE)
-    raw = out.view(np.uint8).reshape(N, ESTIMATE_DTYPE.itemsize)
-    raw[:, :_FLAG_OFFSET] = np.ascontiguousarray(values[:, :17]).view(np.uint8)
+    raw = np.empty((N, ESTIMATE_DTYPE.itemsize), np.uint8)
+    src = values.view(np.uint8)
+    raw[:, :_FLAG_OFFSET] = src[:, :_FLAG_OFFSET]
     raw[:, _FLAG_OFFSET] = np.asarray(flags).astype(np.int8).view(np.uint8)
-    raw[:, _FLAG_OFFSET + 1:] = np.ascontiguousarray(values[:, 17:]).view(np.uint8)
-    return out
+    raw[:, _FLAG_OFFSET + 1:] = src[:, _FLAG_OFFSET:]
+    return np.frombuffer(raw, ESTIMATE_DTYPE)

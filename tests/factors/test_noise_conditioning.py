@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_flight as sf  # noqa: E402
@@ -240,7 +241,9 @@ def test_the_slow_position_bias_is_widened_by_the_scatter_but_never_shrunk():
                 np.testing.assert_allclose(s.bias_pos_slow_cov, s.bias_pos_cov / scale, rtol=1e-12)
                 np.testing.assert_allclose(s.bias_pos_slow_var_kf, s.bias_pos_var_kf / scale, rtol=1e-12)
             else:
-                assert s.bias_pos_slow_cov is s.bias_pos_cov and s.bias_pos_slow_var_kf is s.bias_pos_var_kf
+                # None: the slow shape is Σ_βp itself (what the graphs' bias arrays test for)
+                assert s.bias_pos_slow_cov is None and s.bias_pos_slow_var_kf is None
+                assert s.slow_bias_cov is s.bias_pos_cov and s.slow_bias_var_kf is s.bias_pos_var_kf
             seen += 1
         assert seen > 1500
 
@@ -346,3 +349,14 @@ def test_body_rates_take_the_blind_density_where_the_differential_is_unknown():
     others = np.ones(rows["known"].shape[0], bool)
     others[rate_rows] = False
     np.testing.assert_array_equal(rows["blind"][others], rows["known"][others])
+
+
+def test_a_measurement_row_of_another_dtype_is_refused_with_the_dtype_named():
+    """The compiled conditioning reads a row by its byte layout: a row of any other dtype (a
+    reader's own, fields reordered) must be refused, not read at the wrong offsets."""
+    cond = InputConditioner(sf.x500_vehicle(), NoiseParams())
+    wrong = np.zeros(1, [("t_s", float), ("px", float), ("pos_valid", bool)])[0]
+    with pytest.raises(ValueError, match="MEASUREMENT_DTYPE"):
+        cond(EstimatorInput(t_s=0.0, omega_rad_s=None, measurement=wrong))
+    s = cond(EstimatorInput(t_s=0.0, omega_rad_s=None, measurement=_measurement((0.01, 0.01, 0.0)).item()))
+    assert s.pos_ok and s.bz_ok  # the row's item() tuple is still taken
