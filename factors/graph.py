@@ -55,6 +55,9 @@ class StepArrays:
     W_bias_pos_slow: np.ndarray  # (N, 3, 3) the same of the slow bias's shape (StepData.bias_pos_slow_cov)
     W_bias_pos_slow_kf: np.ndarray  # (N, 3)
     bias_bz_var: np.ndarray  # (N,) Σ_βb / I₃
+    R_pos: np.ndarray  # (N, 3, 3) the position measurement's world covariance (I where there is none)
+    bias_pos_cov: np.ndarray  # (N, 3, 3) Σ_βp (I where not carried)
+    bias_pos_slow_cov: np.ndarray  # (N, 3, 3) the slow bias's shape (StepData.slow_bias_cov; I where not carried)
 
     @staticmethod
     def from_steps(steps: list[StepData], t_prev: float | None = None) -> "StepArrays":
@@ -84,6 +87,9 @@ class StepArrays:
             sigma_bz=np.array([s.sigma_bz if s.bz_ok else 1.0 for s in steps], float),
             flag=np.array([s.flag for s in steps], np.int8),
             thrust_noise_density=np.array([s.thrust_noise_density for s in steps], float),
+            R_pos=R,
+            bias_pos_cov=np.stack([s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3 for s in steps]),
+            bias_pos_slow_cov=np.stack([s.slow_bias_cov if s.slow_bias_cov is not None else _EYE3 for s in steps]),
             **_bias_arrays(steps),
         )
 
@@ -158,8 +164,16 @@ def _process_noise_density(model: GraphModel, noise: NoiseParams) -> tuple[np.nd
     return q_m, q_r, q_w
 
 
-def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray, st: StepArrays) -> gf.Block:
-    """Whitened blocks of N transitions (st describes the *next* steps; st.dt their Δt)."""
+def step_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray, st: StepArrays,
+                compiled: bool = True) -> gf.Block:
+    """Whitened blocks of N transitions (st describes the *next* steps; st.dt their Δt).
+
+    For the torque model without RPM windows (the batch's default) the blocks come from the
+    fixed-lag's compiled one-step kernel run over every step (:func:`torque_blocks`; the same
+    expressions, equal to rounding, tests/factors/test_estimator_fast_paths.py); ``compiled``
+    False forces the vectorised expressions below, which every other model takes."""
+    if compiled and len(st) and model.rotation == "torque" and not model.kf_linear and not np.any(st.rpm_window_s > 0):
+        return torque_blocks(model, noise, x_prev, x_next, st)
     dt = np.maximum(st.dt, MIN_DT_S)
     q_m, q_r, q_w = _process_noise_density(model, noise)
     windowed = st.rpm_window_s > 0
@@ -919,6 +933,38 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
     x_lin = x_pred if x_next is None else x_next
     blk = step_blocks(model, noise, x_prev[None], x_lin[None], st)
     return x_pred, gf.Block(blk.A_prev[0], blk.A_next[0], blk.b[0])
+
+
+@numba.njit(cache=True)
+def _torque_blocks(X_prev, X_next, SV, Z_pos, R_pos, Z_bz, BP, BS, cv, A_prev, A_next, b):
+    """:func:`_torque_block` of every step k (its scalars ``SV[k]`` as :func:`_torque_step`'s
+    ``sv``, the model's ``cv``), linearised at (X_prev[k], X_next[k])."""
+    pb, bb, ps, ab = int(cv[10]), int(cv[11]), int(cv[12]), int(cv[16])
+    for k in range(X_prev.shape[0]):
+        sv = SV[k]
+        _torque_block(X_prev[k], X_next[k], sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, Z_pos[k], R_pos[k],
+                      sv[6] > 0, Z_bz[k], sv[7], BP[k], sv[8] > 0, sv[9], cv[0], cv[1], cv[2], sv[11], cv[4], cv[5],
+                      cv[6], cv[7], cv[8], cv[9], pb, bb, cv[13], ps, cv[14], BS[k], cv[15], sv[10], ab, cv[17],
+                      cv[18], A_prev[k], A_next[k], b[k])
+
+
+def torque_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray,
+                  st: StepArrays) -> gf.Block:
+    """:func:`step_blocks` of the torque model without RPM windows, compiled: the fixed-lag's
+    one-step kernel over all N steps in one call (the vectorised expressions cost ~25 µs per
+    step in numpy's temporaries on a 6000-step log, this a few)."""
+    cv, m, D = _torque_constants(model, noise)
+    N = len(st)
+    var_kf = st.W_bias_pos_kf
+    SV = np.column_stack([st.dt, st.specific_thrust, st.torque_accel[:, 0], st.torque_accel[:, 1], st.yaw,
+                          st.pos_ok, st.bz_ok, st.sigma_bz, np.all(var_kf > 0, axis=1), st.bias_bz_var,
+                          st.thrust_noise_density, rate_noise_density(noise, st.flag)]).astype(float)
+    A_prev, A_next, b = np.empty((N, m, D)), np.empty((N, m, D)), np.empty((N, m))
+    _torque_blocks(np.ascontiguousarray(x_prev, float), np.ascontiguousarray(x_next, float), SV,
+                   np.ascontiguousarray(st.z_pos, float), np.ascontiguousarray(st.R_pos, float),
+                   np.ascontiguousarray(st.z_bz, float), np.ascontiguousarray(st.bias_pos_cov, float),
+                   np.ascontiguousarray(st.bias_pos_slow_cov, float), cv, A_prev, A_next, b)
+    return gf.Block(A_prev, A_next, b)
 
 
 @numba.njit(cache=True)

@@ -263,6 +263,36 @@ def test_compiled_one_step_is_the_vectorised_linearisation(flight, noise):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * scale, err_msg=f"step {k}")
 
 
+@pytest.mark.parametrize("noise", _one_step_noises())
+def test_compiled_whole_log_blocks_are_the_vectorised_linearisation(flight, noise):
+    """The batch's compiled step blocks (the one-step kernel over every step) equal the
+    vectorised step_blocks on the whole log, gaps, invalid rows and substituted speeds included;
+    a model the kernel does not cover (the paper's rotation) still takes the vectorised path."""
+    from factors import GraphModel
+    from factors.graph import StepArrays, step_blocks
+    from factors.graph_factors import state_layout
+
+    fl, inputs = flight
+    model = GraphModel()
+    D = state_layout(model, noise).dim
+    cond = InputConditioner(fl.vehicle, noise)
+    st = StepArrays.from_steps([cond(i) for i in inputs])
+    st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
+    X = np.random.default_rng(5).normal(size=(len(st), D)) * 0.3
+    X[:, 6:9] += [0.1, -0.2, 1.0]
+    got = step_blocks(model, noise, X[:-1], X[1:], st_next)
+    want = step_blocks(model, noise, X[:-1], X[1:], st_next, compiled=False)
+    for g, w in ((got.A_prev, want.A_prev), (got.A_next, want.A_next), (got.b, want.b)):
+        assert g.shape == w.shape
+        scale = np.maximum(1.0, np.max(np.abs(w), axis=tuple(range(1, w.ndim)), keepdims=True))
+        assert np.all(np.abs(g - w) <= 1e-12 * scale)
+    paper = GraphModel(rotation="paper")
+    a = step_blocks(paper, noise, X[:-1, :state_layout(paper, noise).dim], X[1:, :state_layout(paper, noise).dim], st_next)
+    b = step_blocks(paper, noise, X[:-1, :state_layout(paper, noise).dim], X[1:, :state_layout(paper, noise).dim], st_next,
+                    compiled=False)
+    np.testing.assert_array_equal(a.A_next, b.A_next)
+
+
 def test_compiled_state_rows_are_estimates_from_states():
     from factors.graph import estimates_from_states, state_rows
 
