@@ -58,7 +58,7 @@ from propsense.records import ESTIMATE_DTYPE
 
 from .graph import (
     StepArrays, chain_covariances, chain_solve, estimates_from_states, one_step, prior_rows, state_row, state_rows,
-    step_blocks,
+    step_blocks, torque_constants,
     WindowChain, window_blocks, window_pairs,
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
@@ -217,6 +217,7 @@ class FixedLagEstimator(_Estimator):
         self._last_relinearized_k = 0
         # the same linear factors as a chain, for the read-out's marginal covariances
         self._chain = WindowChain(state_layout(self.model, self.noise).dim)
+        self._step_constants = torque_constants(self.model, self.noise)
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
@@ -318,7 +319,7 @@ class FixedLagEstimator(_Estimator):
         else:
             dt = s.t_s - self._t_prev
             x_prev = self.x_last
-            x_pred, blk = one_step(self.model, self.noise, x_prev, s, dt)
+            x_pred, blk = one_step(self.model, self.noise, x_prev, s, dt, constants=self._step_constants)
             factor = jacobian_factor((k - 1, k), (blk.A_prev, blk.A_next), -blk.b)
             lin.insert(k - 1, x_prev)
             lin.insert(k, x_pred)
@@ -397,7 +398,7 @@ class FixedLagEstimator(_Estimator):
             except (IndexError, RuntimeError):  # left the window (after a gap): keep as it is
                 self._step_factor.pop(j, None)
                 continue
-            _, blk = one_step(self.model, self.noise, x0, self._restamped(s), dt, x1)
+            _, blk = one_step(self.model, self.noise, x0, self._restamped(s), dt, x1, self._step_constants)
             lin = gtsam.Values()
             lin.insert(j - 1, x0)
             lin.insert(j, x1)

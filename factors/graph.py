@@ -146,7 +146,7 @@ def rate_noise_density(noise: NoiseParams, flag):
     """The body rates' angular-acceleration density of a step (or of each, ``flag`` an array):
     ``q_rate_blind`` where a substituted speed zeroed the torque (``FLAG_RPM_INCOMPLETE``), else
     ``q_rate``."""
-    if np.ndim(flag) == 0:  # one step: the fixed-lag's per-chunk path, without numpy's overhead
+    if isinstance(flag, (int, np.integer)):  # one step: the fixed-lag's per-chunk path, without numpy's overhead
         return noise.q_rate_blind if int(flag) & FLAG_RPM_INCOMPLETE else noise.q_rate
     return np.where((np.asarray(flag) & FLAG_RPM_INCOMPLETE) != 0, noise.q_rate_blind, noise.q_rate)
 
@@ -891,7 +891,11 @@ def _torque_step(x_prev, x_next, linearise_at_prediction, sv, z_pos, R_pos, z_bz
 
 
 @lru_cache(maxsize=16)
-def _torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray, int, int]:
+def torque_constants(model: GraphModel, noise: NoiseParams) -> tuple[np.ndarray, int, int]:
+    """The compiled torque-model kernels' per-model constants: (``cv`` of :func:`_torque_step`,
+    the rows of a step block, the state dimension). Cached; a caller linearising one step per
+    chunk keeps the result and passes it to :func:`one_step` (hashing the NoiseParams for the
+    cache costs ~10 µs)."""
     lay = gf.state_layout(model, noise)
     pb = lay.pos_bias.start if lay.pos_bias is not None else -1
     bb = lay.bz_bias.start if lay.bz_bias is not None else -1
@@ -909,13 +913,14 @@ _EYE3 = np.eye(3)
 
 
 def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepData, dt: float,
-             x_next: np.ndarray | None = None) -> tuple[np.ndarray, gf.Block]:
+             x_next: np.ndarray | None = None, constants=None) -> tuple[np.ndarray, gf.Block]:
     """The prediction of step ``s`` from ``x_prev`` and its block (A_prev, A_next (m, D), b (m,))
     linearised at (x_prev, x_next or the prediction). Compiled for the torque model with an
     instantaneous RPM (what the fixed-lag back-end runs); else :func:`predict_state` and
-    :func:`step_blocks` on one step."""
+    :func:`step_blocks` on one step. ``constants``: :func:`torque_constants` of (model, noise),
+    kept by a caller that calls this every chunk."""
     if model.rotation == "torque" and not model.kf_linear and not s.rpm_window_s > 0:
-        cv, m, D = _torque_constants(model, noise)
+        cv, m, D = constants if constants is not None else torque_constants(model, noise)
         ta = s.torque_accel
         var_kf = s.bias_pos_var_kf
         bias_ok = var_kf is not None and var_kf[0] > 0 and var_kf[1] > 0 and var_kf[2] > 0
@@ -953,7 +958,7 @@ def torque_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_n
     """:func:`step_blocks` of the torque model without RPM windows, compiled: the fixed-lag's
     one-step kernel over all N steps in one call (the vectorised expressions cost ~25 µs per
     step in numpy's temporaries on a 6000-step log, this a few)."""
-    cv, m, D = _torque_constants(model, noise)
+    cv, m, D = torque_constants(model, noise)
     N = len(st)
     var_kf = st.W_bias_pos_kf
     SV = np.column_stack([st.dt, st.specific_thrust, st.torque_accel[:, 0], st.torque_accel[:, 1], st.yaw,

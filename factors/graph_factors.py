@@ -384,10 +384,15 @@ def huber_sqrt_weights(r_whitened: np.ndarray, threshold: float) -> np.ndarray:
     return w
 
 
+_UNIT_MODELS: dict = {}
+
+
 def jacobian_factor(keys, jacobians, residual_whitened) -> gtsam.JacobianFactor:
     """GTSAM factor ‖Σ_i A_i δ_i − b‖² with A_i the whitened Jacobians, b = −W r (one step)."""
     b = -np.asarray(residual_whitened, float)
-    model = gtsam.noiseModel.Unit.Create(len(b))
+    model = _UNIT_MODELS.get(len(b))
+    if model is None:  # one per dimension, shared (GTSAM's noise models are immutable)
+        model = _UNIT_MODELS[len(b)] = gtsam.noiseModel.Unit.Create(len(b))
     if len(keys) == 1:
         return gtsam.JacobianFactor(keys[0], jacobians[0], b, model)
     return gtsam.JacobianFactor(keys[0], jacobians[0], keys[1], jacobians[1], b, model)
