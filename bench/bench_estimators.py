@@ -15,6 +15,8 @@ on the paper's model (``NoiseParams.paper()``: 6 + 3 states). The KF and the fix
 RPM's delay as ``propsense run`` gives it (half the causal FFT window), so the KF's staleness
 term and the fixed-lag's re-stamped relinearisation are in the timings. Each back-end runs once on a 2 s flight first, so that
 the compiled kernels' one-off loading (or, on a fresh checkout, compilation) is not timed.
+The fixed-lag's chunks are also timed by what they did: neither relinearise nor read out, replace
+step factors (relinearise; every 4th chunk), or read smoothed states out (every 10th).
 """
 
 from __future__ import annotations
@@ -140,6 +142,7 @@ def main(argv=None) -> int:
     long = sf.make_flight(duration_s=60.0 * args.minutes, seed=12)
     inputs = online_inputs(long)
     est = factors.make_estimator("fixed-lag", long.vehicle, noise, lag_s=args.lag)
+    kinds = _record_chunk_kinds(est)
     per_min = int(round(60.0 / 0.01))
     t_start = time.perf_counter()
     minute_base = []
@@ -157,7 +160,42 @@ def main(argv=None) -> int:
         print(f"  {name}: wall {ms(wall[sl])}; cpu {ms(cpu[sl])}; "
               f"median = {np.median(cpu[sl]) / b:.1f}x that minute's baseline (cpu)")
     print(f"  last/first minute median cpu: {np.median(cpu[-per_min:]) / np.median(cpu[:per_min]):.2f}")
+    relin, emitted = np.array(kinds["relinearized"]), np.array(kinds["emitted"])
+    for name, sel in (("neither relinearising nor reading out", (relin == 0) & (emitted == 0)),
+                      ("relinearising", (relin > 0) & (emitted == 0)), ("reading out", emitted > 0)):
+        if sel.any():
+            print(f"  chunks {name} ({100 * sel.mean():.0f} %): cpu {ms(cpu[sel])}"
+                  + (f", {relin[sel].mean():.1f} factors replaced on average" if name == "relinearising" else ""))
     return 0
+
+
+def _record_chunk_kinds(est) -> dict:
+    """Per push of the fixed-lag ``est``: how many step factors it replaced (relinearised) and
+    how many smoothed states it read out, by wrapping its two methods that do so; for the
+    bench's split of the per-chunk time by what the chunk did."""
+    kinds = {"relinearized": [], "emitted": []}
+    relinearize, emit, push = est._relinearize, est._emit, est.push
+    current = {}
+
+    def counted_relinearize(graph):
+        remove, steps = relinearize(graph)
+        current["relinearized"] = current.get("relinearized", 0) + len(remove)
+        return remove, steps
+
+    def counted_emit(until_t):
+        n = len(est.smoothed)
+        emit(until_t)
+        current["emitted"] = current.get("emitted", 0) + len(est.smoothed) - n
+
+    def counted_push(inp):
+        current.clear()
+        out = push(inp)
+        kinds["relinearized"].append(current.get("relinearized", 0))
+        kinds["emitted"].append(current.get("emitted", 0))
+        return out
+
+    est._relinearize, est._emit, est.push = counted_relinearize, counted_emit, counted_push
+    return kinds
 
 
 if __name__ == "__main__":
