@@ -120,6 +120,7 @@ assert MEASUREMENT_DTYPE.names[_M_BZ_X:_M_BZ_X + 3] == ("bz_x", "bz_y", "bz_z")
 assert MEASUREMENT_DTYPE.names[_M_RAY_X:_M_RAY_X + 3] == ("ray_x", "ray_y", "ray_z")
 assert _B_POS_VALID >= 8 * _N_LEADING_FLOATS and _B_BZ_VALID >= 8 * _N_LEADING_FLOATS
 _NO_MEASUREMENT = np.zeros(MEASUREMENT_DTYPE.itemsize, np.uint8)  # both validity bytes 0
+_NO_MEASUREMENT.setflags(write=False)  # read-only like np.frombuffer's: one compiled signature
 
 # The conditioner's parameters as one float vector (``InputConditioner._params``), by index.
 (_P_FLOOR, _P_COV_SCALE, _P_SIGMA_LAT, _P_DEPTH_K, _P_LATERAL_SCALE, _P_SCATTER_WINDOW, _P_SCATTER_MIN_POINTS,
