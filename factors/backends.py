@@ -62,7 +62,7 @@ from .graph import (
     WindowChain, window_blocks, window_pairs,
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
-from .inputs import InputConditioner, StepData
+from .inputs import InputConditioner, StepData, step_data, vector_time_and_position_ok
 from .kf import ROW_VALUES, PaperKF, estimate_row, initial_prior, rows_from_values
 from .params import FLAG_RESET, FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
 
@@ -87,19 +87,25 @@ class _Estimator:
 
     def push(self, inp: EstimatorInput) -> np.ndarray:
         start, start_cpu = time.perf_counter(), time.process_time()
-        s = self.condition(inp)
-        if self._t_last is not None and s.t_s < self._t_last:
-            raise ValueError(f"inputs must be in time order: t={s.t_s} after t={self._t_last}")
-        self._t_last = s.t_s
-        self._position_seen |= s.pos_ok
+        v = self.condition.vector(inp)
+        t_s, pos_ok = vector_time_and_position_ok(v)
+        if self._t_last is not None and t_s < self._t_last:
+            raise ValueError(f"inputs must be in time order: t={t_s} after t={self._t_last}")
+        self._t_last = t_s
+        self._position_seen |= pos_ok
         if self._position_seen:
-            out = self._push(s)
+            out = self._push_vector(v, inp)
         else:
+            s = step_data(v, bool(inp.rpm_centre_stamped))
             s.flag |= FLAG_UNOBSERVED
             out = self._unobserved_row(s)
         self.timing.push_s.append(time.perf_counter() - start)
         self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
+
+    def _push_vector(self, v: np.ndarray, inp: EstimatorInput) -> np.ndarray:
+        """One conditioned step (its vector, :meth:`InputConditioner.vector`) into the back-end."""
+        return self._push(step_data(v, bool(inp.rpm_centre_stamped)))
 
     def _unobserved_row(self, s: StepData) -> np.ndarray:
         """The first-state prior's estimate for a chunk before any position measurement (the
@@ -136,6 +142,16 @@ class KFEstimator(_Estimator):
         self._values = np.empty((1024, ROW_VALUES))
         self._flags = np.zeros(1024, np.int8)
         self._n = 0
+
+    def _push_vector(self, v: np.ndarray, inp: EstimatorInput) -> np.ndarray:
+        # the compiled step reads the conditioned vector itself: no StepData per chunk
+        n = self._n
+        if n == len(self._values):
+            self._values = np.concatenate([self._values, np.empty_like(self._values)])
+            self._flags = np.concatenate([self._flags, np.zeros_like(self._flags)])
+        self._flags[n] = self.kf.step_vector(v, self._values[n])
+        self._n = n + 1
+        return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
 
     def _push(self, s: StepData) -> np.ndarray:
         n = self._n

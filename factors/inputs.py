@@ -139,11 +139,15 @@ _H_SCATTER_SCALE = 25
 _H_SLOW_DISTINCT = 26  # 1 when the slow shape is not Σ_βp itself (the scatter scale shrank Σ_βp)
 _N_HOLDS = 27
 
-# One conditioned step as a float vector (what :func:`_condition_kernel` writes; StepData views it).
-_O_THRUST, _O_RATES, _O_TORQUE, _O_YAW, _O_WINDOW, _O_DELAY = 0, 1, 3, 5, 6, 7
-_O_POS_OK, _O_Z_POS, _O_R_POS, _O_SIGMA_LAT, _O_SIGMA_DEPTH = 8, 9, 12, 21, 22
-_O_BZ_OK, _O_Z_BZ, _O_SIGMA_BZ, _O_FLAG, _O_MISSING, _O_THRUST_NOISE = 23, 24, 27, 28, 29, 30
-_O_HOLDS = 31  # _N_HOLDS values: the holds after this step
+# One conditioned step as a float vector (what :func:`_condition_kernel` writes, StepData views
+# and the KF's compiled step reads): t, T/m, the paper's rates (2), the torque's angular
+# acceleration (2), yaw, the RPM window and delay, pos_ok, z (3), its world covariance (9, row
+# major), σ_lat, σ_depth, bz_ok, b_z (3), σ_m, the flag, the substituted motors, the substituted
+# thrust's noise density, the holds after the step (``_H_*``), then Ω² of each motor.
+_O_T, _O_THRUST, _O_RATES, _O_TORQUE, _O_YAW, _O_WINDOW, _O_DELAY = 0, 1, 2, 4, 6, 7, 8
+_O_POS_OK, _O_Z_POS, _O_R_POS, _O_SIGMA_LAT, _O_SIGMA_DEPTH = 9, 10, 13, 22, 23
+_O_BZ_OK, _O_Z_BZ, _O_SIGMA_BZ, _O_FLAG, _O_MISSING, _O_THRUST_NOISE = 24, 25, 28, 29, 30, 31
+_O_HOLDS = 32  # _N_HOLDS values: the holds after this step
 _O_OMEGA_SQ = _O_HOLDS + _N_HOLDS  # n motors
 #: Range [m] of the fallback position covariance that stands for the bias's before any measurement.
 BIAS_HOLD_DEPTH_M = 5.0
@@ -468,7 +472,7 @@ def _bz_kernel(raw, params, holds, out):
 
 
 @numba.njit(cache=True)
-def _condition_kernel(raw, om, yaw, window, delay, last_sq, peers_sq, thrust_row, rates_matrix, torque_matrix,
+def _condition_kernel(raw, om, t_s, yaw, window, delay, last_sq, peers_sq, thrust_row, rates_matrix, torque_matrix,
                       t_buf, z_buf, cinv_buf, w_buf, ring, holds, params, out):
     """One whole :meth:`InputConditioner.__call__` after its argument checks, compiled into one
     call (at 100 Hz the Python of the separate steps was most of a KF step): the motor speeds
@@ -480,6 +484,7 @@ def _condition_kernel(raw, om, yaw, window, delay, last_sq, peers_sq, thrust_row
                                                                rates_matrix, torque_matrix, params[_P_GATE_RATIO])
     pos_ok = _position_kernel(raw, params, t_buf, z_buf, cinv_buf, w_buf, ring, holds, out)
     bz_ok = _bz_kernel(raw, params, holds, out)
+    out[_O_T] = t_s
     out[_O_THRUST] = thrust
     out[_O_RATES], out[_O_RATES + 1] = rates[0], rates[1]
     out[_O_TORQUE], out[_O_TORQUE + 1] = torque[0], torque[1]
@@ -596,46 +601,62 @@ class InputConditioner:
             return False, _NAN3, math.nan
         return True, out[_O_Z_BZ:_O_Z_BZ + 3], float(out[_O_SIGMA_BZ])
 
-    def __call__(self, inp: EstimatorInput) -> StepData:
+    def vector(self, inp: EstimatorInput) -> np.ndarray:
+        """The conditioned step as its float vector (the ``_O_*`` layout above), one compiled
+        call: what :meth:`__call__` wraps in a :class:`StepData`, and what the KF back-end reads
+        directly."""
         t_s = float(inp.t_s)
         if not math.isfinite(t_s):
             raise ValueError(f"EstimatorInput.t_s must be finite, got {inp.t_s}")
         v = np.empty(self._n_out)
-        _condition_kernel(self._raw(inp.measurement), self._omega(inp.omega_rad_s), float(inp.yaw_rad),
+        _condition_kernel(self._raw(inp.measurement), self._omega(inp.omega_rad_s), t_s, float(inp.yaw_rad),
                           float(inp.rpm_window_s), float(inp.rpm_delay_s), self._last_omega_sq, self._peers_omega_sq,
                           self._thrust_row, self._paper_rates_matrix, self._torque_matrix, self._scatter_t,
                           self._scatter_z, self._scatter_cinv, self._scatter_w, self._scatter_ring, self._holds,
                           self._params, v)
-        (thrust, rate_x, rate_y, torque_x, torque_y, yaw, window, delay, pos_ok, pz0, pz1, pz2, _, _, _, _, _, _, _, _, _,
-         s_lat, s_depth, bz_ok, _, _, _, s_bz, flag, missing, q_hole) = v[:_O_HOLDS].tolist()
-        pos_ok, bz_ok = pos_ok > 0, bz_ok > 0
-        h = _O_HOLDS
-        slow_distinct = v[h + _H_SLOW_DISTINCT] > 0
-        return StepData(
-            t_s=t_s,
-            omega_sq=v[_O_OMEGA_SQ:],
-            specific_thrust=thrust,
-            paper_rates=v[_O_RATES:_O_RATES + 2],
-            torque_accel=v[_O_TORQUE:_O_TORQUE + 2],
-            yaw=yaw,
-            rpm_window_s=window,
-            rpm_centred=bool(inp.rpm_centre_stamped),
-            rpm_delay_s=delay,
-            pos_ok=pos_ok,
-            z_pos=v[_O_Z_POS:_O_Z_POS + 3] if pos_ok else _NAN3,
-            R_pos=v[_O_R_POS:_O_R_POS + 9].reshape(3, 3) if pos_ok else _I3,
-            sigma_lat=s_lat,
-            sigma_depth=s_depth,
-            bz_ok=bz_ok,
-            z_bz=v[_O_Z_BZ:_O_Z_BZ + 3] if bz_ok else _NAN3,
-            sigma_bz=s_bz,
-            flag=int(flag),
-            bias_pos_cov=v[h + _H_BIAS_POS_COV:h + _H_BIAS_POS_COV + 9].reshape(3, 3),
-            bias_pos_var_kf=v[h + _H_BIAS_POS_VAR_KF:h + _H_BIAS_POS_VAR_KF + 3],
-            bias_bz_var=float(v[h + _H_BIAS_BZ_VAR]),
-            # None: the slow bias's shape is Σ_βp itself (StepData.slow_bias_cov)
-            bias_pos_slow_cov=v[h + _H_SLOW_COV:h + _H_SLOW_COV + 9].reshape(3, 3) if slow_distinct else None,
-            bias_pos_slow_var_kf=v[h + _H_SLOW_VAR_KF:h + _H_SLOW_VAR_KF + 3] if slow_distinct else None,
-            rpm_substituted=int(missing),
-            thrust_noise_density=q_hole,
-        )
+        return v
+
+    def __call__(self, inp: EstimatorInput) -> StepData:
+        return step_data(self.vector(inp), bool(inp.rpm_centre_stamped))
+
+
+def vector_time_and_position_ok(v: np.ndarray) -> tuple[float, bool]:
+    """(t, whether it has a usable position) of a conditioned step's vector."""
+    return float(v[_O_T]), bool(v[_O_POS_OK] > 0)
+
+
+def step_data(v: np.ndarray, rpm_centred: bool = False) -> StepData:
+    """The :class:`StepData` of a conditioned step's vector (its arrays are views of ``v``)."""
+    (t_s, thrust, rate_x, rate_y, torque_x, torque_y, yaw, window, delay, pos_ok, pz0, pz1, pz2, _, _, _, _, _, _, _, _,
+     _, s_lat, s_depth, bz_ok, _, _, _, s_bz, flag, missing, q_hole) = v[:_O_HOLDS].tolist()
+    pos_ok, bz_ok = pos_ok > 0, bz_ok > 0
+    h = _O_HOLDS
+    slow_distinct = v[h + _H_SLOW_DISTINCT] > 0
+    return StepData(
+        t_s=t_s,
+        omega_sq=v[_O_OMEGA_SQ:],
+        specific_thrust=thrust,
+        paper_rates=v[_O_RATES:_O_RATES + 2],
+        torque_accel=v[_O_TORQUE:_O_TORQUE + 2],
+        yaw=yaw,
+        rpm_window_s=window,
+        rpm_centred=rpm_centred,
+        rpm_delay_s=delay,
+        pos_ok=pos_ok,
+        z_pos=v[_O_Z_POS:_O_Z_POS + 3] if pos_ok else _NAN3,
+        R_pos=v[_O_R_POS:_O_R_POS + 9].reshape(3, 3) if pos_ok else _I3,
+        sigma_lat=s_lat,
+        sigma_depth=s_depth,
+        bz_ok=bz_ok,
+        z_bz=v[_O_Z_BZ:_O_Z_BZ + 3] if bz_ok else _NAN3,
+        sigma_bz=s_bz,
+        flag=int(flag),
+        bias_pos_cov=v[h + _H_BIAS_POS_COV:h + _H_BIAS_POS_COV + 9].reshape(3, 3),
+        bias_pos_var_kf=v[h + _H_BIAS_POS_VAR_KF:h + _H_BIAS_POS_VAR_KF + 3],
+        bias_bz_var=float(v[h + _H_BIAS_BZ_VAR]),
+        # None: the slow bias's shape is Σ_βp itself (StepData.slow_bias_cov)
+        bias_pos_slow_cov=v[h + _H_SLOW_COV:h + _H_SLOW_COV + 9].reshape(3, 3) if slow_distinct else None,
+        bias_pos_slow_var_kf=v[h + _H_SLOW_VAR_KF:h + _H_SLOW_VAR_KF + 3] if slow_distinct else None,
+        rpm_substituted=int(missing),
+        thrust_noise_density=q_hole,
+    )

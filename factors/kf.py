@@ -40,7 +40,9 @@ import numpy as np
 from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE, ESTIMATE_PV_PAIRS
 
-from .inputs import StepData
+from .inputs import (_H_BIAS_BZ_VAR, _H_BIAS_POS_VAR_KF, _H_SLOW_VAR_KF, _O_BZ_OK, _O_DELAY, _O_FLAG, _O_HOLDS,
+                     _O_POS_OK, _O_RATES, _O_SIGMA_BZ, _O_SIGMA_DEPTH, _O_SIGMA_LAT, _O_T, _O_THRUST,
+                     _O_THRUST_NOISE, _O_YAW, _O_Z_BZ, _O_Z_POS, StepData, step_data)
 from .models import (E_Z, gravity, orientation_predict_scalar, paper_orientation_predict, roll_pitch_and_jacobian,
                      roll_pitch_jacobian_scalar)
 from .params import FLAG_UNOBSERVED, NoiseParams
@@ -279,6 +281,40 @@ def _kf_step(x, P, xb, Pb, predict, dt, specific_thrust, rate_x, rate_y, yaw, q_
     write_row_values(t_s, x, P, xb, Pb, out)
 
 
+# The filters' per-model constants as one vector (PaperKF._constants), by index; a τ of 0: the
+# state is not carried.
+(_K_Q_PV, _K_THRUST_DIR_CORR, _K_POS_TAU, _K_SLOW_TAU, _K_SLOW_RATIO, _K_BZ_TAU, _K_Q_BZ, _K_STALENESS,
+ _K_DRAG) = (0, 6, 7, 8, 9, 10, 11, 12, 13)
+_N_K = 14
+
+
+@numba.njit(cache=True)
+def _kf_step_vector(x, P, xb, Pb, v, predict, dt, k, a_hist, t_hist, ring, out):
+    """:func:`_kf_step` with the step's inputs read from the conditioned step's vector ``v``
+    (:meth:`factors.inputs.InputConditioner.vector`) and the model's from ``k`` (``_K_*``):
+    the same operations, without a StepData and 37 arguments to box per chunk."""
+    h = _O_HOLDS
+    pos_bias, slow, bz_bias = x.shape[0] >= 9, x.shape[0] == 12, xb.shape[0] == 6
+    phi = math.exp(-dt / k[_K_POS_TAU]) if pos_bias else 1.0
+    phi_slow = math.exp(-dt / k[_K_SLOW_TAU]) if slow else 1.0
+    phi_b = math.exp(-dt / k[_K_BZ_TAU]) if bz_bias else 1.0
+    zero3 = np.zeros(3)
+    bias_var = v[h + _H_BIAS_POS_VAR_KF:h + _H_BIAS_POS_VAR_KF + 3] if pos_bias else zero3
+    slow_var = v[h + _H_SLOW_VAR_KF:h + _H_SLOW_VAR_KF + 3] if slow else zero3
+    bz_ok, pos_ok = v[_O_BZ_OK] > 0, v[_O_POS_OK] > 0
+    # (numba takes no conditional expressions among this many arguments)
+    sigma_bz = v[_O_SIGMA_BZ] if bz_ok else 1.0
+    sigma_lat = v[_O_SIGMA_LAT] if pos_ok else 1.0
+    sigma_depth = v[_O_SIGMA_DEPTH] if pos_ok else 1.0
+    q_pv = k[_K_Q_PV:_K_Q_PV + 6]
+    z_bz, z_pos = v[_O_Z_BZ:_O_Z_BZ + 3], v[_O_Z_POS:_O_Z_POS + 3]
+    q_bz_dt, hole_var = k[_K_Q_BZ] * dt, v[_O_THRUST_NOISE] * dt
+    _kf_step(x, P, xb, Pb, predict, dt, v[_O_THRUST], v[_O_RATES], v[_O_RATES + 1], v[_O_YAW], q_pv,
+             k[_K_THRUST_DIR_CORR], phi, bias_var, phi_slow, k[_K_SLOW_RATIO], slow_var, phi_b, q_bz_dt,
+             v[h + _H_BIAS_BZ_VAR], bz_ok, z_bz, sigma_bz, pos_ok, z_pos, sigma_lat, sigma_depth,
+             v[_O_T], a_hist, t_hist, ring, v[_O_DELAY], k[_K_STALENESS], k[_K_DRAG], hole_var, out)
+
+
 @numba.njit(cache=True)
 def write_row_values(t_s, x, P, b, Pb, out):
     """An estimate row's float values into ``out`` (``ROW_VALUES``: t, p, v, roll, pitch [°],
@@ -401,6 +437,14 @@ class PaperKF:
         # The accelerations of past predictions, for the RPM-staleness term.
         self._a_hist, self._t_hist = np.zeros((STALENESS_HISTORY, 3)), np.zeros(STALENESS_HISTORY)
         self._ring = np.zeros(2, np.int64)
+        k = np.zeros(_N_K)
+        k[_K_Q_PV:_K_Q_PV + 6] = self._q_pv
+        k[_K_THRUST_DIR_CORR], k[_K_SLOW_RATIO] = noise.thrust_dir_corr_s, noise.pos_bias_slow_ratio
+        k[_K_POS_TAU] = noise.pos_bias_tau_s if self.pos_bias else 0.0
+        k[_K_SLOW_TAU] = noise.pos_bias_slow_tau_s if self.pos_bias_slow else 0.0
+        k[_K_BZ_TAU] = noise.bz_bias_tau_s if self.bz_bias else 0.0
+        k[_K_Q_BZ], k[_K_STALENESS], k[_K_DRAG] = noise.q_bz, noise.rpm_staleness_scale, noise.drag
+        self._constants = k
 
     @property
     def b(self) -> np.ndarray:
@@ -493,6 +537,23 @@ class PaperKF:
         self.t = s.t_s
         self.position_seen |= bool(s.pos_ok)
         return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)
+
+    def step_vector(self, v: np.ndarray, out: np.ndarray) -> int:
+        """:meth:`step_values` of a conditioned step's vector (``InputConditioner.vector``): the
+        same compiled step, its inputs read in the kernel (what the kf back-end runs)."""
+        t_s = float(v[_O_T])
+        if self.t is None:
+            self._initialise(step_data(v))
+            dt = 0.0
+        else:
+            dt = t_s - self.t
+            if dt < 0:
+                raise ValueError(f"inputs must be in time order: {t_s} after {self.t}")
+        _kf_step_vector(self.x, self.P, self.xb, self.Pb_full, v, self.t is not None, dt, self._constants,
+                        self._a_hist, self._t_hist, self._ring, out)
+        self.t = t_s
+        self.position_seen |= bool(v[_O_POS_OK] > 0)
+        return int(v[_O_FLAG]) | (0 if self.position_seen else FLAG_UNOBSERVED)
 
 
 #: Float values of one ESTIMATE_DTYPE row (all fields but ``flag``, in order).

@@ -122,6 +122,29 @@ def _reference_position(noise, f, names, history=None):
     return z, C, math.sqrt(sl2), math.sqrt(sd2)
 
 
+@pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(), sf.synthetic_noise(),
+                                   NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05),
+                                   NoiseParams(rpm_staleness_scale=1.0), NoiseParams(q_thrust_partial=0.05, q_thrust_blind=0.3)],
+                         ids=["bias", "paper", "synthetic", "slow-bias", "staleness", "thrust-hole"])
+def test_kf_step_from_the_conditioned_vector_is_the_step_from_step_data(flight, noise):
+    """What the kf back-end runs (the compiled step reading the conditioning's vector) equals
+    the step from the StepData built of that vector, row and flag, bit for bit."""
+    from factors.kf import ROW_VALUES
+
+    fl, inputs = flight
+    inputs = [replace(inp, rpm_delay_s=0.05) for inp in inputs]
+    cond_a, cond_b = InputConditioner(fl.vehicle, noise), InputConditioner(fl.vehicle, noise)
+    from_vector, from_steps = PaperKF(fl.vehicle, noise), PaperKF(fl.vehicle, noise)
+    got, want = np.empty(ROW_VALUES), np.empty(ROW_VALUES)
+    for inp in inputs:
+        flag_got = from_vector.step_vector(cond_a.vector(inp), got)
+        flag_want = from_steps.step_values(cond_b(inp), want)
+        assert flag_got == flag_want
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(from_vector.P, from_steps.P)
+    np.testing.assert_array_equal(from_vector.Pb_full, from_steps.Pb_full)
+
+
 @pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["default", "synthetic"])
 def test_compiled_conditioning_follows_the_rules(flight, noise):
     fl, inputs = flight
