@@ -451,7 +451,9 @@ class BatchEstimator(_Estimator):
         # max |δ| creeps down ~2× per step and reached 1e-3 only at the 8th; on the eleven tuning
         # flights stopping at 5 left NEES in band unchanged and moved RMSE by at most 0.4 %.
         self.max_iterations, self.tol, self.cost_rtol = max_iterations, tol, cost_rtol
-        self.steps: list[StepData] = []
+        # every pushed step's conditioned vector and RPM stamping (StepArrays.from_vectors stacks them)
+        self._vectors: list[np.ndarray] = []
+        self._centred: list[bool] = []
         self.iterations = 0
         self.step_norms: list[float] = []  # max |δ| of each Gauss–Newton step
         self.costs: list[float] = []  # the whitened cost at each linearisation
@@ -464,8 +466,9 @@ class BatchEstimator(_Estimator):
         c = self.costs
         return self.cost_rtol > 0 and len(c) >= 2 and abs(c[-1] - c[-2]) <= self.cost_rtol * c[-1]
 
-    def _push(self, s: StepData) -> np.ndarray:
-        self.steps.append(s)
+    def _push_vector(self, v: np.ndarray, inp: EstimatorInput) -> np.ndarray:
+        self._vectors.append(v)
+        self._centred.append(bool(inp.rpm_centre_stamped))
         return np.zeros(0, ESTIMATE_DTYPE)
 
     def initial_guess(self, st: StepArrays, x0: np.ndarray) -> np.ndarray:
@@ -519,12 +522,12 @@ class BatchEstimator(_Estimator):
         return g, cost
 
     def _finish(self) -> np.ndarray:
-        if not self.steps:
+        if not self._vectors:
             return np.zeros(0, ESTIMATE_DTYPE)
         start = time.perf_counter()
-        st = StepArrays.from_steps(self.steps)
+        st = StepArrays.from_vectors(np.stack(self._vectors), np.array(self._centred, bool))
         st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
-        prior = initial_prior(self.steps[0], self.noise, rate_states=self.model.rotation == "torque",
+        prior = initial_prior(step_data(self._vectors[0], self._centred[0]), self.noise, rate_states=self.model.rotation == "torque",
                               kf_axes=self.model.kf_linear,
                               accel_bias=state_layout(self.model, self.noise).accel_bias is not None)
         X0 = self.initial_guess(st, prior[0])

@@ -20,7 +20,10 @@ from propsense.frames import GRAVITY_WORLD
 
 from . import graph_factors as gf
 from .graph_factors import TB, B, P, V, W, GraphModel
-from .inputs import StepData
+from .inputs import (_H_BIAS_BZ_VAR, _H_BIAS_POS_COV, _H_BIAS_POS_VAR_KF, _H_SLOW_COV, _H_SLOW_DISTINCT,
+                     _H_SLOW_VAR_KF, _O_BZ_OK, _O_FLAG, _O_HOLDS, _O_POS_OK, _O_R_POS, _O_RATES, _O_SIGMA_BZ,
+                     _O_SIGMA_DEPTH, _O_SIGMA_LAT, _O_T, _O_THRUST, _O_THRUST_NOISE, _O_TORQUE, _O_WINDOW, _O_YAW,
+                     _O_Z_BZ, _O_Z_POS, StepData, step_vector)
 from .kf import write_row_values
 from .models import bz_rate
 from .params import FLAG_RPM_INCOMPLETE, NoiseParams
@@ -61,58 +64,74 @@ class StepArrays:
 
     @staticmethod
     def from_steps(steps: list[StepData], t_prev: float | None = None) -> "StepArrays":
-        t = np.array([s.t_s for s in steps], float)
+        """The steps stacked (:meth:`from_vectors` of their :func:`~factors.inputs.step_vector`)."""
+        return StepArrays.from_vectors(np.stack([step_vector(s) for s in steps]),
+                                       np.array([s.rpm_centred for s in steps], bool), t_prev)
+
+    @staticmethod
+    def from_vectors(V: np.ndarray, rpm_centred: np.ndarray, t_prev: float | None = None) -> "StepArrays":
+        """N conditioned steps' vectors (N, n) (:meth:`factors.inputs.InputConditioner.vector`)
+        stacked into the arrays, vectorised; ``rpm_centred`` (N,) their RPM's stamping."""
+        V = np.atleast_2d(np.asarray(V, float))
+        N, h = len(V), _O_HOLDS
+        t = V[:, _O_T].copy()
         prev = np.r_[t[0] if t_prev is None else t_prev, t[:-1]]
-        pos_ok = np.array([s.pos_ok for s in steps], bool)
-        R = np.stack([s.R_pos if s.pos_ok else np.eye(3) for s in steps])
+        pos_ok, bz_ok = V[:, _O_POS_OK] > 0, V[:, _O_BZ_OK] > 0
+        R = np.where(pos_ok[:, None, None], V[:, _O_R_POS:_O_R_POS + 9].reshape(N, 3, 3), np.eye(3))
         W_pos = gf.sqrt_information(R)
         W_pos[~pos_ok] = 0.0
-        bz_ok = np.array([s.bz_ok for s in steps], bool)
-        W_kf = np.array([[1 / s.sigma_lat, 1 / s.sigma_lat, 1 / s.sigma_depth] if s.pos_ok else [0.0] * 3 for s in steps])
+        sig_lat, sig_depth = V[:, _O_SIGMA_LAT], V[:, _O_SIGMA_DEPTH]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            W_kf = np.where(pos_ok[:, None], 1.0 / np.column_stack([sig_lat, sig_lat, sig_depth]), 0.0)
+        var_kf = V[:, h + _H_BIAS_POS_VAR_KF:h + _H_BIAS_POS_VAR_KF + 3]
+        slow_var_kf = V[:, h + _H_SLOW_VAR_KF:h + _H_SLOW_VAR_KF + 3]
+        bias_cov = V[:, h + _H_BIAS_POS_COV:h + _H_BIAS_POS_COV + 9].reshape(N, 3, 3)
+        slow_cov = V[:, h + _H_SLOW_COV:h + _H_SLOW_COV + 9].reshape(N, 3, 3)
         return StepArrays(
             t_s=t,
             dt=t - prev,
-            specific_thrust=np.array([s.specific_thrust for s in steps]),
-            paper_rates=np.stack([s.paper_rates for s in steps]),
-            torque_accel=np.stack([s.torque_accel for s in steps]),
-            yaw=np.array([s.yaw for s in steps]),
-            rpm_window_s=np.array([s.rpm_window_s for s in steps], float),
-            rpm_centred=np.array([s.rpm_centred for s in steps], bool),
+            specific_thrust=V[:, _O_THRUST].copy(),
+            paper_rates=V[:, _O_RATES:_O_RATES + 2].copy(),
+            torque_accel=V[:, _O_TORQUE:_O_TORQUE + 2].copy(),
+            yaw=V[:, _O_YAW].copy(),
+            rpm_window_s=V[:, _O_WINDOW].copy(),
+            rpm_centred=np.asarray(rpm_centred, bool).reshape(N),
             pos_ok=pos_ok,
-            z_pos=np.where(pos_ok[:, None], np.stack([s.z_pos for s in steps]), 0.0),
+            z_pos=np.where(pos_ok[:, None], V[:, _O_Z_POS:_O_Z_POS + 3], 0.0),
             W_pos=W_pos,
             W_pos_kf=W_kf,
             bz_ok=bz_ok,
-            z_bz=np.where(bz_ok[:, None], np.stack([s.z_bz for s in steps]), 0.0),
-            sigma_bz=np.array([s.sigma_bz if s.bz_ok else 1.0 for s in steps], float),
-            flag=np.array([s.flag for s in steps], np.int8),
-            thrust_noise_density=np.array([s.thrust_noise_density for s in steps], float),
+            z_bz=np.where(bz_ok[:, None], V[:, _O_Z_BZ:_O_Z_BZ + 3], 0.0),
+            sigma_bz=np.where(bz_ok, V[:, _O_SIGMA_BZ], 1.0),
+            flag=V[:, _O_FLAG].astype(np.int8),
+            thrust_noise_density=V[:, _O_THRUST_NOISE].copy(),
             R_pos=R,
-            bias_pos_cov=np.stack([s.bias_pos_cov if s.bias_pos_cov is not None else _EYE3 for s in steps]),
-            bias_pos_slow_cov=np.stack([s.slow_bias_cov if s.slow_bias_cov is not None else _EYE3 for s in steps]),
-            **_bias_arrays(steps),
+            bias_pos_cov=bias_cov.copy(),
+            bias_pos_slow_cov=slow_cov.copy(),
+            **_bias_arrays(var_kf, bias_cov, slow_var_kf, slow_cov, bool(np.any(V[:, h + _H_SLOW_DISTINCT] > 0)),
+                           V[:, h + _H_BIAS_BZ_VAR].copy()),
         )
 
     def __len__(self) -> int:
         return len(self.t_s)
 
 
-def _bias_arrays(steps: list[StepData]) -> dict:
+def _bias_arrays(var_kf: np.ndarray, cov: np.ndarray, slow_var_kf: np.ndarray, slow_cov: np.ndarray,
+                 slow_distinct: bool, bias_bz_var: np.ndarray) -> dict:
     """The measurement biases' stationary covariances as square-root informations (zeros when
-    the biases are not carried: their scale is 0)."""
-    n = len(steps)
+    the biases are not carried: their variance is 0); the slow bias's the fast one's unless
+    its shape differs at some step (``slow_distinct``)."""
+    n = len(var_kf)
     out = {"W_bias_pos": np.zeros((n, 3, 3)), "W_bias_pos_kf": np.zeros((n, 3)),
-           "W_bias_pos_slow": np.zeros((n, 3, 3)), "W_bias_pos_slow_kf": np.zeros((n, 3)),
-           "bias_bz_var": np.array([s.bias_bz_var for s in steps], float)}
-    var_kf = np.stack([s.bias_pos_var_kf for s in steps]) if steps[0].bias_pos_var_kf is not None else None
-    if var_kf is not None and np.all(var_kf > 0):
+           "W_bias_pos_slow": np.zeros((n, 3, 3)), "W_bias_pos_slow_kf": np.zeros((n, 3)), "bias_bz_var": bias_bz_var}
+    if np.all(var_kf > 0):
         out["W_bias_pos_kf"] = 1.0 / np.sqrt(var_kf)
-        out["W_bias_pos"] = gf.sqrt_information(np.stack([s.bias_pos_cov for s in steps]))
-        if all(s.bias_pos_slow_cov is None or s.bias_pos_slow_cov is s.bias_pos_cov for s in steps):
+        out["W_bias_pos"] = gf.sqrt_information(cov)
+        if not slow_distinct:
             out["W_bias_pos_slow"], out["W_bias_pos_slow_kf"] = out["W_bias_pos"], out["W_bias_pos_kf"]
         else:
-            out["W_bias_pos_slow_kf"] = 1.0 / np.sqrt(np.stack([s.slow_bias_var_kf for s in steps]))
-            out["W_bias_pos_slow"] = gf.sqrt_information(np.stack([s.slow_bias_cov for s in steps]))
+            out["W_bias_pos_slow_kf"] = 1.0 / np.sqrt(slow_var_kf)
+            out["W_bias_pos_slow"] = gf.sqrt_information(slow_cov)
     return out
 
 

@@ -625,6 +625,34 @@ def vector_time_and_position_ok(v: np.ndarray) -> tuple[float, bool]:
     return float(v[_O_T]), bool(v[_O_POS_OK] > 0)
 
 
+def step_vector(s: StepData) -> np.ndarray:
+    """A :class:`StepData`'s values in the conditioned-vector layout: the inverse of
+    :func:`step_data` (for a StepData not made by the conditioner, or changed since: a bias
+    covariance of None counts as not carried, variance 0, shape I)."""
+    n = len(s.omega_sq)
+    v = np.zeros(_O_OMEGA_SQ + n)
+    v[_O_T], v[_O_THRUST], v[_O_YAW] = s.t_s, s.specific_thrust, s.yaw
+    v[_O_RATES:_O_RATES + 2], v[_O_TORQUE:_O_TORQUE + 2] = s.paper_rates, s.torque_accel
+    v[_O_WINDOW], v[_O_DELAY] = s.rpm_window_s, s.rpm_delay_s
+    v[_O_POS_OK], v[_O_BZ_OK] = float(s.pos_ok), float(s.bz_ok)
+    v[_O_Z_POS:_O_Z_POS + 3], v[_O_R_POS:_O_R_POS + 9] = s.z_pos, np.asarray(s.R_pos, float).ravel()
+    v[_O_SIGMA_LAT], v[_O_SIGMA_DEPTH] = s.sigma_lat, s.sigma_depth
+    v[_O_Z_BZ:_O_Z_BZ + 3], v[_O_SIGMA_BZ] = s.z_bz, s.sigma_bz
+    v[_O_FLAG], v[_O_MISSING], v[_O_THRUST_NOISE] = s.flag, s.rpm_substituted, s.thrust_noise_density
+    h = _O_HOLDS
+    v[h + _H_BIAS_POS_COV:h + _H_BIAS_POS_COV + 9] = (s.bias_pos_cov if s.bias_pos_cov is not None else _I3).ravel()
+    if s.bias_pos_var_kf is not None:
+        v[h + _H_BIAS_POS_VAR_KF:h + _H_BIAS_POS_VAR_KF + 3] = s.bias_pos_var_kf
+    slow_cov, slow_var = s.slow_bias_cov, s.slow_bias_var_kf
+    v[h + _H_SLOW_COV:h + _H_SLOW_COV + 9] = (slow_cov if slow_cov is not None else _I3).ravel()
+    if slow_var is not None:
+        v[h + _H_SLOW_VAR_KF:h + _H_SLOW_VAR_KF + 3] = slow_var
+    v[h + _H_SLOW_DISTINCT] = float(s.bias_pos_slow_cov is not None and s.bias_pos_slow_cov is not s.bias_pos_cov)
+    v[h + _H_BIAS_BZ_VAR] = s.bias_bz_var
+    v[_O_OMEGA_SQ:] = s.omega_sq
+    return v
+
+
 def step_data(v: np.ndarray, rpm_centred: bool = False) -> StepData:
     """The :class:`StepData` of a conditioned step's vector (its arrays are views of ``v``)."""
     (t_s, thrust, rate_x, rate_y, torque_x, torque_y, yaw, window, delay, pos_ok, pz0, pz1, pz2, _, _, _, _, _, _, _, _,

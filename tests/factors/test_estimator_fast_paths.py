@@ -145,6 +145,31 @@ def test_kf_step_from_the_conditioned_vector_is_the_step_from_step_data(flight, 
     np.testing.assert_array_equal(from_vector.Pb_full, from_steps.Pb_full)
 
 
+@pytest.mark.parametrize("noise", [NoiseParams(), NoiseParams().paper(),
+                                   NoiseParams(pos_bias_slow_tau_s=1.0, pos_bias_slow_scale=0.05)],
+                         ids=["bias", "paper", "slow-bias"])
+def test_conditioned_vector_and_step_data_are_one_record(flight, noise):
+    """StepData views the conditioning's vector and step_vector packs it back exactly (gaps,
+    NaN rows, substituted speeds), so the batch's StepArrays from the stacked vectors are those
+    of the StepData the other back-ends see."""
+    from factors.graph import StepArrays
+    from factors.inputs import _H_SCATTER_SCALE, _O_HOLDS, step_data, step_vector
+
+    fl, inputs = flight
+    cond = InputConditioner(fl.vehicle, noise)
+    vectors = [cond.vector(inp) for inp in inputs]
+    step_fields = np.ones(len(vectors[0]), bool)
+    step_fields[_O_HOLDS + _H_SCATTER_SCALE] = False  # the conditioner's own state, not the step's
+    for v in vectors:
+        np.testing.assert_array_equal(step_vector(step_data(v))[step_fields], v[step_fields])
+    steps = [step_data(v) for v in vectors]
+    a = StepArrays.from_vectors(np.stack(vectors), np.zeros(len(vectors), bool))
+    b = StepArrays.from_steps(steps)
+    for name in a.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert not a.pos_ok[50:80].any() and not a.bz_ok[100:130].any()  # the fixture's gaps are seen
+
+
 @pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["default", "synthetic"])
 def test_compiled_conditioning_follows_the_rules(flight, noise):
     fl, inputs = flight
