@@ -153,16 +153,6 @@ class KFEstimator(_Estimator):
         self._n = n + 1
         return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
 
-    def _push(self, s: StepData) -> np.ndarray:
-        n = self._n
-        if n == len(self._values):
-            self._values = np.concatenate([self._values, np.empty_like(self._values)])
-            self._flags = np.concatenate([self._flags, np.zeros_like(self._flags)])
-        self.kf.step_values(s, self._values[n])
-        self._flags[n] = s.flag
-        self._n = n + 1
-        return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
-
     def _finish(self) -> np.ndarray:
         return rows_from_values(self._values[:self._n], self._flags[:self._n])
 
@@ -527,8 +517,8 @@ class BatchEstimator(_Estimator):
         start = time.perf_counter()
         st = StepArrays.from_vectors(np.stack(self._vectors), np.array(self._centred, bool))
         st_next = StepArrays(*(getattr(st, f)[1:] for f in st.__dataclass_fields__))
-        prior = initial_prior(step_data(self._vectors[0], self._centred[0]), self.noise, rate_states=self.model.rotation == "torque",
-                              kf_axes=self.model.kf_linear,
+        prior = initial_prior(step_data(self._vectors[0], self._centred[0]), self.noise,
+                              rate_states=self.model.rotation == "torque", kf_axes=self.model.kf_linear,
                               accel_bias=state_layout(self.model, self.noise).accel_bias is not None)
         X0 = self.initial_guess(st, prior[0])
         solved = None
