@@ -149,7 +149,7 @@ class KFEstimator(_Estimator):
         if n == len(self._values):
             self._values = np.concatenate([self._values, np.empty_like(self._values)])
             self._flags = np.concatenate([self._flags, np.zeros_like(self._flags)])
-        self._flags[n] = self.kf.step_vector(v, self._values[n])
+        self._flags[n] = self.kf.step_from_vector(v, self._values[n])
         self._n = n + 1
         return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
 

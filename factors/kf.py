@@ -42,7 +42,7 @@ from propsense.records import ESTIMATE_DTYPE, ESTIMATE_PV_PAIRS
 
 from .inputs import (_H_BIAS_BZ_VAR, _H_BIAS_POS_VAR_KF, _H_SLOW_VAR_KF, _O_BZ_OK, _O_DELAY, _O_FLAG, _O_HOLDS,
                      _O_POS_OK, _O_RATES, _O_SIGMA_BZ, _O_SIGMA_DEPTH, _O_SIGMA_LAT, _O_T, _O_THRUST,
-                     _O_THRUST_NOISE, _O_YAW, _O_Z_BZ, _O_Z_POS, StepData, step_data)
+                     _O_THRUST_NOISE, _O_YAW, _O_Z_BZ, _O_Z_POS, StepData, step_data, step_vector)
 from .models import (E_Z, gravity, orientation_predict_scalar, paper_orientation_predict, roll_pitch_and_jacobian,
                      roll_pitch_jacobian_scalar)
 from .params import FLAG_UNOBSERVED, NoiseParams
@@ -512,35 +512,13 @@ class PaperKF:
     def step_values(self, s: StepData, out: np.ndarray) -> int:
         """:meth:`step` in one compiled call (:func:`_kf_step`, the same operations as
         :meth:`predict` then :meth:`update`); writes the row's float values into ``out``
-        (``ROW_VALUES``, see :func:`rows_from_values`) and returns its flag."""
-        if self.t is None:
-            self._initialise(s)
-            dt = 0.0
-        else:
-            dt = s.t_s - self.t
-            if dt < 0:
-                raise ValueError(f"inputs must be in time order: {s.t_s} after {self.t}")
-        predict = self.t is not None
-        n = self.noise
-        phi = math.exp(-dt / n.pos_bias_tau_s) if self.pos_bias else 1.0
-        phi_b = math.exp(-dt / n.bz_bias_tau_s) if self.bz_bias else 1.0
-        phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0
-        _kf_step(self.x, self.P, self.xb, self.Pb_full, predict, dt, float(s.specific_thrust),
-                 float(s.paper_rates[0]), float(s.paper_rates[1]), float(s.yaw), self._q_pv, n.thrust_dir_corr_s,
-                 phi, s.bias_pos_var_kf if self.pos_bias else _ZERO3, phi_slow, n.pos_bias_slow_ratio,
-                 s.slow_bias_var_kf if self.pos_bias_slow else _ZERO3, phi_b,
-                 n.q_bz * dt, float(s.bias_bz_var),
-                 s.bz_ok, s.z_bz, float(s.sigma_bz) if s.bz_ok else 1.0, s.pos_ok, s.z_pos,
-                 float(s.sigma_lat) if s.pos_ok else 1.0, float(s.sigma_depth) if s.pos_ok else 1.0, float(s.t_s),
-                 self._a_hist, self._t_hist, self._ring, float(s.rpm_delay_s), n.rpm_staleness_scale, n.drag,
-                 s.thrust_noise_density * dt, out)
-        self.t = s.t_s
-        self.position_seen |= bool(s.pos_ok)
-        return s.flag | (0 if self.position_seen else FLAG_UNOBSERVED)
+        (``ROW_VALUES``, see :func:`rows_from_values`) and returns its flag. The step is
+        :meth:`step_from_vector` of the StepData's vector (:func:`factors.inputs.step_vector`)."""
+        return self.step_from_vector(step_vector(s), out)
 
-    def step_vector(self, v: np.ndarray, out: np.ndarray) -> int:
-        """:meth:`step_values` of a conditioned step's vector (``InputConditioner.vector``): the
-        same compiled step, its inputs read in the kernel (what the kf back-end runs)."""
+    def step_from_vector(self, v: np.ndarray, out: np.ndarray) -> int:
+        """:meth:`step_values` of a conditioned step's vector (``InputConditioner.vector``): one
+        compiled call that reads the step's inputs itself (what the kf back-end runs)."""
         t_s = float(v[_O_T])
         if self.t is None:
             self._initialise(step_data(v))

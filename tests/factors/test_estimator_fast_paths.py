@@ -128,7 +128,8 @@ def _reference_position(noise, f, names, history=None):
                          ids=["bias", "paper", "synthetic", "slow-bias", "staleness", "thrust-hole"])
 def test_kf_step_from_the_conditioned_vector_is_the_step_from_step_data(flight, noise):
     """What the kf back-end runs (the compiled step reading the conditioning's vector) equals
-    the step from the StepData built of that vector, row and flag, bit for bit."""
+    the step from the StepData built of that vector (packed back by step_vector), row, flag and
+    covariances bit for bit."""
     from factors.kf import ROW_VALUES
 
     fl, inputs = flight
@@ -137,7 +138,7 @@ def test_kf_step_from_the_conditioned_vector_is_the_step_from_step_data(flight, 
     from_vector, from_steps = PaperKF(fl.vehicle, noise), PaperKF(fl.vehicle, noise)
     got, want = np.empty(ROW_VALUES), np.empty(ROW_VALUES)
     for inp in inputs:
-        flag_got = from_vector.step_vector(cond_a.vector(inp), got)
+        flag_got = from_vector.step_from_vector(cond_a.vector(inp), got)
         flag_want = from_steps.step_values(cond_b(inp), want)
         assert flag_got == flag_want
         np.testing.assert_array_equal(got, want)
