@@ -34,6 +34,11 @@ The same conditioning runs for every back-end, so they see identical inputs:
   σ_m = max(``sigma_bz``, √(``bz_cov_scale``·tr C_bz / 2)) from the frontend's own b_z
   covariance C_bz (its error lies in the 2-D tangent plane, hence tr/2); ``sigma_bz`` alone
   when ``bz_cov_scale`` is 0 or the covariance is not finite.
+
+All of it is one compiled call per chunk (:func:`_condition_kernel`), which writes the step as
+one float vector (:meth:`InputConditioner.vector`, the ``_O_*`` layout below): the kf reads that
+vector in its own compiled step, the batch stacks the vectors, and :func:`step_data` views one as
+a :class:`StepData` for the graphs (:func:`step_vector` packs it back).
 """
 
 from __future__ import annotations
@@ -252,7 +257,7 @@ def _condition_rpm_kernel(om, last_sq, peers_sq, hover_sq, thrust_row, rates_mat
 @numba.njit(cache=True)
 def _condition_position_kernel(z0, z1, z2, r0, r1, r2, cov6, depth, floor_m, cov_scale, sigma_lat_m, depth_k,
                                lateral_scale):
-    """Compiled body of :meth:`InputConditioner.position` after the validity checks: the
+    """The body of :func:`_position_kernel` after the validity checks: the
     floored, scaled covariance (or the fallback model) and its σ_lat, σ_depth.
     Returns (ok, z, C, σ_lat², σ_depth², white_scale); white_scale is 0 for the fallback model."""
     z = np.empty(3)
