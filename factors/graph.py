@@ -961,15 +961,11 @@ def one_step(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, s: StepD
 
 @numba.njit(cache=True)
 def _torque_blocks(X_prev, X_next, SV, Z_pos, R_pos, Z_bz, BP, BS, cv, A_prev, A_next, b):
-    """:func:`_torque_block` of every step k (its scalars ``SV[k]`` as :func:`_torque_step`'s
-    ``sv``, the model's ``cv``), linearised at (X_prev[k], X_next[k])."""
-    pb, bb, ps, ab = int(cv[10]), int(cv[11]), int(cv[12]), int(cv[16])
+    """:func:`_torque_step` of every step k (its scalars ``SV[k]``, the model's ``cv``),
+    linearised at (X_prev[k], X_next[k]) into A_prev[k], A_next[k], b[k]."""
     for k in range(X_prev.shape[0]):
-        sv = SV[k]
-        _torque_block(X_prev[k], X_next[k], sv[0], sv[1], sv[2], sv[3], sv[4], sv[5] > 0, Z_pos[k], R_pos[k],
-                      sv[6] > 0, Z_bz[k], sv[7], BP[k], sv[8] > 0, sv[9], cv[0], cv[1], cv[2], sv[11], cv[4], cv[5],
-                      cv[6], cv[7], cv[8], cv[9], pb, bb, cv[13], ps, cv[14], BS[k], cv[15], sv[10], ab, cv[17],
-                      cv[18], A_prev[k], A_next[k], b[k])
+        _torque_step(X_prev[k], X_next[k], False, SV[k], Z_pos[k], R_pos[k], Z_bz[k], BP[k], BS[k], cv, A_prev[k],
+                     A_next[k], b[k])
 
 
 def torque_blocks(model: GraphModel, noise: NoiseParams, x_prev: np.ndarray, x_next: np.ndarray,
