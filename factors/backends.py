@@ -57,8 +57,8 @@ from propsense.config import VehicleConfig
 from propsense.records import ESTIMATE_DTYPE
 
 from .graph import (
-    StepArrays, chain_covariances, chain_solve, estimates_from_states, one_step, prior_rows, state_row, state_rows,
-    step_blocks, torque_constants,
+    StepArrays, chain_covariances, chain_solve, estimates_from_states, gaussian_from_conditional, one_step,
+    prior_rows, state_row, state_rows, step_blocks, torque_constants,
     WindowChain, window_blocks, window_pairs,
 )
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
@@ -237,6 +237,10 @@ class FixedLagEstimator(_Estimator):
         params.setFactorization("QR")
         # reuse the slots of marginalised factors: without it the factor list grows for ever
         params.findUnusedFactorSlots = True
+        # Back-substitute every clique below a changed one (GTSAM's default wildfire threshold,
+        # 1e-3, stops where a separator's δ moved by less, in any unit): the smoothed states
+        # read out are then the window's exact solution, whenever they are asked for.
+        params.setOptimizationParams(gtsam.ISAM2GaussNewtonParams(0.0))
         return gtsam.IncrementalFixedLagSmoother(self._window_s, params)
 
     def _restart(self, s: StepData, x_pred: np.ndarray) -> None:
@@ -322,6 +326,7 @@ class FixedLagEstimator(_Estimator):
             factor = gtsam.JacobianFactor(k, A, b, gtsam.noiseModel.Unit.Create(len(b)))
             lin.insert(k, x0)
             values.insert(k, x0)
+            x_lin = x0
         else:
             dt = s.t_s - self._t_prev
             x_prev = self.x_last
@@ -330,6 +335,7 @@ class FixedLagEstimator(_Estimator):
             lin.insert(k - 1, x_prev)
             lin.insert(k, x_pred)
             values.insert(k, x_pred)
+            x_lin = x_pred
         graph.add(gtsam.LinearContainerFactor(factor, lin))
         emitting = s.t_s - self._last_emit_t >= self.emit_period_s
         # a batch of replacements is not queued on a read-out chunk (one replacement is)
@@ -359,8 +365,7 @@ class FixedLagEstimator(_Estimator):
             self._step_factor.clear()
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
-        x = np.asarray(self.smoother.calculateEstimateVector(k), float)
-        C = np.ascontiguousarray(self.smoother.marginalCovariance(k), float)
+        x, C = self._newest_state(k, x_lin)
         self.x_last, self.C_last = x, C
         self._t_prev = s.t_s
         self._pending.append((k, s.t_s, s.flag))
@@ -371,6 +376,24 @@ class FixedLagEstimator(_Estimator):
         row = state_row(s.t_s, x, C, s.flag)
         self.filtered.append(row[0])
         return row
+
+    def _newest_state(self, k: int, x_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The newest state's estimate and covariance, from iSAM2's marginal of it: the root
+        clique's conditional R δ = d, at the linearisation point ``x_lin`` its value was inserted
+        at (the factors are linear and never relinearised by iSAM2).
+
+        Asking iSAM2 for the estimate instead (``calculateEstimateVector``) back-substitutes the
+        whole Bayes tree down from the root first, ~0.6 ms a chunk, although only the chunks that
+        relinearise or read out need the older states; those still get them exactly, since the
+        back-substitution is lazy and covers every clique replaced since it last ran."""
+        conditional = self.smoother.getISAM2().marginalFactor(k, gtsam.EliminateQR)
+        model = conditional.get_model()
+        if model is None or isinstance(model, gtsam.noiseModel.Unit):  # R, d are whitened
+            state = gaussian_from_conditional(conditional.R(), conditional.d(), x_lin)
+            if state is not None:
+                return state
+        return (np.asarray(self.smoother.calculateEstimateVector(k), float),
+                np.ascontiguousarray(self.smoother.marginalCovariance(k), float))
 
     def _relinearize(self, graph: gtsam.NonlinearFactorGraph):
         """Queue the replacement of every step factor at least ``relinearize_after`` chunks

@@ -1034,6 +1034,33 @@ def _lower_inverse(L, X):
 
 
 @numba.njit(cache=True)
+def _square_root_gaussian(R, d, x_lin, x, C):
+    """x = x_lin + R⁻¹ d and C = R⁻¹ R⁻ᵀ into ``x`` and ``C``; False when R has a zero pivot
+    or the result is not finite."""
+    n = R.shape[0]
+    for i in range(n):
+        if not abs(R[i, i]) > 0.0:
+            return False
+    X = np.empty((n, n))
+    _lower_inverse(np.ascontiguousarray(R.T), X)  # X = R⁻ᵀ
+    x[:] = x_lin + X.T @ d
+    C[:, :] = X.T @ X
+    return np.all(np.isfinite(x)) and np.all(np.isfinite(C))
+
+
+def gaussian_from_conditional(R: np.ndarray, d: np.ndarray, x_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Mean and covariance of the state whose linearised density is the Gaussian conditional
+    ``R δ = d`` with a unit noise model (δ = x − x_lin, R upper triangular: GTSAM's square-root
+    information form, e.g. ``ISAM2.marginalFactor``): x = x_lin + R⁻¹ d, Σ = R⁻¹ R⁻ᵀ; None when
+    R is singular. The covariance is formed from the triangular inverse, without squaring R's
+    condition number as (RᵀR)⁻¹ would."""
+    n = len(d)
+    x, C = np.empty(n), np.empty((n, n))
+    ok = _square_root_gaussian(np.asarray(R, float), np.asarray(d, float), np.asarray(x_lin, float), x, C)
+    return (x, C) if ok else None
+
+
+@numba.njit(cache=True)
 def _window_covariances(A_prev, A_next, Y, P, G, valid, newest, lo):
     """Forward from ``valid`` to ``newest`` (the chain recursion of :func:`chain_solve` on the
     filtered informations Y_i: S_i = Y_i + A_p,i+1ᵀA_p,i+1 = L_i L_iᵀ, M_i = L_i⁻¹ A_p,i+1ᵀA_n,i+1,

@@ -385,6 +385,65 @@ def test_fixed_lag_read_out_covariances_are_isam2_marginals(flight, noise):
         np.testing.assert_allclose(a[c], b[c], rtol=1e-6, atol=1e-7 * scale, err_msg=c)
 
 
+@pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["bias", "synthetic"])
+def test_fixed_lag_newest_state_is_isam2s_estimate_and_marginal(flight, noise):
+    """The newest state's estimate and covariance, taken from the root clique's conditional
+    R δ = d (x_lin + R⁻¹d, R⁻¹R⁻ᵀ), are iSAM2's calculateEstimateVector and
+    marginalCovariance of it, chunk by chunk (through gaps, relinearisations and read-outs).
+    The two are the same solve up to rounding (iSAM2 back-substitutes the tree and inverts the
+    information RᵀR, squaring R's condition number; measured ≤ 1e-12 σ here); taken from a
+    stale or wrong conditional they would be off by a visible part of σ."""
+    from factors import FixedLagEstimator
+
+    fl, inputs = flight
+    est = FixedLagEstimator(fl.vehicle, noise, lag_s=0.3)
+    for inp in inputs:
+        est.push(inp)
+        k = est.k - 1
+        x = np.asarray(est.smoother.calculateEstimateVector(k))
+        C = np.asarray(est.smoother.marginalCovariance(k))
+        sigma = np.sqrt(np.diag(C))
+        assert np.all(np.abs(est.x_last - x) <= 1e-7 * sigma), k
+        assert np.all(np.abs(est.C_last - C) <= 1e-7 * np.outer(sigma, sigma)), k
+
+
+@pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["bias", "synthetic"])
+def test_fixed_lag_reads_out_the_windows_exact_solution(flight, noise):
+    """The smoothed states read out are the exact solution of the window's linear system at
+    the moment they are read (its factors solved afresh), although iSAM2 back-substitutes
+    only when asked and the chunks in between take the newest state from the root alone.
+    Stale states (a wildfire threshold that stops the back-substitution, or a replaced clique
+    missed) would be off by a sizeable part of their σ; rounding is ~1e-6 of it."""
+    import gtsam
+
+    from factors import FixedLagEstimator
+
+    fl, inputs = flight
+    est = FixedLagEstimator(fl.vehicle, noise, lag_s=0.3)
+    emit = est._emit
+    checked = []
+
+    def spy(until_t):
+        n = len(est.smoothed)
+        lin_point = est.smoother.getLinearizationPoint()
+        exact = est.smoother.getFactors().linearize(lin_point).optimize(gtsam.EliminateQR)
+        keys = [key for key, t_s, _ in est._pending if t_s <= until_t]
+        emit(until_t)
+        rows = est.smoothed[n:]
+        assert len(rows) == len(keys)
+        for key, row in zip(keys, rows):
+            x = np.asarray(lin_point.atVector(key)) + np.asarray(exact.at(key))
+            for i, c in enumerate(("px", "py", "pz", "vx", "vy", "vz")):
+                assert abs(row[c] - x[i]) <= 1e-4 * row[c + "_sigma"], (key, c)
+        checked.extend(keys)
+
+    est._emit = spy
+    for inp in inputs:
+        est.push(inp)
+    est.finish()
+    assert checked == list(range(est.k))
+
+
 @pytest.mark.parametrize("every,again", [(1, 0), (4, 0), (5, 0), (1, 30), (4, 30)])
 def test_fixed_lag_relinearises_every_step_once(flight, every, again):
     """Every step factor is replaced once, relinearize_after chunks later (in batches every
