@@ -7,8 +7,8 @@ covariances, ``flag``):
 ``kf``        the paper's coupled KFs, one compiled call per step. ``push`` returns the
               filtered estimate of the step; ``finish`` all filtered estimates.
 ``fixed-lag`` iSAM2 through ``gtsam.IncrementalFixedLagSmoother``. ``push`` returns the
-              newest state's estimate (filtered: conditioned on data up to now; its
-              covariance is iSAM2's marginal of the root clique); states whose age reaches
+              newest state's estimate (filtered: conditioned on data up to now; it and its
+              covariance are iSAM2's marginal of the root clique); states whose age reaches
               ``lag_s`` are emitted, smoothed, into ``.smoothed`` (checked every
               ``emit_period_s``, so each is smoothed over at least ``lag_s``, at most
               ``lag_s + emit_period_s`` plus one step; their covariances come from a chain
