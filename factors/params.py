@@ -7,7 +7,8 @@ on the simulator's *validation* scenario only (see README, section "Estimators")
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -364,6 +365,32 @@ class NoiseParams:
     pos_scatter_min_scale: float = 0.2
     accel_bias_sigma: float = 0.0
     accel_bias_tau_s: float = 1.0
+
+    # Divisors (a variance's square root, an inertia, a prior's width): 0 would divide by zero.
+    _POSITIVE = ("inertia_xx_kg_m2", "inertia_yy_kg_m2", "init_sigma_pos_m", "init_sigma_vel", "init_sigma_bz",
+                 "init_sigma_rate", "init_sigma_torque_bias", "sigma_unit_norm", "sigma_bz", "sigma_lat_m",
+                 "sigma_window_rate")
+
+    def __post_init__(self):
+        """Refuse a value no model can use, naming the field: every parameter is a variance
+        density, a σ, a time constant, a scale or a count, finite and ≥ 0 (> 0 for the divisors
+        in ``_POSITIVE``, an integer ≥ 1 for ``pos_scatter_min_points``; ``drag_per_s`` may be
+        None: the vehicle's)."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "drag_per_s" and value is None:
+                continue
+            if f.name == "pos_scatter_min_points":
+                if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                    raise ValueError(f"NoiseParams.{f.name} must be an integer >= 1, got {value!r}")
+                continue
+            try:
+                number = float(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"NoiseParams.{f.name} must be a number, got {value!r}") from None
+            positive = f.name in self._POSITIVE
+            if not (math.isfinite(number) and (number > 0 if positive else number >= 0)):
+                raise ValueError(f"NoiseParams.{f.name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
 
     @property
     def accel_bias(self) -> bool:

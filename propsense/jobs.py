@@ -7,6 +7,7 @@ One sequence's run directory (the layout ``eval`` reads):
       frontend_hdbscan/    (same, when that detector is run)
       estimates_kf.csv, estimates_fixed_lag.csv, estimates_batch.csv   (+ .tum trajectories)
       timing.json          {"events", "duration_s", "frontend_s", "kf_s", "fixed_lag_s", "batch_s"}
+      estimator_params.json  {"lag_s", "noise": every factors.NoiseParams field, as used}
 
 The estimators run on the outputs of the first detector listed (CC by default, as the paper).
 """
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import PropsenseError
-from .estimation import BACKENDS, backend_file_stem, run_backend
+from .estimation import BACKENDS, backend_file_stem, noise_params_record, run_backend
 from .flightlog import FlightLog
 from .io.tables import read_table, write_table
 from .io.trajectory import write_tum
@@ -26,6 +27,7 @@ from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUM
 
 DETECTORS = ("cc", "hdbscan")
 FRONTEND_FILES = ("rpm.csv", "detections.csv", "measurements.csv")
+ESTIMATOR_PARAMS_FILE = "estimator_params.json"
 
 
 @dataclass
@@ -73,18 +75,27 @@ def load_frontend_outputs(path: Path):
 
 
 def run_estimators(
-    log: FlightLog, fe_dir: Path, seq_dir: Path, backends: tuple[str, ...], lag_s: float, progress: bool = True
+    log: FlightLog, fe_dir: Path, seq_dir: Path, backends: tuple[str, ...], lag_s: float, progress: bool = True,
+    noise=None,
 ) -> dict:
-    """Run each back-end on the frontend outputs in ``fe_dir``; write estimates into ``seq_dir``."""
+    """Run each back-end on the frontend outputs in ``fe_dir`` with the noise parameters ``noise``
+    (``factors.NoiseParams``; None: the defaults); write estimates into ``seq_dir``, and the
+    parameters used into ``seq_dir/estimator_params.json``."""
+    import factors
+
+    noise = noise if noise is not None else factors.NoiseParams()
     rpm, det, meas = load_frontend_outputs(fe_dir)
     observer = log.observer()
     timing = {}
+    (Path(seq_dir) / ESTIMATOR_PARAMS_FILE).write_text(
+        json.dumps(noise_params_record(noise, log.meta.vehicle, lag_s), indent=2) + "\n")
     for backend in backends:
         if backend not in BACKENDS:
             raise PropsenseError(f"unknown backend '{backend}'; choose from {', '.join(BACKENDS)} or all")
         bar = _Progress(f"{log.name}: {backend}", len(meas), enabled=progress)
         with bar:
-            run = run_backend(backend, log.meta, observer, rpm, det, meas, lag_s=lag_s, progress=bar.advance)
+            run = run_backend(backend, log.meta, observer, rpm, det, meas, lag_s=lag_s, noise=noise,
+                              progress=bar.advance)
         stem = backend_file_stem(backend)
         write_table(seq_dir / f"estimates_{stem}.csv", run.estimates)
         write_tum(seq_dir / f"estimates_{stem}.tum", run.estimates)
@@ -100,8 +111,10 @@ def process_log(
     lag_s: float = 1.0,
     reuse: bool = False,
     progress: bool = True,
+    noise=None,
 ) -> SequenceRun:
-    """Frontend with each detector, then every back-end on the first detector's outputs."""
+    """Frontend with each detector, then every back-end on the first detector's outputs (with the
+    noise parameters ``noise``; None: the defaults)."""
     log = FlightLog(log_dir)
     seq_dir = Path(seq_dir)
     seq_dir.mkdir(parents=True, exist_ok=True)
@@ -112,7 +125,8 @@ def process_log(
             timing.update({k: fe[k] for k in ("events", "duration_s", "frontend_s") if k in fe})
         timing[f"frontend_{det}_s"] = fe.get("frontend_s")
     if backends:
-        timing.update(run_estimators(log, frontend_dir(seq_dir, detectors[0]), seq_dir, backends, lag_s, progress))
+        timing.update(run_estimators(log, frontend_dir(seq_dir, detectors[0]), seq_dir, backends, lag_s, progress,
+                                     noise))
     (seq_dir / "timing.json").write_text(json.dumps(timing, indent=2))
     return SequenceRun(log.name, Path(log_dir), seq_dir, timing)
 
@@ -146,8 +160,8 @@ class _Progress:
 
 
 def _process_log_quiet(args) -> SequenceRun:
-    log_dir, seq_dir, detectors, backends, lag_s, reuse = args
-    return process_log(log_dir, seq_dir, detectors, backends, lag_s, reuse=reuse, progress=False)
+    log_dir, seq_dir, detectors, backends, lag_s, reuse, noise = args
+    return process_log(log_dir, seq_dir, detectors, backends, lag_s, reuse=reuse, progress=False, noise=noise)
 
 
 def process_logs(
@@ -159,15 +173,16 @@ def process_logs(
     jobs: int = 1,
     reuse: bool = False,
     progress: bool = True,
+    noise=None,
 ) -> list[SequenceRun]:
     """``process_log`` over many logs, ``jobs`` in parallel processes (one bar over the logs)."""
     names = [Path(d).resolve().name for d in log_dirs]
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise PropsenseError(f"two logs share the directory name '{sorted(dup)[0]}'; results would collide")
-    tasks = [(Path(d), Path(runs_dir) / n, detectors, backends, lag_s, reuse) for d, n in zip(log_dirs, names)]
+    tasks = [(Path(d), Path(runs_dir) / n, detectors, backends, lag_s, reuse, noise) for d, n in zip(log_dirs, names)]
     if jobs <= 1:
-        return [process_log(*t[:5], reuse=reuse, progress=progress) for t in tasks]
+        return [process_log(*t[:5], reuse=reuse, progress=progress, noise=noise) for t in tasks]
     from concurrent.futures import ProcessPoolExecutor
 
     results: dict[str, SequenceRun] = {}

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import PropsenseError
-from ..estimation import BACKENDS
+from ..estimation import BACKENDS, noise_params_from_items
 from ..flightlog import FlightLog, prepare_output_dir
 
 NAME = "eval"
@@ -24,6 +24,8 @@ error in 1 s bins) and write into --out:
   video.mp4        annotated event frames (skip with --no-video)
   runs/<log>/      every intermediate output (frontend CSVs, estimates, timing)
 A log named 'validation' is reported but kept out of the aggregate (it is the tuning set).
+The estimators' noise parameters take --noise-param NAME=VALUE (as propsense run); each run
+directory's estimator_params.json records the ones used.
 """
 
 
@@ -34,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lag", type=float, default=1.0, help="fixed-lag smoother window [s] (default: 1.0)")
     p.add_argument("--detectors", default="cc,hdbscan", help="comma-separated detectors (default: cc,hdbscan)")
     p.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated back-ends (default: {','.join(BACKENDS)})")
+    p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set one of the estimators' noise parameters, e.g. --noise-param q_vel=0.01 (repeatable)")
     p.add_argument("--no-video", action="store_true", help="do not write the annotated MP4")
     p.add_argument("--reuse", action="store_true", help="reuse frontend outputs already under --out/runs")
     p.add_argument("--force", action="store_true", help="overwrite a report already in --out")
@@ -48,13 +52,16 @@ def parse_list(text: str, allowed: tuple[str, ...], what: str) -> tuple[str, ...
     return items
 
 
-def evaluate_and_report(log_dirs, out: Path, detectors, backends, lag_s, jobs, video, reuse, progress, console=None):
-    """Process the logs, evaluate each against its ground truth, write and print the report."""
+def evaluate_and_report(log_dirs, out: Path, detectors, backends, lag_s, jobs, video, reuse, progress, console=None,
+                        noise=None):
+    """Process the logs (the estimators with the noise parameters ``noise``; None: the defaults),
+    evaluate each against its ground truth, write and print the report."""
     import eval as evaluation
 
     from ..jobs import process_logs
 
-    runs = process_logs(log_dirs, out / "runs", detectors, backends, lag_s, jobs=jobs, reuse=reuse, progress=progress)
+    runs = process_logs(log_dirs, out / "runs", detectors, backends, lag_s, jobs=jobs, reuse=reuse, progress=progress,
+                        noise=noise)
     results = [evaluation.evaluate_sequence(r.log_dir, r.seq_dir) for r in runs]
     paths = evaluation.write_report(results, out, video=video)
     if console is not None:
@@ -73,13 +80,14 @@ def run(args) -> int:
         raise PropsenseError(f"--lag must be > 0 seconds, got {args.lag}")
     detectors = parse_list(args.detectors, DETECTORS, "detector")
     backends = parse_list(args.backends, BACKENDS, "backend")
+    noise = noise_params_from_items(args.noise_param)
     for d in args.log_dirs:
         FlightLog(d).require_ground_truth()
     out = prepare_output_dir(args.out, args.force or args.reuse, ("summary.json", "report.md"))
     console = Console()
     _, paths = evaluate_and_report(
         args.log_dirs, out, detectors, backends, args.lag, args.jobs, not args.no_video, args.reuse,
-        progress=not args.quiet, console=console,
+        progress=not args.quiet, console=console, noise=noise,
     )
     console.print(f"report: {out / 'report.md'}")
     return 0

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..errors import PropsenseError
-from ..estimation import BACKENDS, backend_file_stem
+from ..estimation import BACKENDS, backend_file_stem, noise_params_from_items
 from ..flightlog import FlightLog, prepare_output_dir
 
 NAME = "run"
@@ -21,6 +21,9 @@ estimator back-ends, writing into --out:
 Back-ends: kf (the paper's coupled Kalman filters, causal RPM), fixed-lag (iSAM2 fixed-lag
 smoother, causal RPM; written values are smoothed), batch (whole-log smoothing,
 centre-stamped RPM). File names use fixed_lag for fixed-lag.
+  estimator_params.json     the noise parameters and lag the back-ends used
+The estimators' noise parameters (factors.NoiseParams, the same for every back-end; README,
+"Estimators") take --noise-param NAME=VALUE, e.g. --noise-param q_vel=0.01 (repeatable).
 """
 
 
@@ -32,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", default="cc", choices=["cc", "hdbscan"], help="propeller detector (default: cc)")
     p.add_argument("--frontend-dir", type=Path, default=None,
                    help="reuse frontend outputs from this directory instead of running the frontend")
+    p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set one of the estimators' noise parameters, e.g. --noise-param q_vel=0.01 (repeatable)")
     p.add_argument("--force", action="store_true", help="overwrite estimates already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -41,6 +46,7 @@ def run(args) -> int:
 
     if not args.lag > 0:
         raise PropsenseError(f"--lag must be > 0 seconds, got {args.lag}")
+    noise = noise_params_from_items(args.noise_param)
     log = FlightLog(args.log_dir)
     backends = BACKENDS if args.backend == "all" else (args.backend,)
     out = prepare_output_dir(args.out, args.force, tuple(f"estimates_{backend_file_stem(b)}.csv" for b in backends))
@@ -49,7 +55,7 @@ def run(args) -> int:
     else:
         fe_dir = frontend_dir(out, args.detector)
         ensure_frontend(log, fe_dir, args.detector, reuse=not args.force, progress=not args.quiet)
-    timing = run_estimators(log, fe_dir, out, backends, args.lag, progress=not args.quiet)
+    timing = run_estimators(log, fe_dir, out, backends, args.lag, progress=not args.quiet, noise=noise)
     for b in backends:
         stem = backend_file_stem(b)
         print(f"{b:>9}: {out / f'estimates_{stem}.csv'}  ({timing[f'{stem}_s']:.2f} s)")

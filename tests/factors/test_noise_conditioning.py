@@ -2,6 +2,7 @@
 with a floor, the lateral position floor and covariance scale, and the KF's thrust-direction
 process noise (the NoiseParams tuned on the validation scenario)."""
 
+import re
 import sys
 from pathlib import Path
 
@@ -360,3 +361,16 @@ def test_a_measurement_row_of_another_dtype_is_refused_with_the_dtype_named():
         cond(EstimatorInput(t_s=0.0, omega_rad_s=None, measurement=wrong))
     s = cond(EstimatorInput(t_s=0.0, omega_rad_s=None, measurement=_measurement((0.01, 0.01, 0.0)).item()))
     assert s.pos_ok and s.bz_ok  # the row's item() tuple is still taken
+
+
+@pytest.mark.parametrize("field,value,says", [
+    ("q_vel", -1e-3, ">= 0"), ("pos_cov_scale", float("nan"), ">= 0"), ("sigma_bz", 0.0, "> 0"),
+    ("init_sigma_pos_m", -1.0, "> 0"), ("pos_scatter_min_points", 0, "integer >= 1"),
+    ("pos_scatter_min_points", 2.5, "integer >= 1"), ("drag_per_s", -0.1, ">= 0"), ("q_bz", "fast", "a number")])
+def test_noise_params_refuse_values_no_model_can_use(field, value, says):
+    """A negative density or σ, NaN, a zero divisor or a fractional count is refused when the
+    parameters are made, naming the field, instead of reaching the filters as silent garbage;
+    0 stays allowed where it switches a term off, and drag None means the vehicle's."""
+    with pytest.raises(ValueError, match=f"NoiseParams.{field} must be .*{re.escape(says)}"):
+        NoiseParams(**{field: value})
+    NoiseParams(q_vel=0.0, accel_bias_sigma=0.0, robust_huber_k=0.0, drag_per_s=None, pos_scatter_min_points=1)

@@ -56,3 +56,47 @@ def test_run_refuses_to_overwrite_estimates(demo_dir, capsys):
     code = main(["run", str(log), "--out", str(out), "--backend", "kf", "--quiet"])
     assert code == 2
     assert "--force" in capsys.readouterr().err
+
+
+def test_run_takes_noise_parameters_and_records_them(demo_dir, tmp_path):
+    """``--noise-param`` reaches the back-end's model and ``estimator_params.json`` records what
+    was used; without it the run reproduces the demo's estimates. The rows before the first
+    position measurement (flagged unobserved) carry the first-state prior, whose velocity σ is
+    ``init_sigma_vel`` itself."""
+    from factors import FLAG_UNOBSERVED, NoiseParams
+    from propsense.io.tables import read_table
+    from propsense.records import ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS
+
+    log = demo_dir / "logs" / "lateral_sweep"
+    fe = demo_dir / "runs" / "lateral_sweep" / "frontend_cc"
+    same, wider = tmp_path / "same", tmp_path / "wider"
+    base = ["run", str(log), "--backend", "kf", "--frontend-dir", str(fe), "--quiet"]
+    assert main(base + ["--out", str(same)]) == 0
+    assert main(base + ["--out", str(wider), "--noise-param", "init_sigma_vel=2.5", "--noise-param", "q_vel=0.01"]) == 0
+
+    def estimates(d):
+        return read_table(d / "estimates_kf.csv", ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS)
+
+    ref, a, b = estimates(demo_dir / "runs" / "lateral_sweep"), estimates(same), estimates(wider)
+    for c in ("px", "vx", "roll_deg", "vx_sigma"):
+        np.testing.assert_array_equal(a[c], ref[c])
+    prior = (a["flag"] & FLAG_UNOBSERVED) > 0
+    assert prior.any() and np.array_equal(prior, (b["flag"] & FLAG_UNOBSERVED) > 0)
+    np.testing.assert_allclose(a["vx_sigma"][prior], NoiseParams().init_sigma_vel, rtol=1e-12)
+    np.testing.assert_allclose(b["vx_sigma"][prior], 2.5, rtol=1e-12)
+    assert np.all(b["vx_sigma"][~prior] > a["vx_sigma"][~prior])  # more process noise on v: never less σ
+    used = json.loads((wider / "estimator_params.json").read_text())
+    assert used["lag_s"] == 1.0 and used["noise"]["q_vel"] == 0.01 and used["noise"]["init_sigma_vel"] == 2.5
+    assert json.loads((same / "estimator_params.json").read_text())["noise"]["q_vel"] == NoiseParams().q_vel
+
+
+@pytest.mark.parametrize("item,says", [("q_vell=0.01", "q_vel"), ("q_vel=fast", "not a number"),
+                                       ("q_vel=-1", "q_vel must be a finite number >= 0"),
+                                       ("sigma_bz=0", "sigma_bz must be a finite number > 0"),
+                                       ("pos_scatter_min_points=2.5", "not an integer")])
+def test_run_refuses_a_bad_noise_parameter_in_one_line(demo_dir, tmp_path, capsys, item, says):
+    log = demo_dir / "logs" / "lateral_sweep"
+    code = main(["run", str(log), "--out", str(tmp_path / "o"), "--backend", "kf", "--quiet", "--noise-param", item])
+    err = capsys.readouterr().err
+    assert code == 2 and says in err and "--noise-param" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "o" / "estimates_kf.csv").exists()
