@@ -7,6 +7,7 @@ Usage (simulate and run the frontend once per log first, see README "Estimators"
     .venv/bin/python bench/tune_estimators.py fit LOG FE_DIR           # the frontend's position-error model
     .venv/bin/python bench/tune_estimators.py disagreement LOG FE_DIR [LOG FE_DIR ...]  # its range-disagreement κ
     .venv/bin/python bench/tune_estimators.py rates LOG FE_DIR [LOG FE_DIR ...]  # the body-rate noise densities
+    .venv/bin/python bench/tune_estimators.py rescale LOG FE_DIR [LOG FE_DIR ...]  # NEES under constant σ factors
 
 ``calibrate`` compares the frontend's measurements with the ground truth: the position
 residual whitened by the frontend's own covariance (per world axis, along the camera ray and
@@ -29,7 +30,10 @@ defaults (``--old`` for the first, synthetic-data tuning, ``--previous`` for the
 set before the measurement-bias states; ``--lag`` the fixed-lag window, 0.5 s) and prints RMSE per axis and the
 NEES figures exactly as ``eval.sequence.evaluate_state`` computes them (6-D position-velocity
 NEES with the full covariance, ``eval.metrics.nees_full``, share inside the two-sided 95 %
-χ²(6) band), the shares below and above the band and e/σ per component.
+χ²(6) band), the shares below and above the band and e/σ per component. ``rescale`` does the
+same, then the NEES in band again with every position σ and every velocity σ multiplied by
+constants (a grid, mean over the flights given; :func:`nees_in_band_rescaled`): how far a
+constant re-scaling of the covariance could take the consistency figure.
 
 Tuning is done on the tuning flights only (the ``validation`` scenario's seeds 0 and 100–103 and,
 since session 9, ``validation_far`` / ``validation_gusty`` / ``validation_dash`` seeds 0 and 1);
@@ -55,8 +59,9 @@ from eval import metrics as M
 from eval.sequence import STATE_COMPONENTS, evaluate_rpm, evaluate_state
 from eval.truth import GroundTruth, interp_inside
 from propsense.errors import run_script
-from propsense.estimation import backend_file_stem, run_backend
+from propsense.estimation import backend_file_stem, noise_params_from_items, run_backend
 from propsense.flightlog import FlightLog
+from propsense.records import pv_covariance
 from propsense.frames import GRAVITY_WORLD, quat_to_rotmat, slerp_quat
 from propsense.io.tables import read_table
 from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS, cov_from_upper
@@ -763,7 +768,27 @@ def run_all(seq: Sequence, noise: factors.NoiseParams, backends=("kf", "fixed-la
         r = evaluate_state(backend_file_stem(b), run.estimates, seq.gt, seq.t_start_s)
         res[b] = r
         res[b].wall_s = time.perf_counter() - start
+        # the position–velocity covariance of each evaluated sample (for ``rescale``)
+        est = run.estimates[run.estimates["t_s"] >= seq.t_start_s + M.WARMUP_S]
+        res[b].pv_cov = pv_covariance(est)[np.searchsorted(est["t_s"].astype(float), r.t_s)]
     return res
+
+
+RESCALE_POSITION = (0.8, 0.9, 1.0, 1.1, 1.2, 1.3)
+RESCALE_VELOCITY = (0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1)
+
+
+def nees_in_band_rescaled(error6: np.ndarray, cov6: np.ndarray, scale) -> float:
+    """Share [%] of the samples whose 6-D position–velocity NEES is inside the 95 % χ²(6) band
+    when every covariance is D C D, D = diag(``scale``) (a factor on each component's σ): what
+    re-scaling the σ's by constants, after the fact, could reach. Samples with a non-finite
+    error or covariance are left out, as ``eval.sequence.evaluate_state`` does."""
+    D = np.asarray(scale, float)
+    ok = np.all(np.isfinite(error6), 1) & np.all(np.isfinite(cov6.reshape(len(cov6), -1)), 1)
+    e, C = error6[ok], cov6[ok] * np.outer(D, D)[None]
+    nees = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[:, :, None])[:, :, 0])
+    lo, hi = M.chi2_band(6)
+    return 100.0 * float(np.mean((nees >= lo) & (nees <= hi))) if len(nees) else float("nan")
 
 
 def format_results(name: str, res: dict) -> str:
@@ -810,7 +835,8 @@ def measurer_parameters_used(ap: argparse.ArgumentParser, items: list[str], used
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("command", choices=("calibrate", "evaluate", "fit", "disagreement", "rates"), help="what to do")
+    ap.add_argument("command", choices=("calibrate", "evaluate", "fit", "disagreement", "rates", "rescale"),
+                    help="what to do")
     ap.add_argument("pairs", nargs="+", help="LOG_DIR FE_DIR pairs (flight log, its frontend output)")
     ap.add_argument("--old", action="store_true", help="use the first (synthetic-data) defaults")
     ap.add_argument("--previous", action="store_true",
@@ -838,8 +864,8 @@ def main(argv=None) -> int:
     if len(args.pairs) % 2:
         ap.error("give LOG_DIR FE_DIR pairs")
     noise = OLD_NOISE if args.old else PREVIOUS_NOISE if args.previous else factors.NoiseParams()
-    if args.set:
-        noise = dataclasses.replace(noise, **{k: float(v) for k, v in (s.split("=", 1) for s in args.set)})
+    noise = noise_params_from_items(args.set, base=noise, option="--set")
+    rescaled: dict[str, list[dict]] = {}
     # drag_per_s None: each log's vehicle gives it (NoiseParams.for_vehicle)
     print("NoiseParams:", ", ".join(f"{f.name}={getattr(noise, f.name):g}" if getattr(noise, f.name) is not None
                                     else f"{f.name}=the vehicle's" for f in dataclasses.fields(noise)))
@@ -886,7 +912,20 @@ def main(argv=None) -> int:
         else:
             res = run_all(seq, noise, tuple(args.backends.split(",")), lag_s=args.lag)
             print(format_results(seq.name, res))
+            if args.command == "rescale":
+                for b, r in res.items():
+                    rescaled.setdefault(b, []).append(
+                        {(sp, sv): nees_in_band_rescaled(r.error[:, :6], r.pv_cov, [sp] * 3 + [sv] * 3)
+                         for sp in RESCALE_POSITION for sv in RESCALE_VELOCITY})
         sys.stdout.flush()
+    for b, per_flight in rescaled.items():
+        grid = {key: float(np.mean([f[key] for f in per_flight])) for key in per_flight[0]}
+        best = max(grid, key=grid.get)
+        print(f"{b}: NEES in band [%], mean over {len(per_flight)} flight(s), with every position σ times sp and "
+              f"every velocity σ times sv (1, 1: as estimated); best {grid[best]:.1f} % at sp {best[0]:g}, sv {best[1]:g}")
+        print("   sp \\ sv " + " ".join(f"{sv:6g}" for sv in RESCALE_VELOCITY))
+        for sp in RESCALE_POSITION:
+            print(f"  {sp:8g} " + " ".join(f"{grid[(sp, sv)]:6.1f}" for sv in RESCALE_VELOCITY))
     return 0
 
 

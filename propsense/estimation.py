@@ -246,34 +246,35 @@ def run_backend(
     return EstimationRun(backend, estimates, time.perf_counter() - start, steps)
 
 
-def noise_params_from_items(items) -> "factors.NoiseParams":  # noqa: F821
-    """The estimators' noise parameters from ``NAME=VALUE`` items (``--noise-param``): the defaults
-    (``factors.NoiseParams``, README "Estimators") with each named field set, converted to its
-    type. Raises :class:`ConfigError` naming the item and the fix for an unknown name, a value
-    that is not a number, or one the parameters refuse (negative, zero for a divisor)."""
+def noise_params_from_items(items, base=None, option: str = "--noise-param") -> "factors.NoiseParams":  # noqa: F821
+    """The estimators' noise parameters from ``NAME=VALUE`` items (``--noise-param``): ``base``
+    (default: the defaults, ``factors.NoiseParams``, README "Estimators") with each named field
+    set, converted to its type. Raises :class:`ConfigError` naming ``option``, the item and the
+    fix for an unknown name, a value that is not a number, or one the parameters refuse
+    (negative, zero for a divisor)."""
     from dataclasses import fields, replace
 
     import factors
 
     from .errors import ConfigError
 
-    defaults = factors.NoiseParams()
+    defaults = base if base is not None else factors.NoiseParams()
     kinds = {f.name: f.type for f in fields(defaults)}
     values = {}
     for item in items:
         name, sep, text = item.partition("=")
         name, text = name.strip(), text.strip()
         if not sep or name not in kinds:
-            raise ConfigError(f"--noise-param {item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(kinds))}")
+            raise ConfigError(f"{option} {item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(kinds))}")
         try:
             values[name] = int(text) if kinds[name] == "int" else float(text)
         except ValueError:
             kind = "an integer" if kinds[name] == "int" else "a number"
-            raise ConfigError(f"--noise-param {name}: {text!r} is not {kind}") from None
+            raise ConfigError(f"{option} {name}: {text!r} is not {kind}") from None
     try:
         return replace(defaults, **values)
     except ValueError as e:
-        raise ConfigError(f"--noise-param: {e}") from None
+        raise ConfigError(f"{option}: {e}") from None
 
 
 def noise_params_record(noise, vehicle, lag_s: float) -> dict:
