@@ -217,3 +217,20 @@ def test_disagreement_scan_peaks_at_the_scale_the_errors_were_drawn_with():
     se = 100 * np.sqrt(0.01 * 0.99 / n)
     assert abs(best["tails_pct"] - 1.0) < 4 * se
     assert scan[0]["tails_pct"] > best["tails_pct"] + 4 * se  # too small a κ leaves the tails
+
+
+def test_rescaled_nees_share_finds_the_covariance_scale():
+    """Errors drawn from C, reported with the velocity σ's twice too large: in band on ~95 % of
+    the samples at a velocity factor of 0.5 (sampling spread at n = 20000: ±0.3 points), fewer
+    at 1 (σ too large: NEES too small) and at 0.35 (too small), and a non-finite sample is left out."""
+    rng = np.random.default_rng(3)
+    n = 20000
+    A = rng.normal(size=(n, 6, 6)) * 0.3
+    C = A @ A.transpose(0, 2, 1) + np.eye(6)[None] * 0.5
+    e = np.einsum("nij,nj->ni", np.linalg.cholesky(C), rng.normal(size=(n, 6)))
+    D = np.array([1, 1, 1, 2, 2, 2.0])
+    reported = C * np.outer(D, D)[None]
+    e[0] = np.nan
+    share = {sv: tune.nees_in_band_rescaled(e, reported, [1, 1, 1, sv, sv, sv]) for sv in (0.35, 0.5, 1.0)}
+    assert abs(share[0.5] - 95.0) < 1.0
+    assert share[1.0] < share[0.5] - 2.0 and share[0.35] < share[0.5] - 2.0
