@@ -208,6 +208,17 @@ class _Fields:
         return _Fields(self.get(key), self._name(key), self.path)
 
 
+def split_assignment(item: str, names, option: str) -> tuple[str, str]:
+    """``NAME=VALUE`` from a command-line option (``--param``, ``--measure-param``,
+    ``--noise-param``) as (name, value text), both stripped; a :class:`ConfigError` naming
+    ``option`` and listing the accepted ``names`` when it is not of that form or the name is unknown."""
+    name, sep, text = item.partition("=")
+    name = name.strip()
+    if not sep or name not in names:
+        raise ConfigError(f"{option} {item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(names))}")
+    return name, text.strip()
+
+
 def parse_meta(data: dict, path: Path) -> FlightLogMeta:
     """Validate a parsed meta.toml mapping into a :class:`FlightLogMeta`."""
     root = _Fields(data, "", path)

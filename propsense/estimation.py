@@ -256,16 +256,14 @@ def noise_params_from_items(items, base=None, option: str = "--noise-param") -> 
 
     import factors
 
+    from .config import split_assignment
     from .errors import ConfigError
 
     defaults = base if base is not None else factors.NoiseParams()
     kinds = {f.name: f.type for f in fields(defaults)}
     values = {}
     for item in items:
-        name, sep, text = item.partition("=")
-        name, text = name.strip(), text.strip()
-        if not sep or name not in kinds:
-            raise ConfigError(f"{option} {item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(kinds))}")
+        name, text = split_assignment(item, kinds, option)
         try:
             values[name] = int(text) if kinds[name] == "int" else float(text)
         except ValueError:

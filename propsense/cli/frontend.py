@@ -7,6 +7,7 @@ import logging
 from dataclasses import fields
 from pathlib import Path
 
+from ..config import split_assignment
 from ..errors import ConfigError, PropsenseError
 from ..flightlog import FlightLog, prepare_output_dir
 
@@ -66,13 +67,10 @@ def _config_from_args(args):
     if args.rpm_method == "paper":
         values["rpm_roi"] = "outer_quadrant"  # the paper's one sub-quadrant (overridable by --param)
     for item in args.param:
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or name not in types:
-            raise ConfigError(f"--param {item!r}: expected NAME=VALUE with NAME one of {', '.join(types)}")
+        name, text = split_assignment(item, types, "--param")
         kind = types[name] if isinstance(types[name], str) else types[name].__name__
         try:
-            values[name] = int(text) if kind == "int" else float(text) if kind == "float" else text.strip()
+            values[name] = int(text) if kind == "int" else float(text) if kind == "float" else text
         except ValueError:
             raise ConfigError(f"--param {name}: {text!r} is not a valid {kind}") from None
     return FrontendConfig(**values)
@@ -89,10 +87,7 @@ def _measurer_options_from_args(items: list[str]) -> dict:
                 if isinstance(prm.default, (bool, int, float, tuple))}
     out = {}
     for item in items:
-        name, sep, text = item.partition("=")
-        name, text = name.strip(), text.strip()
-        if not sep or name not in defaults:
-            raise ConfigError(f"--measure-param {item!r}: expected NAME=VALUE with NAME one of {', '.join(sorted(defaults))}")
+        name, text = split_assignment(item, defaults, "--measure-param")
         default = defaults[name]
         try:
             if isinstance(default, bool):
