@@ -926,6 +926,9 @@ def main(argv=None) -> int:
         print("   sp \\ sv " + " ".join(f"{sv:6g}" for sv in RESCALE_VELOCITY))
         for sp in RESCALE_POSITION:
             print(f"  {sp:8g} " + " ".join(f"{grid[(sp, sv)]:6.1f}" for sv in RESCALE_VELOCITY))
+        own = [max(f.values()) for f in per_flight]
+        print(f"   each flight at its own best (sp, sv) of the grid: {np.mean(own):.1f} % on the mean ("
+              + ", ".join(f"{x:.1f}" for x in own) + ")")
     return 0
 
 
