@@ -224,6 +224,8 @@ class FixedLagEstimator(_Estimator):
         # the same linear factors as a chain, for the read-out's marginal covariances
         self._chain = WindowChain(state_layout(self.model, self.noise).dim)
         self._step_constants = torque_constants(self.model, self.noise)
+        # chunks whose newest state came from iSAM2's calls instead of the root conditional
+        self.newest_state_fallbacks = 0
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
@@ -392,6 +394,7 @@ class FixedLagEstimator(_Estimator):
             state = gaussian_from_conditional(conditional.R(), conditional.d(), x_lin)
             if state is not None:
                 return state
+        self.newest_state_fallbacks += 1
         return (np.asarray(self.smoother.calculateEstimateVector(k), float),
                 np.ascontiguousarray(self.smoother.marginalCovariance(k), float))
 

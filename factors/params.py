@@ -8,6 +8,7 @@ on the simulator's *validation* scenario only (see README, section "Estimators")
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -366,16 +367,19 @@ class NoiseParams:
     accel_bias_sigma: float = 0.0
     accel_bias_tau_s: float = 1.0
 
-    # Divisors (a variance's square root, an inertia, a prior's width): 0 would divide by zero.
-    _POSITIVE = ("inertia_xx_kg_m2", "inertia_yy_kg_m2", "init_sigma_pos_m", "init_sigma_vel", "init_sigma_bz",
+    # Divisors (a process-noise density the graphs whiten by, a σ, an inertia, a prior's width):
+    # 0 would divide by zero; and the position-covariance scales, at 0 of which every frontend
+    # covariance would silently give way to the fallback model.
+    _POSITIVE = ("q_pos", "q_vel", "q_bz", "q_bz_torque", "q_rate", "q_rate_blind", "q_torque_bias", "q_rate_windowed",
+                 "inertia_xx_kg_m2", "inertia_yy_kg_m2", "init_sigma_pos_m", "init_sigma_vel", "init_sigma_bz",
                  "init_sigma_rate", "init_sigma_torque_bias", "sigma_unit_norm", "sigma_bz", "sigma_lat_m",
-                 "sigma_window_rate")
+                 "sigma_depth_per_m2", "sigma_window_rate", "pos_cov_scale", "pos_cov_lateral_scale")
 
     def __post_init__(self):
         """Refuse a value no model can use, naming the field: every parameter is a variance
-        density, a σ, a time constant, a scale or a count, finite and ≥ 0 (> 0 for the divisors
-        in ``_POSITIVE``, an integer ≥ 1 for ``pos_scatter_min_points``; ``drag_per_s`` may be
-        None: the vehicle's)."""
+        density, a σ, a time constant, a scale or a count, a finite real number ≥ 0 (> 0 for
+        ``_POSITIVE``; 0 switches the others' term off), stored as a float; an integer ≥ 1 for
+        ``pos_scatter_min_points``; ``drag_per_s`` may be None: the vehicle's."""
         for f in fields(self):
             value = getattr(self, f.name)
             if f.name == "drag_per_s" and value is None:
@@ -383,14 +387,14 @@ class NoiseParams:
             if f.name == "pos_scatter_min_points":
                 if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                     raise ValueError(f"NoiseParams.{f.name} must be an integer >= 1, got {value!r}")
+                object.__setattr__(self, f.name, int(value))  # a plain int (numpy's does not go to JSON)
                 continue
-            try:
-                number = float(value)
-            except (TypeError, ValueError):
-                raise ValueError(f"NoiseParams.{f.name} must be a number, got {value!r}") from None
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"NoiseParams.{f.name} must be a number, got {value!r}")
             positive = f.name in self._POSITIVE
-            if not (math.isfinite(number) and (number > 0 if positive else number >= 0)):
+            if not (math.isfinite(value) and (value > 0 if positive else value >= 0)):
                 raise ValueError(f"NoiseParams.{f.name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
+            object.__setattr__(self, f.name, float(value))
 
     @property
     def accel_bias(self) -> bool:

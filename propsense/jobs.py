@@ -84,14 +84,15 @@ def run_estimators(
     import factors
 
     noise = noise if noise is not None else factors.NoiseParams()
+    for backend in backends:
+        if backend not in BACKENDS:
+            raise PropsenseError(f"unknown backend '{backend}'; choose from {', '.join(BACKENDS)} or all")
     rpm, det, meas = load_frontend_outputs(fe_dir)
     observer = log.observer()
     timing = {}
     (Path(seq_dir) / ESTIMATOR_PARAMS_FILE).write_text(
         json.dumps(noise_params_record(noise, log.meta.vehicle, lag_s), indent=2) + "\n")
     for backend in backends:
-        if backend not in BACKENDS:
-            raise PropsenseError(f"unknown backend '{backend}'; choose from {', '.join(BACKENDS)} or all")
         bar = _Progress(f"{log.name}: {backend}", len(meas), enabled=progress)
         with bar:
             run = run_backend(backend, log.meta, observer, rpm, det, meas, lag_s=lag_s, noise=noise,

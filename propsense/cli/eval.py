@@ -8,6 +8,7 @@ from pathlib import Path
 from ..errors import PropsenseError
 from ..estimation import BACKENDS, noise_params_from_items
 from ..flightlog import FlightLog, prepare_output_dir
+from .run import add_noise_param_argument
 
 NAME = "eval"
 HELP = "evaluate propsense against ground truth on one or more flight logs"
@@ -36,8 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lag", type=float, default=1.0, help="fixed-lag smoother window [s] (default: 1.0)")
     p.add_argument("--detectors", default="cc,hdbscan", help="comma-separated detectors (default: cc,hdbscan)")
     p.add_argument("--backends", default=",".join(BACKENDS), help=f"comma-separated back-ends (default: {','.join(BACKENDS)})")
-    p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="set one of the estimators' noise parameters, e.g. --noise-param q_vel=0.01 (repeatable)")
+    add_noise_param_argument(p)
     p.add_argument("--no-video", action="store_true", help="do not write the annotated MP4")
     p.add_argument("--reuse", action="store_true", help="reuse frontend outputs already under --out/runs")
     p.add_argument("--force", action="store_true", help="overwrite a report already in --out")

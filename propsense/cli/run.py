@@ -18,13 +18,21 @@ estimator back-ends, writing into --out:
                             each with a 1-sigma column (px_sigma, ...), and flag
   estimates_<backend>.tum   TUM trajectory (t x y z qx qy qz qw, yaw set to 0) for evo
   frontend_<detector>/      the frontend outputs used (rpm.csv, detections.csv, measurements.csv)
+  estimator_params.json     the noise parameters and the lag the back-ends used
 Back-ends: kf (the paper's coupled Kalman filters, causal RPM), fixed-lag (iSAM2 fixed-lag
 smoother, causal RPM; written values are smoothed), batch (whole-log smoothing,
 centre-stamped RPM). File names use fixed_lag for fixed-lag.
-  estimator_params.json     the noise parameters and lag the back-ends used
 The estimators' noise parameters (factors.NoiseParams, the same for every back-end; README,
 "Estimators") take --noise-param NAME=VALUE, e.g. --noise-param q_vel=0.01 (repeatable).
 """
+
+
+def add_noise_param_argument(p: argparse.ArgumentParser) -> None:
+    """``--noise-param NAME=VALUE`` (repeatable), for ``run`` and ``eval``; parsed by
+    :func:`propsense.estimation.noise_params_from_items`."""
+    p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set one of the estimators' noise parameters (factors.NoiseParams; an unknown NAME lists "
+                        "them all), e.g. --noise-param q_vel=0.01 (repeatable)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -35,8 +43,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--detector", default="cc", choices=["cc", "hdbscan"], help="propeller detector (default: cc)")
     p.add_argument("--frontend-dir", type=Path, default=None,
                    help="reuse frontend outputs from this directory instead of running the frontend")
-    p.add_argument("--noise-param", action="append", default=[], metavar="NAME=VALUE",
-                   help="set one of the estimators' noise parameters, e.g. --noise-param q_vel=0.01 (repeatable)")
+    add_noise_param_argument(p)
     p.add_argument("--force", action="store_true", help="overwrite estimates already in --out")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 

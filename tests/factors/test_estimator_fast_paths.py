@@ -391,8 +391,9 @@ def test_fixed_lag_newest_state_is_isam2s_estimate_and_marginal(flight, noise):
     R δ = d (x_lin + R⁻¹d, R⁻¹R⁻ᵀ), are iSAM2's calculateEstimateVector and
     marginalCovariance of it, chunk by chunk (through gaps, relinearisations and read-outs).
     The two are the same solve up to rounding (iSAM2 back-substitutes the tree and inverts the
-    information RᵀR, squaring R's condition number; measured ≤ 1e-12 σ here); taken from a
-    stale or wrong conditional they would be off by a visible part of σ."""
+    information RᵀR, squaring R's condition number; measured ≤ 1e-12 σ here, held to 1e-7 σ);
+    taken from a stale or wrong conditional they would be off by a visible part of σ. Every chunk
+    takes the conditional's path (no fallback to iSAM2's calls)."""
     from factors import FixedLagEstimator
 
     fl, inputs = flight
@@ -400,6 +401,7 @@ def test_fixed_lag_newest_state_is_isam2s_estimate_and_marginal(flight, noise):
     for inp in inputs:
         est.push(inp)
         k = est.k - 1
+        assert est.newest_state_fallbacks == 0, k  # the conditional's path, not iSAM2's calls
         x = np.asarray(est.smoother.calculateEstimateVector(k))
         C = np.asarray(est.smoother.marginalCovariance(k))
         sigma = np.sqrt(np.diag(C))
@@ -409,11 +411,12 @@ def test_fixed_lag_newest_state_is_isam2s_estimate_and_marginal(flight, noise):
 
 @pytest.mark.parametrize("noise", [NoiseParams(), sf.synthetic_noise()], ids=["bias", "synthetic"])
 def test_fixed_lag_reads_out_the_windows_exact_solution(flight, noise):
-    """The smoothed states read out are the exact solution of the window's linear system at
-    the moment they are read (its factors solved afresh), although iSAM2 back-substitutes
-    only when asked and the chunks in between take the newest state from the root alone.
-    Stale states (a wildfire threshold that stops the back-substitution, or a replaced clique
-    missed) would be off by a sizeable part of their σ; rounding is ~1e-6 of it."""
+    """The states read out are the exact solution of the window's linear system at the moment
+    they are read (its factors solved afresh by QR), although iSAM2 back-substitutes only when
+    asked and the chunks in between take the newest state from the root alone: every state
+    vector to 1e-8 (rounding is ~1e-12 here) and the rows written from them. A replaced clique
+    left out of the back-substitution, or a wildfire threshold that stops it (1e9), fails this;
+    GTSAM's default 1e-3 happens to leave this flight's states exact too."""
     import gtsam
 
     from factors import FixedLagEstimator
@@ -428,13 +431,15 @@ def test_fixed_lag_reads_out_the_windows_exact_solution(flight, noise):
         lin_point = est.smoother.getLinearizationPoint()
         exact = est.smoother.getFactors().linearize(lin_point).optimize(gtsam.EliminateQR)
         keys = [key for key, t_s, _ in est._pending if t_s <= until_t]
+        states = {key: np.asarray(est.smoother.calculateEstimateVector(key)) for key in keys}
         emit(until_t)
         rows = est.smoothed[n:]
         assert len(rows) == len(keys)
         for key, row in zip(keys, rows):
             x = np.asarray(lin_point.atVector(key)) + np.asarray(exact.at(key))
+            np.testing.assert_allclose(states[key], x, rtol=0, atol=1e-8, err_msg=str(key))
             for i, c in enumerate(("px", "py", "pz", "vx", "vy", "vz")):
-                assert abs(row[c] - x[i]) <= 1e-4 * row[c + "_sigma"], (key, c)
+                assert abs(row[c] - x[i]) <= 1e-8, (key, c)
         checked.extend(keys)
 
     est._emit = spy

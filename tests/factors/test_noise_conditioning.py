@@ -364,13 +364,17 @@ def test_a_measurement_row_of_another_dtype_is_refused_with_the_dtype_named():
 
 
 @pytest.mark.parametrize("field,value,says", [
-    ("q_vel", -1e-3, ">= 0"), ("pos_cov_scale", float("nan"), ">= 0"), ("sigma_bz", 0.0, "> 0"),
-    ("init_sigma_pos_m", -1.0, "> 0"), ("pos_scatter_min_points", 0, "integer >= 1"),
-    ("pos_scatter_min_points", 2.5, "integer >= 1"), ("drag_per_s", -0.1, ">= 0"), ("q_bz", "fast", "a number")])
+    ("q_vel", -1e-3, "> 0"), ("q_vel", 0.0, "> 0"), ("pos_cov_scale", float("nan"), "> 0"), ("sigma_bz", 0.0, "> 0"),
+    ("init_sigma_pos_m", -1.0, "> 0"), ("sigma_depth_per_m2", 0.0, "> 0"), ("pos_scatter_min_points", 0, "integer >= 1"),
+    ("pos_scatter_min_points", 2.5, "integer >= 1"), ("drag_per_s", -0.1, ">= 0"), ("rpm_gate_ratio", -1.0, ">= 0"),
+    ("q_bz", "3", "a number"), ("q_bz", True, "a number")])
 def test_noise_params_refuse_values_no_model_can_use(field, value, says):
-    """A negative density or σ, NaN, a zero divisor or a fractional count is refused when the
-    parameters are made, naming the field, instead of reaching the filters as silent garbage;
-    0 stays allowed where it switches a term off, and drag None means the vehicle's."""
+    """A negative density or σ, NaN, a zero divisor (a process-noise density the graphs whiten
+    by), a fractional count or a non-number is refused when the parameters are made, naming the
+    field, instead of reaching the filters as a crash or silent garbage; 0 stays allowed where it
+    switches a term off, drag None means the vehicle's, and numpy numbers are stored plainly."""
     with pytest.raises(ValueError, match=f"NoiseParams.{field} must be .*{re.escape(says)}"):
         NoiseParams(**{field: value})
-    NoiseParams(q_vel=0.0, accel_bias_sigma=0.0, robust_huber_k=0.0, drag_per_s=None, pos_scatter_min_points=1)
+    off = NoiseParams(q_thrust_partial=0.0, accel_bias_sigma=0.0, robust_huber_k=0.0, pos_bias_scale=0.0, drag_per_s=None,
+                      pos_scatter_min_points=np.int64(1), q_vel=np.float32(0.5))
+    assert type(off.pos_scatter_min_points) is int and type(off.q_vel) is float

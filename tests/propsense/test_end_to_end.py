@@ -91,7 +91,7 @@ def test_run_takes_noise_parameters_and_records_them(demo_dir, tmp_path):
 
 
 @pytest.mark.parametrize("item,says", [("q_vell=0.01", "q_vel"), ("q_vel=fast", "not a number"),
-                                       ("q_vel=-1", "q_vel must be a finite number >= 0"),
+                                       ("q_vel=-1", "q_vel must be a finite number > 0"),
                                        ("sigma_bz=0", "sigma_bz must be a finite number > 0"),
                                        ("pos_scatter_min_points=2.5", "not an integer")])
 def test_run_refuses_a_bad_noise_parameter_in_one_line(demo_dir, tmp_path, capsys, item, says):
@@ -100,3 +100,12 @@ def test_run_refuses_a_bad_noise_parameter_in_one_line(demo_dir, tmp_path, capsy
     err = capsys.readouterr().err
     assert code == 2 and says in err and "--noise-param" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "o" / "estimates_kf.csv").exists()
+
+
+def test_eval_refuses_a_bad_noise_parameter_before_any_work(tmp_path, capsys):
+    """eval checks --noise-param before it reads a log or makes its output directory."""
+    code = main(["eval", str(tmp_path / "no_such_log"), "--out", str(tmp_path / "report"), "--quiet",
+                 "--noise-param", "q_vel=0"])
+    err = capsys.readouterr().err
+    assert code == 2 and "NoiseParams.q_vel must be a finite number > 0" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "report").exists()
