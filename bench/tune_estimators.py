@@ -61,10 +61,10 @@ from eval.truth import GroundTruth, interp_inside
 from propsense.errors import run_script
 from propsense.estimation import backend_file_stem, noise_params_from_items, run_backend
 from propsense.flightlog import FlightLog
-from propsense.records import pv_covariance
 from propsense.frames import GRAVITY_WORLD, quat_to_rotmat, slerp_quat
 from propsense.io.tables import read_table
-from propsense.records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS, cov_from_upper
+from propsense.records import (DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS,
+                              cov_from_upper, pv_covariance)
 
 #: The first defaults (tuned on synthetic measurements), for comparison (``--old``).
 OLD_NOISE = factors.NoiseParams(

@@ -260,7 +260,8 @@ def noise_params_from_items(items, base=None, option: str = "--noise-param") -> 
     from .errors import ConfigError
 
     defaults = base if base is not None else factors.NoiseParams()
-    kinds = {f.name: f.type for f in fields(defaults)}
+    # the field's declared type, a string under postponed annotations
+    kinds = {f.name: "int" if f.type in ("int", int) else "float" for f in fields(defaults)}
     values = {}
     for item in items:
         name, text = split_assignment(item, kinds, option)
