@@ -106,15 +106,27 @@ def _caption(key: str) -> str:
     return key
 
 
+def _estimator_params_text(params: dict | None) -> str:
+    """The report's note of a sequence's estimator parameters: the fixed-lag window and the noise
+    parameters set away from the defaults (``propsense run --noise-param``)."""
+    if params is None:
+        return "not recorded"
+    lag = "" if params["lag_s"] is None else f"lag {params['lag_s']:g} s; "
+    changed = params["changed_from_defaults"]
+    return lag + ("default noise parameters" if not changed else
+                  "noise: " + ", ".join(f"`{k}` = {v:g}" for k, v in sorted(changed.items())))
+
+
 def _markdown(results, summary, paths: ReportPaths, val: SequenceResult, agg_names, validation_name) -> str:
     out = paths.out_dir
     lines = [
         "# propsense evaluation report", "",
         f"Generated {datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')} for {len(results)} sequence(s).", "",
-        "| sequence | flight log | run directory | evaluated span [s] |", "|---|---|---|---:|",
+        "| sequence | flight log | run directory | evaluated span [s] | estimators |", "|---|---|---|---:|---|",
     ]
     for r in results:
-        lines.append(f"| {r.name} | `{r.log_dir}` | `{r.run_dir}` | {r.t_start_s + WARMUP_S:.2f} – {r.t_end_s:.2f} |")
+        lines.append(f"| {r.name} | `{r.log_dir}` | `{r.run_dir}` | {r.t_start_s + WARMUP_S:.2f} – {r.t_end_s:.2f} "
+                     f"| {_estimator_params_text(r.estimator_params)} |")
     lines += [
         "",
         f"Aggregates (mean ± std, ddof 0) are over: {', '.join(agg_names)}"

@@ -187,6 +187,9 @@ class SequenceResult:
     truth_rpm: np.ndarray  # (N, n_motors)
     motor_ids: list[int]
     notes: list[str] = field(default_factory=list)
+    #: the estimators' fixed-lag window and the noise parameters set away from the defaults
+    #: (``estimator_params.json``; None for a run directory without it)
+    estimator_params: dict | None = None
 
     def to_summary(self) -> dict:
         """This sequence's entry of ``summary.json`` (see :mod:`eval.summary`)."""
@@ -414,6 +417,20 @@ def evaluate_recall(detector: str, det: np.ndarray, gt: GroundTruth, t_start_s: 
 # --------------------------------------------------------------------------- sequence
 
 
+def _read_estimator_params(run_dir: Path) -> dict | None:
+    """``estimator_params.json`` of a run directory as {"lag_s": x, "changed_from_defaults":
+    {name: value}} (None when absent: a run before the file was written)."""
+    path = run_dir / "estimator_params.json"
+    if not path.is_file():
+        return None
+    data = _read_json(path)
+    changed = data.get("changed_from_defaults", {})
+    if not isinstance(changed, dict):
+        raise FormatError("field 'changed_from_defaults' must be an object of name: value", path)
+    return {"lag_s": _number(data, "lag_s", path),
+            "changed_from_defaults": {str(k): _number(changed, k, path) for k in changed}}
+
+
 def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResult:
     """Everything ``summary.json`` and the figures need for one sequence, from files only.
 
@@ -468,6 +485,7 @@ def evaluate_sequence(log_dir: str | Path, run_dir: str | Path) -> SequenceResul
         rpm=rpm_results, state=state, recall=recall, timing=timing, measurements=measurements,
         truth_t_s=tt.t_s, truth_target_p=tt.p, truth_observer_p=gt.observer.position_at(tt.t_s),
         truth_rpm_t_s=gt.rpm.t_s, truth_rpm=gt.rpm.rpm, motor_ids=list(gt.motor_ids), notes=notes,
+        estimator_params=_read_estimator_params(run_dir),
     )
 
 

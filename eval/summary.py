@@ -10,7 +10,8 @@ Contract (README, "Evaluation")::
         "measurements": {DETECTOR: {"bz_err_median_deg": x, "bz_err_p95_deg": x,
                              METHOD + "_err_median_m": [x, y, z], METHOD + "_err_p95_m": [x, y, z],
                              "yaw_err_median_deg": x, "yaw_err_p95_deg": x, ...}},
-        "timing": {"events": n, "duration_s": x, "frontend_s": x, BACKEND + "_s": x}}},
+        "timing": {"events": n, "duration_s": x, "frontend_s": x, BACKEND + "_s": x},
+        "estimator_params": {"lag_s": x, "changed_from_defaults": {NAME: x}}}},   (when recorded)
      "aggregate": {"rpm": {DETECTOR: {KEY: {"mean": x, "std": x}}},
                    "state": {BACKEND: {KEY: {"mean": ..., "std": ...}}},
                    "measurements": {DETECTOR: {KEY: {"mean": ..., "std": ...}}}}}
@@ -114,8 +115,13 @@ def sequence_entry(res: "SequenceResult") -> dict:
         timing[f"{b}_rtf"] = _num(tm.real_time_factor(s))
     if tm.stages_s:
         timing["stages_s"] = {det: {k: _num(v) for k, v in st.items()} for det, st in tm.stages_s.items()}
-    return {"rpm": rpm, "state": state, "measurements": measurements, "timing": timing, "t_start_s": _num(res.t_start_s),
-            "t_end_s": _num(res.t_end_s), "notes": list(res.notes)}
+    entry = {"rpm": rpm, "state": state, "measurements": measurements, "timing": timing, "t_start_s": _num(res.t_start_s),
+             "t_end_s": _num(res.t_end_s), "notes": list(res.notes)}
+    if res.estimator_params is not None:
+        entry["estimator_params"] = {
+            "lag_s": _num(res.estimator_params["lag_s"]),
+            "changed_from_defaults": {k: _num(v) for k, v in res.estimator_params["changed_from_defaults"].items()}}
+    return entry
 
 
 def _agg(values: list) -> dict:
@@ -266,6 +272,13 @@ def validate_summary(obj) -> None:
         for k in ("duration_s", "frontend_s") + tuple(f"{b}_s" for b in BACKENDS):
             if k in timing:
                 _check_num(timing[k], f"{w}.timing.{k}")
+        if "estimator_params" in seq:
+            ep = _check_obj(seq["estimator_params"], f"{w}.estimator_params")
+            _check_num(_require(ep, "lag_s", f"{w}.estimator_params"), f"{w}.estimator_params.lag_s")
+            changed = _check_obj(_require(ep, "changed_from_defaults", f"{w}.estimator_params"),
+                                 f"{w}.estimator_params.changed_from_defaults")
+            for k, v in changed.items():
+                _check_num(v, f"{w}.estimator_params.changed_from_defaults.{k}")
     agg = _check_obj(_require(root, "aggregate", "summary"), "aggregate")
     for part, names in (("rpm", DETECTORS), ("state", BACKENDS), ("measurements", DETECTORS)):
         sect = _check_obj(agg.get(part, {}) if part == "measurements" else _require(agg, part, "aggregate"),

@@ -277,8 +277,14 @@ def noise_params_from_items(items, base=None, option: str = "--noise-param") -> 
 
 
 def noise_params_record(noise, vehicle, lag_s: float) -> dict:
-    """The parameters a run used, for ``estimator_params.json``: every noise parameter (the drag
-    resolved from the vehicle when left to it) and the fixed-lag window."""
-    from dataclasses import asdict
+    """The parameters a run used, for ``estimator_params.json``: the fixed-lag window, every noise
+    parameter (the drag resolved from the vehicle when left to it) and, under
+    ``changed_from_defaults``, those set away from ``factors.NoiseParams()`` (the drag only when
+    it was set rather than taken from the vehicle)."""
+    from dataclasses import asdict, fields
 
-    return {"lag_s": float(lag_s), "noise": asdict(noise.for_vehicle(vehicle))}
+    import factors
+
+    defaults = factors.NoiseParams()
+    changed = {f.name: getattr(noise, f.name) for f in fields(noise) if getattr(noise, f.name) != getattr(defaults, f.name)}
+    return {"lag_s": float(lag_s), "noise": asdict(noise.for_vehicle(vehicle)), "changed_from_defaults": changed}

@@ -109,3 +109,22 @@ def test_eval_refuses_a_bad_noise_parameter_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and "NoiseParams.q_vel must be a finite number > 0" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "report").exists()
+
+
+def test_report_and_summary_say_which_estimator_parameters_ran(demo_dir, tmp_path):
+    """summary.json and report.md carry each sequence's lag and the noise parameters set away from
+    the defaults: none for the demo, the one given for an eval run with --noise-param."""
+    import eval as evaluation
+
+    demo = json.loads((demo_dir / "summary.json").read_text())
+    assert demo["sequences"]["lateral_sweep"]["estimator_params"] == {"lag_s": 1.0, "changed_from_defaults": {}}
+    assert "default noise parameters" in (demo_dir / "report.md").read_text()
+    out = tmp_path / "report"
+    code = main(["eval", str(demo_dir / "logs" / "lateral_sweep"), "--out", str(out), "--detectors", "cc",
+                 "--backends", "kf", "--no-video", "--quiet", "--lag", "0.5", "--noise-param", "q_vel=0.01"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    evaluation.validate_summary(summary)
+    assert summary["sequences"]["lateral_sweep"]["estimator_params"] == {"lag_s": 0.5,
+                                                                        "changed_from_defaults": {"q_vel": 0.01}}
+    assert "lag 0.5 s; noise: `q_vel` = 0.01" in (out / "report.md").read_text()
