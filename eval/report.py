@@ -114,7 +114,7 @@ def _estimator_params_text(params: dict | None) -> str:
     lag = "" if params["lag_s"] is None else f"lag {params['lag_s']:g} s; "
     changed = params["changed_from_defaults"]
     return lag + ("default noise parameters" if not changed else
-                  "noise: " + ", ".join(f"`{k}` = {v:g}" for k, v in sorted(changed.items())))
+                  "noise: " + ", ".join(f"`{k}` = {'—' if v is None else f'{v:g}'}" for k, v in sorted(changed.items())))
 
 
 def _markdown(results, summary, paths: ReportPaths, val: SequenceResult, agg_names, validation_name) -> str:
