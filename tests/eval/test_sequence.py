@@ -159,3 +159,21 @@ def test_measurement_errors_match_construction(fabricated, fabric):
         assert pe.median_m == pytest.approx(np.abs(off), abs=1e-6) and pe.p95_m == pytest.approx(np.abs(off), abs=1e-6)
     assert m.position["span"].valid_pct == 100.0
     assert m.position["pnp"].valid_pct == pytest.approx(80.0, abs=1.0)
+
+
+def test_estimator_params_are_read_and_a_bad_file_is_named(fabricated):
+    """A run directory's estimator_params.json reaches the result (absent: None, summary without
+    it); one that is not JSON, or whose changed parameter is not a number, is refused naming it."""
+    import json
+
+    res = evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
+    assert res.estimator_params is None and "estimator_params" not in res.to_summary()
+    path = fabricated.run_dir / "estimator_params.json"
+    path.write_text(json.dumps({"lag_s": 0.5, "noise": {"q_vel": 0.01}, "changed_from_defaults": {"q_vel": 0.01}}))
+    res = evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
+    assert res.to_summary()["estimator_params"] == {"lag_s": 0.5, "changed_from_defaults": {"q_vel": 0.01}}
+    for bad in ("{not json", json.dumps({"lag_s": 0.5, "changed_from_defaults": {"q_vel": "fast"}}),
+                json.dumps({"lag_s": 0.5, "changed_from_defaults": [1]})):
+        path.write_text(bad)
+        with pytest.raises(PropsenseError, match="estimator_params.json"):
+            evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
