@@ -266,7 +266,7 @@ class FixedLagEstimator(_Estimator):
         values, lin = gtsam.Values(), gtsam.Values()
         values.insert(self.k, x_pred)
         lin.insert(self.k, x_pred)
-        graph.add(gtsam.LinearContainerFactor(gtsam.JacobianFactor(self.k, A, b, gtsam.noiseModel.Unit.Create(len(b))), lin))
+        graph.add(gtsam.LinearContainerFactor(jacobian_factor((self.k,), (A,), -b), lin))
         self.smoother.update(graph, values, {self.k: s.t_s})
         self._chain.reset(self.k, A.T @ A)
         s.flag |= FLAG_RESET
@@ -325,7 +325,7 @@ class FixedLagEstimator(_Estimator):
                                    kf_axes=self.model.kf_linear,
                                    accel_bias=state_layout(self.model, self.noise).accel_bias is not None)
             A, b = prior_rows(self.model, self.noise, x0, x0, P0, StepArrays.from_steps([s]))
-            factor = gtsam.JacobianFactor(k, A, b, gtsam.noiseModel.Unit.Create(len(b)))
+            factor = jacobian_factor((k,), (A,), -b)
             lin.insert(k, x0)
             values.insert(k, x0)
             x_lin = x0
@@ -519,7 +519,7 @@ class BatchEstimator(_Estimator):
         x0_mean, P0 = prior
         A0, b0 = prior_rows(self.model, self.noise, X[0], x0_mean, P0, st_next_first(st))
         g = gtsam.GaussianFactorGraph()
-        g.add(gtsam.JacobianFactor(0, A0, b0, gtsam.noiseModel.Unit.Create(len(b0))))
+        g.add(jacobian_factor((0,), (A0,), -b0))
         cost = float(b0 @ b0)
         if len(st) > 1:
             blk = step_blocks(self.model, self.noise, X[:-1], X[1:], st_next)

@@ -121,10 +121,6 @@ class Block:
     b: np.ndarray  # (N, m)
 
 
-def _sqrt_info_diag(var: np.ndarray) -> np.ndarray:
-    return 1.0 / np.sqrt(var)
-
-
 # --------------------------------------------------------------------------- factor residuals
 
 
