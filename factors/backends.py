@@ -187,29 +187,19 @@ class FixedLagEstimator(_Estimator):
         self.smoothed: list = []
         self._new_smoothed = 0
         # Each step's factor is linearised at the filtered estimate and the prediction; once
-        # ``relinearize_after`` more chunks have arrived it is replaced by one linearised at
-        # the smoothed estimate (the bilinear b_z–rate terms are poor at a filtered b_z when
-        # the b_z measurements are noisy). 0 disables. ``relinearize_every`` > 1 makes the
-        # replacements in batches, every that many chunks for all the factors that have reached
-        # the age (so each is relinearised once, at an age of relinearize_after to
-        # relinearize_after + relinearize_every − 1 chunks), never on a chunk that reads
-        # smoothed states out: each replacement re-eliminates the Bayes tree from its state to
-        # the root, and a batch does that once for all. ``relinearize_again_after`` (30, session
-        # 8) replaces each factor a second time at ages 30–33, at an estimate then conditioned on
-        # 0.3 s of data: the bilinear thrust-direction terms of a fast manoeuvre are still poor
-        # after 0.1 s. Five validation seeds at lag 0.5 s, the session-8 noises: fixed-lag NEES
-        # in band 85.7 % against 85.6 (once at 8) and 86.1 (once at 30), pz / px / roll 3.40 /
-        # 2.90 cm / 2.26° against 3.48 / 2.91 / 2.32 and 3.45 / 2.94 / 2.32; the synthetic test
-        # flight with 15° normals: 2–3 times closer to the batch's converged solution; and
-        # cheaper than one pass at 30 (README, speed). A step whose state the lag reads out
-        # before the first age is relinearised just before; one whose earlier state was read out
-        # is left as it is (the read-out chain has let it go). Before, 8 / 4 once (ages 8–11, 9.5 on
-        # average), costs 1.10 ms median / 1.40 ms mean CPU per chunk against 1.69 / 1.85 ms for
-        # one replacement per chunk at an age of 10 (10 / 1, the default before; a 30 s synthetic
-        # flight, lag 1 s, same run), and gives the same estimates on validation through the
-        # frontend at lag 0.5 s (px / pz 1.52 / 6.82 against 1.52 / 6.80 cm, roll / pitch 1.56 /
-        # 1.81° against 1.56 / 1.81°, NEES in band 85.8 against 86.1 %; 10 / 5, ages 10–14: pz
-        # 6.88 cm, roll 1.62°).
+        # ``relinearize_after`` more chunks have arrived it is replaced by one linearised at the
+        # smoothed estimate, because the bilinear b_z–rate terms are poor at a filtered b_z when
+        # the b_z measurements are noisy (0 disables). ``relinearize_every`` > 1 replaces them in
+        # batches, every that many chunks for all the factors that have reached the age, never on
+        # a chunk that reads smoothed states out: each replacement re-eliminates the Bayes tree
+        # from its state to the root, and a batch does that once for all. ``relinearize_again_after``
+        # replaces each factor a second time at ages 30–33, at an estimate then conditioned on
+        # 0.3 s of data, because the thrust-direction terms of a fast manoeuvre are still poor
+        # after 0.1 s. A step whose state the lag reads out before the first age is relinearised
+        # just before; one whose earlier state was read out is left as it is (the read-out chain
+        # has let it go). The figures behind 8 / 4 / 30 (same estimates as one replacement per
+        # chunk at a third less CPU; the second pass 2–3 times closer to the batch's solution on
+        # a fast flight; what each costs in p99) are in docs/estimators-tuning-log.md.
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
         self.relinearize_after = 0 if self.model.kf_linear else int(relinearize_after)
         self.relinearize_every = max(int(relinearize_every), 1)
