@@ -52,6 +52,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy import stats
 
 import factors
 from factors.models import thrust_accel
@@ -215,6 +216,13 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     # heavy tails of mismatched ellipses); the mean when s = mean(NIS)/3.
     out["pos_scale_median"] = float(np.median(nis) / 2.366)
     out["pos_scale_mean"] = float(np.mean(nis) / 3.0)
+    # Whether the stated σ tells a good row from a bad one (docs/estimators-tuning-log.md, "The
+    # lateral covariance's chunk-to-chunk noise"): the error's σ by fifths of the stated σ.
+    for label, err, sigma, dof in (("ray", e_ray[:, None], s_ray, 1), ("lateral", e_lat, np.sqrt(s_lat2), 2)):
+        out[f"pos_{label}_sigma_mm_by_stated_fifth (stated / robust / RMS)"] = [
+            f"{1e3 * b.stated:.1f}/{1e3 * b.robust:.1f}/{1e3 * b.rms:.1f}"
+            for b in calibration_by_stated_sigma(err, sigma, dof)]
+    out["pos_lateral_sigma_step_ratio_p50_p90"] = sigma_step_ratio(np.sqrt(s_lat2), t[sel])
     for w in POSITION_WINDOW_MEAN_S:
         # what measurement averaging alone can reach over w: against pos_rmse_m / sqrt(n)
         mean_e = information_weighted_window_mean(t[sel], e, C, w)
@@ -262,6 +270,49 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     out.update(motion_model_residual(seq, drag_per_s=noise.for_vehicle(seq.log.meta.vehicle).drag))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationBin:
+    """One bin of :func:`calibration_by_stated_sigma` (σ per axis, in the input's unit)."""
+
+    n: int
+    stated: float  # the bin's median stated σ
+    robust: float  # the error's σ from its median norm (heavy tails do not move it)
+    rms: float  # the error's σ from its mean square
+
+
+def calibration_by_stated_sigma(err: np.ndarray, sigma: np.ndarray, dof: int, n_bins: int = 5) -> list[CalibrationBin]:
+    """The calibration curve of a stated σ: the rows (``err`` (N, k) errors with ``dof``
+    independent axes of σ ``sigma`` (N,) each; k = dof, or 3 for an error confined to a plane,
+    dof 2) split into ``n_bins`` equal-count bins of ``sigma``. Per bin the median stated σ, the
+    robust σ median(|e|) / median(χ_dof) and the RMS σ √(mean |e|² / dof). A consistent σ gives
+    the three alike in every bin; a robust σ flat across the bins means that the stated σ does
+    not tell good rows from bad ones. Rows with a non-finite error or σ are left out."""
+    e = np.asarray(err, float).reshape(len(sigma), -1)
+    s = np.asarray(sigma, float)
+    ok = np.isfinite(e).all(axis=1) & np.isfinite(s) & (s > 0)
+    norm, s = np.linalg.norm(e[ok], axis=1), s[ok]
+    if len(s) < n_bins:
+        return []
+    chi_median = float(np.sqrt(stats.chi2.ppf(0.5, dof)))
+    order = np.argsort(s, kind="stable")
+    return [CalibrationBin(n=len(idx), stated=float(np.median(s[idx])), robust=float(np.median(norm[idx]) / chi_median),
+                           rms=float(np.sqrt(np.mean(norm[idx] ** 2) / dof)))
+            for idx in np.array_split(order, n_bins)]
+
+
+def sigma_step_ratio(sigma: np.ndarray, t_s: np.ndarray, max_gap_s: float = 0.015) -> tuple[float, float]:
+    """Median and 90th percentile of max/min of consecutive rows' stated σ (rows at most
+    ``max_gap_s`` apart, one chunk): 1 for a σ that follows slow conditions only; the
+    frontend's lateral σ, driven by each chunk's own b_z, jumps by several times."""
+    s = np.asarray(sigma, float)
+    t = np.asarray(t_s, float)
+    pair = (np.diff(t) <= max_gap_s) & np.isfinite(s[1:]) & np.isfinite(s[:-1]) & (s[1:] > 0) & (s[:-1] > 0)
+    if not pair.any():
+        return (math.nan, math.nan)
+    r = np.maximum(s[1:], s[:-1])[pair] / np.minimum(s[1:], s[:-1])[pair]
+    return (float(np.median(r)), float(np.percentile(r, 90)))
 
 
 #: Windows [s] of the information-weighted mean position error ``calibrate`` prints.
