@@ -16,7 +16,11 @@ against the σ_bz the estimators assume. That is where ``pos_cov_scale`` and ``s
 come from. It also prints, for the PnP rows in camera axes, the normalised error binned by
 the target's image speed (true relative velocity across the ray) and by its tilt to the line
 of sight (what ``frontend.measure.position_error_covariance`` models: flat bins = honest), and
-the time shift of the truth that best matches the measurements (the image leads its stamp).
+the time shift of the truth that best matches the measurements (the image leads its stamp),
+and the position σ's calibration curve (:func:`calibration_by_stated_sigma`: the error's robust
+and RMS σ by fifths of the stated σ, along and across the ray; a flat robust σ means the stated
+one does not tell good rows from bad) with how far consecutive chunks' lateral σ jump
+(:func:`sigma_step_ratio`).
 ``fit`` fits that model's coefficients (the Measurer's ``pnp_*_var_scale``, ``motion_*sigma_s``,
 ``tilt_sigma_*``) to the PnP rows' errors, see :func:`fit_position_error_model`; the geometric
 covariance is recovered from the written one by undoing the parameters the frontend run had
