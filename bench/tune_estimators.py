@@ -206,13 +206,13 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     e, C, ray, e_ray, s_ray = res.e[sel], res.C[sel], res.ray[sel], res.e_ray[sel], res.s_ray[sel]
     nis = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
     e_lat = e - e_ray[:, None] * ray
-    s_lat2 = res.s_lat[sel] ** 2
+    s_lat = res.s_lat[sel]
     out["pos_n"] = int(len(e))
     out["pos_rmse_m"] = np.sqrt(np.mean(e**2, axis=0))
     out["pos_sigma_median_m"] = np.median(np.sqrt(np.diagonal(C, axis1=1, axis2=2)), axis=0)
     out["pos_normalised_rms_xyz"] = np.sqrt(np.mean(e**2 / np.diagonal(C, axis1=1, axis2=2), axis=0))
     out["pos_normalised_rms_ray"] = float(np.sqrt(np.mean((e_ray / s_ray) ** 2)))
-    out["pos_normalised_rms_lateral"] = float(np.sqrt(np.mean(np.sum(e_lat**2, axis=1) / (2 * s_lat2))))
+    out["pos_normalised_rms_lateral"] = float(np.sqrt(np.mean(np.sum(e_lat**2, axis=1) / (2 * s_lat**2))))
     out["pos_nis_mean"] = float(np.mean(nis))  # 3 when consistent
     out["pos_nis_median"] = float(np.median(nis))  # 2.37 (χ²(3) median) when consistent
     out["pos_nis_in_band_pct"] = M.nees_in_band(nis, 3)
@@ -222,11 +222,11 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
     out["pos_scale_mean"] = float(np.mean(nis) / 3.0)
     # Whether the stated σ tells a good row from a bad one (docs/estimators-tuning-log.md, "The
     # lateral covariance's chunk-to-chunk noise"): the error's σ by fifths of the stated σ.
-    for label, err, sigma, dof in (("ray", e_ray[:, None], s_ray, 1), ("lateral", e_lat, np.sqrt(s_lat2), 2)):
+    for label, err, sigma, dof in (("ray", e_ray[:, None], s_ray, 1), ("lateral", e_lat, s_lat, 2)):
         out[f"pos_{label}_sigma_mm_by_stated_fifth (stated / robust / RMS)"] = [
             f"{1e3 * b.stated:.1f}/{1e3 * b.robust:.1f}/{1e3 * b.rms:.1f}"
             for b in calibration_by_stated_sigma(err, sigma, dof)]
-    out["pos_lateral_sigma_step_ratio_p50_p90"] = sigma_step_ratio(np.sqrt(s_lat2), t[sel])
+    out["pos_lateral_sigma_step_ratio_p50_p90"] = sigma_step_ratio(s_lat, t[sel])
     for w in POSITION_WINDOW_MEAN_S:
         # what measurement averaging alone can reach over w: against pos_rmse_m / sqrt(n)
         mean_e = information_weighted_window_mean(t[sel], e, C, w)
