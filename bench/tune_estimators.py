@@ -837,13 +837,10 @@ def nees_in_band_rescaled(error6: np.ndarray, cov6: np.ndarray, scale) -> float:
     """Share [%] of the samples whose 6-D position–velocity NEES is inside the 95 % χ²(6) band
     when every covariance is D C D, D = diag(``scale``) (a factor on each component's σ): what
     re-scaling the σ's by constants, after the fact, could reach. Samples with a non-finite
-    error or covariance are left out, as ``eval.sequence.evaluate_state`` does."""
+    error or covariance (or one not positive definite) are left out, as
+    ``eval.sequence.evaluate_state`` does, through the same ``eval.metrics`` functions."""
     D = np.asarray(scale, float)
-    ok = np.all(np.isfinite(error6), 1) & np.all(np.isfinite(cov6.reshape(len(cov6), -1)), 1)
-    e, C = error6[ok], cov6[ok] * np.outer(D, D)[None]
-    nees = np.einsum("ni,ni->n", e, np.linalg.solve(C, e[:, :, None])[:, :, 0])
-    lo, hi = M.chi2_band(6)
-    return 100.0 * float(np.mean((nees >= lo) & (nees <= hi))) if len(nees) else float("nan")
+    return M.nees_in_band(M.nees_full(error6, cov6 * np.outer(D, D)[None]), 6)
 
 
 def format_results(name: str, res: dict) -> str:
