@@ -17,7 +17,9 @@ come from. It also prints, for the PnP rows in camera axes, the normalised error
 the target's image speed (true relative velocity across the ray) and by its tilt to the line
 of sight (what ``frontend.measure.position_error_covariance`` models: flat bins = honest), and
 the time shift of the truth that best matches the measurements (the image leads its stamp),
-and the position σ's calibration curve (:func:`calibration_by_stated_sigma`: the error's robust
+how much slower than white the position errors are by the target's speed relative to the camera
+(:func:`decorrelation_by_speed`: 1 s blocks, the variance of 3-, 10- and 30-row means against
+white rows'), and the position σ's calibration curve (:func:`calibration_by_stated_sigma`: the error's robust
 and RMS σ by fifths of the stated σ, along and across the ray; a flat robust σ means the stated
 one does not tell good rows from bad) with how far consecutive chunks' lateral σ jump
 (:func:`sigma_step_ratio`).
@@ -383,6 +385,81 @@ AUTOCORR_LAGS = (1, 10, 50, 100)
 RANGE_BIAS_DEPTH_EDGES_M = (0.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 12.0)
 
 
+#: Relative-speed class edges [m/s], block length [s], windows [rows] and minimum rows per block
+#: of the decorrelation-by-speed figures ``calibrate`` prints (:func:`decorrelation_by_speed`).
+DECORRELATION_SPEED_EDGES_M_S = (0.2, 0.8)
+DECORRELATION_BLOCK_S = 1.0
+DECORRELATION_WINDOWS = (3, 10, 30)
+DECORRELATION_MIN_ROWS = 80
+
+
+def _window_variance_terms(z: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(A, B) per column of ``z`` (n, k), A / B being :func:`window_variance_ratio`: A the variance
+    of the ``w``-row means times w over the white rows' (1 − w/n) / (1 − 1/n), B the variance,
+    both about the series' mean; for white rows E[A] = E[B]. None with fewer than two windows."""
+    z = np.asarray(z, float)
+    n = len(z)
+    if z.ndim != 2 or w < 1 or n < 2 * w:
+        return None
+    zc = z - z.mean(axis=0)
+    nw = n // w
+    means = zc[:nw * w].reshape(nw, w, -1).mean(axis=1)
+    white = (1.0 - w / n) / (1.0 - 1.0 / n)
+    return np.mean(means**2, axis=0) * w / white, np.mean(zc**2, axis=0)
+
+
+def window_variance_ratio(z: np.ndarray, w: int) -> np.ndarray:
+    """How much slower than white a short series is, per column of ``z`` (n, k): the variance of
+    the means of its consecutive, non-overlapping ``w``-row windows times w over its variance,
+    both about the series' own mean, divided by what white rows give for that,
+    (1 − w/n) / (1 − 1/n) (removing the mean takes that much from the windows' spread). 1 for
+    white rows; 1 + 2 Σ_{j<w} (1 − j/w) ρ_j for a long series of autocorrelation ρ, up to the
+    same finite-length effect on the correlated part. NaN with fewer than two windows."""
+    terms = _window_variance_terms(z, w)
+    if terms is None:
+        return np.full(np.asarray(z).shape[1] if np.ndim(z) == 2 else 1, np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return terms[0] / terms[1]
+
+
+def decorrelation_by_speed(t_s: np.ndarray, z: np.ndarray, speed_m_s: np.ndarray,
+                           edges_m_s=DECORRELATION_SPEED_EDGES_M_S, block_s: float = DECORRELATION_BLOCK_S,
+                           windows=DECORRELATION_WINDOWS, min_rows: int = DECORRELATION_MIN_ROWS) -> dict:
+    """:func:`window_variance_ratio` of whitened errors ``z`` (n, k) in ``block_s`` blocks of their
+    stamps (rows with a non-finite value or speed left out; a block needs ``min_rows``), each
+    block classed by its median ``speed_m_s`` (the target's speed relative to the camera) between
+    ``edges_m_s``, and pooled over a class's blocks as ΣA / ΣB (:func:`_window_variance_terms`; a
+    median or mean of the blocks' own ratios is biased by their few windows). Returns
+    {(class, w): (blocks, ratio per column)}, class 0 the slowest. The frontend's outline errors
+    persist while the target's image stands still and decorrelate as it moves across the pixels
+    (docs/estimators-tuning-log.md, session 23)."""
+    t = np.asarray(t_s, float)
+    z = np.asarray(z, float).reshape(len(t), -1)
+    v = np.asarray(speed_m_s, float)
+    ok = np.isfinite(t) & np.isfinite(v) & np.isfinite(z).all(axis=1)
+    t, z, v = t[ok], z[ok], v[ok]
+    found: dict = {}
+    if len(t) == 0:
+        return {}
+    block = np.floor((t - t[0]) / block_s).astype(int)
+    for b in np.unique(block):
+        sel = block == b
+        if sel.sum() < min_rows:
+            continue
+        cls = int(np.searchsorted(edges_m_s, np.median(v[sel]), side="right"))
+        for w in windows:
+            terms = _window_variance_terms(z[sel], w)
+            if terms is not None:
+                found.setdefault((cls, w), []).append(terms)
+    out = {}
+    for key, terms in sorted(found.items()):
+        a = np.sum([x[0] for x in terms], axis=0)
+        b = np.sum([x[1] for x in terms], axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[key] = (len(terms), a / b)
+    return out
+
+
 def _autocorr_on_chunk_grid(t: np.ndarray, z: np.ndarray, lags) -> np.ndarray:
     """Normalised autocorrelation E[z_k z_{k+lag}] / E[z²] of the columns of z (pooled), rows
     placed on the chunk grid of their stamps so that missing rows are gaps, not neighbours."""
@@ -546,6 +623,16 @@ def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: Position
     for name, z in (("ray", z_ray), ("lateral", z_lat)):
         out[f"pos_{name}_err_autocorr_at_{'/'.join(map(str, AUTOCORR_LAGS))}_chunks"] = _autocorr_on_chunk_grid(
             t, z[:, None], AUTOCORR_LAGS)
+    # the same errors' correlation by the target's speed relative to the camera
+    _, p_cam = seq.gt.camera_pose_at(t)
+    with np.errstate(invalid="ignore"):
+        rel = truth - p_cam
+        speed = np.linalg.norm(np.gradient(rel, t, axis=0), axis=1) if len(t) > 1 else np.full(len(t), np.nan)
+    names = [f"<{DECORRELATION_SPEED_EDGES_M_S[0]:g}"] + [
+        f"{a:g}-{b:g}" for a, b in zip(DECORRELATION_SPEED_EDGES_M_S[:-1], DECORRELATION_SPEED_EDGES_M_S[1:])] + [
+        f">{DECORRELATION_SPEED_EDGES_M_S[-1]:g}"]
+    for (cls, w), (n_blocks, ratio) in decorrelation_by_speed(t, np.column_stack([z_ray, z_lat]), speed).items():
+        out[f"pos_err_window{w}_variance_ratio_ray/lateral at {names[cls]} m/s ({n_blocks} blocks)"] = ratio
     depth = m["depth_m"].astype(float)
     edges = RANGE_BIAS_DEPTH_EDGES_M
     for label, cols in (("selected", ("px", "py", "pz")), ("pnp", ("px_pnp", "py_pnp", "pz_pnp")),
