@@ -426,7 +426,8 @@ def decorrelation_by_speed(t_s: np.ndarray, z: np.ndarray, speed_m_s: np.ndarray
                            edges_m_s=DECORRELATION_SPEED_EDGES_M_S, block_s: float = DECORRELATION_BLOCK_S,
                            windows=DECORRELATION_WINDOWS, min_rows: int = DECORRELATION_MIN_ROWS) -> dict:
     """:func:`window_variance_ratio` of whitened errors ``z`` (n, k) in ``block_s`` blocks of their
-    stamps (rows with a non-finite value or speed left out; a block needs ``min_rows``), each
+    stamps (rows with a non-finite value or speed left out, so a window may span their gap; a
+    block needs ``min_rows``), each
     block classed by its median ``speed_m_s`` (the target's speed relative to the camera) between
     ``edges_m_s``, and pooled over a class's blocks as ΣA / ΣB (:func:`_window_variance_terms`; a
     median or mean of the blocks' own ratios is biased by their few windows). Returns

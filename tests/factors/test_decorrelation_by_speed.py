@@ -82,7 +82,7 @@ def test_blocks_are_classed_by_their_median_speed():
     fast = rng.normal(size=(blocks * rows_per_block, 2))  # a moving one's white errors
     z = np.vstack([slow, fast])
     speed = np.r_[np.full(len(slow), 0.05), np.full(len(fast), 1.5)]
-    z[::7, 0] = np.nan  # rows without a position are left out, not counted as neighbours' values
+    z[::7, 0] = np.nan  # rows without a position are left out of the block (its windows span them)
     out = tune.decorrelation_by_speed(t, z, speed, windows=(10,), min_rows=50)
     assert set(out) == {(0, 10), (2, 10)}
     n_slow, r_slow = out[(0, 10)]
