@@ -82,18 +82,19 @@ def test_blocks_are_classed_by_their_median_speed():
     fast = rng.normal(size=(blocks * rows_per_block, 2))  # a moving one's white errors
     z = np.vstack([slow, fast])
     speed = np.r_[np.full(len(slow), 0.05), np.full(len(fast), 1.5)]
-    z[::7, 0] = np.nan  # rows without a position are left out of the block (its windows span them)
+    # rows without a position are left out of their block (its windows span them): in the white
+    # half, where that changes nothing, so that the AR(1) half keeps its exact expectation
+    z[len(slow)::7, 0] = np.nan
     out = tune.decorrelation_by_speed(t, z, speed, windows=(10,), min_rows=50)
     assert set(out) == {(0, 10), (2, 10)}
     n_slow, r_slow = out[(0, 10)]
     n_fast, r_fast = out[(2, 10)]
     assert n_slow == blocks and n_fast == blocks
-    # pooled over 300 blocks of 8–10 windows each, to 5 standard errors: white, and the AR(1)
-    # series' ratio in 100-row blocks (column 1; column 0 lost a seventh of its rows)
+    # pooled over 300 blocks of 8 (white half, a seventh of the rows dropped) or 10 windows each,
+    # to 5 standard errors: white, and the AR(1) series' ratio in 100-row blocks
     assert np.all(np.abs(r_fast - 1) < 5 * rel_se(blocks * 8)), r_fast
     expected = expected_block_ratio(0.8, 10, rows_per_block)
-    assert abs(r_slow[1] / expected - 1) < 5 * rel_se(blocks * 10), (r_slow, expected)
-    assert r_slow[0] > 3.0  # still far from white with the rows removed
+    assert np.all(np.abs(r_slow / expected - 1) < 5 * rel_se(blocks * 10)), (r_slow, expected)
 
 
 def test_blocks_with_too_few_rows_are_skipped():
