@@ -78,13 +78,14 @@ class NoiseParams:
       ``q_pos``  [m²/s]   position random walk beyond v (sub-chunk motion the model misses). Default 1e-6;
                           the tuning record gives no figures for it.
       ``q_vel``  [m²/s³]  white-acceleration density: thrust-coefficient error (a few % of g), thrust
-                          direction error, drag and wind. Default 0.003 (*validation*, session 8), chosen
-                          with the fast position bias (τ_p 0.05 s, ``pos_bias_scale`` 1.0, ``pos_cov_scale``
-                          0.7; NEES in band 80.0 / 85.9 / 86.5 %, see ``pos_bias_tau_s``; 0.002: fixed-lag
-                          80.4 %, 0.005: batch 82.1 %). The KF's velocity noise is its thrust-direction term,
-                          so its NEES does not move with q_vel. The 0.001 of session 18 went with the
-                          acceleration state, which is left off (see ``accel_bias_sigma``; 0.001 without the
-                          state: batch 87.4 % against 87.5). The larger values before (0.1 down to 0.01)
+                          direction error, drag and wind. Default 0.0003 (*eleven tuning flights*, session
+                          23), with the unmodelled-acceleration state on (``accel_bias_sigma``), which now
+                          carries the wind and its gusts: 0.0003 and 0.0005 give the same figures, 0.001
+                          fixed-lag / batch NEES in band 88.5 / 88.6 % against 89.3 / 89.4 %. From session 8
+                          to 22 it was 0.003 (*validation*, without that state, with the fast position bias
+                          τ_p 0.05 s, ``pos_bias_scale`` 1.0, ``pos_cov_scale`` 0.7; NEES in band 80.0 / 85.9
+                          / 86.5 %; 0.002: fixed-lag 80.4 %, 0.005: batch 82.1 %). The KF's velocity noise is
+                          its thrust-direction term, so its NEES does not move with q_vel. The larger values before (0.1 down to 0.01)
                           went with smaller position-bias scales. **Disclosure**: in session 6 seed 0 alone
                           had pointed to ``q_vel`` / ``pos_bias_scale`` 0.01 / 0.02, which the other four
                           seeds and the test flights did not bear out.
@@ -135,11 +136,22 @@ class NoiseParams:
                           −κ (v − w), so a wind w puts κ w into the acceleration, and gusts vary it over
                           about a second (on the eleven tuning flights the residual of the model with the
                           drag has a mean of 0.07–0.18 m/s² in x, an SD of 0.06–0.11 per horizontal axis,
-                          0.12–0.19 gusty, and an autocorrelation of 0.28–0.88 at 0.5 s). Default σ_a 0: the
-                          state is left out (τ_a, default 1 s, then unused). Session 18 (eleven tuning
+                          0.12–0.19 gusty, and an autocorrelation of 0.28–0.88 at 0.5 s). Defaults σ_a 0.1,
+                          τ_a 5 s (*eleven tuning flights*, session 23, with ``q_vel`` 0.0003,
+                          ``pos_bias_scale`` 1.5 and ``pos_bias_tau_s`` 0.04; the grid in
+                          docs/estimators-tuning-log.md): fixed-lag / batch NEES in band 89.3 / 89.4 %
+                          against 86.8 / 87.5 % at session 22's defaults (σ_a 0, ``q_vel`` 0.003,
+                          ``pos_bias_scale`` 1.0, τ_p 0.05 s), RMSE (geometric mean) position within −3 /
+                          +3 %, velocity −4 to +3 %, roll / pitch −4 to −10 %; σ_a 0.2 / 0.3 cost roll up to
+                          +18 %, τ_a 2 / 10 / 20 s are within ±0.5 points. Chosen by a rule set before the
+                          test flights were run: the best smoothers' NEES whose position RMSE stays within
+                          +3 % for every back-end. Its cost: 25 states per graph step against 22, the
+                          fixed-lag's p99 2.1 → 2.8 ms CPU on session 23's machine (50× the baseline step
+                          against 34×), the batch 0.94 → 0.98 s. 0 leaves the state out. Before session 23
+                          σ_a was 0. Session 18 (eleven tuning
                           flights): σ_a 0.05, τ_a 1 s with ``q_vel`` 0.001 gave fixed-lag / batch NEES in
                           band 87.5 / 88.0 % against 86.8 / 87.5 % without, RMSE within −4 / +1 %; τ_a 0.5
-                          or 2 s the same. Left off because of its cost, for about half a point of NEES:
+                          or 2 s the same. Left off then because of its cost, for about half a point of NEES:
                           22 → 25 states per step, the fixed-lag step 1.32 → 1.67 ms median and 5.9 → 8.6 ms
                           p99 CPU, the batch of 6000 states 3.1 → 3.5 s (``bench/bench_estimators.py``).
                           **Disclosure**: the five test flights were run once with σ_a 0.05, ``q_vel`` 0.001,
@@ -252,8 +264,11 @@ class NoiseParams:
     ~0.1 s. So the measurements carry first-order Gauss–Markov bias states: z_p = p + β_p + n_p and
     z_b = b_z + β_b + n_b with β_k = φ β_{k−1} + w_k, φ = exp(−Δt/τ), Cov w_k = (1 − φ²) Σ_β
     (stationary Σ_β).
-      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). Default 0.05 (*validation*,
-                    session 8, with ``pos_bias_scale`` 1.0, ``pos_cov_scale`` 0.7, ``q_vel`` 0.003): the depth
+      ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). Default 0.04 (*eleven tuning
+                    flights*, session 23, with ``pos_bias_scale`` 1.5 and the acceleration state, see
+                    ``accel_bias_sigma``; 0.03: fixed-lag / batch NEES in band 88.1 / 88.7 % with every
+                    RMSE 0–10 % lower, 0.05: 89.6 / 89.3 % with py +8 %). From session 8 to 22, 0.05
+                    (*validation*, session 8, with ``pos_bias_scale`` 1.0, ``pos_cov_scale`` 0.7, ``q_vel`` 0.003): the depth
                     error's autocorrelation falls 0.45 / 0.29 / 0.18 / 0.10 at 1 / 3 / 8 / 20 chunks, a
                     correlated part as large as the white one over ~0.05–0.1 s, which a white model averages
                     as if independent. Five validation seeds: NEES in band 80.0 / 85.9 / 86.5 %, batch pz / px
@@ -266,7 +281,9 @@ class NoiseParams:
                     is still 0.35–0.40 at 30–50 chunks); that slow part is now ``pos_bias_slow_tau_s``'s.
       ``pos_bias_scale`` Σ_βp = scale × the measurement's base covariance (the frontend's, with the lateral
                     scale and floor; the fallback model without one), held through gaps, so the bias grows with
-                    the range as the frontend's error does. Default 1.0 (*validation*, session 8, with τ_p
+                    the range as the frontend's error does. Default 1.5 (*eleven tuning flights*, session
+                    23, with τ_p 0.04 s and the acceleration state; 2.0: 89.6 / 89.2 % with py +7 %, 2.5 at
+                    τ_p 0.03 s: 88.8 / 88.6 %). From session 8 to 22, 1.0 (*validation*, session 8, with τ_p
                     0.05 s, see ``pos_bias_tau_s``; 0.7 / 1.5: 78.7 / 83.1 / 83.8 and 78.7 / 83.1 / 85.2 %).
                     Before, 0.02 (session 7, with τ_p 1 s), 0.05 (sessions 5–6) and 0.2; a bias scale of its
                     own along the camera ray (session 7) and a depth bias Σ_βp += (ε Z)² r rᵀ (session 6)
@@ -324,7 +341,7 @@ class NoiseParams:
     """
 
     q_pos: float = 1e-6
-    q_vel: float = 0.003
+    q_vel: float = 0.0003
     drag_per_s: float | None = None
     q_bz: float = 10.0
     q_bz_torque: float = 3e-3
@@ -352,8 +369,8 @@ class NoiseParams:
     init_sigma_rate: float = 0.5
     init_sigma_torque_bias: float = 5.0
     sigma_unit_norm: float = 0.01
-    pos_bias_tau_s: float = 0.05
-    pos_bias_scale: float = 1.0
+    pos_bias_tau_s: float = 0.04
+    pos_bias_scale: float = 1.5
     bz_bias_tau_s: float = 0.1
     bz_bias_scale: float = 0.2
     robust_huber_k: float = 2.5
@@ -364,8 +381,8 @@ class NoiseParams:
     pos_scatter_window_s: float = 0.3
     pos_scatter_min_points: int = 8
     pos_scatter_min_scale: float = 0.2
-    accel_bias_sigma: float = 0.0
-    accel_bias_tau_s: float = 1.0
+    accel_bias_sigma: float = 0.1
+    accel_bias_tau_s: float = 5.0
 
     # Divisors (a process-noise density the graphs whiten by, a σ, an inertia, a prior's width):
     # 0 would divide by zero; and the position-covariance scales, at 0 of which every frontend
