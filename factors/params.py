@@ -142,7 +142,7 @@ class NoiseParams:
                           docs/estimators-tuning-log.md): fixed-lag / batch NEES in band 89.3 / 89.4 %
                           against 86.8 / 87.5 % at session 22's defaults (σ_a 0, ``q_vel`` 0.003,
                           ``pos_bias_scale`` 1.0, τ_p 0.05 s), RMSE (geometric mean) position within −3 /
-                          +3 %, velocity −4 to +3 %, roll / pitch −4 to −10 %; σ_a 0.2 / 0.3 cost roll up to
+                          +3 %, velocity 0 to −6 %, roll / pitch −4 to −10 %; σ_a 0.2 / 0.3 cost roll up to
                           +18 %, τ_a 2 / 10 / 20 s are within ±0.5 points. Chosen by a rule set before the
                           test flights were run: the best smoothers' NEES whose position RMSE stays within
                           +3 % for every back-end. Its cost: 25 states per graph step against 22, the
