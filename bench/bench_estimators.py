@@ -10,8 +10,8 @@ idle core of this machine class per findings.md); every figure is also given as 
 which is what to compare across loaded machines. CPU time (``time.process_time``) is
 reported beside wall time: on a shared machine it leaves out the turns other processes take.
 BLAS is pinned to one thread for both. The default ``NoiseParams`` carry the measurement-bias
-states (KF 12 + 6 states with the slow position bias, graph 22 per step); the KF is also timed
-on the paper's model (``NoiseParams.paper()``: 6 + 3 states). The KF and the fixed-lag get the
+states (KF 12 + 6 states with the slow position bias; graph 25 per step with the
+unmodelled-acceleration state); the KF is also timed on the paper's model (``NoiseParams.paper()``: 6 + 3 states). The KF and the fixed-lag get the
 RPM's delay as ``propsense run`` gives it (half the causal FFT window), so the KF's staleness
 term and the fixed-lag's re-stamped relinearisation are in the timings. Each back-end runs once on a 2 s flight first, so that
 the compiled kernels' one-off loading (or, on a fresh checkout, compilation) is not timed.
