@@ -146,8 +146,8 @@ class NoiseParams:
                           +18 %, τ_a 2 / 10 / 20 s are within ±0.5 points. Chosen by a rule set before the
                           test flights were run: the best smoothers' NEES whose position RMSE stays within
                           +3 % for every back-end. Its cost: 25 states per graph step against 22, the
-                          fixed-lag's p99 2.1 → 2.8 ms CPU on session 23's machine (50× the baseline step
-                          against 34×), the batch 0.94 → 0.98 s. 0 leaves the state out. Before session 23
+                          fixed-lag's p99 2.1 → 2.8–3.0 ms CPU on session 23's machine (50–54× the baseline
+                          step against 34×), the batch 0.85–0.98 s against 0.94 s. 0 leaves the state out. Before session 23
                           σ_a was 0. Session 18 (eleven tuning
                           flights): σ_a 0.05, τ_a 1 s with ``q_vel`` 0.001 gave fixed-lag / batch NEES in
                           band 87.5 / 88.0 % against 86.8 / 87.5 % without, RMSE within −4 / +1 %; τ_a 0.5
@@ -267,7 +267,7 @@ class NoiseParams:
       ``pos_bias_tau_s`` τ_p [s] of the position bias (3-D, world axes). Default 0.04 (*eleven tuning
                     flights*, session 23, with ``pos_bias_scale`` 1.5 and the acceleration state, see
                     ``accel_bias_sigma``; 0.03: fixed-lag / batch NEES in band 88.1 / 88.7 % with every
-                    RMSE 0–10 % lower, 0.05: 89.6 / 89.3 % with py +8 %). From session 8 to 22, 0.05
+                    RMSE but the batch's pz (+1 %) 0–10 % lower, 0.05: 89.6 / 89.3 % with py +8 %). From session 8 to 22, 0.05
                     (*validation*, session 8, with ``pos_bias_scale`` 1.0, ``pos_cov_scale`` 0.7, ``q_vel`` 0.003): the depth
                     error's autocorrelation falls 0.45 / 0.29 / 0.18 / 0.10 at 1 / 3 / 8 / 20 chunks, a
                     correlated part as large as the white one over ~0.05–0.1 s, which a white model averages
