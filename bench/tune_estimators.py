@@ -932,14 +932,16 @@ def nees_in_band_rescaled(error6: np.ndarray, cov6: np.ndarray, scale) -> float:
 
 
 def format_results(name: str, res: dict) -> str:
-    lines = [f"{name}: {'backend':<10} {'px':>6} {'py':>6} {'pz':>6} [cm] {'vx':>5} {'vy':>5} {'vz':>5} [m/s]"
+    # velocity in cm/s, as the README's tables: at two decimals in m/s the smoothers' 0.01–0.03 m/s
+    # left ratios between runs meaningless
+    lines = [f"{name}: {'backend':<10} {'px':>6} {'py':>6} {'pz':>6} [cm] {'vx':>6} {'vy':>6} {'vz':>6} [cm/s]"
              f" {'roll':>5} {'pitch':>5} [deg]  NEES-in-band %  (pos / vel / att)  mean NEES"]
     for b, r in res.items():
         p = [100 * x for x in r.pos_rmse_m]
-        v = r.vel_rmse_mps
+        v = [100 * x for x in r.vel_rmse_mps]
         lines.append(
-            f"{'':{len(name)}}  {b:<10} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f}      {v[0]:5.2f} {v[1]:5.2f} {v[2]:5.2f}"
-            f"       {r.roll_rmse_deg:5.2f} {r.pitch_rmse_deg:5.2f}        {r.nees_in_band_pct:5.1f}"
+            f"{'':{len(name)}}  {b:<10} {p[0]:6.2f} {p[1]:6.2f} {p[2]:6.2f}      {v[0]:6.2f} {v[1]:6.2f} {v[2]:6.2f}"
+            f"        {r.roll_rmse_deg:5.2f} {r.pitch_rmse_deg:5.2f}        {r.nees_in_band_pct:5.1f}"
             f"        ({r.nees_pos_in_band_pct:5.1f} / {r.nees_vel_in_band_pct:5.1f} / {r.nees_att_in_band_pct:5.1f})"
             f"  {r.nees_mean:7.2f}")
         lo, hi = M.chi2_band(6)
