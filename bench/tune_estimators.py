@@ -427,9 +427,8 @@ def decorrelation_by_speed(t_s: np.ndarray, z: np.ndarray, speed_m_s: np.ndarray
                            windows=DECORRELATION_WINDOWS, min_rows: int = DECORRELATION_MIN_ROWS) -> dict:
     """:func:`window_variance_ratio` of whitened errors ``z`` (n, k) in ``block_s`` blocks of their
     stamps (rows with a non-finite value or speed left out, so a window may span their gap; a
-    block needs ``min_rows``), each
-    block classed by its median ``speed_m_s`` (the target's speed relative to the camera) between
-    ``edges_m_s``, and pooled over a class's blocks as ΣA / ΣB (:func:`_window_variance_terms`; a
+    block needs ``min_rows``), each block classed by its median ``speed_m_s`` (the target's speed
+    relative to the camera) between ``edges_m_s``, and pooled over a class's blocks as ΣA / ΣB (:func:`_window_variance_terms`; a
     median or mean of the blocks' own ratios is biased by their few windows). Returns
     {(class, w): (blocks, ratio per column)}, class 0 the slowest. The frontend's outline errors
     persist while the target's image stands still and decorrelate as it moves across the pixels
@@ -439,9 +438,9 @@ def decorrelation_by_speed(t_s: np.ndarray, z: np.ndarray, speed_m_s: np.ndarray
     v = np.asarray(speed_m_s, float)
     ok = np.isfinite(t) & np.isfinite(v) & np.isfinite(z).all(axis=1)
     t, z, v = t[ok], z[ok], v[ok]
-    found: dict = {}
     if len(t) == 0:
         return {}
+    found: dict = {}
     block = np.floor((t - t[0]) / block_s).astype(int)
     for b in np.unique(block):
         sel = block == b
