@@ -6,7 +6,10 @@ Position KF on x = [p, v] (6 states):
     (beyond the paper, a linear drag −κ v, κ = ``NoiseParams.drag_per_s``, shared with the
     graphs: F = [[I, (Δt − κΔt²/2) I], [0, (1 − κΔt) I]]; 0 is the paper's F)
     (plus, beyond the paper, P_vv += (T/m)² P_b τ Δt: the thrust direction is the uncertain
-    estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's;
+    estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's.
+    P_b is the whole 3×3, whose variance along b̂_z (as large as across it: P ← P + Q Δt with an
+    isotropic Q, and the re-normalisation leaves P_b alone) makes it a thrust-magnitude noise
+    too, the KF's only vertical one beside ``q_vel``; see ``NoiseParams.thrust_dir_corr_s``;
     and P_vv += c δa δaᵀ d Δt, δa = a_k − a(t_k − d): causal RPM describes the instant d =
     ``StepData.rpm_delay_s`` earlier, so while the acceleration changes the one used is wrong
     by about δa, for about d; c = ``rpm_staleness_scale``, off when d is 0; and P_vv += q_h Δt b̂ b̂ᵀ
@@ -474,7 +477,9 @@ class PaperKF:
         phi = math.exp(-dt / n.pos_bias_tau_s) if self.pos_bias else 1.0
         bias_var = s.bias_pos_var_kf if self.pos_bias else _ZERO3
         # The thrust direction is the estimate b̂_z, uncertain by P_b; its error persists
-        # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ.
+        # for ~τ, so it drives v as a random walk of density (T/m)² P_b τ. The whole P_b, its
+        # variance along b̂_z included: that part acts as thrust-magnitude noise, which the KF
+        # needs (NoiseParams.thrust_dir_corr_s says what taking P_b's tangent part alone costs).
         thrust_var = s.specific_thrust**2 * n.thrust_dir_corr_s * dt
         Pb3 = np.ascontiguousarray(self.Pb_full[0:3, 0:3])
         phi_slow = math.exp(-dt / n.pos_bias_slow_tau_s) if self.pos_bias_slow else 1.0

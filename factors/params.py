@@ -94,7 +94,16 @@ class NoiseParams:
                           b̂_z, uncertain by P_b and wrong for about τ, so v gets the extra density
                           (T/m)² P_b τ. Default 0.02 s (*validation*, rechecked through the frontend of
                           0b94267: KF NEES in band 80.0 %, velocity e/σ 0.92–1.08; 0.15: 70.3 %, e/σ
-                          0.69–0.78; 0: 57.4 %, e/σ 1.9–2.5). 0 is the paper.
+                          0.69–0.78; 0: 57.4 %, e/σ 1.9–2.5). 0 is the paper. P_b is the whole 3×3,
+                          with a variance along b̂_z as large as across it (the orientation KF's Q is
+                          isotropic and its re-normalisation leaves P_b alone), so the term is also a
+                          thrust-magnitude noise of 0.05–0.15 m²/s³, the KF's vertical velocity noise.
+                          Its tangent part alone, (I − b̂b̂ᵀ) P_b (I − b̂b̂ᵀ), with an explicit thrust
+                          noise along b̂_z in its place, trades the KF's NEES against its height
+                          (session 24, eleven tuning flights: 85.9 % in band with pz +16 % at the
+                          speeds' measured thrust density 0.001 m²/s³ and τ 0.05 s; 79.9 % with every
+                          RMSE within +2 % at 0.05), none as good on both, so it stays whole
+                          (docs/estimators-tuning-log.md, session 24).
       ``rpm_staleness_scale`` c, KF only: causal RPM describes the instant d = ``rpm_delay_s`` (half the FFT
                           window, 50 ms) before it arrives, so while the acceleration changes the one the KF
                           integrates is wrong by about δa = a_k − a(t_k − d) for about d: v gets the extra
