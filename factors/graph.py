@@ -282,7 +282,7 @@ def window_pairs(t_s: np.ndarray, window_s: np.ndarray, centred: np.ndarray) -> 
 def window_blocks(noise: NoiseParams, X_start: np.ndarray, X_end: np.ndarray, span: np.ndarray,
                   alpha_mean: np.ndarray) -> gf.Block:
     """Whitened RPM-window factors (see :func:`factors.graph_factors.rate_window`)."""
-    r, Js, Je = gf.rate_window(X_start, X_end, span, alpha_mean)
+    r, Js, Je = gf.rate_window(X_start, X_end, span, alpha_mean, noise.rate_damping_per_s)
     r, (Js, Je) = gf.whiten(np.full(2, 1.0 / noise.sigma_window_rate), r, Js, Je)
     return gf.Block(Js, Je, -r)
 

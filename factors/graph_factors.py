@@ -221,21 +221,30 @@ def rotation_prior_torque(x_prev, x_next, dt, angular_accel, yaw, damping: float
     return r, Jp, Jn
 
 
-def rate_window(x_start, x_end, span, angular_accel_mean):
+def rate_window(x_start, x_end, span, angular_accel_mean, damping_per_s: float = 0.0):
     """RPM window factor: an RPM that is a mean over a window [t_s, t_e] of span W gives the
-    mean angular acceleration there, so r = ω_e − ω_s − W (ᾱ + δ_s) (N, 2); Jacobians (N, 2, D).
+    mean angular acceleration ᾱ there, so r = ω_e − φ ω_s − c (ᾱ + δ_s) (N, 2), φ = e^(−βW),
+    c = (1 − φ)/β (W at β = 0: r = ω_e − ω_s − W (ᾱ + δ_s)); Jacobians (N, 2, D).
 
-    This is exact for the torque model ω̇ = τ/J + δ (∫ω̇ dt = ω_e − ω_s) with τ linear in Ω²,
-    and replaces the instantaneous α of :func:`rotation_prior_torque`, which an averaged,
-    delayed RPM only approximates in fast manoeuvres.
+    The torque model with the paper's damping, ω̇ = τ/J + δ − β ω (β = ``damping_per_s``,
+    ``NoiseParams.rate_damping_per_s``, the same discretisation as :func:`rate_transition`),
+    integrated over the window: exact while τ/J is constant there, to first order in its change
+    otherwise, with τ linear in Ω². It replaces the instantaneous α of
+    :func:`rotation_prior_torque`, which an averaged, delayed RPM only approximates in fast
+    manoeuvres.
     """
     N, D = x_start.shape
     span = np.asarray(span, float).reshape(N)
-    r = x_end[:, W] - x_start[:, W] - span[:, None] * (angular_accel_mean + x_start[:, TB])
+    if damping_per_s > 0:
+        phi = np.exp(-damping_per_s * span)
+        c = -np.expm1(-damping_per_s * span) / damping_per_s
+    else:
+        phi, c = np.ones(N), span
+    r = x_end[:, W] - phi[:, None] * x_start[:, W] - c[:, None] * (angular_accel_mean + x_start[:, TB])
     Js = np.zeros((N, 2, D))
     Je = np.zeros((N, 2, D))
-    Js[:, :, W] = -np.eye(2)
-    Js[:, :, TB] = -np.eye(2) * span[:, None, None]
+    Js[:, :, W] = -np.eye(2) * phi[:, None, None]
+    Js[:, :, TB] = -np.eye(2) * c[:, None, None]
     Je[:, :, W] = np.eye(2)
     return r, Js, Je
 

@@ -321,7 +321,9 @@ class NoiseParams:
     Robust measurement loss (beyond the paper; the smoothers only: ``fixed-lag`` and ``batch``, never ``kf``
     nor the graph run as the KF, ``GraphModel(kf_linear=True)``):
       ``robust_huber_k`` the Huber threshold on each measurement's Mahalanobis norm ‖W r‖, in units of that
-                    measurement's own σ, applied to the position and the b_z rows by iteratively reweighted
+                    measurement's own σ (the norm of its 3 rows: 2.5 leaves 10 % of Gaussian residuals
+                    beyond it, P(χ²₃ > 6.25), where 2.5σ per axis would leave 1.2 %),
+                    applied to the position and the b_z rows by iteratively reweighted
                     least squares at every relinearisation (graph_factors.huber_sqrt_weights); 0 = Gaussian.
                     The frontend's errors are heavy-tailed (PnP depth median 3.7 cm, p95 25 cm on validation;
                     b_z 14° median, 65° at p99): a quadratic loss lets one mis-fitted outline drag the

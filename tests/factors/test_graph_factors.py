@@ -233,6 +233,26 @@ def test_rate_window_factor_jacobians_and_meaning(rng):
     np.testing.assert_allclose(r, 0, atol=1e-12)
 
 
+def test_rate_window_factor_with_damping_integrates_the_damped_rate(rng):
+    """With the rate damping β, ω̇ = ᾱ + δ − β ω over W: the residual is zero at the rate that
+    ODE reaches from ω_s (integrated numerically here, not by the factor's closed form), and
+    the Jacobians match central differences; β → 0 gives the undamped factor."""
+    from scipy.integrate import solve_ivp
+
+    beta = 1.7
+    xs, xe = random_states(rng, 2, 13), random_states(rng, 2, 13)
+    span, alpha = np.array([0.1, 0.3]), rng.normal(0, 5, (2, 2))
+    for i in range(2):
+        check_pair(lambda a, b: gf.rate_window(a, b, span[i:i + 1], alpha[i:i + 1], beta), xs[i:i + 1], xe[i:i + 1])
+        drive = alpha[i] + xs[i, 11:13]
+        sol = solve_ivp(lambda t, w: drive - beta * w, (0.0, span[i]), xs[i, 9:11], rtol=1e-12, atol=1e-12)
+        xe[i, 9:11] = sol.y[:, -1]
+    r, _, _ = gf.rate_window(xs, xe, span, alpha, beta)
+    np.testing.assert_allclose(r, 0, atol=1e-9)
+    np.testing.assert_allclose(gf.rate_window(xs, xe, span, alpha, 1e-9)[0], gf.rate_window(xs, xe, span, alpha)[0],
+                               atol=1e-8)
+
+
 def test_window_pairs_pick_the_states_at_the_window_ends():
     from factors.graph import window_pairs
 
