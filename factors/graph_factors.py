@@ -227,7 +227,7 @@ def rate_window(x_start, x_end, span, angular_accel_mean, damping_per_s: float =
     c = (1 − φ)/β (W at β = 0: r = ω_e − ω_s − W (ᾱ + δ_s)); Jacobians (N, 2, D).
 
     The torque model with the paper's damping, ω̇ = τ/J + δ − β ω (β = ``damping_per_s``,
-    ``NoiseParams.rate_damping_per_s``, the same discretisation as :func:`rate_transition`),
+    ``NoiseParams.rate_damping_per_s``, discretised by :func:`rate_transition`),
     integrated over the window: exact while τ/J is constant there, to first order in its change
     otherwise, with τ linear in Ω². It replaces the instantaneous α of
     :func:`rotation_prior_torque`, which an averaged, delayed RPM only approximates in fast
@@ -235,11 +235,7 @@ def rate_window(x_start, x_end, span, angular_accel_mean, damping_per_s: float =
     """
     N, D = x_start.shape
     span = np.asarray(span, float).reshape(N)
-    if damping_per_s > 0:
-        phi = np.exp(-damping_per_s * span)
-        c = -np.expm1(-damping_per_s * span) / damping_per_s
-    else:
-        phi, c = np.ones(N), span
+    phi, c, _ = rate_transition(span, damping_per_s)
     r = x_end[:, W] - phi[:, None] * x_start[:, W] - c[:, None] * (angular_accel_mean + x_start[:, TB])
     Js = np.zeros((N, 2, D))
     Je = np.zeros((N, 2, D))
