@@ -16,9 +16,9 @@ covariances, ``flag``):
               to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
               (those still in the window at the end are smoothed over what remains).
               Each step's factor is relinearised twice at the smoothed estimate, 8–11 and
-              30–33 chunks later: in batches every ``relinearize_every`` (4) chunks for the
+              20–23 chunks later: in batches every ``relinearize_every`` (4) chunks for the
               factors at least ``relinearize_after`` (8), then ``relinearize_again_after``
-              (30) chunks old (the first sooner when the lag would read the state out first);
+              (20) chunks old (the first sooner when the lag would read the state out first);
               each time with the thrust and torque of the speeds that describe the step
               (``EstimatorInput.rpm_delay_s``).
 ``batch``     whole-log smoothing by Gauss–Newton driven from Python over the hand-linearised
@@ -164,7 +164,7 @@ class FixedLagEstimator(_Estimator):
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams, lag_s: float = 1.0,
                  model: GraphModel | None = None, emit_period_s: float = 0.1, relinearize_after: int = 8,
-                 relinearize_every: int = 4, relinearize_again_after: int = 30):
+                 relinearize_every: int = 4, relinearize_again_after: int = 20):
         super().__init__(vehicle, noise)
         if not lag_s > 0:
             raise ValueError(f"lag_s must be > 0, got {lag_s}")
@@ -193,11 +193,12 @@ class FixedLagEstimator(_Estimator):
         # batches, every that many chunks for all the factors that have reached the age, never on
         # a chunk that reads smoothed states out: each replacement re-eliminates the Bayes tree
         # from its state to the root, and a batch does that once for all. ``relinearize_again_after``
-        # replaces each factor a second time at ages 30–33, at an estimate then conditioned on
-        # 0.3 s of data, because the thrust-direction terms of a fast manoeuvre are still poor
-        # after 0.1 s. A step whose state the lag reads out before the first age is relinearised
+        # replaces each factor a second time at ages 20–23, at an estimate then conditioned on
+        # 0.2 s of data, because the thrust-direction terms of a fast manoeuvre are still poor
+        # after 0.1 s (30–33 until session 24: the same figures on the tuning flights, a third
+        # more time at p99: each batch re-eliminates the tree from its oldest state). A step whose state the lag reads out before the first age is relinearised
         # just before; one whose earlier state was read out is left as it is (the read-out chain
-        # has let it go). The figures behind 8 / 4 / 30 (same estimates as one replacement per
+        # has let it go). The figures behind 8 / 4 / 20 (same estimates as one replacement per
         # chunk at a third less CPU; the second pass 2–3 times closer to the batch's solution on
         # a fast flight; what each costs in p99) are in docs/estimators-tuning-log.md.
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)
