@@ -196,9 +196,9 @@ class FixedLagEstimator(_Estimator):
         # replaces each factor a second time at ages 20–23, at an estimate then conditioned on
         # 0.2 s of data, because the thrust-direction terms of a fast manoeuvre are still poor
         # after 0.1 s (30–33 until session 24: the same figures on the tuning flights, a third
-        # more time at p99: each batch re-eliminates the tree from its oldest state). A step whose state the lag reads out before the first age is relinearised
-        # just before; one whose earlier state was read out is left as it is (the read-out chain
-        # has let it go). The figures behind 8 / 4 / 20 (same estimates as one replacement per
+        # more time at p99: each batch re-eliminates the tree from its oldest state). A step whose
+        # state the lag reads out before the first age is relinearised just before; one whose
+        # earlier state was read out is left as it is (the read-out chain has let it go). The figures behind 8 / 4 / 20 (same estimates as one replacement per
         # chunk at a third less CPU; the second pass 2–3 times closer to the batch's solution on
         # a fast flight; what each costs in p99) are in docs/estimators-tuning-log.md.
         # (Not in the KF-linear mode: there the linearisation point is part of the KF's model.)

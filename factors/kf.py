@@ -9,7 +9,8 @@ Position KF on x = [p, v] (6 states):
     estimate b̂_z, whose error persists for about τ = ``thrust_dir_corr_s``; 0 is the paper's.
     P_b is the whole 3×3, whose variance along b̂_z (as large as across it: P ← P + Q Δt with an
     isotropic Q, and the re-normalisation leaves P_b alone) makes it a thrust-magnitude noise
-    too, the KF's only vertical one beside ``q_vel``; see ``NoiseParams.thrust_dir_corr_s``;
+    too, by far the largest part of the KF's vertical velocity noise; see
+    ``NoiseParams.thrust_dir_corr_s``;
     and P_vv += c δa δaᵀ d Δt, δa = a_k − a(t_k − d): causal RPM describes the instant d =
     ``StepData.rpm_delay_s`` earlier, so while the acceleration changes the one used is wrong
     by about δa, for about d; c = ``rpm_staleness_scale``, off when d is 0; and P_vv += q_h Δt b̂ b̂ᵀ
