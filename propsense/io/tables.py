@@ -1,7 +1,9 @@
 """CSV tables of typed records (the one CSV reader and writer of the project).
 
 A table's columns are a dtype's field names; reading checks every column is present and
-numeric and names the file, the column and the row when one is not.
+numeric and names the file, the column and the row when one is not. A last row with fewer fields
+than the header (a file cut off mid-write) and an empty integer or flag field are refused too:
+pandas would read both as NaN, and a NaN flag as set.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ def read_columns(path: str | Path, columns: list[str], optional: tuple[str, ...]
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise FormatError(f"not a readable CSV table ({str(exc).splitlines()[0]})", path) from None
     df.columns = [str(c).strip() for c in df.columns]
+    if len(df):
+        _check_last_row_complete(path, len(df.columns), last_row=len(df) + 1)
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise FormatError(
@@ -49,6 +53,29 @@ def read_columns(path: str | Path, columns: list[str], optional: tuple[str, ...]
     return out
 
 
+def _check_last_row_complete(path: Path, n_fields: int, last_row: int, tail_bytes: int = 1 << 16) -> None:
+    """Refuse a file whose last data row has fewer fields than its header: where a write was cut
+    off, pandas would fill the missing fields with NaN. Only the end is read (truncation happens
+    there); a trailing ``#`` comment is not a field, and a file with quotes is not checked (a
+    quoted comma is no separator)."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        f.seek(max(size - tail_bytes, 0))
+        tail = f.read()
+    if b'"' in tail:
+        return
+    lines = [ln.split(b"#", 1)[0].strip() for ln in tail.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines:
+        return
+    found = lines[-1].count(b",") + 1
+    if found < n_fields:
+        raise FormatError(
+            f"row {last_row} has {found} of the header's {n_fields} fields: the file ends mid-row "
+            "(cut off while it was written?); write it again, or delete that row", path)
+
+
 def read_table(path: str | Path, dtype: np.dtype, optional: tuple[str, ...] = ()) -> np.ndarray:
     """Read a CSV written by :func:`write_table` back into a structured array of ``dtype``.
 
@@ -62,6 +89,10 @@ def read_table(path: str | Path, dtype: np.dtype, optional: tuple[str, ...] = ()
             if dtype[name].kind == "f":
                 rec[name] = np.nan
             continue
+        if dtype[name].kind != "f" and np.isnan(cols[name]).any():
+            row = int(np.flatnonzero(np.isnan(cols[name]))[0])
+            kind = "a flag (0 or 1)" if dtype[name] == np.bool_ else "an integer"
+            raise FormatError(f"column '{name}' row {row + 2} is empty; it must hold {kind}", path)
         rec[name] = cols[name].astype(dtype[name]) if dtype[name] != np.bool_ else cols[name] != 0
     return rec
 

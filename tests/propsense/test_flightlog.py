@@ -93,3 +93,38 @@ def test_rpm_table_written_before_rpm_raw_sigma_reads_with_nan_there(tmp_path):
     np.testing.assert_allclose(read_table(tmp_path / "new.csv", RPM_DTYPE, RPM_LATER_COLUMNS)["rpm_raw_sigma"], 12.5)
     with pytest.raises(FormatError, match="rpm_raw_sigma"):
         read_table(tmp_path / "old.csv", RPM_DTYPE)  # required unless the reader says it may be absent
+
+
+def _rpm_table(tmp_path, n=3):
+    rec = np.zeros(n, RPM_DTYPE)
+    rec["t_s"], rec["prop_id"], rec["rpm"], rec["valid"] = np.arange(1, n + 1) * 0.1, 1, 5000.0, True
+    write_table(tmp_path / "rpm.csv", rec)
+    return tmp_path / "rpm.csv"
+
+
+def test_table_cut_off_mid_row_is_refused_naming_the_row(tmp_path):
+    path = _rpm_table(tmp_path)
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-1]) + "\n" + lines[-1][:3])  # the last row's first field only
+    with pytest.raises(FormatError, match=r"row 4 has 1 of the header's \d+ fields: the file ends mid-row"):
+        read_table(path, RPM_DTYPE)
+
+
+def test_table_without_final_newline_or_with_a_trailing_comment_reads(tmp_path):
+    path = _rpm_table(tmp_path)
+    path.write_text(path.read_text().rstrip("\n"))
+    assert len(read_table(path, RPM_DTYPE)) == 3
+    path.write_text(path.read_text() + "\n# written by hand\n")
+    assert len(read_table(path, RPM_DTYPE)) == 3
+
+
+def test_empty_flag_or_integer_field_is_refused_not_read_as_set(tmp_path):
+    path = _rpm_table(tmp_path)
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    for column in ("valid", "prop_id"):
+        row = lines[2].split(",")
+        row[header.index(column)] = ""
+        path.write_text("\n".join(lines[:2] + [",".join(row)] + lines[3:]) + "\n")
+        with pytest.raises(FormatError, match=f"column '{column}' row 3 is empty"):
+            read_table(path, RPM_DTYPE)
