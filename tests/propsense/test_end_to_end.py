@@ -102,6 +102,33 @@ def test_run_refuses_a_bad_noise_parameter_in_one_line(demo_dir, tmp_path, capsy
     assert not (tmp_path / "o" / "estimates_kf.csv").exists()
 
 
+@pytest.mark.parametrize("table,damage,says", [
+    ("measurements.csv", "swap", "column 't_s' decreases at row 41"),
+    ("rpm.csv", "swap", "column 't_s' decreases at row 41"),
+    ("measurements.csv", "cut", "the file ends mid-row"),
+])
+def test_run_refuses_damaged_frontend_tables_in_one_line(demo_dir, tmp_path, capsys, table, damage, says):
+    """Frontend tables out of time order (the look-ups search them by time; the estimators once
+    raised a traceback) or cut off mid-row (once read silently) are refused naming the file."""
+    import shutil
+
+    fe = tmp_path / "fe"
+    shutil.copytree(demo_dir / "runs" / "lateral_sweep" / "frontend_cc", fe)
+    lines = (fe / table).read_text().splitlines()
+    if damage == "swap":  # rows 40 and 41 of the file (the header is row 1), chunks apart
+        lines[39], lines[40 + 4 * (table == "rpm.csv")] = lines[40 + 4 * (table == "rpm.csv")], lines[39]
+        text = "\n".join(lines) + "\n"
+    else:
+        text = "\n".join(lines[:-1]) + "\n" + lines[-1][:5]
+    (fe / table).write_text(text)
+    code = main(["run", str(demo_dir / "logs" / "lateral_sweep"), "--out", str(tmp_path / "o"), "--backend", "kf",
+                 "--frontend-dir", str(fe), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert str(fe / table) in err and says in err, err
+    assert not (tmp_path / "o" / "estimates_kf.csv").exists()
+
+
 def test_eval_refuses_a_bad_noise_parameter_before_any_work(tmp_path, capsys):
     """eval checks --noise-param before it reads a log or makes its output directory."""
     code = main(["eval", str(tmp_path / "no_such_log"), "--out", str(tmp_path / "report"), "--quiet",
