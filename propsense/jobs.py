@@ -21,7 +21,7 @@ from pathlib import Path
 from .errors import PropsenseError
 from .estimation import BACKENDS, backend_file_stem, noise_params_record, run_backend
 from .flightlog import FlightLog
-from .io.tables import check_monotonic, read_table, write_table
+from .io.tables import read_table, write_table
 from .io.trajectory import write_tum
 from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS, RPM_DTYPE, RPM_LATER_COLUMNS
 
@@ -67,15 +67,11 @@ def load_frontend_outputs(path: Path):
     missing = [f for f in FRONTEND_FILES if not (path / f).is_file()]
     if missing:
         raise PropsenseError(f"frontend output {missing[0]} not found; run `propsense frontend` first", path)
-    tables = (
+    return (
         read_table(path / "rpm.csv", RPM_DTYPE, RPM_LATER_COLUMNS),
         read_table(path / "detections.csv", DETECTION_DTYPE),
         read_table(path / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS),
     )
-    # the look-ups search each table by time, and the estimators take the chunks in order
-    for name, table in zip(FRONTEND_FILES, tables):
-        check_monotonic(path / name, table["t_s"])
-    return tables
 
 
 def run_estimators(

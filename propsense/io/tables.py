@@ -80,7 +80,8 @@ def read_table(path: str | Path, dtype: np.dtype, optional: tuple[str, ...] = ()
     """Read a CSV written by :func:`write_table` back into a structured array of ``dtype``.
 
     Columns named in ``optional`` may be absent (a file written before they existed): they
-    read as NaN (floats) or False (flags)."""
+    read as NaN (floats) or False (flags). A table with a ``t_s`` column must be sorted by it
+    (:func:`check_monotonic`): every reader searches these tables by time."""
     cols = read_columns(path, [n for n in dtype.names if n not in optional], optional)
     n = len(next(iter(cols.values()))) if cols else 0
     rec = np.zeros(n, dtype=dtype)
@@ -94,10 +95,16 @@ def read_table(path: str | Path, dtype: np.dtype, optional: tuple[str, ...] = ()
             kind = "a flag (0 or 1)" if dtype[name] == np.bool_ else "an integer"
             raise FormatError(f"column '{name}' row {row + 2} is empty; it must hold {kind}", path)
         rec[name] = cols[name].astype(dtype[name]) if dtype[name] != np.bool_ else cols[name] != 0
+    if "t_s" in cols:
+        check_monotonic(path, cols["t_s"])
     return rec
 
 
 def check_monotonic(path: str | Path, t: np.ndarray, column: str = "t_s") -> None:
+    """Refuse a time column with an empty value or one that decreases (equal times are allowed)."""
+    if np.isnan(t).any():
+        row = int(np.flatnonzero(np.isnan(t))[0])
+        raise FormatError(f"column '{column}' row {row + 2} is empty; every row needs its time", path)
     if len(t) > 1 and np.any(np.diff(t) < 0):
         row = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1
         raise FormatError(f"column '{column}' decreases at row {row + 2}; rows must be sorted by time", path)

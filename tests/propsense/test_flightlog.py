@@ -128,3 +128,14 @@ def test_empty_flag_or_integer_field_is_refused_not_read_as_set(tmp_path):
         path.write_text("\n".join(lines[:2] + [",".join(row)] + lines[3:]) + "\n")
         with pytest.raises(FormatError, match=f"column '{column}' row 3 is empty"):
             read_table(path, RPM_DTYPE)
+
+
+def test_table_rows_out_of_time_order_or_without_a_time_are_refused(tmp_path):
+    path = _rpm_table(tmp_path)
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0], lines[2], lines[1], lines[3]]) + "\n")
+    with pytest.raises(FormatError, match="column 't_s' decreases at row 3"):
+        read_table(path, RPM_DTYPE)
+    path.write_text("\n".join([lines[0], lines[1], "," + lines[2].split(",", 1)[1], lines[3]]) + "\n")
+    with pytest.raises(FormatError, match="column 't_s' row 3 is empty"):
+        read_table(path, RPM_DTYPE)
