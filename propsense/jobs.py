@@ -67,11 +67,15 @@ def load_frontend_outputs(path: Path):
     missing = [f for f in FRONTEND_FILES if not (path / f).is_file()]
     if missing:
         raise PropsenseError(f"frontend output {missing[0]} not found; run `propsense frontend` first", path)
-    return (
+    tables = (
         read_table(path / "rpm.csv", RPM_DTYPE, RPM_LATER_COLUMNS),
         read_table(path / "detections.csv", DETECTION_DTYPE),
         read_table(path / "measurements.csv", MEASUREMENT_DTYPE, MEASUREMENT_LATER_COLUMNS),
     )
+    if len(tables[2]) == 0:  # one row per 10 ms chunk, valid or not: none means no chunk at all
+        raise PropsenseError("no rows, so there is no chunk to estimate at; run `propsense frontend` on a log "
+                             "with events", path / "measurements.csv")
+    return tables
 
 
 def run_estimators(

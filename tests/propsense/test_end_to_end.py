@@ -106,10 +106,12 @@ def test_run_refuses_a_bad_noise_parameter_in_one_line(demo_dir, tmp_path, capsy
     ("measurements.csv", "swap", "column 't_s' decreases at row 41"),
     ("rpm.csv", "swap", "column 't_s' decreases at row 41"),
     ("measurements.csv", "cut", "the file ends mid-row"),
+    ("measurements.csv", "header only", "no rows, so there is no chunk to estimate at"),
 ])
 def test_run_refuses_damaged_frontend_tables_in_one_line(demo_dir, tmp_path, capsys, table, damage, says):
     """Frontend tables out of time order (the look-ups search them by time; the estimators once
-    raised a traceback) or cut off mid-row (once read silently) are refused naming the file."""
+    raised a traceback), cut off mid-row or without a single chunk (both once ran silently) are
+    refused naming the file."""
     import shutil
 
     fe = tmp_path / "fe"
@@ -118,8 +120,10 @@ def test_run_refuses_damaged_frontend_tables_in_one_line(demo_dir, tmp_path, cap
     if damage == "swap":  # rows 40 and 41 of the file (the header is row 1), chunks apart
         lines[39], lines[40 + 4 * (table == "rpm.csv")] = lines[40 + 4 * (table == "rpm.csv")], lines[39]
         text = "\n".join(lines) + "\n"
-    else:
+    elif damage == "cut":
         text = "\n".join(lines[:-1]) + "\n" + lines[-1][:5]
+    else:
+        text = lines[0] + "\n"
     (fe / table).write_text(text)
     code = main(["run", str(demo_dir / "logs" / "lateral_sweep"), "--out", str(tmp_path / "o"), "--backend", "kf",
                  "--frontend-dir", str(fe), "--quiet"])
