@@ -38,7 +38,7 @@ brackets; frames as in :mod:`propsense.frames`):
     linear_drag_n_s_m = 0.25            # optional: linear drag k [N/(m/s)], F = −k v; the
                                         # estimators' motion model uses k/m (absent: none, the paper's)
 
-    [[vehicle.motors]]                  # one table per motor; ids 1..4
+    [[vehicle.motors]]                  # one table per motor, exactly four (a quadrotor)
     id = 1
     position_m = [x, y, z]              # hub position in the body frame (FLU) [m]
     spin = "ccw"                        # seen from above (+z body): "ccw" or "cw"
@@ -266,6 +266,10 @@ def parse_meta(data: dict, path: Path) -> FlightLogMeta:
         )
     if len({m.id for m in motors}) != len(motors):
         raise ConfigError("field 'vehicle.motors' has duplicate motor ids", path)
+    if len(motors) != 4:
+        # the tracker's propeller IDs are 1-4 and the hub geometry is the quadrotor's square
+        raise ConfigError(f"field 'vehicle.motors' has {len(motors)} [[vehicle.motors]] tables; propsense models "
+                          "a quadrotor: give exactly 4", path)
     vehicle = VehicleConfig(
         mass_kg=veh.number("mass_kg", positive=True),
         thrust_coefficient=veh.number("thrust_coefficient", positive=True),

@@ -36,6 +36,7 @@ def test_motor_sides_follow_flu_body_frame(tmp_path, minimal_meta):
         (lambda d: d.pop("events"), "events"),
         (lambda d: d["vehicle"].__setitem__("linear_drag_n_s_m", -0.1), "vehicle.linear_drag_n_s_m"),
         (lambda d: d["vehicle"].__setitem__("linear_drag_n_s_m", "some"), "vehicle.linear_drag_n_s_m"),
+        (lambda d: d["vehicle"]["motors"].pop(), "vehicle.motors' has 3"),  # once a traceback in `run`
     ],
 )
 def test_bad_field_is_named(tmp_path, minimal_meta, mutate, field):
