@@ -29,6 +29,10 @@ from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
 
 BACKENDS = ("kf", "fixed-lag", "batch")
 YAW_HOLD_S = 1.0
+#: A hole in measurements.csv longer than this is refused rather than filled (a timestamp error
+#: more likely than a flight the estimators should predict through).
+MAX_FILLED_HOLE_S = 60.0
+REASON_NO_ROW = 9  # MEASUREMENT_REASONS
 CAUSAL_BACKENDS = {"kf": True, "fixed-lag": True, "batch": False}
 
 
@@ -208,6 +212,44 @@ def rpm_delay_s(rpm: np.ndarray) -> float:
     return max(float(np.median(rpm["t_avail_s"][ok] - rpm["t_s"][ok])), 0.0)
 
 
+def fill_chunk_holes(measurements: np.ndarray, path: str | Path = "measurements.csv") -> np.ndarray:
+    """``measurements`` with an invalid row (``REASON_NO_ROW``, every value NaN) at each chunk a
+    hole in the table leaves out, on the table's own chunk grid (the median time step).
+
+    The frontend writes one row per 10 ms chunk, valid or not; a table from elsewhere may skip
+    chunks. The estimators' steps are discretised for one chunk (the paper's P ← F P Fᵀ + Q Δt
+    has no Q Δt³/3 position term, and the thrust is integrated once per step), so one step over
+    a long hole leaves the position σ far too small: over a 5 s hole on validation seed 0 the KF
+    came out 12 m off at a σ of 0.11 m. Filled, the hole is predicted through chunk by chunk and flagged. A hole
+    longer than ``MAX_FILLED_HOLE_S`` raises :class:`PropsenseError` naming ``path``."""
+    from .errors import PropsenseError
+
+    t = measurements["t_s"].astype(float)
+    dt = np.diff(t)
+    if len(t) < 3 or not np.any(dt > 0):
+        return measurements
+    step = float(np.median(dt[dt > 0]))
+    missing = np.maximum(np.rint(dt / step).astype(np.int64) - 1, 0)
+    missing[dt <= 1.5 * step] = 0
+    if not missing.any():
+        return measurements
+    longest = int(np.argmax(dt))
+    if dt[longest] > MAX_FILLED_HOLE_S:
+        raise PropsenseError(
+            f"rows {longest + 2} and {longest + 3} are {dt[longest]:.1f} s apart (the chunks are {1000 * step:.0f} ms); "
+            f"a hole over {MAX_FILLED_HOLE_S:g} s is taken for a timestamp error: check column 't_s'", path)
+    before = np.repeat(np.arange(len(dt)), missing)  # the row each filled chunk follows
+    k = np.arange(missing.sum()) - np.repeat(np.cumsum(missing) - missing, missing) + 1
+    filled = np.zeros(len(before), MEASUREMENT_DTYPE)
+    for name in MEASUREMENT_DTYPE.names:
+        if MEASUREMENT_DTYPE[name].kind == "f":
+            filled[name] = np.nan
+    filled["t_s"] = t[before] + k * step
+    filled["reason"] = REASON_NO_ROW
+    out = np.concatenate([measurements, filled])
+    return out[np.argsort(out["t_s"], kind="stable")]
+
+
 def run_backend(
     backend: str,
     meta: FlightLogMeta,
@@ -219,12 +261,14 @@ def run_backend(
     noise=None,
     progress=None,
 ) -> EstimationRun:
-    """Run one back-end over a log's frontend outputs (records in memory)."""
+    """Run one back-end over a log's frontend outputs (records in memory; holes in the chunk
+    grid of ``measurements`` filled by :func:`fill_chunk_holes`)."""
     import factors
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
     assert rpm.dtype == RPM_DTYPE and detections.dtype == DETECTION_DTYPE and measurements.dtype == MEASUREMENT_DTYPE
+    measurements = fill_chunk_holes(measurements)
     _, det_motor = motor_of_detections(detections, meta, observer, measurements)
     t = measurements["t_s"]
     noise = noise if noise is not None else factors.NoiseParams()

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import PropsenseError
-from .estimation import BACKENDS, backend_file_stem, noise_params_record, run_backend
+from .estimation import BACKENDS, backend_file_stem, fill_chunk_holes, noise_params_record, run_backend
 from .flightlog import FlightLog
 from .io.tables import read_table, write_table
 from .io.trajectory import write_tum
@@ -96,6 +96,7 @@ def run_estimators(
     timing = {}
     (Path(seq_dir) / ESTIMATOR_PARAMS_FILE).write_text(
         json.dumps(noise_params_record(noise, log.meta.vehicle, lag_s), indent=2) + "\n")
+    meas = fill_chunk_holes(meas, fe_dir / "measurements.csv")  # here, for the error's path and the bars' length
     for backend in backends:
         bar = _Progress(f"{log.name}: {backend}", len(meas), enabled=progress)
         with bar:

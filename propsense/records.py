@@ -92,6 +92,7 @@ MEASUREMENT_REASONS = {
     6: "no observer pose at this time",
     7: "non-finite value",
     8: "hub layout inconsistent (PnP and span depths disagree)",
+    9: "no row for this chunk (a hole in the table, filled for the estimators)",
 }
 
 _STATE = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]

@@ -133,6 +133,41 @@ def test_run_refuses_damaged_frontend_tables_in_one_line(demo_dir, tmp_path, cap
     assert not (tmp_path / "o" / "estimates_kf.csv").exists()
 
 
+def test_run_predicts_through_chunks_missing_from_measurements(demo_dir, tmp_path):
+    """A measurements.csv that skips 0.8 s of chunks (a table from another frontend) is predicted
+    through chunk by chunk: a row per chunk comes out, flagged, and the σ's still cover the error
+    at the hole's end. (Taken in one step, a 5 s hole left the KF 12 m off at a σ of 0.11 m on a
+    20 s validation flight, fill_chunk_holes; a 2 s log has no room for that.) The bound is 5σ
+    per axis, not 3: the estimators' NEES is in band on 87–90 % of samples, not 95 %."""
+    import shutil
+
+    from eval.truth import GroundTruth
+    from factors import FLAG_PREDICTED
+    from propsense.flightlog import FlightLog
+    from propsense.io.tables import read_table
+    from propsense.records import ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS
+
+    log = demo_dir / "logs" / "lateral_sweep"
+    fe = tmp_path / "fe"
+    shutil.copytree(demo_dir / "runs" / "lateral_sweep" / "frontend_cc", fe)
+    lines = (fe / "measurements.csv").read_text().splitlines()
+    t = np.array([float(ln.split(",", 1)[0]) for ln in lines[1:]])
+    hole = (t > 0.6) & (t < 1.4)
+    (fe / "measurements.csv").write_text("\n".join([lines[0]] + [ln for ln, h in zip(lines[1:], hole) if not h]) + "\n")
+    assert main(["run", str(log), "--out", str(tmp_path / "o"), "--backend", "all", "--frontend-dir", str(fe),
+                 "--quiet"]) == 0
+    gt = GroundTruth(FlightLog(log))
+    for stem in ("kf", "fixed_lag", "batch"):
+        est = read_table(tmp_path / "o" / f"estimates_{stem}.csv", ESTIMATE_DTYPE, ESTIMATE_LATER_COLUMNS)
+        np.testing.assert_allclose(est["t_s"], t, atol=1e-9)
+        inside = (est["t_s"] > 0.65) & (est["t_s"] < 1.35)
+        assert np.all(est["flag"][inside] & FLAG_PREDICTED), stem
+        end = (est["t_s"] > 1.3) & (est["t_s"] < 1.5)
+        e = np.column_stack([est[c][end] for c in ("px", "py", "pz")]) - gt.state_at(est["t_s"][end]).p
+        z = e / np.column_stack([est[f"{c}_sigma"][end] for c in ("px", "py", "pz")])
+        assert np.abs(z).max() < 5.0, (stem, np.abs(z).max(axis=0))
+
+
 def test_eval_refuses_a_bad_noise_parameter_before_any_work(tmp_path, capsys):
     """eval checks --noise-param before it reads a log or makes its output directory."""
     code = main(["eval", str(tmp_path / "no_such_log"), "--out", str(tmp_path / "report"), "--quiet",

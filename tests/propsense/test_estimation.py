@@ -1,6 +1,7 @@
 """RPM rows reach the estimators per motor, causally for online back-ends, centre-stamped offline."""
 
 import numpy as np
+import pytest
 
 from propsense.config import parse_meta
 from propsense.estimation import YAW_HOLD_S, motor_of_detections, omega_per_motor, rpm_delay_s, target_heading
@@ -141,3 +142,21 @@ def test_rpm_delay_is_half_the_fft_window_of_the_valid_rows():
     assert np.isclose(rpm_delay_s(rpm), 0.05)
     rpm["valid"] = False
     assert rpm_delay_s(rpm) == 0.0
+
+
+def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
+    from propsense.errors import PropsenseError
+    from propsense.estimation import MAX_FILLED_HOLE_S, REASON_NO_ROW, fill_chunk_holes
+
+    m = np.zeros(6, MEASUREMENT_DTYPE)
+    m["t_s"] = [0.005, 0.015, 0.025, 0.065, 0.075, 0.085]  # 0.035, 0.045, 0.055 missing
+    m["px"], m["pos_valid"] = 1.0, True
+    out = fill_chunk_holes(m)
+    np.testing.assert_allclose(out["t_s"], 0.005 + 0.01 * np.arange(9), atol=1e-12)
+    filled = out["reason"] == REASON_NO_ROW
+    assert filled.sum() == 3 and not out["pos_valid"][filled].any() and not out["bz_valid"][filled].any()
+    assert np.isnan(out["px"][filled]).all() and (out["px"][~filled] == 1.0).all()
+    assert fill_chunk_holes(out) is out  # nothing left to fill
+    m["t_s"][3:] += MAX_FILLED_HOLE_S
+    with pytest.raises(PropsenseError, match=r"rows 4 and 5 are 60\.0 s apart"):
+        fill_chunk_holes(m, "fe/measurements.csv")
