@@ -170,9 +170,9 @@ def run_frontend(log: FlightLog, out_dir: str | Path, config=None, progress: boo
     if measurer is not None:
         try:
             observer = log.observer()
-        except PropsenseError:
+        except PropsenseError as exc:
             observer = None
-            fe.warn_once("observer", f"{log.root}: no readable observer.csv; measurements need the observer pose")
+            fe.warn_once("observer", f"{exc} (without the observer pose there is no measurement: reason 6)")
 
     run = FrontendRun(out_dir, out_dir / "rpm.csv", out_dir / "detections.csv",
                       out_dir / "measurements.csv" if measurer is not None else None, config.detector)
