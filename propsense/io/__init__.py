@@ -109,6 +109,8 @@ def open_events(path: str | Path, fmt: str | None = None, sensor: SensorSize | N
     path = Path(path)
     if not path.exists():
         raise FormatError("no such file or directory", path)
+    if path.is_file() and path.stat().st_size == 0:  # with fmt given, detect_format's own check is skipped
+        raise FormatError("empty file", path)
     fmt = _check_format_name(fmt, path) if fmt else detect_format(path)
     module, cls = _READERS[fmt]
     reader = getattr(importlib.import_module(f"{__name__}.{module}"), cls)

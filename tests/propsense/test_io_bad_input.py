@@ -55,6 +55,10 @@ def test_empty_file(tmp_path, capsys):
     p = tmp_path / "empty.raw"
     p.write_bytes(b"")
     assert_one_line_error(capsys, p, expect="empty file")
+    # also with the format given (as a flight log's meta.toml gives it): once read as no events
+    assert_one_line_error(capsys, p, "--format", "evt3", expect="empty file")
+    with pytest.raises(FormatError, match="empty file"):
+        open_events(p, "evt3")
 
 
 def test_raw_without_version(tmp_path, capsys):
