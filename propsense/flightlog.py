@@ -88,6 +88,26 @@ def _read_timed(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
     return cols
 
 
+#: How far from 1 a quaternion's norm may be before its row is refused rather than normalised.
+QUATERNION_NORM_TOLERANCE = 0.1
+
+
+def _unit_quaternions(path: Path, cols: dict[str, np.ndarray], names=("qx", "qy", "qz", "qw")) -> np.ndarray:
+    """The rows' quaternions (scalar last), normalised. A row with a non-finite one is left NaN
+    (no pose there); one whose norm is off 1 by more than ``QUATERNION_NORM_TOLERANCE`` (a zero
+    quaternion, a scaled one) is refused naming the row. Rounding in a logger's output is well
+    inside the tolerance."""
+    q = np.stack([cols[n] for n in names], axis=1)
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.isfinite(norm) & (np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise FormatError(f"row {row + 2}: the quaternion ({', '.join(names)}) has norm {norm[row]:.3g}, "
+                          "not 1; write unit quaternions, scalar last", path)
+    with np.errstate(invalid="ignore"):
+        return q / norm[:, None]
+
+
 class FlightLog:
     """A flight log directory opened for reading. Files are loaded lazily."""
 
@@ -123,12 +143,15 @@ class FlightLog:
         )
 
     def observer(self) -> PoseTrajectory:
-        cols = _read_timed(self.root / "observer.csv", OBSERVER_COLUMNS)
-        return PoseTrajectory(
-            cols["t_s"],
-            np.stack([cols["px"], cols["py"], cols["pz"]], axis=1),
-            np.stack([cols["qx"], cols["qy"], cols["qz"], cols["qw"]], axis=1),
-        )
+        """``observer.csv`` as poses; a row with an empty or non-finite value is a missing sample
+        (dropped: the pose is interpolated across it, and a longer hole is a pose gap,
+        :meth:`PoseTrajectory.covers`)."""
+        path = self.root / "observer.csv"
+        cols = _read_timed(path, OBSERVER_COLUMNS)
+        p = np.stack([cols["px"], cols["py"], cols["pz"]], axis=1)
+        q = _unit_quaternions(path, cols)
+        keep = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
+        return PoseTrajectory(cols["t_s"][keep], p[keep], q[keep])
 
     def has_ground_truth(self) -> bool:
         return (self.root / "gt_target.csv").is_file() and (self.root / "gt_rpm.csv").is_file()
@@ -140,9 +163,10 @@ class FlightLog:
             )
 
     def target_truth(self) -> TargetTruth:
-        c = _read_timed(self.root / "gt_target.csv", GT_TARGET_COLUMNS)
+        path = self.root / "gt_target.csv"
+        c = _read_timed(path, GT_TARGET_COLUMNS)
         s = lambda *k: np.stack([c[x] for x in k], axis=1)  # noqa: E731
-        return TargetTruth(c["t_s"], s("px", "py", "pz"), s("vx", "vy", "vz"), s("qx", "qy", "qz", "qw"), s("wx", "wy", "wz"))
+        return TargetTruth(c["t_s"], s("px", "py", "pz"), s("vx", "vy", "vz"), _unit_quaternions(path, c), s("wx", "wy", "wz"))
 
     def rpm_truth(self) -> RpmTruth:
         ids = self.meta.vehicle.motor_ids()

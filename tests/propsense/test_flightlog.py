@@ -28,6 +28,25 @@ def test_observer_pose_interpolates(log_dir):
     assert obs.covers(0.55) and not obs.covers(1.5)
 
 
+def test_observer_rows_without_a_pose_are_gaps_and_non_unit_quaternions_are_refused(log_dir):
+    """An empty or NaN row is a missing sample (a zero one crashed the motor assignment); a
+    quaternion off unit length by rounding is normalised, a zero or scaled one refused."""
+    t = np.linspace(0, 1, 11)
+    rows = ["t_s,px,py,pz,qx,qy,qz,qw"] + [f"{x},0,0,10,0,0,0,1.02" for x in t]
+    rows[4] = f"{t[3]},,,,,,,"
+    rows[5] = f"{t[4]},0,0,10,nan,nan,nan,nan"
+    (log_dir / "observer.csv").write_text("\n".join(rows) + "\n")
+    obs = FlightLog(log_dir).observer()
+    np.testing.assert_allclose(obs.t_s, np.delete(t, [3, 4]))
+    np.testing.assert_allclose(np.linalg.norm(obs.q_xyzw, axis=1), 1.0, rtol=1e-12)
+    assert not obs.covers(0.35)  # 0.3 s between the rows either side: a pose gap at covers()' 0.25 s
+    assert obs.covers(0.35, max_gap_s=0.3) and obs.covers(0.15)
+    rows[6] = f"{t[5]},0,0,10,0,0,0,0"
+    (log_dir / "observer.csv").write_text("\n".join(rows) + "\n")
+    with pytest.raises(FormatError, match=r"row 7: the quaternion \(qx, qy, qz, qw\) has norm 0, not 1"):
+        FlightLog(log_dir).observer()
+
+
 def test_missing_column_is_named(log_dir):
     (log_dir / "observer.csv").write_text("t_s,px,py,qx,qy,qz,qw\n0,0,0,0,0,0,1\n")
     with pytest.raises(FormatError, match="missing column.*pz"):
