@@ -56,7 +56,7 @@ def run(args) -> int:
     from rich.console import Console
 
     from ..jobs import DETECTORS
-    from ..sim import simulate
+    from ..sim import get_scenario, simulate
     from .eval import evaluate_and_report
 
     console = Console()
@@ -69,6 +69,8 @@ def run(args) -> int:
     scenarios = ("validation",) + TEST_SCENARIOS
     if args.scenarios:
         scenarios = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
+    for name in scenarios:  # an unknown name is refused before anything is written
+        get_scenario(name)
     out = args.out
     if out.exists() and not out.is_dir():
         raise PropsenseError("exists and is not a directory", out)

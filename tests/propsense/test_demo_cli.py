@@ -11,11 +11,13 @@ from propsense.cli import main
         (["--duration", "0"], "--duration must be > 0"),
         (["--resolution", "wide"], "--resolution must look like 1280x720"),
         (["--jobs", "0"], "--jobs must be >= 1"),
+        (["--scenarios", "validation,nope"], "unknown scenario 'nope'"),  # once after simulating validation
     ],
 )
 def test_bad_settings_are_refused(tmp_path, capsys, argv, message):
     assert main(["demo", "--out", str(tmp_path / "d"), "--quiet"] + argv) == 2
     assert message in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()  # refused before anything is written
 
 
 def test_foreign_report_is_not_overwritten(tmp_path, capsys):
