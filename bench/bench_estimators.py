@@ -16,7 +16,9 @@ RPM's delay as ``propsense run`` gives it (half the causal FFT window), so the K
 term and the fixed-lag's re-stamped relinearisation are in the timings. Each back-end runs once on a 2 s flight first, so that
 the compiled kernels' one-off loading (or, on a fresh checkout, compilation) is not timed.
 The fixed-lag's chunks are also timed by what they did: neither relinearise nor read out, replace
-step factors (relinearise; every 4th chunk), or read smoothed states out (every 10th).
+step factors (relinearise; every 4th chunk), or read smoothed states out (every 10th). The
+batch's memory is its peak resident set over the one before it (Linux: the peak is reset through
+``/proc/self/clear_refs`` first; where that is refused, the line says so), per state.
 """
 
 from __future__ import annotations
@@ -97,6 +99,26 @@ def ms(a) -> str:
     return f"{1e3 * np.median(a):.3f} ms median, {1e3 * np.percentile(a, 99):.3f} ms p99"
 
 
+def _resident_mb(field: str) -> float:
+    """``VmRSS`` (now) or ``VmHWM`` (peak) of this process [MB], from /proc/self/status (NaN elsewhere)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak resident set to the current one (Linux ≥ 4.0); False if refused."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return np.isfinite(_resident_mb("VmHWM"))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--minutes", type=float, default=10.0, help="fixed-lag log length [min] (default: 10)")
@@ -129,6 +151,7 @@ def main(argv=None) -> int:
               f"   [target 0.1 ms median: {'met' if np.median(kf_cpu) <= 1e-4 else 'NOT met'} (cpu)]")
 
     est = factors.make_estimator("batch", short.vehicle, noise)
+    rss_before, peak_reset = _resident_mb("VmRSS"), _reset_peak_rss()
     t0, c0 = time.perf_counter(), time.process_time()
     for inp in short.inputs():
         est.push(inp)
@@ -138,6 +161,11 @@ def main(argv=None) -> int:
     print(f"batch {n} states: wall {total:.2f} s, cpu {total_cpu:.2f} s ({est.iterations} Gauss-Newton iterations)"
           f" = {total_cpu / (base_cpu_med * n):.1f}x {n} baseline steps (cpu)   "
           f"[target 2 s: {'met' if total_cpu <= 2.0 else 'NOT met'} (cpu)]")
+    if peak_reset:
+        grown = _resident_mb("VmHWM") - rss_before
+        print(f"batch memory: peak resident set {grown:.0f} MB above the one before it, {grown * 1024 / n:.1f} KB per state")
+    else:
+        print("batch memory: not measured (this system refuses to reset the peak resident set)")
 
     long = sf.make_flight(duration_s=60.0 * args.minutes, seed=12)
     inputs = online_inputs(long)

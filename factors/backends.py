@@ -566,10 +566,12 @@ class BatchEstimator(_Estimator):
                 blk = step_blocks(self.model, self.noise, X[:-1], X[1:], st_next)
                 Ap, An, b = (np.ascontiguousarray(a) for a in (blk.A_prev, blk.A_next, blk.b))
             else:
-                Ap = An = np.zeros((0, 1, D))
-                b = np.zeros((0, 1))
+                blk, Ap, An, b = None, np.zeros((0, 1, D)), np.zeros((0, 1, D)), np.zeros((0, 1))
             self.costs.append(float(b0 @ b0) + float(np.sum(b * b)))
             ok, dX = chain_solve(A0.T @ A0, A0.T @ b0, Ap, An, b, L, M)
+            # the blocks are spent (L and M hold the factorisation): dropped before the next
+            # linearisation builds its own, they do not coexist with it (a quarter of the peak)
+            del blk, Ap, An, b
             if not ok:
                 return None
             X = X + dX
