@@ -570,7 +570,7 @@ class BatchEstimator(_Estimator):
             self.costs.append(float(b0 @ b0) + float(np.sum(b * b)))
             ok, dX = chain_solve(A0.T @ A0, A0.T @ b0, Ap, An, b, L, M)
             # the blocks are spent (L and M hold the factorisation): dropped before the next
-            # linearisation builds its own, they do not coexist with it (a quarter of the peak)
+            # linearisation builds its own, they do not coexist with it (a third of the batch's peak)
             del blk, Ap, An, b
             if not ok:
                 return None
