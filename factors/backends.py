@@ -47,6 +47,7 @@ fixed-lag's include the read-out of the smoothed states and their covariances).
 from __future__ import annotations
 
 import time
+import warnings
 from collections import deque
 from dataclasses import replace
 
@@ -75,6 +76,10 @@ def _as_rows(rows: list) -> np.ndarray:
 
 class _Estimator:
     name = ""
+    #: A step longer than this is warned about (once): each step's process noise is discretised
+    #: for one 10 ms chunk (the paper's Q Δt, no Δt³ position term; the thrust integrated once),
+    #: so over a long one the σ's come out too small.
+    LONG_STEP_S = 0.1
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         noise = noise.for_vehicle(vehicle)  # the vehicle's drag unless the parameters set one
@@ -82,6 +87,7 @@ class _Estimator:
         self.condition = InputConditioner(vehicle, noise)
         self.timing = StepTiming()
         self._t_last: float | None = None
+        self._warned_long_step = False
         self._position_seen = False
         self._unobserved_rows: list = []
 
@@ -91,6 +97,12 @@ class _Estimator:
         t_s, pos_ok = vector_time_and_position_ok(v)
         if self._t_last is not None and t_s < self._t_last:
             raise ValueError(f"inputs must be in time order: t={t_s} after t={self._t_last}")
+        if self._t_last is not None and t_s - self._t_last > self.LONG_STEP_S and not self._warned_long_step:
+            self._warned_long_step = True
+            warnings.warn(f"{self.name}: a {t_s - self._t_last:.3g} s step to t = {t_s:g} s; the steps are discretised "
+                          "for one chunk, so over a long one the sigmas come out too small: push an input per chunk "
+                          "(measurement None where there is none; propsense.estimation.fill_chunk_holes does it for "
+                          "a table)", RuntimeWarning, stacklevel=2)
         self._t_last = t_s
         self._position_seen |= pos_ok
         if self._position_seen:

@@ -291,6 +291,25 @@ def test_time_going_backwards_is_refused(flight, backend):
         est.push(inputs[4])
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_step_over_many_chunks_is_warned_about_once(flight, backend):
+    """The steps are discretised for one chunk; an API caller that skips 0.5 s of chunks is told
+    (once) to push an input per chunk instead. Every 10 ms step of the same flight is silent."""
+    import warnings
+
+    inputs = flight.inputs()[:150]
+    est = make_estimator(backend, flight.vehicle, sf.synthetic_noise())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for inp in inputs[:60]:
+            est.push(inp)
+    with pytest.warns(RuntimeWarning, match=r"a 0\.51 s step .* push an input per chunk"):
+        est.push(inputs[110])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        est.push(inputs[149])  # a second long step: already said
+
+
 def test_fixed_lag_restarts_after_a_failed_solve(flight):
     """A solver failure (GTSAM's indeterminate-system error) does not end the run: the
     smoother restarts from its last estimate, flags the step, and carries on finite."""
