@@ -95,6 +95,8 @@ class _Estimator:
         start, start_cpu = time.perf_counter(), time.process_time()
         v = self.condition.vector(inp)
         t_s, pos_ok = vector_time_and_position_ok(v)
+        if not np.isfinite(t_s):
+            raise ValueError(f"an input's time must be finite, got t={t_s}")
         if self._t_last is not None and t_s < self._t_last:
             raise ValueError(f"inputs must be in time order: t={t_s} after t={self._t_last}")
         if self._t_last is not None and t_s - self._t_last > self.LONG_STEP_S and not self._warned_long_step:

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigError
-from .frames import RigidTransform, quat_to_rotmat, rotmat_to_quat
+from .frames import QUATERNION_NORM_TOLERANCE, RigidTransform, quat_to_rotmat, rotmat_to_quat
 
 META_FORMAT_VERSION = 1
 
@@ -246,7 +246,7 @@ def parse_meta(data: dict, path: Path) -> FlightLogMeta:
 
     ext = root.sub("extrinsics")
     q = np.asarray(ext.vector("q_fcu_camera", 4))
-    if not 0.9 < np.linalg.norm(q) < 1.1:
+    if not abs(np.linalg.norm(q) - 1.0) < QUATERNION_NORM_TOLERANCE:
         raise ConfigError("field 'extrinsics.q_fcu_camera' must be a unit quaternion [qx, qy, qz, qw]", path)
     T_fcu_camera = RigidTransform(quat_to_rotmat(q), np.asarray(ext.vector("t_fcu_camera", 3)))
 

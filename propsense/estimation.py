@@ -25,14 +25,13 @@ from .config import FlightLogMeta
 from .flightlog import PoseTrajectory
 from .frames import quat_to_rotmat
 from .motors import assign_motors, heading_of, image_offsets_to_world_azimuths
-from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, RPM_DTYPE
+from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, REASON_NO_ROW, RPM_DTYPE
 
 BACKENDS = ("kf", "fixed-lag", "batch")
 YAW_HOLD_S = 1.0
 #: A hole in measurements.csv longer than this is refused rather than filled (a timestamp error
 #: more likely than a flight the estimators should predict through).
 MAX_FILLED_HOLE_S = 60.0
-REASON_NO_ROW = 9  # MEASUREMENT_REASONS
 CAUSAL_BACKENDS = {"kf": True, "fixed-lag": True, "batch": False}
 
 
@@ -219,25 +218,30 @@ def fill_chunk_holes(measurements: np.ndarray, path: str | Path = "measurements.
     The frontend writes one row per 10 ms chunk, valid or not; a table from elsewhere may skip
     chunks. The estimators' steps are discretised for one chunk (the paper's P ← F P Fᵀ + Q Δt
     has no Q Δt³/3 position term, and the thrust is integrated once per step), so one step over
-    a long hole leaves the position σ far too small: over a 5 s hole on validation seed 0 the KF
-    came out 12 m off at a σ of 0.11 m. Filled, the hole is predicted through chunk by chunk and flagged. A hole
-    longer than ``MAX_FILLED_HOLE_S`` raises :class:`PropsenseError` naming ``path``."""
+    a long hole leaves the σ's far too small: after a 5 s hole on validation seed 0 (4.995–9.985 s)
+    the KF came out 12.4 m off in height at a σ of 0.57 m. Filled, the hole is predicted through
+    chunk by chunk and flagged. A hole longer than ``MAX_FILLED_HOLE_S`` raises
+    :class:`PropsenseError` naming ``path``. A table with fewer than three time steps (no grid to
+    read) or with times not finite and sorted is returned as it is (``read_table`` refuses the
+    latter, and the estimators refuse time going back)."""
     from .errors import PropsenseError
 
     t = measurements["t_s"].astype(float)
     dt = np.diff(t)
-    if len(t) < 3 or not np.any(dt > 0):
+    if len(t) < 2 or not np.all(np.isfinite(t)) or np.any(dt < 0):
+        return measurements
+    longest = int(np.argmax(dt))
+    if dt[longest] > MAX_FILLED_HOLE_S:
+        raise PropsenseError(
+            f"column 't_s' jumps {dt[longest]:.1f} s, from {t[longest]:g} to {t[longest + 1]:g} s; a hole over "
+            f"{MAX_FILLED_HOLE_S:g} s is taken for a timestamp error: check the times", path)
+    if np.count_nonzero(dt > 0) < 3:
         return measurements
     step = float(np.median(dt[dt > 0]))
     missing = np.maximum(np.rint(dt / step).astype(np.int64) - 1, 0)
     missing[dt <= 1.5 * step] = 0
     if not missing.any():
         return measurements
-    longest = int(np.argmax(dt))
-    if dt[longest] > MAX_FILLED_HOLE_S:
-        raise PropsenseError(
-            f"rows {longest + 2} and {longest + 3} are {dt[longest]:.1f} s apart (the chunks are {1000 * step:.0f} ms); "
-            f"a hole over {MAX_FILLED_HOLE_S:g} s is taken for a timestamp error: check column 't_s'", path)
     before = np.repeat(np.arange(len(dt)), missing)  # the row each filled chunk follows
     k = np.arange(missing.sum()) - np.repeat(np.cumsum(missing) - missing, missing) + 1
     filled = np.zeros(len(before), MEASUREMENT_DTYPE)

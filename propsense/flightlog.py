@@ -12,8 +12,8 @@ import numpy as np
 
 from .config import FlightLogMeta, load_meta
 from .errors import FormatError, OutputExistsError, PropsenseError
-from .frames import RigidTransform, quat_to_rotmat, slerp_quat
-from .io.tables import check_monotonic, read_columns
+from .frames import QUATERNION_NORM_TOLERANCE, RigidTransform, quat_to_rotmat, slerp_quat
+from .io.tables import check_monotonic, file_line, read_columns
 
 OBSERVER_COLUMNS = ["t_s", "px", "py", "pz", "qx", "qy", "qz", "qw"]
 GT_TARGET_COLUMNS = ["t_s", "px", "py", "pz", "vx", "vy", "vz", "qx", "qy", "qz", "qw", "wx", "wy", "wz"]
@@ -88,24 +88,19 @@ def _read_timed(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
     return cols
 
 
-#: How far from 1 a quaternion's norm may be before its row is refused rather than normalised.
-QUATERNION_NORM_TOLERANCE = 0.1
-
-
-def _unit_quaternions(path: Path, cols: dict[str, np.ndarray], names=("qx", "qy", "qz", "qw")) -> np.ndarray:
-    """The rows' quaternions (scalar last), normalised. A row with a non-finite one is left NaN
-    (no pose there); one whose norm is off 1 by more than ``QUATERNION_NORM_TOLERANCE`` (a zero
-    quaternion, a scaled one) is refused naming the row. Rounding in a logger's output is well
-    inside the tolerance."""
-    q = np.stack([cols[n] for n in names], axis=1)
+def _unit_quaternions(path: Path, q: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """The quaternions ``q`` (N, 4; columns qx, qy, qz, qw) normalised; among the ``rows`` checked
+    (a bool mask: the others are left as they are), one whose norm is off 1 by more than
+    ``frames.QUATERNION_NORM_TOLERANCE`` (a zero quaternion, a scaled one) is refused naming its
+    line of the file."""
     norm = np.linalg.norm(q, axis=1)
-    bad = np.isfinite(norm) & (np.abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE)
+    bad = rows & ~(np.abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE)
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
-        raise FormatError(f"row {row + 2}: the quaternion ({', '.join(names)}) has norm {norm[row]:.3g}, "
-                          "not 1; write unit quaternions, scalar last", path)
-    with np.errstate(invalid="ignore"):
-        return q / norm[:, None]
+        raise FormatError(f"row {file_line(path, row)}: the quaternion (qx, qy, qz, qw) has norm "
+                          f"{norm[row]:.3g}, not 1; write unit quaternions, scalar last", path)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(rows[:, None], q / norm[:, None], q)
 
 
 class FlightLog:
@@ -143,14 +138,18 @@ class FlightLog:
         )
 
     def observer(self) -> PoseTrajectory:
-        """``observer.csv`` as poses; a row with an empty or non-finite value is a missing sample
-        (dropped: the pose is interpolated across it, and a longer hole is a pose gap,
-        :meth:`PoseTrajectory.covers`)."""
+        """``observer.csv`` as poses. A row whose position or quaternion has an empty or non-finite
+        value (its time has one) is a missing sample: dropped, the pose is interpolated across it,
+        and a longer hole is a pose gap (:meth:`PoseTrajectory.covers`). If no row is left, the
+        log is refused."""
         path = self.root / "observer.csv"
         cols = _read_timed(path, OBSERVER_COLUMNS)
         p = np.stack([cols["px"], cols["py"], cols["pz"]], axis=1)
-        q = _unit_quaternions(path, cols)
+        q = np.stack([cols["qx"], cols["qy"], cols["qz"], cols["qw"]], axis=1)
         keep = np.isfinite(p).all(axis=1) & np.isfinite(q).all(axis=1)
+        if not keep.any():
+            raise FormatError("no row has a finite pose (position and quaternion)", path)
+        q = _unit_quaternions(path, q, keep)
         return PoseTrajectory(cols["t_s"][keep], p[keep], q[keep])
 
     def has_ground_truth(self) -> bool:
@@ -166,7 +165,9 @@ class FlightLog:
         path = self.root / "gt_target.csv"
         c = _read_timed(path, GT_TARGET_COLUMNS)
         s = lambda *k: np.stack([c[x] for x in k], axis=1)  # noqa: E731
-        return TargetTruth(c["t_s"], s("px", "py", "pz"), s("vx", "vy", "vz"), _unit_quaternions(path, c), s("wx", "wy", "wz"))
+        q = s("qx", "qy", "qz", "qw")
+        q = _unit_quaternions(path, q, np.isfinite(q).all(axis=1))
+        return TargetTruth(c["t_s"], s("px", "py", "pz"), s("vx", "vy", "vz"), q, s("wx", "wy", "wz"))
 
     def rpm_truth(self) -> RpmTruth:
         ids = self.meta.vehicle.motor_ids()

@@ -26,6 +26,9 @@ import numpy as np
 GRAVITY = 9.81
 GRAVITY_WORLD = np.array([0.0, 0.0, -GRAVITY])
 
+#: How far from 1 a quaternion's norm may be (a logger's rounding is far inside) before it is
+#: taken for an error (a zero or scaled one) rather than normalised: meta.toml and the pose logs.
+QUATERNION_NORM_TOLERANCE = 0.1
 R_FCU_CAMERA_DOWNWARD = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 
 

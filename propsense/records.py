@@ -94,6 +94,8 @@ MEASUREMENT_REASONS = {
     8: "hub layout inconsistent (PnP and span depths disagree)",
     9: "no row for this chunk (a hole in the table, filled for the estimators)",
 }
+#: The reason of the rows ``propsense.estimation.fill_chunk_holes`` adds (the frontend never writes it).
+REASON_NO_ROW = 9
 
 _STATE = ["px", "py", "pz", "vx", "vy", "vz", "roll_deg", "pitch_deg"]
 _PV = _STATE[:6]

@@ -36,7 +36,7 @@ def read_columns(path: str | Path, columns: list[str], optional: tuple[str, ...]
         raise FormatError(f"not a readable CSV table ({str(exc).splitlines()[0]})", path) from None
     df.columns = [str(c).strip() for c in df.columns]
     if len(df):
-        _check_last_row_complete(path, len(df.columns), last_row=len(df) + 1)
+        _check_last_row_complete(path, len(df.columns), len(df) - 1)
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise FormatError(
@@ -48,16 +48,30 @@ def read_columns(path: str | Path, columns: list[str], optional: tuple[str, ...]
         bad = col.isna() & df[c].notna()
         if bad.any():
             row = int(np.flatnonzero(bad.to_numpy())[0])
-            raise FormatError(f"column '{c}' row {row + 2} is not a number: {df[c].iloc[row]!r}", path)
+            raise FormatError(f"column '{c}' row {file_line(path, row)} is not a number: {df[c].iloc[row]!r}", path)
         out[c] = col.to_numpy(dtype=float)
     return out
 
 
+def file_line(path: str | Path, data_row: int) -> int:
+    """The file's line number (from 1, the header's line included) of data row ``data_row`` (from
+    0, as pandas numbers the rows: blank lines and ``#`` comment lines are no rows). Read only
+    when an error is reported."""
+    counted = 0  # the header is the first line counted
+    with open(path, "rb") as f:
+        for number, line in enumerate(f, start=1):
+            if line.split(b"#", 1)[0].strip():
+                if counted == data_row + 1:
+                    return number
+                counted += 1
+    return data_row + 2
+
+
 def _check_last_row_complete(path: Path, n_fields: int, last_row: int, tail_bytes: int = 1 << 16) -> None:
-    """Refuse a file whose last data row has fewer fields than its header: where a write was cut
-    off, pandas would fill the missing fields with NaN. Only the end is read (truncation happens
-    there); a trailing ``#`` comment is not a field, and a file with quotes is not checked (a
-    quoted comma is no separator)."""
+    """Refuse a file whose last data row (``last_row``, from 0) has fewer fields than its header:
+    where a write was cut off, pandas would fill the missing fields with NaN. Only the end is read
+    (truncation happens there); a trailing ``#`` comment is not a field, and a file with quotes is
+    not checked (a quoted comma is no separator)."""
     with open(path, "rb") as f:
         f.seek(0, 2)
         size = f.tell()
@@ -72,7 +86,7 @@ def _check_last_row_complete(path: Path, n_fields: int, last_row: int, tail_byte
     found = lines[-1].count(b",") + 1
     if found < n_fields:
         raise FormatError(
-            f"row {last_row} has {found} of the header's {n_fields} fields: the file ends mid-row "
+            f"row {file_line(path, last_row)} has {found} of the header's {n_fields} fields: the file ends mid-row "
             "(cut off while it was written?); write it again, or delete that row", path)
 
 
@@ -93,7 +107,7 @@ def read_table(path: str | Path, dtype: np.dtype, optional: tuple[str, ...] = ()
         if dtype[name].kind != "f" and np.isnan(cols[name]).any():
             row = int(np.flatnonzero(np.isnan(cols[name]))[0])
             kind = "a flag (0 or 1)" if dtype[name] == np.bool_ else "an integer"
-            raise FormatError(f"column '{name}' row {row + 2} is empty; it must hold {kind}", path)
+            raise FormatError(f"column '{name}' row {file_line(path, row)} is empty; it must hold {kind}", path)
         rec[name] = cols[name].astype(dtype[name]) if dtype[name] != np.bool_ else cols[name] != 0
     if "t_s" in cols:
         check_monotonic(path, cols["t_s"])
@@ -104,7 +118,8 @@ def check_monotonic(path: str | Path, t: np.ndarray, column: str = "t_s") -> Non
     """Refuse a time column with an empty value or one that decreases (equal times are allowed)."""
     if np.isnan(t).any():
         row = int(np.flatnonzero(np.isnan(t))[0])
-        raise FormatError(f"column '{column}' row {row + 2} is empty; every row needs its time", path)
+        raise FormatError(f"column '{column}' row {file_line(path, row)} is empty; every row needs its time", path)
     if len(t) > 1 and np.any(np.diff(t) < 0):
         row = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1
-        raise FormatError(f"column '{column}' decreases at row {row + 2}; rows must be sorted by time", path)
+        raise FormatError(f"column '{column}' decreases at row {file_line(path, row)}; rows must be sorted by time",
+                          path)

@@ -289,6 +289,8 @@ def test_time_going_backwards_is_refused(flight, backend):
     est.push(inputs[5])
     with pytest.raises(ValueError, match="time order"):
         est.push(inputs[4])
+    with pytest.raises(ValueError, match="must be finite"):  # NaN compares false with any time
+        est.push(EstimatorInput(float("nan"), inputs[6].omega_rad_s, inputs[6].measurement))
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -66,7 +66,7 @@ def test_an_unreadable_observer_log_is_named_and_every_measurement_says_why(log_
     """The frontend still writes RPM without the observer's pose, but the warning carries the
     reader's own reason (it once said only "no readable observer.csv"), and no row has a position:
     reason 6 where a propeller was seen (1 where none was)."""
-    from propsense.records import MEASUREMENT_DTYPE, MEASUREMENT_REASONS
+    from propsense.records import MEASUREMENT_DTYPE
 
     text = (log_dir / "observer.csv").read_text()
     (log_dir / "observer.csv").write_text(text[: text.rindex("\n", 0, len(text) - 1) + 4])  # cut mid-row
@@ -76,7 +76,6 @@ def test_an_unreadable_observer_log_is_named_and_every_measurement_says_why(log_
     assert "observer.csv" in err and "the file ends mid-row" in err and "reason 6" in err, err
     meas = read_table(out / "measurements.csv", MEASUREMENT_DTYPE)
     assert len(meas) and not meas["pos_valid"].any() and 6 in set(meas["reason"]) <= {1, 6}
-    assert MEASUREMENT_REASONS[6] == "no observer pose at this time"
 
 
 def test_run_frontend_appends_tables_in_batches(log_dir, tmp_path):

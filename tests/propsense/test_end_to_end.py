@@ -136,9 +136,12 @@ def test_run_refuses_damaged_frontend_tables_in_one_line(demo_dir, tmp_path, cap
 def test_run_predicts_through_chunks_missing_from_measurements(demo_dir, tmp_path):
     """A measurements.csv that skips 0.8 s of chunks (a table from another frontend) is predicted
     through chunk by chunk: a row per chunk comes out, flagged, and the σ's still cover the error
-    at the hole's end. (Taken in one step, a 5 s hole left the KF 12 m off at a σ of 0.11 m on a
-    20 s validation flight, fill_chunk_holes; a 2 s log has no room for that.) The bound is 5σ
-    per axis, not 3: the estimators' NEES is in band on 87–90 % of samples, not 95 %."""
+    at the hole's end. (Taken in one step, a 5 s hole left the KF 12.4 m off in height at a σ of
+    0.57 m on a 20 s validation flight, fill_chunk_holes; a 2 s log has no room for that, and on
+    this 0.8 s hole the σ's cover the error either way: the row count and the flags are what tell
+    the fill.) The bound is the largest |e/σ| over 20 samples × 3 axes, highly correlated: 4 for
+    Gaussian errors at about the 0.1 % level, 5 for the heavier tails the record measures (NEES in
+    band on 87–90 % of samples, not 95 %)."""
     import shutil
 
     from eval.truth import GroundTruth

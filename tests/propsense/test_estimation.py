@@ -146,7 +146,8 @@ def test_rpm_delay_is_half_the_fft_window_of_the_valid_rows():
 
 def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
     from propsense.errors import PropsenseError
-    from propsense.estimation import MAX_FILLED_HOLE_S, REASON_NO_ROW, fill_chunk_holes
+    from propsense.estimation import MAX_FILLED_HOLE_S, fill_chunk_holes
+    from propsense.records import REASON_NO_ROW
 
     m = np.zeros(6, MEASUREMENT_DTYPE)
     m["t_s"] = [0.005, 0.015, 0.025, 0.065, 0.075, 0.085]  # 0.035, 0.045, 0.055 missing
@@ -158,5 +159,15 @@ def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
     assert np.isnan(out["px"][filled]).all() and (out["px"][~filled] == 1.0).all()
     assert fill_chunk_holes(out) is out  # nothing left to fill
     m["t_s"][3:] += MAX_FILLED_HOLE_S
-    with pytest.raises(PropsenseError, match=r"rows 4 and 5 are 60\.0 s apart"):
+    with pytest.raises(PropsenseError, match=r"fe/measurements.csv: column 't_s' jumps 60\.0 s, from 0\.025 to 60\.065"):
         fill_chunk_holes(m, "fe/measurements.csv")
+    with pytest.raises(PropsenseError, match="jumps 100.0 s"):  # refused however short the table
+        fill_chunk_holes(_times(m, [0.0, 100.0]))
+    few = _times(m, [0.005, 0.015, 5.005])  # two steps: no grid to read (the median would be 2.5 s)
+    assert fill_chunk_holes(few) is few
+
+
+def _times(template, times):
+    rows = np.repeat(template[:1], len(times))
+    rows["t_s"] = times
+    return rows

@@ -41,9 +41,15 @@ def test_observer_rows_without_a_pose_are_gaps_and_non_unit_quaternions_are_refu
     np.testing.assert_allclose(np.linalg.norm(obs.q_xyzw, axis=1), 1.0, rtol=1e-12)
     assert not obs.covers(0.35)  # 0.3 s between the rows either side: a pose gap at covers()' 0.25 s
     assert obs.covers(0.35, max_gap_s=0.3) and obs.covers(0.15)
-    rows[6] = f"{t[5]},0,0,10,0,0,0,0"
+    rows[6] = f"{t[5]},nan,nan,nan,0,0,0,0"  # a logger's "no pose": still a missing sample
     (log_dir / "observer.csv").write_text("\n".join(rows) + "\n")
-    with pytest.raises(FormatError, match=r"row 7: the quaternion \(qx, qy, qz, qw\) has norm 0, not 1"):
+    assert len(FlightLog(log_dir).observer().t_s) == 8
+    rows[6] = f"{t[5]},0,0,10,0,0,0,0"
+    (log_dir / "observer.csv").write_text("\n".join(rows[:2] + ["# a comment line"] + rows[2:]) + "\n")
+    with pytest.raises(FormatError, match=r"row 8: the quaternion \(qx, qy, qz, qw\) has norm 0, not 1"):
+        FlightLog(log_dir).observer()  # row 8: the file's line, the comment counted
+    (log_dir / "observer.csv").write_text("\n".join(rows[:1] + [f"{x},,,,,,," for x in t]) + "\n")
+    with pytest.raises(FormatError, match="no row has a finite pose"):
         FlightLog(log_dir).observer()
 
 
@@ -149,6 +155,17 @@ def test_empty_flag_or_integer_field_is_refused_not_read_as_set(tmp_path):
             read_table(path, RPM_DTYPE)
 
 
+def test_errors_name_the_files_line_past_comments_and_blank_lines(tmp_path):
+    path = _rpm_table(tmp_path)
+    lines = path.read_text().splitlines()
+    row = lines[3].split(",")
+    row[lines[0].split(",").index("valid")] = ""
+    path.write_text("\n".join(["# written by hand", lines[0], lines[1], "", "# a note", lines[2], ",".join(row)])
+                    + "\n")
+    with pytest.raises(FormatError, match="column 'valid' row 7 is empty"):
+        read_table(path, RPM_DTYPE)
+
+
 def test_table_rows_out_of_time_order_or_without_a_time_are_refused(tmp_path):
     path = _rpm_table(tmp_path)
     lines = path.read_text().splitlines()
@@ -158,3 +175,15 @@ def test_table_rows_out_of_time_order_or_without_a_time_are_refused(tmp_path):
     path.write_text("\n".join([lines[0], lines[1], "," + lines[2].split(",", 1)[1], lines[3]]) + "\n")
     with pytest.raises(FormatError, match="column 't_s' row 3 is empty"):
         read_table(path, RPM_DTYPE)
+
+
+def test_ground_truth_quaternions_are_normalised_or_refused(log_dir):
+    header = "t_s,px,py,pz,vx,vy,vz,qx,qy,qz,qw,wx,wy,wz"
+    rows = [header] + [f"{t},0,0,5,0,0,0,0,0,0.0102,1.02,0,0,0" for t in (0.0, 0.1, 0.2)]
+    (log_dir / "gt_target.csv").write_text("\n".join(rows) + "\n")
+    q = FlightLog(log_dir).target_truth().q_xyzw
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, rtol=1e-12)
+    rows[2] = "0.1,0,0,5,0,0,0,0,0,0,0,0,0,0"
+    (log_dir / "gt_target.csv").write_text("\n".join(rows) + "\n")
+    with pytest.raises(FormatError, match="gt_target.csv: row 3: the quaternion"):
+        FlightLog(log_dir).target_truth()
