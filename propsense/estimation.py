@@ -265,14 +265,13 @@ def run_backend(
     noise=None,
     progress=None,
 ) -> EstimationRun:
-    """Run one back-end over a log's frontend outputs (records in memory; holes in the chunk
-    grid of ``measurements`` filled by :func:`fill_chunk_holes`)."""
+    """Run one back-end over a log's frontend outputs (records in memory, one measurement row
+    per chunk: :func:`fill_chunk_holes` mends a table that skips chunks)."""
     import factors
 
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
     assert rpm.dtype == RPM_DTYPE and detections.dtype == DETECTION_DTYPE and measurements.dtype == MEASUREMENT_DTYPE
-    measurements = fill_chunk_holes(measurements)
     _, det_motor = motor_of_detections(detections, meta, observer, measurements)
     t = measurements["t_s"]
     noise = noise if noise is not None else factors.NoiseParams()

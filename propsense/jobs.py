@@ -63,6 +63,9 @@ def ensure_frontend(log: FlightLog, out: Path, detector: str, reuse: bool, progr
 
 
 def load_frontend_outputs(path: Path):
+    """(rpm, detections, measurements) of the frontend outputs in ``path``, the measurements with
+    a row for every chunk (:func:`propsense.estimation.fill_chunk_holes`: the estimators step
+    one chunk at a time)."""
     path = Path(path)
     missing = [f for f in FRONTEND_FILES if not (path / f).is_file()]
     if missing:
@@ -75,7 +78,7 @@ def load_frontend_outputs(path: Path):
     if len(tables[2]) == 0:  # one row per 10 ms chunk, valid or not: none means no chunk at all
         raise PropsenseError("no rows, so there is no chunk to estimate at; run `propsense frontend` on a log "
                              "with events", path / "measurements.csv")
-    return tables
+    return tables[0], tables[1], fill_chunk_holes(tables[2], path / "measurements.csv")
 
 
 def run_estimators(
@@ -96,7 +99,6 @@ def run_estimators(
     timing = {}
     (Path(seq_dir) / ESTIMATOR_PARAMS_FILE).write_text(
         json.dumps(noise_params_record(noise, log.meta.vehicle, lag_s), indent=2) + "\n")
-    meas = fill_chunk_holes(meas, fe_dir / "measurements.csv")  # here, for the error's path and the bars' length
     for backend in backends:
         bar = _Progress(f"{log.name}: {backend}", len(meas), enabled=progress)
         with bar:
