@@ -15,6 +15,7 @@ from .params import (
     FLAG_RESET,
     FLAG_RPM_INCOMPLETE,
     FLAG_UNOBSERVED,
+    MAX_STEP_S,
     EstimatorInput,
     NoiseParams,
     StepTiming,
@@ -24,5 +25,5 @@ from .params import (
 __all__ = [
     "BACKENDS", "make_estimator", "KFEstimator", "FixedLagEstimator", "BatchEstimator", "GraphModel",
     "EstimatorInput", "NoiseParams", "StepTiming", "empty_measurement",
-    "FLAG_PREDICTED", "FLAG_RPM_INCOMPLETE", "FLAG_UNOBSERVED", "FLAG_RESET",
+    "FLAG_PREDICTED", "FLAG_RPM_INCOMPLETE", "FLAG_UNOBSERVED", "FLAG_RESET", "MAX_STEP_S",
 ]

@@ -47,7 +47,6 @@ fixed-lag's include the read-out of the smoothed states and their covariances).
 from __future__ import annotations
 
 import time
-import warnings
 from collections import deque
 from dataclasses import replace
 
@@ -65,7 +64,7 @@ from .graph import (
 from .graph_factors import B, P, V, GraphModel, jacobian_factor, state_layout
 from .inputs import InputConditioner, StepData, step_data, vector_time_and_position_ok
 from .kf import ROW_VALUES, PaperKF, estimate_row, initial_prior, rows_from_values
-from .params import FLAG_RESET, FLAG_UNOBSERVED, EstimatorInput, NoiseParams, StepTiming
+from .params import FLAG_RESET, FLAG_UNOBSERVED, MAX_STEP_S, EstimatorInput, NoiseParams, StepTiming
 
 BACKENDS = ("kf", "fixed-lag", "batch")
 
@@ -76,10 +75,14 @@ def _as_rows(rows: list) -> np.ndarray:
 
 class _Estimator:
     name = ""
-    #: A step longer than this is warned about (once): each step's process noise is discretised
-    #: for one 10 ms chunk (the paper's Q Δt, no Δt³ position term; the thrust integrated once),
-    #: so over a long one the σ's come out too small.
+    #: A push more than this after the last is taken as sub-steps, none longer than the last
+    #: regular step (a chunk): each step's process noise is discretised for one chunk (the
+    #: paper's Q Δt, no Δt³ position term; the thrust integrated once), so in one long step the
+    #: σ's would come out far too small (a 5 s step on validation seed 0: the KF 12.4 m off in
+    #: height at a σ of 0.57 m).
     LONG_STEP_S = 0.1
+    #: The sub-steps' length until a regular step has been seen: the frontend's 10 ms chunk.
+    DEFAULT_STEP_S = 0.01
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         noise = noise.for_vehicle(vehicle)  # the vehicle's drag unless the parameters set one
@@ -87,35 +90,72 @@ class _Estimator:
         self.condition = InputConditioner(vehicle, noise)
         self.timing = StepTiming()
         self._t_last: float | None = None
-        self._warned_long_step = False
+        self._last_omega: np.ndarray | None = None
+        self._regular_step_s = self.DEFAULT_STEP_S
         self._position_seen = False
         self._unobserved_rows: list = []
+        self._n_steps = 0  # steps the back-end has taken (after the first position measurement)
+        #: the indices of the steps added between two pushes a long step apart; their rows are
+        #: not returned
+        self._substeps: set[int] = set()
 
     def push(self, inp: EstimatorInput) -> np.ndarray:
         start, start_cpu = time.perf_counter(), time.process_time()
-        v = self.condition.vector(inp)
-        t_s, pos_ok = vector_time_and_position_ok(v)
+        t_s = float(inp.t_s)
         if not np.isfinite(t_s):
             raise ValueError(f"an input's time must be finite, got t={t_s}")
-        if self._t_last is not None and t_s < self._t_last:
-            raise ValueError(f"inputs must be in time order: t={t_s} after t={self._t_last}")
-        if self._t_last is not None and t_s - self._t_last > self.LONG_STEP_S and not self._warned_long_step:
-            self._warned_long_step = True
-            warnings.warn(f"{self.name}: a {t_s - self._t_last:.3g} s step to t = {t_s:g} s; the steps are discretised "
-                          "for one chunk, so over a long one the sigmas come out too small: push an input per chunk "
-                          "(measurement None where there is none; propsense.estimation.fill_chunk_holes does it for "
-                          "a table)", RuntimeWarning, stacklevel=2)
-        self._t_last = t_s
-        self._position_seen |= pos_ok
-        if self._position_seen:
-            out = self._push_vector(v, inp)
-        else:
-            s = step_data(v, bool(inp.rpm_centre_stamped))
-            s.flag |= FLAG_UNOBSERVED
-            out = self._unobserved_row(s)
+        if self._t_last is not None:
+            dt = t_s - self._t_last
+            if dt < 0:
+                raise ValueError(f"inputs must be in time order: t={t_s} after t={self._t_last}")
+            if dt > MAX_STEP_S:
+                raise ValueError(f"a {dt:.1f} s step, from t={self._t_last:g} to t={t_s:g} s; a step over "
+                                 f"{MAX_STEP_S:g} s is taken for a timestamp error: check the times")
+            if dt > self.LONG_STEP_S:
+                self._push_substeps(inp, t_s)
+            elif dt > 0:
+                self._regular_step_s = dt
+        out = self._push_one(inp)
+        self._last_omega = self.condition.omega_array(inp.omega_rad_s)
         self.timing.push_s.append(time.perf_counter() - start)
         self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
+
+    def _push_substeps(self, inp: EstimatorInput, t_s: float) -> None:
+        """Steps without a measurement from the last push to just before ``t_s``, evenly spaced
+        and none longer than the last regular step, with the motor speeds interpolated linearly
+        between the two pushes' (the one known where the other is not). Before the first
+        position measurement there is no state to predict, and none is added."""
+        if not self._position_seen:
+            return
+        t0, dt = self._t_last, t_s - self._t_last
+        n = int(np.ceil(dt / self._regular_step_s - 1e-9))
+        om0, om1 = self._last_omega, self.condition.omega_array(inp.omega_rad_s)
+        om0 = np.where(np.isfinite(om0), om0, om1)
+        om1 = np.where(np.isfinite(om1), om1, om0)
+        for j in range(1, n):
+            w = j / n
+            self._substeps.add(self._n_steps)
+            self._push_one(replace(inp, t_s=t0 + w * dt, omega_rad_s=(1 - w) * om0 + w * om1, measurement=None))
+
+    def _push_one(self, inp: EstimatorInput) -> np.ndarray:
+        v = self.condition.vector(inp)
+        t_s, pos_ok = vector_time_and_position_ok(v)
+        self._t_last = t_s
+        self._position_seen |= pos_ok
+        if self._position_seen:
+            self._n_steps += 1
+            return self._push_vector(v, inp)
+        s = step_data(v, bool(inp.rpm_centre_stamped))
+        s.flag |= FLAG_UNOBSERVED
+        return self._unobserved_row(s)
+
+    def _kept(self, n: int) -> np.ndarray:
+        """Which of the first ``n`` steps are pushed ones (not sub-steps), as a mask."""
+        keep = np.ones(n, bool)
+        if self._substeps:
+            keep[np.fromiter(self._substeps, np.int64)] = False
+        return keep
 
     def _push_vector(self, v: np.ndarray, inp: EstimatorInput) -> np.ndarray:
         """One conditioned step (its vector, :meth:`InputConditioner.vector`) into the back-end."""
@@ -168,7 +208,8 @@ class KFEstimator(_Estimator):
         return rows_from_values(self._values[n:n + 1], self._flags[n:n + 1])
 
     def _finish(self) -> np.ndarray:
-        return rows_from_values(self._values[:self._n], self._flags[:self._n])
+        keep = self._kept(self._n)
+        return rows_from_values(self._values[:self._n][keep], self._flags[:self._n][keep])
 
 
 class FixedLagEstimator(_Estimator):
@@ -197,7 +238,7 @@ class FixedLagEstimator(_Estimator):
         self._t_prev: float | None = None
         self._pending: deque = deque()  # (key, t_s, flag) of states in the window, not emitted
         self._last_emit_t = -np.inf
-        self.filtered: list = []
+        self._filtered: list = []  # every step's filtered row, sub-steps included (indexed by key)
         self.smoothed: list = []
         self._new_smoothed = 0
         # Each step's factor is linearised at the filtered estimate and the prediction; once
@@ -259,7 +300,9 @@ class FixedLagEstimator(_Estimator):
         except RuntimeError:
             while self._pending:
                 key, _, flag = self._pending.popleft()
-                row = self.filtered[key].copy()
+                if key in self._substeps:
+                    continue
+                row = self._filtered[key].copy()
                 row["flag"] = flag | FLAG_RESET
                 self.smoothed.append(row)
         self.resets += 1
@@ -290,7 +333,10 @@ class FixedLagEstimator(_Estimator):
         C = self._chain.covariances(keys[0], keys[-1])
         if C is None:  # the chain's normal equations are not positive definite: ask iSAM2
             C = np.stack([np.asarray(self.smoother.marginalCovariance(key)) for key in keys])
-        self.smoothed.extend(state_rows(np.array(times), X, C, np.array(flags, np.int8)))
+        rows = state_rows(np.array(times), X, C, np.array(flags, np.int8))
+        if self._substeps:
+            rows = rows[np.array([key not in self._substeps for key in keys])]
+        self.smoothed.extend(rows)
 
     def _restamped(self, s: StepData) -> StepData:
         """``s`` with its thrust and torque re-taken at ``s.t_s + delay`` from the pushed steps
@@ -381,8 +427,15 @@ class FixedLagEstimator(_Estimator):
             self._emit(s.t_s - self.lag_s)
             self._last_emit_t = s.t_s
         row = state_row(s.t_s, x, C, s.flag)
-        self.filtered.append(row[0])
+        self._filtered.append(row[0])
         return row
+
+    @property
+    def filtered(self) -> list:
+        """The filtered row of every push, in order (as ``push`` returned them)."""
+        if not self._substeps:
+            return self._filtered
+        return [row for key, row in enumerate(self._filtered) if key not in self._substeps]
 
     def _newest_state(self, k: int, x_lin: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The newest state's estimate and covariance, from iSAM2's marginal of it: the root
@@ -559,7 +612,8 @@ class BatchEstimator(_Estimator):
             solved = self._solve_gtsam(X0, st, st_next, prior)
         X, covs = solved
         self.solve_s = time.perf_counter() - start
-        return estimates_from_states(st.t_s, X, covs, st.flag)
+        keep = self._kept(len(X))
+        return estimates_from_states(st.t_s[keep], X[keep], covs[keep], st.flag[keep])
 
     def _has_window_factors(self, st: StepArrays) -> bool:
         return (self.model.rotation == "torque" and not self.model.kf_linear

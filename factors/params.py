@@ -21,6 +21,10 @@ FLAG_RPM_INCOMPLETE = 2  #: some motor speed unknown; thrust/differential substi
 FLAG_UNOBSERVED = 4  #: no position measurement has been seen yet; position σ is the prior's
 FLAG_RESET = 8  #: the fixed-lag smoother failed to solve and restarted from its last estimate
 
+#: The longest step between two inputs the estimators take (predicted through in sub-steps of a
+#: chunk); a longer one is refused, as a timestamp error more likely than a flight to predict through.
+MAX_STEP_S = 60.0
+
 
 @dataclass
 class EstimatorInput:

@@ -29,9 +29,6 @@ from .records import DETECTION_DTYPE, MEASUREMENT_DTYPE, REASON_NO_ROW, RPM_DTYP
 
 BACKENDS = ("kf", "fixed-lag", "batch")
 YAW_HOLD_S = 1.0
-#: A hole in measurements.csv longer than this is refused rather than filled (a timestamp error
-#: more likely than a flight the estimators should predict through).
-MAX_FILLED_HOLE_S = 60.0
 CAUSAL_BACKENDS = {"kf": True, "fixed-lag": True, "batch": False}
 
 
@@ -216,14 +213,15 @@ def fill_chunk_holes(measurements: np.ndarray, path: str | Path = "measurements.
     hole in the table leaves out, on the table's own chunk grid (the median time step).
 
     The frontend writes one row per 10 ms chunk, valid or not; a table from elsewhere may skip
-    chunks. The estimators' steps are discretised for one chunk (the paper's P ← F P Fᵀ + Q Δt
-    has no Q Δt³/3 position term, and the thrust is integrated once per step), so one step over
-    a long hole leaves the σ's far too small: after a 5 s hole on validation seed 0 (4.995–9.985 s)
-    the KF came out 12.4 m off in height at a σ of 0.57 m. Filled, the hole is predicted through
-    chunk by chunk and flagged. A hole longer than ``MAX_FILLED_HOLE_S`` raises
-    :class:`PropsenseError` naming ``path``. A table with fewer than three time steps (no grid to
+    chunks. The estimators predict through a hole in sub-steps of a chunk whatever they are
+    given (``factors.backends._Estimator.LONG_STEP_S``), but return a row only per push: filled,
+    the hole has a row per chunk in ``estimates_*.csv``, flagged. A hole longer than
+    ``factors.MAX_STEP_S`` (which the estimators refuse) raises :class:`PropsenseError` naming
+    ``path``. A table with fewer than three time steps (no grid to
     read) or with times not finite and sorted is returned as it is (``read_table`` refuses the
     latter, and the estimators refuse time going back)."""
+    from factors import MAX_STEP_S
+
     from .errors import PropsenseError
 
     t = measurements["t_s"].astype(float)
@@ -231,10 +229,10 @@ def fill_chunk_holes(measurements: np.ndarray, path: str | Path = "measurements.
     if len(t) < 2 or not np.all(np.isfinite(t)) or np.any(dt < 0):
         return measurements
     longest = int(np.argmax(dt))
-    if dt[longest] > MAX_FILLED_HOLE_S:
+    if dt[longest] > MAX_STEP_S:
         raise PropsenseError(
             f"column 't_s' jumps {dt[longest]:.1f} s, from {t[longest]:g} to {t[longest + 1]:g} s; a hole over "
-            f"{MAX_FILLED_HOLE_S:g} s is taken for a timestamp error: check the times", path)
+            f"{MAX_STEP_S:g} s is taken for a timestamp error: check the times", path)
     if np.count_nonzero(dt > 0) < 3:
         return measurements
     step = float(np.median(dt[dt > 0]))

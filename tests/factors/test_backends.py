@@ -2,6 +2,7 @@
 and bad input (gaps, invalid chunks, observer pose gaps, NaN) predicted through, flagged."""
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -294,22 +295,41 @@ def test_time_going_backwards_is_refused(flight, backend):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-def test_a_step_over_many_chunks_is_warned_about_once(flight, backend):
-    """The steps are discretised for one chunk; an API caller that skips 0.5 s of chunks is told
-    (once) to push an input per chunk instead. Every 10 ms step of the same flight is silent."""
-    import warnings
+def test_a_step_over_many_chunks_is_taken_chunk_by_chunk(flight, backend):
+    """The steps are discretised for one chunk (no Δt³ position term, the thrust integrated
+    once), so a push 0.5 s after the last must be predicted through in chunk-long sub-steps.
+    It gives the estimates of pushing an input per chunk without a measurement, the speeds
+    interpolated between the two pushes, at evenly spaced times (a fixed-lag read-out falls on
+    a time 0.1 s after the last to the float); and a row only per push."""
+    inputs = flight.inputs()[:170]
+    before, after = inputs[59], inputs[110]
+    dt = after.t_s - before.t_s
+    between = [replace(inp, t_s=before.t_s + w * dt, measurement=None,
+                       omega_rad_s=(1 - w) * before.omega_rad_s + w * after.omega_rad_s)
+               for w in np.arange(1, 51) / 51 for inp in [after]]
+    pushed = inputs[:60] + inputs[110:]
+    long_step, long_rows, long_out = run(backend, flight.vehicle, pushed)
+    _, chunk_rows, chunk_out = run(backend, flight.vehicle, inputs[:60] + between + inputs[110:])
+    assert len(long_step._substeps) == 50
+    at_pushes = np.isin(chunk_out["t_s"], [inp.t_s for inp in pushed])
+    np.testing.assert_array_equal(long_out["t_s"], chunk_out["t_s"][at_pushes])
+    cols = COLS + [f"{c}_sigma" for c in COLS]
+    for c in cols:
+        np.testing.assert_allclose(long_out[c], chunk_out[c][at_pushes], rtol=1e-7, atol=1e-9, err_msg=c)
+    if backend != "batch":  # what push returned at the long step: the filtered estimate there
+        long_row, chunk_row = long_rows[60], chunk_rows[110]
+        for c in cols:
+            np.testing.assert_allclose(long_row[c], chunk_row[c], rtol=1e-7, atol=1e-9, err_msg=c)
+    if backend == "fixed-lag":
+        assert len(long_step.filtered) == len(pushed)
 
-    inputs = flight.inputs()[:150]
-    est = make_estimator(backend, flight.vehicle, sf.synthetic_noise())
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        for inp in inputs[:60]:
-            est.push(inp)
-    with pytest.warns(RuntimeWarning, match=r"a 0\.51 s step .* push an input per chunk"):
-        est.push(inputs[110])
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        est.push(inputs[149])  # a second long step: already said
+
+def test_a_step_over_a_minute_is_refused(flight):
+    inputs = flight.inputs()[:3]
+    est = make_estimator("kf", flight.vehicle, sf.synthetic_noise())
+    est.push(inputs[0])
+    with pytest.raises(ValueError, match=r"a 60\.0 s step, from t=.* a step over 60 s is taken for a timestamp error"):
+        est.push(replace(inputs[1], t_s=inputs[0].t_s + factors.MAX_STEP_S + 0.01))
 
 
 def test_fixed_lag_restarts_after_a_failed_solve(flight):

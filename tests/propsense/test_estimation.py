@@ -146,7 +146,8 @@ def test_rpm_delay_is_half_the_fft_window_of_the_valid_rows():
 
 def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
     from propsense.errors import PropsenseError
-    from propsense.estimation import MAX_FILLED_HOLE_S, fill_chunk_holes
+    from factors import MAX_STEP_S
+    from propsense.estimation import fill_chunk_holes
     from propsense.records import REASON_NO_ROW
 
     m = np.zeros(6, MEASUREMENT_DTYPE)
@@ -158,7 +159,7 @@ def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
     assert filled.sum() == 3 and not out["pos_valid"][filled].any() and not out["bz_valid"][filled].any()
     assert np.isnan(out["px"][filled]).all() and (out["px"][~filled] == 1.0).all()
     assert fill_chunk_holes(out) is out  # nothing left to fill
-    m["t_s"][3:] += MAX_FILLED_HOLE_S
+    m["t_s"][3:] += MAX_STEP_S
     with pytest.raises(PropsenseError, match=r"fe/measurements.csv: column 't_s' jumps 60\.0 s, from 0\.025 to 60\.065"):
         fill_chunk_holes(m, "fe/measurements.csv")
     with pytest.raises(PropsenseError, match="jumps 100.0 s"):  # refused however short the table
