@@ -90,7 +90,6 @@ class _Estimator:
         self.condition = InputConditioner(vehicle, noise)
         self.timing = StepTiming()
         self._t_last: float | None = None
-        self._last_omega: np.ndarray | None = None
         self._regular_step_s = self.DEFAULT_STEP_S
         self._position_seen = False
         self._unobserved_rows: list = []
@@ -116,27 +115,25 @@ class _Estimator:
             elif dt > 0:
                 self._regular_step_s = dt
         out = self._push_one(inp)
-        self._last_omega = self.condition.omega_array(inp.omega_rad_s)
         self.timing.push_s.append(time.perf_counter() - start)
         self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
 
     def _push_substeps(self, inp: EstimatorInput, t_s: float) -> None:
-        """Steps without a measurement from the last push to just before ``t_s``, evenly spaced
-        and none longer than the last regular step, with the motor speeds interpolated linearly
-        between the two pushes' (the one known where the other is not). Before the first
+        """Steps without a measurement or motor speeds from the last push to just before ``t_s``,
+        evenly spaced and none longer than the last regular step. The speeds are unknown there, as
+        those of a motor out of view are (:mod:`factors.inputs`: the held thrust with
+        ``q_thrust_blind`` along b_z, no differential, ``q_rate_blind``): speeds interpolated
+        between the two pushes left the fixed-lag 0.4 m and 38σ off after a 5 s hole on
+        validation seed 0, their differential a torque held for seconds. Before the first
         position measurement there is no state to predict, and none is added."""
         if not self._position_seen:
             return
         t0, dt = self._t_last, t_s - self._t_last
         n = int(np.ceil(dt / self._regular_step_s - 1e-9))
-        om0, om1 = self._last_omega, self.condition.omega_array(inp.omega_rad_s)
-        om0 = np.where(np.isfinite(om0), om0, om1)
-        om1 = np.where(np.isfinite(om1), om1, om0)
         for j in range(1, n):
-            w = j / n
             self._substeps.add(self._n_steps)
-            self._push_one(replace(inp, t_s=t0 + w * dt, omega_rad_s=(1 - w) * om0 + w * om1, measurement=None))
+            self._push_one(replace(inp, t_s=t0 + (j / n) * dt, omega_rad_s=None, measurement=None))
 
     def _push_one(self, inp: EstimatorInput) -> np.ndarray:
         v = self.condition.vector(inp)
