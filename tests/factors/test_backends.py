@@ -322,6 +322,29 @@ def test_a_step_over_many_chunks_is_taken_chunk_by_chunk(flight, backend):
         assert len(long_step.filtered) == len(pushed)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_one_second_hole_between_pushes_stays_within_its_sigma(flight, backend):
+    """The API's form of a measurement gap: no push for 1 s (neither measurements nor speeds).
+    Predicted through in sub-steps, the estimates around the hole stay within 5σ of the truth
+    (the largest of ~30 correlated samples per axis: a 4σ excursion is already rare for a
+    consistent estimator), and the σ just after the hole is wider than just before it, where
+    the KF has measurements. The KF with its thrust-direction term (the default τ): the paper's
+    (τ = 0) lets the velocity σ ignore the attitude lost in the hole, and ends it 11σ off in px."""
+    keep = (flight.t_s < 2.0) | (flight.t_s >= 3.0)
+    inputs = [inp for inp, k in zip(flight.inputs(), keep) if k]
+    noise = sf.synthetic_noise(thrust_dir_corr_s=factors.NoiseParams().thrust_dir_corr_s)
+    out = run(backend, flight.vehicle, inputs, noise=noise)[2]
+    np.testing.assert_array_equal(out["t_s"], flight.t_s[keep])
+    near = np.abs(out["t_s"] - 3.0) < 0.15
+    truth = flight.truth_matrix()[keep]
+    for c in ("px", "py", "pz", "vx", "vy", "vz"):
+        z = (out[c] - truth[:, COLS.index(c)]) / out[f"{c}_sigma"]
+        assert np.all(np.abs(z[near]) < 5), (c, np.abs(z[near]).max())
+    if backend == "kf":
+        after, before = np.flatnonzero(out["t_s"] >= 3.0)[0], np.flatnonzero(out["t_s"] < 2.0)[-1]
+        assert out["pz_sigma"][after] > 2 * out["pz_sigma"][before]
+
+
 def test_a_step_over_a_minute_is_refused(flight):
     inputs = flight.inputs()[:3]
     est = make_estimator("kf", flight.vehicle, sf.synthetic_noise())
