@@ -125,7 +125,8 @@ class _Estimator:
         those of a motor out of view are (:mod:`factors.inputs`: the held thrust with
         ``q_thrust_blind`` along b_z, no differential, ``q_rate_blind``): speeds interpolated
         between the two pushes left the fixed-lag 0.4 m and 38σ off after a 5 s hole on
-        validation seed 0, their differential a torque held for seconds. Before the first
+        validation seed 0, their differential a torque held for seconds. Nor is there an RPM
+        window (``EstimatorInput.rpm_window_s``) to tie the rates to. Before the first
         position measurement there is no state to predict, and none is added."""
         if not self._position_seen:
             return
@@ -133,7 +134,7 @@ class _Estimator:
         n = int(np.ceil(dt / self._regular_step_s - 1e-9))
         for j in range(1, n):
             self._substeps.add(self._n_steps)
-            self._push_one(replace(inp, t_s=t0 + (j / n) * dt, omega_rad_s=None, measurement=None))
+            self._push_one(replace(inp, t_s=t0 + (j / n) * dt, omega_rad_s=None, measurement=None, rpm_window_s=0.0))
 
     def _push_one(self, inp: EstimatorInput) -> np.ndarray:
         v = self.condition.vector(inp)

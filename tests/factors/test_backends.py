@@ -299,11 +299,12 @@ def test_a_step_over_many_chunks_is_taken_chunk_by_chunk(flight, backend):
     """The steps are discretised for one chunk (no Δt³ position term, the thrust integrated
     once), so a push 0.5 s after the last must be predicted through in chunk-long sub-steps.
     It gives the estimates of pushing an input per chunk with neither a measurement nor motor
-    speeds, at evenly spaced times (a fixed-lag read-out falls on a time 0.1 s after the last,
+    speeds (nor an RPM window), at evenly spaced times (a fixed-lag read-out falls on a time 0.1 s after the last,
     to the float); and a row only per push."""
     inputs = flight.inputs()[:170]
     before, after = inputs[59], inputs[110]
-    between = [replace(after, t_s=before.t_s + w * (after.t_s - before.t_s), measurement=None, omega_rad_s=None)
+    between = [replace(after, t_s=before.t_s + w * (after.t_s - before.t_s), measurement=None, omega_rad_s=None,
+                       rpm_window_s=0.0)
                for w in np.arange(1, 51) / 51]
     pushed = inputs[:60] + inputs[110:]
     long_step, long_rows, long_out = run(backend, flight.vehicle, pushed)
