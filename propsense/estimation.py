@@ -92,14 +92,16 @@ def omega_per_motor(
     measurement, and differenced against the other motors it reads as a torque).
     ``gate_ratio`` > 1 first drops the rows that
     :func:`consistent_rpm_rows` finds implausible (the estimators' ``rpm_gate_ratio``), so that
-    neither look-up carries a wrong peak into the neighbouring chunks.
+    neither look-up carries a wrong peak into the neighbouring chunks; ``causal``, against the
+    rows known when each becomes known.
     """
     K = len(t_query)
     out = np.full((K, len(motor_ids)), np.nan)
     ok = rpm["valid"] & np.isfinite(rpm["rpm"])
     rpm = rpm[ok]
     if gate_ratio > 1.0 and len(rpm):
-        rpm = rpm[consistent_rpm_rows(rpm["t_s"], rpm["rpm"], gate_ratio)]
+        rpm = rpm[consistent_rpm_rows(rpm["t_avail_s"] if causal else rpm["t_s"], rpm["rpm"], gate_ratio,
+                                      causal=causal)]
     if len(rpm) == 0:
         return out
     # attribute each rpm row to a motor through the detection of the same prop at the same or earlier chunk
@@ -134,21 +136,32 @@ def omega_per_motor(
     return out
 
 
-def consistent_rpm_rows(t_s: np.ndarray, rpm: np.ndarray, ratio: float, window_s: float = 0.05) -> np.ndarray:
+def consistent_rpm_rows(t_s: np.ndarray, rpm: np.ndarray, ratio: float, window_s: float = 0.05,
+                        causal: bool = False) -> np.ndarray:
     """Mask of the RPM rows whose RPM² lies within a factor ``ratio`` of the median RPM² of
     all propellers' rows within ±``window_s`` (itself included). An attitude-controlled
     quadrotor's motors stay within ~10 % of each other in Ω² (validation truth), so a row far
     outside is a wrong spectral peak (in the simulator: the band floor, ~1500 RPM against
-    ~5000), not a speed; with four propellers the median ignores one such row."""
+    ~5000), not a speed; with four propellers the median ignores one such row.
+
+    ``causal``: ``t_s`` are the times the rows become known (``t_avail_s``), and each row is
+    judged against the rows known by then, over the window's full width before it
+    ([t − 2 ``window_s``, t]), so that the online back-ends' look-up uses nothing from after the
+    instant it answers for. Rows whose time is not finite are never known: dropped."""
     t = np.asarray(t_s, float)
     sq = np.asarray(rpm, float) ** 2
-    order = np.argsort(t, kind="stable")
+    finite = np.isfinite(t)
+    order = np.flatnonzero(finite)[np.argsort(t[finite], kind="stable")]
     ts, vs = t[order], sq[order]
-    lo = np.searchsorted(ts, ts - window_s - 1e-9, side="left")
-    hi = np.searchsorted(ts, ts + window_s + 1e-9, side="right")
+    if causal:
+        lo = np.searchsorted(ts, ts - 2.0 * window_s - 1e-9, side="left")
+        hi = np.searchsorted(ts, ts + 1e-9, side="right")
+    else:
+        lo = np.searchsorted(ts, ts - window_s - 1e-9, side="left")
+        hi = np.searchsorted(ts, ts + window_s + 1e-9, side="right")
     med = np.array([np.median(vs[a:b]) for a, b in zip(lo, hi)])
     keep_sorted = (vs <= ratio * med) & (vs * ratio >= med)
-    keep = np.empty(len(t), bool)
+    keep = np.zeros(len(t), bool)
     keep[order] = keep_sorted
     return keep
 

@@ -144,6 +144,27 @@ def test_rpm_delay_is_half_the_fft_window_of_the_valid_rows():
     assert rpm_delay_s(rpm) == 0.0
 
 
+def test_the_causal_rpm_gate_uses_only_rows_known_by_then():
+    """Online, a row's fate can depend only on the rows known when it becomes known: each
+    decision from the whole table equals the decision from the table cut at that row's
+    ``t_avail_s``. Random speeds with band-floor outliers and a step change later, so that the
+    two-sided window (the centre-stamped look-up's) does judge some rows by their future."""
+    from propsense.estimation import consistent_rpm_rows
+
+    rng = np.random.default_rng(3)
+    t = np.repeat(0.005 + 0.01 * np.arange(60), 4)
+    rpm = np.where(t < 0.3, 5000.0, 2800.0) * (1 + 0.01 * rng.standard_normal(len(t)))
+    rpm[rng.choice(len(t), 12, replace=False)] = 1500.0
+    t_avail = t + 0.05
+    whole = consistent_rpm_rows(t_avail, rpm, 2.0, causal=True)
+    cut = [consistent_rpm_rows(t_avail[t_avail <= t_avail[i]], rpm[t_avail <= t_avail[i]], 2.0, causal=True)[-1]
+           for i in range(len(t)) if i % 4 == 3]
+    assert list(whole[3::4]) == cut
+    two_sided = consistent_rpm_rows(t, rpm, 2.0)
+    assert (two_sided != whole).any()  # the case is one where looking ahead changes decisions
+    assert not whole[rpm == 1500.0].any()
+
+
 def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
     from propsense.errors import PropsenseError
     from factors import MAX_STEP_S
