@@ -13,8 +13,8 @@ covariances, ``flag``):
               ``emit_period_s``, so each is smoothed over at least ``lag_s``, at most
               ``lag_s + emit_period_s`` plus one step; their covariances come from a chain
               recursion over the same linear factors, :class:`factors.graph.WindowChain`, equal
-              to iSAM2's marginals). ``finish`` returns the smoothed rows of every state
-              (those still in the window at the end are smoothed over what remains).
+              to iSAM2's marginals). ``finish`` returns the smoothed rows of every pushed
+              state (those still in the window at the end are smoothed over what remains).
               Each step's factor is relinearised twice at the smoothed estimate, 8–11 and
               20–23 chunks later: in batches every ``relinearize_every`` (4) chunks for the
               factors at least ``relinearize_after`` (8), then ``relinearize_again_after``
@@ -41,7 +41,8 @@ its slow decay, τ_p = 1 s, left the first ~2 s of depth loosely tied to the mea
 smoothers' pz 3–8 cm off in their first second on validation, against the KF's < 1 cm).
 
 ``.timing.push_s`` / ``push_cpu_s`` hold the wall and CPU time of every ``push`` (the
-fixed-lag's include the read-out of the smoothed states and their covariances).
+fixed-lag's include the read-out of the smoothed states and their covariances; a push after a
+long step includes its sub-steps, :meth:`_Estimator._push_substeps`).
 """
 
 from __future__ import annotations
@@ -83,6 +84,12 @@ class _Estimator:
     LONG_STEP_S = 0.1
     #: The sub-steps' length until a regular step has been seen: the frontend's 10 ms chunk.
     DEFAULT_STEP_S = 0.01
+    #: The sub-steps are never shorter than this, whatever the last step was (a near-duplicate
+    #: stamp would otherwise split the next gap into thousands).
+    MIN_SUBSTEP_S = 0.005
+    #: A sub-step within this of a push takes that push's motor speeds (the nearer one's), as the
+    #: RPM look-up holds a speed for ``max_age_s`` 0.1 s; further from both they are unknown.
+    SPEED_HOLD_S = 0.1
 
     def __init__(self, vehicle: VehicleConfig, noise: NoiseParams):
         noise = noise.for_vehicle(vehicle)  # the vehicle's drag unless the parameters set one
@@ -90,6 +97,7 @@ class _Estimator:
         self.condition = InputConditioner(vehicle, noise)
         self.timing = StepTiming()
         self._t_last: float | None = None
+        self._last_omega: np.ndarray | None = None
         self._regular_step_s = self.DEFAULT_STEP_S
         self._position_seen = False
         self._unobserved_rows: list = []
@@ -103,6 +111,7 @@ class _Estimator:
         t_s = float(inp.t_s)
         if not np.isfinite(t_s):
             raise ValueError(f"an input's time must be finite, got t={t_s}")
+        self.condition.check(inp)  # before any sub-step changes the state
         if self._t_last is not None:
             dt = t_s - self._t_last
             if dt < 0:
@@ -110,31 +119,39 @@ class _Estimator:
             if dt > MAX_STEP_S:
                 raise ValueError(f"a {dt:.1f} s step, from t={self._t_last:g} to t={t_s:g} s; a step over "
                                  f"{MAX_STEP_S:g} s is taken for a timestamp error: check the times")
-            if dt > self.LONG_STEP_S:
+            if dt > self.LONG_STEP_S * (1 + 1e-9):  # (a steady 0.1 s period is not split by rounding)
                 self._push_substeps(inp, t_s)
             elif dt > 0:
-                self._regular_step_s = dt
+                self._regular_step_s = max(dt, self.MIN_SUBSTEP_S)
         out = self._push_one(inp)
+        self._last_omega = self.condition.omega_array(inp.omega_rad_s)
         self.timing.push_s.append(time.perf_counter() - start)
         self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
 
     def _push_substeps(self, inp: EstimatorInput, t_s: float) -> None:
-        """Steps without a measurement or motor speeds from the last push to just before ``t_s``,
-        evenly spaced and none longer than the last regular step. The speeds are unknown there, as
-        those of a motor out of view are (:mod:`factors.inputs`: the held thrust with
-        ``q_thrust_blind`` along b_z, no differential, ``q_rate_blind``): speeds interpolated
-        between the two pushes left the fixed-lag 0.4 m and 38σ off after a 5 s hole on
-        validation seed 0, their differential a torque held for seconds. Nor is there an RPM
-        window (``EstimatorInput.rpm_window_s``) to tie the rates to. Before the first
+        """Steps without a measurement from the last push to just before ``t_s``, evenly spaced
+        and none longer than the last regular step. A sub-step within ``SPEED_HOLD_S`` of one of
+        the two pushes takes that push's motor speeds (the nearer's); further from both the
+        speeds are unknown, as those of a motor out of view are (:mod:`factors.inputs`: the held
+        thrust with ``q_thrust_blind`` along b_z, no differential, ``q_rate_blind``). Speeds
+        interpolated across the whole of a 5 s hole on validation seed 0 left the fixed-lag 0.4 m
+        and 38σ off: the two pushes' differential held for seconds is a torque. There is no RPM
+        window (``EstimatorInput.rpm_window_s``) to tie the rates to either. Before the first
         position measurement there is no state to predict, and none is added."""
         if not self._position_seen:
             return
         t0, dt = self._t_last, t_s - self._t_last
         n = int(np.ceil(dt / self._regular_step_s - 1e-9))
         for j in range(1, n):
+            t = t0 + (j / n) * dt
+            since, until = t - t0, t_s - t
+            if min(since, until) > self.SPEED_HOLD_S:
+                omega = None
+            else:
+                omega = self._last_omega if since < until else inp.omega_rad_s
             self._substeps.add(self._n_steps)
-            self._push_one(replace(inp, t_s=t0 + (j / n) * dt, omega_rad_s=None, measurement=None, rpm_window_s=0.0))
+            self._push_one(replace(inp, t_s=t, omega_rad_s=omega, measurement=None, rpm_window_s=0.0))
 
     def _push_one(self, inp: EstimatorInput) -> np.ndarray:
         v = self.condition.vector(inp)
@@ -270,6 +287,7 @@ class FixedLagEstimator(_Estimator):
         self._step_constants = torque_constants(self.model, self.noise)
         # chunks whose newest state came from iSAM2's calls instead of the root conditional
         self.newest_state_fallbacks = 0
+        self._carried_reset = False  # a sub-step restarted the smoother: flag the next pushed row
 
     def _new_smoother(self) -> gtsam.IncrementalFixedLagSmoother:
         params = gtsam.ISAM2Params()
@@ -295,7 +313,7 @@ class FixedLagEstimator(_Estimator):
         filtered covariance, inflated, as its prior. The step is flagged ``FLAG_RESET``."""
         try:
             self._emit(np.inf)
-        except RuntimeError:
+        except (RuntimeError, IndexError):
             while self._pending:
                 key, _, flag = self._pending.popleft()
                 if key in self._substeps:
@@ -318,20 +336,22 @@ class FixedLagEstimator(_Estimator):
         s.flag |= FLAG_RESET
 
     def _emit(self, until_t: float) -> None:
-        """Read out, smoothed, every pending state stamped at or before ``until_t``."""
-        if not (self._pending and self._pending[0][1] <= until_t):
+        """Read out, smoothed, every pending state stamped at or before ``until_t``. They leave
+        the pending queue only once read: should iSAM2 fail to give them, ``_restart`` still
+        has them to read out as filtered."""
+        n = 0
+        while n < len(self._pending) and self._pending[n][1] <= until_t:
+            n += 1
+        if n == 0:
             return
-        keys, times, flags = [], [], []
-        while self._pending and self._pending[0][1] <= until_t:
-            key, t_s, flag = self._pending.popleft()
-            keys.append(key)
-            times.append(t_s)
-            flags.append(flag)
+        keys, times, flags = (list(c) for c in zip(*(self._pending[i] for i in range(n))))
         X = np.stack([np.asarray(self.smoother.calculateEstimateVector(key)) for key in keys])
         C = self._chain.covariances(keys[0], keys[-1])
         if C is None:  # the chain's normal equations are not positive definite: ask iSAM2
             C = np.stack([np.asarray(self.smoother.marginalCovariance(key)) for key in keys])
         rows = state_rows(np.array(times), X, C, np.array(flags, np.int8))
+        for _ in range(n):
+            self._pending.popleft()
         if self._substeps:
             rows = rows[np.array([key not in self._substeps for key in keys])]
         self.smoothed.extend(rows)
@@ -361,6 +381,10 @@ class FixedLagEstimator(_Estimator):
         # RPM-window factors span many states and fill in the Bayes tree (too slow online);
         # online, the RPM is taken as the instantaneous value at the chunk.
         s.rpm_window_s = 0.0
+        substep = self.k in self._substeps
+        if not substep and self._carried_reset:  # a restart on a sub-step shows on the push's row
+            s.flag |= FLAG_RESET
+            self._carried_reset = False
         self._rpm_history.append((s.t_s, s.specific_thrust, s.torque_accel[0], s.torque_accel[1], s.thrust_noise_density))
         while len(self._rpm_history) > 2 and self._rpm_history[1][0] < s.t_s - self._window_s - 0.5:
             self._rpm_history.popleft()
@@ -414,6 +438,7 @@ class FixedLagEstimator(_Estimator):
                 raise
             self._restart(s, x_pred)
             self._step_factor.clear()
+            self._carried_reset |= substep
         if self._lin_point_ref is None:
             self._lin_point_ref = self.smoother.getLinearizationPoint()
         x, C = self._newest_state(k, x_lin)

@@ -3,7 +3,9 @@
 The data model and I/O (``propsense`` outside its glue modules) import none of the other
 packages, nor the glue; ``frontend`` and ``factors`` import only that data model, never each other; ``eval``
 reads their outputs, never their code; the glue (the pipeline, the jobs, the CLI) ties them
-together. Every import is found, function-level ones included, by reading the source.
+together. Every import statement is found by reading the source, function-level ones and
+relative ones included; ``importlib.import_module`` and ``__import__`` calls are not (the
+project's one, in ``propsense/io``, loads its own readers).
 """
 
 import ast

@@ -298,14 +298,24 @@ def test_time_going_backwards_is_refused(flight, backend):
 def test_a_step_over_many_chunks_is_taken_chunk_by_chunk(flight, backend):
     """The steps are discretised for one chunk (no Δt³ position term, the thrust integrated
     once), so a push 0.5 s after the last must be predicted through in chunk-long sub-steps.
-    It gives the estimates of pushing an input per chunk with neither a measurement nor motor
-    speeds (nor an RPM window), at evenly spaced times (a fixed-lag read-out falls on a time 0.1 s after the last,
-    to the float); and a row only per push."""
+    It gives the estimates of pushing, at evenly spaced times (a fixed-lag read-out falls on a
+    time 0.1 s after the last, to the float), inputs with neither a measurement nor an RPM
+    window, whose motor speeds are the nearer push's within 0.1 s of it and unknown further
+    from both; and a row only per push."""
     inputs = flight.inputs()[:170]
     before, after = inputs[59], inputs[110]
-    between = [replace(after, t_s=before.t_s + w * (after.t_s - before.t_s), measurement=None, omega_rad_s=None,
-                       rpm_window_s=0.0)
-               for w in np.arange(1, 51) / 51]
+    dt = after.t_s - before.t_s
+
+    def speeds(t):
+        since, until = t - before.t_s, after.t_s - t
+        if min(since, until) > 0.1:
+            return None
+        return before.omega_rad_s if since < until else after.omega_rad_s
+
+    times = [before.t_s + w * dt for w in np.arange(1, 51) / 51]
+    between = [replace(after, t_s=t, measurement=None, omega_rad_s=speeds(t), rpm_window_s=0.0) for t in times]
+    # about 0.3 s of the 0.51 without speeds, 0.1 s held at each end (the edges to the float)
+    assert 29 <= sum(speeds(t) is None for t in times) <= 31
     pushed = inputs[:60] + inputs[110:]
     long_step, long_rows, long_out = run(backend, flight.vehicle, pushed)
     _, chunk_rows, chunk_out = run(backend, flight.vehicle, inputs[:60] + between + inputs[110:])
@@ -325,7 +335,8 @@ def test_a_step_over_many_chunks_is_taken_chunk_by_chunk(flight, backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_a_one_second_hole_between_pushes_stays_within_its_sigma(flight, backend):
-    """The API's form of a measurement gap: no push for 1 s (neither measurements nor speeds).
+    """The API's form of a measurement gap: no push for 1 s (no measurement; the speeds held
+    0.1 s from each end, unknown between).
     Predicted through in sub-steps, the estimates around the hole stay within 5σ of the truth
     (the largest of ~30 correlated samples per axis: a 4σ excursion is already rare for a
     consistent estimator), and the σ just after the hole is wider than just before it, where
@@ -383,6 +394,78 @@ def test_fixed_lag_restarts_after_a_failed_solve(flight):
     assert np.isfinite(np.column_stack([out[c] for c in COLS])).all()
     e = sf.estimate_errors(out[150:], flight)
     assert e["pz"] < 0.2 and e["roll_deg"] < 3.0
+
+
+class _FailingSmoother:
+    """Wraps an IncrementalFixedLagSmoother: its next ``update`` raises GTSAM's indeterminate-
+    system error; with ``read_out_fails`` so does every ``calculateEstimateVector``."""
+
+    def __init__(self, smoother, read_out_fails=False):
+        self.smoother, self.read_out_fails = smoother, read_out_fails
+
+    def update(self, *args):
+        raise RuntimeError("Indeterminate linear system detected")
+
+    def calculateEstimateVector(self, key):
+        if self.read_out_fails:
+            raise RuntimeError("Requested variable is not in this fixed-lag smoother")
+        return self.smoother.calculateEstimateVector(key)
+
+    def __getattr__(self, name):
+        return getattr(self.smoother, name)
+
+
+def test_fixed_lag_restart_on_a_sub_step_flags_the_push_and_loses_no_row(flight):
+    """A solver failure on a sub-step (a push 0.6 s after the last), with the window's read-out
+    failing too: the push's row carries the restart's flag, and every push still has its row
+    (the states in the window read out as filtered, flagged)."""
+    est = make_estimator("fixed-lag", flight.vehicle, sf.synthetic_noise(), lag_s=0.5)
+    inputs = flight.inputs()[:240]
+    pushed = inputs[:100] + inputs[160:]
+    for inp in inputs[:100]:
+        est.push(inp)
+    est.smoother = _FailingSmoother(est.smoother, read_out_fails=True)
+    row = est.push(inputs[160])
+    assert est.resets == 1 and not isinstance(est.smoother, _FailingSmoother)
+    assert row["flag"][0] & factors.FLAG_RESET
+    for inp in inputs[161:]:
+        est.push(inp)
+    out = est.finish()
+    np.testing.assert_array_equal(out["t_s"], [inp.t_s for inp in pushed])
+    read_as_filtered = (out["flag"] & factors.FLAG_RESET) != 0
+    # the states still in the window (the last ≥ 0.5 s of pushes before the hole), then the push
+    held = np.flatnonzero(read_as_filtered[:100])
+    assert len(held) >= 50 and list(held) == list(range(100 - len(held), 100)) and read_as_filtered[100]
+    assert np.isfinite(np.column_stack([out[c] for c in COLS])).all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_malformed_late_push_changes_nothing(flight, backend):
+    """Refused before any sub-step is taken: the run goes on as if it had never been pushed."""
+    inputs = flight.inputs()[:120]
+    good = run(backend, flight.vehicle, inputs[:50] + inputs[101:])[2]
+    est = make_estimator(backend, flight.vehicle, sf.synthetic_noise(), lag_s=0.5)
+    for inp in inputs[:50]:
+        est.push(inp)
+    with pytest.raises(ValueError, match="one value per motor"):
+        est.push(replace(inputs[100], omega_rad_s=np.ones(3)))
+    assert not est._substeps
+    for inp in inputs[101:]:
+        est.push(inp)
+    out = est.finish()
+    for c in COLS + [f"{c}_sigma" for c in COLS]:
+        np.testing.assert_array_equal(out[c], good[c], err_msg=c)
+
+
+def test_a_near_duplicate_stamp_does_not_shrink_the_sub_steps(flight):
+    """A push 10 µs after the last, then one 0.11 s later: the sub-steps stay ≥ 5 ms (21 at
+    most), not 0.11 s / 10 µs ≈ 11 000 of them."""
+    inputs = flight.inputs()[:3]
+    est = make_estimator("kf", flight.vehicle, sf.synthetic_noise())
+    est.push(inputs[0])
+    est.push(replace(inputs[0], t_s=inputs[0].t_s + 1e-5))
+    est.push(replace(inputs[1], t_s=inputs[0].t_s + 0.11 + 1e-5))
+    assert 0 < len(est._substeps) <= 21
 
 
 def test_fixed_lag_relinearisation_pays_with_noisy_normals():

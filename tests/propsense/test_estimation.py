@@ -156,13 +156,17 @@ def test_the_causal_rpm_gate_uses_only_rows_known_by_then():
     rpm = np.where(t < 0.3, 5000.0, 2800.0) * (1 + 0.01 * rng.standard_normal(len(t)))
     rpm[rng.choice(len(t), 12, replace=False)] = 1500.0
     t_avail = t + 0.05
-    whole = consistent_rpm_rows(t_avail, rpm, 2.0, causal=True)
-    cut = [consistent_rpm_rows(t_avail[t_avail <= t_avail[i]], rpm[t_avail <= t_avail[i]], 2.0, causal=True)[-1]
-           for i in range(len(t)) if i % 4 == 3]
-    assert list(whole[3::4]) == cut
-    two_sided = consistent_rpm_rows(t, rpm, 2.0)
-    assert (two_sided != whole).any()  # the case is one where looking ahead changes decisions
+    def decisions(causal):
+        whole = consistent_rpm_rows(t_avail, rpm, 2.0, causal=causal)
+        cut = [consistent_rpm_rows(t_avail[t_avail <= t_avail[i]], rpm[t_avail <= t_avail[i]], 2.0,
+                                   causal=causal)[-1] for i in range(3, len(t), 4)]
+        return whole, list(whole[3::4]), cut
+
+    whole, from_whole, from_cut = decisions(causal=True)
+    assert from_whole == from_cut
     assert not whole[rpm == 1500.0].any()
+    _, from_whole, from_cut = decisions(causal=False)  # the ±50 ms window looks ahead: the case tells
+    assert from_whole != from_cut
 
 
 def test_holes_in_the_chunk_grid_are_filled_with_invalid_rows():
