@@ -9,8 +9,9 @@ Usage (a simulated log and its frontend output, as for ``tune_estimators.py``)::
 The measurement rows stamped inside ``--hole`` (start, end [s]) are dropped. Two ways in:
 
 - ``API``: the rows left pushed as they are (``propsense.estimation.run_backend``), so the step
-  over the hole is one ``push``, which the back-ends take in sub-steps of a chunk with neither a
-  measurement nor motor speeds (``factors.backends._Estimator.LONG_STEP_S``);
+  over the hole is one ``push``, which the back-ends take in sub-steps of a chunk without a
+  measurement, the motor speeds held 0.1 s from each end and unknown between
+  (``factors.backends._Estimator._push_substeps``);
 - ``filled``: the table's holes filled first (``propsense.estimation.fill_chunk_holes``, as
   ``propsense run`` does), one invalid row per chunk whose motor speeds the RPM table still gives.
 
