@@ -111,7 +111,6 @@ class _Estimator:
         t_s = float(inp.t_s)
         if not np.isfinite(t_s):
             raise ValueError(f"an input's time must be finite, got t={t_s}")
-        self.condition.check(inp)  # before any sub-step changes the state
         if self._t_last is not None:
             dt = t_s - self._t_last
             if dt < 0:
@@ -120,6 +119,7 @@ class _Estimator:
                 raise ValueError(f"a {dt:.1f} s step, from t={self._t_last:g} to t={t_s:g} s; a step over "
                                  f"{MAX_STEP_S:g} s is taken for a timestamp error: check the times")
             if dt > self.LONG_STEP_S * (1 + 1e-9):  # (a steady 0.1 s period is not split by rounding)
+                self.condition.check(inp)  # before any sub-step changes the state
                 self._push_substeps(inp, t_s)
             elif dt > 0:
                 self._regular_step_s = max(dt, self.MIN_SUBSTEP_S)
