@@ -97,7 +97,7 @@ class _Estimator:
         self.condition = InputConditioner(vehicle, noise)
         self.timing = StepTiming()
         self._t_last: float | None = None
-        self._last_omega: np.ndarray | None = None
+        self._last_omega = None
         self._regular_step_s = self.DEFAULT_STEP_S
         self._position_seen = False
         self._unobserved_rows: list = []
@@ -124,7 +124,7 @@ class _Estimator:
             elif dt > 0:
                 self._regular_step_s = max(dt, self.MIN_SUBSTEP_S)
         out = self._push_one(inp)
-        self._last_omega = self.condition.omega_array(inp.omega_rad_s)
+        self._last_omega = inp.omega_rad_s  # as given; the sub-steps after a long gap reuse it
         self.timing.push_s.append(time.perf_counter() - start)
         self.timing.push_cpu_s.append(time.process_time() - start_cpu)
         return out
