@@ -564,12 +564,11 @@ class InputConditioner:
 
     def condition_rpm(self, omega_rad_s) -> tuple[np.ndarray, int]:
         """(Ω² with the unknown speeds substituted, how many were substituted)."""
-        return _condition_rpm_kernel(self.omega_array(omega_rad_s), self._last_omega_sq, self._peers_omega_sq,
+        return _condition_rpm_kernel(self._omega(omega_rad_s), self._last_omega_sq, self._peers_omega_sq,
                                      self._hover_omega_sq, self._thrust_row, self._paper_rates_matrix,
                                      self._torque_matrix, float(self.noise.rpm_gate_ratio))[:2]
 
-    def omega_array(self, omega_rad_s) -> np.ndarray:
-        """``EstimatorInput.omega_rad_s`` as one float per motor (None: all NaN); another length refused."""
+    def _omega(self, omega_rad_s) -> np.ndarray:
         n = len(self.vehicle.motors)
         om = np.asarray(omega_rad_s, float).ravel() if omega_rad_s is not None else np.full(n, np.nan)
         if om.shape != (n,):
@@ -611,7 +610,7 @@ class InputConditioner:
         """Raise ``ValueError`` for an input :meth:`vector` would refuse (speeds of the wrong
         length, a measurement of another dtype, a non-numeric yaw or window), changing nothing."""
         self._raw(inp.measurement)
-        self.omega_array(inp.omega_rad_s)
+        self._omega(inp.omega_rad_s)
         float(inp.yaw_rad), float(inp.rpm_window_s), float(inp.rpm_delay_s)
 
     def vector(self, inp: EstimatorInput) -> np.ndarray:
@@ -622,7 +621,7 @@ class InputConditioner:
         if not math.isfinite(t_s):
             raise ValueError(f"EstimatorInput.t_s must be finite, got {inp.t_s}")
         v = np.empty(self._n_out)
-        _condition_kernel(self._raw(inp.measurement), self.omega_array(inp.omega_rad_s), t_s, float(inp.yaw_rad),
+        _condition_kernel(self._raw(inp.measurement), self._omega(inp.omega_rad_s), t_s, float(inp.yaw_rad),
                           float(inp.rpm_window_s), float(inp.rpm_delay_s), self._last_omega_sq, self._peers_omega_sq,
                           self._thrust_row, self._paper_rates_matrix, self._torque_matrix, self._scatter_t,
                           self._scatter_z, self._scatter_cinv, self._scatter_w, self._scatter_ring, self._holds,
