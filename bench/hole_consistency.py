@@ -41,10 +41,10 @@ AXES = ("px", "py", "pz", "vx", "vy", "vz")
 
 
 def after_hole(estimates: np.ndarray, truth: np.ndarray, hole_end_s: float, after_s: float) -> tuple:
-    """(max |e|/σ per axis over ``after_s`` after the hole, e and σ of the first estimate after it);
-    ``truth`` (N, 6) aligned with ``estimates``."""
+    """(max |e|/σ per axis over ``after_s`` after the hole's last dropped row ``hole_end_s``, e and σ
+    of the first estimate after it); ``truth`` (N, 6) aligned with ``estimates``."""
     t = estimates["t_s"].astype(float)
-    window = (t >= hole_end_s) & (t < hole_end_s + after_s)
+    window = (t > hole_end_s + 1e-9) & (t < hole_end_s + after_s)  # a filled row at the hole's last time is in it
     if not window.any():
         raise ValueError(f"no estimate within {after_s} s after the hole's end ({hole_end_s} s)")
     e = np.column_stack([estimates[c] for c in AXES]) - truth
@@ -77,6 +77,8 @@ def main(argv=None) -> int:
     inside = (t > start) & (t < end)
     if not inside.any():
         ap.error(f"--hole {start} {end}: no measurement row inside it ({t[0]:g}–{t[-1]:g} s in {args.fe_dir})")
+    if not (t >= t[inside][-1] + 1e-9).any():
+        ap.error(f"--hole {start} {end}: no measurement row after it to score ({t[0]:g}–{t[-1]:g} s in {args.fe_dir})")
     holed = seq.measurements[~inside]
     ways = {"API": holed, "filled": fill_chunk_holes(holed)}
     observer = seq.log.observer()
