@@ -280,6 +280,50 @@ def mean_std(values) -> tuple[float, float]:
     return float(v.mean()), float(v.std())
 
 
+def standard_error(values) -> float:
+    """Standard error of the mean of the finite values, std (ddof = 1) / √n: how far the mean
+    over these sequences may sit from the mean over many more like them (NaN with fewer than
+    two). Beside the paper's population std, which says how the sequences differ."""
+    v = np.asarray(values, float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return float("nan")
+    return float(v.std(ddof=1) / np.sqrt(v.size))
+
+
+@dataclass(frozen=True)
+class RatioSummary:
+    """Per-axis RMSE ratios of one estimator against a reference over the same sequences.
+
+    ``geo_mean`` the geometric mean over the sequences of RMSE / reference RMSE (a ratio's
+    natural mean: 0.5 and 2 average to 1); ``worst`` the largest ratio; ``n_below`` the
+    sequences where the ratio is under 1, ``n_below_30pct`` where it is at most 0.7; ``n`` the
+    sequences with both RMSEs finite and positive (per axis)."""
+
+    geo_mean: np.ndarray
+    worst: np.ndarray
+    n_below: np.ndarray
+    n_below_30pct: np.ndarray
+    n: np.ndarray
+
+
+def rmse_ratios(rmse: np.ndarray, reference_rmse: np.ndarray) -> RatioSummary:
+    """:class:`RatioSummary` of (sequences, axes) RMSEs against the reference's, row for row;
+    a pair where either is missing (NaN), infinite or not positive is left out of that axis."""
+    a = np.atleast_2d(np.asarray(rmse, float))
+    b = np.atleast_2d(np.asarray(reference_rmse, float))
+    if a.shape != b.shape:
+        raise ValueError(f"rmse_ratios: shapes differ, {a.shape} and {b.shape}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ok = np.isfinite(a) & np.isfinite(b) & (a > 0) & (b > 0)
+        r = np.where(ok, a / np.where(ok, b, 1.0), np.nan)
+        n = ok.sum(axis=0)
+        geo = np.where(n > 0, np.exp(np.nansum(np.log(r), axis=0) / np.maximum(n, 1)), np.nan)
+    worst = np.array([np.max(r[ok[:, j], j]) if n[j] else np.nan for j in range(r.shape[1])])
+    return RatioSummary(geo_mean=geo, worst=worst, n_below=np.sum(ok & (r < 1.0), axis=0),
+                        n_below_30pct=np.sum(ok & (r <= 0.7), axis=0), n=n)
+
+
 @dataclass
 class RecallCurve:
     """Detection recall per observer–target distance bin."""
@@ -330,6 +374,7 @@ def distance_bin_edges(distances_m, width_m: float | None = None, n_bins: int = 
 
 __all__ = [
     "WARMUP_S", "WINDOW_S", "mae", "rmse", "mape", "pearson", "angle_error_deg", "WindowedError",
+    "standard_error", "RatioSummary", "rmse_ratios",
     "windowed_error", "chi2_band", "nees", "nees_in_band", "mean_std", "RecallCurve",
     "recall_by_distance", "distance_bin_edges",
 ]

@@ -12,9 +12,13 @@ Contract (README, "Evaluation")::
                              "yaw_err_median_deg": x, "yaw_err_p95_deg": x, ...}},
         "timing": {"events": n, "duration_s": x, "frontend_s": x, BACKEND + "_s": x},
         "estimator_params": {"lag_s": x, "changed_from_defaults": {NAME: x}}}},   (when recorded)
-     "aggregate": {"rpm": {DETECTOR: {KEY: {"mean": x, "std": x}}},
-                   "state": {BACKEND: {KEY: {"mean": ..., "std": ...}}},
-                   "measurements": {DETECTOR: {KEY: {"mean": ..., "std": ...}}}}}
+     "aggregate": {"rpm": {DETECTOR: {KEY: {"mean": x, "std": x, "sem": x}}},
+                   "state": {BACKEND: {KEY: {"mean": ..., "std": ..., "sem": ...}}},
+                   "measurements": {DETECTOR: {KEY: {"mean": ..., "std": ..., "sem": ...}}},
+                   "state_against_kf": {BACKEND: {"axes": [...], "rmse_ratio_geo_mean": [8 x],
+                                        "rmse_ratio_worst": [8 x], "n_below": [8 n], "n_below_30pct": [8 n],
+                                        "n": [8 n]}},
+                   "sequences": [NAME, ...]}}
 
 DETECTOR is ``cc`` or ``hdbscan``, BACKEND ``kf``, ``fixed_lag`` or ``batch``, METHOD
 ``selected`` (what ``px, py, pz`` held), ``span`` or ``pnp``; a detector or back-end that was
@@ -22,7 +26,11 @@ not run is absent, and so is ``measurements`` for a run without ``measurements.c
 correlation against a constant truth); JSON never holds NaN. Entries may carry more keys
 than the contract lists (``n``, ``rmse_rpm`` per propeller, ``nees_mean``, ...); readers
 ignore what they do not know. ``std`` is the population standard deviation (ddof = 0)
-over the sequences that have the entry, as in the paper.
+over the sequences that have the entry, as in the paper; ``sem`` the standard error of the
+mean (ddof = 1, null with one sequence). ``state_against_kf`` compares each other back-end
+with the KF on the same sequences, axis by axis (px py pz vx vy vz roll pitch): the geometric
+mean and the worst of its RMSE over the KF's, and on how many sequences it is below the KF
+and ≥ 30 % below.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import numpy as np
 
 from propsense.errors import PropsenseError
 
-from .metrics import mean_std
+from .metrics import mean_std, rmse_ratios, standard_error
 
 if TYPE_CHECKING:  # pragma: no cover
     from .sequence import SequenceResult
@@ -129,9 +137,40 @@ def _agg(values: list) -> dict:
     arr = np.asarray(vals, float)
     if arr.ndim == 2:  # per-axis vectors: mean and std per axis
         ms = [mean_std(arr[:, j]) for j in range(arr.shape[1])]
-        return {"mean": [_num(m) for m, _ in ms], "std": [_num(s) for _, s in ms]}
+        return {"mean": [_num(m) for m, _ in ms], "std": [_num(s) for _, s in ms],
+                "sem": [_num(standard_error(arr[:, j])) for j in range(arr.shape[1])]}
     m, s = mean_std(arr)
-    return {"mean": _num(m), "std": _num(s)}
+    return {"mean": _num(m), "std": _num(s), "sem": _num(standard_error(arr))}
+
+
+#: The state axes of :func:`against_kf_entry`, in its vectors' order.
+STATE_AXES = ("px", "py", "pz", "vx", "vy", "vz", "roll", "pitch")
+
+
+def _state_rmse_row(e: dict) -> list:
+    vals = list(e.get("pos_rmse_m") or [None] * 3) + list(e.get("vel_rmse_mps") or [None] * 3) + [
+        e.get("roll_rmse_deg"), e.get("pitch_rmse_deg")]
+    return [np.nan if v is None else float(v) for v in vals]
+
+
+def against_kf_entry(sequences: dict[str, dict]) -> dict:
+    """Each other back-end's RMSE against the KF's on the sequences that have both, per axis
+    (``STATE_AXES``; :func:`eval.metrics.rmse_ratios`): ``rmse_ratio_geo_mean``,
+    ``rmse_ratio_worst``, ``n_below`` (sequences where it is below the KF), ``n_below_30pct``
+    (at most 0.7 of the KF's) and ``n``. Empty without the KF."""
+    out = {}
+    for b in BACKENDS:
+        if b == "kf":
+            continue
+        pairs = [(s["state"][b], s["state"]["kf"]) for s in sequences.values()
+                 if b in s.get("state", {}) and "kf" in s.get("state", {})]
+        if not pairs:
+            continue
+        r = rmse_ratios(np.array([_state_rmse_row(a) for a, _ in pairs]), np.array([_state_rmse_row(k) for _, k in pairs]))
+        out[b] = {"axes": list(STATE_AXES), "rmse_ratio_geo_mean": [_num(x) for x in r.geo_mean],
+                  "rmse_ratio_worst": [_num(x) for x in r.worst], "n_below": [int(x) for x in r.n_below],
+                  "n_below_30pct": [int(x) for x in r.n_below_30pct], "n": [int(x) for x in r.n]}
+    return out
 
 
 def aggregate_entry(sequences: dict[str, dict]) -> dict:
@@ -183,6 +222,7 @@ def build_summary(results: list["SequenceResult"], validation_name: str | None =
         sequences[r.name] = sequence_entry(r)
     names = aggregate_names(list(sequences), validation_name)
     agg = aggregate_entry({n: sequences[n] for n in names})
+    agg["state_against_kf"] = against_kf_entry({n: sequences[n] for n in names})
     agg["sequences"] = names
     return {"sequences": sequences, "aggregate": agg}
 
@@ -280,6 +320,17 @@ def validate_summary(obj) -> None:
             for k, v in changed.items():
                 _check_num(v, f"{w}.estimator_params.changed_from_defaults.{k}")
     agg = _check_obj(_require(root, "aggregate", "summary"), "aggregate")
+    vs = _check_obj(agg.get("state_against_kf", {}), "aggregate.state_against_kf")
+    _check_names(vs, tuple(b for b in BACKENDS if b != "kf"), "aggregate.state_against_kf")
+    for name, e in vs.items():
+        wn = f"aggregate.state_against_kf.{name}"
+        _check_obj(e, wn)
+        for k in ("rmse_ratio_geo_mean", "rmse_ratio_worst", "n_below", "n_below_30pct", "n"):
+            v = _require(e, k, wn)
+            if not isinstance(v, list) or len(v) != len(STATE_AXES):
+                raise ValueError(f"{wn}.{k}: expected a list of {len(STATE_AXES)} numbers, got {v!r}")
+            for i, x in enumerate(v):
+                _check_num(x, f"{wn}.{k}[{i}]")
     for part, names in (("rpm", DETECTORS), ("state", BACKENDS), ("measurements", DETECTORS)):
         sect = _check_obj(agg.get(part, {}) if part == "measurements" else _require(agg, part, "aggregate"),
                           f"aggregate.{part}")

@@ -166,6 +166,39 @@ def table_state(summary: dict) -> Table:
     )
 
 
+def table_against_kf(summary: dict) -> Table | None:
+    """The smoothers against the KF on the aggregate's sequences (``state_against_kf``), per
+    axis: the geometric mean of RMSE / KF RMSE, the worst sequence's ratio, and on how many
+    sequences the back-end is below the KF and ≥ 30 % below (the issue's targets for the
+    fixed-lag and the batch); with each back-end's NEES in band, mean ± standard error."""
+    agg = summary["aggregate"]
+    vs = agg.get("state_against_kf") or {}
+    if not vs:
+        return None
+    rows, breaks = [], []
+    for b, e in vs.items():
+        n = e["n"]
+        rows.append([LABEL[b], "RMSE / KF's, geometric mean"] + [fmt(x, 2) for x in e["rmse_ratio_geo_mean"]])
+        rows.append(["", "worst sequence"] + [fmt(x, 2) for x in e["rmse_ratio_worst"]])
+        rows.append(["", "sequences below the KF"] + [f"{k} / {m}" for k, m in zip(e["n_below"], n)])
+        rows.append(["", "sequences ≥ 30 % below"] + [f"{k} / {m}" for k, m in zip(e["n_below_30pct"], n)])
+        breaks.append(len(rows))
+    nees = []
+    for b in BACKENDS:
+        ms = agg["state"].get(b, {}).get("nees_in_band_pct")
+        if ms and ms.get("mean") is not None:
+            se = ms.get("sem")
+            nees.append(f"{LABEL[b]} {fmt(ms['mean'], 1)}" + (f" ± {fmt(se, 1)}" if se is not None else ""))
+    names = agg.get("sequences", [])
+    return Table(
+        "Smoothers against the KF (RMSE ratio per axis over the same sequences)",
+        ["Back-end", "", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch"], rows,
+        caption=(f"Over {len(names)} sequence(s). A ratio below 1 is below the KF's RMSE; 0.70 is 30 % below. "
+                 "NEES in 95 % band, mean ± standard error of the mean: " + (", ".join(nees) or DASH) + " %."),
+        section_breaks=breaks,
+    )
+
+
 def _pair(a, b, nd: int) -> str:
     return f"{fmt(a, nd)} / {fmt(b, nd)}"
 
@@ -292,6 +325,9 @@ def build_tables(results: list[SequenceResult], validation_name: str | None = "v
                  summary: dict | None = None) -> list[Table]:
     summary = summary or build_summary(results, validation_name)
     tables = [table_rpm(summary), table_per_prop(summary), table_state(summary)]
+    vs = table_against_kf(summary)
+    if vs is not None:
+        tables.append(vs)
     meas = table_measurements(summary)
     if meas is not None:
         tables.append(meas)
@@ -314,4 +350,4 @@ def print_tables(results: list[SequenceResult], console=None, validation_name: s
         console.print()
 
 
-__all__ = ["Table", "build_tables", "print_tables", "recall_curves"]
+__all__ = ["Table", "build_tables", "print_tables", "recall_curves", "table_against_kf"]

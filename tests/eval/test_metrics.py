@@ -188,3 +188,24 @@ def test_reshaped_in_band_recovers_a_constant_covariance_error_but_not_a_changin
     scale_c, shape_c = M.reshaped_in_band(changing)
     assert shape_c < 85.0 and scale_c < 85.0
     assert np.isnan(M.reshaped_in_band(np.full((3, 6), np.nan))).all()
+
+
+def test_standard_error_is_the_sample_std_over_root_n():
+    # std (ddof 1) of 1..4 is √(5/3); over √4
+    assert M.standard_error([1.0, 2.0, 3.0, 4.0, np.nan]) == pytest.approx(math.sqrt(5 / 3) / 2)
+    assert math.isnan(M.standard_error([3.0])) and math.isnan(M.standard_error([]))
+
+
+def test_rmse_ratios_per_axis_against_a_reference():
+    ref = np.array([[2.0, 4.0], [2.0, 4.0], [2.0, 4.0], [0.0, 4.0]])
+    est = np.array([[1.0, 8.0], [1.0, 2.0], [4.0, 1.0], [1.0, np.nan]])
+    r = M.rmse_ratios(est, ref)
+    # axis 0: ratios 0.5, 0.5, 2 (the zero reference left out); axis 1: 2, 0.5, 0.25 (the NaN left out)
+    assert r.n.tolist() == [3, 3]
+    assert r.geo_mean == pytest.approx([0.5 ** (1 / 3), 0.25 ** (1 / 3)])
+    assert r.worst.tolist() == [2.0, 2.0]
+    assert r.n_below.tolist() == [2, 2] and r.n_below_30pct.tolist() == [2, 2]
+    with pytest.raises(ValueError, match="shapes differ"):
+        M.rmse_ratios(est[:2], ref)
+    empty = M.rmse_ratios(np.full((2, 1), np.nan), np.ones((2, 1)))
+    assert empty.n.tolist() == [0] and np.isnan(empty.geo_mean[0]) and np.isnan(empty.worst[0])

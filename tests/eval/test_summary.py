@@ -55,7 +55,7 @@ def test_summary_validates_and_survives_json(fabricated):
     assert e["timing"]["events"] == 123456 and e["timing"]["frontend_s"] == 1.0 and e["timing"]["kf_s"] == 0.5
     # one sequence only: the aggregate is that sequence, std 0
     assert back["aggregate"]["sequences"] == ["validation"]
-    assert back["aggregate"]["rpm"]["cc"]["mae_rpm"] == {"mean": pytest.approx(45.0, abs=1e-3), "std": 0.0}
+    assert back["aggregate"]["rpm"]["cc"]["mae_rpm"] == {"mean": pytest.approx(45.0, abs=1e-3), "std": 0.0, "sem": None}
     assert back["aggregate"]["state"]["kf"]["pos_rmse_m"]["mean"] == pytest.approx([0.1, 0.2, 0.3], abs=1e-6)
 
 
@@ -116,3 +116,51 @@ def test_duplicate_sequence_names_are_a_user_error(fabricated):
     res = evaluate_sequence(fabricated.log_dir, fabricated.run_dir)
     with pytest.raises(PropsenseError, match="two sequences are named 'validation'"):
         build_summary([res, res])
+
+
+def _state(pos, vel, roll, pitch, nees=90.0):
+    return {"pos_rmse_m": pos, "vel_rmse_mps": vel, "roll_rmse_deg": roll, "pitch_rmse_deg": pitch,
+            "nees_in_band_pct": nees}
+
+
+def test_against_kf_compares_each_smoother_with_the_kf_axis_by_axis():
+    from eval.summary import STATE_AXES, against_kf_entry
+
+    kf = _state([1.0, 1.0, 1.0], [1.0, 1.0, 1.0], 10.0, 10.0)
+    seqs = {
+        "a": {"state": {"kf": kf, "fixed_lag": _state([0.5, 0.5, 2.0], [0.5, 0.5, 0.5], 1.0, 1.0),
+                        "batch": _state([0.75, 0.5, 0.5], [0.5, 0.5, 0.5], 1.0, 1.0)}},
+        "b": {"state": {"kf": kf, "fixed_lag": _state([0.5, 0.8, 0.5], [0.5, 0.5, 0.5], 8.0, 5.0)}},
+        "c": {"state": {"fixed_lag": kf}},  # no KF: not compared
+    }
+    e = against_kf_entry(seqs)
+    assert set(e) == {"fixed_lag", "batch"}
+    fl = e["fixed_lag"]
+    assert fl["axes"] == list(STATE_AXES) and fl["n"] == [2] * 8
+    assert fl["rmse_ratio_geo_mean"][:3] == pytest.approx([0.5, math.sqrt(0.4), 1.0])
+    assert fl["rmse_ratio_worst"][2] == pytest.approx(2.0) and fl["rmse_ratio_worst"][6] == pytest.approx(0.8)
+    assert fl["n_below"] == [2, 2, 1, 2, 2, 2, 2, 2]
+    assert fl["n_below_30pct"] == [2, 1, 1, 2, 2, 2, 1, 2]
+    assert e["batch"]["n"] == [1] * 8 and e["batch"]["n_below"][0] == 1 and e["batch"]["n_below_30pct"][0] == 0
+    assert against_kf_entry({"a": {"state": {"fixed_lag": kf}}}) == {}
+
+
+def test_summary_carries_the_comparison_and_the_standard_error(two_sequences):
+    s = build_summary(two_sequences)
+    validate_summary(s)
+    vs = s["aggregate"]["state_against_kf"]
+    # the fabricated fixed-lag has the KF's offsets (its σ differs): ratio 1, never below
+    assert set(vs) == {"fixed_lag"}
+    assert vs["fixed_lag"]["rmse_ratio_geo_mean"] == pytest.approx([1.0] * 8)
+    assert vs["fixed_lag"]["n_below"] == [0] * 8 and vs["fixed_lag"]["n"] == [2] * 8
+    # two sequences: sem = std(ddof 1) / √2 = |x1 − x2| / 2
+    m1 = s["sequences"]["test1"]["rpm"]["cc"]["mae_rpm"]
+    m2 = s["sequences"]["test2"]["rpm"]["cc"]["mae_rpm"]
+    assert s["aggregate"]["rpm"]["cc"]["mae_rpm"]["sem"] == pytest.approx(abs(m1 - m2) / 2)
+    bad = copy.deepcopy(s)
+    bad["aggregate"]["state_against_kf"]["fixed_lag"]["n_below"] = [0] * 7
+    with pytest.raises(ValueError, match=r"aggregate\.state_against_kf\.fixed_lag\.n_below"):
+        validate_summary(bad)
+    bad["aggregate"]["state_against_kf"] = {"kf": {}}
+    with pytest.raises(ValueError, match=r"aggregate\.state_against_kf\.kf"):
+        validate_summary(bad)
