@@ -65,11 +65,12 @@ def fmt(x, nd: int = 2) -> str:
     return f"{x:.{nd}f}"
 
 
-def fmt_pm(ms: dict | None, nd: int = 2, index: int | None = None, single: bool = False) -> str:
-    """'mean ± std' of an aggregate entry; just the mean when there is one sequence."""
+def fmt_pm(ms: dict | None, nd: int = 2, index: int | None = None, single: bool = False, spread: str = "std") -> str:
+    """'mean ± std' of an aggregate entry (``spread`` "sem": ± its standard error); just the
+    mean when there is one sequence or no spread."""
     if not ms:
         return DASH
-    m, s = ms.get("mean"), ms.get("std")
+    m, s = ms.get("mean"), ms.get(spread)
     if index is not None:
         m = m[index] if m is not None else None
         s = s[index] if s is not None else None
@@ -187,8 +188,7 @@ def table_against_kf(summary: dict) -> Table | None:
     for b in BACKENDS:
         ms = agg["state"].get(b, {}).get("nees_in_band_pct")
         if ms and ms.get("mean") is not None:
-            se = ms.get("sem")
-            nees.append(f"{LABEL[b]} {fmt(ms['mean'], 1)}" + (f" ± {fmt(se, 1)}" if se is not None else ""))
+            nees.append(f"{LABEL[b]} {fmt_pm(ms, 1, spread='sem')}")
     names = agg.get("sequences", [])
     return Table(
         "Smoothers against the KF (RMSE ratio per axis over the same sequences)",
