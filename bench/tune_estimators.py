@@ -19,7 +19,9 @@ of sight (what ``frontend.measure.position_error_covariance`` models: flat bins 
 the time shift of the truth that best matches the measurements (the image leads its stamp),
 how much slower than white the position errors are by the target's speed relative to the camera
 (:func:`decorrelation_by_speed`: 1 s blocks, the variance of 3-, 10- and 30-row means against
-white rows'), and the position σ's calibration curve (:func:`calibration_by_stated_sigma`: the error's robust
+white rows'), how much of the error along the ray survives averaging over 0.1–5 s windows
+beside what the estimators' noise model says of it (:func:`window_mean_rms`,
+:func:`model_window_mean_rms`; a bias lasting the flight stays in), and the position σ's calibration curve (:func:`calibration_by_stated_sigma`: the error's robust
 and RMS σ by fifths of the stated σ, along and across the ray; a flat robust σ means the stated
 one does not tell good rows from bad) with how far consecutive chunks' lateral σ jump
 (:func:`sigma_step_ratio`).
@@ -272,7 +274,7 @@ def calibrate(seq: Sequence, noise: factors.NoiseParams) -> dict:
         sig = seq.rpm["rpm_sigma"][seq.rpm["valid"]].astype(float)
         out["rpm_sigma_written_p5 / p95"] = tuple(np.nanpercentile(sig, [5, 95])) if sig.size else (np.nan, np.nan)
     out["measured_fraction"] = float(np.mean(m["pos_valid"])), float(np.mean(m["bz_valid"]))
-    out.update(error_correlation_and_range_bias(seq, m, res))
+    out.update(error_correlation_and_range_bias(seq, m, res, noise))
     out.update(motion_model_residual(seq, drag_per_s=noise.for_vehicle(seq.log.meta.vehicle).drag))
     out.update(camera_frame_diagnosis(seq, pos[ok]))
     return out
@@ -390,6 +392,10 @@ RANGE_BIAS_DEPTH_EDGES_M = (0.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 12.0)
 DECORRELATION_SPEED_EDGES_M_S = (0.2, 0.8)
 DECORRELATION_BLOCK_S = 1.0
 DECORRELATION_WINDOWS = (3, 10, 30)
+#: Windows [s] over which ``calibrate`` averages the whitened error along the ray
+#: (:func:`window_mean_rms`), beside what the estimators' noise model says of them
+#: (:func:`model_window_mean_rms`).
+WINDOW_MEAN_S = (0.1, 0.3, 1.0, 2.0, 5.0)
 DECORRELATION_MIN_ROWS = 80
 
 
@@ -458,6 +464,58 @@ def decorrelation_by_speed(t_s: np.ndarray, z: np.ndarray, speed_m_s: np.ndarray
         with np.errstate(invalid="ignore", divide="ignore"):
             out[key] = (len(terms), a / b)
     return out
+
+
+def window_mean_rms(t_s: np.ndarray, z: np.ndarray, window_s: float, min_fill: float = 0.6) -> float:
+    """RMS over the consecutive, non-overlapping ``window_s`` windows of the stamps ``t_s`` (from
+    the first) of the mean of ``z`` in each, its finite rows only; a window counts when it holds
+    at least ``min_fill`` of the rows the median stamp spacing puts in it. Not about the series'
+    own mean: a bias that lasts the whole flight stays in it, as it does in an estimate. For
+    unit-variance white rows it is 1/√n with n rows per window; for a slow error it stays up.
+    NaN without a full window."""
+    t = np.asarray(t_s, float)
+    z = np.asarray(z, float)
+    ok = np.isfinite(t) & np.isfinite(z)
+    t, z = t[ok], z[ok]
+    if len(t) < 2 or not window_s > 0:
+        return math.nan
+    spacing = float(np.median(np.diff(t)))
+    need = max(1, int(min_fill * window_s / spacing)) if spacing > 0 else 1
+    k = np.floor((t - t[0]) / window_s).astype(int)
+    counts = np.bincount(k)
+    sums = np.bincount(k, weights=z)
+    full = counts >= need
+    if not full.any():
+        return math.nan
+    return float(np.sqrt(np.mean((sums[full] / counts[full]) ** 2)))
+
+
+def gauss_markov_window_mean_var(var: float, tau_s: float, window_s: float) -> float:
+    """Variance of the mean over ``window_s`` (T) of a stationary first-order Gauss–Markov process
+    of variance ``var`` and time constant ``tau_s`` (τ), in continuous time:
+    var · 2 (τ/T)² (T/τ − 1 + e^(−T/τ)); var for τ → ∞, var · 2τ/T for T ≫ τ."""
+    if not tau_s > 0:
+        return 0.0
+    x = window_s / tau_s
+    if x < 1e-6:
+        return float(var)
+    return float(var * 2.0 / x**2 * (x - 1.0 + math.exp(-x)))
+
+
+def model_window_mean_rms(noise: factors.NoiseParams, window_s: float, chunk_s: float = 0.01) -> float:
+    """What the estimators' position-noise model says :func:`window_mean_rms` of the error along
+    the ray, whitened by the frontend's written σ, should be: its white part (``pos_cov_scale``,
+    one draw per chunk), the fast bias (``pos_bias_scale``, τ_p) and the slow one
+    (``pos_bias_slow_scale``, its τ), each a share of the written covariance (along the ray the
+    lateral scale does not act), with the scatter scale at 1 (it shrinks the white part and the
+    fast bias where the positions scatter little, as in a hover)."""
+    n = max(1.0, window_s / chunk_s)
+    var = noise.pos_cov_scale / n
+    if noise.pos_bias:
+        var += gauss_markov_window_mean_var(noise.pos_bias_scale, noise.pos_bias_tau_s, window_s)
+    if noise.pos_bias_slow:
+        var += gauss_markov_window_mean_var(noise.pos_bias_slow_scale, noise.pos_bias_slow_tau_s, window_s)
+    return float(math.sqrt(var))
 
 
 def _autocorr_on_chunk_grid(t: np.ndarray, z: np.ndarray, lags) -> np.ndarray:
@@ -603,7 +661,8 @@ def disagreement_rows(seq: Sequence, used_scale: float) -> tuple[str, np.ndarray
     return seq.name, res.e[ok], C0[ok], res.ray[ok], d[ok]
 
 
-def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: PositionResiduals | None = None) -> dict:
+def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: PositionResiduals | None = None,
+                                     noise: factors.NoiseParams | None = None) -> dict:
     """How slow the position error is and how the range error grows with depth.
 
     The autocorrelation at ``AUTOCORR_LAGS`` chunks of the error along the camera ray and of its
@@ -611,7 +670,11 @@ def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: Position
     (clipped at ±6 σ so that a few wild rows do not set it; rows without a position count as
     gaps, not as neighbours). The estimators' position-bias states model this correlation
     (``NoiseParams.pos_bias_*``). And the median relative range error (along the ray, % of the
-    depth) of the selected, PnP and span positions in ``RANGE_BIAS_DEPTH_EDGES_M`` depth bins."""
+    depth) of the selected, PnP and span positions in ``RANGE_BIAS_DEPTH_EDGES_M`` depth bins.
+    And the RMS of the along-ray error's means over ``WINDOW_MEAN_S`` windows
+    (:func:`window_mean_rms`) beside what ``noise`` (default: the defaults) says of them
+    (:func:`model_window_mean_rms`)."""
+    noise = factors.NoiseParams() if noise is None else noise
     out: dict = {}
     t = m["t_s"].astype(float)
     res = position_residuals(seq, m) if res is None else res
@@ -633,6 +696,12 @@ def error_correlation_and_range_bias(seq: Sequence, m: np.ndarray, res: Position
         f">{DECORRELATION_SPEED_EDGES_M_S[-1]:g}"]
     for (cls, w), (n_blocks, ratio) in decorrelation_by_speed(t, np.column_stack([z_ray, z_lat]), speed).items():
         out[f"pos_err_window{w}_variance_ratio_ray/lateral at {names[cls]} m/s ({n_blocks} blocks)"] = ratio
+    # how much of the error along the ray survives averaging, against the noise model's claim
+    windows = "/".join(f"{w:g}" for w in WINDOW_MEAN_S)
+    out[f"pos_ray_err/sigma_window_mean_rms at {windows} s"] = np.array(
+        [window_mean_rms(t, z_ray, w) for w in WINDOW_MEAN_S])
+    out[f"pos_ray_err/sigma_window_mean_rms at {windows} s, the model's"] = np.array(
+        [model_window_mean_rms(noise, w) for w in WINDOW_MEAN_S])
     depth = m["depth_m"].astype(float)
     edges = RANGE_BIAS_DEPTH_EDGES_M
     for label, cols in (("selected", ("px", "py", "pz")), ("pnp", ("px_pnp", "py_pnp", "pz_pnp")),
