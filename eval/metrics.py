@@ -267,6 +267,34 @@ def nees_in_band(nees_values, dof: int, confidence: float = 0.95) -> float:
     return float(100.0 * np.mean((v >= lo) & (v <= hi)))
 
 
+def nees_band_sides(nees_values, dof: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Percentages of the finite NEES samples below and above the two-sided ``confidence`` χ²(dof)
+    interval (:func:`chi2_band`), the complement of :func:`nees_in_band` split by side. A
+    consistent estimator leaves (1 − confidence) / 2 of its samples on each side; more below
+    means its σ are too wide (under-confident), more above too narrow (over-confident)."""
+    v = np.asarray(nees_values, float).ravel()
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return float("nan"), float("nan")
+    lo, hi = chi2_band(dof, confidence)
+    return float(100.0 * np.mean(v < lo)), float(100.0 * np.mean(v > hi))
+
+
+def normalised_error_rms(error: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Per column, the RMS of error / σ over the rows where both are finite and σ > 0 (NaN for
+    a column without such a row): 1 where the stated σ match the errors, below 1 where they are
+    too wide, above where too narrow. Rows are samples, columns state components."""
+    e = np.atleast_2d(np.asarray(error, float))
+    s = np.atleast_2d(np.asarray(sigma, float))
+    if e.shape != s.shape:
+        raise ValueError(f"error and sigma must have the same shape, got {e.shape} and {s.shape}")
+    ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
+    z2 = np.where(ok, (np.where(ok, e, 0.0) / np.where(ok, s, 1.0)) ** 2, 0.0)
+    n = ok.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.sqrt(z2.sum(axis=0) / np.maximum(n, 1)), np.nan)
+
+
 def mean_std(values) -> tuple[float, float]:
     """Mean and population standard deviation (ddof = 0) of the finite values.
 
@@ -375,6 +403,6 @@ def distance_bin_edges(distances_m, width_m: float | None = None, n_bins: int = 
 __all__ = [
     "WARMUP_S", "WINDOW_S", "mae", "rmse", "mape", "pearson", "angle_error_deg", "WindowedError",
     "standard_error", "RatioSummary", "rmse_ratios",
-    "windowed_error", "chi2_band", "nees", "nees_in_band", "mean_std", "RecallCurve",
+    "windowed_error", "chi2_band", "nees", "nees_in_band", "nees_band_sides", "normalised_error_rms", "mean_std", "RecallCurve",
     "recall_by_distance", "distance_bin_edges",
 ]

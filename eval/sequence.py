@@ -100,6 +100,11 @@ class StateResult:
     nees_pos_in_band_pct: float
     nees_vel_in_band_pct: float
     nees_att_in_band_pct: float  # roll and pitch
+    # which side of the 6-D band the rest falls on: below = σ too wide, above = too narrow
+    nees_below_band_pct: float
+    nees_above_band_pct: float
+    #: RMS of error / σ per component (STATE_COMPONENTS order): 1 when the σ column is right
+    normalised_error_rms: list[float]
     n: int
     n_flagged: int  # rows whose flag is not 0 (predicted, RPM incomplete, position never observed, ...)
     t_s: np.ndarray
@@ -329,6 +334,7 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
             return M.nees_in_band(M.nees_full(E[:, a:b], C[:, a:b, a:b]), b - a)
         return M.nees_in_band(M.nees(E[:, a:b], S[:, a:b]), b - a)  # roll–pitch: diagonal
     finite_nees = nees[np.isfinite(nees)]
+    below, above = M.nees_band_sides(nees, NEES_DOF)
     return StateResult(
         backend=backend,
         pos_rmse_m=[comp_rmse(j) for j in range(3)],
@@ -337,6 +343,8 @@ def evaluate_state(backend: str, est: np.ndarray, gt: GroundTruth, t_start_s: fl
         nees_in_band_pct=M.nees_in_band(nees, NEES_DOF),
         nees_mean=float(finite_nees.mean()) if finite_nees.size else float("nan"),
         nees_pos_in_band_pct=block(0, 3), nees_vel_in_band_pct=block(3, 6), nees_att_in_band_pct=block(6, 8),
+        nees_below_band_pct=below, nees_above_band_pct=above,
+        normalised_error_rms=[float(x) for x in M.normalised_error_rms(E, S)] if len(t) else [float("nan")] * 8,
         n=int(len(t)), n_flagged=n_flagged, t_s=t, estimate=X, sigma=S, error=E, nees=nees, whitened=whitened,
     )
 

@@ -25,7 +25,8 @@ DETECTOR is ``cc`` or ``hdbscan``, BACKEND ``kf``, ``fixed_lag`` or ``batch``, M
 not run is absent, and so is ``measurements`` for a run without ``measurements.csv``. A number is ``null`` when it is undefined (e.g. a
 correlation against a constant truth); JSON never holds NaN. Entries may carry more keys
 than the contract lists (``n``, ``rmse_rpm`` per propeller, ``nees_mean``, ...); readers
-ignore what they do not know. ``std`` is the population standard deviation (ddof = 0)
+ignore what they do not know. Of those, a state entry's ``CONSISTENCY_KEYS`` (the NEES's shares
+below and above its band, error / σ RMS per axis) are checked when present. ``std`` is the population standard deviation (ddof = 0)
 over the sequences that have the entry, as in the paper; ``sem`` the standard error of the
 mean (ddof = 1, null with one sequence). ``state_against_kf`` compares each other back-end
 with the KF on the same sequences, axis by axis (px py pz vx vy vz roll pitch): the geometric
@@ -53,6 +54,9 @@ RPM_KEYS = ("mae_rpm", "rmse_rpm", "mape_pct", "corr")
 PER_PROP_KEYS = ("mae_rpm", "corr")
 STATE_VECTOR_KEYS = ("pos_rmse_m", "vel_rmse_mps")
 STATE_SCALAR_KEYS = ("roll_rmse_deg", "pitch_rmse_deg", "nees_in_band_pct")
+#: Where the NEES leaves its band and which axis is off (beyond the contract; checked when present):
+#: the shares below and above it, and error / σ RMS per axis in ``STATE_AXES`` order.
+CONSISTENCY_KEYS = ("nees_below_band_pct", "nees_above_band_pct", "normalised_error_rms")
 POSITION_METHODS = ("selected", "span", "pnp")
 MEASUREMENT_SCALAR_KEYS = ("bz_valid_pct", "bz_err_median_deg", "bz_err_p95_deg", "yaw_valid_pct",
                            "yaw_err_median_deg", "yaw_err_p95_deg", "yaw_within_10deg_pct") + tuple(
@@ -92,7 +96,9 @@ def sequence_entry(res: "SequenceResult") -> dict:
             "roll_rmse_deg": _num(s.roll_rmse_deg), "pitch_rmse_deg": _num(s.pitch_rmse_deg),
             "nees_in_band_pct": _num(s.nees_in_band_pct), "nees_mean": _num(s.nees_mean),
             "nees_pos_in_band_pct": _num(s.nees_pos_in_band_pct), "nees_vel_in_band_pct": _num(s.nees_vel_in_band_pct),
-            "nees_att_in_band_pct": _num(s.nees_att_in_band_pct), "n": s.n, "n_flagged": s.n_flagged,
+            "nees_att_in_band_pct": _num(s.nees_att_in_band_pct),
+            "nees_below_band_pct": _num(s.nees_below_band_pct), "nees_above_band_pct": _num(s.nees_above_band_pct),
+            "normalised_error_rms": [_num(x) for x in s.normalised_error_rms], "n": s.n, "n_flagged": s.n_flagged,
         }
     measurements = {}
     for det, mr in res.measurements.items():
@@ -194,7 +200,7 @@ def aggregate_entry(sequences: dict[str, dict]) -> dict:
         if not entries:
             continue
         keys = STATE_VECTOR_KEYS + STATE_SCALAR_KEYS + (
-            "nees_mean", "nees_pos_in_band_pct", "nees_vel_in_band_pct", "nees_att_in_band_pct")
+            "nees_mean", "nees_pos_in_band_pct", "nees_vel_in_band_pct", "nees_att_in_band_pct") + CONSISTENCY_KEYS
         out["state"][b] = {k: _agg([e.get(k) for e in entries]) for k in keys}
     for det in DETECTORS:
         entries = [s["measurements"][det] for s in sequences.values() if det in s.get("measurements", {})]
@@ -277,6 +283,19 @@ def _check_section(section, names: tuple[str, ...], scalar_keys: tuple[str, ...]
             _check_num(_require(e, k, wn), f"{wn}.{k}")
 
 
+def _check_consistency(e: dict, where: str) -> None:
+    """``CONSISTENCY_KEYS`` where an entry has them: two numbers and one per ``STATE_AXES``."""
+    for k in CONSISTENCY_KEYS[:2]:
+        if k in e:
+            _check_num(e[k], f"{where}.{k}")
+    if "normalised_error_rms" in e:
+        v = e["normalised_error_rms"]
+        if not isinstance(v, list) or len(v) != len(STATE_AXES):
+            raise ValueError(f"{where}.normalised_error_rms: expected a list of {len(STATE_AXES)} numbers, got {v!r}")
+        for i, x in enumerate(v):
+            _check_num(x, f"{where}.normalised_error_rms[{i}]")
+
+
 def validate_summary(obj) -> None:
     """Check a parsed ``summary.json`` against the contract; ``ValueError`` names the first bad key.
 
@@ -303,6 +322,8 @@ def validate_summary(obj) -> None:
                 for k in PER_PROP_KEYS:
                     _check_num(_require(pe, k, wp), f"{wp}.{k}")
         _check_section(_require(seq, "state", w), BACKENDS, STATE_SCALAR_KEYS, STATE_VECTOR_KEYS, f"{w}.state")
+        for b, e in seq["state"].items():
+            _check_consistency(e, f"{w}.state.{b}")
         _check_section(seq.get("measurements", {}), DETECTORS, MEASUREMENT_SCALAR_KEYS, MEASUREMENT_VECTOR_KEYS,
                        f"{w}.measurements")
         timing = _check_obj(_require(seq, "timing", w), f"{w}.timing")

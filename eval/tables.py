@@ -14,7 +14,7 @@ import numpy as np
 from . import paper
 from .metrics import distance_bin_edges, recall_by_distance
 from .sequence import BACKENDS, DETECTORS, SequenceResult
-from .summary import aggregate_names, build_summary
+from .summary import STATE_AXES, aggregate_names, build_summary
 
 LABEL = {"cc": "CC", "hdbscan": "HDBSCAN", "kf": "KF", "fixed_lag": "fixed-lag", "batch": "batch"}
 DASH = "—"
@@ -199,6 +199,31 @@ def table_against_kf(summary: dict) -> Table | None:
     )
 
 
+def table_consistency(summary: dict) -> Table | None:
+    """Where each back-end's consistency fails (the aggregate's mean over its sequences): the
+    shares of the 6-D NEES in, below and above its 95 % band, and error / σ RMS per axis."""
+    agg = summary["aggregate"]
+    rows = []
+    for b in BACKENDS:
+        a = agg["state"].get(b)
+        if not a or "normalised_error_rms" not in a:
+            continue
+        shares = [fmt((a.get(k) or {}).get("mean"), 1)
+                  for k in ("nees_in_band_pct", "nees_below_band_pct", "nees_above_band_pct")]
+        ratios = a["normalised_error_rms"].get("mean") or [None] * len(STATE_AXES)
+        rows.append([LABEL[b]] + shares + [fmt(x, 2) for x in ratios])
+    if not rows:
+        return None
+    names = agg.get("sequences", [])
+    return Table(
+        "Consistency: where the NEES leaves its band, and error / σ per axis",
+        ["Back-end", "in band [%]", "below [%]", "above [%]", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch"], rows,
+        caption=(f"Mean over {len(names)} sequence(s). A consistent estimator has 95 % of its 6-D position–velocity "
+                 "NEES in the band, 2.5 % on each side, and an error / σ RMS of 1 on every axis: below the band "
+                 "and below 1 its σ are too wide, above too narrow."),
+    )
+
+
 def _pair(a, b, nd: int) -> str:
     return f"{fmt(a, nd)} / {fmt(b, nd)}"
 
@@ -325,9 +350,9 @@ def build_tables(results: list[SequenceResult], validation_name: str | None = "v
                  summary: dict | None = None) -> list[Table]:
     summary = summary or build_summary(results, validation_name)
     tables = [table_rpm(summary), table_per_prop(summary), table_state(summary)]
-    vs = table_against_kf(summary)
-    if vs is not None:
-        tables.append(vs)
+    for extra in (table_consistency(summary), table_against_kf(summary)):
+        if extra is not None:
+            tables.append(extra)
     meas = table_measurements(summary)
     if meas is not None:
         tables.append(meas)
@@ -350,4 +375,4 @@ def print_tables(results: list[SequenceResult], console=None, validation_name: s
         console.print()
 
 
-__all__ = ["Table", "build_tables", "print_tables", "recall_curves", "table_against_kf"]
+__all__ = ["Table", "build_tables", "print_tables", "recall_curves", "table_against_kf", "table_consistency"]

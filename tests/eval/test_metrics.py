@@ -209,3 +209,36 @@ def test_rmse_ratios_per_axis_against_a_reference():
         M.rmse_ratios(est[:2], ref)
     empty = M.rmse_ratios(np.full((2, 1), np.nan), np.ones((2, 1)))
     assert empty.n.tolist() == [0] and np.isnan(empty.geo_mean[0]) and np.isnan(empty.worst[0])
+
+
+def test_nees_band_sides_split_what_is_outside_the_band():
+    lo, hi = M.chi2_band(6)
+    v = np.array([lo / 2, lo / 2, 6.0, 6.0, 6.0, hi * 2, np.nan, np.inf])
+    below, above = M.nees_band_sides(v, 6)
+    # the finite samples: 2 below, 3 in, 1 above (inf is not a sample, as in nees_in_band)
+    assert (below, above) == pytest.approx((200 / 6, 100 / 6))
+    assert below + above + M.nees_in_band(v, 6) == pytest.approx(100.0)
+    assert all(math.isnan(x) for x in M.nees_band_sides([np.nan], 6))
+
+
+def test_nees_band_sides_of_a_consistent_gaussian_are_two_and_a_half_percent_each():
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(40_000, 6))
+    below, above = M.nees_band_sides(np.sum(z * z, axis=1), 6)
+    # a share p of n independent samples has a standard error √(p (1 − p) / n) = 0.078 points
+    se = 100 * math.sqrt(0.025 * 0.975 / 40_000)
+    assert abs(below - 2.5) < 5 * se and abs(above - 2.5) < 5 * se
+    # σ twice too wide puts the NEES at a quarter: most of it below the band, none above
+    below, above = M.nees_band_sides(np.sum(z * z, axis=1) / 4, 6)
+    assert below > 40 and above == 0.0
+
+
+def test_normalised_error_rms_per_column_over_the_usable_rows():
+    e = np.array([[1.0, 2.0, 3.0], [-1.0, np.nan, 3.0], [3.0, 2.0, 1.0]])
+    s = np.array([[1.0, 1.0, 3.0], [1.0, 1.0, 0.0], [np.nan, 4.0, 1.0]])
+    r = M.normalised_error_rms(e, s)
+    # column 0: rows 0, 1 (row 2 has no σ); column 1: rows 0, 2 (row 1 no error); column 2: rows 0, 2 (σ 0)
+    np.testing.assert_allclose(r, [1.0, math.sqrt((4 + 0.25) / 2), 1.0])
+    assert math.isnan(M.normalised_error_rms([[1.0]], [[np.nan]])[0])
+    with pytest.raises(ValueError, match="same shape"):
+        M.normalised_error_rms(np.zeros((2, 3)), np.ones((2, 2)))

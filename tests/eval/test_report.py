@@ -63,7 +63,8 @@ def test_report_writes_every_file(tmp_path, report_inputs):
     md = paths.report.read_text()
     for p in paths.figures.values():
         assert f"(figures/{p.name})" in md
-    for title in ("Table I", "Table II", "Table III", "Smoothers against the KF", "recall", "Processing time", "stage"):
+    for title in ("Table I", "Table II", "Table III", "Consistency: where the NEES leaves its band",
+                  "Smoothers against the KF", "recall", "Processing time", "stage"):
         assert title in md
     # the paper's figures quoted beside ours
     for quoted in ("136.2 ± 63.0", "0.655", "0.30 ± 0.35", "9.18 ± 2.29"):

@@ -91,6 +91,11 @@ def test_state_rmse_and_nees(fabricated, fabric):
     kf, fl = res.state["kf"], res.state["fixed_lag"]
     assert (kf.nees_pos_in_band_pct, kf.nees_vel_in_band_pct, kf.nees_att_in_band_pct) == (100.0, 100.0, 100.0)
     assert (fl.nees_pos_in_band_pct, fl.nees_vel_in_band_pct, fl.nees_att_in_band_pct) == (0.0, 0.0, 0.0)
+    # which side: the KF's NEES of 6 is inside, the fixed-lag's 54 above; its e/σ is 3 on every axis
+    assert (kf.nees_below_band_pct, kf.nees_above_band_pct) == (0.0, 0.0)
+    assert (fl.nees_below_band_pct, fl.nees_above_band_pct) == (0.0, 100.0)
+    np.testing.assert_allclose(kf.normalised_error_rms, [1.0] * 8, rtol=1e-5)
+    np.testing.assert_allclose(fl.normalised_error_rms, [3.0] * 8, rtol=1e-5)
     assert "batch" not in res.state
     assert any("estimates_batch.csv" in n for n in res.notes)
 

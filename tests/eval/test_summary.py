@@ -164,3 +164,22 @@ def test_summary_carries_the_comparison_and_the_standard_error(two_sequences):
     bad["aggregate"]["state_against_kf"] = {"kf": {}}
     with pytest.raises(ValueError, match=r"aggregate\.state_against_kf\.kf"):
         validate_summary(bad)
+
+
+def test_summary_carries_each_back_ends_consistency_by_side_and_axis(two_sequences):
+    s = build_summary(two_sequences)
+    validate_summary(s)
+    for name in ("test1", "test2"):
+        fl = s["sequences"][name]["state"]["fixed_lag"]
+        assert fl["nees_above_band_pct"] == 100.0 and fl["normalised_error_rms"] == pytest.approx([3.0] * 8)
+    agg = s["aggregate"]["state"]["kf"]
+    assert agg["nees_below_band_pct"]["mean"] == 0.0
+    assert agg["normalised_error_rms"]["mean"] == pytest.approx([1.0] * 8)
+    bad = copy.deepcopy(s)
+    bad["sequences"]["test1"]["state"]["kf"]["normalised_error_rms"] = [1.0] * 7
+    with pytest.raises(ValueError, match=r"sequences\.test1\.state\.kf\.normalised_error_rms"):
+        validate_summary(bad)
+    bad = copy.deepcopy(s)
+    bad["sequences"]["test2"]["state"]["fixed_lag"]["nees_below_band_pct"] = "none"
+    with pytest.raises(ValueError, match=r"sequences\.test2\.state\.fixed_lag\.nees_below_band_pct"):
+        validate_summary(bad)
