@@ -77,7 +77,8 @@ def random_scene(rng, max_tilt_deg=40.0):
 
 
 def _vec(rec, names):
-    return np.array([float(rec[n]) for n in names])
+    # a record or a one-row array of them: one value per name either way
+    return np.asarray([rec[n] for n in names], float).reshape(len(names))
 
 
 def test_pnp_range_of_a_level_target_with_noisy_hubs_is_unbiased():
