@@ -392,11 +392,11 @@ RANGE_BIAS_DEPTH_EDGES_M = (0.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 12.0)
 DECORRELATION_SPEED_EDGES_M_S = (0.2, 0.8)
 DECORRELATION_BLOCK_S = 1.0
 DECORRELATION_WINDOWS = (3, 10, 30)
+DECORRELATION_MIN_ROWS = 80
 #: Windows [s] over which ``calibrate`` averages the whitened error along the ray
 #: (:func:`window_mean_rms`), beside what the estimators' noise model says of them
 #: (:func:`model_window_mean_rms`).
 WINDOW_MEAN_S = (0.1, 0.3, 1.0, 2.0, 5.0)
-DECORRELATION_MIN_ROWS = 80
 
 
 def _window_variance_terms(z: np.ndarray, w: int) -> tuple[np.ndarray, np.ndarray] | None:
