@@ -27,6 +27,9 @@ class Table:
     rows: list[list[str]]
     caption: str = ""
     section_breaks: list[int] = field(default_factory=list)  # row indices starting a new group
+    #: how many leading columns name a row (0: none); a table with them is printed transposed
+    #: where it is too wide for the terminal and that makes it narrower (:func:`print_tables`)
+    label_columns: int = 0
 
     def to_markdown(self) -> str:
         out = [f"**{self.title}**", ""]
@@ -38,12 +41,13 @@ class Table:
             out += ["", self.caption]
         return "\n".join(out) + "\n"
 
-    def transposed(self, label_columns: int) -> "Table":
+    def transposed(self) -> "Table":
         """Rows become columns (headed by their first ``label_columns`` cells): for the
         terminal, where a table with many metric columns and few rows would not fit."""
-        heads = [" ".join(c for c in r[:label_columns] if c) for r in self.rows]
-        rows = [[self.headers[j]] + [r[j] for r in self.rows] for j in range(label_columns, len(self.headers))]
-        return Table(self.title, [" / ".join(self.headers[:label_columns])] + heads, rows, self.caption)
+        k = self.label_columns
+        heads = [" ".join(c for c in r[:k] if c) for r in self.rows]
+        rows = [[self.headers[j]] + [r[j] for r in self.rows] for j in range(k, len(self.headers))]
+        return Table(self.title, [" / ".join(self.headers[:k])] + heads, rows, self.caption)
 
     def to_rich(self):
         from rich.markup import escape
@@ -163,7 +167,7 @@ def table_state(summary: dict) -> Table:
         rows,
         caption=(f"Mean ± std (ddof 0) over {len(names)} sequence(s): {', '.join(names)}. NEES: 6-D position–velocity "
                  "with its full covariance; a consistent estimator has about 95% of samples in the band."),
-        section_breaks=breaks,
+        section_breaks=breaks, label_columns=2,
     )
 
 
@@ -195,7 +199,7 @@ def table_against_kf(summary: dict) -> Table | None:
         ["Back-end", "", "x", "y", "z", "vx", "vy", "vz", "roll", "pitch"], rows,
         caption=(f"Over {len(names)} sequence(s). A ratio below 1 is below the KF's RMSE; 0.70 is 30 % below. "
                  "NEES in 95 % band, mean ± standard error of the mean: " + (", ".join(nees) or DASH) + " %."),
-        section_breaks=breaks,
+        section_breaks=breaks, label_columns=2,
     )
 
 
@@ -221,6 +225,7 @@ def table_consistency(summary: dict) -> Table | None:
         caption=(f"Mean over {len(names)} sequence(s). A consistent estimator has 95 % of its 6-D position–velocity "
                  "NEES in the band, 2.5 % on each side, and an error / σ RMS of 1 on every axis: below the band "
                  "and below 1 its σ are too wide, above too narrow."),
+        label_columns=1,
     )
 
 
@@ -263,7 +268,7 @@ def table_measurements(summary: dict) -> Table | None:
                  "position methods on the same chunks (span: Z = f D / d as the paper; PnP: planar PnP on the four hubs). "
                  "Yaw: PnP with the layout's symmetry resolved by the rotors' spin senses. The paper gives no "
                  "per-measurement figures (its Table III is of the filtered state)."),
-        section_breaks=breaks,
+        section_breaks=breaks, label_columns=2,
     )
 
 
@@ -368,10 +373,19 @@ def print_tables(results: list[SequenceResult], console=None, validation_name: s
         from rich.console import Console
 
         console = Console()
+    unbounded = console.options.update_width(10_000)  # a table's natural width, not the console's
+
+    def width(renderable) -> int:
+        return console.measure(renderable, options=unbounded).maximum
+
     for t in build_tables(results, validation_name):
-        if (t.title.startswith("Table III") or t.title.startswith("Geometry")) and len(t.rows) <= 8:
-            t = t.transposed(2)  # 11 metric columns do not fit a terminal; a few sequences do
-        console.print(t.to_rich())
+        shown = t.to_rich()
+        if t.label_columns and width(shown) > console.width:
+            # many metric columns and few rows: as columns the rows may fit where the metrics do not
+            turned = t.transposed().to_rich()
+            if width(turned) < width(shown):
+                shown = turned
+        console.print(shown)
         console.print()
 
 

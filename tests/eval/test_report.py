@@ -98,6 +98,27 @@ def test_print_tables_to_console(report_inputs):
     assert "Table I" in text and "136.2 ± 63.0" in text and "x [m]" in text
 
 
+def test_a_table_too_wide_for_the_terminal_is_printed_with_its_rows_as_columns(report_inputs):
+    from rich.console import Console
+
+    def printed(width: int) -> list[str]:
+        buf = io.StringIO()
+        print_tables(report_inputs, Console(file=buf, width=width))
+        text = buf.getvalue()
+        start = text.index("Consistency")
+        return text[start:text.index("Smoothers against the KF", start)].splitlines()
+
+    # 200 columns hold the consistency table's twelve: one row per back-end, its shares and axes across
+    wide = printed(200)
+    assert any("below [%]" in line and "pitch" in line for line in wide)
+    assert any(line.startswith("│ KF ") for line in wide)
+    # 80 do not: a row per share and per axis, a column per back-end, no value cut short
+    narrow = printed(80)
+    assert any(line.startswith("│ below [%]") for line in narrow)
+    assert any(line.startswith("│ pitch ") for line in narrow)
+    assert not any("…" in line for line in narrow if line.startswith("│"))
+
+
 def test_missing_and_empty_outputs_are_reported_not_fatal(tmp_path, fabric):
     """One sequence ran only CC and the KF; another's frontend tracked nothing (header-only
     tables) and its KF produced no row. Metrics are null, figures for what is missing are
