@@ -881,6 +881,18 @@ def measurer_defaults() -> dict:
     return {k: float(sig[k].default) for k in POSITION_ERROR_PARAMS + ("motion_window_s", "range_disagreement_var_scale")}
 
 
+def on_line_of_sight_axes(P_c: np.ndarray, e: np.ndarray, C: np.ndarray, v: np.ndarray):
+    """Camera-axis errors ``e`` (N, 3), covariances ``C`` (N, 3, 3) and image motions ``v`` (N, 2)
+    [m/s] of positions ``P_c`` (N, 3) on the axes of each one's line-of-sight frame
+    (``frontend.measure.line_of_sight_axes``: the Measurer's ``covariance_line_of_sight`` model),
+    the motion as that model takes it, (R (v_x, v_y, 0))[:2]."""
+    from frontend.measure import line_of_sight_axes
+
+    R = np.stack([line_of_sight_axes(p) for p in P_c])
+    return (np.einsum("nij,nj->ni", R, e), np.einsum("nij,njk,nlk->nil", R, C, R),
+            np.einsum("nij,nj->ni", R[:, :2, :2], v))
+
+
 def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True) -> dict:
     """The fit's samples from a frontend run: the PnP rows' errors in camera axes against the
     truth, and the regressors as the Measurer computed them — the image motion from the
@@ -894,7 +906,10 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
     with ``frontend.measure.position_error_added_variance``, the Measurer's own function:
     C_geom,ii = (C_cam,ii − added_i) / (scale_i + g_i |v|²), ``added`` without the g term, C_cam
     the written covariance less its range-disagreement term (:func:`without_range_disagreement`,
-    ``used["range_disagreement_var_scale"]``)."""
+    ``used["range_disagreement_var_scale"]``). For a run whose Measurer had the model on the
+    line-of-sight axes (``used["covariance_line_of_sight"]`` 1) the errors, the covariance and the
+    image motion are taken on those axes (``frontend.measure.line_of_sight_axes``), x and y across
+    the line of sight and z along it, and the fit is of that model."""
     from frontend.measure import image_velocity_px_s, position_error_added_variance, tilt_sin2
 
     cam = seq.log.meta.camera
@@ -952,6 +967,9 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
     Z = zc[:, 2]
     v = v_px * np.column_stack([Z / cam.fx, Z / cam.fy])
     v[~np.isfinite(v).all(axis=1)] = 0.0
+    if used.get("covariance_line_of_sight", 0.0):
+        # a run with the model on the line-of-sight axes: errors, covariance and image motion on them
+        e, C_cam, v = on_line_of_sight_axes(zc, e, C_cam, v)
     # frame-free: b_z, its covariance and the ray in world axes
     sin2 = tilt_sin2(bz_w, ray_w, cov_bz_w if use_bz_cov else None)
     sin2_run = tilt_sin2(bz_w, ray_w, cov_bz_w if used.get("tilt_bz_cov", 1.0) else None)
@@ -1093,7 +1111,8 @@ def main(argv=None) -> int:
                   + " ".join(f"{v:.1f}" for v in r["tails_pct_per_flight"].values()))
         return 0
     if args.command == "fit":
-        used = measurer_parameters_used(ap, args.used, measurer_defaults() | {"tilt_bz_cov": 1.0})
+        used = measurer_parameters_used(ap, args.used, measurer_defaults() | {"tilt_bz_cov": 1.0,
+                                                                              "covariance_line_of_sight": 0.0})
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
         if args.command == "fit":

@@ -267,11 +267,26 @@ def position_error_added_variance(Z, v_m_s, sin2, c_geom_diag, motion_sigma_s: f
     ], axis=-1)
 
 
+def line_of_sight_axes(P_c: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation whose rows are the line-of-sight frame's axes in camera axes: two across
+    the line of sight to ``P_c`` (the first the camera's x axis made perpendicular to it, the second
+    completing a right-handed frame) and the line of sight itself, û = P_c / |P_c|. On the optical
+    axis it is the identity."""
+    u = np.asarray(P_c, float) / np.linalg.norm(P_c)
+    l1 = np.array([1.0, 0.0, 0.0]) - u[0] * u
+    n1 = np.linalg.norm(l1)
+    if n1 < 1e-9:  # looking along the camera's x axis: no target the camera can see
+        l1 = np.array([0.0, 1.0, 0.0]) - u[1] * u
+        n1 = np.linalg.norm(l1)
+    l1 = l1 / n1
+    return np.vstack([l1, np.cross(u, l1), u])
+
+
 def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndarray | None, v_img_px_s: np.ndarray,
                               fx: float, fy: float, var_scale: np.ndarray, motion_sigma_s: float,
                               motion_depth_sigma_s: float, tilt_sigma_lat: float, tilt_sigma_depth: float,
                               cov_bz_c: np.ndarray | None = None, motion_geom_lat_s2: float = 0.0,
-                              motion_geom_depth_s2: float = 0.0) -> np.ndarray:
+                              motion_geom_depth_s2: float = 0.0, line_of_sight: bool = False) -> np.ndarray:
     """The position covariance (camera frame) written with a measurement: the geometric one
     ``C_geom`` (independent hub-pixel noise through PnP/span), each camera axis scaled by
     ``sqrt(var_scale)``, plus the errors it does not model, diagonal in camera axes
@@ -297,7 +312,16 @@ def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndar
     fit``, its ``fit_position_error_model``; validation only, 20 s, 640x360, seed 0, logs
     simulated at bb948c7); see the Measurer's docstring for their values and history (the
     ``|v|² C_geom`` term is there, 0 by default: rejected on validation). No constant term: a
-    fixed lateral floor over-stated slow, level flights."""
+    fixed lateral floor over-stated slow, level flights.
+
+    ``line_of_sight``: the same model on the axes of the line-of-sight frame
+    (:func:`line_of_sight_axes` R: x, y across the line of sight, z along it) instead of the camera's:
+    S C_geom S + Rᵀ diag(added) R with S = Rᵀ diag(√var_scale) R, the image motion taken across
+    the line of sight and C_geom's diagonal in that frame. A range error lies along the line of
+    sight, which off the image centre the camera's z axis is not: on the camera axes the added
+    range variance turns the covariance's long axis several degrees off it (tuning log, "The
+    covariance's orientation"), and the precise lateral errors then leak into the range.
+    Identical on the optical axis."""
     C = np.asarray(C_geom, float)
     s = np.sqrt(np.asarray(var_scale, float))
     Z = float(P_c[2])
@@ -307,9 +331,16 @@ def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndar
     sin2 = 0.0
     if bz_c is not None and np.all(np.isfinite(bz_c)):
         sin2 = float(tilt_sin2(bz_c, P_c, cov_bz_c))
-    add = position_error_added_variance(Z, v, sin2, np.diag(C), motion_sigma_s, motion_depth_sigma_s, tilt_sigma_lat,
-                                        tilt_sigma_depth, motion_geom_lat_s2, motion_geom_depth_s2)
-    return C * np.outer(s, s) + np.diag(add)
+    if not line_of_sight:
+        add = position_error_added_variance(Z, v, sin2, np.diag(C), motion_sigma_s, motion_depth_sigma_s,
+                                            tilt_sigma_lat, tilt_sigma_depth, motion_geom_lat_s2, motion_geom_depth_s2)
+        return C * np.outer(s, s) + np.diag(add)
+    R = line_of_sight_axes(P_c)
+    v_los = (R @ np.array([v[0], v[1], 0.0]))[:2]
+    add = position_error_added_variance(Z, v_los, sin2, np.diag(R @ C @ R.T), motion_sigma_s, motion_depth_sigma_s,
+                                        tilt_sigma_lat, tilt_sigma_depth, motion_geom_lat_s2, motion_geom_depth_s2)
+    S = R.T @ np.diag(s) @ R
+    return S @ C @ S + R.T @ np.diag(add) @ R
 
 
 def _make_nan_row() -> np.ndarray:
@@ -642,6 +673,13 @@ class Measurer:
         rest, it is nearly collinear with the ``pnp_*_var_scale`` term and took the lateral
         scale to 0 (0.43 s²/m²), leaving a still, level target with σ ≈ 0 (e/σ ≈ 70 in the
         slowest quarter of validation's chunks).
+    covariance_line_of_sight
+        the position covariance's scales and added variances on the axes of the line-of-sight
+        frame instead of the camera's (:func:`position_error_covariance`). **Off by default**
+        (docs/estimators-tuning-log.md, session 28): emulated from the written covariance of
+        the defaults' runs, without refitting the coefficients in that frame, the smoothers'
+        lateral RMSE falls 6–14 % on the tuning flights at NEES in band within 0.4 points, pz
+        +2–3 %. The coefficients above were fitted on the camera axes.
     """
 
     def __init__(
@@ -693,6 +731,7 @@ class Measurer:
         span_blend_max_tilt_deg: float = 30.0,
         span_blend_tilt_noise: float = 1.2,
         range_disagreement_var_scale: float = 0.0,
+        covariance_line_of_sight: bool = False,
     ):
         if position_method not in POSITION_METHODS:
             raise ValueError(f"position_method must be one of {POSITION_METHODS}, got {position_method!r}")
@@ -754,6 +793,7 @@ class Measurer:
         self.tilt_sigma_lat = float(tilt_sigma_lat)
         self.tilt_sigma_depth = float(tilt_sigma_depth)
         self.motion_geom_s2 = (float(motion_geom_lat_s2), float(motion_geom_depth_s2))
+        self.covariance_line_of_sight = bool(covariance_line_of_sight)
         self.motion_window_s = float(motion_window_s)
         self._tracks: dict[int, list[tuple[float, float, float]]] = {}  # prop_id -> [(t_s, u, v)] in the window
         self._yaw_hyps: list[tuple[float, float]] = []  # (yaw [rad] in world or camera, log-weight)
@@ -915,7 +955,8 @@ class Measurer:
                 self.camera.fx, self.camera.fy,
                 self.pnp_var_scale if self.last.position_method_used == "pnp" else np.ones(3),
                 self.motion_sigma_s, self.motion_depth_sigma_s, self.tilt_sigma_lat, self.tilt_sigma_depth,
-                cov_bz_c=cov_bz_c, motion_geom_lat_s2=self.motion_geom_s2[0], motion_geom_depth_s2=self.motion_geom_s2[1])
+                cov_bz_c=cov_bz_c, motion_geom_lat_s2=self.motion_geom_s2[0], motion_geom_depth_s2=self.motion_geom_s2[1],
+                line_of_sight=self.covariance_line_of_sight)
             if (self.range_disagreement_var_scale > 0 and self.last.position_method_used == "pnp"
                     and self.last.position_span_camera is not None and self.last.position_pnp_camera is not None):
                 self.last.cov_position_camera = self.last.cov_position_camera + range_disagreement_covariance(

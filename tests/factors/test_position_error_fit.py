@@ -234,3 +234,28 @@ def test_rescaled_nees_share_finds_the_covariance_scale():
     share = {sv: tune.nees_in_band_rescaled(e, reported, [1, 1, 1, sv, sv, sv]) for sv in (0.35, 0.5, 1.0)}
     assert abs(share[0.5] - 95.0) < 1.0
     assert share[1.0] < share[0.5] - 2.0 and share[0.35] < share[0.5] - 2.0
+
+
+def test_on_line_of_sight_axes_undoes_the_measurers_line_of_sight_model():
+    """A covariance the Measurer built on the line-of-sight axes, taken onto them by the fit's
+    helper, is diagonal in the added variances and scales C_geom there per axis: what
+    ``position_error_regressors`` divides by to recover C_geom's diagonal in that frame."""
+    from frontend.measure import line_of_sight_axes, position_error_added_variance, position_error_covariance
+
+    rng = np.random.default_rng(9)
+    P = np.array([[1.2, -0.7, 3.5], [-2.0, 0.4, 4.0], [0.1, 0.1, 6.0]])
+    scale = np.array([0.45, 0.45, 1.25])
+    fx = fy = 515.0
+    for p in P:
+        A = rng.normal(size=(3, 3))
+        C_geom = A @ A.T * 1e-5
+        v_px = rng.normal(0.0, 60.0, 2)
+        C = position_error_covariance(C_geom, p, None, v_px, fx, fy, scale, 0.01, 0.03, 0.0, 0.0, line_of_sight=True)
+        v = v_px * p[2] / fx
+        e = rng.normal(size=3)
+        e_l, C_l, v_l = tune.on_line_of_sight_axes(p[None], e[None], C[None], v[None])
+        R = line_of_sight_axes(p)
+        np.testing.assert_allclose(e_l[0], R @ e, rtol=1e-12)
+        added = position_error_added_variance(p[2], v_l[0], 0.0, np.zeros(3), 0.01, 0.03, 0.0, 0.0)
+        c_geom_l = (np.diag(C_l[0]) - added) / scale
+        np.testing.assert_allclose(c_geom_l, np.diag(R @ C_geom @ R.T), rtol=1e-9)

@@ -131,6 +131,25 @@ def test_row_has_the_measurement_dtype_and_roll_pitch_follow_bz():
     assert np.allclose(ray, (p - cam_origin) / np.linalg.norm(p - cam_origin), atol=1e-9)
 
 
+def test_the_line_of_sight_covariance_keeps_the_position_and_moves_the_long_axis_onto_the_ray():
+    rng = np.random.default_rng(4)
+    T_world_fcu, T_wb, T_cb = random_scene(rng, 25)
+    ev, dets = render(T_cb, rng)
+    rows = [Measurer(CAMERA, VEHICLE, T_FCU_CAMERA, position_method="pnp", covariance_line_of_sight=los)
+            .measure(1.0, ev, dets, T_world_fcu)[0] for los in (False, True)]
+    ray = _vec(rows[0], ["ray_x", "ray_y", "ray_z"])
+    np.testing.assert_array_equal(_vec(rows[0], ["px", "py", "pz"]), _vec(rows[1], ["px", "py", "pz"]))
+    names = [f"cov_p_{a}" for a in ("xx", "xy", "xz", "yy", "yz", "zz")]
+    offs = []
+    for r in rows:
+        xx, xy, xz, yy, yz, zz = _vec(r, names)
+        w, V = np.linalg.eigh(np.array([[xx, xy, xz], [xy, yy, yz], [xz, yz, zz]]))
+        offs.append(math.degrees(math.acos(min(1.0, abs(V[:, -1] @ ray)))))
+    # off the image centre the camera-axis model's range variance lies on the optical axis (12° off
+    # the ray here); on the line-of-sight axes only the hubs' own PnP covariance may tilt it (0.01°)
+    assert offs[0] > 5.0 and offs[1] < 0.1 * offs[0]
+
+
 @pytest.mark.parametrize("method", ["span", "pnp"])
 def test_noise_free_world_position(method):
     """Exact hub pixels: PnP within 1 cm at any tilt; span exact only for a hub plane facing the camera (its

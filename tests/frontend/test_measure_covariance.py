@@ -5,8 +5,10 @@
 import math
 
 import numpy as np
+import pytest
 
-from frontend.measure import image_velocity_px_s, position_error_covariance, range_disagreement_covariance
+from frontend.measure import (image_velocity_px_s, line_of_sight_axes, position_error_covariance,
+                              range_disagreement_covariance)
 
 FX, FY = 515.0, 514.0
 
@@ -133,3 +135,64 @@ def test_range_disagreement_adds_kappa_d_squared_along_the_ray_and_nothing_acros
     np.testing.assert_allclose(C, C.T, atol=0)
     np.testing.assert_allclose(range_disagreement_covariance(P, P_pnp, P_pnp + 0.1 * across, 0.25), 0.0, atol=1e-15)
     np.testing.assert_array_equal(range_disagreement_covariance(P, P_pnp, P_span, 0.0), np.zeros((3, 3)))
+
+
+def _tilted_bz(P: np.ndarray, deg: float) -> np.ndarray:
+    ray = P / np.linalg.norm(P)
+    perp = np.cross(ray, [1.0, 0.0, 0.0])
+    perp /= np.linalg.norm(perp)
+    return -(math.cos(math.radians(deg)) * ray + math.sin(math.radians(deg)) * perp)
+
+
+def test_line_of_sight_axes_are_a_rotation_ending_in_the_ray():
+    for P in (np.array([0.0, 0.0, 4.0]), np.array([1.5, -0.8, 3.0]), np.array([-2.0, 1.2, 2.5])):
+        R = line_of_sight_axes(P)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R[2], P / np.linalg.norm(P), atol=1e-12)
+    np.testing.assert_allclose(line_of_sight_axes(np.array([0.0, 0.0, 4.0])), np.eye(3), atol=1e-12)
+
+
+def test_on_the_line_of_sight_axes_the_added_range_variance_lies_along_the_ray():
+    """Off the image centre (here 32° off the optical axis) the camera-axis model puts the tilt's
+    range variance on the optical axis, turning the covariance's long axis off the line of sight;
+    on the line-of-sight axes it lies along the ray, and on the optical axis both are the same."""
+    P = np.array([1.5, -0.8, 3.0])
+    ray = P / np.linalg.norm(P)
+    bz = _tilted_bz(P, 20.0)
+    C = np.eye(3) * 1e-8  # hub noise negligible: the added variances alone
+    args = (P, bz, np.zeros(2), FX, FY, np.ones(3), 0.011, 0.036, 0.0095, 0.048)
+    cam = position_error_covariance(C, *args)
+    los = position_error_covariance(C, *args, line_of_sight=True)
+
+    def long_axis_off_ray_deg(cov):
+        w, V = np.linalg.eigh(cov)
+        return math.degrees(math.acos(min(1.0, abs(V[:, -1] @ ray))))
+
+    assert long_axis_off_ray_deg(los) < 0.01
+    assert long_axis_off_ray_deg(cam) > 5.0
+    # the same variances, on other axes: along the ray the depth one, the lateral ones across it
+    tilt2 = (P[2] * math.sin(math.radians(20.0))) ** 2
+    assert ray @ los @ ray == pytest.approx(0.048**2 * tilt2 + 1e-8, rel=1e-9)
+    assert np.trace(los) == pytest.approx(np.trace(cam), rel=1e-12)
+    on_axis = np.array([0.0, 0.0, 4.0])
+    rng = np.random.default_rng(2)
+    A = rng.normal(size=(3, 3))
+    C2 = A @ A.T * 1e-4
+    args2 = (on_axis, _tilted_bz(on_axis, 10.0), np.array([80.0, -30.0]), FX, FY, np.array([0.6, 0.6, 0.3]),
+             0.011, 0.036, 0.0095, 0.048)
+    np.testing.assert_allclose(position_error_covariance(C2, *args2, line_of_sight=True),
+                               position_error_covariance(C2, *args2), rtol=1e-12, atol=1e-20)
+
+
+def test_the_line_of_sight_scales_act_on_the_geometric_covariance_in_that_frame():
+    P = np.array([-2.0, 1.2, 2.5])
+    R = line_of_sight_axes(P)
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(3, 3))
+    C = A @ A.T * 1e-4
+    scale = np.array([0.5, 0.5, 2.0])
+    out = position_error_covariance(C, P, None, np.zeros(2), FX, FY, scale, 0.0, 0.0, 0.0, 0.0, line_of_sight=True)
+    s = np.sqrt(scale)
+    # in the line-of-sight frame the geometric covariance is scaled per axis, as the camera model does per camera axis
+    np.testing.assert_allclose(R @ out @ R.T, (R @ C @ R.T) * np.outer(s, s), rtol=1e-10)
