@@ -676,10 +676,10 @@ class Measurer:
     covariance_line_of_sight
         the position covariance's scales and added variances on the axes of the line-of-sight
         frame instead of the camera's (:func:`position_error_covariance`). **Off by default**
-        (docs/estimators-tuning-log.md, session 28): emulated from the written covariance of
-        the defaults' runs, without refitting the coefficients in that frame, the smoothers'
-        lateral RMSE falls 6–14 % on the tuning flights at NEES in band within 0.4 points, pz
-        +2–3 %. The coefficients above were fitted on the camera axes.
+        (docs/estimators-tuning-log.md, session 28): on seventeen tuning flights, with the
+        coefficients above (fitted on the camera axes), the smoothers' px RMSE falls 8 %, py
+        13–15 %, vx and vy 5–8 %, pz rises 2–3 %, and the NEES in band goes 83.1 / 88.0 / 88.2 →
+        82.6 / 87.7 / 88.4 % (kf / fixed-lag / batch).
     """
 
     def __init__(
