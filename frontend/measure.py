@@ -316,8 +316,8 @@ def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndar
 
     ``line_of_sight``: the same model on the axes of the line-of-sight frame
     (:func:`line_of_sight_axes` R: x, y across the line of sight, z along it) instead of the camera's:
-    S C_geom S + Rᵀ diag(added) R with S = Rᵀ diag(√var_scale) R, the image motion taken across
-    the line of sight and C_geom's diagonal in that frame. A range error lies along the line of
+    Rᵀ (R C_geom Rᵀ ∘ s sᵀ + diag(added)) R, s = √var_scale, the image motion taken across the
+    line of sight and C_geom's diagonal in that frame. A range error lies along the line of
     sight, which off the image centre the camera's z axis is not: on the camera axes the added
     range variance turns the covariance's long axis several degrees off it (tuning log, "The
     covariance's orientation"), and the precise lateral errors then leak into the range.
@@ -331,16 +331,12 @@ def position_error_covariance(C_geom: np.ndarray, P_c: np.ndarray, bz_c: np.ndar
     sin2 = 0.0
     if bz_c is not None and np.all(np.isfinite(bz_c)):
         sin2 = float(tilt_sin2(bz_c, P_c, cov_bz_c))
-    if not line_of_sight:
-        add = position_error_added_variance(Z, v, sin2, np.diag(C), motion_sigma_s, motion_depth_sigma_s,
-                                            tilt_sigma_lat, tilt_sigma_depth, motion_geom_lat_s2, motion_geom_depth_s2)
-        return C * np.outer(s, s) + np.diag(add)
-    R = line_of_sight_axes(P_c)
-    v_los = (R @ np.array([v[0], v[1], 0.0]))[:2]
-    add = position_error_added_variance(Z, v_los, sin2, np.diag(R @ C @ R.T), motion_sigma_s, motion_depth_sigma_s,
+    # the model's axes: the camera's (R = I, exact) or the line of sight's
+    R = line_of_sight_axes(P_c) if line_of_sight else np.eye(3)
+    C_axes = R @ C @ R.T
+    add = position_error_added_variance(Z, R[:2, :2] @ v, sin2, np.diag(C_axes), motion_sigma_s, motion_depth_sigma_s,
                                         tilt_sigma_lat, tilt_sigma_depth, motion_geom_lat_s2, motion_geom_depth_s2)
-    S = R.T @ np.diag(s) @ R
-    return S @ C @ S + R.T @ np.diag(add) @ R
+    return R.T @ (C_axes * np.outer(s, s) + np.diag(add)) @ R
 
 
 def _make_nan_row() -> np.ndarray:
