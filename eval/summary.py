@@ -245,9 +245,10 @@ def _check_num(x, where: str) -> None:
         raise ValueError(f"{where}: expected a finite number or null, got {x!r}")
 
 
-def _check_vec3(x, where: str) -> None:
-    if not isinstance(x, list) or len(x) != 3:
-        raise ValueError(f"{where}: expected a list of 3 numbers, got {x!r}")
+def _check_vector(x, where: str, n: int = 3) -> None:
+    """A list of ``n`` numbers (or nulls), per axis."""
+    if not isinstance(x, list) or len(x) != n:
+        raise ValueError(f"{where}: expected a list of {n} numbers, got {x!r}")
     for i, v in enumerate(x):
         _check_num(v, f"{where}[{i}]")
 
@@ -278,7 +279,7 @@ def _check_section(section, names: tuple[str, ...], scalar_keys: tuple[str, ...]
         wn = f"{where}.{name}"
         _check_obj(e, wn)
         for k in vector_keys:
-            _check_vec3(_require(e, k, wn), f"{wn}.{k}")
+            _check_vector(_require(e, k, wn), f"{wn}.{k}")
         for k in scalar_keys:
             _check_num(_require(e, k, wn), f"{wn}.{k}")
 
@@ -289,11 +290,7 @@ def _check_consistency(e: dict, where: str) -> None:
         if k in e:
             _check_num(e[k], f"{where}.{k}")
     if "normalised_error_rms" in e:
-        v = e["normalised_error_rms"]
-        if not isinstance(v, list) or len(v) != len(STATE_AXES):
-            raise ValueError(f"{where}.normalised_error_rms: expected a list of {len(STATE_AXES)} numbers, got {v!r}")
-        for i, x in enumerate(v):
-            _check_num(x, f"{where}.normalised_error_rms[{i}]")
+        _check_vector(e["normalised_error_rms"], f"{where}.normalised_error_rms", len(STATE_AXES))
 
 
 def validate_summary(obj) -> None:
@@ -347,11 +344,7 @@ def validate_summary(obj) -> None:
         wn = f"aggregate.state_against_kf.{name}"
         _check_obj(e, wn)
         for k in ("rmse_ratio_geo_mean", "rmse_ratio_worst", "n_below", "n_below_30pct", "n"):
-            v = _require(e, k, wn)
-            if not isinstance(v, list) or len(v) != len(STATE_AXES):
-                raise ValueError(f"{wn}.{k}: expected a list of {len(STATE_AXES)} numbers, got {v!r}")
-            for i, x in enumerate(v):
-                _check_num(x, f"{wn}.{k}[{i}]")
+            _check_vector(_require(e, k, wn), f"{wn}.{k}", len(STATE_AXES))
     for part, names in (("rpm", DETECTORS), ("state", BACKENDS), ("measurements", DETECTORS)):
         sect = _check_obj(agg.get(part, {}) if part == "measurements" else _require(agg, part, "aggregate"),
                           f"aggregate.{part}")
