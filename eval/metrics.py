@@ -291,8 +291,7 @@ def normalised_error_rms(error: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
     z2 = np.where(ok, (np.where(ok, e, 0.0) / np.where(ok, s, 1.0)) ** 2, 0.0)
     n = ok.sum(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, np.sqrt(z2.sum(axis=0) / np.maximum(n, 1)), np.nan)
+    return np.where(n > 0, np.sqrt(z2.sum(axis=0) / np.maximum(n, 1)), np.nan)
 
 
 def mean_std(values) -> tuple[float, float]:
