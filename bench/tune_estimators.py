@@ -28,7 +28,9 @@ one does not tell good rows from bad) with how far consecutive chunks' lateral �
 ``fit`` fits that model's coefficients (the Measurer's ``pnp_*_var_scale``, ``motion_*sigma_s``,
 ``tilt_sigma_*``) to the PnP rows' errors, see :func:`fit_position_error_model`; the geometric
 covariance is recovered from the written one by undoing the parameters the frontend run had
-(the current defaults unless ``--used`` says otherwise; the range-disagreement term first).
+(the current defaults unless ``--used`` says otherwise; the range-disagreement term first),
+per flight and, given several, once more on all their rows pooled (one flight's fit is poorly
+identified: its regressors move together, and the seventeen tuning flights' depth scales span 0.09–5.4).
 ``disagreement`` scans the Measurer's ``range_disagreement_var_scale`` κ: the pooled Gaussian
 log-likelihood of the position errors over every flight given, and their χ² tails, with the
 written covariance's own κ backed out (:func:`range_disagreement_scan`). ``rates`` measures
@@ -1113,10 +1115,12 @@ def main(argv=None) -> int:
     if args.command == "fit":
         used = measurer_parameters_used(ap, args.used, measurer_defaults() | {"tilt_bz_cov": 1.0,
                                                                               "covariance_line_of_sight": 0.0})
+    pooled: list[dict] = []
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
         if args.command == "fit":
             reg = position_error_regressors(seq, used, use_bz_cov=not args.raw_tilt)
+            pooled.append(reg)
             coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
                                             geom_motion=args.geom_motion, weighted_iterations=args.weighted)
             print(f"{seq.name}: position-error model fitted on {reg['n_pnp']} PnP rows (kept lateral "
@@ -1147,6 +1151,15 @@ def main(argv=None) -> int:
                         {(sp, sv): nees_in_band_rescaled(r.error[:, :6], r.pv_cov, [sp] * 3 + [sv] * 3)
                          for sp in RESCALE_POSITION for sv in RESCALE_VELOCITY})
         sys.stdout.flush()
+    if len(pooled) > 1:
+        reg = {k: np.concatenate([r[k] for r in pooled]) for k in ("e_cam", "c_geom_diag", "v_m_s", "tilt2_m2")}
+        coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
+                                        geom_motion=args.geom_motion, weighted_iterations=args.weighted)
+        print(f"pooled over {len(pooled)} flights: position-error model fitted on {len(reg['e_cam'])} PnP rows "
+              f"(kept lateral {coef['n_lateral']}, depth {coef['n_depth']})")
+        for k in POSITION_ERROR_PARAMS:
+            print(f"  {k:<24} {coef[k]:.4g}")
+        print("  Measurer(" + ", ".join(f"{k}={coef[k]:.3g}" for k in POSITION_ERROR_PARAMS) + ")")
     for b, per_flight in rescaled.items():
         grid = {key: float(np.mean([f[key] for f in per_flight])) for key in per_flight[0]}
         best = max(grid, key=grid.get)
