@@ -44,6 +44,12 @@ NEES with the full covariance, ``eval.metrics.nees_full``, share inside the two-
 same, then the NEES in band again with every position σ and every velocity σ multiplied by
 constants (a grid, mean over the flights given; :func:`nees_in_band_rescaled`): how far a
 constant re-scaling of the covariance could take the consistency figure.
+``--measurer NAME=VALUE`` (calibrate, evaluate, rescale) first rebuilds every position row's
+covariance as a Measurer with that position-error parameter would have written it
+(:func:`with_measurer_parameters`; the positions do not depend on these parameters), so the
+frontend's error model and the estimators' noises can be tuned together without running the
+frontend once per setting. It agrees with a frontend run made with the parameter to the CSV's
+nine digits.
 
 Tuning is done on the tuning flights only (the ``validation`` scenario's seeds 0 and 100–103 and,
 since session 9, ``validation_far`` / ``validation_gusty`` / ``validation_dash`` seeds 0 and 1);
@@ -895,6 +901,54 @@ def on_line_of_sight_axes(P_c: np.ndarray, e: np.ndarray, C: np.ndarray, v: np.n
             np.einsum("nij,nj->ni", R[:, :2, :2], v))
 
 
+def measurer_row_inputs(seq: Sequence, window_s: float):
+    """Per valid position row, what the Measurer had beside the geometry when it wrote that row's
+    covariance: the image motion from the tracked detection centres
+    (``frontend.measure.image_velocity_px_s`` over ``window_s``, the chunks' detections as
+    detections.csv has them, as the Measurer's ``_remember_tracks`` keeps them) and the newest
+    measured b_z with its written covariance (world axes; NaN before the first). Returns
+    (row indices into ``seq.measurements``, image motion (N, 2) [px/s], b_z (N, 3), its
+    covariance (N, 3, 3))."""
+    from frontend.measure import image_velocity_px_s
+
+    m = seq.measurements
+    dets = seq.detections
+    det_t = dets["t_s"].astype(float)
+    order = np.argsort(det_t, kind="stable")
+    dets, det_t = dets[order], det_t[order]
+    cov_bz_all = cov_from_upper(m, "cov_bz_")
+    tracks: dict = {}
+    rows = []
+    prev_bz_w = prev_cov_bz_w = None
+    j = 0
+    for i in range(len(m)):
+        t = float(m["t_s"][i])
+        k = j
+        while k < len(dets) and det_t[k] <= t + 1e-9:
+            k += 1
+        for r in dets[j:k]:
+            if abs(float(r["t_s"]) - t) < 1e-6 and r["valid"] and np.isfinite(r["u_px"]) and np.isfinite(r["v_px"]):
+                tracks.setdefault(int(r["prop_id"]), []).append((t, float(r["u_px"]), float(r["v_px"])))
+        j = k
+        oldest = t - window_s - 1e-9
+        for pid in list(tracks):
+            kept = [h for h in tracks[pid] if h[0] > oldest]
+            if kept:
+                tracks[pid] = kept
+            else:
+                del tracks[pid]
+        bz_w = np.array([m["bz_x"][i], m["bz_y"][i], m["bz_z"][i]], float)
+        if m["bz_valid"][i] and np.isfinite(bz_w).all():
+            prev_bz_w, prev_cov_bz_w = bz_w, cov_bz_all[i]
+        if m["pos_valid"][i]:
+            rows.append((i, image_velocity_px_s(tracks, t, window_s), prev_bz_w, prev_cov_bz_w))
+    idx = np.array([r[0] for r in rows], np.int64)
+    v_px = np.array([r[1] for r in rows], float).reshape(-1, 2)
+    bz = np.array([r[2] if r[2] is not None else np.full(3, np.nan) for r in rows], float).reshape(-1, 3)
+    cov_bz = np.array([r[3] if r[3] is not None else np.full((3, 3), np.nan) for r in rows], float).reshape(-1, 3, 3)
+    return idx, v_px, bz, cov_bz
+
+
 def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True) -> dict:
     """The fit's samples from a frontend run: the PnP rows' errors in camera axes against the
     truth, and the regressors as the Measurer computed them — the image motion from the
@@ -912,48 +966,15 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
     line-of-sight axes (``used["covariance_line_of_sight"]`` 1) the errors, the covariance and the
     image motion are taken on those axes (``frontend.measure.line_of_sight_axes``), x and y across
     the line of sight and z along it, and the fit is of that model."""
-    from frontend.measure import image_velocity_px_s, position_error_added_variance, tilt_sin2
+    from frontend.measure import position_error_added_variance, tilt_sin2
 
     cam = seq.log.meta.camera
     m = seq.measurements
-    dets = seq.detections
-    window = used["motion_window_s"]
-    det_t = dets["t_s"].astype(float)
-    order = np.argsort(det_t, kind="stable")
-    dets, det_t = dets[order], det_t[order]
-    cov_bz_all = cov_from_upper(m, "cov_bz_")
-    tracks: dict = {}
-    rows = []
-    prev_bz_w = prev_cov_bz_w = None
-    j = 0
-    for i in range(len(m)):
-        t = float(m["t_s"][i])
-        # the Measurer's _remember_tracks: this chunk's valid detections, then the window's
-        k = j
-        while k < len(dets) and det_t[k] <= t + 1e-9:
-            k += 1
-        for r in dets[j:k]:
-            if abs(float(r["t_s"]) - t) < 1e-6 and r["valid"] and np.isfinite(r["u_px"]) and np.isfinite(r["v_px"]):
-                tracks.setdefault(int(r["prop_id"]), []).append((t, float(r["u_px"]), float(r["v_px"])))
-        j = k
-        oldest = t - window - 1e-9
-        for pid in list(tracks):
-            kept = [h for h in tracks[pid] if h[0] > oldest]
-            if kept:
-                tracks[pid] = kept
-            else:
-                del tracks[pid]
-        bz_w = np.array([m["bz_x"][i], m["bz_y"][i], m["bz_z"][i]], float)
-        if m["bz_valid"][i] and np.isfinite(bz_w).all():
-            prev_bz_w, prev_cov_bz_w = bz_w, cov_bz_all[i]
-        if m["pos_valid"][i] and t >= seq.t_start_s + M.WARMUP_S:
-            rows.append((i, image_velocity_px_s(tracks, t, window), prev_bz_w, prev_cov_bz_w))
-    if not rows:
+    idx, v_px, bz_w, cov_bz_w = measurer_row_inputs(seq, used["motion_window_s"])
+    after_warmup = m["t_s"][idx] >= seq.t_start_s + M.WARMUP_S
+    idx, v_px, bz_w, cov_bz_w = idx[after_warmup], v_px[after_warmup], bz_w[after_warmup], cov_bz_w[after_warmup]
+    if not len(idx):
         raise ValueError("no valid position measurements")
-    idx = np.array([r[0] for r in rows])
-    v_px = np.array([r[1] for r in rows], float)
-    bz_w = np.array([r[2] if r[2] is not None else np.full(3, np.nan) for r in rows], float)
-    cov_bz_w = np.array([r[3] if r[3] is not None else np.full((3, 3), np.nan) for r in rows], float)
     pos = m[idx]
     t = pos["t_s"].astype(float)
     z = np.column_stack([pos["px"], pos["py"], pos["pz"]]).astype(float)
@@ -985,6 +1006,82 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
     good = pnp & np.isfinite(e).all(axis=1) & np.isfinite(c_geom).all(axis=1)
     return {"e_cam": e[good], "c_geom_diag": c_geom[good], "v_m_s": v[good], "tilt2_m2": tilt2[good],
             "n_pnp": int(good.sum()), "n_c_geom_nonpositive": int(np.sum(np.any(c_geom[good] <= 0, axis=1)))}
+
+
+def with_measurer_parameters(seq: Sequence, used: dict, new: dict) -> tuple[Sequence, int]:
+    """``seq`` with every position row's covariance rebuilt as a Measurer with the position-error
+    parameters ``new`` would have written it, from the one written by a Measurer with ``used``
+    (``measurer_defaults`` keys, with ``tilt_bz_cov``), without running the frontend again: the
+    positions do not depend on these parameters, only their covariance does.
+
+    Per row, in camera axes (:func:`frontend.measure.position_error_covariance`, the Measurer's
+    model): the geometric covariance is recovered by undoing ``used``, C_geom,ii = (C_ii −
+    added_i) / (s_i + g_i |v|²) and C_geom,ij = C_ij / √(s_i s_j), with the same image motion,
+    sin²θ and range the Measurer had (:func:`measurer_row_inputs`; s the ``pnp_*_var_scale`` on
+    the rows whose position lies on the PnP's ray, the plain and the span-blended PnP rows, and 1
+    on the span and circle rows, as the Measurer scales them), the range-disagreement term taken
+    off first; then the model is applied again with ``new``. Rows whose recovered C_geom is not
+    positive definite keep their written covariance. The line-of-sight model is not covered.
+    Returns the new sequence and the number of rows rebuilt."""
+    from frontend.measure import position_error_added_variance, tilt_sin2
+
+    for name, params in (("used", used), ("new", new)):
+        if params.get("covariance_line_of_sight", 0.0):
+            raise ValueError(f"{name}: covariance_line_of_sight=1 is not covered (camera axes only)")
+    cam = seq.log.meta.camera
+    m = seq.measurements.copy()
+    idx, v_px, bz_w, cov_bz_w = measurer_row_inputs(seq, used["motion_window_s"])
+    if new["motion_window_s"] != used["motion_window_s"]:
+        v_px_new = measurer_row_inputs(seq, new["motion_window_s"])[1]
+    else:
+        v_px_new = v_px
+    pos = m[idx]
+    t = pos["t_s"].astype(float)
+    z = np.column_stack([pos["px"], pos["py"], pos["pz"]]).astype(float)
+    ray_w = np.column_stack([pos["ray_x"], pos["ray_y"], pos["ray_z"]]).astype(float)
+    R_wc, o_wc = seq.gt.camera_pose_at(t)
+    d = range_disagreement_m(pos, ray_w)
+    C_w = without_range_disagreement(cov_from_upper(pos, "cov_p_"), d, ray_w, used["range_disagreement_var_scale"])
+    C_cam = np.einsum("nji,njk,nkl->nil", R_wc, C_w, R_wc)
+    Z = np.einsum("nji,nj->ni", R_wc, z - o_wc)[:, 2]
+    # the PnP-method rows (plain or blended with the span range) lie on the PnP's ray
+    p_pnp = np.column_stack([pos["px_pnp"], pos["py_pnp"], pos["pz_pnp"]]).astype(float)
+    with np.errstate(invalid="ignore"):
+        off = p_pnp - z
+        across = np.linalg.norm(off - np.einsum("ni,ni->n", off, ray_w)[:, None] * ray_w, axis=1)
+        on_pnp = across < 1e-6 * np.maximum(1.0, np.linalg.norm(p_pnp, axis=1))
+
+    def model_terms(params, v_img):
+        v = v_img * np.column_stack([Z / cam.fx, Z / cam.fy])
+        v[~np.isfinite(v).all(axis=1)] = 0.0
+        sin2 = np.where(np.isfinite(bz_w).all(axis=1),
+                        tilt_sin2(bz_w, ray_w, cov_bz_w if params.get("tilt_bz_cov", 1.0) else None), 0.0)
+        added = position_error_added_variance(Z, v, sin2, np.zeros_like(z), params["motion_sigma_s"],
+                                              params["motion_depth_sigma_s"], params["tilt_sigma_lat"],
+                                              params["tilt_sigma_depth"])
+        scale = np.where(on_pnp[:, None], np.array([params["pnp_lateral_var_scale"]] * 2 + [params["pnp_depth_var_scale"]]),
+                         1.0)
+        g = np.array([params["motion_geom_lat_s2"]] * 2 + [params["motion_geom_depth_s2"]])[None, :] * np.sum(v**2, axis=1)[:, None]
+        return added, scale, g
+
+    added, scale, g = model_terms(used, v_px)
+    root = np.sqrt(scale)
+    C_geom = C_cam / (root[:, :, None] * root[:, None, :])
+    diag = np.arange(3)
+    C_geom[:, diag, diag] = (C_cam[:, diag, diag] - added) / (scale + g)
+    added, scale, g = model_terms(new, v_px_new)
+    root = np.sqrt(scale)
+    C_new = C_geom * (root[:, :, None] * root[:, None, :])
+    C_new[:, diag, diag] += added + g * C_geom[:, diag, diag]
+    C_new_w = np.einsum("nij,njk,nlk->nil", R_wc, C_new, R_wc) + new["range_disagreement_var_scale"] * range_disagreement_shape(d, ray_w)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(C_geom).all(axis=(1, 2)) & np.isfinite(C_new_w).all(axis=(1, 2))
+        ok[ok] = np.all(np.linalg.eigvalsh(0.5 * (C_geom[ok] + np.swapaxes(C_geom[ok], 1, 2))) > 0, axis=1)
+    rows = idx[ok]
+    for a in ("xx", "xy", "xz", "yy", "yz", "zz"):
+        r, c = "xyz".index(a[0]), "xyz".index(a[1])
+        m[f"cov_p_{a}"][rows] = C_new_w[ok, r, c]
+    return dataclasses.replace(seq, measurements=m), int(ok.sum())
 
 
 # --------------------------------------------------------------------------- back-ends
@@ -1052,14 +1149,18 @@ def _fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
-def measurer_parameters_used(ap: argparse.ArgumentParser, items: list[str], used: dict) -> dict:
-    """``used`` with the ``--used NAME=VALUE`` items applied; a NAME not in it is a usage error."""
+def measurer_parameters_used(ap: argparse.ArgumentParser, items: list[str], used: dict, option: str = "--used") -> dict:
+    """``used`` with the ``option`` NAME=VALUE items applied; a NAME not in it, or a VALUE that
+    is not a number, is a usage error."""
     used = dict(used)
     for item in items:
         k, _, v = item.partition("=")
         if k not in used:
-            ap.error(f"--used {item!r}: NAME must be one of {', '.join(used)}")
-        used[k] = float(v)
+            ap.error(f"{option} {item!r}: NAME must be one of {', '.join(used)}")
+        try:
+            used[k] = float(v)
+        except ValueError:
+            ap.error(f"{option} {item!r}: VALUE must be a number")
     return used
 
 
@@ -1080,6 +1181,11 @@ def main(argv=None) -> int:
                          "the current default (to recover the geometric covariance from the written one); "
                          "tilt_bz_cov=0 for a run before the tilt term's b_z-noise correction, "
                          "range_disagreement_var_scale=0 for a run before that term")
+    ap.add_argument("--measurer", action="append", default=[], metavar="NAME=VALUE",
+                    help="calibrate, evaluate, rescale: rebuild every position row's covariance as a Measurer with "
+                         "this position-error parameter would have written it (with_measurer_parameters; the run's "
+                         "own parameters are the defaults unless --used says otherwise), without running the "
+                         "frontend again")
     ap.add_argument("--keep", type=float, default=0.98,
                     help="fit: the trimming keeps |e| below this two-sided Gaussian quantile of the plain fit's σ (default: 0.98)")
     ap.add_argument("--geom-motion", action="store_true",
@@ -1112,12 +1218,21 @@ def main(argv=None) -> int:
             print(f"  {r['scale']:5.2f} {r['loglik_per_row']:10.3f} {r['tails_pct']:6.1f}% {r['median_nis']:10.2f}   "
                   + " ".join(f"{v:.1f}" for v in r["tails_pct_per_flight"].values()))
         return 0
-    if args.command == "fit":
+    if args.command == "fit" or args.measurer:
         used = measurer_parameters_used(ap, args.used, measurer_defaults() | {"tilt_bz_cov": 1.0,
                                                                               "covariance_line_of_sight": 0.0})
+    if args.measurer:
+        if args.command not in ("calibrate", "evaluate", "rescale"):
+            ap.error("--measurer is for calibrate, evaluate and rescale")
+        rebuilt = measurer_parameters_used(ap, args.measurer, used, option="--measurer")
+        print("Measurer position-error parameters (rebuilt from the run's): "
+              + ", ".join(f"{k}={v:g}" + ("" if v == used[k] else f" (run: {used[k]:g})") for k, v in rebuilt.items()))
     pooled: list[dict] = []
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
+        if args.measurer:
+            seq, n_rebuilt = with_measurer_parameters(seq, used, rebuilt)
+            print(f"{seq.name}: {n_rebuilt} of {int(seq.measurements['pos_valid'].sum())} position covariances rebuilt")
         if args.command == "fit":
             reg = position_error_regressors(seq, used, use_bz_cov=not args.raw_tilt)
             pooled.append(reg)
