@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import numpy as np
 
-_PATH = Path(__file__).resolve().parents[2] / "bench" / "tune_estimators.py"
-_spec = importlib.util.spec_from_file_location("tune_estimators_calibration_under_test", _PATH)
-tune = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = tune  # its dataclasses look their module up
-_spec.loader.exec_module(tune)
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_script  # noqa: E402
+
+tune = bench_script.load("tune_estimators")
 
 # Five stated-σ levels with equal counts, so that each fifth holds exactly one level.
 LEVELS_M = np.array([0.002, 0.004, 0.008, 0.016, 0.032])

@@ -3,17 +3,15 @@ its split by the target's relative speed."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import numpy as np
 
-_PATH = Path(__file__).resolve().parents[2] / "bench" / "tune_estimators.py"
-_spec = importlib.util.spec_from_file_location("tune_estimators_decorrelation_under_test", _PATH)
-tune = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = tune  # its dataclasses look their module up
-_spec.loader.exec_module(tune)
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_script  # noqa: E402
+
+tune = bench_script.load("tune_estimators")
 
 
 def ar1(rng: np.random.Generator, n: int, phi: float, k: int = 1) -> np.ndarray:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -11,11 +10,10 @@ import pytest
 
 from propsense.records import MEASUREMENT_DTYPE, RPM_DTYPE
 
-_PATH = Path(__file__).resolve().parents[2] / "bench" / "error_budget.py"
-_spec = importlib.util.spec_from_file_location("error_budget_under_test", _PATH)
-budget = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = budget
-_spec.loader.exec_module(budget)
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_script  # noqa: E402
+
+budget = bench_script.load("error_budget")
 
 
 def _measurements(n: int, rng) -> np.ndarray:

@@ -4,7 +4,6 @@ with a second frontend run made with those parameters."""
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -14,11 +13,10 @@ import pytest
 from propsense.cli import main as propsense_main
 from propsense.records import cov_from_upper
 
-_PATH = Path(__file__).resolve().parents[2] / "bench" / "tune_estimators.py"
-_spec = importlib.util.spec_from_file_location("tune_estimators_rebuild_under_test", _PATH)
-tune = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = tune  # its dataclasses look their module up
-_spec.loader.exec_module(tune)
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_script  # noqa: E402
+
+tune = bench_script.load("tune_estimators")
 
 #: every term of the model away from its default: the scales, the motion and tilt σ's, the
 #: smear on C_geom and the range disagreement

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-_PATH = Path(__file__).resolve().parents[2] / "bench" / "tune_estimators.py"
-_spec = importlib.util.spec_from_file_location("tune_estimators_under_test", _PATH)
-tune = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = tune  # its dataclasses look their module up
-_spec.loader.exec_module(tune)
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_script  # noqa: E402
+
+tune = bench_script.load("tune_estimators")
 
 TRUE = dict(pnp_lateral_var_scale=0.25, pnp_depth_var_scale=0.1, motion_sigma_s=0.012, motion_depth_sigma_s=0.04,
             tilt_sigma_lat=0.01, tilt_sigma_depth=0.05)

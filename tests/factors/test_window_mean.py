@@ -3,7 +3,6 @@ and the estimators' noise model's claim for them."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -12,11 +11,10 @@ import numpy as np
 
 import factors
 
-_PATH = Path(__file__).resolve().parents[2] / "bench" / "tune_estimators.py"
-_spec = importlib.util.spec_from_file_location("tune_estimators_window_mean_under_test", _PATH)
-tune = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = tune  # its dataclasses look their module up
-_spec.loader.exec_module(tune)
+sys.path.insert(0, str(Path(__file__).parent))
+import bench_script  # noqa: E402
+
+tune = bench_script.load("tune_estimators")
 
 
 def discrete_ar1_mean_var(phi: float, m: int) -> float:
