@@ -594,20 +594,28 @@ def position_residuals(seq: Sequence, m: np.ndarray) -> PositionResiduals:
                              s_lat=s_lat)
 
 
+def on_pnp_ray(m: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """Per row whether the written position lies on the PnP position's line of sight ``ray``:
+    the rows the Measurer measured by PnP, plainly or with the span range blended in (both move
+    along the ray only); False on span and circle rows and without a PnP position."""
+    p = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float)
+    p_pnp = np.column_stack([m["px_pnp"], m["py_pnp"], m["pz_pnp"]]).astype(float)
+    with np.errstate(invalid="ignore"):
+        off = p_pnp - p
+        across = np.linalg.norm(off - np.einsum("ni,ni->n", off, ray)[:, None] * ray, axis=1)
+        return across < 1e-6 * np.maximum(1.0, np.linalg.norm(p_pnp, axis=1))
+
+
 def range_disagreement_m(m: np.ndarray, ray: np.ndarray) -> np.ndarray:
     """Per row the d of ``frontend.measure.range_disagreement_covariance`` [m]: (p_pnp − p_span)
     · û, û the written ray (the world frame's rotation and the camera's origin drop out of the
     difference); 0 on the rows the Measurer adds nothing to: without both ranges, or whose
-    position is not on the PnP's ray (a span or circle position)."""
-    p = np.column_stack([m["px"], m["py"], m["pz"]]).astype(float)
+    position is not on the PnP's ray (:func:`on_pnp_ray`; a span or circle position)."""
     p_pnp = np.column_stack([m["px_pnp"], m["py_pnp"], m["pz_pnp"]]).astype(float)
     p_span = np.column_stack([m["px_span"], m["py_span"], m["pz_span"]]).astype(float)
     with np.errstate(invalid="ignore"):
         d = np.einsum("ni,ni->n", p_pnp - p_span, ray)
-        off = p_pnp - p
-        across = np.linalg.norm(off - np.einsum("ni,ni->n", off, ray)[:, None] * ray, axis=1)
-        on_pnp_ray = across < 1e-6 * np.maximum(1.0, np.linalg.norm(p_pnp, axis=1))
-    return np.where(np.isfinite(d) & on_pnp_ray, d, 0.0)
+    return np.where(np.isfinite(d) & on_pnp_ray(m, ray), d, 0.0)
 
 
 def range_disagreement_shape(d: np.ndarray, ray: np.ndarray) -> np.ndarray:
@@ -1044,12 +1052,7 @@ def with_measurer_parameters(seq: Sequence, used: dict, new: dict) -> tuple[Sequ
     C_w = without_range_disagreement(cov_from_upper(pos, "cov_p_"), d, ray_w, used["range_disagreement_var_scale"])
     C_cam = np.einsum("nji,njk,nkl->nil", R_wc, C_w, R_wc)
     Z = np.einsum("nji,nj->ni", R_wc, z - o_wc)[:, 2]
-    # the PnP-method rows (plain or blended with the span range) lie on the PnP's ray
-    p_pnp = np.column_stack([pos["px_pnp"], pos["py_pnp"], pos["pz_pnp"]]).astype(float)
-    with np.errstate(invalid="ignore"):
-        off = p_pnp - z
-        across = np.linalg.norm(off - np.einsum("ni,ni->n", off, ray_w)[:, None] * ray_w, axis=1)
-        on_pnp = across < 1e-6 * np.maximum(1.0, np.linalg.norm(p_pnp, axis=1))
+    on_pnp = on_pnp_ray(pos, ray_w)
 
     def model_terms(params, v_img):
         v = v_img * np.column_stack([Z / cam.fx, Z / cam.fy])
@@ -1149,6 +1152,13 @@ def _fmt(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
+def print_fitted_coefficients(coef: dict) -> None:
+    """One coefficient per line, then the Measurer call that would use them."""
+    for k in POSITION_ERROR_PARAMS:
+        print(f"  {k:<24} {coef[k]:.4g}")
+    print("  Measurer(" + ", ".join(f"{k}={coef[k]:.3g}" for k in POSITION_ERROR_PARAMS) + ")")
+
+
 def measurer_parameters_used(ap: argparse.ArgumentParser, items: list[str], used: dict, option: str = "--used") -> dict:
     """``used`` with the ``option`` NAME=VALUE items applied; a NAME not in it, or a VALUE that
     is not a number, is a usage error."""
@@ -1242,9 +1252,7 @@ def main(argv=None) -> int:
                   f"{coef['n_lateral']} of {2 * reg['n_pnp']}, depth {coef['n_depth']}; recovered C_geom "
                   f"non-positive on {reg['n_c_geom_nonpositive']} rows); the run had "
                   + ", ".join(f"{k}={v:g}" for k, v in used.items()))
-            for k in POSITION_ERROR_PARAMS:
-                print(f"  {k:<24} {coef[k]:.4g}")
-            print("  Measurer(" + ", ".join(f"{k}={coef[k]:.3g}" for k in POSITION_ERROR_PARAMS) + ")")
+            print_fitted_coefficients(coef)
             sys.stdout.flush()
             continue
         if args.command == "rates":
@@ -1272,9 +1280,7 @@ def main(argv=None) -> int:
                                         geom_motion=args.geom_motion, weighted_iterations=args.weighted)
         print(f"pooled over {len(pooled)} flights: position-error model fitted on {len(reg['e_cam'])} PnP rows "
               f"(kept lateral {coef['n_lateral']}, depth {coef['n_depth']})")
-        for k in POSITION_ERROR_PARAMS:
-            print(f"  {k:<24} {coef[k]:.4g}")
-        print("  Measurer(" + ", ".join(f"{k}={coef[k]:.3g}" for k in POSITION_ERROR_PARAMS) + ")")
+        print_fitted_coefficients(coef)
     for b, per_flight in rescaled.items():
         grid = {key: float(np.mean([f[key] for f in per_flight])) for key in per_flight[0]}
         best = max(grid, key=grid.get)
