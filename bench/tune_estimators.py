@@ -914,9 +914,11 @@ def measurer_row_inputs(seq: Sequence, window_s: float):
     covariance: the image motion from the tracked detection centres
     (``frontend.measure.image_velocity_px_s`` over ``window_s``, the chunks' detections as
     detections.csv has them, as the Measurer's ``_remember_tracks`` keeps them) and the newest
-    measured b_z with its written covariance (world axes; NaN before the first). Returns
-    (row indices into ``seq.measurements``, image motion (N, 2) [px/s], b_z (N, 3), its
-    covariance (N, 3, 3))."""
+    measured b_z with its written covariance (NaN before the first). The Measurer holds an
+    earlier chunk's b_z in that chunk's camera axes, so on a row without a b_z of its own the
+    earlier one is turned with the camera, R_now R_thenᵀ, as the Measurer's fixed camera-axis
+    vector is in world axes now. Returns (row indices into ``seq.measurements``, image motion
+    (N, 2) [px/s], b_z (N, 3) and its covariance (N, 3, 3) in world axes at the row's time)."""
     from frontend.measure import image_velocity_px_s
 
     m = seq.measurements
@@ -927,7 +929,7 @@ def measurer_row_inputs(seq: Sequence, window_s: float):
     cov_bz_all = cov_from_upper(m, "cov_bz_")
     tracks: dict = {}
     rows = []
-    prev_bz_w = prev_cov_bz_w = None
+    newest_bz_row = -1
     j = 0
     for i in range(len(m)):
         t = float(m["t_s"][i])
@@ -947,13 +949,21 @@ def measurer_row_inputs(seq: Sequence, window_s: float):
                 del tracks[pid]
         bz_w = np.array([m["bz_x"][i], m["bz_y"][i], m["bz_z"][i]], float)
         if m["bz_valid"][i] and np.isfinite(bz_w).all():
-            prev_bz_w, prev_cov_bz_w = bz_w, cov_bz_all[i]
+            newest_bz_row = i
         if m["pos_valid"][i]:
-            rows.append((i, image_velocity_px_s(tracks, t, window_s), prev_bz_w, prev_cov_bz_w))
+            rows.append((i, image_velocity_px_s(tracks, t, window_s), newest_bz_row))
     idx = np.array([r[0] for r in rows], np.int64)
     v_px = np.array([r[1] for r in rows], float).reshape(-1, 2)
-    bz = np.array([r[2] if r[2] is not None else np.full(3, np.nan) for r in rows], float).reshape(-1, 3)
-    cov_bz = np.array([r[3] if r[3] is not None else np.full((3, 3), np.nan) for r in rows], float).reshape(-1, 3, 3)
+    src = np.array([r[2] for r in rows], np.int64)
+    bz = np.full((len(rows), 3), np.nan)
+    cov_bz = np.full((len(rows), 3, 3), np.nan)
+    have = src >= 0
+    if have.any():
+        R_all = seq.gt.camera_pose_at(m["t_s"].astype(float))[0]
+        turn = np.einsum("nij,nkj->nik", R_all[idx[have]], R_all[src[have]])  # R_now R_thenᵀ
+        bz_src = np.column_stack([m["bz_x"], m["bz_y"], m["bz_z"]]).astype(float)[src[have]]
+        bz[have] = np.einsum("nij,nj->ni", turn, bz_src)
+        cov_bz[have] = np.einsum("nij,njk,nlk->nil", turn, cov_bz_all[src[have]], turn)
     return idx, v_px, bz, cov_bz
 
 
@@ -1016,11 +1026,20 @@ def position_error_regressors(seq: Sequence, used: dict, use_bz_cov: bool = True
             "n_pnp": int(good.sum()), "n_c_geom_nonpositive": int(np.sum(np.any(c_geom[good] <= 0, axis=1)))}
 
 
+#: parameters ``--measurer`` cannot rebuild, and why
+MEASURER_NOT_REBUILDABLE = {
+    "motion_window_s": "the image-motion window also steers the body-sector fit, so it moves positions",
+    "tilt_bz_cov": "it describes old frontend runs (--used), not a Measurer parameter",
+    "covariance_line_of_sight": "the line-of-sight model is not covered",
+}
+
+
 def with_measurer_parameters(seq: Sequence, used: dict, new: dict) -> tuple[Sequence, int]:
     """``seq`` with every position row's covariance rebuilt as a Measurer with the position-error
     parameters ``new`` would have written it, from the one written by a Measurer with ``used``
     (``measurer_defaults`` keys, with ``tilt_bz_cov``), without running the frontend again: the
-    positions do not depend on these parameters, only their covariance does.
+    positions do not depend on these parameters, only their covariance does (``motion_window_s``,
+    which also steers the body-sector fit, must stay the run's).
 
     Per row, in camera axes (:func:`frontend.measure.position_error_covariance`, the Measurer's
     model): the geometric covariance is recovered by undoing ``used``, C_geom,ii = (C_ii −
@@ -1029,20 +1048,19 @@ def with_measurer_parameters(seq: Sequence, used: dict, new: dict) -> tuple[Sequ
     the rows whose position lies on the PnP's ray, the plain and the span-blended PnP rows, and 1
     on the span and circle rows, as the Measurer scales them), the range-disagreement term taken
     off first; then the model is applied again with ``new``. Rows whose recovered C_geom is not
-    positive definite keep their written covariance. The line-of-sight model is not covered.
+    positive definite keep their written covariance. The line-of-sight model is not covered, and
+    on a run with the fused b_z (``--bz fused``) only the rows with a b_z of their own are exact.
     Returns the new sequence and the number of rows rebuilt."""
     from frontend.measure import position_error_added_variance, tilt_sin2
 
     for name, params in (("used", used), ("new", new)):
         if params.get("covariance_line_of_sight", 0.0):
             raise ValueError(f"{name}: covariance_line_of_sight=1 is not covered (camera axes only)")
+    if new["motion_window_s"] != used["motion_window_s"]:
+        raise ValueError(f"motion_window_s: {MEASURER_NOT_REBUILDABLE['motion_window_s']}")
     cam = seq.log.meta.camera
     m = seq.measurements.copy()
     idx, v_px, bz_w, cov_bz_w = measurer_row_inputs(seq, used["motion_window_s"])
-    if new["motion_window_s"] != used["motion_window_s"]:
-        v_px_new = measurer_row_inputs(seq, new["motion_window_s"])[1]
-    else:
-        v_px_new = v_px
     pos = m[idx]
     t = pos["t_s"].astype(float)
     z = np.column_stack([pos["px"], pos["py"], pos["pz"]]).astype(float)
@@ -1072,7 +1090,7 @@ def with_measurer_parameters(seq: Sequence, used: dict, new: dict) -> tuple[Sequ
     C_geom = C_cam / (root[:, :, None] * root[:, None, :])
     diag = np.arange(3)
     C_geom[:, diag, diag] = (C_cam[:, diag, diag] - added) / (scale + g)
-    added, scale, g = model_terms(new, v_px_new)
+    added, scale, g = model_terms(new, v_px)
     root = np.sqrt(scale)
     C_new = C_geom * (root[:, :, None] * root[:, None, :])
     C_new[:, diag, diag] += added + g * C_geom[:, diag, diag]
@@ -1234,6 +1252,10 @@ def main(argv=None) -> int:
     if args.measurer:
         if args.command not in ("calibrate", "evaluate", "rescale"):
             ap.error("--measurer is for calibrate, evaluate and rescale")
+        for item in args.measurer:
+            if item.partition("=")[0] in MEASURER_NOT_REBUILDABLE:
+                ap.error(f"--measurer {item!r}: {MEASURER_NOT_REBUILDABLE[item.partition('=')[0]]}; run the frontend "
+                         "with --measure-param instead")
         rebuilt = measurer_parameters_used(ap, args.measurer, used, option="--measurer")
         print("Measurer position-error parameters (rebuilt from the run's): "
               + ", ".join(f"{k}={v:g}" + ("" if v == used[k] else f" (run: {used[k]:g})") for k, v in rebuilt.items()))
