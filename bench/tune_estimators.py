@@ -1253,12 +1253,16 @@ def main(argv=None) -> int:
         if args.command not in ("calibrate", "evaluate", "rescale"):
             ap.error("--measurer is for calibrate, evaluate and rescale")
         for item in args.measurer:
-            if item.partition("=")[0] in MEASURER_NOT_REBUILDABLE:
-                ap.error(f"--measurer {item!r}: {MEASURER_NOT_REBUILDABLE[item.partition('=')[0]]}; run the frontend "
-                         "with --measure-param instead")
+            name = item.partition("=")[0]
+            if name in MEASURER_NOT_REBUILDABLE:
+                ap.error(f"--measurer {item!r}: {MEASURER_NOT_REBUILDABLE[name]}; run the frontend with --measure-param instead")
         rebuilt = measurer_parameters_used(ap, args.measurer, used, option="--measurer")
         print("Measurer position-error parameters (rebuilt from the run's): "
               + ", ".join(f"{k}={v:g}" + ("" if v == used[k] else f" (run: {used[k]:g})") for k, v in rebuilt.items()))
+    def fit(reg: dict) -> dict:
+        return fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
+                                        geom_motion=args.geom_motion, weighted_iterations=args.weighted)
+
     pooled: list[dict] = []
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = load(Path(log_dir), Path(fe_dir))
@@ -1268,8 +1272,7 @@ def main(argv=None) -> int:
         if args.command == "fit":
             reg = position_error_regressors(seq, used, use_bz_cov=not args.raw_tilt)
             pooled.append(reg)
-            coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
-                                            geom_motion=args.geom_motion, weighted_iterations=args.weighted)
+            coef = fit(reg)
             print(f"{seq.name}: position-error model fitted on {reg['n_pnp']} PnP rows (kept lateral "
                   f"{coef['n_lateral']} of {2 * reg['n_pnp']}, depth {coef['n_depth']}; recovered C_geom "
                   f"non-positive on {reg['n_c_geom_nonpositive']} rows); the run had "
@@ -1298,8 +1301,7 @@ def main(argv=None) -> int:
         sys.stdout.flush()
     if len(pooled) > 1:
         reg = {k: np.concatenate([r[k] for r in pooled]) for k in ("e_cam", "c_geom_diag", "v_m_s", "tilt2_m2")}
-        coef = fit_position_error_model(reg["e_cam"], reg["c_geom_diag"], reg["v_m_s"], reg["tilt2_m2"], keep=args.keep,
-                                        geom_motion=args.geom_motion, weighted_iterations=args.weighted)
+        coef = fit(reg)
         print(f"pooled over {len(pooled)} flights: position-error model fitted on {len(reg['e_cam'])} PnP rows "
               f"(kept lateral {coef['n_lateral']}, depth {coef['n_depth']})")
         print_fitted_coefficients(coef)
