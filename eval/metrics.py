@@ -207,19 +207,114 @@ def consistent_in_band_shares(whitened: np.ndarray, n_draws: int = 1000, confide
     rng = np.random.default_rng() if rng is None else rng
     n, d = y.shape
     lo, hi = chi2_band(d, confidence)
-    y = y / np.sqrt(np.mean(y * y, axis=0))
-    amp = np.abs(np.fft.rfft(y, axis=0))  # (n//2 + 1, d)
     shares = np.empty(n_draws)
-    for k in range(n_draws):
-        coef = amp * (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape)) / np.sqrt(2.0)
-        # the DC and (even n) Nyquist terms are real: their variance |Y_k|² in one real part
-        coef[0] = amp[0] * rng.standard_normal(d)
-        if n % 2 == 0:
-            coef[-1] = amp[-1] * rng.standard_normal(d)
-        s = np.fft.irfft(coef, n=n, axis=0)
+    for k, s in enumerate(stationary_surrogates(y, n_draws, rng)):
         e = np.sum(s * s, axis=1)
         shares[k] = 100.0 * np.mean((e >= lo) & (e <= hi))
     return shares
+
+
+def stationary_surrogates(whitened: np.ndarray, n_draws: int, rng: np.random.Generator):
+    """Yield ``n_draws`` stationary Gaussian series (n, d) with each column's power spectrum:
+    the column scaled to unit RMS, its periodogram |Y_k|² taken as the spectrum, complex
+    Gaussian Fourier coefficients of variance |Y_k|² drawn (the DC and, for even n, Nyquist
+    terms real). ``whitened``: finite rows only, in time order. What a consistent estimator's
+    whitened error with the same correlation in time looks like (:func:`consistent_in_band_shares`,
+    :func:`window_scale_spread`)."""
+    y = np.asarray(whitened, float)
+    n, d = y.shape
+    y = y / np.sqrt(np.mean(y * y, axis=0))
+    amp = np.abs(np.fft.rfft(y, axis=0))  # (n//2 + 1, d)
+    for _ in range(n_draws):
+        coef = amp * (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape)) / np.sqrt(2.0)
+        coef[0] = amp[0] * rng.standard_normal(d)
+        if n % 2 == 0:
+            coef[-1] = amp[-1] * rng.standard_normal(d)
+        yield np.fft.irfft(coef, n=n, axis=0)
+
+
+def window_variance_ratios(whitened: np.ndarray, t_s: np.ndarray, window_s: float, min_fill: float = 0.8
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The error's variance against the stated covariance, window by window: λ_w = mean |y|² / d
+    over the finite rows of each ``window_s`` window (from the first row's time), so λ_w = 1 where
+    the covariance is right in size there.
+
+    Returns ``(label, ratio, full)``: each finite row's window index (−1 for non-finite rows),
+    λ_w per window, and which windows hold at least ``min_fill`` of the fullest one's rows (a
+    partial window's λ is noisier)."""
+    y = np.atleast_2d(np.asarray(whitened, float))
+    t = np.asarray(t_s, float).ravel()
+    if len(t) != len(y):
+        raise ValueError(f"{len(y)} whitened rows but {len(t)} times")
+    if not window_s > 0:
+        raise ValueError(f"window_s must be positive, got {window_s}")
+    ok = np.isfinite(y).all(axis=1) & np.isfinite(t)
+    label = np.full(len(y), -1)
+    if not ok.any():
+        return label, np.zeros(0), np.zeros(0, bool)
+    k = np.floor((t[ok] - t[ok].min()) / window_s).astype(int)
+    _, label[ok] = np.unique(k, return_inverse=True)
+    count = np.bincount(label[ok])
+    e = np.sum(y[ok] ** 2, axis=1)
+    ratio = np.bincount(label[ok], weights=e) / (count * y.shape[1])
+    return label, ratio, count >= min_fill * count.max()
+
+
+def window_rescaled_in_band(whitened: np.ndarray, t_s: np.ndarray, window_s: float, confidence: float = 0.95) -> float:
+    """In-band share [%] after dividing every window's NEES by its own λ_w
+    (:func:`window_variance_ratios`): each ``window_s`` stretch's covariance scaled by one
+    factor fitted on it with hindsight. What a covariance that follows the error's size at that
+    time scale, and is otherwise right, would score: near 95 % when the shortfall is the size
+    of the σ's changing along the flight, lower when it is the shape of the errors (their
+    correlations across axes, their tails). A diagnostic, not a calibration. NaN without rows."""
+    y = np.atleast_2d(np.asarray(whitened, float))
+    label, ratio, _ = window_variance_ratios(y, t_s, window_s)
+    ok = label >= 0
+    if not ok.any():
+        return float("nan")
+    lo, hi = chi2_band(y.shape[1], confidence)
+    e = np.sum(y[ok] ** 2, axis=1) / ratio[label[ok]]
+    return float(100.0 * np.mean((e >= lo) & (e <= hi)))
+
+
+def window_scale_spread(whitened: np.ndarray, t_s: np.ndarray, window_s: float, n_draws: int = 20,
+                        rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """log λ_w of the full windows (:func:`window_variance_ratios`), observed and from
+    ``n_draws`` :func:`stationary_surrogates` cut into the same windows (concatenated).
+
+    A consistent estimator's λ_w still scatter, the more the slower its errors: the surrogates'
+    spread of log λ_w is that sampling spread. What the observed spread has beyond it,
+    √(sd_obs² − sd_sur²), is how far the stated variance strays from the error's own size from
+    window to window (a log-normal factor of that sd; :func:`lognormal_scale_in_band` turns it
+    into an in-band share). The rows must be in time order."""
+    y = np.atleast_2d(np.asarray(whitened, float))
+    label, ratio, full = window_variance_ratios(y, t_s, window_s)
+    ok = label >= 0
+    if int(ok.sum()) < 2:
+        return np.zeros(0), np.zeros(0)
+    rng = np.random.default_rng() if rng is None else rng
+    lab, d = label[ok], y.shape[1]
+    count = np.bincount(lab)
+    sur = []
+    for s in stationary_surrogates(y[ok], n_draws, rng):
+        r = np.bincount(lab, weights=np.sum(s * s, axis=1)) / (count * d)
+        sur.append(np.log(r[full]))
+    return np.log(ratio[full]), np.concatenate(sur) if sur else np.zeros(0)
+
+
+def lognormal_scale_in_band(dof: int, sd_log_variance: float, confidence: float = 0.95, n_nodes: int = 64) -> float:
+    """Expected in-band share [%] of an estimator whose errors are Gaussian with the stated
+    covariance times a factor λ, log λ ~ N(0, ``sd_log_variance``²): right in size on average
+    (in the median), off by a factor e^{±sd/2} in σ from place to place. P(lo/λ ≤ χ²(dof) ≤ hi/λ)
+    averaged over λ by Gauss–Hermite quadrature (``n_nodes``). 100·confidence at sd 0; about 90 %
+    at sd 0.38 for six degrees of freedom (a σ off by ×1.21, 1σ)."""
+    if sd_log_variance < 0:
+        raise ValueError(f"sd_log_variance must be >= 0, got {sd_log_variance}")
+    lo, hi = chi2_band(dof, confidence)
+    x, w = np.polynomial.hermite_e.hermegauss(n_nodes)  # ∫ f(x) e^{−x²/2} dx
+    lam = np.exp(sd_log_variance * x)
+    p = stats.chi2.cdf(hi / lam, dof) - stats.chi2.cdf(lo / lam, dof)
+    return float(100.0 * np.sum(w * p) / np.sum(w))
 
 
 def reshaped_in_band(whitened: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from eval import metrics as M
 from eval.truth import interp_inside, match_to_motors
@@ -188,6 +189,67 @@ def test_reshaped_in_band_recovers_a_constant_covariance_error_but_not_a_changin
     scale_c, shape_c = M.reshaped_in_band(changing)
     assert shape_c < 85.0 and scale_c < 85.0
     assert np.isnan(M.reshaped_in_band(np.full((3, 6), np.nan))).all()
+
+
+def test_window_rescaled_in_band_recovers_a_changing_scale_but_not_a_wrong_shape():
+    """The reshaped test's changing errors (0.4x, then k x) in 1 s windows of 100 rows whose
+    edges meet the change: rescaled window by window they score 95 % within the binomial spread
+    (N = 4000: 4σ ≈ 1.4 points; each window's own scale, fitted on 600 squares, costs a few
+    tenths more). A wrong shape (B as above) is not a size that changes: it stays far below."""
+    rng = np.random.default_rng(5)
+    n = 4000
+    t = np.arange(n) * 0.01
+    k = np.sqrt(2.0 - 0.4**2)
+    changing = rng.standard_normal((n, 6)) * np.where(np.arange(n) < n // 2, 0.4, k)[:, None]
+    binomial = 100 * math.sqrt(0.95 * 0.05 / n)
+    assert M.nees_in_band(M.nees_of_whitened(changing), 6) < 85.0
+    assert abs(M.window_rescaled_in_band(changing, t, 1.0) - 95.0) < 4 * binomial + 0.5
+    B = np.diag([3.0, 0.4, 1.0, 0.5, 2.0, 1.0])
+    assert M.window_rescaled_in_band(rng.standard_normal((n, 6)) @ B.T, t, 1.0) < 85.0
+    with_nan = changing.copy()
+    with_nan[7] = np.nan
+    label, ratio, full = M.window_variance_ratios(with_nan, t, 1.0)
+    assert label[7] == -1 and len(ratio) == 40 and full.all()
+    np.testing.assert_allclose(ratio[0], np.mean(np.sum(np.delete(changing[:100], 7, 0) ** 2, 1)) / 6)
+    assert np.isnan(M.window_rescaled_in_band(np.full((3, 6), np.nan), t[:3], 1.0))
+    with pytest.raises(ValueError):
+        M.window_variance_ratios(changing, t[:10], 1.0)
+    with pytest.raises(ValueError):
+        M.window_variance_ratios(changing, t, 0.0)
+
+
+def test_window_scale_spread_separates_a_changing_size_from_sampling_scatter():
+    """White unit errors whose variance is multiplied, window by window (1 s, 100 rows), by a
+    log-normal factor of sd 0.5: the observed log λ_w spread holds it and the stationary
+    surrogates' (log χ²(600)/600, sd √(2/600) ≈ 0.058) do not, so √(sd_obs² − sd_sur²) is 0.5
+    within the standard error of an sd over 300 windows (0.5 / √600 ≈ 0.02; 5 of them). Without
+    the factor the two spreads agree within that."""
+    rng = np.random.default_rng(11)
+    n_win, per = 300, 100
+    t = np.arange(n_win * per) * 0.01
+    lam = np.exp(0.5 * rng.standard_normal(n_win))
+    y = rng.standard_normal((n_win * per, 6)) * np.repeat(np.sqrt(lam), per)[:, None]
+    obs, sur = M.window_scale_spread(y, t, 1.0, n_draws=10, rng=rng)
+    assert len(obs) == n_win and len(sur) == 10 * n_win
+    assert abs(np.std(sur) - math.sqrt(2 / 600)) < 0.01
+    assert abs(math.sqrt(np.var(obs) - np.var(sur)) - 0.5) < 5 * 0.5 / math.sqrt(2 * n_win)
+    obs0, sur0 = M.window_scale_spread(rng.standard_normal((n_win * per, 6)), t, 1.0, n_draws=10, rng=rng)
+    assert abs(np.std(obs0) - np.std(sur0)) < 5 * math.sqrt(2 / 600) / math.sqrt(2 * n_win)
+
+
+def test_lognormal_scale_in_band_is_the_band_at_zero_spread_and_matches_sampling():
+    """sd 0 is the band's own 95 %; any spread loses share (monotone); at sd 0.5 the quadrature
+    equals a Monte Carlo over 200 000 draws of λ within five of its standard errors."""
+    assert M.lognormal_scale_in_band(6, 0.0) == pytest.approx(95.0, abs=1e-9)
+    shares = [M.lognormal_scale_in_band(6, s) for s in (0.1, 0.3, 0.5, 0.8)]
+    assert all(a > b for a, b in zip([95.0] + shares, shares))
+    rng = np.random.default_rng(4)
+    lam = np.exp(0.5 * rng.standard_normal(200_000))
+    lo, hi = M.chi2_band(6)
+    p = stats.chi2.cdf(hi / lam, 6) - stats.chi2.cdf(lo / lam, 6)
+    assert abs(M.lognormal_scale_in_band(6, 0.5) - 100 * p.mean()) < 5 * 100 * p.std() / math.sqrt(len(p))
+    with pytest.raises(ValueError):
+        M.lognormal_scale_in_band(6, -0.1)
 
 
 def test_standard_error_is_the_sample_std_over_root_n():
