@@ -413,14 +413,20 @@ def standard_error(values) -> float:
     return float(v.std(ddof=1) / np.sqrt(v.size))
 
 
+#: relative difference under which two RMSEs count as equal in :func:`rmse_ratios`' ``n_below``
+RATIO_TIE = 1e-9
+
+
 @dataclass(frozen=True)
 class RatioSummary:
     """Per-axis RMSE ratios of one estimator against a reference over the same sequences.
 
     ``geo_mean`` the geometric mean over the sequences of RMSE / reference RMSE (a ratio's
     natural mean: 0.5 and 2 average to 1); ``worst`` the largest ratio; ``n_below`` the
-    sequences where the ratio is under 1, ``n_below_30pct`` where it is at most 0.7; ``n`` the
-    sequences with both RMSEs finite and positive (per axis)."""
+    sequences where the ratio is under 1 by more than :data:`RATIO_TIE` (two RMSEs of the same
+    errors summed in another order differ in their last bits: a tie, not a gain),
+    ``n_below_30pct`` where it is at most 0.7; ``n`` the sequences with both RMSEs finite and
+    positive (per axis)."""
 
     geo_mean: np.ndarray
     worst: np.ndarray
@@ -442,7 +448,7 @@ def rmse_ratios(rmse: np.ndarray, reference_rmse: np.ndarray) -> RatioSummary:
         n = ok.sum(axis=0)
         geo = np.where(n > 0, np.exp(np.nansum(np.log(r), axis=0) / np.maximum(n, 1)), np.nan)
     worst = np.array([np.max(r[ok[:, j], j]) if n[j] else np.nan for j in range(r.shape[1])])
-    return RatioSummary(geo_mean=geo, worst=worst, n_below=np.sum(ok & (r < 1.0), axis=0),
+    return RatioSummary(geo_mean=geo, worst=worst, n_below=np.sum(ok & (r < 1.0 - RATIO_TIE), axis=0),
                         n_below_30pct=np.sum(ok & (r <= 0.7), axis=0), n=n)
 
 

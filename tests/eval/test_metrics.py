@@ -267,6 +267,11 @@ def test_rmse_ratios_per_axis_against_a_reference():
     assert r.geo_mean == pytest.approx([0.5 ** (1 / 3), 0.25 ** (1 / 3)])
     assert r.worst.tolist() == [2.0, 2.0]
     assert r.n_below.tolist() == [2, 2] and r.n_below_30pct.tolist() == [2, 2]
+    # the same errors' RMSE summed in another order is a tie, not below (last-bit differences)
+    x = np.random.default_rng(0).standard_normal(1001)
+    a, b = np.sqrt(np.mean(x**2)), np.sqrt(np.sum(np.sort(x) ** 2) / len(x))
+    tie = M.rmse_ratios(np.array([[a * (1 - 1e-15)], [0.99 * a]]), np.array([[b], [b]]))
+    assert tie.n_below.tolist() == [1] and tie.n.tolist() == [2]
     with pytest.raises(ValueError, match="shapes differ"):
         M.rmse_ratios(est[:2], ref)
     empty = M.rmse_ratios(np.full((2, 1), np.nan), np.ones((2, 1)))
