@@ -4,7 +4,7 @@ Usage (a simulated log and its frontend output per pair, as for ``tune_estimator
 
     .venv/bin/python bench/nees_spread.py LOG FE_DIR [LOG FE_DIR ...] [--backends kf,fixed-lag,batch]
                                          [--lag 0.5] [--draws 1000] [--threshold 90] [--seed 0]
-                                         [--window 1.0]
+                                         [--window 1.0] [--window-draws 20]
 
 A back-end's errors are correlated in time (a smoother's over seconds), so a flight of 20 s
 holds far fewer independent NEES samples than its 2000 chunks. For each flight and back-end
@@ -23,16 +23,21 @@ can apply it): ``scaled``, every covariance multiplied by one factor; ``shaped``
 correction of each axis's scale and of their correlations. Where even ``shaped`` stays below
 the threshold, the mismatch changes along the flight.
 
-Two more say whether it is the σ's *size* that changes, at the time scale ``--window``:
-``win``, every window's covariance scaled by its own factor with hindsight
-(``eval.metrics.window_rescaled_in_band``; near 95 % when the errors' shape is right and only
-their size strays); ``excess``, how far the stated variance strays from the errors' own size
-from window to window beyond the scatter a consistent estimator with errors as slow would show
-(``eval.metrics.window_scale_spread``: the sd of log λ_w, λ_w the window's mean NEES over 6,
-less the surrogates' in quadrature). At the end, per back-end and pooled over the flights, that
-excess as a factor on σ and the in-band share a log-normal factor of that size alone would cost
-(``eval.metrics.lognormal_scale_in_band``; 90 % needs an excess of at most about 0.38, a σ
-within ×1.21 of the errors' size).
+Three more say whether it is the σ's *size* that strays, at the time scale ``--window``
+(``eval.metrics.window_check``, with ``--window-draws`` stationary surrogates of the flight's
+errors, drawn from a generator of their own so the columns above do not move with them):
+``win``, the share in band once every window's covariance is scaled by its own factor with
+hindsight, and ``win0``, the same of the surrogates (a window's own factor flatters slow errors:
+a consistent estimator whose errors are as slow scores ``win0``, not 95 %). ``win`` near ``win0``:
+the errors' shape is right and what is wrong is their size; ``win`` below it: the shape (the
+axes' balance, their correlations) is wrong too. ``excess``, the sd of log λ_w (λ_w the window's
+mean NEES over 6) beyond the surrogates' (variances subtracted within each draw): how far the
+stated variance strays from the errors' own size from window to window. At the end, per
+back-end and pooled over the flights (each draw's windows pooled the same way), that excess as
+a factor on σ, the level about which it strays (the observed mean log λ_w less the surrogates'),
+and the in-band share a log-normal factor of that sd and level alone would leave
+(``eval.metrics.lognormal_scale_in_band``; at the right level 90 % needs an excess of at most
+about 0.38, a σ within ×1.21 of the errors' size).
 
 The spread is an estimate: the periodogram of one flight is a noisy power spectrum, and an
 estimator that is inconsistent in places (its errors too large in some stretches, too small in
@@ -56,12 +61,9 @@ from eval import metrics as M  # noqa: E402
 from propsense.errors import run_script  # noqa: E402
 
 
-def excess_sd(obs: np.ndarray, sur: np.ndarray) -> float:
-    """√(sd_obs² − sd_sur²) of two sets of log λ_w (0 when the surrogates scatter more; NaN
-    when either has fewer than two)."""
-    if len(obs) < 2 or len(sur) < 2:
-        return float("nan")
-    return float(np.sqrt(max(np.var(obs) - np.var(sur), 0.0)))
+def sd_of(excess_variance: float) -> float:
+    """√ of an excess variance (0 where the surrogates scatter more; NaN stays NaN)."""
+    return float(np.sqrt(max(excess_variance, 0.0))) if np.isfinite(excess_variance) else float("nan")
 
 
 def main(argv=None) -> int:
@@ -73,7 +75,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threshold", type=float, default=90.0, help="the in-band share to clear [%%] (default: 90)")
     ap.add_argument("--seed", type=int, default=0, help="random seed of the surrogates (default: 0)")
     ap.add_argument("--window", type=float, default=1.0,
-                    help="window [s] of the win and excess columns (default: 1.0)")
+                    help="window [s] of the win, win0 and excess columns (default: 1.0)")
+    ap.add_argument("--window-draws", type=int, default=20,
+                    help="surrogate flights per back-end for those columns (default: 20)")
     args = ap.parse_args(argv)
     if len(args.pairs) % 2:
         ap.error("give LOG_DIR FE_DIR pairs")
@@ -81,6 +85,9 @@ def main(argv=None) -> int:
         ap.error("--draws must be at least 10")
     if not args.window > 0:
         ap.error(f"--window must be positive, got {args.window:g}")
+    if args.window_draws < 2:
+        ap.error("--window-draws must be at least 2")
+    window_rng = np.random.default_rng([args.seed, 1])
     rng = np.random.default_rng(args.seed)
     backends = tuple(b.strip() for b in args.backends.split(",") if b.strip())
     unknown = [b for b in backends if b not in factors.BACKENDS]
@@ -88,10 +95,11 @@ def main(argv=None) -> int:
         ap.error(f"--backends: unknown back-end {unknown[0] if unknown else '(none)'!r}; choose from {', '.join(factors.BACKENDS)}")
     noise = factors.NoiseParams()
     print(f"{'flight':<24} {'back-end':<10} {'observed':>8} {'consistent: mean':>17} {'p5':>6} "
-          f"{'P(<' + format(args.threshold, 'g') + ' %)':>10} {'scaled':>7} {'shaped':>7} {'win':>7} {'excess':>7}")
+          f"{'P(<' + format(args.threshold, 'g') + ' %)':>10} {'scaled':>7} {'shaped':>7} {'win':>7} {'win0':>7} "
+          f"{'excess':>7}")
     p_clear_all = 1.0
-    observed_all, mean_all, shaped_all, window_all = [], [], [], []
-    log_ratios = {b: ([], []) for b in backends}  # per back-end: observed, surrogates' log λ_w
+    observed_all, mean_all, shaped_all, window_all, window0_all = [], [], [], [], []
+    checks = {b: [] for b in backends}  # per back-end, each flight's eval.metrics.WindowCheck
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = T.load(Path(log_dir), Path(fe_dir))
         for b, r in T.run_all(seq, noise, backends, lag_s=args.lag).items():
@@ -102,24 +110,29 @@ def main(argv=None) -> int:
             mean_all.append(float(np.mean(shares)))
             scaled, shaped = M.reshaped_in_band(r.whitened)
             shaped_all.append(shaped)
-            win = M.window_rescaled_in_band(r.whitened, r.t_s, args.window)
-            window_all.append(win)
-            obs, sur = M.window_scale_spread(r.whitened, r.t_s, args.window, rng=rng)
-            log_ratios[b][0].append(obs)
-            log_ratios[b][1].append(sur)
+            c = M.window_check(r.whitened, r.t_s, args.window, args.window_draws, window_rng)
+            checks[b].append(c)
+            window_all.append(c.in_band)
+            window0_all.append(float(np.mean(c.surrogate_in_band)))
             print(f"{seq.name:<24} {b:<10} {r.nees_in_band_pct:7.1f}% {np.mean(shares):16.1f}% "
                   f"{np.percentile(shares, 5):5.1f}% {100 * below:9.1f}% {scaled:6.1f}% {shaped:6.1f}% "
-                  f"{win:6.1f}% {excess_sd(obs, sur):7.2f}")
+                  f"{c.in_band:6.1f}% {window0_all[-1]:6.1f}% {sd_of(c.excess_variance):7.2f}")
             sys.stdout.flush()
     print(f"mean over {len(observed_all)}: observed {np.mean(observed_all):.1f} %, consistent {np.mean(mean_all):.1f} %, "
           f"constant shape fix {np.nanmean(shaped_all):.1f} % ({int(np.sum(np.asarray(shaped_all) < args.threshold))} "
-          f"below {args.threshold:g} %), every {args.window:g} s window fixed {np.nanmean(window_all):.1f} %")
-    for b, (obs, sur) in log_ratios.items():
-        obs, sur = np.concatenate(obs), np.concatenate(sur)
-        ex = excess_sd(obs, sur)
+          f"below {args.threshold:g} %), every {args.window:g} s window fixed {np.nanmean(window_all):.1f} % "
+          f"(consistent errors as slow: {np.nanmean(window0_all):.1f} %)")
+    for b, cs in checks.items():
+        obs = np.concatenate([c.log_ratio for c in cs])
+        if obs.size < 2:
+            continue
+        sur = np.concatenate([c.surrogate_log_ratio for c in cs], axis=1)  # draw k of every flight
+        ex = sd_of(float(np.var(obs) - np.mean(np.var(sur, axis=1))))
+        offset = float(np.mean(obs) - np.mean(sur))  # the surrogates' mean log λ is below 0 by Jensen's inequality
         print(f"{b}: over {len(obs)} windows of {args.window:g} s the stated variance strays from the errors' size by "
-              f"an sd of {ex:.2f} in log (sigma x{np.exp(ex / 2):.2f}; median {np.exp(np.median(obs)):.2f} of it); "
-              f"that alone leaves {M.lognormal_scale_in_band(6, ex):.1f} % in band")
+              f"an sd of {ex:.2f} in log (sigma x{np.exp(ex / 2):.2f}) about a level {np.exp(offset):.2f} of it; "
+              f"that alone leaves {M.lognormal_scale_in_band(6, ex, mean_log_variance=offset):.1f} % in band "
+              f"({M.lognormal_scale_in_band(6, ex):.1f} % at the right level)")
     print(f"probability that a consistent estimator clears {args.threshold:g} % on all {len(observed_all)} at once: "
           f"{100 * p_clear_all:.1f} %")
     return 0

@@ -220,7 +220,7 @@ def stationary_surrogates(whitened: np.ndarray, n_draws: int, rng: np.random.Gen
     Gaussian Fourier coefficients of variance |Y_k|² drawn (the DC and, for even n, Nyquist
     terms real). ``whitened``: finite rows only, in time order. What a consistent estimator's
     whitened error with the same correlation in time looks like (:func:`consistent_in_band_shares`,
-    :func:`window_scale_spread`)."""
+    :func:`window_check`)."""
     y = np.asarray(whitened, float)
     n, d = y.shape
     y = y / np.sqrt(np.mean(y * y, axis=0))
@@ -260,59 +260,75 @@ def window_variance_ratios(whitened: np.ndarray, t_s: np.ndarray, window_s: floa
     return label, ratio, count >= min_fill * count.max()
 
 
-def window_rescaled_in_band(whitened: np.ndarray, t_s: np.ndarray, window_s: float, confidence: float = 0.95) -> float:
-    """In-band share [%] after dividing every window's NEES by its own λ_w
-    (:func:`window_variance_ratios`): each ``window_s`` stretch's covariance scaled by one
-    factor fitted on it with hindsight. What a covariance that follows the error's size at that
-    time scale, and is otherwise right, would score: near 95 % when the shortfall is the size
-    of the σ's changing along the flight, lower when it is the shape of the errors (their
-    correlations across axes, their tails). A diagnostic, not a calibration. NaN without rows."""
+@dataclass(frozen=True)
+class WindowCheck:
+    """:func:`window_check` of one flight: the error's size against the stated covariance window
+    by window, observed and in stationary surrogates of the same errors (consistent by
+    construction, as slow as the real ones). Only the windows holding at least ``min_fill`` of the
+    fullest one's rows count.
+
+    ``log_ratio`` (K,) log λ_w of the windows; ``in_band`` the share [%] inside the χ² band once
+    every window's NEES is divided by its own λ_w (its covariance scaled by one factor fitted on
+    it with hindsight); ``surrogate_log_ratio`` (n_draws, K) and ``surrogate_in_band`` (n_draws,)
+    the same of each surrogate. A window's own factor flatters slow errors (few independent
+    samples per window), so ``in_band`` is read against ``surrogate_in_band``, not against 95 %."""
+
+    log_ratio: np.ndarray
+    in_band: float
+    surrogate_log_ratio: np.ndarray
+    surrogate_in_band: np.ndarray
+
+    @property
+    def excess_variance(self) -> float:
+        """var(log λ_w) observed less the surrogates' (each about its own mean, averaged over the
+        draws): how much the stated variance strays from the errors' own size from window to
+        window beyond the scatter of a consistent estimator's (a log-normal factor of that
+        variance; :func:`lognormal_scale_in_band`). NaN with fewer than two windows."""
+        if self.log_ratio.size < 2 or self.surrogate_log_ratio.size == 0:
+            return float("nan")
+        return float(np.var(self.log_ratio) - np.mean(np.var(self.surrogate_log_ratio, axis=1)))
+
+
+def window_check(whitened: np.ndarray, t_s: np.ndarray, window_s: float, n_draws: int = 20,
+                 rng: np.random.Generator | None = None, confidence: float = 0.95, min_fill: float = 0.8) -> WindowCheck:
+    """:class:`WindowCheck` of whitened rows (:func:`whitened_error`, in time order) cut into
+    ``window_s`` windows (:func:`window_variance_ratios`), with ``n_draws``
+    :func:`stationary_surrogates` of the finite rows cut into the same windows."""
     y = np.atleast_2d(np.asarray(whitened, float))
-    label, ratio, _ = window_variance_ratios(y, t_s, window_s)
+    label, ratio, full = window_variance_ratios(y, t_s, window_s, min_fill)
     ok = label >= 0
-    if not ok.any():
-        return float("nan")
-    lo, hi = chi2_band(y.shape[1], confidence)
-    e = np.sum(y[ok] ** 2, axis=1) / ratio[label[ok]]
-    return float(100.0 * np.mean((e >= lo) & (e <= hi)))
-
-
-def window_scale_spread(whitened: np.ndarray, t_s: np.ndarray, window_s: float, n_draws: int = 20,
-                        rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """log λ_w of the full windows (:func:`window_variance_ratios`), observed and from
-    ``n_draws`` :func:`stationary_surrogates` cut into the same windows (concatenated).
-
-    A consistent estimator's λ_w still scatter, the more the slower its errors: the surrogates'
-    spread of log λ_w is that sampling spread. What the observed spread has beyond it,
-    √(sd_obs² − sd_sur²), is how far the stated variance strays from the error's own size from
-    window to window (a log-normal factor of that sd; :func:`lognormal_scale_in_band` turns it
-    into an in-band share). The rows must be in time order."""
-    y = np.atleast_2d(np.asarray(whitened, float))
-    label, ratio, full = window_variance_ratios(y, t_s, window_s)
-    ok = label >= 0
-    if int(ok.sum()) < 2:
-        return np.zeros(0), np.zeros(0)
+    lab = label[ok]
+    if ok.sum() < 2:
+        return WindowCheck(np.zeros(0), float("nan"), np.zeros((0, 0)), np.zeros(0))
     rng = np.random.default_rng() if rng is None else rng
-    lab, d = label[ok], y.shape[1]
-    count = np.bincount(lab)
-    sur = []
-    for s in stationary_surrogates(y[ok], n_draws, rng):
-        r = np.bincount(lab, weights=np.sum(s * s, axis=1)) / (count * d)
-        sur.append(np.log(r[full]))
-    return np.log(ratio[full]), np.concatenate(sur) if sur else np.zeros(0)
+    lo, hi = chi2_band(y.shape[1], confidence)
+    count, d = np.bincount(lab), y.shape[1]
+    in_full = full[lab]
+
+    def windows(e: np.ndarray) -> tuple[np.ndarray, float]:
+        r = np.bincount(lab, weights=e) / (count * d)
+        scaled = e[in_full] / r[lab[in_full]]
+        return np.log(r[full]), float(100.0 * np.mean((scaled >= lo) & (scaled <= hi)))
+
+    obs = windows(np.sum(y[ok] ** 2, axis=1))
+    sur = [windows(np.sum(s * s, axis=1)) for s in stationary_surrogates(y[ok], n_draws, rng)]
+    return WindowCheck(obs[0], obs[1], np.array([r for r, _ in sur]).reshape(len(sur), -1),
+                       np.array([b for _, b in sur]))
 
 
-def lognormal_scale_in_band(dof: int, sd_log_variance: float, confidence: float = 0.95, n_nodes: int = 64) -> float:
+def lognormal_scale_in_band(dof: int, sd_log_variance: float, confidence: float = 0.95, n_nodes: int = 64,
+                            mean_log_variance: float = 0.0) -> float:
     """Expected in-band share [%] of an estimator whose errors are Gaussian with the stated
-    covariance times a factor λ, log λ ~ N(0, ``sd_log_variance``²): right in size on average
-    (in the median), off by a factor e^{±sd/2} in σ from place to place. P(lo/λ ≤ χ²(dof) ≤ hi/λ)
-    averaged over λ by Gauss–Hermite quadrature (``n_nodes``). 100·confidence at sd 0; about 90 %
-    at sd 0.38 for six degrees of freedom (a σ off by ×1.21, 1σ)."""
+    covariance times a factor λ, log λ ~ N(``mean_log_variance``, ``sd_log_variance``²): at mean 0
+    right in size in the median, off by a factor e^{±sd/2} in σ from place to place.
+    P(lo/λ ≤ χ²(dof) ≤ hi/λ) averaged over λ by Gauss–Hermite quadrature (``n_nodes``).
+    100·confidence at mean and sd 0; about 90 % at sd 0.38 for six degrees of freedom (a σ off
+    by ×1.21, 1σ)."""
     if sd_log_variance < 0:
         raise ValueError(f"sd_log_variance must be >= 0, got {sd_log_variance}")
     lo, hi = chi2_band(dof, confidence)
     x, w = np.polynomial.hermite_e.hermegauss(n_nodes)  # ∫ f(x) e^{−x²/2} dx
-    lam = np.exp(sd_log_variance * x)
+    lam = np.exp(mean_log_variance + sd_log_variance * x)
     p = stats.chi2.cdf(hi / lam, dof) - stats.chi2.cdf(lo / lam, dof)
     return float(100.0 * np.sum(w * p) / np.sum(w))
 

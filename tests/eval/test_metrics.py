@@ -191,50 +191,72 @@ def test_reshaped_in_band_recovers_a_constant_covariance_error_but_not_a_changin
     assert np.isnan(M.reshaped_in_band(np.full((3, 6), np.nan))).all()
 
 
-def test_window_rescaled_in_band_recovers_a_changing_scale_but_not_a_wrong_shape():
-    """The reshaped test's changing errors (0.4x, then k x) in 1 s windows of 100 rows whose
-    edges meet the change: rescaled window by window they score 95 % within the binomial spread
-    (N = 4000: 4σ ≈ 1.4 points; each window's own scale, fitted on 600 squares, costs a few
-    tenths more). A wrong shape (B as above) is not a size that changes: it stays far below."""
+def _ar1(n: int, d: int, tau_rows: float, rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance AR(1) columns, correlation time ``tau_rows`` rows."""
+    phi = math.exp(-1.0 / tau_rows)
+    x = np.zeros((n, d))
+    x[0] = rng.standard_normal(d)
+    w = rng.standard_normal((n, d)) * math.sqrt(1 - phi**2)
+    for i in range(1, n):
+        x[i] = phi * x[i - 1] + w[i]
+    return x
+
+
+def test_window_variance_ratios_per_window_and_its_bad_input():
     rng = np.random.default_rng(5)
-    n = 4000
-    t = np.arange(n) * 0.01
-    k = np.sqrt(2.0 - 0.4**2)
-    changing = rng.standard_normal((n, 6)) * np.where(np.arange(n) < n // 2, 0.4, k)[:, None]
-    binomial = 100 * math.sqrt(0.95 * 0.05 / n)
-    assert M.nees_in_band(M.nees_of_whitened(changing), 6) < 85.0
-    assert abs(M.window_rescaled_in_band(changing, t, 1.0) - 95.0) < 4 * binomial + 0.5
-    B = np.diag([3.0, 0.4, 1.0, 0.5, 2.0, 1.0])
-    assert M.window_rescaled_in_band(rng.standard_normal((n, 6)) @ B.T, t, 1.0) < 85.0
-    with_nan = changing.copy()
-    with_nan[7] = np.nan
-    label, ratio, full = M.window_variance_ratios(with_nan, t, 1.0)
+    t = np.arange(4000) * 0.01
+    y = rng.standard_normal((4000, 6))
+    y[7] = np.nan
+    label, ratio, full = M.window_variance_ratios(y, t, 1.0)
     assert label[7] == -1 and len(ratio) == 40 and full.all()
-    np.testing.assert_allclose(ratio[0], np.mean(np.sum(np.delete(changing[:100], 7, 0) ** 2, 1)) / 6)
-    assert np.isnan(M.window_rescaled_in_band(np.full((3, 6), np.nan), t[:3], 1.0))
+    np.testing.assert_allclose(ratio[0], np.mean(np.sum(np.delete(y[:100], 7, 0) ** 2, 1)) / 6)
+    _, _, full_short = M.window_variance_ratios(y[:3950], t[:3950], 1.0)  # the last window half full
+    assert full_short.sum() == 39 and not full_short[-1]
     with pytest.raises(ValueError):
-        M.window_variance_ratios(changing, t[:10], 1.0)
+        M.window_variance_ratios(y, t[:10], 1.0)
     with pytest.raises(ValueError):
-        M.window_variance_ratios(changing, t, 0.0)
+        M.window_variance_ratios(y, t, 0.0)
 
 
-def test_window_scale_spread_separates_a_changing_size_from_sampling_scatter():
-    """White unit errors whose variance is multiplied, window by window (1 s, 100 rows), by a
-    log-normal factor of sd 0.5: the observed log λ_w spread holds it and the stationary
-    surrogates' (log χ²(600)/600, sd √(2/600) ≈ 0.058) do not, so √(sd_obs² − sd_sur²) is 0.5
-    within the standard error of an sd over 300 windows (0.5 / √600 ≈ 0.02; 5 of them). Without
-    the factor the two spreads agree within that."""
-    rng = np.random.default_rng(11)
+def test_window_check_against_its_surrogates_tells_size_from_shape():
+    """300 windows of 100 rows (1 s at 100 Hz) of errors as slow as a smoother's (AR(1), 50 rows).
+    Each window's own factor flatters slow errors (98 % where white errors give 95 %), so the
+    observed share is read against the surrogates', whose spread over 20 draws sets the
+    tolerance (4 of its σ). Consistent errors: the same share and no excess variance (within 4 σ
+    of the surrogates' var(log λ) over the draws). Their size strayed by a log-normal factor of
+    sd 0.5 per window: the same share still, and 0.25 of excess variance. Pairs of axes
+    correlated 0.8 (a wrong shape, no straying): the share falls far below the surrogates'."""
+    rng = np.random.default_rng(21)
     n_win, per = 300, 100
     t = np.arange(n_win * per) * 0.01
+
+    def check(y):
+        c = M.window_check(y, t, 1.0, n_draws=20, rng=rng)
+        return c, c.surrogate_in_band.std(), np.var(c.surrogate_log_ratio, axis=1).std()
+
+    c, sd_share, sd_var = check(_ar1(n_win * per, 6, 50, rng))
+    assert c.log_ratio.shape == (n_win,) and c.surrogate_log_ratio.shape == (20, n_win)
+    assert c.surrogate_in_band.mean() > 97.0  # the flattery, for slow errors
+    assert abs(c.in_band - c.surrogate_in_band.mean()) < 4 * sd_share
+    assert abs(c.excess_variance) < 4 * sd_var
     lam = np.exp(0.5 * rng.standard_normal(n_win))
-    y = rng.standard_normal((n_win * per, 6)) * np.repeat(np.sqrt(lam), per)[:, None]
-    obs, sur = M.window_scale_spread(y, t, 1.0, n_draws=10, rng=rng)
-    assert len(obs) == n_win and len(sur) == 10 * n_win
-    assert abs(np.std(sur) - math.sqrt(2 / 600)) < 0.01
-    assert abs(math.sqrt(np.var(obs) - np.var(sur)) - 0.5) < 5 * 0.5 / math.sqrt(2 * n_win)
-    obs0, sur0 = M.window_scale_spread(rng.standard_normal((n_win * per, 6)), t, 1.0, n_draws=10, rng=rng)
-    assert abs(np.std(obs0) - np.std(sur0)) < 5 * math.sqrt(2 / 600) / math.sqrt(2 * n_win)
+    c, sd_share, sd_var = check(_ar1(n_win * per, 6, 50, rng) * np.repeat(np.sqrt(lam), per)[:, None])
+    assert abs(c.in_band - c.surrogate_in_band.mean()) < 4 * sd_share
+    # the sample variance of 300 log-normal exponents scatters by 0.25 √(2/300) ≈ 0.02 about 0.25
+    assert abs(c.excess_variance - np.var(np.log(lam))) < 4 * sd_var
+    assert abs(np.var(np.log(lam)) - 0.25) < 5 * 0.25 * math.sqrt(2 / n_win)
+    x = _ar1(n_win * per, 6, 50, rng)
+    x[:, 1] = 0.8 * x[:, 0] + 0.6 * x[:, 1]
+    x[:, 3] = 0.8 * x[:, 2] + 0.6 * x[:, 3]
+    c, sd_share, _ = check(x)
+    assert c.in_band < c.surrogate_in_band.mean() - 4 * sd_share
+
+
+def test_window_check_of_too_few_rows():
+    c = M.window_check(np.full((3, 6), np.nan), np.arange(3) * 0.01, 1.0, rng=np.random.default_rng(0))
+    assert np.isnan(c.in_band) and np.isnan(c.excess_variance) and c.log_ratio.size == 0
+    one = M.window_check(np.ones((50, 6)), np.arange(50) * 0.01, 1.0, rng=np.random.default_rng(0))
+    assert np.isnan(one.excess_variance)  # one window: no spread to measure
 
 
 def test_lognormal_scale_in_band_is_the_band_at_zero_spread_and_matches_sampling():
@@ -248,6 +270,9 @@ def test_lognormal_scale_in_band_is_the_band_at_zero_spread_and_matches_sampling
     lo, hi = M.chi2_band(6)
     p = stats.chi2.cdf(hi / lam, 6) - stats.chi2.cdf(lo / lam, 6)
     assert abs(M.lognormal_scale_in_band(6, 0.5) - 100 * p.mean()) < 5 * 100 * p.std() / math.sqrt(len(p))
+    # a σ twice too wide everywhere (λ = 1/4, no spread): the χ²(6) mass below 4 × the lower bound
+    assert M.lognormal_scale_in_band(6, 0.0, mean_log_variance=math.log(0.25)) == pytest.approx(
+        100 * (stats.chi2.cdf(4 * hi, 6) - stats.chi2.cdf(4 * lo, 6)))
     with pytest.raises(ValueError):
         M.lognormal_scale_in_band(6, -0.1)
 
