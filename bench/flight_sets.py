@@ -19,11 +19,13 @@ Each flight is the README's two commands, ``propsense simulate DIR/logs/NAME_sSE
 NAME --duration 20 --seed SEED --resolution 640x360`` and ``propsense frontend
 DIR/logs/NAME_sSEED --out DIR/fe/NAME_sSEED``, run ``--jobs`` at a time (about 10 s of the two
 per flight on a quiet machine). A flight whose frontend output is complete (its timing.json
-written) is kept, so an interrupted run resumes where it stopped; a log or frontend directory
-left incomplete, or a flight made with another duration (its meta.toml), is refused unless
-``--force`` (which lets both commands overwrite it). Writes
-``DIR/SET.pairs``, the ``LOG FE_DIR`` pairs of the set in order, for ``tune_estimators.py`` and
-``nees_spread.py``.
+written) is kept, and one this script began and did not finish (its directories carry the
+script's mark) is made again, so an interrupted run resumes where it stopped. A directory it did
+not make and that holds no finished flight, or a flight made with another duration (its
+meta.toml), is refused unless ``--force`` (which lets both commands overwrite it). Writes
+``DIR/SET.pairs``, the ``LOG FE_DIR`` pairs of the set in order (absolute paths), for
+``tune_estimators.py`` and ``nees_spread.py``; an existing pairs file that says otherwise is
+kept unless ``--force``.
 """
 
 from __future__ import annotations
@@ -42,6 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from propsense.errors import PropsenseError, run_script  # noqa: E402
 
 RESOLUTION = "640x360"
+#: written into each directory this script creates, before its command runs there
+MARK = ".made_by_flight_sets"
 TEST_SCENARIOS = ("hover_gusts", "lateral_sweep", "aggressive_lateral", "climb_descent", "yaw_turns")
 
 
@@ -102,16 +106,27 @@ def commands(out: Path, flight: Flight, duration_s: float, force: bool) -> list[
     extra = ["--force"] if force else []
     propsense = [sys.executable, "-m", "propsense"]
     return [
-        propsense + ["simulate", str(log), "--scenario", flight.scenario, "--duration", f"{duration_s:g}",
+        propsense + ["simulate", str(log), "--scenario", flight.scenario, "--duration", repr(float(duration_s)),
                      "--seed", str(flight.seed), "--resolution", RESOLUTION, "--quiet"] + extra,
         propsense + ["frontend", str(log), "--out", str(fe), "--quiet"] + extra,
     ]
 
 
+def ours_unfinished(out: Path, flight: Flight) -> bool:
+    """Every existing directory of the flight carries :data:`MARK`: this script began it."""
+    present = [d for d in flight_dirs(out, flight) if d.exists()]
+    return bool(present) and all((d / MARK).is_file() for d in present)
+
+
 def make_flight(out: Path, flight: Flight, duration_s: float, force: bool) -> float:
     """Simulate one flight and run the frontend on it; the wall time [s]. A command that fails
-    raises :class:`PropsenseError` with the last line it wrote to stderr."""
+    raises :class:`PropsenseError` with the last line it wrote to stderr. ``force`` lets both
+    commands overwrite what the directories hold."""
     start = time.perf_counter()
+    for d in flight_dirs(out, flight):
+        if not d.exists():
+            d.mkdir(parents=True)
+            (d / MARK).write_text("made by bench/flight_sets.py\n")
     for cmd in commands(out, flight, duration_s, force):
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0:
@@ -120,10 +135,18 @@ def make_flight(out: Path, flight: Flight, duration_s: float, force: bool) -> fl
     return time.perf_counter() - start
 
 
-def write_pairs(out: Path, set_name: str) -> Path:
-    """``out/SET.pairs``: every flight's log and frontend directory, one pair per line."""
+def write_pairs(out: Path, set_name: str, force: bool) -> Path:
+    """``out/SET.pairs``: every flight's log and frontend directory (absolute), one pair per
+    line. An existing file with other content is refused unless ``force``."""
     path = out / f"{set_name}.pairs"
-    path.write_text("".join(f"{log} {fe}\n" for log, fe in (flight_dirs(out, f) for f in FLIGHT_SETS[set_name])))
+    root = out.resolve()
+    text = "".join(f"{log} {fe}\n" for log, fe in (flight_dirs(root, f) for f in FLIGHT_SETS[set_name]))
+    try:
+        if path.exists() and path.read_text() != text and not force:
+            raise PropsenseError(f"{path} exists and lists other flights: move it, or --force to overwrite it")
+        path.write_text(text)
+    except OSError as exc:
+        raise PropsenseError(f"{path}: cannot write the pairs file ({exc.strerror or exc})") from None
     return path
 
 
@@ -134,7 +157,9 @@ def main(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="flights made at once (default: 2, one per core here)")
     ap.add_argument("--duration", type=float, default=20.0,
                     help="seconds per flight (default: 20, as every figure in the README; shorter for a try)")
-    ap.add_argument("--force", action="store_true", help="remake flights left incomplete (overwrites them)")
+    ap.add_argument("--force", action="store_true",
+                    help="remake flights whose directories this script did not make and hold no finished flight, or "
+                         "made with another duration, and overwrite pairs files (overwrites them)")
     args = ap.parse_args(argv)
     unknown = [s for s in args.sets if s not in FLIGHT_SETS]
     if unknown:
@@ -149,8 +174,9 @@ def main(argv=None) -> int:
     wanted = list(dict.fromkeys(f for s in args.sets for f in FLIGHT_SETS[s]))
     todo = [f for f in wanted if not is_complete(out, f)]
     other = [(f, why) for f in wanted if f not in todo and (why := made_otherwise(out, f, args.duration))]
+    ours = {f for f in todo if ours_unfinished(out, f)}
     if not args.force:
-        left = [d for f in todo for d in flight_dirs(out, f) if d.exists()]
+        left = [d for f in todo if f not in ours for d in flight_dirs(out, f) if d.exists()]
         if left:
             raise PropsenseError(f"{left[0]} exists but its flight is incomplete (an interrupted run?): "
                                  f"delete it or pass --force to remake it ({len(left)} such directories)")
@@ -162,20 +188,27 @@ def main(argv=None) -> int:
     print(f"{len(wanted)} flights, {len(wanted) - len(todo)} already made, {len(todo)} to make "
           f"({args.jobs} at a time)", flush=True)
     failed = []
-    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(make_flight, out, f, args.duration, args.force): f for f in todo}
+    pool = ThreadPoolExecutor(max_workers=args.jobs)
+    try:
+        # this script's own unfinished flights are overwritten without asking: it wrote them
+        futures = {pool.submit(make_flight, out, f, args.duration, args.force or f in ours): f for f in todo}
         for k, fut in enumerate(as_completed(futures), start=1):
             try:
                 print(f"[{k}/{len(todo)}] {futures[fut].name}: {fut.result():.0f} s", flush=True)
-            except PropsenseError as exc:
+            except Exception as exc:  # one line per failed flight, the others go on
                 failed.append(futures[fut])
                 print(f"[{k}/{len(todo)}] {exc}", file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        pool.shutdown(wait=False, cancel_futures=True)
+        print("flight_sets.py: interrupted; run the same command again to go on", file=sys.stderr)
+        return 130
+    pool.shutdown()
     if failed:
         print(f"flight_sets.py: {len(failed)} flights failed ({', '.join(f.name for f in failed)}); "
               "no pairs file written", file=sys.stderr)
         return 1
     for s in args.sets:
-        print(f"{write_pairs(out, s)}: {len(FLIGHT_SETS[s])} flights")
+        print(f"{write_pairs(out, s, args.force)}: {len(FLIGHT_SETS[s])} flights")
     return 0
 
 

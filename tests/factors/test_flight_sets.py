@@ -47,18 +47,58 @@ def test_made_flights_are_kept_and_the_pairs_written(tmp_path, monkeypatch, caps
                                        f'duration_s = 20.0\nresolution = [640, 360]\n')
     assert fs.main(["test", "--out", str(tmp_path)]) == 0
     lines = (tmp_path / "test.pairs").read_text().splitlines()
-    assert lines == [f"{tmp_path}/logs/{f.name} {tmp_path}/fe/{f.name}" for f in fs.FLIGHT_SETS["test"]]
+    root = tmp_path.resolve()
+    assert lines == [f"{root}/logs/{f.name} {root}/fe/{f.name}" for f in fs.FLIGHT_SETS["test"]]
     assert "0 to make" in capsys.readouterr().out
     # made at another duration: not taken for the 20 s flight
     with pytest.raises(PropsenseError, match=r"hover_gusts_s1 was made with duration_s 20.0, not 5.0.*--force"):
         fs.main(["test", "--out", str(tmp_path), "--duration", "5"])
 
 
-def test_an_incomplete_flight_is_refused_without_force(tmp_path):
+def test_an_incomplete_flight_is_refused_without_force_unless_this_script_began_it(tmp_path, monkeypatch):
     (tmp_path / "logs" / "hover_gusts_s1").mkdir(parents=True)
     with pytest.raises(PropsenseError, match=r"hover_gusts_s1 exists but its flight is incomplete.*--force"):
         fs.main(["test", "--out", str(tmp_path)])
     assert not (tmp_path / "test.pairs").exists()
+    made = {}
+
+    def record(out, flight, duration, force):
+        made[flight.name] = force
+        return 1.0
+
+    monkeypatch.setattr(fs, "make_flight", record)
+    (tmp_path / "logs" / "hover_gusts_s1" / fs.MARK).write_text("")  # now it is the script's own
+    assert fs.main(["test", "--out", str(tmp_path)]) == 0
+    assert made == {"hover_gusts_s1": True, "lateral_sweep_s2": False, "aggressive_lateral_s3": False,
+                    "climb_descent_s4": False, "yaw_turns_s5": False}
+
+
+def test_a_pairs_file_that_lists_other_flights_is_kept_without_force(tmp_path, monkeypatch):
+    monkeypatch.setattr(fs, "make_flight", lambda *args: 1.0)
+    (tmp_path / "test.pairs").write_text("my own notes\n")
+    with pytest.raises(PropsenseError, match=r"test.pairs exists and lists other flights.*--force"):
+        fs.main(["test", "--out", str(tmp_path)])
+    assert (tmp_path / "test.pairs").read_text() == "my own notes\n"
+    assert fs.main(["test", "--out", str(tmp_path), "--force"]) == 0
+    assert len((tmp_path / "test.pairs").read_text().splitlines()) == 5
+
+
+def test_an_interrupt_stops_the_queue_with_one_line(tmp_path, monkeypatch, capsys):
+    calls = []
+
+    def interrupted(out, flight, duration, force):
+        calls.append(flight.name)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(fs, "make_flight", interrupted)
+    assert fs.main(["held-out", "--out", str(tmp_path), "--jobs", "1"]) == 130
+    assert "interrupted; run the same command again" in capsys.readouterr().err
+    assert len(calls) < 50 and not (tmp_path / "held-out.pairs").exists()
+
+
+def test_the_duration_reaches_the_simulator_unrounded(tmp_path):
+    simulate, frontend = fs.commands(tmp_path, fs.Flight("validation", 0), 20.1234567, force=False)
+    assert simulate[simulate.index("--duration") + 1] == "20.1234567" and "--force" not in frontend
 
 
 def test_one_short_flight_through_both_commands_and_a_failing_one(tmp_path):
