@@ -295,23 +295,21 @@ def window_check(whitened: np.ndarray, t_s: np.ndarray, window_s: float, n_draws
     ``window_s`` windows (:func:`window_variance_ratios`), with ``n_draws``
     :func:`stationary_surrogates` of the finite rows cut into the same windows."""
     y = np.atleast_2d(np.asarray(whitened, float))
-    label, ratio, full = window_variance_ratios(y, t_s, window_s, min_fill)
-    ok = label >= 0
-    lab = label[ok]
+    t = np.asarray(t_s, float).ravel()
+    ok = window_variance_ratios(y, t, window_s, min_fill)[0] >= 0
     if ok.sum() < 2:
         return WindowCheck(np.zeros(0), float("nan"), np.zeros((0, 0)), np.zeros(0))
     rng = np.random.default_rng() if rng is None else rng
     lo, hi = chi2_band(y.shape[1], confidence)
-    count, d = np.bincount(lab), y.shape[1]
-    in_full = full[lab]
 
-    def windows(e: np.ndarray) -> tuple[np.ndarray, float]:
-        r = np.bincount(lab, weights=e) / (count * d)
-        scaled = e[in_full] / r[lab[in_full]]
-        return np.log(r[full]), float(100.0 * np.mean((scaled >= lo) & (scaled <= hi)))
+    def windows(rows: np.ndarray) -> tuple[np.ndarray, float]:
+        label, ratio, full = window_variance_ratios(rows, t[ok], window_s, min_fill)
+        keep = full[label]
+        scaled = np.sum(rows[keep] ** 2, axis=1) / ratio[label[keep]]
+        return np.log(ratio[full]), float(100.0 * np.mean((scaled >= lo) & (scaled <= hi)))
 
-    obs = windows(np.sum(y[ok] ** 2, axis=1))
-    sur = [windows(np.sum(s * s, axis=1)) for s in stationary_surrogates(y[ok], n_draws, rng)]
+    obs = windows(y[ok])
+    sur = [windows(s) for s in stationary_surrogates(y[ok], n_draws, rng)]
     return WindowCheck(obs[0], obs[1], np.array([r for r, _ in sur]).reshape(len(sur), -1),
                        np.array([b for _, b in sur]))
 
