@@ -24,20 +24,22 @@ correction of each axis's scale and of their correlations. Where even ``shaped``
 the threshold, the mismatch changes along the flight.
 
 Three more say whether it is the σ's *size* that strays, at the time scale ``--window``
-(``eval.metrics.window_check``, with ``--window-draws`` stationary surrogates of the flight's
-errors, drawn from a generator of their own so the columns above do not move with them):
-``win``, the share in band once every window's covariance is scaled by its own factor with
-hindsight, and ``win0``, the same of the surrogates (a window's own factor flatters slow errors:
-a consistent estimator whose errors are as slow scores ``win0``, not 95 %). ``win`` near ``win0``:
-the errors' shape is right and what is wrong is their size; ``win`` below it: the shape (the
-axes' balance, their correlations) is wrong too. ``excess``, the sd of log λ_w (λ_w the window's
-mean NEES over 6) beyond the surrogates' (variances subtracted within each draw): how far the
-stated variance strays from the errors' own size from window to window. At the end, per
-back-end and pooled over the flights (each draw's windows pooled the same way), that excess as
-a factor on σ, the level about which it strays (the observed mean log λ_w less the surrogates'),
-and the in-band share a log-normal factor of that sd and level alone would leave
-(``eval.metrics.lognormal_scale_in_band``; at the right level 90 % needs an excess of at most
-about 0.38, a σ within ×1.21 of the errors' size).
+(``eval.metrics.window_check``, with ``--window-draws`` surrogates of each kind, drawn from a
+generator of their own so the columns above do not move with them): ``win``, the share in band
+once every window's covariance is scaled by its own factor with hindsight, and ``win0``, the same
+of a consistent estimator's errors as slow (a window's own factor flatters slow errors, so
+``win0`` is near 98 % for a smoother's, not 95 %). ``win`` near ``win0``: the errors' shape is
+right and what is wrong is their size; ``win`` below it: the shape (the axes' balance, their
+correlations) is wrong too. ``excess``, the sd of log λ_w (λ_w the window's mean NEES over 6)
+beyond that of the same errors made stationary (their sizes and cross-spectra kept): how far the
+stated variance strays from the errors' own size from window to window within the flight. On
+consistent errors as slow as a smoother's (17 flights of 20 s, AR(1) with τ 0.5–2 s, with and
+without a lagged position–velocity correlation) the pooled excess variance is −0.012 ± 0.002 and
+0.000 ± 0.001, so ``excess`` reads 0 there. At the end, per back-end, that excess pooled over the
+flights, the level about which it strays (``eval.metrics.pooled_level``: each flight's mean log
+λ_w less the consistent surrogates'), and the in-band share a log-normal factor of that sd about
+each flight's level would leave (``eval.metrics.lognormal_scale_in_band``; at the right level
+90 % needs an excess of at most about 0.38, a σ within ×1.21 of the errors' size).
 
 The spread is an estimate: the periodogram of one flight is a noisy power spectrum, and an
 estimator that is inconsistent in places (its errors too large in some stretches, too small in
@@ -113,7 +115,7 @@ def main(argv=None) -> int:
             c = M.window_check(r.whitened, r.t_s, args.window, args.window_draws, window_rng)
             checks[b].append(c)
             window_all.append(c.in_band)
-            window0_all.append(float(np.mean(c.surrogate_in_band)))
+            window0_all.append(float(np.mean(c.consistent_in_band)))
             print(f"{seq.name:<24} {b:<10} {r.nees_in_band_pct:7.1f}% {np.mean(shares):16.1f}% "
                   f"{np.percentile(shares, 5):5.1f}% {100 * below:9.1f}% {scaled:6.1f}% {shaped:6.1f}% "
                   f"{c.in_band:6.1f}% {window0_all[-1]:6.1f}% {sd_of(c.excess_variance):7.2f}")
@@ -123,16 +125,16 @@ def main(argv=None) -> int:
           f"below {args.threshold:g} %), every {args.window:g} s window fixed {np.nanmean(window_all):.1f} % "
           f"(consistent errors as slow: {np.nanmean(window0_all):.1f} %)")
     for b, cs in checks.items():
-        obs = np.concatenate([c.log_ratio for c in cs])
-        if obs.size < 2:
+        n_windows = sum(c.log_ratio.size for c in cs)
+        if n_windows < 2:
             continue
-        sur = np.concatenate([c.surrogate_log_ratio for c in cs], axis=1)  # draw k of every flight
-        ex = sd_of(float(np.var(obs) - np.mean(np.var(sur, axis=1))))
-        offset = float(np.mean(obs) - np.mean(sur))  # the surrogates' mean log λ is below 0 by Jensen's inequality
-        print(f"{b}: over {len(obs)} windows of {args.window:g} s the stated variance strays from the errors' size by "
-              f"an sd of {ex:.2f} in log (sigma x{np.exp(ex / 2):.2f}) about a level {np.exp(offset):.2f} of it; "
-              f"that alone leaves {M.lognormal_scale_in_band(6, ex, mean_log_variance=offset):.1f} % in band "
-              f"({M.lognormal_scale_in_band(6, ex):.1f} % at the right level)")
+        ex = sd_of(M.pooled_excess_variance(cs))
+        levels = [c.level for c in cs if np.isfinite(c.level)]
+        alone = np.mean([M.lognormal_scale_in_band(6, ex, mean_log_variance=lv) for lv in levels])
+        print(f"{b}: over {n_windows} windows of {args.window:g} s the stated variance strays from the errors' size by "
+              f"an sd of {ex:.2f} in log within a flight (sigma x{np.exp(ex / 2):.2f}), about a level of "
+              f"{np.exp(np.median(levels)):.2f} of it (median flight; {np.exp(min(levels)):.2f}-{np.exp(max(levels)):.2f}); "
+              f"that alone leaves {alone:.1f} % in band ({M.lognormal_scale_in_band(6, ex):.1f} % at the right level)")
     print(f"probability that a consistent estimator clears {args.threshold:g} % on all {len(observed_all)} at once: "
           f"{100 * p_clear_all:.1f} %")
     return 0

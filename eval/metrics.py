@@ -214,15 +214,29 @@ def consistent_in_band_shares(whitened: np.ndarray, n_draws: int = 1000, confide
     return shares
 
 
-def stationary_surrogates(whitened: np.ndarray, n_draws: int, rng: np.random.Generator):
-    """Yield ``n_draws`` stationary Gaussian series (n, d) with each column's power spectrum:
-    the column scaled to unit RMS, its periodogram |Y_k|² taken as the spectrum, complex
-    Gaussian Fourier coefficients of variance |Y_k|² drawn (the DC and, for even n, Nyquist
-    terms real). ``whitened``: finite rows only, in time order. What a consistent estimator's
-    whitened error with the same correlation in time looks like (:func:`consistent_in_band_shares`,
-    :func:`window_check`)."""
+def stationary_surrogates(whitened: np.ndarray, n_draws: int, rng: np.random.Generator, keep_cross: bool = False):
+    """Yield ``n_draws`` stationary Gaussian series (n, d) with the rows' spectra.
+
+    Default: each column scaled to unit RMS, its periodogram |Y_k|² taken as its spectrum,
+    complex Gaussian Fourier coefficients of variance |Y_k|² drawn for each column on its own (the
+    DC and, for even n, Nyquist terms real): what a consistent estimator's whitened error with the
+    same correlation in time looks like, its axes independent (:func:`consistent_in_band_shares`,
+    :func:`window_check`). ``keep_cross``: the rows' own coefficients Y_k, unscaled, times one
+    complex Gaussian factor per frequency shared by every column, which keeps each column's size
+    and every cross-spectrum (an error's lagged correlation between axes, as a position's and its
+    velocity's): the same errors made stationary, their size no longer changing along the flight
+    (:func:`window_check`). ``whitened``: finite rows only, in time order."""
     y = np.asarray(whitened, float)
     n, d = y.shape
+    if keep_cross:
+        # the rows and their mirror image: a periodic series with no jump from its end to its
+        # start, whose spectrum is not widened by one (a circular surrogate's would be: faster)
+        Y = np.fft.rfft(np.concatenate([y, y[::-1]]), axis=0)  # (n + 1, d)
+        for _ in range(n_draws):
+            g = (rng.standard_normal(len(Y)) + 1j * rng.standard_normal(len(Y))) / np.sqrt(2.0)
+            g[0], g[-1] = rng.standard_normal(), rng.standard_normal()
+            yield np.fft.irfft(Y * g[:, None], n=2 * n, axis=0)[:n]
+        return
     y = y / np.sqrt(np.mean(y * y, axis=0))
     amp = np.abs(np.fft.rfft(y, axis=0))  # (n//2 + 1, d)
     for _ in range(n_draws):
@@ -263,42 +277,76 @@ def window_variance_ratios(whitened: np.ndarray, t_s: np.ndarray, window_s: floa
 @dataclass(frozen=True)
 class WindowCheck:
     """:func:`window_check` of one flight: the error's size against the stated covariance window
-    by window, observed and in stationary surrogates of the same errors (consistent by
-    construction, as slow as the real ones). Only the windows holding at least ``min_fill`` of the
-    fullest one's rows count.
+    by window, observed and in two kinds of :func:`stationary_surrogates`. Only the windows
+    holding at least ``min_fill`` of the fullest one's rows count.
 
     ``log_ratio`` (K,) log λ_w of the windows; ``in_band`` the share [%] inside the χ² band once
     every window's NEES is divided by its own λ_w (its covariance scaled by one factor fitted on
-    it with hindsight); ``surrogate_log_ratio`` (n_draws, K) and ``surrogate_in_band`` (n_draws,)
-    the same of each surrogate. A window's own factor flatters slow errors (few independent
-    samples per window), so ``in_band`` is read against ``surrogate_in_band``, not against 95 %."""
+    it with hindsight). ``consistent_log_ratio`` (n_draws, K) and ``consistent_in_band``
+    (n_draws,): the same of a consistent estimator whose errors are as slow (each axis's spectrum,
+    unit size, axes independent). A window's own factor flatters slow errors (few independent
+    samples per window), so ``in_band`` is read against ``consistent_in_band``, not against 95 %:
+    below it, the errors' shape (their axes' balance and correlations) is wrong, not only their
+    size. ``stationary_log_ratio`` (n_draws, K): log λ_w of the observed errors made stationary
+    (their sizes and cross-spectra kept), the scatter of log λ_w when the size does not change
+    along the flight."""
 
     log_ratio: np.ndarray
     in_band: float
-    surrogate_log_ratio: np.ndarray
-    surrogate_in_band: np.ndarray
+    consistent_log_ratio: np.ndarray
+    consistent_in_band: np.ndarray
+    stationary_log_ratio: np.ndarray
 
     @property
     def excess_variance(self) -> float:
-        """var(log λ_w) observed less the surrogates' (each about its own mean, averaged over the
-        draws): how much the stated variance strays from the errors' own size from window to
-        window beyond the scatter of a consistent estimator's (a log-normal factor of that
-        variance; :func:`lognormal_scale_in_band`). NaN with fewer than two windows."""
-        if self.log_ratio.size < 2 or self.surrogate_log_ratio.size == 0:
-            return float("nan")
-        return float(np.var(self.log_ratio) - np.mean(np.var(self.surrogate_log_ratio, axis=1)))
+        """var(log λ_w) observed less that of the stationary surrogates (each about its own mean,
+        averaged over the draws): how much the stated variance strays from the errors' own size
+        from window to window beyond the scatter of errors as slow whose size stays put (a
+        log-normal factor of that variance; :func:`lognormal_scale_in_band`). NaN with fewer than
+        two windows."""
+        return pooled_excess_variance([self])
+
+    @property
+    def level(self) -> float:
+        """mean log λ_w observed less the consistent surrogates' (whose mean is below 0 by
+        Jensen's inequality): the log of the typical window's error variance over the stated
+        one. NaN without windows."""
+        return pooled_level([self])
+
+
+def pooled_excess_variance(checks: list[WindowCheck]) -> float:
+    """:attr:`WindowCheck.excess_variance` of several flights, each flight's weighted by its
+    windows: the straying within flights (a level that differs between flights is
+    :func:`pooled_level`'s, flight by flight). NaN without a flight of two windows."""
+    num = den = 0.0
+    for c in checks:
+        k = c.log_ratio.size
+        if k >= 2 and c.stationary_log_ratio.size:
+            num += k * (float(np.var(c.log_ratio)) - float(np.mean(np.var(c.stationary_log_ratio, axis=1))))
+            den += k
+    return num / den if den else float("nan")
+
+
+def pooled_level(checks: list[WindowCheck]) -> float:
+    """:attr:`WindowCheck.level` of several flights' windows pooled; NaN without windows."""
+    obs = np.concatenate([c.log_ratio for c in checks]) if checks else np.zeros(0)
+    sur = np.concatenate([c.consistent_log_ratio for c in checks], axis=1) if checks else np.zeros((0, 0))
+    if obs.size == 0 or sur.size == 0:
+        return float("nan")
+    return float(np.mean(obs) - np.mean(sur))
 
 
 def window_check(whitened: np.ndarray, t_s: np.ndarray, window_s: float, n_draws: int = 20,
                  rng: np.random.Generator | None = None, confidence: float = 0.95, min_fill: float = 0.8) -> WindowCheck:
     """:class:`WindowCheck` of whitened rows (:func:`whitened_error`, in time order) cut into
-    ``window_s`` windows (:func:`window_variance_ratios`), with ``n_draws``
-    :func:`stationary_surrogates` of the finite rows cut into the same windows."""
+    ``window_s`` windows (:func:`window_variance_ratios`), with ``n_draws`` surrogates of each
+    kind (:func:`stationary_surrogates`) of the finite rows cut into the same windows."""
     y = np.atleast_2d(np.asarray(whitened, float))
     t = np.asarray(t_s, float).ravel()
     ok = window_variance_ratios(y, t, window_s, min_fill)[0] >= 0
     if ok.sum() < 2:
-        return WindowCheck(np.zeros(0), float("nan"), np.zeros((0, 0)), np.zeros(0))
+        empty = np.zeros((n_draws, 0))
+        return WindowCheck(np.zeros(0), float("nan"), empty, np.full(n_draws, np.nan), empty)
     rng = np.random.default_rng() if rng is None else rng
     lo, hi = chi2_band(y.shape[1], confidence)
 
@@ -309,9 +357,11 @@ def window_check(whitened: np.ndarray, t_s: np.ndarray, window_s: float, n_draws
         return np.log(ratio[full]), float(100.0 * np.mean((scaled >= lo) & (scaled <= hi)))
 
     obs = windows(y[ok])
-    sur = [windows(s) for s in stationary_surrogates(y[ok], n_draws, rng)]
-    return WindowCheck(obs[0], obs[1], np.array([r for r, _ in sur]).reshape(len(sur), -1),
-                       np.array([b for _, b in sur]))
+    consistent = [windows(s) for s in stationary_surrogates(y[ok], n_draws, rng)]
+    stationary = [windows(s)[0] for s in stationary_surrogates(y[ok], n_draws, rng, keep_cross=True)]
+    k = len(obs[0])
+    return WindowCheck(obs[0], obs[1], np.array([r for r, _ in consistent]).reshape(n_draws, k),
+                       np.array([b for _, b in consistent]), np.array(stationary).reshape(n_draws, k))
 
 
 def lognormal_scale_in_band(dof: int, sd_log_variance: float, confidence: float = 0.95, n_nodes: int = 64,

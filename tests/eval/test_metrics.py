@@ -221,42 +221,71 @@ def test_window_variance_ratios_per_window_and_its_bad_input():
 def test_window_check_against_its_surrogates_tells_size_from_shape():
     """300 windows of 100 rows (1 s at 100 Hz) of errors as slow as a smoother's (AR(1), 50 rows).
     Each window's own factor flatters slow errors (98 % where white errors give 95 %), so the
-    observed share is read against the surrogates', whose spread over 20 draws sets the
-    tolerance (4 of its σ). Consistent errors: the same share and no excess variance (within 4 σ
-    of the surrogates' var(log λ) over the draws). Their size strayed by a log-normal factor of
-    sd 0.5 per window: the same share still, and 0.25 of excess variance. Pairs of axes
-    correlated 0.8 (a wrong shape, no straying): the share falls far below the surrogates'."""
+    observed share is read against the consistent surrogates', whose spread over 20 draws sets
+    the tolerance (4 of its σ). Consistent errors: the same share and no excess variance (within
+    4 σ of the stationary surrogates' var(log λ) over the draws). Their size strayed by a
+    log-normal factor of sd 0.5 per window: the same share still, and that factor's variance in
+    excess. Pairs of axes correlated 0.8 (a wrong shape, no straying): the share falls far below."""
     rng = np.random.default_rng(21)
     n_win, per = 300, 100
     t = np.arange(n_win * per) * 0.01
 
     def check(y):
         c = M.window_check(y, t, 1.0, n_draws=20, rng=rng)
-        return c, c.surrogate_in_band.std(), np.var(c.surrogate_log_ratio, axis=1).std()
+        return c, c.consistent_in_band.std(), np.var(c.stationary_log_ratio, axis=1).std()
 
     c, sd_share, sd_var = check(_ar1(n_win * per, 6, 50, rng))
-    assert c.log_ratio.shape == (n_win,) and c.surrogate_log_ratio.shape == (20, n_win)
-    assert c.surrogate_in_band.mean() > 97.0  # the flattery, for slow errors
-    assert abs(c.in_band - c.surrogate_in_band.mean()) < 4 * sd_share
+    assert c.log_ratio.shape == (n_win,) and c.consistent_log_ratio.shape == c.stationary_log_ratio.shape == (20, n_win)
+    assert c.consistent_in_band.mean() > 97.0  # the flattery, for slow errors
+    assert abs(c.in_band - c.consistent_in_band.mean()) < 4 * sd_share
     assert abs(c.excess_variance) < 4 * sd_var
+    assert abs(c.level) < 4 * np.mean(c.consistent_log_ratio, axis=1).std()
     lam = np.exp(0.5 * rng.standard_normal(n_win))
     c, sd_share, sd_var = check(_ar1(n_win * per, 6, 50, rng) * np.repeat(np.sqrt(lam), per)[:, None])
-    assert abs(c.in_band - c.surrogate_in_band.mean()) < 4 * sd_share
-    # the sample variance of 300 log-normal exponents scatters by 0.25 √(2/300) ≈ 0.02 about 0.25
+    assert abs(c.in_band - c.consistent_in_band.mean()) < 4 * sd_share
     assert abs(c.excess_variance - np.var(np.log(lam))) < 4 * sd_var
-    assert abs(np.var(np.log(lam)) - 0.25) < 5 * 0.25 * math.sqrt(2 / n_win)
     x = _ar1(n_win * per, 6, 50, rng)
     x[:, 1] = 0.8 * x[:, 0] + 0.6 * x[:, 1]
     x[:, 3] = 0.8 * x[:, 2] + 0.6 * x[:, 3]
     c, sd_share, _ = check(x)
-    assert c.in_band < c.surrogate_in_band.mean() - 4 * sd_share
+    assert c.in_band < c.consistent_in_band.mean() - 4 * sd_share
+
+
+def test_pooled_excess_over_short_flights_is_unbiased_for_consistent_slow_errors():
+    """Seventeen flights of 20 windows (20 s), AR(1) errors with τ 0.5–2 s and velocity columns
+    that hold their position's lagged difference (a consistent estimator's errors, correlated
+    across axes at a lag): the pooled excess variance is 0 within 4 of its standard errors (each
+    flight's from the spread of its stationary surrogates' var(log λ) over the draws). A
+    log-normal straying of sd 0.5 per window in the same flights: its variance, within the same."""
+    rng = np.random.default_rng(8)
+    t = np.arange(2000) * 0.01
+
+    def flight():
+        x = _ar1(2200, 6, rng.uniform(50, 200), rng)
+        for j in range(3):
+            v = x[200:, j] - x[190:-10, j]
+            x[200:, 3 + j] = 0.7 * x[200:, 3 + j] + 0.7 * v / v.std()
+        return x[200:] / x[200:].std(axis=0)
+
+    flights = [flight() for _ in range(17)]
+    checks = [M.window_check(y, t, 1.0, n_draws=20, rng=rng) for y in flights]
+    se = math.sqrt(sum(np.var(c.stationary_log_ratio, axis=1).var() for c in checks)) / len(checks)
+    assert abs(M.pooled_excess_variance(checks)) < 4 * se
+    lam = np.exp(0.5 * rng.standard_normal((17, 20)))
+    strayed = [M.window_check(y * np.repeat(np.sqrt(lk), 100)[:, None], t, 1.0, n_draws=20, rng=rng)
+               for y, lk in zip(flights, lam)]
+    se = math.sqrt(sum(np.var(c.stationary_log_ratio, axis=1).var() for c in strayed)) / len(strayed)
+    injected = np.mean([np.var(np.log(lk)) for lk in lam])
+    assert abs(M.pooled_excess_variance(strayed) - injected) < 4 * se
 
 
 def test_window_check_of_too_few_rows():
-    c = M.window_check(np.full((3, 6), np.nan), np.arange(3) * 0.01, 1.0, rng=np.random.default_rng(0))
-    assert np.isnan(c.in_band) and np.isnan(c.excess_variance) and c.log_ratio.size == 0
+    c = M.window_check(np.full((3, 6), np.nan), np.arange(3) * 0.01, 1.0, n_draws=5, rng=np.random.default_rng(0))
+    assert np.isnan(c.in_band) and np.isnan(c.excess_variance) and np.isnan(c.level) and c.log_ratio.size == 0
+    assert c.stationary_log_ratio.shape == (5, 0)  # pools with other flights' (5, K) draws
     one = M.window_check(np.ones((50, 6)), np.arange(50) * 0.01, 1.0, rng=np.random.default_rng(0))
     assert np.isnan(one.excess_variance)  # one window: no spread to measure
+    assert np.isnan(M.pooled_excess_variance([])) and np.isnan(M.pooled_level([]))
 
 
 def test_lognormal_scale_in_band_is_the_band_at_zero_spread_and_matches_sampling():
