@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -84,16 +85,27 @@ def test_a_pairs_file_that_lists_other_flights_is_kept_without_force(tmp_path, m
 
 
 def test_an_interrupt_stops_the_queue_with_one_line(tmp_path, monkeypatch, capsys):
-    calls = []
+    """Ctrl-C reaches the main thread while it waits for the flights: the one flight under way
+    (held until the main thread is done) is the only one begun; the queued 49 are cancelled."""
+    calls, release = [], threading.Event()
 
-    def interrupted(out, flight, duration, force):
+    def held(out, flight, duration, force):
         calls.append(flight.name)
-        raise KeyboardInterrupt
+        release.wait(10)
+        return 1.0
 
-    monkeypatch.setattr(fs, "make_flight", interrupted)
-    assert fs.main(["held-out", "--out", str(tmp_path), "--jobs", "1"]) == 130
+    def interrupted(futures):
+        raise KeyboardInterrupt
+        yield
+
+    monkeypatch.setattr(fs, "make_flight", held)
+    monkeypatch.setattr(fs, "as_completed", interrupted)
+    try:
+        assert fs.main(["held-out", "--out", str(tmp_path), "--jobs", "1"]) == 130
+    finally:
+        release.set()
     assert "interrupted; run the same command again" in capsys.readouterr().err
-    assert len(calls) < 50 and not (tmp_path / "held-out.pairs").exists()
+    assert len(calls) <= 1 and not (tmp_path / "held-out.pairs").exists()
 
 
 def test_the_duration_reaches_the_simulator_unrounded(tmp_path):
