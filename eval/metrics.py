@@ -241,6 +241,7 @@ def stationary_surrogates(whitened: np.ndarray, n_draws: int, rng: np.random.Gen
     amp = np.abs(np.fft.rfft(y, axis=0))  # (n//2 + 1, d)
     for _ in range(n_draws):
         coef = amp * (rng.standard_normal(amp.shape) + 1j * rng.standard_normal(amp.shape)) / np.sqrt(2.0)
+        # the DC and (even n) Nyquist terms are real: their variance |Y_k|² in one real part
         coef[0] = amp[0] * rng.standard_normal(d)
         if n % 2 == 0:
             coef[-1] = amp[-1] * rng.standard_normal(d)
