@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import subprocess
-import tomllib
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -41,6 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from propsense.config import load_meta  # noqa: E402
 from propsense.errors import PropsenseError, run_script  # noqa: E402
 
 RESOLUTION = "640x360"
@@ -87,11 +87,10 @@ def is_complete(out: Path, flight: Flight) -> bool:
 def made_otherwise(out: Path, flight: Flight, duration_s: float) -> str | None:
     """What differs between a made flight's log (its meta.toml ``[simulation]``) and the flight
     asked for, or None when it is the same (scenario, seed, duration, resolution)."""
-    meta = flight_dirs(out, flight)[0] / "meta.toml"
     try:
-        sim = tomllib.loads(meta.read_text(encoding="utf-8")).get("simulation", {})
-    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        return f"its meta.toml is unreadable ({exc})"
+        sim = load_meta(flight_dirs(out, flight)[0]).extra.get("simulation", {})
+    except (OSError, PropsenseError) as exc:
+        return f"a meta.toml that does not read ({exc})"
     want = {"scenario": flight.scenario, "seed": flight.seed, "duration_s": duration_s,
             "resolution": [int(x) for x in RESOLUTION.split("x")]}
     for key, value in want.items():

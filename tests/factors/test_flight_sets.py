@@ -2,18 +2,28 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 from pathlib import Path
 
 import pytest
 
+from propsense.config import load_meta, write_meta
 from propsense.errors import PropsenseError
 
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_script  # noqa: E402
 
 fs = bench_script.load("flight_sets")
+
+
+@pytest.fixture(scope="module")
+def short_flight(tmp_path_factory):
+    """One real 0.3 s flight made through both commands: (out directory, flight)."""
+    out, flight = tmp_path_factory.mktemp("flights"), fs.Flight("validation", 0)
+    assert fs.make_flight(out, flight, 0.3, force=False) > 0
+    return out, flight
 
 
 def test_the_sets_are_the_flights_the_readme_names():
@@ -31,7 +41,7 @@ def test_the_sets_are_the_flights_the_readme_names():
     assert not held & {(f.scenario, f.seed) for f in sets["test"]}  # held out from the test flights too
 
 
-def test_made_flights_are_kept_and_the_pairs_written(tmp_path, monkeypatch, capsys):
+def test_made_flights_are_kept_and_the_pairs_written(tmp_path, monkeypatch, capsys, short_flight):
     for f in fs.FLIGHT_SETS["test"]:
         fe = fs.flight_dirs(tmp_path, f)[1]
         fe.mkdir(parents=True)
@@ -41,11 +51,12 @@ def test_made_flights_are_kept_and_the_pairs_written(tmp_path, monkeypatch, caps
         raise AssertionError("a made flight was made again")
 
     monkeypatch.setattr(fs.subprocess, "run", no_command)
+    meta = load_meta(fs.flight_dirs(*short_flight)[0])  # a real log's, its [simulation] told per flight
     for f in fs.FLIGHT_SETS["test"]:
         log = fs.flight_dirs(tmp_path, f)[0]
         log.mkdir(parents=True)
-        (log / "meta.toml").write_text(f'[simulation]\nscenario = "{f.scenario}"\nseed = {f.seed}\n'
-                                       f'duration_s = 20.0\nresolution = [640, 360]\n')
+        sim = {**meta.extra["simulation"], "scenario": f.scenario, "seed": f.seed, "duration_s": 20.0}
+        write_meta(dataclasses.replace(meta, extra={**meta.extra, "simulation": sim}), log / "meta.toml")
     assert fs.main(["test", "--out", str(tmp_path)]) == 0
     lines = (tmp_path / "test.pairs").read_text().splitlines()
     root = tmp_path.resolve()
@@ -113,11 +124,10 @@ def test_the_duration_reaches_the_simulator_unrounded(tmp_path):
     assert simulate[simulate.index("--duration") + 1] == "20.1234567" and "--force" not in frontend
 
 
-def test_one_short_flight_through_both_commands_and_a_failing_one(tmp_path):
-    flight = fs.Flight("validation", 0)
-    assert fs.make_flight(tmp_path, flight, 0.3, force=False) > 0
-    assert fs.is_complete(tmp_path, flight)
-    log, fe = fs.flight_dirs(tmp_path, flight)
+def test_one_short_flight_through_both_commands_and_a_failing_one(tmp_path, short_flight):
+    out, flight = short_flight
+    assert fs.is_complete(out, flight) and fs.made_otherwise(out, flight, 0.3) is None
+    log, fe = fs.flight_dirs(out, flight)
     assert (log / "meta.toml").is_file() and len((fe / "measurements.csv").read_text().splitlines()) > 10
     with pytest.raises(PropsenseError, match=r"no_such_scenario_s0: `propsense simulate` failed: .*no_such_scenario"):
         fs.make_flight(tmp_path, fs.Flight("no_such_scenario", 0), 0.3, force=False)
