@@ -100,7 +100,7 @@ def main(argv=None) -> int:
           f"{'P(<' + format(args.threshold, 'g') + ' %)':>10} {'scaled':>7} {'shaped':>7} {'win':>7} {'win0':>7} "
           f"{'excess':>7}")
     p_clear_all = 1.0
-    observed_all, mean_all, shaped_all, window_all, window0_all = [], [], [], [], []
+    observed_all, mean_all, shaped_all = [], [], []
     checks = {b: [] for b in backends}  # per back-end, each flight's eval.metrics.WindowCheck
     for log_dir, fe_dir in zip(args.pairs[::2], args.pairs[1::2]):
         seq = T.load(Path(log_dir), Path(fe_dir))
@@ -114,16 +114,16 @@ def main(argv=None) -> int:
             shaped_all.append(shaped)
             c = M.window_check(r.whitened, r.t_s, args.window, args.window_draws, window_rng)
             checks[b].append(c)
-            window_all.append(c.in_band)
-            window0_all.append(float(np.mean(c.consistent_in_band)))
             print(f"{seq.name:<24} {b:<10} {r.nees_in_band_pct:7.1f}% {np.mean(shares):16.1f}% "
                   f"{np.percentile(shares, 5):5.1f}% {100 * below:9.1f}% {scaled:6.1f}% {shaped:6.1f}% "
-                  f"{c.in_band:6.1f}% {window0_all[-1]:6.1f}% {sd_of(c.excess_variance):7.2f}")
+                  f"{c.in_band:6.1f}% {np.mean(c.consistent_in_band):6.1f}% {sd_of(c.excess_variance):7.2f}")
             sys.stdout.flush()
+    all_checks = [c for cs in checks.values() for c in cs]
     print(f"mean over {len(observed_all)}: observed {np.mean(observed_all):.1f} %, consistent {np.mean(mean_all):.1f} %, "
           f"constant shape fix {np.nanmean(shaped_all):.1f} % ({int(np.sum(np.asarray(shaped_all) < args.threshold))} "
-          f"below {args.threshold:g} %), every {args.window:g} s window fixed {np.nanmean(window_all):.1f} % "
-          f"(consistent errors as slow: {np.nanmean(window0_all):.1f} %)")
+          f"below {args.threshold:g} %), every {args.window:g} s window fixed "
+          f"{np.nanmean([c.in_band for c in all_checks]):.1f} % (consistent errors as slow: "
+          f"{np.nanmean([np.mean(c.consistent_in_band) for c in all_checks]):.1f} %)")
     for b, cs in checks.items():
         n_windows = sum(c.log_ratio.size for c in cs)
         if n_windows < 2:
